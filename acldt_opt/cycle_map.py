@@ -1,0 +1,66 @@
+"""The linearised one-cycle map of the sampled closed loop, taken from the simulation itself.
+
+With the limiters inactive, noise and quantisation off and no wind, one 10 ms cycle of the
+in-process loop (IMU sample → control law → plant RK4 steps) is a linear map of the stacked state
+s = [plant state, law state, held δc]. :func:`closed_loop_matrix` measures that map column by column
+by running a batch of unit-perturbed states through the very same code as the transient, so its
+eigenvalues say whether the *simulated* loop is stable — an independent check on any frequency-domain
+model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flight_sw import law
+from flight_sw.params import ParamTable
+from plant_sim.eom import DEL, N_STATE, VIMU, imu_attitude
+from plant_sim.plant import PlantCycle
+from plant_sim.vehicle import PlantModel
+from plant_sim.wind import RampWind
+
+_CALM = RampWind(peak_deg=0.0, rise_s=1.0, fall_s=1.0)
+
+
+def _pack(x: np.ndarray, ls: law.LawState, dc: np.ndarray, v_prev: np.ndarray) -> np.ndarray:
+    parts = [x, dc[:, None], v_prev[:, None]] + [np.reshape(a, (a.shape[0], -1)) for a in ls]
+    return np.concatenate(parts, axis=1)
+
+
+def _unpack(s: np.ndarray, template: law.LawState) -> tuple[np.ndarray, law.LawState, np.ndarray, np.ndarray]:
+    x = s[:, :N_STATE].copy()
+    dc = s[:, N_STATE]
+    v_prev = s[:, N_STATE + 1]
+    i = N_STATE + 2
+    fields = []
+    for a in template:
+        n = int(np.prod(a.shape[1:]))
+        fields.append(s[:, i:i + n].reshape((s.shape[0],) + a.shape[1:]))
+        i += n
+    return x, law.LawState(*fields), dc, v_prev
+
+
+def closed_loop_matrix(pm: PlantModel, table: ParamTable, eps: float = 1e-7) -> np.ndarray:
+    """The matrix Φ_cl with s(k+1) = Φ_cl·s(k) for the linearised sampled closed loop."""
+    plant = PlantCycle(pm, _CALM)
+    coeffs1 = law.design(table, pm.vehicle.timing.sample_period_s)
+    template = law.initial_state(coeffs1)
+    n = _pack(plant.initial_state((1,)), template, np.zeros(1), np.zeros(1)).shape[1]
+    B = n + 1
+    coeffs = law.design([table] * B, pm.vehicle.timing.sample_period_s)
+    s0 = np.zeros((B, n))
+    s0[1:] = eps * np.eye(n)
+    x, ls, dc_prev, v_prev = _unpack(s0, law.initial_state(coeffs))
+    # IMU without quantisation or noise: θ_m = θ_IMU, ΔV_N = v_IMU − v_prev, δ_m = δ.
+    th_m = imu_attitude(x, pm)
+    dv = x[:, VIMU] - v_prev
+    ls, out = law.step(ls, law.LawInputs(th_m, dv, x[:, DEL]), coeffs)
+    v_new = x[:, VIMU].copy()
+    x, _ = plant.advance(x, 0, dc_prev, out.delta_c)
+    s1 = _pack(x, ls, out.delta_c, v_new)
+    return ((s1[1:] - s1[0]) / eps).T
+
+
+def spectral_radius(pm: PlantModel, table: ParamTable) -> float:
+    """Largest closed-loop eigenvalue magnitude (< 1: the simulated loop is stable)."""
+    return float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(pm, table)))))

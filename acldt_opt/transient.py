@@ -1,0 +1,92 @@
+"""In-process closed-loop transient: the plant of ``plant_sim`` and the law of ``flight_sw``, 5 s of
+the design wind, Max α (spec §4). Runs a batch of parameter sets at once (same noise sequence).
+
+Per cycle k: sample the IMU at t_k → control law → δc(k) → plant integrates t_k → t_{k+1} holding
+δc(k−1) for the computation delay, then δc(k). Max α is the largest |α| over every RK4 step end
+(5 ms grid), t = 0 included.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flight_sw import law
+from flight_sw.params import ParamTable
+from plant_sim.imu import ImuSampler, SensorConfig
+from plant_sim.plant import PlantCycle
+from plant_sim.vehicle import PlantModel
+from plant_sim.wind import DESIGN_WIND, RampWind
+
+RAD2DEG = 180.0 / math.pi
+
+
+@dataclass(frozen=True)
+class TransientConfig:
+    noise: bool = True
+    quantise: bool = True
+    seed: int = 1
+    wind: RampWind = DESIGN_WIND
+    divergence_alpha_rad: float = 1.0  # |α| above this ends the run as diverged (Max α = inf)
+
+
+@dataclass
+class TransientResult:
+    """Max α per batch member and, when recorded, per-cycle histories of shape (n_cycles, B)."""
+
+    max_alpha_deg: np.ndarray
+    diverged: np.ndarray
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    history: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+HISTORY_SIGNALS = ("alpha", "alpha_w", "theta", "gamma", "delta", "delta_c", "theta_m", "dv_n",
+                   "delta_m", "error", "theta_lr", "omega_fb", "q1", "q3")
+
+
+def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
+             cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
+    """Run the closed-loop transient for one table or a batch of tables."""
+    if isinstance(tables, ParamTable):
+        tables = [tables]
+    timing = pm.vehicle.timing
+    T = timing.sample_period_s
+    coeffs = law.design(tables, T)
+    B = coeffs.batch
+    plant = PlantCycle(pm, cfg.wind)
+    imu = ImuSampler(pm, SensorConfig(quantise=cfg.quantise, noise=cfg.noise, seed=cfg.seed))
+    n_cycles = int(round(cfg.wind.duration_s / T))
+
+    x = plant.initial_state((B,))
+    ls = law.initial_state(coeffs)
+    dc_prev = np.zeros(B)
+    max_alpha = np.zeros(B)
+    hist: dict[str, list[np.ndarray]] = {k: [] for k in HISTORY_SIGNALS} if record else {}
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(n_cycles):
+            th_m, dv, d_m = imu.sample(x)
+            ls, out = law.step(ls, law.LawInputs(th_m, dv, d_m), coeffs)
+            if record:
+                aw = cfg.wind.alpha_w(k * T)
+                for name, val in (("alpha", x[:, 0] - x[:, 2] + aw), ("alpha_w", np.full(B, aw)),
+                                  ("theta", x[:, 0]), ("gamma", x[:, 2]), ("delta", x[:, 3]),
+                                  ("delta_c", out.delta_c), ("theta_m", th_m), ("dv_n", dv),
+                                  ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
+                                  ("omega_fb", out.omega_fb), ("q1", x[:, 6]), ("q3", x[:, 8])):
+                    hist[name].append(np.array(val, dtype=float))
+            x, alphas = plant.advance(x, k, dc_prev, out.delta_c)
+            dc_prev = out.delta_c
+            for a in alphas:
+                np.maximum(max_alpha, np.abs(a), out=max_alpha)
+            if np.all(~np.isfinite(max_alpha) | (max_alpha > cfg.divergence_alpha_rad)):
+                break
+    diverged = ~np.isfinite(max_alpha) | (max_alpha > cfg.divergence_alpha_rad)
+    result = TransientResult(max_alpha_deg=np.where(diverged, np.inf, max_alpha * RAD2DEG),
+                             diverged=diverged)
+    if record:
+        result.t = np.arange(len(hist["alpha"])) * T
+        result.history = {k: np.array(v) for k, v in hist.items()}
+    return result
