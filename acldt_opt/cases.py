@@ -91,7 +91,7 @@ def load_cases(text: str | None = None) -> dict[int, Case]:
             p = c[pname]
             params = {name: float(p[name]) for name in DESIGN_NAMES if name in p}
             kd_pub = params["kd_lr"]
-            params["kd_lr"] = _kd_sign(order) * kd_pub
+            params["kd_lr"] = _kd_sign(order) * kd_pub + 0.0  # + 0.0: no "-0.0"
             if order == 1:
                 params.pop("pole2", None)
             published = {k: float(p[k]) for k in ("max_alpha_deg", *MARGINS) if k in p}

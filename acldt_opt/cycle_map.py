@@ -61,6 +61,38 @@ def closed_loop_matrix(pm: PlantModel, table: ParamTable, eps: float = 1e-7) -> 
     return ((s1[1:] - s1[0]) / eps).T
 
 
+def neutral_directions(pm: PlantModel, table: ParamTable) -> np.ndarray:
+    """The two directions the loop cannot see (columns, each mapped onto itself by Φ_cl):
+
+    * the level of v_IMU together with the IMU's previous read-out (only differences are sensed);
+    * the level of the rate accumulator θ̇_high together with its low-pass at the same DC value
+      (the complementary high-pass removes it).
+    """
+    coeffs = law.design(table, pm.vehicle.timing.sample_period_s)
+    ls0 = law.initial_state(coeffs)
+    x = np.zeros((1, N_STATE))
+    x[0, VIMU] = 1.0
+    d1 = _pack(x, ls0, np.zeros(1), np.ones(1))[0]
+    b0 = coeffs.est_sos[0, 0, 0]
+    est_high = np.zeros_like(ls0.est_high)
+    est_high[0, 0, 0] = 1.0 - b0
+    ls1 = ls0._replace(rate_acc=np.ones(1), est_high=est_high)
+    d2 = _pack(np.zeros((1, N_STATE)), ls1, np.zeros(1), np.zeros(1))[0]
+    return np.stack([d1, d2], axis=1)
+
+
+def closed_loop_eigenvalues(pm: PlantModel, table: ParamTable) -> np.ndarray:
+    """Eigenvalues of Φ_cl on the quotient by its neutral directions (which are checked to be
+    invariant), i.e. every mode that can affect what the loop senses."""
+    phi = closed_loop_matrix(pm, table)
+    nd = neutral_directions(pm, table)
+    if not np.allclose(phi @ nd, nd, atol=1e-6):
+        raise AssertionError("neutral directions of the closed loop are not invariant")
+    q_full, _ = np.linalg.qr(np.concatenate([nd, np.eye(phi.shape[0])], axis=1))
+    q = q_full[:, nd.shape[1]:phi.shape[0]]
+    return np.linalg.eigvals(q.T @ phi @ q)
+
+
 def spectral_radius(pm: PlantModel, table: ParamTable) -> float:
     """Largest closed-loop eigenvalue magnitude (< 1: the simulated loop is stable)."""
-    return float(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(pm, table)))))
+    return float(np.max(np.abs(closed_loop_eigenvalues(pm, table))))

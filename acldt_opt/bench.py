@@ -1,0 +1,52 @@
+"""Benchmark: in-process closed-loop transients per second, single and batched.
+
+``python -m acldt_opt.bench [--quick]`` prints runs per second for one run at a time (the baseline,
+measured in the same process) and for batches of parameter sets, with the speed-up ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+from plant_sim.vehicle import default_vehicle
+
+from .cases import case_plant, fsw_table, get_case
+from .transient import TransientConfig, simulate
+
+
+def _time(fn, repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m acldt_opt.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions and smaller batches")
+    args = ap.parse_args(argv)
+    case = get_case(3)
+    pm = case_plant(case, default_vehicle())
+    table = fsw_table(case, case.point("initial").params, pm)
+    cfg = TransientConfig()
+    repeat = 2 if args.quick else 3
+    batches = (16, 64) if args.quick else (16, 64, 256, 1024)
+
+    t1 = _time(lambda: simulate(pm, table, cfg), repeat)
+    base = 1.0 / t1
+    print("in-process transient: case 3 initial, 5 s, RK4 5 ms, 7 modes, noise on, float64 law")
+    print(f"{'batch':>6} {'wall s':>9} {'ms/run':>9} {'runs/s':>10} {'vs single':>10}")
+    print(f"{1:>6} {t1:>9.4f} {1e3 * t1:>9.3f} {base:>10.1f} {1.0:>10.2f}")
+    for b in batches:
+        tb = _time(lambda b=b: simulate(pm, [table] * b, cfg), max(1, repeat - 1))
+        rate = b / tb
+        print(f"{b:>6} {tb:>9.4f} {1e3 * tb / b:>9.3f} {rate:>10.1f} {rate / base:>10.2f}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

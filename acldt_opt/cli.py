@@ -1,0 +1,152 @@
+"""The ``acldt`` command line.
+
+Subcommands: ``evaluate`` (one design point), ``evaluate-all`` (the twelve published points),
+``bench`` (transient throughput), ``vcan`` (the bus bring-up). User mistakes exit with code 2 and
+one clear message; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+from flight_sw.params import ParamError
+from plant_sim.schema import DataError
+from plant_sim.vehicle import load_vehicle
+
+from .cases import get_case, load_params_file
+from .evaluate import evaluate
+from .transient import TransientConfig
+
+
+class UsageError(Exception):
+    pass
+
+
+def _vehicle(args: argparse.Namespace):
+    return load_vehicle(args.vehicle) if getattr(args, "vehicle", None) else load_vehicle()
+
+
+def _config(args: argparse.Namespace) -> TransientConfig:
+    return TransientConfig(noise=not args.no_noise, seed=args.seed)
+
+
+def _fmt_alpha(v: float, diverged: bool) -> str:
+    return "diverged" if diverged else f"{v:.4f}"
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    case = get_case(args.case)
+    if args.params:
+        design = load_params_file(args.params, case)
+        point = "custom"
+    else:
+        design = dict(case.point(args.point).params)
+        point = args.point
+    ev = evaluate(case, design, point=point, vehicle=_vehicle(args), cfg=_config(args))
+    if args.json:
+        out = ev.to_json()
+        if point in case.points:
+            out["published"] = dict(case.points[point].published)
+            out["published"]["kd_lr_as_printed"] = case.points[point].kd_lr_published
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"case {case.number} ({case.filter_order}{'st' if case.filter_order == 1 else 'th'}-order filter, "
+              f"{case.load_relief} load relief, Q = {case.q_psf:g} lb/ft^2), point: {point}")
+        print(f"vehicle: {ev.vehicle}; backend float64; noise {'on (seed %d)' % ev.config.seed if ev.config.noise else 'off'}")
+        print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
+        pub = case.points[point].published.get("max_alpha_deg") if point in case.points else None
+        line = f"Max alpha: {_fmt_alpha(ev.max_alpha_deg, ev.diverged)} deg"
+        if pub is not None and not ev.diverged:
+            line += f"   (published {pub:.4f} deg, {100 * (ev.max_alpha_deg / pub - 1):+.1f} %)"
+        print(line)
+    return 1 if ev.diverged else 0
+
+
+def cmd_evaluate_all(args: argparse.Namespace) -> int:
+    vehicle = _vehicle(args)
+    cfg = _config(args)
+    rows = []
+    for n in range(1, 7):
+        case = get_case(n)
+        for point, dp in case.points.items():
+            ev = evaluate(case, dp.params, point=point, vehicle=vehicle, cfg=cfg)
+            pub = dp.published["max_alpha_deg"]
+            rows.append({"case": n, "point": point, "max_alpha_deg": None if ev.diverged else ev.max_alpha_deg,
+                         "published_max_alpha_deg": pub,
+                         "error_pct": None if ev.diverged else 100 * (ev.max_alpha_deg / pub - 1)})
+            if not args.json:
+                print(f"  case {n} {point:<7}  Max alpha {_fmt_alpha(ev.max_alpha_deg, ev.diverged):>9} deg"
+                      f"   published {pub:.4f}"
+                      + ("" if ev.diverged else f"   {rows[-1]['error_pct']:+6.1f} %"), flush=True)
+    if args.json:
+        print(json.dumps({"vehicle": vehicle.name, "noise": cfg.noise, "seed": cfg.seed, "points": rows},
+                         indent=2))
+    return 1 if any(r["max_alpha_deg"] is None for r in rows) else 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import main as bench_main
+
+    return bench_main(["--quick"] if args.quick else [])
+
+
+def cmd_vcan(args: argparse.Namespace) -> int:
+    try:
+        from bus_defs.vcan import vcan_main
+    except ImportError as exc:  # pragma: no cover - during development only
+        raise UsageError(f"the vcan tools are not available: {exc}") from exc
+    return vcan_main(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="acldt", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
+        sp.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
+        sp.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
+        sp.add_argument("--json", action="store_true", help="print one JSON object")
+
+    e = sub.add_parser("evaluate", help="Max alpha of one design point of a case")
+    e.add_argument("--case", type=int, required=True, choices=range(1, 7), metavar="N")
+    g = e.add_mutually_exclusive_group()
+    g.add_argument("--point", choices=("initial", "final"), default="initial")
+    g.add_argument("--params", metavar="FILE.toml", help="design parameters: k_f, zero, pole1, "
+                   "pole2 (fourth order only), tau_est, kfb, kv_lr, kd_lr, tau_lr")
+    common(e)
+    e.set_defaults(func=cmd_evaluate)
+
+    a = sub.add_parser("evaluate-all", help="all twelve published points beside the published Max alpha")
+    common(a)
+    a.set_defaults(func=cmd_evaluate_all)
+
+    b = sub.add_parser("bench", help="transient runs per second (single and batched)")
+    b.add_argument("--quick", action="store_true")
+    b.set_defaults(func=cmd_bench)
+
+    v = sub.add_parser("vcan", help="bring the vcan bus up/down, status, shell", add_help=False)
+    v.add_argument("rest", nargs=argparse.REMAINDER)
+    v.set_defaults(func=cmd_vcan)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ParamError, DataError, UsageError) as exc:
+        print(f"acldt: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("acldt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
