@@ -40,12 +40,7 @@ def _fmt_alpha(v: float, diverged: bool) -> str:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     case = get_case(args.case)
-    if args.params:
-        design = load_params_file(args.params, case)
-        point = "custom"
-    else:
-        design = dict(case.point(args.point).params)
-        point = args.point
+    design, point = _design_from_args(args, case)
     ev = evaluate(case, design, point=point, vehicle=_vehicle(args), cfg=_config(args))
     if args.json:
         out = ev.to_json()
@@ -58,12 +53,44 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               f"{case.load_relief} load relief, Q = {case.q_psf:g} lb/ft^2), point: {point}")
         print(f"vehicle: {ev.vehicle}; backend float64; noise {'on (seed %d)' % ev.config.seed if ev.config.noise else 'off'}")
         print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
-        pub = case.points[point].published.get("max_alpha_deg") if point in case.points else None
+        published = case.points[point].published if point in case.points else {}
+        print(margin_table(ev, case, published))
+        pub = published.get("max_alpha_deg")
         line = f"Max alpha: {_fmt_alpha(ev.max_alpha_deg, ev.diverged)} deg"
         if pub is not None and not ev.diverged:
             line += f"   (published {pub:.4f} deg, {100 * (ev.max_alpha_deg / pub - 1):+.1f} %)"
         print(line)
+        met = ev.constraints_met
+        print(f"constraints met: {sum(met.values())} of {len(met)}"
+              + ("" if all(met.values()) else "  (not met: " + ", ".join(k.upper() for k, v in met.items() if not v) + ")"))
     return 1 if ev.diverged else 0
+
+
+def margin_table(ev, case, published) -> str:
+    """Plain-text margin table: value, constraint, error range, met, published, crossing frequency."""
+    units = {"gml": "dB", "pmr": "deg", "gmh": "dB", "pmb": "deg", "gmb": "dB"}
+    lines = [f"{'margin':<7}{'value':>9}{'':4}{'constraint':>11}{'range':>7}{'met':>5}{'published':>11}"
+             f"{'at rad/s':>10}"]
+    for name, value in ev.margins.as_dict().items():
+        cons = case.constraints.values.get(name)
+        rng = case.constraints.ranges.get(name)
+        met = ev.constraints_met.get(name)
+        crossings = ev.margins.crossings.get(name) or []
+        if name in ("gml", "gmb", "gmh"):
+            pick = min if name == "gml" else max
+            at = pick(crossings, key=lambda c: c.gain_db).omega if crossings else None
+        else:
+            key = (lambda c: abs(c.phase_deg)) if name == "pmb" else (lambda c: c.phase_deg)
+            at = min(crossings, key=key).omega if crossings else None
+        val = "none" if value is None else f"{value:.3f}"
+        note = " (gain-stabilised)" if name == "pmb" and ev.margins.pmb_gain_stabilised else ""
+        lines.append(
+            f"{name.upper():<7}{val:>9} {units[name]:<3}"
+            f"{'-' if cons is None else f'{cons:.2f}':>11}{'-' if rng is None else f'{rng:.2f}':>7}"
+            f"{'-' if met is None else ('yes' if met else 'NO'):>5}"
+            f"{'-' if name not in published else f'{published[name]:.3f}':>11}"
+            f"{'-' if at is None else f'{at:.2f}':>10}{note}")
+    return "\n".join(lines)
 
 
 def cmd_evaluate_all(args: argparse.Namespace) -> int:
@@ -86,6 +113,30 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
         print(json.dumps({"vehicle": vehicle.name, "noise": cfg.noise, "seed": cfg.seed, "points": rows},
                          indent=2))
     return 1 if any(r["max_alpha_deg"] is None for r in rows) else 0
+
+
+def _design_from_args(args: argparse.Namespace, case) -> tuple[dict, str]:
+    if args.params:
+        return load_params_file(args.params, case), "custom"
+    return dict(case.point(args.point).params), args.point
+
+
+def cmd_bode(args: argparse.Namespace) -> int:
+    from .cases import case_plant, fsw_table
+    from .margins import MarginEngine, load_bands
+    from .plots import bode_nichols
+
+    case = get_case(args.case)
+    design, point = _design_from_args(args, case)
+    pm = case_plant(case, _vehicle(args))
+    table = fsw_table(case, design, pm)
+    engine = MarginEngine(pm, load_bands(case.number))
+    margins = engine.margins(table)
+    out = args.out or f"bode_case{case.number}_{point}.png"
+    path = bode_nichols(engine, table, margins, case, f"case {case.number} {point}: loop broken at the error point",
+                        out)
+    print(f"wrote {path}")
+    return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -124,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("evaluate-all", help="all twelve published points beside the published Max alpha")
     common(a)
     a.set_defaults(func=cmd_evaluate_all)
+
+    bo = sub.add_parser("bode", help="Bode and Nichols plots of the loop with the margins marked")
+    bo.add_argument("--case", type=int, required=True, choices=range(1, 7), metavar="N")
+    g = bo.add_mutually_exclusive_group()
+    g.add_argument("--point", choices=("initial", "final"), default="initial")
+    g.add_argument("--params", metavar="FILE.toml")
+    bo.add_argument("--vehicle", metavar="FILE.toml")
+    bo.add_argument("--out", metavar="FILE.png", help="output file (default bode_caseN_POINT.png)")
+    bo.set_defaults(func=cmd_bode)
 
     b = sub.add_parser("bench", help="transient runs per second (single and batched)")
     b.add_argument("--quick", action="store_true")

@@ -1,11 +1,17 @@
-"""The linearised one-cycle map of the sampled closed loop, taken from the simulation itself.
+"""The linearised one-cycle map of the sampled closed loop.
 
-With the limiters inactive, noise and quantisation off and no wind, one 10 ms cycle of the
-in-process loop (IMU sample → control law → plant RK4 steps) is a linear map of the stacked state
-s = [plant state, law state, held δc]. :func:`closed_loop_matrix` measures that map column by column
-by running a batch of unit-perturbed states through the very same code as the transient, so its
-eigenvalues say whether the *simulated* loop is stable — an independent check on any frequency-domain
-model.
+With the limiters inactive, noise and quantisation off and no wind, one 10 ms cycle of the loop
+(IMU sample → control law → plant) is a linear map of the stacked state
+s = [plant state, held δc, previous v_IMU read-out, law state]. :func:`closed_loop_matrix` measures
+that map column by column by running a batch of unit-perturbed states through the flight software's
+own step function and either
+
+* ``plant="rk4"``: the simulation's own RK4 plant cycle — its eigenvalues say whether the *simulated*
+  loop is stable; or
+* ``plant="zoh"``: the exact ZOH-with-delay discretisation of the linear plant used by the frequency
+  domain (``acldt_opt.frequency``) — the closed loop whose stability the margins predict.
+
+``gain`` scales the command the plant receives (the loop gain, wherever the single loop is broken).
 """
 
 from __future__ import annotations
@@ -40,12 +46,23 @@ def _unpack(s: np.ndarray, template: law.LawState) -> tuple[np.ndarray, law.LawS
     return x, law.LawState(*fields), dc, v_prev
 
 
-def closed_loop_matrix(pm: PlantModel, table: ParamTable, eps: float = 1e-7) -> np.ndarray:
+def closed_loop_matrix(pm: PlantModel, table: ParamTable, eps: float = 1e-7, plant: str = "rk4",
+                       gain: float = 1.0) -> np.ndarray:
     """The matrix Φ_cl with s(k+1) = Φ_cl·s(k) for the linearised sampled closed loop."""
-    plant = PlantCycle(pm, _CALM)
+    if plant not in ("rk4", "zoh"):
+        raise ValueError(f"plant must be 'rk4' or 'zoh', got {plant!r}")
+    cycle = PlantCycle(pm, _CALM)
+    plant_step = cycle.advance
+    if plant == "zoh":
+        from .frequency import sample_plant
+
+        sp = sample_plant(pm)
+
+        def plant_step(x, k, dc_prev, dc_new):  # noqa: F811 - same signature as PlantCycle.advance
+            return x @ sp.phi.T + np.outer(dc_new, sp.gamma0) + np.outer(dc_prev, sp.gamma1), []
     coeffs1 = law.design(table, pm.vehicle.timing.sample_period_s)
     template = law.initial_state(coeffs1)
-    n = _pack(plant.initial_state((1,)), template, np.zeros(1), np.zeros(1)).shape[1]
+    n = _pack(cycle.initial_state((1,)), template, np.zeros(1), np.zeros(1)).shape[1]
     B = n + 1
     coeffs = law.design([table] * B, pm.vehicle.timing.sample_period_s)
     s0 = np.zeros((B, n))
@@ -56,8 +73,9 @@ def closed_loop_matrix(pm: PlantModel, table: ParamTable, eps: float = 1e-7) -> 
     dv = x[:, VIMU] - v_prev
     ls, out = law.step(ls, law.LawInputs(th_m, dv, x[:, DEL]), coeffs)
     v_new = x[:, VIMU].copy()
-    x, _ = plant.advance(x, 0, dc_prev, out.delta_c)
-    s1 = _pack(x, ls, out.delta_c, v_new)
+    dc = gain * out.delta_c
+    x, _ = plant_step(x, 0, dc_prev, dc)
+    s1 = _pack(x, ls, dc, v_new)
     return ((s1[1:] - s1[0]) / eps).T
 
 
@@ -81,10 +99,11 @@ def neutral_directions(pm: PlantModel, table: ParamTable) -> np.ndarray:
     return np.stack([d1, d2], axis=1)
 
 
-def closed_loop_eigenvalues(pm: PlantModel, table: ParamTable) -> np.ndarray:
+def closed_loop_eigenvalues(pm: PlantModel, table: ParamTable, plant: str = "rk4",
+                            gain: float = 1.0) -> np.ndarray:
     """Eigenvalues of Φ_cl on the quotient by its neutral directions (which are checked to be
     invariant), i.e. every mode that can affect what the loop senses."""
-    phi = closed_loop_matrix(pm, table)
+    phi = closed_loop_matrix(pm, table, plant=plant, gain=gain)
     nd = neutral_directions(pm, table)
     if not np.allclose(phi @ nd, nd, atol=1e-6):
         raise AssertionError("neutral directions of the closed loop are not invariant")
@@ -93,6 +112,6 @@ def closed_loop_eigenvalues(pm: PlantModel, table: ParamTable) -> np.ndarray:
     return np.linalg.eigvals(q.T @ phi @ q)
 
 
-def spectral_radius(pm: PlantModel, table: ParamTable) -> float:
-    """Largest closed-loop eigenvalue magnitude (< 1: the simulated loop is stable)."""
-    return float(np.max(np.abs(closed_loop_eigenvalues(pm, table))))
+def spectral_radius(pm: PlantModel, table: ParamTable, plant: str = "rk4", gain: float = 1.0) -> float:
+    """Largest closed-loop eigenvalue magnitude (< 1: the loop is stable)."""
+    return float(np.max(np.abs(closed_loop_eigenvalues(pm, table, plant=plant, gain=gain))))

@@ -1,0 +1,196 @@
+"""The five stability margins of the sampled loop (spec §3), from every crossing in each band.
+
+Conventions (the study's): a gain margin is the open-loop gain in dB where the phase crosses −180°
+(GML > 0: the conditionally stable loop tolerates that much gain *reduction*; GMH < 0); a phase
+margin is the phase distance from −180° where the gain crosses 0 dB, measured as angle(−L) in
+degrees (PMR signed: positive when the phase is above −180°; PMB unsigned: the first bending mode is
+phase-stabilised, either side counts); GMB is the **maximum** open-loop gain in dB in the band around
+the second bending mode.
+
+With several crossings in one band the margin is the worst of them (GML: the smallest gain, GMH: the
+largest, PMR/PMB: the smallest phase distance); every crossing is reported. A band with no crossing
+gives ``None`` (and its constraint is not met), except PMB: no 0 dB crossing near the first mode
+means the mode is gain-stabilised there, reported as 180° with ``pmb_gain_stabilised``.
+
+The response is evaluated on a grid that is logarithmic over the whole band plus dense around every
+bending-mode frequency, and each crossing found on the grid is refined with ``brentq``; the GMB peak
+is refined with a bounded scalar search. ω = 0 is never evaluated (the θ = γ drift mode puts a pole
+of the loop at z = 1).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+
+import numpy as np
+from scipy.optimize import brentq, minimize_scalar
+
+from flight_sw.params import ParamTable
+from plant_sim.vehicle import PlantModel
+
+from .cases import MARGINS, Case, Constraints
+from .frequency import SampledPlant, loop_response, sample_plant, unit_circle
+
+
+@dataclass(frozen=True)
+class Bands:
+    """Frequency bands in rad/s, one (lo, hi) per margin."""
+
+    gml: tuple[float, float]
+    pmr: tuple[float, float]
+    gmh: tuple[float, float]
+    pmb: tuple[float, float]
+    gmb: tuple[float, float]
+
+    def of(self, name: str) -> tuple[float, float]:
+        return getattr(self, name)
+
+
+def load_bands(case: int) -> Bands:
+    """The bands of ``case``: the packaged defaults with the case's overrides."""
+    data = tomllib.loads(resources.files("acldt_opt").joinpath("data/bands.toml").read_text())
+    b = dict(data["default"])
+    b.update(data.get("case", {}).get(str(case), {}))
+    return Bands(**{k: (float(v[0]), float(v[1])) for k, v in b.items()})
+
+
+@dataclass(frozen=True)
+class Crossing:
+    omega: float      # rad/s
+    gain_db: float
+    phase_deg: float  # angle(−L): distance from −180°, signed
+
+
+@dataclass
+class Margins:
+    gml: float | None
+    pmr: float | None
+    gmh: float | None
+    pmb: float | None
+    gmb: float | None
+    pmb_gain_stabilised: bool = False
+    crossings: dict[str, list[Crossing]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, float | None]:
+        return {m: getattr(self, m) for m in MARGINS}
+
+
+def constraint_met(name: str, value: float | None, constraints: Constraints) -> bool | None:
+    """The spec's rule: GML/PMR/PMB value + range ≥ constraint; GMH/GMB |value| + range ≥
+    |constraint| — and GMH/GMB must be negative (a positive high-frequency gain margin is an
+    unstable loop, not a large margin). ``None`` where the case has no such constraint."""
+    if name not in constraints.values:
+        return None
+    if value is None or not math.isfinite(value):
+        return False
+    c, r = constraints.values[name], constraints.ranges[name]
+    if name in ("gmh", "gmb"):
+        return value < 0.0 and abs(value) + r >= abs(c) - 1e-12
+    return value + r >= c - 1e-12
+
+
+def constraints_met(margins: Margins, constraints: Constraints) -> dict[str, bool]:
+    out = {}
+    for m in MARGINS:
+        met = constraint_met(m, getattr(margins, m), constraints)
+        if met is not None:
+            out[m] = met
+    return out
+
+
+def frequency_grid(pm: PlantModel, lo: float, hi: float, n_log: int = 1500, n_mode: int = 240,
+                   spread: float = 0.08) -> np.ndarray:
+    """Log grid over [lo, hi] plus a dense linear grid within ±spread around each mode."""
+    parts = [np.logspace(math.log10(lo), math.log10(hi), n_log)]
+    for w in pm.w:
+        a, b = max(lo, w * (1 - spread)), min(hi, w * (1 + spread))
+        if a < b:
+            parts.append(np.linspace(a, b, n_mode))
+    return np.unique(np.concatenate(parts))
+
+
+class MarginEngine:
+    """Margins of flight-software tables on one sampled plant (the plant is discretised once)."""
+
+    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None):
+        self.pm = pm
+        self.bands = bands
+        self.sp = sp or sample_plant(pm)
+        self.T = self.sp.T
+        nyq = math.pi / self.T
+        lo = min(b[0] for b in (bands.gml, bands.pmr, bands.gmh, bands.pmb, bands.gmb))
+        hi = min(max(b[1] for b in (bands.gml, bands.pmr, bands.gmh, bands.pmb, bands.gmb)), nyq * 0.9999)
+        self.omega = frequency_grid(pm, lo, hi)
+
+    def loop(self, table: ParamTable, omega: np.ndarray) -> np.ndarray:
+        return loop_response(self.sp, table, unit_circle(omega, self.T)).loop
+
+    def _l1(self, table: ParamTable, w: float) -> complex:
+        return complex(self.loop(table, np.array([w]))[0])
+
+    def margins(self, table: ParamTable) -> Margins:
+        om = self.omega
+        L = self.loop(table, om)
+        gain = 20.0 * np.log10(np.abs(L))
+        ph = np.degrees(np.angle(-L))  # distance from −180°, in (−180, 180]
+
+        def in_band(name: str) -> np.ndarray:
+            lo, hi = self.bands.of(name)
+            return (om >= lo) & (om <= hi)
+
+        def phase_crossings(name: str) -> list[Crossing]:
+            mask = in_band(name)
+            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(ph[:-1]) != np.sign(ph[1:]))
+                             & (np.abs(ph[:-1]) < 90.0) & (np.abs(ph[1:]) < 90.0))[0]
+            out = []
+            for i in idx:
+                f = lambda w: math.degrees(np.angle(-self._l1(table, w)))  # noqa: E731
+                w0 = brentq(f, om[i], om[i + 1], xtol=1e-10, rtol=1e-12) if ph[i] != 0 else om[i]
+                l0 = self._l1(table, w0)
+                out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
+            return out
+
+        def gain_crossings(name: str) -> list[Crossing]:
+            mask = in_band(name)
+            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(gain[:-1]) != np.sign(gain[1:])))[0]
+            out = []
+            for i in idx:
+                f = lambda w: math.log10(abs(self._l1(table, w)))  # noqa: E731
+                w0 = brentq(f, om[i], om[i + 1], xtol=1e-10, rtol=1e-12) if gain[i] != 0 else om[i]
+                l0 = self._l1(table, w0)
+                out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
+            return out
+
+        cr = {"gml": phase_crossings("gml"), "pmr": gain_crossings("pmr"), "gmh": phase_crossings("gmh"),
+              "pmb": gain_crossings("pmb")}
+        gml = min((c.gain_db for c in cr["gml"]), default=None)
+        gmh = max((c.gain_db for c in cr["gmh"]), default=None)
+        pmr = min((c.phase_deg for c in cr["pmr"]), default=None)
+        pmb_gs = not cr["pmb"]
+        pmb = 180.0 if pmb_gs else min(abs(c.phase_deg) for c in cr["pmb"])
+
+        mask = in_band("gmb")
+        gmb = None
+        if np.any(mask):
+            i = int(np.flatnonzero(mask)[np.argmax(gain[mask])])
+            a, b = om[max(i - 1, 0)], om[min(i + 1, len(om) - 1)]
+            lo, hi = self.bands.gmb
+            a, b = max(a, lo), min(b, hi)
+            res = minimize_scalar(lambda w: -abs(self._l1(table, w)), bounds=(a, b), method="bounded",
+                                  options={"xatol": 1e-9})
+            wpk = float(res.x) if -res.fun >= abs(L[i]) else float(om[i])
+            lpk = self._l1(table, wpk)
+            gmb = 20 * math.log10(abs(lpk))
+            cr["gmb"] = [Crossing(wpk, gmb, math.degrees(np.angle(-lpk)))]
+        return Margins(gml=gml, pmr=pmr, gmh=gmh, pmb=pmb, gmb=gmb, pmb_gain_stabilised=pmb_gs, crossings=cr)
+
+
+def case_margins(case: Case, pm: PlantModel, table: ParamTable,
+                 engine: MarginEngine | None = None) -> tuple[Margins, dict[str, bool]]:
+    """Margins and the constraints met for a table on a case's plant."""
+    engine = engine or MarginEngine(pm, load_bands(case.number))
+    m = engine.margins(table)
+    return m, constraints_met(m, case.constraints)
