@@ -1,7 +1,11 @@
-"""Benchmark: in-process closed-loop transients per second, single and batched.
+"""Benchmark: in-process transients and margin evaluations per second.
 
-``python -m acldt_opt.bench [--quick]`` prints runs per second for one run at a time (the baseline,
-measured in the same process) and for batches of parameter sets, with the speed-up ratio.
+``python -m acldt_opt.bench [--quick]`` prints
+
+* transient runs per second for one run at a time (the baseline, measured in the same process) and
+  for batches of parameter sets, with the speed-up ratio;
+* margin evaluations per second for one parameter set on a prepared engine (the plant discretised
+  and its responses cached once), and the cost of preparing an engine, as a ratio to one evaluation.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from collections.abc import Sequence
 from plant_sim.vehicle import default_vehicle
 
 from .cases import case_plant, fsw_table, get_case
+from .margins import MarginEngine, load_bands
 from .transient import TransientConfig, simulate
 
 
@@ -45,6 +50,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         tb = _time(lambda b=b: simulate(pm, [table] * b, cfg), max(1, repeat - 1))
         rate = b / tb
         print(f"{b:>6} {tb:>9.4f} {1e3 * tb / b:>9.3f} {rate:>10.1f} {rate / base:>10.2f}")
+
+    n_eval = 20 if args.quick else 100
+    t_engine = _time(lambda: MarginEngine(pm, load_bands(3)), repeat)
+    engine = MarginEngine(pm, load_bands(3))
+    t_m = _time(lambda: [engine.margins(table) for _ in range(n_eval)], repeat) / n_eval
+    print()
+    print(f"margins (five, every crossing refined): grid of {len(engine.omega)} frequencies")
+    print(f"  one evaluation  {1e3 * t_m:8.3f} ms   {1 / t_m:8.1f} evaluations/s")
+    print(f"  engine set-up   {1e3 * t_engine:8.3f} ms   ({t_engine / t_m:.1f} evaluations' worth)")
+    print(f"  transient / margins cost ratio: {t1 / t_m:.1f}")
     return 0
 
 

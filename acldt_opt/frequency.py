@@ -112,19 +112,23 @@ def law_terms(table: ParamTable, T: float, z: np.ndarray) -> dict[str, np.ndarra
     return {"D": d, "lp_est": lp_est, "lp_lr": lp_lr, "diff": diff, "hp_acc": hp_acc}
 
 
-def loop_response(sp: SampledPlant, table: ParamTable, z: np.ndarray) -> LoopResponse:
-    """L(z) of the loop broken at the error point, for a flight-software table on a sampled plant."""
-    z = np.asarray(z, dtype=complex)
-    h = sp.responses(z)
+def combine(h: np.ndarray, table: ParamTable, T: float, z: np.ndarray) -> LoopResponse:
+    """The loop from precomputed plant responses ``h`` (rows θ_IMU, v_IMU, δ at ``z``)."""
     h_th, h_v, h_d = h[Y_THETA], h[Y_V], h[Y_DELTA]
-    t = law_terms(table, sp.T, z)
+    t = law_terms(table, T, z)
     dv = t["diff"] * h_v
     theta_lr = t["lp_lr"] * (table.kv_lr * dv + table.kd_lr * h_d)
-    omega_hat = (t["lp_est"] * t["diff"] / sp.T * h_th
+    omega_hat = (t["lp_est"] * t["diff"] / T * h_th
                  + t["hp_acc"] * (table.c_v * dv + table.c_d * h_d))
     g = h_th + theta_lr + table.kfb * omega_hat
     loop = table.k_f * t["D"] * g
     return LoopResponse(z=z, loop=loop, filter=t["D"], plant=np.stack([h_th, h_v, h_d]))
+
+
+def loop_response(sp: SampledPlant, table: ParamTable, z: np.ndarray) -> LoopResponse:
+    """L(z) of the loop broken at the error point, for a flight-software table on a sampled plant."""
+    z = np.asarray(z, dtype=complex)
+    return combine(sp.responses(z)[:3], table, sp.T, z)
 
 
 def unit_circle(omega: np.ndarray, T: float) -> np.ndarray:

@@ -32,7 +32,7 @@ from flight_sw.params import ParamTable
 from plant_sim.vehicle import PlantModel
 
 from .cases import MARGINS, Case, Constraints
-from .frequency import SampledPlant, loop_response, sample_plant, unit_circle
+from .frequency import SampledPlant, combine, loop_response, sample_plant, unit_circle
 
 
 @dataclass(frozen=True)
@@ -124,8 +124,13 @@ class MarginEngine:
         lo = min(b[0] for b in (bands.gml, bands.pmr, bands.gmh, bands.pmb, bands.gmb))
         hi = min(max(b[1] for b in (bands.gml, bands.pmr, bands.gmh, bands.pmb, bands.gmb)), nyq * 0.9999)
         self.omega = frequency_grid(pm, lo, hi)
+        self._z = unit_circle(self.omega, self.T)
+        self._h = self.sp.responses(self._z)[:3]  # the plant does not depend on the table: once
 
-    def loop(self, table: ParamTable, omega: np.ndarray) -> np.ndarray:
+    def loop(self, table: ParamTable, omega: np.ndarray | None = None) -> np.ndarray:
+        """L on ``omega`` (default: the engine's grid, with the cached plant responses)."""
+        if omega is None:
+            return combine(self._h, table, self.T, self._z).loop
         return loop_response(self.sp, table, unit_circle(omega, self.T)).loop
 
     def _l1(self, table: ParamTable, w: float) -> complex:
@@ -133,7 +138,7 @@ class MarginEngine:
 
     def margins(self, table: ParamTable) -> Margins:
         om = self.omega
-        L = self.loop(table, om)
+        L = self.loop(table)
         gain = 20.0 * np.log10(np.abs(L))
         ph = np.degrees(np.angle(-L))  # distance from −180°, in (−180, 180]
 
@@ -148,7 +153,7 @@ class MarginEngine:
             out = []
             for i in idx:
                 f = lambda w: math.degrees(np.angle(-self._l1(table, w)))  # noqa: E731
-                w0 = brentq(f, om[i], om[i + 1], xtol=1e-10, rtol=1e-12) if ph[i] != 0 else om[i]
+                w0 = brentq(f, om[i], om[i + 1], xtol=1e-9, rtol=1e-11) if ph[i] != 0 else om[i]
                 l0 = self._l1(table, w0)
                 out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
             return out
@@ -159,7 +164,7 @@ class MarginEngine:
             out = []
             for i in idx:
                 f = lambda w: math.log10(abs(self._l1(table, w)))  # noqa: E731
-                w0 = brentq(f, om[i], om[i + 1], xtol=1e-10, rtol=1e-12) if gain[i] != 0 else om[i]
+                w0 = brentq(f, om[i], om[i + 1], xtol=1e-9, rtol=1e-11) if gain[i] != 0 else om[i]
                 l0 = self._l1(table, w0)
                 out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
             return out
@@ -180,7 +185,7 @@ class MarginEngine:
             lo, hi = self.bands.gmb
             a, b = max(a, lo), min(b, hi)
             res = minimize_scalar(lambda w: -abs(self._l1(table, w)), bounds=(a, b), method="bounded",
-                                  options={"xatol": 1e-9})
+                                  options={"xatol": 1e-7})
             wpk = float(res.x) if -res.fun >= abs(L[i]) else float(om[i])
             lpk = self._l1(table, wpk)
             gmb = 20 * math.log10(abs(lpk))

@@ -19,7 +19,9 @@ def bode_nichols(engine: MarginEngine, table, margins: Margins, case: Case, titl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    om = engine.omega
+    from .margins import frequency_grid
+
+    om = frequency_grid(engine.pm, 0.02, 0.999 * np.pi / engine.T)
     L = engine.loop(table, om)
     gain = 20 * np.log10(np.abs(L))
     phase = np.degrees(np.unwrap(np.angle(L)))
@@ -53,6 +55,7 @@ def bode_nichols(engine: MarginEngine, table, margins: Margins, case: Case, titl
         ax_g.plot([], [], "o", color=colour, label=label)
     ax_g.set_ylabel("|L| (dB)")
     ax_p.set_ylabel("∠L (deg)")
+    ax_p.set_ylim(max(phase.min(), -900) - 20, phase.max() + 20)
     ax_p.set_xlabel("ω (rad/s)")
     ax_g.set_ylim(max(-60, gain.min() - 5), min(60, gain.max() + 5))
     ax_g.legend(loc="lower left", fontsize=8)

@@ -81,3 +81,27 @@ def test_text_output_names_the_published_value(capsys):
 def test_missing_final_point_is_a_clear_error(capsys):
     assert main(["evaluate", "--case", "5", "--point", "final"]) == 2
     assert "case 5 has no published 'final' point" in capsys.readouterr().err
+
+
+def test_bode_writes_a_png(tmp_path, capsys):
+    out = tmp_path / "bode.png"
+    assert main(["bode", "--case", "3", "--point", "initial", "--out", str(out)]) == 0
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 50_000
+    assert str(out) in capsys.readouterr().out
+
+
+def test_evaluate_json_has_all_five_margins(capsys):
+    rc, out = _json(capsys, ["evaluate", "--case", "3", "--point", "initial", "--json"])
+    assert set(out["margins"]) == {"gml", "pmr", "gmh", "pmb", "gmb"}
+    assert out["margins"]["gml"] > 0 and out["margins"]["gmh"] < 0
+    assert set(out["constraints_met"]) == {"gml", "pmr", "gmh", "pmb", "gmb"}
+    assert all(isinstance(v, bool) for v in out["constraints_met"].values())
+
+
+def test_text_output_has_the_margin_table(capsys):
+    assert main(["evaluate", "--case", "4", "--point", "final", "--no-noise"]) == 0
+    out = capsys.readouterr().out
+    for name in ("GML", "PMR", "GMH", "PMB", "GMB"):
+        assert f"\n{name} " in out
+    assert "constraints met:" in out
