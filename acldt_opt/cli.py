@@ -1,6 +1,6 @@
 """The ``acldt`` command line.
 
-Subcommands: ``evaluate`` (one design point), ``evaluate-all`` (the twelve published points),
+Subcommands: ``evaluate`` (one design point), ``evaluate-all`` (the ten published points),
 ``bench`` (transient throughput), ``vcan`` (the bus bring-up). User mistakes exit with code 2 and
 one clear message; never a traceback.
 """
