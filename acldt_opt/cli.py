@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(e)
     e.set_defaults(func=cmd_evaluate)
 
-    a = sub.add_parser("evaluate-all", help="all twelve published points beside the published Max alpha")
+    a = sub.add_parser("evaluate-all", help="all ten published points beside the published Max alpha")
     common(a)
     a.set_defaults(func=cmd_evaluate_all)
 

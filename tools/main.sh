@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job (set-up included): evaluates the twelve published design points of the six cases
+# The main job (set-up included): evaluates the ten published design points of the six cases
 # on the representative vehicle and prints the table. Extra arguments go to `acldt evaluate-all`.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
