@@ -97,18 +97,29 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
     vehicle = _vehicle(args)
     cfg = _config(args)
     rows = []
+    if not args.json:
+        print(f"vehicle {vehicle.name}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}; "
+              "each cell: computed (published)")
+        print(f"{'case':<5}{'point':<8}{'Max alpha deg':>20}{'GML dB':>16}{'PMR deg':>16}{'GMH dB':>16}"
+              f"{'PMB deg':>17}{'GMB dB':>17}{'met':>6}")
     for n in range(1, 7):
         case = get_case(n)
         for point, dp in case.points.items():
             ev = evaluate(case, dp.params, point=point, vehicle=vehicle, cfg=cfg)
-            pub = dp.published["max_alpha_deg"]
-            rows.append({"case": n, "point": point, "max_alpha_deg": None if ev.diverged else ev.max_alpha_deg,
-                         "published_max_alpha_deg": pub,
-                         "error_pct": None if ev.diverged else 100 * (ev.max_alpha_deg / pub - 1)})
+            pub = dp.published
+            row = {"case": n, "point": point, "max_alpha_deg": None if ev.diverged else ev.max_alpha_deg,
+                   "margins": ev.margins.as_dict(), "constraints_met": dict(ev.constraints_met),
+                   "published": dict(pub)}
+            rows.append(row)
             if not args.json:
-                print(f"  case {n} {point:<7}  Max alpha {_fmt_alpha(ev.max_alpha_deg, ev.diverged):>9} deg"
-                      f"   published {pub:.4f}"
-                      + ("" if ev.diverged else f"   {rows[-1]['error_pct']:+6.1f} %"), flush=True)
+                def cell(v, p, w=16):
+                    txt = ("none" if v is None else f"{v:.3f}") + (f" ({p:.3f})" if p is not None else "")
+                    return " " + f"{txt:>{w}}"
+                ma = ("diverged" if ev.diverged else f"{ev.max_alpha_deg:.4f}") + f" ({pub['max_alpha_deg']:.4f})"
+                print(f"{n:<5}{point:<8}{ma:>20}"
+                      + "".join(cell(v, pub.get(k), 17 if k in ("pmb", "gmb") else 15)
+                                for k, v in ev.margins.as_dict().items())
+                      + f"{sum(ev.constraints_met.values())}/{len(ev.constraints_met)}".rjust(6), flush=True)
     if args.json:
         print(json.dumps({"vehicle": vehicle.name, "noise": cfg.noise, "seed": cfg.seed, "points": rows},
                          indent=2))
