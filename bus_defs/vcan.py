@@ -1,0 +1,443 @@
+"""Bringing up a SocketCAN vcan bus: natively where the host kernel can, else in a UML guest.
+
+Every bus process opens ``can.Bus(interface="socketcan", channel="vcan0")``. Where the host
+kernel has SocketCAN (and we may create links) the bus is a host ``vcan`` link. On a kernel
+without CAN the same command runs, unchanged, inside a User-Mode Linux guest whose root is the
+host's ``/`` (see :mod:`bus_defs._uml`): same files, same virtual environment, same output;
+the only visible difference is one log line on the ``bus_defs.vcan`` logger.
+
+Public API:
+
+* :func:`native_vcan_available` - can the host kernel give us a vcan bus?
+* :func:`ensure_vcan` / :func:`remove_vcan` - create / delete a host vcan link.
+* :func:`run_on_vcan` - run a command where the bus exists (host or guest); returns its status.
+* :func:`vcan_main` - ``acldt vcan up|down|status|shell``.
+
+``BUS_DEFS_VCAN=native|uml`` (default ``auto``) forces one path; ``BUS_DEFS_UML_MEM`` sets the
+guest's memory (default 1024M).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import platform
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from bus_defs import _uml
+from bus_defs._uml import EXIT_TIMEOUT, VcanError
+
+__all__ = [
+    "EXIT_TIMEOUT",
+    "VcanError",
+    "ensure_vcan",
+    "native_vcan_available",
+    "remove_vcan",
+    "run_on_vcan",
+    "vcan_main",
+]
+
+log = logging.getLogger("bus_defs.vcan")
+
+_ARPHRD_CAN = 280
+_IFF_UP = 0x1
+_CAP_NET_ADMIN = 12
+_MODE_VAR = "BUS_DEFS_VCAN"
+
+
+# --------------------------------------------------------------------------------------------
+# Host checks
+# --------------------------------------------------------------------------------------------
+
+
+def _kernel_has_af_can() -> bool:
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False
+    sock.close()
+    return True
+
+
+def _link(channel: str) -> Path:
+    return Path("/sys/class/net") / channel
+
+
+def _link_exists(channel: str) -> bool:
+    return _link(channel).exists()
+
+
+def _link_is_can(channel: str) -> bool:
+    try:
+        return int((_link(channel) / "type").read_text()) == _ARPHRD_CAN
+    except (OSError, ValueError):
+        return False
+
+
+def _link_is_up(channel: str) -> bool:
+    try:
+        return bool(int((_link(channel) / "flags").read_text(), 16) & _IFF_UP)
+    except (OSError, ValueError):
+        return False
+
+
+def _may_admin_links() -> bool:
+    """True if this process has CAP_NET_ADMIN (needed to add, delete or raise links)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) >> _CAP_NET_ADMIN & 1)
+    except (OSError, ValueError):
+        pass
+    return os.geteuid() == 0
+
+
+def _vcan_driver_loaded(try_modprobe: bool) -> bool:
+    if Path("/sys/module/vcan").exists():
+        return True
+    if try_modprobe and shutil.which("modprobe"):
+        try:
+            subprocess.run(["modprobe", "-q", "vcan"], capture_output=True, timeout=30, check=False)
+        except (OSError, subprocess.SubprocessError):
+            return False
+    return Path("/sys/module/vcan").exists()
+
+
+def native_vcan_available(channel: str | None = None) -> bool:
+    """True if the host kernel can provide a vcan bus to this process.
+
+    That is: the kernel has SocketCAN (``AF_CAN`` raw sockets) and either ``channel`` already
+    exists as an up CAN link, or we hold ``CAP_NET_ADMIN`` and the ``vcan`` driver is loaded or
+    can be loaded with ``modprobe vcan``. It never creates a link.
+    """
+    if not _kernel_has_af_can():
+        return False
+    if channel is not None and _link_is_can(channel) and _link_is_up(channel):
+        return True
+    return _may_admin_links() and _vcan_driver_loaded(try_modprobe=True)
+
+
+def _ip(*args: str) -> None:
+    if shutil.which("ip") is None:
+        raise VcanError(
+            "the 'ip' command is missing: install the package iproute2 (sudo apt-get install iproute2)"
+        )
+    proc = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise VcanError(f"`ip {' '.join(args)}` failed: {proc.stderr.strip() or f'exit {proc.returncode}'}")
+
+
+def ensure_vcan(channel: str = "vcan0") -> None:
+    """Make sure a host vcan link ``channel`` exists and is up (``ip link add ... type vcan``).
+
+    Idempotent. Raises :class:`VcanError` where the host cannot (no SocketCAN, no vcan driver,
+    or no permission to create links); :func:`run_on_vcan` then uses the UML guest instead.
+    """
+    _uml.check_channel(channel)
+    if _link_exists(channel):
+        if not _link_is_can(channel):
+            raise VcanError(f"network interface {channel} exists but is not a CAN interface")
+        if not _link_is_up(channel):
+            if not _may_admin_links():
+                raise VcanError(
+                    f"{channel} is down and bringing it up needs root: sudo ip link set up {channel}"
+                )
+            _ip("link", "set", "up", channel)
+        return
+    if not _kernel_has_af_can():
+        raise VcanError(
+            f"the host kernel ({platform.release()}) has no SocketCAN, so no native {channel}; "
+            "run bus commands through `acldt vcan shell -- CMD` (or run_on_vcan), which use a "
+            "User-Mode Linux guest"
+        )
+    if not _may_admin_links():
+        raise VcanError(
+            f"creating {channel} needs root (CAP_NET_ADMIN): sudo ip link add dev {channel} type vcan && "
+            f"sudo ip link set up {channel}"
+        )
+    if not _vcan_driver_loaded(try_modprobe=True):
+        raise VcanError(f"the host kernel ({platform.release()}) has no vcan driver (`modprobe vcan` failed)")
+    _ip("link", "add", "dev", channel, "type", "vcan")
+    _ip("link", "set", "up", channel)
+
+
+def remove_vcan(channel: str = "vcan0") -> bool:
+    """Delete the host vcan link ``channel``; False if there was none. Raises :class:`VcanError`."""
+    _uml.check_channel(channel)
+    if not _link_exists(channel):
+        return False
+    if not _link_is_can(channel):
+        raise VcanError(f"refusing to delete {channel}: it is not a CAN interface")
+    _ip("link", "delete", "dev", channel)
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# Running a command on the bus
+# --------------------------------------------------------------------------------------------
+
+
+def _in_guest(channel: str) -> bool:
+    return os.environ.get(_uml.GUEST_ENV_MARKER) == channel and _link_is_can(channel)
+
+
+def _mode(channel: str) -> str:
+    forced = os.environ.get(_MODE_VAR, "auto").strip().lower() or "auto"
+    if forced not in ("auto", "native", "uml"):
+        raise VcanError(f"{_MODE_VAR}={forced!r}: use auto, native or uml")
+    if forced != "auto":
+        return forced
+    return "native" if native_vcan_available(channel) else "uml"
+
+
+def _exit_status(returncode: int) -> int:
+    """A signal death (-N from subprocess) as the shell reports it (128+N), as in the guest."""
+    return 128 - returncode if returncode < 0 else returncode
+
+
+def _run_native(argv: Sequence[str], *, cwd: str, env: Mapping[str, str], timeout: float | None) -> int:
+    try:
+        proc = subprocess.Popen(list(argv), cwd=cwd, env=dict(env))
+    except FileNotFoundError:
+        log.error("vcan: command not found: %s", argv[0])
+        return 127
+    except PermissionError:
+        log.error("vcan: permission denied: %s", argv[0])
+        return 126
+    try:
+        return _exit_status(proc.wait(timeout=timeout))
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        log.error(
+            "vcan: %s did not finish within %g s; it was killed (exit status %d)",
+            argv[0],
+            timeout,
+            EXIT_TIMEOUT,
+        )
+        return EXIT_TIMEOUT
+    except BaseException:
+        # Ctrl-C reached the child too (same process group); give it a moment, then make sure.
+        try:
+            proc.wait(timeout=2)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        raise
+
+
+def run_on_vcan(
+    argv: list[str],
+    *,
+    channel: str = "vcan0",
+    cwd: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+    timeout: float | None = None,
+) -> int:
+    """Run ``argv`` where a vcan bus named ``channel`` exists; return its exit status.
+
+    Natively (host kernel with vcan: the link is created if needed) or else inside a User-Mode
+    Linux guest booted for this one command; exactly one INFO line on the ``bus_defs.vcan``
+    logger says which. The command's stdout and stderr go to this process's fds 1 and 2; in the
+    guest, stdin is the terminal if stdin and stdout are terminals, otherwise ``/dev/null``.
+
+    Args:
+        argv: the command and its arguments (looked up on ``env["PATH"]``).
+        channel: the vcan interface name.
+        cwd: working folder (default: the current one).
+        env: the command's complete environment (default: ``os.environ``). The guest adds
+            ``BUS_DEFS_VCAN_GUEST=<channel>``.
+        timeout: seconds for the whole call (in the guest, boot included). On expiry the command
+            (or the guest) is killed, an error is logged and :data:`EXIT_TIMEOUT` (124) returned.
+
+    Returns:
+        The command's exit status; 128+N if a signal N killed it; 127 if it was not found.
+
+    Raises:
+        VcanError: no bus can be provided (e.g. ``linux.uml`` is not installed) or bad arguments.
+        KeyboardInterrupt: after Ctrl-C, once the command or guest has been stopped.
+    """
+    if isinstance(argv, (str, bytes)) or not argv or not all(isinstance(a, str) for a in argv):
+        raise VcanError(f"give the command as a non-empty list of strings, not {argv!r}")
+    _uml.check_channel(channel)
+    if timeout is not None and not timeout > 0:
+        raise VcanError(f"timeout must be a positive number of seconds, not {timeout!r}")
+    folder = os.path.abspath(os.fspath(cwd) if cwd is not None else os.getcwd())
+    if not os.path.isdir(folder):
+        raise VcanError(f"working folder {folder} does not exist")
+    environment = dict(os.environ if env is None else env)
+
+    if _mode(channel) == "native":
+        ensure_vcan(channel)
+        level = logging.DEBUG if _in_guest(channel) else logging.INFO  # the launcher already said it
+        log.log(level, "vcan: using the host kernel's %s (native SocketCAN)", channel)
+        return _run_native(argv, cwd=folder, env=environment, timeout=timeout)
+
+    kernel = _uml.prepare()  # fail before the log line if a guest cannot run here
+    why = (
+        "host kernel has no vcan"
+        if os.environ.get(_MODE_VAR, "auto").lower() != "uml"
+        else f"{_MODE_VAR}=uml"
+    )
+    log.info("vcan: %s; running inside a User-Mode Linux guest (linux.uml %s)", why, kernel.version)
+
+    def timed_out(seconds: float) -> None:
+        log.error(
+            "vcan: %s did not finish within %g s; the User-Mode Linux guest was killed (exit status %d)",
+            argv[0],
+            seconds,
+            EXIT_TIMEOUT,
+        )
+
+    return _uml.run_in_guest(
+        argv, channel=channel, cwd=folder, env=environment, timeout=timeout, on_timeout=timed_out
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# acldt vcan up|down|status|shell
+# --------------------------------------------------------------------------------------------
+
+_HOW_TO_USE_GUEST = (
+    "The bus exists only inside a User-Mode Linux guest while a command runs there: "
+    "`acldt vcan shell` opens a shell on it (`acldt vcan shell -- CMD ...` runs one command), "
+    "and bus commands such as `acldt sil` and the integration tests start the guest by themselves."
+)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="acldt vcan",
+        description="Bring up the SocketCAN vcan bus natively, or report the User-Mode Linux fallback.",
+    )
+    sub = parser.add_subparsers(dest="action", required=True, metavar="{up,down,status,shell}")
+
+    def add(name: str, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--channel", default="vcan0", help="vcan interface name (default: vcan0)")
+        return p
+
+    add("up", "create the vcan link (natively) or check that a guest with vcan boots")
+    add("down", "delete the native vcan link")
+    add("status", "say whether vcan is native or provided by a User-Mode Linux guest")
+    shell = add("shell", "a shell (or, after --, one command) on the bus")
+    shell.add_argument("-c", dest="command_string", metavar="STRING", help="run STRING with /bin/sh -c")
+    shell.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this many seconds")
+    shell.add_argument("command", nargs=argparse.REMAINDER, metavar="-- CMD ...", help="the command to run")
+    return parser
+
+
+def _status(channel: str) -> int:
+    kernel = platform.release()
+    if _mode(channel) == "native":
+        where = "inside a User-Mode Linux guest" if _in_guest(channel) else f"host kernel {kernel}"
+        if _link_is_can(channel):
+            state = "up" if _link_is_up(channel) else "down (`acldt vcan up` raises it)"
+            print(f"vcan: native SocketCAN ({where}); {channel} exists and is {state}")
+        else:
+            print(
+                f"vcan: native SocketCAN ({where}); {channel} does not exist yet (`acldt vcan up` creates it)"
+            )
+        return 0
+    uml = _uml.prepare()
+    print(
+        f"vcan: the host kernel ({kernel}) has no vcan; bus commands run inside a User-Mode Linux guest "
+        f"(linux.uml {uml.version}, modules: {' '.join(name for name, _ in uml.modules)})"
+        + ("; with the XSTATE shim for this CPU's AMX state" if _uml.cpu_needs_shim() else "")
+    )
+    print(_HOW_TO_USE_GUEST)
+    return 0
+
+
+def _up(channel: str) -> int:
+    if _mode(channel) == "native":
+        ensure_vcan(channel)
+        print(f"{channel} is up (native SocketCAN, host kernel {platform.release()})")
+        return 0
+    start = time.monotonic()
+    check = f"read f </sys/class/net/{channel}/flags && [ $((f & 1)) = 1 ]"
+    rc = run_on_vcan(["/bin/sh", "-c", check], channel=channel, timeout=120)
+    if rc != 0:
+        print(
+            f"error: the User-Mode Linux guest booted but {channel} was not up (exit {rc})", file=sys.stderr
+        )
+        return 1
+    print(f"verified: a User-Mode Linux guest boots with {channel} up ({time.monotonic() - start:.1f} s).")
+    print(_HOW_TO_USE_GUEST)
+    return 0
+
+
+def _down(channel: str) -> int:
+    if _mode(channel) == "native":
+        if _in_guest(channel):
+            print(f"{channel} belongs to this User-Mode Linux guest; it goes away when the guest halts")
+        elif remove_vcan(channel):
+            print(f"{channel} deleted")
+        else:
+            print(f"{channel} does not exist; nothing to do")
+        return 0
+    print(
+        f"nothing to take down: without native vcan, {channel} exists only inside a guest while a command runs"
+    )
+    return 0
+
+
+def _shell(channel: str, command: list[str], command_string: str | None, timeout: float | None) -> int:
+    if command and command[0] == "--":
+        command = command[1:]
+    if command_string is not None and command:
+        print("error: give either -c STRING or -- CMD ..., not both", file=sys.stderr)
+        return 2
+    if command_string is not None:
+        command = ["/bin/sh", "-c", command_string]
+    if not command:
+        if _mode(channel) == "uml" and not (os.isatty(0) and os.isatty(1)):
+            print(
+                "error: no terminal for an interactive shell in the User-Mode Linux guest; "
+                "give a command: acldt vcan shell -- CMD ... (or -c STRING)",
+                file=sys.stderr,
+            )
+            return 2
+        command = [os.environ.get("SHELL") or "/bin/sh"]
+    return run_on_vcan(command, channel=channel, timeout=timeout)
+
+
+def vcan_main(argv: list[str] | None = None) -> int:
+    """``acldt vcan up|down|status|shell [--channel NAME]``; returns the exit status.
+
+    ``up``/``down`` create/delete a native link, or (UML fallback) check that a guest boots with
+    the bus and explain how to use it; ``status`` says which mode is available; ``shell`` runs a
+    shell, or the command after ``--``, on the bus and returns its status.
+    """
+    try:
+        args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    except SystemExit as exc:  # --help or a usage error, already printed by argparse
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    if not logging.getLogger().handlers and not log.handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        _uml.check_channel(args.channel)
+        if args.action == "status":
+            return _status(args.channel)
+        if args.action == "up":
+            return _up(args.channel)
+        if args.action == "down":
+            return _down(args.channel)
+        return _shell(args.channel, list(args.command), args.command_string, args.timeout)
+    except VcanError as exc:
+        print(f"acldt vcan: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("acldt vcan: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(vcan_main())
