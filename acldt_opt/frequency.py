@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
+from ._expm import expm
 
 from flight_sw.filters import bending_filter_w, eval_w, lowpass_w
 from flight_sw.params import ParamTable

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
+from ._expm import expm
 
 from flight_sw import law
 from flight_sw.params import ParamTable
