@@ -130,9 +130,10 @@ class PointResult:
         return out
 
 
-def evaluate_vehicle(vehicle: Vehicle, full: bool = False) -> list[PointResult]:
+def evaluate_vehicle(vehicle: Vehicle, full: bool = False, filter_unit_dc: float = 1.0) -> list[PointResult]:
     """Margins and Max α of the ten published sets on ``vehicle``; ``full`` uses the nonlinear
-    simulation (noise on) for Max α instead of the linear loop."""
+    simulation (noise on) for Max α instead of the linear loop; ``filter_unit_dc`` = 0 evaluates the
+    bending filters as printed (for the comparison in docs/vehicle.md)."""
     from .transient import TransientConfig, simulate
 
     engines: dict[tuple[float, int], MarginEngine] = {}
@@ -144,6 +145,8 @@ def evaluate_vehicle(vehicle: Vehicle, full: bool = False) -> list[PointResult]:
         if key not in engines:
             engines[key] = MarginEngine(pm, load_bands(case.number))
         table = fsw_table(case, case.point(point).params, pm)
+        if table.filter_unit_dc != filter_unit_dc:
+            table = table.replace(filter_unit_dc=filter_unit_dc)
         m = engines[key].margins(table)
         if full:
             res = simulate(pm, table, TransientConfig())
@@ -159,9 +162,10 @@ def evaluate_vehicle(vehicle: Vehicle, full: bool = False) -> list[PointResult]:
 class Fit:
     """The least-squares problem in normalised coordinates u ∈ [0, 1] (log scale where declared)."""
 
-    def __init__(self, base: Vehicle, params: Sequence[FitParam] = FIT_PARAMS):
+    def __init__(self, base: Vehicle, params: Sequence[FitParam] = FIT_PARAMS, filter_unit_dc: float = 1.0):
         self.base = base
         self.params = tuple(params)
+        self.filter_unit_dc = filter_unit_dc
         self.nfev = 0
 
     def to_u(self, values: np.ndarray) -> np.ndarray:
@@ -184,7 +188,7 @@ class Fit:
     def residuals(self, u: np.ndarray, delay: float) -> np.ndarray:
         self.nfev += 1
         try:
-            pts = evaluate_vehicle(self.vehicle(self.from_u(u), delay))
+            pts = evaluate_vehicle(self.vehicle(self.from_u(u), delay), filter_unit_dc=self.filter_unit_dc)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             return np.full(56, MISSING_RESIDUAL)
         return np.array([r for p in pts for r in p.residuals()])
@@ -194,10 +198,11 @@ class Fit:
 
 
 def run_fit(base: Vehicle, starts: int = 3, delays: Sequence[float] = DELAYS, max_nfev: int = 60,
-            seed: int = 0, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+            seed: int = 0, progress: Callable[[str], None] | None = None,
+            filter_unit_dc: float = 1.0) -> dict[str, Any]:
     """Fit from the current vehicle and ``starts − 1`` random starts, for every delay; best wins."""
     progress = progress or (lambda s: print(s, file=sys.stderr, flush=True))
-    fit = Fit(base)
+    fit = Fit(base, filter_unit_dc=filter_unit_dc)
     rng = np.random.default_rng(seed)
     x0 = np.clip(fit.current(), [p.lo for p in fit.params], [p.hi for p in fit.params])
     u_starts = [fit.to_u(x0)] + [rng.uniform(0.1, 0.9, len(fit.params)) for _ in range(starts - 1)]

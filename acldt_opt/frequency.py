@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from ._expm import expm
 
-from flight_sw.filters import bending_filter_w, eval_w, lowpass_w
+from flight_sw.filters import eval_w, lowpass_w
 from flight_sw.params import ParamTable
 from plant_sim.linear import Y_DELTA, Y_THETA, Y_V, LinearPlant, linearise
 from plant_sim.vehicle import PlantModel
@@ -102,8 +102,7 @@ def law_terms(table: ParamTable, T: float, z: np.ndarray) -> dict[str, np.ndarra
     """The autopilot's linear blocks at ``z``, each from its w-plane form."""
     z = np.asarray(z, dtype=complex)
     w = (1.0 - 1.0 / z) / (1.0 + 1.0 / z)
-    order = int(table.filter_order)
-    d = eval_w(bending_filter_w(order, table.zero, table.pole1, table.pole2 if order == 4 else None), w)
+    d = eval_w(table.bending_sections(), w)
     lp_est = eval_w([lowpass_w(table.tau_est, T)], w)
     lp_lr = eval_w([lowpass_w(table.tau_lr, T)], w)
     diff = 2.0 * w / (1.0 + w)  # 1 − z⁻¹

@@ -60,23 +60,31 @@ def lowpass_w(tau: float, T: float) -> tuple[list[float], list[float]]:
     return [1.0], [2.0 * tau / T, 1.0]
 
 
-def bending_filter_w(order: int, zero: float, pole1: float, pole2: float | None
+def bending_filter_w(order: int, zero: float, pole1: float, pole2: float | None, unit_dc: bool = False
                      ) -> list[tuple[list[float], list[float]]]:
     """The bending filter D(w) as w-plane sections (spec §2).
 
     First order: (w + a)/(w + b). Fourth order: (w + a)/((w + b)(w + c)) times the fixed notch
     (w² + 2ζ·w_n·w + w_n²)/(w² + 2ζ'·w'_n·w + w'_n²) (the notch is the second section).
+    ``unit_dc`` scales the first section so that D(0) = 1 (K_F is then the loop's low-frequency
+    gain, as the study's K_o analysis takes it; docs/flight_sw.md says why the project uses it).
     """
     if order == 1:
-        return [([1.0, zero], [1.0, pole1])]
-    if order == 4:
+        sections = [([1.0, zero], [1.0, pole1])]
+    elif order == 4:
         if pole2 is None:
             raise ValueError("a fourth-order filter needs pole2")
         lead = ([1.0, zero], list(np.convolve([1.0, pole1], [1.0, pole2])))
         notch = ([1.0, 2 * NOTCH_ZETA_NUM * NOTCH_WN_NUM, NOTCH_WN_NUM ** 2],
                  [1.0, 2 * NOTCH_ZETA_DEN * NOTCH_WN_DEN, NOTCH_WN_DEN ** 2])
-        return [lead, notch]
-    raise ValueError(f"filter order must be 1 or 4, got {order}")
+        sections = [lead, notch]
+    else:
+        raise ValueError(f"filter order must be 1 or 4, got {order}")
+    if unit_dc:
+        dc = float(np.real(eval_w(sections, np.array([0j]))[0]))
+        num, den = sections[0]
+        sections[0] = ([c / dc for c in num], den)
+    return sections
 
 
 def eval_w(sections: list[tuple[list[float], list[float]]], w: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .filters import bending_filter_w, bilinear_w, lowpass_w, sos_step
+from .filters import bilinear_w, lowpass_w, sos_step
 from .params import ParamTable
 
 
@@ -49,9 +49,7 @@ class LawCoefficients:
 
 def bending_sos(table: ParamTable) -> np.ndarray:
     """The bending filter of ``table`` as biquad rows."""
-    order = int(table.filter_order)
-    sections = bending_filter_w(order, table.zero, table.pole1, table.pole2 if order == 4 else None)
-    return np.array([bilinear_w(n, d) for n, d in sections])
+    return np.array([bilinear_w(n, d) for n, d in table.bending_sections()])
 
 
 def design(tables: ParamTable | Sequence[ParamTable], T: float) -> LawCoefficients:

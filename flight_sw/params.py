@@ -47,6 +47,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(12, "bucket_limit", "rad", math.radians(6.0), 1e-3, 0.2, "command (bucket) limit", False),
     ParamSpec(13, "filter_order", "-", 4.0, 1.0, 4.0, "bending filter: 1 = first order, 4 = fourth", False),
     ParamSpec(14, "theta_c", "rad", 0.0, -0.5, 0.5, "attitude command (held in the transient)", False),
+    ParamSpec(15, "filter_unit_dc", "-", 1.0, 0.0, 1.0,
+              "bending filter scaled to unit DC gain (1) or as printed, DC gain a/b (0)", False),
 )
 
 BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
@@ -76,10 +78,19 @@ class ParamTable:
     bucket_limit: float
     filter_order: float
     theta_c: float
+    filter_unit_dc: float
 
     @property
     def fourth_order(self) -> bool:
         return int(self.filter_order) == 4
+
+    def bending_sections(self) -> list[tuple[list[float], list[float]]]:
+        """The bending filter of this table as w-plane sections."""
+        from .filters import bending_filter_w
+
+        order = int(self.filter_order)
+        return bending_filter_w(order, self.zero, self.pole1, self.pole2 if order == 4 else None,
+                                unit_dc=bool(self.filter_unit_dc))
 
     def as_dict(self) -> dict[str, float]:
         return {p.name: getattr(self, p.name) for p in PARAMS}
@@ -105,6 +116,8 @@ def check_value(name: str, value: Any) -> float:
                          f"{spec.unit}".rstrip())
     if name == "filter_order" and v not in (1.0, 4.0):
         raise ParamError(f"parameter 'filter_order' must be 1 or 4, got {value!r}")
+    if name == "filter_unit_dc" and v not in (0.0, 1.0):
+        raise ParamError(f"parameter 'filter_unit_dc' must be 0 or 1, got {value!r}")
     return v
 
 

@@ -79,6 +79,16 @@ def test_notch_sits_on_the_second_bending_mode():
     assert 20 * np.log10(mag) < -5.5  # depth ζ/ζ' ≈ 0.507 → −5.9 dB at the mode
 
 
+@pytest.mark.parametrize("order,zero,pole1,pole2", _filters())
+def test_unit_dc_scaling_changes_only_the_gain(order, zero, pole1, pole2):
+    raw = bending_filter_w(order, zero, pole1, pole2)
+    unit = bending_filter_w(order, zero, pole1, pole2, unit_dc=True)
+    w = 1j * np.tan(OMEGA * T / 2)
+    dc = eval_w(raw, np.array([0j]))[0].real
+    assert eval_w(unit, np.array([0j]))[0].real == pytest.approx(1.0, rel=1e-14)
+    np.testing.assert_allclose(eval_w(unit, w) * dc, eval_w(raw, w), rtol=1e-12)
+
+
 def test_bad_sections_are_refused():
     with pytest.raises(ValueError, match="order"):
         bilinear_w([1, 0, 0, 0], [1, 0, 0, 1])

@@ -46,18 +46,20 @@ def test_load_relief_settles_to_its_gains():
     assert frac == pytest.approx(1 - math.exp(-1), abs=0.01)
 
 
-def test_error_sign_and_forward_gain():
-    """A nose-up attitude error commands negative nozzle (attitude loop); DC gain = K_F·a/b."""
+@pytest.mark.parametrize("unit_dc,dc_gain", [(1.0, 1.0), (0.0, 0.04 / 0.02)])
+def test_error_sign_and_forward_gain(unit_dc, dc_gain):
+    """A nose-up attitude error commands negative nozzle (attitude loop); DC gain = K_F with the
+    filter scaled to unit DC gain, K_F·a/b with the filter as printed."""
     table = default_table().replace(filter_order=1.0, kv_lr=0.0, kd_lr=0.0, kfb=0.0, k_f=2.0,
-                                    zero=0.04, pole1=0.02)
+                                    zero=0.04, pole1=0.02, filter_unit_dc=unit_dc)
     outs = _run(table, [(0.001, 0.0, 0.0)] * 3000)
     assert outs[-1].error[0] == -0.001
-    assert outs[-1].delta_c[0] == pytest.approx(-0.001 * 2.0 * 0.04 / 0.02, rel=1e-6)
+    assert outs[-1].delta_c[0] == pytest.approx(-0.001 * 2.0 * dc_gain, rel=1e-6)
 
 
 def test_magnitude_and_bucket_limiters():
     table = default_table().replace(filter_order=1.0, kfb=0.0, kv_lr=0.0, kd_lr=0.0, k_f=5.0,
-                                    zero=0.04, pole1=0.04, mag_limit=math.radians(3))
+                                    zero=0.04, pole1=0.04, mag_limit=math.radians(3), filter_unit_dc=0.0)
     outs = _run(table, [(math.radians(-2), 0.0, 0.0)] * 10)
     assert outs[-1].mag_limited[0] is np.False_
     assert outs[-1].bucket_limited[0]  # 5 × 2° = 10° > 6°
@@ -96,3 +98,5 @@ def test_parameter_table_rejects_bad_values():
         make_table({**good, "gain": 1.0})
     with pytest.raises(ParamError, match="1 or 4"):
         make_table({**good, "filter_order": 2.0})
+    with pytest.raises(ParamError, match="0 or 1"):
+        make_table({**good, "filter_unit_dc": 0.5})

@@ -246,7 +246,9 @@ def test_spec_probe_rigid_body_margins_are_reproduced(vehicle):
     case = get_case(1)
     pm = case_plant(case, probe)
     bands = Bands(gml=(0.05, 8.0), pmr=(3.0, 50.0), gmh=(10.0, 100.0), pmb=(55.0, 85.0), gmb=(100.0, 150.0))
-    m = MarginEngine(pm, bands).margins(fsw_table(case, case.point("initial").params, pm))
+    # the probe took the filter as printed, DC gain a/b
+    table = fsw_table(case, case.point("initial").params, pm).replace(filter_unit_dc=0.0)
+    m = MarginEngine(pm, bands).margins(table)
     assert m.gml == pytest.approx(7.3, abs=0.2) and m.crossings["gml"][0].omega == pytest.approx(3.5, abs=0.15)
     assert m.pmr == pytest.approx(33.0, abs=1.0) and m.crossings["pmr"][0].omega == pytest.approx(9.6, abs=0.2)
     assert m.gmh == pytest.approx(-16.0, abs=0.3) and m.crossings["gmh"][0].omega == pytest.approx(63.0, abs=1.0)
