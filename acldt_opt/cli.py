@@ -150,6 +150,34 @@ def cmd_bode(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .calibrate import report, run_fit, vehicle_toml
+
+    base = _vehicle(args)
+    try:
+        delays = tuple(float(x) / 1000.0 for x in args.delays.split(","))
+    except ValueError:
+        raise UsageError(f"--delays must be comma-separated milliseconds, got {args.delays!r}") from None
+    for d in delays:
+        if d not in (0.0, 0.005, 0.01):
+            raise UsageError(f"--delays: {1e3 * d:g} ms is not a whole number of 5 ms RK4 steps in [0, 10]")
+    if args.starts < 1:
+        raise UsageError("--starts must be at least 1")
+    fit = run_fit(base, starts=args.starts, delays=delays, max_nfev=args.max_nfev, seed=args.seed)
+    vehicle = fit["vehicle"]
+    header = (f"Vehicle calibrated by `acldt calibrate` to the study's ten published sets\n"
+              f"(sum of squared normalised residuals {fit['cost']:.2f}; see docs/vehicle.md).")
+    out = Path(args.out)
+    out.write_text(vehicle_toml(vehicle, header))
+    print(f"wrote {out}")
+    if args.report:
+        Path(args.report).write_text(report(vehicle, fit))
+        print(f"wrote {args.report}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -196,6 +224,16 @@ def build_parser() -> argparse.ArgumentParser:
     bo.add_argument("--out", metavar="FILE.png", help="output file (default bode_caseN_POINT.png)")
     bo.set_defaults(func=cmd_bode)
 
+    c = sub.add_parser("calibrate", help="fit the vehicle to the study's published margins and Max alpha")
+    c.add_argument("--out", default="vehicle.toml", metavar="FILE.toml", help="fitted vehicle (default vehicle.toml)")
+    c.add_argument("--report", metavar="FILE.md", help="write the calibration report")
+    c.add_argument("--starts", type=int, default=2, help="starts per delay: the current vehicle + random ones")
+    c.add_argument("--delays", default="5", help="computation delays to try, ms (0, 5, 10), comma-separated")
+    c.add_argument("--max-nfev", type=int, default=60, help="least-squares evaluations per start")
+    c.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    c.add_argument("--vehicle", metavar="FILE.toml", help="starting vehicle (default: the package's)")
+    c.set_defaults(func=cmd_calibrate)
+
     b = sub.add_parser("bench", help="transient runs per second (single and batched)")
     b.add_argument("--quick", action="store_true")
     b.set_defaults(func=cmd_bench)
@@ -203,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("vcan", help="bring the vcan bus up/down, status, shell", add_help=False)
     v.add_argument("rest", nargs=argparse.REMAINDER)
     v.set_defaults(func=cmd_vcan)
+    from .sil import register as register_sil
+    register_sil(sub)
+    from .optimize.cli import register as register_optimize
+    register_optimize(sub)
     return p
 
 

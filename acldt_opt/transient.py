@@ -4,11 +4,19 @@ the design wind, Max α (spec §4). Runs a batch of parameter sets at once (same
 Per cycle k: sample the IMU at t_k → control law → δc(k) → plant integrates t_k → t_{k+1} holding
 δc(k−1) for the computation delay, then δc(k). Max α is the largest |α| over every RK4 step end
 (5 ms grid), t = 0 included.
+
+``TransientConfig(wire=True)`` applies exactly what the CAN bus of the SIL bench does to the loop
+(docs/plant_process.md): the parameter table rounded to binary32 (as PARAM_SET carries it), the
+sensor values and δc passed through their DBC wire formats (``bus_defs.dbc.wire_value``: clamp to
+the DBC range, nearest LSB, ties to even). With it, a lockstep run through the bus gives the same
+Max α to the last bit. ``wire=False`` (the default) is the unchanged ideal loop.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -31,6 +39,7 @@ class TransientConfig:
     seed: int = 1
     wind: RampWind = DESIGN_WIND
     divergence_alpha_rad: float = 1.0  # |α| above this ends the run as diverged (Max α = inf)
+    wire: bool = False  # apply the bus's binary32 parameters and wire LSBs (see the module doc)
 
 
 @dataclass
@@ -47,11 +56,36 @@ HISTORY_SIGNALS = ("alpha", "alpha_w", "theta", "gamma", "delta", "delta_c", "th
                    "delta_m", "error", "theta_lr", "omega_fb", "q1", "q3")
 
 
+def _binary32(value: float) -> float:
+    return float(struct.unpack("<f", struct.pack("<f", float(value)))[0])
+
+
+def wire_table(table: ParamTable) -> ParamTable:
+    """``table`` as the flight software holds it after a PARAM_SET upload: every value rounded to
+    IEEE-754 binary32 (not re-validated: the flight software validates what it receives)."""
+    return dataclasses.replace(table, **{k: _binary32(v) for k, v in table.as_dict().items()})
+
+
+def _wire_sensors(th_m: np.ndarray, dv: np.ndarray, d_m: np.ndarray) -> tuple[np.ndarray, ...]:
+    from bus_defs.dbc import wire_value
+
+    return (wire_value("SENSORS_IMU", "THETA_M", th_m), wire_value("SENSORS_IMU", "DV_N", dv),
+            wire_value("SENSORS_NOZ", "DELTA_M", d_m))
+
+
+def _wire_command(delta_c: np.ndarray) -> np.ndarray:
+    from bus_defs.dbc import wire_value
+
+    return wire_value("ACT_CMD", "DELTA_C", delta_c)
+
+
 def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
              cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
     """Run the closed-loop transient for one table or a batch of tables."""
     if isinstance(tables, ParamTable):
         tables = [tables]
+    if cfg.wire:
+        tables = [wire_table(t) for t in tables]
     timing = pm.vehicle.timing
     T = timing.sample_period_s
     coeffs = law.design(tables, T)
@@ -68,17 +102,20 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n_cycles):
             th_m, dv, d_m = imu.sample(x)
+            if cfg.wire:
+                th_m, dv, d_m = _wire_sensors(th_m, dv, d_m)
             ls, out = law.step(ls, law.LawInputs(th_m, dv, d_m), coeffs)
+            dc = _wire_command(out.delta_c) if cfg.wire else out.delta_c
             if record:
                 aw = cfg.wind.alpha_w(k * T)
                 for name, val in (("alpha", x[:, 0] - x[:, 2] + aw), ("alpha_w", np.full(B, aw)),
                                   ("theta", x[:, 0]), ("gamma", x[:, 2]), ("delta", x[:, 3]),
-                                  ("delta_c", out.delta_c), ("theta_m", th_m), ("dv_n", dv),
+                                  ("delta_c", dc), ("theta_m", th_m), ("dv_n", dv),
                                   ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
                                   ("omega_fb", out.omega_fb), ("q1", x[:, 6]), ("q3", x[:, 8])):
                     hist[name].append(np.array(val, dtype=float))
-            x, alphas = plant.advance(x, k, dc_prev, out.delta_c)
-            dc_prev = out.delta_c
+            x, alphas = plant.advance(x, k, dc_prev, dc)
+            dc_prev = dc
             for a in alphas:
                 np.maximum(max_alpha, np.abs(a), out=max_alpha)
             if np.all(~np.isfinite(max_alpha) | (max_alpha > cfg.divergence_alpha_rad)):

@@ -25,6 +25,7 @@ __all__ = [
     "BusConfig",
     "BusOpenError",
     "add_bus_arguments",
+    "enlarge_receive_buffer",
     "open_bus",
 ]
 
@@ -142,3 +143,22 @@ def open_bus(config: BusConfig | None = None, *, receive_own_messages: bool = Fa
         )
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusOpenError(_explain(cfg, exc)) from exc
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int = 8 << 20) -> bool:
+    """Give a SocketCAN bus a large kernel receive buffer (``SO_RCVBUFFORCE`` as root, else
+    ``SO_RCVBUF`` up to the system limit), so that a reader busy for a while loses no frame.
+    Returns False for buses without a socket (e.g. ``virtual``)."""
+    import socket as _socket
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, _socket.socket):
+        return False
+    try:
+        sock.setsockopt(_socket.SOL_SOCKET, getattr(_socket, "SO_RCVBUFFORCE", 33), size)
+    except OSError:
+        try:
+            sock.setsockopt(_socket.SOL_SOCKET, _socket.SO_RCVBUF, size)
+        except OSError:
+            return False
+    return True

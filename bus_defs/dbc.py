@@ -34,10 +34,11 @@ import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import can
 import cantools
+import numpy as np
 from cantools.database.can import Database, Message, Signal
 from cantools.database.errors import DecodeError, EncodeError
 
@@ -65,12 +66,16 @@ __all__ = [
     "frame_id",
     "frame_loads",
     "frame_name",
+    "float64_from_words",
+    "float64_words",
     "frame_names",
     "is_protected",
     "load_db",
     "message",
     "param_signal",
     "param_table_crc",
+    "signal_lsb",
+    "wire_value",
     "worst_case_frame_bits",
 ]
 
@@ -184,6 +189,40 @@ def enum_label(frame: str, signal: str, value: int) -> str:
     if choices is None or value not in choices:
         raise KeyError(f"{frame}.{signal} has no value {value}")
     return str(choices[value])
+
+
+def signal_lsb(frame: str, signal: str) -> float:
+    """The LSB (DBC scale) of ``signal`` in ``frame``: the resolution of its wire format."""
+    return float(_frame(frame).message.get_signal_by_name(signal).scale)
+
+
+def wire_value(frame: str, signal: str, value: Any) -> Any:
+    """What the wire makes of a physical value: clamped to the DBC ``[min|max]`` (as
+    ``encode(..., saturate=True)``), then rounded to the nearest LSB, ties to even (as cantools'
+    encoder), then scaled back (as the decoder). Works elementwise on numpy arrays.
+
+    ``decode(encode(v, saturate=True))`` equals ``wire_value(v)`` bit for bit for every finite value
+    of a linear signal without offset; the in-process "wire" evaluator uses this to reproduce the bus.
+    """
+    sig: Signal = _frame(frame).message.get_signal_by_name(signal)
+    if sig.offset != 0:
+        raise ValueError(f"{frame}.{signal}: wire_value supports signals without offset only")
+    lsb = float(sig.scale)
+    clipped = np.clip(value, sig.minimum, sig.maximum)
+    return np.rint(clipped / lsb) * lsb
+
+
+def float64_words(value: float) -> tuple[int, int]:
+    """A binary64 value as its (upper, lower) 32-bit halves, for two 32-bit unsigned signals."""
+    (bits,) = struct.unpack("<Q", struct.pack("<d", float(value)))
+    return bits >> 32, bits & 0xFFFFFFFF
+
+
+def float64_from_words(upper: int, lower: int) -> float:
+    """The binary64 value whose bits are ``upper`` (63..32) and ``lower`` (31..0); exact inverse of
+    :func:`float64_words`."""
+    (value,) = struct.unpack("<d", struct.pack("<Q", (int(upper) << 32) | int(lower)))
+    return float(value)
 
 
 # ------------------------------------------------------------------------------------ encoding

@@ -78,7 +78,7 @@ PHYSICAL_RANGES = [
 #: Units of physical quantities: every signal with one of these must be in PHYSICAL_RANGES.
 PHYSICAL_UNITS = {"rad", "rad/s", "ft", "ft/s", "s", "us"}
 #: Units of bookkeeping signals (enumerations, flags, counters, identifiers, checks).
-BOOKKEEPING_UNITS = {"enum", "bool", "count", "cycle", "id", "crc", "mac", "param"}
+BOOKKEEPING_UNITS = {"enum", "bool", "count", "cycle", "id", "crc", "mac", "param", "bits"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -151,7 +151,7 @@ def test_every_node_but_the_recorder_sends_and_receives() -> None:
 
 
 PRIORITY_CLASSES = [
-    ("run control", ("SIM_CTRL",)),
+    ("run control", ("SIM_CTRL", "SIM_RESULT_")),
     ("sensor data", ("SENSORS_",)),
     ("actuator command", ("ACT_CMD",)),
     ("status", ("STATUS_", "FAULTS_")),
@@ -200,7 +200,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
         elif _cyclic_100ms(name):
             assert dbc.cycle_time(name) == 0.100, name
         else:
-            assert name in ("SIM_CTRL", "PARAM_SET", "PARAM_COMMIT", "PARAM_ACK"), name
+            assert name in ("SIM_CTRL", "SIM_RESULT_1", "SIM_RESULT_2", "PARAM_SET", "PARAM_COMMIT", "PARAM_ACK"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 

@@ -1,0 +1,328 @@
+"""The plant process: owns simulated time and runs the 5 s wind transient on the CAN bus.
+
+Physics is not here: :class:`plant_sim.plant.PlantCycle` (ZOH of δc with the computation delay, RK4
+at the 5 ms step) and :class:`plant_sim.imu.ImuSampler` do it, exactly as the in-process evaluator
+uses them. This module is the bus I/O and the run control around them. The transport is
+configuration: :class:`PlantNode` takes any python-can bus. Requirements: docs/plant_process.md.
+
+Lockstep cycle k: [STATUS_PLANT, FAULTS_PLANT when k mod 10 = 0] → TRUTH_1..9 (state k) →
+SENSORS_IMU, SENSORS_NOZ (k) → wait for ACT_CMD with CYCLE_ECHO = k (timeout: run invalid) →
+integrate t_k → t_k+1 holding δc(k−1) for the computation delay, then δc(k) → Max |α| over the two
+5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_RESULT_1 → SIM_RESULT_2.
+
+Real time: cycle k starts at the absolute due time base + k·T (one base tick, no drift); the
+sensors go out at once, δc(k) is the latest ACT_CMD received by t_k + d (the computation delay);
+a command arriving later is counted (STALE) and the previous one stays held.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Final
+
+import can
+import numpy as np
+
+from bus_defs import config as bus_config
+from bus_defs import dbc
+
+from .eom import DEL, DELD, GAM, Q0, TH, THD
+from .imu import ImuSampler, SensorConfig
+from .plant import PlantCycle
+from .schema import DataError
+from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model
+from .wind import DESIGN_WIND, RampWind
+
+__all__ = ["PlantNode", "RunRecord", "main"]
+
+log = logging.getLogger("plant_sim.node")
+
+_STATE = {n: dbc.enum_value("STATUS_PLANT", "PLANT_STATE", n)
+          for n in ("IDLE", "READY", "RUNNING", "STOPPED", "TIMEOUT", "FAULT")}
+_CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
+_REALTIME: Final = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
+_NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
+_CYCLE_MOD: Final = 1 << 16
+
+
+class _Abort(Exception):
+    """A SIM_CTRL STOP/RESET arrived during a run (or the node is being stopped)."""
+
+
+@dataclass
+class RunRecord:
+    """What the plant knows about the current/last run (also for tests driving the node)."""
+
+    case: int = 0
+    point: int = 0
+    condition: int = _NOMINAL
+    noise: int = 1
+    seed: int = 1
+    sim_mode: int = 0
+    cycles: int = 0
+    max_alpha_rad: float = 0.0
+    valid: bool = False
+    late_commands: int = 0
+    overruns: int = 0
+    lateness_s: list[float] = field(default_factory=list)
+
+
+class PlantNode:
+    """The plant on one bus. ``run(stop)`` serves it; everything else is internal."""
+
+    def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
+                 lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
+                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.pm = pm
+        self.wind = wind
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.divergence_alpha_rad = divergence_alpha_rad
+        self.heartbeat_s = heartbeat_s
+        self.clock = clock
+        self.cycle_model = PlantCycle(pm, wind)
+        self.T = self.cycle_model.T
+        self.delay_s = pm.vehicle.timing.computation_delay_s
+        self.n_cycles = int(round(wind.duration_s / self.T))
+        self.tx = dbc.Encoder()
+        self.rx = dbc.Receiver("PLANT")
+        self.state = _STATE["IDLE"]
+        self.run_info = RunRecord()
+        self._cycle = 0
+        self._next_heartbeat = 0.0
+        self._stop: threading.Event | None = None
+        self._pending_start: int | None = None
+        self._latest_cmd: tuple[int, float] | None = None  # (echo, δc) of the newest ACT_CMD
+
+    # ------------------------------------------------------------------ serving
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve the bus until ``stop`` is set: run control while idle, a transient on START."""
+        self._stop = stop
+        self._heartbeat(self.clock())
+        while not stop.is_set():
+            wait = self._next_heartbeat - self.clock()
+            msg = self.bus.recv(timeout=min(max(wait, 0.0), 0.05))
+            if msg is not None:
+                self._handle(msg, running=False)
+            if self._pending_start is not None:
+                mode, self._pending_start = self._pending_start, None
+                self._run_transient(mode)
+            if self.clock() >= self._next_heartbeat:
+                self._heartbeat(self.clock())
+
+    def _handle(self, msg: can.Message, *, running: bool) -> None:
+        got = self.rx.check(msg)
+        if not got.accepted or got.values is None:
+            return
+        v = got.values
+        if got.name == "ACT_CMD":
+            echo = int(v["CYCLE_ECHO"])
+            if self._latest_cmd is None or (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2:
+                self._latest_cmd = (echo, float(v["DELTA_C"]))  # never step back to an older command
+        elif got.name == "SIM_CTRL":
+            cmd = int(v["CMD"])
+            if running and cmd in (_CMD["STOP"], _CMD["RESET"]):
+                raise _Abort
+            if cmd == _CMD["RESET"]:
+                self._reset(v)
+            elif cmd == _CMD["START"]:
+                if self.state == _STATE["READY"]:
+                    self._pending_start = int(v["SIM_MODE"])
+                else:
+                    log.warning("plant: START ignored in state %s", self.state)
+            elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
+                self._send_result()  # the result again, on demand
+
+    def _reset(self, v: dict) -> None:
+        self.run_info = RunRecord(case=int(v["CASE"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
+                                  noise=int(v["NOISE"]), seed=int(v["SEED"]), sim_mode=int(v["SIM_MODE"]))
+        self._cycle = 0
+        if self.run_info.condition != _NOMINAL:
+            log.error("plant: condition %d not available (this plant flies %s only)",
+                      self.run_info.condition, self.pm.condition.name)
+            self.state = _STATE["FAULT"]
+        else:
+            self.state = _STATE["READY"]
+        self._heartbeat(self.clock())
+
+    # ------------------------------------------------------------------ the transient
+
+    def _serve_until(self, deadline: float, want_echo: int | None = None) -> bool:
+        """Handle frames until ``deadline``; with ``want_echo``, return True as soon as an ACT_CMD
+        echoing that cycle has arrived."""
+        while True:
+            if want_echo is not None and self._latest_cmd is not None and self._latest_cmd[0] == want_echo:
+                return True
+            now = self.clock()
+            if now >= deadline:
+                return False
+            if self._stop is not None and self._stop.is_set():
+                raise _Abort
+            if now >= self._next_heartbeat:  # only during a stall: runs are cycle-driven
+                self._heartbeat(now)
+            msg = self.bus.recv(timeout=min(deadline - now, 0.05))
+            if msg is not None:
+                self._handle(msg, running=True)
+
+    def _run_transient(self, sim_mode: int) -> None:
+        info = self.run_info
+        info.sim_mode = sim_mode
+        realtime = sim_mode == _REALTIME
+        pm, plant = self.pm, self.cycle_model
+        imu = ImuSampler(pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
+        x = plant.initial_state((1,))
+        dc_prev = np.zeros(1)
+        max_alpha = np.zeros(1)
+        self._latest_cmd = None
+        self.state = _STATE["RUNNING"]
+        end_state = _STATE["STOPPED"]
+        info.valid = False
+        base = self.clock() + (2 * self.T if realtime else 0.0)
+        log.info("plant: run start (%s)", "real time" if realtime else "lockstep")
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                for k in range(self.n_cycles):
+                    self._cycle = k
+                    if realtime:
+                        due = base + k * self.T
+                        self._serve_until(due)
+                        late = self.clock() - due
+                        info.lateness_s.append(late)
+                        if late > self.T:
+                            info.overruns += 1
+                    if k % 10 == 0:
+                        self._heartbeat(self.clock())
+                    th_m, dv, d_m = imu.sample(x)
+                    self._send_truth(k, x, float(dc_prev[0]))
+                    self._send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]),
+                                               "DV_N": float(dv[0])})
+                    self._send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
+                    echo = k % _CYCLE_MOD
+                    if realtime:
+                        got = self._serve_until(due + self.delay_s, want_echo=echo)
+                        if not got:
+                            info.late_commands += 1
+                            self.rx.faults.stale += 1
+                        dc_new = np.array([self._latest_cmd[1]]) if self._latest_cmd is not None else dc_prev
+                    else:
+                        if not self._serve_until(self.clock() + self.lockstep_timeout_s, want_echo=echo):
+                            log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k,
+                                      self.lockstep_timeout_s)
+                            self.rx.faults.stale += 1
+                            end_state = _STATE["TIMEOUT"]
+                            return
+                        assert self._latest_cmd is not None
+                        dc_new = np.array([self._latest_cmd[1]])
+                    x, alphas = plant.advance(x, k, dc_prev, dc_new)
+                    dc_prev = dc_new
+                    for a in alphas:
+                        np.maximum(max_alpha, np.abs(a), out=max_alpha)
+                    info.cycles = k + 1
+                    info.max_alpha_rad = float(max_alpha[0])
+                    if not math.isfinite(info.max_alpha_rad) or info.max_alpha_rad > self.divergence_alpha_rad:
+                        log.warning("plant: diverged at cycle %d", k)
+                        break
+            info.valid = True
+        except _Abort:
+            log.warning("plant: run stopped at cycle %d", self._cycle)
+            end_state = _STATE["STOPPED"]
+        finally:
+            self.state = end_state
+            self._cycle = info.cycles
+            if self._stop is None or not self._stop.is_set():
+                self._heartbeat(self.clock())
+                self._send_result()
+
+    # ------------------------------------------------------------------ frames out
+
+    def _send(self, name: str, values: dict) -> None:
+        try:
+            self.bus.send(self.tx.message(name, values, saturate=True))
+        except dbc.EncodeError as exc:  # NaN state of a diverging run: no frame
+            log.warning("plant: %s not sent: %s", name, exc)
+        except can.CanError as exc:
+            log.warning("plant: send %s failed: %s", name, exc)
+
+    def _send_truth(self, k: int, x: np.ndarray, dc_applied: float) -> None:
+        s = x[0]
+        tag = k & 0x0F
+        aw = self.wind.alpha_w(k * self.T)
+        q = [float(s[Q0 + i]) for i in range(7)]
+        self._send("TRUTH_1", {"CYCLE": k % _CYCLE_MOD, "SIM_TIME": round(k * self.T * 1e6) / 1e6})
+        self._send("TRUTH_2", {"CYCLE_TAG": tag, "ALPHA": float(s[TH] - s[GAM] + aw), "ALPHA_W": aw})
+        self._send("TRUTH_3", {"CYCLE_TAG": tag, "THETA": float(s[TH]), "THETA_DOT": float(s[THD])})
+        self._send("TRUTH_4", {"CYCLE_TAG": tag, "GAMMA": float(s[GAM]), "DELTA": float(s[DEL])})
+        self._send("TRUTH_5", {"CYCLE_TAG": tag, "DELTA_DOT": float(s[DELD]), "DELTA_C_APPLIED": dc_applied})
+        self._send("TRUTH_6", {"CYCLE_TAG": tag, "Q1": q[0], "Q2": q[1]})
+        self._send("TRUTH_7", {"CYCLE_TAG": tag, "Q3": q[2], "Q4": q[3]})
+        self._send("TRUTH_8", {"CYCLE_TAG": tag, "Q5": q[4], "Q6": q[5]})
+        self._send("TRUTH_9", {"CYCLE_TAG": tag, "Q7": q[6]})
+
+    def _heartbeat(self, now: float) -> None:
+        info = self.run_info
+        self._send("STATUS_PLANT", {"PLANT_STATE": self.state, "SIM_MODE": info.sim_mode, "NOISE": info.noise,
+                                    "POINT": info.point, "CASE": info.case, "CONDITION": info.condition,
+                                    "CYCLE": self._cycle % _CYCLE_MOD, "OVERRUNS": min(info.overruns, 255)})
+        self._send("FAULTS_PLANT", self.rx.faults.as_signals())
+        running = self.state == _STATE["RUNNING"]
+        self._next_heartbeat = now + (3 * self.heartbeat_s if running else self.heartbeat_s)
+
+    def _send_result(self) -> None:
+        info = self.run_info
+        hi, lo = dbc.float64_words(info.max_alpha_rad)
+        cycles = min(info.cycles, 65535)
+        self._send("SIM_RESULT_1", {"VALID": int(info.valid), "PLANT_STATE": self.state, "CYCLES": cycles,
+                                    "MAX_ALPHA_HI": hi})
+        self._send("SIM_RESULT_2", {"CYCLES": cycles, "MAX_ALPHA_LO": lo})
+
+
+# ---------------------------------------------------------------------- process entry point
+
+
+def _parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description="The plant process on the CAN bus: vehicle, "
+                                "actuator, IMU, wind, RK4; SENSORS and TRUTH every 10 ms; run control.")
+    bus_config.add_bus_arguments(p)
+    p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
+    p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
+                   "(default: the vehicle's first)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
+    p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
+                   help="|alpha| that ends a run as diverged (default 1 rad)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log run control")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:
+    """Run the plant process until SIGTERM/SIGINT; exit status 0 on a clean stop, 2 on bad input."""
+    args = _parser(prog).parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(name)s: %(message)s", stream=sys.stderr)
+    try:
+        vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
+        cond = args.condition or vehicle.conditions[0].name
+        pm = plant_model(vehicle, cond)
+        bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
+        bus_config.enlarge_receive_buffer(bus)
+    except (DataError, ValueError, can.CanError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
+                  divergence_alpha_rad=args.divergence_alpha).run(stop)
+    finally:
+        bus.shutdown()
+    return 0

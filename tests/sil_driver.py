@@ -1,0 +1,176 @@
+"""Test driver for the vcan SIL tests: runs *on the bus* (inside the guest or on a host vcan).
+
+``python tests/sil_driver.py SCENARIO OUT.json`` runs one scenario and writes what it saw to
+OUT.json; the test (on the host) reads it. Scenarios:
+
+* ``inject`` — ``acldt sil --case 4 --point final``; at cycle ≥ 100 four bad frames are injected
+  with ``cansend``: wrong CRC, wrong DLC, a replayed SENSORS_IMU, an unknown identifier.
+* ``kill`` — ``acldt sil --case 4 --point final``; at cycle ≥ 100 the plant process is killed
+  (SIGKILL, by the pid of the sil process's child); times to FAULT and to the exit are measured.
+* ``nack`` — the flight-software process alone; every refused upload, and the table CRC after.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from acldt_opt.cases import case_plant, fsw_table, get_case
+from acldt_opt.sil import TunerClient
+from bus_defs import dbc
+from bus_defs.config import BusConfig, open_bus
+from flight_sw.params import PARAMS
+from plant_sim.vehicle import default_vehicle
+
+CHANNEL = "vcan0"
+
+
+def _sil(*extra: str) -> subprocess.Popen:
+    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)  # already on the bus: run here, no re-exec
+    return subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final",
+                             "--json", *extra], stdout=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_cycle(bus, cycle: int, timeout: float = 120.0) -> bytes | None:
+    """Wait for TRUTH_1 of ``cycle``; return the last SENSORS_IMU payload seen."""
+    deadline = time.monotonic() + timeout
+    imu = None
+    rx = dbc.Receiver(None)
+    while time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.5)
+        if msg is None:
+            continue
+        got = rx.check(msg)
+        if got.name == "SENSORS_IMU":
+            imu = bytes(msg.data)
+        if got.name == "TRUTH_1" and got.accepted and int(got.values["CYCLE"]) >= cycle:
+            return imu
+    raise SystemExit(f"no TRUTH_1 of cycle {cycle} within {timeout} s")
+
+
+def _children(pid: int) -> dict[int, bytes]:
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            if int(stat[stat.rfind(")") + 2:].split()[1]) == pid:
+                out[int(entry.name)] = (entry / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 180.0) -> dict:
+    out, _ = proc.communicate(timeout=timeout)
+    return {"rc": proc.returncode, "sil": json.loads(out) if out.strip() else None}
+
+
+def inject() -> dict:
+    bus = open_bus(BusConfig(channel=CHANNEL))
+    try:
+        proc = _sil()
+        imu = _wait_cycle(bus, 100)
+        assert imu is not None
+        imu_id = f"{dbc.frame_id('SENSORS_IMU'):03X}"
+        corrupt = bytes([imu[0] ^ 0x5A]) + imu[1:]
+        frames = [f"{imu_id}#{corrupt.hex()}", f"{imu_id}#{imu[:4].hex()}", f"{imu_id}#{imu.hex()}",
+                  "555#0011223344556677"]
+        for frame in frames:
+            subprocess.run(["cansend", CHANNEL, frame], check=True, timeout=30)
+        result = _finish(proc)
+        result["injected"] = frames
+        return result
+    finally:
+        bus.shutdown()
+
+
+def kill() -> dict:
+    bus = open_bus(BusConfig(channel=CHANNEL))
+    try:
+        proc = _sil()
+        _wait_cycle(bus, 100)
+        children = _children(proc.pid)
+        plant = [p for p, cmd in children.items() if b"plant_sim" in cmd]
+        fsw = [p for p, cmd in children.items() if b"flight_sw" in cmd]
+        assert len(plant) == 1 and len(fsw) == 1, children
+        t_kill = time.monotonic()
+        os.kill(plant[0], signal.SIGKILL)
+        rx = dbc.Receiver(None)
+        t_fault, stale, echoes = None, None, []
+        while proc.poll() is None and time.monotonic() - t_kill < 120:
+            msg = bus.recv(timeout=0.2)
+            if msg is None:
+                continue
+            got = rx.check(msg)
+            if got.name == "ACT_CMD" and got.values is not None:
+                echoes.append(int(got.values["CYCLE_ECHO"]))
+            if got.name == "STATUS_FSW" and got.accepted and int(got.values["FSW_MODE"]) == 2 and t_fault is None:
+                t_fault = time.monotonic() - t_kill
+            if got.name == "FAULTS_FSW" and got.accepted and t_fault is not None and stale is None:
+                stale = int(got.values["STALE"])
+        result = _finish(proc)
+        result.update(t_fault=t_fault, t_exit=time.monotonic() - t_kill, stale=stale,
+                      last_command_sent=echoes.count(max(echoes)) if echoes else 0,
+                      fsw_left=Path(f"/proc/{fsw[0]}").exists())
+        return result
+    finally:
+        bus.shutdown()
+
+
+def nack() -> dict:
+    case = get_case(4)
+    pm = case_plant(case, default_vehicle())
+    table = fsw_table(case, case.point("final").params, pm)
+    values = [getattr(table, p.name) for p in PARAMS]
+    crc = dbc.param_table_crc(values)
+    fsw = subprocess.Popen([sys.executable, "-m", "flight_sw"], start_new_session=True)
+    bus = open_bus(BusConfig(channel=CHANNEL))
+    out: dict = {}
+    try:
+        c = TunerClient(bus)
+        deadline = time.monotonic() + 60
+        while c._pump(deadline, lambda g: g.name == "STATUS_FSW") is None:  # noqa: SLF001
+            raise SystemExit("no flight software")
+        good = c.upload(table)
+        out["good_crc"] = good == crc
+        c.new_transaction()
+        out["out_of_range"] = c.set_param(0, 1e6)
+        out["nan"] = c.set_param(1, float("nan"))
+        out["inf"] = c.set_param(2, float("inf"), strict=False)
+        c.new_transaction()
+        other = table.replace(k_f=2.5)
+        vals = [getattr(other, p.name) for p in PARAMS]
+        other_crc = dbc.param_table_crc(vals)
+        for p, v in zip(PARAMS[:-1], vals[:-1], strict=True):
+            c.set_param(p.index, v)
+        out["incomplete"] = c.commit(len(vals), other_crc)[0]
+        c.set_param(PARAMS[-1].index, vals[-1])
+        out["bad_crc"] = c.commit(len(vals), other_crc ^ 0x10)[0]
+        out["unauthenticated"] = c.commit(len(vals), other_crc, mac=0)[0]
+        c.sim_ctrl("START")
+        time.sleep(0.2)
+        out["set_while_running"] = c.set_param(0, 2.0)
+        out["commit_while_running"] = c.commit(len(vals), other_crc)[0]
+        c.sim_ctrl("STOP")
+        got = c._pump(time.monotonic() + 10, lambda g: g.name == "STATUS_FSW")  # noqa: SLF001
+        out["active_crc_after"] = int(got.values["PARAM_CRC"]) if got else None
+        out["expected_crc"] = crc
+        return out
+    finally:
+        bus.shutdown()
+        os.killpg(fsw.pid, signal.SIGTERM)
+        fsw.wait(timeout=30)
+        out["fsw_exit"] = fsw.returncode
+
+
+if __name__ == "__main__":
+    scenario, path = sys.argv[1], sys.argv[2]
+    result = {"inject": inject, "kill": kill, "nack": nack}[scenario]()
+    Path(path).write_text(json.dumps(result, indent=2))

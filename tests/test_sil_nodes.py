@@ -1,0 +1,362 @@
+"""Fast tests of the bus nodes (plant, flight software, tuner) over python-can's ``virtual`` interface.
+
+The node logic takes any python-can bus (transport by configuration); here every node gets its own
+``virtual`` bus on a private channel. Requirements: docs/plant_process.md, docs/fsw_process.md.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import uuid
+from collections.abc import Iterator
+
+import can
+import numpy as np
+import pytest
+
+from acldt_opt.cases import case_plant, fsw_table, get_case
+from acldt_opt.sil import TunerClient
+from acldt_opt.transient import TransientConfig, simulate
+from bus_defs import dbc
+from bus_defs.config import BusConfig, open_bus
+from flight_sw import law
+from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
+from flight_sw.params import PARAMS
+from flight_sw.upload import BENCH_KEY, commit_mac
+from plant_sim.imu import ImuSampler, SensorConfig
+from plant_sim.node import PlantNode
+from plant_sim.plant import PlantCycle
+from plant_sim.vehicle import default_vehicle
+
+
+@pytest.fixture
+def channel() -> BusConfig:
+    return BusConfig(interface="virtual", channel=f"sil-{uuid.uuid4().hex}")
+
+
+@pytest.fixture
+def buses(channel: BusConfig) -> Iterator[list[can.BusABC]]:
+    opened: list[can.BusABC] = []
+
+    def factory() -> can.BusABC:
+        opened.append(open_bus(channel))
+        return opened[-1]
+
+    yield factory  # type: ignore[misc]
+    for bus in opened:
+        bus.shutdown()
+
+
+def _case(n: int = 4, point: str = "final"):
+    case = get_case(n)
+    pm = case_plant(case, default_vehicle())
+    return case, pm, fsw_table(case, case.point(point).params, pm)
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _drain(bus: can.BusABC) -> list[dbc.Received]:
+    rx = dbc.Receiver(None)
+    out = []
+    while (msg := bus.recv(timeout=0.02)) is not None:
+        out.append(rx.check(msg))
+    return out
+
+
+def _feed(node, bus: can.BusABC) -> None:
+    while (msg := bus.recv(timeout=0.02)) is not None:
+        node.handle(msg)
+
+
+# ------------------------------------------------------------------ the wire evaluator
+
+
+def _reference_simulate(pm, table, cfg: TransientConfig) -> float:
+    """The in-process loop exactly as it was before the wire option (single table, no record)."""
+    T = pm.vehicle.timing.sample_period_s
+    coeffs = law.design([table], T)
+    plant = PlantCycle(pm, cfg.wind)
+    imu = ImuSampler(pm, SensorConfig(quantise=cfg.quantise, noise=cfg.noise, seed=cfg.seed))
+    x = plant.initial_state((1,))
+    ls = law.initial_state(coeffs)
+    dc_prev = np.zeros(1)
+    max_alpha = np.zeros(1)
+    for k in range(int(round(cfg.wind.duration_s / T))):
+        th_m, dv, d_m = imu.sample(x)
+        ls, out = law.step(ls, law.LawInputs(th_m, dv, d_m), coeffs)
+        x, alphas = plant.advance(x, k, dc_prev, out.delta_c)
+        dc_prev = out.delta_c
+        for a in alphas:
+            np.maximum(max_alpha, np.abs(a), out=max_alpha)
+    return float(max_alpha[0]) * (180.0 / math.pi)
+
+
+@pytest.mark.parametrize("n,point", [(3, "initial"), (4, "final")])
+def test_wire_false_results_are_unchanged(n: int, point: str) -> None:
+    _, pm, table = _case(n, point)
+    for cfg in (TransientConfig(), TransientConfig(noise=False)):
+        assert simulate(pm, table, cfg).max_alpha_deg[0] == _reference_simulate(pm, table, cfg)
+        assert TransientConfig().wire is False
+
+
+def test_wire_value_is_what_encode_then_decode_gives() -> None:
+    rng = np.random.default_rng(5)
+    lsb = dbc.signal_lsb("ACT_CMD", "DELTA_C")
+    values = np.concatenate([rng.uniform(-0.13, 0.13, 2000), (np.arange(-40, 40) + 0.5) * lsb])
+    wired = dbc.wire_value("ACT_CMD", "DELTA_C", values)
+    for v, w in zip(values, wired, strict=True):
+        payload = dbc.encode("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 0,
+                                         "DELTA_C": float(v)}, saturate=True)
+        assert dbc.decode("ACT_CMD", payload)["DELTA_C"] == w
+
+
+# ------------------------------------------------------------------ the whole loop over virtual
+
+
+def _bench(buses, pm, **plant_kw):
+    stop = threading.Event()
+    plant = PlantNode(buses(), pm, **plant_kw)
+    fsw = FswNode(buses(), FswConfig(key=BENCH_KEY, period_s=pm.vehicle.timing.sample_period_s))
+    threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
+    for t in threads:
+        t.start()
+    return stop, threads, plant, fsw
+
+
+def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses) -> None:
+    case, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    try:
+        tuner = TunerClient(buses(), key=BENCH_KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        result = tuner.run(mode="lockstep", table_crc=crc)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    ref = simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0]
+    assert result.valid and result.cycles == 500
+    assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
+    for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "TRUTH_1", "TRUTH_9", "FSW_TLM_4"):
+        assert result.frame_counts[name] == 500
+    assert result.e2e_errors == {}
+    assert fsw.mode == STANDBY  # back after SIM_RESULT
+
+
+def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
+    _, pm, _ = _case(4, "final")
+    stop = threading.Event()
+    plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2)
+    thread = threading.Thread(target=plant.run, args=(stop,), daemon=True)
+    thread.start()
+    tuner = TunerClient(buses(), key=BENCH_KEY)
+    try:
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        result = tuner.run(mode="lockstep", table_crc=0, progress_timeout=10)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert not result.valid and "TIMEOUT" in result.reason
+    assert result.cycles == 0
+    assert result.frame_counts["SENSORS_IMU"] == 1  # cycle 0 only: it never integrates without ACT_CMD
+
+
+def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
+    _, pm, _ = _case(4, "final")
+    plant = PlantNode(buses(), pm)
+    tuner_bus = buses()
+    msg = dbc.Encoder().message("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4,
+                                             "CONDITION": "HIGH_THRUST", "SEED": 1})
+    plant._handle(msg, running=False)
+    assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
+    status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
+    assert status[-1].values["PLANT_STATE"] == plant.state
+
+
+# ------------------------------------------------------------------ flight software: upload
+
+
+class Upload:
+    """A flight-software node driven frame by frame, with a tuner-side bus to read its answers."""
+
+    def __init__(self, buses, clock=None) -> None:
+        self.clock = clock or FakeClock()
+        self.node = FswNode(buses(), FswConfig(key=BENCH_KEY), clock=self.clock)
+        self.bus = buses()  # the node's frames arrive here; frames sent here reach the node
+        self.node_in = self.node.bus
+        self.tx = dbc.Encoder()
+        self.txn = 7
+
+    def send(self, name: str, values: dict, *, strict: bool = True) -> list[dbc.Received]:
+        payload = self.tx.encode(name, values) if strict else dbc.encode(name, values, 0, strict=False)
+        self.bus.send(dbc.can_message(name, payload))
+        _feed(self.node, self.node_in)
+        return _drain(self.bus)
+
+    def set(self, index: int, value: float, **kw) -> str:
+        out = self.send("PARAM_SET", {"PARAM_TXN": self.txn, "PARAM_INDEX": index, dbc.param_signal(index): value},
+                        **kw)
+        ack = [r for r in out if r.name == "PARAM_ACK"][-1].values
+        assert ack["ACK_OF"] == 0 and ack["PARAM_INDEX"] == index
+        return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+
+    def commit(self, count: int, crc: int, mac: int | None = None) -> tuple[str, int]:
+        mac = commit_mac(BENCH_KEY, self.txn, count, crc) if mac is None else mac
+        out = self.send("PARAM_COMMIT", {"PARAM_COUNT": count, "TABLE_CRC": crc, "AUTH_MAC": mac})
+        ack = [r for r in out if r.name == "PARAM_ACK"][-1].values
+        assert ack["ACK_OF"] == 1
+        return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
+
+    def upload(self, table) -> int:
+        values = [getattr(table, p.name) for p in PARAMS]
+        for p, v in zip(PARAMS, values, strict=True):
+            assert self.set(p.index, v) == "OK"
+        crc = dbc.param_table_crc(values)
+        assert self.commit(len(values), crc) == ("OK", crc)
+        return crc
+
+
+def test_a_good_upload_is_acknowledged_and_echoed_in_status(buses) -> None:
+    _, _, table = _case()
+    up = Upload(buses)
+    crc = up.upload(table)
+    assert up.node.active_crc == crc and up.node.active_txn == up.txn
+    assert up.node.active.k_f == float(np.float32(table.k_f))
+
+
+@pytest.mark.parametrize("index,value,reason", [
+    (0, 1e6, "OUT_OF_RANGE"),
+    (0, float("nan"), "NOT_FINITE"),
+    (4, float("inf"), "NOT_FINITE"),
+    (13, 2.0, "OUT_OF_RANGE"),      # filter order must be 1 or 4
+    (20, 1.0, "BAD_INDEX"),
+], ids=["out-of-range", "nan", "inf", "filter-order", "bad-index"])
+def test_bad_parameter_values_are_nacked_with_their_reason(buses, index: int, value: float, reason: str) -> None:
+    up = Upload(buses)
+    assert up.set(index, value, strict=not math.isinf(value)) == reason
+
+
+def test_bad_commits_are_nacked_and_never_touch_the_active_table(buses) -> None:
+    _, _, table = _case()
+    up = Upload(buses)
+    good = up.upload(table)
+    active = up.node.active
+    values = [getattr(table.replace(k_f=2.5), p.name) for p in PARAMS]
+    up.txn = 8
+    for p, v in zip(PARAMS[:-1], values[:-1], strict=True):  # all but the last: incomplete
+        assert up.set(p.index, v) == "OK"
+    crc = dbc.param_table_crc(values)
+    assert up.commit(len(values), crc)[0] == "INCOMPLETE_TABLE"
+    assert up.set(PARAMS[-1].index, values[-1]) == "OK"
+    assert up.commit(len(values), crc ^ 1)[0] == "BAD_CRC"
+    assert up.commit(len(values), crc, mac=commit_mac(b"wrong key", up.txn, len(values), crc))[0] == "NOT_AUTHENTICATED"
+    assert up.commit(len(values) - 1, crc)[0] == "INCOMPLETE_TABLE"
+    assert up.node.active is active and up.node.active_crc == good
+    assert up.commit(len(values), crc)[0] == "OK"  # the same staged table, committed properly
+    assert up.node.active_crc == crc != good
+
+
+def test_set_and_commit_while_running_are_nacked(buses) -> None:
+    _, _, table = _case()
+    up = Upload(buses)
+    crc = up.upload(table)
+    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    assert up.node.mode == RUN
+    assert up.set(0, 2.0) == "NOT_IN_STANDBY"
+    assert up.commit(len(PARAMS), crc)[0] == "NOT_IN_STANDBY"
+    assert up.node.active_crc == crc
+
+
+# ------------------------------------------------------------------ flight software: bad frames, watchdog
+
+
+def _running_fsw(buses):
+    _, _, table = _case()
+    up = Upload(buses)
+    up.upload(table)
+    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    return up
+
+
+def _sensors(up: Upload, k: int) -> list[can.Message]:
+    return [up.tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.001 * k, "DV_N": 0.0}),
+            up.tx.message("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": 0.0})]
+
+
+def _send_raw(up: Upload, msgs: list[can.Message]) -> list[dbc.Received]:
+    for m in msgs:
+        up.bus.send(m)
+    _feed(up.node, up.node_in)
+    return _drain(up.bus)
+
+
+def test_a_cycle_runs_on_a_complete_sensor_set_and_ends_with_act_cmd(buses) -> None:
+    up = _running_fsw(buses)
+    imu, noz = _sensors(up, 0)
+    assert not [r for r in _send_raw(up, [imu]) if r.name == "ACT_CMD"], "half a set never runs a cycle"
+    out = _send_raw(up, [noz])
+    names = [r.name for r in out]
+    assert names[-1] == "ACT_CMD" and out[-1].values["CYCLE_ECHO"] == 0
+    assert names[:4] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4"]
+
+
+def test_bad_frames_are_counted_and_ignored(buses) -> None:
+    up = _running_fsw(buses)
+    imu, noz = _sensors(up, 0)
+    corrupt = can.Message(arbitration_id=imu.arbitration_id, data=bytes([imu.data[0] ^ 0xFF]) + bytes(imu.data[1:]),
+                          is_extended_id=False)
+    short = can.Message(arbitration_id=imu.arbitration_id, data=bytes(imu.data[:4]), is_extended_id=False)
+    unknown = can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False)
+    out = _send_raw(up, [imu, imu, corrupt, short, unknown])  # imu twice: a replayed counter
+    assert not [r for r in out if r.name == "ACT_CMD"]
+    f = up.node.rx.faults
+    assert (f.crc, f.wrong_dlc, f.unknown_id, f.counter) == (1, 1, 1, 1)
+    out = _send_raw(up, [noz])
+    assert [r for r in out if r.name == "ACT_CMD"][0].values["CYCLE_ECHO"] == 0  # the good set still runs
+    assert up.node.mode == RUN
+
+
+def test_a_stale_set_is_counted_and_ignored(buses) -> None:
+    up = _running_fsw(buses)
+    _send_raw(up, _sensors(up, 0))
+    _send_raw(up, _sensors(up, 1))
+    out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
+    assert not [r for r in out if r.name == "ACT_CMD"]
+    assert up.node.rx.faults.stale == 2  # each frame of the old cycle
+
+
+def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:
+    up = _running_fsw(buses)
+    clock = up.clock
+    out = _send_raw(up, _sensors(up, 0))
+    held = [r for r in out if r.name == "ACT_CMD"][0].values["DELTA_C"]
+    wd = up.node.cfg.lockstep_watchdog_s
+    n = up.node.cfg.hold_cycles
+    for i in range(n):
+        clock.t += wd * 1.01
+        up.node.poll()
+        cmds = [r for r in _drain(up.bus) if r.name == "ACT_CMD"]
+        assert len(cmds) == 1 and cmds[0].values["DELTA_C"] == held and cmds[0].values["CYCLE_ECHO"] == 0
+        assert up.node.mode == RUN
+    clock.t += wd * 1.01
+    up.node.poll()
+    out = _drain(up.bus)
+    assert up.node.mode == FAULT
+    assert not [r for r in out if r.name == "ACT_CMD"]
+    status = [r for r in out if r.name == "STATUS_FSW"][-1].values
+    assert status["FSW_MODE"] == FAULT
+    assert [r for r in out if r.name == "FAULTS_FSW"][-1].values["STALE"] == n + 1
+    # FAULT is left only by a RESET
+    _send_raw(up, _sensors(up, 1))
+    assert up.node.mode == FAULT
+    up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    assert up.node.mode == STANDBY

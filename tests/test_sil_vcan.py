@@ -1,0 +1,162 @@
+"""The SIL bench on a real SocketCAN vcan (host kernel, or one User-Mode Linux guest per test).
+
+Each test is one :func:`bus_defs.vcan.run_on_vcan` call: the processes, candump, cansend and the
+driver all run on the same bus. Requirements: docs/plant_process.md, docs/fsw_process.md.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from acldt_opt.cases import case_plant, fsw_table, get_case
+from acldt_opt.transient import TransientConfig, simulate
+from bus_defs import _uml, dbc, vcan
+from bus_defs.vcan import run_on_vcan
+from plant_sim.vehicle import load_vehicle
+
+ROOT = Path(__file__).resolve().parent.parent
+DRIVER = Path(__file__).resolve().parent / "sil_driver.py"
+BUS_AVAILABLE = vcan.native_vcan_available() or _uml.uml_available()
+pytestmark = [pytest.mark.vcan,
+              pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
+TIMEOUT = 400  # whole guest run; generous for a loaded shared machine
+CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010]
+HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_"))}
+
+
+def _in_process_wire(n: int = 4, point: str = "final") -> float:
+    case = get_case(n)
+    pm = case_plant(case, load_vehicle())  # read now, not the session's cached vehicle
+    table = fsw_table(case, case.point(point).params, pm)
+    return float(simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0])
+
+
+def _acldt(*args: str) -> str:
+    return " ".join(shlex.quote(a) for a in (sys.executable, "-m", "acldt_opt.cli", *args))
+
+
+def _frames(log: Path) -> list[can.Message]:
+    return list(can.LogReader(str(log)))
+
+
+def _scenario(name: str, tmp_path: Path) -> dict:
+    out = tmp_path / f"{name}.json"
+    rc = run_on_vcan([sys.executable, str(DRIVER), name, str(out)], cwd=ROOT, timeout=TIMEOUT)
+    assert rc == 0, f"driver {name} exited {rc}"
+    return json.loads(out.read_text())
+
+
+@pytest.fixture(scope="module")
+def two_lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    """Two `acldt sil --case 4 --point final --json --candump` runs in one guest."""
+    d = tmp_path_factory.mktemp("sil")
+    cmd = "; ".join(f"{_acldt('sil', '--case', '4', '--point', 'final', '--json', '--candump', str(d / f'{i}.log'))}"
+                    f" > {d / f'{i}.json'}; echo $? > {d / f'{i}.rc'}" for i in (1, 2))
+    assert run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT) == 0
+    results = []
+    for i in (1, 2):
+        assert (d / f"{i}.rc").read_text().strip() == "0", (d / f"{i}.json").read_text()
+        results.append(json.loads((d / f"{i}.json").read_text()))
+    return d, results
+
+
+def test_lockstep_through_the_bus_equals_the_in_process_wire_evaluator_to_the_last_bit(two_lockstep_runs) -> None:
+    _, results = two_lockstep_runs
+    ref = _in_process_wire()
+    for r in results:
+        assert r["valid"] and r["cycles"] == 500
+        # acldt sil's own in-process wire evaluation (same vehicle file read at the same moment)
+        assert r["max_alpha_deg_hex"] == float.hex(r["in_process_wire_max_alpha_deg"])
+        assert r["bit_exact"] is True
+    if results[0]["in_process_wire_max_alpha_deg"] == results[1]["in_process_wire_max_alpha_deg"]:
+        # ... and this test process's own (unless other engineers changed the vehicle data meanwhile)
+        if _in_process_wire() == results[0]["in_process_wire_max_alpha_deg"]:
+            assert results[0]["max_alpha_deg_hex"] == float.hex(ref)
+
+
+def test_lockstep_is_deterministic_frame_for_frame(two_lockstep_runs) -> None:
+    d, _ = two_lockstep_runs
+    runs = []
+    for i in (1, 2):
+        # Heartbeats fill idle wall-clock time (their number before START varies): left out.
+        runs.append([(m.arbitration_id, bytes(m.data)) for m in _frames(d / f"{i}.log")
+                     if m.arbitration_id not in HEARTBEATS])
+    assert len(runs[0]) > 8000
+    assert runs[0] == runs[1]
+
+
+def test_candump_decodes_with_our_dbc_and_every_cyclic_frame_appears_500_times_with_continuous_counters(
+        two_lockstep_runs) -> None:
+    d, _ = two_lockstep_runs
+    db = dbc.load_db()
+    counts: dict[str, int] = {}
+    counters: dict[str, list[int]] = {}
+    for m in _frames(d / "1.log"):
+        msg = db.get_message_by_frame_id(m.arbitration_id)
+        decoded = msg.decode(bytes(m.data), decode_choices=False)  # every frame decodes with cantools
+        counts[msg.name] = counts.get(msg.name, 0) + 1
+        counters.setdefault(msg.name, []).append(int(decoded["E2E_CTR"]) if "E2E_CTR" in decoded else -1)
+        if "E2E_CTR" in decoded:
+            assert dbc.e2e.verify_crc(bytes(m.data), dbc.e2e.data_id_of(msg))
+    for name in CYCLIC_10MS:
+        assert counts[name] == 500, name
+        seq = counters[name]
+        assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:], strict=False)), f"{name} counter not continuous"
+    assert counts["SIM_RESULT_1"] == counts["SIM_RESULT_2"] == 1
+
+
+def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_max_alpha(tmp_path: Path) -> None:
+    r = _scenario("inject", tmp_path)
+    sil = r["sil"]
+    assert r["rc"] == 0 and sil["valid"], sil
+    assert sil["max_alpha_deg_hex"] == float.hex(sil["in_process_wire_max_alpha_deg"])  # same Max α
+    fsw = sil["node_faults"]["FSW"]
+    assert fsw["CRC_ERR"] == 1 and fsw["WRONG_DLC"] == 1 and fsw["UNKNOWN_ID"] == 1, fsw
+    assert 1 <= fsw["CTR_ERR"] <= 2, fsw  # replay: REPEATED, or an old counter (then the next one jumps)
+    assert sil["node_faults"]["PLANT"]["UNKNOWN_ID"] == 1
+
+
+def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_zero(tmp_path: Path) -> None:
+    r = _scenario("kill", tmp_path)
+    assert r["rc"] == 1 and r["sil"] is not None and not r["sil"]["valid"]
+    assert r["sil"]["reason"] == "flight software in FAULT"
+    hold = 5  # FswConfig.hold_cycles; lockstep watchdog 0.5 s per missed cycle
+    assert r["stale"] == hold + 1
+    assert 1 <= r["last_command_sent"] <= hold + 1  # the last command, then held once per missed cycle
+    assert r["t_fault"] is not None and r["t_fault"] < 30
+    assert r["t_exit"] < 60
+    assert r["fsw_left"] is False  # no orphan
+
+
+def test_parameter_uploads_are_nacked_with_their_reasons_on_the_process(tmp_path: Path) -> None:
+    r = _scenario("nack", tmp_path)
+    assert r["good_crc"] is True
+    assert r["out_of_range"] == "OUT_OF_RANGE"
+    assert r["nan"] == r["inf"] == "NOT_FINITE"
+    assert r["incomplete"] == "INCOMPLETE_TABLE"
+    assert r["bad_crc"] == "BAD_CRC"
+    assert r["unauthenticated"] == "NOT_AUTHENTICATED"
+    assert r["set_while_running"] == r["commit_while_running"] == "NOT_IN_STANDBY"
+    assert r["active_crc_after"] == r["expected_crc"]
+    assert r["fsw_exit"] == 0
+
+
+def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
+    out = tmp_path / "rt.json"
+    cmd = _acldt("sil", "--case", "4", "--point", "final", "--mode", "realtime", "--json") + f" > {out}"
+    rc = run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT)
+    r = json.loads(out.read_text())
+    assert rc == 0 and r["valid"] and r["cycles"] == 500, r
+    t = r["timing"]
+    assert t["period_us"]["n"] >= 400
+    assert 8_000 < t["period_us"]["mean"] < 12_000  # absolute due times: no drift (wide bounds: shared CI)
+    assert t["exec_time_us"]["max"] > 0
+    assert set(t["overruns"]) == {"fsw", "plant"}
+    # the loop is the same; only a late command (one held cycle) could change the result slightly
+    assert r["max_alpha_deg"] == pytest.approx(_in_process_wire(), rel=0.1)
