@@ -341,6 +341,20 @@ def _processes(commands: list[tuple[str, list[str], Any]]) -> Iterator[dict[str,
                 proc.wait()
 
 
+def _settle_capture(path: Path, quiet_s: float = 0.5, timeout: float = 10.0) -> None:
+    """Let candump write out what is still queued on its socket (under load it lags the bus):
+    wait until the capture file has stopped growing for ``quiet_s``, at most ``timeout``."""
+    end = time.monotonic() + timeout
+    size, since = -1, time.monotonic()
+    while time.monotonic() < end:
+        now_size = path.stat().st_size if path.exists() else 0
+        if now_size != size:
+            size, since = now_size, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.05)
+
+
 def _wait_for_socket(proc: subprocess.Popen, timeout: float = 10.0) -> None:
     """Wait until ``proc`` (candump) holds a socket, so that it sees the first frame of the run."""
     deadline = time.monotonic() + timeout
@@ -381,7 +395,9 @@ def _on_bus(args: argparse.Namespace) -> int:
     log_file = None
     if args.candump:
         log_file = open(args.candump, "wb")  # noqa: SIM115 - closed in finally
-        commands.append(("candump", ["candump", "-L", "-r", str(16 << 20), cfg.channel], log_file))
+        # line-buffered, so the capture on disk follows the bus and can be drained before the stop
+        commands.append(("candump", ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), cfg.channel],
+                         log_file))
     commands += [("plant", plant_cmd, subprocess.DEVNULL if args.json else None),
                  ("fsw", fsw_cmd, subprocess.DEVNULL if args.json else None)]
     noise = not args.no_noise
@@ -396,6 +412,8 @@ def _on_bus(args: argparse.Namespace) -> int:
                 client.reset(case=case.number, point=point, mode=args.mode, noise=noise, seed=args.seed)
                 result = client.run(mode=args.mode, table_crc=crc, progress_timeout=args.progress_timeout)
                 client.sim_ctrl("STOP", mode=args.mode)
+                if args.candump:
+                    _settle_capture(Path(args.candump))
         finally:
             bus.shutdown()
     except SilError as exc:
