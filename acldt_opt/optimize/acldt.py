@@ -1,0 +1,453 @@
+"""The study's Automated Control Loop Design Tool (spec §5), faithfully: major and minor loops, the
+inner loop, the bounded simplex with exchanges, the minor-loop acceptance rule and the termination
+rule. Each rule is a small unit here (docs/optimizer.md maps every spec sentence to its code).
+
+The linear optimiser works in *scaled* variables u = Δx / scale(x) (a relative change; the MLPL
+bounds and the 5 % cap are relative, so the simplex sees O(1) numbers) and on the margins' *excess*
+h = sign·(G − C) (positive on the good side). Its constraint rows are
+
+    Hs·u − s = −h0,    s = the new excess,
+
+one slack s_m per margin. ``constraints="inequality"`` (default) lets s_m ≥ 0 grow freely: a margin
+must *meet* its constraint (the spec's rule is one-sided). ``constraints="equality"`` bounds s_m
+between 0 and its current value: margins are driven onto their constraints, as the study's
+ΔM = constraint − margin reads literally. Augmented index j < n is design variable j, n + m is the
+slack of margin m; the basis (one column per constraint) persists across calls and major loops.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .lp import LPResult, bounded_simplex
+from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
+
+Logger = Callable[[str], None]
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+@dataclass(frozen=True)
+class AcldtOptions:
+    max_major: int = 30
+    n_minor: int = 6  # up to six minor loops per major loop
+    mlpl_start: float = 0.02  # Minor Loop Percentage Limit: 2 % ...
+    mlpl_step: float = 0.01  # ... + 1 % per minor loop ...
+    mlpl_max: float = 0.07  # ... up to 7 %
+    perturbation: float = 0.015  # 1.5 % finite-difference perturbation
+    inner_iterations: int = 4  # inner loop: at most 4 iterations per call
+    inner_cap: float = 0.05  # each inner-loop increment capped at 5 % of the variable
+    improvement_tol: float = 0.002  # (open) stop when a major loop improves Max α by less than 0.2 %
+    constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
+
+    def __post_init__(self) -> None:
+        if self.constraints not in ("inequality", "equality"):
+            raise ValueError(f"constraints must be 'inequality' or 'equality', got {self.constraints!r}")
+        if self.max_major < 1:
+            raise ValueError("max_major must be at least 1")
+
+
+# --- the termination rule -------------------------------------------------------------------------
+
+
+class Termination:
+    """Spec §5 step 4, fed one major loop's final cost at a time.
+
+    ``update`` returns ``"continue"``, ``"converged"`` (all constraints met in this and the previous
+    major loop and the relative improvement is below the criterion, not a rise) or ``"revert"`` (the
+    cost rose for two consecutive major loops: go back to the best solution and stop). One rise is
+    allowed, a chance to leave a local minimum.
+    """
+
+    def __init__(self, improvement_tol: float):
+        self.tol = improvement_tol
+        self.prev_cost: float | None = None
+        self.prev_all_met = False
+        self.rises = 0
+
+    def update(self, cost: float, all_met: bool) -> str:
+        prev, prev_met = self.prev_cost, self.prev_all_met
+        self.prev_cost, self.prev_all_met = cost, all_met
+        if prev is None:
+            return "continue"
+        rose = cost > prev
+        self.rises = self.rises + 1 if rose else 0
+        if self.rises >= 2:
+            return "revert"
+        if not rose and all_met and prev_met:
+            improvement = (
+                (prev - cost) / abs(prev)
+                if prev not in (0.0, math.inf)
+                else (0.0 if cost == prev else math.inf)
+            )
+            if improvement < self.tol:
+                return "converged"
+        return "continue"
+
+
+def minor_accept(n_met_old: int, cost_old: float, n_met_new: int, cost_new: float) -> bool:
+    """The minor-loop acceptance rule: continue if the number of met constraints rose, or stayed
+    equal with a lower cost. Otherwise (it fell — or, a choice the spec leaves open, it stayed equal
+    without a lower cost) restore the previous minor loop's X and leave the minor loop."""
+    if n_met_new != n_met_old:
+        return n_met_new > n_met_old
+    return cost_new < cost_old
+
+
+# --- the inner loop -------------------------------------------------------------------------------
+
+
+def met_within(h: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+    """The spec's rule on the excess: met when h + range ≥ 0 (nan: not met)."""
+    with np.errstate(invalid="ignore"):
+        return (h + ranges >= -1e-12) & np.isfinite(h)
+
+
+def on_target(h: np.ndarray, ranges: np.ndarray, mode: str) -> np.ndarray:
+    """The inner loop's convergence test: met (inequality) or within ±range of the constraint
+    (equality: ΔM = constraint − margin drives every margin onto its constraint)."""
+    if mode == "inequality":
+        return met_within(h, ranges)
+    with np.errstate(invalid="ignore"):
+        return (np.abs(h) <= ranges + 1e-12) & np.isfinite(h)
+
+
+def slack_values(h: np.ndarray, mode: str) -> np.ndarray:
+    """Where each non-basic slack is held: a met margin where it is (inequality; in equality mode on
+    its constraint), a violated one on its constraint (ΔM = constraint − margin)."""
+    return np.maximum(h, 0.0) if mode == "inequality" else np.zeros_like(h)
+
+
+def _pivot_out_slacks(Hs: np.ndarray, basis: list[int], bad: np.ndarray, usable: np.ndarray) -> list[int]:
+    """Replace each basic slack of a margin outside its range by the non-basic usable design variable
+    with the largest pivot, so the inner loop's design moves correct that margin."""
+    m, n = Hs.shape
+    E = np.hstack([Hs, -np.eye(m)])
+    B = list(basis)
+    for k, j in enumerate(list(B)):
+        if j < n or not bad[j - n]:
+            continue
+        W = np.linalg.solve(E[:, B], E[:, :n])  # E_B⁻¹·E_j for every design column
+        cands = [(abs(W[k, i]), i) for i in range(n) if i not in B and usable[i]]
+        if cands:
+            piv, i = max(cands)
+            if piv > 1e-9:
+                B[k] = i
+    return B
+
+
+@dataclass
+class InnerLog:
+    iterations: int = 0
+    h_start: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    h_end: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    loosened: dict[int, float] = field(default_factory=dict)
+
+
+def inner_loop(
+    margin_excess: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    h: np.ndarray,
+    dH: np.ndarray,
+    basis: list[int],
+    ranges: np.ndarray,
+    scale: Callable[[np.ndarray], np.ndarray],
+    lo: np.ndarray,
+    hi: np.ndarray,
+    usable: np.ndarray,
+    opts: AcldtOptions,
+) -> tuple[np.ndarray, np.ndarray, list[int], np.ndarray, InnerLog]:
+    """Restore the margins with the basic variables (spec §5, inner loop).
+
+    ``dH`` is ∂h/∂x per unit x (m × n); ``margin_excess(x)`` is one full frequency run. Each
+    iteration solves A·ΔX_B = ΔM over the basis (A = the basic columns, slack columns −e_m),
+    ΔM = constraint − margin for the margins outside their ranges (the others held), scales the step
+    so no increment exceeds ``inner_cap`` of its variable (the direction of the Newton step is kept:
+    clipping increments one by one would push the margins already on target off it), clips to the
+    absolute bounds and re-evaluates the true margins. At most ``inner_iterations``; a margin still
+    not met afterwards gets its range loosened to its current error for this call (only a violated
+    margin needs it: the exchanges are verified with the spec's one-sided rule).
+    Returns (x, h, basis, ranges for this call, log).
+    """
+    m, n = dH.shape
+    mode = opts.constraints
+    log = InnerLog(h_start=h.copy())
+    r = ranges.astype(float).copy()
+    B = list(basis)
+    for _ in range(opts.inner_iterations):
+        ok = on_target(h, r, mode)
+        if ok.all() or not np.all(np.isfinite(h)):
+            break
+        S = scale(x)
+        Hs = dH * S[None, :]
+        if mode == "inequality":
+            B = _pivot_out_slacks(Hs, B, ~ok, usable)
+        E = np.hstack([Hs, -np.eye(m)])
+        t = slack_values(h, mode)
+        rhs = -h.copy()
+        for mm in range(m):
+            if n + mm not in B:
+                rhs[mm] += t[mm]
+        try:
+            zb = np.linalg.solve(E[:, B], rhs)
+        except np.linalg.LinAlgError:
+            break
+        du = np.zeros(n)
+        for k, j in enumerate(B):
+            if j < n:
+                du[j] = zb[k]
+        big = float(np.max(np.abs(du))) if du.size else 0.0
+        if big > opts.inner_cap:
+            du *= opts.inner_cap / big
+        x_new = np.minimum(np.maximum(x + du * S, lo), hi)
+        if np.array_equal(x_new, x):
+            break
+        x = x_new
+        h = margin_excess(x)
+        log.iterations += 1
+    for mm in np.flatnonzero(~met_within(h, r)):
+        if math.isfinite(h[mm]):
+            r[mm] = -h[mm]
+            log.loosened[int(mm)] = float(r[mm])
+    log.h_end = h.copy()
+    return x, h, B, r, log
+
+
+# --- one call of the linear optimiser -------------------------------------------------------------
+
+
+def lp_bounds(
+    x0: np.ndarray, S: np.ndarray, mlpl: float, lo: np.ndarray, hi: np.ndarray, usable: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of u = Δx/S: x_up = min(absx_up, x·(1+MLPL)), x_lo = max(absx_lo, x/(1+MLPL)) (spec),
+    taken on the magnitude for a negative x and with S = max(|x|, floor) for a small one."""
+    pos = x0 >= 0
+    u_up = np.where(pos, mlpl, mlpl / (1 + mlpl))
+    u_lo = np.where(pos, -mlpl / (1 + mlpl), -mlpl)
+    u_up = np.minimum(u_up, (hi - x0) / S)
+    u_lo = np.maximum(u_lo, (lo - x0) / S)
+    u_up = np.where(usable, np.maximum(u_up, 0.0), 0.0)
+    u_lo = np.where(usable, np.minimum(u_lo, 0.0), 0.0)
+    return u_lo, u_up
+
+
+def _repair_basis(E: np.ndarray, basis: list[int]) -> list[int]:
+    """Keep the basis if E_B is well conditioned; otherwise swap columns in greedily (largest gain in
+    the smallest singular value) until it is."""
+    B = list(basis)
+    m, N = E.shape
+
+    def quality(cols: list[int]) -> float:
+        return float(np.linalg.svd(E[:, cols], compute_uv=False)[-1])
+
+    for _ in range(m):
+        if quality(B) > 1e-8:
+            return B
+        best = (quality(B), None, None)
+        for k in range(m):
+            for j in range(N):
+                if j in B:
+                    continue
+                trial = B.copy()
+                trial[k] = j
+                q = quality(trial)
+                if q > best[0]:
+                    best = (q, k, j)
+        if best[1] is None:
+            break
+        B[best[1]] = best[2]
+    return B
+
+
+@dataclass
+class CallLog:
+    mlpl: float
+    inner: InnerLog
+    lp: LPResult | None
+    verified: int
+
+
+def linear_optimiser(
+    problem: Problem, point: Point, sens: Sensitivities, basis: list[int], mlpl: float, opts: AcldtOptions
+) -> tuple[np.ndarray, list[int], CallLog]:
+    """One call: the inner loop, then the bounded simplex about the restored X within the MLPL bounds,
+    every exchange verified by a full frequency run. Returns (new X, basis, log)."""
+    m, n = len(problem.margins), len(problem.names)
+    mode = opts.constraints
+    dH = problem.sign[:, None] * sens.dG
+    x, h, B, r, ilog = inner_loop(
+        lambda xx: problem.frequency(xx).h,
+        point.x.copy(),
+        point.h.copy(),
+        dH,
+        list(basis),
+        problem.ranges,
+        problem.scale,
+        problem.lo,
+        problem.hi,
+        sens.usable,
+        opts,
+    )
+    if not np.all(np.isfinite(h)):
+        return x, B, CallLog(mlpl, ilog, None, 0)
+    S = problem.scale(x)
+    Hs = dH * S[None, :]
+    E = np.hstack([Hs, -np.eye(m)])
+    c = np.concatenate([sens.dZ * S, np.zeros(m)])
+    u_lo, u_up = lp_bounds(x, S, mlpl, problem.lo, problem.hi, sens.usable)
+    s_lo = np.minimum(h, 0.0)
+    s_up = np.full(m, np.inf) if mode == "inequality" else np.maximum(h, 0.0)
+    lo = np.concatenate([u_lo, s_lo])
+    up = np.concatenate([u_up, s_up])
+    z0 = np.concatenate([np.zeros(n), h])
+    B = _repair_basis(E, B)
+    n_verified = 0
+    x0 = x
+
+    def to_x(z: np.ndarray) -> np.ndarray:
+        return problem.clip(x0 + z[:n] * S)
+
+    def verify(z: np.ndarray) -> bool:
+        nonlocal n_verified
+        n_verified += 1
+        return bool(met_within(problem.frequency(to_x(z)).h, r).all())
+
+    res = bounded_simplex(c, E, z0, lo, up, B, verify=verify)
+    return to_x(res.z), res.basis, CallLog(mlpl, ilog, res, n_verified)
+
+
+# --- major and minor loops ------------------------------------------------------------------------
+
+
+def _met_count(problem: Problem, p: Point) -> int:
+    """Constraints met, with a diverged transient counted below any design (−1): margins inside
+    their bands do not prove stability (a loop can meet all five and still diverge)."""
+    return p.n_met(problem) if p.cost is not None and math.isfinite(p.cost) else -1
+
+
+def _rank(problem: Problem, p: Point) -> tuple[int, float]:
+    """Order of merit: more constraints met first, then lower Max α."""
+    return (-_met_count(problem, p), p.cost if p.cost is not None else math.inf)
+
+
+def _fmt_vec(v: Sequence[float], fmt: str = "{:.4g}") -> str:
+    return "[" + " ".join(fmt.format(a) for a in v) + "]"
+
+
+def _describe_call(problem: Problem, call: CallLog) -> list[str]:
+    names = list(problem.names) + [f"s_{m}" for m in problem.margins]
+    out = []
+    il = call.inner
+    if il.iterations:
+        out.append(
+            f"      inner loop: {il.iterations} iteration(s), excess {_fmt_vec(il.h_start, '{:+.3f}')} -> "
+            f"{_fmt_vec(il.h_end, '{:+.3f}')}"
+        )
+    for mm, rr in il.loosened.items():
+        out.append(
+            f"      inner loop: {problem.margins[mm].upper()} range loosened to {rr:.3f} for this call"
+        )
+    if call.lp is not None:
+        for e in call.lp.exchanges:
+            what = "bound flip" if e.leaving is None else f"{names[e.leaving]} leaves"
+            out.append(
+                f"      exchange: {names[e.entering]} {'up' if e.direction > 0 else 'down'} "
+                f"(cost gradient {e.cost_gradient:+.4g}, step {e.step:.4g}), {what}"
+                f"{'' if e.accepted else ' -- margins broken, undone'}"
+            )
+        out.append(
+            f"      LP: {call.lp.status}; basis {[names[j] for j in call.lp.basis]}; "
+            f"{call.verified} verification run(s)"
+        )
+    return out
+
+
+def run_acldt(
+    problem: Problem,
+    x0: np.ndarray | None = None,
+    options: AcldtOptions = AcldtOptions(),
+    basis: Sequence[str] | None = None,
+    progress: Logger = _quiet,
+    log: Logger = _quiet,
+) -> Result:
+    """Optimise ``problem`` from ``x0`` (default: the published initial point) with the ACLDT."""
+    opts = options
+    problem.reset()
+    names = list(problem.names)
+    B = [names.index(v) for v in (basis or problem.setup.basis)]
+    x = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
+    pt = problem.frequency(x)
+    term = Termination(opts.improvement_tol)
+    history: list[dict] = []
+    initial: Point | None = None
+    best: Point | None = None
+    stop = "max_major"
+    log(
+        f"ACLDT case {problem.case.number}: variables {names}; margins {list(problem.margins)}; "
+        f"constraints {opts.constraints}; basis {[names[j] for j in B]}"
+    )
+    for k in range(1, opts.max_major + 1):
+        x_start, B_start = pt.x.copy(), list(B)
+        sens = problem.sensitivities(pt, rel=opts.perturbation)
+        if initial is None:
+            initial = Point(pt.x.copy(), pt.G.copy(), pt.h.copy(), pt.margins, pt.cost)
+            best = initial
+            row = history_entry(problem, 0, pt)
+            history.append(row)
+            progress(format_row(problem, row))
+            log(format_row(problem, row))
+        S = problem.scale(pt.x)
+        log(f"== major {k}: sensitivities per 1 % of each variable (dZ deg; dG rows {list(problem.margins)})")
+        log("   dZ " + _fmt_vec(sens.dZ * S * 0.01, "{:+.5f}"))
+        for mm, name in enumerate(problem.margins):
+            log(f"   d{name.upper()} " + _fmt_vec(sens.dG[mm] * S * 0.01, "{:+.4f}"))
+        if not sens.usable.all():
+            log(
+                f"   frozen this major loop (perturbed run diverged or lost a margin): "
+                f"{[names[i] for i in np.flatnonzero(~sens.usable)]}"
+            )
+        for i in range(opts.n_minor):
+            mlpl = min(opts.mlpl_start + i * opts.mlpl_step, opts.mlpl_max)
+            x_new, B_new, call = linear_optimiser(problem, pt, sens, B, mlpl, opts)
+            new = problem.evaluate(x_new)
+            ok = minor_accept(_met_count(problem, pt), pt.cost, _met_count(problem, new), new.cost)
+            log(f"   minor {i + 1} (MLPL {100 * mlpl:.0f} %):")
+            for line in _describe_call(problem, call):
+                log(line)
+            log(
+                f"      -> Max alpha {new.cost:.5f} deg, met {new.n_met(problem)}/{len(problem.margins)}: "
+                + ("accepted" if ok else "rejected, previous X restored, minor loop left")
+            )
+            if not ok:
+                break
+            pt, B = new, B_new
+        row = history_entry(problem, k, pt)
+        history.append(row)
+        progress(format_row(problem, row))
+        log(format_row(problem, row))
+        if _rank(problem, pt) < _rank(problem, best):
+            best = pt
+        decision = term.update(pt.cost, pt.all_met(problem) and _met_count(problem, pt) >= 0)
+        if decision == "continue" and np.array_equal(pt.x, x_start) and B == B_start:
+            decision = "stalled"  # nothing accepted: the next major loop would repeat this one exactly
+        if decision != "continue":
+            stop = decision
+            break
+    assert initial is not None and best is not None
+    log(f"stop: {stop}; best Max alpha {best.cost:.5f} deg, met {best.n_met(problem)}/{len(problem.margins)}")
+    return Result(
+        method="acldt",
+        case=problem.case.number,
+        initial=initial,
+        final=best,
+        evaluations=problem.count.as_dict(),
+        wall_s=problem.wall(),
+        history=history,
+        stop_reason=stop,
+    )

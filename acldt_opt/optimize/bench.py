@@ -1,0 +1,74 @@
+"""Benchmark of the optimisers: evaluations per second and wall time per case.
+
+``python -m acldt_opt.optimize.bench [--quick] [--cases N ...] [--modern sqp]`` first measures the
+evaluator in this process (one transient alone, a batch of n transients, one margin evaluation),
+then runs ACLDT and the modern method on each case and prints, per run, the wall time, the
+transient and frequency runs, evaluations per second and the ratio of the wall time to what the
+runs would cost one at a time at the baseline rates (below 1: batching pays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+from .problem import Problem
+
+
+def _best(fn, repeat: int = 3) -> float:
+    t = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        t = min(t, time.perf_counter() - t0)
+    return t
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from .cli import run_method
+
+    ap = argparse.ArgumentParser(
+        prog="python -m acldt_opt.optimize.bench", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--quick", action="store_true", help="case 1 only, at most 3 major loops / iterations")
+    ap.add_argument("--cases", type=int, nargs="*", help="cases (default all six)")
+    ap.add_argument("--modern", default="sqp", choices=("sqp", "slsqp", "trust-constr"))
+    args = ap.parse_args(argv)
+    cases = [1] if args.quick else (args.cases or list(range(1, 7)))
+    max_major = 3 if args.quick else None
+
+    P = Problem(cases[0])
+    x = P.x0()
+    n = len(x)
+    t_single = _best(lambda: (P.reset(), P.costs([x])))
+    xs = [x * (1 + 1e-3 * (i + 1)) for i in range(n)]
+    t_batch = _best(lambda: (P.reset(), P.costs(xs)))
+    t_margin = _best(lambda: (P.reset(), [P.frequency(x * (1 + 1e-4 * i)) for i in range(20)])) / 20
+    print(
+        f"evaluator baseline (case {cases[0]}): transient {1e3 * t_single:.1f} ms alone, "
+        f"{1e3 * t_batch / n:.1f} ms each in a batch of {n}; margins {1e3 * t_margin:.2f} ms"
+    )
+    print()
+    print(
+        f"{'case':>4} {'method':<7} {'wall s':>7} {'transient':>10} {'frequency':>10} {'evals/s':>8} "
+        f"{'transient/s':>12} {'vs one at a time':>17} {'final Max α':>12}"
+    )
+    for c in cases:
+        problem = Problem(c)
+        for method in ("acldt", args.modern):
+            res = run_method(problem, method, max_major=max_major)
+            ev = res.evaluations
+            serial = ev["transient"] * t_single + ev["frequency"] * t_margin
+            rate = (ev["transient"] + ev["frequency"]) / res.wall_s
+            print(
+                f"{c:>4} {method:<7} {res.wall_s:>7.1f} {ev['transient']:>10} {ev['frequency']:>10} "
+                f"{rate:>8.1f} "
+                f"{ev['transient'] / res.wall_s:>12.1f} {res.wall_s / serial:>17.2f} {res.final.cost:>12.4f}",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,554 @@
+"""Modern optimisers on the same evaluator: a trust-region SQP on an epigraph of the peak angle of
+attack with the margins kept met at every iterate (``method="sqp"``, the default), and SciPy's
+SLSQP and trust-constr on the same formulation (``"slsqp"``, ``"trust-constr"``) for comparison.
+
+Why this shape (docs/optimizer.md has the measurements):
+
+* **Minimax cost.** At a good design Max α has several near-equal peaks (the first overshoot, the
+  wind peak, the swing after it): max|α| is not differentiable where the peak moves from one to
+  another, which stalls a gradient method. The epigraph form is smooth: minimise t subject to
+  t ≥ p_w(x) for every time window w, where p_w is the largest |α| in window w (0.25 s windows over
+  the 5 s run). Each p_w is smooth while its peak stays inside the window.
+* **A smooth model for the derivatives.** With the IMU quantised, Max α jumps by ~3·10⁻⁴ deg for
+  parameter changes of 10⁻⁴ (the quantisation levels of a sensor sample flip): finite differences
+  smaller than ~1 % are noise, and 1 % ones are 10–30 % wrong near an optimum. The optimiser's model
+  therefore runs the same simulation with IMU noise and quantisation off (``model="smooth"``, the
+  default), which is smooth to machine precision, so 0.1 % forward differences are exact to 3–4
+  digits. The design it returns is judged on the project's evaluator (noise on, seed 1: the same
+  Max α the ACLDT and ``acldt evaluate`` report). ``model="default"`` optimises the evaluator's own
+  transient instead (1 % steps). Every model run is a full transient and is counted as one.
+* **Scaled variables.** Filter corners, time constants and K_F act multiplicatively: they are
+  optimised in log space; the load-relief gains, which may change sign, scaled by their range.
+* **All variables move at once** (the study's suggestion of a pseudo-inverse over all variables)
+  with a quasi-Newton model of curvature: steps are as large as the trust region allows.
+* **Margins are cheap, transients are not** (one transient costs ~45 margin evaluations). The SQP
+  keeps every iterate on the feasible side: a trial step whose true margins fail is corrected by
+  least-change steps of all variables on the linearised margins (frequency runs only) before its
+  transient is run, so no transient is spent on a design that would be rejected for its margins.
+  SciPy's SLSQP, by contrast, wanders across the margin constraints and pays a full gradient batch
+  at every infeasible iterate.
+* **Batched sensitivities.** One batch of n transients per accepted iterate.
+* **Margins that jump.** A margin jumps where a crossing appears or vanishes in its band (GML when
+  a second phase crossing appears, PMB to 180° when the first mode drops below 0 dB). A finite
+  difference whose perturbed point has a different set of crossings than the base point is taken
+  backward instead (or set to zero if both sides change): the Jacobian describes the branch the
+  iterate is on; the true margins of every trial are checked anyway.
+* **Honest result.** The model constraints keep ``buffer`` (20 %) of each error range in reserve;
+  every point the optimiser evaluated is kept, and the result is the best one that meets every
+  constraint by the spec's rule, judged on the evaluator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import Bounds, NonlinearConstraint, minimize
+
+from ..margins import Margins
+from .problem import Point, Problem, Result, format_row, history_entry
+
+Logger = Callable[[str], None]
+
+METHODS = ("sqp", "slsqp", "trust-constr")
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+@dataclass(frozen=True)
+class ModernOptions:
+    method: str = "sqp"  # "sqp" (trust-region SQP, below) | "slsqp" | "trust-constr" (SciPy)
+    model: str = "smooth"  # "smooth" (noise and quantisation off) | "default" (the evaluator's)
+    fd_rel: float | None = None  # finite-difference step / scale(x); None: 0.1 % smooth, 1 % default
+    window_s: float = 0.25  # epigraph windows
+    maxiter: int = 40
+    ftol: float = 1e-5  # SLSQP's relative tolerance on the (normalised) cost
+    buffer: float = 0.2  # fraction of each error range kept in reserve
+    stall_tol: float = 0.002  # stop when 3 feasible iterations in a row improved the model peak ...
+    stall_iters: int = 3  # ... by less than 0.2 % together
+    delta0: float = 0.2  # initial trust radius (∞-norm, scaled units: ~20 % change)
+    delta_max: float = 2.0
+    b0: float = 1e-3  # initial Hessian b0·I: small, the trust region sets the first steps
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.model not in ("smooth", "default"):
+            raise ValueError(f"model must be 'smooth' or 'default', got {self.model!r}")
+
+    @property
+    def step(self) -> float:
+        return self.fd_rel if self.fd_rel is not None else (1e-3 if self.model == "smooth" else 1e-2)
+
+
+def crossing_signature(m: Margins) -> tuple:
+    """Which crossings exist in each band: a change means a margin may have jumped."""
+    return tuple(len(m.crossings.get(k, [])) for k in ("gml", "pmr", "gmh", "pmb")) + (m.pmb_gain_stabilised,)
+
+
+def window_peaks(abs_alpha: np.ndarray, n_per_window: int) -> np.ndarray:
+    """The largest |α| of each window of ``n_per_window`` samples (last axis); inf where diverged."""
+    a = np.asarray(abs_alpha, dtype=float)
+    n = a.shape[-1]
+    W = int(math.ceil(n / n_per_window))
+    pad = W * n_per_window - n
+    if pad:
+        a = np.concatenate([a, np.repeat(a[..., -1:], pad, axis=-1)], axis=-1)
+    return a.reshape(*a.shape[:-1], W, n_per_window).max(axis=-1)
+
+
+class _Model:
+    """The optimiser's view of the problem in scaled variables v = (u, t), t = Z/Z0.
+
+    u_i = ln(x_i/x0_i) for a variable whose bounds are positive (gains, filter corners, time
+    constants act multiplicatively: a unit of u is the same relative change everywhere), and
+    u_i = (x_i − x0_i)/σ_i with σ_i = (absx_up − absx_lo)/10 for a gain that may change sign
+    (KV_LR, KD_LR): scaled by the range, not by the starting value, which may be near zero.
+    """
+
+    def __init__(self, problem: Problem, x0: np.ndarray, opts: ModernOptions, log: Logger):
+        self.p = problem
+        self.opts = opts
+        self.log = log
+        self.x0 = x0
+        self.n = len(x0)
+        self.logvar = problem.lo > 0
+        self.sigma = np.where(self.logvar, 1.0, (problem.hi - problem.lo) / 10.0)
+        self.cfg = (
+            dataclasses.replace(problem.cfg, noise=False, quantise=False)
+            if opts.model == "smooth"
+            else problem.cfg
+        )
+        T = problem.pm.vehicle.timing.sample_period_s
+        self.per_window = max(1, int(round(opts.window_s / T)))
+        self.r_eff = problem.ranges * (1.0 - opts.buffer)
+        self.visited: list[np.ndarray] = []
+        self.big = 10.0  # a diverged window counts as 10 × the initial peak (finite for the QP)
+        self.Z0 = 1.0
+        peaks0 = self.peaks(np.zeros(self.n))
+        self.Z0 = float(np.max(peaks0[np.isfinite(peaks0)])) if np.any(np.isfinite(peaks0)) else 1.0
+
+    def x(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        with np.errstate(over="ignore"):
+            x = np.where(
+                self.logvar, self.x0 * np.exp(np.where(self.logvar, u, 0.0)), self.x0 + u * self.sigma
+            )
+        return self.p.clip(x)
+
+    def u(self, x: np.ndarray) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(
+                self.logvar, np.log(np.where(self.logvar, x / self.x0, 1.0)), (x - self.x0) / self.sigma
+            )
+
+    def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.u(self.p.lo), self.u(self.p.hi)
+
+    def _peaks_x(self, xs: list[np.ndarray]) -> np.ndarray:
+        pk = window_peaks(self.p.alpha_histories(xs, self.cfg), self.per_window) / self.Z0
+        return np.where(np.isfinite(pk), pk, self.big)
+
+    def peaks(self, u: np.ndarray) -> np.ndarray:
+        x = self.x(u)
+        self.visited.append(x)
+        return self._peaks_x([x])[0]
+
+    def fd_points(self, u: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """x(u) and the n forward-perturbed designs (backward at an upper bound), steps in u."""
+        u = np.asarray(u, dtype=float)
+        x = self.x(u)
+        d = self.opts.step
+        _, u_hi = self.u_bounds()
+        steps = np.where(u + d > u_hi, -d, d)
+        xs = []
+        for i in range(self.n):
+            up = u.copy()
+            up[i] += steps[i]
+            xs.append(self.x(up))
+        return x, xs, steps
+
+    def peaks_jac(self, u: np.ndarray) -> np.ndarray:
+        x, xs, steps = self.fd_points(u)
+        pk = self._peaks_x([x, *xs])
+        return ((pk[1:] - pk[0]) / steps[:, None]).T  # (W, n)
+
+    def excess(self, u: np.ndarray) -> np.ndarray:
+        pt = self.p.frequency(self.x(u))
+        h = np.where(np.isfinite(pt.h), pt.h, -100.0)  # a lost margin: far from met
+        return h + self.r_eff
+
+    def excess_jac(self, u: np.ndarray) -> np.ndarray:
+        x, xs, steps = self.fd_points(u)
+        base = self.p.frequency(x)
+        sig = crossing_signature(base.margins)
+        J = np.zeros((len(self.p.margins), self.n))
+        for i in range(self.n):
+            pf = self.p.frequency(xs[i])
+            if crossing_signature(pf.margins) == sig and np.all(np.isfinite(pf.h)):
+                J[:, i] = (pf.h - base.h) / steps[i]
+                continue
+            ub = np.asarray(u, dtype=float).copy()
+            ub[i] -= steps[i]
+            xb = self.x(ub)
+            pb = self.p.frequency(xb)
+            if crossing_signature(pb.margins) == sig and np.all(np.isfinite(pb.h)):
+                J[:, i] = (base.h - pb.h) / steps[i]
+        return J
+
+    # -- the epigraph problem in v = (u, t) ----------------------------------------------------
+    def constraints(self, v: np.ndarray) -> np.ndarray:
+        u, t = v[:-1], v[-1]
+        return np.concatenate([t - self.peaks(u), self.excess(u)])
+
+    def constraints_jac(self, v: np.ndarray) -> np.ndarray:
+        u = v[:-1]
+        Jp = self.peaks_jac(u)
+        Je = self.excess_jac(u)
+        top = np.hstack([-Jp, np.ones((Jp.shape[0], 1))])
+        bottom = np.hstack([Je, np.zeros((Je.shape[0], 1))])
+        return np.vstack([top, bottom])
+
+
+class _Stop(Exception):
+    pass
+
+
+class _Recorder:
+    """One history row, progress line and stall check per iteration (shared by every method)."""
+
+    def __init__(
+        self,
+        problem: Problem,
+        model: _Model,
+        opts: ModernOptions,
+        history: list,
+        progress: Logger,
+        log: Logger,
+    ):
+        self.p, self.model, self.opts = problem, model, opts
+        self.history, self.progress, self.log = history, progress, log
+        self.trail: list[float] = []  # model peak per iteration, nan where a constraint is not met
+        self.k = 0
+
+    def __call__(self, u: np.ndarray, **extra) -> bool:
+        """Record iterate u; True when the stall rule says stop."""
+        self.k += 1
+        problem, model = self.p, self.model
+        x = model.x(u)
+        pt = problem.frequency(x)
+        peak = float(np.max(model._peaks_x([x])[0]) * model.Z0)
+        row = history_entry(problem, self.k, pt, model_max_alpha_deg=peak, **extra)
+        row["max_alpha_deg"] = float(problem.costs([x])[0]) if self.opts.model == "default" else peak
+        self.history.append(row)
+        line = format_row(problem, row, label="iter ")
+        if self.opts.model == "smooth":
+            line = line.replace("Max alpha", "Max alpha (model)")
+        self.progress(line)
+        self.log(line)
+        self.trail.append(peak if pt.all_met(problem) else math.nan)
+        s = self.opts.stall_iters
+        last = self.trail[-1 - s :]
+        if (
+            len(last) == s + 1
+            and all(math.isfinite(v) for v in last)
+            and last[0] - min(last[1:]) < self.opts.stall_tol * last[0]
+        ):
+            self.log(
+                f"stop: {s} feasible iterations in a row improved the peak by less than "
+                f"{100 * self.opts.stall_tol:g} %"
+            )
+            return True
+        return False
+
+
+def run_modern(
+    problem: Problem,
+    x0: np.ndarray | None = None,
+    options: ModernOptions = ModernOptions(),
+    progress: Logger = _quiet,
+    log: Logger = _quiet,
+) -> Result:
+    """Optimise ``problem`` from ``x0`` (default: the published initial point)."""
+    opts = options
+    problem.reset()
+    x0 = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
+    initial = problem.evaluate(x0)
+    model = _Model(problem, x0, opts, log)
+    history = [history_entry(problem, 0, initial)]
+    progress(format_row(problem, history[0], label="iter "))
+    log(
+        f"{opts.method.upper()} case {problem.case.number}: variables {list(problem.names)}; "
+        f"model {opts.model} (noise {model.cfg.noise}, quantise {model.cfg.quantise}); "
+        f"FD step {opts.step:g} in scaled units; {len(model._peaks_x([x0])[0])} epigraph windows of "
+        f"{opts.window_s:g} s; buffer {opts.buffer:g} of ranges"
+    )
+    log(format_row(problem, history[0], label="iter "))
+    record = _Recorder(problem, model, opts, history, progress, log)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if opts.method == "sqp":
+            stop = _sqp_trust_region(model, opts, record, log)
+        else:
+            stop = _scipy(model, opts, record)
+    log(f"{opts.method}: {stop}")
+    final = _best_visited(problem, model, initial, log)
+    log(f"final: Max alpha {final.cost:.5f} deg, met {final.n_met(problem)}/{len(problem.margins)}")
+    return Result(
+        method=opts.method,
+        case=problem.case.number,
+        initial=initial,
+        final=final,
+        evaluations=problem.count.as_dict(),
+        wall_s=problem.wall(),
+        history=history,
+        stop_reason=stop,
+    )
+
+
+def _scipy(model: _Model, opts: ModernOptions, record: _Recorder) -> str:
+    """SciPy's SLSQP or trust-constr on the epigraph problem in v = (u, t)."""
+    n = model.n
+    u_lo, u_hi = model.u_bounds()
+    v0 = np.concatenate([np.zeros(n), [float(np.max(model.peaks(np.zeros(n))))]])
+    bounds = Bounds(np.concatenate([u_lo, [0.0]]), np.concatenate([u_hi, [model.big]]))
+
+    def f(v):
+        return float(v[-1])
+
+    def fgrad(v):
+        g = np.zeros_like(v)
+        g[-1] = 1.0
+        return g
+
+    def callback(intermediate_result):
+        if record(np.asarray(intermediate_result.x)[:-1]):
+            raise StopIteration
+
+    if opts.method == "slsqp":
+        cons = [{"type": "ineq", "fun": model.constraints, "jac": model.constraints_jac}]
+        res = minimize(
+            f,
+            v0,
+            jac=fgrad,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=cons,
+            callback=callback,
+            options={"maxiter": opts.maxiter, "ftol": opts.ftol},
+        )
+    else:
+        nlc = NonlinearConstraint(model.constraints, 0.0, np.inf, jac=model.constraints_jac)
+        res = minimize(
+            f,
+            v0,
+            jac=fgrad,
+            method="trust-constr",
+            bounds=bounds,
+            constraints=[nlc],
+            hess=lambda v: np.zeros((len(v), len(v))),
+            callback=callback,
+            options={"maxiter": opts.maxiter, "gtol": 1e-6, "xtol": 1e-6, "initial_tr_radius": opts.delta0},
+        )
+    return f"{res.message} ({getattr(res, 'nit', '?')} iterations)"
+
+
+# --- a trust-region SQP that keeps every iterate feasible -----------------------------------------
+
+
+def _qp(
+    p: np.ndarray,
+    J: np.ndarray,
+    g: np.ndarray,
+    A: np.ndarray,
+    Bm: np.ndarray,
+    d_lo: np.ndarray,
+    d_hi: np.ndarray,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, bool]:
+    """min t + ½dᵀBd  s.t.  t ≥ p_w + J_w·d,  g + A·d ≥ 0,  d_lo ≤ d ≤ d_hi.
+    Returns (d, model value, peak multipliers λ, margin multipliers μ, solved)."""
+    n, W, m = J.shape[1], J.shape[0], A.shape[0]
+    Cp = np.hstack([-J, np.ones((W, 1))])
+    Cm = np.hstack([A, np.zeros((m, 1))])
+    cons = [
+        {
+            "type": "ineq",
+            "fun": lambda v: np.concatenate([Cp @ v - p, Cm @ v + g]),
+            "jac": lambda v: np.vstack([Cp, Cm]),
+        }
+    ]
+    v0 = np.concatenate([np.zeros(n), [float(np.max(p))]])
+    res = minimize(
+        lambda v: v[-1] + 0.5 * v[:-1] @ Bm @ v[:-1],
+        v0,
+        jac=lambda v: np.concatenate([Bm @ v[:-1], [1.0]]),
+        method="SLSQP",
+        bounds=Bounds(np.concatenate([d_lo, [-np.inf]]), np.concatenate([d_hi, [np.inf]])),
+        constraints=cons,
+        options={"maxiter": 200, "ftol": 1e-12},
+    )
+    v = res.x
+    d = np.clip(v[:-1], d_lo, d_hi)
+    mult = np.asarray(getattr(res, "multipliers", np.zeros(W + m)), dtype=float)
+    if mult.size != W + m:
+        mult = np.zeros(W + m)
+    value = float(np.max(p + J @ d) + 0.5 * d @ Bm @ d)
+    return d, value, np.maximum(mult[:W], 0.0), np.maximum(mult[W:], 0.0), bool(res.success)
+
+
+def _damped_bfgs(Bm: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Powell's damped BFGS update: stays positive definite whatever the sign of sᵀy."""
+    Bs = Bm @ s
+    sBs = float(s @ Bs)
+    if sBs <= 1e-16:
+        return Bm
+    sy = float(s @ y)
+    theta = 1.0 if sy >= 0.2 * sBs else 0.8 * sBs / (sBs - sy)
+    r = theta * y + (1.0 - theta) * Bs
+    return Bm - np.outer(Bs, Bs) / sBs + np.outer(r, r) / float(s @ r)
+
+
+def _least_change(
+    g: np.ndarray, A: np.ndarray, target: np.ndarray, d_lo: np.ndarray, d_hi: np.ndarray
+) -> np.ndarray:
+    """The smallest δ (2-norm) with g + A·δ ≥ target inside the bounds: margins already met are held,
+    violated ones pushed back, all variables move (the study's pseudo-inverse suggestion, with the
+    met margins kept as inequalities)."""
+    n = A.shape[1]
+    res = minimize(
+        lambda dd: 0.5 * dd @ dd,
+        np.zeros(n),
+        jac=lambda dd: dd,
+        method="SLSQP",
+        bounds=Bounds(d_lo, d_hi),
+        constraints=[{"type": "ineq", "fun": lambda dd: g + A @ dd - target, "jac": lambda dd: A}],
+        options={"maxiter": 100, "ftol": 1e-14},
+    )
+    return np.clip(res.x, d_lo, d_hi)
+
+
+def _correct(
+    model: _Model,
+    u: np.ndarray,
+    g: np.ndarray,
+    A: np.ndarray,
+    u_lo: np.ndarray,
+    u_hi: np.ndarray,
+    tol: np.ndarray,
+    tries: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bring the true margins back to g ≥ −tol with least-change steps on the linearised margins,
+    one frequency run each (no transient)."""
+    for _ in range(tries):
+        if (g >= -tol).all():
+            break
+        u = np.clip(u + _least_change(g, A, 0.2 * tol, u_lo - u, u_hi - u), u_lo, u_hi)
+        g = model.excess(u)
+    return u, g
+
+
+def _sqp_trust_region(model: _Model, opts: ModernOptions, record: _Recorder, log: Logger) -> str:
+    """SQP on max_w p_w(u) with a trust region, linearised peaks (one batch of finite differences per
+    accepted iterate), a damped-BFGS Lagrangian Hessian and margins that are kept met at every
+    iterate: a trial step whose true margins are violated is corrected with cheap frequency runs
+    before its transient is run, so no transient is spent on an infeasible design."""
+    n = model.n
+    u_lo, u_hi = model.u_bounds()
+    u = np.zeros(n)
+    tol = 0.5 * opts.buffer * model.p.ranges  # a trial may use half of the reserve
+    g = model.excess(u)
+    A = model.excess_jac(u)
+    if (g < -tol).any():
+        for _ in range(3):
+            u, g = _correct(model, u, g, A, u_lo, u_hi, tol, tries=3)
+            if (g >= -tol).all():
+                break
+            A = model.excess_jac(u)
+        if (g < -tol).any():
+            log("sqp: the start cannot be made to meet its constraints; continuing from the best attempt")
+        log(f"sqp: start restored to the constraints with frequency runs only: excess {np.round(g, 3)}")
+    p = model.peaks(u)
+    J = model.peaks_jac(u)
+    if not np.array_equal(u, np.zeros(n)):
+        A = model.excess_jac(u)
+    Bm = np.eye(n) * opts.b0
+    radius = opts.delta0
+    trials = 0
+    accepted = 0
+    while accepted < opts.maxiter and trials < 3 * opts.maxiter:
+        d, mval, lam, mu, solved = _qp(
+            p, J, np.maximum(g, 0.0), A, Bm, np.maximum(u_lo - u, -radius), np.minimum(u_hi - u, radius)
+        )
+        pred = float(np.max(p)) - mval
+        if pred <= 1e-7 * float(np.max(p)) or float(np.max(np.abs(d))) < 1e-7:
+            return f"converged: the model predicts no further decrease ({accepted} iterations)"
+        trials += 1
+        u_try = np.clip(u + d, u_lo, u_hi)
+        g_try = model.excess(u_try)
+        if (g_try < -tol).any():
+            u_try, g_try = _correct(model, u_try, g_try, A, u_lo, u_hi, tol, tries=3)
+        if (g_try < -tol).any():
+            radius = 0.5 * float(np.max(np.abs(d)))
+            log(f"   trial {trials}: margins not restorable by frequency runs; radius -> {radius:.3g}")
+            continue
+        p_try = model.peaks(u_try)
+        actual = float(np.max(p)) - float(np.max(p_try))
+        rho = actual / pred
+        step = float(np.max(np.abs(u_try - u)))
+        if rho < 0.1:
+            radius = 0.5 * float(np.max(np.abs(d)))
+            log(
+                f"   trial {trials}: peak {np.max(p_try) * model.Z0:.5f} deg, ratio {rho:.2f}: rejected; "
+                f"radius -> {radius:.3g}"
+            )
+            continue
+        J_new = model.peaks_jac(u_try)
+        A_new = model.excess_jac(u_try)
+        y = (lam @ J_new - mu @ A_new) - (lam @ J - mu @ A)
+        Bm = _damped_bfgs(Bm, u_try - u, y)
+        if rho > 0.75 and step > 0.8 * radius:
+            radius = min(2.0 * radius, opts.delta_max)
+        elif rho < 0.25:
+            radius = 0.5 * radius
+        u, p, J, g, A = u_try, p_try, J_new, g_try, A_new
+        accepted += 1
+        if record(u, trust_radius=radius, ratio=rho):
+            return f"stalled ({accepted} iterations)"
+        if not solved:
+            log("   (the QP solver reported trouble; its step was still checked and accepted)")
+    return f"iteration limit ({accepted} iterations, {trials} trials)"
+
+
+def _best_visited(problem: Problem, model: _Model, initial: Point, log: Logger) -> Point:
+    """The best design the optimiser evaluated: every constraint met by the spec's rule and a
+    transient that does not diverge, lowest model peak. The three best by the model are run on the
+    evaluator (one batch) and the lowest Max α wins, so a model/evaluator disagreement at the
+    quantisation level cannot pick a worse design."""
+    seen: dict[bytes, np.ndarray] = {}
+    for x in model.visited:
+        seen.setdefault(x.tobytes(), x)
+    cands = []
+    for x in seen.values():
+        pt = problem.frequency(x)
+        peak = float(np.max(model._peaks_x([x])[0]))
+        if pt.all_met(problem) and peak < model.big:
+            cands.append((peak, pt))
+    cands.sort(key=lambda c: c[0])
+    if not cands:
+        log("no evaluated design meets every constraint: returning the best of the initial and the last")
+        last = problem.evaluate(model.visited[-1]) if model.visited else initial
+        return min((initial, last), key=lambda p: (-p.n_met(problem), p.cost))
+    top = [pt for _, pt in cands[:3]]
+    zs = problem.costs([pt.x for pt in top])
+    for pt, z in zip(top, zs):
+        pt.cost = float(z)
+    best = min(top, key=lambda p: p.cost)
+    if initial.all_met(problem) and math.isfinite(initial.cost) and initial.cost <= best.cost:
+        return initial
+    return best

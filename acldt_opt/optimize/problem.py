@@ -1,0 +1,394 @@
+"""The optimisation problem of a case: decision vector X, margin vector G, cost Z = Max α.
+
+One :class:`Problem` per case and vehicle. It owns the plant, the margin engine (built once) and the
+transient configuration, counts every frequency-response and transient run it performs, and caches
+evaluations by the exact parameter vector (a cached answer is not counted again).
+
+Conventions used by every optimiser in this package:
+
+* ``x`` is a NumPy vector over ``problem.names`` (the case's free variables, project sign
+  convention for KD_LR).
+* ``G`` is the vector of the case's *constrained* margins in the order ``problem.margins``
+  (GML, PMR, GMH, PMB[, GMB]); a margin the engine cannot find is ``nan``.
+* The *excess* ``h = sign·(G − C)`` is positive on the good side of each constraint (``sign`` is +1
+  for GML, PMR, PMB and −1 for the negative-dB GMH, GMB), so the spec's rule "met" is
+  ``h + range ≥ 0`` (:func:`acldt_opt.margins.constraint_met` is the reference; :meth:`Point.met`
+  uses it).
+* ``scale(x) = max(|x|, floor)`` is the size that relative steps (1.5 % perturbations, MLPL bounds,
+  the 5 % inner-loop cap) are taken of; the floor lets a variable near zero move and change sign.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from flight_sw.params import BY_NAME, ParamError
+from plant_sim.vehicle import Vehicle, default_vehicle
+
+from ..cases import MARGINS, Case, case_plant, fsw_table, get_case
+from ..margins import MarginEngine, Margins, constraint_met, load_bands
+from ..transient import TransientConfig, simulate
+
+SIGN = {"gml": 1.0, "pmr": 1.0, "gmh": -1.0, "pmb": 1.0, "gmb": -1.0}
+UNITS = {"gml": "dB", "pmr": "deg", "gmh": "dB", "pmb": "deg", "gmb": "dB"}
+
+
+@dataclass(frozen=True)
+class VariableSpec:
+    """Optimiser data of one free variable (``acldt_opt/data/acldt.toml``)."""
+
+    name: str
+    lo: float  # absx_lo
+    hi: float  # absx_up
+    floor: float  # smallest size relative steps are taken of
+
+
+@dataclass(frozen=True)
+class CaseSetup:
+    """The per-case optimiser data: bounds of every free variable and the initial ACLDT basis."""
+
+    case: int
+    variables: Mapping[str, VariableSpec]
+    basis: tuple[str, ...]
+
+
+def load_setup(case: Case, text: str | None = None) -> CaseSetup:
+    """Bounds and basis of ``case`` from the packaged ``data/acldt.toml`` (or ``text``).
+
+    Checks: every free variable has bounds inside the flight software's declared range with
+    lo < hi; the basis has exactly one variable per constraint, all free and distinct.
+    """
+    if text is None:
+        text = resources.files("acldt_opt").joinpath("data/acldt.toml").read_text()
+    data = tomllib.loads(text)
+    defaults = data.get("variable", {})
+    over = data.get("case", {}).get(str(case.number), {})
+    variables = {}
+    for name in case.free_names:
+        d = dict(defaults.get(name, {}))
+        d.update(over.get("variable", {}).get(name, {}))
+        if not {"lo", "hi", "floor"} <= set(d):
+            raise ParamError(f"acldt.toml: variable '{name}' of case {case.number} needs lo, hi and floor")
+        spec = BY_NAME[name]
+        lo, hi, floor = float(d["lo"]), float(d["hi"]), float(d["floor"])
+        if not (spec.lo <= lo < hi <= spec.hi):
+            raise ParamError(
+                f"acldt.toml: bounds of '{name}' [{lo:g}, {hi:g}] must satisfy lo < hi inside "
+                f"the flight software's range [{spec.lo:g}, {spec.hi:g}]"
+            )
+        if not floor > 0:
+            raise ParamError(f"acldt.toml: floor of '{name}' must be positive")
+        variables[name] = VariableSpec(name, lo, hi, floor)
+    basis = tuple(over.get("basis", ()))
+    n_cons = len(case.constraints.values)
+    if len(basis) != n_cons or len(set(basis)) != n_cons or not set(basis) <= set(case.free_names):
+        raise ParamError(
+            f"acldt.toml: case {case.number} needs a basis of {n_cons} distinct free variables "
+            f"(from {', '.join(case.free_names)}), got {list(basis)}"
+        )
+    return CaseSetup(case.number, variables, basis)
+
+
+@dataclass
+class Point:
+    """One fully or partly evaluated design."""
+
+    x: np.ndarray
+    G: np.ndarray  # constrained margins, nan where not found
+    h: np.ndarray  # excess sign·(G − C)
+    margins: Margins
+    cost: float | None = None  # Max α in degrees (inf: diverged); None: no transient run yet
+
+    def met(self, problem: Problem) -> dict[str, bool]:
+        cons = problem.case.constraints
+        return {m: bool(constraint_met(m, getattr(self.margins, m), cons)) for m in problem.margins}
+
+    def n_met(self, problem: Problem) -> int:
+        return sum(self.met(problem).values())
+
+    def all_met(self, problem: Problem) -> bool:
+        return self.n_met(problem) == len(problem.margins)
+
+
+@dataclass
+class Counters:
+    frequency: int = 0
+    transient: int = 0
+    transient_batches: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {"frequency": self.frequency, "transient": self.transient}
+
+
+class Problem:
+    """Evaluator of one case on one vehicle: margins (frequency runs) and Max α (transient runs)."""
+
+    def __init__(
+        self,
+        case: Case | int,
+        vehicle: Vehicle | None = None,
+        cfg: TransientConfig = TransientConfig(),
+        setup: CaseSetup | None = None,
+    ):
+        self.case = get_case(case) if isinstance(case, int) else case
+        self.vehicle = vehicle or default_vehicle()
+        self.cfg = cfg
+        self.pm = case_plant(self.case, self.vehicle)
+        self.engine = MarginEngine(self.pm, load_bands(self.case.number))
+        self.setup = setup or load_setup(self.case)
+        self.names: tuple[str, ...] = self.case.free_names
+        self.margins: tuple[str, ...] = tuple(m for m in MARGINS if m in self.case.constraints.values)
+        self.lo = np.array([self.setup.variables[n].lo for n in self.names])
+        self.hi = np.array([self.setup.variables[n].hi for n in self.names])
+        self.floor = np.array([self.setup.variables[n].floor for n in self.names])
+        self.C = np.array([self.case.constraints.values[m] for m in self.margins])
+        self.ranges = np.array([self.case.constraints.ranges[m] for m in self.margins])
+        self.sign = np.array([SIGN[m] for m in self.margins])
+        self.count = Counters()
+        self._fixed = {k: v for k, v in self.case.points["initial"].params.items() if k not in self.names}
+        self._cache_m: dict[bytes, Margins] = {}
+        self._cache_z: dict[bytes, float] = {}
+        self._cache_hist: dict[tuple, np.ndarray] = {}
+        self.t0 = time.perf_counter()
+
+    def reset(self) -> None:
+        """Fresh counters, caches and clock: the start of one optimisation run."""
+        self.count = Counters()
+        self._cache_m.clear()
+        self._cache_z.clear()
+        self._cache_hist.clear()
+        self.t0 = time.perf_counter()
+
+    # -- conversions ---------------------------------------------------------------------------
+    def x_of(self, design: Mapping[str, float]) -> np.ndarray:
+        return np.array([float(design[n]) for n in self.names])
+
+    def design(self, x: np.ndarray) -> dict[str, float]:
+        d = dict(self._fixed)
+        d.update({n: float(v) + 0.0 for n, v in zip(self.names, x)})
+        return d
+
+    def table(self, x: np.ndarray):
+        return fsw_table(self.case, self.design(x), self.pm)
+
+    def scale(self, x: np.ndarray) -> np.ndarray:
+        return np.maximum(np.abs(x), self.floor)
+
+    def clip(self, x: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(x, self.lo), self.hi)
+
+    def x0(self, point: str = "initial") -> np.ndarray:
+        """A published point, clipped into the optimiser's bounds."""
+        return self.clip(self.x_of(self.case.point(point).params))
+
+    # -- evaluations ---------------------------------------------------------------------------
+    @staticmethod
+    def _key(x: np.ndarray) -> bytes:
+        return np.ascontiguousarray(x, dtype=float).tobytes()
+
+    def margin_set(self, x: np.ndarray) -> Margins:
+        k = self._key(x)
+        m = self._cache_m.get(k)
+        if m is None:
+            m = self.engine.margins(self.table(x))
+            self.count.frequency += 1
+            self._cache_m[k] = m
+        return m
+
+    def vector(self, margins: Margins) -> np.ndarray:
+        return np.array(
+            [np.nan if getattr(margins, m) is None else float(getattr(margins, m)) for m in self.margins]
+        )
+
+    def frequency(self, x: np.ndarray) -> Point:
+        """Margins only (one frequency run)."""
+        x = np.array(x, dtype=float)
+        ms = self.margin_set(x)
+        G = self.vector(ms)
+        return Point(x=x, G=G, h=self.sign * (G - self.C), margins=ms, cost=self._cache_z.get(self._key(x)))
+
+    def costs(self, xs: Sequence[np.ndarray]) -> np.ndarray:
+        """Max α (deg, inf if diverged) of several designs, the uncached ones in one batch."""
+        xs = [np.array(x, dtype=float) for x in xs]
+        todo = [i for i, x in enumerate(xs) if self._key(x) not in self._cache_z]
+        uniq: dict[bytes, int] = {}
+        for i in todo:
+            uniq.setdefault(self._key(xs[i]), i)
+        if uniq:
+            idx = list(uniq.values())
+            res = simulate(self.pm, [self.table(xs[i]) for i in idx], self.cfg)
+            self.count.transient += len(idx)
+            self.count.transient_batches += 1
+            for i, z in zip(idx, res.max_alpha_deg):
+                self._cache_z[self._key(xs[i])] = float(z)
+        return np.array([self._cache_z[self._key(x)] for x in xs])
+
+    def alpha_histories(self, xs: Sequence[np.ndarray], cfg: TransientConfig) -> np.ndarray:
+        """|α| in degrees at every cycle (shape (len(xs), n_cycles)) of the designs ``xs`` under
+        ``cfg``, one batch for the uncached ones; a diverged run is ``inf`` from where it left the
+        envelope. Counted as transient runs."""
+        xs = [np.array(x, dtype=float) for x in xs]
+        keys = [(cfg, self._key(x)) for x in xs]
+        todo: dict[tuple, int] = {}
+        for i, k in enumerate(keys):
+            if k not in self._cache_hist:
+                todo.setdefault(k, i)
+        if todo:
+            idx = list(todo.values())
+            res = simulate(self.pm, [self.table(xs[i]) for i in idx], cfg, record=True)
+            self.count.transient += len(idx)
+            self.count.transient_batches += 1
+            n_cycles = int(round(cfg.wind.duration_s / self.pm.vehicle.timing.sample_period_s))
+            a = np.full((len(idx), n_cycles), np.inf)
+            hist = np.abs(np.degrees(res.history["alpha"].T))
+            a[:, : hist.shape[1]] = hist
+            a[~np.isfinite(a)] = np.inf
+            for row, i, div, z in zip(a, idx, res.diverged, res.max_alpha_deg):
+                if div:
+                    row[np.argmax(~(row < math.degrees(cfg.divergence_alpha_rad))) :] = np.inf
+                self._cache_hist[keys[i]] = row
+                if cfg == self.cfg:
+                    self._cache_z[self._key(xs[i])] = float(z)
+        return np.array([self._cache_hist[k] for k in keys])
+
+    def evaluate(self, x: np.ndarray) -> Point:
+        """Margins and Max α (one frequency and one transient run, unless cached)."""
+        p = self.frequency(x)
+        p.cost = float(self.costs([p.x])[0])
+        return p
+
+    def evaluate_many(self, xs: Sequence[np.ndarray]) -> list[Point]:
+        zs = self.costs(xs)
+        pts = [self.frequency(x) for x in xs]
+        for p, z in zip(pts, zs):
+            p.cost = float(z)
+        return pts
+
+    def sensitivities(
+        self, point: Point, rel: float = 0.015, extra: Sequence[np.ndarray] = ()
+    ) -> Sensitivities:
+        """Finite-difference sensitivities of G and Z at ``point``: each free variable perturbed by
+        ``rel`` of its scale (forward; backward where the forward step would leave the bounds), all
+        transients in one batch (with ``extra`` designs riding along in the same batch)."""
+        x = point.x
+        n = len(x)
+        steps = rel * self.scale(x)
+        steps = np.where(x + steps > self.hi, -steps, steps)
+        xs = []
+        for i in range(n):
+            xp = x.copy()
+            xp[i] += steps[i]
+            xs.append(xp)
+        zall = self.costs([x, *xs, *extra])
+        if point.cost is None:
+            point.cost = float(zall[0])
+        zs = zall[1 : n + 1]
+        dG = np.zeros((len(self.margins), n))
+        dZ = np.zeros(n)
+        usable = np.ones(n, dtype=bool)
+        for i in range(n):
+            pi = self.frequency(xs[i])
+            g = (pi.G - point.G) / steps[i]
+            z = (zs[i] - point.cost) / steps[i]
+            if not (np.all(np.isfinite(g)) and math.isfinite(z)):
+                usable[i] = False
+                g = np.where(np.isfinite(g), g, 0.0)
+                z = 0.0 if not math.isfinite(z) else z
+            dG[:, i] = g
+            dZ[i] = z
+        return Sensitivities(x=x.copy(), steps=steps, dG=dG, dZ=dZ, usable=usable)
+
+    # -- reporting -----------------------------------------------------------------------------
+    def point_json(self, p: Point) -> dict[str, Any]:
+        z = p.cost
+        return {
+            "params": self.design(p.x),
+            "margins": p.margins.as_dict(),
+            "max_alpha_deg": None if z is None or not math.isfinite(z) else z,
+            "constraints_met": p.met(self),
+            "all_constraints_met": p.all_met(self),
+        }
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+@dataclass
+class Sensitivities:
+    """∂G/∂x (m × n) and ∂Z/∂x (n) per unit of each variable, from steps ``steps`` at ``x``."""
+
+    x: np.ndarray
+    steps: np.ndarray
+    dG: np.ndarray
+    dZ: np.ndarray
+    usable: np.ndarray  # False where a perturbed run diverged or lost a margin
+
+
+@dataclass
+class Result:
+    """The outcome of one optimisation run."""
+
+    method: str
+    case: int
+    initial: Point
+    final: Point
+    evaluations: dict[str, int]
+    wall_s: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+    stop_reason: str = ""
+
+    def to_json(self, problem: Problem) -> dict[str, Any]:
+        zi, zf = self.initial.cost, self.final.cost
+        imp = None
+        if zi and zf is not None and math.isfinite(zi) and math.isfinite(zf):
+            imp = 100.0 * (zi - zf) / zi
+        return {
+            "case": self.case,
+            "method": self.method,
+            "vehicle": problem.vehicle.name,
+            "noise": problem.cfg.noise,
+            "seed": problem.cfg.seed,
+            "initial": problem.point_json(self.initial),
+            "final": problem.point_json(self.final),
+            "improvement_pct": imp,
+            "evaluations": dict(self.evaluations),
+            "wall_s": self.wall_s,
+            "stop_reason": self.stop_reason,
+            "history": self.history,
+        }
+
+
+def history_entry(problem: Problem, k: int, p: Point, **extra: Any) -> dict[str, Any]:
+    """One row of the optimisation trace: Max α, G and X, as the study's trace prints them."""
+    row = {
+        "iteration": k,
+        "max_alpha_deg": None if p.cost is None or not math.isfinite(p.cost) else p.cost,
+        "margins": {m: (None if math.isnan(g) else float(g)) for m, g in zip(problem.margins, p.G)},
+        "params": {n: float(v) for n, v in zip(problem.names, p.x)},
+        "constraints_met": p.n_met(problem),
+        "evaluations": problem.count.as_dict(),
+        "wall_s": round(problem.wall(), 3),
+    }
+    row.update(extra)
+    return row
+
+
+def format_row(problem: Problem, row: Mapping[str, Any], label: str = "major") -> str:
+    """The one-line progress display of a trace row."""
+    z = row["max_alpha_deg"]
+    g = " ".join(f"{m.upper()} {'none' if v is None else f'{v:.3f}'}" for m, v in row["margins"].items())
+    x = " ".join(f"{n}={v:.5g}" for n, v in row["params"].items())
+    ev = row["evaluations"]
+    return (
+        f"{label} {row['iteration']:>3}  Max alpha {'diverged' if z is None else f'{z:.5f}'} deg  "
+        f"G [{g}]  met {row['constraints_met']}/{len(problem.margins)}  X [{x}]  "
+        f"evals f={ev['frequency']} t={ev['transient']}  {row['wall_s']:.1f} s"
+    )

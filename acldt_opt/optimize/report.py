@@ -1,0 +1,413 @@
+"""The six-case report: ACLDT and a modern method from the published starting points.
+
+``run_cases`` runs both methods on the cases and returns a JSON-able results document (every number
+the report prints comes from it); ``build_report`` writes ``report.md`` and ``report.png`` from such
+a document, so a report can be rebuilt from a saved ``results.json`` without re-running anything.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
+
+from ..cases import MARGINS, get_case
+from .problem import UNITS, Problem
+
+STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
+STUDY_ALTERNATIVE = (6.0, 13.0)  # alternative vs conventional load relief, %
+
+
+def weighting(pm: PlantModel, design: Mapping[str, float]) -> tuple[float | None, float]:
+    """The study's weighting factor R and load-relief gain K_LR of a design (spec §2).
+
+    θ_LR = K_LR·[R·α_ss(ΔV_N) + (1 − R)·α_ss(δ)] with α_ss(ΔV_N) = ΔV_N·M·l_cg/(N_α·(l_cp + l_cg)·T)
+    and α_ss(δ) = −δ·F·l_cg/(N_α·l_cp), so K_LR = KV_LR/k_v + KD_LR/k_d and
+    R = F(l_cp+l_cg)T·KV_LR / (F(l_cp+l_cg)T·KV_LR − M·l_cp·KD_LR) (``None`` when both gains are 0).
+    """
+    T = pm.vehicle.timing.sample_period_s
+    kv, kd = float(design.get("kv_lr", 0.0)), float(design.get("kd_lr", 0.0))
+    k_v = pm.m * pm.l_cg / (pm.n_alpha * (pm.l_cp + pm.l_cg) * T)
+    k_d = -pm.f * pm.l_cg / (pm.n_alpha * pm.l_cp)
+    a = pm.f * (pm.l_cp + pm.l_cg) * T * kv
+    den = a - pm.m * pm.l_cp * kd
+    r = None if den == 0.0 else a / den
+    return r, kv / k_v + kd / k_d
+
+
+def _point_extra(pm: PlantModel, params: Mapping[str, float]) -> dict[str, Any]:
+    r, k = weighting(pm, params)
+    return {"R": r, "K_LR": k}
+
+
+def run_cases(
+    cases: Sequence[int] = tuple(range(1, 7)),
+    modern: str = "sqp",
+    vehicle: Vehicle | None = None,
+    max_major: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run ACLDT and ``modern`` on every case from its published initial point."""
+    from .cli import run_method
+
+    vehicle = vehicle or default_vehicle()
+    progress = progress or (lambda s: None)
+    runs = []
+    cfg = None
+    for n in cases:
+        case = get_case(n)
+        problem = Problem(case, vehicle)
+        cfg = problem.cfg
+        published = {}
+        for pname, dp in case.points.items():
+            published[pname] = {
+                "max_alpha_deg": dp.published.get("max_alpha_deg"),
+                "margins": {m: dp.published.get(m) for m in MARGINS},
+                "params": dict(dp.params),
+                "R_published": dp.weighting_r,
+                **_point_extra(problem.pm, dp.params),
+            }
+        for method in ("acldt", modern):
+            res = run_method(
+                problem,
+                method,
+                max_major=max_major,
+                progress=lambda s, n=n, m=method: progress(f"case {n} {m}: {s}"),
+            )
+            j = res.to_json(problem)
+            for key in ("initial", "final"):
+                j[key].update(_point_extra(problem.pm, j[key]["params"]))
+            j.update(
+                filter_order=case.filter_order,
+                load_relief=case.load_relief,
+                q_psf=case.q_psf,
+                constraints={
+                    m: {"value": case.constraints.values[m], "range": case.constraints.ranges[m]}
+                    for m in problem.margins
+                },
+                published=published,
+            )
+            runs.append(j)
+            fz = j["final"]["max_alpha_deg"]
+            progress(
+                f"case {n} {method}: Max alpha {j['initial']['max_alpha_deg']:.4f} -> "
+                f"{'diverged' if fz is None else f'{fz:.4f}'} deg, constraints met "
+                f"{j['final']['all_constraints_met']}, evaluations {j['evaluations']}, {j['wall_s']:.1f} s"
+            )
+    return {
+        "vehicle": vehicle.name,
+        "noise": cfg.noise if cfg else True,
+        "seed": cfg.seed if cfg else 1,
+        "modern": modern,
+        "runs": runs,
+    }
+
+
+# --- the report -----------------------------------------------------------------------------------
+
+
+def _f(v: float | None, fmt: str = "{:.4f}") -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else fmt.format(v)
+
+
+def _pct(a: float | None, b: float | None) -> float | None:
+    """How much lower b is than a, in % of a."""
+    if a is None or b is None or a == 0:
+        return None
+    return 100.0 * (a - b) / a
+
+
+def _by_case(results: Mapping[str, Any]) -> dict[int, dict[str, dict]]:
+    out: dict[int, dict[str, dict]] = {}
+    for r in results["runs"]:
+        out.setdefault(int(r["case"]), {})[r["method"]] = r
+    return out
+
+
+def _first_below(run: Mapping[str, Any], z: float | None) -> int | None:
+    """Transient runs spent at the first iterate meeting every constraint with Max α below z."""
+    if z is None:
+        return None
+    for row in run["history"]:
+        v = row["max_alpha_deg"]
+        if v is not None and v < z and row["constraints_met"] == len(row["margins"]):
+            return int(row["evaluations"]["transient"])
+    return None
+
+
+def build_report(results: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``report.md`` and ``report.png`` into ``out_dir`` from a results document."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    modern = results.get("modern", "sqp")
+    cases = _by_case(results)
+    md = out / "report.md"
+    png = out / "report.png"
+    md.write_text(_markdown(results, cases, modern, png.name))
+    _plot(cases, modern, png)
+    return md, png
+
+
+def _markdown(
+    results: Mapping[str, Any], cases: dict[int, dict[str, dict]], modern: str, png_name: str
+) -> str:
+    L: list[str] = []
+    L.append("# ACLDT and a modern optimiser on the six published cases")
+    L.append("")
+    L.append(
+        f"Vehicle `{results['vehicle']}`; transient with IMU noise {'on' if results['noise'] else 'off'} "
+        f"(seed {results['seed']}); every optimisation starts from the study's published initial point. "
+        f"Methods: `acldt` (the study's tool, spec §5) and `{modern}` (docs/optimizer.md). "
+        "Max α in degrees; margins in dB and degrees; published values in parentheses."
+    )
+    L.append("")
+    L.append(f"![Max alpha per case and convergence]({png_name})")
+    L.append("")
+
+    # the six-case table
+    L.append("## Six cases")
+    L.append("")
+    L.append(
+        "| case | filter, load relief, Q | method | initial Max α (published) | final Max α (published) "
+        "| improvement % (published) | met | GML | PMR | GMH | PMB | GMB | evaluations freq / transient "
+        "| wall s |"
+    )
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for n in sorted(cases):
+        for method, r in cases[n].items():
+            pub = r["published"]
+            pi = pub["initial"]["max_alpha_deg"]
+            pf = pub.get("final", {}).get("max_alpha_deg")
+            zi, zf = r["initial"]["max_alpha_deg"], r["final"]["max_alpha_deg"]
+            met = r["final"]["constraints_met"]
+            ms = r["final"]["margins"]
+            cells = []
+            for m in MARGINS:
+                v = ms.get(m)
+                txt = _f(v, "{:.2f}")
+                if m in met and not met[m]:
+                    txt += " ✗"
+                cells.append(txt)
+            L.append(
+                f"| {n} | {'1st' if r['filter_order'] == 1 else '4th'}, {r['load_relief']}, {r['q_psf']:g} "
+                f"| {method} | {_f(zi)} ({_f(pi)}) | {_f(zf)} ({_f(pf)}) "
+                f"| {_f(_pct(zi, zf), '{:.1f}')} ({_f(_pct(pi, pf), '{:.1f}')}) "
+                f"| {sum(met.values())}/{len(met)} | "
+                + " | ".join(cells)
+                + f" | {r['evaluations']['frequency']} / {r['evaluations']['transient']} "
+                + f"| {r['wall_s']:.1f} |"
+            )
+    L.append("")
+    L.append(
+        "Constraints (value ± error range, spec §6): cases 1–2 GML 6.05, PMR 30.05, GMH −6.05, PMB 65.05 "
+        "(± 0.05; no GMB); cases 3–4 6.10, 30.10, −6.10, 80.00, −11.80 (± .10 .10 .10 .30 .30); cases "
+        "5–6 5.75, 27.05, −5.75, 80.05, −11.75 (± .10 .10 .10 .10 .25). ✗ marks a margin not met."
+    )
+    L.append("")
+
+    # modern vs ACLDT
+    L.append(f"## {modern} against ACLDT")
+    L.append("")
+    L.append(
+        f"| case | ACLDT final | {modern} final | {modern} lower by % | ACLDT transient / frequency runs "
+        f"| {modern} transient / frequency runs | {modern} transient runs to pass ACLDT's final "
+        f"| ACLDT wall s | {modern} wall s |"
+    )
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    lower = fewer_t = fewer_f = both = passes = 0
+    n_pairs = 0
+    for n in sorted(cases):
+        a, b = cases[n].get("acldt"), cases[n].get(modern)
+        if not (a and b):
+            continue
+        n_pairs += 1
+        za, zb = a["final"]["max_alpha_deg"], b["final"]["max_alpha_deg"]
+        ea, eb = a["evaluations"], b["evaluations"]
+        is_lower = za is not None and zb is not None and zb < za
+        lower += is_lower
+        fewer_t += eb["transient"] < ea["transient"]
+        fewer_f += eb["frequency"] < ea["frequency"]
+        both += is_lower and eb["transient"] < ea["transient"]
+        passed = _first_below(b, za)
+        passes += passed is not None and passed < ea["transient"]
+        L.append(
+            f"| {n} | {_f(za)} | {_f(zb)} | {_f(_pct(za, zb), '{:+.1f}')} | {ea['transient']} / "
+            f"{ea['frequency']} | {eb['transient']} / {eb['frequency']} "
+            f"| {'–' if passed is None else passed} "
+            f"| {a['wall_s']:.1f} | {b['wall_s']:.1f} |"
+        )
+    L.append("")
+    L.append(
+        f'"To pass ACLDT\'s final": the transient runs {modern} had spent at its first iterate that met '
+        "every "
+        "constraint with a lower Max α than ACLDT's final design (for `sqp` the iterates' Max α is its "
+        "noise-free model's; the final designs are judged on the evaluator)."
+    )
+    L.append("")
+
+    # alternative vs conventional
+    L.append("## Alternative against conventional load relief")
+    L.append("")
+    L.append(
+        "| pair (conventional, alternative) | method | conventional final | alternative final "
+        "| alternative lower by % | published |"
+    )
+    L.append("|---|---|---|---|---|---|")
+    for c, alt in ((1, 2), (3, 4), (5, 6)):
+        if c not in cases or alt not in cases:
+            continue
+        for method in cases[c]:
+            if method not in cases[alt]:
+                continue
+            zc, za = cases[c][method]["final"]["max_alpha_deg"], cases[alt][method]["final"]["max_alpha_deg"]
+            pc = cases[c][method]["published"].get("final", {}).get("max_alpha_deg")
+            pa = cases[alt][method]["published"].get("final", {}).get("max_alpha_deg")
+            pub = (
+                f"{_f(pc)} → {_f(pa)} ({_f(_pct(pc, pa), '{:+.1f}')} %)"
+                if pc and pa
+                else "no published finals"
+            )
+            L.append(
+                f"| {c}, {alt} | {method} | {_f(zc)} | {_f(za)} | {_f(_pct(zc, za), '{:+.1f}')} | {pub} |"
+            )
+    L.append("")
+    L.append(
+        f"The study found the alternative load relief {STUDY_ALTERNATIVE[0]:g}–{STUDY_ALTERNATIVE[1]:g} % "
+        "better than the conventional."
+    )
+    L.append("")
+
+    # R and K_LR
+    L.append("## Weighting factor R and load-relief gain K_LR")
+    L.append("")
+    L.append(
+        "R = F(l_cp+l_cg)T·KV_LR / (F(l_cp+l_cg)T·KV_LR − M·l_cp·KD_LR) and K_LR = KV_LR/k_v + KD_LR/k_d "
+        "(spec §2, the vehicle's F, M, l_cg, l_cp, N_α and T; KD_LR in the project's sign convention). "
+        "Conventional load relief has R = 1."
+    )
+    L.append("")
+    L.append("| case | design | KV_LR | KD_LR | R | K_LR | published R |")
+    L.append("|---|---|---|---|---|---|---|")
+    for n in sorted(cases):
+        first = next(iter(cases[n].values()))
+        pubf = first["published"].get("final")
+        if pubf:
+            L.append(
+                f"| {n} | published final | {pubf['params']['kv_lr']:.4g} | {pubf['params']['kd_lr']:.4g} "
+                f"| {_f(pubf['R'], '{:.3f}')} | {_f(pubf['K_LR'], '{:.3f}')} "
+                f"| {_f(pubf['R_published'], '{:.3f}')} |"
+            )
+        for method, r in cases[n].items():
+            p = r["final"]["params"]
+            L.append(
+                f"| {n} | {method} final | {p['kv_lr']:.4g} | {p.get('kd_lr', 0.0):.4g} "
+                f"| {_f(r['final']['R'], '{:.3f}')} | {_f(r['final']['K_LR'], '{:.3f}')} | |"
+            )
+    L.append("")
+
+    # targets
+    acl = [cases[n]["acldt"] for n in sorted(cases) if "acldt" in cases[n]]
+    imps = [_pct(r["initial"]["max_alpha_deg"], r["final"]["max_alpha_deg"]) for r in acl]
+    imps_ok = [i for i in imps if i is not None]
+    all_met = [r for n in sorted(cases) for r in cases[n].values() if not r["final"]["all_constraints_met"]]
+    L.append("## Targets (issue 6)")
+    L.append("")
+    L.append(
+        "- Every final design meets all its constraints (spec rule): "
+        + (
+            "**yes**"
+            if not all_met
+            else "**no** — " + ", ".join(f"case {r['case']} {r['method']}" for r in all_met)
+        )
+    )
+    if imps_ok:
+        below = [r["case"] for r, i in zip(acl, imps) if i is None or i < STUDY_IMPROVEMENT[0]]
+        L.append(
+            f"- ACLDT improves Max α by at least the study's "
+            f"{STUDY_IMPROVEMENT[0]:g}–{STUDY_IMPROVEMENT[1]:g} %: "
+            f"improvements {min(imps_ok):.1f}–{max(imps_ok):.1f} % — "
+            + ("**yes**" if not below else f"**no** on case(s) {', '.join(map(str, below))}")
+        )
+    L.append(
+        f"- {modern} lower Max α than ACLDT on at least five of six cases: **{lower} of {n_pairs}**; "
+        f"with fewer transient runs on {fewer_t} of {n_pairs}, fewer frequency runs on {fewer_f} of "
+        f"{n_pairs}; lower *and* fewer transient runs on {both} of {n_pairs}; below ACLDT's final after "
+        f"fewer transient runs than ACLDT spent on {passes} of {n_pairs}"
+    )
+    walls = [r["wall_s"] for n in sorted(cases) for r in cases[n].values()]
+    if walls:
+        L.append(f"- Wall time per case optimisation: {min(walls):.1f}–{max(walls):.1f} s on this machine")
+    L.append("")
+    L.append(f"Units: {', '.join(f'{m.upper()} {u}' for m, u in UNITS.items())}.")
+    L.append("")
+    return "\n".join(L)
+
+
+def _plot(cases: dict[int, dict[str, dict]], modern: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig = plt.figure(figsize=(13, 9))
+    gs = fig.add_gridspec(3, 3, height_ratios=(1.2, 1, 1))
+    ax = fig.add_subplot(gs[0, :])
+    ns = sorted(cases)
+    series = [
+        (
+            "published initial",
+            lambda c: next(iter(c.values()))["published"]["initial"]["max_alpha_deg"],
+            "0.75",
+        ),
+        ("initial (this vehicle)", lambda c: next(iter(c.values()))["initial"]["max_alpha_deg"], "0.55"),
+        (
+            "published final",
+            lambda c: next(iter(c.values()))["published"].get("final", {}).get("max_alpha_deg"),
+            "tab:olive",
+        ),
+        ("ACLDT final", lambda c: c.get("acldt", {}).get("final", {}).get("max_alpha_deg"), "tab:blue"),
+        (f"{modern} final", lambda c: c.get(modern, {}).get("final", {}).get("max_alpha_deg"), "tab:red"),
+    ]
+    w = 0.16
+    for k, (label, get, colour) in enumerate(series):
+        vals = [get(cases[n]) for n in ns]
+        xs = np.arange(len(ns)) + (k - 2) * w
+        ax.bar(xs, [np.nan if v is None else v for v in vals], w, label=label, color=colour)
+    ax.set_xticks(np.arange(len(ns)), [f"case {n}" for n in ns])
+    ax.set_ylabel("Max α (deg)")
+    top = max((v for _, get, _ in series for v in (get(cases[n]) for n in ns) if v is not None), default=1.0)
+    ax.set_ylim(0, 1.3 * top)
+    ax.legend(ncol=5, fontsize=8, loc="upper right")
+    ax.set_title("Max α: published, and the optimisers' final designs on this vehicle")
+    for i, n in enumerate(ns[:6]):
+        a = fig.add_subplot(gs[1 + i // 3, i % 3])
+        for method, colour in (("acldt", "tab:blue"), (modern, "tab:red")):
+            r = cases[n].get(method)
+            if not r:
+                continue
+            h = [row for row in r["history"] if row["max_alpha_deg"] is not None]
+            label = method + (" (iterates: model)" if any("model_max_alpha_deg" in row for row in h) else "")
+            a.plot(
+                [row["evaluations"]["transient"] for row in h],
+                [row["max_alpha_deg"] for row in h],
+                "o-",
+                ms=3,
+                color=colour,
+                label=label,
+            )
+            z = r["final"]["max_alpha_deg"]
+            if z is not None:
+                a.axhline(z, color=colour, lw=0.7, ls="--")
+        a.set_title(f"case {n}", fontsize=9)
+        a.set_xlabel("transient runs", fontsize=8)
+        a.set_ylabel("Max α (deg)", fontsize=8)
+        a.tick_params(labelsize=7)
+        if i == 0:
+            a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,133 @@
+"""``acldt optimize`` and ``acldt report``: JSON keys, progress display, the log, the report files,
+and bad arguments (exit code 2, a clear message, no traceback)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+
+import pytest
+
+from acldt_opt.cli import main
+
+
+@pytest.fixture(scope="module")
+def acldt_json(tmp_path_factory):
+    """One short ACLDT run of case 1 through the command line: (rc, json, stderr, log text);
+    module-scoped, so the output is captured by redirection rather than capsys."""
+    log = tmp_path_factory.mktemp("opt") / "trace.log"
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(
+            ["optimize", "--case", "1", "--method", "acldt", "--max-major", "1", "--json", "--log", str(log)]
+        )
+    return rc, json.loads(out.getvalue()), err.getvalue(), log.read_text()
+
+
+def test_optimize_json_has_the_issues_keys(acldt_json):
+    rc, out, _, _ = acldt_json
+    assert {"initial", "final", "evaluations", "wall_s", "history"} <= set(out)
+    for key in ("initial", "final"):
+        assert {"params", "margins", "max_alpha_deg", "constraints_met"} <= set(out[key])
+        assert set(out[key]["margins"]) == {"gml", "pmr", "gmh", "pmb", "gmb"}
+        assert set(out[key]["constraints_met"]) == {"gml", "pmr", "gmh", "pmb"}  # case 1: no GMB constraint
+        assert math.isfinite(out[key]["max_alpha_deg"])
+    assert set(out["evaluations"]) == {"frequency", "transient"}
+    assert out["evaluations"]["transient"] >= 7 and out["wall_s"] > 0
+    assert [row["iteration"] for row in out["history"]] == [0, 1]
+    assert {"max_alpha_deg", "margins", "params"} <= set(out["history"][1])
+    assert rc == (0 if out["final"]["all_constraints_met"] else 1)
+
+
+def test_optimize_shows_one_progress_line_per_major_loop(acldt_json):
+    _, _, err, _ = acldt_json
+    lines = [ln for ln in err.splitlines() if ln.startswith("major")]
+    assert len(lines) == 2  # the start and one major loop
+    assert "Max alpha" in lines[1] and "G [GML" in lines[1] and "X [k_f=" in lines[1]
+
+
+def test_optimize_log_has_the_full_trace(acldt_json):
+    _, _, _, log = acldt_json
+    assert "== major 1" in log and "dGML" in log and "minor 1 (MLPL 2 %)" in log and "stop:" in log
+
+
+def test_optimize_modern_method_text_output(capsys, tmp_path):
+    p = tmp_path / "final.toml"
+    rc = main(
+        ["optimize", "--case", "5", "--method", "sqp", "--max-major", "2", "--quiet", "--save-params", str(p)]
+    )
+    out = capsys.readouterr()
+    assert "case 5, method sqp: Max alpha" in out.out and "evaluations:" in out.out
+    assert out.err == ""  # --quiet
+    # the saved design is accepted by 'evaluate --params'
+    assert main(["evaluate", "--case", "5", "--params", str(p), "--json"]) in (0, 1)
+    assert rc in (0, 1)
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["optimize", "--case", "9"], "the study has cases 1-6"),
+        (["optimize", "--case", "x"], "expected a case number"),
+        (["optimize", "--case", "1", "--method", "simplex"], "invalid choice: 'simplex'"),
+        (["optimize", "--case", "1", "--max-major", "0"], "must be at least 1"),
+        (["optimize", "--case", "1", "--max-major", "two"], "expected a whole number"),
+        (["optimize"], "--case"),
+        (["report", "--cases", "7"], "the study has cases 1-6"),
+    ],
+)
+def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert message in err and "Traceback" not in err
+
+
+def test_an_unwritable_log_is_a_clear_error(capsys, tmp_path):
+    rc = main(["optimize", "--case", "1", "--log", str(tmp_path / "no" / "such" / "dir" / "x.log")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot write the log file" in err and "Traceback" not in err
+
+
+def test_a_bad_params_file_is_a_clear_error(capsys, tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text("k_f = 1.0\n")
+    rc = main(["optimize", "--case", "1", "--params", str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "missing key(s)" in err
+
+
+def test_report_from_runs_and_from_a_results_file(capsys, tmp_path):
+    out1, out2 = tmp_path / "r1", tmp_path / "r2"
+    rc = main(["report", "--cases", "1", "--max-major", "1", "--quiet", "--out", str(out1)])
+    assert rc in (0, 1)
+    md = (out1 / "report.md").read_text()
+    assert (out1 / "report.png").stat().st_size > 10_000
+    results = json.loads((out1 / "results.json").read_text())
+    assert {r["method"] for r in results["runs"]} == {"acldt", "sqp"}
+    for heading in (
+        "## Six cases",
+        "against ACLDT",
+        "Alternative against conventional",
+        "Weighting factor R",
+        "## Targets",
+    ):
+        assert heading in md
+    # the table's numbers are the runs' numbers
+    a = next(r for r in results["runs"] if r["method"] == "acldt")
+    assert f"{a['final']['max_alpha_deg']:.4f}" in md
+    assert f"| {a['evaluations']['frequency']} / {a['evaluations']['transient']} |" in md
+    # rebuilding from the saved results gives the same report, without running anything
+    assert main(["report", "--results", str(out1 / "results.json"), "--out", str(out2)]) in (0, 1)
+    assert (out2 / "report.md").read_text() == md
+    capsys.readouterr()
+
+
+def test_report_refuses_a_file_that_is_not_a_results_file(capsys, tmp_path):
+    p = tmp_path / "x.json"
+    p.write_text('{"a": 1}')
+    rc = main(["report", "--results", str(p), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "not a results file" in capsys.readouterr().err
