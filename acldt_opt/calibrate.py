@@ -10,8 +10,9 @@ reconstructs a model from a report.
 * Max α is fitted on the exact linear sampled loop (:mod:`acldt_opt.linear_transient`, 4 ms a run,
   within 2e-5 of the simulation with noise off) and re-checked on the full nonlinear simulation with
   noise and quantisation on in the report.
-* One vehicle serves both trajectory points: only the dynamic pressure Q and the speed V differ between
-  Q = 4670 and Q = 6000 (N_α = S·C_Nα·Q follows); everything else is shared.
+* One vehicle serves both trajectory points: only the dynamic pressure Q, the speed V and what follows
+  from the Mach number — the normal-force slope S·C_Nα and the centre of pressure l_cp — differ
+  between Q = 4670 and Q = 6000; mass, inertia, thrust, geometry, nozzle and modes are shared.
 * Thrust is held at 7.0e5 lbf: the loop only sees force/mass/inertia ratios, so one scale must be fixed.
   Each mode is normalised to unit displacement at the hinge line (φ_NHL = 1) for the same reason.
 * The computation delay must be a whole number of 5 ms RK4 steps (0, 5 or 10 ms): it is fitted by
@@ -59,7 +60,11 @@ class FitParam:
         if kind == "mode":
             return getattr(next(m for m in v.modes if m.name == rest[0]), rest[1])
         if kind == "condition":
-            return getattr(v.condition(rest[0]), rest[1])
+            cond = v.condition(rest[0])
+            value = getattr(cond, rest[1])
+            if value is None:  # an aerodynamic override not given: the airframe's value
+                value = getattr(v.airframe, rest[1])
+            return value
         raise KeyError(self.path)
 
 
@@ -74,6 +79,8 @@ FIT_PARAMS: tuple[FitParam, ...] = (
     FitParam("airframe.nozzle_inertia_slugft2", 5.0, 600.0, "nozzle inertia about its own cg", log=True),
     FitParam("condition.q4670.velocity_fps", 1500.0, 4500.0, "max-Q at Mach 1.5-4"),
     FitParam("condition.q6000.velocity_fps", 1500.0, 5000.0, "max-Q at Mach 1.5-4.5"),
+    FitParam("condition.q6000.s_cna_ft2", 150.0, 900.0, "S*C_Na at the worst-case point's Mach number", log=True),
+    FitParam("condition.q6000.l_cp_ft", 2.0, 30.0, "cp at the worst-case point's Mach number"),
     *(p for name in ("1a", "1b", "2") for p in (
         FitParam(f"mode.{name}.zeta", 0.002, 0.05, "structural damping 0.2-5 %", log=True),
         FitParam(f"mode.{name}.gen_mass_slug", 200.0, 3.0e4, "generalised mass for unit hinge displacement", log=True),
@@ -337,6 +344,6 @@ def vehicle_toml(vehicle: Vehicle, header: str) -> str:
         "imu": dataclasses.asdict(vehicle.imu),
         "timing": dataclasses.asdict(vehicle.timing),
         "mode": [dataclasses.asdict(m) for m in vehicle.modes],
-        "condition": [dataclasses.asdict(c) for c in vehicle.conditions],
+        "condition": [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in vehicle.conditions],
     }
     return "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + "\n" + tomli_w.dumps(doc)

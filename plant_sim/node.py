@@ -11,8 +11,11 @@ integrate t_k → t_k+1 holding δc(k−1) for the computation delay, then δc(k
 5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_RESULT_1 → SIM_RESULT_2.
 
 Real time: cycle k starts at the absolute due time base + k·T (one base tick, no drift); the
-sensors go out at once, δc(k) is the latest ACT_CMD received by t_k + d (the computation delay);
-a command arriving later is counted (STALE) and the previous one stays held.
+sensors go out at once, and the ACT_CMD echoing k must arrive within the frame deadline (80 % of T
+of wall time, leaving the rest of the frame for the integration); it takes effect at t_k + d of
+simulated time, the same computation delay as everywhere else. A command missing the deadline is
+counted (STALE) and the previous one stays held for the whole cycle. (Waiting only d of wall time
+would make every command late when d is shorter than the flight software's response time.)
 """
 
 from __future__ import annotations
@@ -91,6 +94,7 @@ class PlantNode:
         self.cycle_model = PlantCycle(pm, wind)
         self.T = self.cycle_model.T
         self.delay_s = pm.vehicle.timing.computation_delay_s
+        self.rt_deadline_s = 0.8 * self.T  # real time: wall-clock deadline of the command in a frame
         self.n_cycles = int(round(wind.duration_s / self.T))
         self.tx = dbc.Encoder()
         self.rx = dbc.Receiver("PLANT")
@@ -208,7 +212,7 @@ class PlantNode:
                     self._send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
                     echo = k % _CYCLE_MOD
                     if realtime:
-                        got = self._serve_until(due + self.delay_s, want_echo=echo)
+                        got = self._serve_until(due + self.rt_deadline_s, want_echo=echo)
                         if not got:
                             info.late_commands += 1
                             self.rx.faults.stale += 1
@@ -229,8 +233,8 @@ class PlantNode:
                     info.cycles = k + 1
                     info.max_alpha_rad = float(max_alpha[0])
                     if not math.isfinite(info.max_alpha_rad) or info.max_alpha_rad > self.divergence_alpha_rad:
-                        log.warning("plant: diverged at cycle %d", k)
-                        break
+                        log.warning("plant: diverged at cycle %d: run invalid", k)
+                        return  # info.valid stays False: a diverged run has no Max α
             info.valid = True
         except _Abort:
             log.warning("plant: run stopped at cycle %d", self._cycle)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .schema import DataError, build, param
+from .schema import DataError, build, param, spec
 
 DEG = math.pi / 180.0
 
@@ -91,11 +91,24 @@ class Timing:
 
 @dataclass(frozen=True)
 class FlightCondition:
-    """A trajectory point: what changes between max-Q points of different trajectories."""
+    """A trajectory point: what changes between max-Q points of different trajectories.
+
+    Q and V, and the aerodynamic coefficients that follow from the Mach number: ``s_cna_ft2`` and
+    ``l_cp_ft`` override the airframe's values at this point when given.
+    """
 
     name: str
     q_psf: float = param(10.0, 2.0e4, "lb/ft^2", "dynamic pressure Q")
     velocity_fps: float = param(100.0, 2.0e4, "ft/s", "air-relative speed V")
+    s_cna_ft2: float | None = dataclasses.field(
+        default=None, metadata=spec(1.0, 5.0e3, "ft^2/rad", "S*C_Na at this Mach number (default: the airframe's)"))
+    l_cp_ft: float | None = dataclasses.field(
+        default=None, metadata=spec(-100.0, 100.0, "ft", "cg to cp at this Mach number (default: the airframe's)"))
+
+    def aero(self, airframe: Airframe) -> tuple[float, float]:
+        """(S·C_Nα, l_cp) at this condition."""
+        return (airframe.s_cna_ft2 if self.s_cna_ft2 is None else self.s_cna_ft2,
+                airframe.l_cp_ft if self.l_cp_ft is None else self.l_cp_ft)
 
 
 @dataclass(frozen=True)
@@ -252,6 +265,7 @@ def plant_model(vehicle: Vehicle, condition: str | FlightCondition) -> PlantMode
     a, act = vehicle.airframe, vehicle.actuator
     modes = vehicle.modes
     arr = lambda attr: np.array([getattr(md, attr) for md in modes], dtype=float)  # noqa: E731
+    s_cna, l_cp = cond.aero(a)
     return PlantModel(
         vehicle=vehicle,
         condition=cond,
@@ -259,9 +273,9 @@ def plant_model(vehicle: Vehicle, condition: str | FlightCondition) -> PlantMode
         iyy=a.pitch_inertia_slugft2,
         f=a.thrust_lbf,
         l_cg=a.l_cg_ft,
-        l_cp=a.l_cp_ft,
+        l_cp=l_cp,
         l_imu=a.l_imu_ft,
-        n_alpha=a.s_cna_ft2 * cond.q_psf,
+        n_alpha=s_cna * cond.q_psf,
         v=cond.velocity_fps,
         m_n=a.nozzle_mass_slug,
         j_n=a.nozzle_inertia_slugft2,
