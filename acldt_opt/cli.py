@@ -60,6 +60,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if pub is not None and not ev.diverged:
             line += f"   (published {pub:.4f} deg, {100 * (ev.max_alpha_deg / pub - 1):+.1f} %)"
         print(line)
+        print(f"closed loop: {'stable' if ev.closed_loop_radius < 1 else 'UNSTABLE'} "
+              f"(largest root {ev.closed_loop_radius:.6f})")
         met = ev.constraints_met
         print(f"constraints met: {sum(met.values())} of {len(met)}"
               + ("" if all(met.values()) else "  (not met: " + ", ".join(k.upper() for k, v in met.items() if not v) + ")"))

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from plant_sim.vehicle import Vehicle, default_vehicle
 
 from .cases import Case, case_plant, fsw_table
+from .cycle_map import spectral_radius
 from .margins import MarginEngine, Margins, constraints_met, load_bands
 from .transient import TransientConfig, TransientResult, simulate
 
@@ -28,6 +29,7 @@ class Evaluation:
     vehicle: str
     margins: Margins
     constraints_met: Mapping[str, bool]
+    closed_loop_radius: float  # largest root of the exact linear sampled closed loop
 
     def to_json(self) -> dict:
         return {
@@ -41,6 +43,8 @@ class Evaluation:
             "pmb_gain_stabilised": self.margins.pmb_gain_stabilised,
             "constraints_met": dict(self.constraints_met),
             "all_constraints_met": all(self.constraints_met.values()),
+            "closed_loop_stable": self.closed_loop_radius < 1.0,
+            "closed_loop_radius": self.closed_loop_radius,
             "vehicle": self.vehicle,
             "backend": "float64",
             "noise": self.config.noise,
@@ -59,7 +63,9 @@ def evaluate(case: Case, design: Mapping[str, float], point: str = "custom",
     res = simulate(pm, table, cfg, record=record)
     engine = engine or MarginEngine(pm, load_bands(case.number))
     margins = engine.margins(table)
+    # margins are searched in bands only: the closed-loop roots say whether the loop is stable at all
+    radius = spectral_radius(pm, table, plant="zoh")
     return Evaluation(case=case.number, point=point, params=dict(design),
                       max_alpha_deg=float(res.max_alpha_deg[0]), diverged=bool(res.diverged[0]),
                       transient=res, config=cfg, vehicle=vehicle.name, margins=margins,
-                      constraints_met=constraints_met(margins, case.constraints))
+                      constraints_met=constraints_met(margins, case.constraints), closed_loop_radius=radius)

@@ -105,3 +105,12 @@ def test_text_output_has_the_margin_table(capsys):
     for name in ("GML", "PMR", "GMH", "PMB", "GMB"):
         assert f"\n{name} " in out
     assert "constraints met:" in out
+
+
+def test_evaluate_reports_closed_loop_stability(tmp_path, capsys):
+    rc, out = _json(capsys, ["evaluate", "--case", "3", "--point", "initial", "--json", "--no-noise"])
+    assert out["closed_loop_stable"] is True and out["closed_loop_radius"] < 1.0
+    p = dict(get_case(3).point("initial").params, k_f=0.3)  # too little gain for the unstable airframe
+    f = _write(tmp_path, "\n".join(f"{k} = {v!r}" for k, v in p.items()))
+    rc, out = _json(capsys, ["evaluate", "--case", "3", "--params", f, "--json", "--no-noise"])
+    assert out["closed_loop_stable"] is False and rc == 1

@@ -1,8 +1,19 @@
 #!/usr/bin/env bash
-# The main job (set-up included): evaluates the ten published design points of the six cases
-# on the representative vehicle and prints the table. Extra arguments go to `acldt evaluate-all`.
+# The main job (set-up included), outputs in ./out:
+#   1. the ten published design points of the six cases on the calibrated vehicle, margins and Max α
+#      beside the published values;
+#   2. one transient through the CAN bus (plant and flight-software processes on vcan, natively or in
+#      the User-Mode Linux guest), bit-exact against the in-process evaluator, with a candump log;
+#   3. both optimisers (the study's ACLDT and the modern SQP) on all six cases: out/report/report.md,
+#      report.png and results.json.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$here/tools/setup.sh"
 cd "$here"
-exec .venv/bin/acldt evaluate-all "$@"
+mkdir -p out
+echo "== 1. published designs on the calibrated vehicle"
+.venv/bin/acldt evaluate-all
+echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log"
+.venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log
+echo "== 3. optimisers on the six cases (a few minutes)"
+.venv/bin/acldt report --cases --out out/report
