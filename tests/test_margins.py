@@ -206,10 +206,12 @@ def test_exact_and_simulated_closed_loops_have_the_same_rigid_roots(vehicle):
     pm, table = point_table(vehicle, 3, "initial")
     ev_zoh = closed_loop_eigenvalues(pm, table, plant="zoh")
     ev_rk4 = closed_loop_eigenvalues(pm, table, plant="rk4")
-    # slow roots (below ~3 Hz, time constants over 0.1 s): RK4 at 5 ms is exact to ~1e-8 there
+    # slow roots (below ~3 Hz, time constants over 0.1 s): they agree to a few 1e-6 — what is left is
+    # RK4's error on the actuator (ωa·h = 0.31: (ωa·h)⁵/120 ≈ 2.5e-5 per step) that these roots
+    # couple to (measured on the calibrated vehicle: 1.9e-6 on the rigid crossover pair)
     slow = lambda ev: np.sort_complex(ev[(np.abs(np.angle(ev)) < 0.2) & (np.abs(ev) > 0.9)])  # noqa: E731
     assert len(slow(ev_zoh)) >= 4
-    np.testing.assert_allclose(slow(ev_zoh), slow(ev_rk4), atol=1e-6)
+    np.testing.assert_allclose(slow(ev_zoh), slow(ev_rk4), atol=5e-6)
     # every root up to the second bending mode (20 Hz) to within RK4's error at 5 ms; above that RK4
     # damps the higher modes visibly (docs/vehicle.md), so they are not compared
     upto = lambda ev: np.sort_complex(ev[(np.abs(np.angle(ev)) < 130 * 0.01) & (np.abs(ev) > 0.5)])  # noqa: E731
