@@ -16,4 +16,9 @@ echo "== 1. published designs on the calibrated vehicle"
 echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log"
 .venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log
 echo "== 3. optimisers on the six cases (a few minutes)"
-.venv/bin/acldt report --cases --out out/report
+rc=0
+.venv/bin/acldt report --cases --out out/report || rc=$?
+if [ "$rc" -ne 0 ]; then
+  echo "main: the report was written, but not every final design met its constraints (exit $rc): see out/report/report.md" >&2
+fi
+exit "$rc"
