@@ -103,3 +103,16 @@ def test_modern_beats_acldt_on_case_2_with_fewer_transient_runs():
     assert b.final.all_met(P) and a.final.all_met(P)
     assert b.final.cost < a.final.cost
     assert b.evaluations["transient"] < a.evaluations["transient"]
+
+
+def test_the_relative_tolerance_stops_before_spending_sensitivities_on_small_gains(problem3):
+    # a loose tolerance stops at the first accepted step that gains less than it, without the
+    # gradient batch at the new point: at most n + 1 transients per recorded iterate plus the start
+    P = problem3
+    loose = run_modern(P, options=ModernOptions(rtol=0.2))
+    assert loose.stop_reason.startswith("converged")
+    assert loose.final.all_met(P) and loose.final.cost < loose.initial.cost
+    n = len(P.names)
+    assert loose.evaluations["transient"] <= (len(loose.history) + 1) * (n + 1) + 6
+    tight = run_modern(P, options=ModernOptions(rtol=0.0, maxiter=8))
+    assert tight.evaluations["transient"] > loose.evaluations["transient"]

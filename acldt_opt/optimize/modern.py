@@ -28,6 +28,11 @@ Why this shape (docs/optimizer.md has the measurements):
   SciPy's SLSQP, by contrast, wanders across the margin constraints and pays a full gradient batch
   at every infeasible iterate.
 * **Batched sensitivities.** One batch of n transients per accepted iterate.
+* **Stop when the gains are small** (``rtol``, 1 %): a gradient batch costs n transients, so the SQP
+  stops when the QP predicts less than 1 % decrease of the peak within the trust region (checked
+  before the trial's transient) or when an accepted step achieved less than 1 % (checked before
+  the gradient batch at the new point). The tail of 0.1–0.5 % steps is not worth n + 1 transients
+  each; ``rtol=0`` keeps iterating to the stall rule or ``maxiter``.
 * **Margins that jump.** A margin jumps where a crossing appears or vanishes in its band (GML when
   a second phase crossing appears, PMB to 180° when the first mode drops below 0 dB). A finite
   difference whose perturbed point has a different set of crossings than the base point is taken
@@ -72,6 +77,8 @@ class ModernOptions:
     buffer: float = 0.2  # fraction of each error range kept in reserve
     stall_tol: float = 0.002  # stop when 3 feasible iterations in a row improved the model peak ...
     stall_iters: int = 3  # ... by less than 0.2 % together
+    rtol: float = 0.01  # sqp: stop when an accepted step lowered the model peak by less than 1 %, or
+    # the QP predicts less than 1 % within the trust region (before a transient is spent on it)
     delta0: float = 0.2  # initial trust radius (∞-norm, scaled units: ~20 % change)
     delta_max: float = 2.0
     b0: float = 1e-3  # initial Hessian b0·I: small, the trust region sets the first steps
@@ -488,6 +495,11 @@ def _sqp_trust_region(model: _Model, opts: ModernOptions, record: _Recorder, log
         pred = float(np.max(p)) - mval
         if pred <= 1e-7 * float(np.max(p)) or float(np.max(np.abs(d))) < 1e-7:
             return f"converged: the model predicts no further decrease ({accepted} iterations)"
+        if pred < opts.rtol * float(np.max(p)):
+            return (
+                f"converged: the model predicts a decrease of {100 * pred / float(np.max(p)):.2g} % "
+                f"< {100 * opts.rtol:g} % within radius {radius:.3g} ({accepted} iterations)"
+            )
         trials += 1
         u_try = np.clip(u + d, u_lo, u_hi)
         g_try = model.excess(u_try)
@@ -508,6 +520,16 @@ def _sqp_trust_region(model: _Model, opts: ModernOptions, record: _Recorder, log
                 f"radius -> {radius:.3g}"
             )
             continue
+        if actual < opts.rtol * float(np.max(p)):
+            # converged: the step the model trusted gained less than rtol; the sensitivities at the
+            # new point (n transients) would only buy steps of the same size
+            accepted += 1
+            rel = 100 * actual / float(np.max(p))
+            record(u_try, trust_radius=radius, ratio=rho)
+            return (
+                f"converged: the last step lowered the peak by {rel:.2g} % < {100 * opts.rtol:g} % "
+                f"(predicted {100 * pred / float(np.max(p)):.2g} %; {accepted} iterations)"
+            )
         J_new = model.peaks_jac(u_try)
         A_new = model.excess_jac(u_try)
         y = (lam @ J_new - mu @ A_new) - (lam @ J - mu @ A)
