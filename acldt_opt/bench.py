@@ -21,7 +21,8 @@ from .margins import MarginEngine, load_bands
 from .transient import TransientConfig, simulate
 
 
-def _time(fn, repeat: int) -> float:
+def best_of(fn, repeat: int = 3) -> float:
+    """The shortest wall time of ``repeat`` calls of ``fn`` (s)."""
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -41,20 +42,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     repeat = 2 if args.quick else 3
     batches = (16, 64) if args.quick else (16, 64, 256, 1024)
 
-    t1 = _time(lambda: simulate(pm, table, cfg), repeat)
+    t1 = best_of(lambda: simulate(pm, table, cfg), repeat)
     base = 1.0 / t1
     print("in-process transient: case 3 initial, 5 s, RK4 5 ms, 7 modes, noise on, float64 law")
     print(f"{'batch':>6} {'wall s':>9} {'ms/run':>9} {'runs/s':>10} {'vs single':>10}")
     print(f"{1:>6} {t1:>9.4f} {1e3 * t1:>9.3f} {base:>10.1f} {1.0:>10.2f}")
     for b in batches:
-        tb = _time(lambda b=b: simulate(pm, [table] * b, cfg), max(1, repeat - 1))
+        tb = best_of(lambda b=b: simulate(pm, [table] * b, cfg), max(1, repeat - 1))
         rate = b / tb
         print(f"{b:>6} {tb:>9.4f} {1e3 * tb / b:>9.3f} {rate:>10.1f} {rate / base:>10.2f}")
 
     n_eval = 20 if args.quick else 100
-    t_engine = _time(lambda: MarginEngine(pm, load_bands(3)), repeat)
+    t_engine = best_of(lambda: MarginEngine(pm, load_bands(3)), repeat)
     engine = MarginEngine(pm, load_bands(3))
-    t_m = _time(lambda: [engine.margins(table) for _ in range(n_eval)], repeat) / n_eval
+    t_m = best_of(lambda: [engine.margins(table) for _ in range(n_eval)], repeat) / n_eval
     print()
     print(f"margins (five, every crossing refined): grid of {len(engine.omega)} frequencies")
     print(f"  one evaluation  {1e3 * t_m:8.3f} ms   {1 / t_m:8.1f} evaluations/s")

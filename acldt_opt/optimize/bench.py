@@ -10,19 +10,10 @@ runs would cost one at a time at the baseline rates (below 1: batching pays).
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Sequence
 
+from ..bench import best_of
 from .problem import Problem
-
-
-def _best(fn, repeat: int = 3) -> float:
-    t = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        t = min(t, time.perf_counter() - t0)
-    return t
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -41,10 +32,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     P = Problem(cases[0])
     x = P.x0()
     n = len(x)
-    t_single = _best(lambda: (P.reset(), P.costs([x])))
+    t_single = best_of(lambda: (P.reset(), P.costs([x])))
     xs = [x * (1 + 1e-3 * (i + 1)) for i in range(n)]
-    t_batch = _best(lambda: (P.reset(), P.costs(xs)))
-    t_margin = _best(lambda: (P.reset(), [P.frequency(x * (1 + 1e-4 * i)) for i in range(20)])) / 20
+    t_batch = best_of(lambda: (P.reset(), P.costs(xs)))
+    t_margin = best_of(lambda: (P.reset(), [P.frequency(x * (1 + 1e-4 * i)) for i in range(20)])) / 20
     print(
         f"evaluator baseline (case {cases[0]}): transient {1e3 * t_single:.1f} ms alone, "
         f"{1e3 * t_batch / n:.1f} ms each in a batch of {n}; margins {1e3 * t_margin:.2f} ms"
