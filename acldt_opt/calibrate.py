@@ -118,6 +118,11 @@ def targets() -> list[tuple[Case, str]]:
     return [(get_case(n), p) for n in range(1, 7) for p in ("initial", "final") if p in get_case(n).points]
 
 
+def n_residuals() -> int:
+    """One residual per published margin and one per Max α of the published sets (56)."""
+    return sum(len([m for m in MARGINS if m in c.point(p).published]) + 1 for c, p in targets())
+
+
 @dataclass
 class PointResult:
     case: int
@@ -197,7 +202,7 @@ class Fit:
         try:
             pts = evaluate_vehicle(self.vehicle(self.from_u(u), delay), filter_unit_dc=self.filter_unit_dc)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
-            return np.full(56, MISSING_RESIDUAL)
+            return np.full(n_residuals(), MISSING_RESIDUAL)
         return np.array([r for p in pts for r in p.residuals()])
 
     def current(self) -> np.ndarray:
