@@ -29,7 +29,7 @@ import numpy as np
 from bus_defs import config as bus_config
 from bus_defs import dbc
 
-from . import law
+from .backends import DEFAULT_BACKEND, backend_names, check_backend, get_backend
 from .params import PARAMS, ParamError, ParamTable, check_value, make_table
 from .upload import commit_mac, key_from_env
 
@@ -75,8 +75,10 @@ class FswConfig:
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
     key: bytes = b""
+    backend: str = DEFAULT_BACKEND  # the control law's numeric backend (flight_sw.backends)
 
     def __post_init__(self) -> None:
+        check_backend(self.backend)
         if not self.period_s > 0:
             raise ValueError(f"period must be positive, got {self.period_s}")
         if self.hold_cycles < 0:
@@ -103,6 +105,7 @@ class FswNode:
         self.cfg = cfg if cfg is not None else FswConfig(key=key_from_env())
         self.key = self.cfg.key or key_from_env()
         self.clock = clock
+        self.law = get_backend(self.cfg.backend)
         self.tx = dbc.Encoder()
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
@@ -111,10 +114,10 @@ class FswNode:
         self.active: ParamTable | None = None
         self.active_crc = 0
         self.active_txn = 0
-        self._coeffs: law.LawCoefficients | None = None
+        self._coeffs = None
         self._staged: dict[int, float] = {}
         self._staged_txn: int | None = None
-        self._law: law.LawState | None = None
+        self._law = None
         self._last_cycle: int | None = None
         self._held = (0.0, 0, 0)  # δc, mag-limited flag, bucket-limited flag
         self._missed = 0
@@ -214,7 +217,7 @@ class FswNode:
                             "table loaded" if self._coeffs is not None else "no parameter table")
                 return
             self.realtime = int(v["SIM_MODE"]) == _REALTIME
-            self._law = law.initial_state(self._coeffs)
+            self._law = self.law.initial_state(self._coeffs)
             self._last_cycle = None
             self._held = (0.0, 0, 0)
             self._missed = 0
@@ -246,9 +249,9 @@ class FswNode:
             if step > 1:
                 self.timing.overruns += 1  # a cycle slipped
         assert self._coeffs is not None and self._law is not None
-        inputs = law.LawInputs(np.array([float(cs.values["THETA_M"])]), np.array([float(cs.values["DV_N"])]),
+        inputs = self.law.LawInputs(np.array([float(cs.values["THETA_M"])]), np.array([float(cs.values["DV_N"])]),
                                np.array([float(cs.values["DELTA_M"])]))
-        self._law, out = law.step(self._law, inputs, self._coeffs)
+        self._law, out = self.law.step(self._law, inputs, self._coeffs)
         t1 = self.clock()
         dc = float(out.delta_c[0])
         mag, bucket = int(bool(out.mag_limited[0])), int(bool(out.bucket_limited[0]))
@@ -356,7 +359,7 @@ class FswNode:
         else:
             try:
                 table = make_table({PARAMS[i].name: self._staged[i] for i in range(count)})
-                coeffs = law.design(table, self.cfg.period_s)
+                coeffs = self.law.design(table, self.cfg.period_s)
                 reason = "OK"
             except (ParamError, ValueError):
                 reason = "OUT_OF_RANGE"
@@ -381,6 +384,8 @@ def _parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                    help="lockstep: seconds without a sensor set that count as one missed cycle (default 0.5)")
     p.add_argument("--hold-cycles", type=int, default=5, metavar="N",
                    help="missed cycles with the last command held before FAULT (default 5)")
+    p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
+                   help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
     p.add_argument("-v", "--verbose", action="store_true", help="log mode changes")
     return p
 
@@ -392,7 +397,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> in
                         format="%(name)s: %(message)s", stream=sys.stderr)
     try:
         cfg = FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
-                        hold_cycles=args.hold_cycles, key=key_from_env())
+                        hold_cycles=args.hold_cycles, key=key_from_env(),
+                        backend=args.backend)
         bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
         bus_config.enlarge_receive_buffer(bus)
     except (ValueError, can.CanError) as exc:

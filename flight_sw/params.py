@@ -17,6 +17,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from .errors import ParamError as ParamError  # re-exported: raised by every check here
+
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -55,8 +58,6 @@ BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
 DESIGN_NAMES: tuple[str, ...] = tuple(p.name for p in PARAMS if p.design)
 
 
-class ParamError(ValueError):
-    """A parameter set is incomplete or has a bad value; the message names the key and the range."""
 
 
 @dataclass(frozen=True)

@@ -12,11 +12,11 @@ import math
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
+from .errors import DataError as DataError  # re-exported
+
 T = TypeVar("T")
 
 
-class DataError(ValueError):
-    """A data file (vehicle, case, parameter set) is malformed; the message names what and where."""
 
 
 def spec(lo: float, hi: float, unit: str, doc: str = "") -> dict[str, Any]:

@@ -20,8 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from acldt_opt.cases import case_plant, fsw_table, get_case
-from acldt_opt.sil import TunerClient
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw.params import PARAMS

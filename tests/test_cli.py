@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from acldt_opt.cases import get_case
+from acldt_opt.analysis.cases import get_case
 from acldt_opt.cli import main
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acldt_opt.cycle_map import closed_loop_eigenvalues
-from acldt_opt.transient import TransientConfig, simulate
+from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
+from acldt_opt.analysis.transient import TransientConfig, simulate
 from conftest import PUBLISHED_POINTS, point_table
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm as scipy_expm
 
-from acldt_opt._expm import expm
+from acldt_opt.analysis._expm import expm
 from plant_sim.linear import linearise
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acldt_opt.cases import get_case
+from acldt_opt.analysis.cases import get_case
 from flight_sw.filters import (bending_filter_w, bilinear_w, eval_w, eval_z, lowpass_w, sos_step)
 
 T = 0.01

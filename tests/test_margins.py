@@ -19,10 +19,10 @@ import control
 import numpy as np
 import pytest
 
-from acldt_opt.cases import Constraints, case_plant, fsw_table, get_case
-from acldt_opt.cycle_map import closed_loop_eigenvalues
-from acldt_opt.frequency import law_terms, loop_response, sample_plant, unit_circle
-from acldt_opt.margins import Bands, MarginEngine, constraint_met, load_bands
+from acldt_opt.analysis.cases import Constraints, case_plant, fsw_table, get_case
+from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
+from acldt_opt.analysis.frequency import law_terms, loop_response, sample_plant, unit_circle
+from acldt_opt.analysis.margins import Bands, MarginEngine, constraint_met, load_bands
 from conftest import PUBLISHED_POINTS, point_table
 from flight_sw.law import bending_sos, design
 from plant_sim.eom import DEL, N_STATE, Dynamics

@@ -89,7 +89,7 @@ def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, message):
 def test_an_unwritable_log_is_a_clear_error(capsys, tmp_path):
     rc = main(["optimize", "--case", "1", "--log", str(tmp_path / "no" / "such" / "dir" / "x.log")])
     err = capsys.readouterr().err
-    assert rc == 2 and "cannot write the log file" in err and "Traceback" not in err
+    assert rc == 2 and "--log" in err and "does not exist" in err and "Traceback" not in err
 
 
 def test_a_bad_params_file_is_a_clear_error(capsys, tmp_path):

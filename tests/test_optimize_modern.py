@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 
-from acldt_opt.margins import Crossing, Margins
+from acldt_opt.analysis.margins import Crossing, Margins
 from acldt_opt.optimize.modern import ModernOptions, _Model, crossing_signature, run_modern, window_peaks
 from acldt_opt.optimize.problem import Problem
 

@@ -15,9 +15,9 @@ import can
 import numpy as np
 import pytest
 
-from acldt_opt.cases import case_plant, fsw_table, get_case
-from acldt_opt.sil import TunerClient
-from acldt_opt.transient import TransientConfig, simulate
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.bench.tuner import TunerClient
+from acldt_opt.analysis.transient import TransientConfig, simulate
 from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw import law

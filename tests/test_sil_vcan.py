@@ -14,8 +14,8 @@ from pathlib import Path
 import can
 import pytest
 
-from acldt_opt.cases import case_plant, fsw_table, get_case
-from acldt_opt.transient import TransientConfig, simulate
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.analysis.transient import TransientConfig, simulate
 from bus_defs import _uml, dbc, vcan
 from bus_defs.vcan import run_on_vcan
 from plant_sim.vehicle import load_vehicle

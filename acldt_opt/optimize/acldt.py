@@ -451,3 +451,11 @@ def run_acldt(
         history=history,
         stop_reason=stop,
     )
+
+
+def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "acldt",
+               max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
+               constraints: str = "inequality") -> Result:
+    """The registry's entry point (:mod:`acldt_opt.optimize.methods`)."""
+    opts = AcldtOptions(constraints=constraints, **({"max_major": max_major} if max_major else {}))
+    return run_acldt(problem, x0, opts, progress=progress, log=log)

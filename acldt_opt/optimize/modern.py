@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import Bounds, NonlinearConstraint, minimize
 
-from ..margins import Margins
+from ..analysis.margins import Margins
 from .problem import Point, Problem, Result, format_row, history_entry
 
 Logger = Callable[[str], None]
@@ -574,3 +574,11 @@ def _best_visited(problem: Problem, model: _Model, initial: Point, log: Logger) 
     if initial.all_met(problem) and math.isfinite(initial.cost) and initial.cost <= best.cost:
         return initial
     return best
+
+
+def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "sqp",
+               max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
+               model: str = "smooth") -> Result:
+    """The registry's entry point (:mod:`acldt_opt.optimize.methods`) for sqp, slsqp, trust-constr."""
+    opts = ModernOptions(method=method, model=model, **({"maxiter": max_major} if max_major else {}))
+    return run_modern(problem, x0, opts, progress=progress, log=log)

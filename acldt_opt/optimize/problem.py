@@ -33,12 +33,13 @@ import numpy as np
 from flight_sw.params import BY_NAME, ParamError
 from plant_sim.vehicle import Vehicle, default_vehicle
 
-from ..cases import MARGINS, Case, case_plant, fsw_table, get_case
-from ..margins import MarginEngine, Margins, constraint_met, load_bands
-from ..transient import TransientConfig, simulate
+from ..analysis.cases import MARGIN_UNITS, MARGINS, Case, get_case
+from ..analysis.evaluator import Evaluator, InProcessEvaluator
+from ..analysis.margins import Margins, constraint_met
+from ..analysis.transient import TransientConfig
 
 SIGN = {"gml": 1.0, "pmr": 1.0, "gmh": -1.0, "pmb": 1.0, "gmb": -1.0}
-UNITS = {"gml": "dB", "pmr": "deg", "gmh": "dB", "pmb": "deg", "gmb": "dB"}
+UNITS = MARGIN_UNITS
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,9 @@ class Counters:
 
 
 class Problem:
-    """Evaluator of one case on one vehicle: margins (frequency runs) and Max α (transient runs)."""
+    """The optimisation problem of one case on one vehicle: margins (frequency runs) and Max α
+    (transient runs) through an :class:`~acldt_opt.analysis.evaluator.Evaluator` (default: the
+    in-process one), counted and cached."""
 
     def __init__(
         self,
@@ -137,12 +140,13 @@ class Problem:
         vehicle: Vehicle | None = None,
         cfg: TransientConfig = TransientConfig(),
         setup: CaseSetup | None = None,
+        evaluator: Evaluator | None = None,
     ):
         self.case = get_case(case) if isinstance(case, int) else case
-        self.vehicle = vehicle or default_vehicle()
-        self.cfg = cfg
-        self.pm = case_plant(self.case, self.vehicle)
-        self.engine = MarginEngine(self.pm, load_bands(self.case.number))
+        self.evaluator = evaluator or InProcessEvaluator(self.case, vehicle or default_vehicle(), cfg)
+        self.vehicle = self.evaluator.vehicle
+        self.cfg = self.evaluator.cfg
+        self.pm = self.evaluator.pm
         self.setup = setup or load_setup(self.case)
         self.names: tuple[str, ...] = self.case.free_names
         self.margins: tuple[str, ...] = tuple(m for m in MARGINS if m in self.case.constraints.values)
@@ -177,7 +181,7 @@ class Problem:
         return d
 
     def table(self, x: np.ndarray):
-        return fsw_table(self.case, self.design(x), self.pm)
+        return self.evaluator.table(self.design(x))
 
     def scale(self, x: np.ndarray) -> np.ndarray:
         return np.maximum(np.abs(x), self.floor)
@@ -198,7 +202,7 @@ class Problem:
         k = self._key(x)
         m = self._cache_m.get(k)
         if m is None:
-            m = self.engine.margins(self.table(x))
+            m = self.evaluator.margins([self.table(x)])[0]
             self.count.frequency += 1
             self._cache_m[k] = m
         return m
@@ -224,7 +228,7 @@ class Problem:
             uniq.setdefault(self._key(xs[i]), i)
         if uniq:
             idx = list(uniq.values())
-            res = simulate(self.pm, [self.table(xs[i]) for i in idx], self.cfg)
+            res = self.evaluator.transients([self.table(xs[i]) for i in idx])
             self.count.transient += len(idx)
             self.count.transient_batches += 1
             for i, z in zip(idx, res.max_alpha_deg):
@@ -243,7 +247,7 @@ class Problem:
                 todo.setdefault(k, i)
         if todo:
             idx = list(todo.values())
-            res = simulate(self.pm, [self.table(xs[i]) for i in idx], cfg, record=True)
+            res = self.evaluator.transients([self.table(xs[i]) for i in idx], cfg, record=True)
             self.count.transient += len(idx)
             self.count.transient_batches += 1
             n_cycles = int(round(cfg.wind.duration_s / self.pm.vehicle.timing.sample_period_s))
@@ -354,6 +358,8 @@ class Result:
             "case": self.case,
             "method": self.method,
             "vehicle": problem.vehicle.name,
+            "evaluator": problem.evaluator.name,
+            "backend": problem.cfg.backend,
             "noise": problem.cfg.noise,
             "seed": problem.cfg.seed,
             "initial": problem.point_json(self.initial),

@@ -14,7 +14,7 @@ from typing import Any
 
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
-from ..cases import MARGINS, get_case
+from ..analysis.cases import MARGINS, get_case
 from .problem import UNITS, Problem
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
@@ -51,7 +51,7 @@ def run_cases(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run ACLDT and ``modern`` on every case from its published initial point."""
-    from .cli import run_method
+    from .methods import run_method
 
     vehicle = vehicle or default_vehicle()
     progress = progress or (lambda s: None)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flight_sw import law
+from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
 from flight_sw.params import ParamTable
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.plant import PlantCycle
@@ -40,6 +40,10 @@ class TransientConfig:
     wind: RampWind = DESIGN_WIND
     divergence_alpha_rad: float = 1.0  # |α| above this ends the run as diverged (Max α = inf)
     wire: bool = False  # apply the bus's binary32 parameters and wire LSBs (see the module doc)
+    backend: str = DEFAULT_BACKEND  # the control law's numeric backend (flight_sw.backends)
+
+    def __post_init__(self) -> None:
+        check_backend(self.backend)
 
 
 @dataclass
@@ -86,6 +90,7 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
         tables = [tables]
     if cfg.wire:
         tables = [wire_table(t) for t in tables]
+    law = get_backend(cfg.backend)
     timing = pm.vehicle.timing
     T = timing.sample_period_s
     coeffs = law.design(tables, T)

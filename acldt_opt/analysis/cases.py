@@ -9,7 +9,6 @@ the printed number.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -20,7 +19,11 @@ from typing import Any
 from flight_sw.params import BY_NAME, DESIGN_NAMES, ParamError, ParamTable, check_value, make_table
 from plant_sim.vehicle import PlantModel, Vehicle, plant_model
 
+#: the five margins, in the study's order, and their units
 MARGINS = ("gml", "pmr", "gmh", "pmb", "gmb")
+MARGIN_UNITS: Mapping[str, str] = {"gml": "dB", "pmr": "deg", "gmh": "dB", "pmb": "deg", "gmb": "dB"}
+#: the published cases (spec §6)
+CASE_NUMBERS = tuple(range(1, 7))
 
 
 @dataclass(frozen=True)
@@ -148,9 +151,11 @@ def load_params_file(path: str | Path, case: Case) -> dict[str, float]:
     """Read a ``--params`` TOML file: exactly the case's design keys (pole2 only for fourth order)."""
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ParamError(f"cannot read parameter file {p}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise ParamError(f"{p}: not a text file (a TOML file of design parameters is expected)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ParamError(f"{p}: not valid TOML: {exc}") from exc
     required = [n for n in DESIGN_NAMES if not (n == "pole2" and case.filter_order == 1)]
@@ -168,6 +173,7 @@ def load_params_file(path: str | Path, case: Case) -> dict[str, float]:
             out[name] = check_value(name, data[name])
         except ParamError as exc:
             raise ParamError(f"{p}: {exc}") from None
-    if not math.isfinite(sum(out.values())):  # pragma: no cover - check_value already ensures this
-        raise ParamError(f"{p}: non-finite value")
+    if case.load_relief == "conventional" and out["kd_lr"] != 0.0:
+        raise ParamError(f"{p}: case {case.number} uses conventional load relief: kd_lr must be 0, "
+                         f"got {out['kd_lr']!r}")
     return out

@@ -1,6 +1,6 @@
 """Benchmark of the optimisers: evaluations per second and wall time per case.
 
-``python -m acldt_opt.optimize.bench [--quick] [--cases N ...] [--modern sqp]`` first measures the
+``python -m acldt_opt.optimize.benchmark [--quick] [--cases N ...] [--modern sqp]`` first measures the
 evaluator in this process (one transient alone, a batch of n transients, one margin evaluation),
 then runs ACLDT and the modern method on each case and prints, per run, the wall time, the
 transient and frequency runs, evaluations per second and the ratio of the wall time to what the
@@ -12,19 +12,20 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
-from ..bench import best_of
+from ..analysis.benchmark import best_of
+from .methods import method_names
 from .problem import Problem
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .cli import run_method
+    from .methods import run_method
 
     ap = argparse.ArgumentParser(
-        prog="python -m acldt_opt.optimize.bench", description=__doc__.splitlines()[0]
+        prog="python -m acldt_opt.optimize.benchmark", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--quick", action="store_true", help="case 1 only, at most 3 major loops / iterations")
     ap.add_argument("--cases", type=int, nargs="*", help="cases (default all six)")
-    ap.add_argument("--modern", default="sqp", choices=("sqp", "slsqp", "trust-constr"))
+    ap.add_argument("--modern", default="sqp", choices=tuple(m for m in method_names() if m != "acldt"))
     args = ap.parse_args(argv)
     cases = [1] if args.quick else (args.cases or list(range(1, 7)))
     max_major = 3 if args.quick else None

@@ -1,6 +1,6 @@
 """Benchmark: a lockstep 5 s transient through the bus vs the in-process evaluator, in one run.
 
-``python -m acldt_opt.sil_bench [--runs N] [--case N] [--json]`` brings the bus up like
+``python -m acldt_opt.bench.benchmark [--runs N] [--case N] [--json]`` brings the bus up like
 ``acldt sil`` (host vcan, or one User-Mode Linux guest for the whole benchmark), starts the plant and
 flight-software processes once, uploads the table, then times N lockstep runs (START → SIM_RESULT)
 and N in-process wire runs (``simulate(..., TransientConfig(wire=True))``) in the same environment,
@@ -20,9 +20,12 @@ import time
 from bus_defs import config as bus_config
 from bus_defs import vcan
 
-from .cases import case_plant, fsw_table, get_case
-from .sil import _ON_BUS_MARKER, SilError, TunerClient, _processes
-from .transient import TransientConfig, simulate
+from ..analysis.cases import get_case
+from ..analysis.evaluator import InProcessEvaluator
+from ..analysis.transient import TransientConfig
+from .launcher import already_on_bus, on_bus, processes
+from .sil import node_commands
+from .tuner import SilError, TunerClient
 
 
 def _on_bus(args: argparse.Namespace) -> int:
@@ -30,24 +33,22 @@ def _on_bus(args: argparse.Namespace) -> int:
 
     case = get_case(args.case)
     vehicle = default_vehicle()
-    pm = case_plant(case, vehicle)
-    table = fsw_table(case, case.point("final").params, pm)
+    ev = InProcessEvaluator(case, vehicle, TransientConfig())
+    table = ev.table(case.point("final").params)
+    wire = TransientConfig(wire=True)
     cfg = bus_config.BusConfig(channel=args.channel)
-    bus_args = ["--can-interface", cfg.interface, "--can-channel", cfg.channel]
-    py = sys.executable
-    commands = [("plant", [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name], None),
-                ("fsw", [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s)], None)]
+    commands = node_commands(cfg, vehicle, ev.pm)
     in_process, through_bus = [], []
     ref = None
     bus = bus_config.open_bus(cfg)
     try:
-        with _processes(commands):
+        with processes(commands):
             client = TunerClient(bus)
             client.wait_nodes(timeout=60)
             crc = client.upload(table)
             for _ in range(args.runs):
                 t0 = time.perf_counter()
-                ref = float(simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0])
+                ref = float(ev.transients([table], wire).max_alpha_deg[0])
                 in_process.append(time.perf_counter() - t0)
                 client.reset(case=case.number, point="final", mode="lockstep", noise=True, seed=1)
                 result = client.run(mode="lockstep", table_crc=crc)
@@ -75,19 +76,18 @@ def _on_bus(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m acldt_opt.sil_bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.benchmark", description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--case", type=int, default=4, choices=range(3, 5))
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    if os.environ.get(_ON_BUS_MARKER) == args.channel:
+    if already_on_bus(args.channel):
         return _on_bus(args)
-    env = dict(os.environ, **{_ON_BUS_MARKER: args.channel})
-    argv2 = [sys.executable, "-m", "acldt_opt.sil_bench", "--runs", str(args.runs), "--case", str(args.case),
+    argv2 = [sys.executable, "-m", "acldt_opt.bench.benchmark", "--runs", str(args.runs), "--case", str(args.case),
              "--channel", args.channel] + (["--json"] if args.json else [])
     try:
-        return vcan.run_on_vcan(argv2, channel=args.channel, env=env, timeout=1800)
+        return on_bus(argv2, args.channel, timeout=1800)
     except (vcan.VcanError, subprocess.SubprocessError) as exc:
         print(f"sil_bench: error: {exc}", file=sys.stderr)
         return 1

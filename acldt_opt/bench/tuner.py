@@ -1,30 +1,16 @@
-"""``acldt sil``: one transient through the CAN bus — the tuner / test-driver role.
+"""The tuner: the bus client that uploads parameter tables to the running flight software, resets
+and starts the plant, and collects the result (the tuner / test-driver role of docs/bus.md).
 
-Brings the bus up (:func:`bus_defs.vcan.run_on_vcan`: natively where the kernel has vcan, otherwise
-the whole run re-executes itself inside one User-Mode Linux guest), starts the plant and the flight
-software as processes (and ``candump -L`` when asked), uploads the case's parameter table and checks
-the echoed CRC, resets the plant, starts the run, collects Max α from SIM_RESULT and stops
-everything. Exit status 0 for a valid run, 1 for an invalid one, 2 for a usage error.
-
-:class:`TunerClient` is the bus client alone (any python-can bus; the unit tests drive it over the
-``virtual`` interface with the two nodes in threads).
+:class:`TunerClient` works on any python-can bus: ``acldt sil`` drives it on SocketCAN (vcan), the
+unit tests over the ``virtual`` interface with the two nodes in threads.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import ctypes
-import json
-import os
-import signal
-import subprocess
-import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Final
 
 import can
@@ -32,14 +18,14 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
-from flight_sw.params import PARAMS, ParamError, ParamTable
+from flight_sw.params import PARAMS, ParamTable
 from flight_sw.upload import commit_mac, key_from_env
 
-from .transient import RAD2DEG, TransientConfig, simulate
+from ..analysis.transient import RAD2DEG
+from ..errors import BenchError
 
-__all__ = ["SilError", "SilResult", "TunerClient", "register", "sil_main"]
+__all__ = ["SilError", "SilResult", "TunerClient"]
 
-_ON_BUS_MARKER: Final = "ACLDT_SIL_ON_BUS"
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
 _MODES: Final = {"lockstep": dbc.enum_value("SIM_CTRL", "SIM_MODE", "LOCKSTEP"),
                  "realtime": dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")}
@@ -52,7 +38,7 @@ _TUNER = {n: dbc.enum_value("STATUS_TUNER", "TUNER_STATE", n)
           for n in ("IDLE", "UPLOADING", "RUNNING", "DONE", "FAULT")}
 
 
-class SilError(Exception):
+class SilError(BenchError):
     """The bench could not run (a node missing, an upload refused, a reset not echoed)."""
 
 
@@ -248,8 +234,9 @@ class TunerClient:
             raise SilError("the plant refused the RESET (state FAULT; see its log)")
 
     def run(self, *, mode: str, table_crc: int, progress_timeout: float = 20.0,
-            total_timeout: float = 600.0) -> SilResult:
-        """START, then collect frames until SIM_RESULT, an FSW FAULT, or no progress."""
+            total_timeout: float = 600.0, progress: Callable[[str], None] | None = None) -> SilResult:
+        """START, then collect frames until SIM_RESULT, an FSW FAULT, or no progress; ``progress``
+        hears every 100th cycle."""
         self.counts.clear()
         self.errors.clear()
         self._tlm = {"exec": [], "latency": [], "jitter": []}
@@ -257,21 +244,24 @@ class TunerClient:
         start = self.clock()
         self.sim_ctrl("START", mode=mode)
         end = start + total_timeout
-        progress = start + progress_timeout
+        due = start + progress_timeout
         result1: dict | None = None
         valid, reason, max_alpha, cycles = False, "", None, 0
         while True:
-            got = self._pump(min(progress, end), lambda g: g.name in ("TRUTH_1", "SIM_RESULT_1", "SIM_RESULT_2",
+            got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_RESULT_1", "SIM_RESULT_2",
                                                                       "STATUS_FSW"))
             now = self.clock()
             if got is None:
                 reason = ("no progress for %g s (plant or flight software silent)" % progress_timeout
-                          if now >= progress else "run exceeded %g s" % total_timeout)
+                          if now >= due else "run exceeded %g s" % total_timeout)
                 break
             v = got.values
             assert v is not None
             if got.name == "TRUTH_1":
-                progress = now + progress_timeout
+                due = now + progress_timeout
+                k = int(v["CYCLE"])
+                if progress is not None and k % 100 == 0 and k:
+                    progress(f"cycle {k}")
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
                 reason = "flight software in FAULT"
                 break
@@ -305,250 +295,3 @@ class TunerClient:
             node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
             timing=timing, wall_s=wall,
             fsw_mode=dbc.enum_label("STATUS_FSW", "FSW_MODE", int(fsw_mode)) if fsw_mode is not None else "?")
-
-
-# ---------------------------------------------------------------------- processes
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child
-    """In a child: get SIGTERM when the driver dies, whatever kills it (no orphans)."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-@contextlib.contextmanager
-def _processes(commands: list[tuple[str, list[str], Any]]) -> Iterator[dict[str, subprocess.Popen]]:
-    """Start each (name, argv, stdout) in its own process group; stop them all on exit."""
-    procs: dict[str, subprocess.Popen] = {}
-    try:
-        for name, argv, stdout in commands:
-            procs[name] = subprocess.Popen(argv, stdout=stdout, start_new_session=True,
-                                           preexec_fn=_die_with_parent)
-            if name == "candump":
-                _wait_for_socket(procs[name])
-        yield procs
-    finally:
-        for proc in procs.values():
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + 10.0
-        for proc in procs.values():
-            try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-
-
-def _settle_capture(path: Path, quiet_s: float = 0.5, timeout: float = 10.0) -> None:
-    """Let candump write out what is still queued on its socket (under load it lags the bus):
-    wait until the capture file has stopped growing for ``quiet_s``, at most ``timeout``."""
-    end = time.monotonic() + timeout
-    size, since = -1, time.monotonic()
-    while time.monotonic() < end:
-        now_size = path.stat().st_size if path.exists() else 0
-        if now_size != size:
-            size, since = now_size, time.monotonic()
-        elif time.monotonic() - since >= quiet_s:
-            return
-        time.sleep(0.05)
-
-
-def _wait_for_socket(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    """Wait until ``proc`` (candump) holds a socket, so that it sees the first frame of the run."""
-    deadline = time.monotonic() + timeout
-    fd_dir = Path(f"/proc/{proc.pid}/fd")
-    while time.monotonic() < deadline and proc.poll() is None:
-        with contextlib.suppress(OSError):
-            if any(os.readlink(fd).startswith("socket:") for fd in fd_dir.iterdir()):
-                time.sleep(0.05)  # socket → bind
-                return
-        time.sleep(0.01)
-    if proc.poll() is not None:
-        raise SilError(f"candump exited at once (status {proc.returncode})")
-
-
-def _on_bus(args: argparse.Namespace) -> int:
-    """The run itself, on a bus that exists (host vcan or inside the guest)."""
-    from plant_sim.vehicle import load_vehicle
-
-    from .cases import case_plant, fsw_table, get_case, load_params_file
-
-    case = get_case(args.case)
-    if args.params:
-        design, point = load_params_file(args.params, case), "custom"
-    else:
-        design, point = dict(case.point(args.point).params), args.point
-    vehicle = load_vehicle(args.vehicle) if args.vehicle else load_vehicle()
-    pm = case_plant(case, vehicle)
-    table = fsw_table(case, design, pm)
-    cfg = bus_config.BusConfig.from_args(args)
-    bus_args = ["--can-interface", cfg.interface, "--can-channel", cfg.channel]
-    py = sys.executable
-    plant_cmd = [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name,
-                 "--lockstep-timeout", str(args.lockstep_timeout)]
-    if args.vehicle:
-        plant_cmd += ["--vehicle", str(Path(args.vehicle).resolve())]
-    fsw_cmd = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s)]
-    commands: list[tuple[str, list[str], Any]] = []
-    log_file = None
-    if args.candump:
-        log_file = open(args.candump, "wb")  # noqa: SIM115 - closed in finally
-        # line-buffered, so the capture on disk follows the bus and can be drained before the stop
-        commands.append(("candump", ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), cfg.channel],
-                         log_file))
-    commands += [("plant", plant_cmd, subprocess.DEVNULL if args.json else None),
-                 ("fsw", fsw_cmd, subprocess.DEVNULL if args.json else None)]
-    noise = not args.no_noise
-    in_process: float | None = None
-    try:
-        bus = bus_config.open_bus(cfg)
-        try:
-            with _processes(commands):
-                client = TunerClient(bus)
-                client.wait_nodes(timeout=args.start_timeout)
-                crc = client.upload(table)
-                client.reset(case=case.number, point=point, mode=args.mode, noise=noise, seed=args.seed)
-                result = client.run(mode=args.mode, table_crc=crc, progress_timeout=args.progress_timeout)
-                client.sim_ctrl("STOP", mode=args.mode)
-                if args.candump:
-                    _settle_capture(Path(args.candump))
-        finally:
-            bus.shutdown()
-    except SilError as exc:
-        print(f"acldt sil: error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if log_file is not None:
-            log_file.close()
-    if args.mode == "lockstep" and not args.no_compare:
-        ref = simulate(pm, table, TransientConfig(noise=noise, seed=args.seed, wire=True))
-        in_process = float(ref.max_alpha_deg[0])
-    _report(args, case.number, point, result, in_process)
-    return 0 if result.valid else 1
-
-
-def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_process: float | None) -> None:
-    out = {"case": case, "point": point, **r.to_json()}
-    if in_process is not None:
-        out["in_process_wire_max_alpha_deg"] = in_process
-        out["bit_exact"] = r.max_alpha_deg is not None and r.max_alpha_deg == in_process
-    if args.json:
-        print(json.dumps(out, indent=2))
-        return
-    deg = r.max_alpha_deg
-    print(f"acldt sil: case {case}, point {point}, {r.mode}: {'valid' if r.valid else 'INVALID'} ({r.reason})")
-    print(f"Max alpha: {'-' if deg is None else f'{deg:.10f} deg ({float.hex(deg)})'}, {r.cycles} cycles, "
-          f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
-    if in_process is not None:
-        print(f"in-process (wire) Max alpha: {in_process:.10f} deg; bit-exact: {'yes' if out['bit_exact'] else 'NO'}")
-    print("frames seen: " + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
-    errors = ", ".join(f"{k}: {dict(v)}" for k, v in r.e2e_errors.items()) or "none"
-    print(f"E2E errors seen by the tuner: {errors}")
-    for node, faults in r.node_faults.items():
-        print(f"FAULTS_{node}: " + ", ".join(f"{k} {v}" for k, v in faults.items() if not k.startswith("E2E")))
-    if r.timing:
-        for key, s in r.timing.items():
-            if key == "overruns":
-                print(f"overruns: flight software {s['fsw']}, plant {s['plant']}")
-            elif s.get("n"):
-                print(f"{key}: mean {s['mean']:.1f}, p99 {s['p99']:.1f}, max {s['max']:.1f} (n {s['n']})")
-
-
-def sil_main(args: argparse.Namespace, argv: list[str]) -> int:
-    """``acldt sil``: re-execute on the bus (host vcan or one UML guest) unless already there."""
-    import logging
-
-    from bus_defs.vcan import VcanError, run_on_vcan
-
-    vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
-    if not logging.getLogger().handlers and not vcan_log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        vcan_log.addHandler(handler)
-        vcan_log.setLevel(logging.INFO)
-    if os.environ.get(_ON_BUS_MARKER) == args.can_channel_resolved:
-        return _on_bus(args)
-    env = dict(os.environ, **{_ON_BUS_MARKER: args.can_channel_resolved})
-    try:
-        return run_on_vcan([sys.executable, "-m", "acldt_opt.cli", "sil", *argv], channel=args.can_channel_resolved,
-                           env=env, timeout=args.timeout)
-    except VcanError as exc:
-        print(f"acldt sil: error: {exc}", file=sys.stderr)
-        return 1
-
-
-def _cmd_sil(args: argparse.Namespace) -> int:
-    cfg = bus_config.BusConfig.from_args(args)
-    args.can_channel_resolved = cfg.channel
-    if cfg.interface != "socketcan":
-        raise ParamError(f"acldt sil runs on SocketCAN (vcan), not {cfg.interface!r}")
-    signal.signal(signal.SIGTERM, _terminate)
-    if args.params is None and args.point is None:
-        args.point = "final"
-    return sil_main(args, _sil_argv(args))
-
-
-def _cmd_plant(args: argparse.Namespace) -> int:
-    from plant_sim.node import main as plant_main
-
-    return plant_main(list(args.rest), prog="acldt plant")
-
-
-def _cmd_fsw(args: argparse.Namespace) -> int:
-    from flight_sw.node import main as fsw_main
-
-    return fsw_main(list(args.rest), prog="acldt fsw")
-
-
-def register(subparsers: Any) -> None:
-    """Add ``sil``, ``plant`` and ``fsw`` to the ``acldt`` command line."""
-    s = subparsers.add_parser("sil", help="one transient through the CAN bus (plant + flight software "
-                              "processes on vcan)")
-    s.add_argument("--case", type=int, required=True, choices=range(1, 7), metavar="N")
-    g = s.add_mutually_exclusive_group()
-    g.add_argument("--point", choices=("initial", "final"), default=None, help="published point (default final)")
-    g.add_argument("--params", metavar="FILE.toml", help="design parameters (as acldt evaluate)")
-    s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    s.add_argument("--candump", metavar="FILE.log", help="capture the bus with candump -L into FILE.log")
-    s.add_argument("--json", action="store_true", help="print one JSON object")
-    s.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
-    s.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
-    s.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
-    s.add_argument("--no-compare", action="store_true", help="lockstep: skip the in-process wire evaluation")
-    s.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
-                   help="plant: seconds to wait for a cycle's ACT_CMD before the run is invalid (default 5)")
-    s.add_argument("--progress-timeout", type=float, default=20.0, metavar="S",
-                   help="tuner: seconds without TRUTH before the run is invalid (default 20)")
-    s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
-                   help="seconds to wait for both processes' first heartbeat (default 60)")
-    s.add_argument("--timeout", type=float, default=900.0, metavar="S",
-                   help="whole command, guest boot included (default 900)")
-    bus_config.add_bus_arguments(s)
-    s.set_defaults(func=_cmd_sil)
-    for name, func, what in (("plant", _cmd_plant, "the plant process (python -m plant_sim)"),
-                             ("fsw", _cmd_fsw, "the flight-software process (python -m flight_sw)")):
-        p = subparsers.add_parser(name, help=what, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=func)
-
-
-def _sil_argv(args: argparse.Namespace) -> list[str]:
-    """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus."""
-    out = ["--case", str(args.case)]
-    out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
-    out += ["--mode", args.mode, "--seed", str(args.seed), "--lockstep-timeout", repr(args.lockstep_timeout),
-            "--progress-timeout", repr(args.progress_timeout), "--start-timeout", repr(args.start_timeout),
-            "--can-channel", args.can_channel_resolved]
-    if args.candump:
-        out += ["--candump", str(Path(args.candump).resolve())]
-    if args.vehicle:
-        out += ["--vehicle", str(Path(args.vehicle).resolve())]
-    out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
-                                  ("--no-compare", args.no_compare)) if on]
-    return out
-
-
-def _terminate(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # the finally-blocks stop every process

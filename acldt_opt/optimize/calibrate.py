@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from plant_sim.vehicle import Vehicle, plant_model
+from plant_sim.vehicle import Vehicle
 
-from .cases import MARGINS, Case, fsw_table, get_case
-from .linear_transient import max_alpha_linear
-from .margins import MarginEngine, load_bands
+from ..analysis.cases import MARGINS, Case, get_case
+from ..analysis.evaluator import InProcessEvaluator
+from ..analysis.transient import TransientConfig
 
 TOLERANCE = {"gml": 0.3, "pmr": 1.5, "gmh": 0.3, "pmb": 3.0, "gmb": 0.5}
 ALPHA_TOL_REL = 0.10
@@ -146,25 +146,19 @@ def evaluate_vehicle(vehicle: Vehicle, full: bool = False, filter_unit_dc: float
     """Margins and Max α of the ten published sets on ``vehicle``; ``full`` uses the nonlinear
     simulation (noise on) for Max α instead of the linear loop; ``filter_unit_dc`` = 0 evaluates the
     bending filters as printed (for the comparison in docs/vehicle.md)."""
-    from .transient import TransientConfig, simulate
-
-    engines: dict[tuple[float, int], MarginEngine] = {}
+    evaluators: dict[int, InProcessEvaluator] = {}
     out = []
     for case, point in targets():
-        cond = vehicle.condition_for_q(case.q_psf)
-        pm = plant_model(vehicle, cond)
-        key = (case.q_psf, case.number)
-        if key not in engines:
-            engines[key] = MarginEngine(pm, load_bands(case.number))
-        table = fsw_table(case, case.point(point).params, pm)
+        if case.number not in evaluators:
+            evaluators[case.number] = InProcessEvaluator(
+                case, vehicle, TransientConfig(), transient_model="simulation" if full else "linear")
+        ev = evaluators[case.number]
+        table = ev.table(case.point(point).params)
         if table.filter_unit_dc != filter_unit_dc:
             table = table.replace(filter_unit_dc=filter_unit_dc)
-        m = engines[key].margins(table)
-        if full:
-            res = simulate(pm, table, TransientConfig())
-            alpha = None if res.diverged[0] else float(res.max_alpha_deg[0])
-        else:
-            alpha = max_alpha_linear(pm, table)
+        m = ev.margins([table])[0]
+        res = ev.transients([table])
+        alpha = None if res.diverged[0] else float(res.max_alpha_deg[0])
         computed: dict[str, float | None] = dict(m.as_dict())
         computed["max_alpha_deg"] = alpha if alpha is None or math.isfinite(alpha) else None
         out.append(PointResult(case.number, point, computed, dict(case.point(point).published)))
@@ -221,18 +215,28 @@ def run_fit(base: Vehicle, starts: int = 3, delays: Sequence[float] = DELAYS, ma
     best: dict[str, Any] | None = None
     runs = []
     t0 = time.perf_counter()
-    for delay in delays:
-        for i, u0 in enumerate(u_starts):
-            res = least_squares(fit.residuals, u0, args=(delay,), bounds=(0.0, 1.0), method="trf",
-                                diff_step=1e-4, x_scale=1.0, max_nfev=max_nfev)
-            cost = float(np.sum(res.fun ** 2))
-            runs.append({"delay_s": delay, "start": i, "cost": cost, "max_abs_residual": float(np.max(np.abs(res.fun))),
-                         "nfev": int(res.nfev)})
-            progress(f"calibrate: delay {1e3 * delay:4.1f} ms start {i}: sum r^2 = {cost:9.2f}, "
-                     f"max |r| = {np.max(np.abs(res.fun)):6.2f}, {res.nfev} evaluations, "
-                     f"{time.perf_counter() - t0:6.1f} s")
-            if best is None or cost < best["cost"]:
-                best = {"u": res.x, "delay_s": delay, "cost": cost}
+    n_fits = len(delays) * len(u_starts)
+    for j, (delay, (i, u0)) in enumerate((d, s) for d in delays for s in enumerate(u_starts)):
+        progress(f"calibrate: fit {j + 1} of {n_fits} (delay {1e3 * delay:g} ms, start {i}): "
+                 f"at most {max_nfev} evaluations of the ten published sets ...")
+
+        def residuals(u: np.ndarray, delay: float, fit: Fit = fit, start: int = fit.nfev) -> np.ndarray:
+            r = fit.residuals(u, delay)
+            if (fit.nfev - start) % 25 == 0:
+                progress(f"calibrate:   {fit.nfev - start} evaluations, sum r^2 = {float(np.sum(r ** 2)):.2f}, "
+                         f"{time.perf_counter() - t0:.0f} s")
+            return r
+
+        res = least_squares(residuals, u0, args=(delay,), bounds=(0.0, 1.0), method="trf",
+                            diff_step=1e-4, x_scale=1.0, max_nfev=max_nfev)
+        cost = float(np.sum(res.fun ** 2))
+        runs.append({"delay_s": delay, "start": i, "cost": cost, "max_abs_residual": float(np.max(np.abs(res.fun))),
+                     "nfev": int(res.nfev)})
+        progress(f"calibrate: delay {1e3 * delay:4.1f} ms start {i}: sum r^2 = {cost:9.2f}, "
+                 f"max |r| = {np.max(np.abs(res.fun)):6.2f}, {res.nfev} evaluations, "
+                 f"{time.perf_counter() - t0:6.1f} s")
+        if best is None or cost < best["cost"]:
+            best = {"u": res.x, "delay_s": delay, "cost": cost}
     assert best is not None
     x = fit.from_u(best["u"])
     return {"vehicle": fit.vehicle(x, best["delay_s"]), "values": dict(zip((p.path for p in fit.params), x)),

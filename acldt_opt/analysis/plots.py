@@ -76,7 +76,6 @@ def bode_nichols(engine: MarginEngine, table, margins: Margins, case: Case, titl
     ax_n.grid(True, alpha=0.3)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out

@@ -1,0 +1,148 @@
+"""The evaluator: margins and transients of a batch of parameter tables, behind one interface.
+
+Everything that judges a design — ``acldt evaluate``, the optimisers' :class:`~acldt_opt.optimize.
+problem.Problem`, the calibration, the report and the benchmarks — goes through an
+:class:`Evaluator`, so a design is always judged the same way and a second implementation (the bus,
+which uploads each table to the running flight software) plugs in without touching its users.
+
+:class:`InProcessEvaluator` is the implementation in this process: margins from the exact linear
+sampled loop (:class:`~acldt_opt.analysis.margins.MarginEngine`, built once per case and vehicle),
+Max α from the batched closed-loop simulation (or, for the calibration's fit, from the exact
+linear loop), the control law chosen by ``cfg.backend``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from flight_sw.params import ParamTable
+from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
+
+from .cases import MARGIN_UNITS, Case, case_plant, fsw_table
+from .cycle_map import spectral_radius
+from .linear_transient import max_alpha_linear
+from .margins import MarginEngine, Margins, constraints_met, load_bands
+from .transient import TransientConfig, TransientResult, simulate
+
+#: Max α models of :class:`InProcessEvaluator`: the nonlinear simulation, or the exact linear loop
+TRANSIENT_MODELS = ("simulation", "linear")
+
+
+class Evaluator(Protocol):
+    """Margins and transients of parameter tables of one case on one vehicle."""
+
+    name: str
+    case: Case
+    vehicle: Vehicle
+    pm: PlantModel
+    cfg: TransientConfig
+
+    def table(self, design: Mapping[str, float]) -> ParamTable: ...
+
+    def margins(self, tables: Sequence[ParamTable]) -> list[Margins]: ...
+
+    def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
+                   record: bool = False) -> TransientResult: ...
+
+    def closed_loop_radius(self, table: ParamTable) -> float: ...
+
+
+class InProcessEvaluator:
+    """The in-process evaluator of one case on one vehicle (see the module doc)."""
+
+    name = "in-process"
+
+    def __init__(self, case: Case, vehicle: Vehicle | None = None, cfg: TransientConfig = TransientConfig(),
+                 *, transient_model: str = "simulation", engine: MarginEngine | None = None) -> None:
+        if transient_model not in TRANSIENT_MODELS:
+            raise ValueError(f"transient_model must be one of {TRANSIENT_MODELS}, got {transient_model!r}")
+        self.case = case
+        self.vehicle = vehicle or default_vehicle()
+        self.cfg = cfg
+        self.transient_model = transient_model
+        self.pm = case_plant(case, self.vehicle)
+        self.engine = engine or MarginEngine(self.pm, load_bands(case.number))
+
+    def table(self, design: Mapping[str, float]) -> ParamTable:
+        """The complete flight-software table of ``design`` (the case's design parameters)."""
+        return fsw_table(self.case, design, self.pm)
+
+    def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
+        return [self.engine.margins(t) for t in tables]
+
+    def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
+                   record: bool = False) -> TransientResult:
+        """The 5 s wind transient of every table (one batch); Max α per table."""
+        cfg = cfg or self.cfg
+        if self.transient_model == "linear":
+            if record:
+                raise ValueError("the linear transient model records no histories")
+            alpha = np.array([max_alpha_linear(self.pm, t, cfg.wind) for t in tables], dtype=float)
+            diverged = ~np.isfinite(alpha)
+            return TransientResult(max_alpha_deg=np.where(diverged, np.inf, alpha), diverged=diverged)
+        return simulate(self.pm, list(tables), cfg, record=record)
+
+    def closed_loop_radius(self, table: ParamTable) -> float:
+        """Largest root of the exact linear sampled closed loop (< 1: stable)."""
+        return spectral_radius(self.pm, table, plant="zoh")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One design judged completely: margins, constraints, closed-loop stability and Max α."""
+
+    case: int
+    point: str
+    params: Mapping[str, float]
+    max_alpha_deg: float
+    diverged: bool
+    transient: TransientResult
+    config: TransientConfig
+    vehicle: str
+    evaluator: str
+    margins: Margins
+    constraints_met: Mapping[str, bool]
+    closed_loop_radius: float  # largest root of the exact linear sampled closed loop
+
+    def to_json(self) -> dict:
+        return {
+            "case": self.case,
+            "point": self.point,
+            "params": dict(self.params),
+            "max_alpha_deg": self.max_alpha_deg if not self.diverged else None,
+            "diverged": self.diverged,
+            "margins": self.margins.as_dict(),
+            "margin_units": dict(MARGIN_UNITS),
+            "pmb_gain_stabilised": self.margins.pmb_gain_stabilised,
+            "constraints_met": dict(self.constraints_met),
+            "all_constraints_met": all(self.constraints_met.values()),
+            "closed_loop_stable": self.closed_loop_radius < 1.0,
+            "closed_loop_radius": self.closed_loop_radius,
+            "vehicle": self.vehicle,
+            "evaluator": self.evaluator,
+            "backend": self.config.backend,
+            "noise": self.config.noise,
+            "quantise": self.config.quantise,
+            "seed": self.config.seed,
+        }
+
+
+def evaluate(evaluator: Evaluator, design: Mapping[str, float], point: str = "custom",
+             record: bool = False) -> Evaluation:
+    """Margins, constraints, closed-loop stability and Max α of ``design`` (the case's design
+    parameters, project sign convention)."""
+    table = evaluator.table(design)
+    res = evaluator.transients([table], record=record)
+    margins = evaluator.margins([table])[0]
+    # margins are searched in bands only: the closed-loop roots say whether the loop is stable at all
+    radius = evaluator.closed_loop_radius(table)
+    return Evaluation(case=evaluator.case.number, point=point, params=dict(design),
+                      max_alpha_deg=float(res.max_alpha_deg[0]), diverged=bool(res.diverged[0]),
+                      transient=res, config=evaluator.cfg, vehicle=evaluator.vehicle.name,
+                      evaluator=evaluator.name, margins=margins,
+                      constraints_met=constraints_met(margins, evaluator.case.constraints),
+                      closed_loop_radius=radius)

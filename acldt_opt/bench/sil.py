@@ -1,0 +1,116 @@
+"""One transient through the CAN bus: the plant and flight-software processes on vcan, driven by
+the tuner.
+
+:func:`node_commands` is how the bench starts its two nodes (and ``candump``); :func:`run_sil`
+starts them, uploads the table and checks the echoed CRC, resets the plant, runs the transient,
+collects Max α from the result frames and stops everything. In lockstep it also runs the in-process
+wire evaluator (``TransientConfig(wire=True)``), which must agree to the last bit. It runs where
+the bus is: ``acldt sil`` re-executes itself there first (:mod:`acldt_opt.bench.launcher`).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bus_defs import config as bus_config
+from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
+
+from ..analysis.cases import get_case
+from ..analysis.evaluator import InProcessEvaluator
+from ..analysis.transient import TransientConfig
+from .launcher import processes, settle_capture
+from .tuner import SilResult, TunerClient
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class SilRun:
+    """What one SIL run is asked to do."""
+
+    case: int
+    point: str  # "initial", "final" or "custom"
+    design: Mapping[str, float]
+    bus: bus_config.BusConfig
+    mode: str = "lockstep"
+    noise: bool = True
+    seed: int = 1
+    backend: str = "float64"
+    vehicle_path: str | None = None
+    candump: Path | None = None
+    compare: bool = True  # lockstep: also run the in-process wire evaluator
+    node_output: bool = True  # let the nodes' own log lines through to the terminal
+    lockstep_timeout: float = 5.0
+    progress_timeout: float = 20.0
+    start_timeout: float = 60.0
+
+
+def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
+                  lockstep_timeout: float = 5.0, backend: str = "float64",
+                  stdout: Any = None) -> list[tuple[str, list[str], Any]]:
+    """The (name, argv, stdout) of the plant and flight-software processes of a bench."""
+    bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
+    py = sys.executable
+    plant = [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name,
+             "--lockstep-timeout", repr(lockstep_timeout)]
+    if vehicle_path:
+        plant += ["--vehicle", str(Path(vehicle_path).resolve())]
+    fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
+           "--backend", backend]
+    return [("plant", plant, stdout), ("fsw", fsw, stdout)]
+
+
+def candump_command(channel: str, log_file: Any) -> tuple[str, list[str], Any]:
+    # line-buffered, so the capture on disk follows the bus and can be drained before the stop
+    return ("candump", ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), channel], log_file)
+
+
+def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, float | None]:
+    """The run, on a bus that exists; (the bus result, the in-process wire Max α or None).
+
+    Raises :class:`~acldt_opt.bench.tuner.SilError` when the bench cannot run."""
+    say = progress or (lambda _: None)
+    case = get_case(run.case)
+    vehicle = load_vehicle(run.vehicle_path) if run.vehicle_path else load_vehicle()
+    cfg = TransientConfig(noise=run.noise, seed=run.seed, backend=run.backend)
+    ev = InProcessEvaluator(case, vehicle, cfg)
+    table = ev.table(run.design)
+    commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,
+                             lockstep_timeout=run.lockstep_timeout, backend=run.backend,
+                             stdout=None if run.node_output else subprocess.DEVNULL)
+    log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
+    if log_file is not None:
+        commands.insert(0, candump_command(run.bus.channel, log_file))
+    try:
+        bus = bus_config.open_bus(run.bus)
+        try:
+            say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
+            with processes(commands):
+                client = TunerClient(bus)
+                client.wait_nodes(timeout=run.start_timeout)
+                say("both nodes up; uploading the parameter table")
+                crc = client.upload(table)
+                say(f"table 0x{crc:08X} active; resetting the plant to case {case.number} ({run.point})")
+                client.reset(case=case.number, point=run.point, mode=run.mode, noise=run.noise, seed=run.seed)
+                say(f"running the 5 s transient ({run.mode})")
+                result = client.run(mode=run.mode, table_crc=crc, progress_timeout=run.progress_timeout,
+                                    progress=say)
+                client.sim_ctrl("STOP", mode=run.mode)
+                if run.candump:
+                    settle_capture(Path(run.candump))
+        finally:
+            bus.shutdown()
+    finally:
+        if log_file is not None:
+            log_file.close()
+    in_process = None
+    if run.mode == "lockstep" and run.compare:
+        say("in-process wire evaluation for the bit-exact comparison")
+        wire = TransientConfig(noise=run.noise, seed=run.seed, wire=True, backend=run.backend)
+        in_process = float(ev.transients([table], wire).max_alpha_deg[0])
+    return result, in_process

@@ -1,0 +1,48 @@
+"""The ``acldt`` command line: one module per command group, one place for exit codes.
+
+``evaluate``, ``evaluate-all``, ``bode`` (:mod:`.evaluate`); ``optimize``, ``report``
+(:mod:`.optimize`); ``calibrate`` (:mod:`.calibrate`); ``bench`` (:mod:`.bench`); ``sil`` and the
+two bus processes ``plant`` / ``fsw`` (:mod:`.sil`); ``vcan`` (:mod:`.vcan`). User mistakes exit
+with code 2 and one clear message, never a traceback (:mod:`.errors`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from . import bench, calibrate, evaluate, optimize, sil, vcan
+from .errors import run_reporting_errors
+
+#: commands that hand their whole argument list to another program's own parser (so their
+#: ``--help`` is that program's)
+PASS_THROUGH: dict[str, tuple[Callable[[list[str]], int], str]] = {
+    "vcan": (vcan.vcan_main, "bring the vcan bus up/down, status, shell (acldt vcan --help)"),
+    "plant": (sil.plant_main, "the plant process alone (python -m plant_sim; acldt plant --help)"),
+    "fsw": (sil.fsw_main, "the flight-software process alone (python -m flight_sw; acldt fsw --help)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="acldt", description="A software-in-the-loop bench for a launch-vehicle "
+                                "load-relief autopilot, and the ACLDT design tool that tunes it.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in (evaluate, optimize, calibrate, bench, sil):
+        module.register(sub)
+    for name, (_, what) in PASS_THROUGH.items():
+        sub.add_parser(name, help=what, add_help=False)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASS_THROUGH:
+        func = PASS_THROUGH[argv[0]][0]
+        return run_reporting_errors(f"acldt {argv[0]}", lambda: func(argv[1:]))
+    args = build_parser().parse_args(argv)
+    return run_reporting_errors("acldt", lambda: args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""Arguments and formatting shared by the ``acldt`` subcommands."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from flight_sw.backends import DEFAULT_BACKEND, backend_names
+from plant_sim.vehicle import Vehicle, load_vehicle
+
+from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, Case, get_case, load_params_file
+from ..analysis.transient import TransientConfig
+from ..errors import UsageError
+
+DEFAULT_POINT = "initial"  # every case publishes an initial point; cases 5-6 publish no final one
+
+
+def case_number(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a case number {CASE_NUMBERS[0]}-{CASE_NUMBERS[-1]}, "
+                                         f"got {text!r}") from None
+    if v not in CASE_NUMBERS:
+        raise argparse.ArgumentTypeError(f"the study has cases {CASE_NUMBERS[0]}-{CASE_NUMBERS[-1]}, got {v}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def add_case(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--case", type=case_number, required=True, metavar="N",
+                   help=f"published case {CASE_NUMBERS[0]}-{CASE_NUMBERS[-1]}")
+
+
+def add_design(p: argparse.ArgumentParser, what: str = "design") -> None:
+    """``--point`` | ``--params``: the design to use."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--point", choices=("initial", "final"), default=DEFAULT_POINT,
+                   help=f"published {what} point (default {DEFAULT_POINT}: every case has one; "
+                   "cases 5-6 publish no final)")
+    g.add_argument("--params", metavar="FILE.toml", help="design parameters: k_f, zero, pole1, "
+                   "pole2 (fourth order only), tau_est, kfb, kv_lr, kd_lr (0 for conventional load "
+                   "relief), tau_lr")
+
+
+def add_vehicle(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
+
+
+def add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
+                   help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
+
+
+def add_noise(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
+    p.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
+
+
+def add_json(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def vehicle_of(args: argparse.Namespace) -> Vehicle:
+    path = getattr(args, "vehicle", None)
+    return load_vehicle(path) if path else load_vehicle()
+
+
+def config_of(args: argparse.Namespace) -> TransientConfig:
+    return TransientConfig(noise=not args.no_noise, seed=args.seed, backend=getattr(args, "backend", "float64"))
+
+
+def design_of(args: argparse.Namespace, case: Case | None = None) -> tuple[dict[str, float], str]:
+    """(design parameters, point name) of ``--params`` or ``--point``."""
+    case = case or get_case(args.case)
+    if args.params:
+        return load_params_file(args.params, case), "custom"
+    return dict(case.point(args.point).params), args.point
+
+
+def output_file(path: str, what: str) -> Path:
+    """``path`` as an output file whose folder exists (no folder is created silently)."""
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise UsageError(f"{what} {p}: the folder {p.parent} does not exist")
+    if p.is_dir():
+        raise UsageError(f"{what} {p} is a folder; give a file name")
+    return p
+
+
+def output_folder(path: str, what: str) -> Path:
+    """``path`` as an output folder: created if missing, but only inside an existing parent."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{what} {p} exists and is not a folder")
+    if not p.parent.is_dir():
+        raise UsageError(f"{what} {p}: the folder {p.parent} does not exist")
+    try:
+        p.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"cannot create {what} {p}: {exc.strerror}") from exc
+    return p
+
+
+def unit_of(margin: str) -> str:
+    return MARGIN_UNITS[margin]
+
+
+def fmt_margin(margin: str, value: float | None, width: int = 9, digits: int = 3) -> str:
+    """A margin value with its unit, ``none`` where the band has no crossing."""
+    return f"{'none':>{width}}" if value is None else f"{value:{width}.{digits}f} {unit_of(margin)}"

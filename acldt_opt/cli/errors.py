@@ -1,0 +1,49 @@
+"""The one place that maps each package's error base class to the command line's exit code.
+
+User mistakes (a bad argument, an unreadable or invalid input file, a bad parameter value) exit
+with code 2 and one line naming what is wrong; a bench that could not run exits with 1. Never a
+traceback for either.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+from flight_sw.errors import FlightSwError
+from plant_sim.errors import PlantSimError
+
+from ..errors import BenchError, UsageError
+
+#: (error base, exit code), the first match wins
+EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
+    (UsageError, 2),
+    (FlightSwError, 2),   # ParamError: a parameter value or file out of range
+    (PlantSimError, 2),   # DataError: a vehicle file that does not validate
+    (BenchError, 1),      # the SIL bench could not run
+)
+
+
+def exit_code_of(exc: BaseException) -> int | None:
+    for base, code in EXIT_CODES:
+        if isinstance(exc, base):
+            return code
+    return None
+
+
+def run_reporting_errors(prog: str, func: Callable[[], int]) -> int:
+    """``func()``'s exit status; a known error becomes one ``prog: error: ...`` line and its code."""
+    try:
+        return int(func())
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into e.g. `head`
+        sys.stderr.close()
+        return 0
+    except Exception as exc:
+        code = exit_code_of(exc)
+        if code is None:
+            raise
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return code

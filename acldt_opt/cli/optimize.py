@@ -1,0 +1,193 @@
+"""``acldt optimize`` and ``acldt report``: the optimisers and the six-case report on the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import UsageError
+from ..optimize.methods import METHODS, run_method
+from . import common
+
+
+def _open_log(path: str | None):
+    if path is None:
+        return None
+    p = common.output_file(path, "--log")
+    try:
+        return p.open("w", encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"cannot write the log file {p}: {exc.strerror}") from exc
+
+
+def _method_options(args: argparse.Namespace) -> dict:
+    """The method's own options that the user set (a foreign one is refused by the registry)."""
+    opts = {}
+    if args.constraints is not None:
+        opts["constraints"] = args.constraints
+    if args.model is not None:
+        opts["model"] = args.model
+    return opts
+
+
+def cmd_optimize(args: argparse.Namespace) -> int:
+    from ..analysis.cases import get_case
+    from ..optimize.problem import Problem
+
+    case = get_case(args.case)
+    cfg = common.config_of(args)
+    options = _method_options(args)
+    save = common.output_file(args.save_params, "--save-params") if args.save_params else None
+    design, point = common.design_of(args, case)
+    logf = _open_log(args.log)
+    try:
+        problem = Problem(case, common.vehicle_of(args), cfg)
+        x0 = None if point == "initial" else problem.x_of(design)
+
+        def progress(line: str) -> None:
+            if not args.quiet:
+                print(line, file=sys.stderr, flush=True)
+
+        def log(line: str) -> None:
+            if logf is not None:
+                logf.write(line + "\n")
+                logf.flush()
+
+        res = run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
+                         **options)
+    finally:
+        if logf is not None:
+            logf.close()
+    out = res.to_json(problem)
+    if save is not None:
+        _write_params(save, out["final"]["params"], case)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _print_summary(out, problem)
+    return 0 if out["final"]["all_constraints_met"] else 1
+
+
+def _write_params(path: Path, params: dict, case) -> None:
+    names = [n for n in params if not (n == "pole2" and case.filter_order == 1)]
+    text = "".join(f"{n} = {params[n]!r}\n" for n in names)
+    try:
+        path.write_text(f"# final design of case {case.number} (acldt optimize)\n" + text)
+    except OSError as exc:
+        raise UsageError(f"cannot write {path}: {exc.strerror}") from exc
+
+
+def _print_summary(out: dict, problem) -> None:
+    def z(v):
+        return "diverged" if v is None else f"{v:.5f}"
+
+    ini, fin = out["initial"], out["final"]
+    print(
+        f"case {out['case']}, method {out['method']}: Max alpha {z(ini['max_alpha_deg'])} -> "
+        f"{z(fin['max_alpha_deg'])} deg"
+        + (f" ({out['improvement_pct']:.1f} % lower)" if out["improvement_pct"] is not None else "")
+    )
+    for m in problem.margins:
+        v = fin["margins"][m]
+        print(
+            f"  {m.upper():<4} {'none' if v is None else f'{v:9.3f}'}  constraint "
+            f"{problem.case.constraints.values[m]:g} ± {problem.case.constraints.ranges[m]:g}  "
+            f"{'met' if fin['constraints_met'][m] else 'NOT MET'}"
+        )
+    print("  X: " + ", ".join(f"{k} = {v:.6g}" for k, v in fin["params"].items()))
+    ev = out["evaluations"]
+    print(
+        f"  evaluations: {ev['frequency']} frequency, {ev['transient']} transient; "
+        f"wall {out['wall_s']:.1f} s; "
+        f"stop: {out['stop_reason']}"
+    )
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from ..optimize.report import build_report, run_cases
+
+    out = common.output_folder(args.out, "the output folder")
+    if args.results:
+        p = Path(args.results)
+        try:
+            results = json.loads(p.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise UsageError(f"cannot read {p}: {exc.strerror}") from exc
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UsageError(f"{p}: not a results file of 'acldt report' ({exc})") from exc
+        if not isinstance(results, dict) or "runs" not in results:
+            raise UsageError(f"{p}: not a results file of 'acldt report' (no 'runs')")
+    else:
+        cases = sorted(set(args.cases)) if args.cases else list(range(1, 7))
+
+        def progress(line: str) -> None:
+            if not args.quiet:
+                print(line, file=sys.stderr, flush=True)
+
+        results = run_cases(
+            cases, modern=args.modern, vehicle=common.vehicle_of(args), max_major=args.max_major, progress=progress
+        )
+        (out / "results.json").write_text(json.dumps(results, indent=1))
+    md, png = build_report(results, out)
+    print(f"wrote {md} and {png}" + ("" if args.results else f" (runs in {out / 'results.json'})"))
+    ok = all(r["final"]["all_constraints_met"] for r in results["runs"])
+    return 0 if ok else 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``optimize`` and ``report`` to the ``acldt`` command line."""
+    o = sub.add_parser(
+        "optimize",
+        help="optimise a case's design parameters (ACLDT or a modern method)",
+        description="Optimise the autopilot's design parameters of one case: minimise Max "
+        "alpha subject to the case's margin constraints. Progress (one line per major loop "
+        "or iteration: Max alpha, G, X) goes to stderr.",
+    )
+    common.add_case(o)
+    o.add_argument("--method", choices=tuple(METHODS), default="acldt",
+                   help="; ".join(f"{m.name}: {m.summary}" for m in METHODS.values()) + " (default acldt)")
+    o.add_argument("--max-major", type=common.positive_int, metavar="K",
+                   help="at most K major loops (acldt, default 30) or iterations (modern, default 40)")
+    common.add_design(o, "starting")
+    o.add_argument("--constraints", choices=("inequality", "equality"), default=None,
+                   help="acldt only: margins must meet their constraints (default inequality) or sit on them")
+    o.add_argument("--model", choices=("smooth", "default"), default=None,
+                   help="modern methods only: derivatives from the noise- and quantisation-free transient "
+                   "(default smooth) or from the evaluator's own")
+    o.add_argument("--json", action="store_true", help="print one JSON object")
+    o.add_argument("--log", metavar="FILE", help="write the full optimisation trace to FILE")
+    o.add_argument(
+        "--save-params", metavar="FILE.toml", help="write the final design (for evaluate --params)"
+    )
+    o.add_argument("--quiet", action="store_true", help="no progress display")
+    common.add_noise(o)
+    common.add_vehicle(o)
+    common.add_backend(o)
+    o.set_defaults(func=cmd_optimize)
+
+    r = sub.add_parser(
+        "report",
+        help="the six-case table: ACLDT and a modern method from the published "
+        "starting points (report.md, report.png)",
+    )
+    r.add_argument(
+        "--cases",
+        type=common.case_number,
+        nargs="*",
+        metavar="N",
+        help="cases to run (default, or with no numbers: all six)",
+    )
+    r.add_argument(
+        "--results",
+        metavar="FILE.json",
+        help="build the report from a previous run's results.json instead of running the optimisers",
+    )
+    r.add_argument("--out", default="report", metavar="DIR", help="output folder (default ./report)")
+    r.add_argument("--modern", choices=tuple(m for m in METHODS if m != "acldt"), default="sqp",
+                   help="the modern method (default sqp)")
+    r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
+    r.add_argument("--quiet", action="store_true", help="no progress display")
+    common.add_vehicle(r)
+    r.set_defaults(func=cmd_report)

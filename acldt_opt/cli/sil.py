@@ -1,0 +1,162 @@
+"""``acldt sil`` (one transient through the CAN bus) and ``acldt plant`` / ``acldt fsw`` (the two bus
+processes alone).
+
+``acldt sil`` checks its arguments here, then re-executes itself on the bus — natively where the
+kernel has vcan, otherwise inside one User-Mode Linux guest (one log line says which) — and runs
+:func:`acldt_opt.bench.sil.run_sil` there. Exit status 0 for a valid run, 1 for an invalid one or a
+bench that could not run, 2 for a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from bus_defs import config as bus_config
+
+from ..analysis.cases import get_case
+from ..bench.launcher import already_on_bus, on_bus
+from ..bench.sil import SilRun, run_sil
+from ..bench.tuner import SilResult
+from ..errors import BenchError, UsageError
+from . import common
+
+
+def _progress(quiet: bool):
+    def say(line: str) -> None:
+        if not quiet:
+            print(f"acldt sil: {line}", file=sys.stderr, flush=True)
+    return say
+
+
+def _run_here(args: argparse.Namespace) -> int:
+    """On the bus: the run and its report."""
+    case = get_case(args.case)
+    design, point = common.design_of(args, case)
+    run = SilRun(case=case.number, point=point, design=design, bus=bus_config.BusConfig.from_args(args),
+                 mode=args.mode, noise=not args.no_noise, seed=args.seed, backend=args.backend,
+                 vehicle_path=args.vehicle, candump=Path(args.candump) if args.candump else None,
+                 compare=not args.no_compare, node_output=not args.json, lockstep_timeout=args.lockstep_timeout,
+                 progress_timeout=args.progress_timeout, start_timeout=args.start_timeout)
+    try:
+        result, in_process = run_sil(run, _progress(args.quiet))
+    except BenchError as exc:
+        print(f"acldt sil: error: {exc}", file=sys.stderr)
+        return 1
+    _report(args, case.number, point, result, in_process)
+    return 0 if result.valid else 1
+
+
+def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_process: float | None) -> None:
+    out = {"case": case, "point": point, "backend": args.backend, **r.to_json()}
+    if in_process is not None:
+        out["in_process_wire_max_alpha_deg"] = in_process
+        out["bit_exact"] = r.max_alpha_deg is not None and r.max_alpha_deg == in_process
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return
+    deg = r.max_alpha_deg
+    print(f"acldt sil: case {case}, point {point}, {r.mode}, {args.backend} law: "
+          f"{'valid' if r.valid else 'INVALID'} ({r.reason})")
+    print(f"Max alpha: {'-' if deg is None else f'{deg:.10f} deg ({float.hex(deg)})'}, {r.cycles} cycles, "
+          f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
+    if in_process is not None:
+        print(f"in-process (wire) Max alpha: {in_process:.10f} deg; bit-exact: {'yes' if out['bit_exact'] else 'NO'}")
+    print("frames seen: " + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
+    errors = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in r.e2e_errors.items())
+    print(f"E2E errors seen by the tuner: {errors or 'none'}")
+    for node, faults in r.node_faults.items():
+        print(f"FAULTS_{node}: " + ", ".join(f"{k} {v}" for k, v in faults.items() if not k.startswith("E2E")))
+    for key, s in (r.timing or {}).items():
+        if key == "overruns":
+            print(f"overruns: flight software {s['fsw']}, plant {s['plant']}")
+        elif s.get("n"):
+            print(f"{key}: mean {s['mean']:.1f}, p99 {s['p99']:.1f}, max {s['max']:.1f} (n {s['n']})")
+
+
+def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
+    """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus."""
+    out = ["--case", str(args.case)]
+    out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
+    out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend,
+            "--lockstep-timeout", repr(args.lockstep_timeout), "--progress-timeout", repr(args.progress_timeout),
+            "--start-timeout", repr(args.start_timeout), "--can-channel", channel]
+    if args.candump:
+        out += ["--candump", str(Path(args.candump).resolve())]
+    if args.vehicle:
+        out += ["--vehicle", str(Path(args.vehicle).resolve())]
+    out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
+                                  ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
+    return out
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # the finally-blocks stop every process
+
+
+def cmd_sil(args: argparse.Namespace) -> int:
+    cfg = bus_config.BusConfig.from_args(args)
+    if cfg.interface != "socketcan":
+        raise UsageError(f"acldt sil runs on SocketCAN (vcan), not {cfg.interface!r}")
+    signal.signal(signal.SIGTERM, _terminate)
+    if already_on_bus(cfg.channel):
+        return _run_here(args)
+    # check what can be checked before a guest boots: the design, the vehicle, the capture file
+    common.design_of(args)
+    common.vehicle_of(args)
+    if args.candump:
+        common.output_file(args.candump, "--candump")
+    vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
+    if not logging.getLogger().handlers and not vcan_log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        vcan_log.addHandler(handler)
+        vcan_log.setLevel(logging.INFO)
+    from bus_defs.vcan import VcanError
+
+    try:
+        return on_bus([sys.executable, "-m", "acldt_opt.cli", "sil", *_argv_again(args, cfg.channel)],
+                      cfg.channel, timeout=args.timeout)
+    except VcanError as exc:
+        print(f"acldt sil: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def plant_main(argv: list[str]) -> int:
+    from plant_sim.node import main
+
+    return main(argv, prog="acldt plant")
+
+
+def fsw_main(argv: list[str]) -> int:
+    from flight_sw.node import main
+
+    return main(argv, prog="acldt fsw")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)")
+    common.add_case(s)
+    common.add_design(s)
+    s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    s.add_argument("--candump", metavar="FILE.log", help="capture the bus with candump -L into FILE.log")
+    common.add_json(s)
+    common.add_noise(s)
+    common.add_vehicle(s)
+    common.add_backend(s)
+    s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    s.add_argument("--no-compare", action="store_true", help="lockstep: skip the in-process wire evaluation")
+    s.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="plant: seconds to wait for a cycle's ACT_CMD before the run is invalid (default 5)")
+    s.add_argument("--progress-timeout", type=float, default=20.0, metavar="S",
+                   help="tuner: seconds without TRUTH before the run is invalid (default 20)")
+    s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="seconds to wait for both processes' first heartbeat (default 60)")
+    s.add_argument("--timeout", type=float, default=900.0, metavar="S",
+                   help="whole command, guest boot included (default 900)")
+    bus_config.add_bus_arguments(s)
+    s.set_defaults(func=cmd_sil)

@@ -1,0 +1,9 @@
+"""``acldt vcan up|down|status|shell``: the CAN bus (docs/vcan.md)."""
+
+from __future__ import annotations
+
+
+def vcan_main(argv: list[str]) -> int:
+    from bus_defs.vcan import vcan_main as main
+
+    return main(argv)

@@ -1,0 +1,81 @@
+"""The registry of optimisation methods: name → the function that runs it.
+
+Modelled on python-can's ``BACKENDS``: each entry names a module and a runner, imported only when
+the method is used, so adding a method is one entry here and one module. Every runner has the
+signature ``runner(problem, x0, *, max_major, progress, log, **options) -> Result``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import UsageError
+from .problem import Problem, Result
+
+Logger = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One registered method: where its runner lives and what it is."""
+
+    name: str
+    module: str
+    runner: str
+    summary: str
+    options: tuple[str, ...] = ()  # the method's own keyword options
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("acldt", "acldt_opt.optimize.acldt", "run_method",
+               "the study's Automated Control Loop Design Tool (bounded-simplex LP loops)", ("constraints",)),
+        Method("sqp", "acldt_opt.optimize.modern", "run_method",
+               "the modern trust-region SQP on an epigraph of window peaks", ("model",)),
+        Method("slsqp", "acldt_opt.optimize.modern", "run_method", "SciPy SLSQP on the same formulation", ("model",)),
+        Method("trust-constr", "acldt_opt.optimize.modern", "run_method",
+               "SciPy trust-constr on the same formulation", ("model",)),
+    )
+}
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(METHODS)
+
+
+def get_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise UsageError(f"unknown optimisation method {name!r}; available: {', '.join(METHODS)}") from None
+
+
+def get_runner(name: str) -> Callable[..., Result]:
+    """The runner of method ``name`` (imported on first use)."""
+    spec = get_method(name)
+    return getattr(importlib.import_module(spec.module), spec.runner)
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def run_method(problem: Problem, method: str, x0: np.ndarray | None = None, *, max_major: int | None = None,
+               progress: Logger | None = None, log: Logger | None = None, **options: Any) -> Result:
+    """Run the registered ``method`` on ``problem``; ``max_major`` bounds ACLDT major loops or modern
+    iterations; ``options`` are the method's own (e.g. ``constraints=`` for acldt, ``model=`` for the
+    modern methods)."""
+    spec = get_method(method)
+    foreign = sorted(set(options) - set(spec.options))
+    if foreign:
+        raise UsageError(f"method {method!r} takes no option {', '.join(foreign)}"
+                         f" (its options: {', '.join(spec.options) or 'none'})")
+    runner = get_runner(method)
+    return runner(problem, x0, method=method, max_major=max_major, progress=progress or _quiet,
+                  log=log or _quiet, **options)

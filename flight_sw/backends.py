@@ -1,0 +1,51 @@
+"""The registry of control-law backends: name → the module that implements the law.
+
+Modelled on python-can's ``BACKENDS``: an entry names a module, imported on first use. A backend
+module provides the law behind one small protocol (:class:`LawBackend`): ``design(tables, T)`` →
+coefficients for a batch of parameter tables, ``initial_state(coeffs)`` → the law state, and
+``step(state, inputs, coeffs)`` → ``(state, outputs)``, pure and batched. The in-process evaluator,
+the flight-software process and the frequency-domain model all choose the law by this name.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+from types import ModuleType
+from typing import Any, Protocol, runtime_checkable
+
+from .params import ParamError, ParamTable
+
+#: name → module implementing :class:`LawBackend`
+BACKENDS: dict[str, str] = {
+    "float64": "flight_sw.law",
+}
+
+DEFAULT_BACKEND = "float64"
+
+
+@runtime_checkable
+class LawBackend(Protocol):
+    """What a backend module provides (see :mod:`flight_sw.law`, the float64 reference)."""
+
+    def design(self, tables: ParamTable | Sequence[ParamTable], T: float) -> Any: ...
+
+    def initial_state(self, coeffs: Any) -> Any: ...
+
+    def step(self, state: Any, inputs: Any, coeffs: Any) -> tuple[Any, Any]: ...
+
+
+def backend_names() -> tuple[str, ...]:
+    return tuple(BACKENDS)
+
+
+def check_backend(name: str) -> str:
+    """``name`` if it is a registered backend; a :class:`ParamError` naming the choices otherwise."""
+    if name not in BACKENDS:
+        raise ParamError(f"unknown control-law backend {name!r}; available: {', '.join(BACKENDS)}")
+    return name
+
+
+def get_backend(name: str = DEFAULT_BACKEND) -> ModuleType:
+    """The module of backend ``name`` (imported on first use)."""
+    return importlib.import_module(BACKENDS[check_backend(name)])
