@@ -151,9 +151,8 @@ def build_report(results: Mapping[str, Any], out_dir: str | Path) -> tuple[Path,
     return md, png
 
 
-def _markdown(
-    results: Mapping[str, Any], cases: dict[int, dict[str, dict]], modern: str, png_name: str
-) -> str:
+def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[str]:
+    """Title, the run's settings and the plot."""
     L: list[str] = []
     L.append("# ACLDT and a modern optimiser on the six published cases")
     L.append("")
@@ -167,7 +166,12 @@ def _markdown(
     L.append(f"![Max alpha per case and convergence]({png_name})")
     L.append("")
 
-    # the six-case table
+    return L
+
+
+def _md_six_cases(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """The six-case table with every margin and the constraints."""
+    L: list[str] = []
     L.append("## Six cases")
     L.append("")
     L.append(
@@ -208,7 +212,12 @@ def _markdown(
     )
     L.append("")
 
-    # modern vs ACLDT
+    return L
+
+
+def _md_modern_vs_acldt(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
+    """The modern method against ACLDT, case by case."""
+    L: list[str] = []
     L.append(f"## {modern} against ACLDT")
     L.append("")
     L.append(
@@ -217,22 +226,13 @@ def _markdown(
         f"| ACLDT wall s | {modern} wall s |"
     )
     L.append("|---|---|---|---|---|---|---|---|---|")
-    lower = fewer_t = fewer_f = both = passes = 0
-    n_pairs = 0
     for n in sorted(cases):
         a, b = cases[n].get("acldt"), cases[n].get(modern)
         if not (a and b):
             continue
-        n_pairs += 1
         za, zb = a["final"]["max_alpha_deg"], b["final"]["max_alpha_deg"]
         ea, eb = a["evaluations"], b["evaluations"]
-        is_lower = za is not None and zb is not None and zb < za
-        lower += is_lower
-        fewer_t += eb["transient"] < ea["transient"]
-        fewer_f += eb["frequency"] < ea["frequency"]
-        both += is_lower and eb["transient"] < ea["transient"]
         passed = _first_below(b, za)
-        passes += passed is not None and passed < ea["transient"]
         L.append(
             f"| {n} | {_f(za)} | {_f(zb)} | {_f(_pct(za, zb), '{:+.1f}')} | {ea['transient']} / "
             f"{ea['frequency']} | {eb['transient']} / {eb['frequency']} "
@@ -248,7 +248,12 @@ def _markdown(
     )
     L.append("")
 
-    # alternative vs conventional
+    return L
+
+
+def _md_alternative(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """Alternative against conventional load relief, per pair and method."""
+    L: list[str] = []
     L.append("## Alternative against conventional load relief")
     L.append("")
     L.append(
@@ -280,7 +285,12 @@ def _markdown(
     )
     L.append("")
 
-    # R and K_LR
+    return L
+
+
+def _md_weighting(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """The weighting factor R and load-relief gain K_LR of every final design."""
+    L: list[str] = []
     L.append("## Weighting factor R and load-relief gain K_LR")
     L.append("")
     L.append(
@@ -308,7 +318,13 @@ def _markdown(
             )
     L.append("")
 
-    # targets
+    return L
+
+
+def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
+    """The issue's targets, each with its verdict."""
+    L: list[str] = []
+    lower, fewer_t, fewer_f, both, passes, n_pairs = _comparison(cases, modern)
     acl = [cases[n]["acldt"] for n in sorted(cases) if "acldt" in cases[n]]
     imps = [_pct(r["initial"]["max_alpha_deg"], r["final"]["max_alpha_deg"]) for r in acl]
     imps_ok = [i for i in imps if i is not None]
@@ -343,7 +359,36 @@ def _markdown(
     L.append("")
     L.append(f"Units: {', '.join(f'{m.upper()} {u}' for m, u in UNITS.items())}.")
     L.append("")
-    return "\n".join(L)
+    return L
+
+
+def _comparison(cases: dict[int, dict[str, dict]], modern: str) -> tuple[int, int, int, int, int, int]:
+    """(lower, fewer transient, fewer frequency, lower and fewer transient, passed earlier, pairs) of
+    the modern method against ACLDT."""
+    lower = fewer_t = fewer_f = both = passes = n_pairs = 0
+    for n in sorted(cases):
+        a, b = cases[n].get("acldt"), cases[n].get(modern)
+        if not (a and b):
+            continue
+        n_pairs += 1
+        za, zb = a["final"]["max_alpha_deg"], b["final"]["max_alpha_deg"]
+        ea, eb = a["evaluations"], b["evaluations"]
+        is_lower = za is not None and zb is not None and zb < za
+        lower += is_lower
+        fewer_t += eb["transient"] < ea["transient"]
+        fewer_f += eb["frequency"] < ea["frequency"]
+        both += is_lower and eb["transient"] < ea["transient"]
+        passed = _first_below(b, za)
+        passes += passed is not None and passed < ea["transient"]
+    return lower, fewer_t, fewer_f, both, passes, n_pairs
+
+
+def _markdown(
+    results: Mapping[str, Any], cases: dict[int, dict[str, dict]], modern: str, png_name: str
+) -> str:
+    sections = (_md_header(results, modern, png_name), _md_six_cases(cases), _md_modern_vs_acldt(cases, modern),
+                _md_alternative(cases), _md_weighting(cases), _md_targets(cases, modern))
+    return "\n".join(line for section in sections for line in section)
 
 
 def _plot(cases: dict[int, dict[str, dict]], modern: str, path: Path) -> None:

@@ -1,0 +1,157 @@
+"""The shape of the house: dependencies point one way, no import cycle, no over-long function.
+
+README.md ("Dependencies") states the rules these tests hold:
+
+* ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``;
+* ``plant_sim`` and ``flight_sw`` import ``bus_defs`` only (for their bus processes), never each
+  other or ``acldt_opt``;
+* inside ``acldt_opt``: ``analysis`` imports no other sub-package, ``optimize`` and ``bench`` import
+  ``analysis`` only (and not each other), ``cli`` imports any.
+
+Every import counts, also those inside functions: a lazy import hides a cycle, it does not remove it.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("bus_defs", "plant_sim", "flight_sw", "acldt_opt")
+MAX_FUNCTION_LINES = 100
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            parts = list(rel.parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _resolve(module: str, is_package: bool, node: ast.ImportFrom) -> str:
+    if node.level == 0:
+        return node.module or ""
+    base = module.split(".")
+    if not is_package:
+        base = base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _project_target(name: str) -> str | None:
+    """The project module ``name`` refers to (the longest known prefix), or None."""
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):
+        cand = ".".join(parts[:i])
+        if cand in MODULES:
+            return cand
+    return None
+
+
+def import_graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {m: set() for m in MODULES}
+    for module, path in MODULES.items():
+        is_pkg = path.name == "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = _resolve(module, is_pkg, node)
+                names = [f"{base}.{a.name}" for a in node.names] or [base]
+            for name in names:
+                target = _project_target(name)
+                if target is not None and target != module:
+                    graph[module].add(target)
+    return graph
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle if there is any (ignoring a package importing its own sub-modules, which
+    is how a package exposes its public names)."""
+    colour: dict[str, int] = {}
+    stack: list[str] = []
+
+    def edges(m: str) -> set[str]:
+        return {t for t in graph[m] if not t.startswith(m + ".")}
+
+    def visit(m: str) -> list[str] | None:
+        colour[m] = 1
+        stack.append(m)
+        for t in sorted(edges(m)):
+            if colour.get(t) == 1:
+                return stack[stack.index(t):] + [t]
+            if t not in colour:
+                found = visit(t)
+                if found:
+                    return found
+        stack.pop()
+        colour[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in colour:
+            found = visit(m)
+            if found:
+                return found
+    return None
+
+
+def test_there_is_no_import_cycle_in_the_project():
+    assert _cycle(import_graph()) is None
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"a.x"}, "a.x": set()}) is None
+
+
+# (importer prefix, forbidden target prefixes)
+RULES = [
+    ("bus_defs", ("plant_sim", "flight_sw", "acldt_opt")),
+    ("plant_sim", ("flight_sw", "acldt_opt")),
+    ("flight_sw", ("plant_sim", "acldt_opt")),
+    ("acldt_opt.analysis", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli")),
+    ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli")),
+    ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli")),
+    ("acldt_opt.errors", ("acldt_opt.",)),
+]
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix if prefix.endswith(".") else prefix + ".")
+
+
+@pytest.mark.parametrize("importer,forbidden", RULES, ids=[r[0] for r in RULES])
+def test_dependencies_point_one_way(importer, forbidden):
+    graph = import_graph()
+    bad = sorted((m, t) for m, targets in graph.items() if _under(m, importer)
+                 for t in targets if any(_under(t, f) for f in forbidden))
+    assert not bad, f"{importer} must not import {forbidden}: {bad}"
+
+
+def _long_functions() -> list[tuple[str, str, int]]:
+    out = []
+    for module, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    out.append((module, node.name, n))
+    return out
+
+
+@pytest.mark.xfail(strict=True, reason="bus_defs._uml._run_in_guest (153 lines) is being split with the UML "
+                   "launcher's move into its own sub-package")
+def test_no_function_is_longer_than_100_lines():
+    assert _long_functions() == []
