@@ -24,7 +24,7 @@ PASS_THROUGH: dict[str, tuple[Callable[[list[str]], int], str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _build() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     p = argparse.ArgumentParser(prog="acldt", description="A software-in-the-loop bench for a launch-vehicle "
                                 "load-relief autopilot, and the ACLDT design tool that tunes it.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -32,7 +32,16 @@ def build_parser() -> argparse.ArgumentParser:
         module.register(sub)
     for name, (_, what) in PASS_THROUGH.items():
         sub.add_parser(name, help=what, add_help=False)
-    return p
+    return p, sub
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return _build()[0]
+
+
+def command_names() -> tuple[str, ...]:
+    """Every ``acldt`` subcommand, in the order of ``acldt --help``."""
+    return tuple(_build()[1].choices)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
