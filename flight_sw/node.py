@@ -51,7 +51,8 @@ _REASON = {
 }
 _ACK_OF_SET: Final = dbc.enum_value("PARAM_ACK", "ACK_OF", "SET")
 _ACK_OF_COMMIT: Final = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
-_CYCLE_MOD: Final = 1 << 16
+_CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
+_TAG_MOD: Final = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
 _US: Final = 1e6
 
 
@@ -267,7 +268,7 @@ class FswNode:
         tm.max_exec_us = max(tm.max_exec_us, exec_us)
         # Lockstep frames carry no wall-clock figure: the same inputs give the same frames.
         rt = self.realtime
-        tag = k & 0x0F
+        tag = k % _TAG_MOD
         self._send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": mag, "BUCKET_LIM": bucket, "CYCLE": k,
                                  "EXEC_TIME": exec_us if rt else 0, "LATENCY": latency_us if rt else 0})
         self._send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),

@@ -53,7 +53,8 @@ _STATE = {n: dbc.enum_value("STATUS_PLANT", "PLANT_STATE", n)
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
 _REALTIME: Final = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
 _NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
-_CYCLE_MOD: Final = 1 << 16
+_CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
+_TAG_MOD: Final = dbc.counter_modulus("TRUTH_2", "CYCLE_TAG")
 
 
 class _Abort(Exception):
@@ -258,7 +259,7 @@ class PlantNode:
 
     def _send_truth(self, k: int, x: np.ndarray, dc_applied: float) -> None:
         s = x[0]
-        tag = k & 0x0F
+        tag = k % _TAG_MOD
         aw = self.wind.alpha_w(k * self.T)
         q = [float(s[Q0 + i]) for i in range(7)]
         self._send("TRUTH_1", {"CYCLE": k % _CYCLE_MOD, "SIM_TIME": round(k * self.T * 1e6) / 1e6})

@@ -674,3 +674,38 @@ def test_config_rejects_empty_names() -> None:
         config.BusConfig(interface=" ")
     with pytest.raises(ValueError):
         config.BusConfig(channel="")
+
+
+# ---------------------------------------------------------------------------- facts from the DBC
+
+
+def test_cycle_and_tag_moduli_come_from_the_dbc_signal_lengths() -> None:
+    cycle_signals = [
+        (name, sig) for name in dbc.frame_names() for sig in dbc.message(name).signals
+        if sig.name in ("CYCLE", "CYCLE_ECHO")
+    ]
+    assert cycle_signals
+    for name, sig in cycle_signals:
+        assert dbc.counter_modulus(name, sig.name) == 1 << sig.length == 65536, name
+    for set_name in ("FSW_TLM", "TRUTH"):
+        for name in dbc.cycle_set_frames(set_name)[1:]:
+            assert dbc.counter_modulus(name, "CYCLE_TAG") == 1 << dbc.signal(name, "CYCLE_TAG").length == 16
+    with pytest.raises(ValueError, match="not an unsigned integer counter"):
+        dbc.counter_modulus("ACT_CMD", "DELTA_C")
+
+
+def test_the_assembler_tags_cycles_modulo_the_dbc_tag_width() -> None:
+    modulus = dbc.counter_modulus("TRUTH_2", "CYCLE_TAG")
+    rx, asm = dbc.Receiver(), dbc.CycleAssembler("TRUTH")
+    frames = _set_frames("TRUTH", 65535)
+    done = [asm.add(rx.check(m)) for m in frames.values()][-1]
+    assert done is not None and done.cycle == 65535
+    assert frames["TRUTH_2"].data[1] >> 4 == 65535 % modulus
+
+
+def test_frame_check_extends_the_e2e_status_without_repeating_it() -> None:
+    e2e_names = [s.name for s in dbc.e2e.E2EStatus]
+    assert [c.name for c in dbc.FrameCheck][: len(e2e_names)] == e2e_names
+    for status in dbc.e2e.E2EStatus:
+        assert dbc.FrameCheck[status.name].value == status.value
+    assert {c.name for c in dbc.FrameCheck} - set(e2e_names) == {"WRONG_DLC", "UNKNOWN_ID", "IGNORED"}

@@ -1,0 +1,259 @@
+"""The receive side: check every CAN frame, count faults, assemble cycle sets.
+
+``Receiver(node).check(msg)`` classifies one frame (:class:`FrameCheck`) and decodes it when its
+data may be used; :class:`CycleAssembler` merges the frames of one cycle set once all of them
+arrived for the same cycle.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Final
+
+import can
+
+from bus_defs import e2e
+from bus_defs.codec import Value, decode
+from bus_defs.database import (
+    COUNTER_SIGNAL,
+    CRC_SIGNAL,
+    CYCLE_SIGNAL,
+    CYCLE_TAG_SIGNAL,
+    FRAME_LENGTH,
+    counter_modulus,
+    cycle_set_frames,
+    frame_info,
+    load_db,
+    lookup_id,
+)
+
+__all__ = ["CycleAssembler", "CycleSet", "FaultCounters", "FrameCheck", "Received", "Receiver"]
+
+_FAULTS_FRAME: Final = "FAULTS_FSW"
+
+#: What :meth:`Receiver.check` found in one received CAN frame: every :class:`bus_defs.e2e.E2EStatus`
+#: (``OK``, ``LOST``, ``REPEATED``, ``CRC_ERROR``, same names and values) plus the outcomes that
+#: happen before any E2E check:
+#:
+#: * ``WRONG_DLC`` — known identifier but not 8 data bytes (also a remote or CAN FD frame); no data;
+#: * ``UNKNOWN_ID`` — identifier not in the DBC, or an extended (29-bit) identifier; no data;
+#: * ``IGNORED`` — a known frame this node does not receive, or an error frame: not counted.
+#:
+#: An unprotected frame (no ``E2EDataID``) of the right length is ``OK``.
+FrameCheck = enum.Enum(  # type: ignore[misc]
+    "FrameCheck",
+    [(s.name, s.value) for s in e2e.E2EStatus]
+    + [("WRONG_DLC", "wrong_dlc"), ("UNKNOWN_ID", "unknown_id"), ("IGNORED", "ignored")],
+    module=__name__,
+)
+_ACCEPTED: Final = frozenset(FrameCheck[s.name] for s in e2e.E2EStatus if e2e.E2EResult(s, 0).accepted)
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One received frame after checking.
+
+    :ivar status: the check result.
+    :ivar frame_id: the CAN identifier as received.
+    :ivar name: the frame name (``None`` for an unknown identifier).
+    :ivar values: decoded signals (``None`` when there is no trustworthy data); for
+        :attr:`FrameCheck.REPEATED` the repeated content is given for logging only.
+    :ivar lost: frames missing before this one.
+    :ivar timestamp: the receive timestamp of the CAN frame (python-can, seconds).
+    :ivar payload: the 8 data bytes when ``values`` is given (for check values over a payload).
+    """
+
+    status: FrameCheck
+    frame_id: int
+    name: str | None = None
+    values: Mapping[str, Value] | None = None
+    lost: int = 0
+    timestamp: float = 0.0
+    payload: bytes = b""
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the frame's values may be used (status OK or LOST)."""
+        return self.status in _ACCEPTED
+
+
+@dataclass(slots=True)
+class FaultCounters:
+    """Receive-side fault counters of one node (unbounded here; saturated on the wire).
+
+    ``stale`` is the node's to count (only it knows its timeouts); the others are counted by
+    :class:`Receiver`.
+    """
+
+    lost: int = 0
+    stale: int = 0
+    crc: int = 0
+    counter: int = 0
+    unknown_id: int = 0
+    wrong_dlc: int = 0
+
+    def as_signals(self) -> dict[str, int]:
+        """The counters as the signals of a ``FAULTS_<node>`` frame, saturated at their field's
+        largest value (255 for the DBC's 8-bit fields)."""
+        raw = {
+            "LOST": self.lost,
+            "STALE": self.stale,
+            "CRC_ERR": self.crc,
+            "CTR_ERR": self.counter,
+            "UNKNOWN_ID": self.unknown_id,
+            "WRONG_DLC": self.wrong_dlc,
+        }
+        return {k: min(v, counter_modulus(_FAULTS_FRAME, k) - 1) for k, v in raw.items()}
+
+
+_E2E_FAULT: Final = {e2e.E2EStatus.REPEATED: "counter", e2e.E2EStatus.LOST: "counter"}
+
+
+class Receiver:
+    """Receiver side: classify every received CAN frame and count faults.
+
+    :param node: the DBC node this receiver belongs to (``PLANT``, ``FSW``, ``TUNER``,
+        ``RECORDER``); frames not addressed to it are :attr:`FrameCheck.IGNORED`. ``None``
+        checks every frame.
+    """
+
+    def __init__(self, node: str | None = None) -> None:
+        nodes = {n.name for n in load_db().nodes}
+        if node is not None and node not in nodes:
+            raise ValueError(f"unknown node {node!r}; nodes: {', '.join(sorted(nodes))}")
+        self.node = node
+        self.faults = FaultCounters()
+        self._checker = e2e.CounterChecker()
+
+    def check(self, msg: can.Message) -> Received:
+        """Check one frame from ``bus.recv()``; never raises for bad input."""
+        fid = int(msg.arbitration_id)
+        stamp = float(msg.timestamp)
+        if msg.is_error_frame:
+            return Received(FrameCheck.IGNORED, fid, timestamp=stamp)
+        name = None if msg.is_extended_id else lookup_id(fid)
+        if name is None:
+            self.faults.unknown_id += 1
+            return Received(FrameCheck.UNKNOWN_ID, fid, timestamp=stamp)
+        frame = frame_info(name)
+        if self.node is not None and self.node not in frame.message.receivers:
+            return Received(FrameCheck.IGNORED, fid, name, timestamp=stamp)
+        data = bytes(msg.data)
+        if msg.is_remote_frame or msg.is_fd or len(data) != FRAME_LENGTH:
+            self.faults.wrong_dlc += 1
+            return Received(FrameCheck.WRONG_DLC, fid, name, timestamp=stamp)
+        status, lost = FrameCheck.OK, 0
+        if frame.data_id is not None:
+            result = self._checker.check(fid, data, frame.data_id)
+            status, lost = FrameCheck[result.status.name], result.lost
+            if result.status is e2e.E2EStatus.CRC_ERROR:
+                self.faults.crc += 1
+                return Received(status, fid, name, timestamp=stamp)
+            if result.status in _E2E_FAULT:
+                self.faults.counter += 1
+            self.faults.lost += lost
+        return Received(status, fid, name, decode(name, data), lost, stamp, data)
+
+    def reset(self) -> None:
+        """Forget every frame's counter history (the fault counters are kept)."""
+        self._checker.reset()
+
+
+# ------------------------------------------------------------------------------------ cycle sets
+
+
+@dataclass(frozen=True, slots=True)
+class CycleSet:
+    """All frames of one cycle set for one cycle, merged.
+
+    :ivar cycle: the cycle counter k (modulo :func:`bus_defs.database.counter_modulus` of ``CYCLE``).
+    :ivar values: every signal of the set's frames except the E2E fields and ``CYCLE_TAG``.
+    :ivar timestamp: receive time of the frame that completed the set.
+    """
+
+    cycle: int
+    values: Mapping[str, Value]
+    timestamp: float = 0.0
+
+
+@dataclass(slots=True)
+class _Pending:
+    cycle: int | None = None
+    frames: dict[str, Mapping[str, Value]] = field(default_factory=dict)
+    tags: dict[str, int] = field(default_factory=dict)
+
+
+class CycleAssembler:
+    """Collect the frames of one cycle set and hand out each cycle once it is complete.
+
+    A set is complete when every frame of the set has been accepted for the same cycle k: frames
+    that carry ``CYCLE`` must carry k, frames that carry ``CYCLE_TAG`` must carry k modulo the
+    tag's modulus (16 for its 4 DBC bits). A frame of another cycle abandons the incomplete set
+    (counted in :attr:`incomplete`).
+
+    :param set_name: ``SENSORS``, ``FSW_TLM`` or ``TRUTH``.
+    """
+
+    def __init__(self, set_name: str) -> None:
+        self.frames = cycle_set_frames(set_name)
+        self.set_name = set_name
+        #: Sets abandoned before they were complete.
+        self.incomplete = 0
+        self._pending = _Pending()
+        self._tag_modulus = self._check_layout()
+
+    def _check_layout(self) -> int:
+        """Check the set's frames can be merged; return the modulus of its tags."""
+        seen: dict[str, str] = {}
+        moduli = set()
+        for name in self.frames:
+            signals = frame_info(name).signals
+            if CYCLE_SIGNAL not in signals and CYCLE_TAG_SIGNAL not in signals:
+                raise ValueError(f"{name} has neither {CYCLE_SIGNAL} nor {CYCLE_TAG_SIGNAL}")
+            if CYCLE_TAG_SIGNAL in signals:
+                moduli.add(counter_modulus(name, CYCLE_TAG_SIGNAL))
+            for sig in signals - {CRC_SIGNAL, COUNTER_SIGNAL, CYCLE_SIGNAL, CYCLE_TAG_SIGNAL}:
+                if sig in seen:
+                    raise ValueError(f"signal {sig} is in both {seen[sig]} and {name}")
+                seen[sig] = name
+        if not any(CYCLE_SIGNAL in frame_info(n).signals for n in self.frames):
+            raise ValueError(f"cycle set {self.set_name} has no frame carrying {CYCLE_SIGNAL}")
+        if len(moduli) > 1:
+            raise ValueError(f"cycle set {self.set_name}: {CYCLE_TAG_SIGNAL} widths differ")
+        header = next(n for n in self.frames if CYCLE_SIGNAL in frame_info(n).signals)
+        return moduli.pop() if moduli else counter_modulus(header, CYCLE_SIGNAL)
+
+    def _abandon(self) -> None:
+        if self._pending.frames:
+            self.incomplete += 1
+        self._pending = _Pending()
+
+    def add(self, received: Received) -> CycleSet | None:
+        """Offer a checked frame; return the merged set when this frame completes a cycle."""
+        if not received.accepted or received.name not in self.frames or received.values is None:
+            return None
+        values = received.values
+        cycle = int(values[CYCLE_SIGNAL]) if CYCLE_SIGNAL in values else None
+        tag = cycle % self._tag_modulus if cycle is not None else int(values[CYCLE_TAG_SIGNAL])
+        pending = self._pending
+        same_tag = all(t == tag for t in pending.tags.values())
+        same_cycle = cycle is None or pending.cycle is None or pending.cycle == cycle
+        if not (same_tag and same_cycle):
+            self._abandon()
+            pending = self._pending
+        if cycle is not None:
+            pending.cycle = cycle
+        pending.frames[received.name] = values
+        pending.tags[received.name] = tag
+        if pending.cycle is None or len(pending.frames) < len(self.frames):
+            return None
+        merged: dict[str, Value] = {}
+        for name in self.frames:
+            for sig, value in pending.frames[name].items():
+                if sig not in (CRC_SIGNAL, COUNTER_SIGNAL, CYCLE_TAG_SIGNAL):
+                    merged[sig] = value
+        done = CycleSet(pending.cycle, merged, received.timestamp)
+        self._pending = _Pending()
+        return done
