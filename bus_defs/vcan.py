@@ -3,7 +3,7 @@
 Every bus process opens ``can.Bus(interface="socketcan", channel="vcan0")``. Where the host
 kernel has SocketCAN (and we may create links) the bus is a host ``vcan`` link. On a kernel
 without CAN the same command runs, unchanged, inside a User-Mode Linux guest whose root is the
-host's ``/`` (see :mod:`bus_defs._uml`): same files, same virtual environment, same output;
+host's ``/`` (see :mod:`bus_defs.uml`): same files, same virtual environment, same output;
 the only visible difference is one log line on the ``bus_defs.vcan`` logger.
 
 Public API:
@@ -31,8 +31,8 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from bus_defs import _uml
-from bus_defs._uml import EXIT_TIMEOUT, VcanError
+from bus_defs import uml
+from bus_defs.uml import EXIT_TIMEOUT, VcanError
 
 __all__ = [
     "EXIT_TIMEOUT",
@@ -140,7 +140,7 @@ def ensure_vcan(channel: str = "vcan0") -> None:
     Idempotent. Raises :class:`VcanError` where the host cannot (no SocketCAN, no vcan driver,
     or no permission to create links); :func:`run_on_vcan` then uses the UML guest instead.
     """
-    _uml.check_channel(channel)
+    uml.check_channel(channel)
     if _link_exists(channel):
         if not _link_is_can(channel):
             raise VcanError(f"network interface {channel} exists but is not a CAN interface")
@@ -170,7 +170,7 @@ def ensure_vcan(channel: str = "vcan0") -> None:
 
 def remove_vcan(channel: str = "vcan0") -> bool:
     """Delete the host vcan link ``channel``; False if there was none. Raises :class:`VcanError`."""
-    _uml.check_channel(channel)
+    uml.check_channel(channel)
     if not _link_exists(channel):
         return False
     if not _link_is_can(channel):
@@ -185,7 +185,7 @@ def remove_vcan(channel: str = "vcan0") -> bool:
 
 
 def _in_guest(channel: str) -> bool:
-    return os.environ.get(_uml.GUEST_ENV_MARKER) == channel and _link_is_can(channel)
+    return os.environ.get(uml.GUEST_ENV_MARKER) == channel and _link_is_can(channel)
 
 
 def _mode(channel: str) -> str:
@@ -266,7 +266,7 @@ def run_on_vcan(
     """
     if isinstance(argv, (str, bytes)) or not argv or not all(isinstance(a, str) for a in argv):
         raise VcanError(f"give the command as a non-empty list of strings, not {argv!r}")
-    _uml.check_channel(channel)
+    uml.check_channel(channel)
     if timeout is not None and not timeout > 0:
         raise VcanError(f"timeout must be a positive number of seconds, not {timeout!r}")
     folder = os.path.abspath(os.fspath(cwd) if cwd is not None else os.getcwd())
@@ -280,7 +280,7 @@ def run_on_vcan(
         log.log(level, "vcan: using the host kernel's %s (native SocketCAN)", channel)
         return _run_native(argv, cwd=folder, env=environment, timeout=timeout)
 
-    kernel = _uml.prepare()  # fail before the log line if a guest cannot run here
+    kernel = uml.prepare()  # fail before the log line if a guest cannot run here
     why = (
         "host kernel has no vcan"
         if os.environ.get(_MODE_VAR, "auto").lower() != "uml"
@@ -296,7 +296,7 @@ def run_on_vcan(
             EXIT_TIMEOUT,
         )
 
-    return _uml.run_in_guest(
+    return uml.run_in_guest(
         argv, channel=channel, cwd=folder, env=environment, timeout=timeout, on_timeout=timed_out
     )
 
@@ -346,11 +346,11 @@ def _status(channel: str) -> int:
                 f"vcan: native SocketCAN ({where}); {channel} does not exist yet (`acldt vcan up` creates it)"
             )
         return 0
-    uml = _uml.prepare()
+    guest_kernel = uml.prepare()
     print(
         f"vcan: the host kernel ({kernel}) has no vcan; bus commands run inside a User-Mode Linux guest "
-        f"(linux.uml {uml.version}, modules: {' '.join(name for name, _ in uml.modules)})"
-        + ("; with the XSTATE shim for this CPU's AMX state" if _uml.cpu_needs_shim() else "")
+        f"(linux.uml {guest_kernel.version}, modules: {' '.join(name for name, _ in guest_kernel.modules)})"
+        + ("; with the XSTATE shim for this CPU's AMX state" if uml.cpu_needs_shim() else "")
     )
     print(_HOW_TO_USE_GUEST)
     return 0
@@ -423,7 +423,7 @@ def vcan_main(argv: list[str] | None = None) -> int:
     if not logging.getLogger().handlers and not log.handlers:
         logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
-        _uml.check_channel(args.channel)
+        uml.check_channel(args.channel)
         if args.action == "status":
             return _status(args.channel)
         if args.action == "up":

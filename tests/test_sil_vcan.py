@@ -16,13 +16,13 @@ import pytest
 
 from acldt_opt.cases import case_plant, fsw_table, get_case
 from acldt_opt.transient import TransientConfig, simulate
-from bus_defs import _uml, dbc, vcan
+from bus_defs import dbc, uml, vcan
 from bus_defs.vcan import run_on_vcan
 from plant_sim.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = Path(__file__).resolve().parent / "sil_driver.py"
-BUS_AVAILABLE = vcan.native_vcan_available() or _uml.uml_available()
+BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 400  # whole guest run; generous for a loaded shared machine

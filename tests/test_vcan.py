@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
-from bus_defs import _uml, vcan
+from bus_defs import uml, vcan
 from bus_defs.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan, vcan_main
 
-BUS_AVAILABLE = vcan.native_vcan_available() or _uml.uml_available()
+BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 needs_bus = pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
 
 
@@ -266,7 +266,7 @@ def test_missing_linux_uml_names_the_package(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setenv("BUS_DEFS_VCAN", "uml")
-    monkeypatch.setattr(_uml, "_find_binary", lambda: None)
+    monkeypatch.setattr(uml.kernel, "find_binary", lambda: None)
     with pytest.raises(VcanError, match="user-mode-linux"):
         run_on_vcan(["true"])
     assert vcan_main(["status"]) == 1
@@ -324,14 +324,14 @@ def test_ensure_vcan_explains_the_fallback_where_the_host_has_no_vcan() -> None:
 
 
 def test_init_script_is_valid_shell_for_awkward_input(tmp_path: Path) -> None:
-    kernel = _uml.UmlKernel(
+    kernel = uml.UmlKernel(
         binary=Path("/usr/bin/linux.uml"),
         version="6.1.176",
         module_dir=Path("/usr/lib/uml/modules/6.1.176"),
         modules=(("can", Path("/m/can.ko")), ("vcan", Path("/m/vcan.ko"))),
     )
     for interactive in (False, True):
-        script = _uml._init_script(
+        script = uml.init_script(
             kernel=kernel,
             channel="vcan0",
             argv=["a=b", "it's", "$(rm -rf /)", "\n"],
@@ -346,3 +346,17 @@ def test_init_script_is_valid_shell_for_awkward_input(tmp_path: Path) -> None:
         path.write_text(script)
         assert subprocess.run(["sh", "-n", str(path)], check=False, capture_output=True).returncode == 0
         assert "'$(rm -rf /)'" in script and "'X='\"'\"'; halt -f; '\"'\"''" in script
+
+
+def test_uml_package_data_ships_with_the_package() -> None:
+    import tomllib
+
+    root = Path(__file__).resolve().parent.parent
+    data = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))
+    declared = data["tool"]["setuptools"]["package-data"]["bus_defs"]
+    for name in ("uml/shim.c", "uml/init.sh"):
+        assert name in declared, f"{name} must be package data of bus_defs"
+        assert (root / "bus_defs" / name).is_file()
+    assert "PTRACE_SETREGSET" in uml.shim_source()
+    template = uml.init_template()
+    assert template.startswith("#!/bin/sh") and "@LAUNCH@" in template

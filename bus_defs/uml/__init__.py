@@ -1,0 +1,48 @@
+"""The User-Mode Linux fallback behind :func:`bus_defs.vcan.run_on_vcan`.
+
+Where the host kernel has no SocketCAN, a command that needs a vcan bus runs inside a User-Mode
+Linux guest (Debian's ``linux.uml``) whose root is the host's ``/``. Modules:
+
+* :mod:`bus_defs.uml.kernel` — finding ``linux.uml``, its CAN modules and the host tools;
+* :mod:`bus_defs.uml.shim` — the AMX XSTATE ``LD_PRELOAD`` shim, built from ``shim.c``;
+* :mod:`bus_defs.uml.script` — the guest's init, filled in from ``init.sh``;
+* :mod:`bus_defs.uml.guest` — booting the guest, relaying its consoles, its exit status.
+
+``shim.c`` and ``init.sh`` are package data files of this sub-package.
+"""
+
+from __future__ import annotations
+
+from bus_defs.uml.guest import DEFAULT_MEM, GUEST_ENV_MARKER, prepare, run_in_guest
+from bus_defs.uml.kernel import (
+    EXIT_TIMEOUT,
+    UML_PACKAGE,
+    UmlKernel,
+    VcanError,
+    check_channel,
+    check_guest_tools,
+    find_uml,
+    uml_available,
+)
+from bus_defs.uml.script import init_script, init_template
+from bus_defs.uml.shim import cpu_needs_shim, shim_source, xstate_shim
+
+__all__ = [
+    "DEFAULT_MEM",
+    "EXIT_TIMEOUT",
+    "GUEST_ENV_MARKER",
+    "UML_PACKAGE",
+    "UmlKernel",
+    "VcanError",
+    "check_channel",
+    "check_guest_tools",
+    "cpu_needs_shim",
+    "find_uml",
+    "init_script",
+    "init_template",
+    "prepare",
+    "run_in_guest",
+    "shim_source",
+    "uml_available",
+    "xstate_shim",
+]

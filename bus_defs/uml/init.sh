@@ -1,0 +1,43 @@
+#!/bin/sh
+# bus_defs: init of a User-Mode Linux guest with a vcan bus (generated from bus_defs/uml/init.sh;
+# deleted after the run). @NAME@ placeholders are filled in, shell-quoted, by bus_defs.uml.script.
+PATH=@SETUP_PATH@
+export PATH
+halt_now() {
+    sync
+    halt -f >/dev/null 2>&1 || poweroff -f >/dev/null 2>&1 ||
+        @PYTHON@ -c 'import ctypes; ctypes.CDLL(None).reboot(0x4321FEDC)' >/dev/null 2>&1 ||
+        echo o >/proc/sysrq-trigger
+    while :; do sleep 60; done
+}
+fail() {
+    echo "$1" >@FAILED@
+    halt_now
+}
+exec >>@SETUP_LOG@ 2>&1
+mount -t proc proc /proc || fail 'mounting /proc'
+mount -t sysfs sysfs /sys || fail 'mounting /sys'
+# /dev is the guest's own devtmpfs; only then may we add mount points under it.
+devtmpfs=
+while read -r fs dir _; do [ "$fs $dir" = "devtmpfs /dev" ] && devtmpfs=yes; done </proc/mounts
+if [ -n "$devtmpfs" ] || mount -t devtmpfs devtmpfs /dev; then
+    mkdir -p /dev/pts /dev/shm
+    mount -t devpts -o ptmxmode=0666 devpts /dev/pts
+    mount -t tmpfs -o mode=1777 tmpfs /dev/shm
+else
+    fail 'mounting the guest /dev'
+fi
+@TTY_SETUP@
+# One modprobe (module root: a symlink farm in our folder) is much faster than six insmods.
+if ! modprobe -q -d @MODROOT@ -S @KERNEL_VERSION@ -a @MODULE_NAMES@; then
+@INSMODS@
+fi
+ip link set lo up
+ip link add dev @CHANNEL@ type vcan || fail @FAIL_ADD@
+ip link set up @CHANNEL@ || fail @FAIL_UP@
+cd @CWD@ || fail @FAIL_CD@
+@LAUNCH@
+rc=$?
+@DRAIN@
+echo "$rc" >@STATUS@
+halt_now
