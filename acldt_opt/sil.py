@@ -235,12 +235,12 @@ class TunerClient:
     def sim_ctrl(self, cmd: str, *, mode: str = "lockstep", case: int = 1, point: str = "custom",
                  noise: bool = True, seed: int = 1) -> None:
         self._send("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
-                                "POINT": _POINTS[point], "CASE": case, "CONDITION": 0, "SEED": seed})
+                                "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
         """SIM_CTRL RESET and wait for the plant to echo READY with what was loaded."""
         self.sim_ctrl("RESET", mode=mode, case=case, point=point, noise=noise, seed=seed)
-        got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_PLANT" and int(g.values["CASE"]) == case  # type: ignore[index]
+        got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_PLANT" and int(g.values["CASE_NUM"]) == case  # type: ignore[index]
                          and int(g.values["PLANT_STATE"]) in (_READY, _PLANT_FAULT))  # type: ignore[index]
         if got is None:
             raise SilError(f"the plant did not report READY within {timeout:g} s of RESET")
@@ -258,10 +258,10 @@ class TunerClient:
         self.sim_ctrl("START", mode=mode)
         end = start + total_timeout
         progress = start + progress_timeout
-        result1: dict | None = None
+        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it
         valid, reason, max_alpha, cycles = False, "", None, 0
         while True:
-            got = self._pump(min(progress, end), lambda g: g.name in ("TRUTH_1", "SIM_RESULT_1", "SIM_RESULT_2",
+            got = self._pump(min(progress, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
                                                                       "STATUS_FSW"))
             now = self.clock()
             if got is None:
@@ -275,13 +275,14 @@ class TunerClient:
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
                 reason = "flight software in FAULT"
                 break
-            elif got.name == "SIM_RESULT_1":
-                result1 = dict(v)
-            elif got.name == "SIM_RESULT_2" and result1 is not None and int(v["CYCLES"]) == int(result1["CYCLES"]):
-                cycles = int(result1["CYCLES"])
-                max_alpha = dbc.float64_from_words(int(result1["MAX_ALPHA_HI"]), int(v["MAX_ALPHA_LO"]))
-                valid = bool(result1["VALID"])
-                state = dbc.enum_label("SIM_RESULT_1", "PLANT_STATE", int(result1["PLANT_STATE"]))
+            elif (pair := result.add(got)) is not None:
+                cycles = int(pair.check["CYCLES"])
+                state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(pair.check["PLANT_STATE"]))
+                if not pair.verified:
+                    reason = "SIM_MAX_ALPHA missing or does not match SIM_RESULT.MAX_ALPHA_CRC"
+                    break
+                max_alpha = float(pair.value["MAX_ALPHA"])  # type: ignore[index]
+                valid = bool(pair.check["VALID"])
                 reason = "completed" if valid else f"plant reports the run invalid ({state})"
                 break
         wall = self.clock() - start

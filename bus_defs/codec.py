@@ -2,8 +2,8 @@
 
 One rounding rule everywhere: a scaled value goes to the nearest LSB, ties to even (Python's
 :func:`round`, as cantools' encoder does; :func:`wire_value` reproduces it with ``numpy.rint``).
-Encoding is strict: a missing signal or a value outside the DBC ``[min|max]`` raises
-:class:`EncodeError`. Enumerations decode to their integer (encoding accepts the label too).
+Encoding is strict: a missing signal, a value outside the DBC ``[min|max]`` or a number an
+enumeration does not list raises :class:`EncodeError`. Enumerations decode to their integer (encoding accepts the label too).
 """
 
 from __future__ import annotations
@@ -29,8 +29,6 @@ __all__ = [
     "can_message",
     "decode",
     "encode",
-    "float64_from_words",
-    "float64_words",
     "param_table_crc",
     "payload_crc32",
     "wire_value",
@@ -68,6 +66,14 @@ def _saturated(msg: Message, values: Mapping[str, object]) -> dict[str, object]:
     return out
 
 
+def _check_enums(name: str, enums: Mapping[str, frozenset[int]], data: Mapping[str, object]) -> None:
+    """A number given for an enumeration must be one its value table lists (labels cantools checks)."""
+    for sig, allowed in enums.items():
+        value = data.get(sig)
+        if isinstance(value, int | float) and not isinstance(value, bool) and value not in allowed:
+            raise EncodeError(f"{name}: {sig} = {value!r} is not in its value table {sorted(allowed)}")
+
+
 def encode(
     name: str,
     values: Mapping[str, object],
@@ -82,7 +88,8 @@ def encode(
     :param values: every signal of the frame except ``E2E_CRC``/``E2E_CTR`` (filled in here);
         physical values, or labels for enumerations.
     :param counter: the E2E sequence counter (modulo 16); ignored for unprotected frames.
-    :param strict: check that exactly the frame's signals are given and within ``[min|max]``.
+    :param strict: check that exactly the frame's signals are given, within ``[min|max]`` and, for
+        enumerations, listed in the value table.
         Only test drivers that forge bad frames turn this off.
     :param saturate: clamp out-of-range numbers to ``[min|max]`` first (for telemetry that may
         legitimately leave its range, e.g. truth of a diverging run). NaN is never clamped.
@@ -99,6 +106,8 @@ def encode(
         data[COUNTER_SIGNAL] = counter % e2e.COUNTER_MODULO
     if saturate:
         data = _saturated(msg, data)
+    if strict:
+        _check_enums(name, frame.enums, data)
     try:
         payload = msg.encode(data, strict=strict)  # type: ignore[arg-type]
     except EncodeError as exc:
@@ -141,18 +150,6 @@ class Encoder:
     def message(self, name: str, values: Mapping[str, object], *, saturate: bool = False) -> can.Message:
         """Encode frame ``name`` and wrap it as a :class:`can.Message` ready for ``bus.send``."""
         return can_message(name, self.encode(name, values, saturate=saturate))
-
-
-def float64_words(value: float) -> tuple[int, int]:
-    """A binary64 value as its (upper, lower) 32-bit halves, for two 32-bit unsigned signals."""
-    (bits,) = struct.unpack("<Q", struct.pack("<d", float(value)))
-    return bits >> 32, bits & 0xFFFFFFFF
-
-
-def float64_from_words(upper: int, lower: int) -> float:
-    """The binary64 value whose bits are ``upper`` (63..32) and ``lower`` (31..0)."""
-    (value,) = struct.unpack("<d", struct.pack("<Q", (int(upper) << 32) | int(lower)))
-    return float(value)
 
 
 def payload_crc32(payload: bytes) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
@@ -82,17 +83,24 @@ class FrameInfo:
     :ivar message: the cantools message.
     :ivar data_id: the E2E data ID, ``None`` for an unprotected frame.
     :ivar signals: the names of the frame's signals.
+    :ivar enums: the raw values each enumerated signal (one with a ``VAL_`` table) may take.
     """
 
     message: Message
     data_id: int | None
     signals: frozenset[str]
+    enums: Mapping[str, frozenset[int]]
 
 
 @functools.cache
 def _frames() -> dict[str, FrameInfo]:
     return {
-        msg.name: FrameInfo(msg, e2e.data_id_of(msg), frozenset(s.name for s in msg.signals))
+        msg.name: FrameInfo(
+            msg,
+            e2e.data_id_of(msg),
+            frozenset(s.name for s in msg.signals),
+            {s.name: frozenset(int(v) for v in s.choices) for s in msg.signals if s.choices},
+        )
         for msg in load_db().messages
     }
 

@@ -9,7 +9,8 @@ re-exports the public names of
 * :mod:`bus_defs.codec` — encode/decode by name with E2E applied, the one rounding rule
   (:func:`wire_value`), :class:`Encoder`, CRC-32 check values;
 * :mod:`bus_defs.receive` — :class:`Receiver`, :class:`FaultCounters`, :class:`FrameCheck`,
-  :class:`CycleAssembler`.
+  :class:`CycleAssembler`, :class:`CheckedPair` (a value frame vouched for by a
+  protected one).
 
 Sending::
 
@@ -37,8 +38,6 @@ from bus_defs.codec import (
     can_message,
     decode,
     encode,
-    float64_from_words,
-    float64_words,
     param_table_crc,
     payload_crc32,
     wire_value,
@@ -64,10 +63,20 @@ from bus_defs.database import (
     signal_lsb,
     worst_case_frame_bits,
 )
-from bus_defs.receive import CycleAssembler, CycleSet, FaultCounters, FrameCheck, Received, Receiver
+from bus_defs.receive import (
+    CheckedPair,
+    CycleAssembler,
+    CycleSet,
+    FaultCounters,
+    FrameCheck,
+    PairResult,
+    Received,
+    Receiver,
+)
 
 __all__ = [
     "DBC_PATH",
+    "CheckedPair",
     "CycleAssembler",
     "CycleSet",
     "DecodeError",
@@ -75,6 +84,7 @@ __all__ = [
     "Encoder",
     "FaultCounters",
     "FrameCheck",
+    "PairResult",
     "Received",
     "Receiver",
     "Value",
@@ -86,8 +96,6 @@ __all__ = [
     "decode",
     "e2e",
     "encode",
-    "float64_from_words",
-    "float64_words",
     "enum_label",
     "enum_value",
     "frame_id",

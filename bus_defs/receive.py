@@ -15,7 +15,7 @@ from typing import Final
 import can
 
 from bus_defs import e2e
-from bus_defs.codec import Value, decode
+from bus_defs.codec import Value, decode, payload_crc32
 from bus_defs.database import (
     COUNTER_SIGNAL,
     CRC_SIGNAL,
@@ -29,7 +29,16 @@ from bus_defs.database import (
     lookup_id,
 )
 
-__all__ = ["CycleAssembler", "CycleSet", "FaultCounters", "FrameCheck", "Received", "Receiver"]
+__all__ = [
+    "CheckedPair",
+    "CycleAssembler",
+    "CycleSet",
+    "FaultCounters",
+    "FrameCheck",
+    "PairResult",
+    "Received",
+    "Receiver",
+]
 
 _FAULTS_FRAME: Final = "FAULTS_FSW"
 
@@ -257,3 +266,75 @@ class CycleAssembler:
         done = CycleSet(pending.cycle, merged, received.timestamp)
         self._pending = _Pending()
         return done
+
+
+# ------------------------------------------------------------------------------------ checked pairs
+
+
+@dataclass(frozen=True, slots=True)
+class PairResult:
+    """A check frame and the value frame it vouches for.
+
+    :ivar check: the signals of the E2E-protected check frame (e.g. ``SIM_RESULT``).
+    :ivar value: the signals of the value frame (e.g. ``SIM_MAX_ALPHA``), or ``None`` when no value
+        frame matching the check value arrived: then the value must not be used.
+    """
+
+    check: Mapping[str, Value]
+    value: Mapping[str, Value] | None
+
+    @property
+    def verified(self) -> bool:
+        """Whether :attr:`value` is the one the sender vouched for."""
+        return self.value is not None
+
+
+class CheckedPair:
+    """Trust a frame without E2E header (it is all payload, e.g. a binary64) only when the
+    E2E-protected frame sent after it carries the CRC-32 of its 8 bytes.
+
+    ``add`` every checked frame; it returns a :class:`PairResult` when the check frame arrives.
+    A value frame whose bytes do not match the check value (corrupted, or left over from another
+    run) is refused and counted in :attr:`refused`; each value frame is used at most once.
+
+    :param value_frame: the unprotected frame (default ``SIM_MAX_ALPHA``).
+    :param check_frame: the protected frame that vouches for it (default ``SIM_RESULT``).
+    :param check_signal: the signal of ``check_frame`` holding :func:`bus_defs.codec.payload_crc32`
+        of the value frame's payload (default ``MAX_ALPHA_CRC``).
+    """
+
+    def __init__(
+        self,
+        value_frame: str = "SIM_MAX_ALPHA",
+        check_frame: str = "SIM_RESULT",
+        check_signal: str = "MAX_ALPHA_CRC",
+    ) -> None:
+        if frame_info(check_frame).data_id is None:
+            raise ValueError(f"{check_frame} must be E2E protected to vouch for {value_frame}")
+        if check_signal not in frame_info(check_frame).signals:
+            raise ValueError(f"{check_frame} has no signal {check_signal}")
+        frame_info(value_frame)  # must exist
+        self.value_frame, self.check_frame, self.check_signal = value_frame, check_frame, check_signal
+        #: Check frames whose value frame was missing or did not match.
+        self.refused = 0
+        self._value: Received | None = None
+
+    def reset(self) -> None:
+        """Forget a value frame not yet vouched for (e.g. at the start of a run)."""
+        self._value = None
+
+    def add(self, received: Received) -> PairResult | None:
+        """Offer a checked frame; return the pair when it is the (accepted) check frame."""
+        if not received.accepted or received.values is None:
+            return None
+        if received.name == self.value_frame:
+            self._value = received
+            return None
+        if received.name != self.check_frame:
+            return None
+        value, self._value = self._value, None
+        expected = int(received.values[self.check_signal])
+        if value is None or value.values is None or payload_crc32(value.payload) != expected:
+            self.refused += 1
+            return PairResult(received.values, None)
+        return PairResult(received.values, value.values)

@@ -190,7 +190,7 @@ class FswNode:
                 self._cycle(cycle_set)
         elif name == "SIM_CTRL":
             self._sim_ctrl(v)
-        elif name == "SIM_RESULT_1":
+        elif name == "SIM_RESULT":
             if self.mode == RUN:
                 self._end_run()
         elif name == "PARAM_SET":

@@ -8,7 +8,7 @@ configuration: :class:`PlantNode` takes any python-can bus. Requirements: docs/p
 Lockstep cycle k: [STATUS_PLANT, FAULTS_PLANT when k mod 10 = 0] → TRUTH_1..9 (state k) →
 SENSORS_IMU, SENSORS_NOZ (k) → wait for ACT_CMD with CYCLE_ECHO = k (timeout: run invalid) →
 integrate t_k → t_k+1 holding δc(k−1) for the computation delay, then δc(k) → Max |α| over the two
-5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_RESULT_1 → SIM_RESULT_2.
+5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_MAX_ALPHA → SIM_RESULT.
 
 Real time: cycle k starts at the absolute due time base + k·T (one base tick, no drift); the
 sensors go out at once, and the ACT_CMD echoing k must arrive within the frame deadline (80 % of T
@@ -148,12 +148,13 @@ class PlantNode:
                 self._send_result()  # the result again, on demand
 
     def _reset(self, v: dict) -> None:
-        self.run_info = RunRecord(case=int(v["CASE"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
+        self.run_info = RunRecord(case=int(v["CASE_NUM"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
                                   noise=int(v["NOISE"]), seed=int(v["SEED"]), sim_mode=int(v["SIM_MODE"]))
         self._cycle = 0
         if self.run_info.condition != _NOMINAL:
             log.error("plant: condition %d not available (this plant flies %s only)",
                       self.run_info.condition, self.pm.condition.name)
+            self.run_info = RunRecord()  # nothing loaded (CASE_NUM 0); the DBC lists no such condition
             self.state = _STATE["FAULT"]
         else:
             self.state = _STATE["READY"]
@@ -249,13 +250,17 @@ class PlantNode:
 
     # ------------------------------------------------------------------ frames out
 
-    def _send(self, name: str, values: dict) -> None:
+    def _send(self, name: str, values: dict) -> bytes | None:
+        """Send frame ``name``; return its payload (``None`` if it could not be encoded or sent)."""
         try:
-            self.bus.send(self.tx.message(name, values, saturate=True))
+            msg = self.tx.message(name, values, saturate=True)
+            self.bus.send(msg)
+            return bytes(msg.data)
         except dbc.EncodeError as exc:  # NaN state of a diverging run: no frame
             log.warning("plant: %s not sent: %s", name, exc)
         except can.CanError as exc:
             log.warning("plant: send %s failed: %s", name, exc)
+        return None
 
     def _send_truth(self, k: int, x: np.ndarray, dc_applied: float) -> None:
         s = x[0]
@@ -275,7 +280,7 @@ class PlantNode:
     def _heartbeat(self, now: float) -> None:
         info = self.run_info
         self._send("STATUS_PLANT", {"PLANT_STATE": self.state, "SIM_MODE": info.sim_mode, "NOISE": info.noise,
-                                    "POINT": info.point, "CASE": info.case, "CONDITION": info.condition,
+                                    "POINT": info.point, "CASE_NUM": info.case, "CONDITION": info.condition,
                                     "CYCLE": self._cycle % _CYCLE_MOD, "OVERRUNS": min(info.overruns, 255)})
         self._send("FAULTS_PLANT", self.rx.faults.as_signals())
         running = self.state == _STATE["RUNNING"]
@@ -283,11 +288,10 @@ class PlantNode:
 
     def _send_result(self) -> None:
         info = self.run_info
-        hi, lo = dbc.float64_words(info.max_alpha_rad)
-        cycles = min(info.cycles, 65535)
-        self._send("SIM_RESULT_1", {"VALID": int(info.valid), "PLANT_STATE": self.state, "CYCLES": cycles,
-                                    "MAX_ALPHA_HI": hi})
-        self._send("SIM_RESULT_2", {"CYCLES": cycles, "MAX_ALPHA_LO": lo})
+        value = self._send("SIM_MAX_ALPHA", {"MAX_ALPHA": info.max_alpha_rad})  # the binary64 as is
+        check = dbc.payload_crc32(value) if value is not None else 0  # no value frame: the tuner refuses
+        self._send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
+                                  "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
 
 
 # ---------------------------------------------------------------------- process entry point

@@ -11,6 +11,9 @@ import argparse
 import errno
 import math
 import re
+import shutil
+import subprocess
+import sys
 import struct
 import uuid
 import zlib
@@ -58,6 +61,7 @@ PHYSICAL_RANGES = [
     PhysicalRange("FSW_TLM_4", "JITTER", -10_000, 10_000, "± one period"),
     PhysicalRange("FSW_TLM_4", "OVERRUNS", 0, 6_000, "every cycle of a minute slipping"),
     PhysicalRange("FSW_TLM_4", "MAX_EXEC_TIME", 0, 20_000, "up to two periods"),
+    PhysicalRange("SIM_MAX_ALPHA", "MAX_ALPHA", 0.0, 0.35, "Max |α| of a run within the α envelope"),
     PhysicalRange("TRUTH_1", "SIM_TIME", 0.0, 3_600.0, "an hour of real time (≥ 60 s required)"),
     PhysicalRange("TRUTH_2", "ALPHA", -0.35, 0.35, "α envelope, 20° (spec ±0.35 rad)"),
     PhysicalRange("TRUTH_2", "ALPHA_W", -0.35, 0.35, "wind α envelope (the transient peaks at 1°)"),
@@ -77,8 +81,12 @@ PHYSICAL_RANGES = [
 
 #: Units of physical quantities: every signal with one of these must be in PHYSICAL_RANGES.
 PHYSICAL_UNITS = {"rad", "rad/s", "ft", "ft/s", "s", "us"}
-#: Units of bookkeeping signals (enumerations, flags, counters, identifiers, checks).
-BOOKKEEPING_UNITS = {"enum", "bool", "count", "cycle", "id", "crc", "mac", "param", "bits"}
+#: Bookkeeping signals (enumerations, flags, counters, identifiers, checks) have no unit.
+NO_UNIT = {None, ""}
+#: Parameter slots carry the unit of the flight software's table (tests/test_params_wire.py).
+PARAM_FRAME = "PARAM_SET"
+#: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
+UNPROTECTED = {"PARAM_COMMIT", "SIM_MAX_ALPHA"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -92,6 +100,9 @@ def _neutral_values(frame: str, param_index: int = 0) -> dict[str, object]:
         if sig.name in E2E_SIGNALS:
             continue
         if sig.multiplexer_ids is not None and param_index not in sig.multiplexer_ids:
+            continue
+        if sig.choices:
+            values[sig.name] = min(sig.choices)
             continue
         assert sig.minimum is not None and sig.maximum is not None, f"{frame}.{sig.name} has no range"
         values[sig.name] = min(max(0, sig.minimum), sig.maximum)
@@ -151,7 +162,7 @@ def test_every_node_but_the_recorder_sends_and_receives() -> None:
 
 
 PRIORITY_CLASSES = [
-    ("run control", ("SIM_CTRL", "SIM_RESULT_")),
+    ("run control", ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT")),
     ("sensor data", ("SENSORS_",)),
     ("actuator command", ("ACT_CMD",)),
     ("status", ("STATUS_", "FAULTS_")),
@@ -200,7 +211,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
         elif _cyclic_100ms(name):
             assert dbc.cycle_time(name) == 0.100, name
         else:
-            assert name in ("SIM_CTRL", "SIM_RESULT_1", "SIM_RESULT_2", "PARAM_SET", "PARAM_COMMIT", "PARAM_ACK"), name
+            assert name in ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT", "PARAM_SET", "PARAM_COMMIT", "PARAM_ACK"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 
@@ -218,7 +229,7 @@ def test_cycle_sets_group_the_multi_frame_10ms_data() -> None:
 
 def test_cyclic_and_control_frames_are_e2e_protected_in_profile2_layout() -> None:
     for name in dbc.frame_names():
-        if name == "PARAM_COMMIT":
+        if name in UNPROTECTED:
             assert not dbc.is_protected(name)
             continue
         assert dbc.is_protected(name), name
@@ -233,7 +244,12 @@ def test_cyclic_and_control_frames_are_e2e_protected_in_profile2_layout() -> Non
 def test_every_signal_has_a_unit_and_a_range_that_encodes() -> None:
     for name in dbc.frame_names():
         for sig in dbc.message(name).signals:
-            assert sig.unit in PHYSICAL_UNITS | BOOKKEEPING_UNITS, f"{name}.{sig.name} unit {sig.unit!r}"
+            if name != PARAM_FRAME:
+                assert sig.unit in PHYSICAL_UNITS | NO_UNIT, f"{name}.{sig.name} unit {sig.unit!r}"
+            if sig.choices and len(sig.choices) == 1:
+                # DBC [0|0] reads as "no range" (cantools: None); the value table bounds it
+                assert (sig.minimum, sig.maximum) == (None, None), f"{name}.{sig.name}: [0|0]"
+                continue
             assert sig.minimum is not None and sig.maximum is not None, f"{name}.{sig.name}"
             assert sig.minimum < sig.maximum, f"{name}.{sig.name}"
             if sig.name in E2E_SIGNALS or sig.is_multiplexer:
@@ -248,13 +264,15 @@ def test_every_signal_has_a_unit_and_a_range_that_encodes() -> None:
 def test_enumerations_have_value_tables_inside_their_range() -> None:
     for name in dbc.frame_names():
         for sig in dbc.message(name).signals:
-            if sig.unit == "enum":
-                assert sig.choices, f"{name}.{sig.name} needs a VAL_ table"
-                assert min(sig.choices) == sig.minimum and max(sig.choices) == sig.maximum, (
-                    f"{name}.{sig.name}"
-                )
-            else:
-                assert not sig.choices, f"{name}.{sig.name} has a value table but unit {sig.unit!r}"
+            if sig.choices:
+                assert sig.unit in NO_UNIT, f"{name}.{sig.name}: an enumeration has no unit"
+                assert sorted(sig.choices) == list(range(len(sig.choices))), f"{name}.{sig.name}: 0..n-1"
+                if len(sig.choices) > 1:
+                    assert min(sig.choices) == sig.minimum and max(sig.choices) == sig.maximum, (
+                        f"{name}.{sig.name}"
+                    )
+                with pytest.raises(dbc.EncodeError, match="value table"):
+                    dbc.encode(name, {**_neutral_values(name), sig.name: len(sig.choices)})
 
 
 def test_physical_ranges_cover_every_physical_signal() -> None:
@@ -263,7 +281,7 @@ def test_physical_ranges_cover_every_physical_signal() -> None:
         (name, sig.name)
         for name in dbc.frame_names()
         for sig in dbc.message(name).signals
-        if sig.unit in PHYSICAL_UNITS
+        if sig.unit in PHYSICAL_UNITS and name != PARAM_FRAME
     }
     assert physical - listed == set(), "physical signals without a documented range"
     for frame, signal in listed:
@@ -291,7 +309,8 @@ def test_reachable_values_encode_strictly_and_decode_within_half_an_lsb(rng: Phy
 @pytest.mark.parametrize("rng", PHYSICAL_RANGES, ids=lambda r: f"{r.frame}.{r.signal}")
 def test_one_lsb_past_the_dbc_range_is_an_encode_error(rng: PhysicalRange) -> None:
     sig = _signal(rng.frame, rng.signal)
-    for past in (sig.minimum - sig.scale, sig.maximum + sig.scale):
+    above = math.inf if sig.is_float else sig.maximum + sig.scale  # a binary64's max + 1 is its max
+    for past in (sig.minimum - sig.scale, above):
         values = _neutral_values(rng.frame)
         values[rng.signal] = past
         with pytest.raises(dbc.EncodeError):
@@ -384,10 +403,12 @@ def test_saturate_clamps_to_the_dbc_range() -> None:
 
 
 def test_enumerations_encode_by_label_and_decode_to_integers() -> None:
-    values = {**_neutral_values("SIM_CTRL"), "CMD": "RESET", "CONDITION": "HIGH_AERO", "CASE": 4}
+    values = {**_neutral_values("SIM_CTRL"), "CMD": "RESET", "CONDITION": "NOMINAL", "CASE_NUM": 4}
     decoded = dbc.decode("SIM_CTRL", dbc.encode("SIM_CTRL", values))
     assert decoded["CMD"] == dbc.enum_value("SIM_CTRL", "CMD", "RESET") == 1
-    assert dbc.enum_label("SIM_CTRL", "CONDITION", int(decoded["CONDITION"])) == "HIGH_AERO"
+    assert dbc.enum_label("SIM_CTRL", "CONDITION", int(decoded["CONDITION"])) == "NOMINAL"
+    with pytest.raises(dbc.EncodeError):
+        dbc.encode("SIM_CTRL", {**values, "CONDITION": 1})  # no condition but NOMINAL exists yet
     assert [dbc.enum_label("PARAM_ACK", "REASON", i) for i in range(8)] == [
         "OK",
         "BAD_INDEX",
@@ -709,3 +730,148 @@ def test_frame_check_extends_the_e2e_status_without_repeating_it() -> None:
     for status in dbc.e2e.E2EStatus:
         assert dbc.FrameCheck[status.name].value == status.value
     assert {c.name for c in dbc.FrameCheck} - set(e2e_names) == {"WRONG_DLC", "UNKNOWN_ID", "IGNORED"}
+
+
+# ---------------------------------------------------------------------------- a DBC the tools accept
+
+C_KEYWORDS = set(
+    "auto break case char const continue default do double else enum extern float for goto if inline int "
+    "long register restrict return short signed sizeof static struct switch typedef union unsigned void "
+    "volatile while _Bool _Complex _Imaginary bool true false".split()
+)
+
+
+def test_no_frame_or_signal_name_is_a_c_keyword() -> None:
+    for name in dbc.frame_names():
+        assert name.lower() not in C_KEYWORDS, name
+        for sig in dbc.message(name).signals:
+            assert sig.name.lower() not in C_KEYWORDS, f"{name}.{sig.name}"
+
+
+def test_cantools_generated_c_source_compiles_with_warnings_as_errors(tmp_path: Path) -> None:
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("gcc is not installed: cannot compile the cantools-generated C source")
+    from cantools.database.can.c_source import generate
+
+    header, source, _fuzzer_c, _fuzzer_mk = generate(
+        dbc.load_db(), "boost_sil", "boost_sil.h", "boost_sil.c", "boost_sil_fuzzer.c"
+    )
+    (tmp_path / "boost_sil.h").write_text(header)
+    (tmp_path / "boost_sil.c").write_text(source)
+    proc = subprocess.run(
+        [gcc, "-c", "-std=c99", "-Wall", "-Wextra", "-Werror", "boost_sil.c", "-o", "boost_sil.o"],
+        cwd=tmp_path, capture_output=True, text=True, check=False, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "double max_alpha;" in header, "MAX_ALPHA is one binary64 signal"
+    assert "case_num" in header
+
+
+def test_decoded_signals_carry_only_physical_units() -> None:
+    pseudo = {"enum", "id", "crc", "count", "bits", "param", "bool", "cycle", "mac"}
+    for name in dbc.frame_names():
+        for sig in dbc.message(name).signals:
+            assert (sig.unit or "") not in pseudo, f"{name}.{sig.name} has the pseudo-unit {sig.unit!r}"
+
+
+def test_shared_value_tables_are_declared_once_and_used_verbatim() -> None:
+    tables = dbc.load_db().dbc.value_tables
+    assert {"FSW_MODE", "PLANT_STATE", "SIM_MODE", "NOISE", "POINT", "CONDITION"} <= set(tables)
+    by_signal: dict[str, list[dict[int, str]]] = {}
+    for name in dbc.frame_names():
+        for sig in dbc.message(name).signals:
+            if sig.choices:
+                by_signal.setdefault(sig.name, []).append({int(k): str(v) for k, v in sig.choices.items()})
+    for signal_name, uses in by_signal.items():
+        if len(uses) > 1:
+            assert signal_name in tables, f"{signal_name} repeats in {len(uses)} frames: make it a VAL_TABLE_"
+    for table_name, table in tables.items():
+        expected = {int(k): str(v) for k, v in table.items()}
+        assert by_signal.get(table_name), f"VAL_TABLE_ {table_name} is used by no signal"
+        for choices in by_signal[table_name]:
+            assert choices == expected, f"{table_name}: a VAL_ differs from its VAL_TABLE_"
+    status = dbc.encode("STATUS_FSW", {**_neutral_values("STATUS_FSW"), "FSW_MODE": "RUN"})
+    assert dbc.message("STATUS_FSW").decode(status)["FSW_MODE"] == "RUN", "labels decode"
+
+
+def test_enumerations_list_only_what_exists() -> None:
+    assert _signal("SIM_CTRL", "CONDITION").choices == {0: "NOMINAL"}
+    assert _signal("STATUS_PLANT", "CONDITION").choices == {0: "NOMINAL"}
+    choices = _signal("SIM_CTRL", "CMD").choices
+    assert [str(choices[k]) for k in sorted(choices)] == ["NOP", "RESET", "START", "STOP"], "no STEP: not implemented"
+
+
+# ---------------------------------------------------------------------------- Max α, vouched for
+
+
+def _result_frames(max_alpha: float, *, corrupt: int | None = None) -> tuple[can.Message, can.Message]:
+    enc = dbc.Encoder()
+    value = enc.encode("SIM_MAX_ALPHA", {"MAX_ALPHA": max_alpha})
+    check = dbc.payload_crc32(value)
+    if corrupt is not None:
+        value = bytes(b ^ (1 << corrupt % 8) if i == corrupt // 8 else b for i, b in enumerate(value))
+    result = enc.message("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500, "MAX_ALPHA_CRC": check})
+    return dbc.can_message("SIM_MAX_ALPHA", value), result
+
+
+@settings(max_examples=50, deadline=None)
+@given(value=st.floats(min_value=0.0, max_value=1e300, allow_nan=False))
+@example(value=0.0)
+@example(value=0.017453292519943295)
+@example(value=math.nextafter(0.0, 1.0))
+def test_max_alpha_decodes_to_the_float_the_plant_sent(value: float) -> None:
+    value_msg, result_msg = _result_frames(value)
+    assert bytes(value_msg.data) == struct.pack("<d", value)
+    rx, pair = dbc.Receiver(node="TUNER"), dbc.CheckedPair()
+    assert pair.add(rx.check(value_msg)) is None
+    got = pair.add(rx.check(result_msg))
+    assert got is not None and got.verified
+    assert float.hex(float(got.value["MAX_ALPHA"])) == float.hex(value)  # type: ignore[index]
+    assert got.check["CYCLES"] == 500
+
+
+@pytest.mark.parametrize("bit", [0, 7, 31, 52, 62, 63])
+def test_a_corrupted_max_alpha_frame_is_refused(bit: int) -> None:
+    value_msg, result_msg = _result_frames(0.0123, corrupt=bit)
+    rx, pair = dbc.Receiver(node="TUNER"), dbc.CheckedPair()
+    pair.add(rx.check(value_msg))
+    got = pair.add(rx.check(result_msg))
+    assert got is not None and not got.verified and got.value is None
+    assert pair.refused == 1
+
+
+def test_a_missing_or_stale_max_alpha_frame_is_refused() -> None:
+    rx, pair = dbc.Receiver(node="TUNER"), dbc.CheckedPair()
+    old_value, _ = _result_frames(0.01)
+    _, result = _result_frames(0.02)
+    got = pair.add(rx.check(result))
+    assert got is not None and not got.verified, "no value frame at all"
+    rx = dbc.Receiver(node="TUNER")
+    pair.add(rx.check(old_value))  # a value of another run
+    got = pair.add(rx.check(result))
+    assert got is not None and not got.verified and pair.refused == 2
+    value, result = _result_frames(0.03)
+    pair.add(dbc.Receiver(node="TUNER").check(value))
+    got = pair.add(dbc.Receiver(node="TUNER").check(result))
+    assert got is not None and got.verified
+    assert pair.add(dbc.Receiver(node="TUNER").check(result)) is not None
+    assert pair.refused == 3, "a value frame is used once"
+
+
+def test_the_max_alpha_frame_comes_first_and_only_its_check_frame_is_e2e_protected() -> None:
+    assert dbc.frame_id("SIM_MAX_ALPHA") < dbc.frame_id("SIM_RESULT")
+    sig = _signal("SIM_MAX_ALPHA", "MAX_ALPHA")
+    assert sig.is_float and sig.length == 64 and (sig.start, sig.byte_order) == (0, "little_endian")
+    assert not dbc.is_protected("SIM_MAX_ALPHA") and dbc.is_protected("SIM_RESULT")
+
+
+def test_cantools_decode_of_a_candump_line_names_the_parameter() -> None:
+    payload = dbc.encode("PARAM_SET", {"PARAM_TXN": 3, "PARAM_INDEX": 0, dbc.param_signal(0): 1.9824})
+    line = f"(1.000000) vcan0 {dbc.frame_id('PARAM_SET'):03X}#{payload.hex().upper()}\n"
+    proc = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(dbc.DBC_PATH)],
+        input=line, capture_output=True, text=True, check=True, timeout=60,
+    )
+    assert re.search(r"K_F: 1\.98", proc.stdout), proc.stdout
+    assert "VALUE_" not in proc.stdout

@@ -174,8 +174,10 @@ def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     _, pm, _ = _case(4, "final")
     plant = PlantNode(buses(), pm)
     tuner_bus = buses()
-    msg = dbc.Encoder().message("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4,
-                                             "CONDITION": "HIGH_THRUST", "SEED": 1})
+    # CONDITION lists only NOMINAL: a forged frame (strict off) carries the raw value 1.
+    assert dbc.message("SIM_CTRL").get_signal_by_name("CONDITION").choices == {0: "NOMINAL"}
+    msg = dbc.can_message("SIM_CTRL", dbc.encode("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1,
+                                                              "CASE_NUM": 4, "CONDITION": 1, "SEED": 1}, strict=False))
     plant._handle(msg, running=False)
     assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
     status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
@@ -269,7 +271,7 @@ def test_set_and_commit_while_running_are_nacked(buses) -> None:
     _, _, table = _case()
     up = Upload(buses)
     crc = up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     assert up.node.mode == RUN
     assert up.set(0, 2.0) == "NOT_IN_STANDBY"
     assert up.commit(len(PARAMS), crc)[0] == "NOT_IN_STANDBY"
@@ -283,7 +285,7 @@ def _running_fsw(buses):
     _, _, table = _case()
     up = Upload(buses)
     up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     return up
 
 
@@ -358,5 +360,5 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     # FAULT is left only by a RESET
     _send_raw(up, _sensors(up, 1))
     assert up.node.mode == FAULT
-    up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4, "CONDITION": 0, "SEED": 1})
+    up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     assert up.node.mode == STANDBY

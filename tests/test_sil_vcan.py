@@ -83,14 +83,14 @@ def test_lockstep_through_the_bus_equals_the_in_process_wire_evaluator_to_the_la
 def test_lockstep_is_deterministic_frame_for_frame(two_lockstep_runs) -> None:
     d, _ = two_lockstep_runs
     runs = []
-    end_id = dbc.frame_id("SIM_RESULT_2")
+    end_id = dbc.frame_id("SIM_RESULT")
     for i in (1, 2):
         # Heartbeats fill idle wall-clock time (their number before START varies): left out; and the
-        # run ends with SIM_RESULT_2 (what follows is the STOP handshake, timed by the wall clock).
+        # run ends with SIM_RESULT (what follows is the STOP handshake, timed by the wall clock).
         frames = [(m.arbitration_id, bytes(m.data)) for m in _frames(d / f"{i}.log")
                   if m.arbitration_id not in HEARTBEATS]
         ids = [f[0] for f in frames]
-        assert end_id in ids, f"run {i}: the capture has no SIM_RESULT_2"
+        assert end_id in ids, f"run {i}: the capture has no SIM_RESULT"
         runs.append(frames[:ids.index(end_id) + 1])
     assert len(runs[0]) > 8000
     assert runs[0] == runs[1]
@@ -105,7 +105,7 @@ def test_candump_decodes_with_our_dbc_and_every_cyclic_frame_appears_500_times_w
     for m in _frames(d / "1.log"):
         msg = db.get_message_by_frame_id(m.arbitration_id)
         decoded = msg.decode(bytes(m.data), decode_choices=False)  # every frame decodes with cantools
-        if counts.get("SIM_RESULT_2"):
+        if counts.get("SIM_RESULT"):
             continue  # the run is over; STOP asks the plant for its result again (decoded, not counted)
         counts[msg.name] = counts.get(msg.name, 0) + 1
         counters.setdefault(msg.name, []).append(int(decoded["E2E_CTR"]) if "E2E_CTR" in decoded else -1)
@@ -115,7 +115,7 @@ def test_candump_decodes_with_our_dbc_and_every_cyclic_frame_appears_500_times_w
         assert counts[name] == 500, name
         seq = counters[name]
         assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:], strict=False)), f"{name} counter not continuous"
-    assert counts["SIM_RESULT_1"] == counts["SIM_RESULT_2"] == 1
+    assert counts["SIM_MAX_ALPHA"] == counts["SIM_RESULT"] == 1
 
 
 def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_max_alpha(tmp_path: Path) -> None:
