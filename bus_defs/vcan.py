@@ -40,6 +40,7 @@ __all__ = [
     "ensure_vcan",
     "native_vcan_available",
     "remove_vcan",
+    "run_native",
     "run_on_vcan",
     "vcan_main",
 ]
@@ -202,7 +203,9 @@ def _exit_status(returncode: int) -> int:
     return 128 - returncode if returncode < 0 else returncode
 
 
-def _run_native(argv: Sequence[str], *, cwd: str, env: Mapping[str, str], timeout: float | None) -> int:
+def run_native(argv: Sequence[str], *, cwd: str, env: Mapping[str, str], timeout: float | None) -> int:
+    """Run ``argv`` on the host (the native path of :func:`run_on_vcan`); return its exit status
+    (127: not found, 126: not executable, 128 + n: killed by signal n, EXIT_TIMEOUT on timeout)."""
     try:
         proc = subprocess.Popen(list(argv), cwd=cwd, env=dict(env))
     except FileNotFoundError:
@@ -278,7 +281,7 @@ def run_on_vcan(
         ensure_vcan(channel)
         level = logging.DEBUG if _in_guest(channel) else logging.INFO  # the launcher already said it
         log.log(level, "vcan: using the host kernel's %s (native SocketCAN)", channel)
-        return _run_native(argv, cwd=folder, env=environment, timeout=timeout)
+        return run_native(argv, cwd=folder, env=environment, timeout=timeout)
 
     kernel = uml.prepare()  # fail before the log line if a guest cannot run here
     why = (

@@ -308,11 +308,11 @@ def test_native_runner_reports_status_like_the_guest(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     env = dict(os.environ)
-    assert vcan._run_native(["sh", "-c", "exit 3"], cwd=str(tmp_path), env=env, timeout=None) == 3
-    assert vcan._run_native(["sh", "-c", "kill -9 $$"], cwd=str(tmp_path), env=env, timeout=None) == 128 + 9
-    assert vcan._run_native(["no-such-command-xyz"], cwd=str(tmp_path), env=env, timeout=None) == 127
+    assert vcan.run_native(["sh", "-c", "exit 3"], cwd=str(tmp_path), env=env, timeout=None) == 3
+    assert vcan.run_native(["sh", "-c", "kill -9 $$"], cwd=str(tmp_path), env=env, timeout=None) == 128 + 9
+    assert vcan.run_native(["no-such-command-xyz"], cwd=str(tmp_path), env=env, timeout=None) == 127
     start = time.monotonic()
-    assert vcan._run_native(["sleep", "30"], cwd=str(tmp_path), env=env, timeout=0.5) == EXIT_TIMEOUT
+    assert vcan.run_native(["sleep", "30"], cwd=str(tmp_path), env=env, timeout=0.5) == EXIT_TIMEOUT
     assert time.monotonic() - start < 5
     assert any("did not finish within 0.5 s" in r.getMessage() for r in caplog.records)
 
