@@ -7,7 +7,7 @@ the multiplexer values of PARAM_SET on the bus.
 Sign convention of the load-relief gains (one convention in the whole project):
 θ_LR = LP_τLR( KV_LR·ΔV_N + KD_LR·δ_m ). Cases 1–2 were published in this convention; the study's
 fourth-order cases (3–6) print KD_LR with the opposite sign and are converted when loaded
-(``acldt_opt.cases``; spec §8).
+(``acldt_opt.analysis.cases``; spec §8).
 """
 
 from __future__ import annotations

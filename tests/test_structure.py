@@ -151,7 +151,5 @@ def _long_functions() -> list[tuple[str, str, int]]:
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="bus_defs._uml._run_in_guest (153 lines) is being split with the UML "
-                   "launcher's move into its own sub-package")
 def test_no_function_is_longer_than_100_lines():
     assert _long_functions() == []

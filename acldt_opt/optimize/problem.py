@@ -12,7 +12,7 @@ Conventions used by every optimiser in this package:
   (GML, PMR, GMH, PMB[, GMB]); a margin the engine cannot find is ``nan``.
 * The *excess* ``h = sign·(G − C)`` is positive on the good side of each constraint (``sign`` is +1
   for GML, PMR, PMB and −1 for the negative-dB GMH, GMB), so the spec's rule "met" is
-  ``h + range ≥ 0`` (:func:`acldt_opt.margins.constraint_met` is the reference; :meth:`Point.met`
+  ``h + range ≥ 0`` (:func:`acldt_opt.analysis.margins.constraint_met` is the reference; :meth:`Point.met`
   uses it).
 * ``scale(x) = max(|x|, floor)`` is the size that relative steps (1.5 % perturbations, MLPL bounds,
   the 5 % inner-loop cap) are taken of; the floor lets a variable near zero move and change sign.
