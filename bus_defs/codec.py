@@ -16,10 +16,12 @@ from typing import Any
 import can
 import numpy as np
 from cantools.database.can import Message, Signal
-from cantools.database.errors import DecodeError, EncodeError
+from cantools.database.errors import DecodeError
+from cantools.database.errors import EncodeError as CantoolsEncodeError
 
 from bus_defs import e2e
 from bus_defs.database import COUNTER_SIGNAL, CRC_SIGNAL, frame_id, frame_info, signal
+from bus_defs.errors import EncodeError
 
 __all__ = [
     "DecodeError",
@@ -110,7 +112,7 @@ def encode(
         _check_enums(name, frame.enums, data)
     try:
         payload = msg.encode(data, strict=strict)  # type: ignore[arg-type]
-    except EncodeError as exc:
+    except CantoolsEncodeError as exc:
         raise EncodeError(f"{name}: {exc}") from None
     except (ValueError, OverflowError, TypeError, KeyError) as exc:
         raise EncodeError(f"{name}: cannot encode {dict(values)!r}: {exc}") from exc

@@ -17,6 +17,8 @@ from typing import Final
 
 import can
 
+from .errors import BusOpenError as BusOpenError  # re-exported
+
 __all__ = [
     "DEFAULT_CHANNEL",
     "DEFAULT_INTERFACE",
@@ -99,10 +101,6 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"CAN channel (default: ${ENV_CHANNEL} or {DEFAULT_CHANNEL})",
     )
-
-
-class BusOpenError(can.CanInitializationError):
-    """The configured bus cannot be opened; the message names the bus and what to do."""
 
 
 def _explain(config: BusConfig, exc: BaseException) -> str:

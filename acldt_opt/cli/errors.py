@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
+from bus_defs.errors import BusDefsError
 from flight_sw.errors import FlightSwError
 from plant_sim.errors import PlantSimError
 
@@ -21,6 +22,7 @@ EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
     (FlightSwError, 2),   # ParamError: a parameter value or file out of range
     (PlantSimError, 2),   # DataError: a vehicle file that does not validate
     (BenchError, 1),      # the SIL bench could not run
+    (BusDefsError, 1),    # no vcan here, a bus that cannot be opened
 )
 
 

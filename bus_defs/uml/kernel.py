@@ -10,6 +10,8 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus_defs.errors import VcanError as VcanError  # re-exported
+
 UML_PACKAGE = "user-mode-linux"
 """The Debian/Ubuntu package that provides ``/usr/bin/linux.uml`` and its modules."""
 
@@ -31,10 +33,6 @@ EXIT_TIMEOUT = 124
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")
 #: PATH of the guest's init (host tools it runs: ip, modprobe, stty, ...).
 SETUP_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
-
-
-class VcanError(RuntimeError):
-    """A vcan bus cannot be provided here; the message says what to do about it."""
 
 
 @dataclass(frozen=True)
