@@ -19,6 +19,7 @@ from .params import ParamError, ParamTable
 #: name → module implementing :class:`LawBackend`
 BACKENDS: dict[str, str] = {
     "float64": "flight_sw.law",
+    "fixed": "flight_sw.law_fixed",
 }
 
 DEFAULT_BACKEND = "float64"
