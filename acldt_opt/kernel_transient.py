@@ -1,0 +1,211 @@
+"""Compiled closed-loop transient: :func:`acldt_opt.transient.simulate` as one numba loop.
+
+``simulate_compiled(pm, tables, cfg, record=False)`` has the signature and the result of
+:func:`acldt_opt.transient.simulate` (which stays the readable numpy reference) and reproduces it to
+rounding: the plant cycle of :mod:`plant_sim.kernel` and the law step of :mod:`flight_sw.kernel`,
+the IMU noise drawn by numpy with the same seeded stream (:func:`plant_sim.kernel.noise_table`) and
+passed in, and ``cfg.wire`` (binary32 parameter table, DBC wire rounding of θ_m, ΔV_N, δ_m and δc:
+clamp to the DBC range, nearest LSB, ties to even — the LSBs and ranges are read from the DBC once).
+
+Batch members are independent (they share only the noise), so the kernel runs them one after the
+other, each to the end or to its divergence (|α| > ``cfg.divergence_alpha_rad`` or NaN: Max α = inf).
+With ``record=True`` every member runs on until the cycle at which the whole batch has diverged, as
+the reference does, and the per-cycle histories have the reference's shape (n_cycles_run, B).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import os
+from collections.abc import Sequence
+
+import numpy as np
+from numba import njit
+from numba.core import caching
+
+from flight_sw import kernel as lk
+from flight_sw import law
+from flight_sw.params import ParamTable
+from plant_sim import kernel as pk
+from plant_sim.eom import GAM, N_STATE, TH
+from plant_sim.vehicle import PlantModel
+
+from .transient import HISTORY_SIGNALS, RAD2DEG, TransientConfig, TransientResult, wire_table
+
+# ------------------------------------------------------------------------------ on-disk JIT cache
+# numba keys a cached function on the content of ITS OWN source file only, but ``_run`` inlines the
+# njit functions of plant_sim/kernel.py and flight_sw/kernel.py: editing those would leave a stale
+# ``_run`` in the cache. This locator (used for this file only) stamps the cache with the hash of all
+# three files, so a change in any of them recompiles ``_run``.
+_THIS_FILE = os.path.abspath(__file__)
+_KERNEL_DEPS = (_THIS_FILE, os.path.abspath(pk.__file__), os.path.abspath(lk.__file__))
+
+
+class _DepsStampMixin:
+    def get_source_stamp(self):
+        h = hashlib.sha256()
+        for path in _KERNEL_DEPS:
+            with open(path, "rb") as f:
+                h.update(f.read())
+        return h.digest()
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        if os.path.abspath(py_file) != _THIS_FILE:
+            return None
+        return super().from_function(py_func, py_file)
+
+
+class _UserProvidedDepsLocator(_DepsStampMixin, caching.UserProvidedCacheLocator):
+    pass
+
+
+class _InTreeDepsLocator(_DepsStampMixin, caching.InTreeCacheLocator):
+    pass
+
+
+class _UserWideDepsLocator(_DepsStampMixin, caching.UserWideCacheLocator):
+    pass
+
+
+for _cls in reversed((_UserProvidedDepsLocator, _InTreeDepsLocator, _UserWideDepsLocator)):
+    if _cls not in caching.CacheImpl._locator_classes:
+        caching.CacheImpl._locator_classes.insert(0, _cls)
+
+
+# Rows of the wire table: (lsb, min, max) of THETA_M, DV_N, DELTA_M, DELTA_C.
+W_THETA_M, W_DV_N, W_DELTA_M, W_DELTA_C = range(4)
+_WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_NOZ", "DELTA_M"),
+                 ("ACT_CMD", "DELTA_C"))
+
+# History columns, in HISTORY_SIGNALS order.
+_H = {name: i for i, name in enumerate(HISTORY_SIGNALS)}
+H_ALPHA, H_ALPHA_W, H_THETA, H_GAMMA, H_DELTA, H_DELTA_C, H_THETA_M, H_DV_N, H_DELTA_M, H_ERROR, \
+    H_THETA_LR, H_OMEGA_FB, H_Q1, H_Q3 = (_H[n] for n in HISTORY_SIGNALS)
+N_H = len(HISTORY_SIGNALS)
+
+
+@functools.cache
+def wire_formats() -> np.ndarray:
+    """(4, 3): LSB, minimum and maximum of THETA_M, DV_N, DELTA_M, DELTA_C from the DBC (as
+    ``bus_defs.dbc.wire_value`` uses them; offsets must be zero)."""
+    from bus_defs.dbc import message
+
+    out = np.empty((4, 3))
+    for i, (frame, signal) in enumerate(_WIRE_SIGNALS):
+        sig = message(frame).get_signal_by_name(signal)
+        if sig.offset != 0:
+            raise ValueError(f"{frame}.{signal}: the kernel's wire rounding needs a zero offset")
+        out[i] = (float(sig.scale), float(sig.minimum), float(sig.maximum))
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _noise(sigma: tuple[float, float, float], n: int, seed: int, noise: bool) -> np.ndarray:
+    a = pk.noise_table(np.array(sigma), n, seed, noise)
+    a.setflags(write=False)
+    return a
+
+
+@njit(cache=True)
+def _wire(v, wf, row):
+    # bus_defs.dbc.wire_value: clip to [min, max], rint (ties to even), times the LSB
+    lsb = wf[row, 0]
+    lo = wf[row, 1]
+    hi = wf[row, 2]
+    if v < lo:
+        v = lo
+    elif v > hi:
+        v = hi
+    return np.rint(v / lsb) * lsb
+
+
+@njit(cache=True)
+def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, wire, wf, div_alpha,
+         record, max_alpha, div_cycle, hist):
+    """The fused loop over the batch; fills ``max_alpha`` (rad, inf when diverged), ``div_cycle``
+    (the cycle at whose end a member diverged, −1 if never) and, when ``record``, ``hist``
+    (n_cycles, B, N_H)."""
+    B = scal.shape[0]
+    nsec = bend.shape[1]
+    T = p[pk.P_T]
+    x = np.zeros(N_STATE)
+    s = np.zeros(lk.S_BEND + 2 * nsec)
+    work = np.zeros((5, N_STATE))
+    alphas = np.zeros(n_sub)
+    for b in range(B):
+        x[:] = 0.0
+        s[:] = 0.0
+        dc_prev = 0.0
+        v_prev = 0.0
+        amax = 0.0
+        div_cycle[b] = -1
+        for k in range(n_cycles):
+            th_m, v_m, d_m = pk.imu_sample(p, md, x, noise[k, 0], noise[k, 1], noise[k, 2], quantise)
+            dv = 0.0 if k == 0 else v_m - v_prev
+            v_prev = v_m
+            if wire:
+                th_m = _wire(th_m, wf, W_THETA_M)
+                dv = _wire(dv, wf, W_DV_N)
+                d_m = _wire(d_m, wf, W_DELTA_M)
+            dc, e, theta_lr, omega_fb, _y = lk.law_step(scal, lr, est, bend, b, s, th_m, dv, d_m)
+            if wire:
+                dc = _wire(dc, wf, W_DELTA_C)
+            if record:
+                aw = pk.wind_alpha(p, k * T)
+                hr = hist[k, b]
+                hr[H_ALPHA] = x[TH] - x[GAM] + aw
+                hr[H_ALPHA_W] = aw
+                hr[H_THETA] = x[TH]
+                hr[H_GAMMA] = x[GAM]
+                hr[H_DELTA] = x[3]
+                hr[H_DELTA_C] = dc
+                hr[H_THETA_M] = th_m
+                hr[H_DV_N] = dv
+                hr[H_DELTA_M] = d_m
+                hr[H_ERROR] = e
+                hr[H_THETA_LR] = theta_lr
+                hr[H_OMEGA_FB] = omega_fb
+                hr[H_Q1] = x[6]
+                hr[H_Q3] = x[8]
+            a = pk.advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc, work, alphas)
+            dc_prev = dc
+            if not (a <= amax):
+                amax = a
+            if div_cycle[b] < 0 and not (amax <= div_alpha):
+                div_cycle[b] = k
+                if not record:
+                    break
+        max_alpha[b] = math.inf if div_cycle[b] >= 0 else amax
+
+
+def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
+                      cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
+    """The closed-loop transient for one table or a batch (see the module doc)."""
+    if isinstance(tables, ParamTable):
+        tables = [tables]
+    if cfg.wire:
+        tables = [wire_table(t) for t in tables]
+    T = pm.vehicle.timing.sample_period_s
+    lp = lk.pack_law(law.design(tables, T))
+    pp = pk.pack_plant(pm, cfg.wind)
+    n_cycles = int(round(cfg.wind.duration_s / T))
+    noise = _noise(tuple(float(v) for v in pp.sigma), n_cycles, cfg.seed, cfg.noise)
+    B = lp.batch
+    max_alpha = np.empty(B)
+    div_cycle = np.empty(B, dtype=np.int64)
+    hist = np.zeros((n_cycles if record else 0, B, N_H))
+    wf = wire_formats() if cfg.wire else np.zeros((4, 3))
+    _run(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
+         bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
+         max_alpha, div_cycle, hist)
+    diverged = div_cycle >= 0
+    result = TransientResult(max_alpha_deg=np.where(diverged, np.inf, max_alpha * RAD2DEG),
+                             diverged=diverged)
+    if record:
+        n_run = n_cycles if not np.all(diverged) else int(div_cycle.max()) + 1
+        result.t = np.arange(n_run) * T
+        result.history = {name: np.ascontiguousarray(hist[:n_run, :, i]) for i, name in enumerate(HISTORY_SIGNALS)}
+    return result

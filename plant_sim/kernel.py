@@ -1,0 +1,313 @@
+"""Compiled (numba) plant cycle: the same arithmetic as :mod:`plant_sim.eom`, :mod:`plant_sim.actuator`,
+:mod:`plant_sim.integrate`, :mod:`plant_sim.plant`, :mod:`plant_sim.wind` and :mod:`plant_sim.imu`,
+on one state vector of float64 scalars.
+
+The numpy modules stay the readable reference; this module reproduces them operation by operation
+(same coefficients, same evaluation order, no fast-math, so no FMA contraction), so a run through it
+agrees with the reference to rounding (the mode sums are written as plain loops where numpy calls
+BLAS; that is the only intended difference).
+
+A :class:`PlantModel` and a :class:`RampWind` are packed once by :func:`pack_plant` into a
+:class:`PlantPack` (plain arrays and ints, what a numba function can take). The njit functions:
+
+* :func:`derivs` — dx/dt and α of the equations of motion (actuator stops included);
+* :func:`rk4_step` — one classical RK4 step followed by the actuator projection;
+* :func:`advance_cycle` — one autopilot cycle t_k → t_{k+1}: ``n_delay`` steps on δc(k−1), the rest
+  on δc(k), returning max |α| over the step ends (and writing each step end's α);
+* :func:`imu_sample` — θ_m, the pulse-count reading P[v_IMU + n_v] and δ_m for given noise values.
+
+The sensor noise is NOT drawn here: :func:`noise_table` draws it with the same seeded numpy generator
+and order as :class:`plant_sim.imu.ImuSampler`, and the kernels take it as an array. The same compiled
+functions are meant to serve the in-process evaluator (``acldt_opt.kernel_transient``) and a plant
+process stepping one cycle at a time (:class:`CompiledPlantCycle`).
+
+Compilation is cached on disk (``cache=True``: numba writes next to this file, in ``__pycache__``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from .eom import DEL, DELD, GAM, N_STATE, Q0, QD0, TH, THD, VIMU, Dynamics
+from .vehicle import PlantModel
+from .wind import RampWind
+
+# Indices into the scalar coefficient vector ``PlantPack.p``.
+P_NA_M, P_F_M, P_TWD_M, P_FL_I, P_NL_I, P_TWD_I, P_INV_V, P_L_IMU = range(8)
+P_ACT_W, P_ACT_Z, P_ACT_LIM, P_ACT_RATE = range(8, 12)
+P_W_PEAK_DEG, P_W_RISE, P_W_FALL = range(12, 15)
+P_T, P_H = 15, 16
+P_TH_LSB, P_DV_PULSE, P_DL_LSB = 17, 18, 19
+N_P = 20
+
+# Rows of the per-mode coefficient matrix ``PlantPack.md`` (shape (N_MD, n_modes)).
+M_FSIG_M, M_FQ_I, M_DAMP, M_STIFF, M_MF, M_MTWD, M_PHI_IMU, M_SIG_IMU = range(8)
+N_MD = 8
+
+
+class PlantPack(NamedTuple):
+    """A plant model and a wind as arrays for the compiled functions."""
+
+    p: np.ndarray      # (N_P,) scalar coefficients
+    md: np.ndarray     # (N_MD, n_modes) per-mode coefficients
+    n_sub: int         # RK4 steps per autopilot cycle
+    n_delay: int       # of which the first n_delay hold the previous command
+    sigma: np.ndarray  # (3,) 1-sigma noise of θ, v, δ read-outs
+
+
+def pack_plant(pm: PlantModel, wind: RampWind) -> PlantPack:
+    """Pack ``pm`` and ``wind`` (the coefficients are those of :class:`plant_sim.eom.Dynamics`)."""
+    dyn = Dynamics(pm)
+    timing = pm.vehicle.timing
+    imu = pm.vehicle.imu
+    h = timing.rk4_step_s
+    p = np.zeros(N_P)
+    p[P_NA_M] = dyn._na_m
+    p[P_F_M] = dyn._f_m
+    p[P_TWD_M] = dyn._twd_m
+    p[P_FL_I] = dyn._fl_i
+    p[P_NL_I] = dyn._nl_i
+    p[P_TWD_I] = dyn._twd_i
+    p[P_INV_V] = dyn._inv_v
+    p[P_L_IMU] = dyn._l_imu
+    p[P_ACT_W], p[P_ACT_Z], p[P_ACT_LIM], p[P_ACT_RATE] = pm.act_w, pm.act_z, pm.act_lim, pm.act_rate
+    p[P_W_PEAK_DEG], p[P_W_RISE], p[P_W_FALL] = wind.peak_deg, wind.rise_s, wind.fall_s
+    p[P_T], p[P_H] = timing.sample_period_s, h
+    p[P_TH_LSB], p[P_DV_PULSE], p[P_DL_LSB] = imu.theta_lsb_rad, imu.dv_pulse_fps, imu.delta_lsb_rad
+    md = np.zeros((N_MD, pm.n_modes))
+    md[M_FSIG_M] = dyn._fsig_m
+    md[M_FQ_I] = dyn._fq_i
+    md[M_DAMP] = dyn._damp
+    md[M_STIFF] = dyn._stiff
+    md[M_MF] = dyn._mf
+    md[M_MTWD] = dyn._mtwd
+    md[M_PHI_IMU] = dyn._phi_imu
+    md[M_SIG_IMU] = pm.sig_imu
+    n_sub = int(round(timing.sample_period_s / h))
+    n_delay = int(round(timing.computation_delay_s / h))
+    sigma = np.array([imu.theta_noise_rad, imu.dv_noise_fps, imu.delta_noise_rad])
+    return PlantPack(p=p, md=np.ascontiguousarray(md), n_sub=n_sub, n_delay=n_delay, sigma=sigma)
+
+
+def noise_table(sigma: np.ndarray, n_samples: int, seed: int, noise: bool = True) -> np.ndarray:
+    """(n_samples, 3) read-out noise (θ, v, δ per sample): the stream of ``ImuSampler`` — one PCG64
+    generator seeded with ``seed``, three standard normals per sample, times ``sigma`` — or zeros."""
+    if not noise:
+        return np.zeros((n_samples, 3))
+    rng = np.random.Generator(np.random.PCG64(seed))
+    return rng.standard_normal((n_samples, 3)) * sigma
+
+
+# ----------------------------------------------------------------------------------- compiled core
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a·b + c with one rounding (llvm.fma.f64)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@njit(cache=True)
+def dot_rows(md, row, x, off):
+    """Σ_i md[row, i]·x[off + i] as numpy's ``q @ v`` computes it for ONE state on this project's
+    OpenBLAS (dgemv: one fused multiply-add per term, in index order). A batched numpy matmul sums in
+    another order, so numpy's batch and single runs differ at rounding level; this matches the single."""
+    s = 0.0
+    for i in range(md.shape[1]):
+        s = _fma(x[off + i], md[row, i], s)
+    return s
+
+
+@njit(cache=True)
+def _clip(x, lo, hi):
+    # np.clip semantics, NaN passes through
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@njit(cache=True)
+def wind_alpha(p, t):
+    """α_w(t) of :class:`RampWind` (rad)."""
+    peak = p[P_W_PEAK_DEG] * math.pi / 180.0
+    rise = p[P_W_RISE]
+    if t <= 0.0:
+        return 0.0
+    if t <= rise:
+        return peak * t / rise
+    t2 = t - rise
+    if t2 <= p[P_W_FALL]:
+        return peak * (1.0 - t2 / p[P_W_FALL])
+    return 0.0
+
+
+@njit(cache=True)
+def derivs(p, md, x, dc, aw, xdot):
+    """Write dx/dt into ``xdot`` for state ``x``, held command ``dc``, wind α ``aw``; return α."""
+    w = p[P_ACT_W]
+    z = p[P_ACT_Z]
+    lim = p[P_ACT_LIM]
+    rate = p[P_ACT_RATE]
+    d = x[DEL]
+    dd = x[DELD]
+    # actuator.accelerations
+    dd_eff = _clip(dd, -rate, rate)
+    ddd = w * w * (dc - d) - 2.0 * z * w * dd_eff
+    if (dd >= rate and ddd > 0.0) or (dd <= -rate and ddd < 0.0):
+        ddd = 0.0
+    at_hi = d >= lim
+    at_lo = d <= -lim
+    if at_hi:
+        if dd_eff > 0.0:
+            dd_eff = 0.0
+        if dd_eff >= 0.0 and ddd > 0.0:
+            ddd = 0.0
+    elif at_lo:
+        if dd_eff < 0.0:
+            dd_eff = 0.0
+        if dd_eff <= 0.0 and ddd < 0.0:
+            ddd = 0.0
+    # eom.Dynamics.rates
+    nm = md.shape[1]
+    alpha = x[TH] - x[GAM] + aw
+    sd = math.sin(d)
+    s_fsig = dot_rows(md, M_FSIG_M, x, Q0)
+    s_fq = dot_rows(md, M_FQ_I, x, Q0)
+    ay = p[P_NA_M] * alpha - p[P_F_M] * sd - p[P_TWD_M] * ddd + s_fsig
+    thdd = p[P_FL_I] * sd + p[P_NL_I] * alpha + p[P_TWD_I] * ddd - s_fq
+    s_imu = 0.0
+    for i in range(nm):
+        qdd = (-md[M_DAMP, i] * x[QD0 + i] - md[M_STIFF, i] * x[Q0 + i] - md[M_MF, i] * sd
+               - md[M_MTWD, i] * ddd)
+        xdot[QD0 + i] = qdd
+        xdot[Q0 + i] = x[QD0 + i]
+        s_imu = _fma(qdd, md[M_PHI_IMU, i], s_imu)
+    xdot[TH] = x[THD]
+    xdot[THD] = thdd
+    xdot[GAM] = ay * p[P_INV_V]
+    xdot[DEL] = dd_eff
+    xdot[DELD] = ddd
+    xdot[VIMU] = ay + p[P_L_IMU] * thdd + s_imu
+    return alpha
+
+
+@njit(cache=True)
+def project(p, x):
+    """actuator.project in place: clip δ̇ to the rate limit, stop at the deflection limits."""
+    lim = p[P_ACT_LIM]
+    rate = p[P_ACT_RATE]
+    d = x[DEL]
+    dd = _clip(x[DELD], -rate, rate)
+    if d >= lim and dd > 0.0:
+        dd = 0.0
+    elif d <= -lim and dd < 0.0:
+        dd = 0.0
+    x[DEL] = _clip(d, -lim, lim)
+    x[DELD] = dd
+
+
+@njit(cache=True)
+def rk4_step(p, md, x, t, h, dc, work):
+    """One RK4 step of length ``h`` from ``t`` on command ``dc``, in place, then the actuator
+    projection. ``work`` is scratch of shape (5, n_state)."""
+    n = x.shape[0]
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xs = work[4]
+    hh = 0.5 * h
+    derivs(p, md, x, dc, wind_alpha(p, t), k1)
+    for j in range(n):
+        xs[j] = x[j] + hh * k1[j]
+    derivs(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2)
+    for j in range(n):
+        xs[j] = x[j] + hh * k2[j]
+    derivs(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3)
+    for j in range(n):
+        xs[j] = x[j] + h * k3[j]
+    derivs(p, md, xs, dc, wind_alpha(p, t + h), k4)
+    h6 = h / 6.0
+    for j in range(n):
+        x[j] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    project(p, x)
+
+
+@njit(cache=True)
+def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, alphas):
+    """PlantCycle.advance in place: integrate t_k → t_{k+1}; write α at each step end into
+    ``alphas`` (length ≥ n_sub) and return the largest |α| of them (NaN if any is NaN)."""
+    T = p[P_T]
+    h = p[P_H]
+    t = k * T
+    amax = 0.0
+    for s in range(n_sub):
+        dc = dc_prev if s < n_delay else dc_new
+        rk4_step(p, md, x, t, h, dc, work)
+        t = k * T + (s + 1) * h
+        a = x[TH] - x[GAM] + wind_alpha(p, t)
+        alphas[s] = a
+        aa = abs(a)
+        if not (aa <= amax):  # NaN propagates as in np.maximum
+            amax = aa
+    return amax
+
+
+@njit(cache=True)
+def imu_sample(p, md, x, n_th, n_v, n_dl, quantise):
+    """(θ_m, v_m, δ_m) at the current sample for noise values (n_θ, n_v, n_δ); v_m is the pulse
+    reading P[v_IMU + n_v] — ΔV_N is v_m minus the previous sample's v_m (0 at the first sample)."""
+    th = (x[TH] + dot_rows(md, M_SIG_IMU, x, Q0)) + n_th
+    v = x[VIMU] + n_v
+    dl = x[DEL] + n_dl
+    if quantise:
+        lsb = p[P_TH_LSB]
+        if lsb > 0.0:
+            th = lsb * math.floor(th / lsb + 0.5)
+        pulse = p[P_DV_PULSE]
+        if pulse > 0.0:
+            v = pulse * math.floor(v / pulse)
+        lsb = p[P_DL_LSB]
+        if lsb > 0.0:
+            dl = lsb * math.floor(dl / lsb + 0.5)
+    return th, v, dl
+
+
+# ------------------------------------------------------------------------- per-cycle Python wrapper
+
+
+class CompiledPlantCycle:
+    """The compiled counterpart of :class:`plant_sim.plant.PlantCycle` for ONE state vector (what a
+    plant process steps once per 10 ms cycle). ``advance`` mutates and returns ``x``."""
+
+    def __init__(self, pm: PlantModel, wind: RampWind):
+        self.pack = pack_plant(pm, wind)
+        self._work = np.zeros((5, N_STATE))
+        self.alphas = np.zeros(self.pack.n_sub)
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(N_STATE)
+
+    def advance(self, x: np.ndarray, k: int, dc_prev: float, dc_new: float) -> tuple[np.ndarray, float]:
+        """Integrate ``x`` (shape (20,), float64, in place) from t_k to t_{k+1}; return it and the
+        largest |α| over the cycle's step ends (each is in ``self.alphas``)."""
+        pk = self.pack
+        amax = advance_cycle(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, float(dc_prev), float(dc_new),
+                             self._work, self.alphas)
+        return x, amax
