@@ -115,7 +115,10 @@ def frequency_grid(pm: PlantModel, lo: float, hi: float, n_log: int = 1500, n_mo
 class MarginEngine:
     """Margins of flight-software tables on one sampled plant (the plant is discretised once)."""
 
-    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None):
+    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch"):
+        if refine not in ("batch", "scalar"):
+            raise ValueError(f"refine must be 'batch' or 'scalar', got {refine!r}")
+        self.refine = refine  # "batch": acldt_opt.fast_margins; "scalar": brentq per crossing (reference)
         self.pm = pm
         self.bands = bands
         self.sp = sp or sample_plant(pm)
@@ -137,6 +140,14 @@ class MarginEngine:
         return complex(self.loop(table, np.array([w]))[0])
 
     def margins(self, table: ParamTable) -> Margins:
+        if self.refine == "batch":
+            from .fast_margins import batched_margins
+
+            return batched_margins(self, table)
+        return self.margins_scalar(table)
+
+    def margins_scalar(self, table: ParamTable) -> Margins:
+        """The reference refinement: brentq per crossing, bounded minimize_scalar for the GMB peak."""
         om = self.omega
         L = self.loop(table)
         gain = 20.0 * np.log10(np.abs(L))
