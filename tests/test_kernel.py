@@ -1,0 +1,196 @@
+"""The compiled transient kernel and the batched margin refinement against the readable references.
+
+The numpy transient (``acldt_opt.transient.simulate``) is the reference. Its single runs are matched
+to 1e-12 relative (in practice bit for bit: the kernel's mode sums use one fused multiply-add per
+term in index order, as this project's OpenBLAS dgemv does for one state). A numpy BATCH sums the
+mode products in another order, so numpy's own batch and single runs differ at rounding level (and a
+rounding difference can move an accelerometer pulse: up to ~1e-7 relative on Max α has been seen);
+a kernel batch is therefore held to the numpy single runs of its members, and to the numpy batch only
+for the diverged flags.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from acldt_opt.cases import fsw_table, get_case
+from acldt_opt.kernel_transient import simulate_compiled, wire_formats
+from acldt_opt.margins import MarginEngine, load_bands
+from acldt_opt.transient import HISTORY_SIGNALS, TransientConfig, simulate
+from conftest import PUBLISHED_POINTS, point_table
+from plant_sim.imu import ImuSampler, SensorConfig
+from plant_sim.kernel import CompiledPlantCycle, noise_table, pack_plant
+from plant_sim.plant import PlantCycle
+from plant_sim.wind import DESIGN_WIND
+
+NOISE_ON = TransientConfig(seed=1)
+NOISE_OFF = TransientConfig(noise=False)
+
+
+def _rel(a, b):
+    return np.max(np.abs(np.asarray(a) / np.asarray(b) - 1.0))
+
+
+@pytest.mark.parametrize("cfg", [NOISE_ON, NOISE_OFF], ids=["noise_seed1", "noise_off"])
+@pytest.mark.parametrize("n,point", PUBLISHED_POINTS)
+def test_published_points_max_alpha(vehicle, n, point, cfg):
+    pm, table = point_table(vehicle, n, point)
+    ref = simulate(pm, table, cfg)
+    got = simulate_compiled(pm, table, cfg)
+    assert not got.diverged[0] and not ref.diverged[0]
+    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= 1e-12
+
+
+@pytest.mark.parametrize("n,point", [(1, "initial"), (3, "final"), (6, "initial")])
+def test_wire_mode_max_alpha(vehicle, n, point):
+    pm, table = point_table(vehicle, n, point)
+    cfg = TransientConfig(wire=True)
+    ref = simulate(pm, table, cfg)
+    got = simulate_compiled(pm, table, cfg)
+    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= 1e-12
+    # the wire changes the result (it is not silently ignored)
+    assert got.max_alpha_deg[0] != simulate_compiled(pm, table, NOISE_ON).max_alpha_deg[0]
+
+
+def test_wire_rounding_equals_the_dbc_wire_value():
+    from bus_defs.dbc import wire_value
+    from acldt_opt.kernel_transient import _WIRE_SIGNALS, _wire
+
+    wf = wire_formats()
+    rng = np.random.default_rng(3)
+    for row, (frame, signal) in enumerate(_WIRE_SIGNALS):
+        lsb, lo, hi = wf[row]
+        v = np.concatenate([rng.uniform(2 * lo, 2 * hi, 200), (np.arange(-20, 21) + 0.5) * lsb, [lo, hi]])
+        ref = wire_value(frame, signal, v)
+        got = np.array([_wire(float(x), wf, row) for x in v])
+        assert got.tobytes() == np.asarray(ref, dtype=float).tobytes(), signal
+
+
+def _perturbed_tables(vehicle, n, count, seed, unstable=()):
+    case = get_case(n)
+    pm, _ = point_table(vehicle, n, "initial")
+    rng = np.random.default_rng(seed)
+    base = dict(case.point("initial").params)
+    tables = []
+    while len(tables) < count:
+        d = dict(base)
+        for k in case.free_names:
+            d[k] = d[k] * float(np.exp(rng.normal(0.0, 0.2)))
+        try:
+            tables.append(fsw_table(case, d, pm))
+        except ValueError:  # out of a parameter's range: draw again
+            continue
+    for changes in unstable:
+        d = dict(base)
+        d.update(changes)
+        tables.append(fsw_table(case, d, pm))
+    return pm, tables
+
+
+@pytest.mark.parametrize("n,cfg", [(3, NOISE_ON), (1, NOISE_OFF)], ids=["case3_noise", "case1_clean"])
+def test_random_batch_matches_single_reference_runs(vehicle, n, cfg):
+    unstable = ({"k_f": 0.3}, {"k_f": 9.0})
+    pm, tables = _perturbed_tables(vehicle, n, 4, seed=10 + n, unstable=unstable)
+    got = simulate_compiled(pm, tables, cfg)
+    singles = [simulate(pm, t, cfg) for t in tables]
+    ref = np.array([s.max_alpha_deg[0] for s in singles])
+    ref_div = np.array([s.diverged[0] for s in singles])
+    assert np.array_equal(got.diverged, ref_div)
+    assert got.diverged[-2:].all() and not got.diverged[:-2].any()
+    assert np.all(np.isinf(got.max_alpha_deg[got.diverged]))
+    fin = ~ref_div
+    assert _rel(got.max_alpha_deg[fin], ref[fin]) <= 1e-12
+    # and the numpy batch path agrees on which members diverged
+    assert np.array_equal(simulate(pm, tables, cfg).diverged, got.diverged)
+
+
+def test_recorded_histories(vehicle):
+    pm, table = point_table(vehicle, 4, "final")
+    ref = simulate(pm, table, NOISE_ON, record=True)
+    got = simulate_compiled(pm, table, NOISE_ON, record=True)
+    assert np.array_equal(got.t, ref.t)
+    assert set(got.history) == set(HISTORY_SIGNALS)
+    for k in HISTORY_SIGNALS:
+        assert got.history[k].shape == ref.history[k].shape, k
+        np.testing.assert_allclose(got.history[k], ref.history[k], rtol=1e-12, atol=1e-15, err_msg=k)
+
+
+def test_recorded_histories_of_an_all_diverged_batch_stop_where_the_reference_stops(vehicle):
+    pm, table = point_table(vehicle, 3, "initial", k_f=0.3)
+    ref = simulate(pm, table, NOISE_OFF, record=True)
+    got = simulate_compiled(pm, table, NOISE_OFF, record=True)
+    assert got.diverged[0] and ref.diverged[0]
+    assert got.history["alpha"].shape == ref.history["alpha"].shape
+    np.testing.assert_allclose(got.history["alpha"], ref.history["alpha"], rtol=1e-12, atol=1e-15)
+
+
+def test_noise_table_is_the_imu_samplers_stream(pm_nominal):
+    pack = pack_plant(pm_nominal, DESIGN_WIND)
+    table = noise_table(pack.sigma, 50, seed=7)
+    s = ImuSampler(pm_nominal, SensorConfig(seed=7))
+    draws = np.array([s._rng.standard_normal(3) * s._sigma for _ in range(50)])
+    assert table.tobytes() == draws.tobytes()
+
+
+def test_compiled_plant_cycle_equals_the_numpy_cycle(pm_nominal):
+    ref = PlantCycle(pm_nominal, DESIGN_WIND)
+    cc = CompiledPlantCycle(pm_nominal, DESIGN_WIND)
+    x_ref = ref.initial_state((1,))
+    x = cc.initial_state()
+    rng = np.random.default_rng(0)
+    dc_prev = 0.0
+    for k in range(60):
+        dc = float(rng.uniform(-0.15, 0.15))  # beyond the deflection limit: the stops are exercised
+        x_ref, alphas = ref.advance(x_ref, k, dc_prev, dc)
+        x, amax = cc.advance(x, k, dc_prev, dc)
+        dc_prev = dc
+        np.testing.assert_allclose(x, x_ref[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(cc.alphas, [a[0] for a in alphas], rtol=1e-12, atol=1e-15)
+        assert amax == max(abs(a[0]) for a in alphas)
+
+
+# ---------------------------------------------------------------------------------------- margins
+
+
+@pytest.fixture(scope="module")
+def margin_engines(vehicle):
+    return {n: MarginEngine(point_table(vehicle, n, "initial")[0], load_bands(n)) for n in range(1, 7)}
+
+
+@pytest.mark.parametrize("n,point", PUBLISHED_POINTS)
+def test_batched_margins_equal_the_scalar_refinement(vehicle, margin_engines, n, point):
+    _, table = point_table(vehicle, n, point)
+    eng = margin_engines[n]
+    assert eng.refine == "batch"
+    new = eng.margins(table)
+    ref = eng.margins_scalar(table)
+    assert new.pmb_gain_stabilised == ref.pmb_gain_stabilised
+    for m in ("gml", "pmr", "gmh", "pmb", "gmb"):
+        a, b = getattr(new, m), getattr(ref, m)
+        assert (a is None) == (b is None), m
+        if a is not None:
+            assert abs(a - b) <= 1e-6, (m, a, b)
+    assert set(new.crossings) == set(ref.crossings)
+    for k in ref.crossings:
+        assert len(new.crossings[k]) == len(ref.crossings[k]), k
+        for c_new, c_ref in zip(new.crossings[k], ref.crossings[k]):
+            assert abs(c_new.gain_db - c_ref.gain_db) <= 1e-6
+            if k == "gmb":
+                # the reference's bounded Brent search stops at a tolerance of √eps·ω + xatol/3
+                # (~2e-6 rad/s at 120 rad/s) on the flat peak, so the phase there (not a margin) is
+                # uncertain by dφ/dω·2e-6 (~1.4e-4 deg seen); the batched peak is the higher one
+                assert abs(c_new.omega - c_ref.omega) <= 1.5e-8 * c_ref.omega + 1e-7
+                assert abs(c_new.phase_deg - c_ref.phase_deg) <= 1e-3
+                assert c_new.gain_db >= c_ref.gain_db - 1e-9
+            else:
+                assert abs(c_new.omega - c_ref.omega) <= 1e-8 * c_ref.omega + 1e-6
+                assert abs(c_new.phase_deg - c_ref.phase_deg) <= 1e-6
+
+
+def test_scalar_engine_is_the_reference_path(vehicle):
+    pm, table = point_table(vehicle, 2, "final")
+    eng = MarginEngine(pm, load_bands(2), refine="scalar")
+    assert eng.margins(table).as_dict() == eng.margins_scalar(table).as_dict()
+    with pytest.raises(ValueError):
+        MarginEngine(pm, load_bands(2), refine="fast")
