@@ -26,7 +26,6 @@ from numba import njit
 from numba.core import caching
 
 from flight_sw import kernel as lk
-from flight_sw import law
 from flight_sw.params import ParamTable
 from plant_sim import kernel as pk
 from plant_sim.eom import GAM, N_STATE, TH
@@ -189,7 +188,7 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     if cfg.wire:
         tables = [wire_table(t) for t in tables]
     T = pm.vehicle.timing.sample_period_s
-    lp = lk.pack_law(law.design(tables, T))
+    lp = lk.pack_tables(tables, T)  # = lk.pack_law(law.design(tables, T)), bit for bit
     pp = pk.pack_plant(pm, cfg.wind)
     n_cycles = int(round(cfg.wind.duration_s / T))
     noise = _noise(tuple(float(v) for v in pp.sigma), n_cycles, cfg.seed, cfg.noise)

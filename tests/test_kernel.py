@@ -67,7 +67,7 @@ def test_wire_rounding_equals_the_dbc_wire_value():
         assert got.tobytes() == np.asarray(ref, dtype=float).tobytes(), signal
 
 
-def _perturbed_tables(vehicle, n, count, seed, unstable=()):
+def _perturbed_tables(vehicle, n, count, seed, unstable=(), sigma=0.2):
     case = get_case(n)
     pm, _ = point_table(vehicle, n, "initial")
     rng = np.random.default_rng(seed)
@@ -76,7 +76,7 @@ def _perturbed_tables(vehicle, n, count, seed, unstable=()):
     while len(tables) < count:
         d = dict(base)
         for k in case.free_names:
-            d[k] = d[k] * float(np.exp(rng.normal(0.0, 0.2)))
+            d[k] = d[k] * float(np.exp(rng.normal(0.0, sigma)))
         try:
             tables.append(fsw_table(case, d, pm))
         except ValueError:  # out of a parameter's range: draw again
@@ -123,6 +123,20 @@ def test_recorded_histories_of_an_all_diverged_batch_stop_where_the_reference_st
     assert got.diverged[0] and ref.diverged[0]
     assert got.history["alpha"].shape == ref.history["alpha"].shape
     np.testing.assert_allclose(got.history["alpha"], ref.history["alpha"], rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_pack_tables_is_bit_equal_to_law_design(vehicle, n):
+    from flight_sw import law
+    from flight_sw.kernel import pack_law, pack_tables
+
+    pm, tables = _perturbed_tables(vehicle, n, 200, seed=n, sigma=0.5)
+    tables = [t.replace(filter_unit_dc=0.0) if i % 3 == 0 else t for i, t in enumerate(tables)]
+    T = pm.vehicle.timing.sample_period_s
+    ref = pack_law(law.design(tables, T))
+    got = pack_tables(tables, T)
+    for name, a, b in zip(ref._fields, ref, got):
+        assert a.shape == b.shape and a.tobytes() == b.tobytes(), name
 
 
 def test_noise_table_is_the_imu_samplers_stream(pm_nominal):

@@ -5,7 +5,8 @@
 Prints (case 3 initial, 5 s design wind, noise on, seed 1):
 
 * transient: compiled single run (ms), compiled batch of 1024 (ms/run), the numpy reference single
-  run (ms), the ratios numpy/compiled; the part of a compiled run spent in ``law.design`` (Python);
+  run (ms), the ratios numpy/compiled; the cost of packing a table (``pack_tables``, compiled) and
+  what ``law.design`` (Python) would cost instead;
 * margins: ms per set with the batched refinement and with the scalar (brentq) reference, ratio;
 * first-call JIT cost, each in a fresh process: with an empty cache (compile + write) and with the
   cache just written (load). A temporary NUMBA_CACHE_DIR is used for both, so the in-tree cache of the
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     from acldt_opt.margins import MarginEngine, load_bands
     from acldt_opt.transient import TransientConfig, simulate
     from flight_sw import law
+    from flight_sw.kernel import pack_tables
     from plant_sim.vehicle import default_vehicle
 
     case = get_case(3)
@@ -91,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     batch = [table] * 1024
     tb, tb_best = timed(lambda: simulate_compiled(pm, batch, cfg), 2 if q else 5)
     ref, ref_best = timed(lambda: simulate(pm, table, cfg), 3 if q else 7)
-    design, _ = timed(lambda: law.design([table], pm.vehicle.timing.sample_period_s), 50)
+    T = pm.vehicle.timing.sample_period_s
+    design, _ = timed(lambda: law.design([table], T), 50)
+    packing, _ = timed(lambda: pack_tables([table], T), 200)
     a = simulate(pm, table, cfg).max_alpha_deg[0]
     b = simulate_compiled(pm, table, cfg).max_alpha_deg[0]
 
@@ -101,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
           f"   {ref / single:7.0f}x the numpy single")
     print(f"  compiled, batch of 1024      {1e3 * tb / 1024:9.3f} ms/run   (best {1e3 * tb_best / 1024:.3f})"
           f"   {ref / (tb / 1024):7.0f}x the numpy single")
-    print(f"    of which law.design (Python, per table)  {1e3 * design:.3f} ms")
+    print(f"    table packing: pack_tables {1e3 * packing:.3f} ms/table (law.design would be {1e3 * design:.3f})")
     print(f"  Max α numpy {a!r}  compiled {b!r}  rel diff {abs(b / a - 1):.1e}")
 
     eng_new = MarginEngine(pm, load_bands(3))
