@@ -7,10 +7,14 @@ the IMU noise drawn by numpy with the same seeded stream (:func:`plant_sim.kerne
 passed in, and ``cfg.wire`` (binary32 parameter table, DBC wire rounding of θ_m, ΔV_N, δ_m and δc:
 clamp to the DBC range, nearest LSB, ties to even — the LSBs and ranges are read from the DBC once).
 
-Batch members are independent (they share only the noise), so the kernel runs them one after the
-other, each to the end or to its divergence (|α| > ``cfg.divergence_alpha_rad`` or NaN: Max α = inf).
-With ``record=True`` every member runs on until the cycle at which the whole batch has diverged, as
-the reference does, and the per-cycle histories have the reference's shape (n_cycles_run, B).
+Batch members are independent (they share only the noise). A single table (or ``record=True``) runs
+through ``_run``: one member after the other, each to the end or to its divergence
+(|α| > ``cfg.divergence_alpha_rad`` or NaN: Max α = inf). A batch runs through ``_run_blocks``: the
+plant of :data:`BLOCK` members advanced in lockstep (``plant_sim.kernel.advance_block``, the same
+arithmetic per member in a vectorisable layout), a block ending when all its members have diverged;
+the result is bit-equal to ``_run``'s. With ``record=True`` every member runs on until the cycle at
+which the whole batch has diverged, as the reference does, and the per-cycle histories have the
+reference's shape (n_cycles_run, B).
 """
 
 from __future__ import annotations
@@ -171,7 +175,7 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
                 hr[H_Q3] = x[8]
             a = pk.advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc, work, alphas)
             dc_prev = dc
-            if not (a <= amax):
+            if not (a <= amax) and amax == amax:  # NaN sticks, as in np.maximum
                 amax = a
             if div_cycle[b] < 0 and not (amax <= div_alpha):
                 div_cycle[b] = k
@@ -180,9 +184,66 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
         max_alpha[b] = math.inf if div_cycle[b] >= 0 else amax
 
 
+@njit(cache=True)
+def _run_blocks(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, wire, wf, div_alpha,
+                block, max_alpha, div_cycle):
+    """``_run`` without recording, the plant advanced ``block`` members at a time in lockstep
+    (:func:`plant_sim.kernel.advance_block`); the IMU and the law per member, as in ``_run``."""
+    B = scal.shape[0]
+    nsec = bend.shape[1]
+    for b0 in range(0, B, block):
+        M = min(block, B - b0)
+        x = np.zeros((N_STATE, M))
+        work = np.zeros((5, N_STATE, M))
+        tmp = np.zeros((4, M))
+        s = np.zeros((M, lk.S_BEND + 2 * nsec))
+        xm = np.zeros(N_STATE)
+        dc_prev = np.zeros(M)
+        dc_new = np.zeros(M)
+        dcs = np.zeros(M)
+        v_prev = np.zeros(M)
+        amax = np.zeros(M)
+        for m in range(M):
+            div_cycle[b0 + m] = -1
+        alive = M
+        for k in range(n_cycles):
+            for m in range(M):
+                for j in range(N_STATE):
+                    xm[j] = x[j, m]
+                th_m, v_m, d_m = pk.imu_sample(p, md, xm, noise[k, 0], noise[k, 1], noise[k, 2], quantise)
+                dv = 0.0 if k == 0 else v_m - v_prev[m]
+                v_prev[m] = v_m
+                if wire:
+                    th_m = _wire(th_m, wf, W_THETA_M)
+                    dv = _wire(dv, wf, W_DV_N)
+                    d_m = _wire(d_m, wf, W_DELTA_M)
+                dc, _e, _lr, _fb, _y = lk.law_step(scal, lr, est, bend, b0 + m, s[m], th_m, dv, d_m)
+                if wire:
+                    dc = _wire(dc, wf, W_DELTA_C)
+                dc_new[m] = dc
+            pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax)
+            for m in range(M):
+                dc_prev[m] = dc_new[m]
+                if div_cycle[b0 + m] < 0 and not (amax[m] <= div_alpha):
+                    div_cycle[b0 + m] = k
+                    alive -= 1
+            if alive == 0:
+                break
+        for m in range(M):
+            max_alpha[b0 + m] = math.inf if div_cycle[b0 + m] >= 0 else amax[m]
+
+
+BLOCK = 64  # members per lockstep block of a batch (batch 1024, ms/run: 8: 0.24, 16: 0.18, 32: 0.14,
+# 64: 0.13, 128: 0.13 on this machine)
+
+
 def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
-                      cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
-    """The closed-loop transient for one table or a batch (see the module doc)."""
+                      cfg: TransientConfig = TransientConfig(), record: bool = False,
+                      block: int | None = None) -> TransientResult:
+    """The closed-loop transient for one table or a batch (see the module doc).
+
+    ``block``: members advanced in lockstep (default: one at a time for a single table or when
+    recording, :data:`BLOCK` otherwise; the result is the same bit for bit either way)."""
     if isinstance(tables, ParamTable):
         tables = [tables]
     if cfg.wire:
@@ -197,9 +258,16 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     div_cycle = np.empty(B, dtype=np.int64)
     hist = np.zeros((n_cycles if record else 0, B, N_H))
     wf = wire_formats() if cfg.wire else np.zeros((4, 3))
-    _run(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
-         bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
-         max_alpha, div_cycle, hist)
+    if block is None:
+        block = 1 if (record or B == 1) else BLOCK
+    if block > 1 and not record:
+        _run_blocks(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
+                    bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), int(block),
+                    max_alpha, div_cycle)
+    else:
+        _run(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
+             bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
+             max_alpha, div_cycle, hist)
     diverged = div_cycle >= 0
     result = TransientResult(max_alpha_deg=np.where(diverged, np.inf, max_alpha * RAD2DEG),
                              diverged=diverged)

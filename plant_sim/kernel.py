@@ -264,7 +264,7 @@ def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, alphas):
         a = x[TH] - x[GAM] + wind_alpha(p, t)
         alphas[s] = a
         aa = abs(a)
-        if not (aa <= amax):  # NaN propagates as in np.maximum
+        if not (aa <= amax) and amax == amax:  # NaN propagates and sticks, as in np.maximum
             amax = aa
     return amax
 
@@ -287,6 +287,147 @@ def imu_sample(p, md, x, n_th, n_v, n_dl, quantise):
         if lsb > 0.0:
             dl = lsb * math.floor(dl / lsb + 0.5)
     return th, v, dl
+
+
+# --------------------------------------------------------------- blocks of members (batch layout)
+#
+# The scalar functions above are latency-bound (one RK4 stage depends on the last: ~60 ns a stage).
+# For batches, the same arithmetic runs on a block of M independent members in lockstep, state
+# layout (N_STATE, M) with the member index innermost in every loop, so the members' chains overlap
+# and the compiler vectorises across them (~3x the throughput at M = 32). Each member's operations
+# and their order are exactly those of :func:`derivs` / :func:`rk4_step` / :func:`project` (tested
+# bit-equal); only the loop nesting differs.
+
+
+@njit(cache=True)
+def derivs_block(p, md, x, dc, aw, xdot, tmp):
+    """:func:`derivs` for the members (columns) of ``x`` (N_STATE, M) on commands ``dc`` (M,);
+    ``tmp`` is scratch of shape (4, M)."""
+    M = x.shape[1]
+    w = p[P_ACT_W]
+    z = p[P_ACT_Z]
+    lim = p[P_ACT_LIM]
+    rate = p[P_ACT_RATE]
+    nm = md.shape[1]
+    sd_ = tmp[0]
+    s1 = tmp[1]
+    s2 = tmp[2]
+    al = tmp[3]
+    for m in range(M):
+        d = x[DEL, m]
+        dd = x[DELD, m]
+        dd_eff = _clip(dd, -rate, rate)
+        ddd = w * w * (dc[m] - d) - 2.0 * z * w * dd_eff
+        if (dd >= rate and ddd > 0.0) or (dd <= -rate and ddd < 0.0):
+            ddd = 0.0
+        if d >= lim:
+            if dd_eff > 0.0:
+                dd_eff = 0.0
+            if dd_eff >= 0.0 and ddd > 0.0:
+                ddd = 0.0
+        elif d <= -lim:
+            if dd_eff < 0.0:
+                dd_eff = 0.0
+            if dd_eff <= 0.0 and ddd < 0.0:
+                ddd = 0.0
+        xdot[DEL, m] = dd_eff
+        xdot[DELD, m] = ddd
+        al[m] = x[TH, m] - x[GAM, m] + aw
+        sd_[m] = math.sin(d)
+        s1[m] = 0.0
+        s2[m] = 0.0
+    for i in range(nm):
+        c1 = md[M_FSIG_M, i]
+        c2 = md[M_FQ_I, i]
+        for m in range(M):
+            q = x[Q0 + i, m]
+            s1[m] = _fma(q, c1, s1[m])
+            s2[m] = _fma(q, c2, s2[m])
+    for m in range(M):
+        sd = sd_[m]
+        ddd = xdot[DELD, m]
+        a = al[m]
+        ay = p[P_NA_M] * a - p[P_F_M] * sd - p[P_TWD_M] * ddd + s1[m]
+        thdd = p[P_FL_I] * sd + p[P_NL_I] * a + p[P_TWD_I] * ddd - s2[m]
+        xdot[TH, m] = x[THD, m]
+        xdot[THD, m] = thdd
+        xdot[GAM, m] = ay * p[P_INV_V]
+        xdot[VIMU, m] = ay + p[P_L_IMU] * thdd  # + Σ φ_IMU·q̈ below
+        s1[m] = 0.0
+    for i in range(nm):
+        c_d = -md[M_DAMP, i]
+        c_s = md[M_STIFF, i]
+        c_f = md[M_MF, i]
+        c_t = md[M_MTWD, i]
+        c_p = md[M_PHI_IMU, i]
+        for m in range(M):
+            qdd = c_d * x[QD0 + i, m] - c_s * x[Q0 + i, m] - c_f * sd_[m] - c_t * xdot[DELD, m]
+            xdot[QD0 + i, m] = qdd
+            xdot[Q0 + i, m] = x[QD0 + i, m]
+            s1[m] = _fma(qdd, c_p, s1[m])
+    for m in range(M):
+        xdot[VIMU, m] = xdot[VIMU, m] + s1[m]
+
+
+@njit(cache=True)
+def rk4_block(p, md, x, t, h, dc, work, tmp):
+    """:func:`rk4_step` (with the projection) for a block; ``work`` (5, N_STATE, M), ``tmp`` (4, M)."""
+    n, M = x.shape
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    xs = work[4]
+    hh = 0.5 * h
+    derivs_block(p, md, x, dc, wind_alpha(p, t), k1, tmp)
+    for j in range(n):
+        for m in range(M):
+            xs[j, m] = x[j, m] + hh * k1[j, m]
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2, tmp)
+    for j in range(n):
+        for m in range(M):
+            xs[j, m] = x[j, m] + hh * k2[j, m]
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3, tmp)
+    for j in range(n):
+        for m in range(M):
+            xs[j, m] = x[j, m] + h * k3[j, m]
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + h), k4, tmp)
+    h6 = h / 6.0
+    for j in range(n):
+        for m in range(M):
+            x[j, m] = x[j, m] + h6 * (k1[j, m] + 2.0 * k2[j, m] + 2.0 * k3[j, m] + k4[j, m])
+    lim = p[P_ACT_LIM]
+    rate = p[P_ACT_RATE]
+    for m in range(M):
+        d = x[DEL, m]
+        dd = _clip(x[DELD, m], -rate, rate)
+        if d >= lim and dd > 0.0:
+            dd = 0.0
+        elif d <= -lim and dd < 0.0:
+            dd = 0.0
+        x[DEL, m] = _clip(d, -lim, lim)
+        x[DELD, m] = dd
+
+
+@njit(cache=True)
+def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax):
+    """:func:`advance_cycle` for a block: ``amax`` (M,) is raised to the largest |α| of each member
+    over the cycle's step ends (NaN propagates); ``dcs`` (M,) is scratch."""
+    T = p[P_T]
+    h = p[P_H]
+    M = x.shape[1]
+    t = k * T
+    for s in range(n_sub):
+        src = dc_prev if s < n_delay else dc_new
+        for m in range(M):
+            dcs[m] = src[m]
+        rk4_block(p, md, x, t, h, dcs, work, tmp)
+        t = k * T + (s + 1) * h
+        aw = wind_alpha(p, t)
+        for m in range(M):
+            aa = abs(x[TH, m] - x[GAM, m] + aw)
+            if not (aa <= amax[m]) and amax[m] == amax[m]:  # NaN sticks
+                amax[m] = aa
 
 
 # ------------------------------------------------------------------------- per-cycle Python wrapper

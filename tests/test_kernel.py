@@ -105,6 +105,17 @@ def test_random_batch_matches_single_reference_runs(vehicle, n, cfg):
     assert np.array_equal(simulate(pm, tables, cfg).diverged, got.diverged)
 
 
+@pytest.mark.parametrize("cfg", [NOISE_ON, TransientConfig(wire=True)], ids=["noise", "wire"])
+def test_lockstep_blocks_equal_member_by_member_runs(vehicle, cfg):
+    # 70 members: one full block of 64 and a remainder, some of them diverging
+    pm, tables = _perturbed_tables(vehicle, 3, 66, seed=4, sigma=0.4, unstable=({"k_f": 0.3}, {"k_f": 9.0}))
+    one = simulate_compiled(pm, tables, cfg, block=1)
+    blocks = simulate_compiled(pm, tables, cfg)
+    assert 2 <= one.diverged.sum() < len(tables)
+    assert np.array_equal(one.diverged, blocks.diverged)
+    assert one.max_alpha_deg.tobytes() == blocks.max_alpha_deg.tobytes()
+
+
 def test_recorded_histories(vehicle):
     pm, table = point_table(vehicle, 4, "final")
     ref = simulate(pm, table, NOISE_ON, record=True)
