@@ -2,17 +2,20 @@
 
 The reference refinement (``MarginEngine(..., refine="scalar")``) calls ``brentq`` per crossing and
 ``minimize_scalar`` for the GMB peak, each evaluation a full :func:`acldt_opt.frequency.loop_response`
-at one frequency that rebuilds the law's w-plane terms. Here the law's w-plane coefficients are
-built once per table (:class:`LawW`), and every crossing of every band and the GMB peak are refined
-together: each iteration is ONE vectorised evaluation of L at all the current trial frequencies.
+at one frequency that rebuilds the law's w-plane terms (~0.1 ms a point, 40-odd points a set). Here
+the law's w-plane coefficients are built once per table (:class:`LawW`), the grid response is one
+compiled pass over the cached plant responses, and all the crossings of all the bands and the GMB
+peak are refined in ONE compiled call (:func:`_refine_all`, ~1 µs a point):
 
 * crossings (phase through 0 of angle(−L) for GML/GMH, log₁₀|L| through 0 for PMR/PMB): bracketed
-  regula falsi with the Illinois modification, to the bracket width or step of the reference
-  (xtol = 1e-9 rad/s + 1e-11 relative) — the root agrees with brentq's to that tolerance;
+  regula falsi with the Illinois modification, to a bracket of 2·(1e-9 rad/s + 1e-11·ω) — the
+  tolerance given to the reference's brentq;
 * GMB peak: re-gridding of the bracket around the grid maximum (``n_peak`` interior points a round,
-  keep the neighbours of the best), to 1e-10 relative width.
+  keep the neighbours of the best) to 1e-10 relative width (the reference's bounded Brent stops at
+  √eps·ω + xatol/3, so its peak frequency is the less precise one; the values agree to ~1e-11 dB).
 
-The margin values are then read at the refined frequencies, as the reference does.
+The margin values are then read at the refined frequencies in one evaluation, as the reference does.
+Compiled with numba, cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -36,53 +39,117 @@ C_KF, C_KFB, C_KV, C_KD, C_CV, C_CD, C_AEST, C_ALR, C_HPG, C_T = range(10)
 
 
 @njit(cache=True)
-def _law_loop(w, h_th, h_v, h_d, secs, c):
-    """L = K_F·D·G at w-plane points ``w`` from the plant responses there (frequency.combine)."""
-    n = w.shape[0]
-    out = np.empty(n, dtype=np.complex128)
+def _law_point(wi, h_th, h_v, h_d, secs, c):
+    """L = K_F·D·G at one w-plane point from the plant responses there (frequency.combine)."""
     T = c[C_T]
-    for i in range(n):
-        wi = w[i]
-        d = 1.0 + 0.0j
-        for s in range(secs.shape[0]):
-            num = (secs[s, 0, 0] * wi + secs[s, 0, 1]) * wi + secs[s, 0, 2]
-            den = (secs[s, 1, 0] * wi + secs[s, 1, 1]) * wi + secs[s, 1, 2]
-            d = d * (num / den)
-        diff = 2.0 * wi / (1.0 + wi)
-        den_est = c[C_AEST] * wi + 1.0
-        dv = diff * h_v[i]
-        theta_lr = (c[C_KV] * dv + c[C_KD] * h_d[i]) / (c[C_ALR] * wi + 1.0)
-        omega_hat = (diff / (den_est * T)) * h_th[i] + (c[C_HPG] * (1.0 + wi) / den_est) * (
-            c[C_CV] * dv + c[C_CD] * h_d[i])
-        out[i] = c[C_KF] * d * (h_th[i] + theta_lr + c[C_KFB] * omega_hat)
+    d = 1.0 + 0.0j
+    for s in range(secs.shape[0]):
+        num = (secs[s, 0, 0] * wi + secs[s, 0, 1]) * wi + secs[s, 0, 2]
+        den = (secs[s, 1, 0] * wi + secs[s, 1, 1]) * wi + secs[s, 1, 2]
+        d = d * (num / den)
+    diff = 2.0 * wi / (1.0 + wi)
+    den_est = c[C_AEST] * wi + 1.0
+    dv = diff * h_v
+    theta_lr = (c[C_KV] * dv + c[C_KD] * h_d) / (c[C_ALR] * wi + 1.0)
+    omega_hat = (diff / (den_est * T)) * h_th + (c[C_HPG] * (1.0 + wi) / den_est) * (
+        c[C_CV] * dv + c[C_CD] * h_d)
+    return c[C_KF] * d * (h_th + theta_lr + c[C_KFB] * omega_hat)
+
+
+@njit(cache=True)
+def _law_loop(w, h_th, h_v, h_d, secs, c):
+    out = np.empty(w.shape[0], dtype=np.complex128)
+    for i in range(w.shape[0]):
+        out[i] = _law_point(w[i], h_th[i], h_v[i], h_d[i], secs, c)
     return out
 
 
 @njit(cache=True)
+def _loop_point(om, T, eig, cv, vg0, vg1, secs, c):
+    """L at one frequency (rad/s): the diagonalised plant (SampledPlant.responses) and the law."""
+    z = np.exp(1j * (T * om))
+    zi = 1.0 / z
+    a0 = 0.0j
+    a1 = 0.0j
+    a2 = 0.0j
+    for k in range(eig.shape[0]):
+        g = (vg0[k] + vg1[k] * zi) / (z - eig[k])
+        a0 += cv[0, k] * g
+        a1 += cv[1, k] * g
+        a2 += cv[2, k] * g
+    return _law_point((1.0 - zi) / (1.0 + zi), a0, a1, a2, secs, c)
+
+
+@njit(cache=True)
 def _loop_at(omega, T, eig, cv, vg0, vg1, secs, c):
-    """L at frequencies ``omega`` (rad/s): the diagonalised plant (SampledPlant.responses) and the law."""
-    n = omega.shape[0]
-    ne = eig.shape[0]
-    h_th = np.empty(n, dtype=np.complex128)
-    h_v = np.empty(n, dtype=np.complex128)
-    h_d = np.empty(n, dtype=np.complex128)
-    w = np.empty(n, dtype=np.complex128)
-    for i in range(n):
-        z = np.exp(1j * (T * omega[i]))
-        zi = 1.0 / z
-        a0 = 0.0j
-        a1 = 0.0j
-        a2 = 0.0j
-        for k in range(ne):
-            g = (vg0[k] + vg1[k] * zi) / (z - eig[k])
-            a0 += cv[0, k] * g
-            a1 += cv[1, k] * g
-            a2 += cv[2, k] * g
-        h_th[i] = a0
-        h_v[i] = a1
-        h_d[i] = a2
-        w[i] = (1.0 - zi) / (1.0 + zi)
-    return _law_loop(w, h_th, h_v, h_d, secs, c)
+    out = np.empty(omega.shape[0], dtype=np.complex128)
+    for i in range(omega.shape[0]):
+        out[i] = _loop_point(omega[i], T, eig, cv, vg0, vg1, secs, c)
+    return out
+
+
+@njit(cache=True)
+def _crossing_fn(L, phase):
+    if phase:
+        return math.degrees(math.atan2(-L.imag, -L.real))
+    return math.log10(abs(L))
+
+
+@njit(cache=True)
+def _refine_all(lo, hi, f_lo, f_hi, is_phase, peak_a, peak_b, has_peak, n_peak, max_iter,
+                T, eig, cv, vg0, vg1, secs, c, roots):
+    """Illinois (bracketed regula falsi) per crossing into ``roots``; returns the GMB peak frequency
+    from re-gridding [peak_a, peak_b] (or NaN without a peak)."""
+    for r in range(lo.shape[0]):
+        a = lo[r]
+        b = hi[r]
+        fa = f_lo[r]
+        fb = f_hi[r]
+        ph = is_phase[r]
+        x = 0.5 * (a + b)
+        side = 0
+        for _ in range(max_iter):
+            x = b - fb * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
+            if not (x > a and x < b):
+                x = 0.5 * (a + b)
+            fx = _crossing_fn(_loop_point(x, T, eig, cv, vg0, vg1, secs, c), ph)
+            if fx == 0.0:
+                break
+            if (fx > 0.0) == (fa > 0.0):  # root in [x, b]
+                if side == 1:
+                    fb *= 0.5
+                a = x
+                fa = fx
+                side = 1
+            else:                           # root in [a, x]
+                if side == -1:
+                    fa *= 0.5
+                b = x
+                fb = fx
+                side = -1
+            if b - a < 2.0 * (XTOL + RTOL * abs(x)):
+                break
+        roots[r] = x
+    if not has_peak:
+        return np.nan
+    pa = peak_a
+    pb = peak_b
+    wpk = 0.5 * (pa + pb)
+    for _ in range(max_iter):
+        best = -1.0
+        jbest = 1
+        for j in range(1, n_peak + 1):
+            wj = pa + (pb - pa) * (j / (n_peak + 1))
+            g = abs(_loop_point(wj, T, eig, cv, vg0, vg1, secs, c))
+            if g > best:
+                best = g
+                jbest = j
+        step = (pb - pa) / (n_peak + 1)
+        wpk = pa + (pb - pa) * (jbest / (n_peak + 1))
+        pa, pb = wpk - step, wpk + step
+        if pb - pa < 1e-10 * wpk:
+            break
+    return wpk
 
 
 class LawW:
@@ -109,70 +176,20 @@ class LawW:
         return _loop_at(np.ascontiguousarray(omega, dtype=float), self.T, self._eig, self._cv, self._vg0,
                         self._vg1, self.secs, self.c)
 
+    def refine(self, lo, hi, is_phase, f_lo, f_hi, peak, n_peak: int = 8, max_iter: int = 100):
+        """Compiled :func:`refine`: the same roots (to the tolerance) and peak."""
+        roots = np.empty(len(lo))
+        pa, pb = peak if peak is not None else (0.0, 0.0)
+        wpk = _refine_all(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float),
+                          np.asarray(f_lo, dtype=float), np.asarray(f_hi, dtype=float),
+                          np.asarray(is_phase, dtype=np.bool_), float(pa), float(pb), peak is not None,
+                          n_peak, max_iter, self.T, self._eig, self._cv, self._vg0, self._vg1, self.secs,
+                          self.c, roots)
+        return roots, (None if peak is None else float(wpk))
+
     def loop_on(self, w: np.ndarray, h: np.ndarray) -> np.ndarray:
         """L on a grid given its w-plane points ``w`` and the plant responses ``h`` (rows θ, v, δ)."""
         return _law_loop(w, h[0], h[1], h[2], self.secs, self.c)
-
-
-def _crossing_value(L: np.ndarray, is_phase: np.ndarray) -> np.ndarray:
-    return np.where(is_phase, np.degrees(np.angle(-L)), np.log10(np.abs(L)))
-
-
-def refine(law_w: LawW, lo: np.ndarray, hi: np.ndarray, is_phase: np.ndarray,
-           f_lo: np.ndarray, f_hi: np.ndarray, peak: tuple[float, float] | None,
-           n_peak: int = 8, max_iter: int = 60) -> tuple[np.ndarray, float | None]:
-    """Roots of the crossing functions in the brackets [lo, hi] (values f_lo, f_hi at the ends,
-    opposite signs) and the frequency of max |L| in ``peak`` = (a, b), all in shared evaluations."""
-    a = np.array(lo, dtype=float)
-    b = np.array(hi, dtype=float)
-    fa = np.array(f_lo, dtype=float)
-    fb = np.array(f_hi, dtype=float)
-    is_phase = np.asarray(is_phase, dtype=bool)
-    k = len(a)
-    x = 0.5 * (a + b)
-    done = np.zeros(k, dtype=bool)
-    side = np.zeros(k, dtype=int)  # Illinois: which end was kept last time (-1 a, +1 b)
-    pa, pb = (peak if peak is not None else (0.0, 0.0))
-    wpk = None
-    peak_done = peak is None
-    frac = np.arange(1, n_peak + 1) / (n_peak + 1)
-    for _ in range(max_iter):
-        if done.all() and peak_done:
-            break
-        act = ~done
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xs = np.where(fb != fa, b - fb * (b - a) / (fb - fa), 0.5 * (a + b))
-        bad = ~((xs > a) & (xs < b))
-        xs = np.where(bad, 0.5 * (a + b), xs)
-        pts = [xs[act]]
-        if not peak_done:
-            pts.append(pa + (pb - pa) * frac)
-        L = law_w.loop(np.concatenate(pts))
-        if act.any():
-            fx = np.empty(k)
-            fx[act] = _crossing_value(L[:act.sum()], is_phase[act])
-            fx[~act] = 0.0
-            left = act & (np.sign(fx) == np.sign(fa))   # root in [x, b]
-            right = act & ~left                          # root in [a, x]
-            # Illinois: halve the retained end's value when the same end is kept twice
-            fb = np.where(left & (side == 1), 0.5 * fb, fb)
-            fa = np.where(right & (side == -1), 0.5 * fa, fa)
-            a = np.where(left, xs, a)
-            fa = np.where(left, fx, fa)
-            b = np.where(right, xs, b)
-            fb = np.where(right, fx, fb)
-            side = np.where(left, 1, np.where(right, -1, side))
-            x = np.where(act, xs, x)
-            tol = XTOL + RTOL * np.abs(xs)
-            done |= act & ((fx == 0.0) | (b - a < 2.0 * tol))
-        if not peak_done:
-            g = np.abs(L[act.sum():])
-            j = int(np.argmax(g))
-            grid = np.concatenate([[pa], pa + (pb - pa) * frac, [pb]])
-            wpk = float(grid[j + 1])
-            pa, pb = grid[j], grid[j + 2]
-            peak_done = (pb - pa) < 1e-10 * wpk
-    return x, wpk
 
 
 def batched_margins(engine, table: ParamTable):
@@ -228,7 +245,7 @@ def batched_margins(engine, table: ParamTable):
     roots = om[idx].astype(float)
     wpk = None
     if ref.any() or peak is not None:
-        r, wpk = refine(law_w, om[idx][ref], om[idx + 1][ref], is_phase[ref], val[ref, 0], val[ref, 1], peak)
+        r, wpk = law_w.refine(om[idx][ref], om[idx + 1][ref], is_phase[ref], val[ref, 0], val[ref, 1], peak)
         roots[ref] = r
     # the values at the refined frequencies: one evaluation
     pts = np.concatenate([roots, [wpk] if wpk is not None else []])

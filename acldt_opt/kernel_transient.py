@@ -274,5 +274,6 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     if record:
         n_run = n_cycles if not np.all(diverged) else int(div_cycle.max()) + 1
         result.t = np.arange(n_run) * T
-        result.history = {name: np.ascontiguousarray(hist[:n_run, :, i]) for i, name in enumerate(HISTORY_SIGNALS)}
+        result.history = {name: np.ascontiguousarray(hist[:n_run, :, i])
+                          for i, name in enumerate(HISTORY_SIGNALS)}
     return result

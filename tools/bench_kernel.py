@@ -47,7 +47,8 @@ eng = MarginEngine(pm, load_bands(3))
 t1 = time.perf_counter(); simulate_compiled(pm, table); t_tr = time.perf_counter() - t1
 t1 = time.perf_counter(); simulate_compiled(pm, table); t_tr2 = time.perf_counter() - t1
 t1 = time.perf_counter(); eng.margins(table); t_m = time.perf_counter() - t1
-print(json.dumps({"import": t_import, "transient_first": t_tr, "transient_second": t_tr2, "margins_first": t_m}))
+print(json.dumps({"import": t_import, "transient_first": t_tr, "transient_second": t_tr2,
+                  "margins_first": t_m}))
 """
 
 
@@ -105,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
           f"   {ref / single:7.0f}x the numpy single")
     print(f"  compiled, batch of 1024      {1e3 * tb / 1024:9.3f} ms/run   (best {1e3 * tb_best / 1024:.3f})"
           f"   {ref / (tb / 1024):7.0f}x the numpy single")
-    print(f"    table packing: pack_tables {1e3 * packing:.3f} ms/table (law.design would be {1e3 * design:.3f})")
+    print(f"    table packing: pack_tables {1e3 * packing:.3f} ms/table "
+          f"(law.design would be {1e3 * design:.3f})")
     print(f"  Max α numpy {a!r}  compiled {b!r}  rel diff {abs(b / a - 1):.1e}")
 
     eng_new = MarginEngine(pm, load_bands(3))
