@@ -46,9 +46,10 @@ table = fsw_table(case, case.point("initial").params, pm)
 eng = MarginEngine(pm, load_bands(3))
 t1 = time.perf_counter(); simulate_compiled(pm, table); t_tr = time.perf_counter() - t1
 t1 = time.perf_counter(); simulate_compiled(pm, table); t_tr2 = time.perf_counter() - t1
+t1 = time.perf_counter(); simulate_compiled(pm, [table] * 4); t_b = time.perf_counter() - t1
 t1 = time.perf_counter(); eng.margins(table); t_m = time.perf_counter() - t1
 print(json.dumps({"import": t_import, "transient_first": t_tr, "transient_second": t_tr2,
-                  "margins_first": t_m}))
+                  "batch_first": t_b, "margins_first": t_m}))
 """
 
 
@@ -126,12 +127,12 @@ def main(argv: list[str] | None = None) -> int:
             cold = first_call(d)
             warm = first_call(d)
         print()
-        print("first call in a fresh process (import of the kernel modules, then the first transient"
-              " and the first margins):")
+        print("first calls in a fresh process (s): import of the kernel modules, first single transient,"
+              " first batch (the lockstep path), first margins")
         for name, r in (("no on-disk cache (compile+write)", cold), ("on-disk cache (load)", warm)):
-            print(f"  {name:34s} import {r['import']:6.2f} s   first transient {r['transient_first']:6.2f} s"
-                  f"   first margins {r['margins_first']:6.2f} s   (second transient "
-                  f"{1e3 * r['transient_second']:.2f} ms)")
+            print(f"  {name:34s} import {r['import']:5.2f}   single {r['transient_first']:5.2f}"
+                  f"   batch {r['batch_first']:5.2f}   margins {r['margins_first']:5.2f}"
+                  f"   (second single {1e3 * r['transient_second']:.2f} ms)")
     return 0
 
 
