@@ -13,8 +13,10 @@ gives ``None`` (and its constraint is not met), except PMB: no 0 dB crossing nea
 means the mode is gain-stabilised there, reported as 180° with ``pmb_gain_stabilised``.
 
 The response is evaluated on a grid that is logarithmic over the whole band plus dense around every
-bending-mode frequency, and each crossing found on the grid is refined with ``brentq``; the GMB peak
-is refined with a bounded scalar search. ω = 0 is never evaluated (the θ = γ drift mode puts a pole
+bending-mode frequency, and each crossing found on the grid is refined; the GMB peak too. By default
+all of them are refined together in one compiled call (``refine="batch"``, :mod:`acldt_opt.fast_margins`);
+``MarginEngine(..., refine="scalar")`` is the reference: ``brentq`` per crossing and a bounded scalar
+search for the peak (the two agree to < 1e-8 dB/deg on the published points, tests/test_kernel.py). ω = 0 is never evaluated (the θ = γ drift mode puts a pole
 of the loop at z = 1).
 """
 
