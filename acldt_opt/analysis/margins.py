@@ -13,8 +13,10 @@ gives ``None`` (and its constraint is not met), except PMB: no 0 dB crossing nea
 means the mode is gain-stabilised there, reported as 180° with ``pmb_gain_stabilised``.
 
 The response is evaluated on a grid that is logarithmic over the whole band plus dense around every
-bending-mode frequency, and each crossing found on the grid is refined with ``brentq``; the GMB peak
-is refined with a bounded scalar search. ω = 0 is never evaluated (the θ = γ drift mode puts a pole
+bending-mode frequency, and each crossing found on the grid is refined; the GMB peak too. By default
+all of them are refined together in one compiled call (``refine="batch"``, :mod:`acldt_opt.fast_margins`);
+``MarginEngine(..., refine="scalar")`` is the reference: ``brentq`` per crossing and a bounded scalar
+search for the peak (the two agree to < 1e-8 dB/deg on the published points, tests/test_kernel.py). ω = 0 is never evaluated (the θ = γ drift mode puts a pole
 of the loop at z = 1).
 """
 
@@ -115,7 +117,10 @@ def frequency_grid(pm: PlantModel, lo: float, hi: float, n_log: int = 1500, n_mo
 class MarginEngine:
     """Margins of flight-software tables on one sampled plant (the plant is discretised once)."""
 
-    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None):
+    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch"):
+        if refine not in ("batch", "scalar"):
+            raise ValueError(f"refine must be 'batch' or 'scalar', got {refine!r}")
+        self.refine = refine  # "batch": acldt_opt.fast_margins; "scalar": brentq per crossing (reference)
         self.pm = pm
         self.bands = bands
         self.sp = sp or sample_plant(pm)
@@ -137,6 +142,14 @@ class MarginEngine:
         return complex(self.loop(table, np.array([w]))[0])
 
     def margins(self, table: ParamTable) -> Margins:
+        if self.refine == "batch":
+            from .fast_margins import batched_margins
+
+            return batched_margins(self, table)
+        return self.margins_scalar(table)
+
+    def margins_scalar(self, table: ParamTable) -> Margins:
+        """The reference refinement: brentq per crossing, bounded minimize_scalar for the GMB peak."""
         om = self.omega
         L = self.loop(table)
         gain = 20.0 * np.log10(np.abs(L))
