@@ -18,7 +18,7 @@ A :class:`PlantModel` and a :class:`RampWind` are packed once by :func:`pack_pla
 
 The sensor noise is NOT drawn here: :func:`noise_table` draws it with the same seeded numpy generator
 and order as :class:`plant_sim.imu.ImuSampler`, and the kernels take it as an array. The same compiled
-functions are meant to serve the in-process evaluator (``acldt_opt.kernel_transient``) and a plant
+functions are meant to serve the in-process evaluator (``acldt_opt.analysis.kernel_transient``) and a plant
 process stepping one cycle at a time (:class:`CompiledPlantCycle`).
 
 Compilation is cached on disk (``cache=True``: numba writes next to this file, in ``__pycache__``).

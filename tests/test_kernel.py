@@ -1,6 +1,6 @@
 """The compiled transient kernel and the batched margin refinement against the readable references.
 
-The numpy transient (``acldt_opt.transient.simulate``) is the reference. Its single runs are matched
+The numpy transient (``acldt_opt.analysis.transient.simulate``) is the reference. Its single runs are matched
 to 1e-12 relative (in practice bit for bit: the kernel's mode sums use one fused multiply-add per
 term in index order, as this project's OpenBLAS dgemv does for one state). A numpy BATCH sums the
 mode products in another order, so numpy's own batch and single runs differ at rounding level (and a
@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acldt_opt.cases import fsw_table, get_case
-from acldt_opt.kernel_transient import simulate_compiled, wire_formats
-from acldt_opt.margins import MarginEngine, load_bands
-from acldt_opt.transient import HISTORY_SIGNALS, TransientConfig, simulate
+from acldt_opt.analysis.cases import fsw_table, get_case
+from acldt_opt.analysis.kernel_transient import simulate_compiled, wire_formats
+from acldt_opt.analysis.margins import MarginEngine, load_bands
+from acldt_opt.analysis.transient import HISTORY_SIGNALS, TransientConfig, simulate
 from conftest import PUBLISHED_POINTS, point_table
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.kernel import CompiledPlantCycle, noise_table, pack_plant
@@ -55,15 +55,15 @@ def test_wire_mode_max_alpha(vehicle, n, point):
 
 def test_wire_rounding_equals_the_dbc_wire_value():
     from bus_defs.dbc import wire_value
-    from acldt_opt.kernel_transient import _WIRE_SIGNALS, _wire
+    from acldt_opt.analysis.kernel_transient import WIRE_SIGNALS, wire_round
 
     wf = wire_formats()
     rng = np.random.default_rng(3)
-    for row, (frame, signal) in enumerate(_WIRE_SIGNALS):
+    for row, (frame, signal) in enumerate(WIRE_SIGNALS):
         lsb, lo, hi = wf[row]
         v = np.concatenate([rng.uniform(2 * lo, 2 * hi, 200), (np.arange(-20, 21) + 0.5) * lsb, [lo, hi]])
         ref = wire_value(frame, signal, v)
-        got = np.array([_wire(float(x), wf, row) for x in v])
+        got = np.array([wire_round(float(x), wf, row) for x in v])
         assert got.tobytes() == np.asarray(ref, dtype=float).tobytes(), signal
 
 

@@ -36,9 +36,9 @@ if str(ROOT) not in sys.path:
 _FIRST_CALL = r"""
 import json, time
 t0 = time.perf_counter()
-from acldt_opt.kernel_transient import simulate_compiled
-from acldt_opt.margins import MarginEngine, load_bands
-from acldt_opt.cases import case_plant, fsw_table, get_case
+from acldt_opt.analysis.kernel_transient import simulate_compiled
+from acldt_opt.analysis.margins import MarginEngine, load_bands
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from plant_sim.vehicle import default_vehicle
 t_import = time.perf_counter() - t0
 case = get_case(3); pm = case_plant(case, default_vehicle())
@@ -76,10 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-jit-cost", action="store_true", help="skip the fresh-process JIT measurements")
     args = ap.parse_args(argv)
 
-    from acldt_opt.cases import case_plant, fsw_table, get_case
-    from acldt_opt.kernel_transient import simulate_compiled
-    from acldt_opt.margins import MarginEngine, load_bands
-    from acldt_opt.transient import TransientConfig, simulate
+    from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+    from acldt_opt.analysis.kernel_transient import simulate_compiled
+    from acldt_opt.analysis.margins import MarginEngine, load_bands
+    from acldt_opt.analysis.transient import TransientConfig, simulate
     from flight_sw import law
     from flight_sw.kernel import pack_tables
     from plant_sim.vehicle import default_vehicle

@@ -14,7 +14,7 @@ means the mode is gain-stabilised there, reported as 180° with ``pmb_gain_stabi
 
 The response is evaluated on a grid that is logarithmic over the whole band plus dense around every
 bending-mode frequency, and each crossing found on the grid is refined; the GMB peak too. By default
-all of them are refined together in one compiled call (``refine="batch"``, :mod:`acldt_opt.fast_margins`);
+all of them are refined together in one compiled call (``refine="batch"``, :mod:`acldt_opt.analysis.fast_margins`);
 ``MarginEngine(..., refine="scalar")`` is the reference: ``brentq`` per crossing and a bounded scalar
 search for the peak (the two agree to < 1e-8 dB/deg on the published points, tests/test_kernel.py). ω = 0 is never evaluated (the θ = γ drift mode puts a pole
 of the loop at z = 1).
@@ -31,9 +31,11 @@ import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from flight_sw.params import ParamTable
+from plant_sim.linear import Y_DELTA, Y_THETA, Y_V
 from plant_sim.vehicle import PlantModel
 
 from .cases import MARGINS, Case, Constraints
+from .fast_margins import LawW
 from .frequency import SampledPlant, combine, loop_response, sample_plant, unit_circle
 
 
@@ -120,7 +122,7 @@ class MarginEngine:
     def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch"):
         if refine not in ("batch", "scalar"):
             raise ValueError(f"refine must be 'batch' or 'scalar', got {refine!r}")
-        self.refine = refine  # "batch": acldt_opt.fast_margins; "scalar": brentq per crossing (reference)
+        self.refine = refine  # "batch": acldt_opt.analysis.fast_margins; "scalar": brentq per crossing (reference)
         self.pm = pm
         self.bands = bands
         self.sp = sp or sample_plant(pm)
@@ -131,6 +133,9 @@ class MarginEngine:
         self.omega = frequency_grid(pm, lo, hi)
         self._z = unit_circle(self.omega, self.T)
         self._h = self.sp.responses(self._z)[:3]  # the plant does not depend on the table: once
+        zi = 1.0 / self._z  # the grid's w-plane points and plant rows, contiguous, for the batched refinement
+        self._fast_grid = ((1.0 - zi) / (1.0 + zi),
+                           np.ascontiguousarray(np.stack([self._h[Y_THETA], self._h[Y_V], self._h[Y_DELTA]])))
 
     def loop(self, table: ParamTable, omega: np.ndarray | None = None) -> np.ndarray:
         """L on ``omega`` (default: the engine's grid, with the cached plant responses)."""
@@ -143,10 +148,76 @@ class MarginEngine:
 
     def margins(self, table: ParamTable) -> Margins:
         if self.refine == "batch":
-            from .fast_margins import batched_margins
-
-            return batched_margins(self, table)
+            return self.margins_batched(table)
         return self.margins_scalar(table)
+
+    def margins_batched(self, table: ParamTable) -> Margins:
+        """The margins with every crossing and the GMB peak refined together in one compiled call
+        (:mod:`acldt_opt.analysis.fast_margins`); the same :class:`Margins` as :meth:`margins_scalar`."""
+        om = self.omega
+        law_w = LawW(self.sp, table)
+        grid = self._fast_grid
+        L = law_w.loop_on(*grid)
+        gain = 20.0 * np.log10(np.abs(L))
+        ph = np.degrees(np.angle(-L))
+        bands = self.bands
+
+        def in_band(name: str) -> np.ndarray:
+            lo, hi = bands.of(name)
+            return (om >= lo) & (om <= hi)
+
+        names, idx_all, kinds = [], [], []
+        for name, phase in (("gml", True), ("pmr", False), ("gmh", True), ("pmb", False)):
+            mask = in_band(name)
+            if phase:
+                idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(ph[:-1]) != np.sign(ph[1:]))
+                                 & (np.abs(ph[:-1]) < 90.0) & (np.abs(ph[1:]) < 90.0))[0]
+            else:
+                idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(gain[:-1]) != np.sign(gain[1:])))[0]
+            names += [name] * len(idx)
+            idx_all.append(idx)
+            kinds += [phase] * len(idx)
+        idx = np.concatenate(idx_all).astype(int) if idx_all else np.zeros(0, dtype=int)
+        is_phase = np.array(kinds, dtype=bool)
+        pair = np.stack([idx, idx + 1], axis=1)
+        val = np.where(is_phase[:, None], ph[pair], np.log10(np.abs(L[pair])))
+        exact = val[:, 0] == 0.0
+
+        gmask = in_band("gmb")
+        peak = None
+        i_pk = None
+        if np.any(gmask):
+            i_pk = int(np.flatnonzero(gmask)[np.argmax(gain[gmask])])
+            a, b = om[max(i_pk - 1, 0)], om[min(i_pk + 1, len(om) - 1)]
+            lo, hi = bands.gmb
+            peak = (max(a, lo), min(b, hi))
+
+        ref = ~exact
+        roots = om[idx].astype(float)
+        wpk = None
+        if ref.any() or peak is not None:
+            r, wpk = law_w.refine(om[idx][ref], om[idx + 1][ref], is_phase[ref], val[ref, 0], val[ref, 1], peak)
+            roots[ref] = r
+        # the values at the refined frequencies: one evaluation
+        pts = np.concatenate([roots, [wpk] if wpk is not None else []])
+        Lr = law_w.loop(pts) if len(pts) else np.zeros(0, dtype=complex)
+        cr: dict[str, list[Crossing]] = {n: [] for n in ("gml", "pmr", "gmh", "pmb")}
+        for n, w0, l0 in zip(names, roots, Lr[:len(roots)]):
+            cr[n].append(Crossing(float(w0), 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
+        gml = min((c.gain_db for c in cr["gml"]), default=None)
+        gmh = max((c.gain_db for c in cr["gmh"]), default=None)
+        pmr = min((c.phase_deg for c in cr["pmr"]), default=None)
+        pmb_gs = not cr["pmb"]
+        pmb = 180.0 if pmb_gs else min(abs(c.phase_deg) for c in cr["pmb"])
+        gmb = None
+        if peak is not None:
+            lpk = complex(Lr[-1])
+            wp = wpk
+            if not abs(lpk) >= abs(L[i_pk]):
+                wp, lpk = float(om[i_pk]), complex(L[i_pk])
+            gmb = 20 * math.log10(abs(lpk))
+            cr["gmb"] = [Crossing(wp, gmb, math.degrees(np.angle(-lpk)))]
+        return Margins(gml=gml, pmr=pmr, gmh=gmh, pmb=pmb, gmb=gmb, pmb_gain_stabilised=pmb_gs, crossings=cr)
 
     def margins_scalar(self, table: ParamTable) -> Margins:
         """The reference refinement: brentq per crossing, bounded minimize_scalar for the GMB peak."""

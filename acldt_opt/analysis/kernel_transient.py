@@ -80,7 +80,7 @@ for _cls in reversed((_UserProvidedDepsLocator, _InTreeDepsLocator, _UserWideDep
 
 # Rows of the wire table: (lsb, min, max) of THETA_M, DV_N, DELTA_M, DELTA_C.
 W_THETA_M, W_DV_N, W_DELTA_M, W_DELTA_C = range(4)
-_WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_NOZ", "DELTA_M"),
+WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_NOZ", "DELTA_M"),
                  ("ACT_CMD", "DELTA_C"))
 
 # History columns, in HISTORY_SIGNALS order.
@@ -97,7 +97,7 @@ def wire_formats() -> np.ndarray:
     from bus_defs.dbc import message
 
     out = np.empty((4, 3))
-    for i, (frame, signal) in enumerate(_WIRE_SIGNALS):
+    for i, (frame, signal) in enumerate(WIRE_SIGNALS):
         sig = message(frame).get_signal_by_name(signal)
         if sig.offset != 0:
             raise ValueError(f"{frame}.{signal}: the kernel's wire rounding needs a zero offset")
@@ -113,7 +113,7 @@ def _noise(sigma: tuple[float, float, float], n: int, seed: int, noise: bool) ->
 
 
 @njit(cache=True)
-def _wire(v, wf, row):
+def wire_round(v, wf, row):
     # bus_defs.dbc.wire_value: clip to [min, max], rint (ties to even), times the LSB
     lsb = wf[row, 0]
     lo = wf[row, 1]
@@ -150,12 +150,12 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
             dv = 0.0 if k == 0 else v_m - v_prev
             v_prev = v_m
             if wire:
-                th_m = _wire(th_m, wf, W_THETA_M)
-                dv = _wire(dv, wf, W_DV_N)
-                d_m = _wire(d_m, wf, W_DELTA_M)
+                th_m = wire_round(th_m, wf, W_THETA_M)
+                dv = wire_round(dv, wf, W_DV_N)
+                d_m = wire_round(d_m, wf, W_DELTA_M)
             dc, e, theta_lr, omega_fb, _y = lk.law_step(scal, lr, est, bend, b, s, th_m, dv, d_m)
             if wire:
-                dc = _wire(dc, wf, W_DELTA_C)
+                dc = wire_round(dc, wf, W_DELTA_C)
             if record:
                 aw = pk.wind_alpha(p, k * T)
                 hr = hist[k, b]
@@ -214,12 +214,12 @@ def _run_blocks(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, qua
                 dv = 0.0 if k == 0 else v_m - v_prev[m]
                 v_prev[m] = v_m
                 if wire:
-                    th_m = _wire(th_m, wf, W_THETA_M)
-                    dv = _wire(dv, wf, W_DV_N)
-                    d_m = _wire(d_m, wf, W_DELTA_M)
+                    th_m = wire_round(th_m, wf, W_THETA_M)
+                    dv = wire_round(dv, wf, W_DV_N)
+                    d_m = wire_round(d_m, wf, W_DELTA_M)
                 dc, _e, _lr, _fb, _y = lk.law_step(scal, lr, est, bend, b0 + m, s[m], th_m, dv, d_m)
                 if wire:
-                    dc = _wire(dc, wf, W_DELTA_C)
+                    dc = wire_round(dc, wf, W_DELTA_C)
                 dc_new[m] = dc
             pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax)
             for m in range(M):
