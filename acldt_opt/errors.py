@@ -19,3 +19,13 @@ class UsageError(AcldtError):
 
 class BenchError(AcldtError):
     """The bench could not run (a node missing, an upload refused, a reset not echoed)."""
+
+
+class OptionsError(UsageError, ValueError):
+    """Bad optimiser options (``AcldtOptions``, ``ModernOptions``): names the option and its range."""
+
+
+def check_option(owner: str, name: str, value: object, ok: bool, allowed: str) -> None:
+    """Raise :class:`OptionsError` ``"<owner>.<name> must be <allowed>, got <value>"`` unless ``ok``."""
+    if not ok:
+        raise OptionsError(f"{owner}.{name} must be {allowed}, got {value!r}")

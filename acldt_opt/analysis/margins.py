@@ -22,39 +22,59 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from importlib import resources
+from typing import Any
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from flight_sw.params import ParamTable
+from plant_sim.schema import DataError, build, pair, table, tables
 from plant_sim.vehicle import PlantModel
 
-from .cases import MARGINS, Case, Constraints
+from .cases import CASE_NUMBERS, MARGINS, Case, Constraints
 from .frequency import SampledPlant, combine, loop_response, sample_plant, unit_circle
+
+
+_BAND = (0.0, 1.0e4, "rad/s")
 
 
 @dataclass(frozen=True)
 class Bands:
-    """Frequency bands in rad/s, one (lo, hi) per margin."""
+    """Frequency bands in rad/s, one (lo, hi) per margin (``data/bands.toml``: ``[default]`` and
+    per-case overrides ``[case.N]``). Each band is positive with lo < hi; that it lies below the
+    Nyquist frequency π/T of the loop is the margin engine's business (it knows T)."""
 
-    gml: tuple[float, float]
-    pmr: tuple[float, float]
-    gmh: tuple[float, float]
-    pmb: tuple[float, float]
-    gmb: tuple[float, float]
+    gml: tuple[float, float] = pair(*_BAND, "low phase crossover (GML)", lo_open=True)
+    pmr: tuple[float, float] = pair(*_BAND, "rigid-body 0 dB crossover (PMR)", lo_open=True)
+    gmh: tuple[float, float] = pair(*_BAND, "high phase crossover (GMH)", lo_open=True)
+    pmb: tuple[float, float] = pair(*_BAND, "first bending pair (PMB)", lo_open=True)
+    gmb: tuple[float, float] = pair(*_BAND, "second bending mode peak (GMB)", lo_open=True)
 
     def of(self, name: str) -> tuple[float, float]:
         return getattr(self, name)
 
 
-def load_bands(case: int) -> Bands:
-    """The bands of ``case``: the packaged defaults with the case's overrides."""
-    data = tomllib.loads(resources.files("acldt_opt").joinpath("data/bands.toml").read_text())
-    b = dict(data["default"])
-    b.update(data.get("case", {}).get(str(case), {}))
-    return Bands(**{k: (float(v[0]), float(v[1])) for k, v in b.items()})
+@dataclass(frozen=True)
+class _BandsFile:
+    default: Bands = table(Bands, "the bands of every case")
+    case: Mapping[str, Mapping[str, Any]] = tables(Bands, [str(n) for n in CASE_NUMBERS],
+                                                   "per-case overrides [case.N]", partial=True, optional=True)
+
+
+def load_bands(case: int, text: str | None = None, source: str = "bands.toml") -> Bands:
+    """The bands of ``case``: the packaged defaults (or ``text``) with the case's overrides; a bad
+    file raises :class:`plant_sim.schema.DataError` naming the table, the key and the allowed range."""
+    if text is None:
+        text = resources.files("acldt_opt").joinpath("data/bands.toml").read_text()
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DataError(f"{source}: not valid TOML: {exc}") from exc
+    data = build(_BandsFile, raw, source)
+    return replace(data.default, **data.case.get(str(case), {}))
 
 
 @dataclass(frozen=True)

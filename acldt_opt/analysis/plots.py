@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cases import Case
+from .cases import Case, margin_symbol
 from .margins import MarginEngine, Margins
 
 _COLOURS = {"gml": "tab:blue", "pmr": "tab:green", "gmh": "tab:orange", "pmb": "tab:red", "gmb": "tab:purple"}
@@ -39,14 +39,13 @@ def bode_nichols(engine: MarginEngine, table, margins: Margins, case: Case, titl
     ax_g.axhline(0, color="grey", lw=0.8)
     for k in range(-4, 2):
         ax_p.axhline(-180 + 360 * k, color="grey", lw=0.8, ls="--")
-    units = {"gml": "dB", "pmr": "°", "gmh": "dB", "pmb": "°", "gmb": "dB"}
     for name, colour in _COLOURS.items():
         lo, hi = engine.bands.of(name)
         for ax in (ax_g, ax_p):
             ax.axvspan(lo, hi, color=colour, alpha=0.07)
         value = getattr(margins, name)
         cons = case.constraints.values.get(name)
-        label = f"{name.upper()} = {'none' if value is None else f'{value:.2f}'}{units[name]}"
+        label = f"{name.upper()} = {'none' if value is None else f'{value:.2f}'}{margin_symbol(name)}"
         if cons is not None:
             label += f" (constraint {cons:g})"
         for c in margins.crossings.get(name, []):

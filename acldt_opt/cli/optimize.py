@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
 from ..optimize.methods import METHODS, run_method
 from . import common
@@ -120,7 +121,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not isinstance(results, dict) or "runs" not in results:
             raise UsageError(f"{p}: not a results file of 'acldt report' (no 'runs')")
     else:
-        cases = sorted(set(args.cases)) if args.cases else list(range(1, 7))
+        cases = sorted(set(args.cases)) if args.cases else list(CASE_NUMBERS)
 
         def progress(line: str) -> None:
             if not args.quiet:

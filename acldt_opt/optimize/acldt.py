@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import check_option
 from .lp import LPResult, bounded_simplex
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
 
@@ -47,10 +48,19 @@ class AcldtOptions:
     constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
 
     def __post_init__(self) -> None:
-        if self.constraints not in ("inequality", "equality"):
-            raise ValueError(f"constraints must be 'inequality' or 'equality', got {self.constraints!r}")
-        if self.max_major < 1:
-            raise ValueError("max_major must be at least 1")
+        def check(name: str, ok: bool, allowed: str) -> None:
+            check_option("AcldtOptions", name, getattr(self, name), ok, allowed)
+
+        check("constraints", self.constraints in ("inequality", "equality"), "'inequality' or 'equality'")
+        for name in ("max_major", "n_minor", "inner_iterations"):
+            v = getattr(self, name)
+            check(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "a whole number of at least 1")
+        for name in ("mlpl_start", "mlpl_max", "perturbation", "inner_cap"):
+            v = getattr(self, name)
+            check(name, isinstance(v, (int, float)) and 0.0 < v < 1.0, "a fraction in (0, 1)")
+        check("mlpl_step", 0.0 <= self.mlpl_step < 1.0, "a fraction in [0, 1)")
+        check("mlpl_max", self.mlpl_max >= self.mlpl_start, f"at least mlpl_start ({self.mlpl_start:g})")
+        check("improvement_tol", 0.0 <= self.improvement_tol < 1.0, "a fraction in [0, 1)")
 
 
 # --- the termination rule -------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import argparse
 from collections.abc import Sequence
 
 from ..analysis.benchmark import best_of
+from ..analysis.cases import CASE_NUMBERS
 from .methods import method_names
 from .problem import Problem
 
@@ -27,7 +28,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--cases", type=int, nargs="*", help="cases (default all six)")
     ap.add_argument("--modern", default="sqp", choices=tuple(m for m in method_names() if m != "acldt"))
     args = ap.parse_args(argv)
-    cases = [1] if args.quick else (args.cases or list(range(1, 7)))
+    cases = [1] if args.quick else (args.cases or list(CASE_NUMBERS))
     max_major = 3 if args.quick else None
 
     P = Problem(cases[0])

@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 
 from plant_sim.vehicle import Vehicle
 
-from ..analysis.cases import MARGINS, Case, get_case
+from ..analysis.cases import CASE_NUMBERS, MARGINS, Case, get_case, margin_symbol
 from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.transient import TransientConfig
 
@@ -115,7 +115,7 @@ def apply(vehicle: Vehicle, values: dict[str, float]) -> Vehicle:
 
 def targets() -> list[tuple[Case, str]]:
     """The ten published sets: cases 1–4 initial and final, cases 5–6 initial."""
-    return [(get_case(n), p) for n in range(1, 7) for p in ("initial", "final") if p in get_case(n).points]
+    return [(get_case(n), p) for n in CASE_NUMBERS for p in ("initial", "final") if p in get_case(n).points]
 
 
 def n_residuals() -> int:
@@ -288,7 +288,6 @@ def report(vehicle: Vehicle, fit: dict[str, Any] | None = None) -> str:
               f"computation delay {1e3 * vehicle.timing.computation_delay_s:g} ms, nozzle l_n "
               f"{vehicle.airframe.nozzle_l_ft:g} ft, higher-mode frequencies, IMU noise and quantisation.", ""]
     pts = evaluate_vehicle(vehicle, full=True)
-    units = {"gml": "dB", "pmr": "°", "gmh": "dB", "pmb": "°", "gmb": "dB"}
     lines += ["## Published vs computed", "",
               "Max α from the full nonlinear simulation (noise and quantisation on, seed 1). Error in "
               "units (margins) or percent (Max α); ✓ = within the target (GML/GMH 0.3 dB, PMR 1.5°, "
@@ -309,7 +308,7 @@ def report(vehicle: Vehicle, fit: dict[str, Any] | None = None) -> str:
                 continue
             e = ours - pub
             errs[m].append(e)
-            cells.append(f"{pub:.2f} / {ours:.2f} ({e:+.2f}{units[m]}){' ✓' if abs(e) <= TOLERANCE[m] else ''}")
+            cells.append(f"{pub:.2f} / {ours:.2f} ({e:+.2f}{margin_symbol(m)}){' ✓' if abs(e) <= TOLERANCE[m] else ''}")
         pub, ours = p.published["max_alpha_deg"], p.computed["max_alpha_deg"]
         if ours is None:
             cells.append(f"{pub:.4f} / diverged ✗")
@@ -323,7 +322,7 @@ def report(vehicle: Vehicle, fit: dict[str, Any] | None = None) -> str:
               "|---|---|---|---|---|"]
     for m, es in errs.items():
         tol = 100 * ALPHA_TOL_REL if m == "max_alpha_deg" else TOLERANCE[m]
-        unit = "%" if m == "max_alpha_deg" else units[m]
+        unit = "%" if m == "max_alpha_deg" else margin_symbol(m)
         arr = np.array(es)
         fin = arr[np.isfinite(arr)]
         rms = float(np.sqrt(np.mean(fin ** 2))) if len(fin) else math.nan

@@ -55,6 +55,7 @@ import numpy as np
 from scipy.optimize import Bounds, NonlinearConstraint, minimize
 
 from ..analysis.margins import Margins
+from ..errors import check_option
 from .problem import Point, Problem, Result, format_row, history_entry
 
 Logger = Callable[[str], None]
@@ -84,10 +85,20 @@ class ModernOptions:
     b0: float = 1e-3  # initial Hessian b0·I: small, the trust region sets the first steps
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.model not in ("smooth", "default"):
-            raise ValueError(f"model must be 'smooth' or 'default', got {self.model!r}")
+        def check(name: str, ok: bool, allowed: str) -> None:
+            check_option("ModernOptions", name, getattr(self, name), ok, allowed)
+
+        check("method", self.method in METHODS, f"one of {', '.join(map(repr, METHODS))}")
+        check("model", self.model in ("smooth", "default"), "'smooth' or 'default'")
+        check("fd_rel", self.fd_rel is None or 0.0 < self.fd_rel < 0.5, "None or a fraction in (0, 0.5)")
+        for name in ("maxiter", "stall_iters"):
+            v = getattr(self, name)
+            check(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "a whole number of at least 1")
+        for name in ("window_s", "ftol", "delta0", "delta_max", "b0"):
+            check(name, getattr(self, name) > 0.0, "positive")
+        for name in ("buffer", "stall_tol", "rtol"):
+            check(name, 0.0 <= getattr(self, name) < 1.0, "a fraction in [0, 1)")
+        check("delta_max", self.delta_max >= self.delta0, f"at least delta0 ({self.delta0:g})")
 
     @property
     def step(self) -> float:

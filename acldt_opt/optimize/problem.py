@@ -30,16 +30,16 @@ from typing import Any
 
 import numpy as np
 
-from flight_sw.params import BY_NAME, ParamError
+from flight_sw.params import BY_NAME, DESIGN_NAMES
+from plant_sim.schema import DataError, build, names, param, tables
 from plant_sim.vehicle import Vehicle, default_vehicle
 
-from ..analysis.cases import MARGIN_UNITS, MARGINS, Case, get_case
+from ..analysis.cases import CASE_NUMBERS, MARGINS, Case, get_case
 from ..analysis.evaluator import Evaluator, InProcessEvaluator
 from ..analysis.margins import Margins, constraint_met
 from ..analysis.transient import TransientConfig
 
 SIGN = {"gml": 1.0, "pmr": 1.0, "gmh": -1.0, "pmb": 1.0, "gmb": -1.0}
-UNITS = MARGIN_UNITS
 
 
 @dataclass(frozen=True)
@@ -61,39 +61,71 @@ class CaseSetup:
     basis: tuple[str, ...]
 
 
-def load_setup(case: Case, text: str | None = None) -> CaseSetup:
+@dataclass(frozen=True)
+class _VariableData:
+    """``[variable.NAME]`` (and ``[case.N.variable.NAME]`` overrides): absx_lo, absx_up, floor."""
+
+    lo: float = param(-1.0e6, 1.0e6, "", "absx_lo (inside the flight software's range)")
+    hi: float = param(-1.0e6, 1.0e6, "", "absx_up (inside the flight software's range)")
+    floor: float = param(0.0, 1.0e3, "", "smallest size relative steps are taken of", lo_open=True)
+
+
+@dataclass(frozen=True)
+class _CaseData:
+    """``[case.N]``: the initial basis and per-case variable overrides."""
+
+    basis: tuple[str, ...] = names(DESIGN_NAMES, "one basic variable per constraint", default=())
+    variable: Mapping[str, Mapping[str, float]] = tables(_VariableData, DESIGN_NAMES, partial=True,
+                                                         optional=True)
+
+
+@dataclass(frozen=True)
+class _SetupFile:
+    variable: Mapping[str, Mapping[str, float]] = tables(_VariableData, DESIGN_NAMES, partial=True,
+                                                         optional=True)
+    case: Mapping[str, _CaseData] = tables(_CaseData, [str(n) for n in CASE_NUMBERS], optional=True)
+
+
+def load_setup(case: Case, text: str | None = None, source: str = "acldt.toml") -> CaseSetup:
     """Bounds and basis of ``case`` from the packaged ``data/acldt.toml`` (or ``text``).
 
-    Checks: every free variable has bounds inside the flight software's declared range with
-    lo < hi; the basis has exactly one variable per constraint, all free and distinct.
+    Every key is declared (:class:`_SetupFile`); checks: every free variable has bounds inside the
+    flight software's declared range with lo < hi and a positive floor; the basis has exactly one
+    variable per constraint, all free and distinct. A bad file raises
+    :class:`plant_sim.schema.DataError` naming the table and the key.
     """
     if text is None:
         text = resources.files("acldt_opt").joinpath("data/acldt.toml").read_text()
-    data = tomllib.loads(text)
-    defaults = data.get("variable", {})
-    over = data.get("case", {}).get(str(case.number), {})
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DataError(f"{source}: not valid TOML: {exc}") from exc
+    data = build(_SetupFile, raw, source)
+    over = data.case.get(str(case.number), _CaseData())
+    where_case = f"{source} [case.{case.number}]"
     variables = {}
     for name in case.free_names:
-        d = dict(defaults.get(name, {}))
-        d.update(over.get("variable", {}).get(name, {}))
-        if not {"lo", "hi", "floor"} <= set(d):
-            raise ParamError(f"acldt.toml: variable '{name}' of case {case.number} needs lo, hi and floor")
-        spec = BY_NAME[name]
-        lo, hi, floor = float(d["lo"]), float(d["hi"]), float(d["floor"])
-        if not (spec.lo <= lo < hi <= spec.hi):
-            raise ParamError(
-                f"acldt.toml: bounds of '{name}' [{lo:g}, {hi:g}] must satisfy lo < hi inside "
-                f"the flight software's range [{spec.lo:g}, {spec.hi:g}]"
+        d = dict(data.variable.get(name, {}))
+        d.update(over.variable.get(name, {}))
+        where = f"{source} [variable.{name}]" if name not in over.variable else f"{where_case[:-1]}.variable.{name}]"
+        missing = [k for k in ("lo", "hi", "floor") if k not in d]
+        if missing:
+            raise DataError(f"{source} [variable.{name}]: missing key(s) {', '.join(map(repr, missing))} "
+                            f"(variable '{name}' of case {case.number} needs lo, hi and floor)")
+        fsw = BY_NAME[name]
+        lo, hi, floor = d["lo"], d["hi"], d["floor"]
+        if not (fsw.lo <= lo < hi <= fsw.hi):
+            raise DataError(
+                f"{where}: bounds 'lo' = {lo:g}, 'hi' = {hi:g} of '{name}' must satisfy lo < hi inside "
+                f"the flight software's range [{fsw.lo:g}, {fsw.hi:g}] {fsw.unit}".rstrip()
             )
-        if not floor > 0:
-            raise ParamError(f"acldt.toml: floor of '{name}' must be positive")
         variables[name] = VariableSpec(name, lo, hi, floor)
-    basis = tuple(over.get("basis", ()))
+    basis = over.basis
     n_cons = len(case.constraints.values)
-    if len(basis) != n_cons or len(set(basis)) != n_cons or not set(basis) <= set(case.free_names):
-        raise ParamError(
-            f"acldt.toml: case {case.number} needs a basis of {n_cons} distinct free variables "
-            f"(from {', '.join(case.free_names)}), got {list(basis)}"
+    if len(basis) != n_cons or not set(basis) <= set(case.free_names):
+        raise DataError(
+            f"{where_case}: 'basis' needs {n_cons} distinct free variables of case {case.number} "
+            f"(one per constraint, from {', '.join(case.free_names)}), got {list(basis)}"
         )
     return CaseSetup(case.number, variables, basis)
 

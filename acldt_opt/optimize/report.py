@@ -14,8 +14,8 @@ from typing import Any
 
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
-from ..analysis.cases import MARGINS, get_case
-from .problem import UNITS, Problem
+from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, get_case
+from .problem import Problem
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
 STUDY_ALTERNATIVE = (6.0, 13.0)  # alternative vs conventional load relief, %
@@ -44,7 +44,7 @@ def _point_extra(pm: PlantModel, params: Mapping[str, float]) -> dict[str, Any]:
 
 
 def run_cases(
-    cases: Sequence[int] = tuple(range(1, 7)),
+    cases: Sequence[int] = CASE_NUMBERS,
     modern: str = "sqp",
     vehicle: Vehicle | None = None,
     max_major: int | None = None,
@@ -341,7 +341,7 @@ def _markdown(
     if walls:
         L.append(f"- Wall time per case optimisation: {min(walls):.1f}–{max(walls):.1f} s on this machine")
     L.append("")
-    L.append(f"Units: {', '.join(f'{m.upper()} {u}' for m, u in UNITS.items())}.")
+    L.append(f"Units: {', '.join(f'{m.upper()} {u}' for m, u in MARGIN_UNITS.items())}.")
     L.append("")
     return "\n".join(L)
 
