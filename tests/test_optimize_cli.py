@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import math
+import re
 
 import pytest
 
@@ -59,11 +60,13 @@ def test_optimize_modern_method_text_output(capsys, tmp_path):
         ["optimize", "--case", "5", "--method", "sqp", "--max-major", "2", "--quiet", "--save-params", str(p)]
     )
     out = capsys.readouterr()
-    assert "case 5, method sqp: Max alpha" in out.out and "evaluations:" in out.out
+    assert "case 5, method sqp: Max alpha" in out.out
+    assert re.search(r"evaluations: \d+ frequency runs, \d+ transient runs;", out.out)
     assert out.err == ""  # --quiet
-    # the saved design is accepted by 'evaluate --params'
-    assert main(["evaluate", "--case", "5", "--params", str(p), "--json"]) in (0, 1)
-    assert rc in (0, 1)
+    # exit 0 exactly when the final design meets every constraint
+    assert rc == (1 if "NOT MET" in out.out else 0)
+    # the saved design is accepted by 'evaluate --params' and does not diverge (exit 0)
+    assert main(["evaluate", "--case", "5", "--params", str(p), "--json"]) == 0
 
 
 @pytest.mark.parametrize(
@@ -103,10 +106,11 @@ def test_a_bad_params_file_is_a_clear_error(capsys, tmp_path):
 def test_report_from_runs_and_from_a_results_file(capsys, tmp_path):
     out1, out2 = tmp_path / "r1", tmp_path / "r2"
     rc = main(["report", "--cases", "1", "--max-major", "1", "--quiet", "--out", str(out1)])
-    assert rc in (0, 1)
     md = (out1 / "report.md").read_text()
     assert (out1 / "report.png").stat().st_size > 10_000
     results = json.loads((out1 / "results.json").read_text())
+    # exit 0 exactly when every run's final design meets every constraint
+    assert rc == (0 if all(r["final"]["all_constraints_met"] for r in results["runs"]) else 1)
     assert {r["method"] for r in results["runs"]} == {"acldt", "sqp"}
     for heading in (
         "## Six cases",
@@ -121,7 +125,7 @@ def test_report_from_runs_and_from_a_results_file(capsys, tmp_path):
     assert f"{a['final']['max_alpha_deg']:.4f}" in md
     assert f"| {a['evaluations']['frequency']} / {a['evaluations']['transient']} |" in md
     # rebuilding from the saved results gives the same report, without running anything
-    assert main(["report", "--results", str(out1 / "results.json"), "--out", str(out2)]) in (0, 1)
+    assert main(["report", "--results", str(out1 / "results.json"), "--out", str(out2)]) == rc
     assert (out2 / "report.md").read_text() == md
     capsys.readouterr()
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.margins import Crossing, Margins
-from acldt_opt.optimize.modern import ModernOptions, _Model, crossing_signature, run_modern, window_peaks
+from acldt_opt.optimize.modern import ModernOptions, ScaledModel, crossing_signature, run_modern, window_peaks
 from acldt_opt.optimize.problem import Problem
 
 
@@ -50,7 +50,7 @@ def problem3():
 def test_scaled_variables_round_trip_and_respect_the_bounds(problem3):
     P = problem3
     x0 = P.x0()
-    model = _Model(P, x0, ModernOptions(), lambda s: None)
+    model = ScaledModel(P, x0, ModernOptions(), lambda s: None)
     u = np.linspace(-0.3, 0.3, len(x0))
     np.testing.assert_allclose(model.u(model.x(u)), u, rtol=1e-12, atol=1e-12)
     lo, hi = model.u_bounds()
@@ -67,7 +67,7 @@ def test_smooth_model_gradients_agree_over_step_sizes(problem3):
     x0 = P.x0()
     g = []
     for step in (1e-3, 3e-3):
-        model = _Model(P, x0, ModernOptions(fd_rel=step), lambda s: None)
+        model = ScaledModel(P, x0, ModernOptions(fd_rel=step), lambda s: None)
         J = model.peaks_jac(np.zeros(len(x0)))
         i = int(np.argmax(model.peaks(np.zeros(len(x0)))))
         g.append(J[i])

@@ -30,6 +30,14 @@ MARGIN_UNITS: Mapping[str, str] = {"gml": "dB", "pmr": "deg", "gmh": "dB", "pmb"
 CASE_NUMBERS = tuple(range(1, 7))
 
 
+def constraints_text(met: Mapping[str, bool]) -> str:
+    """``"all constraints met"`` or ``"constraints met: 4 of 5 (not met: GMH)"`` for progress lines."""
+    if all(met.values()):
+        return "all constraints met"
+    failed = ", ".join(m.upper() for m, ok in met.items() if not ok)
+    return f"constraints met: {sum(met.values())} of {len(met)} (not met: {failed})"
+
+
 def margin_symbol(name: str) -> str:
     """The unit of margin ``name`` as plots and Markdown tables print it (``°`` for ``deg``)."""
     unit = MARGIN_UNITS[name]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..analysis.cases import CASE_NUMBERS, Case, get_case
+from ..analysis.cases import CASE_NUMBERS, Case, constraints_text, get_case
 from ..analysis.evaluator import Evaluation, InProcessEvaluator, evaluate
 from . import common
 
@@ -45,8 +45,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"closed loop: {'stable' if ev.closed_loop_radius < 1 else 'UNSTABLE'} "
           f"(largest root {ev.closed_loop_radius:.6f})")
     met = ev.constraints_met
-    print(f"constraints met: {sum(met.values())} of {len(met)}"
-          + ("" if all(met.values()) else "  (not met: " + ", ".join(k.upper() for k, v in met.items() if not v) + ")"))
+    print(constraints_text(met))
     return 1 if ev.diverged else 0
 
 

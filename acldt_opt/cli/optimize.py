@@ -10,6 +10,7 @@ from pathlib import Path
 from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
 from ..optimize.methods import METHODS, run_method
+from ..optimize.problem import evaluations_text
 from . import common
 
 
@@ -100,7 +101,7 @@ def _print_summary(out: dict, problem) -> None:
     print("  X: " + ", ".join(f"{k} = {v:.6g}" for k, v in fin["params"].items()))
     ev = out["evaluations"]
     print(
-        f"  evaluations: {ev['frequency']} frequency, {ev['transient']} transient; "
+        f"  evaluations: {evaluations_text(ev)}; "
         f"wall {out['wall_s']:.1f} s; "
         f"stop: {out['stop_reason']}"
     )

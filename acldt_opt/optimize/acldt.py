@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..analysis.cases import constraints_text
 from ..errors import check_option
 from .lp import LPResult, bounded_simplex
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
@@ -431,7 +432,7 @@ def run_acldt(
             for line in _describe_call(problem, call):
                 log(line)
             log(
-                f"      -> Max alpha {new.cost:.5f} deg, met {new.n_met(problem)}/{len(problem.margins)}: "
+                f"      -> Max alpha {new.cost:.5f} deg, {constraints_text(new.met(problem))}: "
                 + ("accepted" if ok else "rejected, previous X restored, minor loop left")
             )
             if not ok:
@@ -450,7 +451,7 @@ def run_acldt(
             stop = decision
             break
     assert initial is not None and best is not None
-    log(f"stop: {stop}; best Max alpha {best.cost:.5f} deg, met {best.n_met(problem)}/{len(problem.margins)}")
+    log(f"stop: {stop}; best Max alpha {best.cost:.5f} deg, {constraints_text(best.met(problem))}")
     return Result(
         method="acldt",
         case=problem.case.number,

@@ -55,6 +55,7 @@ import numpy as np
 from scipy.optimize import Bounds, NonlinearConstraint, minimize
 
 from ..analysis.margins import Margins
+from ..analysis.cases import constraints_text
 from ..errors import check_option
 from .problem import Point, Problem, Result, format_row, history_entry
 
@@ -121,7 +122,7 @@ def window_peaks(abs_alpha: np.ndarray, n_per_window: int) -> np.ndarray:
     return a.reshape(*a.shape[:-1], W, n_per_window).max(axis=-1)
 
 
-class _Model:
+class ScaledModel:
     """The optimiser's view of the problem in scaled variables v = (u, t), t = Z/Z0.
 
     u_i = ln(x_i/x0_i) for a variable whose bounds are positive (gains, filter corners, time
@@ -244,7 +245,7 @@ class _Recorder:
     def __init__(
         self,
         problem: Problem,
-        model: _Model,
+        model: ScaledModel,
         opts: ModernOptions,
         history: list,
         progress: Logger,
@@ -298,7 +299,7 @@ def run_modern(
     problem.reset()
     x0 = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
     initial = problem.evaluate(x0)
-    model = _Model(problem, x0, opts, log)
+    model = ScaledModel(problem, x0, opts, log)
     history = [history_entry(problem, 0, initial)]
     progress(format_row(problem, history[0], label="iter "))
     log(
@@ -317,7 +318,7 @@ def run_modern(
             stop = _scipy(model, opts, record)
     log(f"{opts.method}: {stop}")
     final = _best_visited(problem, model, initial, log)
-    log(f"final: Max alpha {final.cost:.5f} deg, met {final.n_met(problem)}/{len(problem.margins)}")
+    log(f"final: Max alpha {final.cost:.5f} deg, {constraints_text(final.met(problem))}")
     return Result(
         method=opts.method,
         case=problem.case.number,
@@ -330,7 +331,7 @@ def run_modern(
     )
 
 
-def _scipy(model: _Model, opts: ModernOptions, record: _Recorder) -> str:
+def _scipy(model: ScaledModel, opts: ModernOptions, record: _Recorder) -> str:
     """SciPy's SLSQP or trust-constr on the epigraph problem in v = (u, t)."""
     n = model.n
     u_lo, u_hi = model.u_bounds()
@@ -452,7 +453,7 @@ def _least_change(
 
 
 def _correct(
-    model: _Model,
+    model: ScaledModel,
     u: np.ndarray,
     g: np.ndarray,
     A: np.ndarray,
@@ -471,7 +472,7 @@ def _correct(
     return u, g
 
 
-def _sqp_trust_region(model: _Model, opts: ModernOptions, record: _Recorder, log: Logger) -> str:
+def _sqp_trust_region(model: ScaledModel, opts: ModernOptions, record: _Recorder, log: Logger) -> str:
     """SQP on max_w p_w(u) with a trust region, linearised peaks (one batch of finite differences per
     accepted iterate), a damped-BFGS Lagrangian Hessian and margins that are kept met at every
     iterate: a trial step whose true margins are violated is corrected with cheap frequency runs
@@ -558,7 +559,7 @@ def _sqp_trust_region(model: _Model, opts: ModernOptions, record: _Recorder, log
     return f"iteration limit ({accepted} iterations, {trials} trials)"
 
 
-def _best_visited(problem: Problem, model: _Model, initial: Point, log: Logger) -> Point:
+def _best_visited(problem: Problem, model: ScaledModel, initial: Point, log: Logger) -> Point:
     """The best design the optimiser evaluated: every constraint met by the spec's rule and a
     transient that does not diverge, lowest model peak. The three best by the model are run on the
     evaluator (one batch) and the lowest Max α wins, so a model/evaluator disagreement at the

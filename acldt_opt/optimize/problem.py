@@ -161,6 +161,14 @@ class Counters:
         return {"frequency": self.frequency, "transient": self.transient}
 
 
+def evaluations_text(ev: Mapping[str, int]) -> str:
+    """``"97 frequency runs, 61 transient runs"`` from :meth:`Counters.as_dict` (or a saved result)."""
+    def runs(n: int, kind: str) -> str:
+        return f"{n} {kind} run{'' if n == 1 else 's'}"
+
+    return f"{runs(ev['frequency'], 'frequency')}, {runs(ev['transient'], 'transient')}"
+
+
 class Problem:
     """The optimisation problem of one case on one vehicle: margins (frequency runs) and Max α
     (transient runs) through an :class:`~acldt_opt.analysis.evaluator.Evaluator` (default: the
@@ -427,6 +435,6 @@ def format_row(problem: Problem, row: Mapping[str, Any], label: str = "major") -
     ev = row["evaluations"]
     return (
         f"{label} {row['iteration']:>3}  Max alpha {'diverged' if z is None else f'{z:.5f}'} deg  "
-        f"G [{g}]  met {row['constraints_met']}/{len(problem.margins)}  X [{x}]  "
-        f"evals f={ev['frequency']} t={ev['transient']}  {row['wall_s']:.1f} s"
+        f"G [{g}]  met {row['constraints_met']} of {len(problem.margins)}  X [{x}]  "
+        f"{evaluations_text(ev)}  {row['wall_s']:.1f} s"
     )

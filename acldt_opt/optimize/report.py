@@ -14,8 +14,8 @@ from typing import Any
 
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
-from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, get_case
-from .problem import Problem
+from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case
+from .problem import Problem, evaluations_text
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
 STUDY_ALTERNATIVE = (6.0, 13.0)  # alternative vs conventional load relief, %
@@ -94,8 +94,8 @@ def run_cases(
             fz = j["final"]["max_alpha_deg"]
             progress(
                 f"case {n} {method}: Max alpha {j['initial']['max_alpha_deg']:.4f} -> "
-                f"{'diverged' if fz is None else f'{fz:.4f}'} deg, constraints met "
-                f"{j['final']['all_constraints_met']}, evaluations {j['evaluations']}, {j['wall_s']:.1f} s"
+                f"{'diverged' if fz is None else f'{fz:.4f}'} deg, {constraints_text(j['final']['constraints_met'])}, "
+                f"{evaluations_text(j['evaluations'])}, {j['wall_s']:.1f} s"
             )
     return {
         "vehicle": vehicle.name,
