@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ._expm import expm
+from scipy.linalg import expm
 
 from flight_sw.filters import eval_w, lowpass_w
 from flight_sw.params import ParamTable
@@ -63,22 +63,27 @@ class SampledPlant:
         return out
 
 
-def _zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """(e^{At}, ∫₀ᵗ e^{Aτ}dτ·B) from one matrix exponential of the augmented matrix."""
+def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order hold over ``t``: (e^{At}, ∫₀ᵗ e^{Aτ}dτ·B) from one matrix exponential of the
+    augmented matrix [[A, B], [0, 0]]. ``b`` is one input column (shape (n,), the result too) or
+    several (shape (n, m))."""
     n = a.shape[0]
-    m = np.zeros((n + 1, n + 1))
+    cols = b.reshape(n, -1)
+    k = cols.shape[1]
+    m = np.zeros((n + k, n + k))
     m[:n, :n] = a
-    m[:n, n] = b
+    m[:n, n:] = cols
     em = expm(m * t)
-    return em[:n, :n], em[:n, n]
+    gamma = em[:n, n:]
+    return em[:n, :n], (gamma[:, 0] if b.ndim == 1 else gamma)
 
 
 def sample_plant(pm: PlantModel, lin: LinearPlant | None = None) -> SampledPlant:
     lin = lin or linearise(pm)
     timing = pm.vehicle.timing
     T, d = timing.sample_period_s, timing.computation_delay_s
-    phi_a, g_a = _zoh(lin.a, lin.b, T - d)   # last part of the cycle, new command
-    phi_d, g_d = _zoh(lin.a, lin.b, d)       # first part, previous command
+    phi_a, g_a = zoh(lin.a, lin.b, T - d)   # last part of the cycle, new command
+    phi_d, g_d = zoh(lin.a, lin.b, d)       # first part, previous command
     phi = phi_a @ phi_d
     gamma0 = g_a
     gamma1 = phi_a @ g_d

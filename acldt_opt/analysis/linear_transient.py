@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from ._expm import expm
 
 from flight_sw import law
 from flight_sw.params import ParamTable
@@ -25,6 +24,8 @@ from plant_sim.eom import DEL, GAM, N_STATE, TH, VIMU
 from plant_sim.linear import Y_THETA, linearise
 from plant_sim.vehicle import PlantModel
 from plant_sim.wind import DESIGN_WIND, RampWind
+
+from .frequency import zoh
 
 
 def law_state_space(table: ParamTable, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -53,15 +54,6 @@ def law_state_space(table: ParamTable, T: float) -> tuple[np.ndarray, np.ndarray
     return dstate[1:n + 1].T, dstate[n + 1:].T, dout[1:n + 1], dout[n + 1:]
 
 
-def _zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    n, m = a.shape[0], b.shape[1]
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a
-    big[:n, n:] = b
-    e = expm(big * t)
-    return e[:n, :n], e[:n, n:]
-
-
 def max_alpha_linear(pm: PlantModel, table: ParamTable, wind: RampWind = DESIGN_WIND) -> float:
     """Max |α| in degrees over the design transient on the exact linear loop (inf if it diverges)."""
     timing = pm.vehicle.timing
@@ -75,8 +67,8 @@ def max_alpha_linear(pm: PlantModel, table: ParamTable, wind: RampWind = DESIGN_
     bz = np.zeros((n + 1, 2))
     bz[:n, 0] = lin.b
     bz[n, 1] = 1.0
-    phi_d, gam_d = _zoh(a, bz, d)
-    phi_a, gam_a = _zoh(a, bz, T - d)
+    phi_d, gam_d = zoh(a, bz, d)
+    phi_a, gam_a = zoh(a, bz, T - d)
     c_alpha = np.zeros(n + 1)
     c_alpha[TH], c_alpha[GAM], c_alpha[n] = 1.0, -1.0, 1.0
     c_th = np.concatenate([lin.c[Y_THETA], [0.0]])
