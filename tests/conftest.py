@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.analysis.cases import CASE_NUMBERS, case_plant, fsw_table, get_case
 from plant_sim.vehicle import default_vehicle, plant_model
 
-PUBLISHED_POINTS = [(n, p) for n in range(1, 7) for p in ("initial", "final") if p in get_case(n).points]
+PUBLISHED_POINTS = [(n, p) for n in CASE_NUMBERS for p in ("initial", "final") if p in get_case(n).points]
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from acldt_opt.analysis.cases import CASE_NUMBERS
 from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
 from acldt_opt.analysis.transient import TransientConfig, simulate
 from conftest import PUBLISHED_POINTS, point_table
@@ -21,7 +22,7 @@ def test_published_point_is_stable_with_finite_max_alpha(vehicle, n, point):
     assert 0.05 < res.max_alpha_deg[0] < 5.0
 
 
-@pytest.mark.parametrize("n", range(1, 7))
+@pytest.mark.parametrize("n", CASE_NUMBERS)
 def test_zeroing_the_load_relief_gains_increases_max_alpha(vehicle, n):
     pm, with_lr = point_table(vehicle, n, "initial")
     _, without = point_table(vehicle, n, "initial", kv_lr=0.0, kd_lr=0.0)

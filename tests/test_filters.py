@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acldt_opt.analysis.cases import get_case
+from acldt_opt.analysis.cases import CASE_NUMBERS, get_case
 from flight_sw.filters import (bending_filter_w, bilinear_w, eval_w, eval_z, lowpass_w, sos_step)
 
 T = 0.01
@@ -14,7 +14,7 @@ OMEGA = np.concatenate([np.linspace(0.05, 300.0, 400), [67.7, 122.742]])
 
 def _filters():
     out = []
-    for n in range(1, 7):
+    for n in CASE_NUMBERS:
         case = get_case(n)
         for point, dp in case.points.items():
             p = dp.params

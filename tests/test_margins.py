@@ -19,7 +19,7 @@ import control
 import numpy as np
 import pytest
 
-from acldt_opt.analysis.cases import Constraints, case_plant, fsw_table, get_case
+from acldt_opt.analysis.cases import CASE_NUMBERS, Constraints, case_plant, fsw_table, get_case
 from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
 from acldt_opt.analysis.frequency import law_terms, loop_response, sample_plant, unit_circle
 from acldt_opt.analysis.margins import Bands, MarginEngine, constraint_met, load_bands
@@ -40,7 +40,7 @@ def _engine(vehicle, n):
 
 @pytest.fixture(scope="module")
 def engines(vehicle):
-    return {n: _engine(vehicle, n) for n in range(1, 7)}
+    return {n: _engine(vehicle, n) for n in CASE_NUMBERS}
 
 
 def _jacobian(pm):
