@@ -209,7 +209,7 @@ def _point(p: PointData, order: int, where: str) -> DesignPoint:
     return DesignPoint(params=params, published=published, kd_lr_published=kd_pub, weighting_r=p.weighting_r)
 
 
-def load_cases(text: str | None = None, source: str = "published_cases.toml") -> dict[int, Case]:
+def load_cases(text: str | None = None, source: str = "acldt_opt/data/published_cases.toml") -> dict[int, Case]:
     """Parse the packaged published cases (or ``text``, a TOML document of the same shape).
 
     Every key is declared above (:class:`PublishedData`); a bad file raises

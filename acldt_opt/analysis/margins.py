@@ -64,7 +64,7 @@ class _BandsFile:
                                                    "per-case overrides [case.N]", partial=True, optional=True)
 
 
-def load_bands(case: int, text: str | None = None, source: str = "bands.toml") -> Bands:
+def load_bands(case: int, text: str | None = None, source: str = "acldt_opt/data/bands.toml") -> Bands:
     """The bands of ``case``: the packaged defaults (or ``text``) with the case's overrides; a bad
     file raises :class:`plant_sim.schema.DataError` naming the table, the key and the allowed range."""
     if text is None:

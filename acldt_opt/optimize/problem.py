@@ -86,7 +86,7 @@ class _SetupFile:
     case: Mapping[str, _CaseData] = tables(_CaseData, [str(n) for n in CASE_NUMBERS], optional=True)
 
 
-def load_setup(case: Case, text: str | None = None, source: str = "acldt.toml") -> CaseSetup:
+def load_setup(case: Case, text: str | None = None, source: str = "acldt_opt/data/acldt.toml") -> CaseSetup:
     """Bounds and basis of ``case`` from the packaged ``data/acldt.toml`` (or ``text``).
 
     Every key is declared (:class:`_SetupFile`); checks: every free variable has bounds inside the
