@@ -7,8 +7,10 @@ import json
 import sys
 from pathlib import Path
 
+from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
 from ..optimize.methods import METHODS, run_method
+from ..optimize.problem import evaluations_text
 from . import common
 
 
@@ -99,7 +101,7 @@ def _print_summary(out: dict, problem) -> None:
     print("  X: " + ", ".join(f"{k} = {v:.6g}" for k, v in fin["params"].items()))
     ev = out["evaluations"]
     print(
-        f"  evaluations: {ev['frequency']} frequency, {ev['transient']} transient; "
+        f"  evaluations: {evaluations_text(ev)}; "
         f"wall {out['wall_s']:.1f} s; "
         f"stop: {out['stop_reason']}"
     )
@@ -120,7 +122,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not isinstance(results, dict) or "runs" not in results:
             raise UsageError(f"{p}: not a results file of 'acldt report' (no 'runs')")
     else:
-        cases = sorted(set(args.cases)) if args.cases else list(range(1, 7))
+        cases = sorted(set(args.cases)) if args.cases else list(CASE_NUMBERS)
 
         def progress(line: str) -> None:
             if not args.quiet:
