@@ -318,7 +318,7 @@ def test_bad_frames_are_counted_and_ignored(buses) -> None:
     unknown = can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False)
     out = _send_raw(up, [imu, imu, corrupt, short, unknown])  # imu twice: a replayed counter
     assert not [r for r in out if r.name == "ACT_CMD"]
-    f = up.node.rx.faults
+    f = up.node.faults
     assert (f.crc, f.wrong_dlc, f.unknown_id, f.counter) == (1, 1, 1, 1)
     out = _send_raw(up, [noz])
     assert [r for r in out if r.name == "ACT_CMD"][0].values["CYCLE_ECHO"] == 0  # the good set still runs
@@ -331,7 +331,7 @@ def test_a_stale_set_is_counted_and_ignored(buses) -> None:
     _send_raw(up, _sensors(up, 1))
     out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
     assert not [r for r in out if r.name == "ACT_CMD"]
-    assert up.node.rx.faults.stale == 2  # each frame of the old cycle
+    assert up.node.faults.stale == 2  # each frame of the old cycle
 
 
 def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:

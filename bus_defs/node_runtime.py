@@ -1,0 +1,128 @@
+"""What every bus process shares: arguments, logging, signals, the serve loop, sending, heartbeats.
+
+The plant (:mod:`plant_sim.node`) and the flight software (:mod:`flight_sw.node`) are thin
+adaptors between the bus and their pure modules; this module is the runtime around them, once.
+It knows no physics and no control law. The transport is python-can's :class:`can.BusABC`
+(SocketCAN in the processes, ``virtual`` in unit tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import can
+
+from . import config as bus_config
+from . import dbc
+
+__all__ = ["MAX_WAIT_S", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "run_process", "serve",
+           "stop_event"]
+
+#: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
+MAX_WAIT_S = 0.05
+
+
+class Node(Protocol):
+    """A bus process's node: ``run(stop)`` serves the bus until ``stop`` is set."""
+
+    def run(self, stop: threading.Event) -> None: ...
+
+
+def add_node_arguments(parser: argparse.ArgumentParser, verbose_help: str) -> None:
+    """The bus arguments (``--can-interface``, ``--can-channel``, …) and ``-v/--verbose``."""
+    bus_config.add_bus_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", help=verbose_help)
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(name)s: %(message)s", stream=sys.stderr)
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGTERM, SIGINT or SIGHUP (the serve loop's stop)."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def run_process(prog: str, args: argparse.Namespace, build: Callable[[], Callable[[can.BusABC], Node]],
+                errors: tuple[type[Exception], ...] = ()) -> int:
+    """The body of a bus process's ``main``: exit 0 after a clean stop, 2 on bad input.
+
+    :param build: checks the configuration (raising ``ValueError`` or one of ``errors`` on bad
+        input) and returns the node's constructor, called with the opened bus.
+    """
+    setup_logging(args.verbose)
+    try:
+        make_node = build()
+        bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
+        bus_config.enlarge_receive_buffer(bus)
+    except (ValueError, can.CanError, *errors) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_event()
+    try:
+        make_node(bus).run(stop)
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def serve(bus: can.BusABC, stop: threading.Event, *, handle: Callable[[can.Message], None],
+          poll: Callable[[], None], next_due: Callable[[], float],
+          clock: Callable[[], float] = time.monotonic) -> None:
+    """Receive until the next timed event (``next_due()``, at most :data:`MAX_WAIT_S`), hand each
+    frame to ``handle``, then ``poll`` the timed work; until ``stop`` is set."""
+    while not stop.is_set():
+        wait = next_due() - clock()
+        msg = bus.recv(timeout=min(max(wait, 0.0), MAX_WAIT_S))
+        if msg is not None:
+            handle(msg)
+        poll()
+
+
+class FrameSender:
+    """Encode (saturating to the DBC ranges, with E2E counter and CRC) and send frames by name.
+
+    A value that cannot be encoded (e.g. NaN of a diverging run) skips the frame; a failed send is
+    logged; neither stops the node.
+    """
+
+    def __init__(self, bus: can.BusABC, who: str, logger: logging.Logger) -> None:
+        self.bus = bus
+        self.who = who
+        self.log = logger
+        self.encoder = dbc.Encoder()
+
+    def send(self, name: str, values: dict) -> None:
+        try:
+            self.bus.send(self.encoder.message(name, values, saturate=True))
+        except dbc.EncodeError as exc:
+            self.log.warning("%s: %s not sent: %s", self.who, name, exc)
+        except can.CanError as exc:
+            self.log.warning("%s: send %s failed: %s", self.who, name, exc)
+
+
+class Heartbeat:
+    """When STATUS/FAULTS are next due: every ``period_s`` when idle; while running the heartbeat is
+    cycle-driven and the wall clock only fills a stall (``stall_factor`` periods)."""
+
+    def __init__(self, period_s: float = 0.1, stall_factor: float = 3.0) -> None:
+        self.period_s = period_s
+        self.stall_factor = stall_factor
+        self.due = 0.0
+
+    def sent(self, now: float, *, running: bool) -> None:
+        self.due = now + (self.stall_factor * self.period_s if running else self.period_s)
+
+    def is_due(self, now: float) -> bool:
+        return now >= self.due

@@ -1,0 +1,64 @@
+"""Settings of the flight-software process and its command line (``python -m flight_sw``)."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from bus_defs import node_runtime
+
+from .backends import DEFAULT_BACKEND, backend_names, check_backend
+from .rate_group import RateGroupConfig
+from .upload import key_from_env
+
+__all__ = ["FswConfig", "config_from_args", "parser"]
+
+
+@dataclass(frozen=True)
+class FswConfig:
+    """Rate-group and protocol settings (seconds).
+
+    :ivar period_s, lockstep_watchdog_s, realtime_watchdog_factor, hold_cycles: those of
+        :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
+    :ivar heartbeat_s: STATUS/FAULTS period when not running.
+    :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; empty: from the environment).
+    :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`).
+    """
+
+    period_s: float = 0.01
+    lockstep_watchdog_s: float = 0.5
+    realtime_watchdog_factor: float = 1.5
+    hold_cycles: int = 5
+    heartbeat_s: float = 0.1
+    key: bytes = b""
+    backend: str = DEFAULT_BACKEND
+
+    def __post_init__(self) -> None:
+        check_backend(self.backend)
+        self.rate_group()  # checks the period and the hold cycles
+
+    def rate_group(self) -> RateGroupConfig:
+        """The rate group's part of the settings."""
+        return RateGroupConfig(self.period_s, self.lockstep_watchdog_s, self.realtime_watchdog_factor,
+                               self.hold_cycles)
+
+
+def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
+    """The process's command line: the bus arguments, ``-v`` and the rate-group settings."""
+    p = argparse.ArgumentParser(prog=prog, description="The flight-software process on the CAN bus "
+                                "(10 ms rate group, parameter upload, STATUS/FAULTS).")
+    node_runtime.add_node_arguments(p, "log mode changes")
+    p.add_argument("--period", type=float, default=0.01, metavar="S", help="autopilot cycle T (default 0.01)")
+    p.add_argument("--lockstep-watchdog", type=float, default=0.5, metavar="S",
+                   help="lockstep: seconds without a sensor set that count as one missed cycle (default 0.5)")
+    p.add_argument("--hold-cycles", type=int, default=5, metavar="N",
+                   help="missed cycles with the last command held before FAULT (default 5)")
+    p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
+                   help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> FswConfig:
+    """The settings of parsed arguments (``ValueError`` on bad ones); the key from the environment."""
+    return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
+                     hold_cycles=args.hold_cycles, key=key_from_env(), backend=args.backend)
