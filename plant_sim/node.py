@@ -1,8 +1,9 @@
 """The plant process: owns simulated time and runs the 5 s wind transient on the CAN bus.
 
-Physics is not here: :class:`plant_sim.plant.PlantCycle` (ZOH of δc with the computation delay, RK4
-at the 5 ms step) and :class:`plant_sim.imu.ImuSampler` do it, exactly as the in-process evaluator
-uses them. This module is the bus I/O and the run control around them. The transport is
+Physics is not here: the cycle loop :class:`plant_sim.run.PlantRun` (IMU sample, truth, ZOH of δc
+with the computation delay, RK4 at the 5 ms step, Max α, divergence) is the very one the in-process
+evaluator runs, with a batch of 1. This module is the bus I/O and the run control around it; the
+serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. The transport is
 configuration: :class:`PlantNode` takes any python-can bus. Requirements: docs/plant_process.md.
 
 Lockstep cycle k: [STATUS_PLANT, FAULTS_PLANT when k mod 10 = 0] → TRUTH_1..9 (state k) →
@@ -22,9 +23,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,17 +32,17 @@ from typing import Final
 import can
 import numpy as np
 
-from bus_defs import config as bus_config
 from bus_defs import dbc
+from bus_defs import node_runtime as rt
 
-from .eom import DEL, DELD, GAM, Q0, TH, THD
 from .imu import ImuSampler, SensorConfig
 from .plant import PlantCycle
+from .run import PlantRun, Truth
 from .schema import DataError
 from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model
 from .wind import DESIGN_WIND, RampWind
 
-__all__ = ["PlantNode", "RunRecord", "main"]
+__all__ = ["PlantNode", "RunRecord", "main", "parser"]
 
 log = logging.getLogger("plant_sim.node")
 
@@ -78,8 +76,47 @@ class RunRecord:
     lateness_s: list[float] = field(default_factory=list)
 
 
+def run_record_of_sim_ctrl(v: dict) -> RunRecord:
+    """A RESET's SIM_CTRL signals: what the plant is to fly and echo."""
+    return RunRecord(case=int(v["CASE"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
+                     noise=int(v["NOISE"]), seed=int(v["SEED"]), sim_mode=int(v["SIM_MODE"]))
+
+
+def status_plant_signals(state: int, info: RunRecord, cycle: int) -> dict:
+    """STATUS_PLANT: the state, the loaded run (echo of the RESET) and the cycle."""
+    return {"PLANT_STATE": state, "SIM_MODE": info.sim_mode, "NOISE": info.noise, "POINT": info.point,
+            "CASE": info.case, "CONDITION": info.condition, "CYCLE": cycle % _CYCLE_MOD,
+            "OVERRUNS": min(info.overruns, 255)}
+
+
+def sim_result_frames(state: int, info: RunRecord) -> list[tuple[str, dict]]:
+    """SIM_RESULT_1 and _2: validity, cycles and Max α exactly (its binary64 bits in two words)."""
+    hi, lo = dbc.float64_words(info.max_alpha_rad)
+    cycles = min(info.cycles, 65535)
+    return [("SIM_RESULT_1", {"VALID": int(info.valid), "PLANT_STATE": state, "CYCLES": cycles, "MAX_ALPHA_HI": hi}),
+            ("SIM_RESULT_2", {"CYCLES": cycles, "MAX_ALPHA_LO": lo})]
+
+
+def truth_frames(k: int, T: float, tr: Truth) -> list[tuple[str, dict]]:
+    """TRUTH_1..9 of state k (batch member 0)."""
+    tag = k & 0x0F
+    q = [float(v) for v in tr.q[0]]
+    return [
+        ("TRUTH_1", {"CYCLE": k % _CYCLE_MOD, "SIM_TIME": round(k * T * 1e6) / 1e6}),
+        ("TRUTH_2", {"CYCLE_TAG": tag, "ALPHA": float(tr.alpha[0]), "ALPHA_W": tr.alpha_w}),
+        ("TRUTH_3", {"CYCLE_TAG": tag, "THETA": float(tr.theta[0]), "THETA_DOT": float(tr.theta_dot[0])}),
+        ("TRUTH_4", {"CYCLE_TAG": tag, "GAMMA": float(tr.gamma[0]), "DELTA": float(tr.delta[0])}),
+        ("TRUTH_5", {"CYCLE_TAG": tag, "DELTA_DOT": float(tr.delta_dot[0]),
+                     "DELTA_C_APPLIED": float(tr.delta_c_applied[0])}),
+        ("TRUTH_6", {"CYCLE_TAG": tag, "Q1": q[0], "Q2": q[1]}),
+        ("TRUTH_7", {"CYCLE_TAG": tag, "Q3": q[2], "Q4": q[3]}),
+        ("TRUTH_8", {"CYCLE_TAG": tag, "Q5": q[4], "Q6": q[5]}),
+        ("TRUTH_9", {"CYCLE_TAG": tag, "Q7": q[6]}),
+    ]
+
+
 class PlantNode:
-    """The plant on one bus. ``run(stop)`` serves it; everything else is internal."""
+    """The plant on one bus. ``run(stop)`` serves it; ``handle(msg)`` acts on one frame."""
 
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
@@ -89,19 +126,18 @@ class PlantNode:
         self.wind = wind
         self.lockstep_timeout_s = lockstep_timeout_s
         self.divergence_alpha_rad = divergence_alpha_rad
-        self.heartbeat_s = heartbeat_s
         self.clock = clock
         self.cycle_model = PlantCycle(pm, wind)
         self.T = self.cycle_model.T
         self.delay_s = pm.vehicle.timing.computation_delay_s
         self.rt_deadline_s = 0.8 * self.T  # real time: wall-clock deadline of the command in a frame
         self.n_cycles = int(round(wind.duration_s / self.T))
-        self.tx = dbc.Encoder()
+        self.out = rt.FrameSender(bus, "plant", log)
         self.rx = dbc.Receiver("PLANT")
+        self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.state = _STATE["IDLE"]
         self.run_info = RunRecord()
         self._cycle = 0
-        self._next_heartbeat = 0.0
         self._stop: threading.Event | None = None
         self._pending_start: int | None = None
         self._latest_cmd: tuple[int, float] | None = None  # (echo, δc) of the newest ACT_CMD
@@ -112,18 +148,18 @@ class PlantNode:
         """Serve the bus until ``stop`` is set: run control while idle, a transient on START."""
         self._stop = stop
         self._heartbeat(self.clock())
-        while not stop.is_set():
-            wait = self._next_heartbeat - self.clock()
-            msg = self.bus.recv(timeout=min(max(wait, 0.0), 0.05))
-            if msg is not None:
-                self._handle(msg, running=False)
-            if self._pending_start is not None:
-                mode, self._pending_start = self._pending_start, None
-                self._run_transient(mode)
-            if self.clock() >= self._next_heartbeat:
-                self._heartbeat(self.clock())
+        rt.serve(self.bus, stop, handle=self.handle, poll=self._poll, next_due=lambda: self.heartbeat.due,
+                 clock=self.clock)
 
-    def _handle(self, msg: can.Message, *, running: bool) -> None:
+    def _poll(self) -> None:
+        if self._pending_start is not None:
+            mode, self._pending_start = self._pending_start, None
+            self._run_transient(mode)
+        if self.heartbeat.is_due(self.clock()):
+            self._heartbeat(self.clock())
+
+    def handle(self, msg: can.Message, *, running: bool = False) -> None:
+        """Check and act on one frame (``running``: a STOP/RESET aborts the transient)."""
         got = self.rx.check(msg)
         if not got.accepted or got.values is None:
             return
@@ -133,26 +169,28 @@ class PlantNode:
             if self._latest_cmd is None or (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2:
                 self._latest_cmd = (echo, float(v["DELTA_C"]))  # never step back to an older command
         elif got.name == "SIM_CTRL":
-            cmd = int(v["CMD"])
-            if running and cmd in (_CMD["STOP"], _CMD["RESET"]):
-                raise _Abort
-            if cmd == _CMD["RESET"]:
-                self._reset(v)
-            elif cmd == _CMD["START"]:
-                if self.state == _STATE["READY"]:
-                    self._pending_start = int(v["SIM_MODE"])
-                else:
-                    log.warning("plant: START ignored in state %s", self.state)
-            elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
-                self._send_result()  # the result again, on demand
+            self._sim_ctrl(dict(v), running)
 
-    def _reset(self, v: dict) -> None:
-        self.run_info = RunRecord(case=int(v["CASE"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
-                                  noise=int(v["NOISE"]), seed=int(v["SEED"]), sim_mode=int(v["SIM_MODE"]))
+    def _sim_ctrl(self, v: dict, running: bool) -> None:
+        cmd = int(v["CMD"])
+        if running and cmd in (_CMD["STOP"], _CMD["RESET"]):
+            raise _Abort
+        if cmd == _CMD["RESET"]:
+            self._reset(run_record_of_sim_ctrl(v))
+        elif cmd == _CMD["START"]:
+            if self.state == _STATE["READY"]:
+                self._pending_start = int(v["SIM_MODE"])
+            else:
+                log.warning("plant: START ignored in state %s", self.state)
+        elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
+            self._send_result()  # the result again, on demand
+
+    def _reset(self, info: RunRecord) -> None:
+        self.run_info = info
         self._cycle = 0
-        if self.run_info.condition != _NOMINAL:
+        if info.condition != _NOMINAL:
             log.error("plant: condition %d not available (this plant flies %s only)",
-                      self.run_info.condition, self.pm.condition.name)
+                      info.condition, self.pm.condition.name)
             self.state = _STATE["FAULT"]
         else:
             self.state = _STATE["READY"]
@@ -171,21 +209,18 @@ class PlantNode:
                 return False
             if self._stop is not None and self._stop.is_set():
                 raise _Abort
-            if now >= self._next_heartbeat:  # only during a stall: runs are cycle-driven
+            if self.heartbeat.is_due(now):  # only during a stall: runs are cycle-driven
                 self._heartbeat(now)
-            msg = self.bus.recv(timeout=min(deadline - now, 0.05))
+            msg = self.bus.recv(timeout=min(deadline - now, rt.MAX_WAIT_S))
             if msg is not None:
-                self._handle(msg, running=True)
+                self.handle(msg, running=True)
 
     def _run_transient(self, sim_mode: int) -> None:
         info = self.run_info
         info.sim_mode = sim_mode
         realtime = sim_mode == _REALTIME
-        pm, plant = self.pm, self.cycle_model
-        imu = ImuSampler(pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
-        x = plant.initial_state((1,))
-        dc_prev = np.zeros(1)
-        max_alpha = np.zeros(1)
+        imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
+        run = PlantRun(self.cycle_model, imu, 1, self.divergence_alpha_rad)
         self._latest_cmd = None
         self.state = _STATE["RUNNING"]
         end_state = _STATE["STOPPED"]
@@ -196,43 +231,14 @@ class PlantNode:
             with np.errstate(over="ignore", invalid="ignore"):
                 for k in range(self.n_cycles):
                     self._cycle = k
-                    if realtime:
-                        due = base + k * self.T
-                        self._serve_until(due)
-                        late = self.clock() - due
-                        info.lateness_s.append(late)
-                        if late > self.T:
-                            info.overruns += 1
-                    if k % 10 == 0:
-                        self._heartbeat(self.clock())
-                    th_m, dv, d_m = imu.sample(x)
-                    self._send_truth(k, x, float(dc_prev[0]))
-                    self._send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]),
-                                               "DV_N": float(dv[0])})
-                    self._send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
-                    echo = k % _CYCLE_MOD
-                    if realtime:
-                        got = self._serve_until(due + self.rt_deadline_s, want_echo=echo)
-                        if not got:
-                            info.late_commands += 1
-                            self.rx.faults.stale += 1
-                        dc_new = np.array([self._latest_cmd[1]]) if self._latest_cmd is not None else dc_prev
-                    else:
-                        if not self._serve_until(self.clock() + self.lockstep_timeout_s, want_echo=echo):
-                            log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k,
-                                      self.lockstep_timeout_s)
-                            self.rx.faults.stale += 1
-                            end_state = _STATE["TIMEOUT"]
-                            return
-                        assert self._latest_cmd is not None
-                        dc_new = np.array([self._latest_cmd[1]])
-                    x, alphas = plant.advance(x, k, dc_prev, dc_new)
-                    dc_prev = dc_new
-                    for a in alphas:
-                        np.maximum(max_alpha, np.abs(a), out=max_alpha)
+                    dc = self._exchange(run, base + k * self.T if realtime else None)
+                    if dc is None:
+                        end_state = _STATE["TIMEOUT"]
+                        return
+                    run.advance(dc)
                     info.cycles = k + 1
-                    info.max_alpha_rad = float(max_alpha[0])
-                    if not math.isfinite(info.max_alpha_rad) or info.max_alpha_rad > self.divergence_alpha_rad:
+                    info.max_alpha_rad = float(run.max_alpha[0])
+                    if run.all_diverged():
                         log.warning("plant: diverged at cycle %d: run invalid", k)
                         return  # info.valid stays False: a diverged run has no Max α
             info.valid = True
@@ -246,56 +252,55 @@ class PlantNode:
                 self._heartbeat(self.clock())
                 self._send_result()
 
+    def _exchange(self, run: PlantRun, due: float | None) -> np.ndarray | None:
+        """Cycle k's frames out (real time: at ``due``), then the command of cycle k (None: timeout)."""
+        k, info = run.k, self.run_info
+        if due is not None:
+            self._serve_until(due)
+            late = self.clock() - due
+            info.lateness_s.append(late)
+            if late > self.T:
+                info.overruns += 1
+        if k % 10 == 0:
+            self._heartbeat(self.clock())
+        th_m, dv, d_m = run.sample()
+        for name, values in truth_frames(k, self.T, run.truth()):
+            self.out.send(name, values)
+        self.out.send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])})
+        self.out.send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
+        echo = k % _CYCLE_MOD
+        if due is not None:
+            if not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
+                info.late_commands += 1
+                self.rx.faults.stale += 1
+            return np.array([self._latest_cmd[1]]) if self._latest_cmd is not None else run.dc_prev
+        if not self._serve_until(self.clock() + self.lockstep_timeout_s, want_echo=echo):
+            log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k, self.lockstep_timeout_s)
+            self.rx.faults.stale += 1
+            return None
+        assert self._latest_cmd is not None
+        return np.array([self._latest_cmd[1]])
+
     # ------------------------------------------------------------------ frames out
 
-    def _send(self, name: str, values: dict) -> None:
-        try:
-            self.bus.send(self.tx.message(name, values, saturate=True))
-        except dbc.EncodeError as exc:  # NaN state of a diverging run: no frame
-            log.warning("plant: %s not sent: %s", name, exc)
-        except can.CanError as exc:
-            log.warning("plant: send %s failed: %s", name, exc)
-
-    def _send_truth(self, k: int, x: np.ndarray, dc_applied: float) -> None:
-        s = x[0]
-        tag = k & 0x0F
-        aw = self.wind.alpha_w(k * self.T)
-        q = [float(s[Q0 + i]) for i in range(7)]
-        self._send("TRUTH_1", {"CYCLE": k % _CYCLE_MOD, "SIM_TIME": round(k * self.T * 1e6) / 1e6})
-        self._send("TRUTH_2", {"CYCLE_TAG": tag, "ALPHA": float(s[TH] - s[GAM] + aw), "ALPHA_W": aw})
-        self._send("TRUTH_3", {"CYCLE_TAG": tag, "THETA": float(s[TH]), "THETA_DOT": float(s[THD])})
-        self._send("TRUTH_4", {"CYCLE_TAG": tag, "GAMMA": float(s[GAM]), "DELTA": float(s[DEL])})
-        self._send("TRUTH_5", {"CYCLE_TAG": tag, "DELTA_DOT": float(s[DELD]), "DELTA_C_APPLIED": dc_applied})
-        self._send("TRUTH_6", {"CYCLE_TAG": tag, "Q1": q[0], "Q2": q[1]})
-        self._send("TRUTH_7", {"CYCLE_TAG": tag, "Q3": q[2], "Q4": q[3]})
-        self._send("TRUTH_8", {"CYCLE_TAG": tag, "Q5": q[4], "Q6": q[5]})
-        self._send("TRUTH_9", {"CYCLE_TAG": tag, "Q7": q[6]})
-
     def _heartbeat(self, now: float) -> None:
-        info = self.run_info
-        self._send("STATUS_PLANT", {"PLANT_STATE": self.state, "SIM_MODE": info.sim_mode, "NOISE": info.noise,
-                                    "POINT": info.point, "CASE": info.case, "CONDITION": info.condition,
-                                    "CYCLE": self._cycle % _CYCLE_MOD, "OVERRUNS": min(info.overruns, 255)})
-        self._send("FAULTS_PLANT", self.rx.faults.as_signals())
-        running = self.state == _STATE["RUNNING"]
-        self._next_heartbeat = now + (3 * self.heartbeat_s if running else self.heartbeat_s)
+        self.out.send("STATUS_PLANT", status_plant_signals(self.state, self.run_info, self._cycle))
+        self.out.send("FAULTS_PLANT", self.rx.faults.as_signals())
+        self.heartbeat.sent(now, running=self.state == _STATE["RUNNING"])
 
     def _send_result(self) -> None:
-        info = self.run_info
-        hi, lo = dbc.float64_words(info.max_alpha_rad)
-        cycles = min(info.cycles, 65535)
-        self._send("SIM_RESULT_1", {"VALID": int(info.valid), "PLANT_STATE": self.state, "CYCLES": cycles,
-                                    "MAX_ALPHA_HI": hi})
-        self._send("SIM_RESULT_2", {"CYCLES": cycles, "MAX_ALPHA_LO": lo})
+        for name, values in sim_result_frames(self.state, self.run_info):
+            self.out.send(name, values)
 
 
 # ---------------------------------------------------------------------- process entry point
 
 
-def _parser(prog: str) -> argparse.ArgumentParser:
+def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
+    """The process's command line: the bus arguments, ``-v``, the vehicle and the run limits."""
     p = argparse.ArgumentParser(prog=prog, description="The plant process on the CAN bus: vehicle, "
                                 "actuator, IMU, wind, RK4; SENSORS and TRUTH every 10 ms; run control.")
-    bus_config.add_bus_arguments(p)
+    rt.add_node_arguments(p, "log run control")
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
     p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
                    "(default: the vehicle's first)")
@@ -303,30 +308,17 @@ def _parser(prog: str) -> argparse.ArgumentParser:
                    help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
     p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
                    help="|alpha| that ends a run as diverged (default 1 rad)")
-    p.add_argument("-v", "--verbose", action="store_true", help="log run control")
     return p
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:
     """Run the plant process until SIGTERM/SIGINT; exit status 0 on a clean stop, 2 on bad input."""
-    args = _parser(prog).parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(name)s: %(message)s", stream=sys.stderr)
-    try:
+    args = parser(prog).parse_args(argv)
+
+    def build() -> Callable[[can.BusABC], PlantNode]:
         vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
-        cond = args.condition or vehicle.conditions[0].name
-        pm = plant_model(vehicle, cond)
-        bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
-        bus_config.enlarge_receive_buffer(bus)
-    except (DataError, ValueError, can.CanError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
-                  divergence_alpha_rad=args.divergence_alpha).run(stop)
-    finally:
-        bus.shutdown()
-    return 0
+        pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
+        return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
+                                     divergence_alpha_rad=args.divergence_alpha)
+
+    return rt.run_process(prog, args, build, errors=(DataError,))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .actuator import project
-from .eom import DEL, DELD, N_STATE, Dynamics
+from .eom import DEL, DELD, N_STATE, Dynamics, angle_of_attack
 from .integrate import rk4_step
 from .vehicle import PlantModel
 from .wind import RampWind
@@ -52,5 +52,5 @@ class PlantCycle:
             x[..., DEL] = d
             x[..., DELD] = dd
             t = k * self.T + (s + 1) * h
-            alphas.append(x[..., 0] - x[..., 2] + wind(t))
+            alphas.append(angle_of_attack(x, wind(t)))
         return x, alphas

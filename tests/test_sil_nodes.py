@@ -176,7 +176,7 @@ def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     tuner_bus = buses()
     msg = dbc.Encoder().message("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE": 4,
                                              "CONDITION": "HIGH_THRUST", "SEED": 1})
-    plant._handle(msg, running=False)
+    plant.handle(msg)
     assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
     status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
     assert status[-1].values["PLANT_STATE"] == plant.state

@@ -1,7 +1,8 @@
 """In-process closed-loop transient: the plant of ``plant_sim`` and the law of ``flight_sw``, 5 s of
 the design wind, Max α (spec §4). Runs a batch of parameter sets at once (same noise sequence).
 
-Per cycle k: sample the IMU at t_k → control law → δc(k) → plant integrates t_k → t_{k+1} holding
+Per cycle k (the cycle loop is :class:`plant_sim.run.PlantRun`, shared with the plant process):
+sample the IMU at t_k → control law → δc(k) → plant integrates t_k → t_{k+1} holding
 δc(k−1) for the computation delay, then δc(k). Max α is the largest |α| over every RK4 step end
 (5 ms grid), t = 0 included.
 
@@ -26,6 +27,7 @@ from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
 from flight_sw.params import ParamTable
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.plant import PlantCycle
+from plant_sim.run import PlantRun, Truth
 from plant_sim.vehicle import PlantModel
 from plant_sim.wind import DESIGN_WIND, RampWind
 
@@ -83,6 +85,16 @@ def _wire_command(delta_c: np.ndarray) -> np.ndarray:
     return wire_value("ACT_CMD", "DELTA_C", delta_c)
 
 
+def _record(hist: dict[str, list[np.ndarray]], tr: Truth, B: int, dc: np.ndarray,
+            sensors: tuple[np.ndarray, ...], out) -> None:
+    th_m, dv, d_m = sensors
+    for name, val in (("alpha", tr.alpha), ("alpha_w", np.full(B, tr.alpha_w)), ("theta", tr.theta),
+                      ("gamma", tr.gamma), ("delta", tr.delta), ("delta_c", dc), ("theta_m", th_m),
+                      ("dv_n", dv), ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
+                      ("omega_fb", out.omega_fb), ("q1", tr.q[..., 0]), ("q3", tr.q[..., 2])):
+        hist[name].append(np.array(val, dtype=float))
+
+
 def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
              cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
     """Run the closed-loop transient for one table or a batch of tables."""
@@ -99,33 +111,23 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     imu = ImuSampler(pm, SensorConfig(quantise=cfg.quantise, noise=cfg.noise, seed=cfg.seed))
     n_cycles = int(round(cfg.wind.duration_s / T))
 
-    x = plant.initial_state((B,))
+    run = PlantRun(plant, imu, B, cfg.divergence_alpha_rad)
     ls = law.initial_state(coeffs)
-    dc_prev = np.zeros(B)
-    max_alpha = np.zeros(B)
     hist: dict[str, list[np.ndarray]] = {k: [] for k in HISTORY_SIGNALS} if record else {}
     with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n_cycles):
-            th_m, dv, d_m = imu.sample(x)
+        for _ in range(n_cycles):
+            th_m, dv, d_m = run.sample()
             if cfg.wire:
                 th_m, dv, d_m = _wire_sensors(th_m, dv, d_m)
             ls, out = law.step(ls, law.LawInputs(th_m, dv, d_m), coeffs)
             dc = _wire_command(out.delta_c) if cfg.wire else out.delta_c
             if record:
-                aw = cfg.wind.alpha_w(k * T)
-                for name, val in (("alpha", x[:, 0] - x[:, 2] + aw), ("alpha_w", np.full(B, aw)),
-                                  ("theta", x[:, 0]), ("gamma", x[:, 2]), ("delta", x[:, 3]),
-                                  ("delta_c", dc), ("theta_m", th_m), ("dv_n", dv),
-                                  ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
-                                  ("omega_fb", out.omega_fb), ("q1", x[:, 6]), ("q3", x[:, 8])):
-                    hist[name].append(np.array(val, dtype=float))
-            x, alphas = plant.advance(x, k, dc_prev, dc)
-            dc_prev = dc
-            for a in alphas:
-                np.maximum(max_alpha, np.abs(a), out=max_alpha)
-            if np.all(~np.isfinite(max_alpha) | (max_alpha > cfg.divergence_alpha_rad)):
+                _record(hist, run.truth(), B, dc, (th_m, dv, d_m), out)
+            run.advance(dc)
+            if run.all_diverged():
                 break
-    diverged = ~np.isfinite(max_alpha) | (max_alpha > cfg.divergence_alpha_rad)
+    max_alpha = run.max_alpha
+    diverged = run.diverged()
     result = TransientResult(max_alpha_deg=np.where(diverged, np.inf, max_alpha * RAD2DEG),
                              diverged=diverged)
     if record:
