@@ -1,10 +1,9 @@
-"""The flight-software process: a thin bus adaptor around the pure rate group, parameter store and law.
+"""The flight-software process: a thin bus adaptor over pure modules.
 
-Frames in are decoded into calls of :class:`flight_sw.rate_group.RateGroup` (modes, watchdog,
-hold, timing), :class:`flight_sw.param_store.ParamStore` (upload and commit) and the law of
-:func:`flight_sw.backends.get_backend`; their answers are encoded into frames. The runtime (serve
-loop, sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. The transport is
-configuration: :class:`FswNode` takes any python-can bus. Requirements: docs/fsw_process.md.
+Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, hold, timing),
+:class:`~flight_sw.param_store.ParamStore` (upload, commit) and the law of
+:func:`~flight_sw.backends.get_backend`; their answers become frames. The runtime (serve loop,
+sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
 Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..4 (k) → [STATUS_FSW,
 FAULTS_FSW when k mod 10 = 0] → ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
@@ -28,7 +27,7 @@ from bus_defs import node_runtime as rt
 from .backends import get_backend
 from .config import FswConfig, config_from_args, parser
 from .param_store import REASONS, ParamStore
-from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup, TimingStats
+from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
 from .upload import key_from_env
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
@@ -66,9 +65,7 @@ class FswNode:
     active_crc = property(lambda self: self.params.active_crc, doc="CRC-32 of the active table")
     active_txn = property(lambda self: self.params.active_txn, doc="transaction of the active table")
 
-    @property
-    def timing(self) -> TimingStats:
-        return self.rate_group.timing
+    timing = property(lambda self: self.rate_group.timing, doc="timing statistics of the current run")
 
     @property
     def faults(self) -> dbc.FaultCounters:
@@ -107,7 +104,9 @@ class FswNode:
         elif got.name == "SIM_RESULT_1":
             self._stop_run()
         elif got.name == "PARAM_SET":
-            self._param_set(int(v["PARAM_TXN"]), int(v["PARAM_INDEX"]), float(v[dbc.param_signal(int(v["PARAM_INDEX"]))]))
+            txn, index = int(v["PARAM_TXN"]), int(v["PARAM_INDEX"])
+            reason = self.params.set(txn, index, float(v[dbc.param_signal(index)]), in_standby=self.mode == STANDBY)
+            self._ack(_ACK_OF_SET, index, txn, reason)
         elif got.name == "PARAM_COMMIT":
             self._param_commit(int(v["PARAM_COUNT"]), int(v["TABLE_CRC"]), int(v["AUTH_MAC"]))
 
@@ -182,10 +181,6 @@ class FswNode:
         self.out.send("PARAM_ACK", {"REASON": code, "ACK": int(reason == "OK"), "ACK_OF": of,
                                     "PARAM_INDEX": index, "PARAM_TXN": txn & 0xFF, "TABLE_CRC": crc})
 
-    def _param_set(self, txn: int, index: int, value: float) -> None:
-        reason = self.params.set(txn, index, value, in_standby=self.mode == STANDBY)
-        self._ack(_ACK_OF_SET, index, txn, reason)
-
     def _param_commit(self, count: int, crc: int, mac: int) -> None:
         res = self.params.commit(count, crc, mac, in_standby=self.mode == STANDBY)
         if res.reason == "OK":
@@ -193,9 +188,6 @@ class FswNode:
         self._ack(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc)
         if res.reason == "OK":
             self._heartbeat(self.clock())  # echo the new CRC at once
-
-
-# ---------------------------------------------------------------------- process entry point
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> int:

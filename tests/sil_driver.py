@@ -135,8 +135,7 @@ def nack() -> dict:
     out: dict = {}
     try:
         c = TunerClient(bus)
-        deadline = time.monotonic() + 60
-        while c._pump(deadline, lambda g: g.name == "STATUS_FSW") is None:  # noqa: SLF001
+        if c.wait_for("STATUS_FSW", 60) is None:
             raise SystemExit("no flight software")
         good = c.upload(table)
         out["good_crc"] = good == crc
@@ -159,7 +158,7 @@ def nack() -> dict:
         out["set_while_running"] = c.set_param(0, 2.0)
         out["commit_while_running"] = c.commit(len(vals), other_crc)[0]
         c.sim_ctrl("STOP")
-        got = c._pump(time.monotonic() + 10, lambda g: g.name == "STATUS_FSW")  # noqa: SLF001
+        got = c.wait_for("STATUS_FSW", 10)
         out["active_crc_after"] = int(got.values["PARAM_CRC"]) if got else None
         out["expected_crc"] = crc
         return out

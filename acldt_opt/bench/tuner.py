@@ -122,6 +122,10 @@ class TunerClient:
                 if until is not None and until(got):
                     return got
 
+    def wait_for(self, name: str, timeout: float) -> dbc.Received | None:
+        """Receive (and book-keep) until a frame ``name`` is accepted; None after ``timeout`` seconds."""
+        return self._pump(self.clock() + timeout, lambda g: g.name == name)
+
     def _book(self, got: dbc.Received) -> None:
         v = got.values
         assert v is not None

@@ -1,0 +1,119 @@
+"""The shared runtime of the bus processes (bus_defs.node_runtime), over python-can's ``virtual`` bus.
+
+Requirements: docs/fsw_process.md (FSWP-9), docs/plant_process.md (PLANT-9).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import uuid
+
+import can
+import pytest
+
+from bus_defs import dbc, node_runtime
+from bus_defs.config import BusConfig, open_bus
+from flight_sw import config as fsw_config
+from flight_sw import node as fsw_node
+from plant_sim import node as plant_node
+
+
+@pytest.fixture
+def pair():
+    cfg = BusConfig(interface="virtual", channel=f"rt-{uuid.uuid4().hex}")
+    a, b = open_bus(cfg), open_bus(cfg)
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+def test_the_sender_saturates_and_adds_the_e2e_fields(pair) -> None:
+    a, b = pair
+    node_runtime.FrameSender(a, "test", logging.getLogger("test")).send(
+        "ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 3, "DELTA_C": 10.0})
+    got = dbc.Receiver(None).check(b.recv(timeout=1))
+    assert got.status is dbc.FrameCheck.OK
+    assert got.values["DELTA_C"] == dbc.wire_value("ACT_CMD", "DELTA_C", 10.0)  # clamped to the DBC range
+
+
+def test_an_unencodable_frame_is_skipped_and_logged(pair, caplog) -> None:
+    a, b = pair
+    with caplog.at_level(logging.WARNING):
+        node_runtime.FrameSender(a, "test", logging.getLogger("test")).send(
+            "ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 3, "DELTA_C": float("nan")})
+    assert b.recv(timeout=0.1) is None
+    assert "ACT_CMD not sent" in caplog.text
+
+
+def test_a_failed_send_is_logged_not_raised(caplog) -> None:
+    class Broken(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="broken")
+
+        def send(self, msg, timeout=None):
+            raise can.CanOperationError("no buffer space")
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    bus = Broken()
+    with caplog.at_level(logging.WARNING):
+        node_runtime.FrameSender(bus, "test", logging.getLogger("test")).send(
+            "SENSORS_NOZ", {"CYCLE": 0, "DELTA_M": 0.0})
+    bus.shutdown()
+    assert "send SENSORS_NOZ failed" in caplog.text
+
+
+def test_the_heartbeat_is_slower_while_running() -> None:
+    hb = node_runtime.Heartbeat(0.1)
+    assert hb.is_due(0.0)
+    hb.sent(1.0, running=False)
+    assert not hb.is_due(1.099) and hb.is_due(1.1)
+    hb.sent(2.0, running=True)
+    assert not hb.is_due(2.29) and hb.is_due(2.3 + 1e-9)
+
+
+def test_serve_hands_frames_over_and_polls_until_stopped(pair) -> None:
+    a, b = pair
+    stop = threading.Event()
+    seen: list[int] = []
+    polls = [0]
+
+    def poll() -> None:
+        polls[0] += 1
+        if len(seen) == 2:
+            stop.set()
+
+    b.send(can.Message(arbitration_id=1, data=b"\x01", is_extended_id=False))
+    b.send(can.Message(arbitration_id=2, data=b"\x02", is_extended_id=False))
+    node_runtime.serve(a, stop, handle=lambda m: seen.append(m.arbitration_id), poll=poll, next_due=lambda: 0.0)
+    assert seen == [1, 2] and polls[0] >= 2
+
+
+def test_run_process_reports_bad_input_with_exit_status_2(capsys) -> None:
+    args = argparse.Namespace(verbose=False)
+
+    def build():
+        raise ValueError("period must be positive, got 0")
+
+    assert node_runtime.run_process("prog", args, build) == 2
+    assert "prog: error: period must be positive" in capsys.readouterr().err
+
+
+def test_the_fsw_process_refuses_a_bad_period_with_exit_status_2(capsys) -> None:
+    assert fsw_node.main(["--can-interface", "virtual", "--period", "0"]) == 2
+    assert "period must be positive" in capsys.readouterr().err
+
+
+def test_the_plant_process_refuses_an_unknown_condition_with_exit_status_2(capsys) -> None:
+    assert plant_node.main(["--can-interface", "virtual", "--condition", "no-such-condition"]) == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_both_processes_share_the_bus_arguments() -> None:
+    for parser in (fsw_config.parser(), plant_node.parser()):
+        args = parser.parse_args(["--can-interface", "virtual", "--can-channel", "x", "-v"])
+        assert args.verbose is True
+        assert BusConfig.from_args(args, environ={}).channel == "x"
