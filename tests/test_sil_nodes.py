@@ -178,7 +178,7 @@ def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     assert dbc.message("SIM_CTRL").get_signal_by_name("CONDITION").choices == {0: "NOMINAL"}
     msg = dbc.can_message("SIM_CTRL", dbc.encode("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1,
                                                               "CASE_NUM": 4, "CONDITION": 1, "SEED": 1}, strict=False))
-    plant._handle(msg, running=False)
+    plant.handle(msg)
     assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
     status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
     assert status[-1].values["PLANT_STATE"] == plant.state
@@ -320,7 +320,7 @@ def test_bad_frames_are_counted_and_ignored(buses) -> None:
     unknown = can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False)
     out = _send_raw(up, [imu, imu, corrupt, short, unknown])  # imu twice: a replayed counter
     assert not [r for r in out if r.name == "ACT_CMD"]
-    f = up.node.rx.faults
+    f = up.node.faults
     assert (f.crc, f.wrong_dlc, f.unknown_id, f.counter) == (1, 1, 1, 1)
     out = _send_raw(up, [noz])
     assert [r for r in out if r.name == "ACT_CMD"][0].values["CYCLE_ECHO"] == 0  # the good set still runs
@@ -333,7 +333,7 @@ def test_a_stale_set_is_counted_and_ignored(buses) -> None:
     _send_raw(up, _sensors(up, 1))
     out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
     assert not [r for r in out if r.name == "ACT_CMD"]
-    assert up.node.rx.faults.stale == 2  # each frame of the old cycle
+    assert up.node.faults.stale == 2  # each frame of the old cycle
 
 
 def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:
