@@ -79,3 +79,25 @@ def bode_nichols(engine: MarginEngine, table, margins: Margins, case: Case, titl
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def loop_curves(engine: MarginEngine, table, lo: float = 0.02) -> dict[str, np.ndarray]:
+    """The loop's frequency response on a grid dense near the modes: ``omega`` (rad/s), ``gain_db``,
+    ``phase_deg`` (unwrapped, shifted so the rigid-body crossover sits in (−360, 0]) and
+    ``nichols_deg`` (wrapped into (−360, 0] around the critical point)."""
+    from .margins import frequency_grid
+
+    om = frequency_grid(engine.pm, lo, 0.999 * np.pi / engine.T)
+    L = engine.loop(table, om)
+    gain = 20 * np.log10(np.abs(L))
+    phase = np.degrees(np.unwrap(np.angle(L)))
+    i_c = int(np.argmin(np.abs(gain[om < engine.bands.pmr[1]]))) if np.any(om < engine.bands.pmr[1]) else 0
+    phase -= 360.0 * np.ceil(phase[i_c] / 360.0)
+    return {"omega": om, "gain_db": gain, "phase_deg": phase, "nichols_deg": -180.0 + np.degrees(np.angle(-L))}
+
+
+def split_at_wraps(x: np.ndarray, y: np.ndarray, jump: float = 180.0) -> list[np.ndarray]:
+    """(x, y) as line pieces, cut where x jumps by more than ``jump`` (a phase wrap): each piece
+    an (n, 2) array, so a wrapped Nichols curve draws as lines without jumps across the chart."""
+    cuts = np.flatnonzero(np.abs(np.diff(x)) > jump) + 1
+    return [np.column_stack((xs, ys)) for xs, ys in zip(np.split(x, cuts), np.split(y, cuts)) if len(xs) > 1]

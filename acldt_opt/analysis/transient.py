@@ -24,6 +24,7 @@ import numpy as np
 
 from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
 from flight_sw.params import ParamTable
+from plant_sim.eom import N_MODES, Q0
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.plant import PlantCycle
 from plant_sim.vehicle import PlantModel
@@ -57,7 +58,7 @@ class TransientResult:
 
 
 HISTORY_SIGNALS = ("alpha", "alpha_w", "theta", "gamma", "delta", "delta_c", "theta_m", "dv_n",
-                   "delta_m", "error", "theta_lr", "omega_fb", "q1", "q3")
+                   "delta_m", "error", "theta_lr", "omega_fb", *(f"q{i}" for i in range(1, N_MODES + 1)))
 
 
 def _binary32(value: float) -> float:
@@ -117,7 +118,8 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
                                   ("theta", x[:, 0]), ("gamma", x[:, 2]), ("delta", x[:, 3]),
                                   ("delta_c", dc), ("theta_m", th_m), ("dv_n", dv),
                                   ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
-                                  ("omega_fb", out.omega_fb), ("q1", x[:, 6]), ("q3", x[:, 8])):
+                                  ("omega_fb", out.omega_fb),
+                                  *((f"q{i}", x[:, Q0 + i - 1]) for i in range(1, N_MODES + 1))):
                     hist[name].append(np.array(val, dtype=float))
             x, alphas = plant.advance(x, k, dc_prev, dc)
             dc_prev = dc

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -85,8 +85,11 @@ class TunerClient:
     """The tuner on one bus: upload, run control, result collection. Counts every frame it sees."""
 
     def __init__(self, bus: can.BusABC, *, key: bytes | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 listeners: Sequence[can.Listener] = ()) -> None:
         self.bus = bus
+        #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
+        self.listeners = list(listeners)
         bus_config.enlarge_receive_buffer(bus)
         self.key = key if key is not None else key_from_env()
         self.clock = clock
@@ -112,6 +115,8 @@ class TunerClient:
             msg = self.bus.recv(timeout=min(deadline - now, 0.1))
             if msg is None:
                 continue
+            for listener in self.listeners:
+                listener.on_message_received(msg)
             got = self.rx.check(msg)
             name = got.name or f"0x{got.frame_id:03X}"
             self.counts[name] += 1
@@ -134,8 +139,15 @@ class TunerClient:
             self._tlm["jitter"].append(float(v["JITTER"]))
             self._overruns = int(v["OVERRUNS"])
 
+    def _transmit(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        if self.listeners:
+            msg.timestamp = time.time()  # what the bus's receivers stamp it with
+            for listener in self.listeners:
+                listener.on_message_received(msg)
+
     def _send(self, name: str, values: dict) -> None:
-        self.bus.send(self.tx.message(name, values))
+        self._transmit(self.tx.message(name, values))
 
     def _tuner_status(self, state: str) -> None:
         self._tuner_state = _TUNER[state]
@@ -172,7 +184,7 @@ class TunerClient:
         values = {"PARAM_TXN": self.txn, "PARAM_INDEX": index, dbc.param_signal(index): value}
         payload = (self.tx.encode("PARAM_SET", values) if strict
                    else dbc.encode("PARAM_SET", values, counter=self._next_counter("PARAM_SET"), strict=False))
-        self.bus.send(dbc.can_message("PARAM_SET", payload))
+        self._transmit(dbc.can_message("PARAM_SET", payload))
 
     def _next_counter(self, name: str) -> int:
         counters = self.tx._counters  # noqa: SLF001 - keep one counter sequence for forged frames too

@@ -118,3 +118,26 @@ def unit_of(margin: str) -> str:
 def fmt_margin(margin: str, value: float | None, width: int = 9, digits: int = 3) -> str:
     """A margin value with its unit, ``none`` where the band has no crossing."""
     return f"{'none':>{width}}" if value is None else f"{value:{width}.{digits}f} {unit_of(margin)}"
+
+
+def add_recording(p: argparse.ArgumentParser, what: str) -> None:
+    """``--rrd FILE``, ``--spawn``, ``--connect URL``: a Rerun recording of ``what`` (docs/rerun.md)."""
+    p.add_argument("--rrd", metavar="FILE.rrd", help=f"write a Rerun recording of {what} (open it with "
+                   "`rerun FILE.rrd`); its folder must exist")
+    p.add_argument("--spawn", action="store_true", help="stream the recording live to a Rerun viewer started here")
+    p.add_argument("--connect", metavar="URL", help="stream the recording live to a running Rerun viewer "
+                   "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+
+
+def recording_target(args: argparse.Namespace) -> Path | None:
+    """The checked ``--rrd`` output file, or ``None``."""
+    rrd = getattr(args, "rrd", None)
+    return output_file(rrd, "--rrd") if rrd else None
+
+
+def recording_of(args: argparse.Namespace, name: str, blueprint=None):
+    """The recording context of ``--rrd``/``--spawn``/``--connect`` (yields ``None`` without them)."""
+    from ..record import recording
+
+    return recording(name, rrd=recording_target(args), spawn=getattr(args, "spawn", False),
+                     connect=getattr(args, "connect", None), blueprint=blueprint)

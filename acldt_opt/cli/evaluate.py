@@ -22,7 +22,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     case = get_case(args.case)
     design, point = common.design_of(args, case)
     evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args))
-    ev = evaluate(evaluator, design, point=point)
+    csv_dir = common.output_folder(args.csv, "--csv") if args.csv else None
+    recorded = args.rrd or args.spawn or args.connect or csv_dir
+    ev = evaluate(evaluator, design, point=point, record=bool(recorded))
+    if recorded:
+        _record(args, ev, evaluator, point, csv_dir)
     published = case.points[point].published if point in case.points else {}
     if args.json:
         out = ev.to_json()
@@ -48,6 +52,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"constraints met: {sum(met.values())} of {len(met)}"
           + ("" if all(met.values()) else "  (not met: " + ", ".join(k.upper() for k, v in met.items() if not v) + ")"))
     return 1 if ev.diverged else 0
+
+
+def _record(args: argparse.Namespace, ev: Evaluation, evaluator: InProcessEvaluator, point: str, csv_dir) -> None:
+    from ..record.blueprint import evaluation_blueprint
+    from ..record.evaluation import record_evaluation
+
+    common.recording_target(args)  # check the file before the work
+    with common.recording_of(args, f"evaluate_case{ev.case}_{point}", evaluation_blueprint()) as rec:
+        record_evaluation(ev, evaluator, rec=rec, csv_dir=csv_dir)
 
 
 def _crossing_frequency(ev: Evaluation, name: str) -> float | None:
@@ -141,6 +154,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_vehicle(e)
     common.add_backend(e)
     common.add_json(e)
+    common.add_recording(e, "the transient and the frequency response")
+    e.add_argument("--csv", metavar="DIR", help="write the same histories as CSV (transient.csv, frequency.csv, "
+                   "margins.csv) into DIR (created inside an existing folder)")
     e.set_defaults(func=cmd_evaluate)
 
     a = sub.add_parser("evaluate-all", help="all ten published points beside the published Max alpha")

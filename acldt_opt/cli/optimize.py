@@ -41,6 +41,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     options = _method_options(args)
     save = common.output_file(args.save_params, "--save-params") if args.save_params else None
     design, point = common.design_of(args, case)
+    common.recording_target(args)  # check --rrd before the work
     logf = _open_log(args.log)
     try:
         problem = Problem(case, common.vehicle_of(args), cfg)
@@ -55,8 +56,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
                 logf.write(line + "\n")
                 logf.flush()
 
-        res = run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
-                         **options)
+        res = _run_recorded(args, problem, x0, progress, log, options)
     finally:
         if logf is not None:
             logf.close()
@@ -68,6 +68,18 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     else:
         _print_summary(out, problem)
     return 0 if out["final"]["all_constraints_met"] else 1
+
+
+def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options):
+    """``run_method``, with the Rerun telemetry of ``--rrd``/``--spawn``/``--connect`` listening."""
+    from ..record.blueprint import optimizer_blueprint
+    from ..record.optimizer import OptimizerTelemetry
+
+    with common.recording_of(args, f"optimize_case{problem.case.number}_{args.method}",
+                             optimizer_blueprint()) as rec:
+        observe = OptimizerTelemetry(rec, problem) if rec is not None else None
+        return run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
+                          observe=observe, **options)
 
 
 def _write_params(path: Path, params: dict, case) -> None:
@@ -162,6 +174,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--save-params", metavar="FILE.toml", help="write the final design (for evaluate --params)"
     )
     o.add_argument("--quiet", action="store_true", help="no progress display")
+    common.add_recording(o, "every iteration (Max alpha, margins, parameters, Bode and Nichols)")
     common.add_noise(o)
     common.add_vehicle(o)
     common.add_backend(o)

@@ -375,8 +375,10 @@ def run_acldt(
     basis: Sequence[str] | None = None,
     progress: Logger = _quiet,
     log: Logger = _quiet,
+    history: list[dict] | None = None,
 ) -> Result:
-    """Optimise ``problem`` from ``x0`` (default: the published initial point) with the ACLDT."""
+    """Optimise ``problem`` from ``x0`` (default: the published initial point) with the ACLDT;
+    the trace rows are appended to ``history`` (default: a new list)."""
     opts = options
     problem.reset()
     names = list(problem.names)
@@ -384,7 +386,7 @@ def run_acldt(
     x = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
     pt = problem.frequency(x)
     term = Termination(opts.improvement_tol)
-    history: list[dict] = []
+    history = [] if history is None else history
     initial: Point | None = None
     best: Point | None = None
     stop = "max_major"
@@ -455,7 +457,7 @@ def run_acldt(
 
 def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "acldt",
                max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
-               constraints: str = "inequality") -> Result:
+               constraints: str = "inequality", history: list[dict] | None = None) -> Result:
     """The registry's entry point (:mod:`acldt_opt.optimize.methods`)."""
     opts = AcldtOptions(constraints=constraints, **({"max_major": max_major} if max_major else {}))
-    return run_acldt(problem, x0, opts, progress=progress, log=log)
+    return run_acldt(problem, x0, opts, progress=progress, log=log, history=history)

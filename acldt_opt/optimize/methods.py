@@ -2,7 +2,10 @@
 
 Modelled on python-can's ``BACKENDS``: each entry names a module and a runner, imported only when
 the method is used, so adding a method is one entry here and one module. Every runner has the
-signature ``runner(problem, x0, *, max_major, progress, log, **options) -> Result``.
+signature ``runner(problem, x0, *, max_major, progress, log, history, **options) -> Result``; each
+appends its trace rows (``problem.history_entry``) to ``history``, so an observer given to
+:func:`run_method` hears every iteration as it happens (e.g. the Rerun telemetry of
+:mod:`acldt_opt.record.optimizer`).
 """
 
 from __future__ import annotations
@@ -66,8 +69,21 @@ def _quiet(_: str) -> None:
     pass
 
 
+class ObservedHistory(list):
+    """The trace list handed to a runner: every appended row is also given to ``observer``."""
+
+    def __init__(self, observer: Callable[[dict[str, Any]], None]) -> None:
+        super().__init__()
+        self.observer = observer
+
+    def append(self, row: dict[str, Any]) -> None:
+        super().append(row)
+        self.observer(row)
+
+
 def run_method(problem: Problem, method: str, x0: np.ndarray | None = None, *, max_major: int | None = None,
-               progress: Logger | None = None, log: Logger | None = None, **options: Any) -> Result:
+               progress: Logger | None = None, log: Logger | None = None,
+               observe: Callable[[dict[str, Any]], None] | None = None, **options: Any) -> Result:
     """Run the registered ``method`` on ``problem``; ``max_major`` bounds ACLDT major loops or modern
     iterations; ``options`` are the method's own (e.g. ``constraints=`` for acldt, ``model=`` for the
     modern methods)."""
@@ -77,5 +93,6 @@ def run_method(problem: Problem, method: str, x0: np.ndarray | None = None, *, m
         raise UsageError(f"method {method!r} takes no option {', '.join(foreign)}"
                          f" (its options: {', '.join(spec.options) or 'none'})")
     runner = get_runner(method)
+    history = ObservedHistory(observe) if observe is not None else None
     return runner(problem, x0, method=method, max_major=max_major, progress=progress or _quiet,
-                  log=log or _quiet, **options)
+                  log=log or _quiet, history=history, **options)

@@ -281,14 +281,17 @@ def run_modern(
     options: ModernOptions = ModernOptions(),
     progress: Logger = _quiet,
     log: Logger = _quiet,
+    history: list[dict] | None = None,
 ) -> Result:
-    """Optimise ``problem`` from ``x0`` (default: the published initial point)."""
+    """Optimise ``problem`` from ``x0`` (default: the published initial point); the trace rows are
+    appended to ``history`` (default: a new list)."""
     opts = options
     problem.reset()
     x0 = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
     initial = problem.evaluate(x0)
     model = _Model(problem, x0, opts, log)
-    history = [history_entry(problem, 0, initial)]
+    history = [] if history is None else history
+    history.append(history_entry(problem, 0, initial))
     progress(format_row(problem, history[0], label="iter "))
     log(
         f"{opts.method.upper()} case {problem.case.number}: variables {list(problem.names)}; "
@@ -578,7 +581,7 @@ def _best_visited(problem: Problem, model: _Model, initial: Point, log: Logger) 
 
 def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "sqp",
                max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
-               model: str = "smooth") -> Result:
+               model: str = "smooth", history: list[dict] | None = None) -> Result:
     """The registry's entry point (:mod:`acldt_opt.optimize.methods`) for sqp, slsqp, trust-constr."""
     opts = ModernOptions(method=method, model=model, **({"maxiter": max_major} if max_major else {}))
-    return run_modern(problem, x0, opts, progress=progress, log=log)
+    return run_modern(problem, x0, opts, progress=progress, log=log, history=history)

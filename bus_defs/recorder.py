@@ -1,0 +1,268 @@
+"""The bus → Rerun recorder: every frame on the bus decoded with the DBC and logged to Rerun.
+
+:class:`RerunRecorder` is a python-can :class:`can.Listener`: put it on a :class:`can.Notifier`, or
+call it with every frame a client already receives (``TunerClient(bus, listeners=[rec])``). Each
+decoded signal goes to ``/bus/<FRAME>/<SIGNAL>`` (names as written in the DBC) on the timelines
+
+* ``cycle`` — the 10 ms cycle counter k (``CYCLE``, ``CYCLE_ECHO`` or ``CYCLE_TAG`` reconciled with
+  the latest full counter; frames without one take the latest k seen);
+* ``sim_time`` — k times the bus's base period (the shortest ``GenMsgCycleTime``);
+* ``wall_time`` — the frame's receive timestamp, in real-time mode (``wall_time=True``, or once a
+  ``SIM_CTRL`` with ``SIM_MODE = REALTIME`` is seen when ``wall_time=None``).
+
+Values are buffered per entity and sent with Rerun's columnar ``send_columns`` every
+``flush_frames`` frames (and on :meth:`stop`), so a frame costs a decode and a few list appends.
+Events go to ``/events/<kind>`` as ``TextLog`` entries: E2E errors and lost frames (checked by
+:class:`bus_defs.receive.Receiver`), flight-software and plant mode changes, simulation commands,
+parameter commits and their acknowledgements.
+
+Nothing here knows a control law or physics. ``rerun`` is imported only when a recorder or a stream
+is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import can
+
+from bus_defs.database import (
+    CYCLE_SIGNAL,
+    CYCLE_TAG_SIGNAL,
+    counter_modulus,
+    cycle_time,
+    enum_label,
+    frame_info,
+    frame_names,
+)
+from bus_defs.errors import BusDefsError
+from bus_defs.receive import FrameCheck, Received, Receiver
+
+__all__ = ["APP_ID", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
+
+#: The Rerun application id of every recording this project writes.
+APP_ID: Final = "acldt_sil"
+#: Signals with the cycle counter (``CYCLE`` of a cycle set's header; ``CYCLE_ECHO`` of ``ACT_CMD``).
+_CYCLE_SIGNALS: Final = (CYCLE_SIGNAL, "CYCLE_ECHO")
+#: Mode-like signals whose changes are events: (frame, signal).
+_MODE_SIGNALS: Final = (("STATUS_FSW", "FSW_MODE"), ("STATUS_PLANT", "PLANT_STATE"),
+                        ("STATUS_TUNER", "TUNER_STATE"))
+
+
+class RecorderError(BusDefsError, RuntimeError):
+    """A recording cannot be written or a viewer cannot be reached; the message says why."""
+
+
+def entity_path(frame: str, signal: str) -> str:
+    """The entity path of one DBC signal: ``/bus/<FRAME>/<SIGNAL>``."""
+    return f"/bus/{frame}/{signal}"
+
+
+def _base_period() -> float:
+    periods = [p for p in (cycle_time(n) for n in frame_names()) if p]
+    return min(periods)
+
+
+def open_stream(recording_id: str | None = None, *, rrd: str | Path | None = None, spawn: bool = False,
+                connect: str | None = None, blueprint: Any = None, app_id: str = APP_ID) -> Any:
+    """A Rerun ``RecordingStream`` writing to ``rrd`` and/or streaming to a viewer.
+
+    ``spawn`` starts a local viewer (``rerun`` on the PATH); ``connect`` is a viewer's gRPC URL
+    (``rerun+http://HOST:9876/proxy``). ``blueprint`` is sent as the default layout.
+
+    :raises RecorderError: when the file cannot be written or no viewer can be reached.
+    """
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id, recording_id=recording_id)
+    sinks: list[Any] = []
+    try:
+        if spawn:
+            rec.spawn(connect=False)
+            sinks.append(rr.GrpcSink())
+        if connect:
+            sinks.append(rr.GrpcSink(connect))
+        if rrd is not None:
+            sinks.append(rr.FileSink(str(rrd)))
+        if not sinks:
+            raise RecorderError("nothing to record to: give a .rrd file, spawn or connect")
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
+    except RecorderError:
+        raise
+    except Exception as exc:  # rerun raises plain RuntimeError/OSError/ValueError for these
+        what = "start a Rerun viewer (is `rerun` installed and a display reachable?)" if spawn else (
+            f"reach the Rerun viewer at {connect}" if connect else f"write {rrd}")
+        raise RecorderError(f"cannot {what}: {exc}") from exc
+    return rec
+
+
+def close_stream(recording: Any, timeout_s: float = 30.0) -> None:
+    """Send everything still queued and close the sinks (a ``.rrd`` file gets its footer)."""
+    recording.flush(timeout_sec=timeout_s)
+    recording.disconnect()
+
+
+@dataclass(slots=True)
+class _Column:
+    cycle: list[int] = field(default_factory=list)
+    wall: list[float] = field(default_factory=list)
+    value: list[float] = field(default_factory=list)
+
+
+class RerunRecorder(can.Listener):
+    """Decode every frame with the DBC and log it to a Rerun recording (see the module doc).
+
+    :param recording: a ``rerun.RecordingStream`` (e.g. from :func:`open_stream`).
+    :param flush_frames: frames buffered between two columnar sends.
+    :param wall_time: log the ``wall_time`` timeline: ``True``, ``False``, or ``None`` (from the
+        first ``SIM_CTRL`` that says real time).
+    """
+
+    def __init__(self, recording: Any, *, flush_frames: int = 500, wall_time: bool | None = None) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.recording = recording
+        self.flush_frames = flush_frames
+        self.wall_time = wall_time
+        self.period = _base_period()
+        self.rx = Receiver(None)
+        self.frames = 0
+        self.events = 0
+        self._cycle = 0
+        self._buffers: dict[str, _Column] = {}
+        self._pending = 0
+        self._modes: dict[tuple[str, str], int] = {}
+        self._tag_moduli = {n: counter_modulus(n, CYCLE_TAG_SIGNAL) for n in frame_names()
+                            if CYCLE_TAG_SIGNAL in frame_info(n).signals}
+        self._cycle_modulus = counter_modulus("TRUTH_1", CYCLE_SIGNAL)
+        self._stopped = False
+        self._declare_series()
+
+    def _declare_series(self) -> None:
+        """Static names (with units) per signal, so the viewer's legends read ``ALPHA [rad]``."""
+        for name in frame_names():
+            for sig in frame_info(name).message.signals:
+                label = f"{name}.{sig.name}" + (f" [{sig.unit}]" if sig.unit else "")
+                self.recording.log(entity_path(name, sig.name), self._rr.SeriesLines(names=label), static=True)
+
+    # ------------------------------------------------------------------ can.Listener
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self._stopped:
+            return
+        self.frames += 1
+        got = self.rx.check(msg)
+        if got.status not in (FrameCheck.OK, FrameCheck.IGNORED):
+            self._e2e_event(got)
+        if got.accepted and got.values is not None and got.name is not None:
+            self._record(got.name, got.values, got.timestamp)
+        self._pending += 1
+        if self._pending >= self.flush_frames:
+            self.flush()
+
+    def on_error(self, exc: Exception) -> None:
+        self._event("bus", f"bus error: {exc}", "ERROR")
+
+    def stop(self) -> None:
+        """Send what is buffered and flush the stream (the listener ignores frames afterwards)."""
+        if self._stopped:
+            return
+        self.flush()
+        self.recording.flush()
+        self._stopped = True
+
+    # ------------------------------------------------------------------ recording
+
+    def _frame_cycle(self, name: str, values: Mapping[str, Any]) -> int:
+        for sig in _CYCLE_SIGNALS:
+            if sig in values:
+                self._cycle = int(values[sig])
+                return self._cycle
+        if CYCLE_TAG_SIGNAL in values:
+            mod = self._tag_moduli[name]
+            last = self._cycle
+            k = last - ((last - int(values[CYCLE_TAG_SIGNAL])) % mod)
+            return k if k >= 0 else int(values[CYCLE_TAG_SIGNAL])
+        return self._cycle
+
+    def _record(self, name: str, values: Mapping[str, Any], stamp: float) -> None:
+        if name == "SIM_CTRL":
+            self._sim_ctrl(values)
+        k = self._frame_cycle(name, values)
+        for sig, value in values.items():
+            col = self._buffers.get(path := entity_path(name, sig))
+            if col is None:
+                col = self._buffers[path] = _Column()
+            col.cycle.append(k)
+            col.wall.append(stamp)
+            col.value.append(float(value))
+        self._frame_events(name, values)
+
+    def flush(self) -> None:
+        """Send every buffered column (one ``send_columns`` per entity)."""
+        import numpy as np
+
+        rr = self._rr
+        wall = bool(self.wall_time)
+        for path, col in self._buffers.items():
+            if not col.cycle:
+                continue
+            cycles = np.asarray(col.cycle, dtype=np.int64)
+            indexes = [rr.TimeColumn("cycle", sequence=cycles),
+                       rr.TimeColumn("sim_time", duration=cycles * self.period)]
+            if wall:
+                indexes.append(rr.TimeColumn("wall_time", timestamp=np.asarray(col.wall, dtype=np.float64)))
+            rr.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(col.value)),
+                            recording=self.recording)
+            col.cycle.clear()
+            col.wall.clear()
+            col.value.clear()
+        self._pending = 0
+
+    # ------------------------------------------------------------------ events
+
+    def _event(self, kind: str, text: str, level: str = "INFO", stamp: float | None = None) -> None:
+        rr = self._rr
+        rec = self.recording
+        rec.set_time("cycle", sequence=self._cycle)
+        rec.set_time("sim_time", duration=self._cycle * self.period)
+        if self.wall_time and stamp:
+            rec.set_time("wall_time", timestamp=stamp)
+        rec.log(f"/events/{kind}", rr.TextLog(text, level=level))
+        self.events += 1
+
+    def _e2e_event(self, got: Received) -> None:
+        name = got.name or f"0x{got.frame_id:03X}"
+        lost = f" ({got.lost} frames lost)" if got.lost else ""
+        self._event("lost" if got.status is FrameCheck.LOST else "e2e", f"{name}: {got.status.name}{lost}",
+                    "WARN", got.timestamp)
+
+    def _sim_ctrl(self, values: Mapping[str, Any]) -> None:
+        cmd = enum_label("SIM_CTRL", "CMD", int(values["CMD"]))
+        mode = enum_label("SIM_CTRL", "SIM_MODE", int(values["SIM_MODE"]))
+        if self.wall_time is None and mode == "REALTIME":
+            self.wall_time = True
+        if cmd == "RESET":
+            self._cycle = 0
+        self._event("sim_ctrl", f"SIM_CTRL {cmd} ({mode}, case {int(values['CASE_NUM'])}, seed {int(values['SEED'])})")
+
+    def _frame_events(self, name: str, values: Mapping[str, Any]) -> None:
+        for frame, sig in _MODE_SIGNALS:
+            if name == frame and sig in values:
+                v = int(values[sig])
+                old = self._modes.get((frame, sig))
+                if old != v:
+                    self._modes[(frame, sig)] = v
+                    before = "-" if old is None else enum_label(frame, sig, old)
+                    self._event("mode", f"{frame}.{sig}: {before} -> {enum_label(frame, sig, v)}")
+        if name == "PARAM_COMMIT":
+            self._event("param", f"PARAM_COMMIT of {int(values['PARAM_COUNT'])} parameters, "
+                        f"table CRC 0x{int(values['TABLE_CRC']):08X}")
+        elif name == "PARAM_ACK" and enum_label("PARAM_ACK", "ACK_OF", int(values["ACK_OF"])) == "COMMIT":
+            reason = enum_label("PARAM_ACK", "REASON", int(values["REASON"]))
+            self._event("param", f"PARAM_ACK COMMIT: {reason}, table CRC 0x{int(values['TABLE_CRC']):08X}",
+                        "INFO" if reason == "OK" else "WARN")

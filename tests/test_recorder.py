@@ -1,0 +1,131 @@
+"""The bus → Rerun recorder (docs/rerun.md REC-1..REC-3), in process: frames encoded with the DBC fed
+to :class:`bus_defs.recorder.RerunRecorder`, the recording read back with rerun-sdk."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import can
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun")
+pytest.importorskip("datafusion")
+
+from bus_defs import dbc  # noqa: E402
+from bus_defs.database import frame_info  # noqa: E402
+from bus_defs.recorder import RecorderError, RerunRecorder, close_stream, entity_path, open_stream  # noqa: E402
+
+from rrd_readback import entities, series, store  # noqa: E402
+
+CYCLES = 60
+
+
+def _cycle_frames(tx: dbc.Encoder, k: int) -> list[can.Message]:
+    t = k * 0.01
+    alpha = 0.01 * math.sin(t)
+    return [
+        tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.001 * k, "DV_N": 0.5}),
+        tx.message("TRUTH_1", {"CYCLE": k, "SIM_TIME": t}),
+        tx.message("TRUTH_2", {"CYCLE_TAG": k % 16, "ALPHA": alpha, "ALPHA_W": 0.02}),
+        tx.message("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": k, "DELTA_C": 0.001}),
+    ]
+
+
+def _record(path, frames, **kw):
+    rec = open_stream("test", rrd=path)
+    recorder = RerunRecorder(rec, flush_frames=37, **kw)
+    for i, m in enumerate(frames):
+        m.timestamp = 1000.0 + 0.0025 * i
+        recorder.on_message_received(m)
+    recorder.stop()
+    close_stream(rec)
+    return recorder
+
+
+def test_every_signal_is_logged_on_sim_time_and_cycle(tmp_path):
+    tx = dbc.Encoder()
+    frames = [m for k in range(CYCLES) for m in _cycle_frames(tx, k)]
+    rec = _record(tmp_path / "r.rrd", frames)
+    assert rec.frames == len(frames)
+    st = store(tmp_path / "r.rrd")
+    for name in ("SENSORS_IMU", "TRUTH_1", "TRUTH_2", "ACT_CMD"):
+        for sig in frame_info(name).signals:
+            t, v = series(st, entity_path(name, sig), "sim_time")
+            assert len(t) == CYCLES, (name, sig)
+            np.testing.assert_allclose(t, np.arange(CYCLES) * 0.01, atol=1e-9)
+    k, alpha = series(st, "/bus/TRUTH_2/ALPHA", "cycle")
+    np.testing.assert_array_equal(k, np.arange(CYCLES))
+    want = [dbc.decode("TRUTH_2", m.data)["ALPHA"] for m in frames if m.arbitration_id == dbc.frame_id("TRUTH_2")]
+    np.testing.assert_array_equal(alpha, want)
+    assert "/bus/TRUTH_2/ALPHA" in entities(st)
+
+
+def test_cycle_tag_frames_after_the_next_header_keep_their_cycle(tmp_path):
+    tx = dbc.Encoder()
+    frames = []
+    for k in range(20):  # TRUTH_2 of cycle k arrives after TRUTH_1 of cycle k+1
+        frames.append(tx.message("TRUTH_1", {"CYCLE": k + 1, "SIM_TIME": 0.01 * (k + 1)}))
+        frames.append(tx.message("TRUTH_2", {"CYCLE_TAG": k % 16, "ALPHA": 0.0, "ALPHA_W": 0.0}))
+    _record(tmp_path / "r.rrd", frames)
+    k, _ = series(store(tmp_path / "r.rrd"), "/bus/TRUTH_2/ALPHA", "cycle")
+    np.testing.assert_array_equal(k, np.arange(20))
+
+
+def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
+    tx = dbc.Encoder()
+    frames = [tx.message("STATUS_FSW", {"FSW_MODE": 0, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0})]
+    frames.append(tx.message("PARAM_COMMIT", {"PARAM_COUNT": 9, "TABLE_CRC": 0x1234, "AUTH_MAC": 0}))
+    frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
+    tx.encode("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1})  # one lost
+    frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
+    bad = tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1})
+    bad.data = bytearray(bad.data)
+    bad.data[7] ^= 0xFF
+    frames.append(bad)
+    _record(tmp_path / "r.rrd", frames)
+    st = store(tmp_path / "r.rrd")
+    texts = {kind: list(series(st, f"/events/{kind}", "log_time", "TextLog:text")[1])
+             for kind in ("mode", "param", "lost", "e2e")}
+    assert texts["mode"] == ["STATUS_FSW.FSW_MODE: - -> STANDBY", "STATUS_FSW.FSW_MODE: STANDBY -> RUN"]
+    assert texts["param"] == ["PARAM_COMMIT of 9 parameters, table CRC 0x00001234"]
+    assert texts["lost"] == ["STATUS_FSW: LOST (1 frames lost)"]
+    assert texts["e2e"] == ["STATUS_FSW: CRC_ERROR"]
+
+
+def test_wall_time_follows_realtime_sim_ctrl(tmp_path):
+    tx = dbc.Encoder()
+    frames = [tx.message("SIM_CTRL", {"CMD": dbc.enum_value("SIM_CTRL", "CMD", "START"),
+                                      "SIM_MODE": dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME"),
+                                      "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})]
+    frames += [m for k in range(5) for m in _cycle_frames(tx, k)]
+    rec = _record(tmp_path / "r.rrd", frames)
+    assert rec.wall_time is True
+    t, _ = series(store(tmp_path / "r.rrd"), "/bus/TRUTH_2/ALPHA", "wall_time")
+    assert len(t) == 5
+
+
+def test_a_notifier_drives_the_recorder_on_a_virtual_bus(tmp_path):
+    channel = f"rec-{id(tmp_path)}"
+    with can.Bus(interface="virtual", channel=channel) as rx_bus, can.Bus(interface="virtual", channel=channel) as tx_bus:
+        rec = open_stream("test", rrd=tmp_path / "n.rrd")
+        recorder = RerunRecorder(rec)
+        notifier = can.Notifier(rx_bus, [recorder], timeout=0.05)
+        tx = dbc.Encoder()
+        for k in range(10):
+            for m in _cycle_frames(tx, k):
+                tx_bus.send(m)
+        deadline = time.monotonic() + 5
+        while recorder.frames < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        notifier.stop()
+        recorder.stop()
+        close_stream(rec)
+    t, _ = series(store(tmp_path / "n.rrd"), "/bus/ACT_CMD/DELTA_C", "sim_time")
+    assert len(t) == 10
+
+
+def test_an_unwritable_recording_is_a_clear_error(tmp_path):
+    with pytest.raises(RecorderError, match="cannot write"):
+        open_stream("test", rrd=tmp_path / "missing" / "x.rrd")
