@@ -132,6 +132,8 @@ class RerunRecorder(can.Listener):
         self.rx = Receiver(None)
         self.frames = 0
         self.events = 0
+        #: accepted frames per name
+        self.counts: dict[str, int] = {}
         self._cycle = 0
         self._buffers: dict[str, _Column] = {}
         self._pending = 0
@@ -159,6 +161,7 @@ class RerunRecorder(can.Listener):
         if got.status not in (FrameCheck.OK, FrameCheck.IGNORED):
             self._e2e_event(got)
         if got.accepted and got.values is not None and got.name is not None:
+            self.counts[got.name] = self.counts.get(got.name, 0) + 1
             self._record(got.name, got.values, got.timestamp)
         self._pending += 1
         if self._pending >= self.flush_frames:

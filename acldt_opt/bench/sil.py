@@ -23,6 +23,7 @@ from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 from ..analysis.cases import get_case
 from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.transient import TransientConfig
+from ..errors import BenchError
 from .launcher import processes, settle_capture
 from .tuner import SilResult, TunerClient
 
@@ -48,6 +49,33 @@ class SilRun:
     lockstep_timeout: float = 5.0
     progress_timeout: float = 20.0
     start_timeout: float = 60.0
+    rrd: Path | None = None  # a Rerun recording of every frame (bus_defs.recorder)
+    spawn: bool = False  # stream it to a viewer started here
+    connect: str | None = None  # stream it to a viewer at this URL
+
+
+def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
+    """(recording stream, bus recorder) of ``run``, or (None, None) when it records nothing."""
+    if run.rrd is None and not run.spawn and not run.connect:
+        return None, None
+    import rerun as rr
+
+    from bus_defs.recorder import RecorderError, RerunRecorder, open_stream
+
+    from ..record.blueprint import bus_blueprint
+
+    try:
+        rec = open_stream(f"sil_case{run.case}_{run.point}_{run.mode}", rrd=run.rrd, spawn=run.spawn,
+                          connect=run.connect, blueprint=bus_blueprint())
+    except RecorderError as exc:
+        raise BenchError(str(exc)) from exc
+    lim = delta_limit_rad
+    for name, value in (("delta_pos", lim), ("delta_neg", -lim)):  # the ±limit lines of the δ/δc view
+        rec.log(f"/limits/{name}", rr.SeriesLines(names=f"{'+' if value > 0 else '-'}limit [rad]",
+                                                  colors=[200, 40, 40]), static=True)
+        rr.send_columns(f"/limits/{name}", indexes=[rr.TimeColumn("sim_time", duration=[0.0, 5.0])],
+                        columns=rr.Scalars.columns(scalars=[value, value]), recording=rec)
+    return rec, RerunRecorder(rec, wall_time=run.mode == "realtime")
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
@@ -86,12 +114,13 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
         commands.insert(0, candump_command(run.bus.channel, log_file))
+    rec, recorder = _open_recorder(run, ev.pm.act_lim)
     try:
         bus = bus_config.open_bus(run.bus)
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus)
+                client = TunerClient(bus, listeners=[recorder] if recorder is not None else [])
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
@@ -108,6 +137,12 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     finally:
         if log_file is not None:
             log_file.close()
+        if recorder is not None:
+            from bus_defs.recorder import close_stream
+
+            recorder.stop()
+            close_stream(rec)
+            say(f"recorded {recorder.frames} frames" + (f" into {run.rrd}" if run.rrd else ""))
     in_process = None
     if run.mode == "lockstep" and run.compare:
         say("in-process wire evaluation for the bit-exact comparison")

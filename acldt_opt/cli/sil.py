@@ -41,7 +41,8 @@ def _run_here(args: argparse.Namespace) -> int:
                  mode=args.mode, noise=not args.no_noise, seed=args.seed, backend=args.backend,
                  vehicle_path=args.vehicle, candump=Path(args.candump) if args.candump else None,
                  compare=not args.no_compare, node_output=not args.json, lockstep_timeout=args.lockstep_timeout,
-                 progress_timeout=args.progress_timeout, start_timeout=args.start_timeout)
+                 progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
+                 rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -89,9 +90,29 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
         out += ["--candump", str(Path(args.candump).resolve())]
     if args.vehicle:
         out += ["--vehicle", str(Path(args.vehicle).resolve())]
+    out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
     return out
+
+
+def recording_argv(args: argparse.Namespace) -> list[str]:
+    """``--rrd`` (made absolute: the guest's root is the host's, so the file comes back), ``--spawn``,
+    ``--connect`` again, to re-execute on the bus."""
+    out = ["--rrd", str(Path(args.rrd).resolve())] if args.rrd else []
+    out += ["--spawn"] if args.spawn else []
+    out += ["--connect", args.connect] if args.connect else []
+    return out
+
+
+def check_live_viewer(args: argparse.Namespace, channel: str) -> None:
+    """``--spawn``/``--connect`` need the bus on this host: a User-Mode Linux guest has no network."""
+    from bus_defs.vcan import native_vcan_available
+
+    if (args.spawn or args.connect) and not native_vcan_available(channel):
+        raise UsageError("--spawn/--connect stream to a viewer from this host, but the bus runs in a "
+                         "User-Mode Linux guest here (no network inside): record with --rrd FILE and open it "
+                         "with `rerun FILE`")
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -110,6 +131,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
     common.vehicle_of(args)
     if args.candump:
         common.output_file(args.candump, "--candump")
+    common.recording_target(args)
+    check_live_viewer(args, cfg.channel)
     vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
     if not logging.getLogger().handlers and not vcan_log.handlers:
         handler = logging.StreamHandler(sys.stderr)
@@ -144,6 +167,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_design(s)
     s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     s.add_argument("--candump", metavar="FILE.log", help="capture the bus with candump -L into FILE.log")
+    common.add_recording(s, "every frame on the bus, decoded with the DBC")
     common.add_json(s)
     common.add_noise(s)
     common.add_vehicle(s)
