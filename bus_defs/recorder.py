@@ -121,7 +121,7 @@ class RerunRecorder(can.Listener):
         first ``SIM_CTRL`` that says real time).
     """
 
-    def __init__(self, recording: Any, *, flush_frames: int = 500, wall_time: bool | None = None) -> None:
+    def __init__(self, recording: Any, *, flush_frames: int = 2000, wall_time: bool | None = None) -> None:
         import rerun as rr
 
         self._rr = rr
@@ -136,6 +136,7 @@ class RerunRecorder(can.Listener):
         self.counts: dict[str, int] = {}
         self._cycle = 0
         self._buffers: dict[str, _Column] = {}
+        self._columns: dict[str, dict[str, _Column]] = {}  # frame → signal → its entity's buffer
         self._pending = 0
         self._modes: dict[tuple[str, str], int] = {}
         self._tag_moduli = {n: counter_modulus(n, CYCLE_TAG_SIGNAL) for n in frame_names()
@@ -196,13 +197,16 @@ class RerunRecorder(can.Listener):
         if name == "SIM_CTRL":
             self._sim_ctrl(values)
         k = self._frame_cycle(name, values)
+        columns = self._columns.get(name)
+        if columns is None:
+            columns = self._columns[name] = {}
         for sig, value in values.items():
-            col = self._buffers.get(path := entity_path(name, sig))
+            col = columns.get(sig)
             if col is None:
-                col = self._buffers[path] = _Column()
+                col = columns[sig] = self._buffers[entity_path(name, sig)] = _Column()
             col.cycle.append(k)
             col.wall.append(stamp)
-            col.value.append(float(value))
+            col.value.append(value)
         self._frame_events(name, values)
 
     def flush(self) -> None:
@@ -219,7 +223,8 @@ class RerunRecorder(can.Listener):
                        rr.TimeColumn("sim_time", duration=cycles * self.period)]
             if wall:
                 indexes.append(rr.TimeColumn("wall_time", timestamp=np.asarray(col.wall, dtype=np.float64)))
-            rr.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(col.value)),
+            rr.send_columns(path, indexes=indexes,
+                            columns=rr.Scalars.columns(scalars=np.asarray(col.value, dtype=np.float64)),
                             recording=self.recording)
             col.cycle.clear()
             col.wall.clear()

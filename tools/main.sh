@@ -3,7 +3,8 @@
 #   1. the ten published design points of the six cases on the calibrated vehicle, margins and Max α
 #      beside the published values;
 #   2. one transient through the CAN bus (plant and flight-software processes on vcan, natively or in
-#      the User-Mode Linux guest), bit-exact against the in-process evaluator, with a candump log;
+#      the User-Mode Linux guest), bit-exact against the in-process evaluator, with a candump log and
+#      a Rerun recording of every frame (open it with `rerun out/sil_case4_final.rrd`);
 #   3. both optimisers (the study's ACLDT and the modern SQP) on all six cases: out/report/report.md,
 #      report.png and results.json.
 set -euo pipefail
@@ -13,8 +14,8 @@ cd "$here"
 mkdir -p out
 echo "== 1. published designs on the calibrated vehicle"
 .venv/bin/acldt evaluate-all
-echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log"
-.venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log
+echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log, Rerun recording in out/sil_case4_final.rrd"
+.venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log --rrd out/sil_case4_final.rrd
 echo "== 3. optimisers on the six cases (a few minutes)"
 rc=0
 .venv/bin/acldt report --cases --out out/report || rc=$?

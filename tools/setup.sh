@@ -5,7 +5,7 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
 
-apt_pkgs=(user-mode-linux can-utils kmod iproute2 gcc libc6-dev)
+apt_pkgs=(user-mode-linux can-utils kmod iproute2 gcc libc6-dev chromium)  # chromium: the Rerun viewer screenshot
 missing=()
 for p in "${apt_pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
