@@ -32,7 +32,7 @@ from numba.core import caching
 from flight_sw import kernel as lk
 from flight_sw.params import ParamTable
 from plant_sim import kernel as pk
-from plant_sim.eom import GAM, N_STATE, TH
+from plant_sim.eom import GAM, N_MODES, N_STATE, Q0, TH
 from plant_sim.vehicle import PlantModel
 
 from .transient import HISTORY_SIGNALS, RAD2DEG, TransientConfig, TransientResult, wire_table
@@ -86,7 +86,8 @@ WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_N
 # History columns, in HISTORY_SIGNALS order.
 _H = {name: i for i, name in enumerate(HISTORY_SIGNALS)}
 H_ALPHA, H_ALPHA_W, H_THETA, H_GAMMA, H_DELTA, H_DELTA_C, H_THETA_M, H_DV_N, H_DELTA_M, H_ERROR, \
-    H_THETA_LR, H_OMEGA_FB, H_Q1, H_Q3 = (_H[n] for n in HISTORY_SIGNALS)
+    H_THETA_LR, H_OMEGA_FB = (_H[n] for n in HISTORY_SIGNALS[:12])
+H_Q1 = _H["q1"]  # q1..q7 follow in order
 N_H = len(HISTORY_SIGNALS)
 
 
@@ -171,8 +172,8 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
                 hr[H_ERROR] = e
                 hr[H_THETA_LR] = theta_lr
                 hr[H_OMEGA_FB] = omega_fb
-                hr[H_Q1] = x[6]
-                hr[H_Q3] = x[8]
+                for i in range(N_MODES):
+                    hr[H_Q1 + i] = x[Q0 + i]
             a = pk.advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc, work, alphas)
             dc_prev = dc
             if not (a <= amax) and amax == amax:  # NaN sticks, as in np.maximum

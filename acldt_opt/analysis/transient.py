@@ -25,6 +25,7 @@ import numpy as np
 
 from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
 from flight_sw.params import ParamTable
+from plant_sim.eom import N_MODES
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.plant import PlantCycle
 from plant_sim.run import PlantRun, Truth
@@ -59,7 +60,7 @@ class TransientResult:
 
 
 HISTORY_SIGNALS = ("alpha", "alpha_w", "theta", "gamma", "delta", "delta_c", "theta_m", "dv_n",
-                   "delta_m", "error", "theta_lr", "omega_fb", "q1", "q3")
+                   "delta_m", "error", "theta_lr", "omega_fb", *(f"q{i}" for i in range(1, N_MODES + 1)))
 
 
 def _binary32(value: float) -> float:
@@ -91,7 +92,7 @@ def _record(hist: dict[str, list[np.ndarray]], tr: Truth, B: int, dc: np.ndarray
     for name, val in (("alpha", tr.alpha), ("alpha_w", np.full(B, tr.alpha_w)), ("theta", tr.theta),
                       ("gamma", tr.gamma), ("delta", tr.delta), ("delta_c", dc), ("theta_m", th_m),
                       ("dv_n", dv), ("delta_m", d_m), ("error", out.error), ("theta_lr", out.theta_lr),
-                      ("omega_fb", out.omega_fb), ("q1", tr.q[..., 0]), ("q3", tr.q[..., 2])):
+                      ("omega_fb", out.omega_fb), *((f"q{i}", tr.q[..., i - 1]) for i in range(1, N_MODES + 1))):
         hist[name].append(np.array(val, dtype=float))
 
 
