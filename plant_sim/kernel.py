@@ -452,3 +452,30 @@ class CompiledPlantCycle:
         amax = advance_cycle(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, float(dc_prev), float(dc_new),
                              self._work, self.alphas)
         return x, amax
+
+
+class CompiledCycle:
+    """:class:`CompiledPlantCycle` behind the interface of :class:`plant_sim.plant.PlantCycle` (batch
+    of one), so :class:`plant_sim.run.PlantRun` — and through it the plant process — steps the
+    same compiled cycle as the in-process evaluator's kernel."""
+
+    def __init__(self, pm: PlantModel, wind: RampWind):
+        self.pm = pm
+        self.wind = wind
+        self.T = pm.vehicle.timing.sample_period_s
+        self.compiled = CompiledPlantCycle(pm, wind)
+        # load (or compile) the kernel now, not in the first 10 ms cycle of a run
+        self.compiled.advance(np.zeros(N_STATE), 0, 0.0, 0.0)
+
+    def initial_state(self, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
+        if int(np.prod(batch_shape)) != 1:
+            raise ValueError(f"the compiled cycle steps one state, not a batch of shape {batch_shape}")
+        return np.zeros(batch_shape + (N_STATE,))
+
+    def advance(self, x: np.ndarray, k: int, dc_prev: np.ndarray | float,
+                dc_new: np.ndarray | float) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Integrate from t_k to t_{k+1}; the new state and α at each RK4 step's end (as PlantCycle)."""
+        flat = np.ascontiguousarray(x, dtype=float).reshape(N_STATE)
+        self.compiled.advance(flat, k, float(np.ravel(dc_prev)[0]), float(np.ravel(dc_new)[0]))
+        shape = x.shape[:-1]
+        return flat.reshape(x.shape), [np.full(shape, a) for a in self.compiled.alphas]

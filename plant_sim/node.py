@@ -36,7 +36,7 @@ from bus_defs import dbc
 from bus_defs import node_runtime as rt
 
 from .imu import ImuSampler, SensorConfig
-from .plant import PlantCycle
+from .kernel import CompiledCycle
 from .run import PlantRun, Truth
 from .schema import DataError
 from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model
@@ -120,7 +120,7 @@ class PlantNode:
         self.lockstep_timeout_s = lockstep_timeout_s
         self.divergence_alpha_rad = divergence_alpha_rad
         self.clock = clock
-        self.cycle_model = PlantCycle(pm, wind)
+        self.cycle_model = CompiledCycle(pm, wind)  # the in-process kernel's cycle (docs/kernel.md)
         self.T = self.cycle_model.T
         self.delay_s = pm.vehicle.timing.computation_delay_s
         self.rt_deadline_s = 0.8 * self.T  # real time: wall-clock deadline of the command in a frame

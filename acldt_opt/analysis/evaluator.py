@@ -24,12 +24,15 @@ from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from .cases import MARGIN_UNITS, Case, case_plant, fsw_table
 from .cycle_map import spectral_radius
+from .kernel_transient import KERNEL_BACKENDS, simulate_compiled
 from .linear_transient import max_alpha_linear
 from .margins import MarginEngine, Margins, constraints_met, load_bands
 from .transient import TransientConfig, TransientResult, simulate
 
-#: Max α models of :class:`InProcessEvaluator`: the nonlinear simulation, or the exact linear loop
-TRANSIENT_MODELS = ("simulation", "linear")
+#: Max α models of :class:`InProcessEvaluator`: the compiled nonlinear simulation (the default; the
+#: numpy path for a law backend the kernel does not have), the readable numpy simulation (the
+#: reference the kernel is held to), or the exact linear loop
+TRANSIENT_MODELS = ("kernel", "numpy", "linear")
 
 
 class Evaluator(Protocol):
@@ -57,7 +60,8 @@ class InProcessEvaluator:
     name = "in-process"
 
     def __init__(self, case: Case, vehicle: Vehicle | None = None, cfg: TransientConfig = TransientConfig(),
-                 *, transient_model: str = "simulation", engine: MarginEngine | None = None) -> None:
+                 *, transient_model: str = "kernel", engine: MarginEngine | None = None,
+                 refine: str = "batch") -> None:
         if transient_model not in TRANSIENT_MODELS:
             raise ValueError(f"transient_model must be one of {TRANSIENT_MODELS}, got {transient_model!r}")
         self.case = case
@@ -65,7 +69,7 @@ class InProcessEvaluator:
         self.cfg = cfg
         self.transient_model = transient_model
         self.pm = case_plant(case, self.vehicle)
-        self.engine = engine or MarginEngine(self.pm, load_bands(case.number))
+        self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine)
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
         """The complete flight-software table of ``design`` (the case's design parameters)."""
@@ -84,6 +88,8 @@ class InProcessEvaluator:
             alpha = np.array([max_alpha_linear(self.pm, t, cfg.wind) for t in tables], dtype=float)
             diverged = ~np.isfinite(alpha)
             return TransientResult(max_alpha_deg=np.where(diverged, np.inf, alpha), diverged=diverged)
+        if self.transient_model == "kernel" and cfg.backend in KERNEL_BACKENDS:
+            return simulate_compiled(self.pm, list(tables), cfg, record=record)
         return simulate(self.pm, list(tables), cfg, record=record)
 
     def closed_loop_radius(self, table: ParamTable) -> float:

@@ -83,6 +83,9 @@ W_THETA_M, W_DV_N, W_DELTA_M, W_DELTA_C = range(4)
 WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_NOZ", "DELTA_M"),
                  ("ACT_CMD", "DELTA_C"))
 
+#: the control-law backends the kernel compiles (others run on the numpy path)
+KERNEL_BACKENDS = ("float64",)
+
 # History columns, in HISTORY_SIGNALS order.
 _H = {name: i for i, name in enumerate(HISTORY_SIGNALS)}
 H_ALPHA, H_ALPHA_W, H_THETA, H_GAMMA, H_DELTA, H_DELTA_C, H_THETA_M, H_DV_N, H_DELTA_M, H_ERROR, \
@@ -245,6 +248,8 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
 
     ``block``: members advanced in lockstep (default: one at a time for a single table or when
     recording, :data:`BLOCK` otherwise; the result is the same bit for bit either way)."""
+    if cfg.backend not in KERNEL_BACKENDS:
+        raise ValueError(f"the kernel compiles the {', '.join(KERNEL_BACKENDS)} law, not {cfg.backend!r}")
     if isinstance(tables, ParamTable):
         tables = [tables]
     if cfg.wire:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
-from ..optimize.methods import METHODS, run_method
+from ..optimize.methods import METHODS, make_problem, run_method
 from ..optimize.problem import evaluations_text
 from . import common
 
@@ -36,7 +36,6 @@ def _method_options(args: argparse.Namespace) -> dict:
 
 def cmd_optimize(args: argparse.Namespace) -> int:
     from ..analysis.cases import get_case
-    from ..optimize.problem import Problem
 
     case = get_case(args.case)
     cfg = common.config_of(args)
@@ -46,7 +45,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     common.recording_target(args)  # check --rrd before the work
     logf = _open_log(args.log)
     try:
-        problem = Problem(case, common.vehicle_of(args), cfg)
+        problem = make_problem(args.method, case, common.vehicle_of(args), cfg)
         x0 = None if point == "initial" else problem.x_of(design)
 
         def progress(line: str) -> None:

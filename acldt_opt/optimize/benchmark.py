@@ -11,11 +11,26 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from typing import Any
 
 from ..analysis.benchmark import best_of
 from ..analysis.cases import CASE_NUMBERS
-from .methods import method_names
+from .methods import make_problem, method_names, run_method
 from .problem import Problem
+
+
+def measure_optimizers(case_number: int = 3) -> list[dict[str, Any]]:
+    """Both optimisers on one case from its published initial point."""
+    rows = []
+    for method in ("acldt", "sqp"):
+        problem = make_problem(method, case_number)
+        res = run_method(problem, method)
+        j = res.to_json(problem)
+        rows.append({"case": case_number, "method": method, "wall_s": res.wall_s, "evaluations": res.evaluations,
+                     "initial_max_alpha_deg": j["initial"]["max_alpha_deg"],
+                     "final_max_alpha_deg": j["final"]["max_alpha_deg"],
+                     "all_constraints_met": j["final"]["all_constraints_met"]})
+    return rows
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -48,8 +63,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{'transient/s':>12} {'vs one at a time':>17} {'final Max α':>12}"
     )
     for c in cases:
-        problem = Problem(c)
         for method in ("acldt", args.modern):
+            problem = make_problem(method, c)
             res = run_method(problem, method, max_major=max_major)
             ev = res.evaluations
             serial = ev["transient"] * t_single + ev["frequency"] * t_margin

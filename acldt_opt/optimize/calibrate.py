@@ -151,7 +151,7 @@ def evaluate_vehicle(vehicle: Vehicle, full: bool = False, filter_unit_dc: float
     for case, point in targets():
         if case.number not in evaluators:
             evaluators[case.number] = InProcessEvaluator(
-                case, vehicle, TransientConfig(), transient_model="simulation" if full else "linear")
+                case, vehicle, TransientConfig(), transient_model="kernel" if full else "linear")
         ev = evaluators[case.number]
         table = ev.table(case.point(point).params)
         if table.filter_unit_dc != filter_unit_dc:

@@ -17,6 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from plant_sim.vehicle import Vehicle
+
+from ..analysis.cases import Case, get_case
+from ..analysis.evaluator import InProcessEvaluator
+from ..analysis.transient import TransientConfig
 from ..errors import UsageError
 from .problem import Problem, Result
 
@@ -32,13 +37,23 @@ class Method:
     runner: str
     summary: str
     options: tuple[str, ...] = ()  # the method's own keyword options
+    margin_refine: str = "batch"  # the margin engine's refinement the method is run on (see below)
 
+
+#: ACLDT runs on the reference (brentq) margin refinement. Its path is chaotic in the margins at the
+#: 1e-8 level: the batched refinement, within 2e-8 deg of brentq at every point of the case-4 run,
+#: ends it at 0.4758 deg instead of 0.3932 deg (cases 1-6 move by -19 % to +27 %), because the LP
+#: puts margins exactly on the edges of their error ranges and the exchanges branch there. Pinning
+#: the reference keeps ACLDT's published comparison reproducible (docs/optimizer.md); the modern
+#: methods are smooth in the margins and run on the fast batched refinement (same finals to 0.2 %).
+ACLDT_MARGIN_REFINE = "scalar"
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("acldt", "acldt_opt.optimize.acldt", "run_method",
-               "the study's Automated Control Loop Design Tool (bounded-simplex LP loops)", ("constraints",)),
+               "the study's Automated Control Loop Design Tool (bounded-simplex LP loops)", ("constraints",),
+               margin_refine=ACLDT_MARGIN_REFINE),
         Method("sqp", "acldt_opt.optimize.modern", "run_method",
                "the modern trust-region SQP on an epigraph of window peaks", ("model",)),
         Method("slsqp", "acldt_opt.optimize.modern", "run_method", "SciPy SLSQP on the same formulation", ("model",)),
@@ -63,6 +78,14 @@ def get_runner(name: str) -> Callable[..., Result]:
     """The runner of method ``name`` (imported on first use)."""
     spec = get_method(name)
     return getattr(importlib.import_module(spec.module), spec.runner)
+
+
+def make_problem(method: str, case: Case | int, vehicle: Vehicle | None = None,
+                 cfg: TransientConfig = TransientConfig()) -> Problem:
+    """The :class:`Problem` of ``case`` on the evaluator method ``method`` is meant to run on."""
+    spec = get_method(method)
+    case = get_case(case) if isinstance(case, int) else case
+    return Problem(case, evaluator=InProcessEvaluator(case, vehicle, cfg, refine=spec.margin_refine))
 
 
 def _quiet(_: str) -> None:

@@ -51,7 +51,7 @@ def run_cases(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run ACLDT and ``modern`` on every case from its published initial point."""
-    from .methods import run_method
+    from .methods import make_problem, run_method
 
     vehicle = vehicle or default_vehicle()
     progress = progress or (lambda s: None)
@@ -59,7 +59,7 @@ def run_cases(
     cfg = None
     for n in cases:
         case = get_case(n)
-        problem = Problem(case, vehicle)
+        problem = Problem(case, vehicle)  # the published points' extras; each method runs on its own
         cfg = problem.cfg
         published = {}
         for pname, dp in case.points.items():
@@ -71,6 +71,7 @@ def run_cases(
                 **_point_extra(problem.pm, dp.params),
             }
         for method in ("acldt", modern):
+            problem = make_problem(method, case, vehicle, cfg)
             res = run_method(
                 problem,
                 method,
