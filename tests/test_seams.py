@@ -177,3 +177,24 @@ def test_every_json_output_of_evaluate_names_its_backend_and_evaluator(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["backend"] == "float64" and out["evaluator"] == "in-process"
     assert np.isfinite(out["max_alpha_deg"])
+
+
+def test_acldt_runs_on_the_reference_margin_refinement_and_the_modern_methods_on_the_batched():
+    from acldt_opt.optimize.methods import ACLDT_MARGIN_REFINE, make_problem
+
+    assert ACLDT_MARGIN_REFINE == "scalar"
+    assert make_problem("acldt", 3).evaluator.engine.refine == "scalar"
+    for name in ("sqp", "slsqp", "trust-constr"):
+        assert make_problem(name, 3).evaluator.engine.refine == "batch"
+
+
+def test_acldt_case3_reproduces_the_published_report():
+    """docs/optimizer_report: ACLDT case 3 ends at 0.3888 deg after 263 frequency and 105 transient runs
+    (a chaotic path: docs/optimizer.md says why the reference refinement is pinned)."""
+    from acldt_opt.optimize.methods import make_problem
+
+    problem = make_problem("acldt", 3)
+    res = run_method(problem, "acldt")
+    assert res.final.cost == pytest.approx(0.38883866773843, rel=1e-9)
+    assert res.evaluations == {"frequency": 263, "transient": 105}
+    assert res.final.all_met(problem)
