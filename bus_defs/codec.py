@@ -142,6 +142,13 @@ class Encoder:
     def __init__(self) -> None:
         self._counters: dict[str, int] = {}
 
+    def next_counter(self, name: str) -> int:
+        """Take the next counter value of frame ``name`` (for a frame encoded elsewhere, e.g. a test
+        driver's deliberately bad one, that must keep the sender's one sequence)."""
+        counter = self._counters.get(name, 0)
+        self._counters[name] = (counter + 1) % e2e.COUNTER_MODULO
+        return counter
+
     def encode(self, name: str, values: Mapping[str, object], *, saturate: bool = False) -> bytes:
         """Encode frame ``name`` with its next counter value (see :func:`encode`)."""
         counter = self._counters.get(name, 0)

@@ -48,11 +48,21 @@ class ImuSampler:
         sig = self.imu
         self._sigma = np.array([sig.theta_noise_rad, sig.dv_noise_fps, sig.delta_noise_rad])
 
+    @property
+    def sigma(self) -> np.ndarray:
+        """The noise standard deviations (θ_m rad, ΔV_N ft/s, δ_m rad) the draws are scaled by."""
+        return self._sigma.copy()
+
+    def draw_noise(self) -> np.ndarray:
+        """The next noise sample (θ_m, ΔV_N, δ_m): three normals of the run's stream times σ.
+        (:meth:`sample` draws it this way; the compiled kernel is handed the same stream.)"""
+        return self._rng.standard_normal(3) * self._sigma
+
     def sample(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (θ_m, ΔV_N, δ_m) for state(s) ``x`` at the current sample time."""
         imu = self.imu
         if self.cfg.noise:
-            n = self._rng.standard_normal(3) * self._sigma
+            n = self.draw_noise()
         else:
             n = np.zeros(3)
         th = imu_attitude(x, self.pm) + n[0]

@@ -154,7 +154,7 @@ def test_noise_table_is_the_imu_samplers_stream(pm_nominal):
     pack = pack_plant(pm_nominal, DESIGN_WIND)
     table = noise_table(pack.sigma, 50, seed=7)
     s = ImuSampler(pm_nominal, SensorConfig(seed=7))
-    draws = np.array([s._rng.standard_normal(3) * s._sigma for _ in range(50)])
+    draws = np.array([s.draw_noise() for _ in range(50)])
     assert table.tobytes() == draws.tobytes()
 
 

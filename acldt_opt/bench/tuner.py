@@ -187,14 +187,8 @@ class TunerClient:
         """One PARAM_SET of the current transaction (``strict=False`` lets ±inf through)."""
         values = {"PARAM_TXN": self.txn, "PARAM_INDEX": index, dbc.param_signal(index): value}
         payload = (self.tx.encode("PARAM_SET", values) if strict
-                   else dbc.encode("PARAM_SET", values, counter=self._next_counter("PARAM_SET"), strict=False))
+                   else dbc.encode("PARAM_SET", values, counter=self.tx.next_counter("PARAM_SET"), strict=False))
         self._transmit(dbc.can_message("PARAM_SET", payload))
-
-    def _next_counter(self, name: str) -> int:
-        counters = self.tx._counters  # noqa: SLF001 - keep one counter sequence for forged frames too
-        c = counters.get(name, 0)
-        counters[name] = (c + 1) % 16
-        return c
 
     def set_param(self, index: int, value: float, *, timeout: float = 10.0, strict: bool = True) -> str:
         """PARAM_SET and wait for its ACK; return the reason label (``OK`` on ACK)."""
