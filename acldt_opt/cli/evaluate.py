@@ -7,6 +7,8 @@ import json
 
 from ..analysis.cases import CASE_NUMBERS, Case, constraints_text, get_case
 from ..analysis.evaluator import Evaluation, InProcessEvaluator, evaluate
+from ..analysis.true_margins import TrueMargins, true_margins
+from ..analysis.true_margins import warnings as margin_warnings
 from . import common
 
 
@@ -27,9 +29,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     ev = evaluate(evaluator, design, point=point, record=bool(recorded))
     if recorded:
         _record(args, ev, evaluator, point, csv_dir)
+    true = true_margins(evaluator.engine, evaluator.table(design))
+    notes = margin_warnings(ev.margins, dict(ev.constraints_met), true)
     published = case.points[point].published if point in case.points else {}
     if args.json:
         out = ev.to_json()
+        out["true_margins"] = true.to_json()
+        out["margin_warnings"] = notes
         if point in case.points:
             out["published"] = dict(published)
             out["published"]["kd_lr_as_printed"] = case.points[point].kd_lr_published
@@ -48,6 +54,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(line)
     print(f"closed loop: {'stable' if ev.closed_loop_radius < 1 else 'UNSTABLE'} "
           f"(largest root {ev.closed_loop_radius:.6f})")
+    print(true_margin_line(true))
+    for note in notes:
+        print(f"warning: {note}")
     met = ev.constraints_met
     print(constraints_text(met))
     return 1 if ev.diverged else 0
@@ -60,6 +69,20 @@ def _record(args: argparse.Namespace, ev: Evaluation, evaluator: InProcessEvalua
     common.recording_target(args)  # check the file before the work
     with common.recording_of(args, f"evaluate_case{ev.case}_{point}", evaluation_blueprint()) as rec:
         record_evaluation(ev, evaluator, rec=rec, csv_dir=csv_dir)
+
+
+def true_margin_line(t: TrueMargins) -> str:
+    """One line: the true gain margins up and down, the delay margin and the disk margin."""
+    def at(v: float | None, w: float | None, fmt: str, unit: str) -> str:
+        return "none" if v is None else f"{v:{fmt}} {unit} at {w:.1f} rad/s"
+
+    d = t.disk
+    delay = None if t.delay_margin_s is None else 1e3 * t.delay_margin_s
+    return (f"true margins (whole range): gain {at(t.gain_up_db, t.gain_up_omega, '+.2f', 'dB')} up, "
+            f"{at(t.gain_down_db, t.gain_down_omega, '+.2f', 'dB')} down; "
+            f"delay {at(delay, t.delay_omega, '.1f', 'ms')}; "
+            f"disk {d.alpha:.3f} (gain {d.gain_db[0]:+.2f}/{d.gain_db[1]:+.2f} dB, phase ±{d.phase_deg:.1f} deg "
+            f"at {d.omega:.1f} rad/s)")
 
 
 def _crossing_frequency(ev: Evaluation, name: str) -> float | None:
