@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
+import signal
 import http.server
 import shutil
 import socket
@@ -52,6 +54,11 @@ def _wait_port(port: int, timeout: float) -> None:
     raise ScreenshotError(f"the Rerun web viewer did not listen on port {port} within {timeout:g} s")
 
 
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, sig)
+
+
 @contextlib.contextmanager
 def _rerun_server(rrd: Path) -> Iterator[tuple[int, int]]:
     exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
@@ -65,12 +72,15 @@ def _rerun_server(rrd: Path) -> Iterator[tuple[int, int]]:
         _wait_port(grpc, 30.0)
         yield web, grpc
     finally:
-        proc.terminate()
+        # `rerun` is a launcher script whose viewer runs as its child: stop the whole process group
+        _signal_group(proc, signal.SIGTERM)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            _signal_group(proc, signal.SIGKILL)
             proc.wait()
+        time.sleep(0.2)
+        _signal_group(proc, signal.SIGKILL)  # a child that outlived its launcher
 
 
 @contextlib.contextmanager
