@@ -112,16 +112,28 @@ def test_report_from_runs_and_from_a_results_file(capsys, tmp_path):
     # exit 0 exactly when every run's final design meets every constraint
     assert rc == (0 if all(r["final"]["all_constraints_met"] for r in results["runs"]) else 1)
     assert {r["method"] for r in results["runs"]} == {"acldt", "sqp"}
+    a = next(r for r in results["runs"] if r["method"] == "acldt")
     for heading in (
         "## Six cases",
-        "against ACLDT",
+        "## SQP against ACLDT",
+        "## Final designs on the same evaluator",
         "Alternative against conventional",
         "Weighting factor R",
         "## Targets",
+        "### Case 1: first-order filter, conventional load relief",
     ):
         assert heading in md
-    # the table's numbers are the runs' numbers
-    a = next(r for r in results["runs"] if r["method"] == "acldt")
+    # headings for an engineer: no issue numbers, no code identifiers
+    headings = [line for line in md.splitlines() if line.startswith("#")]
+    assert not [h for h in headings if "issue" in h.lower() or "`" in h or "sqp" in h or "acldt" in h]
+    # the picture of every case, from the final designs re-run on the evaluator
+    assert (out1 / "case1.png").stat().st_size > 10_000 and "](case1.png)" in md
+    # the table's numbers are the runs' numbers; the finals re-run on the evaluator give the same Max α
+    s = next(r for r in results["runs"] if r["method"] == "sqp")
+    section = md.split("## Final designs on the same evaluator")[1].split("\n## ")[0]
+    row = next(line for line in section.splitlines() if line.startswith("| 1 |")).split("|")[1:-1]
+    za, zs = f"{a['final']['max_alpha_deg']:.4f}", f"{s['final']['max_alpha_deg']:.4f}"
+    assert [c.strip() for c in row[1:3] + row[4:6]] == [za, zs, za, zs]
     assert f"{a['final']['max_alpha_deg']:.4f}" in md
     assert f"| {a['evaluations']['frequency']} / {a['evaluations']['transient']} |" in md
     # rebuilding from the saved results gives the same report, without running anything

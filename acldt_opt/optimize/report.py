@@ -14,7 +14,7 @@ from typing import Any
 
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
-from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case
+from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case, margin_symbol
 from .problem import Problem, evaluations_text
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
@@ -139,17 +139,61 @@ def _first_below(run: Mapping[str, Any], z: float | None) -> int | None:
     return None
 
 
-def build_report(results: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``report.md`` and ``report.png`` into ``out_dir`` from a results document."""
+def method_name(method: str) -> str:
+    """A method as the report names it: ``ACLDT``, ``SQP``, ``SLSQP``."""
+    return method.upper()
+
+
+def build_report(results: Mapping[str, Any], out_dir: str | Path,
+                 vehicle: Vehicle | None = None) -> tuple[Path, Path]:
+    """Write ``report.md``, ``report.png`` and one ``caseN.png`` per case into ``out_dir`` from a
+    results document. The final designs are re-run on the in-process evaluator (``vehicle``, default
+    the packaged one; the document's noise and seed) for their Bode plots, time histories and Max α."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     modern = results.get("modern", "sqp")
     cases = _by_case(results)
+    finals = final_designs(results, vehicle)
     md = out / "report.md"
     png = out / "report.png"
-    md.write_text(_markdown(results, cases, modern, png.name))
-    _plot(cases, modern, png)
+    md.write_text(_markdown(results, cases, finals, modern, png.name))
+    _plot(cases, finals, modern, png)
+    for n in sorted(cases):
+        _plot_case(n, cases[n], finals[n], modern, out / f"case{n}.png")
     return md, png
+
+
+def final_designs(results: Mapping[str, Any], vehicle: Vehicle | None = None) -> dict[int, dict[str, Any]]:
+    """Every case's final designs re-run on one in-process evaluator: per case ``vehicle``,
+    ``bands``, ``delta_limit_deg`` and per method ``max_alpha_deg`` (None: diverged), ``t``,
+    ``alpha_deg``, ``delta_deg`` and the loop ``curves`` (:func:`~acldt_opt.analysis.plots.loop_curves`)."""
+    import numpy as np
+
+    from ..analysis.evaluator import InProcessEvaluator
+    from ..analysis.plots import loop_curves
+    from ..analysis.transient import TransientConfig
+
+    vehicle = vehicle or default_vehicle()
+    out: dict[int, dict[str, Any]] = {}
+    for n, runs in sorted(_by_case(results).items()):
+        first = next(iter(runs.values()))
+        cfg = TransientConfig(noise=bool(results.get("noise", True)), seed=int(results.get("seed", 1)),
+                              backend=first.get("backend", "float64"))
+        ev = InProcessEvaluator(get_case(n), vehicle, cfg)
+        tables = [ev.table(r["final"]["params"]) for r in runs.values()]
+        res = ev.transients(tables, record=True)
+        entry: dict[str, Any] = {"vehicle": vehicle.name, "bands": ev.engine.bands,
+                                 "delta_limit_deg": vehicle.actuator.limit_deg}
+        for k, (method, table) in enumerate(zip(runs, tables)):
+            entry[method] = {
+                "max_alpha_deg": None if res.diverged[k] else float(res.max_alpha_deg[k]),
+                "t": res.t,
+                "alpha_deg": np.degrees(res.history["alpha"][:, k]),
+                "delta_deg": np.degrees(res.history["delta"][:, k]),
+                "curves": loop_curves(ev.engine, table),
+            }
+        out[n] = entry
+    return out
 
 
 def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[str]:
@@ -160,11 +204,18 @@ def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[s
     L.append(
         f"Vehicle `{results['vehicle']}`; transient with IMU noise {'on' if results['noise'] else 'off'} "
         f"(seed {results['seed']}); every optimisation starts from the study's published initial point. "
-        f"Methods: `acldt` (the study's tool, spec §5) and `{modern}` (docs/optimizer.md). "
+        f"Methods: ACLDT (the study's tool, spec §5) and {method_name(modern)} (docs/optimizer.md). "
         "Max α in degrees; margins in dB and degrees; published values in parentheses."
     )
     L.append("")
     L.append(f"![Max alpha per case and convergence]({png_name})")
+    L.append("")
+    L.append(
+        "Top: Max α of the published designs and of both methods' final designs, the finals re-run on the "
+        "same evaluator. Below: Max α over the transient runs spent, one point per iterate; "
+        f"{method_name(modern)}'s iterates show its noise-free model's Max α, the stars its final design "
+        "on the evaluator. Each case's margin histories, final Bode plots and time histories follow at the end."
+    )
     L.append("")
 
     return L
@@ -198,7 +249,7 @@ def _md_six_cases(cases: dict[int, dict[str, dict]]) -> list[str]:
                 cells.append(txt)
             L.append(
                 f"| {n} | {'1st' if r['filter_order'] == 1 else '4th'}, {r['load_relief']}, {r['q_psf']:g} "
-                f"| {method} | {_f(zi)} ({_f(pi)}) | {_f(zf)} ({_f(pf)}) "
+                f"| {method_name(method)} | {_f(zi)} ({_f(pi)}) | {_f(zf)} ({_f(pf)}) "
                 f"| {_f(_pct(zi, zf), '{:.1f}')} ({_f(_pct(pi, pf), '{:.1f}')}) "
                 f"| {sum(met.values())}/{len(met)} | "
                 + " | ".join(cells)
@@ -219,12 +270,13 @@ def _md_six_cases(cases: dict[int, dict[str, dict]]) -> list[str]:
 def _md_modern_vs_acldt(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
     """The modern method against ACLDT, case by case."""
     L: list[str] = []
-    L.append(f"## {modern} against ACLDT")
+    mod = method_name(modern)
+    L.append(f"## {mod} against ACLDT")
     L.append("")
     L.append(
-        f"| case | ACLDT final | {modern} final | {modern} lower by % | ACLDT transient / frequency runs "
-        f"| {modern} transient / frequency runs | {modern} transient runs to pass ACLDT's final "
-        f"| ACLDT wall s | {modern} wall s |"
+        f"| case | ACLDT final | {mod} final | {mod} lower by % | ACLDT transient / frequency runs "
+        f"| {mod} transient / frequency runs | {mod} transient runs to pass ACLDT's final "
+        f"| ACLDT wall s | {mod} wall s |"
     )
     L.append("|---|---|---|---|---|---|---|---|---|")
     for n in sorted(cases):
@@ -242,9 +294,8 @@ def _md_modern_vs_acldt(cases: dict[int, dict[str, dict]], modern: str) -> list[
         )
     L.append("")
     L.append(
-        f'"To pass ACLDT\'s final": the transient runs {modern} had spent at its first iterate that met '
-        "every "
-        "constraint with a lower Max α than ACLDT's final design (for `sqp` the iterates' Max α is its "
+        f'"To pass ACLDT\'s final": the transient runs {mod} had spent at its first iterate that met '
+        "every constraint with a lower Max α than ACLDT's final design (the SQP iterates' Max α is its "
         "noise-free model's; the final designs are judged on the evaluator)."
     )
     L.append("")
@@ -277,7 +328,7 @@ def _md_alternative(cases: dict[int, dict[str, dict]]) -> list[str]:
                 else "no published finals"
             )
             L.append(
-                f"| {c}, {alt} | {method} | {_f(zc)} | {_f(za)} | {_f(_pct(zc, za), '{:+.1f}')} | {pub} |"
+                f"| {c}, {alt} | {method_name(method)} | {_f(zc)} | {_f(za)} | {_f(_pct(zc, za), '{:+.1f}')} | {pub} |"
             )
     L.append("")
     L.append(
@@ -314,7 +365,7 @@ def _md_weighting(cases: dict[int, dict[str, dict]]) -> list[str]:
         for method, r in cases[n].items():
             p = r["final"]["params"]
             L.append(
-                f"| {n} | {method} final | {p['kv_lr']:.4g} | {p.get('kd_lr', 0.0):.4g} "
+                f"| {n} | {method_name(method)} final | {p['kv_lr']:.4g} | {p.get('kd_lr', 0.0):.4g} "
                 f"| {_f(r['final']['R'], '{:.3f}')} | {_f(r['final']['K_LR'], '{:.3f}')} | |"
             )
     L.append("")
@@ -330,7 +381,7 @@ def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
     imps = [_pct(r["initial"]["max_alpha_deg"], r["final"]["max_alpha_deg"]) for r in acl]
     imps_ok = [i for i in imps if i is not None]
     all_met = [r for n in sorted(cases) for r in cases[n].values() if not r["final"]["all_constraints_met"]]
-    L.append("## Targets (issue 6)")
+    L.append("## Targets")
     L.append("")
     L.append(
         "- Every final design meets all its constraints (spec rule): "
@@ -349,7 +400,8 @@ def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
             + ("**yes**" if not below else f"**no** on case(s) {', '.join(map(str, below))}")
         )
     L.append(
-        f"- {modern} lower Max α than ACLDT on at least five of six cases: **{lower} of {n_pairs}**; "
+        f"- {method_name(modern)} lower Max α than ACLDT on at least five of six cases: "
+        f"**{lower} of {n_pairs}**; "
         f"with fewer transient runs on {fewer_t} of {n_pairs}, fewer frequency runs on {fewer_f} of "
         f"{n_pairs}; lower *and* fewer transient runs on {both} of {n_pairs}; below ACLDT's final after "
         f"fewer transient runs than ACLDT spent on {passes} of {n_pairs}"
@@ -384,76 +436,238 @@ def _comparison(cases: dict[int, dict[str, dict]], modern: str) -> tuple[int, in
     return lower, fewer_t, fewer_f, both, passes, n_pairs
 
 
-def _markdown(
-    results: Mapping[str, Any], cases: dict[int, dict[str, dict]], modern: str, png_name: str
-) -> str:
+def _md_same_evaluator(cases: dict[int, dict[str, dict]], finals: Mapping[int, Mapping[str, Any]],
+                       modern: str) -> list[str]:
+    """Both methods' final designs re-run on one evaluator, beside the optimisers' own final values."""
+    mod = method_name(modern)
+    L = ["## Final designs on the same evaluator", ""]
+    L.append(
+        "Both methods' final designs re-run, when this report was built, on the in-process evaluator "
+        f"(vehicle `{next(iter(finals.values()))['vehicle'] if finals else '–'}`, the run's IMU noise and "
+        "seed), so their Max α compare like for like. ACLDT's iterates are judged on this evaluator "
+        f"throughout; {mod}'s iterates carry its noise-free model's Max α, its final design the "
+        "evaluator's. \"as run\": the optimiser's own final value."
+    )
+    L.append("")
+    L.append(f"| case | ACLDT Max α | {mod} Max α | {mod} lower by % | ACLDT as run | {mod} as run |")
+    L.append("|---|---|---|---|---|---|")
+    for n in sorted(cases):
+        a, b = finals[n].get("acldt"), finals[n].get(modern)
+        if not (a and b):
+            continue
+        za, zb = a["max_alpha_deg"], b["max_alpha_deg"]
+        ra, rb = (cases[n][m]["final"]["max_alpha_deg"] for m in ("acldt", modern))
+        L.append(f"| {n} | {_f(za)} | {_f(zb)} | {_f(_pct(za, zb), '{:+.1f}')} | {_f(ra)} | {_f(rb)} |")
+    L.append("")
+    return L
+
+
+def _md_case_pictures(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
+    """One picture per case: margin histories, the final designs' Bode plots and time histories."""
+    L = ["## Case by case", ""]
+    L.append(
+        "For each case: top, every constrained margin over the iterations of both methods, against its "
+        "constraint (solid) and the limit the error range allows (dashed; the shaded side fails); middle, "
+        "the loop gain and phase of both final designs, the margins' search bands shaded; bottom, the "
+        "angle of attack α and the nozzle deflection δ of both final designs in the design wind, with the "
+        "actuator's deflection limits."
+    )
+    L.append("")
+    for n in sorted(cases):
+        r = next(iter(cases[n].values()))
+        L.append(f"### Case {n}: {'first' if r['filter_order'] == 1 else 'fourth'}-order filter, "
+                 f"{r['load_relief']} load relief, Q = {r['q_psf']:g} lb/ft²")
+        L.append("")
+        L.append(f"![Case {n}: margin histories, final Bode plots and time histories](case{n}.png)")
+        L.append("")
+    return L
+
+
+def _markdown(results: Mapping[str, Any], cases: dict[int, dict[str, dict]],
+              finals: Mapping[int, Mapping[str, Any]], modern: str, png_name: str) -> str:
     sections = (_md_header(results, modern, png_name), _md_six_cases(cases), _md_modern_vs_acldt(cases, modern),
-                _md_alternative(cases), _md_weighting(cases), _md_targets(cases, modern))
+                _md_same_evaluator(cases, finals, modern), _md_alternative(cases), _md_weighting(cases),
+                _md_targets(cases, modern), _md_case_pictures(cases, modern))
     return "\n".join(line for section in sections for line in section)
 
 
-def _plot(cases: dict[int, dict[str, dict]], modern: str, path: Path) -> None:
+_METHOD_COLOURS = ("tab:blue", "tab:red")
+
+
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _plot(cases: dict[int, dict[str, dict]], finals: Mapping[int, Mapping[str, Any]], modern: str,
+          path: Path) -> None:
+    """The summary: Max α per case (published, and both finals on the same evaluator) and every
+    case's convergence."""
     import numpy as np
 
+    plt = _pyplot()
     fig = plt.figure(figsize=(13, 9))
     gs = fig.add_gridspec(3, 3, height_ratios=(1.2, 1, 1))
     ax = fig.add_subplot(gs[0, :])
     ns = sorted(cases)
+    mod = method_name(modern)
+
+    def evaluated(method: str):
+        return lambda n: finals[n].get(method, {}).get("max_alpha_deg")
+
     series = [
-        (
-            "published initial",
-            lambda c: next(iter(c.values()))["published"]["initial"]["max_alpha_deg"],
-            "0.75",
-        ),
-        ("initial (this vehicle)", lambda c: next(iter(c.values()))["initial"]["max_alpha_deg"], "0.55"),
-        (
-            "published final",
-            lambda c: next(iter(c.values()))["published"].get("final", {}).get("max_alpha_deg"),
-            "tab:olive",
-        ),
-        ("ACLDT final", lambda c: c.get("acldt", {}).get("final", {}).get("max_alpha_deg"), "tab:blue"),
-        (f"{modern} final", lambda c: c.get(modern, {}).get("final", {}).get("max_alpha_deg"), "tab:red"),
+        ("published initial", lambda n: next(iter(cases[n].values()))["published"]["initial"]["max_alpha_deg"],
+         "0.75"),
+        ("initial (this vehicle)", lambda n: next(iter(cases[n].values()))["initial"]["max_alpha_deg"], "0.55"),
+        ("published final",
+         lambda n: next(iter(cases[n].values()))["published"].get("final", {}).get("max_alpha_deg"), "tab:olive"),
+        ("ACLDT final", evaluated("acldt"), _METHOD_COLOURS[0]),
+        (f"{mod} final", evaluated(modern), _METHOD_COLOURS[1]),
     ]
     w = 0.16
     for k, (label, get, colour) in enumerate(series):
-        vals = [get(cases[n]) for n in ns]
+        vals = [get(n) for n in ns]
         xs = np.arange(len(ns)) + (k - 2) * w
         ax.bar(xs, [np.nan if v is None else v for v in vals], w, label=label, color=colour)
     ax.set_xticks(np.arange(len(ns)), [f"case {n}" for n in ns])
     ax.set_ylabel("Max α (deg)")
-    top = max((v for _, get, _ in series for v in (get(cases[n]) for n in ns) if v is not None), default=1.0)
+    top = max((v for _, get, _ in series for v in (get(n) for n in ns) if v is not None), default=1.0)
     ax.set_ylim(0, 1.3 * top)
     ax.legend(ncol=5, fontsize=8, loc="upper right")
-    ax.set_title("Max α: published, and the optimisers' final designs on this vehicle")
+    ax.set_title("Max α: published, and both methods' final designs re-run on the same evaluator")
     for i, n in enumerate(ns[:6]):
-        a = fig.add_subplot(gs[1 + i // 3, i % 3])
-        for method, colour in (("acldt", "tab:blue"), (modern, "tab:red")):
-            r = cases[n].get(method)
-            if not r:
-                continue
-            h = [row for row in r["history"] if row["max_alpha_deg"] is not None]
-            label = method + (" (iterates: model)" if any("model_max_alpha_deg" in row for row in h) else "")
-            a.plot(
-                [row["evaluations"]["transient"] for row in h],
-                [row["max_alpha_deg"] for row in h],
-                "o-",
-                ms=3,
-                color=colour,
-                label=label,
-            )
-            z = r["final"]["max_alpha_deg"]
-            if z is not None:
-                a.axhline(z, color=colour, lw=0.7, ls="--")
-        a.set_title(f"case {n}", fontsize=9)
-        a.set_xlabel("transient runs", fontsize=8)
-        a.set_ylabel("Max α (deg)", fontsize=8)
-        a.tick_params(labelsize=7)
-        if i == 0:
-            a.legend(fontsize=7)
+        _plot_convergence(fig.add_subplot(gs[1 + i // 3, i % 3]), n, cases[n], finals[n], modern, legend=i == 0)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_convergence(a, n: int, runs: Mapping[str, dict], final: Mapping[str, Any], modern: str,
+                      legend: bool) -> None:
+    """Max α over the transient runs of both methods; a star: the final design on the evaluator."""
+    for method, colour in zip(("acldt", modern), _METHOD_COLOURS):
+        r = runs.get(method)
+        if not r:
+            continue
+        h = [row for row in r["history"] if row["max_alpha_deg"] is not None]
+        model = any("model_max_alpha_deg" in row for row in h)
+        a.plot([row["evaluations"]["transient"] for row in h], [row["max_alpha_deg"] for row in h], "o-", ms=3,
+               color=colour, label=method_name(method) + (" iterates (its model)" if model else " iterates"))
+        z = final.get(method, {}).get("max_alpha_deg")
+        if z is not None:
+            a.axhline(z, color=colour, lw=0.7, ls="--")
+            a.plot(r["evaluations"]["transient"], z, "*", ms=11, color=colour, mec="k", mew=0.5,
+                   label=f"{method_name(method)} final (evaluator)")
+    a.set_title(f"case {n}", fontsize=9)
+    a.set_xlabel("transient runs", fontsize=8)
+    a.set_ylabel("Max α (deg)", fontsize=8)
+    a.tick_params(labelsize=7)
+    if legend:
+        a.legend(fontsize=6.5)
+
+
+def _plot_case(n: int, runs: Mapping[str, dict], final: Mapping[str, Any], modern: str, path: Path) -> None:
+    """One case: margin histories (top), the final designs' Bode plots (middle) and time histories
+    (bottom), both methods on the same axes."""
+    plt = _pyplot()
+    names = [m for m in MARGINS if m in next(iter(runs.values()))["constraints"]]
+    fig = plt.figure(figsize=(15, 11))
+    gs = fig.add_gridspec(3, 2 * len(names), height_ratios=(1, 1.2, 1))
+    for k, m in enumerate(names):
+        _plot_margin_history(fig.add_subplot(gs[0, 2 * k:2 * k + 2]), m, runs, modern, legend=k == 0)
+    half = len(names)
+    ax_g = fig.add_subplot(gs[1, :half])
+    ax_p = fig.add_subplot(gs[1, half:], sharex=ax_g)
+    _plot_final_bode(ax_g, ax_p, final, modern)
+    ax_a = fig.add_subplot(gs[2, :half])
+    ax_d = fig.add_subplot(gs[2, half:], sharex=ax_a)
+    _plot_final_transients(ax_a, ax_d, final, modern)
+    r = next(iter(runs.values()))
+    fig.suptitle(f"Case {n} ({'first' if r['filter_order'] == 1 else 'fourth'}-order filter, "
+                 f"{r['load_relief']} load relief, Q = {r['q_psf']:g} lb/ft²): ACLDT and {method_name(modern)}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_margin_history(a, name: str, runs: Mapping[str, dict], modern: str, legend: bool) -> None:
+    """Margin ``name`` over the iterations of both methods, against its constraint and error range."""
+    cons = next(iter(runs.values()))["constraints"][name]
+    c, rng = cons["value"], cons["range"]
+    limit = c + rng if name in ("gmh", "gmb") else c - rng  # the spec's rule: value ± range against c
+    for method, colour in zip(("acldt", modern), _METHOD_COLOURS):
+        r = runs.get(method)
+        if not r:
+            continue
+        rows = [row for row in r["history"] if row["margins"].get(name) is not None]
+        a.plot([row["iteration"] for row in rows], [row["margins"][name] for row in rows], "o-", ms=3,
+               color=colour, label=method_name(method))
+    a.axhline(c, color="k", lw=1, label="constraint")
+    a.axhline(limit, color="k", lw=0.8, ls="--", label="limit (error range)")
+    lo, hi = a.get_ylim()
+    span = max(hi - lo, 4 * rng)
+    a.axhspan(limit, limit + span if name in ("gmh", "gmb") else limit - span, color="crimson", alpha=0.08)
+    a.set_ylim(min(lo, limit - rng), max(hi, limit + rng))
+    a.set_title(f"{name.upper()} ({margin_symbol(name)}): constraint {c:g} ± {rng:g}", fontsize=9)
+    a.set_xlabel("iteration", fontsize=8)
+    a.tick_params(labelsize=7)
+    if legend:
+        a.legend(fontsize=6.5)
+
+
+def _plot_final_bode(ax_g, ax_p, final: Mapping[str, Any], modern: str) -> None:
+    """Gain and phase of both final designs, the bands shaded and named."""
+    from ..analysis.plots import shade_bands
+
+    for method, colour in zip(("acldt", modern), _METHOD_COLOURS):
+        f = final.get(method)
+        if not f:
+            continue
+        cv = f["curves"]
+        ax_g.semilogx(cv["omega"], cv["gain_db"], color=colour, lw=1, label=f"{method_name(method)} final")
+        ax_p.semilogx(cv["omega"], cv["phase_deg"], color=colour, lw=1)
+    ax_g.axhline(0, color="grey", lw=0.8)
+    lo_p, hi_p = ax_p.get_ylim()
+    for k in range(-4, 2):
+        ax_p.axhline(-180 + 360 * k, color="grey", lw=0.8, ls="--")
+    ax_p.set_ylim(max(lo_p, -900), hi_p)
+    shade_bands((ax_g, ax_p), final["bands"], label_ax=ax_g)
+    shade_bands((), final["bands"], label_ax=ax_p)
+    lo_g, hi_g = ax_g.get_ylim()
+    ax_g.set_ylim(max(lo_g, -60), min(hi_g, 60))
+    ax_g.set_ylabel("|L| (dB)")
+    ax_p.set_ylabel("∠L (deg)")
+    for ax in (ax_g, ax_p):
+        ax.set_xlabel("ω (rad/s)")
+        ax.grid(True, which="both", alpha=0.3)
+    ax_g.legend(fontsize=7, loc="lower left")
+
+
+def _plot_final_transients(ax_a, ax_d, final: Mapping[str, Any], modern: str) -> None:
+    """α and δ of both final designs in the design wind, δ against the actuator's limits."""
+    import numpy as np
+
+    for method, colour in zip(("acldt", modern), _METHOD_COLOURS):
+        f = final.get(method)
+        if not f:
+            continue
+        z = f["max_alpha_deg"]
+        ax_a.plot(f["t"], f["alpha_deg"], color=colour, lw=1,
+                  label=f"{method_name(method)}: Max α {_f(z)}°")
+        peak = float(np.max(np.abs(f["delta_deg"]))) if len(f["delta_deg"]) else float("nan")
+        ax_d.plot(f["t"], f["delta_deg"], color=colour, lw=1, label=f"{method_name(method)}: peak |δ| {peak:.2f}°")
+    lim = final["delta_limit_deg"]
+    for y in (-lim, lim):
+        ax_d.axhline(y, color="k", lw=0.8, ls="--")
+    ax_d.text(0.0, lim, f" ±{lim:g}° deflection limit", va="bottom", fontsize=7)
+    ax_d.set_ylim(-1.15 * lim, 1.15 * lim)
+    ax_a.set_ylabel("α (deg)")
+    ax_d.set_ylabel("δ (deg)")
+    for ax in (ax_a, ax_d):
+        ax.set_xlabel("t (s)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
