@@ -143,7 +143,7 @@ def cmd_report(args: argparse.Namespace) -> int:
             cases, modern=args.modern, vehicle=common.vehicle_of(args), max_major=args.max_major, progress=progress
         )
         (out / "results.json").write_text(json.dumps(results, indent=1))
-    md, png = build_report(results, out)
+    md, png = build_report(results, out, vehicle=common.vehicle_of(args))
     print(f"wrote {md} and {png}" + ("" if args.results else f" (runs in {out / 'results.json'})"))
     ok = all(r["final"]["all_constraints_met"] for r in results["runs"])
     return 0 if ok else 1
