@@ -9,6 +9,12 @@ which uploads each table to the running flight software) plugs in without touchi
 sampled loop (:class:`~acldt_opt.analysis.margins.MarginEngine`, built once per case and vehicle),
 Max α from the batched closed-loop simulation (or, for the calibration's fit, from the exact
 linear loop), the control law chosen by ``cfg.backend``.
+
+Off-nominal evaluation (spec §7, :mod:`.conditions`): ``condition=NAME`` flies the loop on the case's
+plant under that condition (or ``plant=`` on any plant, e.g. a Monte Carlo draw), while the flight
+software's table — its estimator coefficients c_V, c_D — stays the one derived from the nominal plant:
+the flight software does not know the vehicle is off-nominal. ``load_factor`` turns Max α into
+Max α_eff (spec §4; 1 on the nominal plant).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from flight_sw.params import ParamTable
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from .cases import MARGIN_UNITS, Case, case_plant, fsw_table
+from .conditions import NOMINAL, load_factor, off_nominal_plant
 from .cycle_map import spectral_radius
 from .kernel_transient import KERNEL_BACKENDS, simulate_compiled
 from .linear_transient import max_alpha_linear
@@ -61,19 +68,26 @@ class InProcessEvaluator:
 
     def __init__(self, case: Case, vehicle: Vehicle | None = None, cfg: TransientConfig = TransientConfig(),
                  *, transient_model: str = "kernel", engine: MarginEngine | None = None,
-                 refine: str = "batch") -> None:
+                 refine: str = "batch", condition: str = NOMINAL, plant: PlantModel | None = None) -> None:
         if transient_model not in TRANSIENT_MODELS:
             raise ValueError(f"transient_model must be one of {TRANSIENT_MODELS}, got {transient_model!r}")
         self.case = case
         self.vehicle = vehicle or default_vehicle()
         self.cfg = cfg
         self.transient_model = transient_model
-        self.pm = case_plant(case, self.vehicle)
+        #: the plant the flight software is designed for (its table's c_V, c_D come from it)
+        self.nominal_pm = case_plant(case, self.vehicle)
+        #: the plant the loop flies: the nominal one, under ``condition``, or ``plant``
+        self.pm = plant if plant is not None else off_nominal_plant(self.nominal_pm, condition)
+        self.condition = condition if plant is None else getattr(plant.condition, "name", "custom")
+        #: Max α_eff / Max α (spec §4)
+        self.load_factor = load_factor(self.pm, self.nominal_pm)
         self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine)
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
-        """The complete flight-software table of ``design`` (the case's design parameters)."""
-        return fsw_table(self.case, design, self.pm)
+        """The complete flight-software table of ``design`` (the case's design parameters), with the
+        estimator coefficients of the nominal plant whatever plant the loop flies."""
+        return fsw_table(self.case, design, self.nominal_pm)
 
     def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
         return [self.engine.margins(t) for t in tables]
@@ -113,6 +127,12 @@ class Evaluation:
     margins: Margins
     constraints_met: Mapping[str, bool]
     closed_loop_radius: float  # largest root of the exact linear sampled closed loop
+    condition: str = NOMINAL
+    load_factor: float = 1.0   # Max α_eff / Max α (spec §4)
+
+    @property
+    def max_alpha_eff_deg(self) -> float:
+        return self.load_factor * self.max_alpha_deg
 
     def to_json(self) -> dict:
         return {
@@ -121,6 +141,8 @@ class Evaluation:
             "params": dict(self.params),
             "max_alpha_deg": self.max_alpha_deg if not self.diverged else None,
             "diverged": self.diverged,
+            "condition": self.condition,
+            "max_alpha_eff_deg": self.max_alpha_eff_deg if not self.diverged else None,
             "margins": self.margins.as_dict(),
             "margin_units": dict(MARGIN_UNITS),
             "pmb_gain_stabilised": self.margins.pmb_gain_stabilised,
@@ -151,4 +173,5 @@ def evaluate(evaluator: Evaluator, design: Mapping[str, float], point: str = "cu
                       transient=res, config=evaluator.cfg, vehicle=evaluator.vehicle.name,
                       evaluator=evaluator.name, margins=margins,
                       constraints_met=constraints_met(margins, evaluator.case.constraints),
-                      closed_loop_radius=radius)
+                      closed_loop_radius=radius, condition=getattr(evaluator, "condition", NOMINAL),
+                      load_factor=getattr(evaluator, "load_factor", 1.0))

@@ -66,6 +66,15 @@ def add_noise(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
 
 
+def add_condition(p: argparse.ArgumentParser) -> None:
+    """``--condition NAME``: fly the loop under an off-nominal condition (spec §7, docs/robustness.md)."""
+    from ..analysis.conditions import condition_names
+
+    p.add_argument("--condition", choices=condition_names(), default="nominal",
+                   help="off-nominal condition the loop flies (default nominal); the flight software's "
+                   "estimator stays the nominal vehicle's")
+
+
 def add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 

@@ -21,7 +21,7 @@ def _ordinal_order(case: Case) -> str:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     case = get_case(args.case)
     design, point = common.design_of(args, case)
-    evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args))
+    evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args), condition=args.condition)
     csv_dir = common.output_folder(args.csv, "--csv") if args.csv else None
     recorded = args.rrd or args.spawn or args.connect or csv_dir
     ev = evaluate(evaluator, design, point=point, record=bool(recorded))
@@ -38,7 +38,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = ev.config
     print(f"case {case.number} ({_ordinal_order(case)}, {case.load_relief} load relief, "
           f"Q = {case.q_psf:g} lb/ft^2), point: {point}")
-    print(f"vehicle: {ev.vehicle}; backend {cfg.backend}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}")
+    print(f"vehicle: {ev.vehicle}; condition {ev.condition}; backend {cfg.backend}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}")
     print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
     print(margin_table(ev, case, published))
     pub = published.get("max_alpha_deg")
@@ -46,6 +46,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if pub is not None and not ev.diverged:
         line += f"   (published {pub:.4f} deg, {100 * (ev.max_alpha_deg / pub - 1):+.1f} %)"
     print(line)
+    if ev.condition != "nominal" and not ev.diverged:
+        print(f"Max alpha_eff: {ev.max_alpha_eff_deg:.4f} deg (load factor {ev.load_factor:.4f}, spec §4)")
     print(f"closed loop: {'stable' if ev.closed_loop_radius < 1 else 'UNSTABLE'} "
           f"(largest root {ev.closed_loop_radius:.6f})")
     met = ev.constraints_met
@@ -116,16 +118,17 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
               f"{'PMB deg':>17}{'GMB dB':>17}{'met':>6}")
     for n in CASE_NUMBERS:
         case = get_case(n)
-        evaluator = InProcessEvaluator(case, vehicle, cfg)
+        evaluator = InProcessEvaluator(case, vehicle, cfg, condition=args.condition)
         for point, dp in case.points.items():
             ev = evaluate(evaluator, dp.params, point=point)
             rows.append({"case": n, "point": point, "max_alpha_deg": None if ev.diverged else ev.max_alpha_deg,
+                         "max_alpha_eff_deg": None if ev.diverged else ev.max_alpha_eff_deg,
                          "margins": ev.margins.as_dict(), "constraints_met": dict(ev.constraints_met),
                          "published": dict(dp.published)})
             if not args.json:
                 print(_all_row_text(n, point, ev, dp.published), flush=True)
     if args.json:
-        print(json.dumps({"vehicle": vehicle.name, "backend": cfg.backend, "noise": cfg.noise, "seed": cfg.seed,
+        print(json.dumps({"vehicle": vehicle.name, "condition": args.condition, "backend": cfg.backend, "noise": cfg.noise, "seed": cfg.seed,
                           "points": rows}, indent=2))
     return 1 if any(r["max_alpha_deg"] is None for r in rows) else 0
 
@@ -136,11 +139,13 @@ def cmd_bode(args: argparse.Namespace) -> int:
     case = get_case(args.case)
     design, point = common.design_of(args, case)
     out = common.output_file(args.out or f"bode_case{case.number}_{point}.png", "--out")
-    evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args))
+    evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args), condition=args.condition)
     table = evaluator.table(design)
     margins = evaluator.margins([table])[0]
     path = bode_nichols(evaluator.engine, table, margins, case,
-                        f"case {case.number} {point}: loop broken at the error point", out)
+                        f"case {case.number} {point}"
+                        + ("" if args.condition == "nominal" else f" ({args.condition})")
+                        + ": loop broken at the error point", out)
     print(f"wrote {path}")
     return 0
 
@@ -151,6 +156,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_design(e)
     common.add_noise(e)
     common.add_vehicle(e)
+    common.add_condition(e)
     common.add_backend(e)
     common.add_json(e)
     common.add_recording(e, "the transient and the frequency response")
@@ -161,6 +167,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a = sub.add_parser("evaluate-all", help="all ten published points beside the published Max alpha")
     common.add_noise(a)
     common.add_vehicle(a)
+    common.add_condition(a)
     common.add_backend(a)
     common.add_json(a)
     a.set_defaults(func=cmd_evaluate_all)
@@ -169,6 +176,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_case(bo)
     common.add_design(bo)
     common.add_vehicle(bo)
+    common.add_condition(bo)
     common.add_backend(bo)
     bo.add_argument("--out", metavar="FILE.png", help="output file (default bode_caseN_POINT.png); "
                     "its folder must exist")

@@ -45,7 +45,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     common.recording_target(args)  # check --rrd before the work
     logf = _open_log(args.log)
     try:
-        problem = make_problem(args.method, case, common.vehicle_of(args), cfg)
+        problem = make_problem(args.method, case, common.vehicle_of(args), cfg, condition=args.condition)
         x0 = None if point == "initial" else problem.x_of(design)
 
         def progress(line: str) -> None:
@@ -178,6 +178,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_recording(o, "every iteration (Max alpha, margins, parameters, Bode and Nichols)")
     common.add_noise(o)
     common.add_vehicle(o)
+    common.add_condition(o)
     common.add_backend(o)
     o.set_defaults(func=cmd_optimize)
 

@@ -120,6 +120,10 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
+    if args.condition != "nominal":
+        raise UsageError(f"acldt sil: --condition {args.condition}: the bus's SIM_CTRL.CONDITION lists only "
+                         "NOMINAL (the plant node refuses others); evaluate off-nominal conditions in "
+                         "process with acldt evaluate --condition")
     cfg = bus_config.BusConfig.from_args(args)
     if cfg.interface != "socketcan":
         raise UsageError(f"acldt sil runs on SocketCAN (vcan), not {cfg.interface!r}")
@@ -171,6 +175,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_json(s)
     common.add_noise(s)
     common.add_vehicle(s)
+    common.add_condition(s)
     common.add_backend(s)
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     s.add_argument("--no-compare", action="store_true", help="lockstep: skip the in-process wire evaluation")

@@ -81,11 +81,13 @@ def get_runner(name: str) -> Callable[..., Result]:
 
 
 def make_problem(method: str, case: Case | int, vehicle: Vehicle | None = None,
-                 cfg: TransientConfig = TransientConfig()) -> Problem:
-    """The :class:`Problem` of ``case`` on the evaluator method ``method`` is meant to run on."""
+                 cfg: TransientConfig = TransientConfig(), condition: str = "nominal") -> Problem:
+    """The :class:`Problem` of ``case`` on the evaluator method ``method`` is meant to run on (the
+    loop flown under off-nominal ``condition``, spec §7)."""
     spec = get_method(method)
     case = get_case(case) if isinstance(case, int) else case
-    return Problem(case, evaluator=InProcessEvaluator(case, vehicle, cfg, refine=spec.margin_refine))
+    return Problem(case, evaluator=InProcessEvaluator(case, vehicle, cfg, refine=spec.margin_refine,
+                                                          condition=condition))
 
 
 def _quiet(_: str) -> None:

@@ -1,0 +1,131 @@
+"""Off-nominal conditions (spec §7) and the effective angle of attack (spec §4), as data.
+
+A condition is a set of percentage changes of F, M, I_yy, l_cg, V, Q, C_Nα and l_cp applied to the
+vehicle and the flight condition a case uses (``acldt_opt/data/offnominal.toml``, validated by
+:class:`OffNominalData`). ``nominal`` is the condition with every change 0. The flight software is
+*not* told: the table's estimator coefficients c_V, c_D stay those of the nominal plant
+(:class:`~acldt_opt.analysis.evaluator.InProcessEvaluator` builds the table from its nominal plant).
+
+Loads under an off-nominal condition are compared through the effective angle of attack
+α_eff = L·α' with L = S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg)) (:func:`load_factor`),
+proportional to the normal load F_N = S·Q·C_Nα·(1 + l_cp/l_cg)·α.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+
+from plant_sim.schema import DataError, build, param, tables
+from plant_sim.vehicle import FlightCondition, PlantModel, Vehicle, plant_model
+
+from ..errors import UsageError
+
+NOMINAL = "nominal"
+
+#: the quantities a condition changes, in the spec's column order: key -> what it scales
+QUANTITIES: Mapping[str, str] = {
+    "thrust": "F", "mass": "M", "pitch_inertia": "I_yy", "l_cg": "l_cg", "velocity": "V", "q": "Q",
+    "c_na": "C_Na", "l_cp": "l_cp",
+}
+
+
+def _pct(what: str):
+    return param(-50.0, 50.0, "%", f"change of {what} from nominal", default=0.0)
+
+
+@dataclass(frozen=True)
+class OffNominal:
+    """``[condition.NAME]``: percentage changes from nominal (0 where left out)."""
+
+    thrust_pct: float = _pct("thrust F")
+    mass_pct: float = _pct("mass M")
+    pitch_inertia_pct: float = _pct("pitch inertia I_yy")
+    l_cg_pct: float = _pct("cg to hinge line l_cg")
+    velocity_pct: float = _pct("air-relative speed V")
+    q_pct: float = _pct("dynamic pressure Q")
+    c_na_pct: float = _pct("normal-force slope C_Na")
+    l_cp_pct: float = _pct("cg to cp l_cp")
+
+    def factors(self) -> dict[str, float]:
+        """Each quantity's multiplier: 1 + pct/100."""
+        return {k: 1.0 + getattr(self, f"{k}_pct") / 100.0 for k in QUANTITIES}
+
+
+@dataclass(frozen=True)
+class OffNominalData:
+    """The whole of ``offnominal.toml``."""
+
+    condition: Mapping[str, OffNominal] = tables(OffNominal)
+
+
+def load_conditions(text: str | None = None, source: str = "acldt_opt/data/offnominal.toml") -> dict[str, OffNominal]:
+    """The packaged off-nominal conditions (or those of ``text``), ``nominal`` first."""
+    if text is None:
+        text = resources.files("acldt_opt").joinpath("data/offnominal.toml").read_text()
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DataError(f"{source}: not valid TOML: {exc}") from exc
+    data = build(OffNominalData, raw, source)
+    if NOMINAL in data.condition:
+        raise DataError(f"{source}: [condition.{NOMINAL}] is reserved (nominal is every change 0)")
+    return {NOMINAL: OffNominal(), **data.condition}
+
+
+_CONDITIONS: dict[str, OffNominal] | None = None
+
+
+def conditions() -> dict[str, OffNominal]:
+    global _CONDITIONS
+    if _CONDITIONS is None:
+        _CONDITIONS = load_conditions()
+    return _CONDITIONS
+
+
+def condition_names() -> tuple[str, ...]:
+    return tuple(conditions())
+
+
+def get_condition(name: str) -> OffNominal:
+    known = conditions()
+    if name not in known:
+        raise UsageError(f"no off-nominal condition {name!r}; known: {', '.join(known)}")
+    return known[name]
+
+
+def scaled(vehicle: Vehicle, cond: FlightCondition, factors: Mapping[str, float],
+           name: str | None = None) -> tuple[Vehicle, FlightCondition]:
+    """``vehicle`` and ``cond`` with the quantities of :data:`QUANTITIES` multiplied by ``factors``
+    (missing keys: 1). C_Nα and l_cp are scaled where they take effect: the condition's values
+    when it overrides the airframe's, the airframe's otherwise (the result always states them)."""
+    unknown = sorted(set(factors) - set(QUANTITIES))
+    if unknown:
+        raise ValueError(f"unknown quantities {unknown}; known: {list(QUANTITIES)}")
+    f = {k: float(factors.get(k, 1.0)) for k in QUANTITIES}
+    a = vehicle.airframe
+    s_cna, l_cp = cond.aero(a)
+    airframe = dataclasses.replace(a, thrust_lbf=a.thrust_lbf * f["thrust"], mass_slug=a.mass_slug * f["mass"],
+                                   pitch_inertia_slugft2=a.pitch_inertia_slugft2 * f["pitch_inertia"],
+                                   l_cg_ft=a.l_cg_ft * f["l_cg"])
+    new_cond = dataclasses.replace(cond, name=name or cond.name, q_psf=cond.q_psf * f["q"],
+                                   velocity_fps=cond.velocity_fps * f["velocity"],
+                                   s_cna_ft2=s_cna * f["c_na"], l_cp_ft=l_cp * f["l_cp"])
+    return dataclasses.replace(vehicle, airframe=airframe, conditions=(new_cond,)), new_cond
+
+
+def off_nominal_plant(pm: PlantModel, name: str) -> PlantModel:
+    """The plant ``pm`` (a vehicle at a flight condition) under off-nominal condition ``name``."""
+    if name == NOMINAL:
+        return pm
+    vehicle, cond = scaled(pm.vehicle, pm.condition, get_condition(name).factors(),
+                           name=f"{pm.condition.name}/{name}")
+    return plant_model(vehicle, cond)
+
+
+def load_factor(pm: PlantModel, nominal: PlantModel) -> float:
+    """α_eff / α' (spec §4): S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg))."""
+    return (pm.n_alpha * (1.0 + pm.l_cp / pm.l_cg)) / (nominal.n_alpha * (1.0 + nominal.l_cp / nominal.l_cg))

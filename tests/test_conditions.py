@@ -1,0 +1,114 @@
+"""Off-nominal conditions (spec §7) and Max α_eff (spec §4): data, exact application, the evaluator, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from acldt_opt.analysis.cases import case_plant, get_case
+from acldt_opt.analysis.conditions import (condition_names, get_condition, load_conditions, load_factor,
+                                           off_nominal_plant)
+from acldt_opt.analysis.evaluator import InProcessEvaluator, evaluate
+from acldt_opt.analysis.transient import TransientConfig
+from acldt_opt.cli import main
+from acldt_opt.errors import UsageError
+from plant_sim.schema import DataError
+
+#: the spec's table (§7), typed in here independently of the data file: quantity -> percent
+SPEC = {
+    "high_thrust": {"f": 5, "m": -2.5, "iyy": -2.5, "l_cg": 1.5, "v": 5, "q": 10},
+    "low_thrust": {"f": -5, "m": 2.5, "iyy": 2.5, "l_cg": -1.5, "v": -5, "q": -10},
+    "high_aero": {"q": 10, "c_n": 10, "l_cp": 10},
+    "low_aero": {"q": -10, "c_n": -10, "l_cp": -10},
+}
+
+
+def _quantities(pm):
+    return {"f": pm.f, "m": pm.m, "iyy": pm.iyy, "l_cg": pm.l_cg, "v": pm.v, "q": pm.condition.q_psf,
+            "c_n": pm.n_alpha / pm.condition.q_psf, "l_cp": pm.l_cp}
+
+
+def test_the_four_conditions_and_nominal_are_known():
+    assert condition_names() == ("nominal", *SPEC)
+
+
+@pytest.mark.parametrize("case_n", [3, 5])  # Q = 4670 (airframe aero) and Q = 6000 (the condition's own aero)
+@pytest.mark.parametrize("name", list(SPEC))
+def test_each_condition_applies_exactly_the_spec_percentages(vehicle, name, case_n):
+    nominal = case_plant(get_case(case_n), vehicle)
+    off = off_nominal_plant(nominal, name)
+    nom_q, off_q = _quantities(nominal), _quantities(off)
+    for key, base in nom_q.items():
+        assert off_q[key] == pytest.approx(base * (1 + SPEC[name].get(key, 0) / 100), rel=1e-12), key
+    # nothing else changes: modes, actuator, IMU, timing, geometry of the IMU and nozzle
+    assert off.l_imu == nominal.l_imu and off.twd_inertia != 0
+    assert (off.w == nominal.w).all() and (off.gm == nominal.gm).all()
+    assert off.vehicle.imu == nominal.vehicle.imu and off.vehicle.timing == nominal.vehicle.timing
+
+
+def test_nominal_is_the_nominal_plant(vehicle):
+    pm = case_plant(get_case(3), vehicle)
+    assert off_nominal_plant(pm, "nominal") is pm
+    assert load_factor(pm, pm) == 1.0
+
+
+def test_load_factor_is_the_spec_ratio(vehicle):
+    pm = case_plant(get_case(3), vehicle)
+    off = off_nominal_plant(pm, "high_aero")
+    lcp, lcg = pm.l_cp, pm.l_cg
+    expected = 1.1 * 1.1 * (1 + 1.1 * lcp / lcg) / (1 + lcp / lcg)
+    assert load_factor(off, pm) == pytest.approx(expected, rel=1e-12)
+
+
+def test_flight_software_table_stays_nominal(vehicle):
+    case = get_case(3)
+    design = case.point("initial").params
+    nom = InProcessEvaluator(case, vehicle)
+    for name in SPEC:
+        off = InProcessEvaluator(case, vehicle, condition=name, engine=nom.engine)
+        assert off.table(design) == nom.table(design)
+        assert off.pm is not nom.pm and off.nominal_pm.f == nom.pm.f
+
+
+def test_off_nominal_evaluation_reports_alpha_eff(vehicle):
+    case = get_case(1)
+    cfg = TransientConfig(noise=False)
+    ev = evaluate(InProcessEvaluator(case, vehicle, cfg, condition="high_aero"), case.point("final").params)
+    j = ev.to_json()
+    assert j["condition"] == "high_aero"
+    assert j["max_alpha_eff_deg"] == pytest.approx(ev.load_factor * j["max_alpha_deg"])
+    assert ev.load_factor > 1.2
+    nominal = evaluate(InProcessEvaluator(case, vehicle, cfg), case.point("final").params).to_json()
+    assert nominal["max_alpha_eff_deg"] == nominal["max_alpha_deg"]
+    assert nominal["margins"] != j["margins"]
+
+
+def test_condition_file_is_validated():
+    with pytest.raises(DataError, match=r"\[condition.x\].*'q_pct' = 80.0 is out of range"):
+        load_conditions("[condition.x]\nq_pct = 80.0\n", "f.toml")
+    with pytest.raises(DataError, match="unknown key.*'thrust'"):
+        load_conditions("[condition.x]\nthrust = 5.0\n", "f.toml")
+    with pytest.raises(DataError, match="reserved"):
+        load_conditions("[condition.nominal]\nq_pct = 1.0\n", "f.toml")
+    with pytest.raises(UsageError, match="no off-nominal condition 'hot'.*high_thrust"):
+        get_condition("hot")
+
+
+def test_evaluate_condition_on_the_command_line(capsys):
+    rc = main(["evaluate", "--case", "1", "--point", "final", "--no-noise", "--condition", "low_thrust", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["condition"] == "low_thrust"
+    assert out["max_alpha_eff_deg"] is not None and out["max_alpha_eff_deg"] != out["max_alpha_deg"]
+
+
+def test_unknown_condition_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--case", "1", "--condition", "hot"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'hot'" in capsys.readouterr().err
+
+
+def test_sil_refuses_an_off_nominal_condition(capsys):
+    assert main(["sil", "--case", "1", "--condition", "high_aero"]) == 2
+    assert "SIM_CTRL.CONDITION lists only NOMINAL" in capsys.readouterr().err
