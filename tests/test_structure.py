@@ -121,10 +121,12 @@ RULES = [
     ("bus_defs", ("plant_sim", "flight_sw", "acldt_opt")),
     ("plant_sim", ("flight_sw", "acldt_opt")),
     ("flight_sw", ("plant_sim", "acldt_opt")),
-    ("acldt_opt.analysis", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record")),
+    ("acldt_opt.analysis", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record",
+                            "acldt_opt.robust")),
+    ("acldt_opt.robust", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record")),
     ("acldt_opt.record", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli")),
-    ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli")),
-    ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli")),
+    ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli", "acldt_opt.robust")),
+    ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli", "acldt_opt.robust")),
     ("acldt_opt.errors", ("acldt_opt.",)),
 ]
 

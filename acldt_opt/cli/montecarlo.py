@@ -1,0 +1,109 @@
+"""``acldt montecarlo``: a Monte Carlo dispersion campaign of one design (docs/robustness.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from ..analysis.cases import MARGINS, get_case
+from ..robust.campaign import SERIAL, run_campaign
+from ..robust.dispersion import load_dispersions
+from ..robust.montecarlo import CampaignSpec, evaluate_draws, summarise
+from . import common
+
+
+def _spec(args: argparse.Namespace) -> CampaignSpec:
+    case = get_case(args.case)
+    design, point = common.design_of(args, case)
+    dispersions = load_dispersions(Path(args.dispersions).read_text() if args.dispersions else None,
+                                   args.dispersions or "acldt_opt/data/dispersions.toml")
+    return CampaignSpec(case=case.number, point=point, design=design, runs=args.runs, seed=args.seed,
+                        vehicle=common.vehicle_of(args), dispersions=dispersions, noise=not args.no_noise)
+
+
+def _cell(v) -> str:
+    return "-" if v is None else f"{v:9.4f}"
+
+
+def _print_summary(s: dict, spec: CampaignSpec, wall: float) -> None:
+    print(f"case {spec.case}, point {spec.point}: {s['runs']} draws (seed {spec.seed}) in {wall:.1f} s"
+          f" = {s['runs'] / max(wall, 1e-9):.1f} draws/s; diverged {s['diverged']}")
+    print(f"{'':<18}" + "".join(f"{k:>10}" for k in ("p1", "p5", "p50", "p95", "p99")))
+    for name in ("max_alpha_eff_deg", *MARGINS):
+        p = s["percentiles"][name]
+        print(f"{name:<18}" + "".join(f"{_cell(p[k]):>10}" for k in ("p1", "p5", "p50", "p95", "p99")))
+    print("P(violation), 95 % Wilson interval:")
+    for m, v in s["p_violation"].items():
+        lo, hi = v["ci95"]
+        print(f"  {m.upper():<4} {v['p']:7.4f}  [{lo:.4f}, {hi:.4f}]  ({v['count']} of {s['runs']})")
+    print("worst draws by Max alpha_eff:")
+    for w in s["worst"]:
+        a = "diverged" if w["max_alpha_eff_deg"] is None else f"{w['max_alpha_eff_deg']:.4f} deg"
+        print(f"  draw {w['draw']:>6}: {a}; violated: {', '.join(w['violated']) or 'none'};  {w['rerun']}")
+    t = s["time_ms_per_draw"]
+    print(f"time per draw (one worker): build {t['build_ms']:.1f} ms (plant + margin engine), margins "
+          f"{t['margins_ms']:.2f} ms, transient {t['transient_ms']:.2f} ms")
+
+
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    spec = _spec(args)
+    if args.draw is not None:
+        cols = evaluate_draws(spec, [args.draw])
+        row = {k: v[0] for k, v in cols.items()}
+        row = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}
+        print(json.dumps({"case": spec.case, "point": spec.point, "seed": spec.seed, **row}, indent=2))
+        return 0
+    out = Path(args.out) if args.out else None
+    scheduler = args.scheduler
+    t0 = time.perf_counter()
+    cols = run_campaign(spec, out, scheduler=None if scheduler == "local" else scheduler, workers=args.workers,
+                        chunk=args.chunk, resume=args.resume, quiet=args.quiet or args.json)
+    wall = time.perf_counter() - t0
+    s = summarise(cols, spec.case, spec.seed, n_worst=args.worst)
+    if args.json:
+        print(json.dumps({"case": spec.case, "point": spec.point, "seed": spec.seed, "scheduler": scheduler,
+                          "out": str(out) if out else None, "wall_s": wall, **s}, indent=2))
+    else:
+        _print_summary(s, spec, wall)
+        if out:
+            print(f"results: {out} (Parquet dataset, one row per draw)")
+    return 0
+
+
+def _draw_index(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a draw index (0 or more), got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"a draw index is 0 or more, got {v}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    m = sub.add_parser("montecarlo", help="Monte Carlo dispersion campaign of one design (on Dask)",
+                       description="Draw dispersed vehicles (acldt_opt/data/dispersions.toml), evaluate every "
+                       "margin and Max alpha_eff of the design on each, and report percentiles, the probability "
+                       "of violating each constraint (95 %% Wilson interval) and the worst draws.")
+    common.add_case(m)
+    common.add_design(m)
+    m.add_argument("--runs", type=common.positive_int, default=1000, metavar="K", help="number of draws (default 1000)")
+    m.add_argument("--seed", type=int, default=1, help="campaign seed (default 1); draw I uses SeedSequence(S, spawn_key=(I,))")
+    m.add_argument("--draw", type=_draw_index, metavar="I", help="re-run draw I of the campaign alone and print it")
+    m.add_argument("--scheduler", default="local", metavar="ADDRESS",
+                   help=f"'local' (a local Dask cluster, default), '{SERIAL}' (in this process) or a running "
+                   "scheduler's address tcp://HOST:PORT")
+    m.add_argument("--workers", type=common.positive_int, default=2, help="workers of the local cluster (default 2)")
+    m.add_argument("--chunk", type=common.positive_int, default=25, help="draws per task (default 25)")
+    m.add_argument("--out", metavar="FILE.parquet", help="stream the results into this Parquet dataset (a folder)")
+    m.add_argument("--resume", action="store_true", help="finish the campaign already in --out")
+    m.add_argument("--worst", type=common.positive_int, default=5, help="how many worst draws to list (default 5)")
+    m.add_argument("--dispersions", metavar="FILE.toml", help="dispersions file (default the package's)")
+    m.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
+    m.add_argument("--quiet", action="store_true", help="no progress bar")
+    common.add_vehicle(m)
+    common.add_json(m)
+    m.set_defaults(func=cmd_montecarlo)

@@ -1,0 +1,164 @@
+"""Running a campaign: chunks of draws on Dask (or serially), streamed to a Parquet dataset, resumable.
+
+The results are a Parquet *dataset*: the folder ``FILE.parquet`` holds one ``part-NNNNNNN.parquet``
+per finished chunk (written to a hidden temporary file and renamed, so a part is complete or absent)
+and ``_campaign.json``, the campaign's identity. pyarrow, pandas and Dask read the folder as one
+table. An interrupted campaign keeps every finished chunk; :func:`run_campaign` with ``resume=True``
+computes exactly the draws that are missing (a draw's numbers do not depend on its chunk, its worker
+or the order).
+
+Schedulers: ``"serial"`` (this process), ``None`` (a local Dask cluster of ``workers`` processes, one
+thread each) or the address of a running scheduler (``tcp://HOST:PORT``), whose workers must be able
+to import this project.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from ..errors import UsageError
+from .montecarlo import CampaignSpec, chunks, evaluate_draws
+
+SERIAL = "serial"
+IDENTITY_FILE = "_campaign.json"
+
+
+def read_results(out: Path) -> dict[str, list]:
+    """Every finished draw of the dataset ``out`` as columns (empty dict when there is none)."""
+    import pyarrow.parquet as pq
+
+    if not any(out.glob("part-*.parquet")):
+        return {}
+    return pq.read_table(out).to_pydict()
+
+
+def _write_part(out: Path, cols: dict[str, list]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    name = f"part-{min(cols['draw']):07d}-{len(cols['draw']):05d}.parquet"
+    tmp = out / f".{name}.tmp"
+    pq.write_table(pa.table(cols), tmp)
+    os.replace(tmp, out / name)
+
+
+def prepare_output(out: Path, spec: CampaignSpec, resume: bool) -> list[int]:
+    """Check or create the dataset folder; the draw indices still to compute."""
+    identity = spec.identity()
+    ident_file = out / IDENTITY_FILE
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a campaign folder")
+    if out.exists() and any(out.iterdir()):
+        if not resume:
+            raise UsageError(f"--out {out} already holds results; add --resume to finish that campaign, "
+                             "or choose another --out")
+        try:
+            stored = json.loads(ident_file.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UsageError(f"--out {out}: no readable {IDENTITY_FILE} ({exc}); not a campaign of acldt montecarlo") from exc
+        diff = sorted(k for k in identity if k != "runs" and stored.get(k) != identity[k])
+        if diff:
+            raise UsageError(f"--resume: {out} is a different campaign (differs in {', '.join(diff)}); "
+                             "use the same case, design, seed, vehicle, noise and dispersions")
+        for tmp in out.glob(".*.tmp"):
+            tmp.unlink()
+    elif not out.parent.is_dir():
+        raise UsageError(f"--out {out}: the folder {out.parent} does not exist")
+    out.mkdir(exist_ok=True)
+    ident_file.write_text(json.dumps(identity, indent=1), encoding="utf-8")
+    done = read_results(out).get("draw", [])
+    if len(done) != len(set(done)):
+        raise UsageError(f"--out {out}: some draws are stored twice; the folder was edited by hand")
+    have = set(done)
+    return [i for i in range(spec.runs) if i not in have]
+
+
+class Progress:
+    """A one-line progress bar on stderr: draws done, rate, time left."""
+
+    def __init__(self, total: int, already: int = 0, quiet: bool = False, stream=None) -> None:
+        self.total, self.done, self.quiet = total, already, quiet
+        self.stream = stream or sys.stderr
+        self.t0, self.start_done, self.last = time.perf_counter(), already, 0.0
+        self.tty = getattr(self.stream, "isatty", lambda: False)()
+
+    def update(self, n: int) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if self.quiet or (not self.tty and now - self.last < 5.0 and self.done < self.total):
+            return
+        self.last = now
+        rate = (self.done - self.start_done) / max(now - self.t0, 1e-9)
+        left = (self.total - self.done) / rate if rate > 0 else float("inf")
+        width = 30
+        fill = int(width * self.done / max(self.total, 1))
+        line = (f"montecarlo [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} draws, "
+                f"{rate:.1f} draws/s, {left:.0f} s left")
+        self.stream.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
+        if self.tty and self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _serial(spec: CampaignSpec, parts: list[list[int]]) -> Iterable[dict[str, list]]:
+    for part in parts:
+        yield evaluate_draws(spec, part)
+
+
+def _dask(spec: CampaignSpec, parts: list[list[int]], scheduler: str | None, workers: int) -> Iterable[dict[str, list]]:
+    from distributed import Client, LocalCluster, as_completed
+
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        cluster = None
+        try:
+            client = Client(scheduler, timeout="10s")
+        except OSError as exc:
+            raise UsageError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
+    try:
+        spec_f = client.scatter(spec, broadcast=True)
+        futures = [client.submit(evaluate_draws, spec_f, part, pure=False) for part in parts]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.cancel(futures)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_campaign(spec: CampaignSpec, out: Path | None, *, scheduler: str | None = None, workers: int = 2,
+                 chunk: int = 25, resume: bool = False, quiet: bool = False,
+                 on_part: Callable[[dict[str, list]], None] | None = None) -> dict[str, list]:
+    """Compute the campaign's missing draws in chunks of ``chunk`` and return every draw's columns.
+
+    With ``out``, each finished chunk is written at once (see the module doc); without, the results
+    are only returned.
+    """
+    todo = prepare_output(out, spec, resume) if out is not None else list(range(spec.runs))
+    parts = chunks(todo, chunk)
+    progress = Progress(spec.runs, spec.runs - len(todo), quiet)
+    if not parts:
+        stream: Iterable[dict[str, list]] = iter(())
+    else:
+        stream = _serial(spec, parts) if scheduler == SERIAL else _dask(spec, parts, scheduler, workers)
+    collected: dict[str, list] = {}
+    for cols in stream:
+        if out is not None:
+            _write_part(out, cols)
+        else:
+            for k, v in cols.items():
+                collected.setdefault(k, []).extend(v)
+        if on_part is not None:
+            on_part(cols)
+        progress.update(len(cols["draw"]))
+    return read_results(out) if out is not None else collected
