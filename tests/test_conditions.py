@@ -112,3 +112,17 @@ def test_unknown_condition_is_a_usage_error(capsys):
 def test_sil_refuses_an_off_nominal_condition(capsys):
     assert main(["sil", "--case", "1", "--condition", "high_aero"]) == 2
     assert "SIM_CTRL.CONDITION lists only NOMINAL" in capsys.readouterr().err
+
+
+def test_robustness_report_table_and_plot(tmp_path, capsys):
+    assert main(["report", "--robustness", "--cases", "1", "--out", str(tmp_path), "--quiet"]) == 0
+    md = (tmp_path / "robustness.md").read_text()
+    assert (tmp_path / "robustness.png").stat().st_size > 10_000
+    rows = json.loads((tmp_path / "robustness.json").read_text())["rows"]
+    assert [(r["point"], r["condition"]) for r in rows] == [(p, c) for p in ("initial", "final") for c in condition_names()]
+    for r in rows:
+        nominal = next(x for x in rows if x["point"] == r["point"] and x["condition"] == "nominal")
+        assert r["pct_max_alpha_eff_deg"] == pytest.approx(
+            100 * (r["max_alpha_eff_deg"] / nominal["max_alpha_eff_deg"] - 1))
+        assert r["d_pmr"] == pytest.approx(r["pmr"] - nominal["pmr"])
+    assert "| final | high_aero |" in md and "Max α_eff (deg)" in md

@@ -119,6 +119,10 @@ def _print_summary(out: dict, problem) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    if args.robustness:
+        from .robustness import cmd_robustness_report
+
+        return cmd_robustness_report(args)
     from ..optimize.report import build_report, run_cases
 
     out = common.output_folder(args.out, "the output folder")
@@ -203,6 +207,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--modern", choices=tuple(m for m in METHODS if m != "acldt"), default="sqp",
                    help="the modern method (default sqp)")
     r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
+    r.add_argument("--robustness", action="store_true", help="instead: each case's initial and final design under "
+                   "nominal and the four off-nominal conditions (robustness.md, robustness.png; docs/robustness.md)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     common.add_vehicle(r)
     r.set_defaults(func=cmd_report)
