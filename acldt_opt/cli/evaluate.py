@@ -38,7 +38,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = ev.config
     print(f"case {case.number} ({_ordinal_order(case)}, {case.load_relief} load relief, "
           f"Q = {case.q_psf:g} lb/ft^2), point: {point}")
-    print(f"vehicle: {ev.vehicle}; condition {ev.condition}; backend {cfg.backend}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}")
+    cond = "" if ev.condition == "nominal" else f"; off-nominal condition {ev.condition} (flight software nominal)"
+    print(f"vehicle: {ev.vehicle}{cond}; backend {cfg.backend}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}")
     print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
     print(margin_table(ev, case, published))
     pub = published.get("max_alpha_deg")

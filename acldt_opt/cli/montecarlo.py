@@ -48,8 +48,27 @@ def _print_summary(s: dict, spec: CampaignSpec, wall: float) -> None:
           f"{t['margins_ms']:.2f} ms, transient {t['transient_ms']:.2f} ms")
 
 
+def _benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
+    from ..robust.benchmark import measure
+
+    b = measure(spec, chunk=args.chunk)
+    if args.json:
+        print(json.dumps(b, indent=2))
+        return 0
+    t = b["ms_per_draw"]
+    print(f"{b['runs']} draws of case {spec.case}, chunks of {b['chunk']}; one draw: build {t['build_ms']:.1f} ms "
+          f"(plant + margin engine), margins {t['margins_ms']:.2f} ms, transient {t['transient_ms']:.2f} ms")
+    print(f"serial              {b['serial_draws_per_s']:7.1f} draws/s   1.00x (baseline)")
+    for w in (1, 2):
+        print(f"local cluster, {w} w  {b[f'local_{w}_draws_per_s']:7.1f} draws/s   {b[f'local_{w}_ratio']:.2f}x"
+              f"   (wall {b[f'local_{w}_wall_s']:.1f} s, first task back after {b[f'local_{w}_first_task_s']:.1f} s)")
+    return 0
+
+
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     spec = _spec(args)
+    if args.benchmark:
+        return _benchmark(spec, args)
     if args.draw is not None:
         cols = evaluate_draws(spec, [args.draw])
         row = {k: v[0] for k, v in cols.items()}
@@ -104,6 +123,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--dispersions", metavar="FILE.toml", help="dispersions file (default the package's)")
     m.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
+    m.add_argument("--benchmark", action="store_true", help="instead: draws/s serially and on a local cluster of "
+                   "1 and 2 workers (--runs draws each), ratios to serial")
     common.add_vehicle(m)
     common.add_json(m)
     m.set_defaults(func=cmd_montecarlo)

@@ -85,12 +85,17 @@ def _one(spec: CampaignSpec, nominal, index: int) -> dict:
 
 def evaluate_draws(spec: CampaignSpec, indices: Sequence[int]) -> dict[str, list]:
     """Result columns (:func:`result_columns`) of draws ``indices`` of campaign ``spec``."""
+    from threadpoolctl import threadpool_limits
+
     nominal = case_plant(get_case(spec.case), spec.vehicle)
     cols: dict[str, list] = {c: [] for c in result_columns(spec.case, nominal.n_modes)}
-    for i in indices:
-        row = _one(spec, nominal, int(i))
-        for c in cols:
-            cols[c].append(row[c])
+    # one BLAS thread: the matrices are small, and a threaded OpenBLAS makes the build ~15x slower on a
+    # busy machine (Dask workers already run with one; docs/robustness.md)
+    with threadpool_limits(limits=1, user_api="blas"):
+        for i in indices:
+            row = _one(spec, nominal, int(i))
+            for c in cols:
+                cols[c].append(row[c])
     return cols
 
 
