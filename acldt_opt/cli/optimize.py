@@ -45,7 +45,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     common.recording_target(args)  # check --rrd before the work
     logf = _open_log(args.log)
     try:
-        problem = make_problem(args.method, case, common.vehicle_of(args), cfg)
+        problem = make_problem(args.method, case, common.vehicle_of(args), cfg, condition=args.condition)
         x0 = None if point == "initial" else problem.x_of(design)
 
         def progress(line: str) -> None:
@@ -119,6 +119,10 @@ def _print_summary(out: dict, problem) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    if args.robustness:
+        from .robustness import cmd_robustness_report
+
+        return cmd_robustness_report(args)
     from ..optimize.report import build_report, run_cases
 
     out = common.output_folder(args.out, "the output folder")
@@ -178,6 +182,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_recording(o, "every iteration (Max alpha, margins, parameters, Bode and Nichols)")
     common.add_noise(o)
     common.add_vehicle(o)
+    common.add_condition(o)
     common.add_backend(o)
     o.set_defaults(func=cmd_optimize)
 
@@ -202,6 +207,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--modern", choices=tuple(m for m in METHODS if m != "acldt"), default="sqp",
                    help="the modern method (default sqp)")
     r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
+    r.add_argument("--robustness", action="store_true", help="instead: each case's initial and final design under "
+                   "nominal and the four off-nominal conditions (robustness.md, robustness.png; docs/robustness.md)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     common.add_vehicle(r)
     r.set_defaults(func=cmd_report)
