@@ -21,6 +21,7 @@ from plant_sim.vehicle import Vehicle
 
 from ..analysis.cases import Case, get_case
 from ..analysis.evaluator import InProcessEvaluator
+from ..analysis.robust_evaluator import RobustEvaluator
 from ..analysis.transient import TransientConfig
 from ..errors import UsageError
 from .problem import Problem, Result
@@ -81,13 +82,20 @@ def get_runner(name: str) -> Callable[..., Result]:
 
 
 def make_problem(method: str, case: Case | int, vehicle: Vehicle | None = None,
-                 cfg: TransientConfig = TransientConfig(), condition: str = "nominal") -> Problem:
+                 cfg: TransientConfig = TransientConfig(), condition: str = "nominal", *,
+                 robust: str | None = None) -> Problem:
     """The :class:`Problem` of ``case`` on the evaluator method ``method`` is meant to run on (the
-    loop flown under off-nominal ``condition``, spec §7)."""
+    loop flown under off-nominal ``condition``, spec §7). ``robust="worst"`` or ``"nominal"``: the
+    margins constrained at the nominal and all four off-nominal conditions at once, the cost the
+    worst-case or the nominal Max α_eff (:class:`~acldt_opt.analysis.robust_evaluator.RobustEvaluator`)."""
     spec = get_method(method)
     case = get_case(case) if isinstance(case, int) else case
+    if robust is not None:
+        if condition != "nominal":
+            raise UsageError("--robust covers every condition; do not give --condition with it")
+        return Problem(case, evaluator=RobustEvaluator(case, vehicle, cfg, cost=robust, refine=spec.margin_refine))
     return Problem(case, evaluator=InProcessEvaluator(case, vehicle, cfg, refine=spec.margin_refine,
-                                                          condition=condition))
+                                                      condition=condition))
 
 
 def _quiet(_: str) -> None:
