@@ -69,7 +69,9 @@ class InProcessEvaluator:
         self.cfg = cfg
         self.transient_model = transient_model
         self.pm = case_plant(case, self.vehicle)
-        self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine)
+        # the margins are those of the law cfg.backend runs (its quantised coefficients for fixed point)
+        self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine,
+                                             backend=cfg.backend, word_bits=cfg.word_bits)
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
         """The complete flight-software table of ``design`` (the case's design parameters)."""
@@ -131,6 +133,7 @@ class Evaluation:
             "vehicle": self.vehicle,
             "evaluator": self.evaluator,
             "backend": self.config.backend,
+            "word_bits": self.config.word_bits,
             "noise": self.config.noise,
             "quantise": self.config.quantise,
             "seed": self.config.seed,

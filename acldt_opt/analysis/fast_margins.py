@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
+from flight_sw.law import LawCoefficients
 from flight_sw.params import ParamTable
 from plant_sim.linear import Y_DELTA, Y_THETA, Y_V
 
@@ -56,6 +57,37 @@ def _law_point(wi, h_th, h_v, h_d, secs, c):
     return c[C_KF] * d * (h_th + theta_lr + c[C_KFB] * omega_hat)
 
 
+# coefficient vector of the z-domain law (LawZ): gains and 1/T
+Z_KF, Z_KFB, Z_KV, Z_KD, Z_CV, Z_CD, Z_INVT = range(7)
+
+
+@njit(cache=True)
+def _biquad_z(sos, s, zi):
+    return ((sos[s, 0, 0] + (sos[s, 0, 1] + sos[s, 0, 2] * zi) * zi)
+            / (1.0 + (sos[s, 0, 3] + sos[s, 0, 4] * zi) * zi))
+
+
+@njit(cache=True)
+def _law_point_z(zi, h_th, h_v, h_d, sos, cz):
+    """L = K_F·D·G at one point z (given z⁻¹) from z-domain biquads (law_z.combine_z). ``sos`` rows
+    (shape (n, 1, 5)): the bending sections, then the estimator low-pass, then the load-relief
+    low-pass. The accumulator with the complementary high-pass is (1 − LP(z))/(1 − z⁻¹), evaluated
+    as it stands (no cancellation: with quantised coefficients LP(1) ≠ 1)."""
+    nb = sos.shape[0] - 2
+    d = 1.0 + 0.0j
+    for s in range(nb):
+        d = d * _biquad_z(sos, s, zi)
+    diff = 1.0 - zi
+    den_est = 1.0 + (sos[nb, 0, 3] + sos[nb, 0, 4] * zi) * zi
+    lp_est = (sos[nb, 0, 0] + (sos[nb, 0, 1] + sos[nb, 0, 2] * zi) * zi) / den_est
+    hp_num = (1.0 - sos[nb, 0, 0]) + ((sos[nb, 0, 3] - sos[nb, 0, 1]) + (sos[nb, 0, 4] - sos[nb, 0, 2]) * zi) * zi
+    hp_acc = hp_num / (den_est * diff)
+    dv = diff * h_v
+    theta_lr = _biquad_z(sos, nb + 1, zi) * (cz[Z_KV] * dv + cz[Z_KD] * h_d)
+    omega_hat = lp_est * diff * cz[Z_INVT] * h_th + hp_acc * (cz[Z_CV] * dv + cz[Z_CD] * h_d)
+    return cz[Z_KF] * d * (h_th + theta_lr + cz[Z_KFB] * omega_hat)
+
+
 @njit(cache=True)
 def _law_loop(w, h_th, h_v, h_d, secs, c):
     out = np.empty(w.shape[0], dtype=np.complex128)
@@ -65,8 +97,17 @@ def _law_loop(w, h_th, h_v, h_d, secs, c):
 
 
 @njit(cache=True)
-def _loop_point(om, T, eig, cv, vg0, vg1, secs, c):
-    """L at one frequency (rad/s): the diagonalised plant (SampledPlant.responses) and the law."""
+def _law_loop_z(zi, h_th, h_v, h_d, sos, cz):
+    out = np.empty(zi.shape[0], dtype=np.complex128)
+    for i in range(zi.shape[0]):
+        out[i] = _law_point_z(zi[i], h_th[i], h_v[i], h_d[i], sos, cz)
+    return out
+
+
+@njit(cache=True)
+def _loop_point(om, T, eig, cv, vg0, vg1, secs, c, zlaw):
+    """L at one frequency (rad/s): the diagonalised plant (SampledPlant.responses) and the law
+    (the w-plane law of ``secs``/``c``; the z-domain law of ``secs``/``c`` when ``zlaw``)."""
     z = np.exp(1j * (T * om))
     zi = 1.0 / z
     a0 = 0.0j
@@ -77,14 +118,16 @@ def _loop_point(om, T, eig, cv, vg0, vg1, secs, c):
         a0 += cv[0, k] * g
         a1 += cv[1, k] * g
         a2 += cv[2, k] * g
+    if zlaw:
+        return _law_point_z(zi, a0, a1, a2, secs, c)
     return _law_point((1.0 - zi) / (1.0 + zi), a0, a1, a2, secs, c)
 
 
 @njit(cache=True)
-def _loop_at(omega, T, eig, cv, vg0, vg1, secs, c):
+def _loop_at(omega, T, eig, cv, vg0, vg1, secs, c, zlaw):
     out = np.empty(omega.shape[0], dtype=np.complex128)
     for i in range(omega.shape[0]):
-        out[i] = _loop_point(omega[i], T, eig, cv, vg0, vg1, secs, c)
+        out[i] = _loop_point(omega[i], T, eig, cv, vg0, vg1, secs, c, zlaw)
     return out
 
 
@@ -97,7 +140,7 @@ def _crossing_fn(L, phase):
 
 @njit(cache=True)
 def _refine_all(lo, hi, f_lo, f_hi, is_phase, peak_a, peak_b, has_peak, n_peak, max_iter,
-                T, eig, cv, vg0, vg1, secs, c, roots):
+                T, eig, cv, vg0, vg1, secs, c, zlaw, roots):
     """Illinois (bracketed regula falsi) per crossing into ``roots``; returns the GMB peak frequency
     from re-gridding [peak_a, peak_b] (or NaN without a peak)."""
     for r in range(lo.shape[0]):
@@ -112,7 +155,7 @@ def _refine_all(lo, hi, f_lo, f_hi, is_phase, peak_a, peak_b, has_peak, n_peak, 
             x = b - fb * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
             if not (x > a and x < b):
                 x = 0.5 * (a + b)
-            fx = _crossing_fn(_loop_point(x, T, eig, cv, vg0, vg1, secs, c), ph)
+            fx = _crossing_fn(_loop_point(x, T, eig, cv, vg0, vg1, secs, c, zlaw), ph)
             if fx == 0.0:
                 break
             if (fx > 0.0) == (fa > 0.0):  # root in [x, b]
@@ -140,7 +183,7 @@ def _refine_all(lo, hi, f_lo, f_hi, is_phase, peak_a, peak_b, has_peak, n_peak, 
         jbest = 1
         for j in range(1, n_peak + 1):
             wj = pa + (pb - pa) * (j / (n_peak + 1))
-            g = abs(_loop_point(wj, T, eig, cv, vg0, vg1, secs, c))
+            g = abs(_loop_point(wj, T, eig, cv, vg0, vg1, secs, c, zlaw))
             if g > best:
                 best = g
                 jbest = j
@@ -152,21 +195,16 @@ def _refine_all(lo, hi, f_lo, f_hi, is_phase, peak_a, peak_b, has_peak, n_peak, 
     return wpk
 
 
-class LawW:
-    """The law's w-plane blocks of one table, with everything that does not depend on ω precomputed;
-    :meth:`loop` evaluates L = K_F·D·G at any frequencies, :meth:`loop_on` on a prepared grid (same
-    formulae as ``frequency.combine``; compiled)."""
+class _CompiledLaw:
+    """What LawW and LawZ share: the plant's diagonal form and the compiled loop, refinement and grid
+    evaluation over the law's coefficient arrays ``secs`` (3-D) and ``c``."""
 
-    def __init__(self, sp: SampledPlant, table: ParamTable):
-        self.T = T = sp.T
-        sections = table.bending_sections()
-        self.secs = np.zeros((len(sections), 2, 3))
-        for i, (num, den) in enumerate(sections):
-            for j, poly in enumerate((num, den)):
-                poly = np.asarray(poly, dtype=float)
-                self.secs[i, j, 3 - len(poly):] = poly
-        self.c = np.array([table.k_f, table.kfb, table.kv_lr, table.kd_lr, table.c_v, table.c_d,
-                           2.0 * table.tau_est / T, 2.0 * table.tau_lr / T, table.tau_est / T, T])
+    zlaw = False
+    secs: np.ndarray
+    c: np.ndarray
+
+    def __init__(self, sp: SampledPlant):
+        self.T = sp.T
         self._eig = np.ascontiguousarray(sp._eig)
         self._cv = np.ascontiguousarray(sp._cv[[Y_THETA, Y_V, Y_DELTA]])
         self._vg0 = np.ascontiguousarray(sp._vg0)
@@ -174,7 +212,7 @@ class LawW:
 
     def loop(self, omega: np.ndarray) -> np.ndarray:
         return _loop_at(np.ascontiguousarray(omega, dtype=float), self.T, self._eig, self._cv, self._vg0,
-                        self._vg1, self.secs, self.c)
+                        self._vg1, self.secs, self.c, self.zlaw)
 
     def refine(self, lo, hi, is_phase, f_lo, f_hi, peak, n_peak: int = 8, max_iter: int = 100):
         """Compiled :func:`refine`: the same roots (to the tolerance) and peak."""
@@ -184,9 +222,49 @@ class LawW:
                           np.asarray(f_lo, dtype=float), np.asarray(f_hi, dtype=float),
                           np.asarray(is_phase, dtype=np.bool_), float(pa), float(pb), peak is not None,
                           n_peak, max_iter, self.T, self._eig, self._cv, self._vg0, self._vg1, self.secs,
-                          self.c, roots)
+                          self.c, self.zlaw, roots)
         return roots, (None if peak is None else float(wpk))
+
+
+class LawW(_CompiledLaw):
+    """The law's w-plane blocks of one table, with everything that does not depend on ω precomputed;
+    :meth:`loop` evaluates L = K_F·D·G at any frequencies, :meth:`loop_on` on a prepared grid (same
+    formulae as ``frequency.combine``; compiled)."""
+
+    def __init__(self, sp: SampledPlant, table: ParamTable):
+        super().__init__(sp)
+        T = sp.T
+        sections = table.bending_sections()
+        self.secs = np.zeros((len(sections), 2, 3))
+        for i, (num, den) in enumerate(sections):
+            for j, poly in enumerate((num, den)):
+                poly = np.asarray(poly, dtype=float)
+                self.secs[i, j, 3 - len(poly):] = poly
+        self.c = np.array([table.k_f, table.kfb, table.kv_lr, table.kd_lr, table.c_v, table.c_d,
+                           2.0 * table.tau_est / T, 2.0 * table.tau_lr / T, table.tau_est / T, T])
 
     def loop_on(self, w: np.ndarray, h: np.ndarray) -> np.ndarray:
         """L on a grid given its w-plane points ``w`` and the plant responses ``h`` (rows θ, v, δ)."""
         return _law_loop(w, h[0], h[1], h[2], self.secs, self.c)
+
+
+class LawZ(_CompiledLaw):
+    """The law of one set of difference-equation coefficients (a :class:`flight_sw.law.LawCoefficients`
+    of batch 1: the float design, or a backend's quantised one), evaluated from its z-domain biquads
+    (the formulae of :func:`acldt_opt.analysis.law_z.combine_z`; compiled)."""
+
+    zlaw = True
+
+    def __init__(self, sp: SampledPlant, coeffs: LawCoefficients):
+        super().__init__(sp)
+        if coeffs.batch != 1:
+            raise ValueError(f"LawZ takes the coefficients of one table, got a batch of {coeffs.batch}")
+        rows = np.concatenate([coeffs.bend_sos[0], coeffs.est_sos[0], coeffs.lr_sos[0]])
+        self.secs = np.ascontiguousarray(rows[:, None, :], dtype=float)
+        self.c = np.array([coeffs.k_f[0], coeffs.kfb[0], coeffs.kv_lr[0], coeffs.kd_lr[0], coeffs.c_v[0],
+                           coeffs.c_d[0], 1.0 / coeffs.T])
+
+    def loop_on(self, w: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """L on a grid given its w-plane points ``w`` (z⁻¹ = (1 − w)/(1 + w)) and the plant rows ``h``."""
+        zi = np.ascontiguousarray((1.0 - w) / (1.0 + w))
+        return _law_loop_z(zi, h[0], h[1], h[2], self.secs, self.c)

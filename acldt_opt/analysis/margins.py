@@ -32,14 +32,17 @@ from typing import Any
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
+from flight_sw.backends import DEFAULT_BACKEND, check_backend
+from flight_sw.law import LawCoefficients
 from flight_sw.params import ParamTable
 from plant_sim.linear import Y_DELTA, Y_THETA, Y_V
 from plant_sim.schema import DataError, build, pair, table, tables
 from plant_sim.vehicle import PlantModel
 
 from .cases import CASE_NUMBERS, MARGINS, Case, Constraints
-from .fast_margins import LawW
+from .fast_margins import LawW, LawZ
 from .frequency import SampledPlant, combine, loop_response, sample_plant, unit_circle
+from .law_z import combine_z, law_coefficients
 
 
 _BAND = (0.0, 1.0e4, "rad/s")
@@ -139,10 +142,16 @@ def frequency_grid(pm: PlantModel, lo: float, hi: float, n_log: int = 1500, n_mo
 class MarginEngine:
     """Margins of flight-software tables on one sampled plant (the plant is discretised once)."""
 
-    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch"):
+    def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch",
+                 *, backend: str = DEFAULT_BACKEND, word_bits: int | None = None):
         if refine not in ("batch", "scalar"):
             raise ValueError(f"refine must be 'batch' or 'scalar', got {refine!r}")
         self.refine = refine  # "batch": acldt_opt.analysis.fast_margins; "scalar": brentq per crossing (reference)
+        # the law analysed: float64 from the table's w-plane forms (frequency.combine); any other
+        # backend (or a word length) from the z-domain biquads it runs (law_z.combine_z)
+        self.backend = check_backend(backend)
+        self.word_bits = word_bits
+        self.z_domain = backend != DEFAULT_BACKEND or word_bits is not None
         self.pm = pm
         self.bands = bands
         self.sp = sp or sample_plant(pm)
@@ -157,11 +166,25 @@ class MarginEngine:
         self._fast_grid = ((1.0 - zi) / (1.0 + zi),
                            np.ascontiguousarray(np.stack([self._h[Y_THETA], self._h[Y_V], self._h[Y_DELTA]])))
 
+    def coefficients(self, table: ParamTable) -> LawCoefficients:
+        """The difference-equation coefficients the engine's backend runs for ``table`` (as floats)."""
+        return law_coefficients(table, self.T, self.backend, self.word_bits)
+
     def loop(self, table: ParamTable, omega: np.ndarray | None = None) -> np.ndarray:
         """L on ``omega`` (default: the engine's grid, with the cached plant responses)."""
+        if self.z_domain:
+            c = self.coefficients(table)
+            if omega is None:
+                return combine_z(self._h, c, self._z).loop
+            z = unit_circle(omega, self.T)
+            return combine_z(self.sp.responses(z)[:3], c, z).loop
         if omega is None:
             return combine(self._h, table, self.T, self._z).loop
         return loop_response(self.sp, table, unit_circle(omega, self.T)).loop
+
+    def compiled_law(self, table: ParamTable) -> LawW | LawZ:
+        """The compiled evaluator of ``table``'s loop for the batched refinement."""
+        return LawZ(self.sp, self.coefficients(table)) if self.z_domain else LawW(self.sp, table)
 
     def _l1(self, table: ParamTable, w: float) -> complex:
         return complex(self.loop(table, np.array([w]))[0])
@@ -175,7 +198,7 @@ class MarginEngine:
         """The margins with every crossing and the GMB peak refined together in one compiled call
         (:mod:`acldt_opt.analysis.fast_margins`); the same :class:`Margins` as :meth:`margins_scalar`."""
         om = self.omega
-        law_w = LawW(self.sp, table)
+        law_w = self.compiled_law(table)
         grid = self._fast_grid
         L = law_w.loop_on(*grid)
         gain = 20.0 * np.log10(np.abs(L))

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
-from flight_sw.params import ParamTable
+from flight_sw.params import ParamError, ParamTable
 from plant_sim.eom import N_MODES
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.plant import PlantCycle
@@ -44,9 +44,17 @@ class TransientConfig:
     divergence_alpha_rad: float = 1.0  # |α| above this ends the run as diverged (Max α = inf)
     wire: bool = False  # apply the bus's binary32 parameters and wire LSBs (see the module doc)
     backend: str = DEFAULT_BACKEND  # the control law's numeric backend (flight_sw.backends)
+    word_bits: int | None = None  # a fixed-point backend's word length (None: the backend's default)
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
+        if self.word_bits is not None and not hasattr(get_backend(self.backend), "formats"):
+            raise ParamError(f"a word length applies to a fixed-point backend only, not {self.backend!r}")
+
+    def design(self, tables: Sequence[ParamTable], T: float):
+        """The backend's coefficients of ``tables`` (at ``word_bits`` for a fixed-point backend)."""
+        kwargs = {} if self.word_bits is None else {"word_bits": self.word_bits}
+        return get_backend(self.backend).design(tables, T, **kwargs)
 
 
 @dataclass
@@ -106,7 +114,7 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     law = get_backend(cfg.backend)
     timing = pm.vehicle.timing
     T = timing.sample_period_s
-    coeffs = law.design(tables, T)
+    coeffs = cfg.design(tables, T)
     B = coeffs.batch
     plant = PlantCycle(pm, cfg.wind)
     imu = ImuSampler(pm, SensorConfig(quantise=cfg.quantise, noise=cfg.noise, seed=cfg.seed))
