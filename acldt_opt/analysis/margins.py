@@ -143,15 +143,19 @@ class MarginEngine:
     """Margins of flight-software tables on one sampled plant (the plant is discretised once)."""
 
     def __init__(self, pm: PlantModel, bands: Bands, sp: SampledPlant | None = None, refine: str = "batch",
-                 *, backend: str = DEFAULT_BACKEND, word_bits: int | None = None):
+                 *, backend: str = DEFAULT_BACKEND, word_bits: int | None = None, z_domain: bool | None = None):
         if refine not in ("batch", "scalar"):
             raise ValueError(f"refine must be 'batch' or 'scalar', got {refine!r}")
         self.refine = refine  # "batch": acldt_opt.analysis.fast_margins; "scalar": brentq per crossing (reference)
         # the law analysed: float64 from the table's w-plane forms (frequency.combine); any other
-        # backend (or a word length) from the z-domain biquads it runs (law_z.combine_z)
+        # backend (or a word length) from the z-domain biquads it runs (law_z.combine_z);
+        # z_domain=True takes the z-domain path for float64 too (the cross-check of the two)
         self.backend = check_backend(backend)
         self.word_bits = word_bits
-        self.z_domain = backend != DEFAULT_BACKEND or word_bits is not None
+        needs_z = backend != DEFAULT_BACKEND or word_bits is not None
+        if z_domain is False and needs_z:
+            raise ValueError(f"backend {backend!r} (word length {word_bits}) is analysed in the z-domain only")
+        self.z_domain = needs_z if z_domain is None else z_domain
         self.pm = pm
         self.bands = bands
         self.sp = sp or sample_plant(pm)
