@@ -195,7 +195,7 @@ def test_fixed_law_matches_the_golden_delta_c_bit_for_bit(n, point):
     t = np.arange(len(raw)) * T
     f = qz.replay(table, T, inputs).delta_c[:, 0]
     assert np.max(np.abs(r.delta_c)) <= table.bucket_limit + CMD_LSB  # clamped inputs: bounded, no wrap
-    ok = t < 5.0  # before the out-of-range inputs
+    ok = t < 1.0  # before the 11° step (whose Δθ/T clamps the rate signal: the laws part there)
     assert np.max(np.abs(f[ok] - r.delta_c[ok, 0])) <= CANNED_LSB_BOUND * CMD_LSB
 
 
