@@ -82,7 +82,9 @@ class InProcessEvaluator:
         self.condition = condition if plant is None else getattr(plant.condition, "name", "custom")
         #: Max α_eff / Max α (spec §4)
         self.load_factor = load_factor(self.pm, self.nominal_pm)
-        self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine)
+        # the margins are those of the law cfg.backend runs (its quantised coefficients for fixed point)
+        self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine,
+                                             backend=cfg.backend, word_bits=cfg.word_bits)
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
         """The complete flight-software table of ``design`` (the case's design parameters), with the
@@ -153,6 +155,7 @@ class Evaluation:
             "vehicle": self.vehicle,
             "evaluator": self.evaluator,
             "backend": self.config.backend,
+            "word_bits": self.config.word_bits,
             "noise": self.config.noise,
             "quantise": self.config.quantise,
             "seed": self.config.seed,
