@@ -6,7 +6,9 @@
 #      the User-Mode Linux guest), bit-exact against the in-process evaluator, with a candump log and
 #      a Rerun recording of every frame (open it with `rerun out/sil_case4_final.rrd`);
 #   3. both optimisers (the study's ACLDT and the modern SQP) on all six cases: out/report/report.md,
-#      report.png and results.json.
+#      report.png, caseN.png and results.json;
+#   4. the off-nominal tables (spec §7): every case's designs under the four off-nominal conditions,
+#      out/robustness/robustness.md and .png.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$here/tools/setup.sh"
@@ -16,10 +18,12 @@ echo "== 1. published designs on the calibrated vehicle"
 .venv/bin/acldt evaluate-all
 echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log, Rerun recording in out/sil_case4_final.rrd"
 .venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log --rrd out/sil_case4_final.rrd
-echo "== 3. optimisers on the six cases (a few minutes)"
+echo "== 3. optimisers on the six cases (about half a minute)"
 rc=0
 .venv/bin/acldt report --cases --out out/report || rc=$?
 if [ "$rc" -ne 0 ]; then
   echo "main: the report was written, but not every final design met its constraints (exit $rc): see out/report/report.md" >&2
 fi
+echo "== 4. off-nominal tables of the six cases"
+.venv/bin/acldt report --robustness --out out/robustness
 exit "$rc"
