@@ -7,11 +7,14 @@ from dataclasses import dataclass
 
 from bus_defs import node_runtime
 
-from .backends import DEFAULT_BACKEND, backend_names, check_backend
+from .backends import backend_names, check_backend
 from .rate_group import RateGroupConfig
 from .upload import key_from_env
 
-__all__ = ["FswConfig", "config_from_args", "parser"]
+__all__ = ["FSW_BACKEND", "FswConfig", "config_from_args", "parser"]
+
+#: the law the flight-software process runs unless told otherwise: the fixed-point one it would fly
+FSW_BACKEND = "fixed"
 
 
 @dataclass(frozen=True)
@@ -22,7 +25,9 @@ class FswConfig:
         :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
     :ivar heartbeat_s: STATUS/FAULTS period when not running.
     :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; empty: from the environment).
-    :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`).
+    :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`), ``fixed`` by default.
+    :ivar debug_delay_cycle, debug_delay_ms: debug only, from the command line (never from the bus):
+        cycle k's step takes ``debug_delay_ms`` longer (a busy wait), to test overrun detection.
     """
 
     period_s: float = 0.01
@@ -31,10 +36,16 @@ class FswConfig:
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
     key: bytes = b""
-    backend: str = DEFAULT_BACKEND
+    backend: str = FSW_BACKEND
+    debug_delay_cycle: int | None = None
+    debug_delay_ms: float = 15.0
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
+        if self.debug_delay_cycle is not None and self.debug_delay_cycle < 0:
+            raise ValueError(f"--debug-delay-cycle must be a cycle number >= 0, not {self.debug_delay_cycle}")
+        if not 0.0 <= self.debug_delay_ms <= 1000.0:
+            raise ValueError(f"--debug-delay-ms must be within 0..1000 ms, not {self.debug_delay_ms:g}")
         self.rate_group()  # checks the period and the hold cycles
 
     def rate_group(self) -> RateGroupConfig:
@@ -53,12 +64,17 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                    help="lockstep: seconds without a sensor set that count as one missed cycle (default 0.5)")
     p.add_argument("--hold-cycles", type=int, default=5, metavar="N",
                    help="missed cycles with the last command held before FAULT (default 5)")
-    p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
-                   help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
+    p.add_argument("--backend", choices=backend_names(), default=FSW_BACKEND,
+                   help=f"numeric backend of the control law (default {FSW_BACKEND})")
+    p.add_argument("--debug-delay-cycle", type=int, metavar="K",
+                   help="debug: make cycle K's law step take --debug-delay-ms longer (busy wait; default off)")
+    p.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS",
+                   help="debug: the injected delay (default 15 ms)")
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> FswConfig:
     """The settings of parsed arguments (``ValueError`` on bad ones); the key from the environment."""
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
-                     hold_cycles=args.hold_cycles, key=key_from_env(), backend=args.backend)
+                     hold_cycles=args.hold_cycles, key=key_from_env(), backend=args.backend,
+                     debug_delay_cycle=args.debug_delay_cycle, debug_delay_ms=args.debug_delay_ms)

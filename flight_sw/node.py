@@ -5,7 +5,7 @@ Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watch
 :func:`~flight_sw.backends.get_backend`; their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
-Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..4 (k) → [STATUS_FSW,
+Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..5 (k) → [STATUS_FSW,
 FAULTS_FSW when k mod 10 = 0] → ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
 the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
 """
@@ -28,6 +28,7 @@ from .backends import get_backend
 from .config import FswConfig, config_from_args, parser
 from .param_store import REASONS, ParamStore
 from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
+from .telemetry import SaturationMonitor
 from .upload import key_from_env
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
@@ -58,6 +59,7 @@ class FswNode:
         self.params = ParamStore(self.cfg.key or key_from_env(), lambda t: self.law.design(t, self.cfg.period_s))
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
+        self.saturation = SaturationMonitor()
         self._first_sensor_stamp: float | None = None
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
@@ -67,6 +69,7 @@ class FswNode:
     active_txn = property(lambda self: self.params.active_txn, doc="transaction of the active table")
 
     timing = property(lambda self: self.rate_group.timing, doc="timing statistics of the current run")
+    law_state = property(lambda self: self._law_state, doc="the law's state of the current run (None before START)")
 
     @property
     def faults(self) -> dbc.FaultCounters:
@@ -118,6 +121,7 @@ class FswNode:
         elif cmd == _CMD["START"]:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
                 self._law_state = self.law.initial_state(self.params.coeffs)
+                self.saturation.reset()
                 self.sensors = dbc.CycleAssembler("SENSORS")
         elif cmd == _CMD["STOP"]:
             self._stop_run()
@@ -146,6 +150,8 @@ class FswNode:
         inputs = self.law.LawInputs(np.array([float(cs.values["THETA_M"])]), np.array([float(cs.values["DV_N"])]),
                                     np.array([float(cs.values["DELTA_M"])]))
         self._law_state, out = self.law.step(self._law_state, inputs, self.params.coeffs)
+        if k == self.cfg.debug_delay_cycle:
+            _busy_wait(self.cfg.debug_delay_ms / 1000.0)  # debug: an injected long cycle
         t1 = self.clock()
         stamp = self._first_sensor_stamp
         latency_s = time.time() - stamp if stamp else None
@@ -160,6 +166,8 @@ class FswNode:
                                     "BEND_OUT": float(out.filter_out[0])})
         self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, 65535),
                                     "MAX_EXEC_TIME": rep.max_exec_us})
+        sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
+        self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
         if rep.heartbeat:
             self._heartbeat(t1)
         self._send_act_cmd(cmd)
@@ -189,6 +197,13 @@ class FswNode:
         self._ack(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc)
         if res.reason == "OK":
             self._heartbeat(self.clock())  # echo the new CRC at once
+
+
+def _busy_wait(seconds: float) -> None:
+    """Spend ``seconds`` of wall time on the CPU, as a long law step would (not a sleep)."""
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> int:

@@ -61,6 +61,9 @@ PHYSICAL_RANGES = [
     PhysicalRange("FSW_TLM_4", "JITTER", -10_000, 10_000, "± one period"),
     PhysicalRange("FSW_TLM_4", "OVERRUNS", 0, 6_000, "every cycle of a minute slipping"),
     PhysicalRange("FSW_TLM_4", "MAX_EXEC_TIME", 0, 20_000, "up to two periods"),
+    PhysicalRange("FSW_TLM_5", "SAT_TOTAL", 0, 65_535, "saturating counter: every value is reachable"),
+    PhysicalRange("FSW_TLM_5", "SAT_MASK", 0, 2 ** 14 - 1, "one bit per SATURATION_SIGNALS entry"),
+    PhysicalRange("FSW_TLM_5", "SAT_CYCLE", 0, 255, "saturating counter of the cycle's clamps"),
     PhysicalRange("SIM_MAX_ALPHA", "MAX_ALPHA", 0.0, 0.35, "Max |α| of a run within the α envelope"),
     PhysicalRange("TRUTH_1", "SIM_TIME", 0.0, 3_600.0, "an hour of real time (≥ 60 s required)"),
     PhysicalRange("TRUTH_2", "ALPHA", -0.35, 0.35, "α envelope, 20° (spec ±0.35 rad)"),
@@ -218,7 +221,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
 
 def test_cycle_sets_group_the_multi_frame_10ms_data() -> None:
     assert set(dbc.cycle_set_frames("SENSORS")) == {"SENSORS_IMU", "SENSORS_NOZ"}
-    assert dbc.cycle_set_frames("FSW_TLM") == tuple(f"FSW_TLM_{i}" for i in range(1, 5))
+    assert dbc.cycle_set_frames("FSW_TLM") == tuple(f"FSW_TLM_{i}" for i in range(1, 6))
     assert dbc.cycle_set_frames("TRUTH") == tuple(f"TRUTH_{i}" for i in range(1, 10))
     for name in dbc.cycle_set_frames("SENSORS"):
         assert "CYCLE" in [s.name for s in dbc.message(name).signals], "sensor frames carry the full cycle"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 
@@ -22,6 +23,7 @@ from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw import law
 from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
+from flight_sw.law_fixed import SATURATION_SIGNALS
 from flight_sw.params import PARAMS
 from flight_sw.upload import BENCH_KEY, commit_mac
 from plant_sim.imu import ImuSampler, SensorConfig
@@ -120,19 +122,20 @@ def test_wire_value_is_what_encode_then_decode_gives() -> None:
 # ------------------------------------------------------------------ the whole loop over virtual
 
 
-def _bench(buses, pm, **plant_kw):
+def _bench(buses, pm, backend: str = "fixed", **plant_kw):
     stop = threading.Event()
     plant = PlantNode(buses(), pm, **plant_kw)
-    fsw = FswNode(buses(), FswConfig(key=BENCH_KEY, period_s=pm.vehicle.timing.sample_period_s))
+    fsw = FswNode(buses(), FswConfig(key=BENCH_KEY, period_s=pm.vehicle.timing.sample_period_s, backend=backend))
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
     for t in threads:
         t.start()
     return stop, threads, plant, fsw
 
 
-def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses) -> None:
+@pytest.mark.parametrize("backend", ["fixed", "float64"])
+def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, backend: str) -> None:
     case, pm, table = _case(4, "final")
-    stop, threads, plant, fsw = _bench(buses, pm)
+    stop, threads, plant, fsw = _bench(buses, pm, backend)
     try:
         tuner = TunerClient(buses(), key=BENCH_KEY)
         tuner.wait_nodes(10)
@@ -143,10 +146,14 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses) 
         stop.set()
         for t in threads:
             t.join(5)
-    ref = simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0]
+    ref = simulate(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0]
     assert result.valid and result.cycles == 500
     assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
-    for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "TRUTH_1", "TRUTH_9", "FSW_TLM_4"):
+    if backend == "fixed":  # the fixed law differs from the float64 one: the comparison is not vacuous
+        other = simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0]
+        assert float.hex(float(other)) != float.hex(float(ref))
+    assert result.saturation["total"] == 0  # the published design never clamps a Q format
+    for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "TRUTH_1", "TRUTH_9", "FSW_TLM_4", "FSW_TLM_5"):
         assert result.frame_counts[name] == 500
     assert result.e2e_errors == {}
     assert fsw.mode == STANDBY  # back after SIM_RESULT
@@ -190,9 +197,9 @@ def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
 class Upload:
     """A flight-software node driven frame by frame, with a tuner-side bus to read its answers."""
 
-    def __init__(self, buses, clock=None) -> None:
+    def __init__(self, buses, clock=None, backend: str = "fixed", **cfg) -> None:
         self.clock = clock or FakeClock()
-        self.node = FswNode(buses(), FswConfig(key=BENCH_KEY), clock=self.clock)
+        self.node = FswNode(buses(), FswConfig(key=BENCH_KEY, backend=backend, **cfg), clock=self.clock)
         self.bus = buses()  # the node's frames arrive here; frames sent here reach the node
         self.node_in = self.node.bus
         self.tx = dbc.Encoder()
@@ -281,9 +288,9 @@ def test_set_and_commit_while_running_are_nacked(buses) -> None:
 # ------------------------------------------------------------------ flight software: bad frames, watchdog
 
 
-def _running_fsw(buses):
+def _running_fsw(buses, backend: str = "fixed"):
     _, _, table = _case()
-    up = Upload(buses)
+    up = Upload(buses, backend=backend)
     up.upload(table)
     up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     return up
@@ -308,7 +315,43 @@ def test_a_cycle_runs_on_a_complete_sensor_set_and_ends_with_act_cmd(buses) -> N
     out = _send_raw(up, [noz])
     names = [r.name for r in out]
     assert names[-1] == "ACT_CMD" and out[-1].values["CYCLE_ECHO"] == 0
-    assert names[:4] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4"]
+    assert names[:5] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5"]
+
+
+@pytest.mark.parametrize("backend", ["fixed", "float64"])
+def test_fsw_tlm_5_carries_the_fixed_laws_saturation_counters_and_float64_sends_zeros(buses, backend: str) -> None:
+    up = _running_fsw(buses, backend)
+    k, tlm = 0, []
+    for k in range(3):  # far outside the Q formats of the load-relief input and the rate estimate
+        msgs = [up.tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.9, "DV_N": 15.0}),
+                up.tx.message("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": 0.12})]
+        tlm += [r.values for r in _send_raw(up, msgs) if r.name == "FSW_TLM_5"]
+    assert len(tlm) == 3 and all(t["CYCLE_TAG"] == i for i, t in enumerate(tlm))
+    if backend == "float64":
+        assert all(t["SAT_TOTAL"] == t["SAT_FIRST"] == t["SAT_MASK"] == t["SAT_CYCLE"] == 0 for t in tlm)
+        return
+    counts = [int(c) for c in up.node.law_state.saturations[0]]  # the law's own counters
+    assert tlm[-1]["SAT_TOTAL"] == sum(counts) > 0
+    assert tlm[-1]["SAT_MASK"] == sum(1 << i for i, c in enumerate(counts) if c)
+    first = dbc.enum_label("FSW_TLM_5", "SAT_FIRST", int(tlm[0]["SAT_FIRST"]))
+    assert first == SATURATION_SIGNALS[next(i for i, c in enumerate(counts) if c)].upper()
+    assert tlm[0]["SAT_CYCLE"] == tlm[0]["SAT_TOTAL"] and tlm[1]["SAT_CYCLE"] == tlm[1]["SAT_TOTAL"] - tlm[0]["SAT_TOTAL"]
+
+
+def test_the_debug_delay_makes_its_cycle_an_overrun_in_real_time(buses) -> None:
+    _, _, table = _case()
+    up = Upload(buses, clock=time.monotonic, debug_delay_cycle=1, debug_delay_ms=15.0)
+    up.upload(table)
+    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 1, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    tlm1, tlm4 = {}, {}
+    for k in range(3):
+        for r in _send_raw(up, _sensors(up, k)):
+            if r.name == "FSW_TLM_1":
+                tlm1[k] = r.values
+            elif r.name == "FSW_TLM_4":
+                tlm4[k] = r.values
+    assert tlm1[1]["EXEC_TIME"] >= 15_000 > tlm1[0]["EXEC_TIME"]
+    assert tlm4[1]["OVERRUNS"] >= 1 and tlm4[1]["MAX_EXEC_TIME"] >= 15_000
 
 
 def test_bad_frames_are_counted_and_ignored(buses) -> None:
