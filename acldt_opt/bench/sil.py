@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
+from flight_sw.config import FSW_BACKEND
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 
 from ..analysis.cases import get_case
@@ -25,7 +26,7 @@ from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.transient import TransientConfig
 from ..errors import BenchError
 from .launcher import processes, settle_capture
-from .tuner import SilResult, TunerClient
+from .tuner import SilResult, TunerClient, merge_runs
 
 Progress = Callable[[str], None]
 
@@ -41,10 +42,12 @@ class SilRun:
     mode: str = "lockstep"
     noise: bool = True
     seed: int = 1
-    backend: str = "float64"
+    backend: str = FSW_BACKEND  # the law of the FSW process and of the in-process comparison
     vehicle_path: str | None = None
     candump: Path | None = None
     compare: bool = True  # lockstep: also run the in-process wire evaluator
+    repeat: int = 1  # back-to-back runs of the same processes and table, collected as one (merge_runs)
+    fsw_debug: tuple[str, ...] = ()  # debug arguments of the FSW process (e.g. --debug-delay-cycle K)
     node_output: bool = True  # let the nodes' own log lines through to the terminal
     lockstep_timeout: float = 5.0
     progress_timeout: float = 20.0
@@ -79,7 +82,7 @@ def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
-                  lockstep_timeout: float = 5.0, backend: str = "float64",
+                  lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
                   stdout: Any = None) -> list[tuple[str, list[str], Any]]:
     """The (name, argv, stdout) of the plant and flight-software processes of a bench."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
@@ -89,13 +92,28 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
     if vehicle_path:
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
-           "--backend", backend]
+           "--backend", backend, *fsw_debug]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]
 
 
 def candump_command(channel: str, log_file: Any) -> tuple[str, list[str], Any]:
     # line-buffered, so the capture on disk follows the bus and can be drained before the stop
     return ("candump", ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), channel], log_file)
+
+
+def repeated_runs(client: TunerClient, run: SilRun, crc: int, say: Progress) -> SilResult:
+    """``run.repeat`` back-to-back transients (RESET, START ... SIM_RESULT, STOP), merged."""
+    results = []
+    for i in range(run.repeat):
+        say(f"resetting the plant to case {run.case} ({run.point})")
+        client.reset(case=run.case, point=run.point, mode=run.mode, noise=run.noise, seed=run.seed)
+        say(f"running the 5 s transient ({run.mode})" + (f", run {i + 1} of {run.repeat}" if run.repeat > 1 else ""))
+        results.append(client.run(mode=run.mode, table_crc=crc, progress_timeout=run.progress_timeout,
+                                  progress=say))
+        client.sim_ctrl("STOP", mode=run.mode)
+        if not results[-1].valid:
+            break
+    return merge_runs(results)
 
 
 def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, float | None]:
@@ -109,7 +127,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     ev = InProcessEvaluator(case, vehicle, cfg)
     table = ev.table(run.design)
     commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,
-                             lockstep_timeout=run.lockstep_timeout, backend=run.backend,
+                             lockstep_timeout=run.lockstep_timeout, backend=run.backend, fsw_debug=run.fsw_debug,
                              stdout=None if run.node_output else subprocess.DEVNULL)
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
@@ -124,12 +142,8 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
-                say(f"table 0x{crc:08X} active; resetting the plant to case {case.number} ({run.point})")
-                client.reset(case=case.number, point=run.point, mode=run.mode, noise=run.noise, seed=run.seed)
-                say(f"running the 5 s transient ({run.mode})")
-                result = client.run(mode=run.mode, table_crc=crc, progress_timeout=run.progress_timeout,
-                                    progress=say)
-                client.sim_ctrl("STOP", mode=run.mode)
+                say(f"table 0x{crc:08X} active")
+                result = repeated_runs(client, run, crc, say)
                 if run.candump:
                     settle_capture(Path(run.candump))
         finally:

@@ -7,6 +7,8 @@ unit tests over the ``virtual`` interface with the two nodes in threads.
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -24,7 +26,7 @@ from flight_sw.upload import commit_mac, key_from_env
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
 
-__all__ = ["SilError", "SilResult", "TunerClient"]
+__all__ = ["SilError", "SilResult", "TunerClient", "merge_runs", "timing_of"]
 
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
 _MODES: Final = {"lockstep": dbc.enum_value("SIM_CTRL", "SIM_MODE", "LOCKSTEP"),
@@ -58,6 +60,11 @@ class SilResult:
     timing: dict[str, dict[str, float]] | None = None
     fsw_mode: str = "?"
     wall_s: float = 0.0
+    #: the run's FSW_TLM samples (exec, latency in µs; jitter in µs, the first cycle left out)
+    samples: dict[str, list[float]] = field(default_factory=dict, repr=False)
+    overruns: dict[str, int] = field(default_factory=dict)  # {"fsw": FSW_TLM_4, "plant": STATUS_PLANT}
+    saturation: dict[str, Any] = field(default_factory=dict)  # the last FSW_TLM_5 of the run
+    runs: list[dict[str, Any]] = field(default_factory=list)  # merge_runs: each run's summary
 
     @property
     def max_alpha_deg(self) -> float | None:
@@ -70,14 +77,53 @@ class SilResult:
                 "max_alpha_rad": self.max_alpha_rad, "cycles": self.cycles,
                 "table_crc": f"0x{self.table_crc:08X}", "fsw_mode": self.fsw_mode,
                 "frame_counts": self.frame_counts, "e2e_errors": self.e2e_errors,
-                "node_faults": self.node_faults, "timing": self.timing, "wall_s": self.wall_s}
+                "node_faults": self.node_faults, "timing": self.timing, "saturation": self.saturation,
+                "wall_s": self.wall_s, **({"runs": self.runs} if self.runs else {})}
+
+    def max_alpha_deg_hex(self) -> str | None:
+        return None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg)
+
+    def summary(self) -> dict[str, Any]:
+        """The run in one line of JSON (for a merged result's ``runs``)."""
+        return {"valid": self.valid, "reason": self.reason, "cycles": self.cycles,
+                "max_alpha_deg_hex": None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg),
+                "overruns": self.overruns, "saturation": self.saturation}
+
+
+def timing_of(samples: dict[str, list[float]], overruns: dict[str, int]) -> dict[str, Any]:
+    """The real-time statistics of FSW_TLM samples (µs): cycle time, latency, period and |jitter|."""
+    return {"exec_time_us": _stats(samples["exec"]), "latency_us": _stats(samples["latency"]),
+            "period_us": _stats([1e4 + j for j in samples["jitter"]]),
+            "abs_jitter_us": _stats([abs(j) for j in samples["jitter"]]), "overruns": dict(overruns)}
+
+
+def merge_runs(results: Sequence[SilResult]) -> SilResult:
+    """Back-to-back runs as one: valid if all are, cycles and overruns summed, Max α the largest,
+    timing over every run's samples, the last run's counters and faults; ``runs`` lists each."""
+    if len(results) == 1:
+        return results[0]
+    last = results[-1]
+    alphas = [r.max_alpha_rad for r in results if r.max_alpha_rad is not None]
+    samples = {k: [x for r in results for x in r.samples.get(k, [])] for k in ("exec", "latency", "jitter")}
+    overruns = {k: sum(r.overruns.get(k, 0) for r in results) for k in ("fsw", "plant")}
+    bad = next((r for r in results if not r.valid), None)
+    frame_counts: Counter[str] = Counter()
+    for r in results:
+        frame_counts.update(r.frame_counts)
+    return dataclasses.replace(
+        last, valid=bad is None, reason=last.reason if bad is None else bad.reason,
+        max_alpha_rad=max(alphas) if alphas else None, cycles=sum(r.cycles for r in results),
+        frame_counts=dict(sorted(frame_counts.items())), wall_s=sum(r.wall_s for r in results),
+        timing=timing_of(samples, overruns) if last.mode == "realtime" else None,
+        samples=samples, overruns=overruns, runs=[r.summary() for r in results])
 
 
 def _stats(values: list[float]) -> dict[str, float]:
     if not values:
         return {"n": 0}
     a = np.asarray(values, dtype=float)
-    return {"n": int(a.size), "mean": float(a.mean()), "p99": float(np.percentile(a, 99)),
+    return {"n": int(a.size), "mean": float(a.mean()), "p50": float(np.percentile(a, 50)),
+            "p99": float(np.percentile(a, 99)),
             "max": float(a.max()), "min": float(a.min())}
 
 
@@ -103,6 +149,7 @@ class TunerClient:
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
         self._overruns = 0
+        self._saturation: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ receiving
 
@@ -142,6 +189,12 @@ class TunerClient:
         elif got.name == "FSW_TLM_4":
             self._tlm["jitter"].append(float(v["JITTER"]))
             self._overruns = int(v["OVERRUNS"])
+        elif got.name == "FSW_TLM_5":
+            first = int(v["SAT_FIRST"])
+            mask = int(v["SAT_MASK"])
+            self._saturation = {"total": int(v["SAT_TOTAL"]), "first": dbc.enum_label("FSW_TLM_5", "SAT_FIRST", first),
+                                "signals": [dbc.enum_label("FSW_TLM_5", "SAT_FIRST", i + 1)
+                                            for i in range(mask.bit_length()) if mask >> i & 1]}
 
     def _transmit(self, msg: can.Message) -> None:
         self.bus.send(msg)
@@ -256,6 +309,7 @@ class TunerClient:
         self.counts.clear()
         self.errors.clear()
         self._tlm = {"exec": [], "latency": [], "jitter": []}
+        self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
         start = self.clock()
         self.sim_ctrl("START", mode=mode)
@@ -297,18 +351,14 @@ class TunerClient:
         self._evaluations += 1
         self._tuner_status("DONE" if valid else "FAULT")
         fsw_mode = self.status.get("STATUS_FSW", {}).get("FSW_MODE")
-        timing = None
-        if mode == "realtime":
-            period_us = [1e4 + j for j in self._tlm["jitter"][1:]]
-            timing = {"exec_time_us": _stats(self._tlm["exec"]), "latency_us": _stats(self._tlm["latency"]),
-                      "period_us": _stats(period_us),
-                      "abs_jitter_us": _stats([abs(j) for j in self._tlm["jitter"][1:]]),
-                      "overruns": {"fsw": self._overruns,
-                                   "plant": int(self.status.get("STATUS_PLANT", {}).get("OVERRUNS", 0))}}
+        samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
+                   "jitter": list(self._tlm["jitter"][1:])}  # the first cycle has no period
+        overruns = {"fsw": self._overruns, "plant": int(self.status.get("STATUS_PLANT", {}).get("OVERRUNS", 0))}
         return SilResult(
             valid=valid, reason=reason, max_alpha_rad=max_alpha if valid else (max_alpha or None),
             cycles=cycles, table_crc=table_crc, mode=mode, frame_counts=dict(sorted(self.counts.items())),
             e2e_errors={k: dict(c) for k, c in self.errors.items()},
             node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
-            timing=timing, wall_s=wall,
+            timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
+            samples=samples, overruns=overruns, saturation=dict(self._saturation),
             fsw_mode=dbc.enum_label("STATUS_FSW", "FSW_MODE", int(fsw_mode)) if fsw_mode is not None else "?")

@@ -56,9 +56,13 @@ def add_vehicle(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
 
 
-def add_backend(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
-                   help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
+def add_backend(p: argparse.ArgumentParser, default: str = DEFAULT_BACKEND) -> None:
+    """``--backend``: the float64 reference by default in process (evaluate, optimize, bode); ``acldt sil``
+    passes the flight-software process's default (``fixed``)."""
+    why = "the flight-software process's law" if default != DEFAULT_BACKEND else "the reference law"
+    p.add_argument("--backend", choices=backend_names(), default=default,
+                   help=f"numeric backend of the control law (default {default}, {why}); "
+                        f"every --json output names it")
 
 
 def add_noise(p: argparse.ArgumentParser) -> None:

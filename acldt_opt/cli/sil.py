@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from bus_defs import config as bus_config
+from flight_sw.config import FSW_BACKEND
 
 from ..analysis.cases import get_case
 from ..bench.launcher import already_on_bus, on_bus
@@ -33,6 +34,13 @@ def _progress(quiet: bool):
     return say
 
 
+def _fsw_debug(args: argparse.Namespace) -> tuple[str, ...]:
+    """The FSW process's debug arguments (command line only: nothing on the bus reaches them)."""
+    if args.debug_delay_cycle is None:
+        return ()
+    return ("--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms))
+
+
 def _run_here(args: argparse.Namespace) -> int:
     """On the bus: the run and its report."""
     case = get_case(args.case)
@@ -41,6 +49,7 @@ def _run_here(args: argparse.Namespace) -> int:
                  mode=args.mode, noise=not args.no_noise, seed=args.seed, backend=args.backend,
                  vehicle_path=args.vehicle, candump=Path(args.candump) if args.candump else None,
                  compare=not args.no_compare, node_output=not args.json, lockstep_timeout=args.lockstep_timeout,
+                 repeat=args.repeat, fsw_debug=_fsw_debug(args),
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect)
     try:
@@ -56,7 +65,8 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
     out = {"case": case, "point": point, "backend": args.backend, **r.to_json()}
     if in_process is not None:
         out["in_process_wire_max_alpha_deg"] = in_process
-        out["bit_exact"] = r.max_alpha_deg is not None and r.max_alpha_deg == in_process
+        hexes = [run["max_alpha_deg_hex"] for run in r.runs] or [r.max_alpha_deg_hex()]
+        out["bit_exact"] = r.valid and all(h == float.hex(in_process) for h in hexes)
     if args.json:
         print(json.dumps(out, indent=2))
         return
@@ -76,20 +86,27 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
         if key == "overruns":
             print(f"overruns: flight software {s['fsw']}, plant {s['plant']}")
         elif s.get("n"):
-            print(f"{key}: mean {s['mean']:.1f}, p99 {s['p99']:.1f}, max {s['max']:.1f} (n {s['n']})")
+            print(f"{key}: mean {s['mean']:.1f}, p50 {s['p50']:.1f}, p99 {s['p99']:.1f}, max {s['max']:.1f} "
+                  f"(n {s['n']})")
+    if r.saturation:
+        sat = r.saturation
+        print(f"fixed-point saturations: {sat['total']}" + (f", first {sat['first']}, signals "
+                                                           f"{', '.join(sat['signals'])}" if sat["total"] else ""))
 
 
 def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus."""
     out = ["--case", str(args.case)]
     out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
-    out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend,
+    out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend, "--repeat", str(args.repeat),
             "--lockstep-timeout", repr(args.lockstep_timeout), "--progress-timeout", repr(args.progress_timeout),
             "--start-timeout", repr(args.start_timeout), "--can-channel", channel]
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
     if args.vehicle:
         out += ["--vehicle", str(Path(args.vehicle).resolve())]
+    if args.debug_delay_cycle is not None:
+        out += ["--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms)]
     out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
@@ -133,6 +150,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
         common.output_file(args.candump, "--candump")
     common.recording_target(args)
     check_live_viewer(args, cfg.channel)
+    if args.debug_delay_cycle is not None and (args.debug_delay_cycle < 0 or not 0 <= args.debug_delay_ms <= 1000):
+        raise UsageError("--debug-delay-cycle needs a cycle >= 0 and --debug-delay-ms 0..1000")
     vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
     if not logging.getLogger().handlers and not vcan_log.handlers:
         handler = logging.StreamHandler(sys.stderr)
@@ -161,6 +180,13 @@ def fsw_main(argv: list[str]) -> int:
     return main(argv, prog="acldt fsw")
 
 
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if not 1 <= n <= 1000:
+        raise argparse.ArgumentTypeError(f"must be 1..1000, not {n}")
+    return n
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)")
     common.add_case(s)
@@ -171,7 +197,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_json(s)
     common.add_noise(s)
     common.add_vehicle(s)
-    common.add_backend(s)
+    common.add_backend(s, FSW_BACKEND)
+    s.add_argument("--repeat", type=_positive_int, default=1, metavar="N",
+                   help="N back-to-back 5 s transients with the same processes and table, reported as one "
+                        "(cycles and overruns summed, timing over all; e.g. --mode realtime --repeat 6: 30 s)")
+    s.add_argument("--debug-delay-cycle", type=int, metavar="K",
+                   help="debug: the FSW process makes cycle K of each run take --debug-delay-ms longer")
+    s.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS", help="debug: the delay (default 15)")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     s.add_argument("--no-compare", action="store_true", help="lockstep: skip the in-process wire evaluation")
     s.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
