@@ -31,7 +31,7 @@ class FswConfig:
     """
 
     period_s: float = 0.01
-    lockstep_watchdog_s: float = 0.5
+    lockstep_watchdog_s: float = 2.0
     realtime_watchdog_factor: float = 1.5
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
@@ -60,8 +60,8 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                                 "(10 ms rate group, parameter upload, STATUS/FAULTS).")
     node_runtime.add_node_arguments(p, "log mode changes")
     p.add_argument("--period", type=float, default=0.01, metavar="S", help="autopilot cycle T (default 0.01)")
-    p.add_argument("--lockstep-watchdog", type=float, default=0.5, metavar="S",
-                   help="lockstep: seconds without a sensor set that count as one missed cycle (default 0.5)")
+    p.add_argument("--lockstep-watchdog", type=float, default=2.0, metavar="S",
+                   help="lockstep: seconds without a sensor set that count as one missed cycle (default 2)")
     p.add_argument("--hold-cycles", type=int, default=5, metavar="N",
                    help="missed cycles with the last command held before FAULT (default 5)")
     p.add_argument("--backend", choices=backend_names(), default=FSW_BACKEND,

@@ -51,13 +51,14 @@ class RateGroupConfig:
     """Rate-group settings (seconds).
 
     :ivar period_s: the autopilot cycle T.
-    :ivar lockstep_watchdog_s: lockstep: wall time without a sensor set that counts as one missed cycle.
+    :ivar lockstep_watchdog_s: lockstep: wall time without a sensor set that counts as one missed cycle
+        (2 s: long enough that a CPU hog beside the bench never fires it, docs/timing.md TIME-2).
     :ivar realtime_watchdog_factor: real time: a missed cycle is declared after this many periods.
     :ivar hold_cycles: missed cycles with the last command held; one more and the mode is FAULT.
     """
 
     period_s: float = 0.01
-    lockstep_watchdog_s: float = 0.5
+    lockstep_watchdog_s: float = 2.0  # a loaded one-CPU guest stalls a bench process for 0.1-0.6 s
     realtime_watchdog_factor: float = 1.5
     hold_cycles: int = 5
 

@@ -52,15 +52,24 @@ def _scenario(name: str, tmp_path: Path) -> dict:
     return json.loads(out.read_text())
 
 
+#: a busy loop beside the bench in the same (one-CPU) guest; its user CPU ticks are kept to prove it ran
+HOG = "sh -c 'while :; do :; done' & hog=$!; "
+HOG_END = "; awk '{print $14}' /proc/$hog/stat > {ticks}; kill $hog"
+
+
 @pytest.fixture(scope="module")
 def two_lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
-    """Two `acldt sil --case 4 --point final --json --candump` runs in one guest."""
+    """In one guest: `acldt sil --case 4 --point final --json --candump` twice with the default (fixed)
+    law, the second with a CPU hog running beside it, then once with ``--backend float64``."""
     d = tmp_path_factory.mktemp("sil")
-    cmd = "; ".join(f"{_acldt('sil', '--case', '4', '--point', 'final', '--json', '--candump', str(d / f'{i}.log'))}"
-                    f" > {d / f'{i}.json'}; echo $? > {d / f'{i}.rc'}" for i in (1, 2))
-    assert run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT) == 0
+    runs = []
+    for i, extra in ((1, ()), (2, ()), (3, ("--backend", "float64"))):
+        sil = _acldt("sil", "--case", "4", "--point", "final", "--json", "--candump", str(d / f"{i}.log"), *extra)
+        line = f"{sil} > {d / f'{i}.json'}; echo $? > {d / f'{i}.rc'}"
+        runs.append(HOG + line + HOG_END.replace("{ticks}", str(d / "hog.ticks")) if i == 2 else line)
+    assert run_on_vcan(["sh", "-c", "; ".join(runs)], cwd=ROOT, timeout=TIMEOUT) == 0
     results = []
-    for i in (1, 2):
+    for i in (1, 2, 3):
         assert (d / f"{i}.rc").read_text().strip() == "0", (d / f"{i}.json").read_text()
         results.append(json.loads((d / f"{i}.json").read_text()))
     return d, results
@@ -68,19 +77,43 @@ def two_lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, l
 
 def test_lockstep_through_the_bus_equals_the_in_process_wire_evaluator_to_the_last_bit(two_lockstep_runs) -> None:
     _, results = two_lockstep_runs
-    ref = _in_process_wire()
+    assert [r["backend"] for r in results] == ["fixed", "fixed", "float64"]
     for r in results:
         assert r["valid"] and r["cycles"] == 500
-        # acldt sil's own in-process wire evaluation (same vehicle file read at the same moment)
+        # acldt sil's own in-process wire evaluation, with the process's law (same vehicle file, same moment)
         assert r["max_alpha_deg_hex"] == float.hex(r["in_process_wire_max_alpha_deg"])
         assert r["bit_exact"] is True
-    if results[0]["in_process_wire_max_alpha_deg"] == results[1]["in_process_wire_max_alpha_deg"]:
-        # ... and this test process's own (unless other engineers changed the vehicle data meanwhile)
-        if _in_process_wire() == results[0]["in_process_wire_max_alpha_deg"]:
-            assert results[0]["max_alpha_deg_hex"] == float.hex(ref)
+    assert results[0]["max_alpha_deg_hex"] != results[2]["max_alpha_deg_hex"], "the two laws differ"
+    assert results[0]["saturation"] == results[2]["saturation"] == {"total": 0, "first": "NONE", "signals": []}
+    if results[2]["in_process_wire_max_alpha_deg"] == _in_process_wire():
+        # ... and this test process's own float64 one (unless other engineers changed the vehicle data meanwhile)
+        assert results[2]["max_alpha_deg_hex"] == float.hex(_in_process_wire())
+
+
+def _lockstep_events(log: Path) -> list[tuple[str, int]]:
+    """(frame, cycle) of every SENSORS_IMU, SENSORS_NOZ and ACT_CMD of a capture, in bus order."""
+    out = []
+    for m in _frames(log):
+        name = dbc.frame_name(m.arbitration_id)
+        if name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD"):
+            v = dbc.decode(name, bytes(m.data))
+            out.append((name, int(v["CYCLE_ECHO" if name == "ACT_CMD" else "CYCLE"])))
+    return out
+
+
+def test_lockstep_every_act_cmd_answers_the_sensors_of_its_cycle_none_missed_or_doubled(two_lockstep_runs) -> None:
+    d, _ = two_lockstep_runs
+    expected = [(name, k) for k in range(500) for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD")]
+    for i in (1, 2):  # run 2 with the CPU hog
+        events = _lockstep_events(d / f"{i}.log")
+        first_bad = next((j for j, (a, b) in enumerate(zip(events, expected, strict=False)) if a != b), None)
+        assert first_bad is None and len(events) == len(expected), (
+            f"run {i}: frame {first_bad}: {events[first_bad - 3:first_bad + 3] if first_bad else len(events)}")
+    assert int((d / "hog.ticks").read_text()) > 100, "the CPU hog did not get a second of CPU"
 
 
 def test_lockstep_is_deterministic_frame_for_frame(two_lockstep_runs) -> None:
+    """Run 2 had a CPU hog beside it: the frames are the same all the same."""
     d, _ = two_lockstep_runs
     runs = []
     end_id = dbc.frame_id("SIM_RESULT")
@@ -133,7 +166,7 @@ def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_ze
     r = _scenario("kill", tmp_path)
     assert r["rc"] == 1 and r["sil"] is not None and not r["sil"]["valid"]
     assert r["sil"]["reason"] == "flight software in FAULT"
-    hold = 5  # FswConfig.hold_cycles; lockstep watchdog 0.5 s per missed cycle
+    hold = 5  # FswConfig.hold_cycles; lockstep watchdog 2 s per missed cycle
     assert r["stale"] == hold + 1
     assert 1 <= r["last_command_sent"] <= hold + 1  # the last command, then held once per missed cycle
     assert r["t_fault"] is not None and r["t_fault"] < 30
