@@ -13,6 +13,7 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$here/tools/setup.sh"
 cd "$here"
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"  # small matrices: one BLAS thread
 mkdir -p out
 echo "== 1. published designs on the calibrated vehicle"
 .venv/bin/acldt evaluate-all

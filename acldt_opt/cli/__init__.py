@@ -9,9 +9,17 @@ with code 2 and one clear message, never a traceback (:mod:`.errors`).
 
 from __future__ import annotations
 
-import argparse
-import sys
-from collections.abc import Callable, Sequence
+import os
+
+# One BLAS thread for this process, set before numpy loads: the bench's matrices are 20-40 wide, where
+# OpenBLAS threads only add overhead and, on a shared 2-core machine, slow tails (measured: the margin
+# tests 81 s with one thread, 249 s with OpenBLAS's default, same machine and load). An explicit
+# OPENBLAS_NUM_THREADS in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402 - after the BLAS policy
+import sys  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
 
 from . import bench, calibrate, evaluate, montecarlo, optimize, quantisation, record, sil, vcan
 from .errors import run_reporting_errors
