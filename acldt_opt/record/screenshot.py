@@ -54,9 +54,28 @@ def _wait_port(port: int, timeout: float) -> None:
     raise ScreenshotError(f"the Rerun web viewer did not listen on port {port} within {timeout:g} s")
 
 
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (from /proc), deepest last."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _signal_group(proc: subprocess.Popen, sig: int, family: list[int] | None = None) -> None:
+    """``sig`` to ``proc``'s process group and to every descendant (the viewer may leave the group)."""
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, sig)
+    for pid in family or []:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, sig)
 
 
 @contextlib.contextmanager
@@ -72,15 +91,18 @@ def _rerun_server(rrd: Path) -> Iterator[tuple[int, int]]:
         _wait_port(grpc, 30.0)
         yield web, grpc
     finally:
-        # `rerun` is a launcher script whose viewer runs as its child: stop the whole process group
-        _signal_group(proc, signal.SIGTERM)
+        # `rerun` is a launcher script whose web viewer runs as its child: stop the launcher, its
+        # process group and every descendant found before it goes (they would outlive it otherwise)
+        family = _descendants(proc.pid)
+        _signal_group(proc, signal.SIGTERM, family)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            _signal_group(proc, signal.SIGKILL)
-            proc.wait()
+            pass
         time.sleep(0.2)
-        _signal_group(proc, signal.SIGKILL)  # a child that outlived its launcher
+        _signal_group(proc, signal.SIGKILL, family)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=5)
 
 
 @contextlib.contextmanager
