@@ -38,6 +38,9 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     from ..analysis.cases import get_case
 
     case = get_case(args.case)
+    if args.trace and args.method != "acldt":
+        raise UsageError(f"--trace: the per-loop trace is the ACLDT's; method {args.method!r} has none "
+                         "(its iterations are in --json's 'history')")
     cfg = common.config_of(args)
     options = _method_options(args)
     save = common.output_file(args.save_params, "--save-params") if args.save_params else None
@@ -68,6 +71,10 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=2))
     else:
         _print_summary(out, problem)
+    if args.trace and not args.json:
+        from ..optimize.trace import trace_table
+
+        print("\n".join(trace_table(res.trace, problem.margins)))
     return 0 if out["final"]["all_constraints_met"] else 1
 
 
@@ -171,6 +178,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default smooth) or from the evaluator's own")
     o.add_argument("--json", action="store_true", help="print one JSON object")
     o.add_argument("--log", metavar="FILE", help="write the full optimisation trace to FILE")
+    o.add_argument("--trace", action="store_true",
+                   help="acldt: print the per-loop trace table (basis, LP bounds hit, predicted and achieved "
+                        "changes, exchanges made/undone, why each loop ended) on stdout")
     o.add_argument(
         "--save-params", metavar="FILE.toml", help="write the final design (for evaluate --params)"
     )

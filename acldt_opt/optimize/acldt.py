@@ -27,6 +27,7 @@ from ..analysis.cases import constraints_text
 from ..errors import check_option
 from .lp import LPResult, bounded_simplex
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
+from .trace import ACCEPTED, FEWER_MET, NOT_LOWER, major_row, minor_row
 
 Logger = Callable[[str], None]
 
@@ -47,12 +48,16 @@ class AcldtOptions:
     inner_cap: float = 0.05  # each inner-loop increment capped at 5 % of the variable
     improvement_tol: float = 0.002  # (open) stop when a major loop improves Max α by less than 0.2 %
     constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
+    basis_rule: str = "data"  # (open) initial basis: "data" (acldt.toml), "conditioned" (best-conditioned A), "slack"
+    inner_target: str = "range"  # (open) the inner loop restores margins to their error "range" or "constraint"
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, allowed: str) -> None:
             check_option("AcldtOptions", name, getattr(self, name), ok, allowed)
 
         check("constraints", self.constraints in ("inequality", "equality"), "'inequality' or 'equality'")
+        check("basis_rule", self.basis_rule in ("data", "conditioned", "slack"), "'data', 'conditioned' or 'slack'")
+        check("inner_target", self.inner_target in ("range", "constraint"), "'range' or 'constraint'")
         for name in ("max_major", "n_minor", "inner_iterations"):
             v = getattr(self, name)
             check(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "a whole number of at least 1")
@@ -191,8 +196,17 @@ def inner_loop(
     log = InnerLog(h_start=h.copy())
     r = ranges.astype(float).copy()
     B = list(basis)
+    target = r if opts.inner_target == "range" else np.zeros_like(r)
+
+    def merit(hh: np.ndarray) -> tuple[int, float]:
+        """Margins outside their ranges, then the summed deficit below the constraints in ranges."""
+        if not np.all(np.isfinite(hh)):
+            return (m + 1, math.inf)
+        return (int(np.sum(~met_within(hh, r))), float(np.sum(np.maximum(-hh, 0.0) / np.maximum(r, 1e-9))))
+
+    best = (merit(h), x, h)
     for _ in range(opts.inner_iterations):
-        ok = on_target(h, r, mode)
+        ok = on_target(h, target, mode)
         if ok.all() or not np.all(np.isfinite(h)):
             break
         S = scale(x)
@@ -222,12 +236,41 @@ def inner_loop(
         x = x_new
         h = margin_excess(x)
         log.iterations += 1
+        if opts.inner_target == "constraint" and merit(h) < best[0]:
+            best = (merit(h), x, h)
+    if opts.inner_target == "constraint":
+        _, x, h = best  # the best iterate: an inner loop that diverges does not damage the design
     for mm in np.flatnonzero(~met_within(h, r)):
         if math.isfinite(h[mm]):
             r[mm] = -h[mm]
             log.loosened[int(mm)] = float(r[mm])
     log.h_end = h.copy()
     return x, h, B, r, log
+
+
+LOAD_RELIEF_GAINS = ("kv_lr", "kd_lr")  # always non-basic at the start (spec §5)
+
+
+def conditioned_basis(names: Sequence[str], dH_scaled: np.ndarray, usable: np.ndarray,
+                      roomy: np.ndarray | None = None) -> list[int]:
+    """The initial basis by rule: of the design variables other than the load-relief gains, the
+    set of one per constraint whose scaled margin sensitivities (A, per relative change) have the
+    largest smallest singular value — the basis whose inner-loop step A⁻¹·ΔM is best determined.
+    Ties go to the first set in index order."""
+    from itertools import combinations
+
+    m, n = dH_scaled.shape
+    E = np.hstack([dH_scaled, -np.eye(m)])
+    slacks = [n + mm for mm in range(m) if roomy is not None and roomy[mm]]
+    cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
+    best, best_q = None, -1.0
+    for cols in combinations(cands, m - len(slacks)):
+        q = float(np.linalg.svd(E[:, list(cols) + slacks], compute_uv=False)[-1])
+        if q > best_q * (1 + 1e-9):
+            best, best_q = list(cols) + slacks, q
+    if best is None:
+        raise ValueError(f"fewer than {m} usable design variables for the basis")
+    return best
 
 
 # --- one call of the linear optimiser -------------------------------------------------------------
@@ -282,6 +325,21 @@ class CallLog:
     inner: InnerLog
     lp: LPResult | None
     verified: int
+    bounds_hit: dict[int, str] = field(default_factory=dict)  # design variable → "MLPL up" etc.
+
+
+def bounds_hit(u: np.ndarray, u_lo: np.ndarray, u_up: np.ndarray, x0: np.ndarray, S: np.ndarray,
+               lo: np.ndarray, hi: np.ndarray) -> dict[int, str]:
+    """Which bound each design variable of the LP's solution sits on: the step limit ("MLPL up",
+    "MLPL down") or the absolute bound ("absx_up", "absx_lo"); variables strictly inside are left out."""
+    out: dict[int, str] = {}
+    for i in range(len(u)):
+        tol = 1e-9 * max(1.0, abs(u_up[i] - u_lo[i]))
+        if u_up[i] > u_lo[i] and u[i] >= u_up[i] - tol:
+            out[i] = "absx_up" if x0[i] + u[i] * S[i] >= hi[i] - 1e-12 * max(1.0, abs(hi[i])) else "MLPL up"
+        elif u_up[i] > u_lo[i] and u[i] <= u_lo[i] + tol:
+            out[i] = "absx_lo" if x0[i] + u[i] * S[i] <= lo[i] + 1e-12 * max(1.0, abs(lo[i])) else "MLPL down"
+    return out
 
 
 def linear_optimiser(
@@ -330,7 +388,8 @@ def linear_optimiser(
         return bool(met_within(problem.frequency(to_x(z)).h, r).all())
 
     res = bounded_simplex(c, E, z0, lo, up, B, verify=verify)
-    return to_x(res.z), res.basis, CallLog(mlpl, ilog, res, n_verified)
+    hit = bounds_hit(res.z[:n], u_lo, u_up, x0, S, problem.lo, problem.hi)
+    return to_x(res.z), res.basis, CallLog(mlpl, ilog, res, n_verified, hit)
 
 
 # --- major and minor loops ------------------------------------------------------------------------
@@ -398,6 +457,7 @@ def run_acldt(
     pt = problem.frequency(x)
     term = Termination(opts.improvement_tol)
     history = [] if history is None else history
+    trace: list[dict] = []
     initial: Point | None = None
     best: Point | None = None
     stop = "max_major"
@@ -416,6 +476,10 @@ def run_acldt(
             progress(format_row(problem, row))
             log(format_row(problem, row))
         S = problem.scale(pt.x)
+        if k == 1 and basis is None and opts.basis_rule != "data":
+            roomy = pt.h > problem.ranges if opts.basis_rule == "slack" else None
+            B = conditioned_basis(names, problem.sign[:, None] * sens.dG * S[None, :], sens.usable, roomy)
+            log(f"   basis by rule ({opts.basis_rule}): {[(names + ['s_' + mm for mm in problem.margins])[j] for j in B]}")
         log(f"== major {k}: sensitivities per 1 % of each variable (dZ deg; dG rows {list(problem.margins)})")
         log("   dZ " + _fmt_vec(sens.dZ * S * 0.01, "{:+.5f}"))
         for mm, name in enumerate(problem.margins):
@@ -425,11 +489,15 @@ def run_acldt(
                 f"   frozen this major loop (perturbed run diverged or lost a margin): "
                 f"{[names[i] for i in np.flatnonzero(~sens.usable)]}"
             )
+        n_acc = 0
         for i in range(opts.n_minor):
             mlpl = min(opts.mlpl_start + i * opts.mlpl_step, opts.mlpl_max)
             x_new, B_new, call = linear_optimiser(problem, pt, sens, B, mlpl, opts)
             new = problem.evaluate(x_new)
             ok = minor_accept(_met_count(problem, pt), pt.cost, _met_count(problem, new), new.cost)
+            outcome = ACCEPTED if ok else (FEWER_MET if _met_count(problem, new) < _met_count(problem, pt)
+                                           else NOT_LOWER)
+            trace.append(minor_row(problem, k, i + 1, call, B, pt, new, sens, outcome))
             log(f"   minor {i + 1} (MLPL {100 * mlpl:.0f} %):")
             for line in _describe_call(problem, call):
                 log(line)
@@ -439,7 +507,7 @@ def run_acldt(
             )
             if not ok:
                 break
-            pt, B = new, B_new
+            pt, B, n_acc = new, B_new, n_acc + 1
         row = history_entry(problem, k, pt)
         history.append(row)
         progress(format_row(problem, row))
@@ -449,6 +517,8 @@ def run_acldt(
         decision = term.update(pt.cost, pt.all_met(problem) and _met_count(problem, pt) >= 0)
         if decision == "continue" and np.array_equal(pt.x, x_start) and B == B_start:
             decision = "stalled"  # nothing accepted: the next major loop would repeat this one exactly
+        ended = "max_major" if decision == "continue" and k == opts.max_major else decision
+        trace.append(major_row(k, pt.cost, _met_count(problem, pt), ended, n_acc))
         if decision != "continue":
             stop = decision
             break
@@ -463,6 +533,7 @@ def run_acldt(
         wall_s=problem.wall(),
         history=history,
         stop_reason=stop,
+        trace=trace,
     )
 
 

@@ -388,6 +388,7 @@ class Result:
     wall_s: float
     history: list[dict[str, Any]] = field(default_factory=list)
     stop_reason: str = ""
+    trace: list[dict[str, Any]] = field(default_factory=list)  # ACLDT: one row per minor/major loop
 
     def to_json(self, problem: Problem) -> dict[str, Any]:
         zi, zf = self.initial.cost, self.final.cost
@@ -409,6 +410,7 @@ class Result:
             "wall_s": self.wall_s,
             "stop_reason": self.stop_reason,
             "history": self.history,
+            **({"trace": self.trace} if self.trace else {}),
         }
 
 

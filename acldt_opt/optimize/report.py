@@ -16,6 +16,7 @@ from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case, margin_symbol
 from .problem import Problem, evaluations_text
+from .trace import trace_table
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
 STUDY_ALTERNATIVE = (6.0, 13.0)  # alternative vs conventional load relief, %
@@ -483,11 +484,41 @@ def _md_case_pictures(cases: dict[int, dict[str, dict]], modern: str) -> list[st
     return L
 
 
+def _md_acldt_trace(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """The ACLDT trace: per case, the loop counts (exchanges made and undone, minor loops rejected and
+    why) and the full trace table of the last two major loops — where the run ended."""
+    L = ["## ACLDT trace (where each run ends)", "",
+         "Per case: major loops, minor loops accepted/rejected (and why), exchanges made/undone and the "
+         "stop; then every minor loop of the last two major loops (`acldt optimize --case N --trace` prints "
+         "the whole run). LP bounds: `+`/`-` the MLPL step limit up/down, `^`/`_` the absolute bound; "
+         "exchanges `entering±>leaving`, `(flip)` a bound flip, `x` undone; Δ = predicted by the "
+         "sensitivities → achieved by the full runs, over the minor loop's whole step.", "",
+         "| case | major loops | minor accepted | rejected: fewer met / not lower | exchanges made | undone | stop |",
+         "|---|---|---|---|---|---|---|"]
+    tables: list[str] = []
+    for n, runs in cases.items():
+        rows = runs.get("acldt", {}).get("trace")
+        if not rows:
+            continue
+        minors = [r for r in rows if r["minor"] is not None]
+        ex = [e for r in minors for e in r["exchanges"]]
+        undone = sum(e["undone"] for e in ex)
+        fewer = sum(r["outcome"].startswith("rejected: fewer") for r in minors)
+        lower = sum(r["outcome"].startswith("rejected: Max") for r in minors)
+        majors = [r for r in rows if r["minor"] is None]
+        L.append(f"| {n} | {len(majors)} | {len(minors) - fewer - lower} | {fewer} / {lower} | {len(ex) - undone} | "
+                 f"{undone} | {runs['acldt']['stop_reason']} |")
+        last = {r["major"] for r in majors[-2:]}
+        tables += ["", f"### Case {n}: the last two major loops", ""]
+        tables += trace_table([r for r in rows if r["major"] in last], list(runs["acldt"]["constraints"]))
+    return L + tables + [""]
+
+
 def _markdown(results: Mapping[str, Any], cases: dict[int, dict[str, dict]],
               finals: Mapping[int, Mapping[str, Any]], modern: str, png_name: str) -> str:
     sections = (_md_header(results, modern, png_name), _md_six_cases(cases), _md_modern_vs_acldt(cases, modern),
                 _md_same_evaluator(cases, finals, modern), _md_alternative(cases), _md_weighting(cases),
-                _md_targets(cases, modern), _md_case_pictures(cases, modern))
+                _md_targets(cases, modern), _md_acldt_trace(cases), _md_case_pictures(cases, modern))
     return "\n".join(line for section in sections for line in section)
 
 
