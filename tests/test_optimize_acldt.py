@@ -5,13 +5,16 @@ real case (few major loops, to keep CI fast)."""
 from __future__ import annotations
 
 import itertools
+import os
 
 import numpy as np
 import pytest
 
 from acldt_opt.optimize.acldt import (
+    LOAD_RELIEF_GAINS,
     AcldtOptions,
     Termination,
+    conditioned_basis,
     inner_loop,
     linear_optimiser,
     lp_bounds,
@@ -263,10 +266,61 @@ def test_whole_run_meets_every_constraint_and_does_not_raise_max_alpha(case1_run
 
 
 def test_accepted_steps_never_get_worse(case1_run):
-    # each major loop starts where the last ended and accepts only (more met) or (as many, lower cost)
+    # accepted minor loops give (more met) or (as many, lower cost); a major loop may end worse only
+    # by its last minor loop, one with as many constraints met and no lower cost that is kept
+    # (equal_not_lower="keep"), which the termination rule then judges
     _, res, _ = case1_run
     rank = [(-row["constraints_met"], row["max_alpha_deg"]) for row in res.history]
-    assert all(b <= a for a, b in itertools.pairwise(rank))
+    for k, (a, b) in enumerate(itertools.pairwise(rank), start=1):
+        minors = [r for r in res.trace if r["major"] == k and r["minor"] is not None]
+        assert all(r["outcome"] != "rejected: fewer constraints met" or r is minors[-1] for r in minors)
+        if b > a:
+            assert b[0] == a[0] and minors[-1]["outcome"] == "rejected: Max alpha not lower"
+
+
+def test_the_trace_has_every_minor_and_major_loop_with_predicted_and_achieved_changes(case1_run):
+    P, res, _ = case1_run
+    majors = [r for r in res.trace if r["minor"] is None]
+    assert [r["major"] for r in majors] == list(range(1, len(res.history)))
+    assert majors[-1]["decision"] == res.stop_reason
+    for r in res.trace:
+        if r["minor"] is None:
+            continue
+        assert 1 <= r["minor"] <= 6 and r["mlpl_pct"] == pytest.approx(1 + r["minor"])
+        assert len(r["basis"]) == len(P.margins)
+        assert set(r["predicted"]) == set(r["achieved"]) == {"max_alpha", *P.margins}
+        assert set(r["bounds_hit"]) <= set(r["step_pct"]) | set(P.names)
+        assert all(b in ("MLPL up", "MLPL down", "absx_up", "absx_lo") for b in r["bounds_hit"].values())
+    accepted = [r for r in res.trace if r["minor"] is not None and r["outcome"] == "accepted"]
+    assert accepted and all(r["achieved"]["max_alpha"] < 0 for r in accepted)
+
+
+def test_the_basis_rule_takes_the_best_conditioned_set_without_the_load_relief_gains():
+    names = ["k_f", "zero", "pole1", "kv_lr", "kd_lr"]
+    # k_f and zero move the two margins identically (collinear); kv_lr and kd_lr are the strongest
+    A = np.array([[1.0, 1.0, 0.2, 5.0, 4.0], [1.0, 1.0, -0.9, -5.0, 4.0]])
+    B = conditioned_basis(names, A, np.ones(5, bool))
+    assert not {names[j] for j in B} & set(LOAD_RELIEF_GAINS)
+    assert names[B[1]] == "pole1" and names[B[0]] in ("k_f", "zero")
+    # an unusable variable (its perturbed run diverged) is never chosen
+    B2 = conditioned_basis(names, A, np.array([True, True, False, True, True]))
+    assert B2 == [0, 1]
+
+
+def test_inner_loop_to_the_constraint_restores_a_margin_inside_its_range_and_keeps_its_best_iterate():
+    A, x0, _h0, excess, calls = _linear(h0=(-0.02, 0.5, -0.01))
+    m, n = A.shape
+    args = (A, list(range(m)), np.full(m, 0.05), _scale, np.full(n, -1e9), np.full(n, 1e9), np.ones(n, bool))
+    h0 = np.array([-0.02, 0.5, -0.01])  # both violated margins inside their ranges
+    x, h, *_ = inner_loop(excess, x0, h0, *args, AcldtOptions(inner_target="constraint"))
+    np.testing.assert_allclose(h, [0.0, 0.5, 0.0], atol=1e-12)  # back on the constraints
+    x_r, h_r, *_ = inner_loop(excess, x0, h0, *args, AcldtOptions(inner_target="range"))
+    np.testing.assert_array_equal(x_r, x0)  # the range target leaves them on the edge's side
+    # a margin function the Newton step makes worse: the inner loop returns its start
+    worse = lambda xx: h0 - 3.0 * np.abs(A @ (xx - x0))  # noqa: E731
+    x_w, h_w, *_ = inner_loop(worse, x0, h0, *args, AcldtOptions(inner_target="constraint"))
+    np.testing.assert_array_equal(x_w, x0)
+    np.testing.assert_array_equal(h_w, h0)
 
 
 def test_evaluation_counts_and_the_trace(case1_run):
@@ -280,3 +334,51 @@ def test_evaluation_counts_and_the_trace(case1_run):
     text = "\n".join(lines)
     assert "== major 1" in text and "minor 1 (MLPL 2 %)" in text and "exchange:" in text
     assert len(res.history) <= 4
+
+
+# --- the six cases (slow: ACLDT_SLOW=1; `acldt report` shows the same) ------------------------------
+
+
+def _study_target(case: int) -> float:
+    """The issue's target: the study's improvement minus 5 points (cases 5-6, no published final: 45 %)."""
+    from acldt_opt.analysis.cases import get_case
+
+    pts = get_case(case).points
+    z0, z1 = pts["initial"].published.get("max_alpha_deg"), pts["final"].published.get("max_alpha_deg")
+    return 45.0 if z1 is None else 100.0 * (z0 - z1) / z0 - 5.0
+
+
+@pytest.fixture(scope="module")
+def six_cases():
+    """ACLDT on every case on both margin refinements (the reference brentq and the batched one)."""
+    from acldt_opt.analysis.cases import get_case
+    from acldt_opt.analysis.evaluator import InProcessEvaluator
+
+    out = {}
+    for refine in ("scalar", "batch"):
+        for n in range(1, 7):
+            P = Problem(get_case(n), evaluator=InProcessEvaluator(get_case(n), None, refine=refine))
+            out[refine, n] = (P, run_acldt(P))
+    return out
+
+
+slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~2 min): set ACLDT_SLOW=1")
+
+
+@slow
+@pytest.mark.parametrize("refine", ["scalar", "batch"])
+def test_six_cases_improve_by_the_study_minus_five_points_with_every_constraint_met(six_cases, refine):
+    for n in range(1, 7):
+        P, res = six_cases[refine, n]
+        improvement = 100.0 * (res.initial.cost - res.final.cost) / res.initial.cost
+        assert res.final.all_met(P), (refine, n)
+        assert improvement >= _study_target(n), (refine, n, improvement)
+
+
+@slow
+def test_six_case_finals_are_similar_on_both_margin_refinements(six_cases):
+    # the rules take the margins off the edges of their error ranges: a 2e-8 change no longer
+    # re-rolls the final by -19 %...+27 % (docs/optimizer.md); within 10 % on every case
+    for n in range(1, 7):
+        a, b = six_cases["scalar", n][1].final.cost, six_cases["batch", n][1].final.cost
+        assert abs(a - b) / min(a, b) < 0.10, (n, a, b)

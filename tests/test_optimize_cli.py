@@ -147,3 +147,20 @@ def test_report_refuses_a_file_that_is_not_a_results_file(capsys, tmp_path):
     p.write_text('{"a": 1}')
     rc = main(["report", "--results", str(p), "--out", str(tmp_path / "o")])
     assert rc == 2 and "not a results file" in capsys.readouterr().err
+
+
+def test_optimize_trace_prints_one_table_row_per_minor_and_major_loop(capsys):
+    rc = main(["optimize", "--case", "1", "--max-major", "1", "--quiet", "--trace"])
+    out = capsys.readouterr().out
+    table = [line for line in out.splitlines() if line.startswith("|")]
+    assert rc in (0, 1)
+    assert "LP: status; on bounds" in table[0] and "exchanges (x: undone)" in table[0]
+    minors = [line for line in table[2:] if re.match(r"\| 1\.\d ", line)]
+    majors = [line for line in table[2:] if line.startswith("| **1**")]
+    assert len(minors) >= 1 and len(majors) == 1 and len(table) == 2 + len(minors) + len(majors)
+
+
+def test_trace_is_refused_for_a_method_without_one(capsys):
+    rc = main(["optimize", "--case", "1", "--method", "sqp", "--trace"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--trace" in err and "Traceback" not in err

@@ -189,12 +189,13 @@ def test_acldt_runs_on_the_reference_margin_refinement_and_the_modern_methods_on
 
 
 def test_acldt_case3_reproduces_the_published_report():
-    """docs/optimizer_report: ACLDT case 3 ends at 0.3888 deg after 263 frequency and 105 transient runs
-    (a chaotic path: docs/optimizer.md says why the reference refinement is pinned)."""
+    """docs/optimizer_report: ACLDT case 3 ends at 0.3643 deg after 726 frequency and 176 transient runs
+    (the rules of docs/optimizer.md "Why ACLDT stalled"; before them 0.3888 deg after 263/105; the path
+    is still sensitive to 1e-8 changes of the margins, so the reference refinement stays pinned)."""
     from acldt_opt.optimize.methods import make_problem
 
     problem = make_problem("acldt", 3)
     res = run_method(problem, "acldt")
-    assert res.final.cost == pytest.approx(0.38883866773843, rel=1e-9)
-    assert res.evaluations == {"frequency": 263, "transient": 105}
+    assert res.final.cost == pytest.approx(0.3642554156815529, rel=1e-9)
+    assert res.evaluations == {"frequency": 726, "transient": 176}
     assert res.final.all_met(problem)

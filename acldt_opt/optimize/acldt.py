@@ -46,10 +46,11 @@ class AcldtOptions:
     perturbation: float = 0.015  # 1.5 % finite-difference perturbation
     inner_iterations: int = 4  # inner loop: at most 4 iterations per call
     inner_cap: float = 0.05  # each inner-loop increment capped at 5 % of the variable
-    improvement_tol: float = 0.002  # (open) stop when a major loop improves Max α by less than 0.2 %
+    improvement_tol: float = 0.0  # (open) stop when a major loop (all met twice) does not lower Max α
     constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
-    basis_rule: str = "data"  # (open) initial basis: "data" (acldt.toml), "conditioned" (best-conditioned A), "slack"
-    inner_target: str = "range"  # (open) the inner loop restores margins to their error "range" or "constraint"
+    basis_rule: str = "conditioned"  # (open) initial basis: "conditioned" (best-conditioned A), "data" (acldt.toml), "slack"
+    equal_not_lower: str = "keep"  # (open) a minor loop with an equal count and no lower cost: "keep" or "restore"
+    inner_target: str = "constraint"  # (open) the inner loop restores margins to their "constraint" or error "range"
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, allowed: str) -> None:
@@ -57,6 +58,7 @@ class AcldtOptions:
 
         check("constraints", self.constraints in ("inequality", "equality"), "'inequality' or 'equality'")
         check("basis_rule", self.basis_rule in ("data", "conditioned", "slack"), "'data', 'conditioned' or 'slack'")
+        check("equal_not_lower", self.equal_not_lower in ("restore", "keep"), "'restore' or 'keep'")
         check("inner_target", self.inner_target in ("range", "constraint"), "'range' or 'constraint'")
         for name in ("max_major", "n_minor", "inner_iterations"):
             v = getattr(self, name)
@@ -506,6 +508,8 @@ def run_acldt(
                 + ("accepted" if ok else "rejected, previous X restored, minor loop left")
             )
             if not ok:
+                if outcome == NOT_LOWER and opts.equal_not_lower == "keep":
+                    pt, B = new, B_new  # kept: the termination rule judges the major loop's rise
                 break
             pt, B, n_acc = new, B_new, n_acc + 1
         row = history_entry(problem, k, pt)
