@@ -344,7 +344,8 @@ def _study_target(case: int) -> float:
     from acldt_opt.analysis.cases import get_case
 
     pts = get_case(case).points
-    z0, z1 = pts["initial"].published.get("max_alpha_deg"), pts["final"].published.get("max_alpha_deg")
+    z0 = pts["initial"].published.get("max_alpha_deg")
+    z1 = pts["final"].published.get("max_alpha_deg") if "final" in pts else None
     return 45.0 if z1 is None else 100.0 * (z0 - z1) / z0 - 5.0
 
 

@@ -400,6 +400,7 @@ def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
             f"improvements {min(imps_ok):.1f}–{max(imps_ok):.1f} % — "
             + ("**yes**" if not below else f"**no** on case(s) {', '.join(map(str, below))}")
         )
+    L += _md_issue_targets(cases)
     L.append(
         f"- {method_name(modern)} lower Max α than ACLDT on at least five of six cases: "
         f"**{lower} of {n_pairs}**; "
@@ -413,6 +414,37 @@ def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
     L.append("")
     L.append(f"Units: {', '.join(f'{m.upper()} {u}' for m, u in MARGIN_UNITS.items())}.")
     L.append("")
+    return L
+
+
+def study_target(run: Mapping[str, Any]) -> float:
+    """The ACLDT issue's target improvement of a case: the study's improvement minus 5 points, 45 %
+    where the study printed no final design (cases 5-6, "about 50 %")."""
+    pub = run.get("published", {})
+    z0 = pub.get("initial", {}).get("max_alpha_deg")
+    z1 = pub.get("final", {}).get("max_alpha_deg")
+    return 45.0 if not z0 or z1 is None else 100.0 * (z0 - z1) / z0 - 5.0
+
+
+def _md_issue_targets(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """The ACLDT issue's two targets: per-case improvement and the pair ordering under ACLDT."""
+    L = []
+    rows = [(n, cases[n]["acldt"]) for n in sorted(cases) if "acldt" in cases[n]]
+    misses = [n for n, r in rows if (_pct(r["initial"]["max_alpha_deg"], r["final"]["max_alpha_deg"]) or -1e9)
+              < study_target(r) or not r["final"]["all_constraints_met"]]
+    if rows:
+        per = ", ".join(f"{n}: {_pct(r['initial']['max_alpha_deg'], r['final']['max_alpha_deg']) or 0:.1f} ≥ "
+                        f"{study_target(r):.1f}" for n, r in rows)
+        L.append("- ACLDT improves every case by at least the study's improvement minus 5 points (5–6: 45 %), "
+                 f"every constraint met ({per}): " + ("**yes**" if not misses else
+                                                     f"**no** on case(s) {', '.join(map(str, misses))}"))
+    pairs = [(a, b) for a, b in ((1, 2), (3, 4), (5, 6)) if "acldt" in cases.get(a, {}) and "acldt" in cases.get(b, {})]
+    if pairs:
+        won = [(a, b) for a, b in pairs if (cases[b]["acldt"]["final"]["max_alpha_deg"] or math.inf)
+               < (cases[a]["acldt"]["final"]["max_alpha_deg"] or math.inf)]
+        L.append(f"- The alternative load relief beats the conventional under ACLDT on every pair: "
+                 f"**{len(won)} of {len(pairs)}**"
+                 + (f" ({', '.join(f'{a}/{b}' for a, b in won)})" if won else ""))
     return L
 
 
