@@ -18,6 +18,7 @@ slack of margin m; the basis (one column per constraint) persists across calls a
 from __future__ import annotations
 
 import math
+from itertools import combinations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -48,7 +49,7 @@ class AcldtOptions:
     inner_cap: float = 0.05  # each inner-loop increment capped at 5 % of the variable
     improvement_tol: float = 0.0  # (open) stop when a major loop (all met twice) does not lower Max α
     constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
-    basis_rule: str = "conditioned"  # (open) initial basis: "conditioned" (best-conditioned A), "data" (acldt.toml), "slack"
+    basis_rule: str = "conditioned"  # (open) initial basis: "conditioned" (best-conditioned A) or "data" (acldt.toml)
     equal_not_lower: str = "keep"  # (open) a minor loop with an equal count and no lower cost: "keep" or "restore"
     inner_target: str = "constraint"  # (open) the inner loop restores margins to their "constraint" or error "range"
 
@@ -57,7 +58,7 @@ class AcldtOptions:
             check_option("AcldtOptions", name, getattr(self, name), ok, allowed)
 
         check("constraints", self.constraints in ("inequality", "equality"), "'inequality' or 'equality'")
-        check("basis_rule", self.basis_rule in ("data", "conditioned", "slack"), "'data', 'conditioned' or 'slack'")
+        check("basis_rule", self.basis_rule in ("data", "conditioned"), "'data' or 'conditioned'")
         check("equal_not_lower", self.equal_not_lower in ("restore", "keep"), "'restore' or 'keep'")
         check("inner_target", self.inner_target in ("range", "constraint"), "'range' or 'constraint'")
         for name in ("max_major", "n_minor", "inner_iterations"):
@@ -253,23 +254,18 @@ def inner_loop(
 LOAD_RELIEF_GAINS = ("kv_lr", "kd_lr")  # always non-basic at the start (spec §5)
 
 
-def conditioned_basis(names: Sequence[str], dH_scaled: np.ndarray, usable: np.ndarray,
-                      roomy: np.ndarray | None = None) -> list[int]:
+def conditioned_basis(names: Sequence[str], dH_scaled: np.ndarray, usable: np.ndarray) -> list[int]:
     """The initial basis by rule: of the design variables other than the load-relief gains, the
     set of one per constraint whose scaled margin sensitivities (A, per relative change) have the
     largest smallest singular value — the basis whose inner-loop step A⁻¹·ΔM is best determined.
     Ties go to the first set in index order."""
-    from itertools import combinations
-
-    m, n = dH_scaled.shape
-    E = np.hstack([dH_scaled, -np.eye(m)])
-    slacks = [n + mm for mm in range(m) if roomy is not None and roomy[mm]]
+    m = dH_scaled.shape[0]
     cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
     best, best_q = None, -1.0
-    for cols in combinations(cands, m - len(slacks)):
-        q = float(np.linalg.svd(E[:, list(cols) + slacks], compute_uv=False)[-1])
+    for cols in combinations(cands, m):
+        q = float(np.linalg.svd(dH_scaled[:, list(cols)], compute_uv=False)[-1])
         if q > best_q * (1 + 1e-9):
-            best, best_q = list(cols) + slacks, q
+            best, best_q = list(cols), q
     if best is None:
         raise ValueError(f"fewer than {m} usable design variables for the basis")
     return best
@@ -479,9 +475,8 @@ def run_acldt(
             log(format_row(problem, row))
         S = problem.scale(pt.x)
         if k == 1 and basis is None and opts.basis_rule != "data":
-            roomy = pt.h > problem.ranges if opts.basis_rule == "slack" else None
-            B = conditioned_basis(names, problem.sign[:, None] * sens.dG * S[None, :], sens.usable, roomy)
-            log(f"   basis by rule ({opts.basis_rule}): {[(names + ['s_' + mm for mm in problem.margins])[j] for j in B]}")
+            B = conditioned_basis(names, problem.sign[:, None] * sens.dG * S[None, :], sens.usable)
+            log(f"   basis by rule (best-conditioned A, load-relief gains outside): {[names[j] for j in B]}")
         log(f"== major {k}: sensitivities per 1 % of each variable (dZ deg; dG rows {list(problem.margins)})")
         log("   dZ " + _fmt_vec(sens.dZ * S * 0.01, "{:+.5f}"))
         for mm, name in enumerate(problem.margins):
