@@ -349,31 +349,50 @@ def _study_target(case: int) -> float:
     return 45.0 if z1 is None else 100.0 * (z0 - z1) / z0 - 5.0
 
 
+class _SixCases:
+    """ACLDT on every case, per margin refinement, run once when first asked for."""
+
+    def __init__(self) -> None:
+        self.runs: dict[tuple[str, int], tuple] = {}
+
+    def __getitem__(self, key: tuple[str, int]):
+        from acldt_opt.analysis.cases import get_case
+        from acldt_opt.analysis.evaluator import InProcessEvaluator
+
+        if key not in self.runs:
+            refine, n = key
+            P = Problem(get_case(n), evaluator=InProcessEvaluator(get_case(n), None, refine=refine))
+            self.runs[key] = (P, run_acldt(P))
+        return self.runs[key]
+
+
 @pytest.fixture(scope="module")
 def six_cases():
-    """ACLDT on every case on both margin refinements (the reference brentq and the batched one)."""
-    from acldt_opt.analysis.cases import get_case
-    from acldt_opt.analysis.evaluator import InProcessEvaluator
-
-    out = {}
-    for refine in ("scalar", "batch"):
-        for n in range(1, 7):
-            P = Problem(get_case(n), evaluator=InProcessEvaluator(get_case(n), None, refine=refine))
-            out[refine, n] = (P, run_acldt(P))
-    return out
+    """ACLDT on every case on both margin refinements (the batched one ACLDT runs on, ~5 s for the
+    six cases, and the brentq reference, ~1 min, opt-in)."""
+    return _SixCases()
 
 
-slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~2 min): set ACLDT_SLOW=1")
+slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~1 min): set ACLDT_SLOW=1")
 
 
-@slow
-@pytest.mark.parametrize("refine", ["scalar", "batch"])
+@pytest.mark.parametrize("refine", ["batch", pytest.param("scalar", marks=slow)])
 def test_six_cases_improve_by_the_study_minus_five_points_with_every_constraint_met(six_cases, refine):
     for n in range(1, 7):
         P, res = six_cases[refine, n]
         improvement = 100.0 * (res.initial.cost - res.final.cost) / res.initial.cost
         assert res.final.all_met(P), (refine, n)
         assert improvement >= _study_target(n), (refine, n, improvement)
+
+
+def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six_cases):
+    from acldt_opt.optimize.methods import make_problem, run_method
+
+    lower = 0
+    for n in range(1, 7):
+        problem = make_problem("sqp", n)
+        lower += run_method(problem, "sqp").final.cost < six_cases["batch", n][1].final.cost
+    assert lower >= 5
 
 
 @slow

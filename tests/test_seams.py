@@ -179,23 +179,23 @@ def test_every_json_output_of_evaluate_names_its_backend_and_evaluator(capsys):
     assert np.isfinite(out["max_alpha_deg"])
 
 
-def test_acldt_runs_on_the_reference_margin_refinement_and_the_modern_methods_on_the_batched():
+def test_every_method_runs_on_the_batched_margin_refinement():
     from acldt_opt.optimize.methods import ACLDT_MARGIN_REFINE, make_problem
 
-    assert ACLDT_MARGIN_REFINE == "scalar"
-    assert make_problem("acldt", 3).evaluator.engine.refine == "scalar"
+    assert ACLDT_MARGIN_REFINE == "batch"
+    assert make_problem("acldt", 3).evaluator.engine.refine == "batch"
     for name in ("sqp", "slsqp", "trust-constr"):
         assert make_problem(name, 3).evaluator.engine.refine == "batch"
 
 
 def test_acldt_case3_reproduces_the_published_report():
-    """docs/optimizer_report: ACLDT case 3 ends at 0.3643 deg after 726 frequency and 176 transient runs
-    (the rules of docs/optimizer.md "Why ACLDT stalled"; before them 0.3888 deg after 263/105; the path
-    is still sensitive to 1e-8 changes of the margins, so the reference refinement stays pinned)."""
+    """docs/optimizer_report: ACLDT case 3 ends at 0.3620 deg after 1309 frequency and 339 transient runs
+    on the batched margin refinement (the rules of docs/optimizer.md "Why ACLDT stalled"; on the brentq
+    reference 0.3643 deg; before the rules 0.3888 deg after 263/105)."""
     from acldt_opt.optimize.methods import make_problem
 
     problem = make_problem("acldt", 3)
     res = run_method(problem, "acldt")
-    assert res.final.cost == pytest.approx(0.3642554156815529, rel=1e-9)
-    assert res.evaluations == {"frequency": 726, "transient": 176}
+    assert res.final.cost == pytest.approx(0.36195011722671316, rel=1e-9)
+    assert res.evaluations == {"frequency": 1309, "transient": 339}
     assert res.final.all_met(problem)

@@ -41,13 +41,13 @@ class Method:
     margin_refine: str = "batch"  # the margin engine's refinement the method is run on (see below)
 
 
-#: ACLDT runs on the reference (brentq) margin refinement. Its path is chaotic in the margins at the
-#: 1e-8 level: the batched refinement, within 2e-8 deg of brentq at every point of the case-4 run,
-#: ends it at 0.4758 deg instead of 0.3932 deg (cases 1-6 move by -19 % to +27 %), because the LP
-#: puts margins exactly on the edges of their error ranges and the exchanges branch there. Pinning
-#: the reference keeps ACLDT's published comparison reproducible (docs/optimizer.md); the modern
-#: methods are smooth in the margins and run on the fast batched refinement (same finals to 0.2 %).
-ACLDT_MARGIN_REFINE = "scalar"
+#: The margin refinement ACLDT runs on. Before the ACLDT issue's rules its path was chaotic in the
+#: margins at the 1e-8 level (the batched refinement, within 2e-8 deg of brentq at every point of a
+#: run, moved its finals by -19 % to +27 %), and it was pinned to the brentq reference. With the rules
+#: (docs/optimizer.md, choices 7-11) the two refinements' finals agree to 0.2-8 % and meet every
+#: target on both, so ACLDT runs on the fast batched refinement like the modern methods; "scalar"
+#: stays available (``Method.margin_refine``) to reproduce the reference.
+ACLDT_MARGIN_REFINE = "batch"
 
 METHODS: dict[str, Method] = {
     m.name: m
