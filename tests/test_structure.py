@@ -156,3 +156,15 @@ def _long_functions() -> list[tuple[str, str, int]]:
 
 def test_no_function_is_longer_than_100_lines():
     assert _long_functions() == []
+
+
+def test_no_merge_conflict_markers_are_left_in_the_tree():
+    bad = []
+    for path in sorted(ROOT.rglob("*")):
+        if (not path.is_file() or ".git" in path.parts or ".venv" in path.parts or "__pycache__" in path.parts
+                or path.suffix not in {".py", ".md", ".toml", ".dbc", ".sh", ".c", ".txt", ".cfg"}):
+            continue
+        for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if line.startswith(("<<<<<<< ", ">>>>>>> ")) or line == "=======":
+                bad.append(f"{path.relative_to(ROOT)}:{i}")
+    assert bad == []
