@@ -269,7 +269,8 @@ class RerunRecorder(can.Listener):
                     self._event("mode", f"{frame}.{sig}: {before} -> {enum_label(frame, sig, v)}")
         if name == "PARAM_COMMIT":
             self._event("param", f"PARAM_COMMIT of {int(values['PARAM_COUNT'])} parameters, "
-                        f"table CRC 0x{int(values['TABLE_CRC']):08X}")
+                        f"version {int(values['TABLE_VERSION'])}, freshness {int(values['FRESHNESS'])}"
+                        + (" (rollback)" if int(values["ROLLBACK"]) else ""))
         elif name == "PARAM_ACK" and enum_label("PARAM_ACK", "ACK_OF", int(values["ACK_OF"])) == "COMMIT":
             reason = enum_label("PARAM_ACK", "REASON", int(values["REASON"]))
             self._event("param", f"PARAM_ACK COMMIT: {reason}, table CRC 0x{int(values['TABLE_CRC']):08X}",

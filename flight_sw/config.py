@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 
 from bus_defs import node_runtime
 
 from .backends import DEFAULT_BACKEND, backend_names, check_backend
 from .rate_group import RateGroupConfig
-from .upload import key_from_env
+from .freshness import default_state_path
+from .upload import resolve_key
 
 __all__ = ["FswConfig", "config_from_args", "parser"]
 
@@ -21,8 +23,10 @@ class FswConfig:
     :ivar period_s, lockstep_watchdog_s, realtime_watchdog_factor, hold_cycles: those of
         :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
     :ivar heartbeat_s: STATUS/FAULTS period when not running.
-    :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; empty: from the environment).
+    :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; required).
     :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`).
+    :ivar state_file: where the freshness value and table version persist (:mod:`flight_sw.freshness`;
+        ``None``: in memory only, for tests).
     """
 
     period_s: float = 0.01
@@ -32,9 +36,12 @@ class FswConfig:
     heartbeat_s: float = 0.1
     key: bytes = b""
     backend: str = DEFAULT_BACKEND
+    state_file: Path | None = None
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
+        if not self.key:
+            raise ValueError("the flight software needs a commit key (FswConfig.key)")
         self.rate_group()  # checks the period and the hold cycles
 
     def rate_group(self) -> RateGroupConfig:
@@ -55,10 +62,27 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                    help="missed cycles with the last command held before FAULT (default 5)")
     p.add_argument("--backend", choices=backend_names(), default=DEFAULT_BACKEND,
                    help=f"numeric backend of the control law (default {DEFAULT_BACKEND})")
+    add_security_arguments(p)
     return p
 
 
+def add_security_arguments(p: argparse.ArgumentParser) -> None:
+    """``--key-file``, ``--insecure-bench-key`` and ``--state-file`` (docs/security.md)."""
+    g = p.add_argument_group("security (docs/security.md)")
+    g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   "make one with `acldt key init`)")
+    g.add_argument("--insecure-bench-key", action="store_true",
+                   help="accept commits signed with the PUBLISHED default key (tests only: anyone on the bus can "
+                   "then upload a table)")
+    g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
+                   help="persisted freshness value and table version (default: $ACLDT_FSW_STATE or "
+                   "~/.local/state/acldt/fsw_counters.json)")
+
+
 def config_from_args(args: argparse.Namespace) -> FswConfig:
-    """The settings of parsed arguments (``ValueError`` on bad ones); the key from the environment."""
+    """The settings of parsed arguments (``ValueError`` on bad ones, also a missing or public key)."""
+    key = resolve_key(args.key_file, insecure=args.insecure_bench_key)
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
-                     hold_cycles=args.hold_cycles, key=key_from_env(), backend=args.backend)
+                     hold_cycles=args.hold_cycles, key=key, backend=args.backend,
+                     state_file=args.state_file if args.state_file is not None else default_state_path())

@@ -26,9 +26,9 @@ from bus_defs import node_runtime as rt
 
 from .backends import get_backend
 from .config import FswConfig, config_from_args, parser
+from .freshness import CounterFile
 from .param_store import REASONS, ParamStore
 from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
-from .upload import key_from_env
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
 
@@ -45,17 +45,19 @@ _TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
 class FswNode:
     """The flight software on one bus. Drive it with :meth:`run` (or :meth:`handle`/:meth:`poll`)."""
 
-    def __init__(self, bus: can.BusABC, cfg: FswConfig | None = None, *,
+    def __init__(self, bus: can.BusABC, cfg: FswConfig, *,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
-        self.cfg = cfg if cfg is not None else FswConfig(key=key_from_env())
+        self.cfg = cfg
         self.clock = clock
         self.law = get_backend(self.cfg.backend)
         self.out = rt.FrameSender(bus, "fsw", log)
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
-        self.params = ParamStore(self.cfg.key or key_from_env(), lambda t: self.law.design(t, self.cfg.period_s))
+        self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
+                                 CounterFile(self.cfg.state_file))
+        self._pending_commit: dict | None = None  # PARAM_COMMIT awaiting its PARAM_AUTH
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self._first_sensor_stamp: float | None = None
@@ -109,7 +111,9 @@ class FswNode:
             reason = self.params.set(txn, index, float(v[dbc.param_signal(index)]), in_standby=self.mode == STANDBY)
             self._ack(_ACK_OF_SET, index, txn, reason)
         elif got.name == "PARAM_COMMIT":
-            self._param_commit(int(v["PARAM_COUNT"]), int(v["TABLE_CRC"]), int(v["AUTH_MAC"]))
+            self._pending_commit = dict(v)
+        elif got.name == "PARAM_AUTH":
+            self._param_auth(int(v["AUTH_MAC"]))
 
     def _sim_ctrl(self, cmd: int, *, realtime: bool) -> None:
         if cmd == _CMD["RESET"]:
@@ -173,6 +177,7 @@ class FswNode:
                                      "OVERRUNS": min(self.rate_group.published_overruns, 255),
                                      "PARAM_TXN": self.active_txn})
         self.out.send("FAULTS_FSW", self.faults.as_signals())
+        self.out.send("SEC_STATUS", {"FRESHNESS": self.params.freshness, "TABLE_VERSION": self.params.version})
         self.heartbeat.sent(now, running=self.mode == RUN)
 
     # ------------------------------------------------------------------ parameter upload
@@ -182,10 +187,18 @@ class FswNode:
         self.out.send("PARAM_ACK", {"REASON": code, "ACK": int(reason == "OK"), "ACK_OF": of,
                                     "PARAM_INDEX": index, "PARAM_TXN": txn & 0xFF, "TABLE_CRC": crc})
 
-    def _param_commit(self, count: int, crc: int, mac: int) -> None:
-        res = self.params.commit(count, crc, mac, in_standby=self.mode == STANDBY)
+    def _param_auth(self, mac: int) -> None:
+        """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
+        c, self._pending_commit = self._pending_commit, None
+        if c is None:
+            return
+        res = self.params.commit(int(c["PARAM_COUNT"]), freshness=int(c["FRESHNESS"]),
+                                 version=int(c["TABLE_VERSION"]), rollback=bool(c["ROLLBACK"]), mac=mac,
+                                 in_standby=self.mode == STANDBY)
         if res.reason == "OK":
-            log.info("fsw: parameter table 0x%08X (txn %d) active", res.crc, res.txn)
+            log.info("fsw: parameter table 0x%08X (version %d, txn %d) active", res.crc, self.params.version, res.txn)
+        elif res.reason in ("NOT_AUTHENTICATED", "STALE_FRESHNESS", "ROLLBACK"):
+            log.warning("fsw: parameter commit refused: %s", res.reason)
         self._ack(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc)
         if res.reason == "OK":
             self._heartbeat(self.clock())  # echo the new CRC at once

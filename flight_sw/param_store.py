@@ -8,17 +8,22 @@ and the answers into PARAM_ACK frames.
 
 * SET: refused NOT_IN_STANDBY (nothing staged or unstaged); a new transaction id starts a new staged
   table; then BAD_INDEX / NOT_FINITE / OUT_OF_RANGE (the slot is unstaged) or OK (staged).
-* COMMIT, checked in this order: NOT_IN_STANDBY, NOT_AUTHENTICATED (MAC of :mod:`flight_sw.upload`
-  over the staged transaction id), INCOMPLETE_TABLE (count ≠ the table's size or a slot missing),
-  BAD_CRC (CRC-32 of the staged binary32 values ≠ the commit's), OUT_OF_RANGE (the table as a whole
-  or the law's design refuses it), else OK: the staged table becomes active.
-* A refusal never changes the active table, its CRC or its transaction id.
+* COMMIT (PARAM_COMMIT + PARAM_AUTH), checked in this order: NOT_IN_STANDBY, INCOMPLETE_TABLE
+  (count ≠ the table's size or a slot missing), NOT_AUTHENTICATED (the 64-bit MAC of
+  :mod:`flight_sw.upload` over freshness, version, count, rollback flag and the staged values),
+  STALE_FRESHNESS (FRESHNESS not above the last accepted one: a replay), ROLLBACK (TABLE_VERSION not
+  above the active one without the ROLLBACK flag), OUT_OF_RANGE (the table as a whole or the law's
+  design refuses it), else OK: the staged table becomes active.
+* An authenticated, fresh commit consumes its freshness value whatever follows (so it can never be
+  replayed); the counters (:mod:`flight_sw.freshness`) are stored before the answer.
+* A refusal never changes the active table, its CRC, its version or its transaction id.
 
 Requirements: docs/fsw_process.md.
 """
 
 from __future__ import annotations
 
+import hmac
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +31,7 @@ from typing import Any, Final
 
 from bus_defs.dbc import param_table_crc
 
+from .freshness import CounterFile, SecurityCounters
 from .params import PARAMS, ParamError, ParamTable, check_value, make_table
 from .upload import commit_mac
 
@@ -33,7 +39,7 @@ __all__ = ["REASONS", "CommitResult", "ParamStore"]
 
 #: Every answer of the store (labels of PARAM_ACK.REASON).
 REASONS: Final = ("OK", "BAD_INDEX", "OUT_OF_RANGE", "NOT_FINITE", "NOT_IN_STANDBY", "INCOMPLETE_TABLE",
-                  "BAD_CRC", "NOT_AUTHENTICATED")
+                  "STALE_FRESHNESS", "NOT_AUTHENTICATED", "ROLLBACK")
 
 
 @dataclass(frozen=True)
@@ -49,14 +55,19 @@ class CommitResult:
 class ParamStore:
     """Staged and active parameter tables.
 
-    :param key: the commit key (:func:`flight_sw.upload.key_from_env`).
+    :param key: the commit key (:func:`flight_sw.upload.resolve_key`).
     :param design: the law's design of one table (e.g. ``lambda t: law.design(t, T)``); it may refuse
         a table with :class:`ValueError` (OUT_OF_RANGE). Its result is kept as :attr:`coeffs`.
+    :param counters: where the freshness value and the table version persist (default: memory).
     """
 
-    def __init__(self, key: bytes, design: Callable[[ParamTable], Any]) -> None:
+    def __init__(self, key: bytes, design: Callable[[ParamTable], Any], counters: CounterFile | None = None) -> None:
+        if not key:
+            raise ValueError("the parameter store needs a commit key")
         self.key = key
         self.design = design
+        self.counter_file = counters if counters is not None else CounterFile(None)
+        self.counters: SecurityCounters = self.counter_file.load()
         self.active: ParamTable | None = None
         self.active_crc = 0
         self.active_txn = 0
@@ -78,30 +89,55 @@ class ParamStore:
             self.staged.pop(index, None)
         return reason
 
-    def commit(self, count: int, crc: int, mac: int, *, in_standby: bool) -> CommitResult:
-        """Validate the staged table against the commit's count, CRC and MAC; activate it on OK."""
+    @property
+    def freshness(self) -> int:
+        """The last accepted FRESHNESS (persisted)."""
+        return self.counters.freshness
+
+    @property
+    def version(self) -> int:
+        """TABLE_VERSION of the active (or last active) table (persisted)."""
+        return self.counters.version
+
+    def commit(self, count: int, *, freshness: int, version: int, rollback: bool, mac: int,
+               in_standby: bool) -> CommitResult:
+        """Validate the staged table against the commit; activate it on OK (see the module doc)."""
         txn = self.staged_txn if self.staged_txn is not None else 0
         complete = count == len(PARAMS) and set(self.staged) == set(range(count))
-        computed = param_table_crc([self.staged[i] for i in range(count)]) if complete else 0
+        values = [self.staged[i] for i in range(count)] if complete else []
+        computed = param_table_crc(values) if complete else 0
         if not in_standby:
             reason = "NOT_IN_STANDBY"
-        elif mac != commit_mac(self.key, txn, count, crc):
-            reason = "NOT_AUTHENTICATED"
         elif not complete:
             reason = "INCOMPLETE_TABLE"
-        elif computed != crc:
-            reason = "BAD_CRC"
+        elif not hmac.compare_digest(
+                mac.to_bytes(8, "big", signed=False) if 0 <= mac < 1 << 64 else b"",
+                commit_mac(self.key, freshness=freshness, version=version, count=count, rollback=rollback,
+                           values=values).to_bytes(8, "big")):
+            reason = "NOT_AUTHENTICATED"
+        elif freshness <= self.counters.freshness:
+            reason = "STALE_FRESHNESS"
         else:
-            try:
-                table = make_table({PARAMS[i].name: self.staged[i] for i in range(count)})
-                coeffs = self.design(table)
-                reason = "OK"
-            except (ParamError, ValueError):
-                reason = "OUT_OF_RANGE"
+            # authentic and fresh: the freshness value is used up, whatever the answer
+            self._store(SecurityCounters(freshness, self.counters.version))
+            if version <= self.counters.version and not rollback:
+                reason = "ROLLBACK"
+            else:
+                try:
+                    table = make_table({PARAMS[i].name: self.staged[i] for i in range(count)})
+                    coeffs = self.design(table)
+                    reason = "OK"
+                except (ParamError, ValueError):
+                    reason = "OUT_OF_RANGE"
         if reason == "OK":
+            self._store(SecurityCounters(freshness, version))
             self.active, self.coeffs = table, coeffs
             self.active_crc, self.active_txn = computed, txn
         return CommitResult(reason, txn, computed)
+
+    def _store(self, counters: SecurityCounters) -> None:
+        self.counter_file.store(counters)  # first on disk, then in force
+        self.counters = counters
 
 
 def _check(index: int, value: float) -> str:

@@ -13,6 +13,7 @@ fourth-order cases (3–6) print KD_LR with the opposite sign and are converted 
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -102,8 +103,23 @@ class ParamTable:
         return make_table(d)
 
 
+def wire_round(value: float) -> float:
+    """The value as PARAM_SET carries it: rounded to the nearest IEEE-754 binary32 (±inf beyond)."""
+    try:
+        return struct.unpack("<f", struct.pack("<f", value))[0]
+    except OverflowError:
+        return math.copysign(math.inf, value)
+
+
+def in_range(spec: ParamSpec, value: float) -> bool:
+    """The one range rule of every checker (``evaluate``, ``--params``, the optimiser's bounds, the
+    flight software): ``value`` and the bounds are compared as the binary32 numbers the wire carries,
+    so a design inside the documented range always uploads."""
+    return wire_round(spec.lo) <= wire_round(value) <= wire_round(spec.hi)
+
+
 def check_value(name: str, value: Any) -> float:
-    """Check one parameter value against its declaration; return it as float."""
+    """Check one parameter value against its declaration (:func:`in_range`); return it as float."""
     spec = BY_NAME.get(name)
     if spec is None:
         raise ParamError(f"unknown parameter '{name}'; known: {', '.join(BY_NAME)}")
@@ -112,7 +128,7 @@ def check_value(name: str, value: Any) -> float:
     v = float(value)
     if not math.isfinite(v):
         raise ParamError(f"parameter '{name}' must be finite, got {value!r}")
-    if not (spec.lo <= v <= spec.hi):
+    if not in_range(spec, v):
         raise ParamError(f"parameter '{name}' = {value!r} is out of range [{spec.lo:g}, {spec.hi:g}] "
                          f"{spec.unit}".rstrip())
     if name == "filter_order" and v not in (1.0, 4.0):

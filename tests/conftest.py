@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from acldt_opt.analysis.cases import CASE_NUMBERS, case_plant, fsw_table, get_case
@@ -27,3 +29,23 @@ def point_table(vehicle, n: int, point: str, **changes: float):
     design = dict(case.point(point).params)
     design.update(changes)
     return pm, fsw_table(case, design, pm)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def bench_key_for_tests(tmp_path_factory):
+    """Every test (and every process it starts) uses a key and a counter file of its own session,
+    never the user's ~/.config/acldt/bench.key or ~/.local/state/acldt (docs/security.md)."""
+    from flight_sw.freshness import ENV_STATE_FILE
+    from flight_sw.upload import ENV_KEY_FILE, init_key
+
+    where = tmp_path_factory.mktemp("bench-security")
+    init_key(where / "bench.key")
+    saved = {k: os.environ.get(k) for k in (ENV_KEY_FILE, ENV_STATE_FILE)}
+    os.environ[ENV_KEY_FILE] = str(where / "bench.key")
+    os.environ[ENV_STATE_FILE] = str(where / "fsw_counters.json")
+    yield where / "bench.key"
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v

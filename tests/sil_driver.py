@@ -146,17 +146,17 @@ def nack() -> dict:
         c.new_transaction()
         other = table.replace(k_f=2.5)
         vals = [getattr(other, p.name) for p in PARAMS]
-        other_crc = dbc.param_table_crc(vals)
         for p, v in zip(PARAMS[:-1], vals[:-1], strict=True):
             c.set_param(p.index, v)
-        out["incomplete"] = c.commit(len(vals), other_crc)[0]
+        out["incomplete"] = c.commit(vals)[0]
         c.set_param(PARAMS[-1].index, vals[-1])
-        out["bad_crc"] = c.commit(len(vals), other_crc ^ 0x10)[0]
-        out["unauthenticated"] = c.commit(len(vals), other_crc, mac=0)[0]
+        out["unauthenticated"] = c.commit(vals, mac=0)[0]
+        out["stale_freshness"] = c.commit(vals, freshness=1)[0]
+        out["rollback"] = c.commit(vals, version=1)[0]
         c.sim_ctrl("START")
         time.sleep(0.2)
         out["set_while_running"] = c.set_param(0, 2.0)
-        out["commit_while_running"] = c.commit(len(vals), other_crc)[0]
+        out["commit_while_running"] = c.commit(vals)[0]
         c.sim_ctrl("STOP")
         got = c.wait_for("STATUS_FSW", 10)
         out["active_crc_after"] = int(got.values["PARAM_CRC"]) if got else None

@@ -86,7 +86,7 @@ NO_UNIT = {None, ""}
 #: Parameter slots carry the unit of the flight software's table (tests/test_params_wire.py).
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
-UNPROTECTED = {"PARAM_COMMIT", "SIM_MAX_ALPHA"}
+UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -165,7 +165,7 @@ PRIORITY_CLASSES = [
     ("run control", ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT")),
     ("sensor data", ("SENSORS_",)),
     ("actuator command", ("ACT_CMD",)),
-    ("status", ("STATUS_", "FAULTS_")),
+    ("status", ("STATUS_", "FAULTS_", "SEC_STATUS")),
     ("telemetry and truth", ("FSW_TLM_", "TRUTH_")),
     ("parameters", ("PARAM_",)),
 ]
@@ -185,6 +185,7 @@ def test_identifiers_order_the_priority_classes() -> None:
 
 def test_set_member_order_and_param_order() -> None:
     assert dbc.frame_id("PARAM_SET") < dbc.frame_id("PARAM_COMMIT"), "the last SET must precede its COMMIT"
+    assert dbc.frame_id("PARAM_COMMIT") < dbc.frame_id("PARAM_AUTH"), "the COMMIT must precede its AUTH"
     for set_name in ("SENSORS", "FSW_TLM", "TRUTH"):
         frames = dbc.cycle_set_frames(set_name)
         assert frames == tuple(sorted(frames, key=dbc.frame_id))
@@ -200,7 +201,7 @@ def _cyclic_10ms(name: str) -> bool:
 
 
 def _cyclic_100ms(name: str) -> bool:
-    return name.startswith(("STATUS_", "FAULTS_"))
+    return name.startswith(("STATUS_", "FAULTS_", "SEC_STATUS"))
 
 
 def test_cycle_times_match_the_rate_groups() -> None:
@@ -211,7 +212,8 @@ def test_cycle_times_match_the_rate_groups() -> None:
         elif _cyclic_100ms(name):
             assert dbc.cycle_time(name) == 0.100, name
         else:
-            assert name in ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT", "PARAM_SET", "PARAM_COMMIT", "PARAM_ACK"), name
+            assert name in ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
+                            "PARAM_ACK"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 
@@ -409,15 +411,16 @@ def test_enumerations_encode_by_label_and_decode_to_integers() -> None:
     assert dbc.enum_label("SIM_CTRL", "CONDITION", int(decoded["CONDITION"])) == "NOMINAL"
     with pytest.raises(dbc.EncodeError):
         dbc.encode("SIM_CTRL", {**values, "CONDITION": 1})  # no condition but NOMINAL exists yet
-    assert [dbc.enum_label("PARAM_ACK", "REASON", i) for i in range(8)] == [
+    assert [dbc.enum_label("PARAM_ACK", "REASON", i) for i in range(9)] == [
         "OK",
         "BAD_INDEX",
         "OUT_OF_RANGE",
         "NOT_FINITE",
         "NOT_IN_STANDBY",
         "INCOMPLETE_TABLE",
-        "BAD_CRC",
+        "STALE_FRESHNESS",
         "NOT_AUTHENTICATED",
+        "ROLLBACK",
     ]
 
 
@@ -572,8 +575,10 @@ def test_table_crc_is_crc32_of_the_wire_bytes_in_index_order() -> None:
     assert dbc.param_table_crc(table) == zlib.crc32(wire)
     assert dbc.param_table_crc([1.0]) == zlib.crc32(b"\x00\x00\x80\x3f") == 0xACA16A6A
     assert dbc.param_table_crc(table) != dbc.param_table_crc(table[::-1])
-    commit = {"PARAM_COUNT": 4, "TABLE_CRC": dbc.param_table_crc(table), "AUTH_MAC": 0xABCDEF}
+    commit = {"PARAM_COUNT": 16, "ROLLBACK": 1, "TABLE_VERSION": 0xFFFF, "FRESHNESS": 0xFFFFFFFF}
     assert dbc.decode("PARAM_COMMIT", dbc.encode("PARAM_COMMIT", commit)) == commit
+    auth = {"AUTH_MAC": 0xFEDCBA9876543210}
+    assert dbc.decode("PARAM_AUTH", dbc.encode("PARAM_AUTH", auth)) == auth
 
 
 # ---------------------------------------------------------------------------- bus load

@@ -76,7 +76,8 @@ def test_cycle_tag_frames_after_the_next_header_keep_their_cycle(tmp_path):
 def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
     tx = dbc.Encoder()
     frames = [tx.message("STATUS_FSW", {"FSW_MODE": 0, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0})]
-    frames.append(tx.message("PARAM_COMMIT", {"PARAM_COUNT": 9, "TABLE_CRC": 0x1234, "AUTH_MAC": 0}))
+    frames.append(tx.message("PARAM_COMMIT", {"PARAM_COUNT": 9, "ROLLBACK": 0, "TABLE_VERSION": 3,
+                                                "FRESHNESS": 41}))
     frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
     tx.encode("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1})  # one lost
     frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
@@ -89,7 +90,7 @@ def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
     texts = {kind: list(series(st, f"/events/{kind}", "log_time", "TextLog:text")[1])
              for kind in ("mode", "param", "lost", "e2e")}
     assert texts["mode"] == ["STATUS_FSW.FSW_MODE: - -> STANDBY", "STATUS_FSW.FSW_MODE: STANDBY -> RUN"]
-    assert texts["param"] == ["PARAM_COMMIT of 9 parameters, table CRC 0x00001234"]
+    assert texts["param"] == ["PARAM_COMMIT of 9 parameters, version 3, freshness 41"]
     assert texts["lost"] == ["STATUS_FSW: LOST (1 frames lost)"]
     assert texts["e2e"] == ["STATUS_FSW: CRC_ERROR"]
 

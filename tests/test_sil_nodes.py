@@ -24,6 +24,8 @@ from flight_sw import law
 from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
 from flight_sw.params import PARAMS
 from flight_sw.upload import BENCH_KEY, commit_mac
+
+KEY = bytes(range(100, 132))  # the tests' own bench key (the public one is refused: docs/security.md)
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.node import PlantNode
 from plant_sim.plant import PlantCycle
@@ -123,7 +125,7 @@ def test_wire_value_is_what_encode_then_decode_gives() -> None:
 def _bench(buses, pm, **plant_kw):
     stop = threading.Event()
     plant = PlantNode(buses(), pm, **plant_kw)
-    fsw = FswNode(buses(), FswConfig(key=BENCH_KEY, period_s=pm.vehicle.timing.sample_period_s))
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s))
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
     for t in threads:
         t.start()
@@ -134,7 +136,7 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses) 
     case, pm, table = _case(4, "final")
     stop, threads, plant, fsw = _bench(buses, pm)
     try:
-        tuner = TunerClient(buses(), key=BENCH_KEY)
+        tuner = TunerClient(buses(), key=KEY)
         tuner.wait_nodes(10)
         crc = tuner.upload(table)
         tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
@@ -158,7 +160,7 @@ def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> 
     plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2)
     thread = threading.Thread(target=plant.run, args=(stop,), daemon=True)
     thread.start()
-    tuner = TunerClient(buses(), key=BENCH_KEY)
+    tuner = TunerClient(buses(), key=KEY)
     try:
         tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
         result = tuner.run(mode="lockstep", table_crc=0, progress_timeout=10)
@@ -192,7 +194,7 @@ class Upload:
 
     def __init__(self, buses, clock=None) -> None:
         self.clock = clock or FakeClock()
-        self.node = FswNode(buses(), FswConfig(key=BENCH_KEY), clock=self.clock)
+        self.node = FswNode(buses(), FswConfig(key=KEY), clock=self.clock)
         self.bus = buses()  # the node's frames arrive here; frames sent here reach the node
         self.node_in = self.node.bus
         self.tx = dbc.Encoder()
@@ -211,19 +213,38 @@ class Upload:
         assert ack["ACK_OF"] == 0 and ack["PARAM_INDEX"] == index
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
 
-    def commit(self, count: int, crc: int, mac: int | None = None) -> tuple[str, int]:
-        mac = commit_mac(BENCH_KEY, self.txn, count, crc) if mac is None else mac
-        out = self.send("PARAM_COMMIT", {"PARAM_COUNT": count, "TABLE_CRC": crc, "AUTH_MAC": mac})
+    def commit_frames(self, values, *, count: int | None = None, mac: int | None = None, key: bytes = KEY,
+                      freshness: int | None = None, version: int | None = None,
+                      rollback: bool = False) -> list[can.Message]:
+        """PARAM_COMMIT + PARAM_AUTH as the tuner makes them (next freshness and version)."""
+        count = len(values) if count is None else count
+        freshness = self.node.params.freshness + 1 if freshness is None else freshness
+        version = self.node.params.version + 1 if version is None else version
+        if mac is None:
+            mac = commit_mac(key, freshness=freshness, version=version, count=count, rollback=rollback,
+                             values=values[:count])
+        return [self.tx.message("PARAM_COMMIT", {"PARAM_COUNT": count, "ROLLBACK": int(rollback),
+                                                 "TABLE_VERSION": version, "FRESHNESS": freshness}),
+                self.tx.message("PARAM_AUTH", {"AUTH_MAC": mac})]
+
+    def commit(self, values, **kw) -> tuple[str, int]:
+        out = self.send_frames(self.commit_frames(values, **kw))
         ack = [r for r in out if r.name == "PARAM_ACK"][-1].values
         assert ack["ACK_OF"] == 1
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
 
+    def send_frames(self, msgs: list[can.Message]) -> list[dbc.Received]:
+        for m in msgs:
+            self.bus.send(m)
+        _feed(self.node, self.node_in)
+        return _drain(self.bus)
+
     def upload(self, table) -> int:
-        values = [getattr(table, p.name) for p in PARAMS]
+        values = [float(np.float32(getattr(table, p.name))) for p in PARAMS]
         for p, v in zip(PARAMS, values, strict=True):
             assert self.set(p.index, v) == "OK"
         crc = dbc.param_table_crc(values)
-        assert self.commit(len(values), crc) == ("OK", crc)
+        assert self.commit(values) == ("OK", crc)
         return crc
 
 
@@ -252,18 +273,21 @@ def test_bad_commits_are_nacked_and_never_touch_the_active_table(buses) -> None:
     up = Upload(buses)
     good = up.upload(table)
     active = up.node.active
-    values = [getattr(table.replace(k_f=2.5), p.name) for p in PARAMS]
+    values = [float(np.float32(getattr(table.replace(k_f=2.5), p.name))) for p in PARAMS]
     up.txn = 8
     for p, v in zip(PARAMS[:-1], values[:-1], strict=True):  # all but the last: incomplete
         assert up.set(p.index, v) == "OK"
     crc = dbc.param_table_crc(values)
-    assert up.commit(len(values), crc)[0] == "INCOMPLETE_TABLE"
+    assert up.commit(values)[0] == "INCOMPLETE_TABLE"
     assert up.set(PARAMS[-1].index, values[-1]) == "OK"
-    assert up.commit(len(values), crc ^ 1)[0] == "BAD_CRC"
-    assert up.commit(len(values), crc, mac=commit_mac(b"wrong key", up.txn, len(values), crc))[0] == "NOT_AUTHENTICATED"
-    assert up.commit(len(values) - 1, crc)[0] == "INCOMPLETE_TABLE"
+    assert up.commit(values, key=b"wrong key")[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, key=BENCH_KEY)[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, mac=0)[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, freshness=1)[0] == "STALE_FRESHNESS"
+    assert up.commit(values, version=1)[0] == "ROLLBACK"
+    assert up.commit(values, count=len(values) - 1)[0] == "INCOMPLETE_TABLE"
     assert up.node.active is active and up.node.active_crc == good
-    assert up.commit(len(values), crc)[0] == "OK"  # the same staged table, committed properly
+    assert up.commit(values)[0] == "OK"  # the same staged table, committed properly
     assert up.node.active_crc == crc != good
 
 
@@ -274,7 +298,8 @@ def test_set_and_commit_while_running_are_nacked(buses) -> None:
     up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     assert up.node.mode == RUN
     assert up.set(0, 2.0) == "NOT_IN_STANDBY"
-    assert up.commit(len(PARAMS), crc)[0] == "NOT_IN_STANDBY"
+    values = [float(np.float32(getattr(table, p.name))) for p in PARAMS]
+    assert up.commit(values)[0] == "NOT_IN_STANDBY"
     assert up.node.active_crc == crc
 
 

@@ -147,8 +147,9 @@ def test_parameter_uploads_are_nacked_with_their_reasons_on_the_process(tmp_path
     assert r["out_of_range"] == "OUT_OF_RANGE"
     assert r["nan"] == r["inf"] == "NOT_FINITE"
     assert r["incomplete"] == "INCOMPLETE_TABLE"
-    assert r["bad_crc"] == "BAD_CRC"
     assert r["unauthenticated"] == "NOT_AUTHENTICATED"
+    assert r["stale_freshness"] == "STALE_FRESHNESS"
+    assert r["rollback"] == "ROLLBACK"
     assert r["set_while_running"] == r["commit_while_running"] == "NOT_IN_STANDBY"
     assert r["active_crc_after"] == r["expected_crc"]
     assert r["fsw_exit"] == 0

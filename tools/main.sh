@@ -14,6 +14,7 @@ cd "$here"
 mkdir -p out
 echo "== 1. published designs on the calibrated vehicle"
 .venv/bin/acldt evaluate-all
+.venv/bin/acldt key init --if-missing  # the bench's secret commit key (never the public default)
 echo "== 2. SIL: case 4 final through the bus (lockstep), candump in out/sil_case4_final.log, Rerun recording in out/sil_case4_final.rrd"
 .venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log --rrd out/sil_case4_final.rrd
 echo "== 3. optimisers on the six cases (a few minutes)"

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
+from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 
 from ..analysis.cases import get_case
@@ -52,6 +53,8 @@ class SilRun:
     rrd: Path | None = None  # a Rerun recording of every frame (bus_defs.recorder)
     spawn: bool = False  # stream it to a viewer started here
     connect: str | None = None  # stream it to a viewer at this URL
+    key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
+    state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
 
 
 def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
@@ -79,9 +82,10 @@ def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
-                  lockstep_timeout: float = 5.0, backend: str = "float64",
-                  stdout: Any = None) -> list[tuple[str, list[str], Any]]:
-    """The (name, argv, stdout) of the plant and flight-software processes of a bench."""
+                  lockstep_timeout: float = 5.0, backend: str = "float64", key_file: Path | None = None,
+                  state_file: Path | None = None, stdout: Any = None) -> list[tuple[str, list[str], Any]]:
+    """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight
+    software with the bench key file, never the public key)."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
     plant = [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name,
@@ -89,7 +93,9 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
     if vehicle_path:
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
-           "--backend", backend]
+           "--backend", backend, "--key-file", str(Path(key_file or default_key_path()).resolve())]
+    if state_file is not None:
+        fsw += ["--state-file", str(Path(state_file).resolve())]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]
 
 
@@ -108,8 +114,14 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     cfg = TransientConfig(noise=run.noise, seed=run.seed, backend=run.backend)
     ev = InProcessEvaluator(case, vehicle, cfg)
     table = ev.table(run.design)
+    key_file = run.key_file or default_key_path()
+    try:
+        key = load_key(key_file)
+    except BenchKeyError as exc:
+        raise BenchError(str(exc)) from None
     commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,
                              lockstep_timeout=run.lockstep_timeout, backend=run.backend,
+                             key_file=key_file, state_file=run.state_file,
                              stdout=None if run.node_output else subprocess.DEVNULL)
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
@@ -120,7 +132,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus, listeners=[recorder] if recorder is not None else [])
+                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [])
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)

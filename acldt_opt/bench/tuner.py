@@ -19,7 +19,7 @@ import numpy as np
 from bus_defs import config as bus_config
 from bus_defs import dbc
 from flight_sw.params import PARAMS, ParamTable
-from flight_sw.upload import commit_mac, key_from_env
+from flight_sw.upload import commit_mac, default_key_path, load_key
 
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
@@ -91,7 +91,7 @@ class TunerClient:
         #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
         self.listeners = list(listeners)
         bus_config.enlarge_receive_buffer(bus)
-        self.key = key if key is not None else key_from_env()
+        self.key = key if key is not None else load_key(default_key_path())
         self.clock = clock
         self.tx = dbc.Encoder()
         self.rx = dbc.Receiver(None)  # check every frame on the bus (E2E statistics)
@@ -99,6 +99,10 @@ class TunerClient:
         self.errors: dict[str, Counter[str]] = {}
         self.status: dict[str, dict] = {}
         self.txn = 0
+        #: the flight software's last accepted freshness value and table version (from SEC_STATUS)
+        self.fsw_freshness: int | None = None
+        self.fsw_version = 0
+        self._sent_freshness = 0
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
@@ -136,6 +140,9 @@ class TunerClient:
         assert v is not None
         if got.name in ("STATUS_FSW", "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT"):
             self.status[got.name] = {k: x for k, x in v.items() if not k.startswith("E2E_")}
+        elif got.name == "SEC_STATUS" and int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
+            # counters only grow: an older SEC_STATUS still queued never undoes a commit's
+            self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
         elif got.name == "FSW_TLM_1":
             self._tlm["exec"].append(float(v["EXEC_TIME"]))
             self._tlm["latency"].append(float(v["LATENCY"]))
@@ -196,11 +203,43 @@ class TunerClient:
         ack = self._ack("SET", index, timeout)
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
 
-    def commit(self, count: int, table_crc: int, *, mac: int | None = None, timeout: float = 10.0) -> tuple[str, int]:
-        """PARAM_COMMIT (MAC computed with the key unless given); return (reason label, FSW's CRC)."""
-        mac = commit_mac(self.key, self.txn, count, table_crc) if mac is None else mac
-        self._send("PARAM_COMMIT", {"PARAM_COUNT": count, "TABLE_CRC": table_crc, "AUTH_MAC": mac})
+    def security_counters(self, timeout: float = 10.0) -> tuple[int, int]:
+        """The flight software's (freshness, table version), waiting for a SEC_STATUS if none seen."""
+        if self.fsw_freshness is None and self.wait_for("SEC_STATUS", timeout) is None:
+            raise SilError(f"no SEC_STATUS from the flight software within {timeout:g} s")
+        assert self.fsw_freshness is not None
+        return self.fsw_freshness, self.fsw_version
+
+    def commit(self, values: Sequence[float], *, version: int | None = None, rollback: bool = False,
+               freshness: int | None = None, mac: int | None = None, timeout: float = 10.0) -> tuple[str, int]:
+        """PARAM_COMMIT + PARAM_AUTH of the staged ``values``; return (reason label, FSW's CRC).
+
+        Freshness: one above the larger of the flight software's (SEC_STATUS) and the last one sent;
+        version: one above the active one; the MAC with the key. Each may be given (tests)."""
+        fsw_fresh, fsw_version = self.security_counters(timeout)
+        if freshness is None:
+            freshness = max(fsw_fresh, self._sent_freshness) + 1
+        if freshness > 0xFFFFFFFF:
+            raise SilError("the flight software's freshness value is exhausted: re-key the bench "
+                           "(docs/security.md)")
+        if version is None:
+            version = fsw_version + 1
+            if version > 0xFFFF:
+                version, rollback = 1, True  # the numbering restarts, authenticated
+        self._sent_freshness = max(self._sent_freshness, freshness)
+        count = len(values)
+        if mac is None:
+            mac = commit_mac(self.key, freshness=freshness, version=version, count=count, rollback=rollback,
+                             values=values)
+        self._send("PARAM_COMMIT", {"PARAM_COUNT": count, "ROLLBACK": int(rollback), "TABLE_VERSION": version,
+                                    "FRESHNESS": freshness})
+        self._send("PARAM_AUTH", {"AUTH_MAC": mac})
         ack = self._ack("COMMIT", 0, timeout)
+        reason = dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+        if reason not in ("NOT_IN_STANDBY", "INCOMPLETE_TABLE", "NOT_AUTHENTICATED", "STALE_FRESHNESS"):
+            self.fsw_freshness = max(self.fsw_freshness or 0, freshness)  # used up by the flight software
+            if reason == "OK":
+                self.fsw_version = version
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
 
     def new_transaction(self) -> int:
@@ -217,7 +256,7 @@ class TunerClient:
             if reason != "OK":
                 raise SilError(f"PARAM_SET {spec.name} = {value!r} refused: {reason}")
         crc = dbc.param_table_crc(values)
-        reason, echoed = self.commit(len(values), crc, timeout=timeout)
+        reason, echoed = self.commit(values, timeout=timeout)
         if reason != "OK":
             raise SilError(f"PARAM_COMMIT refused: {reason}")
         if echoed != crc:

@@ -12,7 +12,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from . import bench, calibrate, evaluate, optimize, record, sil, vcan
+from . import bench, calibrate, evaluate, key, optimize, record, sil, vcan
 from .errors import run_reporting_errors
 
 #: commands that hand their whole argument list to another program's own parser (so their
@@ -28,7 +28,7 @@ def _build() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     p = argparse.ArgumentParser(prog="acldt", description="A software-in-the-loop bench for a launch-vehicle "
                                 "load-relief autopilot, and the ACLDT design tool that tunes it.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (evaluate, optimize, calibrate, bench, sil, record):
+    for module in (evaluate, optimize, calibrate, bench, sil, record, key):
         module.register(sub)
     for name, (_, what) in PASS_THROUGH.items():
         sub.add_parser(name, help=what, add_help=False)

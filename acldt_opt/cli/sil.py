@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from bus_defs import config as bus_config
+from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import get_case
 from ..bench.launcher import already_on_bus, on_bus
@@ -42,7 +43,8 @@ def _run_here(args: argparse.Namespace) -> int:
                  vehicle_path=args.vehicle, candump=Path(args.candump) if args.candump else None,
                  compare=not args.no_compare, node_output=not args.json, lockstep_timeout=args.lockstep_timeout,
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
-                 rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect)
+                 rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
+                 key_file=args.key_file, state_file=args.state_file)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -90,6 +92,9 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
         out += ["--candump", str(Path(args.candump).resolve())]
     if args.vehicle:
         out += ["--vehicle", str(Path(args.vehicle).resolve())]
+    out += ["--key-file", str(Path(args.key_file or default_key_path()).resolve())]
+    if args.state_file:
+        out += ["--state-file", str(Path(args.state_file).resolve())]
     out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
@@ -132,6 +137,11 @@ def cmd_sil(args: argparse.Namespace) -> int:
     if args.candump:
         common.output_file(args.candump, "--candump")
     common.recording_target(args)
+    try:
+        load_key(args.key_file or default_key_path())  # before a guest boots: the bench key
+    except BenchKeyError as exc:
+        print(f"acldt sil: error: {exc}", file=sys.stderr)
+        return 1
     check_live_viewer(args, cfg.channel)
     vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
     if not logging.getLogger().handlers and not vcan_log.handlers:
@@ -182,5 +192,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
                    help="whole command, guest boot included (default 900)")
+    s.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   "`acldt key init` makes one)")
+    s.add_argument("--state-file", type=Path, default=None, metavar="FILE",
+                   help="the flight software's persisted freshness/version counters (default: "
+                   "$ACLDT_FSW_STATE or ~/.local/state/acldt/fsw_counters.json)")
     bus_config.add_bus_arguments(s)
     s.set_defaults(func=cmd_sil)

@@ -1,0 +1,266 @@
+"""The bench's security (docs/security.md): the key, the authenticated commit on the bus, replays.
+
+Each test is an attack of the threat model (an attacker who can send and record any frame on the
+bus, without the key) that must change nothing. In-process over python-can ``virtual``; the same
+attacks against the processes on vcan are in tests/test_fuzz_vcan.py.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import threading
+import uuid
+
+import can
+import pytest
+
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.bench.tuner import TunerClient
+from bus_defs import dbc
+from bus_defs.database import lookup_id
+from bus_defs.config import BusConfig, open_bus
+from flight_sw import node as fsw_node
+from flight_sw.freshness import CounterFile
+from flight_sw.node import STANDBY, FswConfig, FswNode
+from flight_sw.params import PARAMS
+from flight_sw.upload import BENCH_KEY, BenchKeyError, init_key, load_key, resolve_key
+from plant_sim.vehicle import default_vehicle
+
+KEY = bytes(range(7, 39))
+
+
+def _table(k_f: float | None = None):
+    case = get_case(4)
+    pm = case_plant(case, default_vehicle())
+    table = fsw_table(case, case.point("final").params, pm)
+    return table if k_f is None else table.replace(k_f=k_f)
+
+
+class Bench:
+    """An FSW node in a thread, a tuner, and an attacker's bus on one ``virtual`` channel."""
+
+    def __init__(self, state_file=None) -> None:
+        self.cfg = BusConfig(interface="virtual", channel=f"sec-{uuid.uuid4().hex}")
+        self.opened: list[can.BusABC] = []
+        self.state_file = state_file
+        self.fsw: FswNode | None = None
+        self.stop = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def bus(self) -> can.BusABC:
+        self.opened.append(open_bus(self.cfg))
+        return self.opened[-1]
+
+    def start_fsw(self) -> FswNode:
+        self.stop = threading.Event()
+        self.fsw = FswNode(self.bus(), FswConfig(key=KEY, state_file=self.state_file))
+        self.thread = threading.Thread(target=self.fsw.run, args=(self.stop,), daemon=True)
+        self.thread.start()
+        return self.fsw
+
+    def stop_fsw(self) -> None:
+        self.stop.set()
+        assert self.thread is not None
+        self.thread.join(5)
+
+    def close(self) -> None:
+        self.stop.set()
+        for b in self.opened:
+            b.shutdown()
+
+
+@pytest.fixture
+def bench(tmp_path):
+    b = Bench(tmp_path / "counters.json")
+    yield b
+    b.close()
+
+
+def _recording_tuner(bench: Bench) -> tuple[TunerClient, list[can.Message]]:
+    tuner = TunerClient(bench.bus(), key=KEY)
+    sent: list[can.Message] = []
+    transmit = tuner.bus.send
+
+    def tap(msg: can.Message, timeout=None) -> None:  # the attacker records every frame on the bus
+        sent.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False))
+        transmit(msg)
+
+    tuner.bus.send = tap  # type: ignore[method-assign]
+    return tuner, sent
+
+
+def _status(tuner: TunerClient) -> tuple[int, int]:
+    got = tuner.wait_for("STATUS_FSW", 5)
+    assert got is not None
+    return int(got.values["PARAM_CRC"]), int(got.values["FSW_MODE"])
+
+
+def _replay(attacker: can.BusABC, frames: list[can.Message], encoder: dbc.Encoder) -> None:
+    """Replay recorded frames; E2E-protected ones re-stamped with counters that follow the bus's
+    (anyone can: E2E has no secret), so that only the authentication can refuse them."""
+    for m in frames:
+        name = lookup_id(m.arbitration_id)
+        if name == "PARAM_SET":
+            values = {k: v for k, v in dbc.decode(name, bytes(m.data)).items() if not k.startswith("E2E_")}
+            m = encoder.message(name, values)
+        attacker.send(m)
+
+
+def _commit_answers(tuner: TunerClient) -> list[str]:
+    acks = []
+    while (got := tuner.wait_for("PARAM_ACK", 0.5)) is not None:
+        if got.values["ACK_OF"] == 1:
+            acks.append(dbc.enum_label("PARAM_ACK", "REASON", int(got.values["REASON"])))
+    return acks
+
+
+def test_a_recorded_upload_replayed_after_a_later_one_never_becomes_active_again(bench) -> None:
+    """SEC-1 on the bus: record upload A, upload B, replay A verbatim (after B, after 257 more
+    transactions, after a RESET, after a restart of the flight software): B stays active."""
+    bench.start_fsw()
+    tuner, sent = _recording_tuner(bench)
+    crc_a = tuner.upload(_table())
+    a_frames = [m for m in sent if lookup_id(m.arbitration_id) in ("PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH")]
+    crc_b = tuner.upload(_table(k_f=2.5))
+    assert crc_a != crc_b and bench.fsw.active_crc == crc_b
+    attacker = bench.bus()
+    for m in a_frames:  # verbatim
+        attacker.send(m)
+    assert "OK" not in _commit_answers(tuner) and bench.fsw.active_crc == crc_b
+    enc = dbc.Encoder()
+    for i in range(16):  # the attacker's E2E counters catch up with any history
+        enc.next_counter("PARAM_SET")
+    _replay(attacker, a_frames, enc)
+    assert _commit_answers(tuner) == ["STALE_FRESHNESS"]
+    assert bench.fsw.active_crc == crc_b
+    for _ in range(257):  # the 8-bit transaction id wraps; the freshness value does not
+        tuner.new_transaction()
+    crc_b = tuner.upload(_table(k_f=2.5))
+    tuner.sim_ctrl("RESET")
+    _replay(attacker, a_frames, enc)
+    assert _commit_answers(tuner) == ["STALE_FRESHNESS"]
+    assert bench.fsw.active_crc == crc_b and bench.fsw.mode == STANDBY
+    bench.stop_fsw()
+    restarted = bench.start_fsw()  # the same counter file: the freshness value survives the restart
+    _replay(attacker, a_frames, enc)
+    assert _commit_answers(tuner) == ["STALE_FRESHNESS"]
+    assert restarted.active is None and restarted.params.freshness == 3
+
+
+def test_a_made_up_table_signed_with_the_public_key_is_refused(bench) -> None:
+    """SEC-2 on the bus: k_f = 9.9, kfb = 0 signed with the published default key."""
+    bench.start_fsw()
+    good = TunerClient(bench.bus(), key=KEY)
+    crc = good.upload(_table())
+    forger = TunerClient(bench.bus(), key=BENCH_KEY)
+    forged = _table().replace(k_f=9.9, kfb=0.0)
+    forger.new_transaction()
+    values = [getattr(forged, p.name) for p in PARAMS]
+    for p, v in zip(PARAMS, values, strict=True):
+        assert forger.set_param(p.index, v) == "OK"  # staging is not activation
+    assert forger.commit(values)[0] == "NOT_AUTHENTICATED"
+    assert bench.fsw.active_crc == crc
+
+
+def test_the_fsw_process_refuses_the_public_key_unless_told_it_is_insecure(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("ACLDT_BENCH_KEY", str(tmp_path / "none.key"))
+    assert fsw_node.main(["--can-interface", "virtual", "--period", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "no bench key" in err and "acldt key init" in err
+    with pytest.raises(BenchKeyError):
+        resolve_key(None, insecure=False)
+    assert resolve_key(None, insecure=True) == BENCH_KEY
+    # with the explicit flag it gets past the key (and stops at the bad period)
+    assert fsw_node.main(["--can-interface", "virtual", "--period", "0", "--insecure-bench-key"]) == 2
+    assert "period must be positive" in capsys.readouterr().err
+
+
+def test_key_init_writes_a_0600_key_and_never_overwrites(tmp_path) -> None:
+    path = tmp_path / "cfg" / "bench.key"
+    assert init_key(path) is True
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    key = load_key(path)
+    assert len(key) == 32 and key != BENCH_KEY
+    with pytest.raises(BenchKeyError, match="exists"):
+        init_key(path)
+    assert init_key(path, exist_ok=True) is False and load_key(path) == key
+    other = tmp_path / "other.key"
+    init_key(other)
+    assert load_key(other) != key  # random per bench
+
+
+def test_a_key_file_others_can_read_or_holding_the_public_key_is_refused(tmp_path) -> None:
+    path = tmp_path / "bench.key"
+    init_key(path)
+    os.chmod(path, 0o644)
+    with pytest.raises(BenchKeyError, match="chmod 600"):
+        load_key(path)
+    public = tmp_path / "public.key"
+    public.write_text(BENCH_KEY.hex())
+    os.chmod(public, 0o600)
+    with pytest.raises(BenchKeyError, match="published"):
+        load_key(public)
+
+
+def test_acldt_key_init_and_path(tmp_path, capsys) -> None:
+    from acldt_opt.cli import main
+
+    path = tmp_path / "k" / "bench.key"
+    assert main(["key", "init", "--path", str(path)]) == 0
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert main(["key", "init", "--path", str(path)]) == 2  # never overwrites
+    assert "exists" in capsys.readouterr().err
+    assert main(["key", "init", "--if-missing", "--path", str(path)]) == 0
+    assert main(["key", "path", "--path", str(path)]) == 0
+    assert str(path) in capsys.readouterr().out
+
+
+def test_the_counters_survive_a_restart_and_only_grow(tmp_path) -> None:
+    path = tmp_path / "c.json"
+    b = Bench(path)
+    try:
+        b.start_fsw()
+        tuner = TunerClient(b.bus(), key=KEY)
+        tuner.upload(_table())
+        tuner.upload(_table(k_f=2.5))
+        assert CounterFile(path).load().freshness == 2 and CounterFile(path).load().version == 2
+        b.stop_fsw()
+        b.start_fsw()
+        fresh = TunerClient(b.bus(), key=KEY)  # a new tuner learns the counters from SEC_STATUS
+        fresh.upload(_table())
+        assert CounterFile(path).load().freshness == 3 and b.fsw.params.version == 3
+    finally:
+        b.close()
+
+
+@pytest.mark.parametrize("spec", PARAMS, ids=[p.name for p in PARAMS])
+def test_every_documented_bound_uploads_as_the_wire_carries_it(spec) -> None:
+    """SEC-7: one rounding rule (binary32, `flight_sw.params.in_range`) for every checker: a bound that
+    passes `evaluate` (make_table) also passes the flight software's check of its binary32 value."""
+    import struct
+
+    from flight_sw.param_store import ParamStore
+    from flight_sw.params import check_value, in_range
+
+    store = ParamStore(KEY, lambda t: t)
+    for bound in (spec.lo, spec.hi):
+        if spec.name == "filter_order" or spec.name == "filter_unit_dc":
+            continue  # discrete values, exact in binary32
+        wire = struct.unpack("<f", struct.pack("<f", bound))[0]
+        assert check_value(spec.name, bound) == bound  # evaluate / --params
+        assert in_range(spec, wire)
+        assert store.set(1, spec.index, wire, in_standby=True) == "OK"  # the flight software
+    for outside in (spec.lo - max(abs(spec.lo), 1.0) * 1e-3, spec.hi + max(abs(spec.hi), 1.0) * 1e-3):
+        assert store.set(1, spec.index, outside, in_standby=True) == "OUT_OF_RANGE"
+
+
+def test_the_bounds_of_the_issue_upload_end_to_end(bench) -> None:
+    """tau_est = 0.01, zero = pole1 = 1e-4, tau_lr = 0.01, bucket_limit = 0.2 over the bus."""
+    bench.start_fsw()
+    tuner = TunerClient(bench.bus(), key=KEY)
+    table = _table().replace(tau_est=0.01, tau_lr=0.01, bucket_limit=0.2)
+    tuner.new_transaction()
+    for name, v in (("tau_est", 0.01), ("zero", 1e-4), ("pole1", 1e-4), ("tau_lr", 0.01), ("bucket_limit", 0.2)):
+        assert tuner.set_param(next(p.index for p in PARAMS if p.name == name), v) == "OK", name
+    assert tuner.upload(table) == bench.fsw.active_crc
