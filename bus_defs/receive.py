@@ -8,7 +8,7 @@ arrived for the same cycle.
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -32,6 +32,7 @@ from bus_defs.database import (
 __all__ = [
     "CheckedPair",
     "CycleAssembler",
+    "CycleGate",
     "CycleSet",
     "FaultCounters",
     "FrameCheck",
@@ -48,15 +49,24 @@ _FAULTS_FRAME: Final = "FAULTS_FSW"
 #:
 #: * ``WRONG_DLC`` — known identifier but not 8 data bytes (also a remote or CAN FD frame); no data;
 #: * ``UNKNOWN_ID`` — identifier not in the DBC, or an extended (29-bit) identifier; no data;
-#: * ``IGNORED`` — a known frame this node does not receive, or an error frame: not counted.
+#: * ``IGNORED`` — a known frame this node does not receive, or an error frame: not counted;
+#: * ``OUT_OF_CYCLE`` — CRC good but the node's cycle gate refused the frame's cycle index (a
+#:   replay or a frame of another cycle): counted, and no receiver state (E2E counter history)
+#:   is touched, so the genuine frame that follows is still accepted.
 #:
 #: An unprotected frame (no ``E2EDataID``) of the right length is ``OK``.
 FrameCheck = enum.Enum(  # type: ignore[misc]
     "FrameCheck",
     [(s.name, s.value) for s in e2e.E2EStatus]
-    + [("WRONG_DLC", "wrong_dlc"), ("UNKNOWN_ID", "unknown_id"), ("IGNORED", "ignored")],
+    + [("WRONG_DLC", "wrong_dlc"), ("UNKNOWN_ID", "unknown_id"), ("IGNORED", "ignored"),
+       ("OUT_OF_CYCLE", "out_of_cycle")],
     module=__name__,
 )
+
+#: A node's cycle gate: ``gate(name, values)`` → True (use the frame), False (a frame of the wrong
+#: cycle: OUT_OF_CYCLE), None (not wanted now: IGNORED). Called only for frames whose CRC is good,
+#: before the E2E counter history is updated.
+CycleGate = Callable[[str, Mapping[str, Value]], "bool | None"]
 _ACCEPTED: Final = frozenset(FrameCheck[s.name] for s in e2e.E2EStatus if e2e.E2EResult(s, 0).accepted)
 
 
@@ -93,7 +103,8 @@ class FaultCounters:
     """Receive-side fault counters of one node (unbounded here; saturated on the wire).
 
     ``stale`` is the node's to count (only it knows its timeouts); the others are counted by
-    :class:`Receiver`.
+    :class:`Receiver`. ``out_of_cycle`` (frames the cycle gate refused) goes on the wire inside
+    STALE (a frame of a cycle not expected).
     """
 
     lost: int = 0
@@ -102,19 +113,23 @@ class FaultCounters:
     counter: int = 0
     unknown_id: int = 0
     wrong_dlc: int = 0
+    out_of_cycle: int = 0
 
     def as_signals(self) -> dict[str, int]:
         """The counters as the signals of a ``FAULTS_<node>`` frame, saturated at their field's
-        largest value (255 for the DBC's 8-bit fields)."""
+        largest value (255 for the DBC's 8-bit fields), with ``SATURATED`` = 1 once any of them is."""
         raw = {
             "LOST": self.lost,
-            "STALE": self.stale,
+            "STALE": self.stale + self.out_of_cycle,
             "CRC_ERR": self.crc,
             "CTR_ERR": self.counter,
             "UNKNOWN_ID": self.unknown_id,
             "WRONG_DLC": self.wrong_dlc,
         }
-        return {k: min(v, counter_modulus(_FAULTS_FRAME, k) - 1) for k, v in raw.items()}
+        top = {k: counter_modulus(_FAULTS_FRAME, k) - 1 for k in raw}
+        out = {k: min(v, top[k]) for k, v in raw.items()}
+        out["SATURATED"] = int(any(v > top[k] for k, v in raw.items()))
+        return out
 
 
 _E2E_FAULT: Final = {e2e.E2EStatus.REPEATED: "counter", e2e.E2EStatus.LOST: "counter"}
@@ -136,8 +151,10 @@ class Receiver:
         self.faults = FaultCounters()
         self._checker = e2e.CounterChecker()
 
-    def check(self, msg: can.Message) -> Received:
-        """Check one frame from ``bus.recv()``; never raises for bad input."""
+    def check(self, msg: can.Message, gate: CycleGate | None = None) -> Received:
+        """Check one frame from ``bus.recv()``; never raises for bad input.
+
+        :param gate: the node's cycle gate (:data:`CycleGate`) for this frame, if any."""
         fid = int(msg.arbitration_id)
         stamp = float(msg.timestamp)
         if msg.is_error_frame:
@@ -154,6 +171,16 @@ class Receiver:
             self.faults.wrong_dlc += 1
             return Received(FrameCheck.WRONG_DLC, fid, name, timestamp=stamp)
         status, lost = FrameCheck.OK, 0
+        if frame.data_id is not None and not e2e.verify_crc(data, frame.data_id):
+            self.faults.crc += 1
+            return Received(FrameCheck.CRC_ERROR, fid, name, timestamp=stamp)
+        if gate is not None:
+            verdict = gate(name, decode(name, data))
+            if verdict is None:
+                return Received(FrameCheck.IGNORED, fid, name, timestamp=stamp)
+            if not verdict:
+                self.faults.out_of_cycle += 1
+                return Received(FrameCheck.OUT_OF_CYCLE, fid, name, timestamp=stamp)
         if frame.data_id is not None:
             result = self._checker.check(fid, data, frame.data_id)
             status, lost = FrameCheck[result.status.name], result.lost
@@ -165,9 +192,9 @@ class Receiver:
             self.faults.lost += lost
         return Received(status, fid, name, decode(name, data), lost, stamp, data)
 
-    def reset(self) -> None:
-        """Forget every frame's counter history (the fault counters are kept)."""
-        self._checker.reset()
+    def reset(self, frame_id: int | None = None) -> None:
+        """Forget one frame's (or every frame's) counter history (the fault counters are kept)."""
+        self._checker.reset(frame_id)
 
 
 # ------------------------------------------------------------------------------------ cycle sets

@@ -58,6 +58,7 @@ class FswNode:
         self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
                                  CounterFile(self.cfg.state_file))
         self._pending_commit: dict | None = None  # PARAM_COMMIT awaiting its PARAM_AUTH
+        self._sensor_ids = frozenset(dbc.frame_id(n) for n in dbc.cycle_set_frames("SENSORS"))
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self._first_sensor_stamp: float | None = None
@@ -72,7 +73,8 @@ class FswNode:
 
     @property
     def faults(self) -> dbc.FaultCounters:
-        """FAULTS_FSW: the receiver's counters with the rate group's STALE."""
+        """FAULTS_FSW: the receiver's counters with the rate group's STALE (frames refused by the
+        cycle gate are added to STALE on the wire)."""
         return dataclasses.replace(self.rx.faults, stale=self.rate_group.stale)
 
     # ------------------------------------------------------------------ serving
@@ -96,7 +98,7 @@ class FswNode:
 
     def handle(self, msg: can.Message) -> None:
         """Check and act on one received frame; bad frames are counted and ignored."""
-        got = self.rx.check(msg)
+        got = self.rx.check(msg, self._cycle_gate if msg.arbitration_id in self._sensor_ids else None)
         if not got.accepted or got.values is None:
             return
         v = got.values
@@ -115,6 +117,10 @@ class FswNode:
         elif got.name == "PARAM_AUTH":
             self._param_auth(int(v["AUTH_MAC"]))
 
+    def _cycle_gate(self, name: str, values) -> bool | None:
+        """A sensor frame is used only in RUN and only for the cycle expected (docs/security.md)."""
+        return self.rate_group.expects(int(values["CYCLE"])) if self.mode == RUN else None
+
     def _sim_ctrl(self, cmd: int, *, realtime: bool) -> None:
         if cmd == _CMD["RESET"]:
             self.rate_group.reset()
@@ -123,6 +129,8 @@ class FswNode:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
                 self._law_state = self.law.initial_state(self.params.coeffs)
                 self.sensors = dbc.CycleAssembler("SENSORS")
+                for fid in self._sensor_ids:  # a run starts at cycle 0: the gate, not old counters, decides
+                    self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
             self._stop_run()
 

@@ -173,6 +173,21 @@ class RateGroup:
         step = (k - self.last_cycle) % CYCLE_MOD
         return 0 < step < CYCLE_MOD // 2
 
+    def expects(self, k: int) -> bool:
+        """Whether a sensor frame of cycle ``k`` may be used (the node's cycle gate, RUN only).
+
+        The first set of a run is cycle 0 (the plant starts every run there); then the cycle after
+        the last one run (or in real time, up to ``hold_cycles`` cycles further: a slip). The set
+        being assembled may be completed: ``k`` = the last cycle + 1 while its other frame is
+        awaited. Anything else — a replay, a frame of another run — is refused before it can touch
+        the receiver's state."""
+        if self.mode != RUN:
+            return False
+        if self.last_cycle is None:
+            return k == 0 if not self.realtime else (k % CYCLE_MOD) <= self.cfg.hold_cycles
+        step = (k - self.last_cycle) % CYCLE_MOD
+        return 1 <= step <= (1 + self.cfg.hold_cycles if self.realtime else 1)
+
     def sensor_frame(self, k: int) -> bool:
         """A sensor frame of cycle ``k`` arrived: False (counted STALE) if that cycle already ran."""
         if self.mode == RUN and self.last_cycle is not None and not self._newer(k):

@@ -49,6 +49,7 @@ log = logging.getLogger("plant_sim.node")
 _STATE = {n: dbc.enum_value("STATUS_PLANT", "PLANT_STATE", n)
           for n in ("IDLE", "READY", "RUNNING", "STOPPED", "TIMEOUT", "FAULT")}
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
+_ACT_CMD_ID = dbc.frame_id("ACT_CMD")
 _REALTIME: Final = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
 _NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
 _CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
@@ -153,16 +154,29 @@ class PlantNode:
 
     def handle(self, msg: can.Message, *, running: bool = False) -> None:
         """Check and act on one frame (``running``: a STOP/RESET aborts the transient)."""
-        got = self.rx.check(msg)
+        gate = self._act_cmd_gate if msg.arbitration_id == _ACT_CMD_ID and not msg.is_extended_id else None
+        got = self.rx.check(msg, gate)
         if not got.accepted or got.values is None:
             return
         v = got.values
         if got.name == "ACT_CMD":
-            echo = int(v["CYCLE_ECHO"])
-            if self._latest_cmd is None or (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2:
-                self._latest_cmd = (echo, float(v["DELTA_C"]))  # never step back to an older command
+            self._latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
         elif got.name == "SIM_CTRL":
             self._sim_ctrl(dict(v), running)
+
+    def _act_cmd_gate(self, name: str, values) -> bool | None:
+        """ACT_CMD is used only during a run and only if it echoes a cycle newer than the last
+        command taken and not after the current one (a replay, a held re-send or a frame of another
+        run is refused before it can touch the receiver's state: docs/security.md)."""
+        if self.state != _STATE["RUNNING"]:
+            return None
+        echo = int(values["CYCLE_ECHO"])
+        behind = (self._cycle - echo) % _CYCLE_MOD  # 0: the current cycle
+        if self._latest_cmd is None:
+            return behind <= min(self._cycle, _CYCLE_MOD // 2)  # a run starts at cycle 0
+        if behind >= _CYCLE_MOD // 2:
+            return False  # ahead of the plant
+        return 0 < (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2
 
     def _sim_ctrl(self, v: dict, running: bool) -> None:
         cmd = int(v["CMD"])
@@ -216,6 +230,7 @@ class PlantNode:
         imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
         run = PlantRun(self.cycle_model, imu, 1, self.divergence_alpha_rad)
         self._latest_cmd = None
+        self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
         self.state = _STATE["RUNNING"]
         end_state = _STATE["STOPPED"]
         info.valid = False

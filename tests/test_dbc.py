@@ -471,9 +471,13 @@ def test_fault_counters_saturate_into_a_faults_frame() -> None:
         "CTR_ERR": 255,
         "UNKNOWN_ID": 0,
         "WRONG_DLC": 7,
+        "SATURATED": 1,
     }
     decoded = dbc.decode("FAULTS_FSW", dbc.encode("FAULTS_FSW", signals))
     assert {k: decoded[k] for k in signals} == signals
+    exact = dbc.FaultCounters(lost=255, stale=200, out_of_cycle=55).as_signals()
+    assert exact["SATURATED"] == 0 and exact["STALE"] == 255  # the cycle gate's refusals are STALE
+    assert dbc.FaultCounters(stale=200, out_of_cycle=56).as_signals()["SATURATED"] == 1
 
 
 def test_receiver_rejects_an_unknown_node() -> None:
@@ -734,7 +738,7 @@ def test_frame_check_extends_the_e2e_status_without_repeating_it() -> None:
     assert [c.name for c in dbc.FrameCheck][: len(e2e_names)] == e2e_names
     for status in dbc.e2e.E2EStatus:
         assert dbc.FrameCheck[status.name].value == status.value
-    assert {c.name for c in dbc.FrameCheck} - set(e2e_names) == {"WRONG_DLC", "UNKNOWN_ID", "IGNORED"}
+    assert {c.name for c in dbc.FrameCheck} - set(e2e_names) == {"WRONG_DLC", "UNKNOWN_ID", "IGNORED", "OUT_OF_CYCLE"}
 
 
 # ---------------------------------------------------------------------------- a DBC the tools accept

@@ -164,3 +164,20 @@ def test_start_resets_the_run_statistics() -> None:
 def test_bad_settings_are_refused(kw: dict) -> None:
     with pytest.raises(ValueError):
         RateGroupConfig(**kw)
+
+
+def test_the_cycle_gate_expects_cycle_0_then_the_next_cycle_only() -> None:
+    rg = RateGroup()
+    assert not rg.expects(0)  # STANDBY: no sensor frame is wanted
+    rg = _running()
+    assert rg.expects(0) and not rg.expects(1) and not rg.expects(500)
+    _cycle(rg, 0, 100.0)
+    assert rg.expects(1) and not rg.expects(0) and not rg.expects(2) and not rg.expects(CYCLE_MOD - 1)
+    rt = _running(realtime=True)
+    _cycle(rt, 0, 100.0)
+    hold = rt.cfg.hold_cycles
+    assert rt.expects(1) and rt.expects(1 + hold) and not rt.expects(2 + hold) and not rt.expects(0)
+    _cycle(rg, 1, 100.01)
+    for k in range(2, CYCLE_MOD + 5):  # the gate follows the 16-bit wrap
+        assert rg.expects(k % CYCLE_MOD)
+        _cycle(rg, k % CYCLE_MOD, 100.0 + 0.01 * k)

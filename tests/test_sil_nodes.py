@@ -6,6 +6,7 @@ The node logic takes any python-can bus (transport by configuration); here every
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import uuid
@@ -358,7 +359,8 @@ def test_a_stale_set_is_counted_and_ignored(buses) -> None:
     _send_raw(up, _sensors(up, 1))
     out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
     assert not [r for r in out if r.name == "ACT_CMD"]
-    assert up.node.faults.stale == 2  # each frame of the old cycle
+    assert up.node.faults.out_of_cycle == 2  # each frame of the old cycle, refused by the cycle gate
+    assert up.node.faults.as_signals()["STALE"] == 2  # on the wire: STALE
 
 
 def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:
@@ -387,3 +389,87 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     assert up.node.mode == FAULT
     up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
     assert up.node.mode == STANDBY
+
+
+def test_a_replayed_sensor_frame_is_dropped_and_the_genuine_next_one_still_runs(buses) -> None:
+    """SEC-3: SENSORS_IMU of cycle 85 replayed at cycle 100 (its 4-bit E2E counter equals the next
+    genuine frame's): counted (STALE), dropped without touching the receiver's counter history, and
+    the genuine frames of cycle 101 run; the run never faults."""
+    up = _running_fsw(buses)
+    recorded = None
+    for k in range(101):
+        msgs = _sensors(up, k)
+        if k == 85:
+            recorded = msgs[0]
+        out = _send_raw(up, msgs)
+        assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [k]
+    assert recorded is not None
+    imu_101, noz_101 = _sensors(up, 101)
+    assert dbc.e2e.counter_of(bytes(recorded.data)) == dbc.e2e.counter_of(bytes(imu_101.data))
+    before = dataclasses.replace(up.node.faults)
+    out = _send_raw(up, [recorded])
+    assert not [r for r in out if r.name == "ACT_CMD"]
+    after = up.node.faults
+    assert after.out_of_cycle == before.out_of_cycle + 1 and after.counter == before.counter
+    out = _send_raw(up, [imu_101, noz_101])
+    assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [101]
+    assert up.node.mode == RUN and up.node.faults.counter == before.counter
+
+
+def test_sensor_frames_outside_a_run_or_of_another_cycle_never_touch_the_receiver(buses) -> None:
+    up = _running_fsw(buses)
+    _send_raw(up, _sensors(up, 0))
+    for k in (0, 2, 5, 900):  # already run, one cycle too far, further, far ahead (another run)
+        _send_raw(up, _sensors(up, k))
+    assert up.node.faults.out_of_cycle == 8 and up.node.faults.counter == 0
+    out = _send_raw(up, _sensors(up, 1))  # E2E counters jumped (LOST) but the set runs
+    assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [1]
+
+
+class Replayer(threading.Thread):
+    """An attacker on the bus: records every SENSORS_*/ACT_CMD frame of the run and, after each new
+    one, replays one recorded 16 frames earlier (same 4-bit E2E counter as the next genuine frame of
+    its id) — verbatim, valid CRC, the wrong cycle."""
+
+    def __init__(self, bus: can.BusABC, stop: threading.Event) -> None:
+        super().__init__(daemon=True)
+        self.bus, self.stop, self.sent = bus, stop, 0
+        self.ids = {dbc.frame_id(n) for n in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD")}
+
+    def run(self) -> None:
+        seen: dict[int, list[can.Message]] = {}
+        while not self.stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id not in self.ids:
+                continue
+            history = seen.setdefault(msg.arbitration_id, [])
+            history.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                                       is_extended_id=False))
+            if len(history) > 15:
+                self.bus.send(history[-16])
+                self.sent += 1
+
+
+def test_replays_during_a_lockstep_run_change_nothing_to_the_last_bit(buses) -> None:
+    """SEC-3 over a whole run: every sensor and command frame replayed 15 cycles late; the run
+    completes, Max α is bit-exact, and each replay is counted (STALE) by the node it reached."""
+    case, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    attacker = Replayer(buses(), stop)
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        attacker.start()
+        result = tuner.run(mode="lockstep", table_crc=crc)
+    finally:
+        stop.set()
+        for t in (*threads, attacker):
+            t.join(5)
+    ref = simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0]
+    assert result.valid and result.cycles == 500, result.reason
+    assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
+    assert attacker.sent > 1000
+    assert fsw.faults.out_of_cycle > 500 and plant.rx.faults.out_of_cycle > 200
+    assert fsw.faults.counter == 0 and plant.rx.faults.counter == 0  # no genuine frame was refused
