@@ -22,8 +22,12 @@ import can
 from . import config as bus_config
 from . import dbc
 
-__all__ = ["MAX_WAIT_S", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "run_process", "serve",
-           "stop_event"]
+__all__ = ["MAX_WAIT_S", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "receive_filters", "run_process",
+           "serve", "stop_event"]
+
+#: SocketCAN's flags inside a filter's id and mask (linux/can.h): 29-bit and remote frames.
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05
@@ -54,18 +58,34 @@ def stop_event() -> threading.Event:
     return stop
 
 
+def receive_filters(node: str | None) -> list[dict]:
+    """python-can ``can_filters`` that let through only the DBC's data frames ``node`` receives
+    (every DBC frame for ``None``): one exact 11-bit match per identifier, with the 29-bit and the
+    remote flag in the mask, so that unknown identifiers, 29-bit and remote frames are dropped by
+    the kernel (SocketCAN ``CAN_RAW_FILTER``) and never reach user space. CAN FD frames never reach
+    a classic socket either (no ``CAN_RAW_FD_FRAMES``)."""
+    names = [n for n in dbc.frame_names()
+             if node is None or node in dbc.message(n).receivers]
+    # "extended": False puts CAN_EFF_FLAG into the mask (python-can's pack_filters) and tells the
+    # software filter of interfaces without a kernel (``virtual``) the same
+    return [{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False} for n in names]
+
+
 def run_process(prog: str, args: argparse.Namespace, build: Callable[[], Callable[[can.BusABC], Node]],
-                errors: tuple[type[Exception], ...] = ()) -> int:
+                errors: tuple[type[Exception], ...] = (), *, node: str | None = None) -> int:
     """The body of a bus process's ``main``: exit 0 after a clean stop, 2 on bad input.
 
     :param build: checks the configuration (raising ``ValueError`` or one of ``errors`` on bad
         input) and returns the node's constructor, called with the opened bus.
+    :param node: the DBC node: the bus gets its :func:`receive_filters` (in the kernel on SocketCAN).
     """
     setup_logging(args.verbose)
     try:
         make_node = build()
         bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
         bus_config.enlarge_receive_buffer(bus)
+        if node is not None:
+            bus.set_filters(receive_filters(node))
     except (ValueError, can.CanError, *errors) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

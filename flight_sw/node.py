@@ -220,4 +220,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> in
         cfg = config_from_args(args)
         return lambda bus: FswNode(bus, cfg)
 
-    return rt.run_process(prog, args, build)
+    return rt.run_process(prog, args, build, node="FSW")

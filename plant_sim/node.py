@@ -335,4 +335,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
         return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
                                      divergence_alpha_rad=args.divergence_alpha)
 
-    return rt.run_process(prog, args, build, errors=(DataError,))
+    return rt.run_process(prog, args, build, errors=(DataError,), node="PLANT")

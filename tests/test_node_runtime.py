@@ -117,3 +117,41 @@ def test_both_processes_share_the_bus_arguments() -> None:
         args = parser.parse_args(["--can-interface", "virtual", "--can-channel", "x", "-v"])
         assert args.verbose is True
         assert BusConfig.from_args(args, environ={}).channel == "x"
+
+
+def test_receive_filters_pass_only_the_dbc_frames_a_node_receives() -> None:
+    """Unknown identifiers, 29-bit and remote frames are dropped by the filter (in the kernel on
+    SocketCAN; python-can applies the same filter in software on ``virtual``)."""
+    import uuid
+
+    import can
+
+    from bus_defs import dbc
+    from bus_defs.config import open_bus
+    from bus_defs.node_runtime import receive_filters
+
+    cfg = BusConfig(interface="virtual", channel=f"filt-{uuid.uuid4().hex}")
+    rx, tx = open_bus(cfg), open_bus(cfg)
+    try:
+        rx.set_filters(receive_filters("FSW"))
+        imu = dbc.frame_id("SENSORS_IMU")
+        frames = [can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=imu, data=bytes(8), is_extended_id=True),  # 29-bit, same low bits
+                  can.Message(arbitration_id=dbc.frame_id("TRUTH_1"), data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=imu, data=bytes(8), is_extended_id=False)]
+        for m in frames:
+            tx.send(m)
+        got = []
+        while (m := rx.recv(timeout=0.1)) is not None:
+            got.append((m.arbitration_id, m.is_extended_id))
+        assert got == [(imu, False)]  # TRUTH_1 is not the FSW's either
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+    fsw_ids = {f["can_id"] for f in receive_filters("FSW")}
+    assert fsw_ids == {dbc.frame_id(n) for n in dbc.frame_names() if "FSW" in dbc.message(n).receivers}
+    from can.interfaces.socketcan.utils import pack_filters
+
+    packed = pack_filters(receive_filters(None))  # what the kernel gets: EFF and RTR flags in every mask
+    masks = [int.from_bytes(packed[i + 4:i + 8], "little") for i in range(0, len(packed), 8)]
+    assert masks and all(m == 0x7FF | 0xC0000000 for m in masks)

@@ -124,9 +124,9 @@ def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_
     assert r["rc"] == 0 and sil["valid"], sil
     assert sil["max_alpha_deg_hex"] == float.hex(sil["in_process_wire_max_alpha_deg"])  # same Max α
     fsw = sil["node_faults"]["FSW"]
-    assert fsw["CRC_ERR"] == 1 and fsw["WRONG_DLC"] == 1 and fsw["UNKNOWN_ID"] == 1, fsw
-    assert 1 <= fsw["CTR_ERR"] <= 2, fsw  # replay: REPEATED, or an old counter (then the next one jumps)
-    assert sil["node_faults"]["PLANT"]["UNKNOWN_ID"] == 1
+    assert fsw["CRC_ERR"] == 1 and fsw["WRONG_DLC"] == 1, fsw
+    assert fsw["UNKNOWN_ID"] == 0 and sil["node_faults"]["PLANT"]["UNKNOWN_ID"] == 0  # dropped by the kernel filter
+    assert fsw["STALE"] >= 1 and fsw["CTR_ERR"] == 0, fsw  # the replay: refused by the cycle gate, no E2E harm
 
 
 def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_zero(tmp_path: Path) -> None:

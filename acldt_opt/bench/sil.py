@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
+from bus_defs.node_runtime import receive_filters
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 
@@ -129,6 +130,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     rec, recorder = _open_recorder(run, ev.pm.act_lim)
     try:
         bus = bus_config.open_bus(run.bus)
+        bus.set_filters(receive_filters(None))  # the DBC's frames only (in the kernel: docs/security.md)
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
