@@ -223,6 +223,30 @@ def test_timeout_kills_promptly_and_leaves_nothing_behind(
 
 @pytest.mark.vcan
 @needs_bus
+def test_sigkill_of_the_launcher_leaves_no_guest_and_no_folder(tmp_path: Path) -> None:
+    """VCAN-11: the launcher SIGKILLed while its guest runs: its reaper kills the guest and removes
+    the temporary folder (the issue: 7 linux.uml left running, 13 s later)."""
+    private_tmp = tmp_path / "tmp"
+    private_tmp.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bus_defs.vcan", "shell", "--", "sh", "-c", "echo started; sleep 120"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        env={**os.environ, "TMPDIR": str(private_tmp), "BUS_DEFS_VCAN": "uml"},
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline() == "started\n"
+        assert _our_guests(proc.pid), "a guest runs"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    assert _wait_until(lambda: not _our_guests(proc.pid), 15), _our_guests(proc.pid)
+    assert _wait_until(lambda: list(private_tmp.iterdir()) == [], 15), list(private_tmp.iterdir())
+
+
+@pytest.mark.vcan
+@needs_bus
 def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
     private_tmp = tmp_path / "tmp"
     private_tmp.mkdir()

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs.uml.kernel import EXIT_TIMEOUT, UmlKernel, VcanError, check_guest_tools, find_uml
+from bus_defs.uml.reaper import Reaper
 from bus_defs.uml.script import init_script
 from bus_defs.uml.shim import cpu_needs_shim, shim_missing_message, xstate_shim
 
@@ -421,6 +422,7 @@ def _run_in_guest(
     _guest_mem()  # a bad size is an error before anything is created
     folder = Path(tempfile.mkdtemp(prefix="bus_defs-vcan-"))
     guest: _Guest | None = None
+    reaper = Reaper(folder)  # kills the guest and removes the folder if we are killed (even SIGKILL)
     try:
         if re.search(r"\s", str(folder)):
             raise VcanError(f"the temporary folder {folder} contains white space; set TMPDIR to a plain path")
@@ -439,6 +441,7 @@ def _run_in_guest(
         with _terminal_restored((0, 1, 2) if launch.interactive else ()), _terminating_signals_raise():
             guest = _Guest(cmdline, env=_uml_env(folder, shim), log=folder / "linux.uml.log",
                            stdin=launch.stdin, pass_fds=launch.child_fds)
+            reaper.guest_started(guest.proc.pid)
             launch.started()
             if not _wait(guest, folder, timeout):
                 if on_timeout is not None:
@@ -452,3 +455,4 @@ def _run_in_guest(
             guest.stop()
         launch.close()
         shutil.rmtree(folder, ignore_errors=True)
+        reaper.done()

@@ -1,0 +1,95 @@
+"""The guest's reaper: a tiny process that outlives its launcher to leave nothing behind.
+
+:func:`start` runs ``python -m bus_defs.uml.reaper FOLDER`` in its own session, reading a pipe whose
+other end only the launcher holds. The launcher writes the guest's process-group id once the guest
+runs, and ``done`` after its own clean-up. If the pipe closes without ``done`` — the launcher was
+killed, whatever killed it, SIGKILL included — the reaper SIGKILLs that process group (only if it is
+still a ``linux.uml`` of this folder) and removes the folder. Requirement VCAN-11 (docs/vcan.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["Reaper", "group_members", "main", "start"]
+
+
+def group_members(pgid: int) -> list[int]:
+    """Live (non-zombie) processes of process group ``pgid``."""
+    out = []
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            stat = Path(entry.path, "stat").read_text()
+            fields = stat[stat.rfind(")") + 2:].split()
+            if fields[0] != "Z" and int(fields[2]) == pgid:
+                out.append(int(entry.name))
+    return out
+
+
+def _is_our_guest(pgid: int, folder: Path) -> bool:
+    try:
+        cmdline = Path(f"/proc/{pgid}/cmdline").read_bytes()
+    except OSError:
+        return False
+    return b"linux" in cmdline and str(folder).encode() in cmdline
+
+
+class Reaper:
+    """The launcher's end of the pipe."""
+
+    def __init__(self, folder: Path) -> None:
+        read, self._write = os.pipe()
+        self.proc = subprocess.Popen([sys.executable, "-m", "bus_defs.uml.reaper", str(folder)], stdin=read,
+                                     stdout=subprocess.DEVNULL, start_new_session=True,
+                                     env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+        os.close(read)
+
+    def guest_started(self, pgid: int) -> None:
+        os.write(self._write, f"{pgid}\n".encode())
+
+    def done(self) -> None:
+        """The launcher cleaned up itself: the reaper exits without touching anything."""
+        with contextlib.suppress(OSError):
+            os.write(self._write, b"done\n")
+            os.close(self._write)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=5)
+
+
+def start(folder: Path) -> Reaper:
+    return Reaper(folder)
+
+
+def main(argv: list[str]) -> int:
+    folder = Path(argv[0])
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # only the pipe ends it
+        signal.signal(sig, signal.SIG_IGN)
+    pgid: int | None = None
+    data = b""
+    while chunk := os.read(0, 4096):
+        data += chunk
+    lines = data.decode(errors="replace").split()
+    if lines and lines[-1] == "done":
+        return 0
+    pgid = next((int(x) for x in reversed(lines) if x.isdigit()), None)
+    if pgid is not None and _is_our_guest(pgid, folder):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pgid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while group_members(pgid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    shutil.rmtree(folder, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
