@@ -9,6 +9,8 @@ It knows no physics and no control law. The transport is python-can's :class:`ca
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import signal
 import sys
@@ -90,11 +92,26 @@ def run_process(prog: str, args: argparse.Namespace, build: Callable[[], Callabl
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     stop = stop_event()
+    node_obj = make_node(bus)
     try:
-        make_node(bus).run(stop)
+        node_obj.run(stop)
     finally:
         bus.shutdown()
+    report_counters(prog, node_obj)
     return 0
+
+
+def report_counters(prog: str, node_obj: object) -> None:
+    """One line on stderr after a clean stop: the node's exact receive counters (the FAULTS frames
+    saturate at 255; a long campaign reads its figures here)."""
+    faults = getattr(node_obj, "faults", None)
+    if faults is None:
+        rx = getattr(node_obj, "rx", None)
+        faults = getattr(rx, "faults", None)
+    if faults is not None and dataclasses.is_dataclass(faults):
+        seen = getattr(getattr(node_obj, "rx", None), "seen", None)
+        print(f"{prog}: receive counters {json.dumps({**dataclasses.asdict(faults), 'seen': seen})}",
+              file=sys.stderr, flush=True)
 
 
 def serve(bus: can.BusABC, stop: threading.Event, *, handle: Callable[[can.Message], None],

@@ -149,12 +149,15 @@ class Receiver:
             raise ValueError(f"unknown node {node!r}; nodes: {', '.join(sorted(nodes))}")
         self.node = node
         self.faults = FaultCounters()
+        #: every frame handed to :meth:`check` (the base the counters account against)
+        self.seen = 0
         self._checker = e2e.CounterChecker()
 
     def check(self, msg: can.Message, gate: CycleGate | None = None) -> Received:
         """Check one frame from ``bus.recv()``; never raises for bad input.
 
         :param gate: the node's cycle gate (:data:`CycleGate`) for this frame, if any."""
+        self.seen += 1
         fid = int(msg.arbitration_id)
         stamp = float(msg.timestamp)
         if msg.is_error_frame:

@@ -1,6 +1,6 @@
 """The guest's reaper: a tiny process that outlives its launcher to leave nothing behind.
 
-:func:`start` runs ``python -m bus_defs.uml.reaper FOLDER`` in its own session, reading a pipe whose
+:class:`Reaper` runs :func:`main` (``python -c …reaper.main FOLDER``) in its own session, reading a pipe whose
 other end only the launcher holds. The launcher writes the guest's process-group id once the guest
 runs, and ``done`` after its own clean-up. If the pipe closes without ``done`` — the launcher was
 killed, whatever killed it, SIGKILL included — the reaper SIGKILLs that process group (only if it is
@@ -48,7 +48,8 @@ class Reaper:
 
     def __init__(self, folder: Path) -> None:
         read, self._write = os.pipe()
-        self.proc = subprocess.Popen([sys.executable, "-m", "bus_defs.uml.reaper", str(folder)], stdin=read,
+        code = "import sys; from bus_defs.uml.reaper import main; sys.exit(main(sys.argv[1:]))"
+        self.proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdin=read,
                                      stdout=subprocess.DEVNULL, start_new_session=True,
                                      env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
         os.close(read)

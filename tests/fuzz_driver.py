@@ -1,0 +1,249 @@
+"""Attack driver for tests/test_fuzz_vcan.py: runs *on the bus* (inside the guest or on a host vcan).
+
+``python tests/fuzz_driver.py SCENARIO OUT.json``. Scenarios (docs/security.md, SEC-6 and SEC-3/4/5):
+
+* ``fuzz`` — the flight-software and plant processes, a table uploaded; then ``FUZZ_FRAMES``
+  (default 100 000) frames at ``FUZZ_RATE`` frames/s (default 2 000): random 11-bit identifiers,
+  random 29-bit identifiers, the DBC's own identifiers with random payloads, with a wrong DLC, as
+  remote frames, and replays (of the recorded upload and of captured traffic). Afterwards the nodes
+  must still answer, the active table CRC must be the uploaded one, a new authenticated upload must
+  work, and the exact counters each process prints at its clean stop must account for what was
+  injected (wrong DLC and bad CRC on the identifiers it receives; nothing for unknown, 29-bit or
+  remote frames, which its kernel filter drops).
+* ``flood`` — ``acldt sil --case 4 --point final`` (lockstep) while a flood at the sender's
+  maximum rate of unknown identifiers, the cyclic and parameter identifiers with random payloads,
+  and replays of captured cyclic frames runs; the run must be valid and bit-exact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
+from acldt_opt.bench.tuner import TunerClient
+from bus_defs import dbc
+from bus_defs.config import BusConfig, open_bus
+from bus_defs.database import frame_info
+from flight_sw.params import PARAMS
+from plant_sim.vehicle import default_vehicle
+
+CHANNEL = "vcan0"
+DBC_IDS = {dbc.frame_id(n): n for n in dbc.frame_names()}
+#: Not yet authenticated (docs/security.md, limits): random payloads that pass their 8-bit CRC
+#: change modes, so the bit-exact flood leaves them out; the fuzz campaign sends them.
+UNAUTHENTICATED_CONTROL = {dbc.frame_id("SIM_CTRL"), dbc.frame_id("SIM_RESULT")}
+
+
+def _table(k_f: float | None = None):
+    case = get_case(4)
+    pm = case_plant(case, default_vehicle())
+    t = fsw_table(case, case.point("final").params, pm)
+    return t if k_f is None else t.replace(k_f=k_f)
+
+
+def _unknown_id(rng: random.Random) -> int:
+    while (fid := rng.randrange(0x800)) in DBC_IDS:
+        pass
+    return fid
+
+
+class Injector:
+    """Sends frames at a rate (0: as fast as the socket takes them), retrying a full queue."""
+
+    def __init__(self, rate: float) -> None:
+        self.bus = open_bus(BusConfig(channel=CHANNEL))
+        self.rate = rate
+        self.sent = 0
+        self.retries = 0
+        self.t0 = time.monotonic()
+
+    def send(self, msg: can.Message) -> None:
+        while True:
+            try:
+                self.bus.send(msg, timeout=1.0)
+                break
+            except can.CanError:
+                self.retries += 1
+                time.sleep(0.001)
+        self.sent += 1
+        if self.rate and self.sent % 20 == 0:
+            ahead = self.sent / self.rate - (time.monotonic() - self.t0)
+            if ahead > 0:
+                time.sleep(ahead)
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+def _start(module: str, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", module, *args], stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen) -> tuple[int, dict | None, str]:
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    m = re.search(r"receive counters (\{.*\})", err)
+    return proc.returncode, json.loads(m.group(1)) if m else None, err[-2000:]
+
+
+def fuzz() -> dict:
+    n = int(os.environ.get("FUZZ_FRAMES", "100000"))
+    rate = float(os.environ.get("FUZZ_RATE", "2000"))
+    rng = random.Random(int(os.environ.get("FUZZ_SEED", "20261215")))
+    fsw, plant = _start("flight_sw"), _start("plant_sim")
+    bus = open_bus(BusConfig(channel=CHANNEL))
+    out: dict = {"frames": n, "rate_asked": rate}
+    try:
+        tuner = TunerClient(bus)
+        recorded: list[can.Message] = []
+        send = tuner.bus.send
+
+        def tap(msg: can.Message, timeout=None) -> None:
+            recorded.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False))
+            send(msg)
+
+        tuner.bus.send = tap  # type: ignore[method-assign]
+        tuner.wait_nodes(60)
+        crc = tuner.upload(_table())
+        out["crc_before"] = crc
+        captured: list[can.Message] = []  # genuine traffic to replay (heartbeats and answers)
+        while (m := bus.recv(timeout=0.3)) is not None and len(captured) < 200:
+            captured.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False))
+        replayable = recorded + captured
+        expected = {node: {"wrong_dlc": 0, "crc": 0} for node in ("FSW", "PLANT")}
+        kinds: dict[str, int] = {}
+        inj = Injector(rate)
+        stop_drain = threading.Event()
+
+        def drain() -> None:  # keep the tuner's socket from overflowing; count what it hears
+            while not stop_drain.is_set():
+                bus.recv(timeout=0.1)
+
+        drainer = threading.Thread(target=drain, daemon=True)
+        drainer.start()
+        ids = sorted(DBC_IDS)
+        for _ in range(n):
+            r = rng.random()
+            if r < 0.20:
+                kind, msg = "unknown_11bit", can.Message(arbitration_id=_unknown_id(rng), is_extended_id=False,
+                                                         data=rng.randbytes(rng.randrange(9)))
+            elif r < 0.35:
+                kind, msg = "extended_29bit", can.Message(arbitration_id=rng.randrange(1 << 29), is_extended_id=True,
+                                                          data=rng.randbytes(8))
+            elif r < 0.75:
+                kind, msg = "dbc_random_payload", can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                                                              data=rng.randbytes(8))
+            elif r < 0.85:
+                kind, msg = "dbc_wrong_dlc", can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                                                         data=rng.randbytes(rng.randrange(8)))
+            elif r < 0.92:
+                kind, msg = "dbc_remote", can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                                                      is_remote_frame=True, dlc=8)
+            else:
+                kind, msg = "replay", rng.choice(replayable)
+            kinds[kind] = kinds.get(kind, 0) + 1
+            name = DBC_IDS.get(msg.arbitration_id) if not msg.is_extended_id else None
+            if name is not None and not msg.is_remote_frame:
+                info = frame_info(name)
+                for node in expected:
+                    if node in info.message.receivers:
+                        if len(msg.data) != 8:
+                            expected[node]["wrong_dlc"] += 1
+                        elif info.data_id is not None and not dbc.e2e.verify_crc(bytes(msg.data), info.data_id):
+                            expected[node]["crc"] += 1
+            inj.send(msg)
+        out["inject_s"] = time.monotonic() - inj.t0
+        out["rate_achieved"] = inj.sent / out["inject_s"]
+        out["send_retries"] = inj.retries
+        out["kinds"] = kinds
+        out["expected"] = expected
+        inj.close()
+        stop_drain.set()
+        drainer.join(5)
+        time.sleep(1.0)  # let the nodes drain their queues
+        # the nodes still answer, the table is the uploaded one, and a new authenticated upload works
+        tuner.fsw_freshness = None  # learn the counters again (random commits may have been tried)
+        tuner.sim_ctrl("RESET")
+        got = tuner.wait_for("STATUS_FSW", 10)
+        out["fsw_alive"] = got is not None
+        out["crc_after"] = int(got.values["PARAM_CRC"]) if got else None
+        out["plant_alive"] = tuner.wait_for("STATUS_PLANT", 10) is not None
+        out["upload_after"] = tuner.upload(_table(k_f=2.5)) == dbc.param_table_crc(
+            [getattr(_table(k_f=2.5), p.name) for p in PARAMS])
+    finally:
+        bus.shutdown()
+        out["fsw_exit"], out["fsw_counters"], out["fsw_err"] = _stop(fsw)
+        out["plant_exit"], out["plant_counters"], out["plant_err"] = _stop(plant)
+    return out
+
+
+def flood() -> dict:
+    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
+    watch = open_bus(BusConfig(channel=CHANNEL))
+    proc = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final",
+                             "--json", "--quiet"], stdout=subprocess.PIPE, text=True, env=env)
+    rng = random.Random(7)
+    cyclic = {dbc.frame_id(n) for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010}
+    # the identifiers the two nodes receive (the tuner's own heartbeat and result frames are not
+    # authenticated either: docs/security.md, limits)
+    targets = sorted(i for i, n in DBC_IDS.items() if i not in UNAUTHENTICATED_CONTROL
+                     and {"FSW", "PLANT"} & set(frame_info(n).message.receivers))
+    captured: list[can.Message] = []
+    out: dict = {}
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # wait for the run (TRUTH_1 of cycle >= 20)
+            m = watch.recv(timeout=0.5)
+            if m is not None and m.arbitration_id in cyclic:
+                captured.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False))
+            if m is not None and m.arbitration_id == dbc.frame_id("TRUTH_1") and len(captured) > 200:
+                break
+        inj = Injector(0.0)  # as fast as the socket takes them
+        kinds: dict[str, int] = {}
+        while proc.poll() is None:
+            while (m := watch.recv(timeout=0)) is not None:  # keep capturing the genuine traffic
+                if m.arbitration_id in cyclic:
+                    captured.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data),
+                                                is_extended_id=False))
+            r = rng.random()
+            if r < 0.4:
+                kind, msg = "unknown", can.Message(arbitration_id=_unknown_id(rng), data=rng.randbytes(8),
+                                                   is_extended_id=False)
+            elif r < 0.7:
+                kind, msg = "dbc_random_payload", can.Message(arbitration_id=rng.choice(targets),
+                                                              data=rng.randbytes(8), is_extended_id=False)
+            else:
+                kind, msg = "replay", rng.choice(captured[-400:])
+            kinds[kind] = kinds.get(kind, 0) + 1
+            inj.send(msg)
+        out["flood_s"] = time.monotonic() - inj.t0
+        out["sent"] = inj.sent
+        out["rate"] = inj.sent / out["flood_s"]
+        out["kinds"] = kinds
+        inj.close()
+        stdout, _ = proc.communicate(timeout=60)
+        out["rc"] = proc.returncode
+        out["sil"] = json.loads(stdout) if stdout.strip() else None
+    finally:
+        watch.shutdown()
+        if proc.poll() is None:
+            proc.kill()
+    return out
+
+
+if __name__ == "__main__":
+    scenario, path = sys.argv[1], sys.argv[2]
+    result = {"fuzz": fuzz, "flood": flood}[scenario]()
+    Path(path).write_text(json.dumps(result, indent=2))

@@ -1,0 +1,57 @@
+"""Fuzz and attack suite against the running processes on a real vcan (docs/security.md, SEC-6).
+
+Each test is one guest run of tests/fuzz_driver.py; the figures it returns are printed (``-s``) and
+checked here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+from bus_defs import uml, vcan
+from bus_defs.vcan import run_on_vcan
+
+ROOT = Path(__file__).resolve().parent.parent
+DRIVER = Path(__file__).resolve().parent / "fuzz_driver.py"
+BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
+pytestmark = [pytest.mark.vcan,
+              pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
+
+
+def _scenario(name: str, tmp_path: Path, timeout: float, **env: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    rc = run_on_vcan([sys.executable, str(DRIVER), name, str(out)], cwd=ROOT, timeout=timeout,
+                     env={**os.environ, **env})
+    assert rc == 0, f"driver {name} exited {rc}"
+    result = json.loads(out.read_text())
+    print(json.dumps({k: v for k, v in result.items() if not k.endswith("_err")}, indent=1))
+    return result
+
+
+@pytest.mark.slow
+def test_100k_random_frames_crash_nothing_hang_nothing_and_change_no_table(tmp_path: Path) -> None:
+    r = _scenario("fuzz", tmp_path, timeout=600)
+    assert sum(r["kinds"].values()) == r["frames"] == 100_000
+    assert r["fsw_exit"] == 0 and r["plant_exit"] == 0, (r["fsw_err"], r["plant_err"])  # 0 crashes
+    assert r["fsw_alive"] and r["plant_alive"]  # 0 hangs: both answer after the campaign
+    assert r["crc_after"] == r["crc_before"]  # the active table never changed
+    assert r["upload_after"] is True  # and a genuine authenticated upload still works
+    for node, key in (("FSW", "fsw_counters"), ("PLANT", "plant_counters")):
+        got, want = r[key], r["expected"][node]
+        assert got is not None, r[f"{node.lower()}_err"]
+        assert got["wrong_dlc"] == want["wrong_dlc"] > 0, (node, got, want)  # every one accounted for
+        assert got["crc"] == want["crc"] > 0, (node, got, want)
+        assert got["unknown_id"] == 0, (node, got)  # unknown, 29-bit and remote: dropped by the kernel
+
+
+def test_a_flood_during_a_lockstep_run_leaves_max_alpha_bit_exact(tmp_path: Path) -> None:
+    r = _scenario("flood", tmp_path, timeout=600)
+    sil = r["sil"]
+    assert r["rc"] == 0 and sil["valid"], sil
+    assert sil["bit_exact"] is True and sil["fsw_mode"] == "STANDBY"
+    assert r["sent"] > 1000
