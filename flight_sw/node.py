@@ -21,7 +21,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
 
 from .backends import get_backend
@@ -59,6 +59,11 @@ class FswNode:
                                  CounterFile(self.cfg.state_file))
         self._pending_commit: dict | None = None  # PARAM_COMMIT awaiting its PARAM_AUTH
         self._sensor_ids = frozenset(dbc.frame_id(n) for n in dbc.cycle_set_frames("SENSORS"))
+        #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
+        self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
+        self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
+        #: SIM_MAX_ALPHA / SIM_RESULT awaiting their SIM_RESULT_AUTH
+        self.results = secoc.ResultCheck(self.cfg.key)
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self._first_sensor_stamp: float | None = None
@@ -105,9 +110,16 @@ class FswNode:
         if got.name in ("SENSORS_IMU", "SENSORS_NOZ"):
             self._sensor_frame(got)
         elif got.name == "SIM_CTRL":
-            self._sim_ctrl(int(v["CMD"]), realtime=int(v["SIM_MODE"]) == _REALTIME)
-        elif got.name == "SIM_RESULT":
-            self._stop_run()
+            self.commands.ctrl(got.payload, v)
+        elif got.name == "SIM_CTRL_FV":
+            self.commands.freshness(int(v["FRESHNESS"]))
+        elif got.name == "SIM_CTRL_AUTH":
+            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
+                self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
+        elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
+            self.results.add(got.name, got.payload)
+        elif got.name == "SIM_RESULT_AUTH":
+            self._result_auth(int(v["AUTH_MAC"]))
         elif got.name == "PARAM_SET":
             txn, index = int(v["PARAM_TXN"]), int(v["PARAM_INDEX"])
             reason = self.params.set(txn, index, float(v[dbc.param_signal(index)]), in_standby=self.mode == STANDBY)
@@ -127,11 +139,17 @@ class FswNode:
             self._heartbeat(self.clock())
         elif cmd == _CMD["START"]:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
+                self._run_fv = self.commands.last_released
                 self._law_state = self.law.initial_state(self.params.coeffs)
                 self.sensors = dbc.CycleAssembler("SENSORS")
                 for fid in self._sensor_ids:  # a run starts at cycle 0: the gate, not old counters, decides
                     self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
+            self._stop_run()
+
+    def _result_auth(self, mac: int) -> None:
+        """The plant's result ends the run only if authenticated for this run's START."""
+        if self.results.auth(mac, self._run_fv) is not None:
             self._stop_run()
 
     def _stop_run(self) -> None:

@@ -135,6 +135,14 @@ class ParamStore:
             self.active_crc, self.active_txn = computed, txn
         return CommitResult(reason, txn, computed)
 
+    def consume_freshness(self, freshness: int) -> bool:
+        """Another authenticated message (a SIM_CTRL) used ``freshness``: True (stored) if above the
+        last accepted one — one counter for every message of the tuner."""
+        if not self.counters.freshness < freshness <= 0xFFFFFFFF:
+            return False
+        self._store(SecurityCounters(freshness, self.counters.version))
+        return True
+
     def _store(self, counters: SecurityCounters) -> None:
         self.counter_file.store(counters)  # first on disk, then in force
         self.counters = counters

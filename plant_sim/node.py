@@ -23,16 +23,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Final
 
 import can
 import numpy as np
 
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
 
 from .imu import ImuSampler, SensorConfig
@@ -114,7 +116,8 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
-                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes,
+                 freshness_file: Path | None = None) -> None:
         self.bus = bus
         self.pm = pm
         self.wind = wind
@@ -135,6 +138,12 @@ class PlantNode:
         self._stop: threading.Event | None = None
         self._pending_start: int | None = None
         self._latest_cmd: tuple[int, float] | None = None  # (echo, δc) of the newest ACT_CMD
+        if not key:
+            raise ValueError("the plant needs the bench key (docs/security.md)")
+        self.key = key
+        #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
+        self.commands = secoc.CommandGate(key, secoc.LastFreshness(freshness_file).accept)
+        self._run_fv = 0  # freshness of the START of the last run: its result is bound to it
 
     # ------------------------------------------------------------------ serving
 
@@ -162,7 +171,12 @@ class PlantNode:
         if got.name == "ACT_CMD":
             self._latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
         elif got.name == "SIM_CTRL":
-            self._sim_ctrl(dict(v), running)
+            self.commands.ctrl(got.payload, v)
+        elif got.name == "SIM_CTRL_FV":
+            self.commands.freshness(int(v["FRESHNESS"]))
+        elif got.name == "SIM_CTRL_AUTH":
+            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
+                self._sim_ctrl(dict(ctrl), running)
 
     def _act_cmd_gate(self, name: str, values) -> bool | None:
         """ACT_CMD is used only during a run and only if it echoes a cycle newer than the last
@@ -187,6 +201,7 @@ class PlantNode:
         elif cmd == _CMD["START"]:
             if self.state == _STATE["READY"]:
                 self._pending_start = int(v["SIM_MODE"])
+                self._run_fv = self.commands.last_released
             else:
                 log.warning("plant: START ignored in state %s", self.state)
         elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
@@ -303,8 +318,10 @@ class PlantNode:
         info = self.run_info
         value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": info.max_alpha_rad})
         check = dbc.payload_crc32(value) if value is not None else 0
-        self.out.send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
-                                     "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
+        result = self.out.send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
+                                              "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
+        if value is not None and result is not None:  # bound to the run by its START's freshness
+            self.out.send("SIM_RESULT_AUTH", {"AUTH_MAC": secoc.result_mac(self.key, self._run_fv, value, result)})
 
 
 # ---------------------------------------------------------------------- process entry point
@@ -322,7 +339,23 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
                    help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
     p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
                    help="|alpha| that ends a run as diverged (default 1 rad)")
+    g = p.add_argument_group("security (docs/security.md)")
+    g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key)")
+    g.add_argument("--insecure-bench-key", action="store_true",
+                   help="accept commands signed with the PUBLISHED default key (tests only)")
+    g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
+                   help="the last accepted command freshness value (default: $ACLDT_PLANT_STATE or "
+                   "~/.local/state/acldt/plant_freshness.json)")
     return p
+
+
+def default_state_path() -> Path:
+    """``$ACLDT_PLANT_STATE``, else ``~/.local/state/acldt/plant_freshness.json``."""
+    if os.environ.get("ACLDT_PLANT_STATE"):
+        return Path(os.environ["ACLDT_PLANT_STATE"])
+    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
+    return base / "acldt" / "plant_freshness.json"
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:
@@ -332,7 +365,10 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
     def build() -> Callable[[can.BusABC], PlantNode]:
         vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
         pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
+        key = secoc.resolve_key(args.key_file, insecure=args.insecure_bench_key)
+        state = args.state_file if args.state_file is not None else default_state_path()
+        secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
         return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
-                                     divergence_alpha_rad=args.divergence_alpha)
+                                     divergence_alpha_rad=args.divergence_alpha, key=key, freshness_file=state)
 
     return rt.run_process(prog, args, build, errors=(DataError,), node="PLANT")

@@ -40,9 +40,10 @@ def bench_key_for_tests(tmp_path_factory):
 
     where = tmp_path_factory.mktemp("bench-security")
     init_key(where / "bench.key")
-    saved = {k: os.environ.get(k) for k in (ENV_KEY_FILE, ENV_STATE_FILE)}
+    saved = {k: os.environ.get(k) for k in (ENV_KEY_FILE, ENV_STATE_FILE, "ACLDT_PLANT_STATE")}
     os.environ[ENV_KEY_FILE] = str(where / "bench.key")
     os.environ[ENV_STATE_FILE] = str(where / "fsw_counters.json")
+    os.environ["ACLDT_PLANT_STATE"] = str(where / "plant_freshness.json")
     yield where / "bench.key"
     for k, v in saved.items():
         if v is None:

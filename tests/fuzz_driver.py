@@ -11,8 +11,8 @@
   injected (wrong DLC and bad CRC on the identifiers it receives; nothing for unknown, 29-bit or
   remote frames, which its kernel filter drops).
 * ``flood`` — ``acldt sil --case 4 --point final`` (lockstep) while a flood at the sender's
-  maximum rate of unknown identifiers, the cyclic and parameter identifiers with random payloads,
-  and replays of captured cyclic frames runs; the run must be valid and bit-exact.
+  maximum rate of unknown identifiers, every identifier the nodes receive (run control included)
+  with random payloads, and replays of captured traffic runs; the run must be valid and bit-exact.
 """
 
 from __future__ import annotations
@@ -40,9 +40,6 @@ from plant_sim.vehicle import default_vehicle
 
 CHANNEL = "vcan0"
 DBC_IDS = {dbc.frame_id(n): n for n in dbc.frame_names()}
-#: Not yet authenticated (docs/security.md, limits): random payloads that pass their 8-bit CRC
-#: change modes, so the bit-exact flood leaves them out; the fuzz campaign sends them.
-UNAUTHENTICATED_CONTROL = {dbc.frame_id("SIM_CTRL"), dbc.frame_id("SIM_RESULT")}
 
 
 def _table(k_f: float | None = None):
@@ -195,20 +192,20 @@ def flood() -> dict:
     proc = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final",
                              "--json", "--quiet"], stdout=subprocess.PIPE, text=True, env=env)
     rng = random.Random(7)
-    cyclic = {dbc.frame_id(n) for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010}
-    # the identifiers the two nodes receive (the tuner's own heartbeat and result frames are not
-    # authenticated either: docs/security.md, limits)
-    targets = sorted(i for i, n in DBC_IDS.items() if i not in UNAUTHENTICATED_CONTROL
-                     and {"FSW", "PLANT"} & set(frame_info(n).message.receivers))
+    cyclic = {dbc.frame_id(n) for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010
+              or n.startswith(("SIM_", "PARAM_"))}  # what is replayed: cyclic and run-control traffic
+    # every identifier the two nodes receive, the run-control frames included (the tuner's own
+    # heartbeat and telemetry inputs are E2E only: docs/security.md, limits)
+    targets = sorted(i for i, n in DBC_IDS.items() if {"FSW", "PLANT"} & set(frame_info(n).message.receivers))
     captured: list[can.Message] = []
     out: dict = {}
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:  # wait for the run (TRUTH_1 of cycle >= 20)
+        while time.monotonic() < deadline:  # wait for the run's first cycle (TRUTH_1)
             m = watch.recv(timeout=0.5)
             if m is not None and m.arbitration_id in cyclic:
                 captured.append(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False))
-            if m is not None and m.arbitration_id == dbc.frame_id("TRUTH_1") and len(captured) > 200:
+            if m is not None and m.arbitration_id == dbc.frame_id("TRUTH_1"):
                 break
         inj = Injector(0.0)  # as fast as the socket takes them
         kinds: dict[str, int] = {}

@@ -86,7 +86,7 @@ NO_UNIT = {None, ""}
 #: Parameter slots carry the unit of the flight software's table (tests/test_params_wire.py).
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
-UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA"}
+UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -212,7 +212,8 @@ def test_cycle_times_match_the_rate_groups() -> None:
         elif _cyclic_100ms(name):
             assert dbc.cycle_time(name) == 0.100, name
         else:
-            assert name in ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
+            assert name in ("SIM_CTRL", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_MAX_ALPHA", "SIM_RESULT",
+                            "SIM_RESULT_AUTH", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
                             "PARAM_ACK"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name

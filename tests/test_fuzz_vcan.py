@@ -29,7 +29,7 @@ def _scenario(name: str, tmp_path: Path, timeout: float, **env: str) -> dict:
                      env={**os.environ, **env})
     assert rc == 0, f"driver {name} exited {rc}"
     result = json.loads(out.read_text())
-    print(json.dumps({k: v for k, v in result.items() if not k.endswith("_err")}, indent=1))
+    print(f"\n{name} figures: " + json.dumps({k: v for k, v in result.items() if not k.endswith("_err")}))
     return result
 
 
@@ -54,4 +54,4 @@ def test_a_flood_during_a_lockstep_run_leaves_max_alpha_bit_exact(tmp_path: Path
     sil = r["sil"]
     assert r["rc"] == 0 and sil["valid"], sil
     assert sil["bit_exact"] is True and sil["fsw_mode"] == "STANDBY"
-    assert r["sent"] > 1000
+    assert r["sent"] > 1000 and r["flood_s"] > sil["wall_s"]  # the flood covered the whole run

@@ -145,7 +145,7 @@ def test_a_recorded_upload_replayed_after_a_later_one_never_becomes_active_again
     restarted = bench.start_fsw()  # the same counter file: the freshness value survives the restart
     _replay(attacker, a_frames, enc)
     assert _commit_answers(tuner) == ["STALE_FRESHNESS"]
-    assert restarted.active is None and restarted.params.freshness == 3
+    assert restarted.active is None and restarted.params.freshness == 4  # A, B, the 3rd upload, RESET
 
 
 def test_a_made_up_table_signed_with_the_public_key_is_refused(bench) -> None:

@@ -19,7 +19,7 @@ import pytest
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
 from acldt_opt.analysis.transient import TransientConfig, simulate
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw import law
 from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
@@ -125,7 +125,7 @@ def test_wire_value_is_what_encode_then_decode_gives() -> None:
 
 def _bench(buses, pm, **plant_kw):
     stop = threading.Event()
-    plant = PlantNode(buses(), pm, **plant_kw)
+    plant = PlantNode(buses(), pm, key=KEY, **plant_kw)
     fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s))
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
     for t in threads:
@@ -158,7 +158,7 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses) 
 def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
     _, pm, _ = _case(4, "final")
     stop = threading.Event()
-    plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2)
+    plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2, key=KEY)
     thread = threading.Thread(target=plant.run, args=(stop,), daemon=True)
     thread.start()
     tuner = TunerClient(buses(), key=KEY)
@@ -175,13 +175,16 @@ def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> 
 
 def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     _, pm, _ = _case(4, "final")
-    plant = PlantNode(buses(), pm)
+    plant = PlantNode(buses(), pm, key=KEY)
     tuner_bus = buses()
     # CONDITION lists only NOMINAL: a forged frame (strict off) carries the raw value 1.
     assert dbc.message("SIM_CTRL").get_signal_by_name("CONDITION").choices == {0: "NOMINAL"}
     msg = dbc.can_message("SIM_CTRL", dbc.encode("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1,
                                                               "CASE_NUM": 4, "CONDITION": 1, "SEED": 1}, strict=False))
-    plant.handle(msg)
+    for m in (msg, dbc.can_message("SIM_CTRL_FV", dbc.encode("SIM_CTRL_FV", {"FRESHNESS": 1})),
+              dbc.can_message("SIM_CTRL_AUTH", dbc.encode("SIM_CTRL_AUTH",
+                                                          {"AUTH_MAC": secoc.ctrl_mac(KEY, 1, bytes(msg.data))}))):
+        plant.handle(m)
     assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
     status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
     assert status[-1].values["PLANT_STATE"] == plant.state
@@ -233,6 +236,14 @@ class Upload:
         ack = [r for r in out if r.name == "PARAM_ACK"][-1].values
         assert ack["ACK_OF"] == 1
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
+
+    def ctrl(self, cmd: str, *, key: bytes = KEY, freshness: int | None = None) -> list[dbc.Received]:
+        """An authenticated SIM_CTRL (SIM_CTRL, SIM_CTRL_FV, SIM_CTRL_AUTH) as the tuner sends it."""
+        msg = self.tx.message("SIM_CTRL", {"CMD": cmd, "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+                                           "CONDITION": 0, "SEED": 1})
+        fv = self.node.params.freshness + 1 if freshness is None else freshness
+        return self.send_frames([msg, self.tx.message("SIM_CTRL_FV", {"FRESHNESS": fv}),
+                                 self.tx.message("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})])
 
     def send_frames(self, msgs: list[can.Message]) -> list[dbc.Received]:
         for m in msgs:
@@ -296,7 +307,7 @@ def test_set_and_commit_while_running_are_nacked(buses) -> None:
     _, _, table = _case()
     up = Upload(buses)
     crc = up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("START")
     assert up.node.mode == RUN
     assert up.set(0, 2.0) == "NOT_IN_STANDBY"
     values = [float(np.float32(getattr(table, p.name))) for p in PARAMS]
@@ -311,7 +322,7 @@ def _running_fsw(buses):
     _, _, table = _case()
     up = Upload(buses)
     up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("START")
     return up
 
 
@@ -387,7 +398,7 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     # FAULT is left only by a RESET
     _send_raw(up, _sensors(up, 1))
     assert up.node.mode == FAULT
-    up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("RESET")
     assert up.node.mode == STANDBY
 
 
@@ -473,3 +484,38 @@ def test_replays_during_a_lockstep_run_change_nothing_to_the_last_bit(buses) -> 
     assert attacker.sent > 1000
     assert fsw.faults.out_of_cycle > 500 and plant.rx.faults.out_of_cycle > 200
     assert fsw.faults.counter == 0 and plant.rx.faults.counter == 0  # no genuine frame was refused
+
+
+def test_commands_act_only_when_authentic_and_fresh(buses) -> None:
+    """SEC-10: SIM_CTRL without its authenticator, with the public key's MAC, or replayed (its
+    freshness used up) changes no mode; the genuine command does."""
+    up = _running_fsw(buses)
+    assert up.node.mode == RUN
+    plain = up.tx.message("SIM_CTRL", {"CMD": "STOP", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+                                       "CONDITION": 0, "SEED": 1})
+    up.send_frames([plain])  # E2E-valid, no authenticator
+    up.ctrl("STOP", key=BENCH_KEY)  # signed with the public key
+    assert up.node.mode == RUN
+    recorded = up.node.params.freshness + 1
+    up.ctrl("STOP", freshness=recorded)
+    assert up.node.mode == STANDBY
+    up.ctrl("START")
+    assert up.node.mode == RUN
+    up.ctrl("STOP", freshness=recorded)  # the recorded STOP replayed (re-stamped E2E, same MAC)
+    assert up.node.mode == RUN and up.node.commands.refused == 3
+
+
+def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> None:
+    """SEC-10: a random or replayed SIM_RESULT (valid CRC) never puts the running FSW in STANDBY."""
+    up = _running_fsw(buses)
+    start_fv = up.node.params.freshness
+    alpha = up.tx.message("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.01})
+    result = up.tx.message("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
+                                          "MAX_ALPHA_CRC": dbc.payload_crc32(bytes(alpha.data))})
+    up.send_frames([alpha, result])  # the issue: this alone put the FSW in STANDBY mid-run
+    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data))
+    up.send_frames([up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": old_run})])  # another run's result
+    assert up.node.mode == RUN and up.node.results.refused == 1
+    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data))
+    up.send_frames([alpha, result, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
+    assert up.node.mode == STANDBY

@@ -27,7 +27,9 @@ pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 400  # whole guest run; generous for a loaded shared machine
 CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010]
-HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_"))}
+HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_", "SEC_STATUS"))}
+#: Frames that carry a freshness value or its MAC: different in every run by design (docs/security.md)
+FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "PARAM_AUTH", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH")}
 
 
 def _in_process_wire(n: int = 4, point: str = "final") -> float:
@@ -87,8 +89,9 @@ def test_lockstep_is_deterministic_frame_for_frame(two_lockstep_runs) -> None:
     for i in (1, 2):
         # Heartbeats fill idle wall-clock time (their number before START varies): left out; and the
         # run ends with SIM_RESULT (what follows is the STOP handshake, timed by the wall clock).
-        frames = [(m.arbitration_id, bytes(m.data)) for m in _frames(d / f"{i}.log")
-                  if m.arbitration_id not in HEARTBEATS]
+        # Frames carrying a freshness value: the same frames at the same places, their bytes differ.
+        frames = [(m.arbitration_id, None if m.arbitration_id in FRESH else bytes(m.data))
+                  for m in _frames(d / f"{i}.log") if m.arbitration_id not in HEARTBEATS]
         ids = [f[0] for f in frames]
         assert end_id in ids, f"run {i}: the capture has no SIM_RESULT"
         runs.append(frames[:ids.index(end_id) + 1])

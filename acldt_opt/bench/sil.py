@@ -89,12 +89,13 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
     software with the bench key file, never the public key)."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
+    key_arg = ["--key-file", str(Path(key_file or default_key_path()).resolve())]
     plant = [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name,
-             "--lockstep-timeout", repr(lockstep_timeout)]
+             "--lockstep-timeout", repr(lockstep_timeout), *key_arg]
     if vehicle_path:
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
-           "--backend", backend, "--key-file", str(Path(key_file or default_key_path()).resolve())]
+           "--backend", backend, *key_arg]
     if state_file is not None:
         fsw += ["--state-file", str(Path(state_file).resolve())]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]

@@ -17,7 +17,7 @@ import can
 import numpy as np
 
 from bus_defs import config as bus_config
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from flight_sw.params import PARAMS, ParamTable
 from flight_sw.upload import commit_mac, default_key_path, load_key
 
@@ -103,6 +103,7 @@ class TunerClient:
         self.fsw_freshness: int | None = None
         self.fsw_version = 0
         self._sent_freshness = 0
+        self._run_fv = 0  # the freshness value of the last START: the plant's result is bound to it
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
@@ -218,15 +219,11 @@ class TunerClient:
         version: one above the active one; the MAC with the key. Each may be given (tests)."""
         fsw_fresh, fsw_version = self.security_counters(timeout)
         if freshness is None:
-            freshness = max(fsw_fresh, self._sent_freshness) + 1
-        if freshness > 0xFFFFFFFF:
-            raise SilError("the flight software's freshness value is exhausted: re-key the bench "
-                           "(docs/security.md)")
+            freshness = self.next_freshness()
         if version is None:
             version = fsw_version + 1
             if version > 0xFFFF:
                 version, rollback = 1, True  # the numbering restarts, authenticated
-        self._sent_freshness = max(self._sent_freshness, freshness)
         count = len(values)
         if mac is None:
             mac = commit_mac(self.key, freshness=freshness, version=version, count=count, rollback=rollback,
@@ -267,10 +264,29 @@ class TunerClient:
             raise SilError(f"STATUS_FSW never echoed the table CRC 0x{crc:08X}")
         return crc
 
+    def next_freshness(self) -> int:
+        """One above the larger of the flight software's (SEC_STATUS; waited for up to 1 s if none
+        seen yet) and the last one this tuner sent."""
+        if self.fsw_freshness is None:
+            self.wait_for("SEC_STATUS", 1.0)
+        fresh = max(self.fsw_freshness or 0, self._sent_freshness) + 1
+        if fresh > 0xFFFFFFFF:
+            raise SilError("the freshness value is exhausted: re-key the bench (docs/security.md)")
+        self._sent_freshness = fresh
+        return fresh
+
     def sim_ctrl(self, cmd: str, *, mode: str = "lockstep", case: int = 1, point: str = "custom",
-                 noise: bool = True, seed: int = 1) -> None:
-        self._send("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
-                                "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
+                 noise: bool = True, seed: int = 1) -> int:
+        """An authenticated command: SIM_CTRL, SIM_CTRL_FV, SIM_CTRL_AUTH; returns its freshness value."""
+        msg = self.tx.message("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
+                                           "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
+        fresh = self.next_freshness()
+        self._transmit(msg)
+        self._send("SIM_CTRL_FV", {"FRESHNESS": fresh})
+        self._send("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(self.key, fresh, bytes(msg.data))})
+        if cmd == "START":
+            self._run_fv = fresh
+        return fresh
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
         """SIM_CTRL RESET and wait for the plant to echo READY with what was loaded."""
@@ -294,11 +310,12 @@ class TunerClient:
         self.sim_ctrl("START", mode=mode)
         end = start + total_timeout
         due = start + progress_timeout
-        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it
+        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
+        authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
         valid, reason, max_alpha, cycles = False, "", None, 0
         while True:
             got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
-                                                                      "STATUS_FSW"))
+                                                                      "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
                 reason = ("no progress for %g s (plant or flight software silent)" % progress_timeout
@@ -314,7 +331,19 @@ class TunerClient:
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
                 reason = "flight software in FAULT"
                 break
-            elif (pair := result.add(got)) is not None:
+            elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
+                authentic.add(got.name, got.payload)
+            elif got.name == "SIM_RESULT_AUTH":
+                pair_bytes = authentic.auth(int(v["AUTH_MAC"]), self._run_fv)
+                if pair_bytes is None:
+                    continue  # forged or of another run: the genuine result is still awaited
+                alpha_bytes, result_bytes = pair_bytes
+                check = dbc.decode("SIM_RESULT", result_bytes)
+                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_MAX_ALPHA"), "SIM_MAX_ALPHA",
+                                               dbc.decode("SIM_MAX_ALPHA", alpha_bytes), payload=alpha_bytes))
+                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_RESULT"), "SIM_RESULT",
+                                               check, payload=result_bytes))
+                assert pair is not None
                 cycles = int(pair.check["CYCLES"])
                 state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(pair.check["PLANT_STATE"]))
                 if not pair.verified:
