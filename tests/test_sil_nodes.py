@@ -519,3 +519,27 @@ def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> 
     good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data))
     up.send_frames([alpha, result, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
     assert up.node.mode == STANDBY
+
+
+def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:
+    _, pm, _ = _case(4, "final")
+    plant = PlantNode(buses(), pm, key=KEY)
+    tx = dbc.Encoder()
+    reset = {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1}
+
+    def command(fv: int, key: bytes = KEY) -> list[can.Message]:
+        msg = tx.message("SIM_CTRL", reset)  # a fresh E2E counter each time: only the MAC decides
+        return [msg, tx.message("SIM_CTRL_FV", {"FRESHNESS": fv}),
+                tx.message("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})]
+
+    idle, ready = (dbc.enum_value("STATUS_PLANT", "PLANT_STATE", s) for s in ("IDLE", "READY"))
+    for m in [tx.message("SIM_CTRL", reset), *command(5, BENCH_KEY)]:  # no authenticator; the public key
+        plant.handle(m)
+    assert plant.state == idle and plant.commands.refused == 2
+    for m in command(5):
+        plant.handle(m)
+    assert plant.state == ready
+    plant.state = idle
+    for m in command(5):  # the same command replayed (re-stamped E2E, same freshness and MAC)
+        plant.handle(m)
+    assert plant.state == idle and plant.commands.refused == 3
