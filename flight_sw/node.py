@@ -21,15 +21,15 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
 
 from .backends import get_backend
 from .config import FswConfig, config_from_args, parser
+from .freshness import CounterFile
 from .param_store import REASONS, ParamStore
 from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
 from .telemetry import SaturationMonitor
-from .upload import key_from_env
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
 
@@ -46,17 +46,25 @@ _TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
 class FswNode:
     """The flight software on one bus. Drive it with :meth:`run` (or :meth:`handle`/:meth:`poll`)."""
 
-    def __init__(self, bus: can.BusABC, cfg: FswConfig | None = None, *,
+    def __init__(self, bus: can.BusABC, cfg: FswConfig, *,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
-        self.cfg = cfg if cfg is not None else FswConfig(key=key_from_env())
+        self.cfg = cfg
         self.clock = clock
         self.law = get_backend(self.cfg.backend)
         self.out = rt.FrameSender(bus, "fsw", log)
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
-        self.params = ParamStore(self.cfg.key or key_from_env(), lambda t: self.law.design(t, self.cfg.period_s))
+        self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
+                                 CounterFile(self.cfg.state_file))
+        self._pending_commit: dict | None = None  # PARAM_COMMIT awaiting its PARAM_AUTH
+        self._sensor_ids = frozenset(dbc.frame_id(n) for n in dbc.cycle_set_frames("SENSORS"))
+        #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
+        self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
+        self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
+        #: SIM_MAX_ALPHA / SIM_RESULT awaiting their SIM_RESULT_AUTH
+        self.results = secoc.ResultCheck(self.cfg.key)
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self.saturation = SaturationMonitor()
@@ -73,7 +81,8 @@ class FswNode:
 
     @property
     def faults(self) -> dbc.FaultCounters:
-        """FAULTS_FSW: the receiver's counters with the rate group's STALE."""
+        """FAULTS_FSW: the receiver's counters with the rate group's STALE (frames refused by the
+        cycle gate are added to STALE on the wire)."""
         return dataclasses.replace(self.rx.faults, stale=self.rate_group.stale)
 
     # ------------------------------------------------------------------ serving
@@ -97,22 +106,35 @@ class FswNode:
 
     def handle(self, msg: can.Message) -> None:
         """Check and act on one received frame; bad frames are counted and ignored."""
-        got = self.rx.check(msg)
+        got = self.rx.check(msg, self._cycle_gate if msg.arbitration_id in self._sensor_ids else None)
         if not got.accepted or got.values is None:
             return
         v = got.values
         if got.name in ("SENSORS_IMU", "SENSORS_NOZ"):
             self._sensor_frame(got)
         elif got.name == "SIM_CTRL":
-            self._sim_ctrl(int(v["CMD"]), realtime=int(v["SIM_MODE"]) == _REALTIME)
-        elif got.name == "SIM_RESULT":
-            self._stop_run()
+            self.commands.ctrl(got.payload, v)
+        elif got.name == "SIM_CTRL_FV":
+            self.commands.freshness(int(v["FRESHNESS"]))
+        elif got.name == "SIM_CTRL_AUTH":
+            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
+                self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
+        elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
+            self.results.add(got.name, got.payload)
+        elif got.name == "SIM_RESULT_AUTH":
+            self._result_auth(int(v["AUTH_MAC"]))
         elif got.name == "PARAM_SET":
             txn, index = int(v["PARAM_TXN"]), int(v["PARAM_INDEX"])
             reason = self.params.set(txn, index, float(v[dbc.param_signal(index)]), in_standby=self.mode == STANDBY)
             self._ack(_ACK_OF_SET, index, txn, reason)
         elif got.name == "PARAM_COMMIT":
-            self._param_commit(int(v["PARAM_COUNT"]), int(v["TABLE_CRC"]), int(v["AUTH_MAC"]))
+            self._pending_commit = dict(v)
+        elif got.name == "PARAM_AUTH":
+            self._param_auth(int(v["AUTH_MAC"]))
+
+    def _cycle_gate(self, name: str, values) -> bool | None:
+        """A sensor frame is used only in RUN and only for the cycle expected (docs/security.md)."""
+        return self.rate_group.expects(int(values["CYCLE"])) if self.mode == RUN else None
 
     def _sim_ctrl(self, cmd: int, *, realtime: bool) -> None:
         if cmd == _CMD["RESET"]:
@@ -120,10 +142,18 @@ class FswNode:
             self._heartbeat(self.clock())
         elif cmd == _CMD["START"]:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
+                self._run_fv = self.commands.last_released
                 self._law_state = self.law.initial_state(self.params.coeffs)
                 self.saturation.reset()
                 self.sensors = dbc.CycleAssembler("SENSORS")
+                for fid in self._sensor_ids:  # a run starts at cycle 0: the gate, not old counters, decides
+                    self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
+            self._stop_run()
+
+    def _result_auth(self, mac: int) -> None:
+        """The plant's result ends the run only if authenticated for this run's START."""
+        if self.results.auth(mac, self._run_fv) is not None:
             self._stop_run()
 
     def _stop_run(self) -> None:
@@ -181,6 +211,7 @@ class FswNode:
                                      "OVERRUNS": min(self.rate_group.published_overruns, 255),
                                      "PARAM_TXN": self.active_txn})
         self.out.send("FAULTS_FSW", self.faults.as_signals())
+        self.out.send("SEC_STATUS", {"FRESHNESS": self.params.freshness, "TABLE_VERSION": self.params.version})
         self.heartbeat.sent(now, running=self.mode == RUN)
 
     # ------------------------------------------------------------------ parameter upload
@@ -190,10 +221,18 @@ class FswNode:
         self.out.send("PARAM_ACK", {"REASON": code, "ACK": int(reason == "OK"), "ACK_OF": of,
                                     "PARAM_INDEX": index, "PARAM_TXN": txn & 0xFF, "TABLE_CRC": crc})
 
-    def _param_commit(self, count: int, crc: int, mac: int) -> None:
-        res = self.params.commit(count, crc, mac, in_standby=self.mode == STANDBY)
+    def _param_auth(self, mac: int) -> None:
+        """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
+        c, self._pending_commit = self._pending_commit, None
+        if c is None:
+            return
+        res = self.params.commit(int(c["PARAM_COUNT"]), freshness=int(c["FRESHNESS"]),
+                                 version=int(c["TABLE_VERSION"]), rollback=bool(c["ROLLBACK"]), mac=mac,
+                                 in_standby=self.mode == STANDBY)
         if res.reason == "OK":
-            log.info("fsw: parameter table 0x%08X (txn %d) active", res.crc, res.txn)
+            log.info("fsw: parameter table 0x%08X (version %d, txn %d) active", res.crc, self.params.version, res.txn)
+        elif res.reason in ("NOT_AUTHENTICATED", "STALE_FRESHNESS", "ROLLBACK"):
+            log.warning("fsw: parameter commit refused: %s", res.reason)
         self._ack(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc)
         if res.reason == "OK":
             self._heartbeat(self.clock())  # echo the new CRC at once
@@ -214,4 +253,4 @@ def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> in
         cfg = config_from_args(args)
         return lambda bus: FswNode(bus, cfg)
 
-    return rt.run_process(prog, args, build)
+    return rt.run_process(prog, args, build, node="FSW")

@@ -1,46 +1,48 @@
-"""Authentication of a parameter commit (PARAM_COMMIT.AUTH_MAC): a bench placeholder, not security.
+"""Authentication of a parameter commit, SecOC style: the bench key, the MAC, the key file.
 
-The 24-bit ``AUTH_MAC`` of PARAM_COMMIT is the 24 most significant bits of
+A commit is two frames (docs/security.md): PARAM_COMMIT (PARAM_COUNT, ROLLBACK, TABLE_VERSION,
+FRESHNESS) then PARAM_AUTH (AUTH_MAC). ``AUTH_MAC`` is the 64 most significant bits of
 
-    HMAC-SHA-256(key, PARAM_TXN ‖ PARAM_COUNT ‖ TABLE_CRC)
+    HMAC-SHA-256(key, "acldt-param-commit/2" ‖ FRESHNESS ‖ TABLE_VERSION ‖ PARAM_COUNT ‖ ROLLBACK
+                      ‖ the staged values)
 
-over 6 bytes: the staged transaction id (1 byte, the id carried by the PARAM_SETs of the upload, the
-freshness value), the parameter count (1 byte) and the table CRC-32 (4 bytes, little endian), in the
-style of an AUTOSAR SecOC truncated MAC. The key comes from configuration: the environment variable
-``ACLDT_PARAM_KEY`` (text, UTF-8) or, if unset, :data:`BENCH_KEY`, a published bench key.
+with FRESHNESS 4 bytes, TABLE_VERSION 2 bytes (both little endian), PARAM_COUNT and ROLLBACK 1 byte
+each, and the staged values as bytes 4..7 of their PARAM_SET frames (IEEE-754 binary32 little
+endian) in index order: the MAC covers the freshness value, the complete staged table and its
+version (AUTOSAR SecOC: authenticator over data ‖ freshness value, truncated MAC; here 64 bits).
 
-This only shows that the protocol has an authentication step with a defined NACK
-(NOT_AUTHENTICATED); a published key, an 8-bit freshness value and 24 bits of MAC protect nothing
-against an attacker on the bus.
+The key is a per-bench secret in a file outside the repository (:func:`default_key_path`), created
+by ``acldt key init`` (:func:`init_key`, mode 0600). :data:`BENCH_KEY` is public: the flight software
+refuses it unless started with ``--insecure-bench-key`` (:func:`resolve_key`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import os
-from collections.abc import Mapping
+import struct
+from collections.abc import Sequence
 from typing import Final
 
-__all__ = ["BENCH_KEY", "ENV_KEY", "MAC_BITS", "commit_mac", "key_from_env"]
+from bus_defs.secoc import (BENCH_KEY, ENV_KEY_FILE, KEY_BYTES, MAC_BITS, BenchKeyError, default_key_path,
+                            init_key, load_key, resolve_key)
 
-#: Environment variable holding the commit key (text).
-ENV_KEY: Final = "ACLDT_PARAM_KEY"
-#: The default key of the bench: public, a placeholder.
-BENCH_KEY: Final = b"acldt-sil bench key (placeholder, not a secret)"
-#: Width of PARAM_COMMIT.AUTH_MAC.
-MAC_BITS: Final = 24
+__all__ = ["BENCH_KEY", "DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "BenchKeyError", "commit_mac",
+           "default_key_path", "init_key", "load_key", "resolve_key", "staged_bytes"]  # key: bus_defs.secoc
 
-
-def key_from_env(environ: Mapping[str, str] | None = None) -> bytes:
-    """The commit key: ``$ACLDT_PARAM_KEY`` (UTF-8) if set and non-empty, else :data:`BENCH_KEY`."""
-    env = os.environ if environ is None else environ
-    text = env.get(ENV_KEY)
-    return text.encode() if text else BENCH_KEY
+#: Domain separation of the commit MAC (the protocol's version).
+DOMAIN: Final = b"acldt-param-commit/2"
 
 
-def commit_mac(key: bytes, txn: int, count: int, table_crc: int) -> int:
-    """The 24-bit AUTH_MAC of a commit of ``count`` parameters with ``table_crc`` in transaction ``txn``."""
-    message = bytes([txn & 0xFF, count & 0xFF]) + (table_crc & 0xFFFFFFFF).to_bytes(4, "little")
+def staged_bytes(values: Sequence[float]) -> bytes:
+    """The values as the PARAM_SET frames carry them: binary32 little endian, index order."""
+    return b"".join(struct.pack("<f", float(v)) for v in values)
+
+
+def commit_mac(key: bytes, *, freshness: int, version: int, count: int, rollback: bool,
+               values: Sequence[float]) -> int:
+    """The 64-bit AUTH_MAC of a commit (see the module doc)."""
+    message = (DOMAIN + struct.pack("<IHBB", freshness & 0xFFFFFFFF, version & 0xFFFF, count & 0xFF,
+                                     int(bool(rollback))) + staged_bytes(values))
     digest = hmac.new(key, message, hashlib.sha256).digest()
     return int.from_bytes(digest[: MAC_BITS // 8], "big")

@@ -23,16 +23,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Final
 
 import can
 import numpy as np
 
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
 
 from .imu import ImuSampler, SensorConfig
@@ -49,6 +51,7 @@ log = logging.getLogger("plant_sim.node")
 _STATE = {n: dbc.enum_value("STATUS_PLANT", "PLANT_STATE", n)
           for n in ("IDLE", "READY", "RUNNING", "STOPPED", "TIMEOUT", "FAULT")}
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
+_ACT_CMD_ID = dbc.frame_id("ACT_CMD")
 _REALTIME: Final = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
 _NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
 _CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
@@ -113,7 +116,8 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
-                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes,
+                 freshness_file: Path | None = None) -> None:
         self.bus = bus
         self.pm = pm
         self.wind = wind
@@ -134,6 +138,12 @@ class PlantNode:
         self._stop: threading.Event | None = None
         self._pending_start: int | None = None
         self._latest_cmd: tuple[int, float] | None = None  # (echo, δc) of the newest ACT_CMD
+        if not key:
+            raise ValueError("the plant needs the bench key (docs/security.md)")
+        self.key = key
+        #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
+        self.commands = secoc.CommandGate(key, secoc.LastFreshness(freshness_file).accept)
+        self._run_fv = 0  # freshness of the START of the last run: its result is bound to it
 
     # ------------------------------------------------------------------ serving
 
@@ -153,16 +163,34 @@ class PlantNode:
 
     def handle(self, msg: can.Message, *, running: bool = False) -> None:
         """Check and act on one frame (``running``: a STOP/RESET aborts the transient)."""
-        got = self.rx.check(msg)
+        gate = self._act_cmd_gate if msg.arbitration_id == _ACT_CMD_ID and not msg.is_extended_id else None
+        got = self.rx.check(msg, gate)
         if not got.accepted or got.values is None:
             return
         v = got.values
         if got.name == "ACT_CMD":
-            echo = int(v["CYCLE_ECHO"])
-            if self._latest_cmd is None or (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2:
-                self._latest_cmd = (echo, float(v["DELTA_C"]))  # never step back to an older command
+            self._latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
         elif got.name == "SIM_CTRL":
-            self._sim_ctrl(dict(v), running)
+            self.commands.ctrl(got.payload, v)
+        elif got.name == "SIM_CTRL_FV":
+            self.commands.freshness(int(v["FRESHNESS"]))
+        elif got.name == "SIM_CTRL_AUTH":
+            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
+                self._sim_ctrl(dict(ctrl), running)
+
+    def _act_cmd_gate(self, name: str, values) -> bool | None:
+        """ACT_CMD is used only during a run and only if it echoes a cycle newer than the last
+        command taken and not after the current one (a replay, a held re-send or a frame of another
+        run is refused before it can touch the receiver's state: docs/security.md)."""
+        if self.state != _STATE["RUNNING"]:
+            return None
+        echo = int(values["CYCLE_ECHO"])
+        behind = (self._cycle - echo) % _CYCLE_MOD  # 0: the current cycle
+        if self._latest_cmd is None:
+            return behind <= min(self._cycle, _CYCLE_MOD // 2)  # a run starts at cycle 0
+        if behind >= _CYCLE_MOD // 2:
+            return False  # ahead of the plant
+        return 0 < (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2
 
     def _sim_ctrl(self, v: dict, running: bool) -> None:
         cmd = int(v["CMD"])
@@ -173,6 +201,7 @@ class PlantNode:
         elif cmd == _CMD["START"]:
             if self.state == _STATE["READY"]:
                 self._pending_start = int(v["SIM_MODE"])
+                self._run_fv = self.commands.last_released
             else:
                 log.warning("plant: START ignored in state %s", self.state)
         elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
@@ -216,6 +245,7 @@ class PlantNode:
         imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
         run = PlantRun(self.cycle_model, imu, 1, self.divergence_alpha_rad)
         self._latest_cmd = None
+        self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
         self.state = _STATE["RUNNING"]
         end_state = _STATE["STOPPED"]
         info.valid = False
@@ -288,8 +318,10 @@ class PlantNode:
         info = self.run_info
         value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": info.max_alpha_rad})
         check = dbc.payload_crc32(value) if value is not None else 0
-        self.out.send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
-                                     "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
+        result = self.out.send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
+                                              "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
+        if value is not None and result is not None:  # bound to the run by its START's freshness
+            self.out.send("SIM_RESULT_AUTH", {"AUTH_MAC": secoc.result_mac(self.key, self._run_fv, value, result)})
 
 
 # ---------------------------------------------------------------------- process entry point
@@ -307,7 +339,23 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
                    help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
     p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
                    help="|alpha| that ends a run as diverged (default 1 rad)")
+    g = p.add_argument_group("security (docs/security.md)")
+    g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key)")
+    g.add_argument("--insecure-bench-key", action="store_true",
+                   help="accept commands signed with the PUBLISHED default key (tests only)")
+    g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
+                   help="the last accepted command freshness value (default: $ACLDT_PLANT_STATE or "
+                   "~/.local/state/acldt/plant_freshness.json)")
     return p
+
+
+def default_state_path() -> Path:
+    """``$ACLDT_PLANT_STATE``, else ``~/.local/state/acldt/plant_freshness.json``."""
+    if os.environ.get("ACLDT_PLANT_STATE"):
+        return Path(os.environ["ACLDT_PLANT_STATE"])
+    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
+    return base / "acldt" / "plant_freshness.json"
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:
@@ -317,7 +365,10 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
     def build() -> Callable[[can.BusABC], PlantNode]:
         vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
         pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
+        key = secoc.resolve_key(args.key_file, insecure=args.insecure_bench_key)
+        state = args.state_file if args.state_file is not None else default_state_path()
+        secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
         return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
-                                     divergence_alpha_rad=args.divergence_alpha)
+                                     divergence_alpha_rad=args.divergence_alpha, key=key, freshness_file=state)
 
-    return rt.run_process(prog, args, build, errors=(DataError,))
+    return rt.run_process(prog, args, build, errors=(DataError,), node="PLANT")

@@ -6,6 +6,7 @@ The node logic takes any python-can bus (transport by configuration); here every
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -19,13 +20,15 @@ import pytest
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
 from acldt_opt.analysis.transient import TransientConfig, simulate
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw import law
 from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
 from flight_sw.law_fixed import SATURATION_SIGNALS
 from flight_sw.params import PARAMS
 from flight_sw.upload import BENCH_KEY, commit_mac
+
+KEY = bytes(range(100, 132))  # the tests' own bench key (the public one is refused: docs/security.md)
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.node import PlantNode
 from plant_sim.plant import PlantCycle
@@ -124,8 +127,8 @@ def test_wire_value_is_what_encode_then_decode_gives() -> None:
 
 def _bench(buses, pm, backend: str = "fixed", **plant_kw):
     stop = threading.Event()
-    plant = PlantNode(buses(), pm, **plant_kw)
-    fsw = FswNode(buses(), FswConfig(key=BENCH_KEY, period_s=pm.vehicle.timing.sample_period_s, backend=backend))
+    plant = PlantNode(buses(), pm, key=KEY, **plant_kw)
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s, backend=backend))
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
     for t in threads:
         t.start()
@@ -137,7 +140,7 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, 
     case, pm, table = _case(4, "final")
     stop, threads, plant, fsw = _bench(buses, pm, backend)
     try:
-        tuner = TunerClient(buses(), key=BENCH_KEY)
+        tuner = TunerClient(buses(), key=KEY)
         tuner.wait_nodes(10)
         crc = tuner.upload(table)
         tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
@@ -162,10 +165,10 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, 
 def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
     _, pm, _ = _case(4, "final")
     stop = threading.Event()
-    plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2)
+    plant = PlantNode(buses(), pm, lockstep_timeout_s=0.2, key=KEY)
     thread = threading.Thread(target=plant.run, args=(stop,), daemon=True)
     thread.start()
-    tuner = TunerClient(buses(), key=BENCH_KEY)
+    tuner = TunerClient(buses(), key=KEY)
     try:
         tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
         result = tuner.run(mode="lockstep", table_crc=0, progress_timeout=10)
@@ -179,13 +182,16 @@ def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> 
 
 def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     _, pm, _ = _case(4, "final")
-    plant = PlantNode(buses(), pm)
+    plant = PlantNode(buses(), pm, key=KEY)
     tuner_bus = buses()
     # CONDITION lists only NOMINAL: a forged frame (strict off) carries the raw value 1.
     assert dbc.message("SIM_CTRL").get_signal_by_name("CONDITION").choices == {0: "NOMINAL"}
     msg = dbc.can_message("SIM_CTRL", dbc.encode("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1,
                                                               "CASE_NUM": 4, "CONDITION": 1, "SEED": 1}, strict=False))
-    plant.handle(msg)
+    for m in (msg, dbc.can_message("SIM_CTRL_FV", dbc.encode("SIM_CTRL_FV", {"FRESHNESS": 1})),
+              dbc.can_message("SIM_CTRL_AUTH", dbc.encode("SIM_CTRL_AUTH",
+                                                          {"AUTH_MAC": secoc.ctrl_mac(KEY, 1, bytes(msg.data))}))):
+        plant.handle(m)
     assert plant.state == dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
     status = [r for r in _drain(tuner_bus) if r.name == "STATUS_PLANT"]
     assert status[-1].values["PLANT_STATE"] == plant.state
@@ -199,7 +205,7 @@ class Upload:
 
     def __init__(self, buses, clock=None, backend: str = "fixed", **cfg) -> None:
         self.clock = clock or FakeClock()
-        self.node = FswNode(buses(), FswConfig(key=BENCH_KEY, backend=backend, **cfg), clock=self.clock)
+        self.node = FswNode(buses(), FswConfig(key=KEY, backend=backend, **cfg), clock=self.clock)
         self.bus = buses()  # the node's frames arrive here; frames sent here reach the node
         self.node_in = self.node.bus
         self.tx = dbc.Encoder()
@@ -218,19 +224,47 @@ class Upload:
         assert ack["ACK_OF"] == 0 and ack["PARAM_INDEX"] == index
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
 
-    def commit(self, count: int, crc: int, mac: int | None = None) -> tuple[str, int]:
-        mac = commit_mac(BENCH_KEY, self.txn, count, crc) if mac is None else mac
-        out = self.send("PARAM_COMMIT", {"PARAM_COUNT": count, "TABLE_CRC": crc, "AUTH_MAC": mac})
+    def commit_frames(self, values, *, count: int | None = None, mac: int | None = None, key: bytes = KEY,
+                      freshness: int | None = None, version: int | None = None,
+                      rollback: bool = False) -> list[can.Message]:
+        """PARAM_COMMIT + PARAM_AUTH as the tuner makes them (next freshness and version)."""
+        count = len(values) if count is None else count
+        freshness = self.node.params.freshness + 1 if freshness is None else freshness
+        version = self.node.params.version + 1 if version is None else version
+        if mac is None:
+            mac = commit_mac(key, freshness=freshness, version=version, count=count, rollback=rollback,
+                             values=values[:count])
+        return [self.tx.message("PARAM_COMMIT", {"PARAM_COUNT": count, "ROLLBACK": int(rollback),
+                                                 "TABLE_VERSION": version, "FRESHNESS": freshness}),
+                self.tx.message("PARAM_AUTH", {"AUTH_MAC": mac})]
+
+    def commit(self, values, **kw) -> tuple[str, int]:
+        out = self.send_frames(self.commit_frames(values, **kw))
         ack = [r for r in out if r.name == "PARAM_ACK"][-1].values
         assert ack["ACK_OF"] == 1
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
 
+    def ctrl(self, cmd: str, *, key: bytes = KEY, freshness: int | None = None,
+             sim_mode: int = 0) -> list[dbc.Received]:
+        """An authenticated SIM_CTRL (SIM_CTRL, SIM_CTRL_FV, SIM_CTRL_AUTH) as the tuner sends it."""
+        msg = self.tx.message("SIM_CTRL", {"CMD": cmd, "SIM_MODE": sim_mode, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+                                           "CONDITION": 0, "SEED": 1})
+        fv = self.node.params.freshness + 1 if freshness is None else freshness
+        return self.send_frames([msg, self.tx.message("SIM_CTRL_FV", {"FRESHNESS": fv}),
+                                 self.tx.message("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})])
+
+    def send_frames(self, msgs: list[can.Message]) -> list[dbc.Received]:
+        for m in msgs:
+            self.bus.send(m)
+        _feed(self.node, self.node_in)
+        return _drain(self.bus)
+
     def upload(self, table) -> int:
-        values = [getattr(table, p.name) for p in PARAMS]
+        values = [float(np.float32(getattr(table, p.name))) for p in PARAMS]
         for p, v in zip(PARAMS, values, strict=True):
             assert self.set(p.index, v) == "OK"
         crc = dbc.param_table_crc(values)
-        assert self.commit(len(values), crc) == ("OK", crc)
+        assert self.commit(values) == ("OK", crc)
         return crc
 
 
@@ -259,18 +293,21 @@ def test_bad_commits_are_nacked_and_never_touch_the_active_table(buses) -> None:
     up = Upload(buses)
     good = up.upload(table)
     active = up.node.active
-    values = [getattr(table.replace(k_f=2.5), p.name) for p in PARAMS]
+    values = [float(np.float32(getattr(table.replace(k_f=2.5), p.name))) for p in PARAMS]
     up.txn = 8
     for p, v in zip(PARAMS[:-1], values[:-1], strict=True):  # all but the last: incomplete
         assert up.set(p.index, v) == "OK"
     crc = dbc.param_table_crc(values)
-    assert up.commit(len(values), crc)[0] == "INCOMPLETE_TABLE"
+    assert up.commit(values)[0] == "INCOMPLETE_TABLE"
     assert up.set(PARAMS[-1].index, values[-1]) == "OK"
-    assert up.commit(len(values), crc ^ 1)[0] == "BAD_CRC"
-    assert up.commit(len(values), crc, mac=commit_mac(b"wrong key", up.txn, len(values), crc))[0] == "NOT_AUTHENTICATED"
-    assert up.commit(len(values) - 1, crc)[0] == "INCOMPLETE_TABLE"
+    assert up.commit(values, key=b"wrong key")[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, key=BENCH_KEY)[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, mac=0)[0] == "NOT_AUTHENTICATED"
+    assert up.commit(values, freshness=1)[0] == "STALE_FRESHNESS"
+    assert up.commit(values, version=1)[0] == "ROLLBACK"
+    assert up.commit(values, count=len(values) - 1)[0] == "INCOMPLETE_TABLE"
     assert up.node.active is active and up.node.active_crc == good
-    assert up.commit(len(values), crc)[0] == "OK"  # the same staged table, committed properly
+    assert up.commit(values)[0] == "OK"  # the same staged table, committed properly
     assert up.node.active_crc == crc != good
 
 
@@ -278,10 +315,11 @@ def test_set_and_commit_while_running_are_nacked(buses) -> None:
     _, _, table = _case()
     up = Upload(buses)
     crc = up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("START")
     assert up.node.mode == RUN
     assert up.set(0, 2.0) == "NOT_IN_STANDBY"
-    assert up.commit(len(PARAMS), crc)[0] == "NOT_IN_STANDBY"
+    values = [float(np.float32(getattr(table, p.name))) for p in PARAMS]
+    assert up.commit(values)[0] == "NOT_IN_STANDBY"
     assert up.node.active_crc == crc
 
 
@@ -292,7 +330,7 @@ def _running_fsw(buses, backend: str = "fixed"):
     _, _, table = _case()
     up = Upload(buses, backend=backend)
     up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("START")
     return up
 
 
@@ -342,7 +380,7 @@ def test_the_debug_delay_makes_its_cycle_an_overrun_in_real_time(buses) -> None:
     _, _, table = _case()
     up = Upload(buses, clock=time.monotonic, debug_delay_cycle=1, debug_delay_ms=15.0)
     up.upload(table)
-    up.send("SIM_CTRL", {"CMD": "START", "SIM_MODE": 1, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("START", sim_mode=1)
     tlm1, tlm4 = {}, {}
     for k in range(3):
         for r in _send_raw(up, _sensors(up, k)):
@@ -376,7 +414,8 @@ def test_a_stale_set_is_counted_and_ignored(buses) -> None:
     _send_raw(up, _sensors(up, 1))
     out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
     assert not [r for r in out if r.name == "ACT_CMD"]
-    assert up.node.faults.stale == 2  # each frame of the old cycle
+    assert up.node.faults.out_of_cycle == 2  # each frame of the old cycle, refused by the cycle gate
+    assert up.node.faults.as_signals()["STALE"] == 2  # on the wire: STALE
 
 
 def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:
@@ -403,5 +442,148 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     # FAULT is left only by a RESET
     _send_raw(up, _sensors(up, 1))
     assert up.node.mode == FAULT
-    up.send("SIM_CTRL", {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1})
+    up.ctrl("RESET")
     assert up.node.mode == STANDBY
+
+
+def test_a_replayed_sensor_frame_is_dropped_and_the_genuine_next_one_still_runs(buses) -> None:
+    """SEC-3: SENSORS_IMU of cycle 85 replayed at cycle 100 (its 4-bit E2E counter equals the next
+    genuine frame's): counted (STALE), dropped without touching the receiver's counter history, and
+    the genuine frames of cycle 101 run; the run never faults."""
+    up = _running_fsw(buses)
+    recorded = None
+    for k in range(101):
+        msgs = _sensors(up, k)
+        if k == 85:
+            recorded = msgs[0]
+        out = _send_raw(up, msgs)
+        assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [k]
+    assert recorded is not None
+    imu_101, noz_101 = _sensors(up, 101)
+    assert dbc.e2e.counter_of(bytes(recorded.data)) == dbc.e2e.counter_of(bytes(imu_101.data))
+    before = dataclasses.replace(up.node.faults)
+    out = _send_raw(up, [recorded])
+    assert not [r for r in out if r.name == "ACT_CMD"]
+    after = up.node.faults
+    assert after.out_of_cycle == before.out_of_cycle + 1 and after.counter == before.counter
+    out = _send_raw(up, [imu_101, noz_101])
+    assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [101]
+    assert up.node.mode == RUN and up.node.faults.counter == before.counter
+
+
+def test_sensor_frames_outside_a_run_or_of_another_cycle_never_touch_the_receiver(buses) -> None:
+    up = _running_fsw(buses)
+    _send_raw(up, _sensors(up, 0))
+    for k in (0, 2, 5, 900):  # already run, one cycle too far, further, far ahead (another run)
+        _send_raw(up, _sensors(up, k))
+    assert up.node.faults.out_of_cycle == 8 and up.node.faults.counter == 0
+    out = _send_raw(up, _sensors(up, 1))  # E2E counters jumped (LOST) but the set runs
+    assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [1]
+
+
+class Replayer(threading.Thread):
+    """An attacker on the bus: records every SENSORS_*/ACT_CMD frame of the run and, after each new
+    one, replays one recorded 16 frames earlier (same 4-bit E2E counter as the next genuine frame of
+    its id) — verbatim, valid CRC, the wrong cycle."""
+
+    def __init__(self, bus: can.BusABC, stop: threading.Event) -> None:
+        super().__init__(daemon=True)
+        self.bus, self.stop, self.sent = bus, stop, 0
+        self.ids = {dbc.frame_id(n) for n in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD")}
+
+    def run(self) -> None:
+        seen: dict[int, list[can.Message]] = {}
+        while not self.stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id not in self.ids:
+                continue
+            history = seen.setdefault(msg.arbitration_id, [])
+            history.append(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                                       is_extended_id=False))
+            if len(history) > 15:
+                self.bus.send(history[-16])
+                self.sent += 1
+
+
+def test_replays_during_a_lockstep_run_change_nothing_to_the_last_bit(buses) -> None:
+    """SEC-3 over a whole run: every sensor and command frame replayed 15 cycles late; the run
+    completes, Max α is bit-exact, and each replay is counted (STALE) by the node it reached."""
+    case, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    attacker = Replayer(buses(), stop)
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        attacker.start()
+        result = tuner.run(mode="lockstep", table_crc=crc)
+    finally:
+        stop.set()
+        for t in (*threads, attacker):
+            t.join(5)
+    ref = simulate(pm, table, TransientConfig(wire=True, backend="fixed")).max_alpha_deg[0]  # _bench flies the fixed law
+    assert result.valid and result.cycles == 500, result.reason
+    assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
+    assert attacker.sent > 1000
+    assert fsw.faults.out_of_cycle > 500 and plant.rx.faults.out_of_cycle > 200
+    assert fsw.faults.counter == 0 and plant.rx.faults.counter == 0  # no genuine frame was refused
+
+
+def test_commands_act_only_when_authentic_and_fresh(buses) -> None:
+    """SEC-10: SIM_CTRL without its authenticator, with the public key's MAC, or replayed (its
+    freshness used up) changes no mode; the genuine command does."""
+    up = _running_fsw(buses)
+    assert up.node.mode == RUN
+    plain = up.tx.message("SIM_CTRL", {"CMD": "STOP", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+                                       "CONDITION": 0, "SEED": 1})
+    up.send_frames([plain])  # E2E-valid, no authenticator
+    up.ctrl("STOP", key=BENCH_KEY)  # signed with the public key
+    assert up.node.mode == RUN
+    recorded = up.node.params.freshness + 1
+    up.ctrl("STOP", freshness=recorded)
+    assert up.node.mode == STANDBY
+    up.ctrl("START")
+    assert up.node.mode == RUN
+    up.ctrl("STOP", freshness=recorded)  # the recorded STOP replayed (re-stamped E2E, same MAC)
+    assert up.node.mode == RUN and up.node.commands.refused == 3
+
+
+def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> None:
+    """SEC-10: a random or replayed SIM_RESULT (valid CRC) never puts the running FSW in STANDBY."""
+    up = _running_fsw(buses)
+    start_fv = up.node.params.freshness
+    alpha = up.tx.message("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.01})
+    result = up.tx.message("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
+                                          "MAX_ALPHA_CRC": dbc.payload_crc32(bytes(alpha.data))})
+    up.send_frames([alpha, result])  # the issue: this alone put the FSW in STANDBY mid-run
+    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data))
+    up.send_frames([up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": old_run})])  # another run's result
+    assert up.node.mode == RUN and up.node.results.refused == 1
+    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data))
+    up.send_frames([alpha, result, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
+    assert up.node.mode == STANDBY
+
+
+def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:
+    _, pm, _ = _case(4, "final")
+    plant = PlantNode(buses(), pm, key=KEY)
+    tx = dbc.Encoder()
+    reset = {"CMD": "RESET", "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1}
+
+    def command(fv: int, key: bytes = KEY) -> list[can.Message]:
+        msg = tx.message("SIM_CTRL", reset)  # a fresh E2E counter each time: only the MAC decides
+        return [msg, tx.message("SIM_CTRL_FV", {"FRESHNESS": fv}),
+                tx.message("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})]
+
+    idle, ready = (dbc.enum_value("STATUS_PLANT", "PLANT_STATE", s) for s in ("IDLE", "READY"))
+    for m in [tx.message("SIM_CTRL", reset), *command(5, BENCH_KEY)]:  # no authenticator; the public key
+        plant.handle(m)
+    assert plant.state == idle and plant.commands.refused == 2
+    for m in command(5):
+        plant.handle(m)
+    assert plant.state == ready
+    plant.state = idle
+    for m in command(5):  # the same command replayed (re-stamped E2E, same freshness and MAC)
+        plant.handle(m)
+    assert plant.state == idle and plant.commands.refused == 3

@@ -12,7 +12,6 @@ from acldt_opt.bench.sil import SilRun, repeated_runs
 from acldt_opt.bench.tuner import SilResult, TunerClient, merge_runs
 from bus_defs.config import BusConfig, open_bus
 from flight_sw.node import FswConfig, FswNode
-from flight_sw.upload import BENCH_KEY
 from plant_sim.node import PlantNode
 from plant_sim.vehicle import default_vehicle
 
@@ -42,6 +41,9 @@ def test_one_invalid_run_makes_the_merged_result_invalid_with_its_reason() -> No
     assert not m.valid and "TIMEOUT" in m.reason
 
 
+KEY = bytes(range(100, 132))  # the test's own bench key (the public one is refused: docs/security.md)
+
+
 def test_two_back_to_back_lockstep_runs_are_each_bit_exact() -> None:
     backend = "fixed"  # the process's default law
     case = get_case(4)
@@ -50,12 +52,12 @@ def test_two_back_to_back_lockstep_runs_are_each_bit_exact() -> None:
     cfg = BusConfig(interface="virtual", channel=f"rep-{uuid.uuid4().hex}")
     buses = [open_bus(cfg) for _ in range(3)]
     stop = threading.Event()
-    nodes = [PlantNode(buses[0], pm), FswNode(buses[1], FswConfig(key=BENCH_KEY, backend=backend))]
+    nodes = [PlantNode(buses[0], pm, key=KEY), FswNode(buses[1], FswConfig(key=KEY, backend=backend))]
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in nodes]
     for t in threads:
         t.start()
     try:
-        tuner = TunerClient(buses[2], key=BENCH_KEY)
+        tuner = TunerClient(buses[2], key=KEY)
         tuner.wait_nodes(10)
         crc = tuner.upload(table)
         run = SilRun(case=4, point="final", design={}, bus=cfg, repeat=2, backend=backend)

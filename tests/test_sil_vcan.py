@@ -27,7 +27,9 @@ pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 400  # whole guest run; generous for a loaded shared machine
 CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010]
-HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_"))}
+HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_", "SEC_STATUS"))}
+#: Frames that carry a freshness value or its MAC: different in every run by design (docs/security.md)
+FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "PARAM_AUTH", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH")}
 
 
 def _in_process_wire(n: int = 4, point: str = "final") -> float:
@@ -120,8 +122,9 @@ def test_lockstep_is_deterministic_frame_for_frame(two_lockstep_runs) -> None:
     for i in (1, 2):
         # Heartbeats fill idle wall-clock time (their number before START varies): left out; and the
         # run ends with SIM_RESULT (what follows is the STOP handshake, timed by the wall clock).
-        frames = [(m.arbitration_id, bytes(m.data)) for m in _frames(d / f"{i}.log")
-                  if m.arbitration_id not in HEARTBEATS]
+        # Frames carrying a freshness value: the same frames at the same places, their bytes differ.
+        frames = [(m.arbitration_id, None if m.arbitration_id in FRESH else bytes(m.data))
+                  for m in _frames(d / f"{i}.log") if m.arbitration_id not in HEARTBEATS]
         ids = [f[0] for f in frames]
         assert end_id in ids, f"run {i}: the capture has no SIM_RESULT"
         runs.append(frames[:ids.index(end_id) + 1])
@@ -157,9 +160,9 @@ def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_
     assert r["rc"] == 0 and sil["valid"], sil
     assert sil["max_alpha_deg_hex"] == float.hex(sil["in_process_wire_max_alpha_deg"])  # same Max α
     fsw = sil["node_faults"]["FSW"]
-    assert fsw["CRC_ERR"] == 1 and fsw["WRONG_DLC"] == 1 and fsw["UNKNOWN_ID"] == 1, fsw
-    assert 1 <= fsw["CTR_ERR"] <= 2, fsw  # replay: REPEATED, or an old counter (then the next one jumps)
-    assert sil["node_faults"]["PLANT"]["UNKNOWN_ID"] == 1
+    assert fsw["CRC_ERR"] == 1 and fsw["WRONG_DLC"] == 1, fsw
+    assert fsw["UNKNOWN_ID"] == 0 and sil["node_faults"]["PLANT"]["UNKNOWN_ID"] == 0  # dropped by the kernel filter
+    assert fsw["STALE"] >= 1 and fsw["CTR_ERR"] == 0, fsw  # the replay: refused by the cycle gate, no E2E harm
 
 
 def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_zero(tmp_path: Path) -> None:
@@ -180,8 +183,9 @@ def test_parameter_uploads_are_nacked_with_their_reasons_on_the_process(tmp_path
     assert r["out_of_range"] == "OUT_OF_RANGE"
     assert r["nan"] == r["inf"] == "NOT_FINITE"
     assert r["incomplete"] == "INCOMPLETE_TABLE"
-    assert r["bad_crc"] == "BAD_CRC"
     assert r["unauthenticated"] == "NOT_AUTHENTICATED"
+    assert r["stale_freshness"] == "STALE_FRESHNESS"
+    assert r["rollback"] == "ROLLBACK"
     assert r["set_while_running"] == r["commit_while_running"] == "NOT_IN_STANDBY"
     assert r["active_crc_after"] == r["expected_crc"]
     assert r["fsw_exit"] == 0

@@ -18,7 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
+from bus_defs.node_runtime import receive_filters
 from flight_sw.config import FSW_BACKEND
+from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 
 from ..analysis.cases import get_case
@@ -55,6 +57,8 @@ class SilRun:
     rrd: Path | None = None  # a Rerun recording of every frame (bus_defs.recorder)
     spawn: bool = False  # stream it to a viewer started here
     connect: str | None = None  # stream it to a viewer at this URL
+    key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
+    state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
 
 
 def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
@@ -83,16 +87,21 @@ def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
                   lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
+                  key_file: Path | None = None, state_file: Path | None = None,
                   stdout: Any = None) -> list[tuple[str, list[str], Any]]:
-    """The (name, argv, stdout) of the plant and flight-software processes of a bench."""
+    """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight
+    software with the bench key file, never the public key)."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
+    key_arg = ["--key-file", str(Path(key_file or default_key_path()).resolve())]
     plant = [py, "-m", "plant_sim", *bus_args, "--condition", pm.condition.name,
-             "--lockstep-timeout", repr(lockstep_timeout)]
+             "--lockstep-timeout", repr(lockstep_timeout), *key_arg]
     if vehicle_path:
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
-           "--backend", backend, *fsw_debug]
+           "--backend", backend, *key_arg, *fsw_debug]
+    if state_file is not None:
+        fsw += ["--state-file", str(Path(state_file).resolve())]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]
 
 
@@ -126,8 +135,14 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     cfg = TransientConfig(noise=run.noise, seed=run.seed, backend=run.backend)
     ev = InProcessEvaluator(case, vehicle, cfg)
     table = ev.table(run.design)
+    key_file = run.key_file or default_key_path()
+    try:
+        key = load_key(key_file)
+    except BenchKeyError as exc:
+        raise BenchError(str(exc)) from None
     commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,
                              lockstep_timeout=run.lockstep_timeout, backend=run.backend, fsw_debug=run.fsw_debug,
+                             key_file=key_file, state_file=run.state_file,
                              stdout=None if run.node_output else subprocess.DEVNULL)
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
@@ -135,10 +150,11 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     rec, recorder = _open_recorder(run, ev.pm.act_lim)
     try:
         bus = bus_config.open_bus(run.bus)
+        bus.set_filters(receive_filters(None))  # the DBC's frames only (in the kernel: docs/security.md)
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus, listeners=[recorder] if recorder is not None else [])
+                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [])
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)

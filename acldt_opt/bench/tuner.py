@@ -19,9 +19,9 @@ import can
 import numpy as np
 
 from bus_defs import config as bus_config
-from bus_defs import dbc
+from bus_defs import dbc, secoc
 from flight_sw.params import PARAMS, ParamTable
-from flight_sw.upload import commit_mac, key_from_env
+from flight_sw.upload import commit_mac, default_key_path, load_key
 
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
@@ -137,7 +137,7 @@ class TunerClient:
         #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
         self.listeners = list(listeners)
         bus_config.enlarge_receive_buffer(bus)
-        self.key = key if key is not None else key_from_env()
+        self.key = key if key is not None else load_key(default_key_path())
         self.clock = clock
         self.tx = dbc.Encoder()
         self.rx = dbc.Receiver(None)  # check every frame on the bus (E2E statistics)
@@ -145,6 +145,11 @@ class TunerClient:
         self.errors: dict[str, Counter[str]] = {}
         self.status: dict[str, dict] = {}
         self.txn = 0
+        #: the flight software's last accepted freshness value and table version (from SEC_STATUS)
+        self.fsw_freshness: int | None = None
+        self.fsw_version = 0
+        self._sent_freshness = 0
+        self._run_fv = 0  # the freshness value of the last START: the plant's result is bound to it
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
@@ -183,6 +188,9 @@ class TunerClient:
         assert v is not None
         if got.name in ("STATUS_FSW", "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT"):
             self.status[got.name] = {k: x for k, x in v.items() if not k.startswith("E2E_")}
+        elif got.name == "SEC_STATUS" and int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
+            # counters only grow: an older SEC_STATUS still queued never undoes a commit's
+            self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
         elif got.name == "FSW_TLM_1":
             self._tlm["exec"].append(float(v["EXEC_TIME"]))
             self._tlm["latency"].append(float(v["LATENCY"]))
@@ -249,11 +257,39 @@ class TunerClient:
         ack = self._ack("SET", index, timeout)
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
 
-    def commit(self, count: int, table_crc: int, *, mac: int | None = None, timeout: float = 10.0) -> tuple[str, int]:
-        """PARAM_COMMIT (MAC computed with the key unless given); return (reason label, FSW's CRC)."""
-        mac = commit_mac(self.key, self.txn, count, table_crc) if mac is None else mac
-        self._send("PARAM_COMMIT", {"PARAM_COUNT": count, "TABLE_CRC": table_crc, "AUTH_MAC": mac})
+    def security_counters(self, timeout: float = 10.0) -> tuple[int, int]:
+        """The flight software's (freshness, table version), waiting for a SEC_STATUS if none seen."""
+        if self.fsw_freshness is None and self.wait_for("SEC_STATUS", timeout) is None:
+            raise SilError(f"no SEC_STATUS from the flight software within {timeout:g} s")
+        assert self.fsw_freshness is not None
+        return self.fsw_freshness, self.fsw_version
+
+    def commit(self, values: Sequence[float], *, version: int | None = None, rollback: bool = False,
+               freshness: int | None = None, mac: int | None = None, timeout: float = 10.0) -> tuple[str, int]:
+        """PARAM_COMMIT + PARAM_AUTH of the staged ``values``; return (reason label, FSW's CRC).
+
+        Freshness: one above the larger of the flight software's (SEC_STATUS) and the last one sent;
+        version: one above the active one; the MAC with the key. Each may be given (tests)."""
+        fsw_fresh, fsw_version = self.security_counters(timeout)
+        if freshness is None:
+            freshness = self.next_freshness()
+        if version is None:
+            version = fsw_version + 1
+            if version > 0xFFFF:
+                version, rollback = 1, True  # the numbering restarts, authenticated
+        count = len(values)
+        if mac is None:
+            mac = commit_mac(self.key, freshness=freshness, version=version, count=count, rollback=rollback,
+                             values=values)
+        self._send("PARAM_COMMIT", {"PARAM_COUNT": count, "ROLLBACK": int(rollback), "TABLE_VERSION": version,
+                                    "FRESHNESS": freshness})
+        self._send("PARAM_AUTH", {"AUTH_MAC": mac})
         ack = self._ack("COMMIT", 0, timeout)
+        reason = dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+        if reason not in ("NOT_IN_STANDBY", "INCOMPLETE_TABLE", "NOT_AUTHENTICATED", "STALE_FRESHNESS"):
+            self.fsw_freshness = max(self.fsw_freshness or 0, freshness)  # used up by the flight software
+            if reason == "OK":
+                self.fsw_version = version
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
 
     def new_transaction(self) -> int:
@@ -270,7 +306,7 @@ class TunerClient:
             if reason != "OK":
                 raise SilError(f"PARAM_SET {spec.name} = {value!r} refused: {reason}")
         crc = dbc.param_table_crc(values)
-        reason, echoed = self.commit(len(values), crc, timeout=timeout)
+        reason, echoed = self.commit(values, timeout=timeout)
         if reason != "OK":
             raise SilError(f"PARAM_COMMIT refused: {reason}")
         if echoed != crc:
@@ -281,10 +317,29 @@ class TunerClient:
             raise SilError(f"STATUS_FSW never echoed the table CRC 0x{crc:08X}")
         return crc
 
+    def next_freshness(self) -> int:
+        """One above the larger of the flight software's (SEC_STATUS; waited for up to 1 s if none
+        seen yet) and the last one this tuner sent."""
+        if self.fsw_freshness is None:
+            self.wait_for("SEC_STATUS", 1.0)
+        fresh = max(self.fsw_freshness or 0, self._sent_freshness) + 1
+        if fresh > 0xFFFFFFFF:
+            raise SilError("the freshness value is exhausted: re-key the bench (docs/security.md)")
+        self._sent_freshness = fresh
+        return fresh
+
     def sim_ctrl(self, cmd: str, *, mode: str = "lockstep", case: int = 1, point: str = "custom",
-                 noise: bool = True, seed: int = 1) -> None:
-        self._send("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
-                                "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
+                 noise: bool = True, seed: int = 1) -> int:
+        """An authenticated command: SIM_CTRL, SIM_CTRL_FV, SIM_CTRL_AUTH; returns its freshness value."""
+        msg = self.tx.message("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
+                                           "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
+        fresh = self.next_freshness()
+        self._transmit(msg)
+        self._send("SIM_CTRL_FV", {"FRESHNESS": fresh})
+        self._send("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(self.key, fresh, bytes(msg.data))})
+        if cmd == "START":
+            self._run_fv = fresh
+        return fresh
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
         """SIM_CTRL RESET and wait for the plant to echo READY with what was loaded."""
@@ -309,11 +364,12 @@ class TunerClient:
         self.sim_ctrl("START", mode=mode)
         end = start + total_timeout
         due = start + progress_timeout
-        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it
+        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
+        authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
         valid, reason, max_alpha, cycles = False, "", None, 0
         while True:
             got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
-                                                                      "STATUS_FSW"))
+                                                                      "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
                 reason = ("no progress for %g s (plant or flight software silent)" % progress_timeout
@@ -329,7 +385,19 @@ class TunerClient:
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
                 reason = "flight software in FAULT"
                 break
-            elif (pair := result.add(got)) is not None:
+            elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
+                authentic.add(got.name, got.payload)
+            elif got.name == "SIM_RESULT_AUTH":
+                pair_bytes = authentic.auth(int(v["AUTH_MAC"]), self._run_fv)
+                if pair_bytes is None:
+                    continue  # forged or of another run: the genuine result is still awaited
+                alpha_bytes, result_bytes = pair_bytes
+                check = dbc.decode("SIM_RESULT", result_bytes)
+                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_MAX_ALPHA"), "SIM_MAX_ALPHA",
+                                               dbc.decode("SIM_MAX_ALPHA", alpha_bytes), payload=alpha_bytes))
+                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_RESULT"), "SIM_RESULT",
+                                               check, payload=result_bytes))
+                assert pair is not None
                 cycles = int(pair.check["CYCLES"])
                 state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(pair.check["PLANT_STATE"]))
                 if not pair.verified:
