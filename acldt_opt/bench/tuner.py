@@ -251,11 +251,27 @@ class TunerClient:
                    else dbc.encode("PARAM_SET", values, counter=self.tx.next_counter("PARAM_SET"), strict=False))
         self._transmit(dbc.can_message("PARAM_SET", payload))
 
-    def set_param(self, index: int, value: float, *, timeout: float = 10.0, strict: bool = True) -> str:
-        """PARAM_SET and wait for its ACK; return the reason label (``OK`` on ACK)."""
-        self.send_param(index, value, strict=strict)
-        ack = self._ack("SET", index, timeout)
-        return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+    def set_param(self, index: int, value: float, *, timeout: float = 10.0, strict: bool = True,
+                  attempts: int = 3) -> str:
+        """PARAM_SET and wait for its ACK; return the reason label (``OK`` on ACK).
+
+        A PARAM_SET the flight software never saw is sent again, with the next E2E counter, up to
+        ``attempts`` times within ``timeout``: a frame someone else put on the bus may have taken the
+        counter value the receiver expected, and the receiver drops a repeat without an answer. A SET
+        is idempotent (the same value into the same slot of the same transaction), so resending is safe.
+        """
+        per_try = timeout / attempts
+        for attempt in range(1, attempts + 1):
+            self.send_param(index, value, strict=strict)
+            try:
+                ack = self._ack("SET", index, per_try)
+            except SilError:
+                if attempt == attempts:
+                    raise SilError(f"no PARAM_ACK for SET {index} (txn {self.txn}) after {attempts} attempts "
+                                   f"within {timeout:g} s") from None
+                continue
+            return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def security_counters(self, timeout: float = 10.0) -> tuple[int, int]:
         """The flight software's (freshness, table version), waiting for a SEC_STATUS if none seen."""
