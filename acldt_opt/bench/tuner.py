@@ -363,7 +363,11 @@ class TunerClient:
         got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_PLANT" and int(g.values["CASE_NUM"]) == case  # type: ignore[index]
                          and int(g.values["PLANT_STATE"]) in (_READY, _PLANT_FAULT))  # type: ignore[index]
         if got is None:
-            raise SilError(f"the plant did not report READY within {timeout:g} s of RESET")
+            raise SilError(f"the plant did not report READY within {timeout:g} s of RESET: it refuses run control "
+                           "whose freshness value it has already passed, which happens when its counter file "
+                           "($ACLDT_PLANT_STATE, default ~/.local/state/acldt/plant_freshness.json) ran ahead of "
+                           "the flight software's ($ACLDT_FSW_STATE) — e.g. after runs with another counter file; "
+                           "use the same pair of files, or remove both (docs/security.md, limits)")
         if int(got.values["PLANT_STATE"]) != _READY:  # type: ignore[index]
             raise SilError("the plant refused the RESET (state FAULT; see its log)")
 
