@@ -9,6 +9,12 @@ vehicle and the flight condition a case uses (``acldt_opt/data/offnominal.toml``
 Loads under an off-nominal condition are compared through the effective angle of attack
 α_eff = L·α' with L = S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg)) (:func:`load_factor`),
 proportional to the normal load F_N = S·Q·C_Nα·(1 + l_cp/l_cg)·α.
+
+The constraint values a robust design meets at the off-nominal conditions are data too
+(``[constraints.NAME]`` of the same file, :class:`Relaxation`): each margin's requirement relaxed by a
+stated amount off-nominal. ``nominal`` (every relaxation 0: the case's own values at every condition)
+is reserved; ``study`` is the allowance the study gave its "worst case" trajectory (spec §6, cases 5–6
+against 3–4). :func:`offnominal_constraints` applies one to a case's constraints (docs/robustness.md).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from plant_sim.schema import DataError, build, param, tables
 from plant_sim.vehicle import FlightCondition, PlantModel, Vehicle, plant_model
 
 from ..errors import UsageError
+from .cases import Constraints
 
 NOMINAL = "nominal"
 
@@ -55,15 +62,36 @@ class OffNominal:
         return {k: 1.0 + getattr(self, f"{k}_pct") / 100.0 for k in QUANTITIES}
 
 
+def _relax(what: str, unit: str, lo: float, hi: float):
+    return param(lo, hi, unit, f"{what} requirement relaxed off-nominal by (negative: stricter)", default=0.0)
+
+
+@dataclass(frozen=True)
+class Relaxation:
+    """``[constraints.NAME]``: how much each margin's requirement is relaxed at an off-nominal
+    condition, in the margin's unit, towards the unsafe side (GML, PMR, PMB lower; GMH, GMB closer to
+    0 dB); 0 where left out."""
+
+    gml_db: float = _relax("GML", "dB", -3.0, 3.0)
+    pmr_deg: float = _relax("PMR", "deg", -15.0, 15.0)
+    gmh_db: float = _relax("GMH", "dB", -3.0, 3.0)
+    pmb_deg: float = _relax("PMB", "deg", -15.0, 15.0)
+    gmb_db: float = _relax("GMB", "dB", -3.0, 3.0)
+
+    def of(self, margin: str) -> float:
+        unit = "db" if margin in ("gml", "gmh", "gmb") else "deg"
+        return float(getattr(self, f"{margin}_{unit}"))
+
+
 @dataclass(frozen=True)
 class OffNominalData:
     """The whole of ``offnominal.toml``."""
 
     condition: Mapping[str, OffNominal] = tables(OffNominal)
+    constraints: Mapping[str, Relaxation] = tables(Relaxation, optional=True)
 
 
-def load_conditions(text: str | None = None, source: str = "acldt_opt/data/offnominal.toml") -> dict[str, OffNominal]:
-    """The packaged off-nominal conditions (or those of ``text``), ``nominal`` first."""
+def _load(text: str | None, source: str) -> OffNominalData:
     if text is None:
         text = resources.files("acldt_opt").joinpath("data/offnominal.toml").read_text()
     try:
@@ -73,7 +101,39 @@ def load_conditions(text: str | None = None, source: str = "acldt_opt/data/offno
     data = build(OffNominalData, raw, source)
     if NOMINAL in data.condition:
         raise DataError(f"{source}: [condition.{NOMINAL}] is reserved (nominal is every change 0)")
-    return {NOMINAL: OffNominal(), **data.condition}
+    if NOMINAL in data.constraints:
+        raise DataError(f"{source}: [constraints.{NOMINAL}] is reserved (the case's own values at every condition)")
+    return data
+
+
+def load_conditions(text: str | None = None, source: str = "acldt_opt/data/offnominal.toml") -> dict[str, OffNominal]:
+    """The packaged off-nominal conditions (or those of ``text``), ``nominal`` first."""
+    return {NOMINAL: OffNominal(), **_load(text, source).condition}
+
+
+def load_constraint_sets(text: str | None = None,
+                         source: str = "acldt_opt/data/offnominal.toml") -> dict[str, Relaxation]:
+    """The packaged off-nominal constraint sets (or those of ``text``), ``nominal`` (no relaxation) first."""
+    return {NOMINAL: Relaxation(), **_load(text, source).constraints}
+
+
+def constraint_set_names() -> tuple[str, ...]:
+    return tuple(load_constraint_sets())
+
+
+def get_constraint_set(name: str) -> Relaxation:
+    known = load_constraint_sets()
+    if name not in known:
+        raise UsageError(f"no off-nominal constraint set {name!r}; known: {', '.join(known)}")
+    return known[name]
+
+
+def offnominal_constraints(constraints: Constraints, relaxation: Relaxation) -> Constraints:
+    """``constraints`` (a case's :class:`~acldt_opt.analysis.cases.Constraints`) relaxed by
+    ``relaxation``: GML, PMR, PMB lowered, GMH, GMB raised towards 0 dB; the error ranges unchanged."""
+    values = {m: c + (relaxation.of(m) if m in ("gmh", "gmb") else -relaxation.of(m))
+              for m, c in constraints.values.items()}
+    return dataclasses.replace(constraints, values=values)
 
 
 _CONDITIONS: dict[str, OffNominal] | None = None

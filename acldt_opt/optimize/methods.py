@@ -11,7 +11,7 @@ appends its trace rows (``problem.history_entry``) to ``history``, so an observe
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,7 +21,7 @@ from plant_sim.vehicle import Vehicle
 
 from ..analysis.cases import Case, get_case
 from ..analysis.evaluator import InProcessEvaluator
-from ..analysis.robust_evaluator import RobustEvaluator
+from ..analysis.robust_evaluator import COSTS, RobustEvaluator
 from ..analysis.transient import TransientConfig
 from ..errors import UsageError
 from .problem import Problem, Result
@@ -56,10 +56,10 @@ METHODS: dict[str, Method] = {
                "the study's Automated Control Loop Design Tool (bounded-simplex LP loops)", ("constraints",),
                margin_refine=ACLDT_MARGIN_REFINE),
         Method("sqp", "acldt_opt.optimize.modern", "run_method",
-               "the modern trust-region SQP on an epigraph of window peaks", ("model",)),
-        Method("slsqp", "acldt_opt.optimize.modern", "run_method", "SciPy SLSQP on the same formulation", ("model",)),
+               "the modern trust-region SQP on an epigraph of window peaks", ("model", "rtol")),
+        Method("slsqp", "acldt_opt.optimize.modern", "run_method", "SciPy SLSQP on the same formulation", ("model", "rtol")),
         Method("trust-constr", "acldt_opt.optimize.modern", "run_method",
-               "SciPy trust-constr on the same formulation", ("model",)),
+               "SciPy trust-constr on the same formulation", ("model", "rtol")),
     )
 }
 
@@ -83,17 +83,26 @@ def get_runner(name: str) -> Callable[..., Result]:
 
 def make_problem(method: str, case: Case | int, vehicle: Vehicle | None = None,
                  cfg: TransientConfig = TransientConfig(), condition: str = "nominal", *,
-                 robust: str | None = None) -> Problem:
+                 robust: str | None = None, conditions: Sequence[str] | None = None,
+                 constraint_set: str = "nominal") -> Problem:
     """The :class:`Problem` of ``case`` on the evaluator method ``method`` is meant to run on (the
     loop flown under off-nominal ``condition``, spec §7). ``robust="worst"`` or ``"nominal"``: the
-    margins constrained at the nominal and all four off-nominal conditions at once, the cost the
-    worst-case or the nominal Max α_eff (:class:`~acldt_opt.analysis.robust_evaluator.RobustEvaluator`)."""
+    margins constrained at the nominal and the off-nominal ``conditions`` (default all four) at once,
+    each meeting the values of ``constraint_set`` off-nominal (default ``"nominal"``: the case's own),
+    the cost the worst-case or the nominal Max α_eff
+    (:class:`~acldt_opt.analysis.robust_evaluator.RobustEvaluator`)."""
     spec = get_method(method)
     case = get_case(case) if isinstance(case, int) else case
     if robust is not None:
         if condition != "nominal":
-            raise UsageError("--robust covers every condition; do not give --condition with it")
-        return Problem(case, evaluator=RobustEvaluator(case, vehicle, cfg, cost=robust, refine=spec.margin_refine))
+            raise UsageError("--robust covers every condition; do not give --condition with it "
+                             "(choose the conditions with --conditions)")
+        if robust not in COSTS:
+            raise UsageError(f"unknown robust cost {robust!r}; available: {', '.join(COSTS)}")
+        return Problem(case, evaluator=RobustEvaluator(case, vehicle, cfg, cost=robust, refine=spec.margin_refine,
+                                                       conditions=conditions, constraint_set=constraint_set))
+    if conditions is not None or constraint_set != "nominal":
+        raise UsageError("--conditions and --offnominal-constraints belong to a robust design: give --robust")
     return Problem(case, evaluator=InProcessEvaluator(case, vehicle, cfg, refine=spec.margin_refine,
                                                       condition=condition))
 

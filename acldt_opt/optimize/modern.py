@@ -54,10 +54,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import Bounds, NonlinearConstraint, minimize
 
-from ..analysis.margins import Margins
 from ..analysis.cases import constraints_text
 from ..errors import check_option
 from .problem import Point, Problem, Result, format_row, history_entry
+from .scaled import Scaling, crossing_signature, damped_bfgs, excess_jacobian, excess_vector, qp_step
+
+__all__ = ["METHODS", "ModernOptions", "ScaledModel", "crossing_signature", "run_method", "run_modern", "window_peaks"]
+_qp, _damped_bfgs = qp_step, damped_bfgs
 
 Logger = Callable[[str], None]
 
@@ -106,11 +109,6 @@ class ModernOptions:
         return self.fd_rel if self.fd_rel is not None else (1e-3 if self.model == "smooth" else 1e-2)
 
 
-def crossing_signature(m: Margins) -> tuple:
-    """Which crossings exist in each band: a change means a margin may have jumped."""
-    return tuple(len(m.crossings.get(k, [])) for k in ("gml", "pmr", "gmh", "pmb")) + (m.pmb_gain_stabilised,)
-
-
 def window_peaks(abs_alpha: np.ndarray, n_per_window: int) -> np.ndarray:
     """The largest |α| of each window of ``n_per_window`` samples (last axis); inf where diverged."""
     a = np.asarray(abs_alpha, dtype=float)
@@ -137,8 +135,8 @@ class ScaledModel:
         self.log = log
         self.x0 = x0
         self.n = len(x0)
-        self.logvar = problem.lo > 0
-        self.sigma = np.where(self.logvar, 1.0, (problem.hi - problem.lo) / 10.0)
+        self.scaling = Scaling(problem, x0)
+        self.logvar, self.sigma = self.scaling.logvar, self.scaling.sigma
         self.cfg = (
             dataclasses.replace(problem.cfg, noise=False, quantise=False)
             if opts.model == "smooth"
@@ -146,7 +144,9 @@ class ScaledModel:
         )
         T = problem.pm.vehicle.timing.sample_period_s
         self.per_window = max(1, int(round(opts.window_s / T)))
-        self.r_eff = problem.ranges * (1.0 - opts.buffer)
+        #: the error range of every constraint row (a robust problem: every margin at every condition)
+        self.ranges = np.tile(problem.ranges, len(problem.conditions))
+        self.r_eff = self.ranges * (1.0 - opts.buffer)
         self.visited: list[np.ndarray] = []
         self.big = 10.0  # a diverged window counts as 10 × the initial peak (finite for the QP)
         self.Z0 = 1.0
@@ -154,21 +154,13 @@ class ScaledModel:
         self.Z0 = float(np.max(peaks0[np.isfinite(peaks0)])) if np.any(np.isfinite(peaks0)) else 1.0
 
     def x(self, u: np.ndarray) -> np.ndarray:
-        u = np.asarray(u, dtype=float)
-        with np.errstate(over="ignore"):
-            x = np.where(
-                self.logvar, self.x0 * np.exp(np.where(self.logvar, u, 0.0)), self.x0 + u * self.sigma
-            )
-        return self.p.clip(x)
+        return self.scaling.x(u)
 
     def u(self, x: np.ndarray) -> np.ndarray:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(
-                self.logvar, np.log(np.where(self.logvar, x / self.x0, 1.0)), (x - self.x0) / self.sigma
-            )
+        return self.scaling.u(x)
 
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.u(self.p.lo), self.u(self.p.hi)
+        return self.scaling.u_bounds()
 
     def _peaks_x(self, xs: list[np.ndarray]) -> np.ndarray:
         pk = window_peaks(self.p.alpha_histories(xs, self.cfg), self.per_window) / self.Z0
@@ -199,27 +191,13 @@ class ScaledModel:
         return ((pk[1:] - pk[0]) / steps[:, None]).T  # (W, n)
 
     def excess(self, u: np.ndarray) -> np.ndarray:
-        pt = self.p.frequency(self.x(u))
-        h = np.where(np.isfinite(pt.h), pt.h, -100.0)  # a lost margin: far from met
-        return h + self.r_eff
+        """Every constraint row's excess plus its allowed share of the error range (≥ 0: met with the
+        buffer kept); one row per margin, per condition on a robust problem (the smooth form: the
+        worst over the conditions is not differentiable where the worst condition changes)."""
+        return excess_vector(self.p, self.x(u)) + self.r_eff
 
     def excess_jac(self, u: np.ndarray) -> np.ndarray:
-        x, xs, steps = self.fd_points(u)
-        base = self.p.frequency(x)
-        sig = crossing_signature(base.margins)
-        J = np.zeros((len(self.p.margins), self.n))
-        for i in range(self.n):
-            pf = self.p.frequency(xs[i])
-            if crossing_signature(pf.margins) == sig and np.all(np.isfinite(pf.h)):
-                J[:, i] = (pf.h - base.h) / steps[i]
-                continue
-            ub = np.asarray(u, dtype=float).copy()
-            ub[i] -= steps[i]
-            xb = self.x(ub)
-            pb = self.p.frequency(xb)
-            if crossing_signature(pb.margins) == sig and np.all(np.isfinite(pb.h)):
-                J[:, i] = (base.h - pb.h) / steps[i]
-        return J
+        return excess_jacobian(self.p, self.scaling, u, self.opts.step)
 
     # -- the epigraph problem in v = (u, t) ----------------------------------------------------
     def constraints(self, v: np.ndarray) -> np.ndarray:
@@ -384,58 +362,6 @@ def _scipy(model: ScaledModel, opts: ModernOptions, record: _Recorder) -> str:
 # --- a trust-region SQP that keeps every iterate feasible -----------------------------------------
 
 
-def _qp(
-    p: np.ndarray,
-    J: np.ndarray,
-    g: np.ndarray,
-    A: np.ndarray,
-    Bm: np.ndarray,
-    d_lo: np.ndarray,
-    d_hi: np.ndarray,
-) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, bool]:
-    """min t + ½dᵀBd  s.t.  t ≥ p_w + J_w·d,  g + A·d ≥ 0,  d_lo ≤ d ≤ d_hi.
-    Returns (d, model value, peak multipliers λ, margin multipliers μ, solved)."""
-    n, W, m = J.shape[1], J.shape[0], A.shape[0]
-    Cp = np.hstack([-J, np.ones((W, 1))])
-    Cm = np.hstack([A, np.zeros((m, 1))])
-    cons = [
-        {
-            "type": "ineq",
-            "fun": lambda v: np.concatenate([Cp @ v - p, Cm @ v + g]),
-            "jac": lambda v: np.vstack([Cp, Cm]),
-        }
-    ]
-    v0 = np.concatenate([np.zeros(n), [float(np.max(p))]])
-    res = minimize(
-        lambda v: v[-1] + 0.5 * v[:-1] @ Bm @ v[:-1],
-        v0,
-        jac=lambda v: np.concatenate([Bm @ v[:-1], [1.0]]),
-        method="SLSQP",
-        bounds=Bounds(np.concatenate([d_lo, [-np.inf]]), np.concatenate([d_hi, [np.inf]])),
-        constraints=cons,
-        options={"maxiter": 200, "ftol": 1e-12},
-    )
-    v = res.x
-    d = np.clip(v[:-1], d_lo, d_hi)
-    mult = np.asarray(getattr(res, "multipliers", np.zeros(W + m)), dtype=float)
-    if mult.size != W + m:
-        mult = np.zeros(W + m)
-    value = float(np.max(p + J @ d) + 0.5 * d @ Bm @ d)
-    return d, value, np.maximum(mult[:W], 0.0), np.maximum(mult[W:], 0.0), bool(res.success)
-
-
-def _damped_bfgs(Bm: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Powell's damped BFGS update: stays positive definite whatever the sign of sᵀy."""
-    Bs = Bm @ s
-    sBs = float(s @ Bs)
-    if sBs <= 1e-16:
-        return Bm
-    sy = float(s @ y)
-    theta = 1.0 if sy >= 0.2 * sBs else 0.8 * sBs / (sBs - sy)
-    r = theta * y + (1.0 - theta) * Bs
-    return Bm - np.outer(Bs, Bs) / sBs + np.outer(r, r) / float(s @ r)
-
-
 def _least_change(
     g: np.ndarray, A: np.ndarray, target: np.ndarray, d_lo: np.ndarray, d_hi: np.ndarray
 ) -> np.ndarray:
@@ -483,7 +409,7 @@ def _sqp_trust_region(model: ScaledModel, opts: ModernOptions, record: _Recorder
     n = model.n
     u_lo, u_hi = model.u_bounds()
     u = np.zeros(n)
-    tol = 0.5 * opts.buffer * model.p.ranges  # a trial may use half of the reserve
+    tol = 0.5 * opts.buffer * model.ranges  # a trial may use half of the reserve
     g = model.excess(u)
     A = model.excess_jac(u)
     if (g < -tol).any():
@@ -593,7 +519,8 @@ def _best_visited(problem: Problem, model: ScaledModel, initial: Point, log: Log
 
 def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "sqp",
                max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
-               model: str = "smooth", history: list[dict] | None = None) -> Result:
+               model: str = "smooth", history: list[dict] | None = None, rtol: float | None = None) -> Result:
     """The registry's entry point (:mod:`acldt_opt.optimize.methods`) for sqp, slsqp, trust-constr."""
-    opts = ModernOptions(method=method, model=model, **({"maxiter": max_major} if max_major else {}))
+    opts = ModernOptions(method=method, model=model, **({"maxiter": max_major} if max_major else {}),
+                        **({"rtol": rtol} if rtol is not None else {}))
     return run_modern(problem, x0, opts, progress=progress, log=log, history=history)

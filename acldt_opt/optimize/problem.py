@@ -16,6 +16,10 @@ Conventions used by every optimiser in this package:
   uses it).
 * ``scale(x) = max(|x|, floor)`` is the size that relative steps (1.5 % perturbations, MLPL bounds,
   the 5 % inner-loop cap) are taken of; the floor lets a variable near zero move and change sign.
+* On a robust evaluator (:class:`~acldt_opt.analysis.robust_evaluator.RobustEvaluator`) ``G`` is the
+  worst over ``problem.conditions`` (referred to the nominal constraints), and
+  :meth:`Problem.excess_rows` gives the excess of every condition against its own constraint values
+  (one row per condition; a plain problem has one row, its ``h``).
 """
 
 from __future__ import annotations
@@ -198,7 +202,16 @@ class Problem:
         self.sign = np.array([SIGN[m] for m in self.margins])
         self.count = Counters()
         self._fixed = {k: v for k, v in self.case.points["initial"].params.items() if k not in self.names}
+        robust = hasattr(self.evaluator, "margins_each")
+        #: the conditions the margins are constrained at (one for a plain problem)
+        self.conditions: tuple[str, ...] = (tuple(self.evaluator.conditions) if robust
+                                            else (str(getattr(self.evaluator, "condition", "nominal")),))
+        cons = getattr(self.evaluator, "constraints", None) if robust else None
+        #: per condition (rows), per constrained margin: the constraint value that condition must meet
+        self.C_rows = np.array([[(cons[c] if cons else self.case.constraints).values[m] for m in self.margins]
+                                for c in self.conditions])
         self._cache_m: dict[bytes, Margins] = {}
+        self._cache_each: dict[bytes, list[Margins]] = {}
         self._cache_z: dict[bytes, float] = {}
         self._cache_hist: dict[tuple, np.ndarray] = {}
         self.t0 = time.perf_counter()
@@ -207,6 +220,7 @@ class Problem:
         """Fresh counters, caches and clock: the start of one optimisation run."""
         self.count = Counters()
         self._cache_m.clear()
+        self._cache_each.clear()
         self._cache_z.clear()
         self._cache_hist.clear()
         self.t0 = time.perf_counter()
@@ -242,10 +256,27 @@ class Problem:
         k = self._key(x)
         m = self._cache_m.get(k)
         if m is None:
-            m = self.evaluator.margins([self.table(x)])[0]
+            if len(self.C_rows) > 1 or hasattr(self.evaluator, "margins_each"):
+                each = self.evaluator.margins_each([self.table(x)])[0]
+                m = self.evaluator.worst(each)
+                self._cache_each[k] = each
+            else:
+                m = self.evaluator.margins([self.table(x)])[0]
             self.count.frequency += 1
             self._cache_m[k] = m
         return m
+
+    def margins_rows(self, x: np.ndarray) -> list[Margins]:
+        """The margins under each of ``self.conditions`` (one frequency run, cached with :meth:`margin_set`)."""
+        x = np.array(x, dtype=float)
+        m = self.margin_set(x)
+        return self._cache_each.get(self._key(x), [m])
+
+    def excess_rows(self, x: np.ndarray) -> np.ndarray:
+        """sign·(G_c − C_c) of every condition c (rows) and constrained margin (columns), each against
+        that condition's own constraint values; ``nan`` where a margin is missing."""
+        G = np.array([self.vector(m) for m in self.margins_rows(x)])
+        return self.sign * (G - self.C_rows)
 
     def vector(self, margins: Margins) -> np.ndarray:
         return np.array(
@@ -389,6 +420,7 @@ class Result:
     history: list[dict[str, Any]] = field(default_factory=list)
     stop_reason: str = ""
     trace: list[dict[str, Any]] = field(default_factory=list)  # ACLDT: one row per minor/major loop
+    extra: dict[str, Any] = field(default_factory=dict)  # more top-level JSON keys (robust design: its phases)
 
     def to_json(self, problem: Problem) -> dict[str, Any]:
         zi, zf = self.initial.cost, self.final.cost
@@ -411,6 +443,7 @@ class Result:
             "stop_reason": self.stop_reason,
             "history": self.history,
             **({"trace": self.trace} if self.trace else {}),
+            **self.extra,
         }
 
 
