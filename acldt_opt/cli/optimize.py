@@ -46,9 +46,11 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     save = common.output_file(args.save_params, "--save-params") if args.save_params else None
     design, point = common.design_of(args, case)
     common.recording_target(args)  # check --rrd before the work
+    robust = _robust_args(args)
     logf = _open_log(args.log)
     try:
-        problem = make_problem(args.method, case, common.vehicle_of(args), cfg, condition=args.condition)
+        problem = make_problem(args.method, case, common.vehicle_of(args), cfg, condition=args.condition,
+                               **({k: robust[k] for k in ("robust", "conditions", "constraint_set")} if robust else {}))
         x0 = None if point == "initial" else problem.x_of(design)
 
         def progress(line: str) -> None:
@@ -60,17 +62,23 @@ def cmd_optimize(args: argparse.Namespace) -> int:
                 logf.write(line + "\n")
                 logf.flush()
 
-        res = _run_recorded(args, problem, x0, progress, log, options)
+        res = _run_recorded(args, problem, x0, progress, log, options, robust)
     finally:
         if logf is not None:
             logf.close()
     out = res.to_json(problem)
+    if robust:
+        from ..optimize.robust_design import robust_json
+
+        out["robust"] = robust_json(problem, res)
     if save is not None:
         _write_params(save, out["final"]["params"], case)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         _print_summary(out, problem)
+        if robust:
+            _print_robust(out)
     if args.trace and not args.json:
         from ..optimize.trace import trace_table
 
@@ -78,14 +86,39 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     return 0 if out["final"]["all_constraints_met"] else 1
 
 
-def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options):
-    """``run_method``, with the Rerun telemetry of ``--rrd``/``--spawn``/``--connect`` listening."""
+ROBUST_OPTIONS = ("robust_cost", "conditions", "offnominal_constraints", "starts", "feasibility")
+
+
+def _robust_args(args: argparse.Namespace) -> dict | None:
+    """The robust design's settings, or None; its options without ``--robust`` are a usage error."""
+    given = [f"--{k.replace('_', '-')}" for k in ROBUST_OPTIONS if getattr(args, k) is not None]
+    if not args.robust:
+        if given:
+            raise UsageError(f"{', '.join(given)}: these set up a robust design; add --robust")
+        return None
+    if args.condition != "nominal":
+        raise UsageError("--robust covers every condition; do not give --condition with it "
+                         "(choose the off-nominal ones with --conditions)")
+    return {"robust": args.robust_cost or "worst", "conditions": args.conditions,
+            "constraint_set": args.offnominal_constraints or "nominal",
+            "starts": tuple(args.starts) if args.starts else None, "feasibility": args.feasibility or "auto"}
+
+
+def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options, robust=None):
+    """``run_method`` (``run_design`` for a robust design), with the Rerun telemetry of
+    ``--rrd``/``--spawn``/``--connect`` listening."""
     from ..record.blueprint import optimizer_blueprint
     from ..record.optimizer import OptimizerTelemetry
 
     with common.recording_of(args, f"optimize_case{problem.case.number}_{args.method}",
                              optimizer_blueprint()) as rec:
         observe = OptimizerTelemetry(rec, problem) if rec is not None else None
+        if robust:
+            from ..optimize.robust_design import STARTS, run_design
+
+            return run_design(problem, args.method, x0, starts=robust["starts"] or STARTS,
+                              feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
+                              log=log, observe=observe, **options)
         return run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
                           observe=observe, **options)
 
@@ -104,11 +137,16 @@ def _print_summary(out: dict, problem) -> None:
         return "diverged" if v is None else f"{v:.5f}"
 
     ini, fin = out["initial"], out["final"]
+    cost = getattr(problem.evaluator, "cost", None)
+    what = {"worst": "worst-case Max alpha_eff", "nominal": "nominal Max alpha"}.get(cost, "Max alpha")
     print(
-        f"case {out['case']}, method {out['method']}: Max alpha {z(ini['max_alpha_deg'])} -> "
+        f"case {out['case']}, method {out['method']}: {what} {z(ini['max_alpha_deg'])} -> "
         f"{z(fin['max_alpha_deg'])} deg"
         + (f" ({out['improvement_pct']:.1f} % lower)" if out["improvement_pct"] is not None else "")
     )
+    if cost is not None:
+        print("  margins: the worst over the conditions" + (" (referred to the nominal constraints)"
+                                                            if problem.evaluator.constraint_set != "nominal" else ""))
     for m in problem.margins:
         v = fin["margins"][m]
         print(
@@ -125,7 +163,31 @@ def _print_summary(out: dict, problem) -> None:
     )
 
 
+def _print_robust(out: dict) -> None:
+    """The robust design's per-condition table: Max α, Max α_eff and every margin, '*' where not met."""
+    r = out["robust"]
+    fin = r["final"]
+    margins = list(r["ranges"])
+    print(f"  robust design ({r['cost']} Max alpha_eff over {', '.join(r['conditions'])}; off-nominal "
+          f"constraints '{r['constraint_set']}'; chosen start '{out['chosen_start']}'):")
+    print(f"    {'condition':<12} {'Max a':>8} {'Max a_eff':>9} " + " ".join(f"{m.upper():>9}" for m in margins))
+    for c, e in fin["per_condition"].items():
+        cells = []
+        for m in margins:
+            v = e["margins"][m]
+            cells.append(f"{'none' if v is None else f'{v:.3f}':>8}{' ' if e['constraints_met'][m] else '*'}")
+        a, ae = e["max_alpha_deg"], e["max_alpha_eff_deg"]
+        print(f"    {c:<12} {'-' if a is None else f'{a:.5f}':>8} {'-' if ae is None else f'{ae:.5f}':>9} " + " ".join(cells))
+    print("    constraint   " + " ".join(f"{m.upper()} {r['constraints']['nominal'][m]:g}"
+                                           + (f" (off-nominal {r['constraints'][r['conditions'][-1]][m]:g})"
+                                              if r["constraint_set"] != "nominal" else "") for m in margins))
+    print("    " + ("every constraint met at every condition" if fin["all_constraints_met"]
+                    else "NOT MET (*): " + ", ".join(fin["not_met"])))
+
+
 def cmd_report(args: argparse.Namespace) -> int:
+    if not args.robustness and args.robust_design:
+        raise UsageError("--robust-design is a section of the robustness report: give --robustness with it")
     if args.robustness:
         from .robustness import cmd_robustness_report
 
@@ -158,6 +220,30 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(f"wrote {md} and {png}" + ("" if args.results else f" (runs in {out / 'results.json'})"))
     ok = all(r["final"]["all_constraints_met"] for r in results["runs"])
     return 0 if ok else 1
+
+
+def _add_robust(o: argparse.ArgumentParser) -> None:
+    """``--robust`` and its settings (docs/robustness.md, "Robust design")."""
+    from ..analysis.conditions import NOMINAL, condition_names, constraint_set_names
+    from ..optimize.robust_design import FEASIBILITY, STARTS
+
+    g = o.add_argument_group("robust design (docs/robustness.md)")
+    g.add_argument("--robust", action="store_true",
+                   help="constrain every margin at the nominal and the off-nominal conditions at once")
+    g.add_argument("--robust-cost", choices=("worst", "nominal"), default=None,
+                   help="minimise the worst-case Max alpha_eff over the conditions (default) or the nominal Max alpha")
+    g.add_argument("--conditions", nargs="+", metavar="NAME", default=None,
+                   choices=[c for c in condition_names() if c != NOMINAL],
+                   help="the off-nominal conditions to constrain (default all: "
+                        f"{', '.join(c for c in condition_names() if c != NOMINAL)}); nominal always is")
+    g.add_argument("--offnominal-constraints", choices=constraint_set_names(), default=None,
+                   help="the constraint values off-nominal: 'nominal' = the case's own (default); 'study' = relaxed by "
+                        "the study's worst-case-trajectory allowance (offnominal.toml)")
+    g.add_argument("--starts", nargs="+", choices=STARTS, default=None,
+                   help="run from each and keep the best (default all: the given start, the published final, "
+                        "the nominal-only design)")
+    g.add_argument("--feasibility", choices=FEASIBILITY, default=None,
+                   help="the feasibility phase: where a start violates a constraint (auto, default), always, or never")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -193,6 +279,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_noise(o)
     common.add_vehicle(o)
     common.add_condition(o)
+    _add_robust(o)
     common.add_backend(o)
     o.set_defaults(func=cmd_optimize)
 
@@ -219,6 +306,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
     r.add_argument("--robustness", action="store_true", help="instead: each case's initial and final design under "
                    "nominal and the four off-nominal conditions (robustness.md, robustness.png; docs/robustness.md)")
+    r.add_argument("--robust-design", action="store_true",
+                   help="with --robustness: also run each case's nominal-only and robust design (acldt optimize "
+                        "--robust) and compare them at every condition (a section of robustness.md, robust_design.png)")
+    r.add_argument("--robust-method", choices=tuple(METHODS), default=None,
+                   help="with --robust-design: the method of both designs (default sqp)")
+    r.add_argument("--offnominal-constraints", choices=_constraint_sets(), default=None,
+                   help="with --robust-design: the off-nominal constraint values (default nominal: the case's own)")
+    r.add_argument("--robust-cost", choices=("worst", "nominal"), default=None,
+                   help="with --robust-design: minimise the worst-case Max alpha_eff (default) or the nominal Max alpha")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     common.add_vehicle(r)
     r.set_defaults(func=cmd_report)
+
+
+def _constraint_sets() -> tuple[str, ...]:
+    from ..analysis.conditions import constraint_set_names
+
+    return constraint_set_names()

@@ -8,6 +8,7 @@ import sys
 
 from ..analysis.cases import CASE_NUMBERS
 from ..robust.offnominal import robustness_markdown, robustness_plot, robustness_rows
+from ..errors import UsageError
 from . import common
 
 
@@ -20,10 +21,35 @@ def cmd_robustness_report(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
+    design = _robust_design_settings(args)
     rows = robustness_rows(cases, common.vehicle_of(args), progress=progress)
     md = out / "robustness.md"
-    md.write_text(robustness_markdown(rows) + "\n", encoding="utf-8")
-    (out / "robustness.json").write_text(json.dumps({"rows": rows}, indent=1), encoding="utf-8")
-    png = robustness_plot(rows, out / "robustness.png")
-    print(f"wrote {md}, {png} and {out / 'robustness.json'}")
-    return 0
+    text = robustness_markdown(rows) + "\n"
+    doc: dict = {"rows": rows}
+    wrote = [md, out / "robustness.png"]
+    robustness_plot(rows, out / "robustness.png")
+    ok = True
+    if design is not None:
+        from ..optimize.robust_report import robust_design_markdown, robust_design_plot, robust_design_rows
+
+        doc["robust_design"] = robust_design_rows(cases, vehicle=common.vehicle_of(args), max_major=args.max_major,
+                                                  progress=progress, **design)
+        text += "\n" + robust_design_markdown(doc["robust_design"]) + "\n"
+        wrote.append(robust_design_plot(doc["robust_design"], out / "robust_design.png"))
+        ok = all(r["all_constraints_met"] for r in doc["robust_design"]["rows"] if r["design"] == "robust")
+    md.write_text(text, encoding="utf-8")
+    (out / "robustness.json").write_text(json.dumps(doc, indent=1), encoding="utf-8")
+    print(f"wrote {', '.join(map(str, wrote))} and {out / 'robustness.json'}")
+    return 0 if ok else 1
+
+
+def _robust_design_settings(args: argparse.Namespace) -> dict | None:
+    """``--robust-design`` and its settings; the settings without it are a usage error."""
+    given = [f"--{k.replace('_', '-')}" for k in ("robust_method", "offnominal_constraints", "robust_cost")
+             if getattr(args, k, None) is not None]
+    if not getattr(args, "robust_design", False):
+        if given:
+            raise UsageError(f"{', '.join(given)}: these set up the robust-design comparison; add --robust-design")
+        return None
+    return {"method": args.robust_method or "sqp", "constraint_set": args.offnominal_constraints or "nominal",
+            "cost": args.robust_cost or "worst"}
