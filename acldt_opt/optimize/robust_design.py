@@ -60,11 +60,12 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
     if bad or not starts:
         raise UsageError(f"unknown start(s) {', '.join(map(repr, bad)) or '(none given)'}; available: {', '.join(STARTS)}")
     progress, log = progress or _quiet, log or _quiet
+    nominal_options = dict(options)  # the nominal-only design runs with the method's usual rules
     if method != "acldt":
         options.setdefault("rtol", 0.0)  # docs/robustness.md: the 1 % rule stops the robust SQP too early
     t0 = time.perf_counter()
     start = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
-    points, spent = _start_points(problem, method, start, starts, max_major, progress)
+    points, spent = _start_points(problem, method, start, starts, max_major, progress, nominal_options)
     runs = []
     for name, x in points:
         progress(f"robust design: start '{name}'")
@@ -89,7 +90,7 @@ def _finite(z: float | None) -> float:
 
 
 def _start_points(problem: Problem, method: str, start: np.ndarray, starts: Sequence[str], max_major: int | None,
-                  progress: Logger) -> tuple[list[tuple[str, np.ndarray]], dict[str, int]]:
+                  progress: Logger, options: dict) -> tuple[list[tuple[str, np.ndarray]], dict[str, int]]:
     """(name, x) of every start that exists for this case, and the evaluations spent finding them."""
     spent = {"frequency": 0, "transient": 0}
     points = []
@@ -103,7 +104,7 @@ def _start_points(problem: Problem, method: str, start: np.ndarray, starts: Sequ
                 progress(f"robust design: case {problem.case.number} publishes no final design; start skipped")
         else:
             nominal = make_problem(method, problem.case, problem.vehicle, problem.cfg)
-            res = run_method(nominal, method, start, max_major=max_major)
+            res = run_method(nominal, method, start, max_major=max_major, **options)
             spent = {k: spent[k] + res.evaluations[k] for k in spent}
             progress(f"robust design: the nominal-only {method} design from the start: Max alpha {res.final.cost:.5f} deg")
             points.append((name, res.final.x))

@@ -163,7 +163,7 @@ def robust_design_plot(doc: dict[str, Any], path: Path) -> Path:
     axes[2].axhline(0.0, color="k", lw=0.8)
     axes[2].text(0.01, 0.02, "below 0: a constraint not met at some condition", transform=axes[2].transAxes, fontsize=8)
     axes[0].legend(ncol=3, fontsize=8)
-    axes[0].set_title(f"robust vs nominal-only design ({doc['method']}, off-nominal constraints "
+    axes[0].set_title(f"robust vs nominal-only design\n({doc['method']}, off-nominal constraints "
                       f"'{doc['constraint_set']}')")
     axes[-1].set_xticks(x, [f"case {n}" for n in cases])
     fig.tight_layout()
