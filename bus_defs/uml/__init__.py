@@ -6,13 +6,16 @@ Linux guest (Debian's ``linux.uml``) whose root is the host's ``/``. Modules:
 * :mod:`bus_defs.uml.kernel` — finding ``linux.uml``, its CAN modules and the host tools;
 * :mod:`bus_defs.uml.shim` — the AMX XSTATE ``LD_PRELOAD`` shim, built from ``shim.c``;
 * :mod:`bus_defs.uml.script` — the guest's init, filled in from ``init.sh``;
-* :mod:`bus_defs.uml.guest` — booting the guest, relaying its consoles, its exit status.
+* :mod:`bus_defs.uml.guest` — booting the guest, relaying its consoles, its exit status;
+* :mod:`bus_defs.uml.bench` — the persistent bench: one detached guest per channel, with
+  :mod:`bus_defs.uml.agent` (run inside it) executing the jobs of :mod:`bus_defs.uml.jobs`.
 
 ``shim.c`` and ``init.sh`` are package data files of this sub-package.
 """
 
 from __future__ import annotations
 
+from bus_defs.uml.bench import BenchInfo, UmlBench, bench_root
 from bus_defs.uml.guest import DEFAULT_MEM, GUEST_ENV_MARKER, prepare, run_in_guest
 from bus_defs.uml.kernel import (
     EXIT_TIMEOUT,
@@ -24,16 +27,23 @@ from bus_defs.uml.kernel import (
     find_uml,
     uml_available,
 )
-from bus_defs.uml.script import init_script, init_template
+from bus_defs.uml.jobs import FolderJob, Job
+from bus_defs.uml.script import bench_init_script, init_script, init_template
 from bus_defs.uml.shim import cpu_needs_shim, shim_source, xstate_shim
 
 __all__ = [
+    "BenchInfo",
     "DEFAULT_MEM",
     "EXIT_TIMEOUT",
+    "FolderJob",
     "GUEST_ENV_MARKER",
+    "Job",
     "UML_PACKAGE",
+    "UmlBench",
     "UmlKernel",
     "VcanError",
+    "bench_init_script",
+    "bench_root",
     "check_channel",
     "check_guest_tools",
     "cpu_needs_shim",

@@ -336,10 +336,12 @@ def _guest_mem() -> str:
     return mem
 
 
-def _kernel_cmdline(kernel: UmlKernel, folder: Path, init: Path, consoles: Sequence[str]) -> list[str]:
+def _kernel_cmdline(
+    kernel: UmlKernel, folder: Path, init: Path, consoles: Sequence[str], umid: str | None = None
+) -> list[str]:
     return [
         str(kernel.binary),
-        f"umid=bus_defs-{os.getpid()}-{secrets.token_hex(3)}",
+        f"umid={umid or f'bus_defs-{os.getpid()}-{secrets.token_hex(3)}'}",
         f"uml_dir={folder}",
         f"mem={_guest_mem()}",
         "rootfstype=hostfs",

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from bus_defs.uml.kernel import SETUP_PATH, UmlKernel
 
-__all__ = ["INIT_TEMPLATE_NAME", "init_script", "init_template"]
+__all__ = ["INIT_TEMPLATE_NAME", "bench_init_script", "init_script", "init_template"]
 
 #: The init script template (package data).
 INIT_TEMPLATE_NAME = "init.sh"
@@ -49,6 +49,37 @@ def _launch_lines(
     return tty_setup, f"{run} </dev/null >/dev/tty0 2>/dev/tty1", "stty -F /dev/tty0 -opost; stty -F /dev/tty1 -opost"
 
 
+def _fill(values: Mapping[str, str]) -> str:
+    template = init_template()
+    missing = set(_PLACEHOLDER.findall(template)) - set(values) - {"NAME"}
+    if missing:  # pragma: no cover - the template and this module travel together
+        raise ValueError(f"{INIT_TEMPLATE_NAME}: no value for {', '.join(sorted(missing))}")
+    return _PLACEHOLDER.sub(lambda m: values.get(m.group(1), m.group(0)), template)
+
+
+def _common(kernel: UmlKernel, channel: str, cwd: str, folder: Path) -> dict[str, str]:
+    """The blanks both kinds of guest fill the same way: set-up, modules, the link, the folder."""
+    return {
+        "SETUP_PATH": SETUP_PATH,
+        "PYTHON": _q(sys.executable),
+        "FAILED": _q(folder / "setup-failed"),
+        "SETUP_LOG": _q(folder / "setup.log"),
+        "STATUS": _q(folder / "status"),
+        "MODROOT": _q(folder / "modroot"),
+        "KERNEL_VERSION": _q(kernel.version),
+        "MODULE_NAMES": " ".join(name for name, _ in kernel.modules),
+        "INSMODS": "\n".join(
+            f"    [ -d /sys/module/{name} ] || insmod {_q(path)} || fail {_q(f'insmod {path}')}"
+            for name, path in kernel.modules
+        ),
+        "CHANNEL": _q(channel),
+        "FAIL_ADD": _q(f"ip link add dev {channel} type vcan"),
+        "FAIL_UP": _q(f"ip link set up {channel}"),
+        "CWD": _q(cwd),
+        "FAIL_CD": _q(f"cd {cwd}"),
+    }
+
+
 def init_script(
     *,
     kernel: UmlKernel,
@@ -73,30 +104,18 @@ def init_script(
     tty_setup, launch, drain = _launch_lines(
         f"env -i {assignments} {command}", interactive=interactive, stderr_line=stderr_line, term_size=term_size
     )
-    fill = {
-        "SETUP_PATH": SETUP_PATH,
-        "PYTHON": _q(sys.executable),
-        "FAILED": _q(folder / "setup-failed"),
-        "SETUP_LOG": _q(folder / "setup.log"),
-        "STATUS": _q(folder / "status"),
-        "TTY_SETUP": tty_setup.rstrip("\n"),
-        "MODROOT": _q(folder / "modroot"),
-        "KERNEL_VERSION": _q(kernel.version),
-        "MODULE_NAMES": " ".join(name for name, _ in kernel.modules),
-        "INSMODS": "\n".join(
-            f"    [ -d /sys/module/{name} ] || insmod {_q(path)} || fail {_q(f'insmod {path}')}"
-            for name, path in kernel.modules
-        ),
-        "CHANNEL": _q(channel),
-        "FAIL_ADD": _q(f"ip link add dev {channel} type vcan"),
-        "FAIL_UP": _q(f"ip link set up {channel}"),
-        "CWD": _q(cwd),
-        "FAIL_CD": _q(f"cd {cwd}"),
-        "LAUNCH": launch,
-        "DRAIN": drain,
-    }
-    template = init_template()
-    missing = set(_PLACEHOLDER.findall(template)) - set(fill) - {"NAME"}
-    if missing:  # pragma: no cover - the template and this function travel together
-        raise ValueError(f"{INIT_TEMPLATE_NAME}: no value for {', '.join(sorted(missing))}")
-    return _PLACEHOLDER.sub(lambda m: fill.get(m.group(1), m.group(0)), template)
+    values = _common(kernel, channel, cwd, folder)
+    values.update({"TTY_SETUP": tty_setup.rstrip("\n"), "LAUNCH": launch, "DRAIN": drain})
+    return _fill(values)
+
+
+def bench_init_script(*, kernel: UmlKernel, channel: str, folder: Path, state: Path, agent: Path) -> str:
+    """The init of a persistent bench's guest: set up the bus, run the agent (``agent``, a script
+    run with this Python) on the state folder ``state`` until it returns, report, halt.
+
+    The guest's consoles are all ``null``: the agent's output goes to ``state/agent.log``."""
+    launch = (f"env -i PATH={_q(SETUP_PATH)} {_q(sys.executable)} -I {_q(agent)} {_q(state)} {_q(channel)}"
+              f" </dev/null >>{_q(state / 'agent.log')} 2>&1")
+    values = _common(kernel, channel, "/", folder)
+    values.update({"TTY_SETUP": "", "LAUNCH": launch, "DRAIN": ""})
+    return _fill(values)

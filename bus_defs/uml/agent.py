@@ -1,0 +1,364 @@
+"""The persistent bench's agent: it runs inside a User-Mode Linux guest and executes jobs on its bus.
+
+The guest's init starts it (``python -I agent.py STATE CHANNEL``) once the vcan link is up. It uses
+the standard library only and imports nothing of ``bus_defs``: it is run as a script, by path.
+
+The job channel is the state folder ``STATE`` on the host's disk, seen through hostfs (regular
+files only: FIFOs do not work through hostfs; a host file created or replaced is seen at its next
+lookup, since hostfs keeps no negative or stale dentries — measured: 2-6 ms). Protocol
+(docs/vcan.md, "The persistent bench"):
+
+* ``STATE/jobs/<id>/`` appears atomically (the client writes it under a dot name, then renames it).
+  ``job.json`` holds ``argv``, ``env``, ``cwd``, ``lease_s`` and ``tty`` (``null`` or
+  ``{"rows", "cols"}``). The agent runs the command in a session of its own, stdin ``/dev/null``,
+  stdout and stderr into the folder's ``stdout`` and ``stderr`` files (hostfs writes go through to
+  the host file at once, so the client streams them as they grow) — or, with ``tty``, on a
+  pseudo-terminal whose output goes to ``stdout`` and whose input arrives as numbered files in
+  ``in/`` (``<n>`` data, ``<n>.winch`` a new "rows cols").
+* ``status`` (the exit status: the command's, 128+N after signal N, 127 not found, 126 not
+  executable) is written last, atomically, after any process left in the job's session is killed.
+* ``cancel`` (a signal number) from the client: the job's process group gets that signal, and
+  SIGKILL after :data:`CANCEL_GRACE_S`. ``lease``: the client renews its mtime every 0.5 s; a job
+  whose lease is older than ``lease_s`` (its client is gone, even SIGKILLed) is killed, and a
+  finished job's folder whose lease expired is removed.
+* ``STATE/heartbeat`` (JSON: time, running jobs) is rewritten every :data:`HEARTBEAT_S`;
+  ``STATE/ready`` once, when the agent runs. ``STATE/halt`` asks it to stop every job and return
+  (the init then syncs and halts the guest).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import select
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import threading
+import time
+from pathlib import Path
+
+POLL_S = 0.02  # how often the jobs folder, cancel files and leases are looked at
+HEARTBEAT_S = 0.5
+CANCEL_GRACE_S = 3.0  # after a cancel signal, how long before SIGKILL
+HALT_GRACE_S = 2.0  # on halt: SIGTERM, then SIGKILL after this
+TTY_POLL_S = 0.01  # terminal input poll
+_PR_SET_CHILD_SUBREAPER = 36
+
+
+def log(message: str) -> None:
+    print(f"{time.strftime('%H:%M:%S')} agent: {message}", flush=True)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``path`` so that a reader sees either nothing or all of it (write, then rename)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def exit_status(wait_status: int) -> int:
+    code = os.waitstatus_to_exitcode(wait_status)
+    return 128 - code if code < 0 else code
+
+
+def kill_session(leader: int, sig: int = signal.SIGKILL) -> int:
+    """Send ``sig`` to every process whose session or process group is ``leader``'s; how many."""
+    hit = 0
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            stat = Path(entry.path, "stat").read_text()
+            fields = stat[stat.rfind(")") + 2:].split()
+            if fields[0] != "Z" and leader in (int(fields[2]), int(fields[3])):
+                os.kill(int(entry.name), sig)
+                hit += 1
+    return hit
+
+
+class TtyRelay(threading.Thread):
+    """A terminal job: pty output → ``stdout`` file; ``in/`` files → pty input (and window size)."""
+
+    def __init__(self, master: int, folder: Path) -> None:
+        super().__init__(name="tty-relay", daemon=True)
+        self.master, self.folder, self.stop = master, folder, threading.Event()
+        self.out = open(folder / "stdout", "ab", buffering=0)  # noqa: SIM115 - closed in run()
+
+    def _input(self) -> None:
+        try:
+            names = sorted(n for n in os.listdir(self.folder / "in") if not n.startswith("."))
+        except OSError:
+            return
+        for name in names:
+            path = self.folder / "in" / name
+            with contextlib.suppress(OSError):
+                data = path.read_bytes()
+                if name.endswith(".winch"):
+                    rows, cols = (int(x) for x in data.split())
+                    fcntl.ioctl(self.master, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+                else:
+                    view = memoryview(data)
+                    while view:
+                        view = view[os.write(self.master, view):]
+                path.unlink()
+
+    def run(self) -> None:
+        try:
+            while True:
+                ready, _, _ = select.select([self.master], [], [], TTY_POLL_S)
+                if ready:
+                    try:
+                        data = os.read(self.master, 65536)
+                    except OSError:  # EIO: no process has the terminal open any more
+                        return
+                    if not data:
+                        return
+                    self.out.write(data)
+                elif self.stop.is_set():
+                    return
+                self._input()
+        finally:
+            self.out.close()
+
+
+class Job:
+    """One running command (agent side)."""
+
+    def __init__(self, jid: str, folder: Path, spec: dict) -> None:
+        self.id, self.folder, self.spec = jid, folder, spec
+        self.lease_s = float(spec.get("lease_s", 5.0))
+        self.pid = 0
+        self.started = time.time()
+        self.cancel_sent: float | None = None
+        self.relay: TtyRelay | None = None
+        self.proc: subprocess.Popen | None = None
+
+    def summary(self) -> dict:
+        return {"id": self.id, "pid": self.pid, "argv": self.spec["argv"][:8], "started": self.started,
+                "tty": bool(self.spec.get("tty")), "cancelled": self.cancel_sent is not None}
+
+
+def _check_spec(spec: object) -> dict:
+    if not isinstance(spec, dict):
+        raise ValueError("job.json is not an object")
+    argv, env, cwd = spec.get("argv"), spec.get("env"), spec.get("cwd")
+    if not (isinstance(argv, list) and argv and all(isinstance(a, str) for a in argv)):
+        raise ValueError("argv must be a non-empty list of strings")
+    if not (isinstance(env, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in env.items())):
+        raise ValueError("env must map strings to strings")
+    if not isinstance(cwd, str):
+        raise ValueError("cwd must be a string")
+    return spec
+
+
+def _make_controlling_tty() -> None:  # pragma: no cover - runs in the child
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
+class Agent:
+    def __init__(self, state: Path, channel: str) -> None:
+        self.state, self.channel = state, channel
+        self.jobs_dir = state / "jobs"
+        self.running: dict[int, Job] = {}  # pid → job
+        self.finished: set[str] = set()  # ids whose status is written and whose folder still exists
+        self.failed: set[str] = set()
+        self.t0 = time.time()
+        self.last_beat = 0.0
+
+    # -- jobs --------------------------------------------------------------------------------
+
+    def _known(self) -> set[str]:
+        return {j.id for j in self.running.values()} | self.finished | self.failed
+
+    def scan(self) -> None:
+        try:
+            names = os.listdir(self.jobs_dir)
+        except OSError:
+            return
+        known = self._known()
+        for name in sorted(names):
+            if name.startswith(".") or name in known:
+                continue
+            try:
+                self.start(name)
+            except Exception as exc:  # noqa: BLE001 - one bad job must not stop the agent
+                log(f"job {name}: could not start: {exc!r}")
+                self.failed.add(name)
+                with contextlib.suppress(OSError):
+                    with open(self.jobs_dir / name / "stderr", "ab") as err:
+                        err.write(f"acldt vcan: the bench could not start the job: {exc}\n".encode())
+                    write_atomic(self.jobs_dir / name / "status", b"125\n")
+
+    def start(self, jid: str) -> None:
+        folder = self.jobs_dir / jid
+        spec = _check_spec(json.loads((folder / "job.json").read_text()))
+        job = Job(jid, folder, spec)
+        argv, tty = spec["argv"], spec.get("tty")
+        err = open(folder / "stderr", "ab", buffering=0)  # noqa: SIM115
+        try:
+            if tty:
+                master, slave = os.openpty()
+                fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", int(tty["rows"]), int(tty["cols"]), 0, 0))
+                try:
+                    job.proc = subprocess.Popen(argv, cwd=spec["cwd"], env=spec["env"], stdin=slave, stdout=slave,
+                                                stderr=slave, start_new_session=True,
+                                                preexec_fn=_make_controlling_tty)
+                finally:
+                    os.close(slave)
+                job.relay = TtyRelay(master, folder)
+                job.relay.start()
+            else:
+                with open(folder / "stdout", "ab", buffering=0) as out:
+                    job.proc = subprocess.Popen(argv, cwd=spec["cwd"], env=spec["env"], stdin=subprocess.DEVNULL,
+                                                stdout=out, stderr=err, start_new_session=True)
+        except (FileNotFoundError, PermissionError, NotADirectoryError) as exc:
+            where = "working folder" if exc.filename == spec["cwd"] else "command"
+            err.write(f"acldt vcan: {where} {exc.filename or argv[0]}: {exc.strerror}\n".encode())
+            err.close()
+            self.failed.add(jid)
+            write_atomic(folder / "status", b"127\n" if isinstance(exc, FileNotFoundError) else b"126\n")
+            return
+        err.close()
+        job.pid = job.proc.pid
+        write_atomic(folder / "started", json.dumps({"pid": job.pid, "time": job.started}).encode())
+        self.running[job.pid] = job
+        log(f"job {jid}: pid {job.pid}: {' '.join(argv)[:200]}")
+
+    def finish(self, job: Job, status: int) -> None:
+        kill_session(job.pid)  # whatever the command left behind in its session
+        if job.relay is not None:
+            job.relay.stop.set()
+            job.relay.join(timeout=2)
+            with contextlib.suppress(OSError):
+                os.close(job.relay.master)
+        if job.proc is not None:
+            job.proc.returncode = status  # reaped by us, not by Popen
+        with contextlib.suppress(OSError):  # the folder may be gone (client or `down` removed it)
+            write_atomic(job.folder / "status", f"{status}\n".encode())
+        self.finished.add(job.id)
+        log(f"job {job.id}: exit status {status}")
+
+    def reap(self) -> None:
+        """Collect every exited child: our jobs, and orphans reparented to us (we are a subreaper)."""
+        while True:
+            try:
+                pid, wait_status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                return
+            if pid == 0:
+                return
+            job = self.running.pop(pid, None)
+            if job is not None:
+                self.finish(job, exit_status(wait_status))
+
+    def _lease_expired(self, job_folder: Path, lease_s: float) -> bool:
+        try:
+            mtime = os.stat(job_folder / "lease").st_mtime
+        except FileNotFoundError:
+            return True
+        return time.time() - mtime > lease_s + 1.0  # hostfs shows whole seconds
+
+    def police(self) -> None:
+        """Cancel requests, expired leases, vanished folders of running jobs."""
+        now = time.time()
+        for job in list(self.running.values()):
+            if job.cancel_sent is not None:
+                if now - job.cancel_sent > CANCEL_GRACE_S:
+                    kill_session(job.pid)
+                continue
+            sig = None
+            try:
+                sig = int((job.folder / "cancel").read_text().strip() or signal.SIGTERM)
+                why = f"cancelled by its client (signal {sig})"
+            except FileNotFoundError:
+                if not job.folder.exists():
+                    sig, why = signal.SIGKILL, "its folder is gone"
+                elif self._lease_expired(job.folder, job.lease_s):
+                    sig, why = signal.SIGKILL, f"its client's lease expired ({job.lease_s:g} s)"
+            except (OSError, ValueError):
+                sig, why = signal.SIGTERM, "cancelled by its client"
+            if sig is not None:
+                log(f"job {job.id}: {why}")
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(job.pid, sig)
+                job.cancel_sent = now
+
+    def collect_garbage(self) -> None:
+        """Forget jobs whose folder the client removed; remove those whose client is gone."""
+        for jid in list(self.finished | self.failed):
+            folder = self.jobs_dir / jid
+            if not folder.exists():
+                self.finished.discard(jid)
+                self.failed.discard(jid)
+            elif self._lease_expired(folder, 5.0):
+                shutil.rmtree(folder, ignore_errors=True)
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def heartbeat(self) -> None:
+        now = time.time()
+        beat = {"time": now, "agent_pid": os.getpid(), "started": self.t0, "channel": self.channel,
+                "jobs": [j.summary() for j in self.running.values()]}
+        write_atomic(self.state / "heartbeat", json.dumps(beat).encode())
+        self.last_beat = now
+
+    def halt(self) -> None:
+        log("halt requested: stopping every job")
+        for job in self.running.values():
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(job.pid, signal.SIGTERM)
+        deadline = time.monotonic() + HALT_GRACE_S
+        while self.running and time.monotonic() < deadline:
+            self.reap()
+            time.sleep(POLL_S)
+        for job in self.running.values():
+            kill_session(job.pid)
+        deadline = time.monotonic() + HALT_GRACE_S
+        while self.running and time.monotonic() < deadline:
+            self.reap()
+            time.sleep(POLL_S)
+
+    def run(self) -> int:
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None).prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+        self.jobs_dir.mkdir(exist_ok=True)
+        self.heartbeat()
+        write_atomic(self.state / "ready", json.dumps(
+            {"agent_pid": os.getpid(), "time": time.time(), "kernel": os.uname().release}).encode())
+        log(f"ready on {self.channel}")
+        while not (self.state / "halt").exists():
+            try:
+                self.reap()
+                self.scan()
+                self.police()
+                if time.time() - self.last_beat >= HEARTBEAT_S:
+                    self.heartbeat()
+                    self.collect_garbage()
+            except Exception as exc:  # noqa: BLE001 - keep serving; the log says what went wrong
+                log(f"error: {exc!r}")
+                time.sleep(0.5)
+            time.sleep(POLL_S)
+        self.halt()
+        log("halted")
+        return 0
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 2:
+        print("usage: agent.py STATE CHANNEL", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    return Agent(Path(argv[0]), argv[1]).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
