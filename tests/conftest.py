@@ -50,3 +50,17 @@ def bench_key_for_tests(tmp_path_factory):
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_bench_folder(tmp_path_factory):
+    """Tests never attach to the user's persistent vcan bench (``acldt vcan up``) and never leave one
+    where a user's commands would attach to it: benches of this session live in a folder of its own
+    (docs/vcan.md, "The persistent bench")."""
+    saved = os.environ.get("BUS_DEFS_BENCH_DIR")
+    os.environ["BUS_DEFS_BENCH_DIR"] = str(tmp_path_factory.mktemp("benches"))
+    yield os.environ["BUS_DEFS_BENCH_DIR"]
+    if saved is None:
+        os.environ.pop("BUS_DEFS_BENCH_DIR", None)
+    else:
+        os.environ["BUS_DEFS_BENCH_DIR"] = saved

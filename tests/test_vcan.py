@@ -273,12 +273,15 @@ def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
 @pytest.mark.vcan
 @needs_bus
 def test_up_and_status(capsys: pytest.CaptureFixture[str]) -> None:
+    """Natively `up` creates the link; under UML it starts the persistent bench (test_vcan_bench.py)."""
     assert vcan_main(["status"]) == 0
     status = capsys.readouterr().out
     assert "native SocketCAN" in status or "User-Mode Linux guest (linux.uml" in status
-    assert vcan_main(["up"]) == 0
-    up = capsys.readouterr().out
-    assert "vcan0 is up" in up or ("verified" in up and "acldt vcan shell" in up)
+    if "native SocketCAN" in status:
+        assert vcan_main(["up"]) == 0
+        assert "vcan0 is up" in capsys.readouterr().out
+    else:
+        assert "no persistent bench on vcan0" in status and "acldt vcan up" in status
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,7 +306,7 @@ def test_missing_linux_uml_names_the_package(
 def test_bad_channel_name_is_a_clear_error(channel: str, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(VcanError, match="invalid channel name"):
         run_on_vcan(["true"], channel=channel)
-    assert vcan_main(["status", "--channel", channel]) == 1
+    assert vcan_main(["status", "--channel", channel]) == 2  # bad input
     assert "invalid channel name" in capsys.readouterr().err
 
 

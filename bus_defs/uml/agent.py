@@ -43,6 +43,8 @@ import threading
 import time
 from pathlib import Path
 
+#: The job protocol's version; a client refuses a bench that speaks another one.
+PROTOCOL = 1
 POLL_S = 0.02  # how often the jobs folder, cancel files and leases are looked at
 HEARTBEAT_S = 0.5
 CANCEL_GRACE_S = 3.0  # after a cancel signal, how long before SIGKILL
@@ -171,6 +173,7 @@ class Agent:
         self.failed: set[str] = set()
         self.t0 = time.time()
         self.last_beat = 0.0
+        self.changed = False  # a job started or ended: the heartbeat says so at once
 
     # -- jobs --------------------------------------------------------------------------------
 
@@ -229,6 +232,7 @@ class Agent:
         job.pid = job.proc.pid
         write_atomic(folder / "started", json.dumps({"pid": job.pid, "time": job.started}).encode())
         self.running[job.pid] = job
+        self.changed = True
         log(f"job {jid}: pid {job.pid}: {' '.join(argv)[:200]}")
 
     def finish(self, job: Job, status: int) -> None:
@@ -243,6 +247,7 @@ class Agent:
         with contextlib.suppress(OSError):  # the folder may be gone (client or `down` removed it)
             write_atomic(job.folder / "status", f"{status}\n".encode())
         self.finished.add(job.id)
+        self.changed = True
         log(f"job {job.id}: exit status {status}")
 
     def reap(self) -> None:
@@ -304,10 +309,11 @@ class Agent:
 
     def heartbeat(self) -> None:
         now = time.time()
-        beat = {"time": now, "agent_pid": os.getpid(), "started": self.t0, "channel": self.channel,
+        beat = {"time": now, "protocol": PROTOCOL, "agent_pid": os.getpid(), "started": self.t0,
+                "channel": self.channel,
                 "jobs": [j.summary() for j in self.running.values()]}
         write_atomic(self.state / "heartbeat", json.dumps(beat).encode())
-        self.last_beat = now
+        self.last_beat, self.changed = now, False
 
     def halt(self) -> None:
         log("halt requested: stopping every job")
@@ -333,7 +339,8 @@ class Agent:
         self.jobs_dir.mkdir(exist_ok=True)
         self.heartbeat()
         write_atomic(self.state / "ready", json.dumps(
-            {"agent_pid": os.getpid(), "time": time.time(), "kernel": os.uname().release}).encode())
+            {"agent_pid": os.getpid(), "time": time.time(), "kernel": os.uname().release,
+             "protocol": PROTOCOL}).encode())
         log(f"ready on {self.channel}")
         while not (self.state / "halt").exists():
             try:
@@ -343,6 +350,8 @@ class Agent:
                 if time.time() - self.last_beat >= HEARTBEAT_S:
                     self.heartbeat()
                     self.collect_garbage()
+                elif self.changed:
+                    self.heartbeat()
             except Exception as exc:  # noqa: BLE001 - keep serving; the log says what went wrong
                 log(f"error: {exc!r}")
                 time.sleep(0.5)

@@ -34,6 +34,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bus_defs.uml.agent import PROTOCOL
 from bus_defs.uml.guest import GUEST_ENV_MARKER, _guest_mem, _kernel_cmdline, _tail, _uml_env, prepare
 from bus_defs.uml.jobs import FolderJob
 from bus_defs.uml.kernel import SETUP_PATH, VcanError, check_channel
@@ -69,13 +70,15 @@ class BenchInfo:
     """What is known about a channel's persistent bench.
 
     ``state``: ``"up"`` (attachable), ``"booting"``, ``"dead"`` (guest gone), ``"hung"`` (guest
-    there, heartbeat stale), ``"absent"`` (no bench: commands boot a guest of their own).
+    there, heartbeat stale), ``"incompatible"`` (started by a bus_defs with another job protocol),
+    ``"absent"`` (no bench: commands boot a guest of their own).
     """
 
     channel: str
     mode: str  # "uml" or "native"
     state: str
     folder: Path | None = None
+    protocol: int | None = None
     pid: int | None = None
     started: float | None = None  # wall clock (time.time())
     heartbeat_age_s: float | None = None
@@ -108,7 +111,7 @@ def _find_guest(umid: str, timeout: float = 10.0) -> int | None:
     """The pid of the kernel process (its session leader) of the guest ``umid``."""
     tag = f"umid={umid}".encode()
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    while True:
         for entry in os.scandir("/proc"):
             if not entry.name.isdigit():
                 continue
@@ -119,8 +122,9 @@ def _find_guest(umid: str, timeout: float = 10.0) -> int | None:
                     fields = stat[stat.rfind(")") + 2:].split()
                     if int(fields[3]) == int(entry.name):  # session leader: the kernel, not a helper
                         return int(entry.name)
+        if time.monotonic() >= deadline:
+            return None
         time.sleep(0.01)
-    return None
 
 
 def _kill_guest(pid: int | None, umid: str) -> None:
@@ -178,7 +182,8 @@ class UmlBench:
         info.kernel = str(meta.get("kernel", ""))
         with contextlib.suppress(OSError, ValueError):
             info.heartbeat_age_s = max(0.0, time.time() - (self.folder / "heartbeat").stat().st_mtime)
-            info.jobs = list(json.loads((self.folder / "heartbeat").read_text()).get("jobs", []))
+            beat = json.loads((self.folder / "heartbeat").read_text())
+            info.jobs, info.protocol = list(beat.get("jobs", [])), beat.get("protocol")
         info.state, info.reason = self._judge(meta, info)
         return info
 
@@ -188,7 +193,10 @@ class UmlBench:
         if not meta or not umid:
             return "dead", f"{self.meta} is unreadable"
         if info.pid is None:
-            return ("booting", "") if booting else ("dead", "its start never completed")
+            starter = meta.get("started_by")
+            if booting and isinstance(starter, int) and Path(f"/proc/{starter}").exists():
+                return "booting", ""
+            return "dead", "its start was interrupted"
         if not _guest_running(info.pid, umid):
             return "dead", f"guest pid {info.pid} is gone"
         if (self.boot / "status").exists() or (self.boot / "setup-failed").exists():
@@ -197,6 +205,9 @@ class UmlBench:
             return ("booting", "") if booting else ("hung", "no heartbeat since it booted")
         if info.heartbeat_age_s > STALE_S:
             return "hung", f"its heartbeat is {info.heartbeat_age_s:.0f} s old"
+        if info.protocol is not None and info.protocol != PROTOCOL:
+            return "incompatible", (f"its agent speaks job protocol {info.protocol}, this bus_defs {PROTOCOL}: "
+                                    f"`acldt vcan down --channel {self.channel}` and `acldt vcan up` again")
         return "up", ""
 
     def alive(self) -> bool:
@@ -235,6 +246,8 @@ class UmlBench:
                 info = self._wait_ready(timeout)
             if info.alive:
                 return info, False
+            if info.state == "incompatible":
+                raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
             self._forget(info)
             return self._start(timeout, persist), True
 
@@ -245,10 +258,14 @@ class UmlBench:
             info = self._wait_ready(timeout)
         if info.alive:
             return info, None
+        if info.state == "incompatible":
+            raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
         with self._locked():
             again = self.info()
             if again.alive:
                 return again, None
+            if again.state == "incompatible":
+                raise VcanError(f"the persistent bench on {self.channel} cannot be used: {again.reason}")
             if not self.wanted():  # `down` ran meanwhile
                 raise VcanError(f"the persistent bench on {self.channel} was stopped")
             self._forget(again)
@@ -276,7 +293,8 @@ class UmlBench:
     def _forget(self, info: BenchInfo) -> None:
         """Kill what is left of a bench and remove its state folder."""
         meta = self._meta() or {}
-        _kill_guest(info.pid, str(meta.get("umid", "")))
+        umid = str(meta.get("umid", ""))
+        _kill_guest(info.pid or (_find_guest(umid, timeout=0.0) if umid else None), umid)
         shutil.rmtree(self.folder, ignore_errors=True)
         reaper = _reapers.pop(self.folder, None)
         if reaper is not None:
@@ -314,7 +332,7 @@ class UmlBench:
         meta = {"channel": self.channel, "umid": umid, "pid": None, "started": time.time(),
                 "kernel": kernel.version, "mem": mem, "started_by": os.getpid()}
         self._write_meta(meta)
-        reaper = None if persist else Reaper(self.folder)
+        reaper = None if persist else Reaper(self.folder, umid)
         try:
             self._launch(_kernel_cmdline(kernel, self.boot, init, [], umid=umid), _uml_env(self.boot, shim))
             meta["pid"] = _find_guest(umid)

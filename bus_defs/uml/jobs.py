@@ -69,6 +69,7 @@ class _Tail:
         self.file = None
         self.offset = 0
         self.punched = 0
+        self.broken = False  # the reader of dst went away
 
     def pump(self) -> bool:
         """Copy what is new; True if there was something."""
@@ -81,8 +82,8 @@ class _Tail:
         while chunk := self.file.read(1 << 16):
             moved = True
             self.offset += len(chunk)
-            if self.dst is not None:
-                _write_all(self.dst, chunk)
+            if self.dst is not None and not self.broken:
+                self.broken = not _write_all(self.dst, chunk)
         if moved and self.offset - self.punched > _PUNCH_AFTER:
             _punch_hole(self.file.fileno(), self.offset & ~0xFFF)
             self.punched = self.offset & ~0xFFF
@@ -94,7 +95,8 @@ class _Tail:
             self.file = None
 
 
-def _write_all(fd: int, data: bytes) -> None:
+def _write_all(fd: int, data: bytes) -> bool:
+    """Write all of ``data``; False if the reader went away (a closed pipe)."""
     view = memoryview(data)
     while view:
         try:
@@ -102,7 +104,8 @@ def _write_all(fd: int, data: bytes) -> None:
         except BlockingIOError:
             time.sleep(0.005)
         except OSError:
-            return  # the reader went away (closed pipe): drop the rest, as the console relay does
+            return False
+    return True
 
 
 class Job:
@@ -162,6 +165,7 @@ class Job:
         """
         tails = [_Tail(self.stdout_path, out), _Tail(self.stderr_path, err)]
         deadline = None if timeout is None else time.monotonic() + timeout
+        piped = False
         try:
             while (rc := self.poll()) is None:
                 if deadline is not None and time.monotonic() >= deadline:
@@ -172,6 +176,9 @@ class Job:
                     return EXIT_TIMEOUT
                 if not any([t.pump() for t in tails]):
                     time.sleep(_POLL_S)
+                if tails[0].broken and not piped:  # `... | head`: as natively, the writer gets SIGPIPE
+                    piped = True
+                    self.cancel(signal.SIGPIPE)
             for t in tails:
                 t.pump()
             return rc

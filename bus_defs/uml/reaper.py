@@ -5,11 +5,16 @@ other end only the launcher holds. The launcher writes the guest's process-group
 runs, and ``done`` after its own clean-up. If the pipe closes without ``done`` — the launcher was
 killed, whatever killed it, SIGKILL included — the reaper SIGKILLs that process group (only if it is
 still a ``linux.uml`` of this folder) and removes the folder. Requirement VCAN-11 (docs/vcan.md).
+
+A persistent bench started with ``persist=False`` (:mod:`bus_defs.uml.bench`) is tied to its starter
+the same way, with its umid: the reaper kills only processes of that umid and removes the bench's
+state folder only while its ``bench.json`` still names that umid (a newer bench there is left alone).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -35,21 +40,34 @@ def group_members(pgid: int) -> list[int]:
     return out
 
 
-def _is_our_guest(pgid: int, folder: Path) -> bool:
+def _is_our_guest(pgid: int, folder: Path, umid: str | None = None) -> bool:
     try:
         cmdline = Path(f"/proc/{pgid}/cmdline").read_bytes()
     except OSError:
         return False
+    if umid is not None:
+        return f"umid={umid}".encode() in cmdline.split(b"\0")
     return b"linux" in cmdline and str(folder).encode() in cmdline
+
+
+def _still_ours(folder: Path, umid: str | None) -> bool:
+    """One-shot folders are always ours; a bench's only while its bench.json names our umid."""
+    if umid is None:
+        return True
+    try:
+        return json.loads((folder / "bench.json").read_text()).get("umid") == umid
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 class Reaper:
     """The launcher's end of the pipe."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, umid: str | None = None) -> None:
         read, self._write = os.pipe()
         code = "import sys; from bus_defs.uml.reaper import main; sys.exit(main(sys.argv[1:]))"
-        self.proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdin=read,
+        extra = [] if umid is None else [umid]
+        self.proc = subprocess.Popen([sys.executable, "-c", code, str(folder), *extra], stdin=read,
                                      stdout=subprocess.DEVNULL, start_new_session=True,
                                      env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
         os.close(read)
@@ -72,6 +90,7 @@ def start(folder: Path) -> Reaper:
 
 def main(argv: list[str]) -> int:
     folder = Path(argv[0])
+    umid = argv[1] if len(argv) > 1 else None
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # only the pipe ends it
         signal.signal(sig, signal.SIG_IGN)
     pgid: int | None = None
@@ -82,13 +101,14 @@ def main(argv: list[str]) -> int:
     if lines and lines[-1] == "done":
         return 0
     pgid = next((int(x) for x in reversed(lines) if x.isdigit()), None)
-    if pgid is not None and _is_our_guest(pgid, folder):
+    if pgid is not None and _is_our_guest(pgid, folder, umid):
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(pgid, signal.SIGKILL)
         deadline = time.monotonic() + 10
         while group_members(pgid) and time.monotonic() < deadline:
             time.sleep(0.05)
-    shutil.rmtree(folder, ignore_errors=True)
+    if _still_ours(folder, umid):
+        shutil.rmtree(folder, ignore_errors=True)
     return 0
 
 
