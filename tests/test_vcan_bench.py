@@ -349,7 +349,11 @@ def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Benc
         rc = run_on_vcan([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "1", "--point", "final",
                           "--json"], cwd=ROOT, timeout=600)
         assert rc == 0
-        time.sleep(1.0)
+        size, since = -1, time.monotonic()  # under load candump lags the bus: let it catch up
+        while time.monotonic() - since < 1.0:
+            if dump.stdout_path.stat().st_size != size:
+                size, since = dump.stdout_path.stat().st_size, time.monotonic()
+            time.sleep(0.1)
         dump.cancel(signal.SIGINT)
         dump.wait(timeout=10)
         frames = dump.stdout_path.read_text().splitlines()

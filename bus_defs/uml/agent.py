@@ -45,11 +45,12 @@ from pathlib import Path
 
 #: The job protocol's version; a client refuses a bench that speaks another one.
 PROTOCOL = 1
-POLL_S = 0.02  # how often the jobs folder, cancel files and leases are looked at
+POLL_S = 0.025  # how often the jobs folder is looked at (the attach latency's share)
+POLICE_S = 0.1  # how often cancel files, leases and the halt request are
 HEARTBEAT_S = 0.5
 CANCEL_GRACE_S = 3.0  # after a cancel signal, how long before SIGKILL
 HALT_GRACE_S = 2.0  # on halt: SIGTERM, then SIGKILL after this
-TTY_POLL_S = 0.01  # terminal input poll
+TTY_POLL_S = 0.02  # terminal input poll (keystroke latency share)
 _PR_SET_CHILD_SUBREAPER = 36
 
 
@@ -174,6 +175,7 @@ class Agent:
         self.t0 = time.time()
         self.last_beat = 0.0
         self.changed = False  # a job started or ended: the heartbeat says so at once
+        self.last_police = 0.0
 
     # -- jobs --------------------------------------------------------------------------------
 
@@ -331,31 +333,52 @@ class Agent:
             self.reap()
             time.sleep(POLL_S)
 
+    def _tick(self, woken: bool) -> bool:
+        """One turn of the loop; False once a halt was asked for."""
+        if woken:
+            self.reap()
+        self.scan()
+        now = time.monotonic()
+        if now - self.last_police >= POLICE_S:
+            self.last_police = now
+            if (self.state / "halt").exists():
+                return False
+            self.reap()  # in case a SIGCHLD was missed
+            self.police()
+        if time.time() - self.last_beat >= HEARTBEAT_S:
+            self.heartbeat()
+            self.collect_garbage()
+        elif self.changed:
+            self.heartbeat()
+        return True
+
     def run(self) -> int:
         with contextlib.suppress(Exception):
             import ctypes
 
             ctypes.CDLL(None).prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+        # SIGCHLD wakes the loop at once (reaping needs no polling); new jobs are polled for.
+        wake_r, wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        signal.signal(signal.SIGCHLD, lambda *_: None)
+        signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
         self.jobs_dir.mkdir(exist_ok=True)
         self.heartbeat()
         write_atomic(self.state / "ready", json.dumps(
             {"agent_pid": os.getpid(), "time": time.time(), "kernel": os.uname().release,
              "protocol": PROTOCOL}).encode())
         log(f"ready on {self.channel}")
-        while not (self.state / "halt").exists():
+        woken, serving = False, True
+        while serving:
             try:
-                self.reap()
-                self.scan()
-                self.police()
-                if time.time() - self.last_beat >= HEARTBEAT_S:
-                    self.heartbeat()
-                    self.collect_garbage()
-                elif self.changed:
-                    self.heartbeat()
+                serving = self._tick(woken)
             except Exception as exc:  # noqa: BLE001 - keep serving; the log says what went wrong
                 log(f"error: {exc!r}")
                 time.sleep(0.5)
-            time.sleep(POLL_S)
+            woken = bool(select.select([wake_r], [], [], POLL_S)[0])
+            if woken:
+                with contextlib.suppress(BlockingIOError):
+                    while os.read(wake_r, 512):
+                        pass
         self.halt()
         log("halted")
         return 0
