@@ -467,3 +467,9 @@ def test_a_native_job_reports_like_a_guest_job(tmp_path: Path) -> None:
     os.close(write)
     assert os.read(read, 100) == b"streamed\n"
     os.close(read)
+    # what has been relayed is given back to the disk (a capture can run for hours)
+    with open(os.devnull, "wb") as null, NativeJob(["head", "-c", "9000000", "/dev/zero"], env=env,
+                                                    cwd=str(tmp_path)) as job:
+        assert job.stream(null.fileno(), None) == 0
+        st = job.stdout_path.stat()
+        assert st.st_size == 9000000 and st.st_blocks * 512 <= (4 << 20) + (64 << 10)

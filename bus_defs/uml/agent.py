@@ -170,8 +170,8 @@ class Agent:
         self.state, self.channel = state, channel
         self.jobs_dir = state / "jobs"
         self.running: dict[int, Job] = {}  # pid → job
-        self.finished: set[str] = set()  # ids whose status is written and whose folder still exists
-        self.failed: set[str] = set()
+        self.finished: dict[str, float] = {}  # id → lease: status written, folder still there
+        self.failed: dict[str, float] = {}
         self.t0 = time.time()
         self.last_beat = 0.0
         self.changed = False  # a job started or ended: the heartbeat says so at once
@@ -180,7 +180,7 @@ class Agent:
     # -- jobs --------------------------------------------------------------------------------
 
     def _known(self) -> set[str]:
-        return {j.id for j in self.running.values()} | self.finished | self.failed
+        return {j.id for j in self.running.values()} | set(self.finished) | set(self.failed)
 
     def scan(self) -> None:
         try:
@@ -195,7 +195,7 @@ class Agent:
                 self.start(name)
             except Exception as exc:  # noqa: BLE001 - one bad job must not stop the agent
                 log(f"job {name}: could not start: {exc!r}")
-                self.failed.add(name)
+                self.failed[name] = 5.0
                 with contextlib.suppress(OSError):
                     with open(self.jobs_dir / name / "stderr", "ab") as err:
                         err.write(f"acldt vcan: the bench could not start the job: {exc}\n".encode())
@@ -227,7 +227,7 @@ class Agent:
             where = "working folder" if exc.filename == spec["cwd"] else "command"
             err.write(f"acldt vcan: {where} {exc.filename or argv[0]}: {exc.strerror}\n".encode())
             err.close()
-            self.failed.add(jid)
+            self.failed[jid] = job.lease_s
             write_atomic(folder / "status", b"127\n" if isinstance(exc, FileNotFoundError) else b"126\n")
             return
         err.close()
@@ -248,7 +248,7 @@ class Agent:
             job.proc.returncode = status  # reaped by us, not by Popen
         with contextlib.suppress(OSError):  # the folder may be gone (client or `down` removed it)
             write_atomic(job.folder / "status", f"{status}\n".encode())
-        self.finished.add(job.id)
+        self.finished[job.id] = job.lease_s
         self.changed = True
         log(f"job {job.id}: exit status {status}")
 
@@ -299,13 +299,13 @@ class Agent:
 
     def collect_garbage(self) -> None:
         """Forget jobs whose folder the client removed; remove those whose client is gone."""
-        for jid in list(self.finished | self.failed):
-            folder = self.jobs_dir / jid
-            if not folder.exists():
-                self.finished.discard(jid)
-                self.failed.discard(jid)
-            elif self._lease_expired(folder, 5.0):
-                shutil.rmtree(folder, ignore_errors=True)
+        for done in (self.finished, self.failed):
+            for jid, lease_s in list(done.items()):
+                folder = self.jobs_dir / jid
+                if not folder.exists():
+                    del done[jid]
+                elif self._lease_expired(folder, lease_s):
+                    shutil.rmtree(folder, ignore_errors=True)
 
     # -- the loop ----------------------------------------------------------------------------
 

@@ -390,5 +390,8 @@ class UmlBench:
                 raise VcanError(f"cannot run in {cwd}: inside the guest, {bad} is the guest's own")
         job_env = {k: v for k, v in env.items() if "=" not in k and "\0" not in k + v}
         job_env[GUEST_ENV_MARKER] = self.channel
-        return FolderJob(self.jobs, argv, env=job_env, cwd=cwd, tty_size=tty_size, lease_s=lease_s,
-                         alive=self._why_not_alive)
+        try:
+            return FolderJob(self.jobs, argv, env=job_env, cwd=cwd, tty_size=tty_size, lease_s=lease_s,
+                             alive=self._why_not_alive)
+        except OSError as exc:  # e.g. `down` removed the folder just now
+            raise VcanError(f"could not hand the job to the persistent bench on {self.channel}: {exc}") from None

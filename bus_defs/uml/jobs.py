@@ -74,8 +74,10 @@ class _Tail:
     def pump(self) -> bool:
         """Copy what is new; True if there was something."""
         if self.file is None:
-            try:
-                self.file = open(self.path, "rb", buffering=0)  # noqa: SIM115 - closed in close()
+            try:  # read-write: punching a hole needs it
+                self.file = open(self.path, "r+b", buffering=0)  # noqa: SIM115 - closed in close()
+            except PermissionError:
+                self.file = open(self.path, "rb", buffering=0)  # noqa: SIM115
             except FileNotFoundError:
                 return False
         moved = False
@@ -305,6 +307,7 @@ class FolderJob(Job):
         resized = threading.Event()
         previous = signal.signal(signal.SIGWINCH, lambda *_: resized.set()) if _main_thread() else None
         deadline = None if timeout is None else time.monotonic() + timeout
+        hung_up = False
         try:
             tty.setraw(0)
             while (rc := self.poll()) is None:
@@ -319,11 +322,14 @@ class FolderJob(Job):
                     resized.clear()
                     with contextlib.suppress(OSError):
                         self.send_input(b"", winch=os.get_terminal_size(1))
-                ready, _, _ = select.select([0], [], [], 0 if tail.pump() else _POLL_S)
+                ready, _, _ = select.select([] if hung_up else [0], [], [], 0 if tail.pump() else _POLL_S)
                 if ready:
                     data = os.read(0, 4096)
                     if data:
                         self.send_input(data)
+                    else:  # our terminal hung up: so does the job's
+                        hung_up = True
+                        self.cancel(signal.SIGHUP)
             tail.pump()
             return rc
         except BaseException as exc:
