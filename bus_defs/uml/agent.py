@@ -232,13 +232,17 @@ class Agent:
             return
         err.close()
         job.pid = job.proc.pid
-        write_atomic(folder / "started", json.dumps({"pid": job.pid, "time": job.started}).encode())
         self.running[job.pid] = job
         self.changed = True
         log(f"job {jid}: pid {job.pid}: {' '.join(argv)[:200]}")
 
     def finish(self, job: Job, status: int) -> None:
-        kill_session(job.pid)  # whatever the command left behind in its session
+        # Whatever the command left behind: its process group at once (one call); a terminal
+        # job's shell puts its jobs in groups of their own, so its whole session (a /proc scan).
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(job.pid, signal.SIGKILL)
+        if job.relay is not None:
+            kill_session(job.pid)
         if job.relay is not None:
             job.relay.stop.set()
             job.relay.join(timeout=2)

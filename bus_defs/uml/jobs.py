@@ -33,7 +33,8 @@ __all__ = ["DEFAULT_LEASE_S", "FolderJob", "Job", "attach", "new_job_id"]
 #: ``BUS_DEFS_BENCH_LEASE_S``). The client renews it every :data:`_LEASE_RENEW_S`.
 DEFAULT_LEASE_S = 5.0
 _LEASE_RENEW_S = 0.5
-_POLL_S = 0.01
+_POLL_S = 0.01  # output poll while output flows; backs off to _IDLE_POLL_S while there is none
+_IDLE_POLL_S = 0.05
 #: After a cancel (Ctrl-C, SIGTERM), how long the client waits for the exit status.
 _CANCEL_WAIT_S = 6.0
 _PUNCH_AFTER = 4 << 20  # give the relayed part of an output file back to the disk past 4 MiB
@@ -167,7 +168,7 @@ class Job:
         """
         tails = [_Tail(self.stdout_path, out), _Tail(self.stderr_path, err)]
         deadline = None if timeout is None else time.monotonic() + timeout
-        piped = False
+        piped, pause = False, _POLL_S
         try:
             while (rc := self.poll()) is None:
                 if deadline is not None and time.monotonic() >= deadline:
@@ -176,8 +177,11 @@ class Job:
                     if on_timeout is not None:
                         on_timeout(float(timeout or 0.0))
                     return EXIT_TIMEOUT
-                if not any([t.pump() for t in tails]):
-                    time.sleep(_POLL_S)
+                if any([t.pump() for t in tails]):
+                    pause = _POLL_S
+                else:
+                    time.sleep(pause)
+                    pause = min(pause * 1.5, _IDLE_POLL_S)
                 if tails[0].broken and not piped:  # `... | head`: as natively, the writer gets SIGPIPE
                     piped = True
                     self.cancel(signal.SIGPIPE)
@@ -307,7 +311,7 @@ class FolderJob(Job):
         resized = threading.Event()
         previous = signal.signal(signal.SIGWINCH, lambda *_: resized.set()) if _main_thread() else None
         deadline = None if timeout is None else time.monotonic() + timeout
-        hung_up = False
+        hung_up, pause = False, _POLL_S
         try:
             tty.setraw(0)
             while (rc := self.poll()) is None:
@@ -322,9 +326,16 @@ class FolderJob(Job):
                     resized.clear()
                     with contextlib.suppress(OSError):
                         self.send_input(b"", winch=os.get_terminal_size(1))
-                ready, _, _ = select.select([] if hung_up else [0], [], [], 0 if tail.pump() else _POLL_S)
+                if tail.pump():
+                    pause = 0.0
+                ready, _, _ = select.select([] if hung_up else [0], [], [], pause)
+                pause = min(max(pause * 1.5, _POLL_S), _IDLE_POLL_S)
                 if ready:
-                    data = os.read(0, 4096)
+                    pause = _POLL_S  # a keystroke: its echo is due
+                    try:
+                        data = os.read(0, 4096)
+                    except OSError:  # EIO: the terminal is gone
+                        data = b""
                     if data:
                         self.send_input(data)
                     else:  # our terminal hung up: so does the job's
