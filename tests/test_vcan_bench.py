@@ -344,7 +344,8 @@ def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
 def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Bench, tmp_path: Path) -> None:
     """VCAN-12: `acldt sil --case 1 --point final` (lockstep) in one job, `candump -L vcan0` in
     another: the capture holds the run's frames (its actuator commands and its result)."""
-    with bench.submit(["candump", "-L", "vcan0"], cwd=tmp_path) as dump:
+    capture = ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), "vcan0"]  # as `acldt sil --candump`
+    with bench.submit(capture, cwd=tmp_path) as dump:
         time.sleep(1.0)  # candump has its socket
         rc = run_on_vcan([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "1", "--point", "final",
                           "--json"], cwd=ROOT, timeout=600)
@@ -357,6 +358,7 @@ def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Benc
         dump.cancel(signal.SIGINT)
         dump.wait(timeout=10)
         frames = dump.stdout_path.read_text().splitlines()
+        (tmp_path / "capture.log").write_text("\n".join(frames))
     from bus_defs import dbc
 
     ids = {int(line.split()[2].split("#")[0], 16) for line in frames if "#" in line}
