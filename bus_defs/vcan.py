@@ -522,7 +522,7 @@ def _bench_line(info: BenchInfo) -> str:
     facts.append(f"{len(info.jobs)} job(s) running" if info.state == "up" else "")
     text = f"{head} ({', '.join(f for f in facts if f)}); state {info.folder}"
     for job in info.jobs:
-        text += f"\n  job pid {job.get('pid')} (up {_duration(time.time() - float(job.get('started', time.time())))}):"
+        text += f"\n  job pid {job.get('pid')} (running {_duration(job.get('running_s'))}):"
         text += " " + " ".join(str(a) for a in job.get("argv", []))[:120]
     if info.state in ("dead", "hung"):
         text += (f"\n  {info.reason}: the next bus command starts a fresh bench "

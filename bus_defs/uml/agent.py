@@ -19,8 +19,8 @@ lookup, since hostfs keeps no negative or stale dentries — measured: 2-6 ms). 
   executable) is written last, atomically, after any process left in the job's session is killed.
 * ``cancel`` (a signal number) from the client: the job's process group gets that signal, and
   SIGKILL after :data:`CANCEL_GRACE_S`. ``lease``: the client renews its mtime every 0.5 s; a job
-  whose lease is older than ``lease_s`` (its client is gone, even SIGKILLed) is killed, and a
-  finished job's folder whose lease expired is removed.
+  whose lease has not changed for ``lease_s`` (+1 s: hostfs shows whole seconds) is killed (its
+  client is gone, even SIGKILLed), and a finished job's folder whose lease expired is removed.
 * ``STATE/heartbeat`` (JSON: time, running jobs) is rewritten every :data:`HEARTBEAT_S`;
   ``STATE/ready`` once, when the agent runs. ``STATE/halt`` asks it to stop every job and return
   (the init then syncs and halts the guest).
@@ -86,6 +86,31 @@ def kill_session(leader: int, sig: int = signal.SIGKILL) -> int:
     return hit
 
 
+class Lease:
+    """A client's lease, judged by the guest's monotonic clock only.
+
+    The client renews the file's mtime every 0.5 s; the guest sees mtimes to the second, so a live
+    client changes the value the guest sees at least once a second. The lease has expired when it
+    has not changed for ``lease_s`` + 1 s. (Comparing the mtime, a host time, with the guest's
+    wall clock would not do: that clock was measured 0.26 s behind the host's on a loaded host,
+    and a clock ahead would kill live jobs.)
+    """
+
+    def __init__(self, path: Path, lease_s: float) -> None:
+        self.path, self.lease_s = path, lease_s
+        self.mtime: float | None = None
+        self.changed = time.monotonic()
+
+    def expired(self) -> bool:
+        try:
+            mtime = os.stat(self.path).st_mtime
+        except FileNotFoundError:
+            return True
+        if mtime != self.mtime:
+            self.mtime, self.changed = mtime, time.monotonic()
+        return time.monotonic() - self.changed > self.lease_s + 1.0
+
+
 class TtyRelay(threading.Thread):
     """A terminal job: pty output → ``stdout`` file; ``in/`` files → pty input (and window size)."""
 
@@ -136,15 +161,16 @@ class Job:
 
     def __init__(self, jid: str, folder: Path, spec: dict) -> None:
         self.id, self.folder, self.spec = jid, folder, spec
-        self.lease_s = float(spec.get("lease_s", 5.0))
+        self.lease = Lease(folder / "lease", float(spec.get("lease_s", 5.0)))
         self.pid = 0
-        self.started = time.time()
+        self.started = time.monotonic()
         self.cancel_sent: float | None = None
         self.relay: TtyRelay | None = None
         self.proc: subprocess.Popen | None = None
 
     def summary(self) -> dict:
-        return {"id": self.id, "pid": self.pid, "argv": self.spec["argv"][:8], "started": self.started,
+        return {"id": self.id, "pid": self.pid, "argv": self.spec["argv"][:8],
+                "running_s": round(time.monotonic() - self.started, 1),
                 "tty": bool(self.spec.get("tty")), "cancelled": self.cancel_sent is not None}
 
 
@@ -170,8 +196,8 @@ class Agent:
         self.state, self.channel = state, channel
         self.jobs_dir = state / "jobs"
         self.running: dict[int, Job] = {}  # pid → job
-        self.finished: dict[str, float] = {}  # id → lease: status written, folder still there
-        self.failed: dict[str, float] = {}
+        self.finished: dict[str, Lease] = {}  # status written, folder still there
+        self.failed: dict[str, Lease] = {}
         self.t0 = time.time()
         self.last_beat = 0.0
         self.changed = False  # a job started or ended: the heartbeat says so at once
@@ -195,7 +221,7 @@ class Agent:
                 self.start(name)
             except Exception as exc:  # noqa: BLE001 - one bad job must not stop the agent
                 log(f"job {name}: could not start: {exc!r}")
-                self.failed[name] = 5.0
+                self.failed[name] = Lease(self.jobs_dir / name / "lease", 5.0)
                 with contextlib.suppress(OSError):
                     with open(self.jobs_dir / name / "stderr", "ab") as err:
                         err.write(f"acldt vcan: the bench could not start the job: {exc}\n".encode())
@@ -227,7 +253,7 @@ class Agent:
             where = "working folder" if exc.filename == spec["cwd"] else "command"
             err.write(f"acldt vcan: {where} {exc.filename or argv[0]}: {exc.strerror}\n".encode())
             err.close()
-            self.failed[jid] = job.lease_s
+            self.failed[jid] = job.lease
             write_atomic(folder / "status", b"127\n" if isinstance(exc, FileNotFoundError) else b"126\n")
             return
         err.close()
@@ -252,7 +278,7 @@ class Agent:
             job.proc.returncode = status  # reaped by us, not by Popen
         with contextlib.suppress(OSError):  # the folder may be gone (client or `down` removed it)
             write_atomic(job.folder / "status", f"{status}\n".encode())
-        self.finished[job.id] = job.lease_s
+        self.finished[job.id] = job.lease
         self.changed = True
         log(f"job {job.id}: exit status {status}")
 
@@ -269,13 +295,6 @@ class Agent:
             if job is not None:
                 self.finish(job, exit_status(wait_status))
 
-    def _lease_expired(self, job_folder: Path, lease_s: float) -> bool:
-        try:
-            mtime = os.stat(job_folder / "lease").st_mtime
-        except FileNotFoundError:
-            return True
-        return time.time() - mtime > lease_s + 1.0  # hostfs shows whole seconds
-
     def police(self) -> None:
         """Cancel requests, expired leases, vanished folders of running jobs."""
         now = time.time()
@@ -291,8 +310,8 @@ class Agent:
             except FileNotFoundError:
                 if not job.folder.exists():
                     sig, why = signal.SIGKILL, "its folder is gone"
-                elif self._lease_expired(job.folder, job.lease_s):
-                    sig, why = signal.SIGKILL, f"its client's lease expired ({job.lease_s:g} s)"
+                elif job.lease.expired():
+                    sig, why = signal.SIGKILL, f"its client's lease expired ({job.lease.lease_s:g} s)"
             except (OSError, ValueError):
                 sig, why = signal.SIGTERM, "cancelled by its client"
             if sig is not None:
@@ -304,11 +323,11 @@ class Agent:
     def collect_garbage(self) -> None:
         """Forget jobs whose folder the client removed; remove those whose client is gone."""
         for done in (self.finished, self.failed):
-            for jid, lease_s in list(done.items()):
+            for jid, lease in list(done.items()):
                 folder = self.jobs_dir / jid
                 if not folder.exists():
                     del done[jid]
-                elif self._lease_expired(folder, lease_s):
+                elif lease.expired():
                     shutil.rmtree(folder, ignore_errors=True)
 
     # -- the loop ----------------------------------------------------------------------------
