@@ -241,6 +241,9 @@ class Agent:
                     job.proc = subprocess.Popen(argv, cwd=spec["cwd"], env=spec["env"], stdin=slave, stdout=slave,
                                                 stderr=slave, start_new_session=True,
                                                 preexec_fn=_make_controlling_tty)
+                except BaseException:
+                    os.close(master)
+                    raise
                 finally:
                     os.close(slave)
                 job.relay = TtyRelay(master, folder)
@@ -269,7 +272,6 @@ class Agent:
             os.killpg(job.pid, signal.SIGKILL)
         if job.relay is not None:
             kill_session(job.pid)
-        if job.relay is not None:
             job.relay.stop.set()
             job.relay.join(timeout=2)
             with contextlib.suppress(OSError):
