@@ -69,11 +69,12 @@ def _jobs(bench: Bench) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def bench():
-    """The module's persistent bench on vcan0, stopped (no guest left) at the end."""
+    """The module's persistent bench on vcan0, stopped (no guest left) at the end — and tied to
+    this process, so that even a killed test run leaves no guest."""
     if not BUS_AVAILABLE:
         pytest.skip("neither native vcan nor user-mode-linux here")
     b = Bench("vcan0")
-    info = b.up()
+    info = b.up(persist=False)
     assert info.alive, info
     yield b
     if b.mode == "uml":
@@ -314,6 +315,8 @@ def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: Bench, caplog
     new = bench.info()
     assert new.alive and new.pid != old
     assert old not in _guests_under(bench_root())
+    meta = json.loads((bench_root() / "vcan0" / "bench.json").read_text())
+    assert meta["persist"] is False  # the replacement of a bench tied to this process is tied too
 
 
 @pytest.mark.vcan

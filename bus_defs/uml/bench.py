@@ -252,7 +252,9 @@ class UmlBench:
             return self._start(timeout, persist), True
 
     def ensure(self, *, timeout: float = BOOT_TIMEOUT_S) -> tuple[BenchInfo, str | None]:
-        """The attach path: (info of a live bench, why the previous one had to be replaced or None)."""
+        """The attach path: (info of a live bench, why the previous one had to be replaced or None).
+
+        The replacement is persistent, unless the dead bench was tied to this very process."""
         info = self.info()
         if info.state == "booting":
             info = self._wait_ready(timeout)
@@ -268,11 +270,15 @@ class UmlBench:
                 raise VcanError(f"the persistent bench on {self.channel} cannot be used: {again.reason}")
             if not self.wanted():  # `down` ran meanwhile
                 raise VcanError(f"the persistent bench on {self.channel} was stopped")
+            meta = self._meta() or {}
+            tied_here = meta.get("persist") is False and meta.get("started_by") == os.getpid()
             self._forget(again)
-            return self._start(timeout, persist=True), again.reason or again.state
+            return self._start(timeout, persist=not tied_here), again.reason or again.state
 
     def down(self, *, grace: float = DOWN_GRACE_S) -> BenchInfo | None:
         """Stop the bench (its jobs get SIGTERM, then SIGKILL), remove its state; its last info."""
+        if not self.folder.exists():
+            return None
         with self._locked():
             if not self.folder.exists():
                 return None
@@ -330,7 +336,7 @@ class UmlBench:
         init.chmod(0o755)
         umid = f"bus_defs-bench-{self.channel}-{secrets.token_hex(3)}"
         meta = {"channel": self.channel, "umid": umid, "pid": None, "started": time.time(),
-                "kernel": kernel.version, "mem": mem, "started_by": os.getpid()}
+                "kernel": kernel.version, "mem": mem, "started_by": os.getpid(), "persist": persist}
         self._write_meta(meta)
         reaper = None if persist else Reaper(self.folder, umid)
         try:
