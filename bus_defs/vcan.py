@@ -258,10 +258,12 @@ def run_on_vcan(
 ) -> int:
     """Run ``argv`` where a vcan bus named ``channel`` exists; return its exit status.
 
-    Natively (host kernel with vcan: the link is created if needed) or else inside a User-Mode
-    Linux guest booted for this one command; exactly one INFO line on the ``bus_defs.vcan``
-    logger says which. The command's stdout and stderr go to this process's fds 1 and 2; in the
-    guest, stdin is the terminal if stdin and stdout are terminals, otherwise ``/dev/null``.
+    Natively (host kernel with vcan: the link is created if needed), else on the channel's
+    persistent bench if ``acldt vcan up`` started one (its guest is shared with every other command
+    on the channel; a dead one is replaced first, with a WARNING), else inside a User-Mode Linux
+    guest booted for this one command; exactly one INFO line on the ``bus_defs.vcan`` logger says
+    which. The command's stdout and stderr go to this process's fds 1 and 2; in a guest, stdin is
+    the terminal if stdin and stdout are terminals, otherwise ``/dev/null``.
 
     Args:
         argv: the command and its arguments (looked up on ``env["PATH"]``).
@@ -269,8 +271,9 @@ def run_on_vcan(
         cwd: working folder (default: the current one).
         env: the command's complete environment (default: ``os.environ``). The guest adds
             ``BUS_DEFS_VCAN_GUEST=<channel>``.
-        timeout: seconds for the whole call (in the guest, boot included). On expiry the command
-            (or the guest) is killed, an error is logged and :data:`EXIT_TIMEOUT` (124) returned.
+        timeout: seconds for the whole call (in a one-shot guest, boot included). On expiry the
+            command (or the one-shot guest) is killed, an error is logged and :data:`EXIT_TIMEOUT`
+            (124) returned.
 
     Returns:
         The command's exit status; 128+N if a signal N killed it; 127 if it was not found.
