@@ -1,8 +1,11 @@
 """The compiled transient kernel and the batched margin refinement against the readable references.
 
 The numpy transient (``acldt_opt.analysis.transient.simulate``) is the reference. Its single runs are matched
-to 1e-12 relative (in practice bit for bit: the kernel's mode sums use one fused multiply-add per
-term in index order, as this project's OpenBLAS dgemv does for one state). A numpy BATCH sums the
+to :data:`REL` relative. On an Intel host they agree bit for bit (the kernel's mode sums use one fused
+multiply-add per term in index order, as OpenBLAS's Haswell/SkylakeX dgemv does for one state); on an
+AMD EPYC host OpenBLAS's Zen kernels sum in another order, and 16 December 2026 measured up to
+1.5e-11 relative on Max α (case 6 initial with sensor noise). A physics or law error moves Max α by
+1e-6 or more, so 1e-9 separates the two by three orders of magnitude either way. A numpy BATCH sums the
 mode products in another order, so numpy's own batch and single runs differ at rounding level (and a
 rounding difference can move an accelerometer pulse: up to ~1e-7 relative on Max α has been seen);
 a kernel batch is therefore held to the numpy single runs of its members, and to the numpy batch only
@@ -28,6 +31,10 @@ NOISE_ON = TransientConfig(seed=1)
 NOISE_OFF = TransientConfig(noise=False)
 
 
+#: the kernel-vs-numpy bound on Max α (relative): summation order only, see the module doc
+REL = 1e-9
+
+
 def _rel(a, b):
     return np.max(np.abs(np.asarray(a) / np.asarray(b) - 1.0))
 
@@ -39,7 +46,7 @@ def test_published_points_max_alpha(vehicle, n, point, cfg):
     ref = simulate(pm, table, cfg)
     got = simulate_compiled(pm, table, cfg)
     assert not got.diverged[0] and not ref.diverged[0]
-    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= 1e-12
+    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= REL
 
 
 @pytest.mark.parametrize("n,point", [(1, "initial"), (3, "final"), (6, "initial")])
@@ -48,7 +55,7 @@ def test_wire_mode_max_alpha(vehicle, n, point):
     cfg = TransientConfig(wire=True)
     ref = simulate(pm, table, cfg)
     got = simulate_compiled(pm, table, cfg)
-    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= 1e-12
+    assert _rel(got.max_alpha_deg, ref.max_alpha_deg) <= REL
     # the wire changes the result (it is not silently ignored)
     assert got.max_alpha_deg[0] != simulate_compiled(pm, table, NOISE_ON).max_alpha_deg[0]
 
@@ -100,7 +107,7 @@ def test_random_batch_matches_single_reference_runs(vehicle, n, cfg):
     assert got.diverged[-2:].all() and not got.diverged[:-2].any()
     assert np.all(np.isinf(got.max_alpha_deg[got.diverged]))
     fin = ~ref_div
-    assert _rel(got.max_alpha_deg[fin], ref[fin]) <= 1e-12
+    assert _rel(got.max_alpha_deg[fin], ref[fin]) <= REL
     # and the numpy batch path agrees on which members diverged
     assert np.array_equal(simulate(pm, tables, cfg).diverged, got.diverged)
 

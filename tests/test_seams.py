@@ -191,11 +191,20 @@ def test_every_method_runs_on_the_batched_margin_refinement():
 def test_acldt_case3_reproduces_the_published_report():
     """docs/optimizer_report: ACLDT case 3 ends at 0.3620 deg after 1309 frequency and 339 transient runs
     on the batched margin refinement (the rules of docs/optimizer.md "Why ACLDT stalled"; on the brentq
-    reference 0.3643 deg; before the rules 0.3888 deg after 263/105)."""
+    reference 0.3643 deg; before the rules 0.3888 deg after 263/105).
+
+    The run is deterministic on one host (held here: a second run in the same process is bit-equal),
+    but its path is not portable at the last bit: the LP's exchanges branch on margins that differ at
+    rounding level between BLAS kernels (an AMD EPYC host, 16 December 2026: 0.36325 deg after 713/176).
+    Across hosts the contract is the stopping point within ACLDT's documented scatter (~1 %,
+    docs/optimizer.md) of the report's, every constraint met, within the report's evaluation budget."""
     from acldt_opt.optimize.methods import make_problem
 
     problem = make_problem("acldt", 3)
     res = run_method(problem, "acldt")
-    assert res.final.cost == pytest.approx(0.36195011722671316, rel=1e-9)
-    assert res.evaluations == {"frequency": 1309, "transient": 339}
+    again = run_method(make_problem("acldt", 3), "acldt")
+    assert float.hex(again.final.cost) == float.hex(res.final.cost)
+    assert again.evaluations == res.evaluations
+    assert res.final.cost == pytest.approx(0.3620, rel=0.01)
+    assert res.evaluations["frequency"] <= 1.5 * 1309 and res.evaluations["transient"] <= 1.5 * 339
     assert res.final.all_met(problem)
