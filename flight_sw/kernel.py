@@ -1,12 +1,21 @@
-"""Compiled (numba) step of the float64 control law: the arithmetic of :func:`flight_sw.law.step` on
-the scalars of one parameter set, operation by operation (no fast-math).
+"""Compiled (numba) steps of the control law, operation by operation (no fast-math):
+
+* :func:`law_step` — the float64 law, the arithmetic of :func:`flight_sw.law.step` on the scalars of
+  one parameter set;
+* :func:`fixed_law_step` — the fixed-point law, the integer arithmetic of
+  :func:`flight_sw.law_fixed.step` on the raw words of one parameter set (int64 words holding the
+  int32 values, products and sums in int64 as the reference's 64-bit accumulator, the one rounding
+  rule, saturation counted, never wrapped), equal to it bit for bit.
 
 :func:`pack_law` turns :class:`flight_sw.law.LawCoefficients` (a batch of B tables) into plain
 arrays; :func:`law_step` runs one cycle for batch member ``b`` on a flat state vector (layout below)
-and returns ``(δc, e, θ_LR, ω_FB, filter output)``. A fixed-point backend can sit beside it with the
-same packing and state layout.
+and returns ``(δc, e, θ_LR, ω_FB, filter output)``. The fixed-point step follows the same pattern:
+:func:`pack_fixed` (or :func:`pack_fixed_tables`, without the per-table Python design) packs
+:class:`flight_sw.law_fixed.FixedCoefficients` into :class:`FixedPack`, and :data:`FIXED_KERNEL`
+runs it behind the backend protocol of :mod:`flight_sw.backends` (what the flight-software process
+steps; see "the fixed-point law step" below for its state layout).
 
-State vector of one member (length ``law_state_size(nsec)``)::
+State vector of one member of the float64 law (length ``law_state_size(nsec)``)::
 
     0 θ_m of the previous cycle   1 accumulated θ̇_high
     2,3 load-relief low-pass      4,5 estimator low-pass of θ̇_low   6,7 estimator low-pass of θ̇_high
@@ -16,12 +25,14 @@ State vector of one member (length ``law_state_size(nsec)``)::
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from .law import LawCoefficients
+from . import law_fixed
+from .law import LawCoefficients, LawInputs, LawOutputs
 
 # Columns of ``LawPack.scal``.
 L_THETA_C, L_K_F, L_KFB, L_KV_LR, L_KD_LR, L_C_V, L_C_D, L_MAG, L_BUCKET, L_T = range(10)
@@ -242,3 +253,333 @@ def pack_tables(tables, T: float) -> LawPack:
     bend = np.empty((B, nsec, 5))
     _design(vals, order, float(T), notch_sos, notch_dc, scal, lr, est, bend)
     return LawPack(scal=scal, lr=lr, est=est, bend=bend)
+
+
+def unpack_law(pack: LawPack) -> LawCoefficients:
+    """The :class:`~flight_sw.law.LawCoefficients` of a pack (the inverse of :func:`pack_law`)."""
+    col = lambda c: pack.scal[:, c].copy()  # noqa: E731
+    return LawCoefficients(T=float(pack.scal[0, L_T]), theta_c=col(L_THETA_C), k_f=col(L_K_F), kfb=col(L_KFB),
+                           kv_lr=col(L_KV_LR), kd_lr=col(L_KD_LR), c_v=col(L_C_V), c_d=col(L_C_D),
+                           mag_limit=col(L_MAG), bucket_limit=col(L_BUCKET), lr_sos=pack.lr[:, None, :].copy(),
+                           est_sos=pack.est[:, None, :].copy(), bend_sos=pack.bend.copy())
+
+
+# ------------------------------------------------------------------------ the fixed-point law step
+#
+# flight_sw.law_fixed.step on the raw words of one member, in the reference's order: every product
+# formed exactly in int64 and brought to its format by the one rounding rule (nearest, ties toward
+# +inf: (acc + 2^(s-1)) >> s, arithmetic), every result clamped to its word and each clamp counted in
+# the state; the filters in direct form I, one rounding per section. Raw words are int64 (the int32
+# values the reference holds in int64 arrays), so the integer arithmetic is the reference's literally.
+#
+# State vector of one member (int64, length ``fixed_state_size(nsec)``), raw words::
+#
+#     0 θ_m of the previous cycle (angle)        1 the rate accumulator θ̇_high (rate)
+#     2..5 load-relief low-pass (x⁻¹, x⁻², y⁻¹, y⁻²)   6..9 estimator low-pass of θ̇_low
+#     10..13 estimator low-pass of θ̇_high        14..27 saturation counters (SATURATION_SIGNALS order)
+#     28.. bending-filter sections, four words each (x⁻¹, x⁻², y⁻¹, y⁻²)
+
+# Columns of ``FixedPack.scal`` (raw words).
+F_THETA_C, F_K_F, F_KFB, F_KV_LR, F_KD_LR, F_C_V, F_C_D, F_INV_T, F_MAG, F_BUCKET = range(10)
+N_F = 10
+
+SF_THETA_PREV, SF_RATE_ACC, SF_LR, SF_EST_LOW, SF_EST_HIGH, SF_SAT = 0, 1, 2, 6, 10, 14
+N_SAT = len(law_fixed.SATURATION_SIGNALS)
+SF_BEND = SF_SAT + N_SAT
+
+# Rows of ``FixedPack.fmt`` (frac bits, raw min, raw max) and ``FixedPack.fsc`` (2^F, 2^-F): the
+# formats of ``law_fixed.QUANTITIES``, in that order.
+_QI = {q.name: i for i, q in enumerate(law_fixed.QUANTITIES)}
+Q_ANGLE, Q_RATE, Q_COMMAND, Q_DV, Q_DELTA = (_QI[n] for n in ("angle", "rate", "command", "dv", "delta"))
+Q_BIQUAD, Q_K_F, Q_KFB, Q_KV_LR, Q_KD_LR, Q_C_V, Q_C_D, Q_INV_T = (
+    _QI[n] for n in ("biquad", "k_f", "kfb", "kv_lr", "kd_lr", "c_v", "c_d", "inv_t"))
+
+# Saturation counters (offsets from SF_SAT).
+_SI = {n: i for i, n in enumerate(law_fixed.SATURATION_SIGNALS)}
+X_THETA_M, X_DV_N, X_DELTA_M, X_ERROR, X_LR_IN, X_THETA_LR, X_X, X_RATE_LOW, X_RATE_ACC, X_ACC_LOW, \
+    X_OMEGA_FB, X_U, X_BEND, X_DELTA_C = (_SI[n] for n in law_fixed.SATURATION_SIGNALS)
+
+# Rows of the raw outputs of :func:`fixed_law_step`.
+O_DELTA_C, O_ERROR, O_THETA_LR, O_OMEGA_FB, O_FILTER, O_X = range(6)
+
+
+class FixedPack(NamedTuple):
+    scal: np.ndarray  # (B, N_F) int64
+    lr: np.ndarray    # (B, 5) int64 load-relief low-pass biquad
+    est: np.ndarray   # (B, 5) int64 estimator low-pass biquad
+    bend: np.ndarray  # (B, nsec, 5) int64 bending filter
+    fmt: np.ndarray   # (len(QUANTITIES), 3) int64: frac bits, raw min, raw max of each format
+    fsc: np.ndarray   # (len(QUANTITIES), 2) float64: 2^F (quantising an input) and 2^-F (a word's value)
+
+    @property
+    def batch(self) -> int:
+        return self.scal.shape[0]
+
+    @property
+    def nsec(self) -> int:
+        return self.bend.shape[1]
+
+
+def pack_fixed(c: law_fixed.FixedCoefficients) -> FixedPack:
+    """Arrays of the quantised coefficients and formats of a batch, for :func:`fixed_law_step`."""
+    scal = np.empty((c.batch, N_F), dtype=np.int64)
+    for col, v in ((F_THETA_C, c.theta_c), (F_K_F, c.k_f), (F_KFB, c.kfb), (F_KV_LR, c.kv_lr),
+                   (F_KD_LR, c.kd_lr), (F_C_V, c.c_v), (F_C_D, c.c_d), (F_INV_T, c.inv_t),
+                   (F_MAG, c.mag_limit), (F_BUCKET, c.bucket_limit)):
+        scal[:, col] = v
+    qs = [c.q[q.name] for q in law_fixed.QUANTITIES]
+    fmt = np.array([(q.frac_bits, q.raw_min, q.raw_max) for q in qs], dtype=np.int64)
+    # the reference's own expressions: quantise() scales by 2.0 ** F, to_float() multiplies by q.lsb
+    fsc = np.array([(2.0 ** q.frac_bits, q.lsb) for q in qs], dtype=np.float64)
+    i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    return FixedPack(scal=scal, lr=i64(c.lr_sos[:, 0, :]), est=i64(c.est_sos[:, 0, :]), bend=i64(c.bend_sos),
+                     fmt=fmt, fsc=fsc)
+
+
+def pack_fixed_tables(tables, T: float, word_bits: int = law_fixed.DEFAULT_WORD_BITS
+                      ) -> tuple[law_fixed.FixedCoefficients, FixedPack]:
+    """``law_fixed.design(tables, T, word_bits)`` and its pack, bit for bit, the float64 design done by
+    :func:`pack_tables` (no per-table Python filter design); the same :class:`ParamError` for a
+    coefficient that does not fit."""
+    c = law_fixed.quantise_design(unpack_law(pack_tables(tables, T)), word_bits)
+    return c, pack_fixed(c)
+
+
+def fixed_state_size(nsec: int) -> int:
+    return SF_BEND + 4 * nsec
+
+
+@njit(cache=True)
+def _round_shift(acc, shift):
+    # law_fixed._round_shift: acc · 2^-shift, nearest, ties toward +inf (exact for shift <= 0)
+    if shift <= 0:
+        return acc << -shift
+    return (acc + (1 << (shift - 1))) >> shift
+
+
+@njit(cache=True)
+def _saturate(raw, fmt, q, s, counter):
+    # law_fixed._saturate: clamp to format q's word, counting the clamp in s[SF_SAT + counter]
+    lo = fmt[q, 1]
+    hi = fmt[q, 2]
+    if raw > hi:
+        s[SF_SAT + counter] += 1
+        return hi
+    if raw < lo:
+        s[SF_SAT + counter] += 1
+        return lo
+    return raw
+
+
+@njit(cache=True)
+def _mul(a, fa, b, fb, fmt, q, s, counter):
+    # law_fixed._mul: a·b exactly in int64, one rounding into format q, then saturation
+    return _saturate(_round_shift(a * b, fa + fb - fmt[q, 0]), fmt, q, s, counter)
+
+
+@njit(cache=True)
+def _quantise(x, fmt, fsc, q, s, counter):
+    # law_fixed.quantise of one input: floor(x·2^F + 0.5), clamped (±inf to the word's ends, NaN to
+    # 0; both counted)
+    scaled = np.floor(x * fsc[q, 0] + 0.5)
+    lo = fmt[q, 1]
+    hi = fmt[q, 2]
+    if scaled <= hi and scaled >= lo:
+        return np.int64(scaled)
+    s[SF_SAT + counter] += 1
+    if scaled > hi:
+        return hi
+    if scaled < lo:
+        return lo
+    return np.int64(0)  # NaN
+
+
+@njit(cache=True)
+def _biquad_df1(c, s, i, x, fmt, q, counter):
+    # one section of law_fixed._biquads: history s[i..i+3] = (x⁻¹, x⁻², y⁻¹, y⁻²) in format q
+    x1 = s[i]
+    x2 = s[i + 1]
+    y1 = s[i + 2]
+    y2 = s[i + 3]
+    acc = c[0] * x + c[1] * x1 + c[2] * x2 - c[3] * y1 - c[4] * y2
+    y = _saturate(_round_shift(acc, fmt[Q_BIQUAD, 0]), fmt, q, s, counter)
+    s[i] = x
+    s[i + 1] = x1
+    s[i + 2] = y
+    s[i + 3] = y1
+    return y
+
+
+@njit(cache=True)
+def fixed_law_step(scal, lr, est, bend, fmt, fsc, b, s, theta_m, dv_n, delta_m):
+    """One fixed-point cycle of member ``b`` on the raw state ``s`` (updated in place, counters
+    included); the inputs are floats, quantised on entry.
+
+    Returns the raw words (δc, e, θ_LR, ω_FB, bending-filter output, x = e − θ_LR)."""
+    sc = scal[b]
+    th = _quantise(theta_m, fmt, fsc, Q_ANGLE, s, X_THETA_M)
+    dv = _quantise(dv_n, fmt, fsc, Q_DV, s, X_DV_N)
+    dm = _quantise(delta_m, fmt, fsc, Q_DELTA, s, X_DELTA_M)
+    fa, fr, fdv, fdm = fmt[Q_ANGLE, 0], fmt[Q_RATE, 0], fmt[Q_DV, 0], fmt[Q_DELTA, 0]
+
+    e = _saturate(sc[F_THETA_C] - th, fmt, Q_ANGLE, s, X_ERROR)
+    lr_in = _saturate(_mul(sc[F_KV_LR], fmt[Q_KV_LR, 0], dv, fdv, fmt, Q_ANGLE, s, X_LR_IN)
+                      + _mul(sc[F_KD_LR], fmt[Q_KD_LR, 0], dm, fdm, fmt, Q_ANGLE, s, X_LR_IN),
+                      fmt, Q_ANGLE, s, X_LR_IN)
+    theta_lr = _biquad_df1(lr[b], s, SF_LR, lr_in, fmt, Q_ANGLE, X_THETA_LR)
+    x = _saturate(e - theta_lr, fmt, Q_ANGLE, s, X_X)
+    mag = sc[F_MAG]
+    x_lim = _clip(x, -mag, mag)
+
+    d_theta = _saturate(th - s[SF_THETA_PREV], fmt, Q_ANGLE, s, X_RATE_LOW)
+    rate_in = _mul(d_theta, fa, sc[F_INV_T], fmt[Q_INV_T, 0], fmt, Q_RATE, s, X_RATE_LOW)
+    rate_low = _biquad_df1(est[b], s, SF_EST_LOW, rate_in, fmt, Q_RATE, X_RATE_LOW)
+    incr = _saturate(_mul(sc[F_C_V], fmt[Q_C_V, 0], dv, fdv, fmt, Q_RATE, s, X_RATE_ACC)
+                     + _mul(sc[F_C_D], fmt[Q_C_D, 0], dm, fdm, fmt, Q_RATE, s, X_RATE_ACC),
+                     fmt, Q_RATE, s, X_RATE_ACC)
+    acc = _saturate(s[SF_RATE_ACC] + incr, fmt, Q_RATE, s, X_RATE_ACC)
+    acc_low = _biquad_df1(est[b], s, SF_EST_HIGH, acc, fmt, Q_RATE, X_ACC_LOW)
+    omega_hat = _saturate(rate_low + _saturate(acc - acc_low, fmt, Q_RATE, s, X_ACC_LOW),
+                          fmt, Q_RATE, s, X_OMEGA_FB)
+    omega_fb = _mul(sc[F_KFB], fmt[Q_KFB, 0], omega_hat, fr, fmt, Q_ANGLE, s, X_OMEGA_FB)
+
+    err = _saturate(x_lim - omega_fb, fmt, Q_ANGLE, s, X_U)
+    y = _mul(sc[F_K_F], fmt[Q_K_F, 0], err, fa, fmt, Q_COMMAND, s, X_U)
+    bb = bend[b]
+    for i in range(bb.shape[0]):
+        y = _biquad_df1(bb[i], s, SF_BEND + 4 * i, y, fmt, Q_COMMAND, X_BEND)
+    bucket = sc[F_BUCKET]
+    dc = _clip(y, -bucket, bucket)
+    s[SF_THETA_PREV] = th
+    s[SF_RATE_ACC] = acc
+    return dc, e, theta_lr, omega_fb, y, x
+
+
+@njit(cache=True)
+def fixed_law_batch(scal, lr, est, bend, fmt, fsc, words, theta_m, dv_n, delta_m, out, limited):
+    """:func:`fixed_law_step` for every member ``b`` of ``words`` (B, state size), inputs (B,):
+    ``out`` (5, B) the values of δc, e, θ_LR, ω_FB and the filter output, ``limited`` (2, B) the
+    magnitude and bucket limiter flags (|x| > limit, |y| > limit, as the reference)."""
+    la = fsc[Q_ANGLE, 1]
+    lc = fsc[Q_COMMAND, 1]
+    for b in range(words.shape[0]):
+        dc, e, theta_lr, omega_fb, y, x = fixed_law_step(scal, lr, est, bend, fmt, fsc, b, words[b], theta_m[b],
+                                                         dv_n[b], delta_m[b])
+        out[0, b] = dc * lc
+        out[1, b] = e * la
+        out[2, b] = theta_lr * la
+        out[3, b] = omega_fb * la
+        out[4, b] = y * lc
+        limited[0, b] = abs(x) > scal[b, F_MAG]
+        limited[1, b] = abs(y) > scal[b, F_BUCKET]
+
+
+# ------------------------------------------------------------- the compiled fixed-point backend
+
+
+class FixedKernelCoefficients(NamedTuple):
+    """What :meth:`FixedKernelLaw.design` returns: the reference's coefficients and their pack."""
+
+    coeffs: law_fixed.FixedCoefficients
+    pack: FixedPack
+
+    @property
+    def batch(self) -> int:
+        return self.pack.batch
+
+    @property
+    def T(self) -> float:
+        return self.coeffs.T
+
+
+class FixedWords(NamedTuple):
+    """The compiled law's state of a batch: one raw state vector per member (layout above)."""
+
+    words: np.ndarray  # (B, fixed_state_size(nsec)) int64
+
+    @property
+    def saturations(self) -> np.ndarray:
+        """(B, len(SATURATION_SIGNALS)) clamp counts since the start of the run (a view)."""
+        return self.words[:, SF_SAT:SF_SAT + N_SAT]
+
+    def to_state(self) -> law_fixed.FixedState:
+        """The same words as the reference's :class:`~flight_sw.law_fixed.FixedState`."""
+        w = self.words
+        B = w.shape[0]
+        nsec = (w.shape[1] - SF_BEND) // 4
+        return law_fixed.FixedState(theta_prev=w[:, SF_THETA_PREV].copy(), rate_acc=w[:, SF_RATE_ACC].copy(),
+                                    lr=w[:, SF_LR:SF_LR + 4].reshape(B, 1, 4).copy(),
+                                    est_low=w[:, SF_EST_LOW:SF_EST_LOW + 4].reshape(B, 1, 4).copy(),
+                                    est_high=w[:, SF_EST_HIGH:SF_EST_HIGH + 4].reshape(B, 1, 4).copy(),
+                                    bend=w[:, SF_BEND:].reshape(B, nsec, 4).copy(),
+                                    saturations=self.saturations.copy())
+
+    @classmethod
+    def from_state(cls, st: law_fixed.FixedState) -> FixedWords:
+        """The words of a reference state."""
+        B = st.theta_prev.shape[0]
+        w = np.zeros((B, fixed_state_size(st.bend.shape[1])), dtype=np.int64)
+        w[:, SF_THETA_PREV], w[:, SF_RATE_ACC] = st.theta_prev, st.rate_acc
+        for off, h in ((SF_LR, st.lr), (SF_EST_LOW, st.est_low), (SF_EST_HIGH, st.est_high)):
+            w[:, off:off + 4] = h[:, 0, :]
+        w[:, SF_SAT:SF_SAT + N_SAT] = st.saturations
+        w[:, SF_BEND:] = st.bend.reshape(B, -1)
+        return cls(w)
+
+
+def _member_inputs(v, B: int) -> np.ndarray:
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (B,) and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (B,)))
+
+
+class FixedKernelLaw:
+    """The fixed-point law compiled, behind the backend protocol of :mod:`flight_sw.backends`
+    (``design``, ``initial_state``, ``step``, pure and batched, :class:`~flight_sw.law.LawInputs` in and
+    :class:`~flight_sw.law.LawOutputs` out): bit for bit :mod:`flight_sw.law_fixed` — the same
+    coefficients, outputs, state words and saturation counters. :data:`FIXED_KERNEL` is the instance
+    the registry hands out (``backends.get_compiled_backend("fixed")``)."""
+
+    name = "fixed"
+    reference = law_fixed
+    LawInputs = LawInputs
+    LawOutputs = LawOutputs
+    DEFAULT_WORD_BITS = law_fixed.DEFAULT_WORD_BITS
+    formats = staticmethod(law_fixed.formats)
+
+    def __init__(self) -> None:
+        self._warm = False
+
+    def design(self, tables, T: float, word_bits: int = law_fixed.DEFAULT_WORD_BITS) -> FixedKernelCoefficients:
+        """``law_fixed.design`` and its pack (raises the same :class:`ParamError`)."""
+        c = law_fixed.design(tables, T, word_bits)
+        return FixedKernelCoefficients(c, pack_fixed(c))
+
+    def initial_state(self, c: FixedKernelCoefficients) -> FixedWords:
+        return FixedWords(np.zeros((c.batch, fixed_state_size(c.pack.nsec)), dtype=np.int64))
+
+    def step(self, state: FixedWords, inp: LawInputs, c: FixedKernelCoefficients) -> tuple[FixedWords, LawOutputs]:
+        """One control cycle (pure: the new state is a copy)."""
+        p = c.pack
+        B = p.batch
+        words = state.words.copy()
+        out = np.empty((5, B))
+        limited = np.empty((2, B), dtype=np.bool_)
+        fixed_law_batch(p.scal, p.lr, p.est, p.bend, p.fmt, p.fsc, words, _member_inputs(inp[0], B),
+                        _member_inputs(inp[1], B), _member_inputs(inp[2], B), out, limited)
+        return FixedWords(words), LawOutputs(delta_c=out[0], error=out[1], theta_lr=out[2], omega_fb=out[3],
+                                             filter_out=out[4], mag_limited=limited[0], bucket_limited=limited[1])
+
+    def warm_up(self) -> None:
+        """Load (or compile) the step now, not in the first 10 ms cycle of a run."""
+        if self._warm:
+            return
+        from .params import default_table
+
+        c = self.design(default_table(), 0.01)
+        self.step(self.initial_state(c), LawInputs(np.zeros(1), np.zeros(1), np.zeros(1)), c)
+        self._warm = True
+
+
+#: the compiled fixed-point backend (``flight_sw.backends.COMPILED["fixed"]``)
+FIXED_KERNEL = FixedKernelLaw()

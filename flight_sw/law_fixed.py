@@ -41,7 +41,7 @@ from .params import ParamTable
 
 __all__ = ["DEFAULT_WORD_BITS", "FixedCoefficients", "FixedState", "LawInputs", "LawOutputs", "QFormat",
            "QUANTITIES", "SATURATION_SIGNALS", "design", "effective_coefficients", "formats", "initial_state",
-           "step"]
+           "quantise_design", "step"]
 
 DEFAULT_WORD_BITS = 32
 ACCUMULATOR_BITS = 64
@@ -237,7 +237,13 @@ def design(tables: ParamTable | Sequence[ParamTable], T: float,
            word_bits: int = DEFAULT_WORD_BITS) -> FixedCoefficients:
     """Quantised coefficients for one table or a batch (raises :class:`ParamError` for a
     coefficient outside its format: a table the fixed-point flight computer cannot run)."""
-    exact = law.design(tables, T)
+    return quantise_design(law.design(tables, T), word_bits)
+
+
+def quantise_design(exact: law.LawCoefficients, word_bits: int = DEFAULT_WORD_BITS) -> FixedCoefficients:
+    """The quantisation step of :func:`design`: the float64 design ``exact`` in the formats of
+    ``word_bits`` (also used on :func:`flight_sw.kernel.pack_tables`' bit-equal design of a batch)."""
+    T = exact.T
     q = formats(word_bits)
     qb = q["biquad"]
     mag, _ = quantise(exact.mag_limit, q["angle"])
