@@ -5,6 +5,9 @@ module provides the law behind one small protocol (:class:`LawBackend`): ``desig
 coefficients for a batch of parameter tables, ``initial_state(coeffs)`` → the law state, and
 ``step(state, inputs, coeffs)`` → ``(state, outputs)``, pure and batched. The in-process evaluator,
 the flight-software process and the frequency-domain model all choose the law by this name.
+
+A backend may also have a compiled implementation (:data:`COMPILED`, :func:`get_compiled_backend`)
+behind the same protocol, held to its module bit for bit: the flight-software process steps it.
 """
 
 from __future__ import annotations
@@ -23,6 +26,13 @@ BACKENDS: dict[str, str] = {
 }
 
 DEFAULT_BACKEND = "float64"
+
+#: name → the compiled implementation of a backend (``module:attribute``, imported on first use): the
+#: same protocol and, bit for bit, the same coefficients, outputs and state words as the backend's
+#: module, which stays the readable reference. The flight-software process runs it.
+COMPILED: dict[str, str] = {
+    "fixed": "flight_sw.kernel:FIXED_KERNEL",
+}
 
 
 @runtime_checkable
@@ -50,3 +60,15 @@ def check_backend(name: str) -> str:
 def get_backend(name: str = DEFAULT_BACKEND) -> ModuleType:
     """The module of backend ``name`` (imported on first use)."""
     return importlib.import_module(BACKENDS[check_backend(name)])
+
+
+def get_compiled_backend(name: str = DEFAULT_BACKEND) -> Any:
+    """The compiled implementation of backend ``name``, loaded (or compiled) and warmed up; the
+    backend's module itself when it has none (``float64``: the flight software steps numpy)."""
+    check_backend(name)
+    if name not in COMPILED:
+        return get_backend(name)
+    module, attr = COMPILED[name].split(":")
+    impl = getattr(importlib.import_module(module), attr)
+    impl.warm_up()  # not in the first 10 ms cycle of a run
+    return impl

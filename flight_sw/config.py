@@ -30,6 +30,8 @@ class FswConfig:
     :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`), ``fixed`` by default.
     :ivar state_file: where the freshness value and table version persist (:mod:`flight_sw.freshness`;
         ``None``: in memory only, for tests).
+    :ivar numpy_law: run the backend's readable numpy module instead of its compiled step
+        (:data:`flight_sw.backends.COMPILED`; the same numbers bit for bit, slower: for comparisons).
     :ivar debug_delay_cycle, debug_delay_ms: debug only, from the command line (never from the bus):
         cycle k's step takes ``debug_delay_ms`` longer (a busy wait), to test overrun detection.
     """
@@ -42,6 +44,7 @@ class FswConfig:
     key: bytes = b""
     backend: str = FSW_BACKEND
     state_file: Path | None = None
+    numpy_law: bool = False
     debug_delay_cycle: int | None = None
     debug_delay_ms: float = 15.0
 
@@ -73,6 +76,9 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                    help="missed cycles with the last command held before FAULT (default 5)")
     p.add_argument("--backend", choices=backend_names(), default=FSW_BACKEND,
                    help=f"numeric backend of the control law (default {FSW_BACKEND})")
+    p.add_argument("--numpy-law", action="store_true",
+                   help="step the backend's numpy reference instead of its compiled step (the same numbers, "
+                   "slower; for timing comparisons)")
     p.add_argument("--debug-delay-cycle", type=int, metavar="K",
                    help="debug: make cycle K's law step take --debug-delay-ms longer (busy wait; default off)")
     p.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS",
@@ -101,4 +107,5 @@ def config_from_args(args: argparse.Namespace) -> FswConfig:
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
                      hold_cycles=args.hold_cycles, key=key, backend=args.backend,
                      state_file=args.state_file if args.state_file is not None else default_state_path(),
-                     debug_delay_cycle=args.debug_delay_cycle, debug_delay_ms=args.debug_delay_ms)
+                     numpy_law=args.numpy_law, debug_delay_cycle=args.debug_delay_cycle,
+                     debug_delay_ms=args.debug_delay_ms)

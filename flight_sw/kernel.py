@@ -283,21 +283,26 @@ def unpack_law(pack: LawPack) -> LawCoefficients:
 F_THETA_C, F_K_F, F_KFB, F_KV_LR, F_KD_LR, F_C_V, F_C_D, F_INV_T, F_MAG, F_BUCKET = range(10)
 N_F = 10
 
-SF_THETA_PREV, SF_RATE_ACC, SF_LR, SF_EST_LOW, SF_EST_HIGH, SF_SAT = 0, 1, 2, 6, 10, 14
-N_SAT = len(law_fixed.SATURATION_SIGNALS)
-SF_BEND = SF_SAT + N_SAT
+SF_THETA_PREV, SF_RATE_ACC, SF_LR, SF_EST_LOW, SF_EST_HIGH, SF_SAT, SF_BEND = 0, 1, 2, 6, 10, 14, 28
+N_SAT = SF_BEND - SF_SAT  # len(SATURATION_SIGNALS), checked below
 
 # Rows of ``FixedPack.fmt`` (frac bits, raw min, raw max) and ``FixedPack.fsc`` (2^F, 2^-F): the
-# formats of ``law_fixed.QUANTITIES``, in that order.
-_QI = {q.name: i for i, q in enumerate(law_fixed.QUANTITIES)}
-Q_ANGLE, Q_RATE, Q_COMMAND, Q_DV, Q_DELTA = (_QI[n] for n in ("angle", "rate", "command", "dv", "delta"))
-Q_BIQUAD, Q_K_F, Q_KFB, Q_KV_LR, Q_KD_LR, Q_C_V, Q_C_D, Q_INV_T = (
-    _QI[n] for n in ("biquad", "k_f", "kfb", "kv_lr", "kd_lr", "c_v", "c_d", "inv_t"))
+# formats of ``law_fixed.QUANTITIES``, in that order. Written out, not derived: numba compiles module
+# constants into the cached code, whose stamp is this file's, so a change of the reference's order
+# must be a change of this file (the check below fails at import until it is).
+Q_ANGLE, Q_RATE, Q_COMMAND, Q_DV, Q_DELTA, Q_BIQUAD, Q_K_F, Q_KFB, Q_KV_LR, Q_KD_LR, Q_C_V, Q_C_D, Q_INV_T = range(13)
+_Q_ORDER = ("angle", "rate", "command", "dv", "delta", "biquad", "k_f", "kfb", "kv_lr", "kd_lr", "c_v", "c_d",
+            "inv_t")
 
-# Saturation counters (offsets from SF_SAT).
-_SI = {n: i for i, n in enumerate(law_fixed.SATURATION_SIGNALS)}
+# Saturation counters (offsets from SF_SAT), in ``law_fixed.SATURATION_SIGNALS`` order.
 X_THETA_M, X_DV_N, X_DELTA_M, X_ERROR, X_LR_IN, X_THETA_LR, X_X, X_RATE_LOW, X_RATE_ACC, X_ACC_LOW, \
-    X_OMEGA_FB, X_U, X_BEND, X_DELTA_C = (_SI[n] for n in law_fixed.SATURATION_SIGNALS)
+    X_OMEGA_FB, X_U, X_BEND, X_DELTA_C = range(14)
+_SAT_ORDER = ("theta_m", "dv_n", "delta_m", "error", "lr_in", "theta_lr", "x", "rate_low", "rate_acc", "acc_low",
+              "omega_fb", "u", "bend", "delta_c")
+if (tuple(q.name for q in law_fixed.QUANTITIES) != _Q_ORDER
+        or law_fixed.SATURATION_SIGNALS != _SAT_ORDER):  # pragma: no cover - a guard for the next edit
+    raise ImportError("flight_sw.kernel: law_fixed's quantities or saturation signals changed order; "
+                      "update the kernel's Q_* / X_* constants")
 
 # Rows of the raw outputs of :func:`fixed_law_step`.
 O_DELTA_C, O_ERROR, O_THETA_LR, O_OMEGA_FB, O_FILTER, O_X = range(6)
@@ -456,22 +461,31 @@ def fixed_law_step(scal, lr, est, bend, fmt, fsc, b, s, theta_m, dv_n, delta_m):
 
 
 @njit(cache=True)
-def fixed_law_batch(scal, lr, est, bend, fmt, fsc, words, theta_m, dv_n, delta_m, out, limited):
-    """:func:`fixed_law_step` for every member ``b`` of ``words`` (B, state size), inputs (B,):
-    ``out`` (5, B) the values of δc, e, θ_LR, ω_FB and the filter output, ``limited`` (2, B) the
-    magnitude and bucket limiter flags (|x| > limit, |y| > limit, as the reference)."""
+def fixed_law_values(scal, lr, est, bend, fmt, fsc, b, s, theta_m, dv_n, delta_m):
+    """:func:`fixed_law_step` with its words' values, as ``law_fixed.step`` outputs them: (δc, e, θ_LR,
+    ω_FB, filter output) as floats (word · 2^-F) and the magnitude and bucket limiter flags
+    (|x| > limit, |y| > limit)."""
+    dc, e, theta_lr, omega_fb, y, x = fixed_law_step(scal, lr, est, bend, fmt, fsc, b, s, theta_m, dv_n, delta_m)
     la = fsc[Q_ANGLE, 1]
     lc = fsc[Q_COMMAND, 1]
+    return (dc * lc, e * la, theta_lr * la, omega_fb * la, y * lc, abs(x) > scal[b, F_MAG],
+            abs(y) > scal[b, F_BUCKET])
+
+
+@njit(cache=True)
+def fixed_law_batch(scal, lr, est, bend, fmt, fsc, words, theta_m, dv_n, delta_m, out, limited):
+    """:func:`fixed_law_values` for every member ``b`` of ``words`` (B, state size), inputs (B,):
+    ``out`` (5, B) δc, e, θ_LR, ω_FB and the filter output, ``limited`` (2, B) the limiter flags."""
     for b in range(words.shape[0]):
-        dc, e, theta_lr, omega_fb, y, x = fixed_law_step(scal, lr, est, bend, fmt, fsc, b, words[b], theta_m[b],
-                                                         dv_n[b], delta_m[b])
-        out[0, b] = dc * lc
-        out[1, b] = e * la
-        out[2, b] = theta_lr * la
-        out[3, b] = omega_fb * la
-        out[4, b] = y * lc
-        limited[0, b] = abs(x) > scal[b, F_MAG]
-        limited[1, b] = abs(y) > scal[b, F_BUCKET]
+        dc, e, theta_lr, omega_fb, y, mag_limited, bucket_limited = fixed_law_values(
+            scal, lr, est, bend, fmt, fsc, b, words[b], theta_m[b], dv_n[b], delta_m[b])
+        out[0, b] = dc
+        out[1, b] = e
+        out[2, b] = theta_lr
+        out[3, b] = omega_fb
+        out[4, b] = y
+        limited[0, b] = mag_limited
+        limited[1, b] = bucket_limited
 
 
 # ------------------------------------------------------------- the compiled fixed-point backend

@@ -2,7 +2,8 @@
 
 Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, hold, timing),
 :class:`~flight_sw.param_store.ParamStore` (upload, commit) and the law of
-:func:`~flight_sw.backends.get_backend`; their answers become frames. The runtime (serve loop,
+:func:`~flight_sw.backends.get_compiled_backend` (the compiled step of the backend where it has one, as
+``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
 Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..5 (k) → [STATUS_FSW,
@@ -24,7 +25,7 @@ import numpy as np
 from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
 
-from .backends import get_backend
+from .backends import get_backend, get_compiled_backend
 from .config import FswConfig, config_from_args, parser
 from .freshness import CounterFile
 from .param_store import REASONS, ParamStore
@@ -51,7 +52,8 @@ class FswNode:
         self.bus = bus
         self.cfg = cfg
         self.clock = clock
-        self.law = get_backend(self.cfg.backend)
+        # the backend's compiled step where it has one (bit for bit its numpy module), unless told otherwise
+        self.law = get_backend(self.cfg.backend) if self.cfg.numpy_law else get_compiled_backend(self.cfg.backend)
         self.out = rt.FrameSender(bus, "fsw", log)
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")

@@ -2,7 +2,9 @@
 
 ``simulate_compiled(pm, tables, cfg, record=False)`` has the signature and the result of
 :func:`acldt_opt.transient.simulate` (which stays the readable numpy reference) and reproduces it to
-rounding: the plant cycle of :mod:`plant_sim.kernel` and the law step of :mod:`flight_sw.kernel`,
+rounding: the plant cycle of :mod:`plant_sim.kernel` and the law step of :mod:`flight_sw.kernel` —
+the float64 law (``law_step``) or, for ``cfg.backend == "fixed"``, the fixed-point law
+(``fixed_law_step``, bit for bit :func:`flight_sw.law_fixed.step`, at ``cfg.word_bits``),
 the IMU noise drawn by numpy with the same seeded stream (:func:`plant_sim.kernel.noise_table`) and
 passed in, and ``cfg.wire`` (binary32 parameter table, DBC wire rounding of θ_m, ΔV_N, δ_m and δc:
 clamp to the DBC range, nearest LSB, ties to even — the LSBs and ranges are read from the DBC once).
@@ -30,6 +32,7 @@ from numba import njit
 from numba.core import caching
 
 from flight_sw import kernel as lk
+from flight_sw import law_fixed
 from flight_sw.params import ParamTable
 from plant_sim import kernel as pk
 from plant_sim.eom import GAM, N_MODES, N_STATE, Q0, TH
@@ -84,7 +87,12 @@ WIRE_SIGNALS = (("SENSORS_IMU", "THETA_M"), ("SENSORS_IMU", "DV_N"), ("SENSORS_N
                  ("ACT_CMD", "DELTA_C"))
 
 #: the control-law backends the kernel compiles (others run on the numpy path)
-KERNEL_BACKENDS = ("float64",)
+KERNEL_BACKENDS = ("float64", "fixed")
+
+# the pack of the law a run does not use (typed as the real one, empty)
+_NO_LAW = lk.LawPack(np.zeros((0, lk.N_L)), np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, 1, 5)))
+_NO_FIXED = lk.FixedPack(np.zeros((0, lk.N_F), np.int64), np.zeros((0, 5), np.int64), np.zeros((0, 5), np.int64),
+                         np.zeros((0, 1, 5), np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 2)))
 
 # History columns, in HISTORY_SIGNALS order.
 _H = {name: i for i, name in enumerate(HISTORY_SIGNALS)}
@@ -130,21 +138,36 @@ def wire_round(v, wf, row):
 
 
 @njit(cache=True)
-def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, wire, wf, div_alpha,
+def _law(fixed, lp, fp, b, s, sw, th_m, dv, d_m):
+    """One law cycle of member ``b``: the fixed-point step on ``fp`` (a :class:`flight_sw.kernel.FixedPack`
+    as a tuple) and the raw state ``sw`` when ``fixed``, else the float64 step on ``lp`` (a
+    :class:`flight_sw.kernel.LawPack`) and ``s``. Returns (δc, e, θ_LR, ω_FB)."""
+    if fixed:
+        dc, e, theta_lr, omega_fb, _y, _mag, _bucket = lk.fixed_law_values(fp[0], fp[1], fp[2], fp[3], fp[4], fp[5],
+                                                                           b, sw, th_m, dv, d_m)
+        return dc, e, theta_lr, omega_fb
+    dc, e, theta_lr, omega_fb, _y = lk.law_step(lp[0], lp[1], lp[2], lp[3], b, s, th_m, dv, d_m)
+    return dc, e, theta_lr, omega_fb
+
+
+@njit(cache=True)
+def _run(p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise, wire, wf, div_alpha,
          record, max_alpha, div_cycle, hist):
-    """The fused loop over the batch; fills ``max_alpha`` (rad, inf when diverged), ``div_cycle``
-    (the cycle at whose end a member diverged, −1 if never) and, when ``record``, ``hist``
-    (n_cycles, B, N_H)."""
-    B = scal.shape[0]
-    nsec = bend.shape[1]
+    """The fused loop over the batch (the law of :func:`_law`); fills ``max_alpha`` (rad, inf when
+    diverged), ``div_cycle`` (the cycle at whose end a member diverged, −1 if never) and, when
+    ``record``, ``hist`` (n_cycles, B, N_H)."""
+    B = fp[0].shape[0] if fixed else lp[0].shape[0]
+    nsec = fp[3].shape[1] if fixed else lp[3].shape[1]
     T = p[pk.P_T]
     x = np.zeros(N_STATE)
     s = np.zeros(lk.S_BEND + 2 * nsec)
+    sw = np.zeros(lk.SF_BEND + 4 * nsec, dtype=np.int64)
     work = np.zeros((5, N_STATE))
     alphas = np.zeros(n_sub)
     for b in range(B):
         x[:] = 0.0
         s[:] = 0.0
+        sw[:] = 0
         dc_prev = 0.0
         v_prev = 0.0
         amax = 0.0
@@ -157,7 +180,7 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
                 th_m = wire_round(th_m, wf, W_THETA_M)
                 dv = wire_round(dv, wf, W_DV_N)
                 d_m = wire_round(d_m, wf, W_DELTA_M)
-            dc, e, theta_lr, omega_fb, _y = lk.law_step(scal, lr, est, bend, b, s, th_m, dv, d_m)
+            dc, e, theta_lr, omega_fb = _law(fixed, lp, fp, b, s, sw, th_m, dv, d_m)
             if wire:
                 dc = wire_round(dc, wf, W_DELTA_C)
             if record:
@@ -189,18 +212,19 @@ def _run(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, 
 
 
 @njit(cache=True)
-def _run_blocks(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, quantise, wire, wf, div_alpha,
+def _run_blocks(p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise, wire, wf, div_alpha,
                 block, max_alpha, div_cycle):
     """``_run`` without recording, the plant advanced ``block`` members at a time in lockstep
     (:func:`plant_sim.kernel.advance_block`); the IMU and the law per member, as in ``_run``."""
-    B = scal.shape[0]
-    nsec = bend.shape[1]
+    B = fp[0].shape[0] if fixed else lp[0].shape[0]
+    nsec = fp[3].shape[1] if fixed else lp[3].shape[1]
     for b0 in range(0, B, block):
         M = min(block, B - b0)
         x = np.zeros((N_STATE, M))
         work = np.zeros((5, N_STATE, M))
         tmp = np.zeros((4, M))
         s = np.zeros((M, lk.S_BEND + 2 * nsec))
+        sw = np.zeros((M, lk.SF_BEND + 4 * nsec), dtype=np.int64)
         xm = np.zeros(N_STATE)
         dc_prev = np.zeros(M)
         dc_new = np.zeros(M)
@@ -221,7 +245,7 @@ def _run_blocks(p, md, n_sub, n_delay, scal, lr, est, bend, noise, n_cycles, qua
                     th_m = wire_round(th_m, wf, W_THETA_M)
                     dv = wire_round(dv, wf, W_DV_N)
                     d_m = wire_round(d_m, wf, W_DELTA_M)
-                dc, _e, _lr, _fb, _y = lk.law_step(scal, lr, est, bend, b0 + m, s[m], th_m, dv, d_m)
+                dc, _e, _lr, _fb = _law(fixed, lp, fp, b0 + m, s[m], sw[m], th_m, dv, d_m)
                 if wire:
                     dc = wire_round(dc, wf, W_DELTA_C)
                 dc_new[m] = dc
@@ -255,11 +279,16 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     if cfg.wire:
         tables = [wire_table(t) for t in tables]
     T = pm.vehicle.timing.sample_period_s
-    lp = lk.pack_tables(tables, T)  # = lk.pack_law(law.design(tables, T)), bit for bit
+    fixed = cfg.backend == "fixed"
+    if fixed:  # = law_fixed.design(tables, T, word_bits), packed, bit for bit
+        word_bits = law_fixed.DEFAULT_WORD_BITS if cfg.word_bits is None else cfg.word_bits
+        lp, fp = _NO_LAW, lk.pack_fixed_tables(tables, T, word_bits)[1]
+    else:  # = lk.pack_law(law.design(tables, T)), bit for bit
+        lp, fp = lk.pack_tables(tables, T), _NO_FIXED
     pp = pk.pack_plant(pm, cfg.wind)
     n_cycles = int(round(cfg.wind.duration_s / T))
     noise = _noise(tuple(float(v) for v in pp.sigma), n_cycles, cfg.seed, cfg.noise)
-    B = lp.batch
+    B = fp.batch if fixed else lp.batch
     max_alpha = np.empty(B)
     div_cycle = np.empty(B, dtype=np.int64)
     hist = np.zeros((n_cycles if record else 0, B, N_H))
@@ -267,11 +296,11 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     if block is None:
         block = 1 if (record or B == 1) else BLOCK
     if block > 1 and not record:
-        _run_blocks(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
+        _run_blocks(pp.p, pp.md, pp.n_sub, pp.n_delay, fixed, tuple(lp), tuple(fp), noise, n_cycles,
                     bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), int(block),
                     max_alpha, div_cycle)
     else:
-        _run(pp.p, pp.md, pp.n_sub, pp.n_delay, lp.scal, lp.lr, lp.est, lp.bend, noise, n_cycles,
+        _run(pp.p, pp.md, pp.n_sub, pp.n_delay, fixed, tuple(lp), tuple(fp), noise, n_cycles,
              bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
              max_alpha, div_cycle, hist)
     diverged = div_cycle >= 0
