@@ -516,6 +516,11 @@ class FixedWords(NamedTuple):
         """(B, len(SATURATION_SIGNALS)) clamp counts since the start of the run (a view)."""
         return self.words[:, SF_SAT:SF_SAT + N_SAT]
 
+    @property
+    def rate_acc(self) -> np.ndarray:
+        """(B,) the rate accumulator θ̇_high (raw, a view)."""
+        return self.words[:, SF_RATE_ACC]
+
     def to_state(self) -> law_fixed.FixedState:
         """The same words as the reference's :class:`~flight_sw.law_fixed.FixedState`."""
         w = self.words

@@ -3,7 +3,10 @@ response error, replaying a recorded sensor sequence through a law, the canned i
 regression goldens and the word-length study behind ``acldt quantisation``.
 
 All of it compares the fixed-point law (:mod:`flight_sw.law_fixed`) with the float64 reference
-(:mod:`flight_sw.law`) on the same table.
+(:mod:`flight_sw.law`) on the same table. The study runs the evaluator's compiled transient
+(:func:`.kernel_transient.simulate_compiled`: the numpy ``simulate`` to rounding, its law steps bit for
+bit) and replays through the fixed law's compiled step (bit for bit :mod:`flight_sw.law_fixed`;
+tests/test_kernel_fixed.py), so a sweep costs milliseconds per word length.
 """
 
 from __future__ import annotations
@@ -16,12 +19,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flight_sw import law, law_fixed
+from flight_sw.backends import get_compiled_backend
 from flight_sw.filters import eval_z
 from flight_sw.params import ParamError, ParamTable
 
 from .cases import MARGINS
 from .margins import MarginEngine, Margins
-from .transient import TransientConfig, simulate
+from .kernel_transient import simulate_compiled
+from .transient import TransientConfig
 
 #: the three filters of the law, by their coefficient field
 FILTERS: tuple[tuple[str, str], ...] = (("bend_sos", "bending filter D"), ("est_sos", "estimator low-pass"),
@@ -90,12 +95,14 @@ class Replay:
 
 
 def replay(tables: ParamTable | Sequence[ParamTable], T: float, inputs: Mapping[str, np.ndarray],
-           word_bits: int | None = None) -> Replay:
+           word_bits: int | None = None, compiled: bool = False) -> Replay:
     """Run the float64 law (``word_bits`` None) or the fixed-point law at ``word_bits`` over
-    ``inputs`` (``theta_m``, ``dv_n``, ``delta_m``, each (n,) or (n, B)), open loop."""
+    ``inputs`` (``theta_m``, ``dv_n``, ``delta_m``, each (n,) or (n, B)), open loop. ``compiled``: the
+    fixed-point law's compiled step (``backends.get_compiled_backend("fixed")``, bit for bit
+    :mod:`flight_sw.law_fixed`, which runs otherwise)."""
     fixed = word_bits is not None
-    mod = law_fixed if fixed else law
-    c = law_fixed.design(tables, T, word_bits) if fixed else law.design(tables, T)
+    mod = (get_compiled_backend("fixed") if compiled else law_fixed) if fixed else law
+    c = mod.design(tables, T, word_bits) if fixed else law.design(tables, T)
     s = mod.initial_state(c)
     n = len(inputs["theta_m"])
     dc = np.empty((n, c.batch))
@@ -108,7 +115,8 @@ def replay(tables: ParamTable | Sequence[ParamTable], T: float, inputs: Mapping[
     if not fixed:
         return Replay(dc)
     sat = s.saturations.sum(axis=0)
-    return Replay(dc, acc_max * c.q["rate"].lsb, {k: int(v) for k, v in zip(law_fixed.SATURATION_SIGNALS, sat)})
+    lsb = law_fixed.formats(word_bits)["rate"].lsb
+    return Replay(dc, acc_max * lsb, {k: int(v) for k, v in zip(law_fixed.SATURATION_SIGNALS, sat)})
 
 
 def canned_inputs(T: float, n: int = 600) -> dict[str, np.ndarray]:
@@ -211,13 +219,13 @@ def study_row(engine: MarginEngine, table: ParamTable, cfg: TransientConfig, bit
         return WordLengthRow(bits=bits, fits=False, reason=str(exc))
     fx_engine = MarginEngine(pm, engine.bands, sp=engine.sp, refine=engine.refine, backend="fixed", word_bits=bits)
     m = fx_engine.margins(table)
-    res = simulate(pm, table, dataclasses.replace(cfg, backend="fixed", word_bits=bits), record=True)
+    res = simulate_compiled(pm, table, dataclasses.replace(cfg, backend="fixed", word_bits=bits), record=True)
     alpha = float(res.max_alpha_deg[0])
     rel = alpha / alpha_ref - 1.0 if math.isfinite(alpha) else math.inf
     errs = margin_errors(m, m_ref)
     sensors = {k: hist[k][:, 0] for k in ("theta_m", "dv_n", "delta_m")}
-    open_loop = replay(table, engine.T, sensors, bits).delta_c[:, 0]
-    rp = replay(table, engine.T, {k: res.history[k][:, 0] for k in sensors}, bits)
+    open_loop = replay(table, engine.T, sensors, bits, compiled=True).delta_c[:, 0]
+    rp = replay(table, engine.T, {k: res.history[k][:, 0] for k in sensors}, bits, compiled=True)
     return WordLengthRow(bits=bits, fits=True, max_alpha_deg=alpha if math.isfinite(alpha) else None,
                          alpha_rel_error=rel, margins=m.as_dict(), margin_errors=errs,
                          dc_error_open_loop=_dc_error(open_loop, hist["delta_c"][:, 0]),
@@ -232,7 +240,7 @@ def word_length_study(engine: MarginEngine, table: ParamTable, cfg: TransientCon
     float_cfg = dataclasses.replace(cfg, backend="float64", word_bits=None)
     ref_engine = MarginEngine(engine.pm, engine.bands, sp=engine.sp, refine=engine.refine)
     m_ref = ref_engine.margins(table)
-    res = simulate(engine.pm, table, float_cfg, record=True)
+    res = simulate_compiled(engine.pm, table, float_cfg, record=True)
     ref = (float(res.max_alpha_deg[0]), m_ref, res.history)
     rows = [study_row(ref_engine, table, cfg, b, ref) for b in bits]
     return WordLengthStudy(reference_max_alpha_deg=ref[0], reference_margins=m_ref.as_dict(), rows=rows)
