@@ -19,6 +19,7 @@ import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
+from acldt_opt.analysis.kernel_transient import simulate_compiled
 from acldt_opt.analysis.transient import TransientConfig, simulate
 from bus_defs import dbc, secoc
 from bus_defs.config import BusConfig, open_bus
@@ -125,6 +126,12 @@ def test_wire_value_is_what_encode_then_decode_gives() -> None:
 # ------------------------------------------------------------------ the whole loop over virtual
 
 
+def _wire_evaluator(pm, table, backend: str) -> float:
+    """Max α of the in-process wire evaluator, as ``acldt sil`` computes it (the compiled transient: the
+    plant process's cycle and the compiled step of the law, each bit for bit what the bus runs)."""
+    return float(simulate_compiled(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0])
+
+
 def _bench(buses, pm, backend: str = "fixed", **plant_kw):
     stop = threading.Event()
     plant = PlantNode(buses(), pm, key=KEY, **plant_kw)
@@ -149,12 +156,14 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, 
         stop.set()
         for t in threads:
             t.join(5)
-    ref = simulate(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0]
+    ref = _wire_evaluator(pm, table, backend)
     assert result.valid and result.cycles == 500
-    assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
+    assert float.hex(result.max_alpha_deg) == float.hex(ref)
+    # the numpy reference loop (numpy plant cycle) agrees to rounding (docs/kernel.md)
+    numpy_ref = simulate(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0]
+    assert abs(numpy_ref / ref - 1.0) <= 1e-6
     if backend == "fixed":  # the fixed law differs from the float64 one: the comparison is not vacuous
-        other = simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0]
-        assert float.hex(float(other)) != float.hex(float(ref))
+        assert float.hex(_wire_evaluator(pm, table, "float64")) != float.hex(ref)
     assert result.saturation["total"] == 0  # the published design never clamps a Q format
     for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "TRUTH_1", "TRUTH_9", "FSW_TLM_4", "FSW_TLM_5"):
         assert result.frame_counts[name] == 500
@@ -522,9 +531,9 @@ def test_replays_during_a_lockstep_run_change_nothing_to_the_last_bit(buses) -> 
         stop.set()
         for t in (*threads, attacker):
             t.join(5)
-    ref = simulate(pm, table, TransientConfig(wire=True, backend="fixed")).max_alpha_deg[0]  # _bench flies the fixed law
+    ref = _wire_evaluator(pm, table, "fixed")  # _bench flies the fixed law
     assert result.valid and result.cycles == 500, result.reason
-    assert float.hex(result.max_alpha_deg) == float.hex(float(ref))
+    assert float.hex(result.max_alpha_deg) == float.hex(ref)
     assert attacker.sent > 1000
     assert fsw.faults.out_of_cycle > 500 and plant.rx.faults.out_of_cycle > 200
     assert fsw.faults.counter == 0 and plant.rx.faults.counter == 0  # no genuine frame was refused
