@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from bus_defs import config as bus_config
+from flight_sw.backends import COMPILED
 from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
@@ -37,9 +38,15 @@ def _progress(quiet: bool):
 
 def _fsw_debug(args: argparse.Namespace) -> tuple[str, ...]:
     """The FSW process's debug arguments (command line only: nothing on the bus reaches them)."""
+    out = ("--numpy-law",) if args.fsw_numpy_law else ()
     if args.debug_delay_cycle is None:
-        return ()
-    return ("--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms))
+        return out
+    return out + ("--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms))
+
+
+def _fsw_step(args: argparse.Namespace) -> str:
+    """How the FSW process steps its law: ``compiled`` (the backend's compiled step) or ``numpy``."""
+    return "compiled" if args.backend in COMPILED and not args.fsw_numpy_law else "numpy"
 
 
 def _run_here(args: argparse.Namespace) -> int:
@@ -64,7 +71,7 @@ def _run_here(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_process: float | None) -> None:
-    out = {"case": case, "point": point, "backend": args.backend, **r.to_json()}
+    out = {"case": case, "point": point, "backend": args.backend, "fsw_step": _fsw_step(args), **r.to_json()}
     if in_process is not None:
         out["in_process_wire_max_alpha_deg"] = in_process
         hexes = [run["max_alpha_deg_hex"] for run in r.runs] or [r.max_alpha_deg_hex()]
@@ -73,7 +80,7 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
         print(json.dumps(out, indent=2))
         return
     deg = r.max_alpha_deg
-    print(f"acldt sil: case {case}, point {point}, {r.mode}, {args.backend} law: "
+    print(f"acldt sil: case {case}, point {point}, {r.mode}, {args.backend} law ({_fsw_step(args)} step): "
           f"{'valid' if r.valid else 'INVALID'} ({r.reason})")
     print(f"Max alpha: {'-' if deg is None else f'{deg:.10f} deg ({float.hex(deg)})'}, {r.cycles} cycles, "
           f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
@@ -114,7 +121,8 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
         out += ["--state-file", str(Path(args.state_file).resolve())]
     out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
-                                  ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
+                                  ("--no-compare", args.no_compare), ("--quiet", args.quiet),
+                                  ("--fsw-numpy-law", args.fsw_numpy_law)) if on]
     return out
 
 
@@ -216,6 +224,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--repeat", type=_positive_int, default=1, metavar="N",
                    help="N back-to-back 5 s transients with the same processes and table, reported as one "
                         "(cycles and overruns summed, timing over all; e.g. --mode realtime --repeat 6: 30 s)")
+    s.add_argument("--fsw-numpy-law", action="store_true",
+                   help="the FSW process steps the backend's numpy reference instead of its compiled step "
+                   "(the same numbers, slower; for timing comparisons)")
     s.add_argument("--debug-delay-cycle", type=int, metavar="K",
                    help="debug: the FSW process makes cycle K of each run take --debug-delay-ms longer")
     s.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS", help="debug: the delay (default 15)")
