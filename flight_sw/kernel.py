@@ -547,9 +547,14 @@ class FixedWords(NamedTuple):
 
 
 def _member_inputs(v, B: int) -> np.ndarray:
-    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (B,) and v.flags.c_contiguous:
-        return v
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (B,)))
+    """One input per member as a contiguous float64 (B,) array (a scalar is every member's, as the
+    reference broadcasts it)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape == (B,):
+        return np.ascontiguousarray(a)
+    if a.ndim == 0:
+        return np.full(B, float(a))
+    return np.ascontiguousarray(np.broadcast_to(a, (B,)))
 
 
 class FixedKernelLaw:

@@ -1,5 +1,5 @@
 """The flight-software process's settings and command line (defaults, the debug delay).
-Requirements: docs/fsw_process.md (FSWP-11, FSWP-13)."""
+Requirements: docs/fsw_process.md (FSWP-11, FSWP-13, FSWP-14)."""
 
 from __future__ import annotations
 
@@ -26,3 +26,9 @@ def test_the_debug_delay_is_off_by_default_and_checked() -> None:
         FswConfig(key=KEY, debug_delay_cycle=-1)
     with pytest.raises(ValueError, match="--debug-delay-ms"):
         FswConfig(key=KEY, debug_delay_cycle=3, debug_delay_ms=5000.0)
+
+
+def test_the_process_steps_the_compiled_law_unless_told_to_step_numpy() -> None:
+    assert FswConfig(key=KEY).numpy_law is False
+    assert config_from_args(parser().parse_args([])).numpy_law is False
+    assert config_from_args(parser().parse_args(["--numpy-law"])).numpy_law is True
