@@ -25,7 +25,6 @@ State vector of one member of the float64 law (length ``law_state_size(nsec)``):
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -303,9 +302,6 @@ if (tuple(q.name for q in law_fixed.QUANTITIES) != _Q_ORDER
         or law_fixed.SATURATION_SIGNALS != _SAT_ORDER):  # pragma: no cover - a guard for the next edit
     raise ImportError("flight_sw.kernel: law_fixed's quantities or saturation signals changed order; "
                       "update the kernel's Q_* / X_* constants")
-
-# Rows of the raw outputs of :func:`fixed_law_step`.
-O_DELTA_C, O_ERROR, O_THETA_LR, O_OMEGA_FB, O_FILTER, O_X = range(6)
 
 
 class FixedPack(NamedTuple):
