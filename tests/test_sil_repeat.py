@@ -7,7 +7,8 @@ import threading
 import uuid
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
-from acldt_opt.analysis.transient import TransientConfig, simulate
+from acldt_opt.analysis.kernel_transient import simulate_compiled
+from acldt_opt.analysis.transient import TransientConfig
 from acldt_opt.bench.sil import SilRun, repeated_runs
 from acldt_opt.bench.tuner import SilResult, TunerClient, merge_runs
 from bus_defs.config import BusConfig, open_bus
@@ -68,7 +69,7 @@ def test_two_back_to_back_lockstep_runs_are_each_bit_exact() -> None:
             t.join(5)
         for b in buses:
             b.shutdown()
-    ref = float.hex(float(simulate(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0]))
+    ref = float.hex(float(simulate_compiled(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0]))
     assert result.valid and result.cycles == 1000 and len(result.runs) == 2
     assert [r["max_alpha_deg_hex"] for r in result.runs] == [ref, ref]
     assert result.frame_counts["ACT_CMD"] == 1000

@@ -15,7 +15,8 @@ import can
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
-from acldt_opt.analysis.transient import TransientConfig, simulate
+from acldt_opt.analysis.kernel_transient import simulate_compiled
+from acldt_opt.analysis.transient import TransientConfig
 from bus_defs import dbc, uml, vcan
 from bus_defs.vcan import run_on_vcan
 from plant_sim.vehicle import load_vehicle
@@ -36,7 +37,7 @@ def _in_process_wire(n: int = 4, point: str = "final") -> float:
     case = get_case(n)
     pm = case_plant(case, load_vehicle())  # read now, not the session's cached vehicle
     table = fsw_table(case, case.point(point).params, pm)
-    return float(simulate(pm, table, TransientConfig(wire=True)).max_alpha_deg[0])
+    return float(simulate_compiled(pm, table, TransientConfig(wire=True)).max_alpha_deg[0])
 
 
 def _acldt(*args: str) -> str:

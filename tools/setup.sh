@@ -29,3 +29,7 @@ if [ ! -f "$stamp" ]; then
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
+
+# numba's on-disk cache for every compiled entry point, filled here on the host: a process that met
+# the kernels cold would compile them inside the one-CPU guest (~20 s each; acldt_opt/bench/jit_cache.py)
+OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}" .venv/bin/python -m acldt_opt.bench.jit_cache --quiet
