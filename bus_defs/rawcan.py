@@ -1,0 +1,163 @@
+"""The bus hot path: classic CAN frames through the SocketCAN socket python-can opened.
+
+python-can stays the API that opens a bus, sets its kernel filters and serves loggers and tools;
+a node's per-cycle frames go through :class:`FrameIO` instead of ``bus.send``/``bus.recv``. In the
+User-Mode Linux guest every system call costs ~30 µs (a clock read included: the guest has no
+vDSO) and python-can spends ~220 µs per frame on each side (``select`` before every ``send`` and
+``recv``, ``recvmsg`` with the timestamp, a :class:`can.Message`, debug logging); here a send is one
+``send`` and a receive one ``recv`` (docs/bus.md, "The fast path").
+
+* On a SocketCAN bus (``bus.socket`` is an ``AF_CAN`` socket) frames are the kernel's
+  ``struct can_frame`` (16 bytes). A receive blocks in the kernel with ``SO_RCVTIMEO`` (set only
+  when the wanted timeout changes), so a wait costs one system call, not ``poll`` + ``recv``.
+  Receive timestamps are the kernel's (``SO_TIMESTAMPNS``, wall time, as python-can's) for a node
+  that asks for them (``timestamps=True``: ``recvmsg``, ~35 µs more a frame in the guest); others
+  get ``timestamp`` 0.0.
+* On any other python-can bus (``virtual`` in unit tests) it falls back to ``bus.send``/``bus.recv``
+  with the same results.
+
+A received frame is a :class:`RawFrame`, which has the attributes :meth:`bus_defs.receive.Receiver.check`
+reads from a :class:`can.Message`.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+from collections.abc import Iterable
+from typing import Final
+
+import can
+
+__all__ = ["CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame", "exact_filters",
+           "pack_filters", "raw_socket"]
+
+#: linux/can.h: flags in the 32-bit ``can_id`` of ``struct can_frame`` and of a filter
+CAN_EFF_FLAG: Final = 0x80000000
+CAN_RTR_FLAG: Final = 0x40000000
+CAN_ERR_FLAG: Final = 0x20000000
+_EFF_MASK: Final = 0x1FFFFFFF
+_SFF_MASK: Final = 0x7FF
+#: ``struct can_frame``: can_id, len, 3 padding/reserved bytes, 8 data bytes (CAN_MTU = 16)
+CAN_FRAME: Final = struct.Struct("=IB3x8s")
+_CAN_MTU: Final = 16
+_CANFD_MTU: Final = 72
+_SOL_CAN_RAW: Final = getattr(socket, "SOL_CAN_RAW", 101)
+_CAN_RAW_FILTER: Final = getattr(socket, "CAN_RAW_FILTER", 1)
+_TIMEVAL: Final = struct.Struct("@ll")
+_TIMESPEC: Final = struct.Struct("@ll")
+_SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
+_ANC_SIZE: Final = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def exact_filters(ids: Iterable[int]) -> list[dict]:
+    """python-can ``can_filters`` matching exactly these 11-bit identifiers, data frames only: the
+    29-bit and remote flags are in the mask, so 29-bit and remote frames never match."""
+    return [{"can_id": int(i), "can_mask": _SFF_MASK | CAN_RTR_FLAG, "extended": False} for i in ids]
+
+
+def pack_filters(ids: Iterable[int]) -> bytes:
+    """The ``CAN_RAW_FILTER`` option value of :func:`exact_filters` (what python-can packs)."""
+    pairs = [(int(i), _SFF_MASK | CAN_RTR_FLAG | CAN_EFF_FLAG) for i in ids]
+    return struct.pack(f"={2 * len(pairs)}I", *(x for p in pairs for x in p))
+
+
+def raw_socket(channel: str, ids: Iterable[int] | None = None, rcvbuf: int = 8 << 20) -> socket.socket:
+    """A bare ``AF_CAN``/``CAN_RAW`` socket bound to ``channel``, with kernel filters for ``ids``
+    (every frame for ``None``) — for benchmarks that measure the floor (no python-can at all)."""
+    sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), rcvbuf)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    if ids is not None:
+        sock.setsockopt(_SOL_CAN_RAW, _CAN_RAW_FILTER, pack_filters(ids))
+    sock.bind((channel,))
+    return sock
+
+
+class RawFrame:
+    """One received frame, with the attributes of :class:`can.Message` the receiver reads."""
+
+    __slots__ = ("arbitration_id", "data", "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame",
+                 "timestamp")
+
+    def __init__(self, can_id: int, data: bytes, timestamp: float, is_fd: bool = False) -> None:
+        self.is_extended_id = bool(can_id & CAN_EFF_FLAG)
+        self.is_remote_frame = bool(can_id & CAN_RTR_FLAG)
+        self.is_error_frame = bool(can_id & CAN_ERR_FLAG)
+        self.arbitration_id = can_id & (_EFF_MASK if self.is_extended_id else _SFF_MASK)
+        self.data = data
+        self.timestamp = timestamp
+        self.is_fd = is_fd
+
+
+class FrameIO:
+    """Send and receive 8-byte classic frames by identifier on one python-can bus (see module doc).
+
+    :param timestamps: give received frames the kernel's receive time (else 0.0 on SocketCAN).
+    """
+
+    def __init__(self, bus: can.BusABC, *, timestamps: bool = False) -> None:
+        self.bus = bus
+        self.timestamps = timestamps
+        sock = getattr(bus, "socket", None)
+        self.sock: socket.socket | None = sock if isinstance(sock, socket.socket) and sock.family == socket.AF_CAN else None
+        self._timeout: float | None = -1.0  # the SO_RCVTIMEO in force (-1: not set yet)
+        if self.sock is not None:
+            self.sock.setblocking(True)
+
+    @property
+    def raw(self) -> bool:
+        """Whether frames go through the socket directly (SocketCAN) or through python-can."""
+        return self.sock is not None
+
+    def send(self, frame_id: int, payload: bytes) -> None:
+        """Send one classic data frame with an 11-bit identifier.
+
+        :raises can.CanOperationError: the kernel refused it (e.g. the transmit queue is full).
+        """
+        if self.sock is None:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=payload, is_extended_id=False))
+            return
+        try:
+            self.sock.send(CAN_FRAME.pack(frame_id, len(payload), payload))
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+
+    def _set_timeout(self, timeout: float | None) -> None:
+        assert self.sock is not None
+        if timeout != self._timeout:
+            # a 0 timeval means "block forever" to the kernel: the shortest real wait is 1 µs
+            t = 0.0 if timeout is None else max(timeout, 1e-6)
+            sec = int(t)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(sec, int((t - sec) * 1e6)))
+            self._timeout = timeout
+
+    def recv(self, timeout: float | None) -> RawFrame | can.Message | None:
+        """The next frame the kernel filters let through, waiting up to ``timeout`` seconds (None:
+        for ever; a signal's handler runs within that wait); None when none came."""
+        if self.sock is None:
+            return self.bus.recv(timeout=timeout)
+        if timeout is not None and timeout <= 0:
+            timeout = 1e-6
+        self._set_timeout(timeout)
+        stamp = 0.0
+        try:
+            if self.timestamps:
+                cf, anc, _, _ = self.sock.recvmsg(_CANFD_MTU, _ANC_SIZE)
+                for level, kind, value in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(value)
+                        stamp = sec + nsec * 1e-9
+            else:
+                cf = self.sock.recv(_CANFD_MTU)
+        except (BlockingIOError, TimeoutError, InterruptedError):
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to receive: {exc.strerror}", exc.errno) from exc
+        if len(cf) == _CAN_MTU:
+            can_id, length, data = CAN_FRAME.unpack(cf)
+            return RawFrame(can_id, data[:min(length, 8)], stamp)
+        can_id, length = struct.unpack_from("=IB", cf)
+        return RawFrame(can_id, cf[8:8 + length], stamp, is_fd=len(cf) == _CANFD_MTU)
