@@ -1,5 +1,9 @@
 """Encoding and decoding frames by name: the wire formats of ``boost_sil.dbc``, with E2E applied.
 
+The one codec of the bus: each frame's layout is compiled once from the DBC (shifts and masks on
+one integer, table-driven E2E CRC), bit-identical to cantools' ``Message.encode``/``decode``, which
+stays the reference in tests/test_codec.py (docs/bus.md, BUS-18).
+
 One rounding rule everywhere: a scaled value goes to the nearest LSB, ties to even (Python's
 :func:`round`, as cantools' encoder does; :func:`wire_value` reproduces it with ``numpy.rint``).
 Encoding is strict: a missing signal, a value outside the DBC ``[min|max]`` or a number an
@@ -8,6 +12,7 @@ enumeration does not list raises :class:`EncodeError`. Enumerations decode to th
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 from collections.abc import Iterable, Mapping
@@ -15,9 +20,8 @@ from typing import Any
 
 import can
 import numpy as np
-from cantools.database.can import Message, Signal
+from cantools.database.can import Signal
 from cantools.database.errors import DecodeError
-from cantools.database.errors import EncodeError as CantoolsEncodeError
 
 from bus_defs import e2e
 from bus_defs.database import COUNTER_SIGNAL, CRC_SIGNAL, frame_id, frame_info, signal
@@ -55,12 +59,211 @@ def wire_value(frame: str, signal_name: str, value: Any) -> Any:
     return np.rint(clipped / lsb) * lsb
 
 
-def _saturated(msg: Message, values: Mapping[str, object]) -> dict[str, object]:
+# ------------------------------------------------------------------------------------ the compiled codec
+#
+# Each frame's layout is compiled once from the DBC (cantools' Message): per signal its start bit,
+# width, mask, sign, wire type and the conversion constants cantools uses. Encoding ORs each raw
+# value into one integer that becomes the 8 bytes (Intel byte order: bit k of the frame is bit k of
+# ``int.from_bytes(payload, "little")``); decoding shifts and masks it back. The arithmetic and the
+# checks are cantools' own (``Message.encode``/``decode`` of cantools 45: the conversions' formulas,
+# the range check's 1e-6 LSB tolerance, the multiplexer's selection), so the bytes and values are
+# identical: tests/test_codec.py holds this against cantools over every message.
+
+_F32 = struct.Struct("<f")
+_F64 = struct.Struct("<d")
+_IDENTITY, _LINEAR_INT, _LINEAR = 0, 1, 2
+
+
+class _Sig:
+    """One signal's compiled layout and conversion."""
+
+    __slots__ = ("bits", "conv", "float_bits", "hi", "labels", "length", "lo", "mask", "maximum", "minimum",
+                 "name", "offset", "raw_choices", "scale", "sign_bit", "start")
+
+    def __init__(self, sig: Signal) -> None:
+        if sig.byte_order != "little_endian":
+            raise ValueError(f"{sig.name}: the compiled codec knows Intel (little-endian) signals only")
+        conv = sig.conversion
+        inner = getattr(conv, "_conversion", conv)  # a value table wraps the numeric conversion
+        self.name, self.start, self.length = sig.name, int(sig.start), int(sig.length)
+        self.mask = (1 << self.length) - 1
+        self.sign_bit = 1 << (self.length - 1) if sig.is_signed and not sig.is_float else 0
+        self.float_bits = self.length if sig.is_float else 0
+        if self.float_bits not in (0, 32, 64):
+            raise ValueError(f"{sig.name}: a float signal is 32 or 64 bits")
+        self.scale, self.offset = conv.scale, conv.offset
+        self.conv = {"IdentityConversion": _IDENTITY, "LinearIntegerConversion": _LINEAR_INT}.get(
+            type(inner).__name__, _LINEAR)
+        self.minimum, self.maximum = sig.minimum, sig.maximum
+        tol = abs(conv.scale) * 1e-6  # cantools' tolerance of the range check
+        self.lo = None if sig.minimum is None else sig.minimum - tol
+        self.hi = None if sig.maximum is None else sig.maximum + tol
+        self.raw_choices = frozenset(sig.choices) if sig.choices else frozenset()
+        self.labels = {str(text): int(n) for n, text in sig.choices.items()} if sig.choices else {}
+
+    def to_raw(self, value: Any) -> int | float:
+        """The raw value of a physical number or a label (cantools' ``numeric_scaled_to_raw``)."""
+        if isinstance(value, str):
+            return self.labels[value]
+        if self.conv == _IDENTITY:
+            return value if self.float_bits else round(value)
+        if self.conv == _LINEAR_INT:
+            raw = value - self.offset
+            quotient, remainder = divmod(raw, self.scale)
+            return round(quotient if remainder == 0 else raw / self.scale)
+        raw = (value - self.offset) / self.scale
+        return raw if self.float_bits else round(raw)
+
+    def checked_raw(self, frame: str, value: Any) -> int | float:
+        """cantools' strict check of one value, and its raw value: a label must exist; a number's
+        raw value is computed first (NaN or ±inf of an integer signal cannot be), then it must be
+        within the DBC range unless its raw value is listed in the value table."""
+        if isinstance(value, str):
+            if value not in self.labels:
+                raise EncodeError(f'{frame}: Invalid value specified for signal "{self.name}": "{value}"')
+            return self.labels[value]
+        raw = self.to_raw(value)
+        if self.raw_choices and raw in self.raw_choices:
+            return raw
+        if self.lo is not None and value < self.lo:
+            raise EncodeError(f'{frame}: Expected signal "{self.name}" value greater than or equal to '
+                              f'{self.minimum} in message "{frame}", but got {value}.')
+        if self.hi is not None and value > self.hi:
+            raise EncodeError(f'{frame}: Expected signal "{self.name}" value smaller than or equal to '
+                              f'{self.maximum} in message "{frame}", but got {value}.')
+        return raw
+
+    def pack(self, raw: int | float) -> int:
+        """The raw value's bits, in place in the frame's integer."""
+        if self.float_bits == 32:
+            raw = int.from_bytes(_F32.pack(raw), "little")
+        elif self.float_bits == 64:
+            raw = int.from_bytes(_F64.pack(raw), "little")
+        elif self.sign_bit:
+            if not -self.sign_bit <= raw < self.sign_bit:
+                raise OverflowError(f'"{self.name}" does not fit in {self.length} signed bits: {raw}')
+        elif not 0 <= raw <= self.mask:
+            raise OverflowError(f'"{self.name}" does not fit in {self.length} unsigned bits: {raw}')
+        return (raw & self.mask) << self.start
+
+    def unpack(self, x: int) -> int | float:
+        """The physical value of this signal in the frame's integer ``x`` (enumerations as numbers)."""
+        raw = (x >> self.start) & self.mask
+        if self.float_bits == 32:
+            raw = _F32.unpack(raw.to_bytes(4, "little"))[0]
+        elif self.float_bits == 64:
+            raw = _F64.unpack(raw.to_bytes(8, "little"))[0]
+        elif raw & self.sign_bit:
+            raw -= self.sign_bit << 1
+        if self.conv == _IDENTITY:
+            return raw
+        return raw * self.scale + self.offset
+
+
+class _FrameCodec:
+    """One frame compiled: its plain signals, its multiplexer (if any), length and E2E data ID."""
+
+    __slots__ = ("by_name", "data_id", "enums", "length", "mux", "mux_name", "name", "plain")
+
+    def __init__(self, name: str) -> None:
+        frame = frame_info(name)
+        msg = frame.message
+        self.name, self.data_id, self.enums, self.length = name, frame.data_id, frame.enums, int(msg.length)
+        self.by_name = {s.name: _Sig(s) for s in msg.signals}
+        self.plain = tuple(self.by_name[s.name] for s in msg.signals if s.multiplexer_ids is None)
+        muxers = {s.multiplexer_signal for s in msg.signals if s.multiplexer_ids is not None}
+        if len(muxers) > 1:
+            raise ValueError(f"{name}: the compiled codec knows one multiplexer per frame")
+        self.mux_name = muxers.pop() if muxers else None
+        self.mux: dict[int, tuple[_Sig, ...]] = {}
+        for s in msg.signals:
+            for index in s.multiplexer_ids or ():
+                self.mux.setdefault(int(index), ())
+                self.mux[int(index)] += (self.by_name[s.name],)
+
+    def _mux_number(self, value: Any) -> int:
+        sel = self.by_name[self.mux_name]  # type: ignore[index]
+        if isinstance(value, str):
+            if value not in sel.labels:
+                raise EncodeError(f"{self.name}: unknown label {value!r} of {self.mux_name}")
+            return sel.labels[value]
+        return int(value)
+
+    def used(self, data: Mapping[str, Any]) -> tuple[_Sig, ...]:
+        """The signals that encode ``data`` (cantools' ``gather_signals``): the plain ones and those
+        of the multiplexer value given."""
+        for sig in self.plain:
+            if data.get(sig.name) is None:
+                raise EncodeError(f'{self.name}: The signal "{sig.name}" is required for encoding.')
+        if self.mux_name is None:
+            return self.plain
+        number = self._mux_number(data[self.mux_name])
+        chosen = self.mux.get(number)
+        if chosen is None:
+            raise EncodeError(f'{self.name}: A valid value for the multiplexer selector signal "{self.mux_name}" '
+                              f"is required: got {data[self.mux_name]}")
+        for sig in chosen:
+            if data.get(sig.name) is None:
+                raise EncodeError(f'{self.name}: The signal "{sig.name}" is required for encoding.')
+        return self.plain + chosen
+
+    def encode(self, data: Mapping[str, Any], strict: bool) -> bytes:
+        """The payload of ``data`` (every signal given; E2E fields as given)."""
+        sigs = self.used(data) if strict else self._all_given(data)
+        if strict:
+            if len(data) != len(sigs):
+                extra = set(data) - {s.name for s in sigs}
+                raise EncodeError(f"{self.name}: The following signals were specified but are not required "
+                                  f"to encode the message:{extra}")
+            raws = [sig.checked_raw(self.name, data[sig.name]) for sig in sigs]
+        else:
+            raws = [sig.to_raw(data[sig.name]) for sig in sigs]
+        x = 0
+        for sig, raw in zip(sigs, raws):
+            x |= sig.pack(raw)
+        return x.to_bytes(self.length, "little")
+
+    def _all_given(self, data: Mapping[str, Any]) -> tuple[_Sig, ...]:
+        """Non-strict: the signals to encode, a missing one an error (cantools raises KeyError)."""
+        plain = self.plain
+        if self.mux_name is not None:
+            number = self._mux_number(data[self.mux_name])
+            if number not in self.mux:
+                raise EncodeError(f"{self.name}: Expected multiplexer id in {sorted(self.mux)}, for multiplexer "
+                                  f'"{self.mux_name}" but got {number}')
+            plain = plain + self.mux[number]
+        for sig in plain:
+            if sig.name not in data:
+                raise KeyError(sig.name)
+        return plain
+
+    def decode(self, payload: bytes) -> dict[str, Value]:
+        if len(payload) < self.length:
+            raise DecodeError(f"Wrong data size: {len(payload)} instead of {self.length} bytes")
+        x = int.from_bytes(payload[:self.length], "little")
+        out = {sig.name: sig.unpack(x) for sig in self.plain}
+        if self.mux_name is not None:
+            chosen = self.mux.get(int(out[self.mux_name]))
+            if chosen is None:
+                raise DecodeError(f"{self.name}: no signals for {self.mux_name} = {out[self.mux_name]}")
+            for sig in chosen:
+                out[sig.name] = sig.unpack(x)
+        return out  # type: ignore[return-value]
+
+
+@functools.cache
+def _codec(name: str) -> _FrameCodec:
+    return _FrameCodec(name)
+
+
+def _saturated(codec: _FrameCodec, values: Mapping[str, object]) -> dict[str, object]:
     out = dict(values)
     for name, value in values.items():
         if isinstance(value, bool) or not isinstance(value, int | float):
             continue
-        sig: Signal = msg.get_signal_by_name(name)
+        sig = codec.by_name.get(name)
+        if sig is None:
+            continue  # the strict check names it
         if sig.minimum is not None and value < sig.minimum:
             out[name] = sig.minimum
         elif sig.maximum is not None and value > sig.maximum:
@@ -69,7 +272,7 @@ def _saturated(msg: Message, values: Mapping[str, object]) -> dict[str, object]:
 
 
 def _check_enums(name: str, enums: Mapping[str, frozenset[int]], data: Mapping[str, object]) -> None:
-    """A number given for an enumeration must be one its value table lists (labels cantools checks)."""
+    """A number given for an enumeration must be one its value table lists (labels are checked too)."""
     for sig, allowed in enums.items():
         value = data.get(sig)
         if isinstance(value, int | float) and not isinstance(value, bool) and value not in allowed:
@@ -98,23 +301,23 @@ def encode(
     :raises EncodeError: a signal is missing, unknown, NaN or out of range.
     """
     frame = frame_info(name)
-    msg = frame.message
+    codec = _codec(name)
     data: dict[str, object] = dict(values)
     if frame.data_id is not None:
-        for reserved in (CRC_SIGNAL, COUNTER_SIGNAL):
-            if reserved in data:
-                raise EncodeError(f"{name}: {reserved} is set by encode(), do not pass it")
+        if CRC_SIGNAL in data or COUNTER_SIGNAL in data:
+            reserved = CRC_SIGNAL if CRC_SIGNAL in data else COUNTER_SIGNAL
+            raise EncodeError(f"{name}: {reserved} is set by encode(), do not pass it")
         data[CRC_SIGNAL] = 0
         data[COUNTER_SIGNAL] = counter % e2e.COUNTER_MODULO
     if saturate:
-        data = _saturated(msg, data)
+        data = _saturated(codec, data)
     if strict:
         _check_enums(name, frame.enums, data)
     try:
-        payload = msg.encode(data, strict=strict)  # type: ignore[arg-type]
-    except CantoolsEncodeError as exc:
-        raise EncodeError(f"{name}: {exc}") from None
-    except (ValueError, OverflowError, TypeError, KeyError) as exc:
+        payload = codec.encode(data, strict)
+    except EncodeError:
+        raise
+    except (ValueError, OverflowError, TypeError, KeyError, AttributeError, struct.error) as exc:
         raise EncodeError(f"{name}: cannot encode {dict(values)!r}: {exc}") from exc
     if frame.data_id is not None:
         payload = e2e.protect(payload, frame.data_id, counter)
@@ -127,9 +330,11 @@ def can_message(name: str, payload: bytes) -> can.Message:
 
 
 def decode(name: str, payload: bytes) -> dict[str, Value]:
-    """Decode the payload of frame ``name`` without any check (enumerations as integers)."""
-    decoded = frame_info(name).message.decode(payload, decode_choices=False)
-    return dict(decoded)  # type: ignore[arg-type]
+    """Decode the payload of frame ``name`` without any check (enumerations as integers).
+
+    :raises DecodeError: fewer bytes than the frame has (extra bytes are ignored, as cantools does).
+    """
+    return _codec(name).decode(bytes(payload))
 
 
 class Encoder:

@@ -1,10 +1,10 @@
-"""End-to-end (E2E) protection of frames: AUTOSAR E2E profile 2, as implemented by cantools.
+"""End-to-end (E2E) protection of frames: AUTOSAR E2E profile 2, bit-identical to cantools'.
 
 Layout of a protected frame (classic CAN, 8 data bytes, Intel byte order):
 
-* byte 0 — CRC-8/AUTOSAR (polynomial 0x2F, initial value 0xFF, final XOR 0xFF) computed by
-  :func:`cantools.autosar.end_to_end.compute_profile2_crc` over bytes 1..7 followed by one data-ID
-  byte;
+* byte 0 — CRC-8/AUTOSAR (polynomial 0x2F, initial value 0xFF, final XOR 0xFF) over bytes 1..7
+  followed by one data-ID byte, table-driven here and equal to
+  :func:`cantools.autosar.end_to_end.compute_profile2_crc` (the reference in the tests);
 * byte 1, bits 0..3 — the sequence counter, incremented by one on every transmission of that frame
   and wrapping 15 → 0.
 
@@ -30,7 +30,6 @@ from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Final
 
-from cantools.autosar import end_to_end
 from cantools.database.can import Message
 
 __all__ = [
@@ -75,17 +74,37 @@ def counter_of(payload: bytes) -> int:
     return payload[_COUNTER_BYTE] & _COUNTER_MASK
 
 
+def _crc8_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+#: CRC-8/AUTOSAR (polynomial 0x2F, not reflected), one entry per byte value: the table-driven form
+#: of ``cantools.autosar.end_to_end.compute_profile2_crc`` (crccheck's ``Crc8Autosar``, bit by bit),
+#: held equal to it over every data ID and random payloads by tests/test_e2e.py.
+_CRC8_TABLE: Final = _crc8_table(0x2F)
+
+
 def compute_crc(payload: bytes, data_id: int) -> int:
-    """Return the profile 2 CRC of ``payload`` (bytes 1.. of it) for ``data_id``.
+    """Return the profile 2 CRC of ``payload`` (bytes 1.. of it) for ``data_id``: CRC-8/AUTOSAR
+    (initial value 0xFF, final XOR 0xFF) over bytes 1..n−1 followed by the data-ID byte.
 
     :raises ValueError: if the payload is shorter than two bytes or the data ID is not 8 bits.
     """
     if not 0 <= data_id <= 0xFF:
         raise ValueError(f"E2E data ID must be 0..255, got {data_id}")
-    crc = end_to_end.compute_profile2_crc(bytes(payload), data_id)
-    if crc is None:
+    if len(payload) < _MIN_LENGTH:
         raise ValueError(f"E2E profile 2 needs at least {_MIN_LENGTH} bytes, got {len(payload)}")
-    return crc
+    table = _CRC8_TABLE
+    crc = 0xFF
+    for byte in payload[1:]:
+        crc = table[crc ^ byte]
+    return table[crc ^ data_id] ^ 0xFF
 
 
 def protect(payload: bytes, data_id: int, counter: int) -> bytes:
@@ -109,7 +128,7 @@ def verify_crc(payload: bytes, data_id: int) -> bool:
     """Return whether byte 0 of ``payload`` is the profile 2 CRC of the rest for ``data_id``."""
     if len(payload) < _MIN_LENGTH:
         return False
-    return bool(end_to_end.check_profile2_crc(bytes(payload), data_id))
+    return compute_crc(payload, data_id) == payload[0]
 
 
 class E2EStatus(enum.Enum):

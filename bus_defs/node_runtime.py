@@ -23,13 +23,10 @@ import can
 
 from . import config as bus_config
 from . import dbc
+from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
-__all__ = ["MAX_WAIT_S", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "receive_filters", "run_process",
+__all__ = ["MAX_WAIT_S", "FrameIO", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "receive_filters", "run_process",
            "serve", "stop_event"]
-
-#: SocketCAN's flags inside a filter's id and mask (linux/can.h): 29-bit and remote frames.
-CAN_EFF_FLAG = 0x80000000
-CAN_RTR_FLAG = 0x40000000
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05
@@ -70,7 +67,7 @@ def receive_filters(node: str | None) -> list[dict]:
              if node is None or node in dbc.message(n).receivers]
     # "extended": False puts CAN_EFF_FLAG into the mask (python-can's pack_filters) and tells the
     # software filter of interfaces without a kernel (``virtual``) the same
-    return [{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False} for n in names]
+    return exact_filters(dbc.frame_id(n) for n in names)
 
 
 def run_process(prog: str, args: argparse.Namespace, build: Callable[[], Callable[[can.BusABC], Node]],
@@ -114,28 +111,36 @@ def report_counters(prog: str, node_obj: object) -> None:
               file=sys.stderr, flush=True)
 
 
-def serve(bus: can.BusABC, stop: threading.Event, *, handle: Callable[[can.Message], None],
-          poll: Callable[[], None], next_due: Callable[[], float],
+def serve(bus: can.BusABC | FrameIO, stop: threading.Event, *, handle: Callable[[can.Message], None],
+          poll: Callable[[float], None], next_due: Callable[[], float],
           clock: Callable[[], float] = time.monotonic) -> None:
     """Receive until the next timed event (``next_due()``, at most :data:`MAX_WAIT_S`), hand each
-    frame to ``handle``, then ``poll`` the timed work; until ``stop`` is set."""
+    frame to ``handle``, then ``poll(now)`` the timed work; until ``stop`` is set.
+
+    One clock read per frame or timeout (a system call in the guest): ``now`` is read after
+    ``handle`` and serves both ``poll`` and the next wait. Frames come through the fast path
+    (:class:`bus_defs.rawcan.FrameIO`; pass one to share it with the node's own waits)."""
+    io = bus if isinstance(bus, FrameIO) else FrameIO(bus)
+    now = clock()
     while not stop.is_set():
-        wait = next_due() - clock()
-        msg = bus.recv(timeout=min(max(wait, 0.0), MAX_WAIT_S))
+        msg = io.recv(min(max(next_due() - now, 0.0), MAX_WAIT_S))
         if msg is not None:
             handle(msg)
-        poll()
+        now = clock()
+        poll(now)
 
 
 class FrameSender:
-    """Encode (saturating to the DBC ranges, with E2E counter and CRC) and send frames by name.
+    """Encode (saturating to the DBC ranges, with E2E counter and CRC) and send frames by name,
+    through the fast path (:class:`bus_defs.rawcan.FrameIO`: one ``send`` per frame on SocketCAN).
 
     A value that cannot be encoded (e.g. NaN of a diverging run) skips the frame; a failed send is
     logged; neither stops the node.
     """
 
-    def __init__(self, bus: can.BusABC, who: str, logger: logging.Logger) -> None:
+    def __init__(self, bus: can.BusABC, who: str, logger: logging.Logger, io: FrameIO | None = None) -> None:
         self.bus = bus
+        self.io = io if io is not None else FrameIO(bus)
         self.who = who
         self.log = logger
         self.encoder = dbc.Encoder()
@@ -143,9 +148,9 @@ class FrameSender:
     def send(self, name: str, values: dict) -> bytes | None:
         """Send frame ``name``; its payload, or ``None`` when it could not be encoded or sent."""
         try:
-            msg = self.encoder.message(name, values, saturate=True)
-            self.bus.send(msg)
-            return bytes(msg.data)
+            payload = self.encoder.encode(name, values, saturate=True)
+            self.io.send(dbc.frame_id(name), payload)
+            return payload
         except dbc.EncodeError as exc:
             self.log.warning("%s: %s not sent: %s", self.who, name, exc)
         except can.CanError as exc:

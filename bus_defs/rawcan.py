@@ -8,8 +8,9 @@ vDSO) and python-can spends ~220 µs per frame on each side (``select`` before e
 ``send`` and a receive one ``recv`` (docs/bus.md, "The fast path").
 
 * On a SocketCAN bus (``bus.socket`` is an ``AF_CAN`` socket) frames are the kernel's
-  ``struct can_frame`` (16 bytes). A receive blocks in the kernel with ``SO_RCVTIMEO`` (set only
-  when the wanted timeout changes), so a wait costs one system call, not ``poll`` + ``recv``.
+  ``struct can_frame`` (16 bytes). A long wait blocks in the kernel with ``SO_RCVTIMEO`` (set only
+  when the wanted timeout changes): one system call, not ``select`` + ``recv``; a short (timed)
+  wait is ``select`` + a non-blocking ``recv`` (``SO_RCVTIMEO`` counts in jiffies).
   Receive timestamps are the kernel's (``SO_TIMESTAMPNS``, wall time, as python-can's) for a node
   that asks for them (``timestamps=True``: ``recvmsg``, ~35 µs more a frame in the guest); others
   get ``timestamp`` 0.0.
@@ -22,6 +23,7 @@ reads from a :class:`can.Message`.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 from collections.abc import Iterable
@@ -29,7 +31,7 @@ from typing import Final
 
 import can
 
-__all__ = ["CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame", "exact_filters",
+__all__ = ["COARSE_S", "CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame", "exact_filters",
            "pack_filters", "raw_socket"]
 
 #: linux/can.h: flags in the 32-bit ``can_id`` of ``struct can_frame`` and of a filter
@@ -45,6 +47,8 @@ _CANFD_MTU: Final = 72
 _SOL_CAN_RAW: Final = getattr(socket, "SOL_CAN_RAW", 101)
 _CAN_RAW_FILTER: Final = getattr(socket, "CAN_RAW_FILTER", 1)
 _TIMEVAL: Final = struct.Struct("@ll")
+#: waits at least this long block in one ``recv`` (coarse: jiffies); shorter ones use ``select``
+COARSE_S: Final = 0.05
 _TIMESPEC: Final = struct.Struct("@ll")
 _SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
 _ANC_SIZE: Final = socket.CMSG_SPACE(_TIMESPEC.size)
@@ -128,30 +132,38 @@ class FrameIO:
     def _set_timeout(self, timeout: float | None) -> None:
         assert self.sock is not None
         if timeout != self._timeout:
-            # a 0 timeval means "block forever" to the kernel: the shortest real wait is 1 µs
-            t = 0.0 if timeout is None else max(timeout, 1e-6)
+            t = 0.0 if timeout is None else timeout  # a zero timeval: block for ever
             sec = int(t)
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(sec, int((t - sec) * 1e6)))
             self._timeout = timeout
 
     def recv(self, timeout: float | None) -> RawFrame | can.Message | None:
         """The next frame the kernel filters let through, waiting up to ``timeout`` seconds (None:
-        for ever; a signal's handler runs within that wait); None when none came."""
+        for ever; ≤ 0: only a frame already queued); None when none came.
+
+        A wait of :data:`COARSE_S` or more is one blocking ``recv`` under ``SO_RCVTIMEO``, which the
+        kernel counts in jiffies (10 ms in the guest: it may end that much later; a signal's handler
+        runs within it). A shorter wait is precise: ``select`` with the timeout, then a
+        non-blocking ``recv``."""
         if self.sock is None:
             return self.bus.recv(timeout=timeout)
-        if timeout is not None and timeout <= 0:
-            timeout = 1e-6
-        self._set_timeout(timeout)
+        flags = 0
+        if timeout is None or timeout >= COARSE_S:
+            self._set_timeout(timeout)
+        else:
+            if timeout > 0 and not select.select((self.sock,), (), (), timeout)[0]:
+                return None
+            flags = socket.MSG_DONTWAIT
         stamp = 0.0
         try:
             if self.timestamps:
-                cf, anc, _, _ = self.sock.recvmsg(_CANFD_MTU, _ANC_SIZE)
+                cf, anc, _, _ = self.sock.recvmsg(_CANFD_MTU, _ANC_SIZE, flags)
                 for level, kind, value in anc:
                     if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
                         sec, nsec = _TIMESPEC.unpack_from(value)
                         stamp = sec + nsec * 1e-9
             else:
-                cf = self.sock.recv(_CANFD_MTU)
+                cf = self.sock.recv(_CANFD_MTU, flags)
         except (BlockingIOError, TimeoutError, InterruptedError):
             return None
         except OSError as exc:

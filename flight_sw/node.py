@@ -52,7 +52,9 @@ class FswNode:
         self.cfg = cfg
         self.clock = clock
         self.law = get_backend(self.cfg.backend)
-        self.out = rt.FrameSender(bus, "fsw", log)
+        # the fast path (docs/bus.md); kernel receive times: the sensor-to-command latency starts there
+        self.io = rt.FrameIO(bus, timestamps=True)
+        self.out = rt.FrameSender(bus, "fsw", log, self.io)
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
@@ -90,12 +92,12 @@ class FswNode:
     def run(self, stop: threading.Event) -> None:
         """Serve the bus until ``stop`` is set."""
         self.poll()
-        rt.serve(self.bus, stop, handle=self.handle, poll=self.poll, clock=self.clock,
+        rt.serve(self.io, stop, handle=self.handle, poll=self.poll, clock=self.clock,
                  next_due=lambda: min(self.heartbeat.due, self.rate_group.watchdog_due))
 
-    def poll(self) -> None:
-        """Time-driven work: the watchdog and the heartbeats."""
-        now = self.clock()
+    def poll(self, now: float | None = None) -> None:
+        """Time-driven work at ``now`` (default: the clock): the watchdog and the heartbeats."""
+        now = self.clock() if now is None else now
         action = self.rate_group.poll(now)
         if action is not None and action.hold is not None:
             self._send_act_cmd(action.hold)  # hold the last command
@@ -182,9 +184,11 @@ class FswNode:
         self._law_state, out = self.law.step(self._law_state, inputs, self.params.coeffs)
         if k == self.cfg.debug_delay_cycle:
             _busy_wait(self.cfg.debug_delay_ms / 1000.0)  # debug: an injected long cycle
-        t1 = self.clock()
+        # lockstep publishes no wall-clock figure: no clock read for them (a system call in the guest)
+        realtime = self.rate_group.realtime
+        t1 = self.clock() if realtime else t0
         stamp = self._first_sensor_stamp
-        latency_s = time.time() - stamp if stamp else None
+        latency_s = time.time() - stamp if stamp and realtime else None
         cmd = Command(k, float(out.delta_c[0]), int(bool(out.mag_limited[0])), int(bool(out.bucket_limited[0])))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
         tag = k % _TAG_MOD

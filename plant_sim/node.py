@@ -129,7 +129,8 @@ class PlantNode:
         self.delay_s = pm.vehicle.timing.computation_delay_s
         self.rt_deadline_s = 0.8 * self.T  # real time: wall-clock deadline of the command in a frame
         self.n_cycles = int(round(wind.duration_s / self.T))
-        self.out = rt.FrameSender(bus, "plant", log)
+        self.io = rt.FrameIO(bus)  # the fast path: one system call per frame (docs/bus.md)
+        self.out = rt.FrameSender(bus, "plant", log, self.io)
         self.rx = dbc.Receiver("PLANT")
         self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.state = _STATE["IDLE"]
@@ -151,15 +152,16 @@ class PlantNode:
         """Serve the bus until ``stop`` is set: run control while idle, a transient on START."""
         self._stop = stop
         self._heartbeat(self.clock())
-        rt.serve(self.bus, stop, handle=self.handle, poll=self._poll, next_due=lambda: self.heartbeat.due,
+        rt.serve(self.io, stop, handle=self.handle, poll=self._poll, next_due=lambda: self.heartbeat.due,
                  clock=self.clock)
 
-    def _poll(self) -> None:
+    def _poll(self, now: float) -> None:
         if self._pending_start is not None:
             mode, self._pending_start = self._pending_start, None
             self._run_transient(mode)
-        if self.heartbeat.is_due(self.clock()):
-            self._heartbeat(self.clock())
+            now = self.clock()
+        if self.heartbeat.is_due(now):
+            self._heartbeat(now)
 
     def handle(self, msg: can.Message, *, running: bool = False) -> None:
         """Check and act on one frame (``running``: a STOP/RESET aborts the transient)."""
@@ -221,22 +223,24 @@ class PlantNode:
 
     # ------------------------------------------------------------------ the transient
 
-    def _serve_until(self, deadline: float, want_echo: int | None = None) -> bool:
+    def _serve_until(self, deadline: float, want_echo: int | None = None, now: float | None = None) -> bool:
         """Handle frames until ``deadline``; with ``want_echo``, return True as soon as an ACT_CMD
-        echoing that cycle has arrived."""
+        echoing that cycle has arrived. ``now``: the clock, if just read (one read per frame: a
+        system call in the guest; the answer is not followed by one)."""
+        now = self.clock() if now is None else now
         while True:
-            if want_echo is not None and self._latest_cmd is not None and self._latest_cmd[0] == want_echo:
-                return True
-            now = self.clock()
             if now >= deadline:
                 return False
             if self._stop is not None and self._stop.is_set():
                 raise _Abort
             if self.heartbeat.is_due(now):  # only during a stall: runs are cycle-driven
                 self._heartbeat(now)
-            msg = self.bus.recv(timeout=min(deadline - now, rt.MAX_WAIT_S))
+            msg = self.io.recv(min(deadline - now, rt.MAX_WAIT_S))
             if msg is not None:
                 self.handle(msg, running=True)
+                if want_echo is not None and self._latest_cmd is not None and self._latest_cmd[0] == want_echo:
+                    return True
+            now = self.clock()
 
     def _run_transient(self, sim_mode: int) -> None:
         info = self.run_info
@@ -294,16 +298,31 @@ class PlantNode:
         self.out.send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
         echo = k % _CYCLE_MOD
         if due is not None:
-            if not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
+            if not self._answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
                 info.late_commands += 1
                 self.rx.faults.stale += 1
             return np.array([self._latest_cmd[1]]) if self._latest_cmd is not None else run.dc_prev
-        if not self._serve_until(self.clock() + self.lockstep_timeout_s, want_echo=echo):
+        if not self._answered(echo) and not self._await_command(echo):
             log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k, self.lockstep_timeout_s)
             self.rx.faults.stale += 1
             return None
         assert self._latest_cmd is not None
         return np.array([self._latest_cmd[1]])
+
+    def _await_command(self, echo: int) -> bool:
+        """Lockstep: wait for the ACT_CMD echoing ``echo`` up to the lockstep timeout. The clock is
+        first read only if the first wait brings no answer (the timeout then counts from there: at
+        most one wait, ~60 ms, later than from the call), so an answered cycle costs no clock read."""
+        msg = self.io.recv(rt.MAX_WAIT_S)
+        if msg is not None:
+            self.handle(msg, running=True)
+            if self._answered(echo):
+                return True
+        now = self.clock()
+        return self._serve_until(now + self.lockstep_timeout_s, echo, now)
+
+    def _answered(self, echo: int) -> bool:
+        return self._latest_cmd is not None and self._latest_cmd[0] == echo
 
     # ------------------------------------------------------------------ frames out
 

@@ -81,7 +81,7 @@ def test_serve_hands_frames_over_and_polls_until_stopped(pair) -> None:
     seen: list[int] = []
     polls = [0]
 
-    def poll() -> None:
+    def poll(now: float) -> None:
         polls[0] += 1
         if len(seen) == 2:
             stop.set()
