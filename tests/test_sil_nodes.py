@@ -162,6 +162,43 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, 
     assert fsw.mode == STANDBY  # back after SIM_RESULT
 
 
+def test_a_lean_tuner_hears_only_what_it_consumes_and_gets_the_same_run(buses) -> None:
+    """The tuner as ``acldt sil`` runs it (``watch_all=False``: kernel filters of what it consumes,
+    batches every 10 ms) gets the same result, to the last bit, as one that hears every frame; it
+    counts no TRUTH, SENSORS or ACT_CMD frame, and its filters are restored after the run."""
+    case, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm, "float64")
+    try:
+        results = {}
+        bus = buses()
+        tuner = TunerClient(bus, key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        for watch_all in (True, False):
+            tuner.watch_all = watch_all
+            tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+            before = bus.filters
+            results[watch_all] = tuner.run(mode="lockstep", table_crc=crc)
+            assert bus.filters == before
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    full, lean = results[True], results[False]
+    assert full.valid and lean.valid and lean.cycles == full.cycles == 500
+    assert float.hex(lean.max_alpha_deg) == float.hex(full.max_alpha_deg)
+    assert lean.saturation == full.saturation and lean.node_faults == full.node_faults
+    assert set(lean.frame_counts) <= run_filters_names("lockstep")
+    assert lean.frame_counts["FSW_TLM_5"] == 500 and "TRUTH_1" not in lean.frame_counts
+    assert full.frame_counts["TRUTH_1"] == 500
+
+
+def run_filters_names(mode: str) -> set[str]:
+    from acldt_opt.bench.tuner import run_filters
+
+    return {dbc.frame_name(f["can_id"]) for f in run_filters(mode)}
+
+
 def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
     _, pm, _ = _case(4, "final")
     stop = threading.Event()

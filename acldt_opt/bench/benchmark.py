@@ -71,7 +71,7 @@ def time_bench_runs(case_number: int, backend: str, runs: int, channel: str) -> 
     bus = bus_config.open_bus(cfg)
     try:
         with processes(commands):
-            client = TunerClient(bus)
+            client = TunerClient(bus, watch_all=False)  # as acldt sil runs it
             client.wait_nodes(timeout=60)
             crc = client.upload(table)
             for _ in range(runs):

@@ -59,6 +59,7 @@ class SilRun:
     connect: str | None = None  # stream it to a viewer at this URL
     key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
     state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
+    watch_bus: bool = False  # the tuner receives every frame during a run (always when recording)
 
 
 def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
@@ -154,7 +155,8 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [])
+                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [],
+                                     watch_all=run.watch_bus)
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)

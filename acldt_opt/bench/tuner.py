@@ -20,13 +20,14 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
+from bus_defs.rawcan import FrameIO, exact_filters
 from flight_sw.params import PARAMS, ParamTable
 from flight_sw.upload import commit_mac, default_key_path, load_key
 
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
 
-__all__ = ["SilError", "SilResult", "TunerClient", "merge_runs", "timing_of"]
+__all__ = ["BATCH_S", "RUN_FRAMES", "SilError", "SilResult", "TunerClient", "merge_runs", "run_filters", "timing_of"]
 
 _CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
 _MODES: Final = {"lockstep": dbc.enum_value("SIM_CTRL", "SIM_MODE", "LOCKSTEP"),
@@ -127,15 +128,40 @@ def _stats(values: list[float]) -> dict[str, float]:
             "max": float(a.max()), "min": float(a.min())}
 
 
+#: what the tuner consumes during a run (lean: docs/bus.md, "The fast path"): the result, the
+#: heartbeats (progress, fault counters, the FAULT mode), the saturation digest; real time adds the
+#: timing telemetry. Everything else stays in the kernel (CAN_RAW_FILTER).
+RUN_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW", "STATUS_PLANT", "SEC_STATUS",
+                     "FAULTS_FSW", "FAULTS_PLANT", "FSW_TLM_5")
+REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4")
+#: lean runs: the tuner sleeps this long, then takes every frame queued (one wake-up per batch)
+BATCH_S: Final = 0.01
+
+
+def run_filters(mode: str) -> list[dict]:
+    """The kernel receive filters of a lean tuner during a run in ``mode``."""
+    names = RUN_FRAMES + (REALTIME_FRAMES if mode == "realtime" else ())
+    return exact_filters(dbc.frame_id(n) for n in names)
+
+
 class TunerClient:
-    """The tuner on one bus: upload, run control, result collection. Counts every frame it sees."""
+    """The tuner on one bus: upload, run control, result collection. Counts every frame it sees.
+
+    :param watch_all: receive every frame during a run (E2E statistics and counts of the whole
+        bus; always with ``listeners``). Otherwise (lean) a run lets through the kernel only what
+        the tuner consumes (:func:`run_filters`) and takes it in batches every :data:`BATCH_S`:
+        on the guest's one CPU the tuner then costs the nodes almost nothing (docs/bus.md).
+    """
 
     def __init__(self, bus: can.BusABC, *, key: bytes | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 listeners: Sequence[can.Listener] = ()) -> None:
+                 listeners: Sequence[can.Listener] = (), watch_all: bool = True) -> None:
         self.bus = bus
         #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
         self.listeners = list(listeners)
+        self.watch_all = watch_all or bool(self.listeners)
+        self.io = FrameIO(bus)
+        self._batch_s = 0.0  # > 0 during a lean run
         bus_config.enlarge_receive_buffer(bus)
         self.key = key if key is not None else load_key(default_key_path())
         self.clock = clock
@@ -159,25 +185,41 @@ class TunerClient:
     # ------------------------------------------------------------------ receiving
 
     def _pump(self, deadline: float, until: Callable[[dbc.Received], bool] | None = None) -> dbc.Received | None:
-        """Receive and book-keep frames until ``deadline``; return the first one ``until`` accepts."""
+        """Receive and book-keep frames until ``deadline``; return the first one ``until`` accepts.
+
+        In a lean run, sleep a batch period, then take every frame queued (no wake-up per frame)."""
         while True:
             now = self.clock()
             if now >= deadline:
                 return None
-            msg = self.bus.recv(timeout=min(deadline - now, 0.1))
+            if self._batch_s:
+                time.sleep(min(self._batch_s, deadline - now))
+                while (msg := self.io.recv(0.0)) is not None:
+                    got = self._take(msg)
+                    if got is not None and until is not None and until(got):
+                        return got
+                continue
+            msg = self.bus.recv(timeout=min(deadline - now, 0.1)) if self.listeners else self.io.recv(
+                min(deadline - now, 0.1))
             if msg is None:
                 continue
-            for listener in self.listeners:
-                listener.on_message_received(msg)
-            got = self.rx.check(msg)
-            name = got.name or f"0x{got.frame_id:03X}"
-            self.counts[name] += 1
-            if got.status not in (dbc.FrameCheck.OK, dbc.FrameCheck.IGNORED):
-                self.errors.setdefault(name, Counter())[got.status.value] += 1
-            if got.accepted and got.values is not None:
-                self._book(got)
-                if until is not None and until(got):
-                    return got
+            got = self._take(msg)
+            if got is not None and until is not None and until(got):
+                return got
+
+    def _take(self, msg: Any) -> dbc.Received | None:
+        """Check, count and book-keep one received frame; the frame if its values may be used."""
+        for listener in self.listeners:
+            listener.on_message_received(msg)
+        got = self.rx.check(msg)
+        name = got.name or f"0x{got.frame_id:03X}"
+        self.counts[name] += 1
+        if got.status not in (dbc.FrameCheck.OK, dbc.FrameCheck.IGNORED):
+            self.errors.setdefault(name, Counter())[got.status.value] += 1
+        if got.accepted and got.values is not None:
+            self._book(got)
+            return got
+        return None
 
     def wait_for(self, name: str, timeout: float) -> dbc.Received | None:
         """Receive (and book-keep) until a frame ``name`` is accepted; None after ``timeout`` seconds."""
@@ -380,6 +422,19 @@ class TunerClient:
         self._tlm = {"exec": [], "latency": [], "jitter": []}
         self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
+        if self.watch_all:
+            return self._run(mode, table_crc, progress_timeout, total_timeout, progress)
+        before = self.bus.filters
+        self.bus.set_filters(run_filters(mode))  # in the kernel on SocketCAN
+        self._batch_s = BATCH_S
+        try:
+            return self._run(mode, table_crc, progress_timeout, total_timeout, progress)
+        finally:
+            self._batch_s = 0.0
+            self.bus.set_filters(before)
+
+    def _run(self, mode: str, table_crc: int, progress_timeout: float, total_timeout: float,
+             progress: Callable[[str], None] | None) -> SilResult:
         start = self.clock()
         self.sim_ctrl("START", mode=mode)
         end = start + total_timeout
@@ -388,8 +443,8 @@ class TunerClient:
         authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
         valid, reason, max_alpha, cycles = False, "", None, 0
         while True:
-            got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
-                                                                      "SIM_RESULT_AUTH", "STATUS_FSW"))
+            got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "STATUS_PLANT", "SIM_MAX_ALPHA",
+                                                                      "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
                 reason = ("no progress for %g s (plant or flight software silent)" % progress_timeout
@@ -397,10 +452,10 @@ class TunerClient:
                 break
             v = got.values
             assert v is not None
-            if got.name == "TRUTH_1":
+            if got.name in ("TRUTH_1", "STATUS_PLANT"):  # progress (a lean run hears the heartbeats only)
                 due = now + progress_timeout
                 k = int(v["CYCLE"])
-                if progress is not None and k % 100 == 0 and k:
+                if progress is not None and k % 100 == 0 and k and (got.name == "TRUTH_1" or not self.watch_all):
                     progress(f"cycle {k}")
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
                 reason = "flight software in FAULT"

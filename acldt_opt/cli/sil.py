@@ -53,7 +53,7 @@ def _run_here(args: argparse.Namespace) -> int:
                  repeat=args.repeat, fsw_debug=_fsw_debug(args),
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
-                 key_file=args.key_file, state_file=args.state_file)
+                 key_file=args.key_file, state_file=args.state_file, watch_bus=args.watch_bus)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -79,7 +79,9 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
           f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
     if in_process is not None:
         print(f"in-process (wire) Max alpha: {in_process:.10f} deg; bit-exact: {'yes' if out['bit_exact'] else 'NO'}")
-    print("frames seen: " + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
+    print("frames seen" + ("" if args.watch_bus or args.rrd or args.spawn or args.connect else " (the tuner's kernel filters pass only what it "
+                           "consumes; --watch-bus for every frame)") + ": "
+          + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
     errors = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in r.e2e_errors.items())
     print(f"E2E errors seen by the tuner: {errors or 'none'}")
     for node, faults in r.node_faults.items():
@@ -114,7 +116,8 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
         out += ["--state-file", str(Path(args.state_file).resolve())]
     out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
-                                  ("--no-compare", args.no_compare), ("--quiet", args.quiet)) if on]
+                                  ("--no-compare", args.no_compare), ("--quiet", args.quiet),
+                                  ("--watch-bus", args.watch_bus)) if on]
     return out
 
 
@@ -220,6 +223,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="debug: the FSW process makes cycle K of each run take --debug-delay-ms longer")
     s.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS", help="debug: the delay (default 15)")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    s.add_argument("--watch-bus", action="store_true",
+                   help="the tuner receives every frame during a run (counts and E2E statistics of the whole bus; "
+                   "costs the one-CPU guest ~17 wake-ups a cycle). Default: only what it consumes (docs/bus.md)")
     s.add_argument("--no-compare", action="store_true", help="lockstep: skip the in-process wire evaluation")
     s.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="plant: seconds to wait for a cycle's ACT_CMD before the run is invalid (default 5)")
