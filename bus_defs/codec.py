@@ -122,6 +122,10 @@ class _Sig:
             if value not in self.labels:
                 raise EncodeError(f'{frame}: Invalid value specified for signal "{self.name}": "{value}"')
             return self.labels[value]
+        if self.raw_choices and not isinstance(value, bool) and value not in self.raw_choices:
+            # stricter than cantools (which range-checks an unlisted number): an enumeration's
+            # number must be listed
+            raise EncodeError(f"{frame}: {self.name} = {value!r} is not in its value table {sorted(self.raw_choices)}")
         raw = self.to_raw(value)
         if self.raw_choices and raw in self.raw_choices:
             return raw
@@ -163,14 +167,18 @@ class _Sig:
 class _FrameCodec:
     """One frame compiled: its plain signals, its multiplexer (if any), length and E2E data ID."""
 
-    __slots__ = ("by_name", "data_id", "enums", "length", "mux", "mux_name", "name", "plain")
+    __slots__ = ("by_name", "ctr", "data_id", "length", "mux", "mux_name", "name", "plain", "user")
 
     def __init__(self, name: str) -> None:
         frame = frame_info(name)
         msg = frame.message
-        self.name, self.data_id, self.enums, self.length = name, frame.data_id, frame.enums, int(msg.length)
+        self.name, self.data_id, self.length = name, frame.data_id, int(msg.length)
         self.by_name = {s.name: _Sig(s) for s in msg.signals}
         self.plain = tuple(self.by_name[s.name] for s in msg.signals if s.multiplexer_ids is None)
+        # a protected frame's E2E fields are the codec's (CRC 0 then computed, counter given)
+        e2e_fields = (CRC_SIGNAL, COUNTER_SIGNAL) if self.data_id is not None else ()
+        self.user = tuple(s for s in self.plain if s.name not in e2e_fields)
+        self.ctr = self.by_name[COUNTER_SIGNAL] if self.data_id is not None else None
         muxers = {s.multiplexer_signal for s in msg.signals if s.multiplexer_ids is not None}
         if len(muxers) > 1:
             raise ValueError(f"{name}: the compiled codec knows one multiplexer per frame")
@@ -190,13 +198,13 @@ class _FrameCodec:
         return int(value)
 
     def used(self, data: Mapping[str, Any]) -> tuple[_Sig, ...]:
-        """The signals that encode ``data`` (cantools' ``gather_signals``): the plain ones and those
-        of the multiplexer value given."""
-        for sig in self.plain:
+        """The signals that encode ``data`` (cantools' ``gather_signals``, the E2E fields of a
+        protected frame left out): the plain ones and those of the multiplexer value given."""
+        for sig in self.user:
             if data.get(sig.name) is None:
                 raise EncodeError(f'{self.name}: The signal "{sig.name}" is required for encoding.')
         if self.mux_name is None:
-            return self.plain
+            return self.user
         number = self._mux_number(data[self.mux_name])
         chosen = self.mux.get(number)
         if chosen is None:
@@ -205,27 +213,39 @@ class _FrameCodec:
         for sig in chosen:
             if data.get(sig.name) is None:
                 raise EncodeError(f'{self.name}: The signal "{sig.name}" is required for encoding.')
-        return self.plain + chosen
+        return self.user + chosen
 
-    def encode(self, data: Mapping[str, Any], strict: bool) -> bytes:
-        """The payload of ``data`` (every signal given; E2E fields as given)."""
-        sigs = self.used(data) if strict else self._all_given(data)
+    def encode(self, data: Mapping[str, Any], counter: int, strict: bool, saturate: bool) -> bytes:
+        """The payload of ``data``, E2E applied (see :func:`encode`): one pass over the signals —
+        clamp (``saturate``), check (``strict``), convert, shift into place."""
+        if self.ctr is not None and (CRC_SIGNAL in data or COUNTER_SIGNAL in data):
+            reserved = CRC_SIGNAL if CRC_SIGNAL in data else COUNTER_SIGNAL
+            raise EncodeError(f"{self.name}: {reserved} is set by encode(), do not pass it")
         if strict:
+            sigs = self.used(data)
             if len(data) != len(sigs):
                 extra = set(data) - {s.name for s in sigs}
                 raise EncodeError(f"{self.name}: The following signals were specified but are not required "
                                   f"to encode the message:{extra}")
-            raws = [sig.checked_raw(self.name, data[sig.name]) for sig in sigs]
         else:
-            raws = [sig.to_raw(data[sig.name]) for sig in sigs]
-        x = 0
-        for sig, raw in zip(sigs, raws):
-            x |= sig.pack(raw)
-        return x.to_bytes(self.length, "little")
+            sigs = self._all_given(data)
+        x = 0 if self.ctr is None else (counter % e2e.COUNTER_MODULO) << self.ctr.start
+        for sig in sigs:
+            value = data[sig.name]
+            if saturate and type(value) in (float, int):  # never NaN, labels or bools
+                if sig.minimum is not None and value < sig.minimum:
+                    value = sig.minimum
+                elif sig.maximum is not None and value > sig.maximum:
+                    value = sig.maximum
+            x |= sig.pack(sig.checked_raw(self.name, value) if strict else sig.to_raw(value))
+        payload = x.to_bytes(self.length, "little")
+        if self.data_id is None:
+            return payload
+        return bytes((e2e.compute_crc(payload, self.data_id),)) + payload[1:]
 
     def _all_given(self, data: Mapping[str, Any]) -> tuple[_Sig, ...]:
         """Non-strict: the signals to encode, a missing one an error (cantools raises KeyError)."""
-        plain = self.plain
+        plain = self.user
         if self.mux_name is not None:
             number = self._mux_number(data[self.mux_name])
             if number not in self.mux:
@@ -253,30 +273,8 @@ class _FrameCodec:
 
 @functools.cache
 def _codec(name: str) -> _FrameCodec:
+    """The compiled codec of frame ``name`` (a ``KeyError`` naming the frames for another name)."""
     return _FrameCodec(name)
-
-
-def _saturated(codec: _FrameCodec, values: Mapping[str, object]) -> dict[str, object]:
-    out = dict(values)
-    for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            continue
-        sig = codec.by_name.get(name)
-        if sig is None:
-            continue  # the strict check names it
-        if sig.minimum is not None and value < sig.minimum:
-            out[name] = sig.minimum
-        elif sig.maximum is not None and value > sig.maximum:
-            out[name] = sig.maximum
-    return out
-
-
-def _check_enums(name: str, enums: Mapping[str, frozenset[int]], data: Mapping[str, object]) -> None:
-    """A number given for an enumeration must be one its value table lists (labels are checked too)."""
-    for sig, allowed in enums.items():
-        value = data.get(sig)
-        if isinstance(value, int | float) and not isinstance(value, bool) and value not in allowed:
-            raise EncodeError(f"{name}: {sig} = {value!r} is not in its value table {sorted(allowed)}")
 
 
 def encode(
@@ -300,28 +298,13 @@ def encode(
         legitimately leave its range, e.g. truth of a diverging run). NaN is never clamped.
     :raises EncodeError: a signal is missing, unknown, NaN or out of range.
     """
-    frame = frame_info(name)
     codec = _codec(name)
-    data: dict[str, object] = dict(values)
-    if frame.data_id is not None:
-        if CRC_SIGNAL in data or COUNTER_SIGNAL in data:
-            reserved = CRC_SIGNAL if CRC_SIGNAL in data else COUNTER_SIGNAL
-            raise EncodeError(f"{name}: {reserved} is set by encode(), do not pass it")
-        data[CRC_SIGNAL] = 0
-        data[COUNTER_SIGNAL] = counter % e2e.COUNTER_MODULO
-    if saturate:
-        data = _saturated(codec, data)
-    if strict:
-        _check_enums(name, frame.enums, data)
     try:
-        payload = codec.encode(data, strict)
+        return codec.encode(values, counter, strict, saturate)
     except EncodeError:
         raise
     except (ValueError, OverflowError, TypeError, KeyError, AttributeError, struct.error) as exc:
         raise EncodeError(f"{name}: cannot encode {dict(values)!r}: {exc}") from exc
-    if frame.data_id is not None:
-        payload = e2e.protect(payload, frame.data_id, counter)
-    return payload
 
 
 def can_message(name: str, payload: bytes) -> can.Message:

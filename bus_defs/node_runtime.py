@@ -144,12 +144,14 @@ class FrameSender:
         self.who = who
         self.log = logger
         self.encoder = dbc.Encoder()
+        self._ids: dict[str, int] = {}
 
     def send(self, name: str, values: dict) -> bytes | None:
         """Send frame ``name``; its payload, or ``None`` when it could not be encoded or sent."""
         try:
             payload = self.encoder.encode(name, values, saturate=True)
-            self.io.send(dbc.frame_id(name), payload)
+            self.io.send(self._ids[name] if name in self._ids else self._ids.setdefault(name, dbc.frame_id(name)),
+                         payload)
             return payload
         except dbc.EncodeError as exc:
             self.log.warning("%s: %s not sent: %s", self.who, name, exc)

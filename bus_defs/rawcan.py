@@ -146,7 +146,9 @@ class FrameIO:
         runs within it). A shorter wait is precise: ``select`` with the timeout, then a
         non-blocking ``recv``."""
         if self.sock is None:
-            return self.bus.recv(timeout=timeout)
+            # python-can's recv gives up at the first frame its software filters drop when the
+            # timeout is 0: a drain would stop there; 1 ms lets it look further
+            return self.bus.recv(timeout=None if timeout is None else max(timeout, 1e-3))
         flags = 0
         if timeout is None or timeout >= COARSE_S:
             self._set_timeout(timeout)

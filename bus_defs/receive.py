@@ -177,8 +177,10 @@ class Receiver:
         if frame.data_id is not None and not e2e.verify_crc(data, frame.data_id):
             self.faults.crc += 1
             return Received(FrameCheck.CRC_ERROR, fid, name, timestamp=stamp)
+        values = None
         if gate is not None:
-            verdict = gate(name, decode(name, data))
+            values = decode(name, data)
+            verdict = gate(name, values)
             if verdict is None:
                 return Received(FrameCheck.IGNORED, fid, name, timestamp=stamp)
             if not verdict:
@@ -193,7 +195,7 @@ class Receiver:
             if result.status in _E2E_FAULT:
                 self.faults.counter += 1
             self.faults.lost += lost
-        return Received(status, fid, name, decode(name, data), lost, stamp, data)
+        return Received(status, fid, name, values if values is not None else decode(name, data), lost, stamp, data)
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget one frame's (or every frame's) counter history (the fault counters are kept)."""

@@ -5,7 +5,7 @@ Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watch
 :func:`~flight_sw.backends.get_backend`; their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
-Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..5 (k) → [STATUS_FSW,
+Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..6 (k) → [STATUS_FSW,
 FAULTS_FSW when k mod 10 = 0] → ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
 the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
 """
@@ -41,6 +41,7 @@ _REASON = {name: dbc.enum_value("PARAM_ACK", "REASON", name) for name in REASONS
 _ACK_OF_SET = dbc.enum_value("PARAM_ACK", "ACK_OF", "SET")
 _ACK_OF_COMMIT = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
 _TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
+_WIDE_MAX = dbc.counter_modulus("FSW_TLM_4", "OVERRUNS") - 1  # 24 bits: saturates past 16.7 million
 
 
 class FswNode:
@@ -193,15 +194,15 @@ class FswNode:
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
         tag = k % _TAG_MOD
         self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
-                                    "CYCLE": k, "EXEC_TIME": rep.exec_us, "LATENCY": rep.latency_us})
+                                    "CYCLE": k, "EXEC_TIME": rep.exec_us})
         self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
                                     "THETA_LR": float(out.theta_lr[0])})
         self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
                                     "BEND_OUT": float(out.filter_out[0])})
-        self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, 65535),
-                                    "MAX_EXEC_TIME": rep.max_exec_us})
+        self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)})
         sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
         self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
+        self.out.send("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us})
         if rep.heartbeat:
             self._heartbeat(t1)
         self._send_act_cmd(cmd)

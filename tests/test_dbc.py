@@ -53,14 +53,14 @@ PHYSICAL_RANGES = [
     PhysicalRange("SENSORS_NOZ", "DELTA_M", -0.12, 0.12, "nozzle angle past the ±6° (0.105 rad) stop"),
     PhysicalRange("ACT_CMD", "DELTA_C", -0.12, 0.12, "command; bucket limiter keeps it within ±6°"),
     PhysicalRange("FSW_TLM_1", "EXEC_TIME", 0, 20_000, "up to two 10 ms periods"),
-    PhysicalRange("FSW_TLM_1", "LATENCY", 0, 20_000, "up to two 10 ms periods"),
+    PhysicalRange("FSW_TLM_6", "LATENCY", 0, 20_000, "up to two 10 ms periods"),
     PhysicalRange("FSW_TLM_2", "ATT_ERR", -1.0, 1.0, "θc − θm, both within ±0.5 rad"),
     PhysicalRange("FSW_TLM_2", "THETA_LR", -0.5, 0.5, "≈ K_LR·α_ss with α within ±0.35 rad"),
     PhysicalRange("FSW_TLM_3", "OMEGA_FB", -2.0, 2.0, "KFB × rate estimate, rate within ±2 rad/s"),
     PhysicalRange("FSW_TLM_3", "BEND_OUT", -2.0, 2.0, "K_F·(e − ω_FB) filtered, before the ±6° limiter"),
     PhysicalRange("FSW_TLM_4", "JITTER", -10_000, 10_000, "± one period"),
     PhysicalRange("FSW_TLM_4", "OVERRUNS", 0, 6_000, "every cycle of a minute slipping"),
-    PhysicalRange("FSW_TLM_4", "MAX_EXEC_TIME", 0, 20_000, "up to two periods"),
+    PhysicalRange("FSW_TLM_6", "MAX_EXEC_TIME", 0, 20_000, "up to two periods"),
     PhysicalRange("FSW_TLM_5", "SAT_TOTAL", 0, 65_535, "saturating counter: every value is reachable"),
     PhysicalRange("FSW_TLM_5", "SAT_MASK", 0, 2 ** 14 - 1, "one bit per SATURATION_SIGNALS entry"),
     PhysicalRange("FSW_TLM_5", "SAT_CYCLE", 0, 255, "saturating counter of the cycle's clamps"),
@@ -224,7 +224,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
 
 def test_cycle_sets_group_the_multi_frame_10ms_data() -> None:
     assert set(dbc.cycle_set_frames("SENSORS")) == {"SENSORS_IMU", "SENSORS_NOZ"}
-    assert dbc.cycle_set_frames("FSW_TLM") == tuple(f"FSW_TLM_{i}" for i in range(1, 6))
+    assert dbc.cycle_set_frames("FSW_TLM") == tuple(f"FSW_TLM_{i}" for i in range(1, 7))
     assert dbc.cycle_set_frames("TRUTH") == tuple(f"TRUTH_{i}" for i in range(1, 10))
     for name in dbc.cycle_set_frames("SENSORS"):
         assert "CYCLE" in [s.name for s in dbc.message(name).signals], "sensor frames carry the full cycle"

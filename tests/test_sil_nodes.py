@@ -390,7 +390,7 @@ def test_a_cycle_runs_on_a_complete_sensor_set_and_ends_with_act_cmd(buses) -> N
     out = _send_raw(up, [noz])
     names = [r.name for r in out]
     assert names[-1] == "ACT_CMD" and out[-1].values["CYCLE_ECHO"] == 0
-    assert names[:5] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5"]
+    assert names[:6] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5", "FSW_TLM_6"]
 
 
 @pytest.mark.parametrize("backend", ["fixed", "float64"])
@@ -418,15 +418,29 @@ def test_the_debug_delay_makes_its_cycle_an_overrun_in_real_time(buses) -> None:
     up = Upload(buses, clock=time.monotonic, debug_delay_cycle=1, debug_delay_ms=15.0)
     up.upload(table)
     up.ctrl("START", sim_mode=1)
-    tlm1, tlm4 = {}, {}
+    tlm1, tlm4, tlm6 = {}, {}, {}
     for k in range(3):
         for r in _send_raw(up, _sensors(up, k)):
             if r.name == "FSW_TLM_1":
                 tlm1[k] = r.values
             elif r.name == "FSW_TLM_4":
                 tlm4[k] = r.values
+            elif r.name == "FSW_TLM_6":
+                tlm6[k] = r.values
     assert tlm1[1]["EXEC_TIME"] >= 15_000 > tlm1[0]["EXEC_TIME"]
-    assert tlm4[1]["OVERRUNS"] >= 1 and tlm4[1]["MAX_EXEC_TIME"] >= 15_000
+    assert tlm4[1]["OVERRUNS"] >= 1 and tlm6[1]["MAX_EXEC_TIME"] >= 15_000
+    assert tlm6[1]["LATENCY"] >= tlm1[1]["EXEC_TIME"]
+
+
+def test_timing_fields_are_wide_enough_for_a_stalled_guest(buses) -> None:
+    """A worst case of seconds is published as measured, not clamped at ±32.767 / 65.535 ms (the
+    16-bit fields before): EXEC_TIME, LATENCY, MAX_EXEC_TIME to 16.7 s, JITTER to ±8.4 s."""
+    for frame, sig, value in (("FSW_TLM_1", "EXEC_TIME", 2_500_000), ("FSW_TLM_6", "LATENCY", 3_000_000),
+                              ("FSW_TLM_6", "MAX_EXEC_TIME", 16_000_000), ("FSW_TLM_4", "JITTER", -4_000_000),
+                              ("FSW_TLM_4", "JITTER", 8_000_000), ("FSW_TLM_4", "OVERRUNS", 100_000)):
+        values = {s.name: 0 for s in dbc.message(frame).signals if not s.name.startswith("E2E_")}
+        values[sig] = value
+        assert dbc.decode(frame, dbc.encode(frame, values, saturate=True))[sig] == value
 
 
 def test_bad_frames_are_counted_and_ignored(buses) -> None:

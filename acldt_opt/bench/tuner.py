@@ -133,7 +133,7 @@ def _stats(values: list[float]) -> dict[str, float]:
 #: timing telemetry. Everything else stays in the kernel (CAN_RAW_FILTER).
 RUN_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW", "STATUS_PLANT", "SEC_STATUS",
                      "FAULTS_FSW", "FAULTS_PLANT", "FSW_TLM_5")
-REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4")
+REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4", "FSW_TLM_6")
 #: lean runs: the tuner sleeps this long, then takes every frame queued (one wake-up per batch)
 BATCH_S: Final = 0.01
 
@@ -235,6 +235,7 @@ class TunerClient:
             self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
         elif got.name == "FSW_TLM_1":
             self._tlm["exec"].append(float(v["EXEC_TIME"]))
+        elif got.name == "FSW_TLM_6":
             self._tlm["latency"].append(float(v["LATENCY"]))
         elif got.name == "FSW_TLM_4":
             self._tlm["jitter"].append(float(v["JITTER"]))

@@ -100,8 +100,8 @@ def bus_blueprint() -> Any:
         _series("bending coordinates [ft]", [f"{b}/TRUTH_6/**", f"{b}/TRUTH_7/**", f"{b}/TRUTH_8/**",
                                              f"{b}/TRUTH_9/**", f"- {b}/**/E2E_*", f"- {b}/**/CYCLE_TAG"]),
     ]
-    timing = [_series("flight software timing [us]", [f"{b}/FSW_TLM_1/EXEC_TIME", f"{b}/FSW_TLM_1/LATENCY",
-                                                      f"{b}/FSW_TLM_4/JITTER", f"{b}/FSW_TLM_4/MAX_EXEC_TIME"]),
+    timing = [_series("flight software timing [us]", [f"{b}/FSW_TLM_1/EXEC_TIME", f"{b}/FSW_TLM_6/LATENCY",
+                                                      f"{b}/FSW_TLM_4/JITTER", f"{b}/FSW_TLM_6/MAX_EXEC_TIME"]),
               _series("overruns", [f"{b}/FSW_TLM_4/OVERRUNS", f"{b}/STATUS_PLANT/OVERRUNS"]),
               rrb.TextLogView(name="events", origin="/events")]
     return rrb.Blueprint(rrb.Tabs(rrb.Grid(*loops, name="loops"), rrb.Grid(*timing, name="timing and events"),
