@@ -18,6 +18,7 @@ from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.analysis.transient import TransientConfig, simulate
 from bus_defs import dbc, uml, vcan
 from bus_defs.vcan import run_on_vcan
+from realtime_guard import check_real_time_held
 from plant_sim.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -201,12 +202,10 @@ def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
     assert set(t) >= {"exec_time_us", "latency_us", "period_us", "abs_jitter_us", "overruns"}
     assert set(t["overruns"]) == {"fsw", "plant"}
     assert t["exec_time_us"]["max"] > 0
-    late = r["node_faults"]["PLANT"]["STALE"]
-    if late > 0.2 * max(r["cycles"], 1):
-        # A command later than the frame deadline is held for a whole cycle: with most commands late
-        # the loop has an extra 10 ms of delay and may diverge. That is the host being too loaded for
-        # real time (one guest CPU shared with other jobs), not a contract of the bench.
-        pytest.skip(f"host too loaded for real time: {late} of {r['cycles']} commands missed the deadline")
+    # A command later than the frame deadline is held for a whole cycle: with most commands late the
+    # loop has an extra 10 ms of delay and may diverge. That fails the test, unless the host was truly
+    # overloaded (tests/realtime_guard.py, docs/timing.md)
+    check_real_time_held(r)
     assert rc == 0 and r["valid"] and r["cycles"] == 500, r
     assert t["period_us"]["n"] >= 400
     assert 8_000 < t["period_us"]["mean"] < 12_000  # absolute due times: no drift (wide bounds: shared CI)

@@ -17,6 +17,7 @@ import pytest
 
 from bus_defs import dbc, uml, vcan
 from bus_defs.vcan import run_on_vcan
+from realtime_guard import check_real_time_held
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -42,19 +43,13 @@ def realtime_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict,
     return d, json.loads((d / "rt30.json").read_text()), json.loads((d / "delay.json").read_text())
 
 
-def _skip_if_host_too_loaded(r: dict) -> None:
-    late = r["node_faults"]["PLANT"]["STALE"]  # FAULTS_PLANT counts up to 255, then saturates
-    if late > min(0.2 * max(r["cycles"], 1), 254):  # as test_sil_vcan.py::test_realtime_run_completes_and_reports_its_timing
-        pytest.skip(f"host too loaded for real time: {late} of {r['cycles']} commands missed the deadline")
-
-
 def test_a_30_s_real_time_run_publishes_cycle_time_jitter_latency_and_overruns(realtime_runs) -> None:
     _, r, _ = realtime_runs
     t = r["timing"]
     print("30 s real time:", json.dumps(t))
     assert set(t) == {"exec_time_us", "latency_us", "period_us", "abs_jitter_us", "overruns"}
     assert t["exec_time_us"]["n"] > 0 and set(t["overruns"]) == {"fsw", "plant"}  # published and collected
-    _skip_if_host_too_loaded(r)
+    check_real_time_held(r)
     runs = r.get("runs", [r])  # (a single result when the first run already failed)
     assert r["valid"] and len(runs) == REPEAT and r["cycles"] == REPEAT * 500, runs
     assert all(run["valid"] and run["cycles"] == 500 for run in runs)
@@ -97,13 +92,14 @@ def test_an_injected_15_ms_cycle_is_an_overrun_and_the_plant_holds_the_last_comm
     k = DELAY_CYCLE
     cmd, applied, exec_us = _by_cycle(d / "delay.log")
     if k + 1 not in applied:
-        pytest.skip(f"the run ended at cycle {r['cycles']}, before the delayed cycle {k}: host too loaded")
+        check_real_time_held(r)  # fails, or skips on a truly overloaded host
+        pytest.fail(f"the run ended at cycle {r['cycles']}, before the delayed cycle {k}")
     # detected and counted whatever the host's load
     assert exec_us[k] >= 15_000, exec_us.get(k)  # the delayed step, published in FSW_TLM_1
     assert r["timing"]["exec_time_us"]["max"] >= 15_000
     assert r["timing"]["overruns"]["fsw"] >= 1  # EXEC_TIME > T: counted (FSW_TLM_4, STATUS_FSW)
     assert r["node_faults"]["PLANT"]["STALE"] >= 1  # the plant saw a command miss its deadline
-    _skip_if_host_too_loaded(r)  # (one late command is the test's own; a fifth of them is the host)
+    check_real_time_held(r)  # (one late command is the test's own; a fifth of them is the host)
     # ... and held the last one: over cycle k it applied δc(k − 1), TRUTH_5 of k + 1 says so
     assert applied[k + 1] == cmd[k - 1] != cmd[k]
     assert r["valid"] and r["cycles"] == 500
