@@ -9,14 +9,16 @@ It knows no physics and no control law. The transport is python-can's :class:`ca
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import gc
 import json
 import logging
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 import can
@@ -25,8 +27,8 @@ from . import config as bus_config
 from . import dbc
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
-__all__ = ["MAX_WAIT_S", "FrameIO", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "receive_filters", "run_process",
-           "serve", "stop_event"]
+__all__ = ["MAX_WAIT_S", "FrameIO", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "quiet_collector",
+           "receive_filters", "run_process", "serve", "stop_event"]
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05
@@ -90,12 +92,21 @@ def run_process(prog: str, args: argparse.Namespace, build: Callable[[], Callabl
         return 2
     stop = stop_event()
     node_obj = make_node(bus)
+    quiet_collector()
     try:
         node_obj.run(stop)
     finally:
         bus.shutdown()
     report_counters(prog, node_obj)
     return 0
+
+
+def quiet_collector() -> None:
+    """Move every object alive now (modules, the DBC, numba and numpy) out of the garbage
+    collector's reach (``gc.freeze``): a full collection then scans only what the loop allocates,
+    instead of pausing a cycle for tens of milliseconds over the whole heap (docs/timing.md)."""
+    gc.collect()
+    gc.freeze()
 
 
 def report_counters(prog: str, node_obj: object) -> None:
@@ -146,8 +157,19 @@ class FrameSender:
         self.encoder = dbc.Encoder()
         self._ids: dict[str, int] = {}
 
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """The frames sent inside go out together at the end (one ``sendmmsg``: see
+        :meth:`bus_defs.rawcan.FrameIO.batch`); a failed send is logged, as for one frame."""
+        try:
+            with self.io.batch():
+                yield
+        except can.CanError as exc:
+            self.log.warning("%s: send failed: %s", self.who, exc)
+
     def send(self, name: str, values: dict) -> bytes | None:
-        """Send frame ``name``; its payload, or ``None`` when it could not be encoded or sent."""
+        """Send frame ``name``; its payload, or ``None`` when it could not be encoded or sent
+        (inside :meth:`batch`: when it could not be encoded)."""
         try:
             payload = self.encoder.encode(name, values, saturate=True)
             self.io.send(self._ids[name] if name in self._ids else self._ids.setdefault(name, dbc.frame_id(name)),

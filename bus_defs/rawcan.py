@@ -8,7 +8,7 @@ vDSO) and python-can spends ~220 µs per frame on each side (``select`` before e
 ``send`` and a receive one ``recv`` (docs/bus.md, "The fast path").
 
 * On a SocketCAN bus (``bus.socket`` is an ``AF_CAN`` socket) frames are the kernel's
-  ``struct can_frame`` (16 bytes). A long wait blocks in the kernel with ``SO_RCVTIMEO`` (set only
+  ``struct can_frame`` (16 bytes); a cycle's frames go out in one ``sendmmsg`` (:meth:`FrameIO.batch`). A long wait blocks in the kernel with ``SO_RCVTIMEO`` (set only
   when the wanted timeout changes): one system call, not ``select`` + ``recv``; a short (timed)
   wait is ``select`` + a non-blocking ``recv`` (``SO_RCVTIMEO`` counts in jiffies).
   Receive timestamps are the kernel's (``SO_TIMESTAMPNS``, wall time, as python-can's) for a node
@@ -23,10 +23,12 @@ reads from a :class:`can.Message`.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import select
 import socket
 import struct
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from typing import Final
 
 import can
@@ -96,6 +98,52 @@ class RawFrame:
         self.is_fd = is_fd
 
 
+class _MultiSend:
+    """``sendmmsg(2)`` through ctypes (Python has no binding): up to :data:`MAX_BATCH` frames in one
+    system call, in order — what the kernel does for each is exactly a ``send``."""
+
+    MAX_BATCH = 32
+
+    def __init__(self, fd: int) -> None:
+        import ctypes
+
+        class IoVec(ctypes.Structure):
+            _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+        class MsgHdr(ctypes.Structure):
+            _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.POINTER(IoVec)),
+                        ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                        ("flags", ctypes.c_int)]
+
+        class MMsgHdr(ctypes.Structure):
+            _fields_ = [("hdr", MsgHdr), ("len", ctypes.c_uint)]
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        self._sendmmsg = libc.sendmmsg
+        self._sendmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(MMsgHdr), ctypes.c_uint, ctypes.c_int]
+        self._sendmmsg.restype = ctypes.c_int
+        self._ctypes = ctypes
+        self.fd = fd
+        n = self.MAX_BATCH
+        self.buf = ctypes.create_string_buffer(_CAN_MTU * n)
+        self.iov = (IoVec * n)()
+        self.msgs = (MMsgHdr * n)()
+        base = ctypes.addressof(self.buf)
+        for i in range(n):
+            self.iov[i].base, self.iov[i].len = base + _CAN_MTU * i, _CAN_MTU
+            self.msgs[i].hdr.iov = ctypes.pointer(self.iov[i])
+            self.msgs[i].hdr.iovlen = 1
+
+    def send(self, frames: bytes, count: int) -> int:
+        """Send ``count`` packed ``struct can_frame`` (``frames``, 16 bytes each); frames sent."""
+        self._ctypes.memmove(self.buf, frames, len(frames))
+        sent = self._sendmmsg(self.fd, self.msgs, count, 0)
+        if sent < 0:
+            err = self._ctypes.get_errno()
+            raise can.CanOperationError(f"Failed to transmit: {os.strerror(err)}", err)
+        return sent
+
+
 class FrameIO:
     """Send and receive 8-byte classic frames by identifier on one python-can bus (see module doc).
 
@@ -108,8 +156,48 @@ class FrameIO:
         sock = getattr(bus, "socket", None)
         self.sock: socket.socket | None = sock if isinstance(sock, socket.socket) and sock.family == socket.AF_CAN else None
         self._timeout: float | None = -1.0  # the SO_RCVTIMEO in force (-1: not set yet)
+        self._batch: list[bytes] | None = None  # frames held by batch()
+        self._multi: _MultiSend | None = None
         if self.sock is not None:
             self.sock.setblocking(True)
+            with contextlib.suppress(OSError, AttributeError):  # no sendmmsg: one send per frame
+                self._multi = _MultiSend(self.sock.fileno())
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Frames sent inside go out together when it ends, in order, in one ``sendmmsg`` system
+        call (SocketCAN; elsewhere one by one): one system call for a cycle's frames instead of one
+        each (~30 µs each in the guest). Frames of a failed body are still sent."""
+        if self._batch is not None:  # nested: the outer batch sends
+            yield
+            return
+        self._batch = []
+        try:
+            yield
+        finally:
+            frames, self._batch = self._batch, None
+            self._flush(frames)
+
+    def _flush(self, frames: list[bytes]) -> None:
+        multi = self._multi
+        while frames:
+            chunk = frames[:_MultiSend.MAX_BATCH]
+            if multi is None or len(chunk) == 1:
+                self._send_raw(chunk[0])
+                sent = 1
+            else:
+                sent = max(multi.send(b"".join(chunk), len(chunk)), 1)
+                if sent < len(chunk):  # the queue took only some: the next one waits its turn
+                    self._send_raw(chunk[sent])
+                    sent += 1
+            frames = frames[sent:]
+
+    def _send_raw(self, frame: bytes) -> None:
+        assert self.sock is not None
+        try:
+            self.sock.send(frame)
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
 
     @property
     def raw(self) -> bool:
@@ -124,10 +212,11 @@ class FrameIO:
         if self.sock is None:
             self.bus.send(can.Message(arbitration_id=frame_id, data=payload, is_extended_id=False))
             return
-        try:
-            self.sock.send(CAN_FRAME.pack(frame_id, len(payload), payload))
-        except OSError as exc:
-            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+        frame = CAN_FRAME.pack(frame_id, len(payload), payload)
+        if self._batch is not None:
+            self._batch.append(frame)
+        else:
+            self._send_raw(frame)
 
     def _set_timeout(self, timeout: float | None) -> None:
         assert self.sock is not None

@@ -192,20 +192,21 @@ class FswNode:
         latency_s = time.time() - stamp if stamp and realtime else None
         cmd = Command(k, float(out.delta_c[0]), int(bool(out.mag_limited[0])), int(bool(out.bucket_limited[0])))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
-        tag = k % _TAG_MOD
-        self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
-                                    "CYCLE": k, "EXEC_TIME": rep.exec_us})
-        self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
-                                    "THETA_LR": float(out.theta_lr[0])})
-        self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
-                                    "BEND_OUT": float(out.filter_out[0])})
-        self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)})
-        sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
-        self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
-        self.out.send("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us})
-        if rep.heartbeat:
-            self._heartbeat(t1)
-        self._send_act_cmd(cmd)
+        with self.out.batch():  # one system call for the cycle's frames
+            tag = k % _TAG_MOD
+            self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
+                                        "CYCLE": k, "EXEC_TIME": rep.exec_us})
+            self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
+                                        "THETA_LR": float(out.theta_lr[0])})
+            self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
+                                        "BEND_OUT": float(out.filter_out[0])})
+            self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)})
+            sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
+            self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
+            self.out.send("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us})
+            if rep.heartbeat:
+                self._heartbeat(t1)
+            self._send_act_cmd(cmd)
 
     def _send_act_cmd(self, cmd: Command) -> None:
         self.out.send("ACT_CMD", {"FSW_MODE": self.mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,

@@ -289,13 +289,14 @@ class PlantNode:
             info.lateness_s.append(late)
             if late > self.T:
                 info.overruns += 1
-        if k % 10 == 0:
-            self._heartbeat(self.clock())
         th_m, dv, d_m = run.sample()
-        for name, values in truth_frames(k, self.T, run.truth()):
-            self.out.send(name, values)
-        self.out.send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])})
-        self.out.send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
+        with self.out.batch():  # one system call for the cycle's frames
+            if k % 10 == 0:
+                self._heartbeat(self.clock())
+            for name, values in truth_frames(k, self.T, run.truth()):
+                self.out.send(name, values)
+            self.out.send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])})
+            self.out.send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
         echo = k % _CYCLE_MOD
         if due is not None:
             if not self._answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):

@@ -12,7 +12,8 @@ both halves share the same single CPU):
    ACT_CMD. The frame lists come from the DBC (sender, cycle time, cycle sets). Variants: bare
    ``AF_CAN`` sockets with kernel filters, each process waking only for what it consumes (``raw``,
    the floor); the same without filters (``raw-nofilter``: each reads and drops every frame); and
-   python-can ``Bus.send``/``Bus.recv`` with the same kernel filters (``python-can``).
+   python-can ``Bus.send``/``Bus.recv`` with the same kernel filters (``python-can``); and the floor
+   with each side's frames of a cycle in one ``sendmmsg`` (``raw-mmsg``), as the nodes send them.
 2. *The bench*: the plant and flight-software processes and the tuner, as ``acldt sil`` runs them;
    ``R`` lockstep 5 s transients (500 cycles, START → SIM_RESULT), each compared with the others
    and the in-process wire evaluator (:mod:`acldt_opt.bench.benchmark`).
@@ -42,7 +43,7 @@ from bus_defs import dbc, rawcan, secoc, vcan
 from .benchmark import time_bench_runs
 from .launcher import already_on_bus, on_bus
 
-VARIANTS = ("raw", "raw-nofilter", "python-can")
+VARIANTS = ("raw", "raw-nofilter", "python-can", "raw-mmsg")
 _HEARTBEAT_EVERY = 10  # cycles per 100 ms heartbeat (STATUS/FAULTS/SEC_STATUS)
 
 
@@ -82,7 +83,8 @@ class _Link:
         if variant == "python-can":
             self.bus = can.Bus(interface="socketcan", channel=channel, can_filters=rawcan.exact_filters(ids))
         else:
-            self.sock = rawcan.raw_socket(channel, ids if variant == "raw" else None)
+            self.sock = rawcan.raw_socket(channel, None if variant == "raw-nofilter" else ids)
+            self.multi = rawcan._MultiSend(self.sock.fileno()) if variant == "raw-mmsg" else None
         self.wanted = frozenset(ids)
 
     def frames(self, names: tuple[str, ...]) -> list[Any]:
@@ -95,6 +97,8 @@ class _Link:
         if self.variant == "python-can":
             for m in frames:
                 self.bus.send(m)
+        elif self.multi is not None:
+            assert self.multi.send(b"".join(frames), len(frames)) == len(frames)
         else:
             for f in frames:
                 self.sock.send(f)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
-from bus_defs.node_runtime import receive_filters
+from bus_defs.node_runtime import quiet_collector, receive_filters
 from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
@@ -157,6 +157,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
             with processes(commands):
                 client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [],
                                      watch_all=run.watch_bus)
+                quiet_collector()  # no full collection over the whole heap in the middle of a run
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
