@@ -6,7 +6,7 @@ Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watch
 ``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
-Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..5 (k) → [STATUS_FSW,
+Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..6 (k) → [STATUS_FSW,
 FAULTS_FSW when k mod 10 = 0] → ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
 the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
 """
@@ -42,6 +42,7 @@ _REASON = {name: dbc.enum_value("PARAM_ACK", "REASON", name) for name in REASONS
 _ACK_OF_SET = dbc.enum_value("PARAM_ACK", "ACK_OF", "SET")
 _ACK_OF_COMMIT = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
 _TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
+_WIDE_MAX = dbc.counter_modulus("FSW_TLM_4", "OVERRUNS") - 1  # 24 bits: saturates past 16.7 million
 
 
 class FswNode:
@@ -54,7 +55,9 @@ class FswNode:
         self.clock = clock
         # the backend's compiled step where it has one (bit for bit its numpy module), unless told otherwise
         self.law = get_backend(self.cfg.backend) if self.cfg.numpy_law else get_compiled_backend(self.cfg.backend)
-        self.out = rt.FrameSender(bus, "fsw", log)
+        # the fast path (docs/bus.md); kernel receive times: the sensor-to-command latency starts there
+        self.io = rt.FrameIO(bus, timestamps=True)
+        self.out = rt.FrameSender(bus, "fsw", log, self.io)
         self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
@@ -92,12 +95,12 @@ class FswNode:
     def run(self, stop: threading.Event) -> None:
         """Serve the bus until ``stop`` is set."""
         self.poll()
-        rt.serve(self.bus, stop, handle=self.handle, poll=self.poll, clock=self.clock,
+        rt.serve(self.io, stop, handle=self.handle, poll=self.poll, clock=self.clock,
                  next_due=lambda: min(self.heartbeat.due, self.rate_group.watchdog_due))
 
-    def poll(self) -> None:
-        """Time-driven work: the watchdog and the heartbeats."""
-        now = self.clock()
+    def poll(self, now: float | None = None) -> None:
+        """Time-driven work at ``now`` (default: the clock): the watchdog and the heartbeats."""
+        now = self.clock() if now is None else now
         action = self.rate_group.poll(now)
         if action is not None and action.hold is not None:
             self._send_act_cmd(action.hold)  # hold the last command
@@ -184,25 +187,28 @@ class FswNode:
         self._law_state, out = self.law.step(self._law_state, inputs, self.params.coeffs)
         if k == self.cfg.debug_delay_cycle:
             _busy_wait(self.cfg.debug_delay_ms / 1000.0)  # debug: an injected long cycle
-        t1 = self.clock()
+        # lockstep publishes no wall-clock figure: no clock read for them (a system call in the guest)
+        realtime = self.rate_group.realtime
+        t1 = self.clock() if realtime else t0
         stamp = self._first_sensor_stamp
-        latency_s = time.time() - stamp if stamp else None
+        latency_s = time.time() - stamp if stamp and realtime else None
         cmd = Command(k, float(out.delta_c[0]), int(bool(out.mag_limited[0])), int(bool(out.bucket_limited[0])))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
-        tag = k % _TAG_MOD
-        self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
-                                    "CYCLE": k, "EXEC_TIME": rep.exec_us, "LATENCY": rep.latency_us})
-        self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
-                                    "THETA_LR": float(out.theta_lr[0])})
-        self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
-                                    "BEND_OUT": float(out.filter_out[0])})
-        self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, 65535),
-                                    "MAX_EXEC_TIME": rep.max_exec_us})
-        sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
-        self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
-        if rep.heartbeat:
-            self._heartbeat(t1)
-        self._send_act_cmd(cmd)
+        with self.out.batch():  # one system call for the cycle's frames
+            tag = k % _TAG_MOD
+            self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
+                                        "CYCLE": k, "EXEC_TIME": rep.exec_us})
+            self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
+                                        "THETA_LR": float(out.theta_lr[0])})
+            self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
+                                        "BEND_OUT": float(out.filter_out[0])})
+            self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)})
+            sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
+            self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
+            self.out.send("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us})
+            if rep.heartbeat:
+                self._heartbeat(t1)
+            self._send_act_cmd(cmd)
 
     def _send_act_cmd(self, cmd: Command) -> None:
         self.out.send("ACT_CMD", {"FSW_MODE": self.mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,

@@ -171,6 +171,43 @@ def test_lockstep_over_virtual_equals_the_wire_evaluator_to_the_last_bit(buses, 
     assert fsw.mode == STANDBY  # back after SIM_RESULT
 
 
+def test_a_lean_tuner_hears_only_what_it_consumes_and_gets_the_same_run(buses) -> None:
+    """The tuner as ``acldt sil`` runs it (``watch_all=False``: kernel filters of what it consumes,
+    batches every 10 ms) gets the same result, to the last bit, as one that hears every frame; it
+    counts no TRUTH, SENSORS or ACT_CMD frame, and its filters are restored after the run."""
+    case, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm, "float64")
+    try:
+        results = {}
+        bus = buses()
+        tuner = TunerClient(bus, key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        for watch_all in (True, False):
+            tuner.watch_all = watch_all
+            tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+            before = bus.filters
+            results[watch_all] = tuner.run(mode="lockstep", table_crc=crc)
+            assert bus.filters == before
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    full, lean = results[True], results[False]
+    assert full.valid and lean.valid and lean.cycles == full.cycles == 500
+    assert float.hex(lean.max_alpha_deg) == float.hex(full.max_alpha_deg)
+    assert lean.saturation == full.saturation and lean.node_faults == full.node_faults
+    assert set(lean.frame_counts) <= run_filters_names("lockstep")
+    assert lean.frame_counts["FSW_TLM_5"] == 500 and "TRUTH_1" not in lean.frame_counts
+    assert full.frame_counts["TRUTH_1"] == 500
+
+
+def run_filters_names(mode: str) -> set[str]:
+    from acldt_opt.bench.tuner import run_filters
+
+    return {dbc.frame_name(f["can_id"]) for f in run_filters(mode)}
+
+
 def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
     _, pm, _ = _case(4, "final")
     stop = threading.Event()
@@ -362,7 +399,7 @@ def test_a_cycle_runs_on_a_complete_sensor_set_and_ends_with_act_cmd(buses) -> N
     out = _send_raw(up, [noz])
     names = [r.name for r in out]
     assert names[-1] == "ACT_CMD" and out[-1].values["CYCLE_ECHO"] == 0
-    assert names[:5] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5"]
+    assert names[:6] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5", "FSW_TLM_6"]
 
 
 @pytest.mark.parametrize("backend", ["fixed", "float64"])
@@ -390,15 +427,29 @@ def test_the_debug_delay_makes_its_cycle_an_overrun_in_real_time(buses) -> None:
     up = Upload(buses, clock=time.monotonic, debug_delay_cycle=1, debug_delay_ms=15.0)
     up.upload(table)
     up.ctrl("START", sim_mode=1)
-    tlm1, tlm4 = {}, {}
+    tlm1, tlm4, tlm6 = {}, {}, {}
     for k in range(3):
         for r in _send_raw(up, _sensors(up, k)):
             if r.name == "FSW_TLM_1":
                 tlm1[k] = r.values
             elif r.name == "FSW_TLM_4":
                 tlm4[k] = r.values
+            elif r.name == "FSW_TLM_6":
+                tlm6[k] = r.values
     assert tlm1[1]["EXEC_TIME"] >= 15_000 > tlm1[0]["EXEC_TIME"]
-    assert tlm4[1]["OVERRUNS"] >= 1 and tlm4[1]["MAX_EXEC_TIME"] >= 15_000
+    assert tlm4[1]["OVERRUNS"] >= 1 and tlm6[1]["MAX_EXEC_TIME"] >= 15_000
+    assert tlm6[1]["LATENCY"] >= tlm1[1]["EXEC_TIME"]
+
+
+def test_timing_fields_are_wide_enough_for_a_stalled_guest(buses) -> None:
+    """A worst case of seconds is published as measured, not clamped at ±32.767 / 65.535 ms (the
+    16-bit fields before): EXEC_TIME, LATENCY, MAX_EXEC_TIME to 16.7 s, JITTER to ±8.4 s."""
+    for frame, sig, value in (("FSW_TLM_1", "EXEC_TIME", 2_500_000), ("FSW_TLM_6", "LATENCY", 3_000_000),
+                              ("FSW_TLM_6", "MAX_EXEC_TIME", 16_000_000), ("FSW_TLM_4", "JITTER", -4_000_000),
+                              ("FSW_TLM_4", "JITTER", 8_000_000), ("FSW_TLM_4", "OVERRUNS", 100_000)):
+        values = {s.name: 0 for s in dbc.message(frame).signals if not s.name.startswith("E2E_")}
+        values[sig] = value
+        assert dbc.decode(frame, dbc.encode(frame, values, saturate=True))[sig] == value
 
 
 def test_bad_frames_are_counted_and_ignored(buses) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
-from bus_defs.node_runtime import receive_filters
+from bus_defs.node_runtime import quiet_collector, receive_filters
 from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
@@ -59,6 +59,7 @@ class SilRun:
     connect: str | None = None  # stream it to a viewer at this URL
     key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
     state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
+    watch_bus: bool = False  # the tuner receives every frame during a run (always when recording)
 
 
 def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
@@ -154,7 +155,9 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [])
+                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [],
+                                     watch_all=run.watch_bus)
+                quiet_collector()  # no full collection over the whole heap in the middle of a run
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
