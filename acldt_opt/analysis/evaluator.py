@@ -42,6 +42,14 @@ from .transient import TransientConfig, TransientResult, simulate
 TRANSIENT_MODELS = ("kernel", "numpy", "linear")
 
 
+def wire_alpha_history(alpha_rad: np.ndarray) -> np.ndarray:
+    """The α history as the bus carries it (TRUTH_2.ALPHA: clamped to its range, nearest LSB of
+    2⁻²⁰ rad): what the bus evaluator reads, so the wire evaluator's histories are the bus's too."""
+    from bus_defs.dbc import wire_value
+
+    return np.asarray(wire_value("TRUTH_2", "ALPHA", alpha_rad), dtype=float)
+
+
 class Evaluator(Protocol):
     """Margins and transients of parameter tables of one case on one vehicle."""
 
@@ -96,7 +104,8 @@ class InProcessEvaluator:
 
     def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
                    record: bool = False) -> TransientResult:
-        """The 5 s wind transient of every table (one batch); Max α per table."""
+        """The 5 s wind transient of every table (one batch); Max α per table. With ``cfg.wire`` the
+        recorded α history is rounded as TRUTH_2 carries it (:func:`wire_alpha_history`)."""
         cfg = cfg or self.cfg
         if self.transient_model == "linear":
             if record:
@@ -105,8 +114,12 @@ class InProcessEvaluator:
             diverged = ~np.isfinite(alpha)
             return TransientResult(max_alpha_deg=np.where(diverged, np.inf, alpha), diverged=diverged)
         if self.transient_model == "kernel" and cfg.backend in KERNEL_BACKENDS:
-            return simulate_compiled(self.pm, list(tables), cfg, record=record)
-        return simulate(self.pm, list(tables), cfg, record=record)
+            res = simulate_compiled(self.pm, list(tables), cfg, record=record)
+        else:
+            res = simulate(self.pm, list(tables), cfg, record=record)
+        if record and cfg.wire:
+            res.history["alpha"] = wire_alpha_history(res.history["alpha"])
+        return res
 
     def closed_loop_radius(self, table: ParamTable) -> float:
         """Largest root of the exact linear sampled closed loop (< 1: stable)."""

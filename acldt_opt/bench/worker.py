@@ -1,0 +1,316 @@
+"""A bench worker: one plant + flight-software pair on its own bus, serving transient evaluations.
+
+``python -m acldt_opt.bench.worker --dir DIR --case N --channel vcanK [--backend B] [--vehicle FILE]``
+re-executes itself where the bus is (host vcan, or its own User-Mode Linux guest: one CPU each),
+starts the two nodes and keeps them running, and serves requests that the host-side
+:class:`~acldt_opt.bench.bus_evaluator.BusEvaluator` puts into ``DIR`` (a folder both sides see; the
+guest's root is the host's ``/``). The transport is plain files, each written whole and renamed into
+place, polled every :data:`POLL_S`:
+
+* ``req-NNNNNN.json`` (host → worker): ``{"seq", "table": {name: float.hex}, "noise", "seed"}`` and,
+  test hook only, ``"kill": {"node": "fsw"|"plant", "at_cycle": K}`` (SIGKILL that node when the run
+  reaches cycle K: the kill-and-continue test, which cannot reach a pid inside the guest);
+* ``rep-NNNNNN.json`` (worker → host): ``{"seq", "ok", "max_alpha_rad": hex, "valid", "diverged",
+  "reason", "cycles", "alpha_rad": [hex per cycle], "attempts", "restarts", "run_s", "serve_s"}`` or
+  ``{"seq", "ok": false, "error": ...}`` after :data:`ATTEMPTS` failed attempts;
+* ``status.json`` (worker, every poll): ``{"beat", "state", "pid", "nodes": {name: pid}, "runs",
+  "restarts", "error"}``; the host judges the worker alive by ``beat`` changing;
+* ``stop`` (host): the worker stops its nodes and exits.
+
+One evaluation: upload the table (authenticated commit, echoed CRC checked:
+:meth:`~acldt_opt.bench.tuner.TunerClient.upload`), RESET (case, ``custom`` point, lockstep, noise,
+seed), the lockstep run, STOP; Max α is the plant's binary64 SIM_MAX_ALPHA (authenticated), the α
+history is TRUTH_2.ALPHA of every cycle (24-bit wire format, 2⁻²⁰ rad). A node that died (its process
+polled) or a run that did not complete is restarted and the evaluation tried again, up to
+:data:`ATTEMPTS` times. The tuner's socket hears only the frames it uses (kernel filters), so the one
+guest CPU is left to the plant and the flight software.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Final
+
+import can
+
+from bus_defs import config as bus_config
+from bus_defs import dbc
+from bus_defs.node_runtime import CAN_RTR_FLAG
+from flight_sw.config import FSW_BACKEND
+from flight_sw.params import ParamTable
+from flight_sw.upload import BenchKeyError, default_key_path, load_key
+from plant_sim.vehicle import load_vehicle
+
+from ..analysis.cases import case_plant, get_case
+from ..errors import BenchError
+from .launcher import already_on_bus, on_bus, processes
+from .sil import node_commands
+from .tuner import SilError, SilResult, TunerClient
+
+POLL_S: Final = 0.01  # request polling period
+BEAT_S: Final = 0.5  # status.json this often (a thread of its own)
+ATTEMPTS: Final = 3  # tries of one evaluation (restarting the nodes in between)
+IDLE_EXIT_S: Final = 3600.0  # exit when no request came for this long (an abandoned run folder)
+#: the frames the tuner needs: progress, the result, the α history, status, security counters, ACKs
+TUNER_FRAMES: Final = ("TRUTH_1", "TRUTH_2", "SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW",
+                       "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT", "SEC_STATUS", "PARAM_ACK")
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` to ``path`` whole: a temporary file beside it, then rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> Any | None:
+    """The JSON of ``path``, or None when it is not there (yet)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+
+
+class AlphaHistory(can.Listener):
+    """TRUTH_1 (cycle) and TRUTH_2 (α) of one run: α in rad per cycle, as the bus carries it; and
+    the test hook that SIGKILLs a node when the run reaches a cycle."""
+
+    def __init__(self) -> None:
+        self.rx = dbc.Receiver(None)
+        self._ids = {dbc.frame_id("TRUTH_1"): "TRUTH_1", dbc.frame_id("TRUTH_2"): "TRUTH_2"}
+        self.alpha: dict[int, float] = {}
+        self.cycle = -1
+        self.kill_at: tuple[int, int] | None = None  # (cycle, pid)
+
+    def clear(self) -> None:
+        self.alpha.clear()
+        self.cycle = -1
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id not in self._ids or msg.is_extended_id:
+            return
+        got = self.rx.check(msg)
+        if got.values is None or got.status is not dbc.FrameCheck.OK:
+            return
+        if got.name == "TRUTH_1":
+            self.cycle = int(got.values["CYCLE"])
+            if self.kill_at is not None and self.cycle >= self.kill_at[0]:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.kill_at[1], signal.SIGKILL)
+                self.kill_at = None
+        elif self.cycle >= 0 and int(got.values["CYCLE_TAG"]) == self.cycle % 16:
+            self.alpha[self.cycle] = float(got.values["ALPHA"])
+
+    def series(self, cycles: int) -> list[float] | None:
+        """α at cycles 0 … ``cycles``-1 (None when one is missing)."""
+        if any(k not in self.alpha for k in range(cycles)):
+            return None
+        return [self.alpha[k] for k in range(cycles)]
+
+
+class Bench:
+    """The two nodes on ``channel`` and the tuner driving them; restarts the nodes when asked."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.case = get_case(args.case)
+        vehicle = load_vehicle(args.vehicle) if args.vehicle else load_vehicle()
+        try:
+            self.key = load_key(default_key_path())
+        except BenchKeyError as exc:
+            raise BenchError(str(exc)) from None
+        bus = bus_config.BusConfig(interface="socketcan", channel=args.channel)
+        self.commands = node_commands(bus, vehicle, case_plant(self.case, vehicle), vehicle_path=args.vehicle,
+                                      backend=args.backend, stdout=None)
+        self.bus = bus_config.open_bus(bus)
+        self.bus.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False}
+                              for n in TUNER_FRAMES])
+        self.history = AlphaHistory()
+        self.client = TunerClient(self.bus, key=self.key, listeners=[self.history])
+        self._stack = contextlib.ExitStack()
+        self.procs: dict[str, Any] = {}
+        self.restarts = 0
+        self.phases: dict[str, float] = {}  # the last evaluation's upload, reset and run times
+
+    def start(self) -> None:
+        self.procs = self._stack.enter_context(processes(self.commands))
+        self.client.wait_nodes(timeout=self.args.start_timeout)
+
+    def stop(self) -> None:
+        self._stack.close()
+        self._stack = contextlib.ExitStack()
+        self.procs = {}
+
+    def restart(self, why: str) -> None:
+        log(f"restarting the nodes: {why}")
+        self.stop()
+        self.restarts += 1
+        self.start()
+
+    def dead(self) -> list[str]:
+        return [name for name, p in self.procs.items() if p.poll() is not None]
+
+    def close(self) -> None:
+        self.stop()
+        self.bus.shutdown()
+
+    def run_once(self, table: ParamTable, noise: bool, seed: int) -> tuple[SilResult, list[float] | None]:
+        t0 = time.perf_counter()
+        crc = self.client.upload(table)
+        t1 = time.perf_counter()
+        self.client.reset(case=self.case.number, point="custom", mode="lockstep", noise=noise, seed=seed)
+        self.history.clear()
+        t2 = time.perf_counter()
+        result = self.client.run(mode="lockstep", table_crc=crc, progress_timeout=self.args.progress_timeout)
+        self.client.sim_ctrl("STOP", mode="lockstep")
+        self.phases = {"upload_s": t1 - t0, "reset_s": t2 - t1, "run_s": time.perf_counter() - t2}
+        return result, self.history.series(result.cycles)
+
+
+def diverged_result(r: SilResult) -> bool:
+    """A run the plant ended because |α| left the envelope: invalid, STOPPED, before the last cycle."""
+    alpha = r.max_alpha_rad
+    return (not r.valid and r.reason.endswith("(STOPPED)") and r.cycles < 500
+            and (alpha is None or not math.isfinite(alpha) or alpha > 0.5))
+
+
+def evaluate(bench: Bench, req: dict) -> dict:
+    """One request, with up to :data:`ATTEMPTS` tries (the nodes restarted after a failed one)."""
+    table = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
+    kill = req.get("kill")
+    error = ""
+    restarts0 = bench.restarts
+    t0 = time.perf_counter()
+    for attempt in range(1, ATTEMPTS + 1):
+        dead = bench.dead()
+        if dead:
+            bench.restart(f"{' and '.join(dead)} not running")
+        if kill is not None and attempt == 1:
+            bench.history.kill_at = (int(kill["at_cycle"]), bench.procs[kill["node"]].pid)
+        try:
+            t_run = time.perf_counter()
+            r, alpha = bench.run_once(table, bool(req["noise"]), int(req["seed"]))
+            run_s = time.perf_counter() - t_run
+        except SilError as exc:
+            error = f"attempt {attempt}: {exc}"
+            log(error)
+            bench.restart(str(exc))
+            continue
+        finally:
+            bench.history.kill_at = None
+        diverged = diverged_result(r)
+        if (r.valid or diverged) and alpha is not None and not bench.dead():
+            return {"seq": req["seq"], "ok": True, "valid": r.valid, "diverged": diverged, "reason": r.reason,
+                    "max_alpha_rad": float.hex(float(r.max_alpha_rad)) if r.max_alpha_rad is not None else None,
+                    "cycles": r.cycles, "alpha_rad": [float.hex(a) for a in alpha], "attempts": attempt,
+                    "restarts": bench.restarts - restarts0, "run_s": run_s, "serve_s": time.perf_counter() - t0,
+                    "phases": {k: round(v, 4) for k, v in bench.phases.items()},
+                    "table_crc": f"0x{r.table_crc:08X}"}
+        error = (f"attempt {attempt}: run {r.reason}, {r.cycles} cycles"
+                 + ("" if alpha is not None else ", α history incomplete")
+                 + (f", {' and '.join(bench.dead())} died" if bench.dead() else ""))
+        log(error)
+        bench.restart(error)
+    return {"seq": req["seq"], "ok": False, "attempts": ATTEMPTS, "restarts": bench.restarts - restarts0,
+            "error": f"{ATTEMPTS} attempts failed; last: {error}"}
+
+
+def log(line: str) -> None:
+    print(f"bench worker: {line}", file=sys.stderr, flush=True)
+
+
+def serve(args: argparse.Namespace) -> int:
+    folder = Path(args.dir)
+    status: dict[str, Any] = {"beat": 0, "state": "starting", "pid": os.getpid(), "nodes": {}, "runs": 0,
+                              "restarts": 0, "error": None}
+
+    lock = threading.Lock()
+
+    def beat(**changes: Any) -> None:
+        with lock:
+            status.update(changes, beat=status["beat"] + 1)
+            write_json(folder / "status.json", status)
+
+    beat()
+    done = threading.Event()
+
+    def beating() -> None:  # the host takes a worker whose status stops changing for hung
+        while not done.wait(BEAT_S):
+            beat()
+
+    threading.Thread(target=beating, daemon=True).start()
+    try:
+        bench = Bench(args)
+    except (BenchError, OSError, ValueError) as exc:
+        done.set()
+        beat(state="failed", error=f"cannot open the bench: {exc}")
+        return 1
+    try:
+        bench.start()
+        beat(state="ready", nodes={n: p.pid for n, p in bench.procs.items()})
+        return _loop(folder, bench, beat, status)
+    except SilError as exc:
+        beat(state="failed", error=str(exc))
+        return 1
+    finally:
+        done.set()
+        bench.close()
+
+
+def _loop(folder: Path, bench: Bench, beat, status: dict) -> int:
+    seq, last_request = 1, time.monotonic()
+    while not (folder / "stop").exists():
+        req_path = folder / f"req-{seq:06d}.json"
+        req = read_json(req_path)
+        now = time.monotonic()
+        if req is None:
+            if now - last_request > IDLE_EXIT_S:
+                log(f"no request for {IDLE_EXIT_S:g} s: exiting")
+                return 0
+            time.sleep(POLL_S)
+            continue
+        beat(state="busy")
+        reply = evaluate(bench, req)
+        write_json(folder / f"rep-{seq:06d}.json", reply)
+        req_path.unlink(missing_ok=True)
+        beat(state="ready", runs=status["runs"] + 1, restarts=bench.restarts,
+             nodes={n: p.pid for n, p in bench.procs.items()})
+        seq += 1
+        last_request = time.monotonic()
+    return 0
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.worker", description=__doc__.split("\n")[0])
+    p.add_argument("--dir", required=True, help="the bench's request folder")
+    p.add_argument("--case", type=int, required=True)
+    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--backend", default=FSW_BACKEND)
+    p.add_argument("--vehicle", default=None)
+    p.add_argument("--start-timeout", type=float, default=60.0)
+    p.add_argument("--progress-timeout", type=float, default=10.0)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse(argv)
+    if not already_on_bus(args.channel):
+        return on_bus([sys.executable, "-m", "acldt_opt.bench.worker", *argv], args.channel, timeout=None)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the nodes on the way out
+    with contextlib.suppress(KeyboardInterrupt):
+        return serve(args)
+    return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
