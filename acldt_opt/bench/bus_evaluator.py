@@ -321,6 +321,9 @@ class BusEvaluator:
                      ("run_s", rep["run_s"]), ("serve_s", rep["serve_s"]), ("round_trip_s", round_trip)):
             self.stats[k] += n
         self.stats["bus_runs"] += 1
+        z = "diverged" if row["diverged"] else f"{float.fromhex(row['max_alpha_rad']) * RAD2DEG:.6f} deg"
+        self.say(f"bus: evaluation {self.stats['bus_runs']} on bench {w.index}: Max alpha {z}, "
+                 f"{rep['serve_s']:.1f} s (round trip {round_trip:.2f} s)")
         if rep["restarts"]:
             self.say(f"bus: bench {w.index} restarted its nodes {rep['restarts']} time(s) and ran the transient "
                      f"again ({rep['attempts']} attempts)")
@@ -368,7 +371,7 @@ class BusEvaluator:
                 "attempts": s["attempts"], "mean_run_s": s["run_s"] / n, "mean_serve_s": s["serve_s"] / n,
                 "mean_round_trip_s": s["round_trip_s"] / n,
                 "mean_transport_overhead_s": (s["round_trip_s"] - s["serve_s"]) / n,
-                **{f"mean_{k}": s[k] / n for k in ("upload_s", "reset_s", "run_s") if k in s},
+                **{f"mean_{k}": s[k] / n for k in ("upload_s", "reset_s", "lockstep_s") if k in s},
                 "run_dir": str(self.run_dir)}
 
     def close(self) -> None:

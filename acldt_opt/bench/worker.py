@@ -172,7 +172,7 @@ class Bench:
         t2 = time.perf_counter()
         result = self.client.run(mode="lockstep", table_crc=crc, progress_timeout=self.args.progress_timeout)
         self.client.sim_ctrl("STOP", mode="lockstep")
-        self.phases = {"upload_s": t1 - t0, "reset_s": t2 - t1, "run_s": time.perf_counter() - t2}
+        self.phases = {"upload_s": t1 - t0, "reset_s": t2 - t1, "lockstep_s": time.perf_counter() - t2}
         return result, self.history.series(result.cycles)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
 from ..optimize.methods import METHODS, make_problem, run_method
 from ..optimize.problem import evaluations_text
-from . import common
+from . import common, via_bus
 
 
 def _open_log(path: str | None):
@@ -41,30 +42,46 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     if args.trace and args.method != "acldt":
         raise UsageError(f"--trace: the per-loop trace is the ACLDT's; method {args.method!r} has none "
                          "(its iterations are in --json's 'history')")
+    via_bus.check_arguments(args)
     cfg = common.config_of(args)
-    options = _method_options(args)
+    if args.via_bus or args.wire:
+        cfg = dataclasses.replace(cfg, wire=True)
+    options = via_bus.method_options(args, _method_options(args))
     save = common.output_file(args.save_params, "--save-params") if args.save_params else None
     design, point = common.design_of(args, case)
     common.recording_target(args)  # check --rrd before the work
     logf = _open_log(args.log)
+
+    def progress(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    def log(line: str) -> None:
+        if logf is not None:
+            logf.write(line + "\n")
+            logf.flush()
+
+    bus = journal = None
     try:
         problem = make_problem(args.method, case, common.vehicle_of(args), cfg, condition=args.condition)
         x0 = None if point == "initial" else problem.x_of(design)
-
-        def progress(line: str) -> None:
-            if not args.quiet:
-                print(line, file=sys.stderr, flush=True)
-
-        def log(line: str) -> None:
-            if logf is not None:
-                logf.write(line + "\n")
-                logf.flush()
-
+        if args.via_bus:
+            header = via_bus.journal_header(args, cfg, options, design, problem.vehicle)
+            problem, bus, journal = via_bus.bus_problem(args, problem, header, progress)
         res = _run_recorded(args, problem, x0, progress, log, options)
+    except KeyboardInterrupt:
+        if journal is None:
+            raise
+        return via_bus.interrupted(journal)
     finally:
         if logf is not None:
             logf.close()
+        if bus is not None:
+            bus.close()
     out = res.to_json(problem)
+    out.update(wire=cfg.wire, margins_source="analytic", transients_source="bus" if bus else "in-process")
+    if bus is not None and journal is not None:
+        out.update(model=options.get("model"), bus=bus.summary(), journal=journal.summary())
     if save is not None:
         _write_params(save, out["final"]["params"], case)
     if args.json:
@@ -123,6 +140,11 @@ def _print_summary(out: dict, problem) -> None:
         f"wall {out['wall_s']:.1f} s; "
         f"stop: {out['stop_reason']}"
     )
+    if "bus" in out:
+        b, j = out["bus"], out["journal"]
+        print(f"  transients through the bus on {b['benches']} bench(es): {b['bus_runs']} run, {b['replayed']} "
+              f"replayed from the journal, {b['node_restarts']} node and {b['worker_restarts']} bench restarts; "
+              f"margins analytic (in-process); journal {j['path']}")
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -194,6 +216,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_vehicle(o)
     common.add_condition(o)
     common.add_backend(o)
+    via_bus.add_arguments(o, common.positive_int)
     o.set_defaults(func=cmd_optimize)
 
     r = sub.add_parser(

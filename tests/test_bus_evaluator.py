@@ -1,0 +1,270 @@
+"""The bus evaluator, its journal and ``acldt optimize --via-bus`` (docs/bus_evaluator.md).
+
+The first tests need no bus: the journal, the table key, the wire α history, the refusals, and the
+host side's fault handling against a stand-in worker (a small script that answers requests from the
+in-process wire evaluator, or dies, or hangs). The ``vcan`` tests run real benches: the bus
+reproduces the in-process wire evaluator bit for bit (Max α and α history, two benches side by side),
+and one short optimisation through the bus survives a SIGKILLed flight software, is interrupted
+(SIGINT) and resumed from its journal, ending at the in-process wire run's design and Max α.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acldt_opt.analysis.cases import get_case
+from acldt_opt.analysis.evaluator import InProcessEvaluator, wire_alpha_history
+from acldt_opt.analysis.transient import TransientConfig
+from acldt_opt.bench import bus_evaluator as be
+from acldt_opt.bench.bus_evaluator import BusEvaluator, BusOptions, table_key
+from acldt_opt.errors import BenchError, UsageError
+from acldt_opt.optimize.journal import Journal
+from bus_defs import uml, vcan
+
+ROOT = Path(__file__).resolve().parent.parent
+BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
+
+
+@pytest.fixture(scope="module")
+def inner():
+    return InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True))
+
+
+def _tables(inner, n=3):
+    p0 = get_case(1).point("initial").params
+    return [inner.table(dict(p0, k_f=p0["k_f"] * (1 + 0.01 * i))) for i in range(n)]
+
+
+# ---------------------------------------------------------------------------------- no bus needed
+
+def test_journal_round_trip_partial_last_line_and_header_check(tmp_path):
+    path = tmp_path / "j.jsonl"
+    j = Journal(path, {"case": 1, "method": "sqp"})
+    j.add("k1", {"max_alpha_rad": float.hex(0.1)})
+    j.add("k2", {"max_alpha_rad": float.hex(0.2)})
+    with path.open("a") as f:
+        f.write('{"key": "k3", "max_al')  # killed while writing
+    with pytest.raises(UsageError, match="exists"):
+        Journal(path, {"case": 1, "method": "sqp"})
+    with pytest.raises(UsageError, match="another run"):
+        Journal(path, {"case": 2, "method": "sqp"}, resume=True)
+    r = Journal(path, {"case": 1, "method": "sqp"}, resume=True)
+    assert set(r.entries) == {"k1", "k2"}
+    assert float.fromhex(r.get("k2")["max_alpha_rad"]) == 0.2 and r.get("k2") is not None
+    assert r.replayed == 1  # a replayed evaluation counts once
+    r.add("k3", {"max_alpha_rad": float.hex(0.3)})
+    lines = path.read_text().splitlines()
+    assert len(lines) == 4 and all(json.loads(line) for line in lines)
+
+
+def test_table_key_sees_one_ulp_and_the_noise(inner):
+    t = _tables(inner, 1)[0]
+    k = table_key(t, True, 1)
+    assert k == table_key(inner.table(get_case(1).point("initial").params), True, 1)
+    bumped = t.__class__(**{**t.__dict__, "k_f": np.nextafter(t.k_f, 10.0)})
+    assert table_key(bumped, True, 1) != k
+    assert table_key(t, False, 1) != k and table_key(t, True, 2) != k
+
+
+def test_the_wire_evaluator_records_alpha_as_truth_2_carries_it(inner):
+    res = inner.transients(_tables(inner, 1), record=True)
+    a = res.history["alpha"]
+    lsb = 2.0 ** -20
+    assert np.array_equal(a, np.rint(a / lsb) * lsb)
+    ideal = InProcessEvaluator(get_case(1)).transients(_tables(inner, 1), record=True).history["alpha"]
+    assert np.array_equal(wire_alpha_history(a), a) and not np.array_equal(ideal, np.rint(ideal / lsb) * lsb)
+
+
+def test_the_bus_evaluator_refuses_what_the_bus_cannot_fly(inner, tmp_path):
+    with pytest.raises(UsageError, match="wire=True"):
+        BusEvaluator(InProcessEvaluator(get_case(1)))
+    ev = BusEvaluator(inner, BusOptions(run_dir=tmp_path))
+    with pytest.raises(BenchError, match="quantises"):
+        ev.transients(_tables(inner, 1), TransientConfig(wire=True, quantise=False, noise=False))
+    with pytest.raises(BenchError, match="backend"):
+        ev.transients(_tables(inner, 1), TransientConfig(wire=True, backend="fixed"))
+    assert ev.margins(_tables(inner, 1)) == inner.margins(_tables(inner, 1))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--via-bus", "--model", "smooth"], "smooth model"),
+    (["--benches", "2"], "--via-bus only"),
+    (["--via-bus", "--condition", "high_aero"], "nominal"),
+    (["--via-bus", "--resume", "/nonexistent/j.jsonl"], "no journal"),
+    (["--via-bus", "--benches", "0"], "at least 1"),
+])
+def test_optimize_via_bus_usage_errors_exit_2(argv, message, capsys):
+    from acldt_opt.cli import main
+
+    try:
+        code = main(["optimize", "--case", "1", "--method", "sqp", *argv])
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    assert code == 2
+    assert message in capsys.readouterr().err
+
+
+STAND_IN = r'''
+import json, os, sys, time
+from pathlib import Path
+from acldt_opt.analysis.cases import get_case
+from acldt_opt.analysis.evaluator import InProcessEvaluator
+from acldt_opt.analysis.transient import TransientConfig
+from acldt_opt.bench.worker import write_json, read_json
+from flight_sw.params import ParamTable
+folder = Path(sys.argv[sys.argv.index("--dir") + 1])
+mode = os.environ["STAND_IN_MODE"]
+count = folder.parent / "starts"
+starts = int(count.read_text()) + 1 if count.exists() else 1
+count.write_text(str(starts))
+ev = InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True))
+write_json(folder / "status.json", {"beat": 1, "state": "ready"})
+seq, beat = 1, 1
+while not (folder / "stop").exists():
+    req = read_json(folder / f"req-{seq:06d}.json")
+    if req is None:
+        beat += 1
+        write_json(folder / "status.json", {"beat": beat, "state": "ready"})
+        time.sleep(0.01)
+        continue
+    if mode == "die" or (mode == "die-once" and starts == 1):
+        sys.exit(9)
+    if mode == "hang":
+        time.sleep(3600)
+    t = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
+    r = ev.transients([t], record=True)
+    write_json(folder / f"rep-{seq:06d}.json", {"seq": seq, "ok": mode != "fail", "error": "stand-in fails",
+        "valid": True, "diverged": False, "reason": "completed", "cycles": 500,
+        "max_alpha_rad": float.hex(float(r.max_alpha_deg[0]) / (180.0 / 3.141592653589793)),
+        "alpha_rad": [float.hex(float(a)) for a in r.history["alpha"][:, 0]], "attempts": 1, "restarts": 0,
+        "run_s": 0.0, "serve_s": 0.0, "table_crc": "0x0"})
+    seq += 1
+'''
+
+
+def _stand_in(tmp_path, monkeypatch, mode, **options):
+    script = tmp_path / "stand_in.py"
+    script.write_text(STAND_IN)
+    monkeypatch.setenv("STAND_IN_MODE", mode)
+    real = be._Worker.__init__
+
+    def init(self, index, folder, argv, env):
+        real(self, index, folder, [sys.executable, str(script), *argv[3:]], dict(env, PYTHONPATH=str(ROOT)))
+
+    monkeypatch.setattr(be._Worker, "__init__", init)
+    opts = BusOptions(run_dir=tmp_path / "run", boot_timeout=60, beat_timeout=2.0, eval_timeout=60, **options)
+    return BusEvaluator(InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True)), opts)
+
+
+def test_a_worker_that_dies_is_restarted_and_the_evaluation_completes(inner, tmp_path, monkeypatch):
+    with _stand_in(tmp_path, monkeypatch, "die-once", benches=2) as ev:
+        got = ev.transients(_tables(inner), record=True)
+        assert ev.summary()["worker_restarts"] >= 1
+    ref = inner.transients(_tables(inner), record=True)
+    assert np.array_equal(got.max_alpha_deg, ref.max_alpha_deg)
+    assert np.array_equal(got.history["alpha"], ref.history["alpha"])
+
+
+@pytest.mark.parametrize("mode, message", [("die", "exited with status 9"), ("hang", "unchanged for 2 s"),
+                                           ("fail", "failed on every attempt")])
+def test_a_broken_bench_raises_a_clear_bench_error_after_bounded_restarts(inner, tmp_path, monkeypatch, mode, message):
+    with _stand_in(tmp_path, monkeypatch, mode, restarts=1) as ev, pytest.raises(BenchError, match=message) as err:
+        ev.transients(_tables(inner, 1))
+    assert "worker.log" in str(err.value)
+    starts = int((tmp_path / "run" / "starts").read_text())
+    assert starts == (1 if mode == "fail" else 2)  # one restart, then the error
+
+
+def test_cached_and_journaled_evaluations_are_not_run_again(inner, tmp_path, monkeypatch):
+    j = Journal(tmp_path / "j.jsonl", {"case": 1})
+    with _stand_in(tmp_path, monkeypatch, "ok") as ev:
+        ev.journal = j
+        first = ev.transients(_tables(inner))
+        again = ev.transients(_tables(inner), record=True)
+        assert ev.summary()["bus_runs"] == 3
+    resumed = Journal(tmp_path / "j.jsonl", {"case": 1}, resume=True)
+    with _stand_in(tmp_path, monkeypatch, "die") as ev:  # would fail if it ran anything
+        ev.journal = resumed
+        replay = ev.transients(_tables(inner), record=True)
+        assert ev.summary()["bus_runs"] == 0 and ev.summary()["replayed"] == 3
+    assert np.array_equal(first.max_alpha_deg, replay.max_alpha_deg)
+    assert np.array_equal(again.history["alpha"], replay.history["alpha"])
+
+
+# ---------------------------------------------------------------------------------- on the bus
+
+@pytest.mark.vcan
+@pytest.mark.slow
+@pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
+def test_the_bus_reproduces_the_in_process_wire_evaluator_bit_for_bit(inner, tmp_path):
+    """Two benches side by side: Max α and the α history of every table equal the wire evaluator's."""
+    tables = _tables(inner, 3)
+    ref = inner.transients(tables, record=True)
+    with BusEvaluator(inner, BusOptions(benches=2, run_dir=tmp_path / "run")) as ev:
+        got = ev.transients(tables, record=True)
+        s = ev.summary()
+    assert [a.hex() for a in got.max_alpha_deg] == [a.hex() for a in ref.max_alpha_deg]
+    assert np.array_equal(got.history["alpha"], ref.history["alpha"])
+    assert s["bus_runs"] == 3 and s["node_restarts"] == 0 and s["margins_source"] == "analytic"
+
+
+def _optimize(*args):
+    return [sys.executable, "-m", "acldt_opt.cli", "optimize", "--case", "1", "--method", "sqp", "--max-major", "1",
+            "--json", *args]
+
+
+def _in_process_wire_run():
+    out = subprocess.run(_optimize("--wire", "--model", "default", "--quiet"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    return json.loads(out.stdout)
+
+
+@pytest.mark.vcan
+@pytest.mark.slow
+@pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
+def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
+    """A short SQP through the bus: the flight software SIGKILLed mid-run at the 3rd evaluation (the
+    bench restarts its nodes and runs it again), the optimisation interrupted with SIGINT once the
+    journal holds 6 evaluations, then resumed: nothing journaled is run again, and the result is the
+    in-process wire run's, bit for bit."""
+    journal = tmp_path / "run.jsonl"
+    env = dict(os.environ, ACLDT_BUS_TEST_KILL="fsw:3:200", PYTHONPATH=str(ROOT))
+    first = subprocess.Popen(_optimize("--via-bus", "--benches", "2", "--journal", str(journal)), cwd=ROOT, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and first.poll() is None:
+        if journal.exists() and len(journal.read_text().splitlines()) >= 7:  # header + 6 evaluations
+            first.send_signal(signal.SIGINT)
+            break
+        time.sleep(0.2)
+    out1, err1 = first.communicate(timeout=120)
+    assert first.returncode == 130, err1
+    assert f"--resume {journal}" in err1
+    assert "restarted its nodes" in err1  # the killed flight software was detected and the run redone
+    rows = [json.loads(line) for line in journal.read_text().splitlines()]
+    done = {r["key"] for r in rows[1:]}
+    assert len(done) == len(rows) - 1 >= 6
+    assert any(r["attempts"] > 1 for r in rows[1:])
+
+    second = subprocess.run(_optimize("--via-bus", "--benches", "2", "--resume", str(journal)), cwd=ROOT,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=900)
+    assert second.returncode == 0, second.stderr
+    resumed = json.loads(second.stdout)
+    rows2 = [json.loads(line) for line in journal.read_text().splitlines()]
+    keys2 = [r["key"] for r in rows2[1:]]
+    assert len(keys2) == len(set(keys2))  # no finished evaluation was redone
+    assert resumed["bus"]["replayed"] == len(done) and resumed["bus"]["bus_runs"] == len(keys2) - len(done)
+    ref = _in_process_wire_run()
+    assert resumed["final"]["params"] == ref["final"]["params"]
+    assert float.hex(resumed["final"]["max_alpha_deg"]) == float.hex(ref["final"]["max_alpha_deg"])
+    assert resumed["evaluations"] == ref["evaluations"]
+    assert resumed["margins_source"] == "analytic" and resumed["transients_source"] == "bus"
