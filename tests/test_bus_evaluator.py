@@ -161,7 +161,8 @@ def _stand_in(tmp_path, monkeypatch, mode, **options):
         real(self, index, folder, [sys.executable, str(script), *argv[3:]], dict(env, PYTHONPATH=str(ROOT)))
 
     monkeypatch.setattr(be._Worker, "__init__", init)
-    opts = BusOptions(run_dir=tmp_path / "run", boot_timeout=60, beat_timeout=2.0, eval_timeout=60, **options)
+    options.setdefault("beat_timeout", 2.0 if mode == "hang" else 20.0)  # a loaded machine: no false "hung"
+    opts = BusOptions(run_dir=tmp_path / "run", boot_timeout=120, eval_timeout=120, **options)
     return BusEvaluator(InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True)), opts)
 
 

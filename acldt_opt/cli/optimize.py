@@ -177,6 +177,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         )
         (out / "results.json").write_text(json.dumps(results, indent=1))
     md, png = build_report(results, out, vehicle=common.vehicle_of(args))
+    if args.bus:
+        from ..optimize.bus_report import append_bus_sections
+
+        append_bus_sections(md, args.bus, results)
     print(f"wrote {md} and {png}" + ("" if args.results else f" (runs in {out / 'results.json'})"))
     ok = all(r["final"]["all_constraints_met"] for r in results["runs"])
     return 0 if ok else 1
@@ -242,6 +246,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
     r.add_argument("--robustness", action="store_true", help="instead: each case's initial and final design under "
                    "nominal and the four off-nominal conditions (robustness.md, robustness.png; docs/robustness.md)")
+    r.add_argument("--bus", metavar="DIR", help="add a section per optimisation through the bus: DIR/caseN_METHOD_bus.json "
+                   "(acldt optimize --via-bus --json) beside DIR/caseN_METHOD_wire.json (the same in process, --wire)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     common.add_vehicle(r)
     r.set_defaults(func=cmd_report)
