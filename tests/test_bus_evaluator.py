@@ -269,3 +269,27 @@ def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     assert float.hex(resumed["final"]["max_alpha_deg"]) == float.hex(ref["final"]["max_alpha_deg"])
     assert resumed["evaluations"] == ref["evaluations"]
     assert resumed["margins_source"] == "analytic" and resumed["transients_source"] == "bus"
+
+
+def test_the_report_shows_the_bus_run_beside_the_in_process_one(tmp_path):
+    from acldt_opt.optimize.bus_report import append_bus_sections
+
+    def run(z, transients, **extra):
+        return {"case": 1, "method": "sqp", "backend": "float64", "wall_s": 12.5, "evaluations":
+                {"frequency": 80, "transient": transients}, "final": {"max_alpha_deg": z, "all_constraints_met": True,
+                                                                       "params": {"k_f": 2.0}}, **extra}
+
+    bus = run(0.338, 66, model="default", margins_source="analytic", transients_source="bus",
+              bus={"benches": 2, "bus_runs": 60, "replayed": 0, "node_restarts": 0, "worker_restarts": 0,
+                   "mean_serve_s": 6.0, "mean_upload_s": 0.2, "mean_lockstep_s": 5.7, "mean_transport_overhead_s": 0.03})
+    (tmp_path / "case1_sqp_bus.json").write_text(json.dumps(bus))
+    (tmp_path / "case1_sqp_wire.json").write_text(json.dumps(run(0.338, 66, model="default")))
+    md = tmp_path / "report.md"
+    md.write_text("# report\n")
+    assert append_bus_sections(md, tmp_path, {"runs": [run(0.3458, 55)]}) == 1
+    text = md.read_text()
+    assert "## Through the bus: case 1, sqp" in text and "equals the in-process wire run's" in text
+    assert "| via bus | bus, 2 bench(es) | 0.3380000000 |" in text
+    assert "| in process (the report's run) |" in text and "smooth model" in text
+    with pytest.raises(UsageError, match="no folder"):
+        append_bus_sections(md, tmp_path / "missing", {})
