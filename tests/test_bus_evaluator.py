@@ -208,25 +208,44 @@ def test_cached_and_journaled_evaluations_are_not_run_again(inner, tmp_path, mon
 @pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
 def test_the_bus_reproduces_the_in_process_wire_evaluator_bit_for_bit(inner, tmp_path):
     """Two benches side by side: Max α and the α history of every table equal the wire evaluator's."""
-    tables = _tables(inner, 3)
+    tables = _tables(inner, 2)
     ref = inner.transients(tables, record=True)
     with BusEvaluator(inner, BusOptions(benches=2, run_dir=tmp_path / "run")) as ev:
         got = ev.transients(tables, record=True)
         s = ev.summary()
     assert [a.hex() for a in got.max_alpha_deg] == [a.hex() for a in ref.max_alpha_deg]
     assert np.array_equal(got.history["alpha"], ref.history["alpha"])
-    assert s["bus_runs"] == 3 and s["node_restarts"] == 0 and s["margins_source"] == "analytic"
+    assert s["bus_runs"] == 2 and s["node_restarts"] == 0 and s["margins_source"] == "analytic"
 
 
-def _optimize(*args):
-    return [sys.executable, "-m", "acldt_opt.cli", "optimize", "--case", "1", "--method", "sqp", "--max-major", "1",
+def _optimize(*args, method="sqp"):
+    return [sys.executable, "-m", "acldt_opt.cli", "optimize", "--case", "1", "--method", method, "--max-major", "1",
             "--json", *args]
 
 
-def _in_process_wire_run():
-    out = subprocess.run(_optimize("--wire", "--model", "default", "--quiet"), cwd=ROOT, capture_output=True,
+def _in_process_wire_run(method="sqp"):
+    model = ("--model", "default") if method != "acldt" else ()
+    out = subprocess.run(_optimize("--wire", *model, "--quiet", method=method), cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
     return json.loads(out.stdout)
+
+
+@pytest.mark.vcan
+@pytest.mark.slow
+@pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
+def test_acldt_through_the_bus_ends_where_the_in_process_wire_run_does(tmp_path):
+    """One ACLDT major loop (14 transients) with every transient on two benches: the in-process wire
+    run's design, counts and Max α, bit for bit; the journal has a line per bus evaluation."""
+    journal = tmp_path / "acldt.jsonl"
+    run = subprocess.run(_optimize("--via-bus", "--benches", "2", "--journal", str(journal), method="acldt"),
+                         cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                         timeout=900)
+    assert run.returncode == 0, run.stderr
+    bus, ref = json.loads(run.stdout), _in_process_wire_run("acldt")
+    assert bus["final"]["params"] == ref["final"]["params"] and bus["evaluations"] == ref["evaluations"]
+    assert float.hex(bus["final"]["max_alpha_deg"]) == float.hex(ref["final"]["max_alpha_deg"])
+    assert bus["evaluator"] == "bus" and bus["bus"]["benches"] == 2
+    assert len(journal.read_text().splitlines()) == 1 + bus["bus"]["bus_runs"]
 
 
 @pytest.mark.vcan

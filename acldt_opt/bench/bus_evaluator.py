@@ -23,6 +23,7 @@ completes, and one found there is not run again (``--resume``).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import math
 import os
@@ -276,7 +277,7 @@ class BusEvaluator:
         hook = self.options.kill_node_at
         if hook is not None and self.stats["bus_runs"] + self.stats["replayed"] + 1 == hook[1]:
             req["kill"] = {"node": hook[0], "at_cycle": hook[2]}
-            self.options = BusOptions(**{**self.options.__dict__, "kill_node_at": None})
+            self.options = dataclasses.replace(self.options, kill_node_at=None)
         return req
 
     def _run(self, todo: dict[str, ParamTable], cfg: TransientConfig) -> None:

@@ -110,11 +110,12 @@ class AlphaHistory(can.Listener):
         elif self.cycle >= 0 and int(got.values["CYCLE_TAG"]) == self.cycle % 16:
             self.alpha[self.cycle] = float(got.values["ALPHA"])
 
-    def series(self, cycles: int) -> list[float] | None:
-        """α at cycles 0 … ``cycles``-1 (None when one is missing)."""
-        if any(k not in self.alpha for k in range(cycles)):
+    def series(self, cycles: int, fill: bool = False) -> list[float] | None:
+        """α at cycles 0 … ``cycles``-1; None when one is missing, unless ``fill`` (a diverged run,
+        whose NaN α the plant could not encode: NaN there)."""
+        if not fill and any(k not in self.alpha for k in range(cycles)):
             return None
-        return [self.alpha[k] for k in range(cycles)]
+        return [self.alpha.get(k, math.nan) for k in range(cycles)]
 
 
 class Bench:
@@ -173,7 +174,7 @@ class Bench:
         result = self.client.run(mode="lockstep", table_crc=crc, progress_timeout=self.args.progress_timeout)
         self.client.sim_ctrl("STOP", mode="lockstep")
         self.phases = {"upload_s": t1 - t0, "reset_s": t2 - t1, "lockstep_s": time.perf_counter() - t2}
-        return result, self.history.series(result.cycles)
+        return result, self.history.series(result.cycles, fill=diverged_result(result))
 
 
 def diverged_result(r: SilResult) -> bool:
