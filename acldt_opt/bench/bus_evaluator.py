@@ -49,6 +49,7 @@ from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.margins import Margins
 from ..analysis.transient import RAD2DEG, TransientConfig, TransientResult
 from ..errors import BenchError, UsageError
+from .launcher import die_with_parent
 from .worker import read_json, write_json
 
 Progress = Callable[[str], None]
@@ -100,7 +101,7 @@ class _Worker:
                 f.unlink()
         logf = (self.folder / "worker.log").open("ab")
         self.proc = subprocess.Popen(self.argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=self.env, start_new_session=True)
+                                     env=self.env, start_new_session=True, preexec_fn=die_with_parent)
         logf.close()
         self.seq = 0
         self._beat = (-1, time.monotonic())

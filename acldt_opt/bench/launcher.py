@@ -35,7 +35,7 @@ def on_bus(argv: Sequence[str], channel: str, timeout: float) -> int:
     return run_on_vcan(list(argv), channel=channel, env=env, timeout=timeout)
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child
+def die_with_parent() -> None:  # pragma: no cover - runs in the child
     """In a child: get SIGTERM when the driver dies, whatever kills it (no orphans)."""
     with contextlib.suppress(Exception):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -48,7 +48,7 @@ def processes(commands: list[tuple[str, list[str], Any]]) -> Iterator[dict[str, 
     try:
         for name, argv, stdout in commands:
             procs[name] = subprocess.Popen(argv, stdout=stdout, start_new_session=True,
-                                           preexec_fn=_die_with_parent)
+                                           preexec_fn=die_with_parent)
             if name == "candump":
                 _wait_for_socket(procs[name])
         yield procs

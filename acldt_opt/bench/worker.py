@@ -302,11 +302,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse(argv)
     if not already_on_bus(args.channel):
-        return on_bus([sys.executable, "-m", "acldt_opt.bench.worker", *argv], args.channel, timeout=None)
+        # SIGTERM (also sent when the host evaluator dies: PR_SET_PDEATHSIG) stops the guest like Ctrl-C
+        signal.signal(signal.SIGTERM, _interrupt)
+        try:
+            return on_bus([sys.executable, "-m", "acldt_opt.bench.worker", *argv], args.channel, timeout=None)
+        except KeyboardInterrupt:
+            return 130
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the nodes on the way out
     with contextlib.suppress(KeyboardInterrupt):
         return serve(args)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -90,12 +91,17 @@ def default_journal(case: int, method: str) -> Path:
     return base / "acldt" / "journals" / f"case{case}_{method}_{time.strftime('%Y%m%d-%H%M%S')}.jsonl"
 
 
+def _terminate(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def bus_problem(args: argparse.Namespace, problem, header: dict, progress):
     """(the problem on a bus evaluator, the evaluator, its journal) of ``--via-bus``."""
     from ..bench.bus_evaluator import BusEvaluator, BusOptions
     from ..optimize.journal import Journal
     from ..optimize.problem import Problem
 
+    signal.signal(signal.SIGTERM, _terminate)  # like Ctrl-C: the benches stopped, the journal kept
     path = Path(args.resume or args.journal or default_journal(args.case, args.method))
     journal = Journal(path, header, resume=args.resume is not None)
     progress(f"bus: journal {path}" + (f" ({len(journal.entries)} evaluations to replay)" if args.resume else ""))
