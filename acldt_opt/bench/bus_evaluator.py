@@ -193,6 +193,7 @@ class BusEvaluator:
                       "run_s": 0.0, "serve_s": 0.0, "round_trip_s": 0.0}
         self.workers = [self._worker(i, vehicle_path) for i in range(options.benches)]
         self._started = False
+        self.failed = False  # a BenchError was raised: the run folder (the logs) is kept
 
     # -- the evaluator interface ---------------------------------------------------------------
     def table(self, design: Mapping[str, float]) -> ParamTable:
@@ -283,6 +284,13 @@ class BusEvaluator:
 
     def _run(self, todo: dict[str, ParamTable], cfg: TransientConfig) -> None:
         """Every table of ``todo`` on the benches, each bench taking the next as soon as it is free."""
+        try:
+            self._run_all(todo, cfg)
+        except BenchError:
+            self.failed = True
+            raise
+
+    def _run_all(self, todo: dict[str, ParamTable], cfg: TransientConfig) -> None:
         self.start()
         queue = list(todo.items())
         busy = True
@@ -377,9 +385,10 @@ class BusEvaluator:
                 "run_dir": str(self.run_dir)}
 
     def close(self) -> None:
+        """Stop every bench; the temporary run folder is removed unless a bench failed (its logs)."""
         for w in self.workers:
             w.stop()
-        if self._tmp is not None:
+        if self._tmp is not None and not self.failed:
             shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self) -> BusEvaluator:

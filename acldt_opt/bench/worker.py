@@ -92,14 +92,16 @@ class AlphaHistory(can.Listener):
         self.kill_at: tuple[int, int] | None = None  # (cycle, pid)
 
     def clear(self) -> None:
+        """Before a run: no α yet, and no counter history (the nodes may have been restarted)."""
         self.alpha.clear()
         self.cycle = -1
+        self.rx.reset()
 
     def on_message_received(self, msg: can.Message) -> None:
         if msg.arbitration_id not in self._ids or msg.is_extended_id:
             return
         got = self.rx.check(msg)
-        if got.values is None or got.status is not dbc.FrameCheck.OK:
+        if got.values is None or not got.accepted:
             return
         if got.name == "TRUTH_1":
             self.cycle = int(got.values["CYCLE"])
@@ -155,6 +157,7 @@ class Bench:
         log(f"restarting the nodes: {why}")
         self.stop()
         self.restarts += 1
+        self.client.rx.reset()  # the new nodes' E2E counters start afresh
         self.start()
 
     def dead(self) -> list[str]:
