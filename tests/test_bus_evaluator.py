@@ -259,7 +259,8 @@ def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     journal = tmp_path / "run.jsonl"
     env = dict(os.environ, ACLDT_BUS_TEST_KILL="fsw:3:200", PYTHONPATH=str(ROOT))
     first = subprocess.Popen(_optimize("--via-bus", "--benches", "2", "--journal", str(journal)), cwd=ROOT, env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # even if started in the background
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and first.poll() is None:
         if journal.exists() and len(journal.read_text().splitlines()) >= 7:  # header + 6 evaluations

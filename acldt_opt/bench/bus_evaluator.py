@@ -324,7 +324,8 @@ class BusEvaluator:
         row = {k: rep[k] for k in ("max_alpha_rad", "valid", "diverged", "reason", "cycles", "alpha_rad",
                                    "table_crc")}
         row.update(bench=w.index, attempts=rep["attempts"], run_s=round(rep["run_s"], 4),
-                   serve_s=round(rep["serve_s"], 4), round_trip_s=round(round_trip, 4), phases=rep.get("phases", {}))
+                   serve_s=round(rep["serve_s"], 4), round_trip_s=round(round_trip, 4), phases=rep.get("phases", {}),
+                   errors=rep.get("errors", []))
         for k, v in rep.get("phases", {}).items():
             self.stats[k] = self.stats.get(k, 0.0) + v
         for k, n in (("attempts", rep["attempts"]), ("node_restarts", rep["restarts"]),
@@ -336,7 +337,7 @@ class BusEvaluator:
                  f"{rep['serve_s']:.1f} s (round trip {round_trip:.2f} s)")
         if rep["restarts"]:
             self.say(f"bus: bench {w.index} restarted its nodes {rep['restarts']} time(s) and ran the transient "
-                     f"again ({rep['attempts']} attempts)")
+                     f"again ({rep['attempts']} attempts: {'; '.join(rep.get('errors', []))})")
         self._cache[key] = row
         if self.journal is not None:
             self.journal.add(key, row)

@@ -192,6 +192,7 @@ def evaluate(bench: Bench, req: dict) -> dict:
     table = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
     kill = req.get("kill")
     error = ""
+    errors: list[str] = []  # why each failed attempt failed (in the reply, the journal and the log)
     restarts0 = bench.restarts
     t0 = time.perf_counter()
     for attempt in range(1, ATTEMPTS + 1):
@@ -206,6 +207,7 @@ def evaluate(bench: Bench, req: dict) -> dict:
             run_s = time.perf_counter() - t_run
         except SilError as exc:
             error = f"attempt {attempt}: {exc}"
+            errors.append(error)
             log(error)
             bench.restart(str(exc))
             continue
@@ -217,15 +219,16 @@ def evaluate(bench: Bench, req: dict) -> dict:
                     "max_alpha_rad": float.hex(float(r.max_alpha_rad)) if r.max_alpha_rad is not None else None,
                     "cycles": r.cycles, "alpha_rad": [float.hex(a) for a in alpha], "attempts": attempt,
                     "restarts": bench.restarts - restarts0, "run_s": run_s, "serve_s": time.perf_counter() - t0,
-                    "phases": {k: round(v, 4) for k, v in bench.phases.items()},
+                    "phases": {k: round(v, 4) for k, v in bench.phases.items()}, "errors": errors,
                     "table_crc": f"0x{r.table_crc:08X}"}
         error = (f"attempt {attempt}: run {r.reason}, {r.cycles} cycles"
                  + ("" if alpha is not None else ", α history incomplete")
                  + (f", {' and '.join(bench.dead())} died" if bench.dead() else ""))
+        errors.append(error)
         log(error)
         bench.restart(error)
     return {"seq": req["seq"], "ok": False, "attempts": ATTEMPTS, "restarts": bench.restarts - restarts0,
-            "error": f"{ATTEMPTS} attempts failed; last: {error}"}
+            "error": f"{ATTEMPTS} attempts failed: " + "; ".join(errors)}
 
 
 def log(line: str) -> None:
