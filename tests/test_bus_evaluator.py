@@ -2,10 +2,11 @@
 
 The first tests need no bus: the journal, the table key, the wire α history, the refusals, and the
 host side's fault handling against a stand-in worker (a small script that answers requests from the
-in-process wire evaluator, or dies, or hangs). The ``vcan`` tests run real benches: the bus
-reproduces the in-process wire evaluator bit for bit (Max α and α history, two benches side by side),
-and one short optimisation through the bus survives a SIGKILLed flight software, is interrupted
-(SIGINT) and resumed from its journal, ending at the in-process wire run's design and Max α.
+in-process wire evaluator, or dies, or hangs). The ``vcan`` tests run real benches: one ACLDT major
+loop through the bus, and one short SQP through the bus that survives a SIGKILLed flight software, is
+interrupted (SIGINT) and resumed from its journal; both end at the in-process wire run's design and
+Max α, and every journaled transient (two benches side by side) is the wire evaluator's bit for bit:
+Max α, the α history and the table's CRC.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ import pytest
 
 from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator, wire_alpha_history
-from acldt_opt.analysis.transient import TransientConfig
+from acldt_opt.analysis.transient import RAD2DEG, TransientConfig
 from acldt_opt.bench import bus_evaluator as be
 from acldt_opt.bench.bus_evaluator import BusEvaluator, BusOptions, table_key
 from acldt_opt.errors import BenchError, UsageError
 from acldt_opt.optimize.journal import Journal
-from bus_defs import uml, vcan
+from bus_defs import dbc, uml, vcan
+from flight_sw.params import PARAMS, ParamTable
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -118,7 +120,7 @@ import json, os, sys, time
 from pathlib import Path
 from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
-from acldt_opt.analysis.transient import TransientConfig
+from acldt_opt.analysis.transient import RAD2DEG, TransientConfig
 from acldt_opt.bench.worker import write_json, read_json
 from flight_sw.params import ParamTable
 folder = Path(sys.argv[sys.argv.index("--dir") + 1])
@@ -203,21 +205,6 @@ def test_cached_and_journaled_evaluations_are_not_run_again(inner, tmp_path, mon
 
 # ---------------------------------------------------------------------------------- on the bus
 
-@pytest.mark.vcan
-@pytest.mark.slow
-@pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
-def test_the_bus_reproduces_the_in_process_wire_evaluator_bit_for_bit(inner, tmp_path):
-    """Two benches side by side: Max α and the α history of every table equal the wire evaluator's."""
-    tables = _tables(inner, 2)
-    ref = inner.transients(tables, record=True)
-    with BusEvaluator(inner, BusOptions(benches=2, run_dir=tmp_path / "run")) as ev:
-        got = ev.transients(tables, record=True)
-        s = ev.summary()
-    assert [a.hex() for a in got.max_alpha_deg] == [a.hex() for a in ref.max_alpha_deg]
-    assert np.array_equal(got.history["alpha"], ref.history["alpha"])
-    assert s["bus_runs"] == 2 and s["node_restarts"] == 0 and s["margins_source"] == "analytic"
-
-
 def _optimize(*args, method="sqp"):
     return [sys.executable, "-m", "acldt_opt.cli", "optimize", "--case", "1", "--method", method, "--max-major", "1",
             "--json", *args]
@@ -289,6 +276,15 @@ def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     assert float.hex(resumed["final"]["max_alpha_deg"]) == float.hex(ref["final"]["max_alpha_deg"])
     assert resumed["evaluations"] == ref["evaluations"]
     assert resumed["margins_source"] == "analytic" and resumed["transients_source"] == "bus"
+    # every journaled transient, from both benches, is the in-process wire evaluator's, bit for bit
+    inner = InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True))
+    tables = [ParamTable(**{k: float.fromhex(v) for k, v in r["table"].items()}) for r in rows2[1:]]
+    ref_runs = inner.transients(tables, record=True)
+    assert {r["bench"] for r in rows2[1:]} == {0, 1}
+    for j, r in enumerate(rows2[1:]):
+        assert float.fromhex(r["max_alpha_rad"]) * RAD2DEG == ref_runs.max_alpha_deg[j]
+        assert [float.fromhex(a) for a in r["alpha_rad"]] == list(ref_runs.history["alpha"][:, j])
+        assert r["table_crc"] == f"0x{dbc.param_table_crc([getattr(tables[j], p.name) for p in PARAMS]):08X}"
 
 
 def test_the_report_shows_the_bus_run_beside_the_in_process_one(tmp_path):

@@ -323,6 +323,7 @@ class BusEvaluator:
         round_trip = time.monotonic() - sent
         row = {k: rep[k] for k in ("max_alpha_rad", "valid", "diverged", "reason", "cycles", "alpha_rad",
                                    "table_crc")}
+        row["table"] = req["table"]  # what was run (float.hex), so a journal can be audited
         row.update(bench=w.index, attempts=rep["attempts"], run_s=round(rep["run_s"], 4),
                    serve_s=round(rep["serve_s"], 4), round_trip_s=round(round_trip, 4), phases=rep.get("phases", {}),
                    errors=rep.get("errors", []))
