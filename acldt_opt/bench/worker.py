@@ -157,6 +157,11 @@ class Bench:
         log(f"restarting the nodes: {why}")
         self.stop()
         self.restarts += 1
+        # the old nodes' last heartbeats are still queued on the tuner's socket: drop them, so that
+        # the heartbeats start() waits for are the new nodes' (sent from their serve loops: they
+        # listen), not a dead node's
+        while self.bus.recv(timeout=0.0) is not None:
+            pass
         self.client.rx.reset()  # the new nodes' E2E counters start afresh
         self.start()
 
