@@ -78,7 +78,7 @@ class _Sig:
     """One signal's compiled layout and conversion."""
 
     __slots__ = ("bits", "conv", "float_bits", "hi", "labels", "length", "lo", "mask", "maximum", "minimum",
-                 "name", "offset", "raw_choices", "scale", "sign_bit", "start")
+                 "name", "offset", "raw_choices", "scale", "sign_bit", "simple", "start")
 
     def __init__(self, sig: Signal) -> None:
         if sig.byte_order != "little_endian":
@@ -100,6 +100,8 @@ class _Sig:
         self.hi = None if sig.maximum is None else sig.maximum + tol
         self.raw_choices = frozenset(sig.choices) if sig.choices else frozenset()
         self.labels = {str(text): int(n) for n, text in sig.choices.items()} if sig.choices else {}
+        #: an integer field of a plain number, no value table: the one-call path of number_bits()
+        self.simple = not self.raw_choices and not self.float_bits and self.conv != _LINEAR_INT
 
     def to_raw(self, value: Any) -> int | float:
         """The raw value of a physical number or a label (cantools' ``numeric_scaled_to_raw``)."""
@@ -137,6 +139,29 @@ class _Sig:
                               f'{self.maximum} in message "{frame}", but got {value}.')
         return raw
 
+    def number_bits(self, frame: str, value: float, strict: bool, saturate: bool) -> int:
+        """:meth:`checked_raw` (or :meth:`to_raw`) then :meth:`pack`, in one call, for a ``simple``
+        signal and a value of type ``int`` or ``float`` (the per-cycle case); the same results."""
+        if saturate:
+            if self.minimum is not None and value < self.minimum:
+                value = self.minimum
+            elif self.maximum is not None and value > self.maximum:
+                value = self.maximum
+        raw = round(value if self.conv == _IDENTITY else (value - self.offset) / self.scale)
+        if strict:
+            if self.lo is not None and value < self.lo:
+                raise EncodeError(f'{frame}: Expected signal "{self.name}" value greater than or equal to '
+                                  f'{self.minimum} in message "{frame}", but got {value}.')
+            if self.hi is not None and value > self.hi:
+                raise EncodeError(f'{frame}: Expected signal "{self.name}" value smaller than or equal to '
+                                  f'{self.maximum} in message "{frame}", but got {value}.')
+        if self.sign_bit:
+            if not -self.sign_bit <= raw < self.sign_bit:
+                raise OverflowError(f'"{self.name}" does not fit in {self.length} signed bits: {raw}')
+        elif not 0 <= raw <= self.mask:
+            raise OverflowError(f'"{self.name}" does not fit in {self.length} unsigned bits: {raw}')
+        return (raw & self.mask) << self.start
+
     def pack(self, raw: int | float) -> int:
         """The raw value's bits, in place in the frame's integer."""
         if self.float_bits == 32:
@@ -167,7 +192,7 @@ class _Sig:
 class _FrameCodec:
     """One frame compiled: its plain signals, its multiplexer (if any), length and E2E data ID."""
 
-    __slots__ = ("by_name", "ctr", "data_id", "length", "mux", "mux_name", "name", "plain", "user")
+    __slots__ = ("by_name", "ctr", "data_id", "length", "mux", "mux_name", "name", "plain", "user", "user_names")
 
     def __init__(self, name: str) -> None:
         frame = frame_info(name)
@@ -179,6 +204,7 @@ class _FrameCodec:
         e2e_fields = (CRC_SIGNAL, COUNTER_SIGNAL) if self.data_id is not None else ()
         self.user = tuple(s for s in self.plain if s.name not in e2e_fields)
         self.ctr = self.by_name[COUNTER_SIGNAL] if self.data_id is not None else None
+        self.user_names = frozenset(s.name for s in self.user)
         muxers = {s.multiplexer_signal for s in msg.signals if s.multiplexer_ids is not None}
         if len(muxers) > 1:
             raise ValueError(f"{name}: the compiled codec knows one multiplexer per frame")
@@ -200,6 +226,8 @@ class _FrameCodec:
     def used(self, data: Mapping[str, Any]) -> tuple[_Sig, ...]:
         """The signals that encode ``data`` (cantools' ``gather_signals``, the E2E fields of a
         protected frame left out): the plain ones and those of the multiplexer value given."""
+        if self.mux_name is None and data.keys() == self.user_names and None not in data.values():
+            return self.user
         for sig in self.user:
             if data.get(sig.name) is None:
                 raise EncodeError(f'{self.name}: The signal "{sig.name}" is required for encoding.')
@@ -232,7 +260,11 @@ class _FrameCodec:
         x = 0 if self.ctr is None else (counter % e2e.COUNTER_MODULO) << self.ctr.start
         for sig in sigs:
             value = data[sig.name]
-            if saturate and type(value) in (float, int):  # never NaN, labels or bools
+            kind = type(value)
+            if sig.simple and (kind is float or kind is int):
+                x |= sig.number_bits(self.name, value, strict, saturate)
+                continue
+            if saturate and (kind is float or kind is int):  # never labels or bools (NaN: no comparison holds)
                 if sig.minimum is not None and value < sig.minimum:
                     value = sig.minimum
                 elif sig.maximum is not None and value > sig.maximum:

@@ -148,6 +148,9 @@ class Receiver:
         if node is not None and node not in nodes:
             raise ValueError(f"unknown node {node!r}; nodes: {', '.join(sorted(nodes))}")
         self.node = node
+        #: the frames this node receives (None: every frame), looked up once
+        self._receives = None if node is None else frozenset(
+            m.name for m in load_db().messages if node in m.receivers)
         self.faults = FaultCounters()
         #: every frame handed to :meth:`check` (the base the counters account against)
         self.seen = 0
@@ -167,7 +170,7 @@ class Receiver:
             self.faults.unknown_id += 1
             return Received(FrameCheck.UNKNOWN_ID, fid, timestamp=stamp)
         frame = frame_info(name)
-        if self.node is not None and self.node not in frame.message.receivers:
+        if self._receives is not None and name not in self._receives:
             return Received(FrameCheck.IGNORED, fid, name, timestamp=stamp)
         data = bytes(msg.data)
         if msg.is_remote_frame or msg.is_fd or len(data) != FRAME_LENGTH:
