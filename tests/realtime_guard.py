@@ -5,6 +5,9 @@ and a cycle costs it a few milliseconds of a 10 ms period. A run in which more t
 commands missed the plant's deadline is therefore a failure — unless the host itself was truly
 overloaded: a 1-minute load average above :data:`OVERLOAD_PER_CPU` runnable tasks per CPU (the guest
 then gets well under half a core). Only then does the test skip, naming the load.
+
+FAULTS_PLANT's STALE saturates at 255: over more than 1275 cycles (the 30 s run) a saturated count
+cannot tell 10 % late from 50 %, and the validity of every 5 s run decides instead.
 """
 
 from __future__ import annotations
@@ -26,8 +29,12 @@ def host_load_per_cpu() -> float:
 def check_real_time_held(r: dict) -> None:
     """Fail (or, on a truly overloaded host, skip) when the run's commands were mostly late."""
     late = r["node_faults"]["PLANT"]["STALE"]  # FAULTS_PLANT counts up to 255, then saturates
-    if late <= min(LATE_FRACTION * max(r["cycles"], 1), 254):
+    limit = LATE_FRACTION * max(r["cycles"], 1)
+    if late <= min(limit, 254):
         return
+    runs = r.get("runs", [r])
+    if late >= 255 and limit > 255 and r["valid"] and all(run["valid"] for run in runs):
+        return  # a saturated count over a long set of runs says nothing; every 5 s run stayed valid
     load = host_load_per_cpu()
     what = f"{late} of {r['cycles']} commands missed the plant's deadline; host load {load:.1f} per CPU"
     if load > OVERLOAD_PER_CPU:

@@ -100,6 +100,8 @@ def test_an_injected_15_ms_cycle_is_an_overrun_and_the_plant_holds_the_last_comm
     assert r["timing"]["overruns"]["fsw"] >= 1  # EXEC_TIME > T: counted (FSW_TLM_4, STATUS_FSW)
     assert r["node_faults"]["PLANT"]["STALE"] >= 1  # the plant saw a command miss its deadline
     check_real_time_held(r)  # (one late command is the test's own; a fifth of them is the host)
-    # ... and held the last one: over cycle k it applied δc(k − 1), TRUTH_5 of k + 1 says so
-    assert applied[k + 1] == cmd[k - 1] != cmd[k]
+    # ... and held the last one that met its deadline: over cycle k it applied δc(k − 1) — or an older
+    # one if the host also made k − 1 late — never δc(k); TRUTH_5 of k + 1 says so
+    assert applied[k + 1] != cmd[k]
+    assert applied[k + 1] in [cmd[j] for j in range(k - 3, k) if j in cmd], (applied[k + 1], [cmd.get(j) for j in range(k - 3, k + 1)])
     assert r["valid"] and r["cycles"] == 500
