@@ -16,6 +16,13 @@ Events go to ``/events/<kind>`` as ``TextLog`` entries: E2E errors and lost fram
 :class:`bus_defs.receive.Receiver`), flight-software and plant mode changes, simulation commands,
 parameter commits and their acknowledgements.
 
+:class:`FrameCapture` is the real-time half: a listener that only keeps each frame (a list append,
+no decoding, no Rerun stream and its threads), so that recording costs the nodes no CPU at their
+deadlines; :meth:`FrameCapture.replay` hands the kept frames to a :class:`RerunRecorder` after the
+run. The recording is the same as a live one (same entities, values, ``cycle``/``sim_time``/
+``wall_time`` and events, from the frames' own receive timestamps); only Rerun's automatic
+``log_time`` is the time of the conversion.
+
 Nothing here knows a control law or physics. ``rerun`` is imported only when a recorder or a stream
 is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
 """
@@ -41,7 +48,7 @@ from bus_defs.database import (
 from bus_defs.errors import BusDefsError
 from bus_defs.receive import FrameCheck, Received, Receiver
 
-__all__ = ["APP_ID", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
+__all__ = ["APP_ID", "FrameCapture", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
 
 #: The Rerun application id of every recording this project writes.
 APP_ID: Final = "acldt_sil"
@@ -103,6 +110,34 @@ def close_stream(recording: Any, timeout_s: float = 30.0) -> None:
     """Send everything still queued and close the sinks (a ``.rrd`` file gets its footer)."""
     recording.flush(timeout_sec=timeout_s)
     recording.disconnect()
+
+
+class FrameCapture(can.Listener):
+    """Keep every frame it hears, undecoded, to be recorded after the run (:meth:`replay`).
+
+    The cost per frame is one list append (the frame objects are the ones the bus client already
+    received or sent). Past ``limit`` frames (a flood), further frames are only counted in
+    :attr:`dropped`; :meth:`replay` then logs an ``/events/capture`` warning saying how many.
+    """
+
+    def __init__(self, limit: int = 2_000_000) -> None:
+        self.frames: list[can.Message] = []
+        self.limit = limit
+        self.dropped = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if len(self.frames) < self.limit:
+            self.frames.append(msg)
+        else:
+            self.dropped += 1
+
+    def replay(self, recorder: RerunRecorder) -> None:
+        """Every kept frame into ``recorder``, in the order heard, then :meth:`RerunRecorder.stop`."""
+        for msg in self.frames:
+            recorder.on_message_received(msg)
+        if self.dropped:
+            recorder.note("capture", f"{self.dropped} frames not kept (more than {self.limit} in one run)", "WARN")
+        recorder.stop()
 
 
 @dataclass(slots=True)
@@ -170,6 +205,10 @@ class RerunRecorder(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         self._event("bus", f"bus error: {exc}", "ERROR")
+
+    def note(self, kind: str, text: str, level: str = "INFO") -> None:
+        """An event ``/events/<kind>`` at the latest cycle (e.g. what a capture could not keep)."""
+        self._event(kind, text, level)
 
     def stop(self) -> None:
         """Send what is buffered and flush the stream (the listener ignores frames afterwards)."""

@@ -90,7 +90,7 @@ def status_plant_signals(state: int, info: RunRecord, cycle: int) -> dict:
     """STATUS_PLANT: the state, the loaded run (echo of the RESET) and the cycle."""
     return {"PLANT_STATE": state, "SIM_MODE": info.sim_mode, "NOISE": info.noise, "POINT": info.point,
             "CASE_NUM": info.case, "CONDITION": info.condition, "CYCLE": cycle % _CYCLE_MOD,
-            "OVERRUNS": min(info.overruns, 255)}
+            "OVERRUNS": min(info.overruns, 255), "LATE_CMDS": min(info.late_commands, 255)}
 
 
 def truth_frames(k: int, T: float, tr: Truth) -> list[tuple[str, dict]]:

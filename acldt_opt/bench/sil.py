@@ -27,7 +27,9 @@ from ..analysis.cases import get_case
 from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.transient import TransientConfig
 from ..errors import BenchError
+from ..record.bus import BusRecording
 from .launcher import processes, settle_capture
+from .load import MAX_LATE_FRACTION
 from .tuner import SilResult, TunerClient, merge_runs
 
 Progress = Callable[[str], None]
@@ -59,30 +61,18 @@ class SilRun:
     connect: str | None = None  # stream it to a viewer at this URL
     key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
     state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
+    max_late_fraction: float = MAX_LATE_FRACTION  # real time: more commands late than this, the run is invalid
 
 
-def _open_recorder(run: SilRun, delta_limit_rad: float) -> tuple[Any, Any]:
-    """(recording stream, bus recorder) of ``run``, or (None, None) when it records nothing."""
+def _recording(run: SilRun, delta_limit_rad: float) -> BusRecording | None:
+    """The run's bus recording, or None when it records nothing. In real time the frames are only
+    kept during the run and recorded after it (docs/rerun.md, REC-12): the recorder takes no CPU the
+    nodes need at their deadlines."""
     if run.rrd is None and not run.spawn and not run.connect:
-        return None, None
-    import rerun as rr
-
-    from bus_defs.recorder import RecorderError, RerunRecorder, open_stream
-
-    from ..record.blueprint import bus_blueprint
-
-    try:
-        rec = open_stream(f"sil_case{run.case}_{run.point}_{run.mode}", rrd=run.rrd, spawn=run.spawn,
-                          connect=run.connect, blueprint=bus_blueprint())
-    except RecorderError as exc:
-        raise BenchError(str(exc)) from exc
-    lim = delta_limit_rad
-    for name, value in (("delta_pos", lim), ("delta_neg", -lim)):  # the ±limit lines of the δ/δc view
-        rec.log(f"/limits/{name}", rr.SeriesLines(names=f"{'+' if value > 0 else '-'}limit [rad]",
-                                                  colors=[200, 40, 40]), static=True)
-        rr.send_columns(f"/limits/{name}", indexes=[rr.TimeColumn("sim_time", duration=[0.0, 5.0])],
-                        columns=rr.Scalars.columns(scalars=[value, value]), recording=rec)
-    return rec, RerunRecorder(rec, wall_time=run.mode == "realtime")
+        return None
+    return BusRecording(f"sil_case{run.case}_{run.point}_{run.mode}", rrd=run.rrd, spawn=run.spawn,
+                        connect=run.connect, after_run=run.mode == "realtime", wall_time=run.mode == "realtime",
+                        delta_limit_rad=delta_limit_rad)
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
@@ -118,7 +108,7 @@ def repeated_runs(client: TunerClient, run: SilRun, crc: int, say: Progress) -> 
         client.reset(case=run.case, point=run.point, mode=run.mode, noise=run.noise, seed=run.seed)
         say(f"running the 5 s transient ({run.mode})" + (f", run {i + 1} of {run.repeat}" if run.repeat > 1 else ""))
         results.append(client.run(mode=run.mode, table_crc=crc, progress_timeout=run.progress_timeout,
-                                  progress=say))
+                                  progress=say, max_late_fraction=run.max_late_fraction))
         client.sim_ctrl("STOP", mode=run.mode)
         if not results[-1].valid:
             break
@@ -147,14 +137,15 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
         commands.insert(0, candump_command(run.bus.channel, log_file))
-    rec, recorder = _open_recorder(run, ev.pm.act_lim)
+    recording = _recording(run, ev.pm.act_lim)
+    result: SilResult | None = None
     try:
         bus = bus_config.open_bus(run.bus)
         bus.set_filters(receive_filters(None))  # the DBC's frames only (in the kernel: docs/security.md)
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
-                client = TunerClient(bus, key=key, listeners=[recorder] if recorder is not None else [])
+                client = TunerClient(bus, key=key, listeners=[recording.listener] if recording is not None else [])
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
@@ -167,12 +158,15 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     finally:
         if log_file is not None:
             log_file.close()
-        if recorder is not None:
-            from bus_defs.recorder import close_stream
-
-            recorder.stop()
-            close_stream(rec)
-            say(f"recorded {recorder.frames} frames" + (f" into {run.rrd}" if run.rrd else ""))
+        if recording is not None:
+            if recording.after_run:
+                say(f"recording the {recording.frames} frames kept during the run")
+            done = recording.finish()
+            if result is not None:
+                result.recording = done
+            say(f"recorded {done['frames']} frames" + (f" into {run.rrd}" if run.rrd else "")
+                + (f" ({done['convert_s']:.1f} s after the run)" if done["after_run"] else ""))
+    assert result is not None
     in_process = None
     if run.mode == "lockstep" and run.compare:
         say("in-process wire evaluation for the bit-exact comparison")

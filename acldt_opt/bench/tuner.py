@@ -25,6 +25,7 @@ from flight_sw.upload import commit_mac, default_key_path, load_key
 
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
+from .load import MAX_LATE_FRACTION, LoadProbe, interface_frames, judge, load_report, merge_loads
 
 __all__ = ["SilError", "SilResult", "TunerClient", "merge_runs", "timing_of"]
 
@@ -65,6 +66,9 @@ class SilResult:
     overruns: dict[str, int] = field(default_factory=dict)  # {"fsw": FSW_TLM_4, "plant": STATUS_PLANT}
     saturation: dict[str, Any] = field(default_factory=dict)  # the last FSW_TLM_5 of the run
     runs: list[dict[str, Any]] = field(default_factory=list)  # merge_runs: each run's summary
+    #: what the run saw of the load (acldt_opt.bench.load.load_report): bus frames/s, late commands, faults grown
+    load: dict[str, Any] = field(default_factory=dict)
+    recording: dict[str, Any] = field(default_factory=dict)  # the bus recording, if any (acldt_opt.record.bus)
 
     @property
     def max_alpha_deg(self) -> float | None:
@@ -78,7 +82,8 @@ class SilResult:
                 "table_crc": f"0x{self.table_crc:08X}", "fsw_mode": self.fsw_mode,
                 "frame_counts": self.frame_counts, "e2e_errors": self.e2e_errors,
                 "node_faults": self.node_faults, "timing": self.timing, "saturation": self.saturation,
-                "wall_s": self.wall_s, **({"runs": self.runs} if self.runs else {})}
+                "wall_s": self.wall_s, "load": self.load, **({"recording": self.recording} if self.recording else {}),
+                **({"runs": self.runs} if self.runs else {})}
 
     def max_alpha_deg_hex(self) -> str | None:
         return None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg)
@@ -87,7 +92,8 @@ class SilResult:
         """The run in one line of JSON (for a merged result's ``runs``)."""
         return {"valid": self.valid, "reason": self.reason, "cycles": self.cycles,
                 "max_alpha_deg_hex": None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg),
-                "overruns": self.overruns, "saturation": self.saturation}
+                "overruns": self.overruns, "saturation": self.saturation,
+                "late_commands": self.load.get("late_commands")}
 
 
 def timing_of(samples: dict[str, list[float]], overruns: dict[str, int]) -> dict[str, Any]:
@@ -115,7 +121,8 @@ def merge_runs(results: Sequence[SilResult]) -> SilResult:
         max_alpha_rad=max(alphas) if alphas else None, cycles=sum(r.cycles for r in results),
         frame_counts=dict(sorted(frame_counts.items())), wall_s=sum(r.wall_s for r in results),
         timing=timing_of(samples, overruns) if last.mode == "realtime" else None,
-        samples=samples, overruns=overruns, runs=[r.summary() for r in results])
+        samples=samples, overruns=overruns, runs=[r.summary() for r in results],
+        load=merge_loads([r.load for r in results]) if all(r.load for r in results) else last.load)
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -139,6 +146,7 @@ class TunerClient:
         bus_config.enlarge_receive_buffer(bus)
         self.key = key if key is not None else load_key(default_key_path())
         self.clock = clock
+        self._bus_frames = interface_frames(bus)  # every frame on the interface (bus load), where counted
         self.tx = dbc.Encoder()
         self.rx = dbc.Receiver(None)  # check every frame on the bus (E2E statistics)
         self.counts: Counter[str] = Counter()
@@ -372,39 +380,70 @@ class TunerClient:
             raise SilError("the plant refused the RESET (state FAULT; see its log)")
 
     def run(self, *, mode: str, table_crc: int, progress_timeout: float = 20.0,
-            total_timeout: float = 600.0, progress: Callable[[str], None] | None = None) -> SilResult:
+            total_timeout: float = 600.0, progress: Callable[[str], None] | None = None,
+            max_late_fraction: float = MAX_LATE_FRACTION) -> SilResult:
         """START, then collect frames until SIM_RESULT, an FSW FAULT, or no progress; ``progress``
-        hears every 100th cycle."""
+        hears every 100th cycle. In real time a run with more than ``max_late_fraction`` of its
+        commands late is invalid, and an invalid run's reason says what load it saw
+        (:mod:`acldt_opt.bench.load`)."""
         self.counts.clear()
         self.errors.clear()
         self._tlm = {"exec": [], "latency": [], "jitter": []}
         self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
+        probe = LoadProbe.take(self._bus_frames, self.status, self.clock)
         start = self.clock()
         self.sim_ctrl("START", mode=mode)
+        valid, reason, max_alpha, cycles = self._await_result(start, progress_timeout, total_timeout, progress)
+        wall = self.clock() - start
+        # Let the nodes' next heartbeats (their final fault counters) arrive, then say we are done.
+        self._pump(self.clock() + 0.25)
+        plant = self.status.get("STATUS_PLANT", {})
+        load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock),
+                           late_commands=int(plant.get("LATE_CMDS", 0)), cycles=cycles,
+                           tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
+        if mode == "realtime":
+            valid, reason = judge(valid, reason, load)
+        self._evaluations += 1
+        self._tuner_status("DONE" if valid else "FAULT")
+        fsw_mode = self.status.get("STATUS_FSW", {}).get("FSW_MODE")
+        samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
+                   "jitter": list(self._tlm["jitter"][1:])}  # the first cycle has no period
+        overruns = {"fsw": self._overruns, "plant": int(plant.get("OVERRUNS", 0))}
+        return SilResult(
+            valid=valid, reason=reason, max_alpha_rad=max_alpha if valid else (max_alpha or None),
+            cycles=cycles, table_crc=table_crc, mode=mode, frame_counts=dict(sorted(self.counts.items())),
+            e2e_errors={k: dict(c) for k, c in self.errors.items()},
+            node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
+            timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
+            samples=samples, overruns=overruns, saturation=dict(self._saturation), load=load,
+            fsw_mode=dbc.enum_label("STATUS_FSW", "FSW_MODE", int(fsw_mode)) if fsw_mode is not None else "?")
+
+    def _await_result(self, start: float, progress_timeout: float, total_timeout: float,
+                      progress: Callable[[str], None] | None) -> tuple[bool, str, float | None, int]:
+        """(valid, reason, Max α, cycles) of the run just started: at its authenticated result, an
+        FSW FAULT, or when no TRUTH_1 came for ``progress_timeout``."""
         end = start + total_timeout
         due = start + progress_timeout
         result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
         authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
-        valid, reason, max_alpha, cycles = False, "", None, 0
+        last_cycle = 0
         while True:
             got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
                                                                       "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
-                reason = ("no progress for %g s (plant or flight software silent)" % progress_timeout
-                          if now >= due else "run exceeded %g s" % total_timeout)
-                break
+                return False, ("no progress for %g s (plant or flight software silent)" % progress_timeout
+                               if now >= due else "run exceeded %g s" % total_timeout), None, last_cycle
             v = got.values
             assert v is not None
             if got.name == "TRUTH_1":
                 due = now + progress_timeout
-                k = int(v["CYCLE"])
+                last_cycle = k = int(v["CYCLE"])
                 if progress is not None and k % 100 == 0 and k:
                     progress(f"cycle {k}")
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
-                reason = "flight software in FAULT"
-                break
+                return False, "flight software in FAULT", None, last_cycle
             elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
                 authentic.add(got.name, got.payload)
             elif got.name == "SIM_RESULT_AUTH":
@@ -421,26 +460,7 @@ class TunerClient:
                 cycles = int(pair.check["CYCLES"])
                 state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(pair.check["PLANT_STATE"]))
                 if not pair.verified:
-                    reason = "SIM_MAX_ALPHA missing or does not match SIM_RESULT.MAX_ALPHA_CRC"
-                    break
-                max_alpha = float(pair.value["MAX_ALPHA"])  # type: ignore[index]
+                    return False, "SIM_MAX_ALPHA missing or does not match SIM_RESULT.MAX_ALPHA_CRC", None, cycles
                 valid = bool(pair.check["VALID"])
-                reason = "completed" if valid else f"plant reports the run invalid ({state})"
-                break
-        wall = self.clock() - start
-        # Let the nodes' next heartbeats (their final fault counters) arrive, then say we are done.
-        self._pump(self.clock() + 0.25)
-        self._evaluations += 1
-        self._tuner_status("DONE" if valid else "FAULT")
-        fsw_mode = self.status.get("STATUS_FSW", {}).get("FSW_MODE")
-        samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
-                   "jitter": list(self._tlm["jitter"][1:])}  # the first cycle has no period
-        overruns = {"fsw": self._overruns, "plant": int(self.status.get("STATUS_PLANT", {}).get("OVERRUNS", 0))}
-        return SilResult(
-            valid=valid, reason=reason, max_alpha_rad=max_alpha if valid else (max_alpha or None),
-            cycles=cycles, table_crc=table_crc, mode=mode, frame_counts=dict(sorted(self.counts.items())),
-            e2e_errors={k: dict(c) for k, c in self.errors.items()},
-            node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
-            timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
-            samples=samples, overruns=overruns, saturation=dict(self._saturation),
-            fsw_mode=dbc.enum_label("STATUS_FSW", "FSW_MODE", int(fsw_mode)) if fsw_mode is not None else "?")
+                return (valid, "completed" if valid else f"plant reports the run invalid ({state})",
+                        float(pair.value["MAX_ALPHA"]), cycles)  # type: ignore[index]

@@ -22,6 +22,8 @@ from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import get_case
 from ..bench.launcher import already_on_bus, on_bus
+from ..bench.load import MAX_LATE_FRACTION
+from ..bench.load import describe as describe_load
 from ..bench.sil import SilRun, run_sil
 from ..bench.tuner import SilResult
 from ..errors import BenchError, UsageError
@@ -53,7 +55,7 @@ def _run_here(args: argparse.Namespace) -> int:
                  repeat=args.repeat, fsw_debug=_fsw_debug(args),
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
-                 key_file=args.key_file, state_file=args.state_file)
+                 key_file=args.key_file, state_file=args.state_file, max_late_fraction=args.max_late / 100.0)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -82,8 +84,14 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
     print("frames seen: " + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
     errors = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in r.e2e_errors.items())
     print(f"E2E errors seen by the tuner: {errors or 'none'}")
+    if r.recording:
+        rec = r.recording
+        print(f"recording: {rec['frames']} frames, {rec['events']} events"
+              + (f", decoded and written after the run ({rec['convert_s']:.1f} s)" if rec["after_run"] else ", live"))
     for node, faults in r.node_faults.items():
         print(f"FAULTS_{node}: " + ", ".join(f"{k} {v}" for k, v in faults.items() if not k.startswith("E2E")))
+    if r.load and r.mode == "realtime":
+        print(f"load: {describe_load(r.load)}; tuner CPU {r.load['tuner_cpu_s']:.2f} s")
     for key, s in (r.timing or {}).items():
         if key == "overruns":
             print(f"overruns: flight software {s['fsw']}, plant {s['plant']}")
@@ -102,7 +110,7 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
     out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend, "--repeat", str(args.repeat),
             "--lockstep-timeout", repr(args.lockstep_timeout), "--progress-timeout", repr(args.progress_timeout),
-            "--start-timeout", repr(args.start_timeout), "--can-channel", channel]
+            "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late), "--can-channel", channel]
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
     if args.vehicle:
@@ -201,6 +209,13 @@ def _positive_int(text: str) -> int:
     return n
 
 
+def _percent(text: str) -> float:
+    x = float(text)
+    if not 0 <= x <= 100:
+        raise argparse.ArgumentTypeError(f"must be 0..100, not {text}")
+    return x
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)")
     common.add_case(s)
@@ -225,6 +240,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plant: seconds to wait for a cycle's ACT_CMD before the run is invalid (default 5)")
     s.add_argument("--progress-timeout", type=float, default=20.0, metavar="S",
                    help="tuner: seconds without TRUTH before the run is invalid (default 20)")
+    s.add_argument("--max-late", type=_percent, default=100 * MAX_LATE_FRACTION, metavar="PCT",
+                   help="real time: a run with more than PCT %% of its commands late is invalid, its reason "
+                        f"saying the load it saw (default {100 * MAX_LATE_FRACTION:g}; docs/timing.md)")
     s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
