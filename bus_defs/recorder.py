@@ -29,7 +29,8 @@ is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import struct
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -112,31 +113,64 @@ def close_stream(recording: Any, timeout_s: float = 30.0) -> None:
     recording.disconnect()
 
 
+#: One kept frame: receive timestamp, identifier, flags (extended, remote, error), DLC, 8 data bytes.
+_RECORD: Final = struct.Struct("<dIBB8s")
+_EXTENDED, _REMOTE, _ERROR = 1, 2, 4
+
+
 class FrameCapture(can.Listener):
     """Keep every frame it hears, undecoded, to be recorded after the run (:meth:`replay`).
 
-    The cost per frame is one list append (the frame objects are the ones the bus client already
-    received or sent). Past ``limit`` frames (a flood), further frames are only counted in
-    :attr:`dropped`; :meth:`replay` then logs an ``/events/capture`` warning saying how many.
+    A frame costs one ``struct.pack_into`` into memory allocated (and touched) beforehand, in chunks
+    of ``chunk`` frames (22 bytes each): the process does not grow while it listens, which matters in
+    a User-Mode Linux guest, where each page the heap grows by is an expensive fault (keeping the
+    frame objects themselves cost 20 % more CPU per received frame there than not keeping them).
+    Classic CAN only (the bench's sockets never receive CAN FD). Once ``limit`` frames are kept
+    (counted in whole chunks: a flood), further frames are only counted in :attr:`dropped`;
+    :meth:`replay` then logs an ``/events/capture`` warning saying how many.
     """
 
-    def __init__(self, limit: int = 2_000_000) -> None:
-        self.frames: list[can.Message] = []
+    def __init__(self, limit: int = 2_000_000, chunk: int = 65_536) -> None:
         self.limit = limit
+        self.chunk = chunk
         self.dropped = 0
+        self._full: list[bytearray] = []
+        self._buf = bytearray(_RECORD.size * chunk)
+        self._n = 0  # frames in _buf
+
+    def __len__(self) -> int:
+        return len(self._full) * self.chunk + self._n
 
     def on_message_received(self, msg: can.Message) -> None:
-        if len(self.frames) < self.limit:
-            self.frames.append(msg)
-        else:
-            self.dropped += 1
+        if self._n == self.chunk:
+            if len(self) >= self.limit:
+                self.dropped += 1
+                return
+            self._full.append(self._buf)
+            self._buf = bytearray(_RECORD.size * self.chunk)
+            self._n = 0
+        flags = (_EXTENDED if msg.is_extended_id else 0) | (_REMOTE if msg.is_remote_frame else 0) | (
+            _ERROR if msg.is_error_frame else 0)
+        _RECORD.pack_into(self._buf, self._n * _RECORD.size, msg.timestamp, msg.arbitration_id, flags, msg.dlc,
+                          bytes(msg.data[:8]))
+        self._n += 1
+
+    def messages(self) -> Iterator[can.Message]:
+        """The kept frames as python-can messages, in the order heard."""
+        for buf in [*self._full, self._buf]:
+            n = self.chunk if buf is not self._buf else self._n
+            for stamp, fid, flags, dlc, data in _RECORD.iter_unpack(memoryview(buf)[:n * _RECORD.size]):
+                remote = bool(flags & _REMOTE)
+                yield can.Message(timestamp=stamp, arbitration_id=fid, is_extended_id=bool(flags & _EXTENDED),
+                                  is_remote_frame=remote, is_error_frame=bool(flags & _ERROR), dlc=dlc,
+                                  data=None if remote else data[:dlc], check=False)
 
     def replay(self, recorder: RerunRecorder) -> None:
         """Every kept frame into ``recorder``, in the order heard, then :meth:`RerunRecorder.stop`."""
-        for msg in self.frames:
+        for msg in self.messages():
             recorder.on_message_received(msg)
         if self.dropped:
-            recorder.note("capture", f"{self.dropped} frames not kept (more than {self.limit} in one run)", "WARN")
+            recorder.note("capture", f"{self.dropped} frames not kept (more than {len(self)} in one run)", "WARN")
         recorder.stop()
 
 

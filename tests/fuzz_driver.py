@@ -13,6 +13,9 @@
 * ``flood`` — ``acldt sil --case 4 --point final`` (lockstep) while a flood at the sender's
   maximum rate of unknown identifiers, every identifier the nodes receive (run control included)
   with random payloads, and replays of captured traffic runs; the run must be valid and bit-exact.
+* ``rtflood`` — the same flood during a real-time run (``--mode realtime``), after one real-time
+  run without it in the same guest (``quiet``): the flooded run must stay valid or end reporting the
+  load it saw (docs/security.md SEC-11).
 """
 
 from __future__ import annotations
@@ -186,11 +189,20 @@ def fuzz() -> dict:
     return out
 
 
-def flood() -> dict:
+def _sil_argv(*extra: str) -> list[str]:
+    return [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--json", "--quiet", *extra]
+
+
+def rtflood() -> dict:
+    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
+    quiet = subprocess.run(_sil_argv("--mode", "realtime"), stdout=subprocess.PIPE, text=True, env=env, check=False)
+    return {"quiet": json.loads(quiet.stdout) if quiet.stdout.strip() else None, **flood("--mode", "realtime")}
+
+
+def flood(*extra: str) -> dict:
     env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
     watch = open_bus(BusConfig(channel=CHANNEL))
-    proc = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final",
-                             "--json", "--quiet"], stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(_sil_argv(*extra), stdout=subprocess.PIPE, text=True, env=env)
     rng = random.Random(7)
     cyclic = {dbc.frame_id(n) for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010
               or n.startswith(("SIM_", "PARAM_"))}  # what is replayed: cyclic and run-control traffic
@@ -242,5 +254,5 @@ def flood() -> dict:
 
 if __name__ == "__main__":
     scenario, path = sys.argv[1], sys.argv[2]
-    result = {"fuzz": fuzz, "flood": flood}[scenario]()
+    result = {"fuzz": fuzz, "flood": flood, "rtflood": rtflood}[scenario]()
     Path(path).write_text(json.dumps(result, indent=2))

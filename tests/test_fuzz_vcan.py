@@ -55,3 +55,29 @@ def test_a_flood_during_a_lockstep_run_leaves_max_alpha_bit_exact(tmp_path: Path
     assert r["rc"] == 0 and sil["valid"], sil
     assert sil["bit_exact"] is True and sil["fsw_mode"] == "STANDBY"
     assert r["sent"] > 1000 and r["flood_s"] > sil["wall_s"]  # the flood covered the whole run
+
+
+@pytest.mark.slow
+def test_a_flood_during_a_real_time_run_leaves_it_valid_or_reports_the_load(tmp_path: Path) -> None:
+    """SEC-11: a real-time run under the flood of SEC-5 (unknown ids, random payloads on every
+    identifier the nodes receive, replays, at the sender's maximum rate) is either valid with its
+    commands on time, or invalid with a reason that gives the late commands, the bus load and the
+    fault counters that grew; never a valid result from a loop that did not run on time."""
+    r = _scenario("rtflood", tmp_path, timeout=900)
+    quiet, sil = r["quiet"], r["sil"]
+    assert sil is not None and quiet is not None, r
+    load, base = sil["load"], quiet["load"]
+    print(f"\nquiet run: {quiet['reason']}\nflooded run: {sil['reason']}")
+    assert r["sent"] > 1000 and r["flood_s"] > sil["wall_s"]  # the flood covered the whole run
+    # the load is seen: the interface counter has the flood in it, far above the quiet run's
+    assert load["bus_frames_per_s"] >= 0.5 * r["rate"], (load, r["rate"])
+    assert load["bus_frames_per_s"] > 2 * base["bus_frames_per_s"], (load, base)
+    # random payloads on the nodes' own identifiers: their CRC counters grew (and went on the wire)
+    assert load["faults_grown"]["FSW"].get("CRC_ERR", 0) > 0 and load["faults_grown"]["PLANT"].get("CRC_ERR", 0) > 0
+    if sil["valid"]:
+        assert load["late_commands"] <= load["late_allowed"], load  # a valid result ran on time
+        assert sil["max_alpha_deg"] == pytest.approx(quiet["max_alpha_deg"], rel=0.1) if quiet["valid"] else True
+    else:
+        reason = sil["reason"]
+        assert "commands late" in reason and "frames/s" in reason and "fault counters grown" in reason, reason
+        assert "CRC_ERR" in reason, reason

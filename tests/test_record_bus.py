@@ -90,15 +90,27 @@ def test_during_the_run_only_the_frames_are_kept_and_no_rerun_stream_exists(tmp_
     assert isinstance(rec.listener, FrameCapture)
     for m in _frames():
         rec.listener.on_message_received(m)
-    assert opened == [] and rec.frames == len(_frames())  # kept, nothing decoded, no stream (no threads)
+    assert opened == [] and rec.frames == len(_frames()) and len(rec.listener) == len(_frames())  # kept, nothing decoded, no stream (no threads)
     assert rec.finish()["frames"] == len(_frames()) and opened == [1]
 
 
-def test_a_capture_past_its_limit_counts_what_it_did_not_keep(tmp_path) -> None:
-    cap = FrameCapture(limit=10)
-    for m in _frames()[:25]:
+def test_a_capture_keeps_each_frame_as_received_over_several_chunks_and_counts_what_it_did_not_keep() -> None:
+    frames = _frames()[:20] + [
+        can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\x01\x02", timestamp=5.0),
+        can.Message(arbitration_id=0x030, is_remote_frame=True, dlc=8, timestamp=6.0),
+        can.Message(arbitration_id=0x020, data=b"", timestamp=7.0)]
+    cap = FrameCapture(limit=20, chunk=7)
+    for m in frames + frames:
         cap.on_message_received(m)
-    assert len(cap.frames) == 10 and cap.dropped == 15
+    assert len(cap) == 21 and cap.dropped == 2 * len(frames) - 21  # whole chunks: 3 x 7
+    cap = FrameCapture(chunk=7)
+    for m in frames:
+        cap.on_message_received(m)
+    got = list(cap.messages())
+    assert len(got) == len(frames)
+    for a, b in zip(frames, got, strict=True):
+        assert (a.timestamp, a.arbitration_id, a.is_extended_id, a.is_remote_frame, a.dlc, bytes(a.data)) == (
+            b.timestamp, b.arbitration_id, b.is_extended_id, b.is_remote_frame, b.dlc, bytes(b.data))
 
 
 def test_an_unwritable_recording_after_the_run_fails_before_the_run(tmp_path) -> None:

@@ -81,7 +81,7 @@ class BusRecording:
         """Frames recorded (after :meth:`finish`) or kept so far."""
         if self._recorder is not None:
             return self._recorder.frames
-        return len(self._capture.frames) if self._capture is not None else 0
+        return len(self._capture) if self._capture is not None else 0
 
     def _open(self) -> None:
         try:

@@ -1,0 +1,96 @@
+"""Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14): ``acldt sil
+--mode realtime`` without and with ``--rrd``, alternately, twice each, in one User-Mode Linux guest
+(so that both see the same host). During a real-time run the recorder only keeps the frames; it
+decodes and writes them after the run.
+
+What can fail honestly: the host is shared, so one run may get a burst of load the other did not;
+comparing the sums of two alternated pairs, with an allowance of 1 % of the cycles plus 2, absorbs
+a burst, not a recorder that takes CPU at the nodes' deadlines (last measured: 0 overruns without,
+15 with, in one run). A host too loaded for real time at all (a fifth of the commands late, or the
+run invalid for late commands) skips the comparison after the recordings are checked.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import pytest
+
+from bus_defs import dbc, uml, vcan
+from bus_defs.database import frame_info
+from bus_defs.recorder import entity_path
+from bus_defs.vcan import run_on_vcan
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = [pytest.mark.vcan, pytest.mark.slow,
+              pytest.mark.skipif(not (vcan.native_vcan_available() or uml.uml_available()),
+                                 reason="neither native vcan nor user-mode-linux here")]
+pytest.importorskip("rerun")
+pytest.importorskip("datafusion")
+from rrd_readback import series, store  # noqa: E402
+
+ORDER = ("without_1", "with_1", "without_2", "with_2")
+CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
+    d = tmp_path_factory.mktemp("rt_rrd")
+    base = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
+            "--json", "--quiet"]
+    cmds = []
+    for name in ORDER:
+        argv = base + (["--rrd", str(d / f"{name}.rrd")] if name.startswith("with_") else [])
+        cmds.append(" ".join(shlex.quote(a) for a in argv) + f" > {shlex.quote(str(d / name))}.json")
+    run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=1500)  # exit status: judged below
+    out = {}
+    for name in ORDER:
+        f = d / f"{name}.json"
+        out[name] = json.loads(f.read_text()) if f.exists() and f.stat().st_size else None
+    return d, out
+
+
+def _late(r: dict) -> int:
+    return r["load"]["late_commands"]
+
+
+def test_a_real_time_recording_is_made_after_the_run_with_every_frame_and_wall_time(runs) -> None:
+    d, out = runs
+    for name in ("with_1", "with_2"):
+        r = out[name]
+        assert r is not None, name
+        assert r["recording"]["after_run"] is True and r["recording"]["not_kept"] == 0, r["recording"]
+        st = store(d / f"{name}.rrd")
+        n = r["frame_counts"]["TRUTH_1"]
+        assert n == r["cycles"] or not r["valid"], (n, r["cycles"])
+        for frame in CYCLIC_10MS:
+            for sig in frame_info(frame).signals:
+                got = len(series(st, entity_path(frame, sig), "cycle")[0])  # (one row per cycle value)
+                if frame == "ACT_CMD":  # the flight software's held re-sends echo a cycle already sent
+                    assert n - 1 <= got <= r["frame_counts"][frame], (frame, sig, got)
+                else:
+                    assert got == r["frame_counts"][frame], (frame, sig, got)
+        t, _ = series(st, "/bus/TRUTH_1/CYCLE", "sim_time")
+        assert len(t) == n and len(series(st, "/bus/TRUTH_1/CYCLE", "wall_time")[0]) == n  # real time: wall_time too
+        assert len(series(st, "/events/sim_ctrl", "cycle", "TextLog:text")[1]) >= 2  # RESET, START
+
+
+def test_a_real_time_run_with_a_recording_has_no_more_overruns_than_one_without(runs) -> None:
+    _, out = runs
+    assert all(out[n] is not None for n in ORDER), {n: out[n] is None for n in ORDER}
+    rows = {n: (out[n]["timing"]["overruns"], _late(out[n]), out[n]["cycles"], out[n]["reason"]) for n in ORDER}
+    print("\n" + "\n".join(f"{n}: overruns {o}, late {late} of {c}: {why}" for n, (o, late, c, why) in rows.items()))
+    for n in ORDER:
+        r = out[n]
+        if _late(r) > 0.2 * max(r["cycles"], 1) or (not r["valid"] and "timing did not hold" in r["reason"]):
+            pytest.skip(f"host too loaded for real time ({n}: {_late(r)} of {r['cycles']} commands late)")
+    assert all(out[n]["valid"] for n in ORDER), rows
+    cycles = sum(out[n]["cycles"] for n in ORDER if n.startswith("without_"))
+    total = {k: sum(sum(out[n]["timing"]["overruns"].values()) for n in ORDER if n.startswith(k)) for k in ("with_", "without_")}
+    late = {k: sum(_late(out[n]) for n in ORDER if n.startswith(k)) for k in ("with_", "without_")}
+    allowance = 0.01 * cycles + 2
+    assert total["with_"] <= total["without_"] + allowance, (total, rows)
+    assert late["with_"] <= late["without_"] + allowance, (late, rows)
