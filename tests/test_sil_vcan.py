@@ -201,11 +201,15 @@ def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
     assert set(t) >= {"exec_time_us", "latency_us", "period_us", "abs_jitter_us", "overruns"}
     assert set(t["overruns"]) == {"fsw", "plant"}
     assert t["exec_time_us"]["max"] > 0
-    late = r["node_faults"]["PLANT"]["STALE"]
-    if late > 0.2 * max(r["cycles"], 1):
-        # A command later than the frame deadline is held for a whole cycle: with most commands late
-        # the loop has an extra 10 ms of delay and may diverge. That is the host being too loaded for
-        # real time (one guest CPU shared with other jobs), not a contract of the bench.
+    load = r["load"]  # what the run saw of the load, whatever happened (docs/timing.md TIME-6)
+    assert {"bus_frames_per_s", "late_commands", "late_allowed", "faults_grown", "tuner_cpu_s"} <= set(load)
+    assert load["bus_frames_per_s"] > 0 and load["late_commands"] <= r["node_faults"]["PLANT"]["STALE"]
+    late = load["late_commands"]
+    if late > load["late_allowed"]:
+        # A command later than the frame deadline is held for a whole cycle: the result is no longer
+        # the design's, and the run says so (invalid, with the load in its reason). That is the host
+        # being too loaded for real time (one guest CPU shared with other jobs), not a bench defect.
+        assert not r["valid"] and "commands late" in r["reason"] and "bus load" in r["reason"], r["reason"]
         pytest.skip(f"host too loaded for real time: {late} of {r['cycles']} commands missed the deadline")
     assert rc == 0 and r["valid"] and r["cycles"] == 500, r
     assert t["period_us"]["n"] >= 400

@@ -43,9 +43,13 @@ def realtime_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict,
 
 
 def _skip_if_host_too_loaded(r: dict) -> None:
-    late = r["node_faults"]["PLANT"]["STALE"]  # FAULTS_PLANT counts up to 255, then saturates
-    if late > min(0.2 * max(r["cycles"], 1), 254):  # as test_sil_vcan.py::test_realtime_run_completes_and_reports_its_timing
-        pytest.skip(f"host too loaded for real time: {late} of {r['cycles']} commands missed the deadline")
+    """Skip when a run had more commands late (STATUS_PLANT.LATE_CMDS) than a valid real-time run may
+    have: it must then say so (TIME-6), as test_sil_vcan.py::test_realtime_run_completes_and_reports_its_timing."""
+    for run in r.get("runs") or [{**r, **r["load"]}]:
+        if run["late_commands"] > run["late_allowed"]:
+            assert not r["valid"] and not run["valid"] and "commands late" in run["reason"], run
+            pytest.skip(f"host too loaded for real time: {run['late_commands']} of {run['cycles']} commands "
+                        "missed the deadline")
 
 
 def test_a_30_s_real_time_run_publishes_cycle_time_jitter_latency_and_overruns(realtime_runs) -> None:

@@ -93,7 +93,7 @@ class SilResult:
         return {"valid": self.valid, "reason": self.reason, "cycles": self.cycles,
                 "max_alpha_deg_hex": None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg),
                 "overruns": self.overruns, "saturation": self.saturation,
-                "late_commands": self.load.get("late_commands")}
+                "late_commands": self.load.get("late_commands"), "late_allowed": self.load.get("late_allowed")}
 
 
 def timing_of(samples: dict[str, list[float]], overruns: dict[str, int]) -> dict[str, Any]:
