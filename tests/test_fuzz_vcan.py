@@ -69,14 +69,17 @@ def test_a_flood_during_a_real_time_run_leaves_it_valid_or_reports_the_load(tmp_
     load, base = sil["load"], quiet["load"]
     print(f"\nquiet run: {quiet['reason']}\nflooded run: {sil['reason']}")
     assert r["sent"] > 1000 and r["flood_s"] > sil["wall_s"]  # the flood covered the whole run
-    # the load is seen: the interface counter has the flood in it, far above the quiet run's
+    # the load is seen: the interface counter has the flood in it, also the 40 % on unknown
+    # identifiers that the kernel filters keep from every process (the tuner's included)
     assert load["bus_frames_per_s"] >= 0.5 * r["rate"], (load, r["rate"])
-    assert load["bus_frames_per_s"] > 2 * base["bus_frames_per_s"], (load, base)
+    assert load["bus_frames"] - load["tuner_frames"] >= 0.2 * r["rate"] * load["wall_s"], (load, r["rate"])
+    assert base["bus_frames"] - base["tuner_frames"] < 0.05 * base["bus_frames"], base  # without: (almost) none
     # random payloads on the nodes' own identifiers: their CRC counters grew (and went on the wire)
     assert load["faults_grown"]["FSW"].get("CRC_ERR", 0) > 0 and load["faults_grown"]["PLANT"].get("CRC_ERR", 0) > 0
     if sil["valid"]:
         assert load["late_commands"] <= load["late_allowed"], load  # a valid result ran on time
-        assert sil["max_alpha_deg"] == pytest.approx(quiet["max_alpha_deg"], rel=0.1) if quiet["valid"] else True
+        if quiet["valid"]:
+            assert sil["max_alpha_deg"] == pytest.approx(quiet["max_alpha_deg"], rel=0.1)
     else:
         reason = sil["reason"]
         assert "commands late" in reason and "frames/s" in reason and "fault counters grown" in reason, reason

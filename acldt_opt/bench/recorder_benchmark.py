@@ -5,14 +5,17 @@
 1. cost per frame: one lockstep cycle's frames (every 10 ms frame of the DBC, encoded with the codec)
    fed 500 times to :class:`bus_defs.recorder.RerunRecorder` writing a ``.rrd``; beside it, the
    decode-only baseline (:class:`bus_defs.receive.Receiver` alone) measured in the same run;
-2. ``--realtime``: two real-time ``acldt sil`` runs in one bus (guest), without and with ``--rrd``:
-   the flight software's and the plant's overruns and the period jitter of each.
+2. ``--realtime [--pairs N]``: real-time ``acldt sil`` runs in one bus (guest), without and with
+   ``--rrd`` alternately, N of each (the recording is made after each run, docs/rerun.md REC-12):
+   per run the overruns, the late commands, the period jitter, the tuner's CPU, the conversion time;
+   the sums; the host's load average before and after.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -70,43 +73,75 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
             "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100}
 
 
-def realtime_comparison(out_dir: Path) -> dict[str, dict]:
-    """Two real-time SIL runs in one bus, without and with the recording."""
+def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
+    """Real-time SIL runs in one bus environment, without and with ``--rrd`` alternately (``pairs``
+    of each), so that both see the same host; per run: validity, overruns, late commands, |jitter|."""
     from ..bench.launcher import on_bus
 
     acldt = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
              "--json", "--quiet"]
-    runs = {"without": acldt, "with": [*acldt, "--rrd", str(out_dir / "rt.rrd")]}
+    runs = {}
+    for i in range(1, pairs + 1):
+        runs[f"without_{i}"] = acldt
+        runs[f"with_{i}"] = [*acldt, "--rrd", str(out_dir / f"rt{i}.rrd")]
     script = "; ".join(f"{' '.join(shlex.quote(a) for a in argv)} > {out_dir / (k + '.json')}" for k, argv in runs.items())
-    on_bus(["sh", "-c", script], "vcan0", timeout=900)
+    on_bus(["sh", "-c", script], "vcan0", timeout=600 * pairs)
     out = {}
     for k in runs:
-        r = json.loads((out_dir / f"{k}.json").read_text())
+        f = out_dir / f"{k}.json"
+        if not f.exists() or not f.stat().st_size:
+            out[k] = {"valid": None}
+            continue
+        r = json.loads(f.read_text())
         t = r.get("timing") or {}
-        out[k] = {"valid": r["valid"], "overruns": t.get("overruns"), "p99_abs_jitter_us": t.get("abs_jitter_us", {}).get("p99"),
-                  "exec_p99_us": t.get("exec_time_us", {}).get("p99")}
+        out[k] = {"valid": r["valid"], "reason": r["reason"], "cycles": r["cycles"], "overruns": t.get("overruns"),
+                  "late_commands": r.get("load", {}).get("late_commands"),
+                  "p99_abs_jitter_us": t.get("abs_jitter_us", {}).get("p99"),
+                  "exec_p99_us": t.get("exec_time_us", {}).get("p99"),
+                  "tuner_cpu_s": r.get("load", {}).get("tuner_cpu_s"),
+                  "convert_s": r.get("recording", {}).get("convert_s")}
+    return out
+
+
+def _sums(rt: dict[str, dict]) -> dict[str, dict[str, int]]:
+    """Overruns (FSW + plant) and late commands summed over the runs without and with recording."""
+    out = {}
+    for kind in ("without", "with"):
+        rows = [v for k, v in rt.items() if k.startswith(kind + "_") and v.get("overruns")]
+        out[kind] = {"runs": len(rows), "overruns": sum(sum(v["overruns"].values()) for v in rows),
+                     "late_commands": sum(v["late_commands"] or 0 for v in rows)}
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark", description=__doc__.split("\n\n")[0])
     p.add_argument("--realtime", action="store_true", help="also compare real-time SIL runs with and without --rrd")
+    p.add_argument("--pairs", type=int, default=2, help="--realtime: runs without and with --rrd, alternately (default 2)")
     args = p.parse_args(argv)
     c = cost_per_frame()
     print(f"recorder: {c['recorder_us']:.1f} us per frame ({c['frames']} frames, {c['frames_per_cycle']} per cycle); "
           f"decode-only baseline {c['decode_only_us']:.1f} us; ratio {c['ratio']:.2f}; "
           f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz")
     if args.realtime:
+        print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
         with tempfile.TemporaryDirectory(dir="/tmp") as d:
-            rt = realtime_comparison(Path(d))
+            rt = realtime_comparison(Path(d), args.pairs)
+        print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
         for k, v in rt.items():
-            print(f"real time {k} --rrd: valid {v['valid']}, overruns {v['overruns']}, "
-                  f"p99 |jitter| {v['p99_abs_jitter_us']} us, p99 exec {v['exec_p99_us']} us")
+            if v["valid"] is None:
+                print(f"real time {k} --rrd: no result")
+                continue
+            jitter = v["p99_abs_jitter_us"]
+            print(f"real time {k.replace('_', ' --rrd, pair ')}: valid {v['valid']}, {v['cycles']} cycles, overruns "
+                  f"{v['overruns']}, late commands {v['late_commands']}, p99 |jitter| "
+                  f"{'-' if jitter is None else f'{jitter / 1000:.1f} ms'}, tuner CPU {v['tuner_cpu_s']:.2f} s"
+                  + (f", recorded after the run in {v['convert_s']:.1f} s" if v["convert_s"] is not None else ""))
+        sums = _sums(rt)
+        print(f"summed: without {sums['without']}, with {sums['with']}")
         ok = all(v["valid"] for v in rt.values())
-        w, wo = rt["with"]["overruns"] or {}, rt["without"]["overruns"] or {}
-        more = sum(w.values()) - sum(wo.values()) if w and wo else None
+        more = sums["with"]["overruns"] - sums["without"]["overruns"]
         print(f"overruns with recording minus without: {more}")
-        return 0 if ok and more is not None and more <= 0 else 1
+        return 0 if ok and more <= 0 else 1
     return 0
 
 

@@ -400,7 +400,8 @@ class TunerClient:
         self._pump(self.clock() + 0.25)
         plant = self.status.get("STATUS_PLANT", {})
         load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock),
-                           late_commands=int(plant.get("LATE_CMDS", 0)), cycles=cycles,
+                           late_commands=int(plant.get("LATE_CMDS", 0)),
+                           cycles=max(cycles, int(plant.get("CYCLE", 0))),  # the plant may have run on (FSW FAULT)
                            tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
         if mode == "realtime":
             valid, reason = judge(valid, reason, load)
