@@ -94,3 +94,23 @@ def test_a_real_time_run_with_a_recording_has_no_more_overruns_than_one_without(
     allowance = 0.01 * cycles + 2
     assert total["with_"] <= total["without_"] + allowance, (total, rows)
     assert late["with_"] <= late["without_"] + allowance, (late, rows)
+
+
+def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: Path) -> None:
+    """``acldt record --after-run`` (a process of its own, at idle priority, keeping the frames until it
+    stops) beside a real-time ``acldt sil`` in the same guest: every TRUTH_1 of the run, on wall_time."""
+    rrd, out = tmp_path / "rec.rrd", tmp_path / "sil.json"
+    record = [sys.executable, "-m", "acldt_opt.cli", "record", "--rrd", str(rrd), "--until-result", "--after-run",
+              "--duration", "300"]
+    sil = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
+           "--json", "--quiet"]
+    q = " ".join
+    script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} & sleep 2; "
+              f"{q(shlex.quote(a) for a in sil)} > {shlex.quote(str(out))}; wait")
+    run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900)
+    r = json.loads(out.read_text())
+    st = store(rrd)
+    k, _ = series(st, "/bus/TRUTH_1/CYCLE", "cycle")
+    # every cycle the plant ran, from 0 (at least those the tuner saw: it stops listening at its verdict)
+    assert len(k) >= r["frame_counts"]["TRUTH_1"] > 0 and list(k) == list(range(len(k))), (len(k), r["frame_counts"])
+    assert len(series(st, "/bus/TRUTH_1/CYCLE", "wall_time")[0]) == len(k)  # REALTIME seen in SIM_CTRL

@@ -51,11 +51,12 @@ class BusRecording:
     :param delta_limit_rad: also log the ±δ limit lines of the δ/δc view (``acldt sil``).
     """
 
-    def __init__(self, recording_id: str, *, rrd: Path | None = None, spawn: bool = False,
+    def __init__(self, recording_id: str, *, rrd: str | Path | None = None, spawn: bool = False,
                  connect: str | None = None, after_run: bool = False, wall_time: bool | None = None,
                  delta_limit_rad: float | None = None) -> None:
         self.recording_id = recording_id
-        self.rrd, self.spawn, self.connect = rrd, spawn, connect
+        self.rrd = None if rrd is None else Path(rrd)
+        self.spawn, self.connect = spawn, connect
         self.after_run = after_run
         self.wall_time = wall_time
         self.delta_limit_rad = delta_limit_rad
@@ -64,7 +65,7 @@ class BusRecording:
         self._recorder: RerunRecorder | None = None
         self._capture: FrameCapture | None = None
         if after_run:
-            check_writable(rrd)
+            check_writable(self.rrd)
             self._capture = FrameCapture()
         else:
             self._open()
