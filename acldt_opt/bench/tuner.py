@@ -423,28 +423,27 @@ class TunerClient:
     def _await_result(self, start: float, progress_timeout: float, total_timeout: float,
                       progress: Callable[[str], None] | None) -> tuple[bool, str, float | None, int]:
         """(valid, reason, Max α, cycles) of the run just started: at its authenticated result, an
-        FSW FAULT, or when no TRUTH_1 came for ``progress_timeout``."""
+        FSW FAULT (cycles 0), or when no TRUTH_1 came for ``progress_timeout`` (cycles 0)."""
         end = start + total_timeout
         due = start + progress_timeout
         result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
         authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
-        last_cycle = 0
         while True:
             got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "SIM_MAX_ALPHA", "SIM_RESULT",
                                                                       "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
                 return False, ("no progress for %g s (plant or flight software silent)" % progress_timeout
-                               if now >= due else "run exceeded %g s" % total_timeout), None, last_cycle
+                               if now >= due else "run exceeded %g s" % total_timeout), None, 0
             v = got.values
             assert v is not None
             if got.name == "TRUTH_1":
                 due = now + progress_timeout
-                last_cycle = k = int(v["CYCLE"])
+                k = int(v["CYCLE"])
                 if progress is not None and k % 100 == 0 and k:
                     progress(f"cycle {k}")
             elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
-                return False, "flight software in FAULT", None, last_cycle
+                return False, "flight software in FAULT", None, 0
             elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
                 authentic.add(got.name, got.payload)
             elif got.name == "SIM_RESULT_AUTH":
