@@ -105,10 +105,12 @@ def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: 
     sil = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
            "--json", "--quiet"]
     q = " ".join
-    script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} & sleep 2; "
+    err = tmp_path / "record.err"
+    script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} 2> {shlex.quote(str(err))} & sleep 2; "
               f"{q(shlex.quote(a) for a in sil)} > {shlex.quote(str(out))}; wait")
     run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900)
     r = json.loads(out.read_text())
+    assert "keeping the frames to decode them at the end (SCHED_IDLE)" in err.read_text(), err.read_text()
     st = store(rrd)
     k, _ = series(st, "/bus/TRUTH_1/CYCLE", "cycle")
     # every cycle the plant ran, from 0 (at least those the tuner saw: it stops listening at its verdict)
