@@ -4,7 +4,8 @@
 
 1. cost per frame: one lockstep cycle's frames (every 10 ms frame of the DBC, encoded with the codec)
    fed 500 times to :class:`bus_defs.recorder.RerunRecorder` writing a ``.rrd``; beside it, the
-   decode-only baseline (:class:`bus_defs.receive.Receiver` alone) measured in the same run;
+   decode-only baseline (:class:`bus_defs.receive.Receiver` alone) and what a real-time run pays
+   during the run (:class:`bus_defs.recorder.FrameCapture`, the frames kept), in the same run;
 2. ``--realtime [--pairs N]``: real-time ``acldt sil`` runs in one bus (guest), without and with
    ``--rrd`` alternately, N of each (the recording is made after each run, docs/rerun.md REC-12):
    per run the overruns, the late commands, the period jitter, the tuner's CPU, the conversion time;
@@ -50,7 +51,7 @@ def _cycle_messages(tx: dbc.Encoder, k: int) -> list:
 
 
 def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
-    from bus_defs.recorder import RerunRecorder, close_stream, open_stream
+    from bus_defs.recorder import FrameCapture, RerunRecorder, close_stream, open_stream
 
     tx = dbc.Encoder()
     frames = [m for k in range(cycles) for m in _cycle_messages(tx, k)]
@@ -59,6 +60,11 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
     for m in frames:
         rx.check(m)
     decode = (time.perf_counter() - t0) / len(frames)
+    capture = FrameCapture()
+    t0 = time.perf_counter()
+    for m in frames:
+        capture.on_message_received(m)
+    kept = (time.perf_counter() - t0) / len(frames)
     with tempfile.TemporaryDirectory() as d:
         rec = open_stream("bench", rrd=Path(d) / "b.rrd")
         recorder = RerunRecorder(rec)
@@ -70,7 +76,8 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
         close_stream(rec)
     per_cycle = len(frames) // cycles
     return {"frames": len(frames), "frames_per_cycle": per_cycle, "decode_only_us": decode * 1e6,
-            "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100}
+            "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100,
+            "capture_us": kept * 1e6}
 
 
 def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
@@ -121,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     c = cost_per_frame()
     print(f"recorder: {c['recorder_us']:.1f} us per frame ({c['frames']} frames, {c['frames_per_cycle']} per cycle); "
           f"decode-only baseline {c['decode_only_us']:.1f} us; ratio {c['ratio']:.2f}; "
-          f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz")
+          f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz; kept undecoded for after the run "
+          f"(real time, FrameCapture): {c['capture_us']:.2f} us per frame")
     if args.realtime:
         print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
         with tempfile.TemporaryDirectory(dir="/tmp") as d:
