@@ -9,7 +9,10 @@
 2. ``--realtime [--pairs N]``: real-time ``acldt sil`` runs in one bus (guest), without and with
    ``--rrd`` alternately, N of each (the recording is made after each run, docs/rerun.md REC-12):
    per run the overruns, the late commands, the period jitter, the tuner's CPU, the conversion time;
-   the sums; the host's load average before and after.
+   the sums; the host's load average before and after;
+3. ``--receive-loop``: on the bus (guest), a tuner-like receive loop (``recv`` and check of every
+   frame, 17 frames every 10 ms from a sender process) without and with ``FrameCapture``,
+   alternately three times: the CPU per received frame of each (what the capture adds in the guest).
 """
 
 from __future__ import annotations
@@ -110,6 +113,22 @@ def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
     return out
 
 
+def _report_receive_loop() -> None:
+    """:func:`receive_loop` in one bus environment (a guest here), its figures printed."""
+    from ..bench.launcher import on_bus
+
+    with tempfile.TemporaryDirectory(dir="/tmp") as d:
+        out = Path(d) / "loop.json"
+        print(f"receive loop on the bus, host load average before: {os.getloadavg()}")
+        on_bus(["sh", "-c", f"{shlex.quote(sys.executable)} -m acldt_opt.bench.recorder_benchmark --on-bus > {out}"],
+               "vcan0", timeout=900)
+        rows = json.loads(out.read_text()) if out.exists() and out.stat().st_size else []
+    for r in rows:
+        print(f"  {'with' if r['capture'] else 'without'} FrameCapture: {r['us_per_frame']:.0f} us CPU per received "
+              f"frame ({r['frames']} frames)")
+    print(f"receive loop, host load average after: {os.getloadavg()}")
+
+
 def _sums(rt: dict[str, dict]) -> dict[str, dict[str, int]]:
     """Overruns (FSW + plant) and late commands summed over the runs without and with recording."""
     out = {}
@@ -120,16 +139,74 @@ def _sums(rt: dict[str, dict]) -> dict[str, dict[str, int]]:
     return out
 
 
+def _send_cycles(channel: str, cycles: int) -> None:  # pragma: no cover - runs in a child on the bus
+    """17 frames every 10 ms for ``cycles`` cycles (the receive-loop benchmark's sender)."""
+    from bus_defs.config import BusConfig, open_bus
+
+    bus = open_bus(BusConfig(channel=channel))
+    msgs = [m for m in _cycle_messages(dbc.Encoder(), 1)]
+    t0 = time.monotonic()
+    for k in range(cycles):
+        for m in msgs:
+            bus.send(m)
+        ahead = t0 + (k + 1) * 0.010 - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+    bus.shutdown()
+
+
+def receive_loop(channel: str = "vcan0", cycles: int = 400, rounds: int = 3) -> list[dict]:
+    """On the bus: a receive loop like the tuner's (``recv`` and ``Receiver.check`` of every frame)
+    fed by a sender process at 100 Hz, without and with a :class:`~bus_defs.recorder.FrameCapture`,
+    alternately ``rounds`` times; the CPU time per received frame of each."""
+    from bus_defs.config import BusConfig, enlarge_receive_buffer, open_bus
+    from bus_defs.recorder import FrameCapture
+
+    out = []
+    for i in range(2 * rounds):
+        capture = FrameCapture() if i % 2 else None
+        bus = open_bus(BusConfig(channel=channel))
+        enlarge_receive_buffer(bus)
+        rx = Receiver(None)
+        sender = subprocess.Popen([sys.executable, "-m", "acldt_opt.bench.recorder_benchmark", "--send-cycles",
+                                   str(cycles), "--channel", channel])
+        bus.recv(timeout=120.0)  # the sender is up
+        n, cpu0 = 0, time.process_time()
+        while (m := bus.recv(timeout=2.0)) is not None:
+            if capture is not None:
+                capture.on_message_received(m)
+            rx.check(m)
+            n += 1
+        cpu = time.process_time() - cpu0
+        sender.wait()
+        bus.shutdown()
+        out.append({"capture": capture is not None, "frames": n, "us_per_frame": cpu / max(n, 1) * 1e6})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark", description=__doc__.split("\n\n")[0])
     p.add_argument("--realtime", action="store_true", help="also compare real-time SIL runs with and without --rrd")
     p.add_argument("--pairs", type=int, default=2, help="--realtime: runs without and with --rrd, alternately (default 2)")
+    p.add_argument("--receive-loop", action="store_true",
+                   help="also time a tuner-like receive loop on the bus (guest) without and with FrameCapture")
+    p.add_argument("--send-cycles", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--channel", default="vcan0", help=argparse.SUPPRESS)
+    p.add_argument("--on-bus", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.send_cycles:
+        _send_cycles(args.channel, args.send_cycles)
+        return 0
+    if args.on_bus:
+        print(json.dumps(receive_loop(args.channel)))
+        return 0
     c = cost_per_frame()
     print(f"recorder: {c['recorder_us']:.1f} us per frame ({c['frames']} frames, {c['frames_per_cycle']} per cycle); "
           f"decode-only baseline {c['decode_only_us']:.1f} us; ratio {c['ratio']:.2f}; "
           f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz; kept undecoded for after the run "
           f"(real time, FrameCapture): {c['capture_us']:.2f} us per frame")
+    if args.receive_loop:
+        _report_receive_loop()
     if args.realtime:
         print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
         with tempfile.TemporaryDirectory(dir="/tmp") as d:
