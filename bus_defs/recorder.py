@@ -5,7 +5,7 @@ call it with every frame a client already receives (``TunerClient(bus, listeners
 decoded signal goes to ``/bus/<FRAME>/<SIGNAL>`` (names as written in the DBC) on the timelines
 
 * ``cycle`` — the 10 ms cycle counter k (``CYCLE``, ``CYCLE_ECHO`` or ``CYCLE_TAG`` reconciled with
-  the latest full counter; frames without one take the latest k seen);
+  the latest full counter of the frame's cycle set; frames without one take the latest k seen);
 * ``sim_time`` — k times the bus's base period (the shortest ``GenMsgCycleTime``);
 * ``wall_time`` — the frame's receive timestamp, in real-time mode (``wall_time=True``, or once a
   ``SIM_CTRL`` with ``SIM_MODE = REALTIME`` is seen when ``wall_time=None``).
@@ -41,6 +41,7 @@ from bus_defs.database import (
     CYCLE_SIGNAL,
     CYCLE_TAG_SIGNAL,
     counter_modulus,
+    cycle_set_frames,
     cycle_time,
     enum_label,
     frame_info,
@@ -55,6 +56,8 @@ __all__ = ["APP_ID", "FrameCapture", "RecorderError", "RerunRecorder", "close_st
 APP_ID: Final = "acldt_sil"
 #: Signals with the cycle counter (``CYCLE`` of a cycle set's header; ``CYCLE_ECHO`` of ``ACT_CMD``).
 _CYCLE_SIGNALS: Final = (CYCLE_SIGNAL, "CYCLE_ECHO")
+#: The DBC's cycle sets (``CycleSet``): a tagged frame's cycle is reconciled with its own set's header.
+_CYCLE_SETS: Final = ("SENSORS", "FSW_TLM", "TRUTH")
 #: Mode-like signals whose changes are events: (frame, signal).
 _MODE_SIGNALS: Final = (("STATUS_FSW", "FSW_MODE"), ("STATUS_PLANT", "PLANT_STATE"),
                         ("STATUS_TUNER", "TUNER_STATE"))
@@ -211,6 +214,8 @@ class RerunRecorder(can.Listener):
         self._tag_moduli = {n: counter_modulus(n, CYCLE_TAG_SIGNAL) for n in frame_names()
                             if CYCLE_TAG_SIGNAL in frame_info(n).signals}
         self._cycle_modulus = counter_modulus("TRUTH_1", CYCLE_SIGNAL)
+        self._set_of = {f: group for group in _CYCLE_SETS for f in cycle_set_frames(group)}
+        self._set_cycle: dict[str, int] = {}  # cycle set → the latest full counter of its header
         self._stopped = False
         self._declare_series()
 
@@ -255,13 +260,19 @@ class RerunRecorder(can.Listener):
     # ------------------------------------------------------------------ recording
 
     def _frame_cycle(self, name: str, values: Mapping[str, Any]) -> int:
+        """A frame's cycle k: its own counter, else its ``CYCLE_TAG`` against the latest full counter of
+        its own cycle set (in real time another sender's frames of an older cycle may come between a
+        set's header and its tagged frames), else the latest k seen."""
+        group = self._set_of.get(name)
         for sig in _CYCLE_SIGNALS:
             if sig in values:
                 self._cycle = int(values[sig])
+                if group is not None:
+                    self._set_cycle[group] = self._cycle
                 return self._cycle
         if CYCLE_TAG_SIGNAL in values:
             mod = self._tag_moduli[name]
-            last = self._cycle
+            last = self._set_cycle.get(group, self._cycle) if group is not None else self._cycle
             k = last - ((last - int(values[CYCLE_TAG_SIGNAL])) % mod)
             return k if k >= 0 else int(values[CYCLE_TAG_SIGNAL])
         return self._cycle
@@ -329,6 +340,7 @@ class RerunRecorder(can.Listener):
             self.wall_time = True
         if cmd == "RESET":
             self._cycle = 0
+            self._set_cycle.clear()
         self._event("sim_ctrl", f"SIM_CTRL {cmd} ({mode}, case {int(values['CASE_NUM'])}, seed {int(values['SEED'])})")
 
     def _frame_events(self, name: str, values: Mapping[str, Any]) -> None:

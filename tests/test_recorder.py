@@ -73,6 +73,25 @@ def test_cycle_tag_frames_after_the_next_header_keep_their_cycle(tmp_path):
     np.testing.assert_array_equal(k, np.arange(20))
 
 
+def test_a_tagged_frame_keeps_its_cycle_when_an_older_cycle_of_another_sender_comes_between(tmp_path):
+    """Real time: the flight software lags; its FSW_TLM_1 (and ACT_CMD) of cycle k - 3 arrive between
+    the plant's TRUTH_1 of k and TRUTH_2 of k: TRUTH_2 is reconciled with TRUTH_1, its own set's header."""
+    tx = dbc.Encoder()
+    frames = []
+    for k in range(3, 40):
+        frames.append(tx.message("TRUTH_1", {"CYCLE": k, "SIM_TIME": 0.01 * k}))
+        frames.append(tx.message("FSW_TLM_1", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE": k - 3,
+                                               "EXEC_TIME": 0, "LATENCY": 0}))
+        frames.append(tx.message("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": k - 3,
+                                             "DELTA_C": 0.0}))
+        frames.append(tx.message("FSW_TLM_2", {"CYCLE_TAG": (k - 3) % 16, "ATT_ERR": 0.0, "THETA_LR": 0.0}))
+        frames.append(tx.message("TRUTH_2", {"CYCLE_TAG": k % 16, "ALPHA": 0.0, "ALPHA_W": 0.0}))
+    _record(tmp_path / "r.rrd", frames)
+    st = store(tmp_path / "r.rrd")
+    np.testing.assert_array_equal(series(st, "/bus/TRUTH_2/ALPHA", "cycle")[0], np.arange(3, 40))
+    np.testing.assert_array_equal(series(st, "/bus/FSW_TLM_2/ATT_ERR", "cycle")[0], np.arange(0, 37))
+
+
 def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
     tx = dbc.Encoder()
     frames = [tx.message("STATUS_FSW", {"FSW_MODE": 0, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0})]
