@@ -10,6 +10,7 @@ the bus is: ``acldt sil`` re-executes itself there first (:mod:`acldt_opt.bench.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from collections.abc import Callable, Mapping
@@ -62,6 +63,8 @@ class SilRun:
     key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
     state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
     max_late_fraction: float = MAX_LATE_FRACTION  # real time: more commands late than this, the run is invalid
+    #: the tuner's niceness once the nodes run (None: 19 in real time, 0 in lockstep; docs/timing.md)
+    tuner_nice: int | None = None
 
 
 def _recording(run: SilRun, delta_limit_rad: float) -> BusRecording | None:
@@ -73,6 +76,16 @@ def _recording(run: SilRun, delta_limit_rad: float) -> BusRecording | None:
     return BusRecording(f"sil_case{run.case}_{run.point}_{run.mode}", rrd=run.rrd, spawn=run.spawn,
                         connect=run.connect, after_run=run.mode == "realtime", wall_time=run.mode == "realtime",
                         delta_limit_rad=delta_limit_rad)
+
+
+def _lower_the_tuner(run: SilRun, say: Progress) -> None:
+    """Once the nodes are started (they keep their priority): the tuner, and the recorder in its
+    process, only collect, so in real time they run below the nodes (nice 19 by default) and take
+    the CPU the nodes leave; the kernel keeps and timestamps the frames meanwhile (docs/timing.md)."""
+    nice = run.tuner_nice if run.tuner_nice is not None else (19 if run.mode == "realtime" else 0)
+    if nice > 0:
+        os.nice(nice)
+        say(f"the tuner runs at nice {os.nice(0)}, below the nodes")
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
@@ -145,6 +158,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
             with processes(commands):
+                _lower_the_tuner(run, say)
                 client = TunerClient(bus, key=key, listeners=[recording.listener] if recording is not None else [])
                 client.wait_nodes(timeout=run.start_timeout)
                 say("both nodes up; uploading the parameter table")

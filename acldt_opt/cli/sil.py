@@ -55,7 +55,8 @@ def _run_here(args: argparse.Namespace) -> int:
                  repeat=args.repeat, fsw_debug=_fsw_debug(args),
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
-                 key_file=args.key_file, state_file=args.state_file, max_late_fraction=args.max_late / 100.0)
+                 key_file=args.key_file, state_file=args.state_file, max_late_fraction=args.max_late / 100.0,
+                 tuner_nice=args.tuner_nice)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -111,6 +112,7 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend, "--repeat", str(args.repeat),
             "--lockstep-timeout", repr(args.lockstep_timeout), "--progress-timeout", repr(args.progress_timeout),
             "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late), "--can-channel", channel]
+    out += ["--tuner-nice", str(args.tuner_nice)] if args.tuner_nice is not None else []
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
     if args.vehicle:
@@ -243,6 +245,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-late", type=_percent, default=100 * MAX_LATE_FRACTION, metavar="PCT",
                    help="real time: a run with more than PCT %% of its commands late is invalid, its reason "
                         f"saying the load it saw (default {100 * MAX_LATE_FRACTION:g}; docs/timing.md)")
+    s.add_argument("--tuner-nice", type=int, choices=range(20), default=None, metavar="N",
+                   help="the tuner's (and recorder's) niceness once the nodes run, 0..19 (default: 19 in real "
+                        "time, 0 in lockstep; docs/timing.md)")
     s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
