@@ -5,7 +5,7 @@ call it with every frame a client already receives (``TunerClient(bus, listeners
 decoded signal goes to ``/bus/<FRAME>/<SIGNAL>`` (names as written in the DBC) on the timelines
 
 * ``cycle`` — the 10 ms cycle counter k (``CYCLE``, ``CYCLE_ECHO`` or ``CYCLE_TAG`` reconciled with
-  the latest full counter; frames without one take the latest k seen);
+  the latest full counter of the frame's cycle set; frames without one take the latest k seen);
 * ``sim_time`` — k times the bus's base period (the shortest ``GenMsgCycleTime``);
 * ``wall_time`` — the frame's receive timestamp, in real-time mode (``wall_time=True``, or once a
   ``SIM_CTRL`` with ``SIM_MODE = REALTIME`` is seen when ``wall_time=None``).
@@ -16,13 +16,21 @@ Events go to ``/events/<kind>`` as ``TextLog`` entries: E2E errors and lost fram
 :class:`bus_defs.receive.Receiver`), flight-software and plant mode changes, simulation commands,
 parameter commits and their acknowledgements.
 
+:class:`FrameCapture` is the real-time half: a listener that only keeps each frame (a list append,
+no decoding, no Rerun stream and its threads), so that recording costs the nodes no CPU at their
+deadlines; :meth:`FrameCapture.replay` hands the kept frames to a :class:`RerunRecorder` after the
+run. The recording is the same as a live one (same entities, values, ``cycle``/``sim_time``/
+``wall_time`` and events, from the frames' own receive timestamps); only Rerun's automatic
+``log_time`` is the time of the conversion.
+
 Nothing here knows a control law or physics. ``rerun`` is imported only when a recorder or a stream
 is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import struct
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -33,6 +41,7 @@ from bus_defs.database import (
     CYCLE_SIGNAL,
     CYCLE_TAG_SIGNAL,
     counter_modulus,
+    cycle_set_frames,
     cycle_time,
     enum_label,
     frame_info,
@@ -41,12 +50,14 @@ from bus_defs.database import (
 from bus_defs.errors import BusDefsError
 from bus_defs.receive import FrameCheck, Received, Receiver
 
-__all__ = ["APP_ID", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
+__all__ = ["APP_ID", "FrameCapture", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
 
 #: The Rerun application id of every recording this project writes.
 APP_ID: Final = "acldt_sil"
 #: Signals with the cycle counter (``CYCLE`` of a cycle set's header; ``CYCLE_ECHO`` of ``ACT_CMD``).
 _CYCLE_SIGNALS: Final = (CYCLE_SIGNAL, "CYCLE_ECHO")
+#: The DBC's cycle sets (``CycleSet``): a tagged frame's cycle is reconciled with its own set's header.
+_CYCLE_SETS: Final = ("SENSORS", "FSW_TLM", "TRUTH")
 #: Mode-like signals whose changes are events: (frame, signal).
 _MODE_SIGNALS: Final = (("STATUS_FSW", "FSW_MODE"), ("STATUS_PLANT", "PLANT_STATE"),
                         ("STATUS_TUNER", "TUNER_STATE"))
@@ -105,6 +116,67 @@ def close_stream(recording: Any, timeout_s: float = 30.0) -> None:
     recording.disconnect()
 
 
+#: One kept frame: receive timestamp, identifier, flags (extended, remote, error), DLC, 8 data bytes.
+_RECORD: Final = struct.Struct("<dIBB8s")
+_EXTENDED, _REMOTE, _ERROR = 1, 2, 4
+
+
+class FrameCapture(can.Listener):
+    """Keep every frame it hears, undecoded, to be recorded after the run (:meth:`replay`).
+
+    A frame costs one ``struct.pack_into`` into memory allocated (and touched) beforehand, in chunks
+    of ``chunk`` frames (22 bytes each): the process does not grow while it listens, which matters in
+    a User-Mode Linux guest, where each page the heap grows by is an expensive fault (keeping the
+    frame objects themselves cost 20 % more CPU per received frame there than not keeping them).
+    Classic CAN only (the bench's sockets never receive CAN FD). Once ``limit`` frames are kept
+    (counted in whole chunks: a flood), further frames are only counted in :attr:`dropped`;
+    :meth:`replay` then logs an ``/events/capture`` warning saying how many.
+    """
+
+    def __init__(self, limit: int = 2_000_000, chunk: int = 65_536) -> None:
+        self.limit = limit
+        self.chunk = chunk
+        self.dropped = 0
+        self._full: list[bytearray] = []
+        self._buf = bytearray(_RECORD.size * chunk)
+        self._n = 0  # frames in _buf
+
+    def __len__(self) -> int:
+        return len(self._full) * self.chunk + self._n
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self._n == self.chunk:
+            if len(self) >= self.limit:
+                self.dropped += 1
+                return
+            self._full.append(self._buf)
+            self._buf = bytearray(_RECORD.size * self.chunk)
+            self._n = 0
+        flags = (_EXTENDED if msg.is_extended_id else 0) | (_REMOTE if msg.is_remote_frame else 0) | (
+            _ERROR if msg.is_error_frame else 0)
+        _RECORD.pack_into(self._buf, self._n * _RECORD.size, msg.timestamp, msg.arbitration_id, flags, msg.dlc,
+                          bytes(msg.data[:8]))
+        self._n += 1
+
+    def messages(self) -> Iterator[can.Message]:
+        """The kept frames as python-can messages, in the order heard."""
+        for buf in [*self._full, self._buf]:
+            n = self.chunk if buf is not self._buf else self._n
+            for stamp, fid, flags, dlc, data in _RECORD.iter_unpack(memoryview(buf)[:n * _RECORD.size]):
+                remote = bool(flags & _REMOTE)
+                yield can.Message(timestamp=stamp, arbitration_id=fid, is_extended_id=bool(flags & _EXTENDED),
+                                  is_remote_frame=remote, is_error_frame=bool(flags & _ERROR), dlc=dlc,
+                                  data=None if remote else data[:dlc], check=False)
+
+    def replay(self, recorder: RerunRecorder) -> None:
+        """Every kept frame into ``recorder``, in the order heard, then :meth:`RerunRecorder.stop`."""
+        for msg in self.messages():
+            recorder.on_message_received(msg)
+        if self.dropped:
+            recorder.note("capture", f"{self.dropped} frames not kept (more than {len(self)} in one run)", "WARN")
+        recorder.stop()
+
+
 @dataclass(slots=True)
 class _Column:
     cycle: list[int] = field(default_factory=list)
@@ -142,6 +214,8 @@ class RerunRecorder(can.Listener):
         self._tag_moduli = {n: counter_modulus(n, CYCLE_TAG_SIGNAL) for n in frame_names()
                             if CYCLE_TAG_SIGNAL in frame_info(n).signals}
         self._cycle_modulus = counter_modulus("TRUTH_1", CYCLE_SIGNAL)
+        self._set_of = {f: group for group in _CYCLE_SETS for f in cycle_set_frames(group)}
+        self._set_cycle: dict[str, int] = {}  # cycle set → the latest full counter of its header
         self._stopped = False
         self._declare_series()
 
@@ -171,6 +245,10 @@ class RerunRecorder(can.Listener):
     def on_error(self, exc: Exception) -> None:
         self._event("bus", f"bus error: {exc}", "ERROR")
 
+    def note(self, kind: str, text: str, level: str = "INFO") -> None:
+        """An event ``/events/<kind>`` at the latest cycle (e.g. what a capture could not keep)."""
+        self._event(kind, text, level)
+
     def stop(self) -> None:
         """Send what is buffered and flush the stream (the listener ignores frames afterwards)."""
         if self._stopped:
@@ -182,13 +260,19 @@ class RerunRecorder(can.Listener):
     # ------------------------------------------------------------------ recording
 
     def _frame_cycle(self, name: str, values: Mapping[str, Any]) -> int:
+        """A frame's cycle k: its own counter, else its ``CYCLE_TAG`` against the latest full counter of
+        its own cycle set (in real time another sender's frames of an older cycle may come between a
+        set's header and its tagged frames), else the latest k seen."""
+        group = self._set_of.get(name)
         for sig in _CYCLE_SIGNALS:
             if sig in values:
                 self._cycle = int(values[sig])
+                if group is not None:
+                    self._set_cycle[group] = self._cycle
                 return self._cycle
         if CYCLE_TAG_SIGNAL in values:
             mod = self._tag_moduli[name]
-            last = self._cycle
+            last = self._set_cycle.get(group, self._cycle) if group is not None else self._cycle
             k = last - ((last - int(values[CYCLE_TAG_SIGNAL])) % mod)
             return k if k >= 0 else int(values[CYCLE_TAG_SIGNAL])
         return self._cycle
@@ -256,6 +340,7 @@ class RerunRecorder(can.Listener):
             self.wall_time = True
         if cmd == "RESET":
             self._cycle = 0
+            self._set_cycle.clear()
         self._event("sim_ctrl", f"SIM_CTRL {cmd} ({mode}, case {int(values['CASE_NUM'])}, seed {int(values['SEED'])})")
 
     def _frame_events(self, name: str, values: Mapping[str, Any]) -> None:

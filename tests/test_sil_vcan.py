@@ -203,9 +203,14 @@ def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
     assert set(t) >= {"exec_time_us", "latency_us", "period_us", "abs_jitter_us", "overruns"}
     assert set(t["overruns"]) == {"fsw", "plant"}
     assert t["exec_time_us"]["max"] > 0
-    # A command later than the frame deadline is held for a whole cycle: with most commands late the
-    # loop has an extra 10 ms of delay and may diverge. That fails the test, unless the host was truly
-    # overloaded (tests/realtime_guard.py, docs/timing.md)
+    load = r["load"]  # what the run saw of the load, whatever happened (docs/timing.md)
+    assert {"bus_frames_per_s", "late_commands", "late_allowed", "faults_grown", "tuner_cpu_s"} <= set(load)
+    assert load["bus_frames_per_s"] > 0 and load["late_commands"] <= r["node_faults"]["PLANT"]["STALE"]
+    if load["late_commands"] > load["late_allowed"]:
+        # A command later than the frame deadline is held for a whole cycle: the result is no longer
+        # the design's, and the run says so (invalid, with the load in its reason)
+        assert not r["valid"] and "commands late" in r["reason"] and "bus load" in r["reason"], r["reason"]
+    # Mostly late fails the test, unless the host was truly overloaded (tests/realtime_guard.py, docs/timing.md)
     check_real_time_held(r)
     assert rc == 0 and r["valid"] and r["cycles"] == 500, r
     assert t["period_us"]["n"] >= 400

@@ -4,15 +4,22 @@
 
 1. cost per frame: one lockstep cycle's frames (every 10 ms frame of the DBC, encoded with the codec)
    fed 500 times to :class:`bus_defs.recorder.RerunRecorder` writing a ``.rrd``; beside it, the
-   decode-only baseline (:class:`bus_defs.receive.Receiver` alone) measured in the same run;
-2. ``--realtime``: two real-time ``acldt sil`` runs in one bus (guest), without and with ``--rrd``:
-   the flight software's and the plant's overruns and the period jitter of each.
+   decode-only baseline (:class:`bus_defs.receive.Receiver` alone) and what a real-time run pays
+   during the run (:class:`bus_defs.recorder.FrameCapture`, the frames kept), in the same run;
+2. ``--realtime [--pairs N]``: real-time ``acldt sil`` runs in one bus (guest), without and with
+   ``--rrd`` alternately, N of each (the recording is made after each run, docs/rerun.md REC-12):
+   per run the overruns, the late commands, the period jitter, the tuner's CPU, the conversion time;
+   the sums; the host's load average before and after;
+3. ``--receive-loop``: on the bus (guest), a tuner-like receive loop (``recv`` and check of every
+   frame, 17 frames every 10 ms from a sender process) without and with ``FrameCapture``,
+   alternately three times: the CPU per received frame of each (what the capture adds in the guest).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -47,7 +54,7 @@ def _cycle_messages(tx: dbc.Encoder, k: int) -> list:
 
 
 def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
-    from bus_defs.recorder import RerunRecorder, close_stream, open_stream
+    from bus_defs.recorder import FrameCapture, RerunRecorder, close_stream, open_stream
 
     tx = dbc.Encoder()
     frames = [m for k in range(cycles) for m in _cycle_messages(tx, k)]
@@ -56,6 +63,11 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
     for m in frames:
         rx.check(m)
     decode = (time.perf_counter() - t0) / len(frames)
+    capture = FrameCapture()
+    t0 = time.perf_counter()
+    for m in frames:
+        capture.on_message_received(m)
+    kept = (time.perf_counter() - t0) / len(frames)
     with tempfile.TemporaryDirectory() as d:
         rec = open_stream("bench", rrd=Path(d) / "b.rrd")
         recorder = RerunRecorder(rec)
@@ -67,46 +79,154 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
         close_stream(rec)
     per_cycle = len(frames) // cycles
     return {"frames": len(frames), "frames_per_cycle": per_cycle, "decode_only_us": decode * 1e6,
-            "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100}
+            "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100,
+            "capture_us": kept * 1e6}
 
 
-def realtime_comparison(out_dir: Path) -> dict[str, dict]:
-    """Two real-time SIL runs in one bus, without and with the recording."""
+def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
+    """Real-time SIL runs in one bus environment, without and with ``--rrd`` alternately (``pairs``
+    of each), so that both see the same host; per run: validity, overruns, late commands, |jitter|."""
     from ..bench.launcher import on_bus
 
     acldt = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
              "--json", "--quiet"]
-    runs = {"without": acldt, "with": [*acldt, "--rrd", str(out_dir / "rt.rrd")]}
+    runs = {}
+    for i in range(1, pairs + 1):
+        runs[f"without_{i}"] = acldt
+        runs[f"with_{i}"] = [*acldt, "--rrd", str(out_dir / f"rt{i}.rrd")]
     script = "; ".join(f"{' '.join(shlex.quote(a) for a in argv)} > {out_dir / (k + '.json')}" for k, argv in runs.items())
-    on_bus(["sh", "-c", script], "vcan0", timeout=900)
+    on_bus(["sh", "-c", script], "vcan0", timeout=600 * pairs)
     out = {}
     for k in runs:
-        r = json.loads((out_dir / f"{k}.json").read_text())
+        f = out_dir / f"{k}.json"
+        if not f.exists() or not f.stat().st_size:
+            out[k] = {"valid": None}
+            continue
+        r = json.loads(f.read_text())
         t = r.get("timing") or {}
-        out[k] = {"valid": r["valid"], "overruns": t.get("overruns"), "p99_abs_jitter_us": t.get("abs_jitter_us", {}).get("p99"),
-                  "exec_p99_us": t.get("exec_time_us", {}).get("p99")}
+        out[k] = {"valid": r["valid"], "reason": r["reason"], "cycles": r["cycles"], "overruns": t.get("overruns"),
+                  "late_commands": r.get("load", {}).get("late_commands"),
+                  "p99_abs_jitter_us": t.get("abs_jitter_us", {}).get("p99"),
+                  "exec_p99_us": t.get("exec_time_us", {}).get("p99"),
+                  "tuner_cpu_s": r.get("load", {}).get("tuner_cpu_s"),
+                  "convert_s": r.get("recording", {}).get("convert_s")}
+    return out
+
+
+def _report_receive_loop() -> None:
+    """:func:`receive_loop` in one bus environment (a guest here), its figures printed."""
+    from ..bench.launcher import on_bus
+
+    with tempfile.TemporaryDirectory(dir="/tmp") as d:
+        out = Path(d) / "loop.json"
+        print(f"receive loop on the bus, host load average before: {os.getloadavg()}")
+        on_bus(["sh", "-c", f"{shlex.quote(sys.executable)} -m acldt_opt.bench.recorder_benchmark --on-bus > {out}"],
+               "vcan0", timeout=900)
+        rows = json.loads(out.read_text()) if out.exists() and out.stat().st_size else []
+    for r in rows:
+        print(f"  {'with' if r['capture'] else 'without'} FrameCapture: {r['us_per_frame']:.0f} us CPU per received "
+              f"frame ({r['frames']} frames)")
+    print(f"receive loop, host load average after: {os.getloadavg()}")
+
+
+def _sums(rt: dict[str, dict]) -> dict[str, dict[str, int]]:
+    """Overruns (FSW + plant) and late commands summed over the runs without and with recording."""
+    out = {}
+    for kind in ("without", "with"):
+        rows = [v for k, v in rt.items() if k.startswith(kind + "_") and v.get("overruns")]
+        out[kind] = {"runs": len(rows), "overruns": sum(sum(v["overruns"].values()) for v in rows),
+                     "late_commands": sum(v["late_commands"] or 0 for v in rows)}
+    return out
+
+
+def _send_cycles(channel: str, cycles: int) -> None:  # pragma: no cover - runs in a child on the bus
+    """17 frames every 10 ms for ``cycles`` cycles (the receive-loop benchmark's sender)."""
+    from bus_defs.config import BusConfig, open_bus
+
+    bus = open_bus(BusConfig(channel=channel))
+    msgs = [m for m in _cycle_messages(dbc.Encoder(), 1)]
+    t0 = time.monotonic()
+    for k in range(cycles):
+        for m in msgs:
+            bus.send(m)
+        ahead = t0 + (k + 1) * 0.010 - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+    bus.shutdown()
+
+
+def receive_loop(channel: str = "vcan0", cycles: int = 400, rounds: int = 3) -> list[dict]:
+    """On the bus: a receive loop like the tuner's (``recv`` and ``Receiver.check`` of every frame)
+    fed by a sender process at 100 Hz, without and with a :class:`~bus_defs.recorder.FrameCapture`,
+    alternately ``rounds`` times; the CPU time per received frame of each."""
+    from bus_defs.config import BusConfig, enlarge_receive_buffer, open_bus
+    from bus_defs.recorder import FrameCapture
+
+    out = []
+    for i in range(2 * rounds):
+        capture = FrameCapture() if i % 2 else None
+        bus = open_bus(BusConfig(channel=channel))
+        enlarge_receive_buffer(bus)
+        rx = Receiver(None)
+        sender = subprocess.Popen([sys.executable, "-m", "acldt_opt.bench.recorder_benchmark", "--send-cycles",
+                                   str(cycles), "--channel", channel])
+        bus.recv(timeout=120.0)  # the sender is up
+        n, cpu0 = 0, time.process_time()
+        while (m := bus.recv(timeout=2.0)) is not None:
+            if capture is not None:
+                capture.on_message_received(m)
+            rx.check(m)
+            n += 1
+        cpu = time.process_time() - cpu0
+        sender.wait()
+        bus.shutdown()
+        out.append({"capture": capture is not None, "frames": n, "us_per_frame": cpu / max(n, 1) * 1e6})
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark", description=__doc__.split("\n\n")[0])
     p.add_argument("--realtime", action="store_true", help="also compare real-time SIL runs with and without --rrd")
+    p.add_argument("--pairs", type=int, default=2, help="--realtime: runs without and with --rrd, alternately (default 2)")
+    p.add_argument("--receive-loop", action="store_true",
+                   help="also time a tuner-like receive loop on the bus (guest) without and with FrameCapture")
+    p.add_argument("--send-cycles", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--channel", default="vcan0", help=argparse.SUPPRESS)
+    p.add_argument("--on-bus", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.send_cycles:
+        _send_cycles(args.channel, args.send_cycles)
+        return 0
+    if args.on_bus:
+        print(json.dumps(receive_loop(args.channel)))
+        return 0
     c = cost_per_frame()
     print(f"recorder: {c['recorder_us']:.1f} us per frame ({c['frames']} frames, {c['frames_per_cycle']} per cycle); "
           f"decode-only baseline {c['decode_only_us']:.1f} us; ratio {c['ratio']:.2f}; "
-          f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz")
+          f"{c['cpu_share_at_100Hz_pct']:.1f} % of one CPU at 100 Hz; kept undecoded for after the run "
+          f"(real time, FrameCapture): {c['capture_us']:.2f} us per frame")
+    if args.receive_loop:
+        _report_receive_loop()
     if args.realtime:
+        print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
         with tempfile.TemporaryDirectory(dir="/tmp") as d:
-            rt = realtime_comparison(Path(d))
+            rt = realtime_comparison(Path(d), args.pairs)
+        print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
         for k, v in rt.items():
-            print(f"real time {k} --rrd: valid {v['valid']}, overruns {v['overruns']}, "
-                  f"p99 |jitter| {v['p99_abs_jitter_us']} us, p99 exec {v['exec_p99_us']} us")
+            if v["valid"] is None:
+                print(f"real time {k} --rrd: no result")
+                continue
+            jitter = v["p99_abs_jitter_us"]
+            print(f"real time {k.replace('_', ' --rrd, pair ')}: valid {v['valid']}, {v['cycles']} cycles, overruns "
+                  f"{v['overruns']}, late commands {v['late_commands']}, p99 |jitter| "
+                  f"{'-' if jitter is None else f'{jitter / 1000:.1f} ms'}, tuner CPU {v['tuner_cpu_s']:.2f} s"
+                  + (f", recorded after the run in {v['convert_s']:.1f} s" if v["convert_s"] is not None else ""))
+        sums = _sums(rt)
+        print(f"summed: without {sums['without']}, with {sums['with']}")
         ok = all(v["valid"] for v in rt.values())
-        w, wo = rt["with"]["overruns"] or {}, rt["without"]["overruns"] or {}
-        more = sum(w.values()) - sum(wo.values()) if w and wo else None
+        more = sums["with"]["overruns"] - sums["without"]["overruns"]
         print(f"overruns with recording minus without: {more}")
-        return 0 if ok and more is not None and more <= 0 else 1
+        return 0 if ok and more <= 0 else 1
     return 0
 
 
