@@ -81,7 +81,7 @@ def test_a_tagged_frame_keeps_its_cycle_when_an_older_cycle_of_another_sender_co
     for k in range(3, 40):
         frames.append(tx.message("TRUTH_1", {"CYCLE": k, "SIM_TIME": 0.01 * k}))
         frames.append(tx.message("FSW_TLM_1", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE": k - 3,
-                                               "EXEC_TIME": 0, "LATENCY": 0}))
+                                               "EXEC_TIME": 0}))
         frames.append(tx.message("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": k - 3,
                                              "DELTA_C": 0.0}))
         frames.append(tx.message("FSW_TLM_2", {"CYCLE_TAG": (k - 3) % 16, "ATT_ERR": 0.0, "THETA_LR": 0.0}))
