@@ -64,6 +64,11 @@ PHYSICAL_RANGES = [
     PhysicalRange("FSW_TLM_5", "SAT_TOTAL", 0, 65_535, "saturating counter: every value is reachable"),
     PhysicalRange("FSW_TLM_5", "SAT_MASK", 0, 2 ** 14 - 1, "one bit per SATURATION_SIGNALS entry"),
     PhysicalRange("FSW_TLM_5", "SAT_CYCLE", 0, 255, "saturating counter of the cycle's clamps"),
+    PhysicalRange("FSW_TLM_MEAS", "INJ", -0.1, 0.1, "injection: amplitudes sum to at most half the bucket limit"),
+    PhysicalRange("FSW_TLM_MEAS", "RETURN", -0.12, 0.12, "the law's command, within the bucket limiter"),
+    PhysicalRange("MEAS_TONE", "FREQ", 0.0, 314.0, "a tone below the Nyquist frequency pi/T of the 10 ms law"),
+    PhysicalRange("MEAS_TONE", "AMPLITUDE", 0.0, 0.0624, "a tone within the headroom (half the 0.105 rad bucket)"),
+    PhysicalRange("MEAS_TONE", "PHASE", 0.0, 6.25, "a starting phase in [0, 2 pi)"),
     PhysicalRange("SIM_MAX_ALPHA", "MAX_ALPHA", 0.0, 0.35, "Max |α| of a run within the α envelope"),
     PhysicalRange("TRUTH_1", "SIM_TIME", 0.0, 3_600.0, "an hour of real time (≥ 60 s required)"),
     PhysicalRange("TRUTH_2", "ALPHA", -0.35, 0.35, "α envelope, 20° (spec ±0.35 rad)"),
@@ -89,7 +94,8 @@ NO_UNIT = {None, ""}
 #: Parameter slots carry the unit of the flight software's table (tests/test_params_wire.py).
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
-UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH"}
+UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH",
+               "MEAS_COMMIT", "MEAS_AUTH"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -171,6 +177,7 @@ PRIORITY_CLASSES = [
     ("status", ("STATUS_", "FAULTS_", "SEC_STATUS")),
     ("telemetry and truth", ("FSW_TLM_", "TRUTH_")),
     ("parameters", ("PARAM_",)),
+    ("measurement set-up", ("MEAS_",)),  # docs/measure.md: STANDBY only, after the parameters
 ]
 
 
@@ -217,7 +224,8 @@ def test_cycle_times_match_the_rate_groups() -> None:
         else:
             assert name in ("SIM_CTRL", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_MAX_ALPHA", "SIM_RESULT",
                             "SIM_RESULT_AUTH", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
-                            "PARAM_ACK"), name
+                            "PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK", "MEAS_TONE", "MEAS_COMMIT",
+                            "MEAS_AUTH"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 
