@@ -65,7 +65,7 @@ PHYSICAL_RANGES = [
     PhysicalRange("FSW_TLM_5", "SAT_MASK", 0, 2 ** 14 - 1, "one bit per SATURATION_SIGNALS entry"),
     PhysicalRange("FSW_TLM_5", "SAT_CYCLE", 0, 255, "saturating counter of the cycle's clamps"),
     PhysicalRange("FSW_TLM_MEAS", "INJ", -0.1, 0.1, "injection: amplitudes sum to at most half the bucket limit"),
-    PhysicalRange("FSW_TLM_MEAS", "RETURN", -0.12, 0.12, "the law's command, within the bucket limiter"),
+    PhysicalRange("FSW_TLM_MEAS", "LOOP_RETURN", -0.12, 0.12, "the law's command, within the bucket limiter"),
     PhysicalRange("MEAS_TONE", "FREQ", 0.0, 314.0, "a tone below the Nyquist frequency pi/T of the 10 ms law"),
     PhysicalRange("MEAS_TONE", "AMPLITUDE", 0.0, 0.0624, "a tone within the headroom (half the 0.105 rad bucket)"),
     PhysicalRange("MEAS_TONE", "PHASE", 0.0, 6.25, "a starting phase in [0, 2 pi)"),
