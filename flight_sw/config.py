@@ -32,6 +32,8 @@ class FswConfig:
         ``None``: in memory only, for tests).
     :ivar debug_delay_cycle, debug_delay_ms: debug only, from the command line (never from the bus):
         cycle k's step takes ``debug_delay_ms`` longer (a busy wait), to test overrun detection.
+    :ivar debug_delay_every: debug: every cycle from ``debug_delay_cycle`` on is delayed (a latency
+        the loop measurement must see, docs/measure.md).
     """
 
     period_s: float = 0.01
@@ -44,6 +46,7 @@ class FswConfig:
     state_file: Path | None = None
     debug_delay_cycle: int | None = None
     debug_delay_ms: float = 15.0
+    debug_delay_every: bool = False
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
@@ -54,6 +57,11 @@ class FswConfig:
         if not 0.0 <= self.debug_delay_ms <= 1000.0:
             raise ValueError(f"--debug-delay-ms must be within 0..1000 ms, not {self.debug_delay_ms:g}")
         self.rate_group()  # checks the period and the hold cycles
+
+    def debug_delayed(self, k: int) -> bool:
+        """Whether cycle ``k``'s step gets the debug delay."""
+        first = self.debug_delay_cycle
+        return first is not None and (k == first or (self.debug_delay_every and k >= first))
 
     def rate_group(self) -> RateGroupConfig:
         """The rate group's part of the settings."""
@@ -77,6 +85,8 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
                    help="debug: make cycle K's law step take --debug-delay-ms longer (busy wait; default off)")
     p.add_argument("--debug-delay-ms", type=float, default=15.0, metavar="MS",
                    help="debug: the injected delay (default 15 ms)")
+    p.add_argument("--debug-delay-every", action="store_true",
+                   help="debug: delay every cycle from --debug-delay-cycle on, not only that one")
     add_security_arguments(p)
     return p
 
@@ -101,4 +111,5 @@ def config_from_args(args: argparse.Namespace) -> FswConfig:
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
                      hold_cycles=args.hold_cycles, key=key, backend=args.backend,
                      state_file=args.state_file if args.state_file is not None else default_state_path(),
-                     debug_delay_cycle=args.debug_delay_cycle, debug_delay_ms=args.debug_delay_ms)
+                     debug_delay_cycle=args.debug_delay_cycle, debug_delay_ms=args.debug_delay_ms,
+                     debug_delay_every=args.debug_delay_every)

@@ -27,6 +27,7 @@ from bus_defs import node_runtime as rt
 from .backends import get_backend
 from .config import FswConfig, config_from_args, parser
 from .freshness import CounterFile
+from .measurement import MeasurementPort
 from .param_store import REASONS, ParamStore
 from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
 from .telemetry import SaturationMonitor
@@ -69,6 +70,9 @@ class FswNode:
         self._law_state = None
         self.saturation = SaturationMonitor()
         self._first_sensor_stamp: float | None = None
+        #: the loop-measurement injection (docs/measure.md): armed by MEAS_COMMIT + MEAS_AUTH, one run
+        self.measurement = MeasurementPort(self.cfg.key, self.params.consume_freshness, self.cfg.period_s)
+        self._injector = None
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
     cycles = property(lambda self: self.rate_group.cycles, doc="law steps of the current run")
@@ -131,6 +135,8 @@ class FswNode:
             self._pending_commit = dict(v)
         elif got.name == "PARAM_AUTH":
             self._param_auth(int(v["AUTH_MAC"]))
+        elif got.name in ("MEAS_TONE", "MEAS_COMMIT", "MEAS_AUTH"):
+            self._measurement_frame(got)
 
     def _cycle_gate(self, name: str, values) -> bool | None:
         """A sensor frame is used only in RUN and only for the cycle expected (docs/security.md)."""
@@ -139,11 +145,13 @@ class FswNode:
     def _sim_ctrl(self, cmd: int, *, realtime: bool) -> None:
         if cmd == _CMD["RESET"]:
             self.rate_group.reset()
+            self.measurement.disarm()
             self._heartbeat(self.clock())
         elif cmd == _CMD["START"]:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
                 self._run_fv = self.commands.last_released
                 self._law_state = self.law.initial_state(self.params.coeffs)
+                self._injector = self.measurement.start(self.params.coeffs)
                 self.saturation.reset()
                 self.sensors = dbc.CycleAssembler("SENSORS")
                 for fid in self._sensor_ids:  # a run starts at cycle 0: the gate, not old counters, decides
@@ -180,12 +188,13 @@ class FswNode:
         inputs = self.law.LawInputs(np.array([float(cs.values["THETA_M"])]), np.array([float(cs.values["DV_N"])]),
                                     np.array([float(cs.values["DELTA_M"])]))
         self._law_state, out = self.law.step(self._law_state, inputs, self.params.coeffs)
-        if k == self.cfg.debug_delay_cycle:
+        delta_c, bucket_limited, injected = self._inject(float(out.delta_c[0]), bool(out.bucket_limited[0]))
+        if self.cfg.debug_delayed(k):
             _busy_wait(self.cfg.debug_delay_ms / 1000.0)  # debug: an injected long cycle
         t1 = self.clock()
         stamp = self._first_sensor_stamp
         latency_s = time.time() - stamp if stamp else None
-        cmd = Command(k, float(out.delta_c[0]), int(bool(out.mag_limited[0])), int(bool(out.bucket_limited[0])))
+        cmd = Command(k, delta_c, int(bool(out.mag_limited[0])), int(bucket_limited))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
         tag = k % _TAG_MOD
         self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
@@ -198,9 +207,27 @@ class FswNode:
                                     "MAX_EXEC_TIME": rep.max_exec_us})
         sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
         self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
+        if injected is not None:
+            self.out.send("FSW_TLM_MEAS", {"CYCLE_TAG": tag, "INJ": injected, "LOOP_RETURN": float(out.delta_c[0])})
         if rep.heartbeat:
             self._heartbeat(t1)
         self._send_act_cmd(cmd)
+
+    # ------------------------------------------------------------------ loop measurement (docs/measure.md)
+
+    def _measurement_frame(self, got: dbc.Received) -> None:
+        ack = self.measurement.frame(got.name, got.payload, got.values, in_standby=self.mode == STANDBY,
+                                     table=self.params.active)
+        if ack is not None:
+            self.out.send("MEAS_ACK", ack)
+
+    def _inject(self, delta_c: float, limited: bool) -> tuple[float, bool, float | None]:
+        """(the plant's command, bucket limited, the injected value or None): δc untouched without
+        an armed injection."""
+        if self._injector is None:
+            return delta_c, limited, None
+        u, e, clipped = self._injector.step(delta_c)
+        return u, limited or clipped, e
 
     def _send_act_cmd(self, cmd: Command) -> None:
         self.out.send("ACT_CMD", {"FSW_MODE": self.mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,

@@ -36,6 +36,7 @@ import numpy as np
 
 from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
+from bus_defs.measure_ctrl import MAX_RUN_CYCLES, MeasureGate, MeasureRequest
 
 from .imu import ImuSampler, SensorConfig
 from .kernel import CompiledCycle
@@ -142,8 +143,13 @@ class PlantNode:
             raise ValueError("the plant needs the bench key (docs/security.md)")
         self.key = key
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
-        self.commands = secoc.CommandGate(key, secoc.LastFreshness(freshness_file).accept)
+        freshness = secoc.LastFreshness(freshness_file)  # one counter for run control and measurements
+        self.commands = secoc.CommandGate(key, freshness.accept)
+        #: a measurement run (docs/measure.md): no wind, RUN_CYCLES cycles; armed for one START
+        self.measure_gate = MeasureGate(key, freshness.accept)
+        self.measure_cycles: int | None = None
         self._run_fv = 0  # freshness of the START of the last run: its result is bound to it
+        self._run_cycles: int | None = None  # the measurement run the pending START runs
 
     # ------------------------------------------------------------------ serving
 
@@ -177,6 +183,8 @@ class PlantNode:
         elif got.name == "SIM_CTRL_AUTH":
             if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
                 self._sim_ctrl(dict(ctrl), running)
+        elif got.name in ("MEAS_TONE", "MEAS_COMMIT", "MEAS_AUTH"):
+            self._measurement_frame(got)
 
     def _act_cmd_gate(self, name: str, values) -> bool | None:
         """ACT_CMD is used only during a run and only if it echoes a cycle newer than the last
@@ -201,6 +209,7 @@ class PlantNode:
         elif cmd == _CMD["START"]:
             if self.state == _STATE["READY"]:
                 self._pending_start = int(v["SIM_MODE"])
+                self._run_cycles, self.measure_cycles = self.measure_cycles, None  # used up by this run
                 self._run_fv = self.commands.last_released
             else:
                 log.warning("plant: START ignored in state %s", self.state)
@@ -209,6 +218,7 @@ class PlantNode:
 
     def _reset(self, info: RunRecord) -> None:
         self.run_info = info
+        self.measure_cycles = None  # RESET disarms a measurement run
         self._cycle = 0
         if info.condition != _NOMINAL:
             log.error("plant: condition %d not available (this plant flies %s only)",
@@ -243,7 +253,8 @@ class PlantNode:
         info.sim_mode = sim_mode
         realtime = sim_mode == _REALTIME
         imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
-        run = PlantRun(self.cycle_model, imu, 1, self.divergence_alpha_rad)
+        cycle_model, n_cycles = self._run_model()
+        run = PlantRun(cycle_model, imu, 1, self.divergence_alpha_rad)
         self._latest_cmd = None
         self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
         self.state = _STATE["RUNNING"]
@@ -253,7 +264,7 @@ class PlantNode:
         log.info("plant: run start (%s)", "real time" if realtime else "lockstep")
         try:
             with np.errstate(over="ignore", invalid="ignore"):
-                for k in range(self.n_cycles):
+                for k in range(n_cycles):
                     self._cycle = k
                     dc = self._exchange(run, base + k * self.T if realtime else None)
                     if dc is None:
@@ -304,6 +315,42 @@ class PlantNode:
             return None
         assert self._latest_cmd is not None
         return np.array([self._latest_cmd[1]])
+
+    # ------------------------------------------------------------------ loop measurement (docs/measure.md)
+
+    def _measurement_frame(self, got: dbc.Received) -> None:
+        v = got.values
+        assert v is not None
+        if got.name == "MEAS_TONE":
+            self.measure_gate.tone(got.payload, v)
+        elif got.name == "MEAS_COMMIT":
+            self.measure_gate.commit(got.payload, v)
+        elif (req := self.measure_gate.auth(int(v["AUTH_MAC"]))) is not None:
+            reason = req if isinstance(req, str) else self._arm(req)
+            cycles = 0 if isinstance(req, str) else min(req.run_cycles, 65535)
+            signal = 0 if isinstance(req, str) or not 0 <= req.signal <= 2 else req.signal
+            self.out.send("MEAS_PLANT_ACK", {"MEAS_REASON": dbc.enum_value("MEAS_PLANT_ACK", "MEAS_REASON", reason),
+                                             "MEAS_SIGNAL": signal, "ARMED": int(self.measure_cycles is not None),
+                                             "RUN_CYCLES": cycles})
+
+    def _arm(self, req: MeasureRequest) -> str:
+        """Arm (or, with signal OFF, disarm) a wind-free run of ``req.run_cycles`` cycles."""
+        if self.state == _STATE["RUNNING"]:
+            return "NOT_IN_STANDBY"
+        if not 0 <= req.signal <= 2 or not 1 <= req.run_cycles <= MAX_RUN_CYCLES:
+            self.measure_cycles = None
+            return "BAD_CONFIG"
+        self.measure_cycles = req.run_cycles if req.signal != 0 else None
+        return "OK"
+
+    def _run_model(self) -> tuple[CompiledCycle, int]:
+        """The cycle model and length of the run starting: the design wind's, or a measurement run's
+        (the same plant with a zero wind, as long as armed)."""
+        cycles, self._run_cycles = self._run_cycles, None
+        if cycles is None:
+            return self.cycle_model, self.n_cycles
+        half = cycles * self.T / 2.0
+        return CompiledCycle(self.pm, RampWind(peak_deg=0.0, rise_s=half, fall_s=half)), cycles
 
     # ------------------------------------------------------------------ frames out
 

@@ -203,41 +203,18 @@ class MarginEngine:
         (:mod:`acldt_opt.analysis.fast_margins`); the same :class:`Margins` as :meth:`margins_scalar`."""
         om = self.omega
         law_w = self.compiled_law(table)
-        grid = self._fast_grid
-        L = law_w.loop_on(*grid)
+        L = law_w.loop_on(*self._fast_grid)
         gain = 20.0 * np.log10(np.abs(L))
         ph = np.degrees(np.angle(-L))
-        bands = self.bands
-
-        def in_band(name: str) -> np.ndarray:
-            lo, hi = bands.of(name)
-            return (om >= lo) & (om <= hi)
-
-        names, idx_all, kinds = [], [], []
-        for name, phase in (("gml", True), ("pmr", False), ("gmh", True), ("pmb", False)):
-            mask = in_band(name)
-            if phase:
-                idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(ph[:-1]) != np.sign(ph[1:]))
-                                 & (np.abs(ph[:-1]) < 90.0) & (np.abs(ph[1:]) < 90.0))[0]
-            else:
-                idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(gain[:-1]) != np.sign(gain[1:])))[0]
-            names += [name] * len(idx)
-            idx_all.append(idx)
-            kinds += [phase] * len(idx)
-        idx = np.concatenate(idx_all).astype(int) if idx_all else np.zeros(0, dtype=int)
-        is_phase = np.array(kinds, dtype=bool)
+        found = band_crossings(om, gain, ph, self.bands)
+        names = [f[0] for f in found]
+        idx = np.array([f[1] for f in found], dtype=int)
+        is_phase = np.array([f[2] for f in found], dtype=bool)
         pair = np.stack([idx, idx + 1], axis=1)
         val = np.where(is_phase[:, None], ph[pair], np.log10(np.abs(L[pair])))
         exact = val[:, 0] == 0.0
-
-        gmask = in_band("gmb")
-        peak = None
-        i_pk = None
-        if np.any(gmask):
-            i_pk = int(np.flatnonzero(gmask)[np.argmax(gain[gmask])])
-            a, b = om[max(i_pk - 1, 0)], om[min(i_pk + 1, len(om) - 1)]
-            lo, hi = bands.gmb
-            peak = (max(a, lo), min(b, hi))
+        top = gmb_peak(om, gain, self.bands)
+        i_pk, peak = top if top is not None else (None, None)
 
         ref = ~exact
         roots = om[idx].astype(float)
@@ -251,20 +228,14 @@ class MarginEngine:
         cr: dict[str, list[Crossing]] = {n: [] for n in ("gml", "pmr", "gmh", "pmb")}
         for n, w0, l0 in zip(names, roots, Lr[:len(roots)]):
             cr[n].append(Crossing(float(w0), 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
-        gml = min((c.gain_db for c in cr["gml"]), default=None)
-        gmh = max((c.gain_db for c in cr["gmh"]), default=None)
-        pmr = min((c.phase_deg for c in cr["pmr"]), default=None)
-        pmb_gs = not cr["pmb"]
-        pmb = 180.0 if pmb_gs else min(abs(c.phase_deg) for c in cr["pmb"])
-        gmb = None
+        top_crossing = None
         if peak is not None:
             lpk = complex(Lr[-1])
             wp = wpk
             if not abs(lpk) >= abs(L[i_pk]):
                 wp, lpk = float(om[i_pk]), complex(L[i_pk])
-            gmb = 20 * math.log10(abs(lpk))
-            cr["gmb"] = [Crossing(wp, gmb, math.degrees(np.angle(-lpk)))]
-        return Margins(gml=gml, pmr=pmr, gmh=gmh, pmb=pmb, gmb=gmb, pmb_gain_stabilised=pmb_gs, crossings=cr)
+            top_crossing = Crossing(wp, 20 * math.log10(abs(lpk)), math.degrees(np.angle(-lpk)))
+        return summarise(cr, top_crossing)
 
     def margins_scalar(self, table: ParamTable) -> Margins:
         """The reference refinement: brentq per crossing, bounded minimize_scalar for the GMB peak."""
@@ -272,56 +243,73 @@ class MarginEngine:
         L = self.loop(table)
         gain = 20.0 * np.log10(np.abs(L))
         ph = np.degrees(np.angle(-L))  # distance from −180°, in (−180, 180]
-
-        def in_band(name: str) -> np.ndarray:
-            lo, hi = self.bands.of(name)
-            return (om >= lo) & (om <= hi)
-
-        def phase_crossings(name: str) -> list[Crossing]:
-            mask = in_band(name)
-            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(ph[:-1]) != np.sign(ph[1:]))
-                             & (np.abs(ph[:-1]) < 90.0) & (np.abs(ph[1:]) < 90.0))[0]
-            out = []
-            for i in idx:
+        cr: dict[str, list[Crossing]] = {n: [] for n in ("gml", "pmr", "gmh", "pmb")}
+        for name, i, phase in band_crossings(om, gain, ph, self.bands):
+            if phase:
                 f = lambda w: math.degrees(np.angle(-self._l1(table, w)))  # noqa: E731
                 w0 = brentq(f, om[i], om[i + 1], xtol=1e-9, rtol=1e-11) if ph[i] != 0 else om[i]
-                l0 = self._l1(table, w0)
-                out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
-            return out
-
-        def gain_crossings(name: str) -> list[Crossing]:
-            mask = in_band(name)
-            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(gain[:-1]) != np.sign(gain[1:])))[0]
-            out = []
-            for i in idx:
+            else:
                 f = lambda w: math.log10(abs(self._l1(table, w)))  # noqa: E731
                 w0 = brentq(f, om[i], om[i + 1], xtol=1e-9, rtol=1e-11) if gain[i] != 0 else om[i]
-                l0 = self._l1(table, w0)
-                out.append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
-            return out
-
-        cr = {"gml": phase_crossings("gml"), "pmr": gain_crossings("pmr"), "gmh": phase_crossings("gmh"),
-              "pmb": gain_crossings("pmb")}
-        gml = min((c.gain_db for c in cr["gml"]), default=None)
-        gmh = max((c.gain_db for c in cr["gmh"]), default=None)
-        pmr = min((c.phase_deg for c in cr["pmr"]), default=None)
-        pmb_gs = not cr["pmb"]
-        pmb = 180.0 if pmb_gs else min(abs(c.phase_deg) for c in cr["pmb"])
-
-        mask = in_band("gmb")
-        gmb = None
-        if np.any(mask):
-            i = int(np.flatnonzero(mask)[np.argmax(gain[mask])])
-            a, b = om[max(i - 1, 0)], om[min(i + 1, len(om) - 1)]
-            lo, hi = self.bands.gmb
-            a, b = max(a, lo), min(b, hi)
+            l0 = self._l1(table, w0)
+            cr[name].append(Crossing(w0, 20 * math.log10(abs(l0)), math.degrees(np.angle(-l0))))
+        top = gmb_peak(om, gain, self.bands)
+        top_crossing = None
+        if top is not None:
+            i, (a, b) = top
             res = minimize_scalar(lambda w: -abs(self._l1(table, w)), bounds=(a, b), method="bounded",
                                   options={"xatol": 1e-7})
             wpk = float(res.x) if -res.fun >= abs(L[i]) else float(om[i])
             lpk = self._l1(table, wpk)
-            gmb = 20 * math.log10(abs(lpk))
-            cr["gmb"] = [Crossing(wpk, gmb, math.degrees(np.angle(-lpk)))]
-        return Margins(gml=gml, pmr=pmr, gmh=gmh, pmb=pmb, gmb=gmb, pmb_gain_stabilised=pmb_gs, crossings=cr)
+            top_crossing = Crossing(wpk, 20 * math.log10(abs(lpk)), math.degrees(np.angle(-lpk)))
+        return summarise(cr, top_crossing)
+
+
+def band_crossings(om: np.ndarray, gain_db: np.ndarray, phase_deg: np.ndarray,
+                   bands: Bands) -> list[tuple[str, int, bool]]:
+    """Every interval (om[i], om[i+1]) of an ascending frequency grid that holds a margin's crossing,
+    both ends in the margin's band: (margin, i, is_phase), band by band (GML, PMR, GMH, PMB), in
+    frequency order. A phase crossing is a sign change of angle(−L) with |angle| < 90° at both ends
+    (−180°, not the ±180° wrap); a gain crossing is a sign change of the gain in dB. The analytic
+    engine refines each on the loop itself; :mod:`.loop_measure` interpolates measured points."""
+    out = []
+    for name, phase in (("gml", True), ("pmr", False), ("gmh", True), ("pmb", False)):
+        lo, hi = bands.of(name)
+        mask = (om >= lo) & (om <= hi)
+        if phase:
+            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(phase_deg[:-1]) != np.sign(phase_deg[1:]))
+                             & (np.abs(phase_deg[:-1]) < 90.0) & (np.abs(phase_deg[1:]) < 90.0))[0]
+        else:
+            idx = np.nonzero(mask[:-1] & mask[1:] & (np.sign(gain_db[:-1]) != np.sign(gain_db[1:])))[0]
+        out += [(name, int(i), phase) for i in idx]
+    return out
+
+
+def gmb_peak(om: np.ndarray, gain_db: np.ndarray, bands: Bands) -> tuple[int, tuple[float, float]] | None:
+    """The grid point of the largest gain in the GMB band and the interval around it (its neighbours,
+    clipped to the band) where the peak is refined; None if the band holds no grid point."""
+    gmask = (om >= bands.gmb[0]) & (om <= bands.gmb[1])
+    if not np.any(gmask):
+        return None
+    i = int(np.flatnonzero(gmask)[np.argmax(gain_db[gmask])])
+    a, b = om[max(i - 1, 0)], om[min(i + 1, len(om) - 1)]
+    lo, hi = bands.gmb
+    return i, (max(a, lo), min(b, hi))
+
+
+def summarise(cr: dict[str, list[Crossing]], gmb: Crossing | None) -> Margins:
+    """The margins of the crossings found in each band (the study's rule: the worst one counts —
+    GML the smallest gain, GMH the largest, PMR the smallest phase distance, PMB the smallest
+    unsigned one, 180° when gain-stabilised) and of the GMB peak ``gmb``."""
+    gml = min((c.gain_db for c in cr["gml"]), default=None)
+    gmh = max((c.gain_db for c in cr["gmh"]), default=None)
+    pmr = min((c.phase_deg for c in cr["pmr"]), default=None)
+    pmb_gs = not cr["pmb"]
+    pmb = 180.0 if pmb_gs else min(abs(c.phase_deg) for c in cr["pmb"])
+    if gmb is not None:
+        cr["gmb"] = [gmb]
+    return Margins(gml=gml, pmr=pmr, gmh=gmh, pmb=pmb, gmb=None if gmb is None else gmb.gain_db,
+                   pmb_gain_stabilised=pmb_gs, crossings=cr)
 
 
 def case_margins(case: Case, pm: PlantModel, table: ParamTable,

@@ -34,7 +34,7 @@ from flight_sw.params import ParamTable
 from .cycle_map import closed_loop_matrix, neutral_directions
 from .margins import Margins, MarginEngine, frequency_grid
 
-__all__ = ["DiskMargin", "GainLoop", "TrueMargins", "true_margins", "warnings"]
+__all__ = ["DiskMargin", "GainLoop", "TrueMargins", "delay_of_crossing", "true_margins", "warnings"]
 
 OMEGA_MIN = 0.01  # rad/s: below the slowest rigid-body dynamics; ω = 0 is the drift pole
 
@@ -129,6 +129,12 @@ def _gain_margins(engine: MarginEngine, table: ParamTable, om: np.ndarray, L: np
     return up[0], up[1], down[0], down[1]
 
 
+def delay_of_crossing(omega: float, phi: float) -> float:
+    """The pure delay (s) that puts a 0 dB crossing at ``omega`` (rad/s) with phase distance ``phi``
+    above −180° (rad, angle(−L)) through −1: φ/ω, or (φ + 2π)/ω when φ ≤ 0 (the lag goes once round)."""
+    return (phi if phi > 0 else phi + 2 * math.pi) / omega
+
+
 def _delay_margin(engine: MarginEngine, table: ParamTable, om: np.ndarray, L: np.ndarray):
     gain = np.log10(np.abs(L))
 
@@ -137,9 +143,7 @@ def _delay_margin(engine: MarginEngine, table: ParamTable, om: np.ndarray, L: np
 
     best = (None, None)
     for w in _crossings(f, om, gain, np.ones_like(gain, dtype=bool)):
-        phi = float(np.angle(-engine.loop(table, np.array([w]))[0]))  # distance above −180°
-        lag = phi if phi > 0 else phi + 2 * math.pi
-        tau = lag / w
+        tau = delay_of_crossing(w, float(np.angle(-engine.loop(table, np.array([w]))[0])))
         if best[0] is None or tau < best[0]:
             best = (tau, w)
     return best
