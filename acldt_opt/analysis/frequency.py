@@ -87,32 +87,29 @@ def sample_plant(pm: PlantModel, lin: LinearPlant | None = None) -> SampledPlant
     return _sampled(T, d, phi_a @ phi_d, g_a, phi_a @ g_d, lin)
 
 
-def sample_plant_rk4(pm: PlantModel, lin: LinearPlant | None = None) -> SampledPlant:
-    """The cycle map of the linear plant as the bench integrates it: the simulation's classical RK4
-    steps of ``rk4_step_s`` (the first ``computation_delay_s`` of them on the previous command), applied
-    to the linear model exactly: per step x ← R(hA)·x + h·P(hA)·B·δc with R(M) = I + M + M²/2 + M³/6 +
-    M⁴/24, P(M) = I + M/2 + M²/6 + M³/24. The exact ZOH (:func:`sample_plant`) is the margins' model;
-    this one is what a measurement on the bench sees (docs/measure.md: RK4's numerical damping at the
-    second bending mode)."""
+def sample_plant_rk4(pm: PlantModel, lin: LinearPlant | None = None, eps: float = 1e-6) -> SampledPlant:
+    """The cycle map of the plant as the bench integrates it: the simulation's own cycle
+    (:class:`plant_sim.plant.PlantCycle`, RK4 steps of ``rk4_step_s``, the previous command for the
+    computation delay), linearised at rest without wind by central differences — x(k+1) = Φ·x(k) +
+    Γ₀·δc(k) + Γ₁·δc(k−1). The exact ZOH (:func:`sample_plant`) is the margins' model; this one is
+    what a measurement on the bench sees (docs/measure.md: RK4's numerical damping at the second
+    bending mode). The outputs are the linear model's (``lin``)."""
+    from plant_sim.plant import PlantCycle
+    from plant_sim.wind import RampWind
+
     lin = lin or linearise(pm)
     timing = pm.vehicle.timing
-    T, h, d = timing.sample_period_s, timing.rk4_step_s, timing.computation_delay_s
-    n_sub, n_delay = int(round(T / h)), int(round(d / h))
     n = lin.a.shape[0]
-    eye = np.eye(n)
-    m = h * lin.a
-    m2 = m @ m
-    m3 = m2 @ m
-    r = eye + m + m2 / 2 + m3 / 6 + m3 @ m / 24
-    q = h * (eye + m / 2 + m2 / 6 + m3 / 24) @ lin.b
-    phi, gamma0, gamma1 = eye, np.zeros(n), np.zeros(n)
-    for s in range(n_sub):
-        phi, gamma0, gamma1 = r @ phi, r @ gamma0, r @ gamma1
-        if s < n_delay:
-            gamma1 = gamma1 + q
-        else:
-            gamma0 = gamma0 + q
-    return _sampled(T, d, phi, gamma0, gamma1, lin)
+    cycle = PlantCycle(pm, RampWind(peak_deg=0.0, rise_s=1.0, fall_s=1.0))
+    columns = np.zeros((n + 2, n + 2))  # the perturbations: every state, then δc(k), then δc(k−1)
+    columns[:, :] = np.eye(n + 2) * eps
+    out = []
+    for sign in (1.0, -1.0):
+        d = sign * columns
+        x1, _ = cycle.advance(d[:, :n].copy(), 0, d[:, n + 1], d[:, n])
+        out.append(x1)
+    jac = ((out[0] - out[1]) / (2 * eps)).T  # (n, n + 2)
+    return _sampled(timing.sample_period_s, timing.computation_delay_s, jac[:, :n], jac[:, n], jac[:, n + 1], lin)
 
 
 def _sampled(T: float, d: float, phi: np.ndarray, gamma0: np.ndarray, gamma1: np.ndarray,

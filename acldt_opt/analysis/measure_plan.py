@@ -28,10 +28,11 @@ from bus_defs import dbc
 from flight_sw.injection import HEADROOM, MAX_TONES, InjectionConfig, Tone, injected_omega
 from flight_sw.params import ParamTable
 
+from .cycle_map import closed_loop_eigenvalues
 from .frequency import law_terms, unit_circle
 from .margins import Crossing, MarginEngine
 
-__all__ = ["MeasurePlan", "PlannedTone", "plan_chirp", "plan_dwell", "wire_tone"]
+__all__ = ["MeasurePlan", "PlannedTone", "plan_chirp", "plan_dwell", "settling_time", "wire_tone"]
 
 #: the largest planned amplitude at the plant's input (rad): small-signal, far from every limiter
 MAX_PLANT_AMPLITUDE = 2e-3
@@ -158,10 +159,27 @@ def _amplitude(engine: MarginEngine, table: ParamTable, omega: np.ndarray, phase
     return limits[binding], binding
 
 
-def plan_dwell(engine: MarginEngine, table: ParamTable, *, settle_s: float = 7.0, window_s: float = 8.0,
+def settling_time(engine: MarginEngine, table: ParamTable, omega: np.ndarray, *, time_constants: float = 3.5,
+                  lo: float = 7.0, hi: float = 20.0) -> float:
+    """How long (s) the dwell at ``omega`` settles before its window: ``time_constants`` time constants
+    of the slowest closed-loop mode of the simulated loop (:func:`.cycle_map.closed_loop_eigenvalues`,
+    RK4 plant) within 3 rad/s of a tone, in [lo, hi] s. A lightly damped bending mode under a tone
+    rings for seconds; its transient in the window biases the tones next to it."""
+    T = engine.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.log(closed_loop_eigenvalues(engine.pm, table, plant="rk4").astype(complex)) / T
+    near = [x for x in s if abs(x.imag) > 1.0 and np.min(np.abs(abs(x.imag) - omega)) < 3.0 and x.real < 0]
+    if not near:
+        return lo
+    sigma = min(-x.real for x in near)
+    return float(min(max(time_constants / sigma, lo), hi))
+
+
+def plan_dwell(engine: MarginEngine, table: ParamTable, *, settle_s: float | None = None, window_s: float = 8.0,
                ramp_s: float = 1.0, fraction: float = 0.5, bracket_bins: float = 2.0,
                gmb_points: int = 5) -> MeasurePlan:
-    """The multisine dwell of ``table``'s loop on ``engine``'s plant (see the module doc)."""
+    """The multisine dwell of ``table``'s loop on ``engine``'s plant (see the module doc);
+    ``settle_s`` None: :func:`settling_time`."""
     T = engine.T
     crossings = engine.margins(table).crossings
     bin_w = 2.0 * math.pi / window_s
@@ -176,7 +194,7 @@ def plan_dwell(engine: MarginEngine, table: ParamTable, *, settle_s: float = 7.0
     s, binding = _amplitude(engine, table, omega, phases, fraction, window_s)
     inject = np.abs(_per_unit(engine, table, omega)["inject"])
     tones = tuple(wire_tone(w, s * inject[i], phases[i], role, T) for i, (w, role) in enumerate(placed))
-    settle = int(round(settle_s / T))
+    settle = int(round((settle_s if settle_s is not None else settling_time(engine, table, omega)) / T))
     return MeasurePlan(signal="DWELL", tones=tones, ramp_cycles=min(int(round(ramp_s / T)), 255, settle),
                        run_cycles=settle + int(round(window_s / T)), settle_cycles=settle, T=T,
                        plant_amplitude=s, binding=binding, analytic=crossings)

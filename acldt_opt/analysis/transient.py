@@ -11,6 +11,11 @@ sample the IMU at t_k → control law → δc(k) → plant integrates t_k → t_
 sensor values and δc passed through their DBC wire formats (``bus_defs.dbc.wire_value``: clamp to
 the DBC range, nearest LSB, ties to even). With it, a lockstep run through the bus gives the same
 Max α to the last bit. ``wire=False`` (the default) is the unchanged ideal loop.
+
+``TransientConfig(injection=...)`` (one table) adds the loop measurement's test signal at δc exactly
+as the flight software does (:class:`flight_sw.injection.Injector`, docs/measure.md); with ``record``
+the history then also holds ``injected`` (e) and ``law_delta_c`` (r), through FSW_TLM_MEAS's wire
+format when ``wire``. A measurement run has no wind: give ``wind`` a zero ramp of the run's length.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flight_sw.backends import DEFAULT_BACKEND, check_backend, get_backend
+from flight_sw.injection import InjectionConfig, Injector
 from flight_sw.params import ParamError, ParamTable
 from plant_sim.eom import N_MODES
 from plant_sim.imu import ImuSampler, SensorConfig
@@ -45,6 +51,7 @@ class TransientConfig:
     wire: bool = False  # apply the bus's binary32 parameters and wire LSBs (see the module doc)
     backend: str = DEFAULT_BACKEND  # the control law's numeric backend (flight_sw.backends)
     word_bits: int | None = None  # a fixed-point backend's word length (None: the backend's default)
+    injection: InjectionConfig | None = None  # the loop measurement's test signal at δc (one table)
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
@@ -104,6 +111,29 @@ def _record(hist: dict[str, list[np.ndarray]], tr: Truth, B: int, dc: np.ndarray
         hist[name].append(np.array(val, dtype=float))
 
 
+def _injector(cfg: TransientConfig, T: float, coeffs, hist: dict) -> Injector | None:
+    if cfg.injection is None:
+        return None
+    if coeffs.batch != 1:
+        raise ValueError("the loop measurement's injection runs with one table at a time")
+    if hist:
+        hist["injected"], hist["law_delta_c"] = [], []
+    return Injector(cfg.injection, T, coeffs)
+
+
+def _inject(injector: Injector, delta_c: np.ndarray, hist: dict, wire: bool) -> np.ndarray:
+    """The plant's command u = lim_B(δc + e) of this cycle; e and r = δc into the history (as the
+    flight software's FSW_TLM_MEAS carries them when ``wire``)."""
+    from bus_defs.dbc import wire_value
+
+    r = float(delta_c[0])
+    u, e, _ = injector.step(r)
+    if "injected" in hist:
+        hist["injected"].append(np.array([wire_value("FSW_TLM_MEAS", "INJ", e) if wire else e]))
+        hist["law_delta_c"].append(np.array([wire_value("FSW_TLM_MEAS", "LOOP_RETURN", r) if wire else r]))
+    return np.array([u])
+
+
 def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
              cfg: TransientConfig = TransientConfig(), record: bool = False) -> TransientResult:
     """Run the closed-loop transient for one table or a batch of tables."""
@@ -123,13 +153,15 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     run = PlantRun(plant, imu, B, cfg.divergence_alpha_rad)
     ls = law.initial_state(coeffs)
     hist: dict[str, list[np.ndarray]] = {k: [] for k in HISTORY_SIGNALS} if record else {}
+    injector = _injector(cfg, T, coeffs, hist)
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(n_cycles):
             th_m, dv, d_m = run.sample()
             if cfg.wire:
                 th_m, dv, d_m = _wire_sensors(th_m, dv, d_m)
             ls, out = law.step(ls, law.LawInputs(th_m, dv, d_m), coeffs)
-            dc = _wire_command(out.delta_c) if cfg.wire else out.delta_c
+            dc = out.delta_c if injector is None else _inject(injector, out.delta_c, hist, cfg.wire)
+            dc = _wire_command(dc) if cfg.wire else dc
             if record:
                 _record(hist, run.truth(), B, dc, (th_m, dv, d_m), out)
             run.advance(dc)

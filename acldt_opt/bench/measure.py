@@ -243,3 +243,176 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progr
     finally:
         bus.shutdown()
     return records
+
+
+# ---------------------------------------------------------------------------------- the estimate
+
+#: the stated tolerance of a measured margin against its analytic value (docs/measure.md, MEAS-5)
+TOLERANCE = {"gain_db": 0.2, "phase_deg": 1.0}
+
+
+def _tolerance(name: str) -> float:
+    return TOLERANCE["phase_deg"] if name in ("pmr", "pmb") else TOLERANCE["gain_db"]
+
+
+def _difference(a: dict, b: dict) -> dict:
+    return {m: None if a.get(m) is None or b.get(m) is None else a[m] - b[m] for m in MARGINS}
+
+
+def _crossings_json(m: Margins) -> dict:
+    return {n: [{"rad_s": c.omega, "gain_db": c.gain_db, "phase_deg": c.phase_deg} for c in cs]
+            for n, cs in m.crossings.items()}
+
+
+@dataclass
+class MeasureResult:
+    """One measurement: the measured points and margins beside the analytic ones."""
+
+    case: int
+    point: str
+    backend: str
+    mode: str
+    plan: MeasurePlan
+    record: MeasureRecord
+    points: list[MeasuredPoint]
+    measured: Margins
+    analytic: Margins  # the margin engine's (= acldt evaluate --backend B)
+    bench_model: Margins  # the same engine on the plant as the bench integrates it (RK4)
+    computation_delay_s: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    bench_model_loop: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)  # at the points
+
+    def delay(self) -> dict:
+        """The delay figures: the bench's effective delay from the measured phase (against the bench
+        model), and per 0 dB crossover the delay margin and — real time — the phase the measured
+        sensor-to-command latency costs and the delay margin that remains."""
+        use = [i for i, p in enumerate(self.points) if not p.role.startswith("gmb")]  # not the resonance
+        out: dict[str, Any] = {"effective_delay_ms": None, "crossovers": delay_margins(self.measured)}
+        if use and len(self.bench_model_loop) == len(self.points):
+            w = np.array([self.points[i].omega for i in use])
+            dphi = np.angle(np.array([self.points[i].L for i in use]) / self.bench_model_loop[use])
+            out["effective_delay_ms"] = float(-1e3 * np.sum(w * dphi) / np.sum(w * w))  # ∠ = −ωτ, least squares
+        lat = self.record.latency_us[self.record.k >= self.plan.settle_cycles] * 1e-6 if len(self.record.k) else []
+        if self.mode == "realtime" and len(lat):
+            q = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat))}
+            out["latency_ms"] = {k: 1e3 * v for k, v in q.items()}
+            extra = q["p99"] - self.computation_delay_s  # beyond what the model (and the plant) assumes
+            for c in out["crossovers"]:
+                c["latency_phase_deg"] = {k: math.degrees(c["rad_s"] * v) for k, v in q.items()}
+                c["remaining_delay_margin_ms"] = c["delay_margin_ms"] - 1e3 * extra
+        return out
+
+    def to_json(self) -> dict:
+        m, a, b = self.measured.as_dict(), self.analytic.as_dict(), self.bench_model.as_dict()
+        diff = _difference(m, a)
+        return {
+            "case": self.case, "point": self.point, "backend": self.backend, "mode": self.mode,
+            "signal": self.plan.signal.lower(), "margins": m, "analytic": a, "difference": diff,
+            "bench_model": b, "difference_bench_model": _difference(m, b),
+            "tolerance": dict(TOLERANCE),
+            "within_tolerance": {k: None if v is None else abs(v) <= _tolerance(k) for k, v in diff.items()},
+            "pmb_gain_stabilised": self.measured.pmb_gain_stabilised,
+            "crossings": _crossings_json(self.measured), "analytic_crossings": _crossings_json(self.analytic),
+            "residual": {"max_sigma_db": max((p.sigma_db for p in self.points), default=None),
+                         "max_sigma_deg": max((p.sigma_deg for p in self.points), default=None)},
+            "points": [p.to_json() for p in self.points], "plan": self.plan.to_json(),
+            "record": self.record.to_json(), "delay": self.delay(), "warnings": list(self.warnings),
+        }
+
+
+def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
+    """What makes a record nonlinear or incomplete, in words."""
+    out = []
+    window = record.k >= plan.settle_cycles
+    expected = plan.run_cycles - plan.settle_cycles
+    if int(np.sum(window)) < 0.95 * expected:
+        out.append(f"only {int(np.sum(window))} of the window's {expected} cycles were recorded")
+    if np.any(record.limited):
+        out.append(f"a flight-software limiter was active in {int(np.sum(record.limited))} cycles: "
+                   "the loop was not linear there")
+    if record.max_delta_rate >= 0.95 * pm.act_rate or record.max_delta >= 0.95 * pm.act_lim:
+        out.append(f"the nozzle came within 5 % of its rate or position limit (|rate| {record.max_delta_rate:.3f} "
+                   f"rad/s, |delta| {record.max_delta:.4f} rad)")
+    late = np.isfinite(record.applied) & (record.applied != record.u)
+    if np.any(late[window]):
+        out.append(f"{int(np.sum(late[window]))} commands of the window missed the plant's deadline (held one cycle)")
+    return out
+
+
+def estimate(job: MeasureJob, record: MeasureRecord, engine: MarginEngine, bench_engine: MarginEngine,
+             mode: str) -> MeasureResult:
+    """The measured points and margins of one record, beside the analytic ones."""
+    plan = job.plan
+    window = record.k >= plan.settle_cycles
+    if plan.signal == "DWELL":
+        points = fit_dwell(record.k[window], record.r[window], record.u[window], [t.omega for t in plan.tones],
+                           plan.T, [t.role for t in plan.tones])
+    else:
+        lo, hi = plan.tones[0].omega, plan.tones[1].omega
+        points = chirp_points(record.e[window], record.r[window], record.u[window], plan.T, lo=lo, hi=hi,
+                              min_coherence=0.5)
+    res = MeasureResult(case=job.case, point=job.point, backend=engine.backend, mode=mode, plan=plan, record=record,
+                        points=points, measured=measured_margins(points, engine.bands),
+                        analytic=engine.margins(job.table), bench_model=bench_engine.margins(job.table),
+                        computation_delay_s=engine.sp.delay, warnings=_checks(record, plan, engine.pm),
+                        bench_model_loop=bench_engine.loop(job.table, np.array([p.omega for p in points])))
+    return res
+
+
+def engines(case: int, vehicle: Any, backend: str) -> tuple[MarginEngine, MarginEngine]:
+    """The analytic margin engine of ``backend`` (acldt evaluate's) and the same on the bench's
+    integrator (:func:`acldt_opt.analysis.frequency.sample_plant_rk4`)."""
+    pm = case_plant(get_case(case), vehicle)
+    bands = load_bands(case)
+    return (MarginEngine(pm, bands, backend=backend),
+            MarginEngine(pm, bands, backend=backend, sp=sample_plant_rk4(pm)))
+
+
+def plan_of(engine: MarginEngine, table: ParamTable, signal: str, **kw: Any) -> MeasurePlan:
+    return plan_dwell(engine, table, **kw) if signal == "dwell" else plan_chirp(engine, table, **kw)
+
+
+def measure(run: MeasureRun, points: Sequence[tuple[int, str, dict]], *, signal: str = "dwell",
+            plan_options: dict | None = None, progress: Progress | None = None) -> list[MeasureResult]:
+    """Measure each (case, point, design) on one bench and estimate (``acldt measure``, the tests)."""
+    vehicle = load_vehicle(run.vehicle_path) if run.vehicle_path else load_vehicle()
+    jobs, engs = [], []
+    for case, point, design in points:
+        eng, bench = engines(case, vehicle, run.backend)
+        table = fsw_table(get_case(case), design, eng.pm)
+        jobs.append(MeasureJob(case, point, table, plan_of(eng, table, signal, **(plan_options or {}))))
+        engs.append((eng, bench))
+    records = measure_session(run, jobs, progress)
+    return [estimate(j, r, e, b, run.mode) for j, r, (e, b) in zip(jobs, records, engs, strict=True)]
+
+
+def simulated_record(job: MeasureJob, pm: Any, *, backend: str, noise: bool = False, seed: int = 1) -> MeasureRecord:
+    """The record a lockstep measurement run gives, from the in-process wire loop
+    (:func:`acldt_opt.analysis.transient.simulate` with the injection): the same plant cycle, law,
+    injection and wire formats as the bench, without the bus (docs/measure.md: the ten-point test)."""
+    from plant_sim.wind import RampWind
+
+    from ..analysis.transient import TransientConfig, simulate
+
+    n = job.plan.run_cycles
+    half = n * job.plan.T / 2.0
+    cfg = TransientConfig(noise=noise, seed=seed, wire=True, backend=backend, injection=job.plan.injection(),
+                          wind=RampWind(peak_deg=0.0, rise_s=half, fall_s=half))
+    h = simulate(pm, job.table, cfg, record=True).history
+    k = np.arange(len(h["delta_c"]))
+    return MeasureRecord(k=k, e=h["injected"][:, 0], r=h["law_delta_c"][:, 0], u=h["delta_c"][:, 0],
+                         limited=np.zeros(len(k), dtype=bool), latency_us=np.zeros(len(k)), applied=h["delta_c"][:, 0],
+                         max_delta=float(np.max(np.abs(h["delta"]))))
+
+
+def measure_in_process(points: Sequence[tuple[int, str, dict]], *, backend: str, signal: str = "dwell",
+                       plan_options: dict | None = None, vehicle_path: str | None = None) -> list[MeasureResult]:
+    """:func:`measure` with :func:`simulated_record` for the bench: the lockstep measurement without the bus."""
+    vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
+    out = []
+    for case, point, design in points:
+        eng, bench = engines(case, vehicle, backend)
+        table = fsw_table(get_case(case), design, eng.pm)
+        job = MeasureJob(case, point, table, plan_of(eng, table, signal, **(plan_options or {})))
+        out.append(estimate(job, simulated_record(job, eng.pm, backend=backend), eng, bench, "lockstep"))
+    return out

@@ -3,7 +3,7 @@
 ``evaluate``, ``evaluate-all``, ``bode`` (:mod:`.evaluate`); ``optimize``, ``report``
 (:mod:`.optimize`); ``calibrate`` (:mod:`.calibrate`); ``bench`` (:mod:`.bench`); ``quantisation``
 (:mod:`.quantisation`); ``montecarlo`` (:mod:`.montecarlo`); ``sil`` and the two bus processes ``plant`` /
-``fsw`` (:mod:`.sil`); ``record`` (:mod:`.record`); ``vcan`` (:mod:`.vcan`). User mistakes exit
+``fsw`` (:mod:`.sil`); ``measure`` (:mod:`.measure`); ``record`` (:mod:`.record`); ``vcan`` (:mod:`.vcan`). User mistakes exit
 with code 2 and one clear message, never a traceback (:mod:`.errors`).
 """
 
@@ -21,7 +21,7 @@ import argparse  # noqa: E402 - after the BLAS policy
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 
-from . import bench, calibrate, evaluate, key, montecarlo, optimize, quantisation, record, sil, vcan
+from . import bench, calibrate, evaluate, key, measure, montecarlo, optimize, quantisation, record, sil, vcan
 from .errors import run_reporting_errors
 
 #: commands that hand their whole argument list to another program's own parser (so their
@@ -37,7 +37,7 @@ def _build() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     p = argparse.ArgumentParser(prog="acldt", description="A software-in-the-loop bench for a launch-vehicle "
                                 "load-relief autopilot, and the ACLDT design tool that tunes it.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (evaluate, optimize, montecarlo, calibrate, bench, quantisation, sil, record, key):
+    for module in (evaluate, optimize, montecarlo, calibrate, bench, quantisation, sil, measure, record, key):
         module.register(sub)
     for name, (_, what) in PASS_THROUGH.items():
         sub.add_parser(name, help=what, add_help=False)
