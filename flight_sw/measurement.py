@@ -7,8 +7,9 @@ sends the MEAS_ACK it answers; at START it asks :meth:`MeasurementPort.start` fo
 An armed injection serves one run; RESET disarms it (:meth:`disarm`).
 
 Refusals, in this order: INCOMPLETE, NOT_AUTHENTICATED, STALE_FRESHNESS (the gate), NOT_IN_STANDBY,
-NO_TABLE, then :func:`flight_sw.injection.check` (BAD_CONFIG, BAD_FREQUENCY, OVER_HEADROOM). A refused
-commit leaves nothing armed.
+NO_TABLE, then :func:`flight_sw.injection.check` (BAD_CONFIG, BAD_FREQUENCY, OVER_HEADROOM). An
+authentic commit refused in STANDBY leaves nothing armed (the operator's new intent failed); one refused
+by the gate (incomplete, forged, replayed) changes nothing — it is not the key holder's.
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ class MeasurementPort:
         return None
 
     def _answer(self, got: MeasureRequest | str, *, in_standby: bool, table: Any) -> dict:
-        if isinstance(got, str):
-            return _ack(got, None)
+        if isinstance(got, str):  # refused by the gate: nothing authentic arrived, nothing changes
+            return _ack(got, None, armed=self.armed is not None)
         cfg = config_of_request(got)
         if not in_standby:
             reason = "NOT_IN_STANDBY"

@@ -82,6 +82,8 @@ def fit_dwell(k: np.ndarray, r: np.ndarray, u: np.ndarray, omegas: Sequence[floa
     settled part of a dwell (missing cycles are simply absent: the fit needs no regular grid)."""
     om = np.asarray(omegas, dtype=float)
     t = np.asarray(k, dtype=float) * T
+    if len(t) < 3 + 2 * len(om):
+        return []  # fewer samples than unknowns
     a = _regressors(t, om)
     coef, *_ = np.linalg.lstsq(a, np.stack([r, u], axis=1), rcond=None)
     res = np.stack([r, u], axis=1) - a @ coef
@@ -92,6 +94,8 @@ def fit_dwell(k: np.ndarray, r: np.ndarray, u: np.ndarray, omegas: Sequence[floa
         c, s = 3 + 2 * i, 4 + 2 * i
         R = coef[c, 0] - 1j * coef[s, 0]  # x(t) = Re(X e^{jωt}): cos → Re, sin → −Im
         U = coef[c, 1] - 1j * coef[s, 1]
+        if not (abs(U) > 0 and abs(R) > 0 and np.isfinite(R) and np.isfinite(U)):
+            continue  # the tone is not in the record (a broken run): no point
         L = -R / U
         z = res[:, 0] + L * res[:, 1]  # r + L·u: its tone component is 0 at the estimate
         var_z = float(np.sum(np.abs(z) ** 2)) / dof
@@ -172,7 +176,10 @@ def measured_margins(points: Sequence[MeasuredPoint], bands: Bands) -> Margins:
         top = resonance_peak(in_gmb)
         if top is None or top.gain_db < best.gain_db:  # the fit never reports less than was measured
             top = Crossing(best.omega, best.gain_db, best.phase_deg)
-    return summarise(cr, top)
+    m = summarise(cr, top)
+    if not any(bands.pmb[0] <= p.omega <= bands.pmb[1] for p in pts):
+        m.pmb, m.pmb_gain_stabilised = None, False  # nothing measured there: not "gain-stabilised"
+    return m
 
 
 def delay_margins(margins: Margins) -> list[dict]:

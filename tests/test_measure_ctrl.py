@@ -1,0 +1,81 @@
+"""Arming a measurement over the bus (bus_defs/measure_ctrl.py, docs/measure.md, docs/security.md): the gate
+releases a request only when complete, authentic and fresh; the MAC covers the commit and every tone."""
+
+from __future__ import annotations
+
+import pytest
+
+from bus_defs import dbc
+from bus_defs.measure_ctrl import MeasureGate, MeasureRequest, measure_mac
+
+KEY = bytes(range(7, 39))
+
+
+def _frames(count: int = 3, fresh: int = 10, run: int = 1500, key: bytes = KEY):
+    enc = dbc.Encoder()
+    tones = [enc.encode("MEAS_TONE", {"TONE_INDEX": i, "FREQ": 3.0 + 20 * i, "AMPLITUDE": 1e-3, "PHASE": 0.5 * i})
+             for i in range(count)]
+    commit = dbc.encode("MEAS_COMMIT", {"MEAS_SIGNAL": 1, "TONE_COUNT": count, "RAMP": 100, "RUN_CYCLES": run,
+                                        "FRESHNESS": fresh})
+    return tones, commit, measure_mac(key, fresh, commit, tones)
+
+
+class Counter:
+    def __init__(self) -> None:
+        self.last = 0
+
+    def __call__(self, fresh: int) -> bool:
+        if fresh <= self.last:
+            return False
+        self.last = fresh
+        return True
+
+
+def _feed(gate: MeasureGate, tones, commit, mac):
+    for t in tones:
+        gate.tone(t, dbc.decode("MEAS_TONE", t))
+    gate.commit(commit, dbc.decode("MEAS_COMMIT", commit))
+    return gate.auth(mac)
+
+
+def test_a_complete_authentic_fresh_commit_is_released_with_its_tones_in_order() -> None:
+    tones, commit, mac = _frames()
+    got = _feed(MeasureGate(KEY, Counter()), list(reversed(tones)), commit, mac)  # any order of staging
+    assert isinstance(got, MeasureRequest)
+    assert (got.signal, got.ramp, got.run_cycles, got.freshness) == (1, 100, 1500, 10)
+    assert [t["FREQ"] for t in got.tones] == pytest.approx([3.0, 23.0, 43.0], abs=1e-4)
+
+
+def test_refusals_come_in_order_incomplete_unauthenticated_stale_and_use_nothing_up() -> None:
+    counter = Counter()
+    gate = MeasureGate(KEY, counter)
+    tones, commit, mac = _frames()
+    assert _feed(gate, tones[:2], commit, mac) == "INCOMPLETE"
+    assert counter.last == 0
+    assert _feed(gate, tones, commit, mac ^ 1) == "NOT_AUTHENTICATED"
+    _, _, other_key_mac = _frames(key=bytes(32))
+    assert _feed(gate, tones, commit, other_key_mac) == "NOT_AUTHENTICATED"
+    assert counter.last == 0
+    assert isinstance(_feed(gate, tones, commit, mac), MeasureRequest)
+    assert _feed(gate, tones, commit, mac) == "STALE_FRESHNESS"  # the recorded commit replayed
+    assert gate.refused == 4
+    assert gate.auth(mac) is None  # a lone MEAS_AUTH: nothing to answer
+
+
+@pytest.mark.parametrize("what", ["tone", "commit"])
+def test_the_mac_covers_every_tone_and_the_commit(what: str) -> None:
+    tones, commit, mac = _frames()
+    if what == "tone":  # another amplitude in tone 2, a fresh E2E frame: the CRC is right, the MAC is not
+        tones[2] = dbc.Encoder().encode("MEAS_TONE", {"TONE_INDEX": 2, "FREQ": 43.0, "AMPLITUDE": 0.05, "PHASE": 1.0})
+    else:  # a longer run
+        commit = dbc.encode("MEAS_COMMIT", {"MEAS_SIGNAL": 1, "TONE_COUNT": 3, "RAMP": 100, "RUN_CYCLES": 9000,
+                                            "FRESHNESS": 10})
+    assert _feed(MeasureGate(KEY, Counter()), tones, commit, mac) == "NOT_AUTHENTICATED"
+
+
+def test_the_mac_ignores_only_the_e2e_fields_of_the_tones() -> None:
+    tones, commit, _ = _frames()
+    restamped = [dbc.encode("MEAS_TONE", {k: v for k, v in dbc.decode("MEAS_TONE", t).items() if not k.startswith("E2E")},
+                            counter=9) for t in tones]
+    assert restamped != tones
+    assert measure_mac(KEY, 10, commit, restamped) == measure_mac(KEY, 10, commit, tones)
