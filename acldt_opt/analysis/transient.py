@@ -13,7 +13,8 @@ the DBC range, nearest LSB, ties to even). With it, a lockstep run through the b
 Max α to the last bit. ``wire=False`` (the default) is the unchanged ideal loop.
 
 ``TransientConfig(injection=...)`` (one table) adds the loop measurement's test signal at δc exactly
-as the flight software does (:class:`flight_sw.injection.Injector`, docs/measure.md); with ``record``
+as the flight software does (:class:`flight_sw.injection.Injector`, docs/measure.md) on the plant node's
+own (compiled) cycle, so that the record is the bench's; with ``record``
 the history then also holds ``injected`` (e) and ``law_delta_c`` (r), through FSW_TLM_MEAS's wire
 format when ``wire``. A measurement run has no wind: give ``wind`` a zero ramp of the run's length.
 """
@@ -111,6 +112,13 @@ def _record(hist: dict[str, list[np.ndarray]], tr: Truth, B: int, dc: np.ndarray
         hist[name].append(np.array(val, dtype=float))
 
 
+def _node_cycle(pm: PlantModel, wind: RampWind):
+    """The plant node's cycle (the compiled one, batch 1): a measurement's record is the bench's."""
+    from plant_sim.kernel import CompiledCycle
+
+    return CompiledCycle(pm, wind)
+
+
 def _injector(cfg: TransientConfig, T: float, coeffs, hist: dict) -> Injector | None:
     if cfg.injection is None:
         return None
@@ -146,7 +154,7 @@ def simulate(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     T = timing.sample_period_s
     coeffs = cfg.design(tables, T)
     B = coeffs.batch
-    plant = PlantCycle(pm, cfg.wind)
+    plant = PlantCycle(pm, cfg.wind) if cfg.injection is None else _node_cycle(pm, cfg.wind)
     imu = ImuSampler(pm, SensorConfig(quantise=cfg.quantise, noise=cfg.noise, seed=cfg.seed))
     n_cycles = int(round(cfg.wind.duration_s / T))
 

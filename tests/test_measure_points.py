@@ -1,0 +1,74 @@
+"""The ten published points measured in lockstep (docs/measure.md, MEAS-5/MEAS-6): the measured
+margins against the analytic ones, float64 and fixed-point law.
+
+The record of a lockstep measurement run comes from the in-process wire loop here
+(:func:`acldt_opt.bench.measure.simulated_record`: the bench's plant cycle, law, injection and wire
+formats without the bus — ten points in seconds instead of many minutes in the one-CPU guest);
+``tests/test_measure_vcan.py`` measures on the bus itself and checks it agrees. Stated tolerance:
+0.2 dB (GML, GMH), 1° (PMR, PMB) against ``acldt evaluate``'s margins; GMB against the bench model
+(the same engine on the plant as the bench integrates it) within 0.25 dB — against the exact model
+it is 1.4–2.2 dB lower, the RK4 integrator's damping of the second bending mode (docs/measure.md).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from acldt_opt.analysis.cases import MARGINS, get_case
+from acldt_opt.bench.measure import TOLERANCE, measure_in_process
+
+from conftest import PUBLISHED_POINTS
+
+GMB_BENCH_TOL = 0.25  # dB: the resonance fit through five points a bin apart, after 3.5 time constants
+GMB_MODEL_GAP = (-2.5, -1.2)  # dB: measured − exact model, the integrator's extra damping of mode 2
+
+
+#: the fixed-point law costs ~8x the float64 one per step in numpy: three points in CI (a first-order and a
+#: fourth-order design, one of each load relief), all ten with ACLDT_MEASURE_FULL=1 (docs/measure.md)
+FIXED_POINTS = PUBLISHED_POINTS if os.environ.get("ACLDT_MEASURE_FULL") else [(1, "initial"), (4, "final"), (5, "initial")]
+
+
+def _points(which):
+    return [(n, p, dict(get_case(n).point(p).params)) for n, p in which]
+
+
+@pytest.fixture(scope="module", params=["float64", "fixed"])
+def measured(request):
+    which = PUBLISHED_POINTS if request.param == "float64" else FIXED_POINTS
+    return request.param, measure_in_process(_points(which), backend=request.param)
+
+
+def _table(backend: str, results) -> str:
+    rows = [f"lockstep, {backend} law: measured − analytic (GMB: also − bench model); largest 1-σ of a point"]
+    for r in results:
+        d = r.to_json()
+        cells = " ".join(f"{m.upper()} {d['difference'][m]:+.3f}" for m in MARGINS)
+        rows.append(f"  case {r.case} {r.point:<7} {cells}  GMB−bench {d['difference_bench_model']['gmb']:+.3f}  "
+                    f"σ ≤ {d['residual']['max_sigma_db']:.2f} dB / {d['residual']['max_sigma_deg']:.2f}°")
+    return "\n".join(rows)
+
+
+def test_the_measured_margins_equal_the_analytic_ones_within_the_stated_tolerance(measured) -> None:
+    backend, results = measured
+    print("\n" + _table(backend, results))
+    assert len(results) == (10 if backend == "float64" else len(FIXED_POINTS))
+    for r in results:
+        d = r.to_json()
+        assert not r.warnings, (r.case, r.point, r.warnings)
+        for m in ("gml", "gmh"):
+            assert abs(d["difference"][m]) <= TOLERANCE["gain_db"], (r.case, r.point, m, d["difference"][m])
+        for m in ("pmr", "pmb"):
+            assert abs(d["difference"][m]) <= TOLERANCE["phase_deg"], (r.case, r.point, m, d["difference"][m])
+        assert abs(d["difference_bench_model"]["gmb"]) <= GMB_BENCH_TOL, (r.case, r.point, d["difference_bench_model"])
+        assert GMB_MODEL_GAP[0] < d["difference"]["gmb"] < GMB_MODEL_GAP[1], (r.case, r.point, d["difference"])
+        assert d["residual"]["max_sigma_db"] < 0.5 and d["residual"]["max_sigma_deg"] < 3.0
+        assert abs(d["delay"]["effective_delay_ms"]) < 0.05  # lockstep: no delay beyond the model's
+
+
+def test_every_crossing_the_model_has_is_measured(measured) -> None:
+    _, results = measured
+    for r in results:
+        for name in ("gml", "pmr", "gmh", "pmb"):
+            assert len(r.measured.crossings[name]) == len(r.analytic.crossings[name]), (r.case, r.point, name)
