@@ -14,8 +14,9 @@ this runs: the law's δc goes out untouched.
 Signals (:class:`InjectionConfig`): ``DWELL`` — a sum of up to :data:`MAX_TONES` sines
 aᵢ·sin(2π·pᵢ(k)/2³²), each phase pᵢ(k) = pᵢ(0) + k·incᵢ exact in 32-bit turns (the injected
 frequency is that of the integer increment, :func:`injected_omega`); ``CHIRP`` — one sine whose
-increment goes linearly from tone 0's to tone 1's over the run. Both fade in over ``ramp_cycles``
-with a raised cosine (sin²).
+increment grows geometrically from tone 0's to tone 1's over the run (a logarithmic sweep: equal time
+per octave), in integers: inc ← inc + (inc·g + 2³¹) >> 32 with g = round((ω₁/ω₀)^(1/N) − 1)·2³²),
+fixed at arming. Both fade in over ``ramp_cycles`` with a raised cosine (sin²).
 
 Arithmetic follows the law: the float64 backend computes e in float64 from the same integer
 phases; the fixed-point backend computes it in integers (:class:`FixedSine`), declared formats:
@@ -94,6 +95,11 @@ def phase_turns(phase: float) -> int:
     return (int(math.floor(phase / (2.0 * math.pi) * 256 + 0.5)) % 256) << (TURN_BITS - 8)
 
 
+def chirp_growth(inc0: int, inc1: int, cycles: int) -> int:
+    """The chirp's growth per cycle in Q0.32: the increment goes from ``inc0`` to ``inc1`` in ``cycles``."""
+    return int(math.floor(((inc1 / inc0) ** (1.0 / cycles) - 1.0) * _TURN + 0.5))
+
+
 def check(config: InjectionConfig, bucket_limit: float, T: float) -> str:
     """"OK" or the DBC's MEAS_REASON label of why ``config`` may not run with this bucket limit."""
     n = len(config.tones)
@@ -151,7 +157,8 @@ class Injector:
             self._amp_f = np.array([t.amplitude for t in config.tones])
             self._limit_f = float(coeffs.bucket_limit[0])
         if config.signal == "CHIRP":  # one sine: tone 0's amplitude, the increment swept to tone 1's
-            self._inc0, self._inc1 = int(self._inc[0]), int(self._inc[1])
+            self._sweep_inc, inc1 = int(self._inc[0]), int(self._inc[1])
+            self._growth = chirp_growth(self._sweep_inc, inc1, config.run_cycles)
             self._inc, self._phase = self._inc[:1], self._phase[:1]
             if self._fixed:
                 self._amp = self._amp[:1]
@@ -163,9 +170,8 @@ class Injector:
         if self.config.signal != "CHIRP":
             return (self._phase + self.k * self._inc) & (_TURN - 1)
         p = self._phase.copy()
-        run = self.config.run_cycles
-        inc = self._inc0 + ((self._inc1 - self._inc0) * min(self.k, run)) // run
-        self._phase = (self._phase + inc) & (_TURN - 1)
+        self._phase = (self._phase + self._sweep_inc) & (_TURN - 1)
+        self._sweep_inc += (self._sweep_inc * self._growth + (1 << (TURN_BITS - 1))) >> TURN_BITS
         return p
 
     def _envelope_turns(self) -> int | None:

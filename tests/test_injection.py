@@ -84,8 +84,9 @@ def test_a_chirp_sweeps_from_tone_0_to_tone_1_over_the_run(table) -> None:
     for start in (0, 1800, 3600):  # zero crossings in 4 s windows: π per crossing
         window = e[start + 1:start + 400]
         crossings = np.count_nonzero(np.diff(np.sign(window)) != 0)
-        expected = 5.0 + 95.0 * (start + 200) / 4000
+        expected = 5.0 * (100.0 / 5.0) ** ((start + 200) / 4000)  # a logarithmic sweep
         assert math.pi * crossings / 4.0 == pytest.approx(expected, rel=0.15)
+    assert inj._sweep_inc == pytest.approx(phase_increment(100.0, T), rel=1e-3)  # ends at tone 1
 
 
 def test_the_bucket_limiter_still_bounds_the_plants_command(table) -> None:

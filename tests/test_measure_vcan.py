@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shlex
 import subprocess
 import sys
@@ -126,3 +127,18 @@ def test_a_debug_delay_on_every_cycle_shows_up_as_its_latency_and_the_phase_it_c
     for c0, c1 in zip(base["delay"]["crossovers"], slow["delay"]["crossovers"]):
         gained = c1["latency_phase_deg"]["p50"] - c0["latency_phase_deg"]["p50"]
         assert gained == pytest.approx(math.degrees(c1["rad_s"] * extra / 1e3), rel=0.05, abs=0.2)
+
+
+@pytest.mark.skipif(not os.environ.get("ACLDT_MEASURE_FULL"), reason="opt-in (ACLDT_MEASURE_FULL=1): ~15 min in the guest")
+@pytest.mark.parametrize("backend", ["float64", "fixed"])
+def test_the_ten_points_on_the_bus_equal_their_in_process_twins(tmp_path, backend) -> None:
+    """MEAS-7 for all ten published points, in one bench: the bus's measured margins are the in-process
+    twin's to the last bit (so MEAS-6, measured in process, holds on the bus)."""
+    out = tmp_path / "ten.json"
+    run_on_vcan([sys.executable, str(ROOT / "tests" / "measure_driver.py"), backend, str(out)], cwd=ROOT, timeout=7200)
+    bus = json.loads(out.read_text())
+    twins = measure_in_process([(r["case"], r["point"], dict(get_case(r["case"]).point(r["point"]).params))
+                                for r in bus], backend=backend)
+    for r, t in zip(bus, twins, strict=True):
+        want = t.measured.as_dict()
+        assert {m: float.hex(r["margins"][m]) for m in MARGINS} == {m: float.hex(want[m]) for m in MARGINS}, r["case"]

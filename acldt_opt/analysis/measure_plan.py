@@ -202,7 +202,7 @@ def plan_dwell(engine: MarginEngine, table: ParamTable, *, settle_s: float | Non
 
 def plan_chirp(engine: MarginEngine, table: ParamTable, *, lo: float = 1.0, hi: float = 150.0,
                run_s: float = 60.0, settle_s: float = 2.0, fraction: float = 0.5) -> MeasurePlan:
-    """A linear sweep from ``lo`` to ``hi`` rad/s over the run, one amplitude, sized so that the
+    """A logarithmic sweep from ``lo`` to ``hi`` rad/s over the run, one amplitude, sized so that the
     plant's input keeps ``fraction`` of every limiter's headroom wherever the sweep is."""
     T = engine.T
     grid = np.linspace(lo, hi, 400)

@@ -208,7 +208,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="FILE.png", help="the measured points over the analytic Bode and Nichols curves")
     s.add_argument("--signal", choices=("dwell", "chirp"), default="dwell",
                    help="dwell: tones at the analytic crossings and either side, at once (default); chirp: a "
-                   "linear sweep 1-150 rad/s, estimated by cross-spectra")
+                   "logarithmic sweep 1-150 rad/s, estimated by cross-spectra (coarse: an overview)")
     s.add_argument("--window", type=_seconds, default=8.0, metavar="S",
                    help="dwell: the estimate's window (default 8 s; the tones sit at least 2 pi/window apart)")
     s.add_argument("--settle", type=_seconds, metavar="S",
