@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy import signal as sps
 
 from acldt_opt.analysis.cases import MARGINS
 from acldt_opt.analysis.loop_measure import (MeasuredPoint, chirp_points, delay_margins, fit_dwell,

@@ -8,14 +8,13 @@ import math
 
 import can
 import numpy as np
-import pytest
 
 from acldt_opt.analysis.transient import wire_table
 from acldt_opt.bench.measure import MeasureClient
 from bus_defs import dbc
 from bus_defs.measure_ctrl import measure_mac
 from flight_sw import law_fixed
-from flight_sw.injection import InjectionConfig, Injector, Tone
+from flight_sw.injection import Injector, Tone
 from flight_sw.node import RUN, STANDBY
 from plant_sim.node import PlantNode
 

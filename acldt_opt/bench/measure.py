@@ -1,11 +1,13 @@
 """The loop measurement on the running bench: arm the injection, run, record, estimate (docs/measure.md).
 
 :class:`MeasureClient` is the tuner with the measurement commit (MEAS_TONE…, MEAS_COMMIT, MEAS_AUTH
-and both nodes' answers); :class:`MeasureRecorder` hears every frame of a run and keeps, per cycle,
-what the estimate needs (FSW_TLM_MEAS e and r, ACT_CMD u, FSW_TLM_1 limiter flags and latency,
+and both nodes' answers); its :class:`MeasureRecorder` gets every frame the tuner accepts and keeps, per
+cycle, what the estimate needs (FSW_TLM_MEAS e and r, ACT_CMD u, FSW_TLM_1 limiter flags and latency,
 TRUTH_4/5 nozzle angle, rate and the command the plant applied). :func:`measure_session` runs any
 number of measurements in one bench (one pair of node processes, one guest); :func:`measure` is
-``acldt measure``: plan from the analytic loop, run, estimate, compare.
+``acldt measure``: plan from the analytic loop, run, estimate, compare. :func:`measure_in_process` is
+the same without the bus (:func:`simulated_record`: the in-process wire loop with the injection, which
+gives a lockstep run's record to the last bit).
 """
 
 from __future__ import annotations
@@ -30,21 +32,18 @@ from flight_sw.params import ParamTable
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import load_vehicle
 
-from ..analysis.cases import case_plant, fsw_table, get_case
+from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
 from ..analysis.loop_measure import MeasuredPoint, chirp_points, delay_margins, fit_dwell, measured_margins
 from ..analysis.margins import MarginEngine, Margins, load_bands
 from ..analysis.measure_plan import MeasurePlan, plan_chirp, plan_dwell
-from ..analysis.cases import MARGINS
 from ..errors import BenchError
 from .launcher import processes
 from .sil import node_commands
 from .tuner import SilError, SilResult, TunerClient
 
 Progress = Callable[[str], None]
-_REASON_OK = dbc.enum_value("MEAS_ACK", "MEAS_REASON", "OK")
 _TAG_MOD = dbc.counter_modulus("FSW_TLM_MEAS", "CYCLE_TAG")
-_CYCLE_MOD = dbc.counter_modulus("FSW_TLM_1", "CYCLE")
 
 
 #: frames a measurement's tuner does not need: its socket's kernel filter drops them (the guest's one CPU
