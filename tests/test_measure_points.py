@@ -72,3 +72,15 @@ def test_every_crossing_the_model_has_is_measured(measured) -> None:
     for r in results:
         for name in ("gml", "pmr", "gmh", "pmb"):
             assert len(r.measured.crossings[name]) == len(r.analytic.crossings[name]), (r.case, r.point, name)
+
+
+def test_a_chirp_gives_the_overview_and_the_rigid_body_margins_coarsely() -> None:
+    """MEAS-11: a 30 s logarithmic chirp on case 4 final, estimated by cross-spectra: every kept point
+    coherent (γ² ≥ 0.5), the rigid-body margins within 0.5 dB / 1° of the bench model and PMB within
+    5°; GMB is not claimed (the sweep passes the mode too fast: docs/measure.md)."""
+    (r,) = measure_in_process([(4, "final", dict(get_case(4).point("final").params))], backend="float64",
+                              signal="chirp", plan_options={"run_s": 30.0})
+    d = r.to_json()
+    assert len(d["points"]) > 50 and all(p["coherence"] >= 0.5 for p in d["points"])
+    diff = d["difference_bench_model"]
+    assert abs(diff["gml"]) < 0.5 and abs(diff["gmh"]) < 0.5 and abs(diff["pmr"]) < 1.0 and abs(diff["pmb"]) < 5.0

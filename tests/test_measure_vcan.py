@@ -101,8 +101,8 @@ def test_the_real_time_measurement_reports_latency_its_phase_and_the_remaining_d
     r = runs["rt"]
     assert "margins" in r, r.get("error")
     d = r["delay"]
-    assert set(d["latency_ms"]) == {"p50", "p99", "max"}
-    for c in d["crossovers"]:  # the report's conversion: ω·τ and the margin left beyond the model's delay
+    assert set(d["latency_ms"]) == {"p50", "p99", "max"} and d["model_crossovers"]
+    for c in d["crossovers"] + d["model_crossovers"]:  # the conversion: ω·τ and the margin left beyond the model's d
         for q in ("p50", "p99"):
             assert c["latency_phase_deg"][q] == pytest.approx(math.degrees(c["rad_s"] * d["latency_ms"][q] / 1e3))
         assert c["remaining_delay_margin_ms"] == pytest.approx(c["delay_margin_ms"] - d["latency_ms"]["p99"])

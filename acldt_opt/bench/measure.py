@@ -283,10 +283,12 @@ class MeasureResult:
 
     def delay(self) -> dict:
         """The delay figures: the bench's effective delay from the measured phase (against the bench
-        model), and per 0 dB crossover the delay margin and — real time — the phase the measured
-        sensor-to-command latency costs and the delay margin that remains."""
+        model), and per 0 dB crossover — measured (``crossovers``) and the model's (``model_crossovers``,
+        there even when a broken real-time run measured none) — the delay margin and, in real time, the
+        phase the measured sensor-to-command latency costs and the delay margin that remains."""
         use = [i for i, p in enumerate(self.points) if not p.role.startswith("gmb")]  # not the resonance
-        out: dict[str, Any] = {"effective_delay_ms": None, "crossovers": delay_margins(self.measured)}
+        out: dict[str, Any] = {"effective_delay_ms": None, "crossovers": delay_margins(self.measured),
+                               "model_crossovers": delay_margins(self.analytic)}
         if use and len(self.bench_model_loop) == len(self.points):
             w = np.array([self.points[i].omega for i in use])
             dphi = np.angle(np.array([self.points[i].L for i in use]) / self.bench_model_loop[use])
@@ -296,7 +298,7 @@ class MeasureResult:
             q = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat))}
             out["latency_ms"] = {k: 1e3 * v for k, v in q.items()}
             extra = q["p99"] - self.computation_delay_s  # beyond what the model (and the plant) assumes
-            for c in out["crossovers"]:
+            for c in out["crossovers"] + out["model_crossovers"]:
                 c["latency_phase_deg"] = {k: math.degrees(c["rad_s"] * v) for k, v in q.items()}
                 c["remaining_delay_margin_ms"] = c["delay_margin_ms"] - 1e3 * extra
         return out

@@ -111,7 +111,7 @@ def report_text(r: MeasureResult) -> str:
                  f"{_fmt(res['max_sigma_deg'])} deg")
     d = out["delay"]
     lines.append(f"effective delay of the bench from the measured phase: {_fmt(d['effective_delay_ms'])} ms")
-    for c in d["crossovers"]:
+    for c in d["crossovers"] or [dict(c, margin=c["margin"] + ", the model's") for c in d["model_crossovers"]]:
         text = (f"  0 dB crossover ({c['margin'].upper()}) at {c['rad_s']:.2f} rad/s: phase {c['phase_deg']:+.2f} deg, "
                 f"delay margin {c['delay_margin_ms']:.1f} ms")
         if "latency_phase_deg" in c:
