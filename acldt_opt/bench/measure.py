@@ -214,6 +214,10 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progr
     except BenchKeyError as exc:
         raise BenchError(str(exc)) from None
     pm = case_plant(get_case(jobs[0].case), vehicle)
+    others = {j.case for j in jobs if case_plant(get_case(j.case), vehicle).condition.name != pm.condition.name}
+    if others:  # the plant process flies one flight condition
+        raise ValueError(f"one bench flies one flight condition: case(s) {sorted(others)} need another "
+                         f"than case {jobs[0].case}'s {pm.condition.name}")
     commands = node_commands(run.bus, vehicle, pm, vehicle_path=run.vehicle_path, lockstep_timeout=run.lockstep_timeout,
                              backend=run.backend, fsw_debug=run.fsw_debug, key_file=key_file,
                              state_file=run.state_file, stdout=None if run.node_output else subprocess.DEVNULL)
@@ -383,7 +387,12 @@ def measure(run: MeasureRun, points: Sequence[tuple[int, str, dict]], *, signal:
         table = fsw_table(get_case(case), design, eng.pm)
         jobs.append(MeasureJob(case, point, table, plan_of(eng, table, signal, **(plan_options or {}))))
         engs.append((eng, bench))
-    records = measure_session(run, jobs, progress)
+    records: list[MeasureRecord] = []
+    start = 0
+    for i in range(1, len(jobs) + 1):  # one bench per run of consecutive jobs on one flight condition
+        if i == len(jobs) or engs[i][0].pm.condition.name != engs[start][0].pm.condition.name:
+            records += measure_session(run, jobs[start:i], progress)
+            start = i
     return [estimate(j, r, e, b, run.mode) for j, r, (e, b) in zip(jobs, records, engs, strict=True)]
 
 
