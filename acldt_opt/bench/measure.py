@@ -340,7 +340,12 @@ def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
                    f"rad/s, |delta| {record.max_delta:.4f} rad)")
     late = np.isfinite(record.applied) & (record.applied != record.u)
     if np.any(late[window]):
-        out.append(f"{int(np.sum(late[window]))} commands of the window missed the plant's deadline (held one cycle)")
+        n_late = int(np.sum(late[window]))
+        out.append(f"{n_late} commands of the window missed the plant's deadline (held one cycle)"
+                   + ("; the host did not hold real time: this is not the designed loop" if n_late > 0.2 * expected else ""))
+    top = float(dbc.signal("FSW_TLM_1", "LATENCY").maximum)
+    if len(record.latency_us) and np.max(record.latency_us) >= top:
+        out.append(f"the latency reached its field's limit ({top / 1e3:.3f} ms): the real one was larger")
     return out
 
 
