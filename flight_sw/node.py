@@ -5,8 +5,9 @@ Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watch
 :func:`~flight_sw.backends.get_backend`; their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
-Per accepted sensor set of cycle k (RUN mode): law step → FSW_TLM_1..5 (k) → [STATUS_FSW,
-FAULTS_FSW when k mod 10 = 0] → ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
+Per accepted sensor set of cycle k (RUN mode): law step [→ the armed injection, docs/measure.md] →
+FSW_TLM_1..5 (k) [→ FSW_TLM_MEAS (k) when injecting] → [STATUS_FSW, FAULTS_FSW when k mod 10 = 0] →
+ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
 the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
 """
 
