@@ -316,6 +316,8 @@ class MeasureResult:
             "bench_model": b, "difference_bench_model": _difference(m, b),
             "tolerance": dict(TOLERANCE),
             "within_tolerance": {k: None if v is None else abs(v) <= _tolerance(k) for k, v in diff.items()},
+            "within_tolerance_bench_model": {k: None if v is None else abs(v) <= _tolerance(k)
+                                             for k, v in _difference(m, b).items()},
             "pmb_gain_stabilised": self.measured.pmb_gain_stabilised,
             "crossings": _crossings_json(self.measured), "analytic_crossings": _crossings_json(self.analytic),
             "residual": {"max_sigma_db": max((p.sigma_db for p in self.points), default=None),

@@ -106,6 +106,9 @@ def report_text(r: MeasureResult) -> str:
                      f"{_fmt(out['difference'][m], sign=True):>9}{_fmt(out['bench_model'][m]):>13}"
                      f"{_fmt(out['difference_bench_model'][m], sign=True):>9}"
                      f"{(1.0 if unit == 'deg' else 0.2):>6.1f}  {'-' if ok is None else 'yes' if ok else 'NO'}  {unit}")
+    if out["within_tolerance"]["gmb"] is False and out["within_tolerance_bench_model"]["gmb"]:
+        lines.append("GMB: within tolerance of the bench model; the difference to the analytic model is the plant "
+                     "simulation's RK4 damping of the second bending mode (docs/measure.md)")
     res = out["residual"]
     lines.append(f"residual: largest 1-sigma uncertainty of a point {_fmt(res['max_sigma_db'])} dB, "
                  f"{_fmt(res['max_sigma_deg'])} deg")
