@@ -241,7 +241,7 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progr
                                     total_timeout=max(600.0, 0.2 * job.plan.run_cycles), progress=say)
                 client.sim_ctrl("STOP", mode=run.mode)
                 records.append(recorder.record(result))
-                if not result.valid:
+                if not result.valid and run.mode == "lockstep":  # real time: what it recorded is reported
                     raise SilError(f"case {job.case} {job.point}: the measurement run failed: {result.reason}")
     finally:
         bus.shutdown()
@@ -330,6 +330,9 @@ class MeasureResult:
 def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
     """What makes a record nonlinear or incomplete, in words."""
     out = []
+    if record.result is not None and not record.result.valid:
+        out.append(f"the run did not complete ({record.result.reason}, {record.result.cycles} cycles): "
+                   "the estimate uses what was recorded")
     window = record.k >= plan.settle_cycles
     expected = plan.run_cycles - plan.settle_cycles
     if int(np.sum(window)) < 0.95 * expected:
