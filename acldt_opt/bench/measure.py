@@ -297,7 +297,7 @@ class MeasureResult:
             w = np.array([self.points[i].omega for i in use])
             dphi = np.angle(np.array([self.points[i].L for i in use]) / self.bench_model_loop[use])
             out["effective_delay_ms"] = float(-1e3 * np.sum(w * dphi) / np.sum(w * w))  # ∠ = −ωτ, least squares
-        lat = self.record.latency_us[self.record.k >= self.plan.settle_cycles] * 1e-6 if len(self.record.k) else []
+        lat = self.record.latency_us * 1e-6  # the bench's timing: every recorded cycle of the run
         if self.mode == "realtime" and len(lat):
             q = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat))}
             out["latency_ms"] = {k: 1e3 * v for k, v in q.items()}
