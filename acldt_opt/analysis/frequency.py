@@ -84,9 +84,36 @@ def sample_plant(pm: PlantModel, lin: LinearPlant | None = None) -> SampledPlant
     T, d = timing.sample_period_s, timing.computation_delay_s
     phi_a, g_a = zoh(lin.a, lin.b, T - d)   # last part of the cycle, new command
     phi_d, g_d = zoh(lin.a, lin.b, d)       # first part, previous command
-    phi = phi_a @ phi_d
-    gamma0 = g_a
-    gamma1 = phi_a @ g_d
+    return _sampled(T, d, phi_a @ phi_d, g_a, phi_a @ g_d, lin)
+
+
+def sample_plant_rk4(pm: PlantModel, lin: LinearPlant | None = None, eps: float = 1e-6) -> SampledPlant:
+    """The cycle map of the plant as the bench integrates it: the simulation's own cycle
+    (:class:`plant_sim.plant.PlantCycle`, RK4 steps of ``rk4_step_s``, the previous command for the
+    computation delay), linearised at rest without wind by central differences — x(k+1) = Φ·x(k) +
+    Γ₀·δc(k) + Γ₁·δc(k−1). The exact ZOH (:func:`sample_plant`) is the margins' model; this one is
+    what a measurement on the bench sees (docs/measure.md: RK4's numerical damping at the second
+    bending mode). The outputs are the linear model's (``lin``)."""
+    from plant_sim.plant import PlantCycle
+    from plant_sim.wind import RampWind
+
+    lin = lin or linearise(pm)
+    timing = pm.vehicle.timing
+    n = lin.a.shape[0]
+    cycle = PlantCycle(pm, RampWind(peak_deg=0.0, rise_s=1.0, fall_s=1.0))
+    columns = np.zeros((n + 2, n + 2))  # the perturbations: every state, then δc(k), then δc(k−1)
+    columns[:, :] = np.eye(n + 2) * eps
+    out = []
+    for sign in (1.0, -1.0):
+        d = sign * columns
+        x1, _ = cycle.advance(d[:, :n].copy(), 0, d[:, n + 1], d[:, n])
+        out.append(x1)
+    jac = ((out[0] - out[1]) / (2 * eps)).T  # (n, n + 2)
+    return _sampled(timing.sample_period_s, timing.computation_delay_s, jac[:, :n], jac[:, n], jac[:, n + 1], lin)
+
+
+def _sampled(T: float, d: float, phi: np.ndarray, gamma0: np.ndarray, gamma1: np.ndarray,
+             lin: LinearPlant) -> SampledPlant:
     eig, v = np.linalg.eig(phi)
     vinv = np.linalg.inv(v)
     return SampledPlant(T=T, delay=d, phi=phi, gamma0=gamma0, gamma1=gamma1, c=lin.c, lin=lin,
