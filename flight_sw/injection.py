@@ -145,6 +145,8 @@ class Injector:
     def __init__(self, config: InjectionConfig, T: float, coeffs: Any) -> None:
         self.config = config
         self.k = 0
+        # the compiled law's coefficients (flight_sw.kernel.FixedKernelCoefficients) wrap the reference's
+        coeffs = getattr(coeffs, "coeffs", coeffs)
         self._fixed = isinstance(coeffs, FixedCoefficients)
         self._inc = np.array([phase_increment(t.omega, T) for t in config.tones], dtype=np.int64)
         self._phase = np.array([phase_turns(t.phase) for t in config.tones], dtype=np.int64)

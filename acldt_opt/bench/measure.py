@@ -115,7 +115,7 @@ class MeasureRecord:
     r: np.ndarray
     u: np.ndarray
     limited: np.ndarray  # the FSW's magnitude or bucket limiter was active
-    latency_us: np.ndarray  # FSW_TLM_1.LATENCY (0 in lockstep)
+    latency_us: np.ndarray  # FSW_TLM_6.LATENCY (0 in lockstep)
     applied: np.ndarray  # the command the plant applied over the cycle (TRUTH_5 of the next), NaN unknown
     max_delta: float = 0.0  # largest |δ| (TRUTH_4) and |δ̇| (TRUTH_5) of the run
     max_delta_rate: float = 0.0
@@ -146,7 +146,9 @@ class MeasureRecorder:
         if got.name == "FSW_TLM_1":
             self._tlm_k = int(v["CYCLE"])
             c["lim"][self._tlm_k] = float(int(v["MAG_LIM"]) or int(v["BUCKET_LIM"]))
-            c["lat"][self._tlm_k] = float(v["LATENCY"])
+        elif got.name == "FSW_TLM_6" and self._tlm_k is not None:
+            k = self._tlm_k - ((self._tlm_k - int(v["CYCLE_TAG"])) % _TAG_MOD)
+            c["lat"][k] = float(v["LATENCY"])
         elif got.name == "FSW_TLM_MEAS" and self._tlm_k is not None:
             k = self._tlm_k - ((self._tlm_k - int(v["CYCLE_TAG"])) % _TAG_MOD)
             c["e"][k], c["r"][k] = float(v["INJ"]), float(v["LOOP_RETURN"])
@@ -348,7 +350,7 @@ def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
         n_late = int(np.sum(late[window]))
         out.append(f"{n_late} commands of the window missed the plant's deadline (held one cycle)"
                    + ("; the host did not hold real time: this is not the designed loop" if n_late > 0.2 * expected else ""))
-    top = float(dbc.signal("FSW_TLM_1", "LATENCY").maximum)
+    top = float(dbc.signal("FSW_TLM_6", "LATENCY").maximum)
     if len(record.latency_us) and np.max(record.latency_us) >= top:
         out.append(f"the latency reached its field's limit ({top / 1e3:.3f} ms): the real one was larger")
     return out
