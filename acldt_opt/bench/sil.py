@@ -107,8 +107,10 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
 
 
 def candump_command(channel: str, log_file: Any) -> tuple[str, list[str], Any]:
-    # line-buffered, so the capture on disk follows the bus and can be drained before the stop
-    return ("candump", ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), channel], log_file)
+    # block-buffered (64 KiB): in the guest every write to the host's file system stops the guest's
+    # kernel while the host writes, and a line per frame (18 a cycle) cost real time its deadline
+    # (docs/timing.md); candump flushes when it is stopped (SIGTERM), before the capture is read
+    return ("candump", ["stdbuf", "-o", "64K", "candump", "-L", "-r", str(16 << 20), channel], log_file)
 
 
 def repeated_runs(client: TunerClient, run: SilRun, crc: int, say: Progress) -> SilResult:
