@@ -105,7 +105,9 @@ def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: 
            "--json", "--quiet"]
     q = " ".join
     err = tmp_path / "record.err"
-    script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} 2> {shlex.quote(str(err))} & sleep 2; "
+    script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} 2> {shlex.quote(str(err))} & "
+              f"i=0; until grep -q 'acldt record: recording' {shlex.quote(str(err))} || [ $i -gt 600 ]; "
+              "do sleep 0.2; i=$((i+1)); done; "  # listening (at most 2 minutes)
               f"{q(shlex.quote(a) for a in sil)} > {shlex.quote(str(out))}; wait")
     run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900)
     r = json.loads(out.read_text())
