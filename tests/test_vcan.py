@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from uml_procs import live_guests, wait_until
 
 from bus_defs import uml, vcan
 from bus_defs.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan, vcan_main
@@ -28,28 +29,11 @@ needs_bus = pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan no
 
 def _our_guests(owner: int | None = None) -> list[int]:
     """PIDs of live (non-zombie) linux.uml processes started by process ``owner`` (default: us)."""
-    tag = f"umid=bus_defs-{os.getpid() if owner is None else owner}-".encode()
-    pids = []
-    for entry in os.scandir("/proc"):
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmdline = Path(entry.path, "cmdline").read_bytes()
-            stat = Path(entry.path, "stat").read_text()
-        except OSError:
-            continue
-        if tag in cmdline and stat[stat.rfind(")") + 2] != "Z":
-            pids.append(int(entry.name))
-    return pids
+    return live_guests(f"umid=bus_defs-{os.getpid() if owner is None else owner}-".encode())
 
 
 def _wait_until(predicate, seconds: float = 5.0) -> bool:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return predicate()
+    return wait_until(predicate, seconds)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import pytest
+from uml_procs import live_guests, wait_until
 
 from bus_defs import uml, vcan
 from bus_defs.uml.bench import STALE_S, UmlBench, bench_root
@@ -39,28 +40,11 @@ needs_can_utils = pytest.mark.skipif(not (shutil.which("candump") and shutil.whi
 
 def _guests_under(root: Path) -> list[int]:
     """Live linux.uml processes whose uml_dir is under ``root`` (this session's benches)."""
-    tag = f"uml_dir={root}/".encode()
-    pids = []
-    for entry in os.scandir("/proc"):
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmdline = Path(entry.path, "cmdline").read_bytes()
-            stat = Path(entry.path, "stat").read_text()
-        except OSError:
-            continue
-        if tag in cmdline and stat[stat.rfind(")") + 2] != "Z":
-            pids.append(int(entry.name))
-    return pids
+    return live_guests(f"uml_dir={root}/".encode())
 
 
 def _wait_until(predicate, seconds: float = 10.0) -> bool:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return predicate()
+    return wait_until(predicate, seconds)
 
 
 def _jobs(bench: Bench) -> list[dict]:
