@@ -195,8 +195,11 @@ def _sil_argv(*extra: str) -> list[str]:
 
 def rtflood() -> dict:
     env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
-    quiet = subprocess.run(_sil_argv("--mode", "realtime"), stdout=subprocess.PIPE, text=True, env=env, check=False)
-    return {"quiet": json.loads(quiet.stdout) if quiet.stdout.strip() else None, **flood("--mode", "realtime")}
+    # --watch-bus: the tuner hears every DBC frame (not only what a lean run consumes), so that what the
+    # interface counted beyond it is the flood's unknown identifiers the kernel filters dropped
+    rt = ("--mode", "realtime", "--watch-bus")
+    quiet = subprocess.run(_sil_argv(*rt), stdout=subprocess.PIPE, text=True, env=env, check=False)
+    return {"quiet": json.loads(quiet.stdout) if quiet.stdout.strip() else None, **flood(*rt)}
 
 
 def flood(*extra: str) -> dict:

@@ -240,17 +240,22 @@ def test_acldt_through_the_bus_ends_where_the_in_process_wire_run_does(tmp_path)
 @pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
 def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     """A short SQP through the bus: the flight software SIGKILLed mid-run at the 3rd evaluation (the
-    bench restarts its nodes and runs it again), the optimisation interrupted with SIGINT once the
+    bench restarts its nodes and runs it again; the hook counts one bench's evaluations and fires when the tuner hears cycle 5 — the
+    tuner is not in the lockstep loop and lags the nodes, so a later cycle could come after the run), the optimisation interrupted with SIGINT once the
     journal holds 6 evaluations, then resumed: nothing journaled is run again, and the result is the
     in-process wire run's, bit for bit."""
     journal = tmp_path / "run.jsonl"
-    env = dict(os.environ, ACLDT_BUS_TEST_KILL="fsw:3:200", PYTHONPATH=str(ROOT))
+    env = dict(os.environ, ACLDT_BUS_TEST_KILL="fsw:3:5", PYTHONPATH=str(ROOT))
     first = subprocess.Popen(_optimize("--via-bus", "--benches", "2", "--journal", str(journal)), cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # even if started in the background
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and first.poll() is None:
-        if journal.exists() and len(journal.read_text().splitlines()) >= 7:  # header + 6 evaluations
+        lines = journal.read_text().splitlines() if journal.exists() else []
+        rows = [json.loads(line) for line in lines[1:-1]]  # the last line may be half written
+        # interrupted once the killed run was redone (the hook counts one bench's evaluations) and
+        # at least 6 evaluations are journaled
+        if len(rows) >= 6 and any(r["attempts"] > 1 for r in rows):
             first.send_signal(signal.SIGINT)
             break
         time.sleep(0.2)

@@ -23,7 +23,8 @@ pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 from rrd_readback import series, store  # noqa: E402
 
-CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010]
+#: every 10 ms frame of a run (FSW_TLM_MEAS is sent only in a loop-measurement run: docs/measure.md)
+CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
 
 
 @pytest.fixture(scope="module")
