@@ -103,7 +103,7 @@ def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: 
     record = [sys.executable, "-m", "acldt_opt.cli", "record", "--rrd", str(rrd), "--until-result", "--after-run",
               "--duration", "300"]
     sil = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
-           "--json", "--quiet"]
+           "--json", "--quiet", "--watch-bus"]  # the tuner counts every frame (a lean one only what it consumes)
     q = " ".join
     err = tmp_path / "record.err"
     script = (f"ACLDT_SIL_ON_BUS=vcan0 {q(shlex.quote(a) for a in record)} 2> {shlex.quote(str(err))} & "
