@@ -131,13 +131,17 @@ class _Sig:
         raw = self.to_raw(value)
         if self.raw_choices and raw in self.raw_choices:
             return raw
+        self.check_range(frame, value)
+        return raw
+
+    def check_range(self, frame: str, value: float) -> None:
+        """cantools' range check of a number (with its tolerance), with cantools' message."""
         if self.lo is not None and value < self.lo:
             raise EncodeError(f'{frame}: Expected signal "{self.name}" value greater than or equal to '
                               f'{self.minimum} in message "{frame}", but got {value}.')
         if self.hi is not None and value > self.hi:
             raise EncodeError(f'{frame}: Expected signal "{self.name}" value smaller than or equal to '
                               f'{self.maximum} in message "{frame}", but got {value}.')
-        return raw
 
     def number_bits(self, frame: str, value: float, strict: bool, saturate: bool) -> int:
         """:meth:`checked_raw` (or :meth:`to_raw`) then :meth:`pack`, in one call, for a ``simple``
@@ -149,12 +153,7 @@ class _Sig:
                 value = self.maximum
         raw = round(value if self.conv == _IDENTITY else (value - self.offset) / self.scale)
         if strict:
-            if self.lo is not None and value < self.lo:
-                raise EncodeError(f'{frame}: Expected signal "{self.name}" value greater than or equal to '
-                                  f'{self.minimum} in message "{frame}", but got {value}.')
-            if self.hi is not None and value > self.hi:
-                raise EncodeError(f'{frame}: Expected signal "{self.name}" value smaller than or equal to '
-                                  f'{self.maximum} in message "{frame}", but got {value}.')
+            self.check_range(frame, value)
         if self.sign_bit:
             if not -self.sign_bit <= raw < self.sign_bit:
                 raise OverflowError(f'"{self.name}" does not fit in {self.length} signed bits: {raw}')
