@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from flight_sw.backends import DEFAULT_BACKEND, backend_names
+from flight_sw.upload import default_key_path
 from plant_sim.vehicle import Vehicle, load_vehicle
 
 from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, Case, get_case, load_params_file
@@ -154,3 +155,22 @@ def recording_of(args: argparse.Namespace, name: str, blueprint=None):
 
     return recording(name, rrd=recording_target(args), spawn=getattr(args, "spawn", False),
                      connect=getattr(args, "connect", None), blueprint=blueprint)
+
+
+def bench_argv(args: argparse.Namespace, channel: str) -> list[str]:
+    """What a bench command (``acldt sil``, ``acldt measure``) passes again when it re-executes itself on
+    the bus (paths made absolute): the case and design, mode, seed, law, progress timeout, channel,
+    the bench key and counter file, the vehicle and the flight software's debug delay."""
+    out = ["--case", str(args.case)]
+    out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
+    out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend,
+            "--progress-timeout", repr(args.progress_timeout), "--can-channel", channel,
+            "--key-file", str(Path(args.key_file or default_key_path()).resolve())]
+    if args.state_file:
+        out += ["--state-file", str(Path(args.state_file).resolve())]
+    if args.vehicle:
+        out += ["--vehicle", str(Path(args.vehicle).resolve())]
+    if args.debug_delay_cycle is not None:
+        out += ["--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms)]
+        out += ["--debug-delay-every"] if getattr(args, "debug_delay_every", False) else []
+    return out

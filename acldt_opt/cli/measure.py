@@ -132,23 +132,13 @@ def report_text(r: MeasureResult) -> str:
 
 def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     """The arguments again (paths made absolute), to re-execute on the bus."""
-    out = ["--case", str(args.case)]
-    out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
-    out += ["--mode", args.mode, "--backend", args.backend, "--signal", args.signal, "--seed", str(args.seed),
-            "--window", repr(args.window), "--progress-timeout", repr(args.progress_timeout), "--can-channel", channel,
-            "--key-file", str(Path(args.key_file or default_key_path()).resolve())]
+    out = common.bench_argv(args, channel)
+    out += ["--signal", args.signal, "--window", repr(args.window)]
     for flag, value in (("--settle", args.settle), ("--duration", args.duration)):
         if value is not None:
             out += [flag, repr(value)]
-    if args.vehicle:
-        out += ["--vehicle", str(Path(args.vehicle).resolve())]
-    if args.state_file:
-        out += ["--state-file", str(Path(args.state_file).resolve())]
     if args.out:
         out += ["--out", str(Path(args.out).resolve())]
-    if args.debug_delay_cycle is not None:
-        out += ["--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms)]
-        out += ["--debug-delay-every"] if args.debug_delay_every else []
     out += [f for f, on in (("--json", args.json), ("--noise", args.noise), ("--quiet", args.quiet)) if on]
     return out
 

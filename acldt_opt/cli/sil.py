@@ -116,21 +116,12 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
 
 def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus."""
-    out = ["--case", str(args.case)]
-    out += ["--params", str(Path(args.params).resolve())] if args.params else ["--point", args.point]
-    out += ["--mode", args.mode, "--seed", str(args.seed), "--backend", args.backend, "--repeat", str(args.repeat),
-            "--lockstep-timeout", repr(args.lockstep_timeout), "--progress-timeout", repr(args.progress_timeout),
-            "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late), "--can-channel", channel]
+    out = common.bench_argv(args, channel)
+    out += ["--repeat", str(args.repeat), "--lockstep-timeout", repr(args.lockstep_timeout),
+            "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late)]
     out += ["--tuner-nice", str(args.tuner_nice)] if args.tuner_nice is not None else []
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
-    if args.vehicle:
-        out += ["--vehicle", str(Path(args.vehicle).resolve())]
-    if args.debug_delay_cycle is not None:
-        out += ["--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms)]
-    out += ["--key-file", str(Path(args.key_file or default_key_path()).resolve())]
-    if args.state_file:
-        out += ["--state-file", str(Path(args.state_file).resolve())]
     out += recording_argv(args)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet),
