@@ -234,6 +234,19 @@ class UmlBench:
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
 
+    def _compatible(self, info: BenchInfo) -> BenchInfo:
+        """``info``, unless it is a bench this code cannot use (another protocol version): VcanError."""
+        if info.state == "incompatible":
+            raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
+        return info
+
+    def _current(self, timeout: float) -> BenchInfo:
+        """The bench's info, once a booting one is ready; an incompatible one is refused."""
+        info = self.info()
+        if info.state == "booting":
+            info = self._wait_ready(timeout)
+        return self._compatible(info)
+
     def up(self, *, timeout: float = BOOT_TIMEOUT_S, persist: bool = True) -> tuple[BenchInfo, bool]:
         """Make sure the bench runs; (its info, True if this call started it).
 
@@ -241,13 +254,9 @@ class UmlBench:
         when this process ends, however it ends (SIGKILL included), by a reaper process.
         """
         with self._locked():
-            info = self.info()
-            if info.state == "booting":
-                info = self._wait_ready(timeout)
+            info = self._current(timeout)
             if info.alive:
                 return info, False
-            if info.state == "incompatible":
-                raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
             self._forget(info)
             return self._start(timeout, persist), True
 
@@ -255,19 +264,13 @@ class UmlBench:
         """The attach path: (info of a live bench, why the previous one had to be replaced or None).
 
         The replacement is persistent, unless the dead bench was tied to this very process."""
-        info = self.info()
-        if info.state == "booting":
-            info = self._wait_ready(timeout)
+        info = self._current(timeout)
         if info.alive:
             return info, None
-        if info.state == "incompatible":
-            raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
         with self._locked():
-            again = self.info()
+            again = self._compatible(self.info())
             if again.alive:
                 return again, None
-            if again.state == "incompatible":
-                raise VcanError(f"the persistent bench on {self.channel} cannot be used: {again.reason}")
             if not self.wanted():  # `down` ran meanwhile
                 raise VcanError(f"the persistent bench on {self.channel} was stopped")
             meta = self._meta() or {}
