@@ -7,8 +7,11 @@ import os
 import pytest
 
 from acldt_opt.analysis.cases import CASE_NUMBERS, case_plant, fsw_table, get_case
+from bus_defs import dbc
 from plant_sim.vehicle import default_vehicle, plant_model
 
+#: every 10 ms frame of a run (FSW_TLM_MEAS is sent only in a loop-measurement run: docs/measure.md)
+CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
 PUBLISHED_POINTS = [(n, p) for n in CASE_NUMBERS for p in ("initial", "final") if p in get_case(n).points]
 
 

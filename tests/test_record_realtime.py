@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import CYCLIC_10MS
 
 from bus_defs import dbc, uml, vcan
 from bus_defs.database import frame_info
@@ -35,8 +36,6 @@ pytest.importorskip("datafusion")
 from rrd_readback import series, store  # noqa: E402
 
 ORDER = ("without_1", "with_1", "without_2", "with_2")
-#: every 10 ms frame of a run (FSW_TLM_MEAS is sent only in a loop-measurement run: docs/measure.md)
-CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
 
 
 @pytest.fixture(scope="module")

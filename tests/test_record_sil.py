@@ -11,6 +11,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import CYCLIC_10MS
 
 from bus_defs import dbc, uml, vcan
 from bus_defs.database import frame_info, lookup_id
@@ -23,8 +24,6 @@ pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 from rrd_readback import series, store  # noqa: E402
 
-#: every 10 ms frame of a run (FSW_TLM_MEAS is sent only in a loop-measurement run: docs/measure.md)
-CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
 
 
 @pytest.fixture(scope="module")

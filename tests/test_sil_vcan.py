@@ -13,6 +13,7 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import CYCLIC_10MS
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.analysis.kernel_transient import simulate_compiled
@@ -28,8 +29,6 @@ BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 400  # whole guest run; generous for a loaded shared machine
-#: every 10 ms frame of a run (FSW_TLM_MEAS is sent only in a loop-measurement run: docs/measure.md)
-CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
 HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_", "SEC_STATUS"))}
 #: Frames that carry a freshness value or its MAC: different in every run by design (docs/security.md)
 FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "PARAM_AUTH", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH")}
