@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from conftest import CYCLIC_10MS
 
-from bus_defs import dbc, uml, vcan
+from bus_defs import uml, vcan
 from bus_defs.database import frame_info
 from bus_defs.recorder import entity_path
 from bus_defs.vcan import run_on_vcan
