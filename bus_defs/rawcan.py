@@ -97,6 +97,11 @@ class RawFrame:
         self.timestamp = timestamp
         self.is_fd = is_fd
 
+    @property
+    def dlc(self) -> int:
+        """The data length, as :attr:`can.Message.dlc` (a classic frame's bytes)."""
+        return len(self.data)
+
 
 class _MultiSend:
     """``sendmmsg(2)`` through ctypes (Python has no binding): up to :data:`MAX_BATCH` frames in one

@@ -156,8 +156,9 @@ class TunerClient:
 
     :param watch_all: receive every frame during a run (E2E statistics and counts of the whole
         bus; always with ``listeners``). Otherwise (lean) a run lets through the kernel only what
-        the tuner consumes (:func:`run_filters`) and takes it in batches every :data:`BATCH_S`:
-        on the guest's one CPU the tuner then costs the nodes almost nothing (docs/bus.md).
+        the tuner consumes (:func:`run_filters`). Either way a run takes the frames in batches every
+        :data:`BATCH_S` (one wake-up, not one a frame): on the guest's one CPU the tuner then costs
+        the nodes little at their deadlines (docs/bus.md).
     """
 
     def __init__(self, bus: can.BusABC, *, key: bytes | None = None,
@@ -167,8 +168,9 @@ class TunerClient:
         #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
         self.listeners = list(listeners)
         self.watch_all = watch_all or bool(self.listeners)
-        self.io = FrameIO(bus)
-        self._batch_s = 0.0  # > 0 during a lean run
+        # listeners (a recording) get the kernel's receive time of every frame, as python-can gives it
+        self.io = FrameIO(bus, timestamps=bool(self.listeners))
+        self._batch_s = 0.0  # > 0 during a run
         bus_config.enlarge_receive_buffer(bus)
         self.key = key if key is not None else load_key(default_key_path())
         self.clock = clock
@@ -207,8 +209,7 @@ class TunerClient:
                     if got is not None and until is not None and until(got):
                         return got
                 continue
-            msg = self.bus.recv(timeout=min(deadline - now, 0.1)) if self.listeners else self.io.recv(
-                min(deadline - now, 0.1))
+            msg = self.io.recv(min(deadline - now, 0.1))
             if msg is None:
                 continue
             got = self._take(msg)
@@ -434,16 +435,16 @@ class TunerClient:
         self._tlm = {"exec": [], "latency": [], "jitter": []}
         self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
-        if self.watch_all:
-            return self._run(mode, table_crc, progress_timeout, total_timeout, progress, max_late_fraction)
         before = self.bus.filters
-        self.bus.set_filters(run_filters(mode))  # in the kernel on SocketCAN
-        self._batch_s = BATCH_S
+        if not self.watch_all:
+            self.bus.set_filters(run_filters(mode))  # in the kernel on SocketCAN
+        self._batch_s = BATCH_S  # one wake-up a batch period, also when hearing every frame
         try:
             return self._run(mode, table_crc, progress_timeout, total_timeout, progress, max_late_fraction)
         finally:
             self._batch_s = 0.0
-            self.bus.set_filters(before)
+            if not self.watch_all:
+                self.bus.set_filters(before)
 
     def _run(self, mode: str, table_crc: int, progress_timeout: float, total_timeout: float,
              progress: Callable[[str], None] | None, max_late_fraction: float) -> SilResult:
