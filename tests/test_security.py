@@ -264,3 +264,33 @@ def test_the_bounds_of_the_issue_upload_end_to_end(bench) -> None:
     for name, v in (("tau_est", 0.01), ("zero", 1e-4), ("pole1", 1e-4), ("tau_lr", 0.01), ("bucket_limit", 0.2)):
         assert tuner.set_param(next(p.index for p in PARAMS if p.name == name), v) == "OK", name
     assert tuner.upload(table) == bench.fsw.active_crc
+
+
+class _NeverEmpty:
+    """A receive queue a flood keeps full: every receive returns another frame at once."""
+
+    def __init__(self) -> None:
+        self.taken = 0
+
+    def recv(self, timeout: float | None = None) -> can.Message:
+        self.taken += 1
+        return can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False)
+
+
+def test_a_flood_faster_than_the_tuner_drains_never_keeps_it_past_its_deadline(bench) -> None:
+    """SEC-11: during a run the tuner takes its frames in batches; a bus flooded faster than it drains
+    them (the receive queue never empties) must not keep it in the batch: it gives up at its deadline
+    as on a quiet bus (a clean CI run's flood test hung 900 s in that loop)."""
+    from acldt_opt.bench.tuner import BATCH_S
+
+    tuner = TunerClient(bench.bus(), key=KEY)
+    flood = _NeverEmpty()
+    tuner.io = flood  # type: ignore[assignment]
+    tuner._batch_s = BATCH_S  # as during a run
+    done: list[object] = []
+    t = threading.Thread(target=lambda: done.append(tuner.wait_for("SIM_RESULT", 0.3)), daemon=True)
+    t.start()
+    t.join(10)
+    assert not t.is_alive(), "the tuner stayed in its batch past its deadline"
+    assert done == [None] and flood.taken > 1  # it heard the flood, found no SIM_RESULT, and gave up
+    assert tuner.counts["0x7AB"] == flood.taken  # every frame taken was counted

@@ -197,7 +197,9 @@ class TunerClient:
     def _pump(self, deadline: float, until: Callable[[dbc.Received], bool] | None = None) -> dbc.Received | None:
         """Receive and book-keep frames until ``deadline``; return the first one ``until`` accepts.
 
-        In a lean run, sleep a batch period, then take every frame queued (no wake-up per frame)."""
+        During a run, sleep a batch period, then take the frames queued (no wake-up per frame). The
+        deadline is checked after every frame: a bus flooded faster than the tuner drains it never
+        keeps it past its deadline (docs/security.md SEC-11; the flood test of tests/test_security.py)."""
         while True:
             now = self.clock()
             if now >= deadline:
@@ -208,6 +210,8 @@ class TunerClient:
                     got = self._take(msg)
                     if got is not None and until is not None and until(got):
                         return got
+                    if self.clock() >= deadline:
+                        break
                 continue
             msg = self.io.recv(min(deadline - now, 0.1))
             if msg is None:
