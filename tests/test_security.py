@@ -294,3 +294,36 @@ def test_a_flood_faster_than_the_tuner_drains_never_keeps_it_past_its_deadline(b
     assert not t.is_alive(), "the tuner stayed in its batch past its deadline"
     assert done == [None] and flood.taken > 1  # it heard the flood, found no SIM_RESULT, and gave up
     assert tuner.counts["0x7AB"] == flood.taken  # every frame taken was counted
+
+
+class _Queued:
+    """A receive queue holding some frames already (what a run's TRUTH_1 backlog looks like)."""
+
+    def __init__(self, frames: list[can.Message]) -> None:
+        self.frames = list(frames)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self.frames.pop(0) if self.frames else None
+
+
+def test_frames_already_queued_are_taken_without_waiting_a_batch_period(bench, monkeypatch) -> None:
+    """A caller that returns on one frame (the run loop, on every TRUTH_1) finds the next ones queued
+    at once; the tuner sleeps a batch period only when nothing is queued. (Sleeping first paced the
+    bus evaluator's run to one TRUTH_1 per batch period: 6.8 s for a 1.1 s lockstep transient.)"""
+    from acldt_opt.bench import tuner as tuner_mod
+
+    enc = dbc.Encoder()
+    frames = []
+    for k in range(20):
+        values = {s.name: 0 for s in dbc.message("TRUTH_1").signals if not s.name.startswith("E2E_")}
+        frames.append(enc.message("TRUTH_1", {**values, "CYCLE": k}))
+    tuner = TunerClient(bench.bus(), key=KEY)
+    tuner.io = _Queued(frames)  # type: ignore[assignment]
+    tuner._batch_s = tuner_mod.BATCH_S
+    sleeps: list[float] = []
+    monkeypatch.setattr(tuner_mod.time, "sleep", lambda s: sleeps.append(s))
+    got = [tuner.wait_for("TRUTH_1", 5) for _ in range(20)]
+    assert [int(g.values["CYCLE"]) for g in got if g is not None] == list(range(20))
+    assert sleeps == []  # twenty frames, each taken at once
+    tuner.wait_for("TRUTH_1", 0.05)  # nothing queued: now it sleeps (batch periods up to the deadline)
+    assert sleeps and max(sleeps) <= tuner_mod.BATCH_S

@@ -11,7 +11,7 @@ import dataclasses
 
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -145,31 +145,49 @@ REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4", "FSW_TLM_6")
 BATCH_S: Final = 0.01
 
 
-def run_filters(mode: str) -> list[dict]:
-    """The kernel receive filters of a lean tuner during a run in ``mode``."""
+def run_filters(mode: str, extra_ids: Iterable[int] = ()) -> list[dict]:
+    """The kernel receive filters of a lean tuner during a run in ``mode`` (and ``extra_ids``, the
+    frames its listeners need)."""
     names = RUN_FRAMES + (REALTIME_FRAMES if mode == "realtime" else ())
-    return exact_filters(dbc.frame_id(n) for n in names)
+    return exact_filters(sorted({dbc.frame_id(n) for n in names} | set(extra_ids)))
+
+
+def listener_ids(listeners: Sequence[can.Listener]) -> frozenset[int] | None:
+    """The frame identifiers ``listeners`` need (their ``frame_ids``); None if one needs every frame."""
+    ids: set[int] = set()
+    for listener in listeners:
+        want = getattr(listener, "frame_ids", None)
+        if want is None:
+            return None
+        ids |= set(want)
+    return frozenset(ids)
 
 
 class TunerClient:
     """The tuner on one bus: upload, run control, result collection. Counts every frame it sees.
 
     :param watch_all: receive every frame during a run (E2E statistics and counts of the whole
-        bus; always with ``listeners``). Otherwise (lean) a run lets through the kernel only what
-        the tuner consumes (:func:`run_filters`). Either way a run takes the frames in batches every
-        :data:`BATCH_S` (one wake-up, not one a frame): on the guest's one CPU the tuner then costs
-        the nodes little at their deadlines (docs/bus.md).
+        bus). Otherwise (lean) a run lets through the kernel only what the tuner consumes
+        (:func:`run_filters`) and what the listeners need. Either way a run takes the frames in
+        batches every :data:`BATCH_S` (one wake-up, not one a frame): on the guest's one CPU the
+        tuner then costs the nodes little at their deadlines (docs/bus.md).
+    :param listeners: also hear the frames received and sent. A listener that needs only some
+        frames says so with a ``frame_ids`` attribute (the identifiers; e.g. the bus evaluator's α
+        history, TRUTH_1 and TRUTH_2); one without it (the bus → Rerun recorder) hears every frame
+        with its kernel receive time, and the run is then watch-all. Every frame a lean run lets
+        through reaches every listener; each keeps what it needs.
     """
 
     def __init__(self, bus: can.BusABC, *, key: bytes | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  listeners: Sequence[can.Listener] = (), watch_all: bool = True) -> None:
         self.bus = bus
-        #: also hear every frame received and sent (e.g. the bus → Rerun recorder)
         self.listeners = list(listeners)
-        self.watch_all = watch_all or bool(self.listeners)
-        # listeners (a recording) get the kernel's receive time of every frame, as python-can gives it
-        self.io = FrameIO(bus, timestamps=bool(self.listeners))
+        #: the identifiers the listeners need during a run (None: every frame)
+        self.listen_ids = listener_ids(self.listeners)
+        self.watch_all = watch_all or self.listen_ids is None
+        # a listener of every frame (a recording) gets each one's kernel receive time, as python-can gives it
+        self.io = FrameIO(bus, timestamps=self.listen_ids is None)
         self._batch_s = 0.0  # > 0 during a run
         bus_config.enlarge_receive_buffer(bus)
         self.key = key if key is not None else load_key(default_key_path())
@@ -197,21 +215,24 @@ class TunerClient:
     def _pump(self, deadline: float, until: Callable[[dbc.Received], bool] | None = None) -> dbc.Received | None:
         """Receive and book-keep frames until ``deadline``; return the first one ``until`` accepts.
 
-        During a run, sleep a batch period, then take the frames queued (no wake-up per frame). The
-        deadline is checked after every frame: a bus flooded faster than the tuner drains it never
-        keeps it past its deadline (docs/security.md SEC-11; the flood test of tests/test_security.py)."""
+        During a run, take the frames queued, and sleep a batch period when none is (no wake-up per
+        frame). The deadline is checked after every frame: a bus flooded faster than the tuner drains
+        it never keeps it past its deadline (docs/security.md SEC-11; the flood test of
+        tests/test_security.py)."""
         while True:
             now = self.clock()
             if now >= deadline:
                 return None
             if self._batch_s:
-                time.sleep(min(self._batch_s, deadline - now))
+                # what is queued first: a caller that returned on one frame (each TRUTH_1 of a run)
+                # takes the rest at once, not one a batch period (that paced a 1.2 s lockstep run to 6.8 s)
                 while (msg := self.io.recv(0.0)) is not None:
                     got = self._take(msg)
                     if got is not None and until is not None and until(got):
                         return got
                     if self.clock() >= deadline:
-                        break
+                        return None
+                time.sleep(min(self._batch_s, max(deadline - self.clock(), 0.0)))  # queue empty: one batch period
                 continue
             msg = self.io.recv(min(deadline - now, 0.1))
             if msg is None:
@@ -440,8 +461,9 @@ class TunerClient:
         self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
         before = self.bus.filters
-        if not self.watch_all:
-            self.bus.set_filters(run_filters(mode))  # in the kernel on SocketCAN
+        if not self.watch_all:  # in the kernel on SocketCAN
+            assert self.listen_ids is not None
+            self.bus.set_filters(run_filters(mode, self.listen_ids))
         self._batch_s = BATCH_S  # one wake-up a batch period, also when hearing every frame
         try:
             return self._run(mode, table_crc, progress_timeout, total_timeout, progress, max_late_fraction)

@@ -91,6 +91,11 @@ class AlphaHistory(can.Listener):
         self.cycle = -1
         self.kill_at: tuple[int, int] | None = None  # (cycle, pid)
 
+    @property
+    def frame_ids(self) -> frozenset[int]:
+        """The frames it needs (TunerClient lets only these through to it, besides its own)."""
+        return frozenset(self._ids)
+
     def clear(self) -> None:
         """Before a run: no α yet, and no counter history (the nodes may have been restarted)."""
         self.alpha.clear()
@@ -138,7 +143,8 @@ class Bench:
         self.bus.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False}
                               for n in TUNER_FRAMES])
         self.history = AlphaHistory()
-        self.client = TunerClient(self.bus, key=self.key, listeners=[self.history])
+        # lean: during a run the kernel lets through what the tuner and the history consume
+        self.client = TunerClient(self.bus, key=self.key, listeners=[self.history], watch_all=False)
         self._stack = contextlib.ExitStack()
         self.procs: dict[str, Any] = {}
         self.restarts = 0
