@@ -141,7 +141,11 @@ def test_disarmed_the_injection_changes_nothing_to_the_last_bit(buses) -> None:
             if arm:
                 for m in meas_frames(c.tx, fresh=c.next_freshness()):
                     c._transmit(m)
-                c.wait_for("MEAS_PLANT_ACK", 5)
+                acks: set[str] = set()  # both nodes answer, in either order (the FSW arms before its MEAS_ACK)
+                while len(acks) < 2 and (got := c._pump(c.clock() + 5, lambda g: g.name in (
+                        "MEAS_ACK", "MEAS_PLANT_ACK") and g.name not in acks)) is not None:
+                    acks.add(got.name)
+                assert acks == {"MEAS_ACK", "MEAS_PLANT_ACK"}
                 assert fsw.measurement.armed is not None and plant.measure_cycles == 300
                 c.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)  # RESET disarms
             c.recorder.reset()
