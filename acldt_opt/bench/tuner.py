@@ -141,8 +141,11 @@ def _stats(values: list[float]) -> dict[str, float]:
 RUN_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW", "STATUS_PLANT", "SEC_STATUS",
                      "FAULTS_FSW", "FAULTS_PLANT", "FSW_TLM_5")
 REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4", "FSW_TLM_6")
-#: lean runs: the tuner sleeps this long, then takes every frame queued (one wake-up per batch)
+#: during a run the tuner takes what is queued, then sleeps this long when nothing is (one wake-up a batch)
 BATCH_S: Final = 0.01
+#: a batch reads the clock once every this many frames (the guest has no vDSO: a clock read is a
+#: system call), so a flood keeps it at most this many frames past its deadline
+DEADLINE_EVERY: Final = 64
 
 
 def run_filters(mode: str, extra_ids: Iterable[int] = ()) -> list[dict]:
@@ -216,9 +219,9 @@ class TunerClient:
         """Receive and book-keep frames until ``deadline``; return the first one ``until`` accepts.
 
         During a run, take the frames queued, and sleep a batch period when none is (no wake-up per
-        frame). The deadline is checked after every frame: a bus flooded faster than the tuner drains
-        it never keeps it past its deadline (docs/security.md SEC-11; the flood test of
-        tests/test_security.py)."""
+        frame). The deadline is checked every :data:`DEADLINE_EVERY` frames: a bus flooded faster
+        than the tuner drains it never keeps it past its deadline (docs/security.md SEC-11; the flood
+        test of tests/test_security.py)."""
         while True:
             now = self.clock()
             if now >= deadline:
@@ -226,11 +229,13 @@ class TunerClient:
             if self._batch_s:
                 # what is queued first: a caller that returned on one frame (each TRUTH_1 of a run)
                 # takes the rest at once, not one a batch period (that paced a 1.2 s lockstep run to 6.8 s)
+                taken = 0
                 while (msg := self.io.recv(0.0)) is not None:
                     got = self._take(msg)
                     if got is not None and until is not None and until(got):
                         return got
-                    if self.clock() >= deadline:
+                    taken += 1
+                    if taken % DEADLINE_EVERY == 0 and self.clock() >= deadline:
                         return None
                 time.sleep(min(self._batch_s, max(deadline - self.clock(), 0.0)))  # queue empty: one batch period
                 continue
