@@ -14,6 +14,7 @@ import dataclasses
 import gc
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -27,11 +28,15 @@ from . import config as bus_config
 from . import dbc
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
-__all__ = ["MAX_WAIT_S", "FrameIO", "FrameSender", "Heartbeat", "Node", "add_node_arguments", "quiet_collector",
-           "receive_filters", "run_process", "serve", "stop_event"]
+__all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node", "RealtimeScheduling", "add_node_arguments",
+           "quiet_collector", "receive_filters", "run_process", "serve", "stop_event"]
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05
+#: SCHED_FIFO priorities of a real-time run (:class:`RealtimeScheduling`): the plant owns time, so it
+#: runs first when both are ready; both above every normal process (the tuner, the recorder).
+PLANT_RT_PRIORITY = 60
+FSW_RT_PRIORITY = 50
 
 
 class Node(Protocol):
@@ -40,10 +45,56 @@ class Node(Protocol):
     def run(self, stop: threading.Event) -> None: ...
 
 
-def add_node_arguments(parser: argparse.ArgumentParser, verbose_help: str) -> None:
-    """The bus arguments (``--can-interface``, ``--can-channel``, …) and ``-v/--verbose``."""
+def add_node_arguments(parser: argparse.ArgumentParser, verbose_help: str, rt_priority: int = 0) -> None:
+    """The bus arguments (``--can-interface``, ``--can-channel``, …), ``--rt-priority`` (default
+    ``rt_priority``) and ``-v/--verbose``."""
     bus_config.add_bus_arguments(parser)
+    parser.add_argument("--rt-priority", type=int, default=rt_priority, choices=range(0, 100), metavar="P",
+                        help=f"SCHED_FIFO priority 1..99 during a real-time run, 0: none (default {rt_priority}; "
+                             "docs/timing.md)")
     parser.add_argument("-v", "--verbose", action="store_true", help=verbose_help)
+
+
+class RealtimeScheduling:
+    """A real-time run under ``SCHED_FIFO`` at ``priority``, every other moment under the policy
+    the process started with (docs/timing.md TIME-13).
+
+    In the one-CPU guest the two nodes share the CPU with the tuner, the recorder and the kernel's
+    own work; under the default policy a node woken at its deadline may wait for the scheduler's
+    wake-up granularity behind a busy process. Under ``SCHED_FIFO`` a woken node runs at once, the
+    plant (higher priority) before the flight software, and neither is ever preempted by a normal
+    process. Only real-time runs change policy: lockstep needs no deadline, and a node spinning under
+    ``SCHED_FIFO`` would starve the rest (the kernel's real-time throttling still leaves 5 %).
+
+    Without the privilege (``EPERM``: not root, no ``CAP_SYS_NICE``, or an ``RLIMIT_RTPRIO`` too low)
+    the run goes on under the normal policy and :attr:`refused` says so (logged once).
+    """
+
+    def __init__(self, priority: int, logger: logging.Logger) -> None:
+        if not 0 <= priority <= 99:
+            raise ValueError(f"real-time priority must be 0..99, got {priority}")
+        self.priority = priority
+        self.log = logger
+        self.active = False
+        self.refused = False
+        self._normal = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) \
+            if hasattr(os, "sched_getscheduler") else None
+
+    def set(self, realtime: bool) -> None:
+        """Enter (``realtime``) or leave the real-time policy; no system call when nothing changes."""
+        want = realtime and self.priority > 0 and self._normal is not None and not self.refused
+        if want == self.active:
+            return
+        try:
+            if want:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            else:
+                os.sched_setscheduler(0, self._normal[0], os.sched_param(self._normal[1]))
+            self.active = want
+        except OSError as exc:
+            self.refused = True
+            self.log.warning("SCHED_FIFO %d refused (%s): the real-time run goes on under the normal policy",
+                             self.priority, exc)
 
 
 def setup_logging(verbose: bool) -> None:

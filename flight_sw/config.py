@@ -36,6 +36,8 @@ class FswConfig:
         cycle k's step takes ``debug_delay_ms`` longer (a busy wait), to test overrun detection.
     :ivar debug_delay_every: debug: every cycle from ``debug_delay_cycle`` on is delayed (a latency
         the loop measurement must see, docs/measure.md).
+    :ivar rt_priority: SCHED_FIFO priority during a real-time run, 0: none (the process default is
+        :data:`bus_defs.node_runtime.FSW_RT_PRIORITY`; docs/timing.md TIME-13).
     """
 
     period_s: float = 0.01
@@ -50,6 +52,7 @@ class FswConfig:
     debug_delay_cycle: int | None = None
     debug_delay_ms: float = 15.0
     debug_delay_every: bool = False
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
@@ -59,6 +62,8 @@ class FswConfig:
             raise ValueError(f"--debug-delay-cycle must be a cycle number >= 0, not {self.debug_delay_cycle}")
         if not 0.0 <= self.debug_delay_ms <= 1000.0:
             raise ValueError(f"--debug-delay-ms must be within 0..1000 ms, not {self.debug_delay_ms:g}")
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"--rt-priority must be within 0..99, not {self.rt_priority}")
         self.rate_group()  # checks the period and the hold cycles
 
     def debug_delayed(self, k: int) -> bool:
@@ -76,7 +81,7 @@ def parser(prog: str = "python -m flight_sw") -> argparse.ArgumentParser:
     """The process's command line: the bus arguments, ``-v`` and the rate-group settings."""
     p = argparse.ArgumentParser(prog=prog, description="The flight-software process on the CAN bus "
                                 "(10 ms rate group, parameter upload, STATUS/FAULTS).")
-    node_runtime.add_node_arguments(p, "log mode changes")
+    node_runtime.add_node_arguments(p, "log mode changes", rt_priority=node_runtime.FSW_RT_PRIORITY)
     p.add_argument("--period", type=float, default=0.01, metavar="S", help="autopilot cycle T (default 0.01)")
     p.add_argument("--lockstep-watchdog", type=float, default=2.0, metavar="S",
                    help="lockstep: seconds without a sensor set that count as one missed cycle (default 2)")
@@ -118,4 +123,5 @@ def config_from_args(args: argparse.Namespace) -> FswConfig:
                      hold_cycles=args.hold_cycles, key=key, backend=args.backend,
                      state_file=args.state_file if args.state_file is not None else default_state_path(),
                      numpy_law=args.numpy_law, debug_delay_cycle=args.debug_delay_cycle,
-                     debug_delay_ms=args.debug_delay_ms, debug_delay_every=args.debug_delay_every)
+                     debug_delay_ms=args.debug_delay_ms, debug_delay_every=args.debug_delay_every,
+                     rt_priority=args.rt_priority)

@@ -79,6 +79,8 @@ class FswNode:
         #: the loop-measurement injection (docs/measure.md): armed by MEAS_COMMIT + MEAS_AUTH, one run
         self.measurement = MeasurementPort(self.cfg.key, self.params.consume_freshness, self.cfg.period_s)
         self._injector = None
+        #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-13), below the plant's
+        self.scheduling = rt.RealtimeScheduling(self.cfg.rt_priority, log)
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
     cycles = property(lambda self: self.rate_group.cycles, doc="law steps of the current run")
@@ -110,6 +112,7 @@ class FswNode:
         if action is not None and action.hold is not None:
             self._send_act_cmd(action.hold)  # hold the last command
         elif action is not None and action.faulted:
+            self.scheduling.set(False)
             self._heartbeat(now)
         if self.heartbeat.is_due(now):
             self._heartbeat(now)
@@ -164,6 +167,7 @@ class FswNode:
                     self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
             self._stop_run()
+        self.scheduling.set(self.mode == RUN and self.rate_group.realtime)
 
     def _result_auth(self, mac: int) -> None:
         """The plant's result ends the run only if authenticated for this run's START."""
@@ -171,6 +175,7 @@ class FswNode:
             self._stop_run()
 
     def _stop_run(self) -> None:
+        self.scheduling.set(False)
         if self.rate_group.stop():
             self._heartbeat(self.clock())  # final counters of the run at once
 

@@ -118,7 +118,7 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
                  heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes,
-                 freshness_file: Path | None = None) -> None:
+                 freshness_file: Path | None = None, rt_priority: int = 0) -> None:
         self.bus = bus
         self.pm = pm
         self.wind = wind
@@ -133,6 +133,8 @@ class PlantNode:
         self.io = rt.FrameIO(bus)  # the fast path: one system call per frame (docs/bus.md)
         self.out = rt.FrameSender(bus, "plant", log, self.io)
         self.rx = dbc.Receiver("PLANT")
+        #: SCHED_FIFO during a real-time run (docs/timing.md TIME-13): above the flight software's
+        self.scheduling = rt.RealtimeScheduling(rt_priority, log)
         self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.state = _STATE["IDLE"]
         self.run_info = RunRecord()
@@ -264,6 +266,7 @@ class PlantNode:
         self.state = _STATE["RUNNING"]
         end_state = _STATE["STOPPED"]
         info.valid = False
+        self.scheduling.set(realtime)
         base = self.clock() + (2 * self.T if realtime else 0.0)
         log.info("plant: run start (%s)", "real time" if realtime else "lockstep")
         try:
@@ -285,6 +288,7 @@ class PlantNode:
             log.warning("plant: run stopped at cycle %d", self._cycle)
             end_state = _STATE["STOPPED"]
         finally:
+            self.scheduling.set(False)
             self.state = end_state
             self._cycle = info.cycles
             if self._stop is None or not self._stop.is_set():
@@ -398,7 +402,7 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
     """The process's command line: the bus arguments, ``-v``, the vehicle and the run limits."""
     p = argparse.ArgumentParser(prog=prog, description="The plant process on the CAN bus: vehicle, "
                                 "actuator, IMU, wind, RK4; SENSORS and TRUTH every 10 ms; run control.")
-    rt.add_node_arguments(p, "log run control")
+    rt.add_node_arguments(p, "log run control", rt_priority=rt.PLANT_RT_PRIORITY)
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
     p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
                    "(default: the vehicle's first)")
@@ -436,6 +440,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
         state = args.state_file if args.state_file is not None else default_state_path()
         secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
         return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
-                                     divergence_alpha_rad=args.divergence_alpha, key=key, freshness_file=state)
+                                     divergence_alpha_rad=args.divergence_alpha, key=key, freshness_file=state,
+                                     rt_priority=args.rt_priority)
 
     return rt.run_process(prog, args, build, errors=(DataError,), node="PLANT")

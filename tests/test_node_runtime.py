@@ -155,3 +155,89 @@ def test_receive_filters_pass_only_the_dbc_frames_a_node_receives() -> None:
     packed = pack_filters(receive_filters(None))  # what the kernel gets: EFF and RTR flags in every mask
     masks = [int.from_bytes(packed[i + 4:i + 8], "little") for i in range(0, len(packed), 8)]
     assert masks and all(m == 0x7FF | 0xC0000000 for m in masks)
+
+
+# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-13)
+
+def _policy() -> tuple[int, int]:
+    import os
+
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def _in_a_thread(fn):
+    """``fn()`` in a thread of its own (a policy is per thread: the test's thread keeps its own)."""
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(fn()))
+    t.start()
+    t.join(10)
+    return out[0]
+
+
+def test_a_real_time_run_enters_sched_fifo_and_leaves_it_to_the_policy_it_had() -> None:
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here (the refusal is tested below)")
+
+    def body():
+        before = _policy()
+        s = node_runtime.RealtimeScheduling(node_runtime.FSW_RT_PRIORITY, logging.getLogger("test"))
+        s.set(False)
+        idle = _policy()
+        s.set(True)
+        running = _policy()
+        s.set(True)  # again: nothing changes
+        again = _policy()
+        s.set(False)
+        return before, idle, running, again, _policy(), s.refused
+
+    before, idle, running, again, after, refused = _in_a_thread(body)
+    assert idle == before == after and before[0] != os.SCHED_FIFO
+    assert running == again == (os.SCHED_FIFO, node_runtime.FSW_RT_PRIORITY) and not refused
+    assert node_runtime.PLANT_RT_PRIORITY > node_runtime.FSW_RT_PRIORITY  # the plant owns time: it runs first
+
+
+def test_priority_zero_never_changes_the_policy() -> None:
+    def body():
+        before = _policy()
+        s = node_runtime.RealtimeScheduling(0, logging.getLogger("test"))
+        s.set(True)
+        return before, _policy(), s.active
+
+    before, during, active = _in_a_thread(body)
+    assert during == before and not active
+
+
+def test_without_the_privilege_a_real_time_run_goes_on_under_the_normal_policy_and_says_so() -> None:
+    """As an unprivileged user (root drops to ``nobody`` in a child) SCHED_FIFO is refused: logged once,
+    the policy unchanged, and no second attempt in the next run."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import logging, os, sys\n"
+        "from bus_defs import node_runtime as rt\n"  # (imported first: nobody may not read the tree)
+        "if os.geteuid() == 0:\n"
+        "    os.setgid(65534); os.setuid(65534)\n"
+        "logging.basicConfig(level=logging.WARNING, format='%(message)s')\n"
+        "before = os.sched_getscheduler(0)\n"
+        "s = rt.RealtimeScheduling(50, logging.getLogger('t'))\n"
+        "s.set(True); s.set(False); s.set(True)\n"
+        "print(s.refused, s.active, os.sched_getscheduler(0) == before)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["True", "False", "True"]
+    assert r.stderr.count("SCHED_FIFO 50 refused") == 1, r.stderr
+
+
+def test_a_bad_real_time_priority_is_refused_with_exit_status_2(capsys) -> None:
+    for main in (fsw_node.main, plant_node.main):
+        with pytest.raises(SystemExit) as exc:
+            main(["--can-interface", "virtual", "--rt-priority", "100"])
+        assert exc.value.code == 2
+        assert "--rt-priority" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="0..99"):
+        node_runtime.RealtimeScheduling(-1, logging.getLogger("test"))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 import time
 import uuid
@@ -647,3 +648,56 @@ def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:
     for m in command(5):  # the same command replayed (re-stamped E2E, same freshness and MAC)
         plant.handle(m)
     assert plant.state == idle and plant.commands.refused == 3
+
+
+# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-13)
+
+class PolicyClock:
+    """The monotonic clock, noting the reading thread's scheduling policy at every read."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[int, int]] = []
+
+    def __call__(self) -> float:
+        self.seen.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return time.monotonic()
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="SCHED_FIFO needs root here")
+def test_both_nodes_run_a_real_time_run_under_sched_fifo_the_plant_above_and_lockstep_under_the_normal_policy(
+        buses) -> None:
+    from bus_defs.node_runtime import FSW_RT_PRIORITY, PLANT_RT_PRIORITY
+
+    case, pm, table = _case(4, "final")
+    stop = threading.Event()
+    clocks = {"plant": PolicyClock(), "fsw": PolicyClock()}
+    plant = PlantNode(buses(), pm, key=KEY, clock=clocks["plant"], rt_priority=PLANT_RT_PRIORITY)
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s,
+                                     rt_priority=FSW_RT_PRIORITY), clock=clocks["fsw"])
+    threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
+    for t in threads:
+        t.start()
+    normal = {"plant": plant.scheduling._normal, "fsw": fsw.scheduling._normal}
+    seen = {}
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        for mode in ("lockstep", "realtime"):
+            for c in clocks.values():
+                c.seen.clear()
+            tuner.reset(case=4, point="final", mode=mode, noise=True, seed=1)
+            result = tuner.run(mode=mode, table_crc=crc)
+            time.sleep(0.3)  # a heartbeat or two after the run
+            seen[mode] = {n: list(c.seen) for n, c in clocks.items()}
+            assert result.cycles > 0, result.reason
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    fifo = {"plant": (os.SCHED_FIFO, PLANT_RT_PRIORITY), "fsw": (os.SCHED_FIFO, FSW_RT_PRIORITY)}
+    for n in ("plant", "fsw"):
+        assert fifo[n] not in seen["lockstep"][n] and set(seen["lockstep"][n]) == {normal[n]}
+        assert seen["realtime"][n].count(fifo[n]) >= 400, (n, set(seen["realtime"][n]))  # every cycle
+        assert seen["realtime"][n][-1] == normal[n]  # back to the normal policy after the run
+        assert set(seen["realtime"][n]) == {fifo[n], normal[n]}

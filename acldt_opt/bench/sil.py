@@ -66,6 +66,8 @@ class SilRun:
     max_late_fraction: float = MAX_LATE_FRACTION  # real time: more commands late than this, the run is invalid
     #: the tuner's niceness once the nodes run (None: 19 in real time, 0 in lockstep; docs/timing.md)
     tuner_nice: int | None = None
+    #: the nodes run a real-time run under SCHED_FIFO (False: the normal policy; docs/timing.md TIME-13)
+    fifo: bool = True
 
 
 def _recording(run: SilRun, delta_limit_rad: float) -> BusRecording | None:
@@ -91,10 +93,11 @@ def _lower_the_tuner(run: SilRun, say: Progress) -> None:
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
                   lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
-                  key_file: Path | None = None, state_file: Path | None = None,
+                  key_file: Path | None = None, state_file: Path | None = None, fifo: bool = True,
                   stdout: Any = None) -> list[tuple[str, list[str], Any]]:
     """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight
-    software with the bench key file, never the public key)."""
+    software with the bench key file, never the public key; ``fifo``: the nodes' default SCHED_FIFO
+    priorities in real-time runs, else none)."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
     key_arg = ["--key-file", str(Path(key_file or default_key_path()).resolve())]
@@ -106,6 +109,9 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
            "--backend", backend, *key_arg, *fsw_debug]
     if state_file is not None:
         fsw += ["--state-file", str(Path(state_file).resolve())]
+    if not fifo:
+        plant += ["--rt-priority", "0"]
+        fsw += ["--rt-priority", "0"]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]
 
 
@@ -148,7 +154,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         raise BenchError(str(exc)) from None
     commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,
                              lockstep_timeout=run.lockstep_timeout, backend=run.backend, fsw_debug=run.fsw_debug,
-                             key_file=key_file, state_file=run.state_file,
+                             key_file=key_file, state_file=run.state_file, fifo=run.fifo,
                              stdout=None if run.node_output else subprocess.DEVNULL)
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:

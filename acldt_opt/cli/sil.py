@@ -63,7 +63,8 @@ def _run_here(args: argparse.Namespace) -> int:
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
                  key_file=args.key_file, state_file=args.state_file, watch_bus=args.watch_bus,
-                 max_late_fraction=args.max_late / 100.0, tuner_nice=args.tuner_nice)
+                 max_late_fraction=args.max_late / 100.0, tuner_nice=args.tuner_nice,
+                 fifo=args.rt_scheduling == "fifo")
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
@@ -120,6 +121,7 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     out += ["--repeat", str(args.repeat), "--lockstep-timeout", repr(args.lockstep_timeout),
             "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late)]
     out += ["--tuner-nice", str(args.tuner_nice)] if args.tuner_nice is not None else []
+    out += ["--rt-scheduling", args.rt_scheduling]
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
     out += recording_argv(args)
@@ -255,6 +257,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tuner-nice", type=int, choices=range(20), default=None, metavar="N",
                    help="the tuner's (and recorder's) niceness once the nodes run, 0..19 (default: 19 in real "
                         "time, 0 in lockstep; docs/timing.md)")
+    s.add_argument("--rt-scheduling", choices=("fifo", "normal"), default="fifo",
+                   help="real time: the nodes run under SCHED_FIFO, the plant above the flight software (fifo, "
+                        "the default), or under the normal policy (docs/timing.md TIME-13)")
     s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
