@@ -2,7 +2,10 @@
 
 Real time holds by CPU per cycle: the whole bench runs in one User-Mode Linux guest with one CPU,
 and a cycle costs it a few milliseconds of a 10 ms period. A run in which more than a fifth of the
-commands missed the plant's deadline did not hold real time. With ``ACLDT_REALTIME_STRICT=1`` (a
+commands missed the plant's deadline did not hold real time; nor did a run the bench itself found
+invalid because more than ``--max-late`` (5 %) of its commands were late — a single stall of the
+guest (65 ms, 23 December 2026, with both nodes under SCHED_FIFO and the law's step under 1 ms)
+makes a 5 s run invalid that way while the 30 s total stays far below a fifth. With ``ACLDT_REALTIME_STRICT=1`` (a
 dedicated, quiet host) that is a failure unless the host was truly overloaded (a 1-minute load
 average above :data:`OVERLOAD_PER_CPU` runnable tasks per CPU); by default it is a skip naming the
 late commands and the load. Why not strict by default: on this project's shared 2-core machine real
@@ -34,17 +37,27 @@ def host_load_per_cpu() -> float:
     return os.getloadavg()[0] / (os.cpu_count() or 1)
 
 
+def _timing_misses(r: dict) -> list[str]:
+    """The reasons of the runs the bench itself found invalid because their timing did not hold."""
+    return [run["reason"] for run in r.get("runs", [r])
+            if not run["valid"] and str(run.get("reason", "")).startswith("timing did not hold")]
+
+
 def check_real_time_held(r: dict) -> None:
-    """Fail (or, on a truly overloaded host, skip) when the run's commands were mostly late."""
+    """Fail (or skip: see the module) when real time did not hold: more than a fifth of the
+    commands late over all runs, or any run the bench found invalid because its commands were late
+    (more than ``--max-late``, 5 %, of its cycles: TIME-8)."""
     late = r["node_faults"]["PLANT"]["STALE"]  # FAULTS_PLANT counts up to 255, then saturates
     limit = LATE_FRACTION * max(r["cycles"], 1)
-    if late <= min(limit, 254):
-        return
+    misses = _timing_misses(r)
     runs = r.get("runs", [r])
-    if late >= 255 and limit > 255 and r["valid"] and all(run["valid"] for run in runs):
-        return  # a saturated count over a long set of runs says nothing; every 5 s run stayed valid
+    saturated_but_valid = late >= 255 and limit > 255 and r["valid"] and all(run["valid"] for run in runs)
+    if (late <= min(limit, 254) or saturated_but_valid) and not misses:
+        return  # (a saturated count over a long set of runs says nothing; every 5 s run stayed valid)
     load = host_load_per_cpu()
     what = f"{late} of {r['cycles']} commands missed the plant's deadline; host load {load:.1f} per CPU"
+    if misses:
+        what += f"; a run invalid: {misses[0]}"
     if load > OVERLOAD_PER_CPU:
         pytest.skip(f"host truly overloaded for real time: {what}")
     if not STRICT:

@@ -4,9 +4,11 @@
 decodes and writes them after the run.
 
 What can fail honestly: the host is shared, so one run may get a burst of load the other did not;
-comparing the sums of two alternated pairs, with an allowance of 1 % of the cycles plus 2 plus a
-quarter of the count without, absorbs a burst, not a recorder that takes CPU at the nodes' deadlines
-(last measured before the change: 0 overruns without, 15 with, in one run). The runs need not be
+a recorder that takes CPU at the nodes' deadlines costs every recorded run, a burst only one. So the
+better of the two recorded runs is compared with the worse of the two without, with an allowance of
+1 % of the cycles plus 2 plus a quarter of the count without (last measured before the change: 0
+overruns without, 15 with, in one run; a clean CI run of 22 December failed the earlier comparison of
+sums on one burst: late commands 1, 1, 0 and 13, the 13 in the second recorded run). The runs need not be
 valid (on this host most real-time runs have more than 5 % of their commands late: docs/timing.md),
 but they must run all 500 cycles: a run that diverged stopped counting, and the comparison is then
 skipped after the recordings are checked.
@@ -88,11 +90,13 @@ def test_a_real_time_run_with_a_recording_has_no_more_overruns_than_one_without(
     for n in ORDER:  # overruns compare only over whole runs (a diverged run stops counting early)
         if out[n]["cycles"] != 500:
             pytest.skip(f"host too loaded for real time ({n} ended at cycle {out[n]['cycles']}: {out[n]['reason']})")
-    total = {k: sum(sum(out[n]["timing"]["overruns"].values()) for n in ORDER if n.startswith(k)) for k in ("with_", "without_")}
-    late = {k: sum(_late(out[n]) for n in ORDER if n.startswith(k)) for k in ("with_", "without_")}
-    for what, got in (("overruns", total), ("late commands", late)):
-        allowance = 0.01 * 1000 + 2 + 0.25 * got["without_"]
-        assert got["with_"] <= got["without_"] + allowance, (what, got, rows)
+    overruns = {n: sum(out[n]["timing"]["overruns"].values()) for n in ORDER}
+    late = {n: _late(out[n]) for n in ORDER}
+    for what, got in (("overruns", overruns), ("late commands", late)):
+        best_with = min(got[n] for n in ORDER if n.startswith("with_"))
+        worst_without = max(got[n] for n in ORDER if n.startswith("without_"))
+        allowance = 0.01 * 500 + 2 + 0.25 * worst_without
+        assert best_with <= worst_without + allowance, (what, got, rows)
 
 
 def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: Path) -> None:
