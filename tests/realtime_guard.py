@@ -4,7 +4,7 @@ Real time holds by CPU per cycle: the whole bench runs in one User-Mode Linux gu
 and a cycle costs it a few milliseconds of a 10 ms period. A run in which more than a fifth of the
 commands missed the plant's deadline did not hold real time; nor did a run the bench itself found
 invalid because more than ``--max-late`` (5 %) of its commands were late — a single stall of the
-guest (65 ms, 23 December 2026, with both nodes under SCHED_FIFO and the law's step under 1 ms)
+loop (65 ms, 23 December 2026, with both nodes under SCHED_FIFO and the law's step under 1 ms)
 makes a 5 s run invalid that way while the 30 s total stays far below a fifth. With ``ACLDT_REALTIME_STRICT=1`` (a
 dedicated, quiet host) that is a failure unless the host was truly overloaded (a 1-minute load
 average above :data:`OVERLOAD_PER_CPU` runnable tasks per CPU); by default it is a skip naming the
