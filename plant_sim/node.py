@@ -42,7 +42,7 @@ from .imu import ImuSampler, SensorConfig
 from .kernel import CompiledCycle
 from .run import PlantRun, Truth
 from .schema import DataError
-from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model
+from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model, with_rk4_step
 from .wind import DESIGN_WIND, RampWind
 
 __all__ = ["PlantNode", "RunRecord", "main", "parser"]
@@ -406,6 +406,9 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
     p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
                    "(default: the vehicle's first)")
+    p.add_argument("--rk4-step", type=float, default=None, metavar="S",
+                   help="integrate with this RK4 step (seconds) instead of the vehicle file's; it must "
+                   "divide the cycle and the computation delay (acldt measure: 0.00125)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
     p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
@@ -435,6 +438,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
 
     def build() -> Callable[[can.BusABC], PlantNode]:
         vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
+        if args.rk4_step is not None:
+            vehicle = with_rk4_step(vehicle, args.rk4_step, "--rk4-step")
         pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
         key = secoc.resolve_key(args.key_file, insecure=args.insecure_bench_key)
         state = args.state_file if args.state_file is not None else default_state_path()

@@ -205,6 +205,19 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     return vehicle_from_dict(data, source)
 
 
+def with_rk4_step(vehicle: Vehicle, rk4_step_s: float, where: str = "rk4_step_s") -> Vehicle:
+    """``vehicle`` integrated with another RK4 step (everything else the same): a simulation-fidelity
+    setting, not a property of the vehicle. The step must divide the sample period and the
+    computation delay, and lie within the parameter's range; :class:`DataError` names ``where``."""
+    meta = next(f.metadata for f in dataclasses.fields(Timing) if f.name == "rk4_step_s")
+    lo, hi = meta["lo"], meta["hi"]
+    if not (math.isfinite(rk4_step_s) and lo <= rk4_step_s <= hi):
+        raise DataError(f"{where}: the integration step must be within {lo:g}..{hi:g} s, not {rk4_step_s!r}")
+    timing = dataclasses.replace(vehicle.timing, rk4_step_s=float(rk4_step_s))
+    _check_timing(timing, where)
+    return dataclasses.replace(vehicle, timing=timing)
+
+
 _DEFAULT: Vehicle | None = None
 
 

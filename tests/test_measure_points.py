@@ -5,9 +5,10 @@ The record of a lockstep measurement run comes from the in-process wire loop her
 (:func:`acldt_opt.bench.measure.simulated_record`: the bench's plant cycle, law, injection and wire
 formats without the bus — ten points in seconds instead of many minutes in the one-CPU guest);
 ``tests/test_measure_vcan.py`` measures on the bus itself and checks it agrees. Stated tolerance:
-0.2 dB (GML, GMH), 1° (PMR, PMB) against ``acldt evaluate``'s margins; GMB against the bench model
-(the same engine on the plant as the bench integrates it) within 0.25 dB — against the exact model
-it is 1.4–2.2 dB lower, the RK4 integrator's damping of the second bending mode (docs/measure.md).
+0.2 dB (GML, GMH, GMB), 1° (PMR, PMB) against ``acldt evaluate``'s margins, with the plant integrated
+at the measurement's 1.25 ms (``MEASURE_RK4_STEP_S``). On the vehicle's own 5 ms grid GMB is the
+bench model's (the same engine on the plant as the bench integrates it) within 0.25 dB and 1.2–2.5 dB
+below the exact model's: the RK4 integrator's damping of the second bending mode (docs/measure.md).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import os
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.bench.measure import TOLERANCE, measure_in_process
+from acldt_opt.bench.measure import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 
 from conftest import PUBLISHED_POINTS
 
@@ -61,8 +62,8 @@ def test_the_measured_margins_equal_the_analytic_ones_within_the_stated_toleranc
             assert abs(d["difference"][m]) <= TOLERANCE["gain_db"], (r.case, r.point, m, d["difference"][m])
         for m in ("pmr", "pmb"):
             assert abs(d["difference"][m]) <= TOLERANCE["phase_deg"], (r.case, r.point, m, d["difference"][m])
-        assert abs(d["difference_bench_model"]["gmb"]) <= GMB_BENCH_TOL, (r.case, r.point, d["difference_bench_model"])
-        assert GMB_MODEL_GAP[0] < d["difference"]["gmb"] < GMB_MODEL_GAP[1], (r.case, r.point, d["difference"])
+        assert abs(d["difference"]["gmb"]) <= TOLERANCE["gain_db"], (r.case, r.point, d["difference"]["gmb"])
+        assert r.rk4_step_s == MEASURE_RK4_STEP_S and all(d["within_tolerance"].values()), d["within_tolerance"]
         assert d["residual"]["max_sigma_db"] < 0.5 and d["residual"]["max_sigma_deg"] < 3.0
         assert abs(d["delay"]["effective_delay_ms"]) < 0.05  # lockstep: no delay beyond the model's
 
@@ -72,6 +73,21 @@ def test_every_crossing_the_model_has_is_measured(measured) -> None:
     for r in results:
         for name in ("gml", "pmr", "gmh", "pmb"):
             assert len(r.measured.crossings[name]) == len(r.analytic.crossings[name]), (r.case, r.point, name)
+
+
+def test_on_the_vehicles_5_ms_grid_gmb_is_the_bench_models_and_below_the_exact_models() -> None:
+    """What the first measurement found (docs/measure.md, MEAS-6): flown on the spec's RK4 step, the
+    second bending mode is damped by the integrator, GMB lies 1.2–2.5 dB below the exact model and
+    within the resonance fit's 0.25 dB of the bench model; the other margins do not move."""
+    for r in measure_in_process(_points([(1, "final"), (4, "final")]), backend="float64", rk4_step_s=None):
+        d = r.to_json()
+        assert r.rk4_step_s == 0.005 and d["plant_rk4_step_s"] == 0.005
+        assert abs(d["difference_bench_model"]["gmb"]) <= GMB_BENCH_TOL, (r.case, r.point, d["difference_bench_model"])
+        assert GMB_MODEL_GAP[0] < d["difference"]["gmb"] < GMB_MODEL_GAP[1], (r.case, r.point, d["difference"])
+        for m in ("gml", "gmh"):
+            assert abs(d["difference"][m]) <= TOLERANCE["gain_db"], (r.case, r.point, m)
+        for m in ("pmr", "pmb"):
+            assert abs(d["difference"][m]) <= TOLERANCE["phase_deg"], (r.case, r.point, m)
 
 
 def test_a_chirp_gives_the_overview_and_the_rigid_body_margins_coarsely() -> None:

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.bench.measure import TOLERANCE, measure_in_process
+from acldt_opt.bench.measure import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 from bus_defs import uml, vcan
 from bus_defs.vcan import run_on_vcan
 
@@ -72,11 +72,11 @@ def test_acldt_measure_case_4_final_gives_the_margins_of_acldt_evaluate_within_t
     evaluate = _evaluate(backend)
     assert set(r["margins"]) == set(evaluate) == set(MARGINS)
     assert r["analytic"] == pytest.approx(evaluate, abs=1e-9)  # the analytic column is acldt evaluate's
-    for m in ("gml", "gmh"):
+    for m in ("gml", "gmh", "gmb"):  # all five (the plant at the measurement's 1.25 ms RK4 step)
         assert abs(r["margins"][m] - evaluate[m]) <= TOLERANCE["gain_db"], m
     for m in ("pmr", "pmb"):
         assert abs(r["margins"][m] - evaluate[m]) <= TOLERANCE["phase_deg"], m
-    assert abs(r["difference_bench_model"]["gmb"]) <= 0.25  # GMB: the bench's integrator (docs/measure.md)
+    assert r["plant_rk4_step_s"] == MEASURE_RK4_STEP_S and all(r["within_tolerance"].values()), r["within_tolerance"]
     assert not r["warnings"] and r["record"]["limited_cycles"] == 0 and r["record"]["late_commands"] == 0
 
 

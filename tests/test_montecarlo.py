@@ -96,13 +96,18 @@ def test_campaign_on_an_external_scheduler_equals_serial(vehicle):
     assert _numbers(remote) == _numbers(run_campaign(spec, None, scheduler="serial", quiet=True))
 
 
+RESUME_RUNS = 600
+
+
 def _parts(out):
     return sorted(out.glob("part-*.parquet"))
 
 
 def test_an_interrupted_campaign_resumes_with_nothing_lost_or_repeated(vehicle, tmp_path):
     out = tmp_path / "mc.parquet"
-    argv = ["montecarlo", "--case", "1", "--point", "final", "--runs", "120", "--seed", "11", "--chunk", "5",
+    # 600 draws: ~11 s here, long enough that a stalled poll (a clean CI run once saw 120 draws, 2 s,
+    # finish before three parts were seen) still interrupts the campaign midway
+    argv = ["montecarlo", "--case", "1", "--point", "final", "--runs", str(RESUME_RUNS), "--seed", "11", "--chunk", "5",
             "--scheduler", "serial", "--out", str(out), "--quiet"]
     p = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 90
@@ -111,11 +116,11 @@ def test_an_interrupted_campaign_resumes_with_nothing_lost_or_repeated(vehicle, 
     p.send_signal(signal.SIGINT)
     assert p.wait(timeout=60) == 130, p.stderr.read()
     kept = pq.read_table(out).column("draw").to_pylist()
-    assert 15 <= len(kept) < 120 and len(kept) % 5 == 0  # whole chunks only
+    assert 15 <= len(kept) < RESUME_RUNS and len(kept) % 5 == 0  # whole chunks only
     assert main([*argv[:-1], "--resume", "--quiet"]) == 0
     got = pq.read_table(out).to_pydict()
-    assert sorted(got["draw"]) == list(range(120))  # nothing lost, nothing repeated
-    assert _numbers(got) == _numbers(run_campaign(_spec(vehicle, 120), None, scheduler="serial", quiet=True))
+    assert sorted(got["draw"]) == list(range(RESUME_RUNS))  # nothing lost, nothing repeated
+    assert _numbers(got) == _numbers(run_campaign(_spec(vehicle, RESUME_RUNS), None, scheduler="serial", quiet=True))
     assert main(argv) == 2  # the folder holds results: --resume or another --out
 
 

@@ -112,6 +112,14 @@ def test_the_plant_process_refuses_an_unknown_condition_with_exit_status_2(capsy
     assert "error" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("step, fragment", [("0.003", "must be a whole multiple of rk4_step_s (0.003)"),
+                                            ("0", "the integration step must be within")])
+def test_the_plant_process_refuses_an_integration_step_that_does_not_divide_the_cycle(capsys, step, fragment) -> None:
+    assert plant_node.main(["--can-interface", "virtual", "--rk4-step", step]) == 2
+    err = capsys.readouterr().err
+    assert "--rk4-step: " in err and fragment in err, err
+
+
 def test_both_processes_share_the_bus_arguments() -> None:
     for parser in (fsw_config.parser(), plant_node.parser()):
         args = parser.parse_args(["--can-interface", "virtual", "--can-channel", "x", "-v"])

@@ -8,7 +8,11 @@ a recorder that takes CPU at the nodes' deadlines costs every recorded run, a bu
 better of the two recorded runs is compared with the worse of the two without, with an allowance of
 1 % of the cycles plus 2 plus a quarter of the count without (last measured before the change: 0
 overruns without, 15 with, in one run; a clean CI run of 22 December failed the earlier comparison of
-sums on one burst: late commands 1, 1, 0 and 13, the 13 in the second recorded run). The runs need not be
+sums on one burst: late commands 1, 1, 0 and 13, the 13 in the second recorded run). A run the bench
+found invalid for its timing is the guard's (tests/realtime_guard.py): on this host a stall of the
+whole guest — the hypervisor's steal time, 40 s of it over one 41-minute CI run on 23 December 2026 —
+makes a run invalid with or without a recording (alternately in one guest that day: without 37 late,
+with 2), so the comparison skips by default and fails under ``ACLDT_REALTIME_STRICT=1``. The runs need not be
 valid (on this host most real-time runs have more than 5 % of their commands late: docs/timing.md),
 but they must run all 500 cycles: a run that diverged stopped counting, and the comparison is then
 skipped after the recordings are checked.
@@ -36,6 +40,7 @@ pytestmark = [pytest.mark.vcan, pytest.mark.slow,
 pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 from rrd_readback import series, store  # noqa: E402
+from realtime_guard import check_real_time_held  # noqa: E402
 
 ORDER = ("without_1", "with_1", "without_2", "with_2")
 
@@ -90,6 +95,8 @@ def test_a_real_time_run_with_a_recording_has_no_more_overruns_than_one_without(
     for n in ORDER:  # overruns compare only over whole runs (a diverged run stops counting early)
         if out[n]["cycles"] != 500:
             pytest.skip(f"host too loaded for real time ({n} ended at cycle {out[n]['cycles']}: {out[n]['reason']})")
+    for n in ORDER:  # a run whose timing did not hold (a stall of the host: TIME-7) cannot tell what recording costs
+        check_real_time_held(out[n])
     overruns = {n: sum(out[n]["timing"]["overruns"].values()) for n in ORDER}
     late = {n: _late(out[n]) for n in ORDER}
     for what, got in (("overruns", overruns), ("late commands", late)):

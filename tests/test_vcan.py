@@ -245,7 +245,7 @@ def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
         assert proc.stdout is not None
         assert proc.stdout.readline() == "started\n"  # the command runs (in the guest, if any)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=15)
+        _, err = proc.communicate(timeout=60)  # (a guest's shutdown took over 15 s in a clean CI run on a slow disk)
     finally:
         proc.kill()
     assert proc.returncode in (130, -signal.SIGINT), err

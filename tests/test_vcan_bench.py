@@ -177,7 +177,7 @@ def test_ctrl_c_and_sigterm_of_the_client_stop_its_job(bench: Bench) -> None:
     trap = "trap 'echo got-INT; exit 9' INT; echo started; while :; do sleep 0.1; done"
     proc = _client("sh", "-c", trap)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=20)
+    out, err = proc.communicate(timeout=60)  # (over 20 s once in a clean CI run, the host's disk slow)
     assert proc.returncode == 130, err
     assert out == "got-INT\n"
     assert "Traceback" not in err
@@ -185,7 +185,7 @@ def test_ctrl_c_and_sigterm_of_the_client_stop_its_job(bench: Bench) -> None:
 
     proc = _client("sh", "-c", "echo started; exec sleep 120")
     proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=20)
+    proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGTERM
     assert _wait_until(lambda: not _jobs(bench), 5), _jobs(bench)
 

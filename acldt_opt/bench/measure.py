@@ -30,7 +30,7 @@ from flight_sw.config import FSW_BACKEND
 from flight_sw.injection import SIGNALS
 from flight_sw.params import ParamTable
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
-from plant_sim.vehicle import load_vehicle
+from plant_sim.vehicle import Vehicle, load_vehicle, with_rk4_step
 
 from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
@@ -43,6 +43,13 @@ from .sil import node_commands
 from .tuner import SilError, SilResult, TunerClient
 
 Progress = Callable[[str], None]
+
+#: the plant's integration step in a measurement: a quarter of the study's 5 ms. At 5 ms classical RK4
+#: damps the second bending mode numerically (σ ≈ ω⁶h⁵/144 = 0.07 s⁻¹ against its structural 0.34 s⁻¹)
+#: and the measured GMB is 1.4–1.7 dB below the exact model's; at 1.25 ms that damping is 4⁵ = 1024
+#: times smaller, and what the measurement then shows is the flight software's (docs/measure.md).
+#: ``None`` flies the vehicle file's step (the spec's 5 ms, the grid of every Max α).
+MEASURE_RK4_STEP_S = 0.00125
 _TAG_MOD = dbc.counter_modulus("FSW_TLM_MEAS", "CYCLE_TAG")
 
 
@@ -186,6 +193,7 @@ class MeasureRun:
     seed: int = 1
     backend: str = FSW_BACKEND
     vehicle_path: str | None = None
+    rk4_step_s: float | None = MEASURE_RK4_STEP_S  # the plant's integration step; None: the vehicle file's
     fsw_debug: tuple[str, ...] = ()
     node_output: bool = True
     lockstep_timeout: float = 5.0
@@ -193,6 +201,18 @@ class MeasureRun:
     start_timeout: float = 60.0
     key_file: Path | None = None
     state_file: Path | None = None
+
+
+    def vehicle(self) -> Vehicle:
+        """The vehicle the bench flies: the file's (or the package's), with :attr:`rk4_step_s` if set."""
+        return measured_vehicle(self.vehicle_path, self.rk4_step_s)
+
+
+def measured_vehicle(vehicle_path: str | None = None, rk4_step_s: float | None = None) -> Vehicle:
+    """The vehicle of a measurement: ``vehicle_path``'s (default: the package's), integrated with
+    ``rk4_step_s`` when given (the plant process gets the same float: ``--rk4-step``)."""
+    vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
+    return with_rk4_step(vehicle, rk4_step_s, "--rk4-step-ms") if rk4_step_s is not None else vehicle
 
 
 @dataclass(frozen=True)
@@ -209,7 +229,7 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progr
     """Every job in one bench: start the nodes, then per job upload, RESET, arm, START … SIM_RESULT.
     Runs where the bus is (the CLI re-executes itself there). Raises :class:`SilError`/:class:`BenchError`."""
     say = progress or (lambda _: None)
-    vehicle = load_vehicle(run.vehicle_path) if run.vehicle_path else load_vehicle()
+    vehicle = run.vehicle()
     key_file = run.key_file or default_key_path()
     try:
         key = load_key(key_file)
@@ -220,7 +240,8 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progr
     if others:  # the plant process flies one flight condition
         raise ValueError(f"one bench flies one flight condition: case(s) {sorted(others)} need another "
                          f"than case {jobs[0].case}'s {pm.condition.name}")
-    commands = node_commands(run.bus, vehicle, pm, vehicle_path=run.vehicle_path, lockstep_timeout=run.lockstep_timeout,
+    commands = node_commands(run.bus, vehicle, pm, vehicle_path=run.vehicle_path, rk4_step_s=run.rk4_step_s,
+                             lockstep_timeout=run.lockstep_timeout,
                              backend=run.backend, fsw_debug=run.fsw_debug, key_file=key_file,
                              state_file=run.state_file, stdout=None if run.node_output else subprocess.DEVNULL)
     bus = bus_config.open_bus(run.bus)
@@ -284,6 +305,7 @@ class MeasureResult:
     analytic: Margins  # the margin engine's (= acldt evaluate --backend B)
     bench_model: Margins  # the same engine on the plant as the bench integrates it (RK4)
     computation_delay_s: float = 0.0
+    rk4_step_s: float = 0.0  # the plant's integration step in the measured runs
     warnings: list[str] = field(default_factory=list)
     bench_model_loop: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)  # at the points
 
@@ -314,7 +336,7 @@ class MeasureResult:
         diff = _difference(m, a)
         return {
             "case": self.case, "point": self.point, "backend": self.backend, "mode": self.mode,
-            "signal": self.plan.signal.lower(), "margins": m, "analytic": a, "difference": diff,
+            "signal": self.plan.signal.lower(), "plant_rk4_step_s": self.rk4_step_s, "margins": m, "analytic": a, "difference": diff,
             "bench_model": b, "difference_bench_model": _difference(m, b),
             "tolerance": dict(TOLERANCE),
             "within_tolerance": {k: None if v is None else abs(v) <= _tolerance(k) for k, v in diff.items()},
@@ -371,7 +393,8 @@ def estimate(job: MeasureJob, record: MeasureRecord, engine: MarginEngine, bench
     res = MeasureResult(case=job.case, point=job.point, backend=engine.backend, mode=mode, plan=plan, record=record,
                         points=points, measured=measured_margins(points, engine.bands),
                         analytic=engine.margins(job.table), bench_model=bench_engine.margins(job.table),
-                        computation_delay_s=engine.sp.delay, warnings=_checks(record, plan, engine.pm),
+                        computation_delay_s=engine.sp.delay, rk4_step_s=engine.pm.vehicle.timing.rk4_step_s,
+                        warnings=_checks(record, plan, engine.pm),
                         bench_model_loop=bench_engine.loop(job.table, np.array([p.omega for p in points])))
     return res
 
@@ -392,7 +415,7 @@ def plan_of(engine: MarginEngine, table: ParamTable, signal: str, **kw: Any) -> 
 def measure(run: MeasureRun, points: Sequence[tuple[int, str, dict]], *, signal: str = "dwell",
             plan_options: dict | None = None, progress: Progress | None = None) -> list[MeasureResult]:
     """Measure each (case, point, design) on one bench and estimate (``acldt measure``, the tests)."""
-    vehicle = load_vehicle(run.vehicle_path) if run.vehicle_path else load_vehicle()
+    vehicle = run.vehicle()
     jobs, engs = [], []
     for case, point, design in points:
         eng, bench = engines(case, vehicle, run.backend)
@@ -428,9 +451,10 @@ def simulated_record(job: MeasureJob, pm: Any, *, backend: str, noise: bool = Fa
 
 
 def measure_in_process(points: Sequence[tuple[int, str, dict]], *, backend: str, signal: str = "dwell",
-                       plan_options: dict | None = None, vehicle_path: str | None = None) -> list[MeasureResult]:
+                       plan_options: dict | None = None, vehicle_path: str | None = None,
+                       rk4_step_s: float | None = MEASURE_RK4_STEP_S) -> list[MeasureResult]:
     """:func:`measure` with :func:`simulated_record` for the bench: the lockstep measurement without the bus."""
-    vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
+    vehicle = measured_vehicle(vehicle_path, rk4_step_s)
     out = []
     for case, point, design in points:
         eng, bench = engines(case, vehicle, backend)

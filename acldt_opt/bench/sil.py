@@ -92,12 +92,13 @@ def _lower_the_tuner(run: SilRun, say: Progress) -> None:
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
-                  lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
+                  rk4_step_s: float | None = None, lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
                   key_file: Path | None = None, state_file: Path | None = None, fifo: bool = True,
                   stdout: Any = None) -> list[tuple[str, list[str], Any]]:
     """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight
-    software with the bench key file, never the public key; ``fifo``: the nodes' default SCHED_FIFO
-    priorities in real-time runs, else none)."""
+    software with the bench key file, never the public key; ``rk4_step_s``: the plant's integration
+    step instead of the vehicle file's; ``fifo``: the nodes' default SCHED_FIFO priorities in
+    real-time runs, else none)."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
     key_arg = ["--key-file", str(Path(key_file or default_key_path()).resolve())]
@@ -105,6 +106,8 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
              "--lockstep-timeout", repr(lockstep_timeout), *key_arg]
     if vehicle_path:
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
+    if rk4_step_s is not None:
+        plant += ["--rk4-step", repr(rk4_step_s)]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
            "--backend", backend, *key_arg, *fsw_debug]
     if state_file is not None:

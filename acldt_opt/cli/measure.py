@@ -20,7 +20,7 @@ from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import MARGIN_UNITS, MARGINS, get_case
 from ..bench.launcher import already_on_bus, on_bus
-from ..bench.measure import MeasureResult, MeasureRun, engines, measure
+from ..bench.measure import MEASURE_RK4_STEP_S, MeasureResult, MeasureRun, engines, measure, measured_vehicle
 from ..errors import BenchError, UsageError
 from . import common
 
@@ -31,6 +31,11 @@ def _fsw_debug(args: argparse.Namespace) -> tuple[str, ...]:
         return ()
     every = ("--debug-delay-every",) if args.debug_delay_every else ()
     return ("--debug-delay-cycle", str(args.debug_delay_cycle), "--debug-delay-ms", repr(args.debug_delay_ms), *every)
+
+
+def _rk4_step_s(args: argparse.Namespace) -> float | None:
+    """The plant's integration step: ``--rk4-step-ms`` (0: the vehicle file's)."""
+    return None if args.rk4_step_ms == 0 else args.rk4_step_ms / 1e3
 
 
 def _plan_options(args: argparse.Namespace) -> dict:
@@ -53,7 +58,8 @@ def _run_here(args: argparse.Namespace) -> int:
     case = get_case(args.case)
     design, point = common.design_of(args, case)
     run = MeasureRun(bus=bus_config.BusConfig.from_args(args), mode=args.mode, noise=args.noise, seed=args.seed,
-                     backend=args.backend, vehicle_path=args.vehicle, fsw_debug=_fsw_debug(args),
+                     backend=args.backend, vehicle_path=args.vehicle, rk4_step_s=_rk4_step_s(args),
+                     fsw_debug=_fsw_debug(args),
                      node_output=not args.json, progress_timeout=args.progress_timeout,
                      key_file=args.key_file, state_file=args.state_file)
     try:
@@ -72,14 +78,11 @@ def _run_here(args: argparse.Namespace) -> int:
 
 
 def _picture(args: argparse.Namespace, r: MeasureResult, design: dict) -> None:
-    from plant_sim.vehicle import load_vehicle
-
     from ..analysis.cases import fsw_table
     from ..analysis.measure_plot import measurement_picture
 
     case = get_case(r.case)
-    vehicle = load_vehicle(args.vehicle) if args.vehicle else load_vehicle()
-    eng, bench = engines(r.case, vehicle, r.backend)
+    eng, bench = engines(r.case, measured_vehicle(args.vehicle, _rk4_step_s(args)), r.backend)
     table = fsw_table(case, design, eng.pm)
     title = f"case {r.case} {r.point}: measured on the bench ({r.mode}, {r.backend} law) over the analytic loop"
     path = measurement_picture(args.out, engine=eng, bench=bench, table=table, analytic=r.analytic,
@@ -97,7 +100,8 @@ def report_text(r: MeasureResult) -> str:
     plan = r.plan
     lines = [f"case {r.case}, point {r.point}, {r.mode}, {r.backend} law: {plan.signal.lower()} of "
              f"{len(plan.tones)} tone(s), {plan.run_cycles} cycles, window from cycle {plan.settle_cycles} "
-             f"(plant-input amplitude {plan.plant_amplitude:.2e} rad per tone, bound by the {plan.binding})",
+             f"(plant-input amplitude {plan.plant_amplitude:.2e} rad per tone, bound by the {plan.binding}); "
+             f"plant RK4 step {1e3 * r.rk4_step_s:g} ms",
              f"{'margin':<7}{'measured':>10}{'analytic':>10}{'diff':>9}{'bench model':>13}{'diff':>9}{'tol':>6}  ok"]
     for m in MARGINS:
         unit = MARGIN_UNITS[m]
@@ -133,7 +137,7 @@ def report_text(r: MeasureResult) -> str:
 def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     """The arguments again (paths made absolute), to re-execute on the bus."""
     out = common.bench_argv(args, channel)
-    out += ["--signal", args.signal, "--window", repr(args.window)]
+    out += ["--signal", args.signal, "--window", repr(args.window), "--rk4-step-ms", repr(args.rk4_step_ms)]
     for flag, value in (("--settle", args.settle), ("--duration", args.duration)):
         if value is not None:
             out += [flag, repr(value)]
@@ -148,7 +152,7 @@ def _check(args: argparse.Namespace) -> None:
     if args.condition != "nominal":
         raise UsageError(f"acldt measure: --condition {args.condition}: the bench flies the nominal plant only")
     common.design_of(args)
-    common.vehicle_of(args)
+    measured_vehicle(args.vehicle, _rk4_step_s(args))  # a bad file or step: DataError, exit 2
     if args.out:
         common.output_file(args.out, "--out")
     for name, value, lo, hi in (("--window", args.window, 2.0, 60.0), ("--settle", args.settle, 1.0, 120.0),
@@ -211,6 +215,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--noise", action="store_true", help="IMU noise on (default off: quantisation only)")
     s.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
     common.add_vehicle(s)
+    s.add_argument("--rk4-step-ms", type=float, default=1e3 * MEASURE_RK4_STEP_S, metavar="MS",
+                   help=f"the plant's RK4 step (default {1e3 * MEASURE_RK4_STEP_S:g}: a quarter of the vehicle's 5 ms, "
+                   "whose numerical damping of the second bending mode would lower GMB by 1.4-1.7 dB; "
+                   "0: the vehicle file's step, the grid of every Max alpha)")
     common.add_condition(s)
     s.add_argument("--debug-delay-cycle", type=int, metavar="K",
                    help="debug: the FSW process makes cycle K take --debug-delay-ms longer (docs/timing.md)")
