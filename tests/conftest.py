@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
@@ -67,3 +68,10 @@ def private_bench_folder(tmp_path_factory):
         os.environ.pop("BUS_DEFS_BENCH_DIR", None)
     else:
         os.environ["BUS_DEFS_BENCH_DIR"] = saved
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` of a child a test will Ctrl-C: SIGINT's default action, whatever the suite
+    inherited (a shell's background job starts with SIGINT ignored, and an ignored signal stays
+    ignored across exec: Python then never raises KeyboardInterrupt)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

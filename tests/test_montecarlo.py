@@ -18,6 +18,7 @@ from acldt_opt.robust.campaign import run_campaign
 from acldt_opt.robust.dispersion import dispersed_plant, draw, load_dispersions
 from acldt_opt.robust.montecarlo import CampaignSpec, evaluate_draws, summarise, wilson
 from plant_sim.schema import DataError
+from conftest import default_sigint
 
 TIMING = ("build_ms", "margins_ms", "transient_ms")
 
@@ -99,6 +100,7 @@ def test_campaign_on_an_external_scheduler_equals_serial(vehicle):
 RESUME_RUNS = 600
 
 
+
 def _parts(out):
     return sorted(out.glob("part-*.parquet"))
 
@@ -109,7 +111,8 @@ def test_an_interrupted_campaign_resumes_with_nothing_lost_or_repeated(vehicle, 
     # finish before three parts were seen) still interrupts the campaign midway
     argv = ["montecarlo", "--case", "1", "--point", "final", "--runs", str(RESUME_RUNS), "--seed", "11", "--chunk", "5",
             "--scheduler", "serial", "--out", str(out), "--quiet"]
-    p = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         preexec_fn=default_sigint)
     deadline = time.monotonic() + 90
     while len(_parts(out)) < 3 and time.monotonic() < deadline and p.poll() is None:
         time.sleep(0.05)

@@ -22,6 +22,7 @@ from uml_procs import live_guests, wait_until
 
 from bus_defs import uml, vcan
 from bus_defs.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan, vcan_main
+from conftest import default_sigint
 
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 needs_bus = pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
@@ -229,6 +230,7 @@ def test_sigkill_of_the_launcher_leaves_no_guest_and_no_folder(tmp_path: Path) -
     assert _wait_until(lambda: list(private_tmp.iterdir()) == [], 15), list(private_tmp.iterdir())
 
 
+
 @pytest.mark.vcan
 @needs_bus
 def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
@@ -240,6 +242,7 @@ def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "TMPDIR": str(private_tmp)},
+        preexec_fn=default_sigint,
     )
     try:
         assert proc.stdout is not None

@@ -28,6 +28,7 @@ from uml_procs import live_guests, wait_until
 from bus_defs import uml, vcan
 from bus_defs.uml.bench import STALE_S, UmlBench, bench_root
 from bus_defs.vcan import EXIT_TIMEOUT, Bench, NativeJob, VcanError, run_on_vcan, vcan_main
+from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -140,12 +141,14 @@ def test_a_timeout_kills_the_job_on_the_bench(bench: Bench, caplog: pytest.LogCa
     assert bench.alive()
 
 
+
 def _client(*command: str, lease_s: float | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     if lease_s is not None:
         env["BUS_DEFS_BENCH_LEASE_S"] = str(lease_s)
     proc = subprocess.Popen([sys.executable, "-m", "bus_defs.vcan", "shell", "--attach", "--", *command],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=default_sigint)
     assert proc.stdout is not None
     assert proc.stdout.readline() == "started\n"
     return proc
