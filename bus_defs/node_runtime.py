@@ -57,7 +57,7 @@ def add_node_arguments(parser: argparse.ArgumentParser, verbose_help: str, rt_pr
 
 class RealtimeScheduling:
     """A real-time run under ``SCHED_FIFO`` at ``priority``, every other moment under the policy
-    the process started with (docs/timing.md TIME-13).
+    the process started with (docs/timing.md TIME-10).
 
     In the one-CPU guest the two nodes share the CPU with the tuner, the recorder and the kernel's
     own work; under the default policy a node woken at its deadline may wait for the scheduler's

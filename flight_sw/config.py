@@ -37,7 +37,7 @@ class FswConfig:
     :ivar debug_delay_every: debug: every cycle from ``debug_delay_cycle`` on is delayed (a latency
         the loop measurement must see, docs/measure.md).
     :ivar rt_priority: SCHED_FIFO priority during a real-time run, 0: none (the process default is
-        :data:`bus_defs.node_runtime.FSW_RT_PRIORITY`; docs/timing.md TIME-13).
+        :data:`bus_defs.node_runtime.FSW_RT_PRIORITY`; docs/timing.md TIME-10).
     """
 
     period_s: float = 0.01

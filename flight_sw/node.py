@@ -79,7 +79,7 @@ class FswNode:
         #: the loop-measurement injection (docs/measure.md): armed by MEAS_COMMIT + MEAS_AUTH, one run
         self.measurement = MeasurementPort(self.cfg.key, self.params.consume_freshness, self.cfg.period_s)
         self._injector = None
-        #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-13), below the plant's
+        #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-10), below the plant's
         self.scheduling = rt.RealtimeScheduling(self.cfg.rt_priority, log)
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")

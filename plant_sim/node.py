@@ -133,7 +133,7 @@ class PlantNode:
         self.io = rt.FrameIO(bus)  # the fast path: one system call per frame (docs/bus.md)
         self.out = rt.FrameSender(bus, "plant", log, self.io)
         self.rx = dbc.Receiver("PLANT")
-        #: SCHED_FIFO during a real-time run (docs/timing.md TIME-13): above the flight software's
+        #: SCHED_FIFO during a real-time run (docs/timing.md TIME-10): above the flight software's
         self.scheduling = rt.RealtimeScheduling(rt_priority, log)
         self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.state = _STATE["IDLE"]

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .schema import DataError, build, param, spec
+from .schema import DataError, build, check_number, param, spec
 
 DEG = math.pi / 180.0
 
@@ -210,10 +210,7 @@ def with_rk4_step(vehicle: Vehicle, rk4_step_s: float, where: str = "rk4_step_s"
     setting, not a property of the vehicle. The step must divide the sample period and the
     computation delay, and lie within the parameter's range; :class:`DataError` names ``where``."""
     meta = next(f.metadata for f in dataclasses.fields(Timing) if f.name == "rk4_step_s")
-    lo, hi = meta["lo"], meta["hi"]
-    if not (math.isfinite(rk4_step_s) and lo <= rk4_step_s <= hi):
-        raise DataError(f"{where}: the integration step must be within {lo:g}..{hi:g} s, not {rk4_step_s!r}")
-    timing = dataclasses.replace(vehicle.timing, rk4_step_s=float(rk4_step_s))
+    timing = dataclasses.replace(vehicle.timing, rk4_step_s=check_number(where, "rk4_step_s", rk4_step_s, meta))
     _check_timing(timing, where)
     return dataclasses.replace(vehicle, timing=timing)
 

@@ -30,7 +30,7 @@ matplotlib.use("Agg")
     (["--out", "/no/such/folder/x.png"], "--out"),
     (["--can-interface", "virtual"], "runs on SocketCAN"),
     (["--rk4-step-ms", "3"], "--rk4-step-ms: sample_period_s (0.01) must be a whole multiple of rk4_step_s (0.003)"),
-    (["--rk4-step-ms", "-1"], "--rk4-step-ms: the integration step must be within"),
+    (["--rk4-step-ms", "-1"], "--rk4-step-ms: 'rk4_step_s' = -0.001 is out of range; allowed [0.0001, 0.1] s"),
 ])
 def test_bad_measure_arguments_are_a_message_and_exit_2(capsys, extra, fragment) -> None:
     assert "measure" in command_names()

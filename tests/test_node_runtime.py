@@ -113,7 +113,7 @@ def test_the_plant_process_refuses_an_unknown_condition_with_exit_status_2(capsy
 
 
 @pytest.mark.parametrize("step, fragment", [("0.003", "must be a whole multiple of rk4_step_s (0.003)"),
-                                            ("0", "the integration step must be within")])
+                                            ("0", "'rk4_step_s' = 0.0 is out of range; allowed [0.0001, 0.1] s")])
 def test_the_plant_process_refuses_an_integration_step_that_does_not_divide_the_cycle(capsys, step, fragment) -> None:
     assert plant_node.main(["--can-interface", "virtual", "--rk4-step", step]) == 2
     err = capsys.readouterr().err
@@ -165,7 +165,7 @@ def test_receive_filters_pass_only_the_dbc_frames_a_node_receives() -> None:
     assert masks and all(m == 0x7FF | 0xC0000000 for m in masks)
 
 
-# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-13)
+# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-10)
 
 def _policy() -> tuple[int, int]:
     import os

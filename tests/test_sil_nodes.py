@@ -650,7 +650,7 @@ def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:
     assert plant.state == idle and plant.commands.refused == 3
 
 
-# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-13)
+# ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-10)
 
 class PolicyClock:
     """The monotonic clock, noting the reading thread's scheduling policy at every read."""

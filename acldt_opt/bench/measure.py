@@ -202,7 +202,6 @@ class MeasureRun:
     key_file: Path | None = None
     state_file: Path | None = None
 
-
     def vehicle(self) -> Vehicle:
         """The vehicle the bench flies: the file's (or the package's), with :attr:`rk4_step_s` if set."""
         return measured_vehicle(self.vehicle_path, self.rk4_step_s)

@@ -66,7 +66,7 @@ class SilRun:
     max_late_fraction: float = MAX_LATE_FRACTION  # real time: more commands late than this, the run is invalid
     #: the tuner's niceness once the nodes run (None: 19 in real time, 0 in lockstep; docs/timing.md)
     tuner_nice: int | None = None
-    #: the nodes run a real-time run under SCHED_FIFO (False: the normal policy; docs/timing.md TIME-13)
+    #: the nodes run a real-time run under SCHED_FIFO (False: the normal policy; docs/timing.md TIME-10)
     fifo: bool = True
 
 

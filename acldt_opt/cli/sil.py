@@ -259,7 +259,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "time, 0 in lockstep; docs/timing.md)")
     s.add_argument("--rt-scheduling", choices=("fifo", "normal"), default="fifo",
                    help="real time: the nodes run under SCHED_FIFO, the plant above the flight software (fifo, "
-                        "the default), or under the normal policy (docs/timing.md TIME-13)")
+                        "the default), or under the normal policy (docs/timing.md TIME-10)")
     s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
