@@ -211,7 +211,7 @@ def _optimize(*args, method="sqp"):
 
 
 def _in_process_wire_run(method="sqp"):
-    model = ("--model", "default") if method != "acldt" else ()
+    model = ("--model", "default") if method != "acldt" else ("--basis-rule", "conditioned")
     out = subprocess.run(_optimize("--wire", *model, "--quiet", method=method), cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
     return json.loads(out.stdout)
@@ -224,7 +224,8 @@ def test_acldt_through_the_bus_ends_where_the_in_process_wire_run_does(tmp_path)
     """One ACLDT major loop (14 transients) with every transient on two benches: the in-process wire
     run's design, counts and Max α, bit for bit; the journal has a line per bus evaluation."""
     journal = tmp_path / "acldt.jsonl"
-    run = subprocess.run(_optimize("--via-bus", "--benches", "2", "--journal", str(journal), method="acldt"),
+    run = subprocess.run(_optimize("--via-bus", "--benches", "2", "--journal", str(journal), "--basis-rule", "conditioned",
+                                   method="acldt"),
                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
                          timeout=900)
     assert run.returncode == 0, run.stderr

@@ -13,6 +13,7 @@ import pytest
 from acldt_opt.optimize.acldt import (
     LOAD_RELIEF_GAINS,
     AcldtOptions,
+    admissible_bases,
     Termination,
     conditioned_basis,
     inner_loop,
@@ -251,7 +252,7 @@ def test_one_call_lowers_the_cost_within_the_mlpl_box_and_keeps_the_constraints(
 def case1_run():
     P = Problem(1)
     lines = []
-    res = run_acldt(P, options=AcldtOptions(max_major=3), log=lines.append)
+    res = run_acldt(P, options=AcldtOptions(max_major=3, basis_rule="conditioned"), log=lines.append)
     return P, res, lines
 
 
@@ -305,6 +306,57 @@ def test_the_basis_rule_takes_the_best_conditioned_set_without_the_load_relief_g
     # an unusable variable (its perturbed run diverged) is never chosen
     B2 = conditioned_basis(names, A, np.array([True, True, False, True, True]))
     assert B2 == [0, 1]
+
+
+def test_admissible_bases_are_every_nonsingular_set_without_the_gains_best_conditioned_first():
+    names = ["k_f", "zero", "pole1", "kv_lr", "kd_lr"]
+    A = np.array([[1.0, 1.0, 0.2, 5.0, 4.0], [1.0, 1.0, -0.9, -5.0, 4.0]])  # k_f, zero collinear
+    sets = admissible_bases(names, A, np.ones(5, bool))
+    assert sets[0] == conditioned_basis(names, A, np.ones(5, bool))
+    assert sorted(map(tuple, sets)) == [(0, 2), (1, 2)]  # {k_f, zero} is singular; no gain anywhere
+    q = [np.linalg.svd(A[:, c], compute_uv=False)[-1] for c in sets]
+    assert q == sorted(q, reverse=True)
+
+
+def test_the_load_relief_gains_step_floors_are_the_largest_magnitude_of_the_published_designs():
+    # the rule of acldt.toml (docs/optimizer.md choice 10): not a per-case setting, the data's own size
+    from acldt_opt.analysis.cases import get_case
+
+    P = Problem(2)
+    for g in LOAD_RELIEF_GAINS:
+        biggest = max(abs(pt.params[g]) for n in range(1, 7) for pt in get_case(n).points.values())
+        assert P.floor[P.names.index(g)] == pytest.approx(biggest, rel=1e-3), g
+
+
+@pytest.fixture(scope="module")
+def every_basis_run():
+    P = Problem(1)
+    heard: list[dict] = []
+    res = run_acldt(P, options=AcldtOptions(max_major=2), history=heard)
+    return P, res, heard
+
+
+def test_every_basis_runs_acldt_once_from_each_admissible_basis_and_keeps_the_best(every_basis_run):
+    P, res, heard = every_basis_run
+    starts = res.extra["basis_starts"]
+    assert len(starts) >= 10  # case 1: 4 constraints, 6 variables other than the gains (15 sets)
+    assert len({tuple(st["basis"]) for st in starts}) == len(starts)
+    assert all(not set(st["basis"]) & set(LOAD_RELIEF_GAINS) for st in starts)
+    met = [st["final_max_alpha_deg"] for st in starts if st["all_constraints_met"]]
+    chosen = starts[res.extra["chosen_basis_start"] - 1]
+    assert chosen["all_constraints_met"] and chosen["final_max_alpha_deg"] == min(met) == res.final.cost
+    assert res.final.all_met(P)
+    # each start is a whole single-basis run: the same run alone ends where the search's did
+    alone = run_acldt(P, options=AcldtOptions(max_major=2), basis=chosen["basis"])
+    assert float.hex(alone.final.cost) == float.hex(res.final.cost)
+    assert alone.evaluations == chosen["evaluations"]
+    # the evaluations are the whole search's: every start plus the first linearisation
+    for k in ("frequency", "transient"):
+        assert res.evaluations[k] > sum(st["evaluations"][k] for st in starts)
+    # the caller's history heard every start's rows, tagged; the result's history is the chosen run's
+    assert {row["start"] for row in heard} == set(range(1, len(starts) + 1))
+    assert [r for r in heard if r["start"] == res.extra["chosen_basis_start"]] == [{**r, "start": res.extra["chosen_basis_start"]}
+                                                                            for r in res.history]
 
 
 def test_inner_loop_to_the_constraint_restores_a_margin_inside_its_range_and_keeps_its_best_iterate():
@@ -368,14 +420,15 @@ class _SixCases:
 
 @pytest.fixture(scope="module")
 def six_cases():
-    """ACLDT on every case on both margin refinements (the batched one ACLDT runs on, ~5 s for the
-    six cases, and the brentq reference, ~1 min, opt-in)."""
+    """ACLDT (from every admissible initial basis) on every case on both margin refinements (the
+    batched one ACLDT runs on, ~80 s for the six cases, and the brentq reference, ~15 min, opt-in)."""
     return _SixCases()
 
 
-slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~1 min): set ACLDT_SLOW=1")
+slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~15 min): set ACLDT_SLOW=1")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("refine", ["batch", pytest.param("scalar", marks=slow)])
 def test_six_cases_improve_by_the_study_minus_five_points_with_every_constraint_met(six_cases, refine):
     for n in range(1, 7):
@@ -385,14 +438,30 @@ def test_six_cases_improve_by_the_study_minus_five_points_with_every_constraint_
         assert improvement >= _study_target(n), (refine, n, improvement)
 
 
-def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six_cases):
-    from acldt_opt.optimize.methods import make_problem, run_method
+@pytest.mark.slow
+def test_the_alternative_load_relief_beats_the_conventional_on_every_pair(six_cases):
+    # the study: 6-13 % on each pair of otherwise equal cases (1/2, 3/4, 5/6); here ACLDT from every
+    # initial basis reaches the far family of alternative designs (docs/optimizer.md)
+    for conv, alt in ((1, 2), (3, 4), (5, 6)):
+        zc, za = six_cases["batch", conv][1].final.cost, six_cases["batch", alt][1].final.cost
+        assert za < zc, (conv, alt, zc, za)
 
-    lower = 0
+
+@pytest.mark.slow
+def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six_cases):
+    from acldt_opt.optimize.methods import make_problem
+    from acldt_opt.optimize.report import MODERN_OPTIONS
+    from acldt_opt.optimize.robust_design import run_design
+
+    lower = fewer = 0
     for n in range(1, 7):
         problem = make_problem("sqp", n)
-        lower += run_method(problem, "sqp").final.cost < six_cases["batch", n][1].final.cost
-    assert lower >= 5
+        res = run_design(problem, "sqp", starts=("start",), **MODERN_OPTIONS)  # as the report runs it
+        a = six_cases["batch", n][1]
+        assert res.final.all_met(problem), n
+        lower += res.final.cost < a.final.cost
+        fewer += res.evaluations["transient"] < a.evaluations["transient"]
+    assert lower >= 5 and fewer == 6
 
 
 @slow

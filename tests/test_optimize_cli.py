@@ -43,10 +43,23 @@ def test_optimize_json_has_the_issues_keys(acldt_json):
 
 
 def test_optimize_shows_one_progress_line_per_major_loop(acldt_json):
-    _, _, err, _ = acldt_json
-    lines = [ln for ln in err.splitlines() if ln.startswith("major")]
-    assert len(lines) == 2  # the start and one major loop
-    assert "Max alpha" in lines[1] and "G [GML" in lines[1] and "X [k_f=" in lines[1]
+    # ACLDT runs from every admissible initial basis: each start's major loops, tagged, then its end
+    _, out, err, _ = acldt_json
+    n = len(out["basis_starts"])
+    assert n >= 10 and 1 <= out["chosen_basis_start"] <= n
+    for k in range(1, n + 1):
+        lines = [ln for ln in err.splitlines() if ln.startswith(f"start {k:2d}/{n} major")]
+        assert len(lines) == 2, k  # the start and one major loop
+        assert "Max alpha" in lines[1] and "G [GML" in lines[1] and "X [k_f=" in lines[1]
+        assert sum(ln.startswith(f"start {k:2d}/{n} ended (basis ") for ln in err.splitlines()) == 1
+    assert err.splitlines()[-1].startswith(f"best of {n} starts: start {out['chosen_basis_start']} (basis ")
+
+
+def test_optimize_with_one_basis_shows_untagged_major_loops(capsys):
+    main(["optimize", "--case", "1", "--max-major", "1", "--basis-rule", "conditioned", "--json"])
+    out = capsys.readouterr()
+    lines = [ln for ln in out.err.splitlines() if ln.startswith("major")]
+    assert len(lines) == 2 and "basis_starts" not in json.loads(out.out)
 
 
 def test_optimize_log_has_the_full_trace(acldt_json):
@@ -75,6 +88,8 @@ def test_optimize_modern_method_text_output(capsys, tmp_path):
         (["optimize", "--case", "9"], "the study has cases 1-6"),
         (["optimize", "--case", "x"], "expected a case number"),
         (["optimize", "--case", "1", "--method", "simplex"], "invalid choice: 'simplex'"),
+        (["optimize", "--case", "1", "--basis-rule", "best"], "invalid choice: 'best'"),
+        (["optimize", "--case", "1", "--method", "sqp", "--rtol", "1.5"], "not a fraction in [0, 1)"),
         (["optimize", "--case", "1", "--max-major", "0"], "must be at least 1"),
         (["optimize", "--case", "1", "--max-major", "two"], "expected a whole number"),
         (["optimize"], "--case"),
@@ -87,6 +102,16 @@ def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, message):
     err = capsys.readouterr().err
     assert e.value.code == 2
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["optimize", "--case", "1", "--rtol", "0.5"], "method 'acldt' takes no option rtol"),
+    (["optimize", "--case", "1", "--method", "sqp", "--basis-rule", "every"], "method 'sqp' takes no option basis_rule"),
+])
+def test_an_option_of_another_method_is_a_clear_error(capsys, argv, message):
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err
 
 
 def test_an_unwritable_log_is_a_clear_error(capsys, tmp_path):
@@ -164,3 +189,20 @@ def test_trace_is_refused_for_a_method_without_one(capsys):
     rc = main(["optimize", "--case", "1", "--method", "sqp", "--trace"])
     err = capsys.readouterr().err
     assert rc == 2 and "--trace" in err and "Traceback" not in err
+
+
+def test_the_reports_modern_run_is_one_command(capsys):
+    # `optimize --method sqp --feasibility auto --rtol 0` is the six-case report's modern run, bit for bit
+    from acldt_opt.optimize.methods import make_problem
+    from acldt_opt.optimize.report import MODERN_OPTIONS
+    from acldt_opt.optimize.robust_design import run_design
+
+    rc = main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--rtol", "0", "--json", "--quiet"])
+    out = json.loads(capsys.readouterr().out)
+    ref = run_design(make_problem("sqp", 2), "sqp", starts=("start",), **MODERN_OPTIONS)
+    assert rc == 0 and out["feasibility"]["ran"] and out["final"]["all_constraints_met"]
+    assert float.hex(out["final"]["max_alpha_deg"]) == float.hex(ref.final.cost)
+    assert out["evaluations"] == ref.evaluations
+    # the phase alone does not imply rtol 0: without --rtol the SQP keeps its 1 % rule
+    main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--json", "--quiet"])
+    assert json.loads(capsys.readouterr().out)["evaluations"]["transient"] < out["evaluations"]["transient"]

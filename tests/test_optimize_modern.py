@@ -95,10 +95,10 @@ def test_a_short_run_meets_every_constraint_and_improves(problem3):
     reason="slow (~40 s): set ACLDT_SLOW=1; the report command proves the same on all six cases",
 )
 def test_modern_beats_acldt_on_case_2_with_fewer_transient_runs():
-    from acldt_opt.optimize.acldt import run_acldt
+    from acldt_opt.optimize.acldt import AcldtOptions, run_acldt
 
     P = Problem(2)
-    a = run_acldt(P)
+    a = run_acldt(P, options=AcldtOptions(basis_rule="conditioned"))  # one ACLDT run against one SQP run
     b = run_modern(P)
     assert b.final.all_met(P) and a.final.all_met(P)
     assert b.final.cost < a.final.cost

@@ -135,7 +135,7 @@ def test_the_result_reports_the_true_start_and_every_start(case5_designs):
 
 def test_the_acldt_runs_from_the_feasibility_phase_too():
     problem = make_problem("acldt", 5, cfg=CFG, robust="worst")
-    res = run_design(problem, "acldt", starts=("start",), max_major=1)
+    res = run_design(problem, "acldt", starts=("start",), max_major=1, basis_rule="conditioned")
     assert res.extra["feasibility"]["feasible"] and res.final.all_met(problem)
 
 

@@ -1,11 +1,14 @@
 """The experiments behind docs/optimizer.md "Where the alternative load relief's advantage lies".
 
-    .venv/bin/python tools/acldt_pair_study.py seeds [--seeds 1,2,3,4,5] [--kd-floor F] [--kv-floor F] [--refine batch|scalar]
+    .venv/bin/python tools/acldt_pair_study.py seeds [--seeds 1,2,3,4,5] [--kd-floor F] [--kv-floor F] [--refine batch|scalar] [--bases -1|0|K]
     .venv/bin/python tools/acldt_pair_study.py families
 
 ``seeds``: ACLDT on the six cases with the IMU noise seed as the only change (and, optionally, other
 step floors of the two load-relief gains than acldt.toml's), printing each final Max α (improvement)
 and the alternative's lead on each pair: how far the pair ordering is a draw of where ACLDT stops.
+``--bases``: -1 (default) ACLDT as it runs, from every admissible initial basis; 0 one run from the
+best-conditioned basis (the rule before); K each of the first K bases, every final printed and the
+best kept. ``--kd-floor 0.5 --kv-floor 0.1``: the step floors before (docs/optimizer.md choice 10).
 ``families``: the SQP (``rtol=0``) from the published initial points, from the published case-2 final,
 and from a start in the far family (KV_LR −1, KD_LR −10, KFB 0.8) for the alternative cases; and for
 the conventional cases from the far family's filter: the two families of designs and their Max α.
@@ -21,11 +24,30 @@ import numpy as np
 from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
 from acldt_opt.analysis.transient import TransientConfig
-from acldt_opt.optimize.acldt import run_acldt
+from acldt_opt.optimize.acldt import AcldtOptions, admissible_bases, run_acldt
 from acldt_opt.optimize.methods import make_problem, run_method
-from acldt_opt.optimize.problem import Problem
+from acldt_opt.optimize.problem import Problem, Result
 
 PAIRS = ((1, 2), (3, 4), (5, 6))
+
+
+def _bases(p: Problem, k: int) -> list[list[str]]:
+    """The first k initial bases of the rule "every" (best-conditioned first) at the published start."""
+    pt = p.frequency(p.x0())
+    sens = p.sensitivities(pt)
+    dH = p.sign[:, None] * sens.dG * p.scale(pt.x)[None, :]
+    return [[p.names[j] for j in c] for c in admissible_bases(list(p.names), dH, sens.usable)[:k]]
+
+
+def _acldt(p: Problem, bases: int) -> list[tuple[Result, float]]:
+    """(run, final cost or inf if a constraint is not met) of each start."""
+    if bases == 0:
+        runs = [run_acldt(p, options=AcldtOptions(basis_rule="conditioned"))]
+    elif bases < 0:
+        runs = [run_acldt(p)]  # the rule "every": one result, the best of all
+    else:
+        runs = [run_acldt(p, basis=b) for b in _bases(p, bases)]
+    return [(r, r.final.cost if r.final.all_met(p) else float("inf")) for r in runs]
 
 
 def seeds(args: argparse.Namespace) -> None:
@@ -37,10 +59,13 @@ def seeds(args: argparse.Namespace) -> None:
             for name, floor in (("kd_lr", args.kd_floor), ("kv_lr", args.kv_floor)):
                 if floor is not None and name in p.names:
                     p.floor[p.names.index(name)] = floor
-            r = run_acldt(p)
-            z[n] = (r.final.cost if r.final.all_met(p) else float("inf"), 100 * (1 - r.final.cost / r.initial.cost))
+            runs = _acldt(p, args.bases)
+            r, cost = min(runs, key=lambda rc: rc[1])
+            z[n] = (cost, 100 * (1 - r.final.cost / r.initial.cost), [c for _, c in runs])
         lead = [100 * (1 - z[a][0] / z[c][0]) for c, a in PAIRS]
-        print(f"seed {seed}: " + " ".join(f"{n}: {z[n][0]:.4f} ({z[n][1]:.0f} %)" for n in z)
+        print(f"seed {seed}: " + " ".join(f"{n}: {z[n][0]:.4f} ({z[n][1]:.0f} %)"
+                                         + (" [" + " ".join(f"{c:.3f}" for c in z[n][2]) + "]" if args.bases > 0 else "")
+                                         for n in z)
               + " | alternative lower by " + " ".join(f"{v:+.1f} %" for v in lead)
               + f" | pairs won {sum(v > 0 for v in lead)} of 3", flush=True)
 
@@ -87,6 +112,9 @@ def main() -> None:
     s.add_argument("--kd-floor", type=float, default=None)
     s.add_argument("--kv-floor", type=float, default=None)
     s.add_argument("--refine", choices=("batch", "scalar"), default="batch")
+    s.add_argument("--bases", type=int, default=-1,
+                   help="-1: ACLDT as it runs (the rule 'every', default); 0: one run from the best-conditioned "
+                        "basis; K: each of the first K bases of the rule, every final printed")
     sub.add_parser("families")
     args = ap.parse_args()
     {"seeds": seeds, "families": families}[args.what](args)

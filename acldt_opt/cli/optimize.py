@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
+from ..optimize.acldt import BASIS_RULES
 from ..optimize.methods import METHODS, make_problem, run_method
 from ..optimize.problem import evaluations_text
 from . import common, via_bus
@@ -30,8 +31,12 @@ def _method_options(args: argparse.Namespace) -> dict:
     opts = {}
     if args.constraints is not None:
         opts["constraints"] = args.constraints
+    if args.basis_rule is not None:
+        opts["basis_rule"] = args.basis_rule
     if args.model is not None:
         opts["model"] = args.model
+    if args.rtol is not None:
+        opts["rtol"] = args.rtol
     return opts
 
 
@@ -109,9 +114,19 @@ def cmd_optimize(args: argparse.Namespace) -> int:
 ROBUST_OPTIONS = ("robust_cost", "conditions", "offnominal_constraints", "starts", "feasibility")
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not a fraction in [0, 1)")
+    return v
+
+
 def _robust_args(args: argparse.Namespace) -> dict | None:
     """The robust design's settings, or None; its options without ``--robust`` are a usage error."""
-    given = [f"--{k.replace('_', '-')}" for k in ROBUST_OPTIONS if getattr(args, k) is not None]
+    given = [f"--{k.replace('_', '-')}" for k in ROBUST_OPTIONS if getattr(args, k) is not None and k != "feasibility"]
     if not args.robust:
         if given:
             raise UsageError(f"{', '.join(given)}: these set up a robust design; add --robust")
@@ -139,6 +154,14 @@ def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options,
             return run_design(problem, args.method, x0, starts=robust["starts"] or STARTS,
                               feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
                               log=log, observe=observe, **options)
+        if args.feasibility is not None:  # a nominal design through the feasibility phase: one start
+            from ..optimize.modern import ModernOptions
+            from ..optimize.robust_design import run_design
+
+            if args.method != "acldt":
+                options = {"rtol": ModernOptions.rtol, **options}  # run_design's robust default (0) not implied
+            return run_design(problem, args.method, x0, starts=("start",), feasibility=args.feasibility,
+                              max_major=args.max_major, progress=progress, log=log, observe=observe, **options)
         return run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
                           observe=observe, **options)
 
@@ -272,7 +295,9 @@ def _add_robust(o: argparse.ArgumentParser) -> None:
                    help="run from each and keep the best (default all: the given start, the published final, "
                         "the nominal-only design)")
     g.add_argument("--feasibility", choices=FEASIBILITY, default=None,
-                   help="the feasibility phase: where a start violates a constraint (auto, default), always, or never")
+                   help="the feasibility phase: where a start violates a constraint (auto, default with --robust), "
+                        "always, or never; without --robust: a nominal design from the start through the phase "
+                        "(the six-case report runs the modern method with --feasibility auto --rtol 0)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -292,6 +317,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_design(o, "starting")
     o.add_argument("--constraints", choices=("inequality", "equality"), default=None,
                    help="acldt only: margins must meet their constraints (default inequality) or sit on them")
+    o.add_argument("--basis-rule", choices=BASIS_RULES, default=None,
+                   help="acldt only: the initial basis: every admissible one, the best final kept (default "
+                        "every; one progress line per start), the best-conditioned one (conditioned: one run, "
+                        "15-20x faster), or acldt.toml's per-case one (data)")
+    o.add_argument("--rtol", type=_fraction, default=None, metavar="R",
+                   help="modern methods only: stop when a step gains less than this fraction of Max alpha "
+                        "(default 0.01; 0: iterate until the method stalls, as the six-case report runs it)")
     o.add_argument("--model", choices=("smooth", "default"), default=None,
                    help="modern methods only: derivatives from the noise- and quantisation-free transient "
                    "(default smooth) or from the evaluator's own")

@@ -18,9 +18,10 @@ slack of margin m; the basis (one column per constraint) persists across calls a
 from __future__ import annotations
 
 import math
-from itertools import combinations
+import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from itertools import combinations
 
 import numpy as np
 
@@ -37,6 +38,9 @@ def _quiet(_: str) -> None:
     pass
 
 
+BASIS_RULES = ("every", "conditioned", "data")
+
+
 @dataclass(frozen=True)
 class AcldtOptions:
     max_major: int = 30
@@ -49,7 +53,8 @@ class AcldtOptions:
     inner_cap: float = 0.05  # each inner-loop increment capped at 5 % of the variable
     improvement_tol: float = 0.0  # (open) stop when a major loop (all met twice) does not lower Max α
     constraints: str = "inequality"  # (open) "inequality" (met = one-sided) or "equality"
-    basis_rule: str = "conditioned"  # (open) initial basis: "conditioned" (best-conditioned A) or "data" (acldt.toml)
+    basis_rule: str = "every"  # (open) initial basis: "every" (one run from every admissible basis, the best
+    # final kept), "conditioned" (one run, the best-conditioned A) or "data" (one run, acldt.toml's)
     equal_not_lower: str = "keep"  # (open) a minor loop with an equal count and no lower cost: "keep" or "restore"
     inner_target: str = "constraint"  # (open) the inner loop restores margins to their "constraint" or error "range"
 
@@ -58,7 +63,7 @@ class AcldtOptions:
             check_option("AcldtOptions", name, getattr(self, name), ok, allowed)
 
         check("constraints", self.constraints in ("inequality", "equality"), "'inequality' or 'equality'")
-        check("basis_rule", self.basis_rule in ("data", "conditioned"), "'data' or 'conditioned'")
+        check("basis_rule", self.basis_rule in BASIS_RULES, "'every', 'conditioned' or 'data'")
         check("equal_not_lower", self.equal_not_lower in ("restore", "keep"), "'restore' or 'keep'")
         check("inner_target", self.inner_target in ("range", "constraint"), "'range' or 'constraint'")
         for name in ("max_major", "n_minor", "inner_iterations"):
@@ -254,21 +259,41 @@ def inner_loop(
 LOAD_RELIEF_GAINS = ("kv_lr", "kd_lr")  # always non-basic at the start (spec §5)
 
 
+def _basis_quality(dH_scaled: np.ndarray, cols: Sequence[int]) -> float:
+    """The smallest singular value of the basis columns: how well A⁻¹·ΔM is determined."""
+    return float(np.linalg.svd(dH_scaled[:, list(cols)], compute_uv=False)[-1])
+
+
+def _basis_candidates(names: Sequence[str], m: int, usable: np.ndarray) -> list[tuple[int, ...]]:
+    cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
+    if len(cands) < m:
+        raise ValueError(f"fewer than {m} usable design variables for the basis")
+    return list(combinations(cands, m))
+
+
 def conditioned_basis(names: Sequence[str], dH_scaled: np.ndarray, usable: np.ndarray) -> list[int]:
     """The initial basis by rule: of the design variables other than the load-relief gains, the
     set of one per constraint whose scaled margin sensitivities (A, per relative change) have the
     largest smallest singular value — the basis whose inner-loop step A⁻¹·ΔM is best determined.
     Ties go to the first set in index order."""
-    m = dH_scaled.shape[0]
-    cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
     best, best_q = None, -1.0
-    for cols in combinations(cands, m):
-        q = float(np.linalg.svd(dH_scaled[:, list(cols)], compute_uv=False)[-1])
+    for cols in _basis_candidates(names, dH_scaled.shape[0], usable):
+        q = _basis_quality(dH_scaled, cols)
         if q > best_q * (1 + 1e-9):
             best, best_q = list(cols), q
-    if best is None:
-        raise ValueError(f"fewer than {m} usable design variables for the basis")
+    assert best is not None
     return best
+
+
+def admissible_bases(names: Sequence[str], dH_scaled: np.ndarray, usable: np.ndarray) -> list[list[int]]:
+    """Every initial basis the rule "every" starts from: each set of one design variable per
+    constraint, the load-relief gains outside (spec §5), whose A is not singular (smallest singular
+    value above 1e-9 of the best set's), best-conditioned first (ties in index order)."""
+    sets = _basis_candidates(names, dH_scaled.shape[0], usable)
+    q = [_basis_quality(dH_scaled, c) for c in sets]
+    top = max(q)
+    order = sorted(range(len(sets)), key=lambda k: -q[k])
+    return [list(sets[k]) for k in order if q[k] > 1e-9 * top]
 
 
 # --- one call of the linear optimiser -------------------------------------------------------------
@@ -446,7 +471,93 @@ def run_acldt(
     history: list[dict] | None = None,
 ) -> Result:
     """Optimise ``problem`` from ``x0`` (default: the published initial point) with the ACLDT;
-    the trace rows are appended to ``history`` (default: a new list)."""
+    the trace rows are appended to ``history`` (default: a new list). With ``basis_rule="every"``
+    (and no ``basis`` given) one run from every admissible initial basis, the best final kept
+    (:func:`run_every_basis`); otherwise one run from ``basis`` or the rule's basis."""
+    if basis is None and options.basis_rule == "every":
+        return run_every_basis(problem, x0, options, progress=progress, log=log, history=history)
+    return _run_one(problem, x0, options, basis, progress, log, history)
+
+
+class _Forward(list):
+    """One start's own history; every row, tagged with its start, also goes to the caller's list."""
+
+    def __init__(self, to: list[dict] | None, start: int) -> None:
+        super().__init__()
+        self.to, self.start = to, start
+
+    def append(self, row: dict) -> None:
+        super().append(row)
+        if self.to is not None:
+            self.to.append({**row, "start": self.start})
+
+
+def run_every_basis(
+    problem: Problem,
+    x0: np.ndarray | None = None,
+    options: AcldtOptions = AcldtOptions(),
+    progress: Logger = _quiet,
+    log: Logger = _quiet,
+    history: list[dict] | None = None,
+) -> Result:
+    """The ACLDT's global step (docs/optimizer.md choice 13): linearise at the start, then one whole
+    ACLDT run from each admissible initial basis (:func:`admissible_bases`, best-conditioned first)
+    and keep the best final (every constraint met first, then the lowest Max α). The basis is the
+    open choice the study calls engineering judgement and names as a weakness; the runs from
+    different bases end in different local minima, so trying every one is the rule.
+
+    The result is the chosen run's (its trace, history and stop reason); its evaluations and wall
+    time are the whole search's; ``extra["basis_starts"]`` lists every start's basis and outcome and
+    ``extra["chosen_basis_start"]`` the chosen one (1-based, in that list's order). The caller's
+    ``history`` hears every start's rows, each tagged ``start``."""
+    one = replace(options, basis_rule="conditioned")
+    t0 = time.perf_counter()
+    problem.reset()
+    names = list(problem.names)
+    x = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
+    pt = problem.frequency(x)
+    sens = problem.sensitivities(pt, rel=options.perturbation)
+    dH = problem.sign[:, None] * sens.dG * problem.scale(pt.x)[None, :]
+    bases = admissible_bases(names, dH, sens.usable)
+    spent = problem.count.as_dict()
+    log(f"ACLDT over every admissible initial basis: {len(bases)} starts")
+    runs: list[Result] = []
+    for k, cols in enumerate(bases, 1):
+        B = [names[j] for j in cols]
+        log(f"=== start {k}/{len(bases)}: basis {B}")
+        tag = f"start {k:2d}/{len(bases)}"
+        res = _run_one(problem, x, one, B, lambda line, tag=tag: progress(f"{tag} {line}"), log, _Forward(history, k))
+        runs.append(res)
+        spent = {key: spent[key] + res.evaluations[key] for key in spent}
+        progress(f"{tag} ended (basis {' '.join(B)}): Max alpha {res.final.cost:.5f} deg, "
+                 f"{constraints_text(res.final.met(problem))}, {len(res.history) - 1} major loops, {res.stop_reason}")
+    chosen = min(range(len(runs)), key=lambda k: (not runs[k].final.all_met(problem) or _met_count(problem, runs[k].final) < 0,
+                                                  runs[k].final.cost if runs[k].final.cost is not None else math.inf))
+    starts = [{"basis": [names[j] for j in cols], "final_max_alpha_deg": r.final.cost,
+               "all_constraints_met": r.final.all_met(problem), "major_loops": len(r.history) - 1,
+               "stop_reason": r.stop_reason, "evaluations": dict(r.evaluations)}
+              for cols, r in zip(bases, runs)]
+    best = runs[chosen]
+    best.evaluations = spent
+    best.wall_s = time.perf_counter() - t0
+    best.extra = {"basis_starts": starts, "chosen_basis_start": chosen + 1}
+    msg = (f"best of {len(bases)} starts: start {chosen + 1} (basis {' '.join(starts[chosen]['basis'])}), "
+           f"Max alpha {best.final.cost:.5f} deg, {constraints_text(best.final.met(problem))}")
+    progress(msg)
+    log(msg)
+    return best
+
+
+def _run_one(
+    problem: Problem,
+    x0: np.ndarray | None,
+    options: AcldtOptions,
+    basis: Sequence[str] | None,
+    progress: Logger,
+    log: Logger,
+    history: list[dict] | None,
+) -> Result:
+    """One ACLDT run from one initial basis (``basis``, or the rule's: conditioned or data)."""
     opts = options
     problem.reset()
     names = list(problem.names)
@@ -474,7 +585,7 @@ def run_acldt(
             progress(format_row(problem, row))
             log(format_row(problem, row))
         S = problem.scale(pt.x)
-        if k == 1 and basis is None and opts.basis_rule != "data":
+        if k == 1 and basis is None and opts.basis_rule == "conditioned":
             B = conditioned_basis(names, problem.sign[:, None] * sens.dG * S[None, :], sens.usable)
             log(f"   basis by rule (best-conditioned A, load-relief gains outside): {[names[j] for j in B]}")
         log(f"== major {k}: sensitivities per 1 % of each variable (dZ deg; dG rows {list(problem.margins)})")
@@ -538,7 +649,9 @@ def run_acldt(
 
 def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "acldt",
                max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
-               constraints: str = "inequality", history: list[dict] | None = None) -> Result:
+               constraints: str = "inequality", basis_rule: str = "every",
+               history: list[dict] | None = None) -> Result:
     """The registry's entry point (:mod:`acldt_opt.optimize.methods`)."""
-    opts = AcldtOptions(constraints=constraints, **({"max_major": max_major} if max_major else {}))
+    opts = AcldtOptions(constraints=constraints, basis_rule=basis_rule,
+                        **({"max_major": max_major} if max_major else {}))
     return run_acldt(problem, x0, opts, progress=progress, log=log, history=history)

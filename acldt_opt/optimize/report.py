@@ -12,6 +12,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case, margin_symbol
@@ -20,6 +22,11 @@ from .trace import trace_table
 
 STUDY_IMPROVEMENT = (26.0, 52.0)  # published Max α improvements, % (spec §6)
 STUDY_ALTERNATIVE = (6.0, 13.0)  # alternative vs conventional load relief, %
+#: how the report runs the modern method (docs/optimizer.md "The global step"): the feasibility phase
+#: first where the published start violates a constraint (cases 1, 2 and 4 violate PMR), then the
+#: method iterated until it stalls (rtol 0) rather than stopped at its 1 % rule — the configuration
+#: that reaches the far family of designs from the published starts
+MODERN_OPTIONS = {"feasibility": "auto", "rtol": 0.0}
 
 
 def weighting(pm: PlantModel, design: Mapping[str, float]) -> tuple[float | None, float]:
@@ -51,8 +58,10 @@ def run_cases(
     max_major: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run ACLDT and ``modern`` on every case from its published initial point."""
+    """Run ACLDT and ``modern`` on every case from its published initial point (ACLDT from every
+    admissible initial basis; ``modern`` with :data:`MODERN_OPTIONS`)."""
     from .methods import make_problem, run_method
+    from .robust_design import run_design
 
     vehicle = vehicle or default_vehicle()
     progress = progress or (lambda s: None)
@@ -73,12 +82,12 @@ def run_cases(
             }
         for method in ("acldt", modern):
             problem = make_problem(method, case, vehicle, cfg)
-            res = run_method(
-                problem,
-                method,
-                max_major=max_major,
-                progress=lambda s, n=n, m=method: progress(f"case {n} {m}: {s}"),
-            )
+            say = (lambda s, n=n, m=method: progress(f"case {n} {m}: {s}"))
+            if method == "acldt":  # its global step: every admissible initial basis (docs/optimizer.md)
+                res = run_method(problem, method, max_major=max_major, progress=say)
+            else:  # from where the published start violates a constraint, the phase first; to convergence
+                res = run_design(problem, method, starts=("start",), max_major=max_major, progress=say,
+                                 **MODERN_OPTIONS)
             j = res.to_json(problem)
             for key in ("initial", "final"):
                 j[key].update(_point_extra(problem.pm, j[key]["params"]))
@@ -104,6 +113,7 @@ def run_cases(
         "noise": cfg.noise if cfg else True,
         "seed": cfg.seed if cfg else 1,
         "modern": modern,
+        "modern_options": dict(MODERN_OPTIONS),
         "runs": runs,
     }
 
@@ -197,6 +207,16 @@ def final_designs(results: Mapping[str, Any], vehicle: Vehicle | None = None) ->
     return out
 
 
+def _modern_settings(results: Mapping[str, Any]) -> str:
+    o = results.get("modern_options") or {}
+    parts = []
+    if o.get("feasibility") == "auto":
+        parts.append("the feasibility phase first where the start violates a constraint")
+    if "rtol" in o:
+        parts.append("iterated until it stalls" if o["rtol"] == 0 else f"stopped at its {100 * o['rtol']:g} % rule")
+    return f" ({', '.join(parts)})" if parts else ""
+
+
 def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[str]:
     """Title, the run's settings and the plot."""
     L: list[str] = []
@@ -205,7 +225,8 @@ def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[s
     L.append(
         f"Vehicle `{results['vehicle']}`; transient with IMU noise {'on' if results['noise'] else 'off'} "
         f"(seed {results['seed']}); every optimisation starts from the study's published initial point. "
-        f"Methods: ACLDT (the study's tool, spec §5) and {method_name(modern)} (docs/optimizer.md). "
+        f"Methods: ACLDT (the study's tool, spec §5), one run from every admissible initial basis, the best "
+        f"final kept, and {method_name(modern)}{_modern_settings(results)} (docs/optimizer.md, \"The global step\"). "
         "Max α in degrees; margins in dB and degrees; published values in parentheses."
     )
     L.append("")
@@ -215,7 +236,8 @@ def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[s
         "Top: Max α of the published designs and of both methods' final designs, the finals re-run on the "
         "same evaluator. Below: Max α over the transient runs spent, one point per iterate; "
         f"{method_name(modern)}'s iterates show its noise-free model's Max α, the stars its final design "
-        "on the evaluator. Each case's margin histories, final Bode plots and time histories follow at the end."
+        "on the evaluator; ACLDT's iterates are its chosen start's (counted from that run's own start), its "
+        "star at the transient runs of the whole search over every initial basis. Each case's margin histories, final Bode plots and time histories follow at the end."
     )
     L.append("")
 
@@ -516,6 +538,33 @@ def _md_case_pictures(cases: dict[int, dict[str, dict]], modern: str) -> list[st
     return L
 
 
+def _md_acldt_starts(cases: dict[int, dict[str, dict]]) -> list[str]:
+    """ACLDT's global step: per case, how the runs from every admissible initial basis ended."""
+    L = ["## ACLDT from every initial basis", "",
+         "ACLDT runs once from every admissible initial basis (one design variable per constraint, the "
+         "load-relief gains outside, A not singular; best-conditioned first) and keeps the best final: the "
+         "runs end in different local minima (docs/optimizer.md, \"The global step\"). Finals of the runs "
+         "that meet every constraint; `within 2 %`: runs ending within 2 % of the best.", "",
+         "| case | starts | chosen: start, basis | best | median | worst | within 2 % | constraints not met |",
+         "|---|---|---|---|---|---|---|---|"]
+    any_rows = False
+    for n, runs in sorted(cases.items()):
+        a = runs.get("acldt", {})
+        starts, k = a.get("basis_starts"), a.get("chosen_basis_start")
+        if not starts or not isinstance(k, int):
+            continue
+        any_rows = True
+        met = sorted(st["final_max_alpha_deg"] for st in starts
+                     if st["all_constraints_met"] and st["final_max_alpha_deg"] is not None)
+        best = met[0] if met else None
+        near = sum(z <= 1.02 * best for z in met) if best else 0
+        L.append(f"| {n} | {len(starts)} | {k}: {' '.join(starts[k - 1]['basis'])} | {_f(best)} | "
+                 f"{_f(float(np.median(met)) if met else None)} | {_f(met[-1] if met else None)} | {near} | "
+                 f"{len(starts) - len(met)} |")
+    L.append("")
+    return L if any_rows else []
+
+
 def _md_acldt_trace(cases: dict[int, dict[str, dict]]) -> list[str]:
     """The ACLDT trace: per case, the loop counts (exchanges made and undone, minor loops rejected and
     why) and the full trace table of the last two major loops — where the run ended."""
@@ -550,7 +599,8 @@ def _markdown(results: Mapping[str, Any], cases: dict[int, dict[str, dict]],
               finals: Mapping[int, Mapping[str, Any]], modern: str, png_name: str) -> str:
     sections = (_md_header(results, modern, png_name), _md_six_cases(cases), _md_modern_vs_acldt(cases, modern),
                 _md_same_evaluator(cases, finals, modern), _md_alternative(cases), _md_weighting(cases),
-                _md_targets(cases, modern), _md_acldt_trace(cases), _md_case_pictures(cases, modern))
+                _md_targets(cases, modern), _md_acldt_starts(cases), _md_acldt_trace(cases),
+                _md_case_pictures(cases, modern))
     return "\n".join(line for section in sections for line in section)
 
 

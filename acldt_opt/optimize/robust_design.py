@@ -64,11 +64,12 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
     if method != "acldt":
         options.setdefault("rtol", 0.0)  # docs/robustness.md: the 1 % rule stops the robust SQP too early
     t0 = time.perf_counter()
+    label = "robust design" if len(problem.conditions) > 1 else "design"  # a nominal one: the phase, one start
     start = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
     points, spent = _start_points(problem, method, start, starts, max_major, progress, nominal_options)
     runs = []
     for name, x in points:
-        progress(f"robust design: start '{name}'")
+        progress(f"{label}: start '{name}'")
         res = _run_from(problem, method, x, feasibility, feasibility_options, max_major, progress, log, observe,
                         options)
         runs.append((name, res))
@@ -80,7 +81,7 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
     best.wall_s = time.perf_counter() - t0
     best.extra = {"starts": [_start_json(problem, n, r, n == best_name) for n, r in runs],
                   "chosen_start": best_name, "feasibility": best.extra.get("feasibility", {"ran": False})}
-    progress(f"robust design: best from start '{best_name}': {best.final.cost:.5f} deg, "
+    progress(f"{label}: best from start '{best_name}': {best.final.cost:.5f} deg, "
              f"{constraints_text(best.final.met(problem))}")
     return best
 
