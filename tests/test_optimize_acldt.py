@@ -421,11 +421,11 @@ class _SixCases:
 @pytest.fixture(scope="module")
 def six_cases():
     """ACLDT (from every admissible initial basis) on every case on both margin refinements (the
-    batched one ACLDT runs on, ~80 s for the six cases, and the brentq reference, ~15 min, opt-in)."""
+    batched one ACLDT runs on, ~80 s for the six cases, and the brentq reference, ~11 min, opt-in)."""
     return _SixCases()
 
 
-slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~15 min): set ACLDT_SLOW=1")
+slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~11 min): set ACLDT_SLOW=1")
 
 
 @pytest.mark.slow

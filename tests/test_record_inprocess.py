@@ -103,3 +103,9 @@ def test_optimize_recording_holds_one_entry_per_iteration(tmp_path, capsys):
     for it in iterations:
         assert f"/optimize/frequency/iter_{it:03d}/gain" in names
     assert len(series(st, "/optimize/nichols", "iteration", "LineStrips3D:strips")[0]) == len(iterations)
+    # ACLDT searched from every initial basis: each start's Max alpha, live; /optimize is the chosen run
+    n = len(out["basis_starts"])
+    assert {f"/optimize/starts/start_{s:02d}/max_alpha" for s in range(1, n + 1)} <= names
+    chosen = out["chosen_basis_start"]
+    _, zc = series(st, f"/optimize/starts/start_{chosen:02d}/max_alpha", "iteration")
+    np.testing.assert_allclose(zc, z)

@@ -151,19 +151,23 @@ def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options,
         if robust:
             from ..optimize.robust_design import STARTS, run_design
 
-            return run_design(problem, args.method, x0, starts=robust["starts"] or STARTS,
-                              feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
-                              log=log, observe=observe, **options)
-        if args.feasibility is not None:  # a nominal design through the feasibility phase: one start
+            res = run_design(problem, args.method, x0, starts=robust["starts"] or STARTS,
+                             feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
+                             log=log, observe=observe, **options)
+        elif args.feasibility is not None:  # a nominal design through the feasibility phase: one start
             from ..optimize.modern import ModernOptions
             from ..optimize.robust_design import run_design
 
             if args.method != "acldt":
                 options = {"rtol": ModernOptions.rtol, **options}  # run_design's robust default (0) not implied
-            return run_design(problem, args.method, x0, starts=("start",), feasibility=args.feasibility,
-                              max_major=args.max_major, progress=progress, log=log, observe=observe, **options)
-        return run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
-                          observe=observe, **options)
+            res = run_design(problem, args.method, x0, starts=("start",), feasibility=args.feasibility,
+                             max_major=args.max_major, progress=progress, log=log, observe=observe, **options)
+        else:
+            res = run_method(problem, args.method, x0, max_major=args.max_major, progress=progress, log=log,
+                             observe=observe, **options)
+        if observe is not None and observe.starts:  # ACLDT's search over every basis: the chosen run in full
+            observe.replay(res.history)
+        return res
 
 
 def _write_params(path: Path, params: dict, case) -> None:

@@ -502,7 +502,8 @@ def run_every_basis(
 ) -> Result:
     """The ACLDT's global step (docs/optimizer.md choice 13): linearise at the start, then one whole
     ACLDT run from each admissible initial basis (:func:`admissible_bases`, best-conditioned first)
-    and keep the best final (every constraint met first, then the lowest Max α). The basis is the
+    and keep the best final (more constraints met first, then the lowest Max α: the order a run keeps
+    its own best by; ties to the better-conditioned start). The basis is the
     open choice the study calls engineering judgement and names as a weakness; the runs from
     different bases end in different local minima, so trying every one is the rule.
 
@@ -531,8 +532,7 @@ def run_every_basis(
         spent = {key: spent[key] + res.evaluations[key] for key in spent}
         progress(f"{tag} ended (basis {' '.join(B)}): Max alpha {res.final.cost:.5f} deg, "
                  f"{constraints_text(res.final.met(problem))}, {len(res.history) - 1} major loops, {res.stop_reason}")
-    chosen = min(range(len(runs)), key=lambda k: (not runs[k].final.all_met(problem) or _met_count(problem, runs[k].final) < 0,
-                                                  runs[k].final.cost if runs[k].final.cost is not None else math.inf))
+    chosen = min(range(len(runs)), key=lambda k: _rank(problem, runs[k].final))  # a run's own order of merit
     starts = [{"basis": [names[j] for j in cols], "final_max_alpha_deg": r.final.cost,
                "all_constraints_met": r.final.all_met(problem), "major_loops": len(r.history) - 1,
                "stop_reason": r.stop_reason, "evaluations": dict(r.evaluations)}

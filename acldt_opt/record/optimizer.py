@@ -11,6 +11,11 @@
 * ``frequency/iter_<k>/{gain,phase}`` — the loop's Bode curves of iteration k (``log10_omega``), and
   ``nichols`` — the Nichols curve at ``iteration`` k.
 
+A search over several runs (ACLDT from every initial basis: rows tagged ``start``) logs each start's
+Max α live under ``starts/start_<s>/max_alpha``; the chosen run is then given to :meth:`replay`,
+which logs its rows in full as above — so ``/optimize`` holds one entry per iteration of the design
+the search returned.
+
 It duck-types the optimisation problem (``case``, ``evaluator.engine``, ``evaluator.table``), so it
 needs nothing of :mod:`acldt_opt.optimize`.
 """
@@ -18,7 +23,7 @@ needs nothing of :mod:`acldt_opt.optimize`.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
 import numpy as np
@@ -40,6 +45,7 @@ class OptimizerTelemetry:
         self.rec, self.problem, self.root = rec, problem, root
         self.frequency = frequency and hasattr(problem.evaluator, "engine")
         self.rows = 0
+        self.starts: set[int] = set()  # the starts of a search heard so far
         self._x0: dict[str, float] | None = None
         cons = problem.case.constraints
         rec.log(f"{root}/max_alpha", rr.SeriesLines(names="Max alpha [deg]", colors=[20, 20, 20]), static=True)
@@ -51,6 +57,15 @@ class OptimizerTelemetry:
     def __call__(self, row: Mapping[str, Any]) -> None:
         rr, rec, root = self._rr, self.rec, self.root
         k = int(row["iteration"])
+        if "start" in row:  # one run of a search: its Max alpha only, the chosen run comes by replay()
+            s = int(row["start"])
+            if s not in self.starts:
+                self.starts.add(s)
+                rec.log(f"{root}/starts/start_{s:02d}/max_alpha", rr.SeriesLines(names=f"start {s}"), static=True)
+            rec.set_time("iteration", sequence=k)
+            z = row.get("max_alpha_deg")
+            rec.log(f"{root}/starts/start_{s:02d}/max_alpha", rr.Scalars(math.nan if z is None else float(z)))
+            return
         rec.set_time("iteration", sequence=k)
         z = row.get("max_alpha_deg")
         rec.log(f"{root}/max_alpha", rr.Scalars(math.nan if z is None else float(z)))
@@ -69,6 +84,11 @@ class OptimizerTelemetry:
         if self.frequency:
             self._frequency(k, params)
         self.rows += 1
+
+    def replay(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Log the chosen run of a search in full (its rows carry no ``start``)."""
+        for row in rows:
+            self({k: v for k, v in row.items() if k != "start"})
 
     def _frequency(self, k: int, params: Mapping[str, float]) -> None:
         rr, rec, root = self._rr, self.rec, self.root
