@@ -206,3 +206,11 @@ def test_the_reports_modern_run_is_one_command(capsys):
     # the phase alone does not imply rtol 0: without --rtol the SQP keeps its 1 % rule
     main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--json", "--quiet"])
     assert json.loads(capsys.readouterr().out)["evaluations"]["transient"] < out["evaluations"]["transient"]
+
+
+def test_the_text_summary_names_the_search_over_every_basis(capsys):
+    main(["optimize", "--case", "1", "--max-major", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert re.search(r"search: one ACLDT run from each of \d+ initial bases, the best kept: start \d+ \(basis ", out)
+    main(["optimize", "--case", "1", "--max-major", "1", "--quiet", "--basis-rule", "conditioned"])
+    assert "search:" not in capsys.readouterr().out

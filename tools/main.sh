@@ -35,7 +35,7 @@ if ! .venv/bin/python -c 'import json, sys; json.load(open(sys.argv[1]))' out/bu
   echo "main: the optimisation through the bus failed (exit $bus_rc, see above); the report has no bus section" >&2
   mv out/bus/case1_sqp_bus.json out/bus/case1_sqp_bus.failed.json
 fi
-echo "== 4. optimisers on the six cases (about half a minute)"
+echo "== 4. optimisers on the six cases (about a minute: ACLDT from every initial basis)"
 rc=0
 .venv/bin/acldt report --cases --out out/report --bus out/bus || rc=$?
 [ "$rc" -ne 0 ] || rc=$bus_rc

@@ -208,6 +208,13 @@ def _print_summary(out: dict, problem) -> None:
         f"wall {out['wall_s']:.1f} s; "
         f"stop: {out['stop_reason']}"
     )
+    if out.get("basis_starts"):
+        starts, k = out["basis_starts"], out["chosen_basis_start"]
+        met = sorted(st["final_max_alpha_deg"] for st in starts if st["all_constraints_met"])
+        print(f"  search: one ACLDT run from each of {len(starts)} initial bases, the best kept: start {k} "
+              f"(basis {' '.join(starts[k - 1]['basis'])}); finals "
+              + (f"{met[0]:.4f}-{met[-1]:.4f} deg" if met else "none")
+              + f" meeting every constraint, {len(starts) - len(met)} not (--basis-rule conditioned: one run)")
     if "bus" in out:
         b, j = out["bus"], out["journal"]
         print(f"  transients through the bus on {b['benches']} bench(es): {b['bus_runs']} run, {b['replayed']} "
