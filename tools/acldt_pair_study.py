@@ -24,7 +24,7 @@ import numpy as np
 from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
 from acldt_opt.analysis.transient import TransientConfig
-from acldt_opt.optimize.acldt import AcldtOptions, admissible_bases, run_acldt
+from acldt_opt.optimize.acldt import AcldtOptions, run_acldt, start_bases
 from acldt_opt.optimize.methods import make_problem, run_method
 from acldt_opt.optimize.problem import Problem, Result
 
@@ -33,10 +33,7 @@ PAIRS = ((1, 2), (3, 4), (5, 6))
 
 def _bases(p: Problem, k: int) -> list[list[str]]:
     """The first k initial bases of the rule "every" (best-conditioned first) at the published start."""
-    pt = p.frequency(p.x0())
-    sens = p.sensitivities(pt)
-    dH = p.sign[:, None] * sens.dG * p.scale(pt.x)[None, :]
-    return [[p.names[j] for j in c] for c in admissible_bases(list(p.names), dH, sens.usable)[:k]]
+    return [[p.names[j] for j in c] for c in start_bases(p, p.x0())[:k]]
 
 
 def _acldt(p: Problem, bases: int) -> list[tuple[Result, float]]:

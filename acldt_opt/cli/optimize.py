@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..analysis.cases import CASE_NUMBERS
 from ..errors import UsageError
-from ..optimize.acldt import BASIS_RULES
+from ..optimize.acldt import BASIS_RULES, met_finals
 from ..optimize.methods import METHODS, make_problem, run_method
 from ..optimize.problem import evaluations_text
 from . import common, via_bus
@@ -155,11 +155,8 @@ def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options,
                              feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
                              log=log, observe=observe, **options)
         elif args.feasibility is not None:  # a nominal design through the feasibility phase: one start
-            from ..optimize.modern import ModernOptions
             from ..optimize.robust_design import run_design
 
-            if args.method != "acldt":
-                options = {"rtol": ModernOptions.rtol, **options}  # run_design's robust default (0) not implied
             res = run_design(problem, args.method, x0, starts=("start",), feasibility=args.feasibility,
                              max_major=args.max_major, progress=progress, log=log, observe=observe, **options)
         else:
@@ -210,7 +207,7 @@ def _print_summary(out: dict, problem) -> None:
     )
     if out.get("basis_starts"):
         starts, k = out["basis_starts"], out["chosen_basis_start"]
-        met = sorted(st["final_max_alpha_deg"] for st in starts if st["all_constraints_met"])
+        met = met_finals(starts)
         print(f"  search: one ACLDT run from each of {len(starts)} initial bases, the best kept: start {k} "
               f"(basis {' '.join(starts[k - 1]['basis'])}); finals "
               + (f"{met[0]:.4f}-{met[-1]:.4f} deg" if met else "none")

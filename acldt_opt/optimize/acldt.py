@@ -28,6 +28,7 @@ import numpy as np
 from ..analysis.cases import constraints_text
 from ..errors import check_option
 from .lp import LPResult, bounded_simplex
+from .methods import ObservedHistory
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
 from .trace import ACCEPTED, FEWER_MET, NOT_LOWER, major_row, minor_row
 
@@ -479,17 +480,12 @@ def run_acldt(
     return _run_one(problem, x0, options, basis, progress, log, history)
 
 
-class _Forward(list):
-    """One start's own history; every row, tagged with its start, also goes to the caller's list."""
-
-    def __init__(self, to: list[dict] | None, start: int) -> None:
-        super().__init__()
-        self.to, self.start = to, start
-
-    def append(self, row: dict) -> None:
-        super().append(row)
-        if self.to is not None:
-            self.to.append({**row, "start": self.start})
+def start_bases(problem: Problem, x: np.ndarray, rel: float = AcldtOptions.perturbation) -> list[list[int]]:
+    """:func:`admissible_bases` at ``x``: its first linearisation (``rel`` perturbations), scaled."""
+    pt = problem.frequency(x)
+    sens = problem.sensitivities(pt, rel=rel)
+    dH = problem.sign[:, None] * sens.dG * problem.scale(pt.x)[None, :]
+    return admissible_bases(list(problem.names), dH, sens.usable)
 
 
 def run_every_basis(
@@ -516,10 +512,7 @@ def run_every_basis(
     problem.reset()
     names = list(problem.names)
     x = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
-    pt = problem.frequency(x)
-    sens = problem.sensitivities(pt, rel=options.perturbation)
-    dH = problem.sign[:, None] * sens.dG * problem.scale(pt.x)[None, :]
-    bases = admissible_bases(names, dH, sens.usable)
+    bases = start_bases(problem, x, options.perturbation)
     spent = problem.count.as_dict()
     log(f"ACLDT over every admissible initial basis: {len(bases)} starts")
     runs: list[Result] = []
@@ -527,7 +520,8 @@ def run_every_basis(
         B = [names[j] for j in cols]
         log(f"=== start {k}/{len(bases)}: basis {B}")
         tag = f"start {k:2d}/{len(bases)}"
-        res = _run_one(problem, x, one, B, lambda line, tag=tag: progress(f"{tag} {line}"), log, _Forward(history, k))
+        own = [] if history is None else ObservedHistory(lambda row, k=k: history.append({**row, "start": k}))
+        res = _run_one(problem, x, one, B, lambda line, tag=tag: progress(f"{tag} {line}"), log, own)
         runs.append(res)
         spent = {key: spent[key] + res.evaluations[key] for key in spent}
         progress(f"{tag} ended (basis {' '.join(B)}): Max alpha {res.final.cost:.5f} deg, "
@@ -546,6 +540,12 @@ def run_every_basis(
     progress(msg)
     log(msg)
     return best
+
+
+def met_finals(starts: Sequence[dict]) -> list[float]:
+    """The final Max α of the starts of a search (``basis_starts``) that met every constraint, sorted."""
+    return sorted(st["final_max_alpha_deg"] for st in starts
+                  if st["all_constraints_met"] and st["final_max_alpha_deg"] is not None)
 
 
 def _run_one(

@@ -17,6 +17,7 @@ import numpy as np
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from ..analysis.cases import CASE_NUMBERS, MARGIN_UNITS, MARGINS, constraints_text, get_case, margin_symbol
+from .acldt import met_finals
 from .problem import Problem, evaluations_text
 from .trace import trace_table
 
@@ -554,8 +555,7 @@ def _md_acldt_starts(cases: dict[int, dict[str, dict]]) -> list[str]:
         if not starts or not isinstance(k, int):
             continue
         any_rows = True
-        met = sorted(st["final_max_alpha_deg"] for st in starts
-                     if st["all_constraints_met"] and st["final_max_alpha_deg"] is not None)
+        met = met_finals(starts)
         best = met[0] if met else None
         near = sum(z <= 1.02 * best for z in met) if best else 0
         L.append(f"| {n} | {len(starts)} | {k}: {' '.join(starts[k - 1]['basis'])} | {_f(best)} | "

@@ -61,10 +61,11 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
         raise UsageError(f"unknown start(s) {', '.join(map(repr, bad)) or '(none given)'}; available: {', '.join(STARTS)}")
     progress, log = progress or _quiet, log or _quiet
     nominal_options = dict(options)  # the nominal-only design runs with the method's usual rules
-    if method != "acldt":
+    robust = len(problem.conditions) > 1  # else a nominal design through the phase (optimize --feasibility)
+    if robust and method != "acldt":
         options.setdefault("rtol", 0.0)  # docs/robustness.md: the 1 % rule stops the robust SQP too early
     t0 = time.perf_counter()
-    label = "robust design" if len(problem.conditions) > 1 else "design"  # a nominal one: the phase, one start
+    label = "robust design" if robust else "design"
     start = problem.x0() if x0 is None else problem.clip(np.asarray(x0, dtype=float))
     points, spent = _start_points(problem, method, start, starts, max_major, progress, nominal_options)
     runs = []
