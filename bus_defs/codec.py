@@ -21,6 +21,7 @@ from typing import Any
 import can
 import numpy as np
 from cantools.database.can import Signal
+from cantools.database.conversion import BaseConversion, IdentityConversion, LinearIntegerConversion
 from cantools.database.errors import DecodeError
 
 from bus_defs import e2e
@@ -74,6 +75,20 @@ _F64 = struct.Struct("<d")
 _IDENTITY, _LINEAR_INT, _LINEAR = 0, 1, 2
 
 
+def conversion_kind(scale: float, offset: float, is_float: bool) -> int:
+    """Which of cantools' numeric conversions a signal's raw value goes through (``_IDENTITY``,
+    ``_LINEAR_INT`` or ``_LINEAR``), asked of cantools' public factory: a signal with a value table
+    converts its numbers as the factory's choice for the same scale and offset does. The one place
+    the codec depends on how cantools converts (tests/test_codec.py holds it over every signal and
+    fails on a cantools release that changes the rule)."""
+    numeric = BaseConversion.factory(scale=scale, offset=offset, choices=None, is_float=is_float)
+    if isinstance(numeric, IdentityConversion):
+        return _IDENTITY
+    if isinstance(numeric, LinearIntegerConversion):
+        return _LINEAR_INT
+    return _LINEAR
+
+
 class _Sig:
     """One signal's compiled layout and conversion."""
 
@@ -84,7 +99,6 @@ class _Sig:
         if sig.byte_order != "little_endian":
             raise ValueError(f"{sig.name}: the compiled codec knows Intel (little-endian) signals only")
         conv = sig.conversion
-        inner = getattr(conv, "_conversion", conv)  # a value table wraps the numeric conversion
         self.name, self.start, self.length = sig.name, int(sig.start), int(sig.length)
         self.mask = (1 << self.length) - 1
         self.sign_bit = 1 << (self.length - 1) if sig.is_signed and not sig.is_float else 0
@@ -92,8 +106,7 @@ class _Sig:
         if self.float_bits not in (0, 32, 64):
             raise ValueError(f"{sig.name}: a float signal is 32 or 64 bits")
         self.scale, self.offset = conv.scale, conv.offset
-        self.conv = {"IdentityConversion": _IDENTITY, "LinearIntegerConversion": _LINEAR_INT}.get(
-            type(inner).__name__, _LINEAR)
+        self.conv = conversion_kind(conv.scale, conv.offset, bool(sig.is_float))
         self.minimum, self.maximum = sig.minimum, sig.maximum
         tol = abs(conv.scale) * 1e-6  # cantools' tolerance of the range check
         self.lo = None if sig.minimum is None else sig.minimum - tol

@@ -210,3 +210,29 @@ def test_non_strict_encoding_lets_forged_frames_through_like_cantools() -> None:
     with pytest.raises(dbc.EncodeError):  # a raw value too wide is still refused
         dbc.encode("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 1 << 16,
                                "DELTA_C": 0.0}, strict=False)
+
+
+def test_the_conversion_kind_is_cantools_own_for_every_signal_and_converts_as_cantools_does() -> None:
+    """The codec's one dependency on how cantools converts (codec.conversion_kind, public API only):
+    for a plain signal the kind is the class cantools built; for every signal, value table or not,
+    the raw value of its edge values is cantools' own ``numeric_scaled_to_raw``. A cantools release
+    that changes either fails here, not on the bus."""
+    from cantools.database.conversion import IdentityConversion, LinearIntegerConversion
+
+    from bus_defs.codec import _IDENTITY, _LINEAR, _LINEAR_INT, _Sig, conversion_kind
+
+    checked = 0
+    for name in dbc.frame_names():
+        for mux in _mux_indices(name):
+            for sig in _signals(name, mux):
+                conv = sig.conversion
+                kind = conversion_kind(conv.scale, conv.offset, bool(sig.is_float))
+                if not sig.choices:
+                    want = (_IDENTITY if isinstance(conv, IdentityConversion)
+                            else _LINEAR_INT if isinstance(conv, LinearIntegerConversion) else _LINEAR)
+                    assert kind == want, f"{name}.{sig.name}"
+                compiled = _Sig(sig)
+                for v in _edge_values(sig):
+                    assert compiled.to_raw(v) == conv.numeric_scaled_to_raw(v), f"{name}.{sig.name} = {v!r}"
+                checked += 1
+    assert checked > 100
