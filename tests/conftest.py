@@ -16,6 +16,25 @@ CYCLIC_10MS = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n 
 PUBLISHED_POINTS = [(n, p) for n in CASE_NUMBERS for p in ("initial", "final") if p in get_case(n).points]
 
 
+#: the markers that take a test out of the fast tier (pyproject.toml defines them; docs/testing.md)
+NOT_FAST = ("vcan", "realtime", "campaign", "slow", "optin")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tiers by construction: a test with none of :data:`NOT_FAST` is ``fast`` (so ``-m fast``
+    is the inner loop and nothing slow can slip into it unmarked: tests/test_structure.py times the
+    tier's budget per test); an ``optin`` test runs only when the ``-m`` expression names ``optin``
+    (the long campaigns that replaced the ACLDT_SLOW / ACLDT_MEASURE_FULL environment switches)."""
+    wants_optin = "optin" in (config.getoption("markexpr") or "")
+    for item in items:
+        names = {m.name for m in item.iter_markers()}
+        if not names & set(NOT_FAST):
+            item.add_marker(pytest.mark.fast)
+        if "optin" in names and not wants_optin:
+            item.add_marker(pytest.mark.skip(reason="opt-in campaign: run with -m optin (docs/testing.md)"))
+
+
 @pytest.fixture(scope="session")
 def vehicle():
     return default_vehicle()

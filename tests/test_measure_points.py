@@ -13,7 +13,6 @@ below the exact model's: the RK4 integrator's damping of the second bending mode
 
 from __future__ import annotations
 
-import os
 
 import pytest
 
@@ -27,18 +26,18 @@ GMB_MODEL_GAP = (-2.5, -1.2)  # dB: measured − exact model, the integrator's e
 
 
 #: the fixed-point law costs ~8x the float64 one per step in numpy: three points in CI (a first-order and a
-#: fourth-order design, one of each load relief), all ten with ACLDT_MEASURE_FULL=1 (docs/measure.md)
-FIXED_POINTS = PUBLISHED_POINTS if os.environ.get("ACLDT_MEASURE_FULL") else [(1, "initial"), (4, "final"), (5, "initial")]
+#: fourth-order design, one of each load relief), all ten opt-in ("fixed-all": -m optin; docs/measure.md)
+FIXED_POINTS = [(1, "initial"), (4, "final"), (5, "initial")]
+WHICH = {"float64": PUBLISHED_POINTS, "fixed": FIXED_POINTS, "fixed-all": PUBLISHED_POINTS}
 
 
 def _points(which):
     return [(n, p, dict(get_case(n).point(p).params)) for n, p in which]
 
 
-@pytest.fixture(scope="module", params=["float64", "fixed"])
+@pytest.fixture(scope="module", params=["float64", "fixed", pytest.param("fixed-all", marks=pytest.mark.optin)])
 def measured(request):
-    which = PUBLISHED_POINTS if request.param == "float64" else FIXED_POINTS
-    return request.param, measure_in_process(_points(which), backend=request.param)
+    return request.param, measure_in_process(_points(WHICH[request.param]), backend=request.param.split("-")[0])
 
 
 def _table(backend: str, results) -> str:
@@ -54,7 +53,7 @@ def _table(backend: str, results) -> str:
 def test_the_measured_margins_equal_the_analytic_ones_within_the_stated_tolerance(measured) -> None:
     backend, results = measured
     print("\n" + _table(backend, results))
-    assert len(results) == (10 if backend == "float64" else len(FIXED_POINTS))
+    assert len(results) == len(WHICH[backend])
     for r in results:
         d = r.to_json()
         assert not r.warnings, (r.case, r.point, r.warnings)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shlex
 import subprocess
 import sys
@@ -129,7 +128,7 @@ def test_a_debug_delay_on_every_cycle_shows_up_as_its_latency_and_the_phase_it_c
         assert gained == pytest.approx(math.degrees(c1["rad_s"] * extra / 1e3), rel=0.05, abs=0.2)
 
 
-@pytest.mark.skipif(not os.environ.get("ACLDT_MEASURE_FULL"), reason="opt-in (ACLDT_MEASURE_FULL=1): ~15 min in the guest")
+@pytest.mark.optin  # ~15 min in the guest
 @pytest.mark.parametrize("backend", ["float64", "fixed"])
 def test_the_ten_points_on_the_bus_equal_their_in_process_twins(tmp_path, backend) -> None:
     """MEAS-7 for all ten published points, in one bench: the bus's measured margins are the in-process

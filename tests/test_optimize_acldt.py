@@ -5,7 +5,6 @@ real case (few major loops, to keep CI fast)."""
 from __future__ import annotations
 
 import itertools
-import os
 
 import numpy as np
 import pytest
@@ -388,7 +387,7 @@ def test_evaluation_counts_and_the_trace(case1_run):
     assert len(res.history) <= 4
 
 
-# --- the six cases (slow: ACLDT_SLOW=1; `acldt report` shows the same) ------------------------------
+# --- the six cases (slow; the brentq refinement opt-in: -m optin; `acldt report` shows the same) ------------------------------
 
 
 def _study_target(case: int) -> float:
@@ -425,7 +424,7 @@ def six_cases():
     return _SixCases()
 
 
-slow = pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~11 min): set ACLDT_SLOW=1")
+slow = pytest.mark.optin  # ~11 min: -m optin
 
 
 @pytest.mark.slow

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 
 import numpy as np
 import pytest
@@ -90,10 +89,7 @@ def test_a_short_run_meets_every_constraint_and_improves(problem3):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not os.environ.get("ACLDT_SLOW"),
-    reason="slow (~40 s): set ACLDT_SLOW=1; the report command proves the same on all six cases",
-)
+@pytest.mark.optin  # ~40 s; the report command proves the same on all six cases
 def test_modern_beats_acldt_on_case_2_with_fewer_transient_runs():
     from acldt_opt.optimize.acldt import AcldtOptions, run_acldt
 

@@ -330,7 +330,7 @@ def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
 @needs_bus
 @needs_can_utils
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~1 min in a guest): set ACLDT_SLOW=1")
+@pytest.mark.optin  # ~1 min in a guest
 def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Bench, tmp_path: Path) -> None:
     """VCAN-12: `acldt sil --case 1 --point final` (lockstep) in one job, `candump -L vcan0` in
     another: the capture holds the run's frames (its actuator commands and its result)."""
