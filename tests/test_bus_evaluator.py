@@ -294,7 +294,7 @@ def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
 
 
 def test_the_report_shows_the_bus_run_beside_the_in_process_one(tmp_path):
-    from acldt_opt.optimize.bus_report import append_bus_sections
+    from acldt_opt.report.bus import append_bus_sections
 
     def run(z, transients, **extra):
         return {"case": 1, "method": "sqp", "backend": "float64", "wall_s": 12.5, "evaluations":

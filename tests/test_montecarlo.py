@@ -14,9 +14,9 @@ import pytest
 
 from acldt_opt.analysis.cases import case_plant, get_case
 from acldt_opt.cli import main
-from acldt_opt.robust.campaign import run_campaign
-from acldt_opt.robust.dispersion import dispersed_plant, draw, load_dispersions
-from acldt_opt.robust.montecarlo import CampaignSpec, evaluate_draws, summarise, wilson
+from acldt_opt.robustness.campaign import run_campaign
+from acldt_opt.robustness.dispersion import dispersed_plant, draw, load_dispersions
+from acldt_opt.robustness.montecarlo import CampaignSpec, evaluate_draws, summarise, wilson
 from plant_sim.schema import DataError
 from conftest import default_sigint
 

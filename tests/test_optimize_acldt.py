@@ -450,8 +450,8 @@ def test_the_alternative_load_relief_beats_the_conventional_on_every_pair(six_ca
 @pytest.mark.slow
 def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six_cases):
     from acldt_opt.optimize.methods import make_problem
-    from acldt_opt.optimize.report import MODERN_OPTIONS
-    from acldt_opt.optimize.robust_design import run_design
+    from acldt_opt.report import MODERN_OPTIONS
+    from acldt_opt.robustness.design import run_design
 
     lower = fewer = 0
     for n in range(1, 7):

@@ -194,8 +194,8 @@ def test_trace_is_refused_for_a_method_without_one(capsys):
 def test_the_reports_modern_run_is_one_command(capsys):
     # `optimize --method sqp --feasibility auto --rtol 0` is the six-case report's modern run, bit for bit
     from acldt_opt.optimize.methods import make_problem
-    from acldt_opt.optimize.report import MODERN_OPTIONS
-    from acldt_opt.optimize.robust_design import run_design
+    from acldt_opt.report import MODERN_OPTIONS
+    from acldt_opt.robustness.design import run_design
 
     rc = main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--rtol", "0", "--json", "--quiet"])
     out = json.loads(capsys.readouterr().out)

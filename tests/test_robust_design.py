@@ -19,7 +19,7 @@ from acldt_opt.cli import main
 from acldt_opt.errors import UsageError
 from acldt_opt.optimize.feasibility import restore_feasibility
 from acldt_opt.optimize.methods import make_problem, run_method
-from acldt_opt.optimize.robust_design import robust_json, run_design
+from acldt_opt.robustness.design import robust_json, run_design
 from plant_sim.schema import DataError
 
 CFG = TransientConfig(noise=False)

@@ -5,8 +5,11 @@ README.md ("Dependencies") states the rules these tests hold:
 * ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``;
 * ``plant_sim`` and ``flight_sw`` import ``bus_defs`` only (for their bus processes), never each
   other or ``acldt_opt``;
-* inside ``acldt_opt``: ``analysis`` imports no other sub-package, ``optimize`` and ``bench`` import
-  ``analysis`` only (and not each other), ``cli`` imports any.
+* inside ``acldt_opt``, bottom to top: ``analysis`` imports no other sub-package; ``record``,
+  ``optimize`` and ``vehicle`` import ``analysis`` only (``optimize`` and ``bench`` not each other);
+  ``bench`` imports ``analysis`` and ``record``; ``robustness`` imports ``analysis`` and ``optimize``
+  (robust design runs the optimisers); ``measure`` imports ``analysis`` and ``bench`` (it runs the
+  bench); ``report`` imports ``analysis``, ``optimize`` and ``robustness``; ``cli`` imports any.
 
 Every import counts, also those inside functions: a lazy import hides a cycle, it does not remove it.
 """
@@ -117,18 +120,36 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 # (importer prefix, forbidden target prefixes)
+_ACLDT = ("analysis", "record", "optimize", "bench", "vehicle", "robustness", "measure", "report", "cli")
+
+
+def _not(*allowed: str) -> tuple[str, ...]:
+    """Every ``acldt_opt`` sub-package but ``allowed`` (and the importer itself)."""
+    return tuple(f"acldt_opt.{p}" for p in _ACLDT if p not in allowed)
+
+
 RULES = [
     ("bus_defs", ("plant_sim", "flight_sw", "acldt_opt")),
     ("plant_sim", ("flight_sw", "acldt_opt")),
     ("flight_sw", ("plant_sim", "acldt_opt")),
-    ("acldt_opt.analysis", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record",
-                            "acldt_opt.robust")),
-    ("acldt_opt.robust", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record")),
-    ("acldt_opt.record", ("acldt_opt.optimize", "acldt_opt.bench", "acldt_opt.cli")),
-    ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli", "acldt_opt.robust")),
-    ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli", "acldt_opt.robust")),
+    ("acldt_opt.analysis", _not("analysis")),
+    ("acldt_opt.record", _not("record", "analysis")),
+    ("acldt_opt.optimize", _not("optimize", "analysis", "record")),
+    ("acldt_opt.bench", _not("bench", "analysis", "record")),
+    ("acldt_opt.vehicle", _not("vehicle", "analysis")),
+    ("acldt_opt.robustness", _not("robustness", "analysis", "optimize")),
+    ("acldt_opt.measure", _not("measure", "analysis", "bench", "record")),
+    ("acldt_opt.report", _not("report", "analysis", "optimize", "robustness")),
     ("acldt_opt.errors", ("acldt_opt.",)),
 ]
+
+
+def test_every_acldt_sub_package_has_a_rule():
+    """A new sub-package takes its place in the order above (and in README.md's diagram)."""
+    subs = {p.name for p in (ROOT / "acldt_opt").iterdir() if (p / "__init__.py").is_file()}
+    assert subs - {"data"} <= set(_ACLDT)
+    ruled = {r[0].split(".")[1] for r in RULES if r[0].startswith("acldt_opt.")}
+    assert subs - {"data", "cli"} <= ruled
 
 
 def _under(name: str, prefix: str) -> bool:

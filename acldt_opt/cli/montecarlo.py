@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 from ..analysis.cases import MARGINS, get_case
-from ..robust.campaign import SERIAL, run_campaign
-from ..robust.dispersion import load_dispersions
-from ..robust.montecarlo import CampaignSpec, evaluate_draws, summarise
+from ..robustness.campaign import SERIAL, run_campaign
+from ..robustness.dispersion import load_dispersions
+from ..robustness.montecarlo import CampaignSpec, evaluate_draws, summarise
 from . import common
 
 
@@ -49,7 +49,7 @@ def _print_summary(s: dict, spec: CampaignSpec, wall: float) -> None:
 
 
 def _benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
-    from ..robust.benchmark import measure
+    from ..robustness.campaign_benchmark import measure
 
     b = measure(spec, chunk=args.chunk)
     if args.json:

@@ -90,7 +90,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
             bus.close()
     out = res.to_json(problem)
     if robust:
-        from ..optimize.robust_design import robust_json
+        from ..robustness.design import robust_json
 
         out["robust"] = robust_json(problem, res)
     out.update(wire=cfg.wire, margins_source="analytic", transients_source="bus" if bus else "in-process")
@@ -149,13 +149,13 @@ def _run_recorded(args: argparse.Namespace, problem, x0, progress, log, options,
                              optimizer_blueprint()) as rec:
         observe = OptimizerTelemetry(rec, problem) if rec is not None else None
         if robust:
-            from ..optimize.robust_design import STARTS, run_design
+            from ..robustness.design import STARTS, run_design
 
             res = run_design(problem, args.method, x0, starts=robust["starts"] or STARTS,
                              feasibility=robust["feasibility"], max_major=args.max_major, progress=progress,
                              log=log, observe=observe, **options)
         elif args.feasibility is not None:  # a nominal design through the feasibility phase: one start
-            from ..optimize.robust_design import run_design
+            from ..robustness.design import run_design
 
             res = run_design(problem, args.method, x0, starts=("start",), feasibility=args.feasibility,
                              max_major=args.max_major, progress=progress, log=log, observe=observe, **options)
@@ -248,7 +248,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         from .robustness import cmd_robustness_report
 
         return cmd_robustness_report(args)
-    from ..optimize.report import build_report, run_cases
+    from ..report import build_report, run_cases
 
     out = common.output_folder(args.out, "the output folder")
     if args.results:
@@ -274,7 +274,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         (out / "results.json").write_text(json.dumps(results, indent=1))
     md, png = build_report(results, out, vehicle=common.vehicle_of(args))
     if args.bus:
-        from ..optimize.bus_report import append_bus_sections
+        from ..report.bus import append_bus_sections
 
         append_bus_sections(md, args.bus, results)
     print(f"wrote {md} and {png}" + ("" if args.results else f" (runs in {out / 'results.json'})"))
@@ -285,7 +285,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def _add_robust(o: argparse.ArgumentParser) -> None:
     """``--robust`` and its settings (docs/robustness.md, "Robust design")."""
     from ..analysis.conditions import NOMINAL, condition_names, constraint_set_names
-    from ..optimize.robust_design import FEASIBILITY, STARTS
+    from ..robustness.design import FEASIBILITY, STARTS
 
     g = o.add_argument_group("robust design (docs/robustness.md)")
     g.add_argument("--robust", action="store_true",

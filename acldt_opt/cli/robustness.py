@@ -7,7 +7,7 @@ import json
 import sys
 
 from ..analysis.cases import CASE_NUMBERS
-from ..robust.offnominal import robustness_markdown, robustness_plot, robustness_rows
+from ..robustness.offnominal import robustness_markdown, robustness_plot, robustness_rows
 from ..errors import UsageError
 from . import common
 
@@ -30,7 +30,7 @@ def cmd_robustness_report(args: argparse.Namespace) -> int:
     robustness_plot(rows, out / "robustness.png")
     ok = True
     if design is not None:
-        from ..optimize.robust_report import robust_design_markdown, robust_design_plot, robust_design_rows
+        from ..robustness.design_report import robust_design_markdown, robust_design_plot, robust_design_rows
 
         doc["robust_design"] = robust_design_rows(cases, vehicle=common.vehicle_of(args), max_major=args.max_major,
                                                   progress=progress, **design)

@@ -5,7 +5,7 @@ Max α_eff — started through the feasibility phase wherever its start violates
 
 :func:`run_design` is :func:`~acldt_opt.optimize.methods.run_method` with two things in front:
 
-* **the feasibility phase** (:mod:`.feasibility`, frequency runs only) from every start that
+* **the feasibility phase** (:mod:`acldt_opt.optimize.feasibility`, frequency runs only) from every start that
   violates a constraint at some condition (``feasibility="auto"``; ``"off"``: the plain start, which
   both methods leave at once, infeasible);
 * **several starts** (``starts``): the given start (default the published initial point), the
@@ -33,9 +33,9 @@ import numpy as np
 from ..analysis.cases import constraints_text
 from ..analysis.conditions import get_constraint_set
 from ..errors import UsageError
-from .feasibility import FeasibilityOptions, restore_feasibility
-from .methods import make_problem, run_method
-from .problem import Problem, Result
+from ..optimize.feasibility import FeasibilityOptions, restore_feasibility
+from ..optimize.methods import make_problem, run_method
+from ..optimize.problem import Problem, Result
 
 Logger = Callable[[str], None]
 FEASIBILITY = ("auto", "on", "off")

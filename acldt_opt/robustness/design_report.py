@@ -3,7 +3,7 @@ design, the nominal-only design and the robust design of one method, each judged
 and every off-nominal condition against that condition's constraint values — Max α and Max α_eff,
 every margin, constraints met where — as Markdown tables, a plot and a JSON document.
 
-Noise is off (as in the off-nominal tables, :mod:`acldt_opt.robust.offnominal`): the designs are
+Noise is off (as in the off-nominal tables, :mod:`acldt_opt.robustness.offnominal`): the designs are
 optimised and judged on the analytic loop, so the table is reproducible to the last digit.
 """
 
@@ -20,9 +20,9 @@ from plant_sim.vehicle import Vehicle
 from ..analysis.cases import MARGINS, margin_symbol
 from ..analysis.conditions import NOMINAL
 from ..analysis.transient import TransientConfig
-from .methods import make_problem, run_method
-from .problem import SIGN, Problem
-from .robust_design import condition_summary, run_design
+from ..optimize.methods import make_problem, run_method
+from ..optimize.problem import SIGN, Problem
+from .design import condition_summary, run_design
 
 DESIGNS = ("initial", "nominal-only", "robust")
 
