@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from acldt_opt.optimize.calibrate import ALPHA_TOL_REL, FIT_PARAMS, TOLERANCE, evaluate_vehicle
+from acldt_opt.vehicle.calibrate import ALPHA_TOL_REL, FIT_PARAMS, TOLERANCE, evaluate_vehicle
 from acldt_opt.analysis.cases import MARGINS
 
 GOLDEN = Path(__file__).parent / "golden" / "calibrated_vehicle_results.toml"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import tomli_w
 
-from acldt_opt.optimize.calibrate import evaluate_vehicle
+from acldt_opt.vehicle.calibrate import evaluate_vehicle
 from plant_sim.vehicle import default_vehicle
 
 out = Path(__file__).resolve().parents[1] / "tests" / "golden" / "calibrated_vehicle_results.toml"

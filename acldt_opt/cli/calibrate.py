@@ -10,7 +10,7 @@ from . import common
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from ..optimize.calibrate import report, run_fit, vehicle_toml
+    from ..vehicle.calibrate import report, run_fit, vehicle_toml
 
     base = common.vehicle_of(args)
     try:
