@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from acldt_opt.analysis.cases import CASE_NUMBERS, get_case
-from acldt_opt.bench.measure import MeasureRun, measure
+from acldt_opt.measure.runner import MeasureRun, measure
 from bus_defs.config import BusConfig
 
 

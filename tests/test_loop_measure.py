@@ -1,4 +1,4 @@
-"""The loop transfer and its margins from a measurement's record (acldt_opt/analysis/loop_measure.py,
+"""The loop transfer and its margins from a measurement's record (acldt_opt/measure/estimate.py,
 docs/measure.md), on synthetic records and on the analytic loop at the planned points."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS
-from acldt_opt.analysis.loop_measure import (MeasuredPoint, chirp_points, delay_margins, fit_dwell,
+from acldt_opt.measure.estimate import (MeasuredPoint, chirp_points, delay_margins, fit_dwell,
                                              measured_margins, resonance_peak)
 from acldt_opt.analysis.margins import MarginEngine, load_bands
-from acldt_opt.analysis.measure_plan import plan_dwell
+from acldt_opt.measure.plan import plan_dwell
 
 from conftest import PUBLISHED_POINTS, point_table
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.cases import get_case
-from acldt_opt.analysis.loop_measure import MeasuredPoint, measured_margins
+from acldt_opt.measure.estimate import MeasuredPoint, measured_margins
 from acldt_opt.analysis.margins import MarginEngine, load_bands
-from acldt_opt.analysis.measure_plan import plan_dwell
-from acldt_opt.analysis.measure_plot import draw_measurement
+from acldt_opt.measure.plan import plan_dwell
+from acldt_opt.measure.plot import draw_measurement
 from acldt_opt.analysis.frequency import sample_plant_rk4
 from acldt_opt.cli import command_names, main
 

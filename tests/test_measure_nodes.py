@@ -10,7 +10,7 @@ import can
 import numpy as np
 
 from acldt_opt.analysis.transient import wire_table
-from acldt_opt.bench.measure import MeasureClient
+from acldt_opt.measure.runner import MeasureClient
 from bus_defs import dbc
 from bus_defs.measure_ctrl import measure_mac
 from flight_sw import law_fixed
@@ -103,7 +103,7 @@ def test_an_armed_run_injects_what_it_reports_and_the_plant_flies_it_without_win
         c = _measure_client(buses)
         crc = c.upload(table)
         c.reset(case=4, point="final", mode="lockstep", noise=False, seed=1)
-        from acldt_opt.analysis.measure_plan import MeasurePlan, wire_tone
+        from acldt_opt.measure.plan import MeasurePlan, wire_tone
 
         plan = MeasurePlan("DWELL", tuple(wire_tone(t.omega, t.amplitude, t.phase, "", 0.01) for t in TONES),
                            ramp_cycles=20, run_cycles=300, settle_cycles=100, T=0.01, plant_amplitude=0, binding="")

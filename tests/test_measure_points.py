@@ -2,7 +2,7 @@
 margins against the analytic ones, float64 and fixed-point law.
 
 The record of a lockstep measurement run comes from the in-process wire loop here
-(:func:`acldt_opt.bench.measure.simulated_record`: the bench's plant cycle, law, injection and wire
+(:func:`acldt_opt.measure.runner.simulated_record`: the bench's plant cycle, law, injection and wire
 formats without the bus — ten points in seconds instead of many minutes in the one-CPU guest);
 ``tests/test_measure_vcan.py`` measures on the bus itself and checks it agrees. Stated tolerance:
 0.2 dB (GML, GMH, GMB), 1° (PMR, PMB) against ``acldt evaluate``'s margins, with the plant integrated
@@ -18,7 +18,7 @@ import os
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.bench.measure import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
+from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 
 from conftest import PUBLISHED_POINTS
 

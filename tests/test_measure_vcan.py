@@ -4,7 +4,7 @@ time without and with the timing suite's debug delay on every cycle.
 
 Lockstep: the measured margins are within the stated tolerance of ``acldt evaluate`` (GMB of the bench
 model, docs/measure.md), and equal to the last bit to the in-process twin of the same run
-(:func:`acldt_opt.bench.measure.measure_in_process`) — so the ten-point test in process is the bus's.
+(:func:`acldt_opt.measure.runner.measure_in_process`) — so the ten-point test in process is the bus's.
 Real time: the report gives the sensor-to-command latency, the phase it costs at each 0 dB crossover
 and the delay margin that remains; a 2 ms debug delay on every cycle raises the latency by about 2 ms
 and the latency's phase by ω·2 ms. A host too loaded for real time (more than 20 % of the commands
@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.bench.measure import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
+from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 from bus_defs import uml, vcan
 from bus_defs.vcan import run_on_vcan
 

@@ -271,7 +271,7 @@ def band_crossings(om: np.ndarray, gain_db: np.ndarray, phase_deg: np.ndarray,
     both ends in the margin's band: (margin, i, is_phase), band by band (GML, PMR, GMH, PMB), in
     frequency order. A phase crossing is a sign change of angle(−L) with |angle| < 90° at both ends
     (−180°, not the ±180° wrap); a gain crossing is a sign change of the gain in dB. The analytic
-    engine refines each on the loop itself; :mod:`.loop_measure` interpolates measured points."""
+    engine refines each on the loop itself; :mod:`acldt_opt.measure.estimate` interpolates measured points."""
     out = []
     for name, phase in (("gml", True), ("pmr", False), ("gmh", True), ("pmb", False)):
         lo, hi = bands.of(name)

@@ -1,7 +1,7 @@
 """``acldt measure``: the loop measured on the running bench, its margins beside the analytic ones.
 
 Checks its arguments here, then re-executes itself on the bus (natively or in the User-Mode Linux
-guest, as ``acldt sil``) and runs :func:`acldt_opt.bench.measure.measure` there: the injection armed
+guest, as ``acldt sil``) and runs :func:`acldt_opt.measure.runner.measure` there: the injection armed
 in the flight software, one wind-free run, the loop transfer estimated at each test frequency, the
 five margins found from the measured points (docs/measure.md). Exit status 0 for a measurement, 1
 when the bench could not run, 2 for a usage error.
@@ -20,7 +20,7 @@ from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import MARGIN_UNITS, MARGINS, get_case
 from ..bench.launcher import already_on_bus, on_bus
-from ..bench.measure import MEASURE_RK4_STEP_S, MeasureResult, MeasureRun, engines, measure, measured_vehicle
+from ..measure.runner import MEASURE_RK4_STEP_S, MeasureResult, MeasureRun, engines, measure, measured_vehicle
 from ..errors import BenchError, UsageError
 from . import common
 
@@ -79,7 +79,7 @@ def _run_here(args: argparse.Namespace) -> int:
 
 def _picture(args: argparse.Namespace, r: MeasureResult, design: dict) -> None:
     from ..analysis.cases import fsw_table
-    from ..analysis.measure_plot import measurement_picture
+    from ..measure.plot import measurement_picture
 
     case = get_case(r.case)
     eng, bench = engines(r.case, measured_vehicle(args.vehicle, _rk4_step_s(args)), r.backend)

@@ -4,7 +4,7 @@ An HIL engineer places the dwells where the model says the loop crosses 0 dB or 
 there. :func:`plan_dwell` does the same (docs/measure.md): it asks the margin engine for every
 crossing in every band and puts a tone on each and one either side (``bracket_bins`` frequency bins
 of the window away, inside the band), and five tones one bin apart over the second bending peak (GMB),
-where the measured response is fitted with a resonance (:mod:`.loop_measure`). All tones run at once
+where the measured response is fitted with a resonance (:mod:`.estimate`). All tones run at once
 (a multisine with Schroeder phases): the run settles once, and one window resolves tones at least a
 bin (2π/window) apart. The measured margins are found from these points alone; the analytic model
 only chose where to look.
@@ -28,9 +28,9 @@ from bus_defs import dbc
 from flight_sw.injection import HEADROOM, MAX_TONES, InjectionConfig, Tone, injected_omega
 from flight_sw.params import ParamTable
 
-from .cycle_map import closed_loop_eigenvalues
-from .frequency import law_terms, unit_circle
-from .margins import Crossing, MarginEngine
+from ..analysis.cycle_map import closed_loop_eigenvalues
+from ..analysis.frequency import law_terms, unit_circle
+from ..analysis.margins import Crossing, MarginEngine
 
 __all__ = ["MeasurePlan", "PlannedTone", "plan_chirp", "plan_dwell", "settling_time", "wire_tone"]
 
@@ -162,7 +162,7 @@ def _amplitude(engine: MarginEngine, table: ParamTable, omega: np.ndarray, phase
 def settling_time(engine: MarginEngine, table: ParamTable, omega: np.ndarray, *, time_constants: float = 3.5,
                   lo: float = 7.0, hi: float = 20.0) -> float:
     """How long (s) the dwell at ``omega`` settles before its window: ``time_constants`` time constants
-    of the slowest closed-loop mode of the simulated loop (:func:`.cycle_map.closed_loop_eigenvalues`,
+    of the slowest closed-loop mode of the simulated loop (:func:`acldt_opt.analysis.cycle_map.closed_loop_eigenvalues`,
     RK4 plant) within 3 rad/s of a tone, in [lo, hi] s. A lightly damped bending mode under a tone
     rings for seconds; its transient in the window biases the tones next to it."""
     T = engine.T

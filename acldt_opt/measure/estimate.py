@@ -2,7 +2,7 @@
 
 The record of a measurement run holds, per cycle k, the injected e(k), the law's return r(k) and the
 command the flight software sent, u(k) = lim_B(r(k) + e(k)) (ACT_CMD). The margins break the loop
-at δc (:mod:`.frequency`): the plant's input is u and the law answers r = −L·u, so at each test
+at δc (:mod:`acldt_opt.analysis.frequency`): the plant's input is u and the law answers r = −L·u, so at each test
 frequency
 
     L(jω) = −R(ω) / U(ω),
@@ -19,7 +19,7 @@ its next input — bus, deadline, plant, sensors — is inside L.
   γ²_eu·γ²_er per frequency.
 
 :func:`measured_margins` finds the five margins on the measured points with the margin engine's own
-crossing detection and worst-crossing rule (:func:`.margins.band_crossings`, :func:`.margins.summarise`);
+crossing detection and worst-crossing rule (:func:`acldt_opt.analysis.margins.band_crossings`, :func:`acldt_opt.analysis.margins.summarise`);
 a crossing is refined by linear interpolation between its two points, the GMB peak by a local
 resonance fit (one lightly damped pole, Levy's linear least squares) through the points in its band.
 """
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal as sps
 
-from .margins import Bands, Crossing, Margins, band_crossings, summarise
-from .true_margins import delay_of_crossing
+from ..analysis.margins import Bands, Crossing, Margins, band_crossings, summarise
+from ..analysis.true_margins import delay_of_crossing
 
 __all__ = ["MeasuredPoint", "chirp_points", "delay_margins", "fit_dwell", "measured_margins", "resonance_peak"]
 

@@ -34,13 +34,13 @@ from plant_sim.vehicle import Vehicle, load_vehicle, with_rk4_step
 
 from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
-from ..analysis.loop_measure import MeasuredPoint, chirp_points, delay_margins, fit_dwell, measured_margins
 from ..analysis.margins import MarginEngine, Margins, load_bands
-from ..analysis.measure_plan import MeasurePlan, plan_chirp, plan_dwell
+from ..bench.launcher import processes
+from ..bench.sil import node_commands
+from ..bench.tuner import SilError, SilResult, TunerClient
 from ..errors import BenchError
-from .launcher import processes
-from .sil import node_commands
-from .tuner import SilError, SilResult, TunerClient
+from .estimate import MeasuredPoint, chirp_points, delay_margins, fit_dwell, measured_margins
+from .plan import MeasurePlan, plan_chirp, plan_dwell
 
 Progress = Callable[[str], None]
 

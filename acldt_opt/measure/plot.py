@@ -1,6 +1,6 @@
 """The picture of a loop measurement: the measured points over the analytic Bode and Nichols curves.
 
-:func:`draw_measurement` draws the analytic loop with its margins marked (:func:`.plots.draw_bode_nichols`),
+:func:`draw_measurement` draws the analytic loop with its margins marked (:func:`acldt_opt.analysis.plots.draw_bode_nichols`),
 the bench model's curve (the same engine on the plant as the bench integrates it, dashed) and each
 measured point (with its 1-σ bar) and measured crossing over them; it returns what it drew.
 """
@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from .cases import Case
-from .loop_measure import MeasuredPoint
-from .margins import MarginEngine, Margins
-from .plots import draw_bode_nichols, loop_curves
+from ..analysis.cases import Case
+from ..analysis.margins import MarginEngine, Margins
+from ..analysis.plots import draw_bode_nichols, loop_curves
+from .estimate import MeasuredPoint
 
 __all__ = ["draw_measurement", "measurement_picture"]
 
