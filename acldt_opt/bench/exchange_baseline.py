@@ -16,7 +16,7 @@ both halves share the same single CPU):
    with each side's frames of a cycle in one ``sendmmsg`` (``raw-mmsg``), as the nodes send them.
 2. *The bench*: the plant and flight-software processes and the tuner, as ``acldt sil`` runs them;
    ``R`` lockstep 5 s transients (500 cycles, START → SIM_RESULT), each compared with the others
-   and the in-process wire evaluator (:mod:`acldt_opt.bench.benchmark`).
+   and the in-process wire evaluator (:mod:`acldt_opt.bench.lockstep_benchmark`).
 
 It prints ms per cycle of each and the ratio bench / floor (the floor measured before and after the
 bench; its median). docs/bus.md ("The fast path") records the figures.
@@ -40,7 +40,7 @@ import can
 
 from bus_defs import dbc, rawcan, secoc, vcan
 
-from .benchmark import time_bench_runs
+from .lockstep_benchmark import time_bench_runs
 from .launcher import already_on_bus, on_bus
 
 VARIANTS = ("raw", "raw-nofilter", "python-can", "raw-mmsg")

@@ -8,8 +8,8 @@ import json
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from ..analysis.benchmark import measure, print_figures
-    from ..optimize.benchmark import measure_optimizers
+    from ..analysis.evaluator_benchmark import measure, print_figures
+    from ..optimize.optimizer_benchmark import measure_optimizers
 
     r = measure(quick=args.quick, jit=not args.quick)
     if args.optimize:

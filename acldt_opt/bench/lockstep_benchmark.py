@@ -1,6 +1,6 @@
 """Benchmark: a lockstep 5 s transient through the bus vs the in-process evaluator, in one run.
 
-``python -m acldt_opt.bench.benchmark [--runs N] [--case N] [--json]`` brings the bus up like
+``python -m acldt_opt.bench.lockstep_benchmark [--runs N] [--case N] [--json]`` brings the bus up like
 ``acldt sil`` (host vcan, or one User-Mode Linux guest for the whole benchmark), starts the plant and
 flight-software processes once, uploads the table, then times N lockstep runs (START → SIM_RESULT)
 and N in-process wire runs (``simulate(..., TransientConfig(wire=True))``) in the same environment,
@@ -123,7 +123,7 @@ def _exactness(runs: BenchRuns) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.benchmark", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.lockstep_benchmark", description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--case", type=int, default=4, choices=range(3, 5))
     p.add_argument("--channel", default="vcan0")
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if already_on_bus(args.channel):
         return _on_bus(args)
-    argv2 = [sys.executable, "-m", "acldt_opt.bench.benchmark", "--runs", str(args.runs), "--case", str(args.case),
+    argv2 = [sys.executable, "-m", "acldt_opt.bench.lockstep_benchmark", "--runs", str(args.runs), "--case", str(args.case),
              "--channel", args.channel, "--backend", args.backend] + (["--json"] if args.json else [])
     try:
         return on_bus(argv2, args.channel, timeout=1800)

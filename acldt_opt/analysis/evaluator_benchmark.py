@@ -11,7 +11,7 @@ Measured on case 3's initial point (5 s design wind, noise on, seed 1, float64 l
 * the first call's cost in a fresh process, with an empty on-disk JIT cache (compile and write) and
   with the cache just written (load); a temporary ``NUMBA_CACHE_DIR`` keeps the checkout's cache out
   of it;
-* (``acldt bench --optimize`` adds both optimisers on case 3: :mod:`acldt_opt.optimize.benchmark`).
+* (``acldt bench --optimize`` adds both optimisers on case 3: :mod:`acldt_opt.optimize.optimizer_benchmark`).
 
 Timings are medians of repeated calls (the best is shown too): small numpy timings have slow tails on
 this machine (OpenBLAS threading). A benchmark, not a test: it prints figures, it asserts nothing.

@@ -1,6 +1,6 @@
 """Benchmark of the optimisers: evaluations per second and wall time per case.
 
-``python -m acldt_opt.optimize.benchmark [--quick] [--cases N ...] [--modern sqp]`` first measures the
+``python -m acldt_opt.optimize.optimizer_benchmark [--quick] [--cases N ...] [--modern sqp]`` first measures the
 evaluator in this process (one transient alone, a batch of n transients, one margin evaluation),
 then runs ACLDT and the modern method on each case and prints, per run, the wall time, the
 transient and frequency runs, evaluations per second and the ratio of the wall time to what the
@@ -13,7 +13,7 @@ import argparse
 from collections.abc import Sequence
 from typing import Any
 
-from ..analysis.benchmark import best_of
+from ..analysis.evaluator_benchmark import best_of
 from ..analysis.cases import CASE_NUMBERS
 from .methods import make_problem, method_names, run_method
 from .problem import Problem
@@ -37,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .methods import run_method
 
     ap = argparse.ArgumentParser(
-        prog="python -m acldt_opt.optimize.benchmark", description=__doc__.splitlines()[0]
+        prog="python -m acldt_opt.optimize.optimizer_benchmark", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--quick", action="store_true", help="case 1 only, at most 3 major loops / iterations")
     ap.add_argument("--cases", type=int, nargs="*", help="cases (default all six)")
