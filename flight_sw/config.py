@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,6 +71,14 @@ class FswConfig:
         """Whether cycle ``k``'s step gets the debug delay."""
         first = self.debug_delay_cycle
         return first is not None and (k == first or (self.debug_delay_every and k >= first))
+
+    def debug_delay(self, k: int) -> None:
+        """Debug: spend ``debug_delay_ms`` of wall time on the CPU in cycle ``k`` if it is delayed
+        (:meth:`debug_delayed`), as a long law step would (not a sleep)."""
+        if self.debug_delayed(k):
+            end = time.perf_counter() + self.debug_delay_ms / 1000.0
+            while time.perf_counter() < end:
+                pass
 
     def rate_group(self) -> RateGroupConfig:
         """The rate group's part of the settings."""

@@ -1,8 +1,8 @@
 """The flight software's side of a loop measurement, pure (no bus): arming the injection from an
 authenticated commit, and handing the armed injection to the next run (docs/measure.md).
 
-The node passes MEAS_TONE, MEAS_COMMIT and MEAS_AUTH frames to :meth:`MeasurementPort.frame` and
-sends the MEAS_ACK it answers; at START it asks :meth:`MeasurementPort.start` for the run's
+The node's ports pass MEAS_TONE and MEAS_COMMIT to :attr:`MeasurementPort.gate` and MEAS_AUTH to
+:meth:`MeasurementPort.auth` (or all three to :meth:`MeasurementPort.frame`), and send the MEAS_ACK it answers; at START it asks :meth:`MeasurementPort.start` for the run's
 :class:`~flight_sw.injection.Injector` (None when nothing is armed: the law's δc goes out untouched).
 An armed injection serves one run; RESET disarms it (:meth:`disarm`).
 
@@ -22,7 +22,7 @@ from bus_defs.measure_ctrl import MeasureGate, MeasureRequest
 
 from .injection import SIGNALS, InjectionConfig, Injector, Tone, check
 
-__all__ = ["MeasurementPort", "config_of_request"]
+__all__ = ["MeasurementPort", "config_of_request", "inject"]
 
 
 def config_of_request(req: MeasureRequest) -> InjectionConfig:
@@ -49,10 +49,13 @@ class MeasurementPort:
         elif name == "MEAS_COMMIT":
             self.gate.commit(payload, values)
         elif name == "MEAS_AUTH":
-            got = self.gate.auth(int(values["AUTH_MAC"]))
-            if got is not None:
-                return self._answer(got, in_standby=in_standby, table=table)
+            return self.auth(int(values["AUTH_MAC"]), in_standby=in_standby, table=table)
         return None
+
+    def auth(self, mac: int, *, in_standby: bool, table: Any) -> dict | None:
+        """MEAS_AUTH: the MEAS_ACK signals to send when it closes a commit (else None)."""
+        got = self.gate.auth(mac)
+        return None if got is None else self._answer(got, in_standby=in_standby, table=table)
 
     def _answer(self, got: MeasureRequest | str, *, in_standby: bool, table: Any) -> dict:
         if isinstance(got, str):  # refused by the gate: nothing authentic arrived, nothing changes
@@ -78,6 +81,15 @@ class MeasurementPort:
         """START of a run: the armed injection for it (used up), or None."""
         cfg, self.armed = self.armed, None
         return None if cfg is None else Injector(cfg, self.T, coeffs)
+
+
+def inject(injector: Injector | None, delta_c: float, limited: bool) -> tuple[float, bool, float | None]:
+    """(the plant's command, bucket limited, the injected value or None) of one cycle: δc untouched
+    without an armed injection (``injector`` None)."""
+    if injector is None:
+        return delta_c, limited, None
+    u, e, clipped = injector.step(delta_c)
+    return u, limited or clipped, e
 
 
 def _ack(reason: str, cfg: InjectionConfig | None, *, armed: bool = False) -> dict:

@@ -1,15 +1,15 @@
 """The flight-software process: a thin bus adaptor over pure modules.
 
-Frames in become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, hold, timing),
-:class:`~flight_sw.param_store.ParamStore` (upload, commit) and the law of
+Frames in reach their input ports (:class:`bus_defs.ports.InputPorts`, one per frame the DBC has FSW
+receive, dispatched by identifier) and become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, hold, timing),
+:class:`~flight_sw.param_link.ParamLink` (upload, commit) and the law of
 :func:`~flight_sw.backends.get_compiled_backend` (the compiled step of the backend where it has one, as
 ``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime (serve loop,
 sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
 
 Per accepted sensor set of cycle k (RUN mode): law step [→ the armed injection, docs/measure.md] →
 FSW_TLM_1..6 (k) [→ FSW_TLM_MEAS (k) when injecting] → [STATUS_FSW, FAULTS_FSW when k mod 10 = 0] →
-ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is
-the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
+ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
 """
 
 from __future__ import annotations
@@ -25,14 +25,16 @@ import numpy as np
 
 from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
+from bus_defs.ports import InputPorts
 
 from .backends import get_backend, get_compiled_backend
 from .config import FswConfig, config_from_args, parser
 from .freshness import CounterFile
-from .measurement import MeasurementPort
-from .param_store import REASONS, ParamStore
+from .measurement import MeasurementPort, inject
+from .param_link import ParamLink
+from .param_store import ParamStore
 from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
-from .telemetry import SaturationMonitor
+from .telemetry import SaturationMonitor, cycle_telemetry
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
 
@@ -40,11 +42,6 @@ log = logging.getLogger("flight_sw.node")
 
 _CMD = {name: dbc.enum_value("SIM_CTRL", "CMD", name) for name in ("RESET", "START", "STOP")}
 _REALTIME = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
-_REASON = {name: dbc.enum_value("PARAM_ACK", "REASON", name) for name in REASONS}
-_ACK_OF_SET = dbc.enum_value("PARAM_ACK", "ACK_OF", "SET")
-_ACK_OF_COMMIT = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
-_TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
-_WIDE_MAX = dbc.counter_modulus("FSW_TLM_4", "OVERRUNS") - 1  # 24 bits: saturates past 16.7 million
 
 
 class FswNode:
@@ -60,12 +57,11 @@ class FswNode:
         # the fast path (docs/bus.md); kernel receive times: the sensor-to-command latency starts there
         self.io = rt.FrameIO(bus, timestamps=True)
         self.out = rt.FrameSender(bus, "fsw", log, self.io)
-        self.rx = dbc.Receiver("FSW")
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
         self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
                                  CounterFile(self.cfg.state_file))
-        self._pending_commit: dict | None = None  # PARAM_COMMIT awaiting its PARAM_AUTH
+        self.upload = ParamLink(self.params)  # PARAM_SET, PARAM_COMMIT + PARAM_AUTH → PARAM_ACK
         self._sensor_ids = frozenset(dbc.frame_id(n) for n in dbc.cycle_set_frames("SENSORS"))
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
@@ -81,6 +77,24 @@ class FswNode:
         self._injector = None
         #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-10), below the plant's
         self.scheduling = rt.RealtimeScheduling(self.cfg.rt_priority, log)
+        #: the input ports: every frame the DBC has FSW receive, bound to its handler (docs/fsw_process.md FSWP-14)
+        meas = self.measurement.gate
+        self.ports = InputPorts("FSW", {
+            "SENSORS_IMU": lambda g: self._sensor_frame(g, imu=True), "SENSORS_NOZ": self._sensor_frame,
+            "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
+            "SIM_CTRL_FV": lambda g: self.commands.freshness(int(g.values["FRESHNESS"])),
+            "SIM_CTRL_AUTH": self._on_sim_ctrl_auth,
+            "SIM_MAX_ALPHA": lambda g: self.results.add("SIM_MAX_ALPHA", g.payload),
+            "SIM_RESULT": lambda g: self.results.add("SIM_RESULT", g.payload),
+            "SIM_RESULT_AUTH": lambda g: self._result_auth(int(g.values["AUTH_MAC"])),
+            "PARAM_SET": lambda g: self.out.send("PARAM_ACK", self.upload.set(g.values, in_standby=self.mode == STANDBY)),
+            "PARAM_COMMIT": lambda g: self.upload.commit(g.values),
+            "PARAM_AUTH": lambda g: self._param_auth(int(g.values["AUTH_MAC"])),
+            "MEAS_TONE": lambda g: meas.tone(g.payload, g.values),
+            "MEAS_COMMIT": lambda g: meas.commit(g.payload, g.values),
+            "MEAS_AUTH": self._on_meas_auth,
+        }, gates={"SENSORS_IMU": self._cycle_gate, "SENSORS_NOZ": self._cycle_gate})
+        self.rx = self.ports.rx
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
     cycles = property(lambda self: self.rate_group.cycles, doc="law steps of the current run")
@@ -118,34 +132,19 @@ class FswNode:
             self._heartbeat(now)
 
     def handle(self, msg: can.Message) -> None:
-        """Check and act on one received frame; bad frames are counted and ignored."""
-        got = self.rx.check(msg, self._cycle_gate if msg.arbitration_id in self._sensor_ids else None)
-        if not got.accepted or got.values is None:
-            return
-        v = got.values
-        if got.name in ("SENSORS_IMU", "SENSORS_NOZ"):
-            self._sensor_frame(got)
-        elif got.name == "SIM_CTRL":
-            self.commands.ctrl(got.payload, v)
-        elif got.name == "SIM_CTRL_FV":
-            self.commands.freshness(int(v["FRESHNESS"]))
-        elif got.name == "SIM_CTRL_AUTH":
-            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
-                self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
-        elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
-            self.results.add(got.name, got.payload)
-        elif got.name == "SIM_RESULT_AUTH":
-            self._result_auth(int(v["AUTH_MAC"]))
-        elif got.name == "PARAM_SET":
-            txn, index = int(v["PARAM_TXN"]), int(v["PARAM_INDEX"])
-            reason = self.params.set(txn, index, float(v[dbc.param_signal(index)]), in_standby=self.mode == STANDBY)
-            self._ack(_ACK_OF_SET, index, txn, reason)
-        elif got.name == "PARAM_COMMIT":
-            self._pending_commit = dict(v)
-        elif got.name == "PARAM_AUTH":
-            self._param_auth(int(v["AUTH_MAC"]))
-        elif got.name in ("MEAS_TONE", "MEAS_COMMIT", "MEAS_AUTH"):
-            self._measurement_frame(got)
+        """Check one received frame and hand it to its input port; bad frames are counted and ignored."""
+        self.ports.receive(msg)
+
+    def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
+        if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is not None:  # type: ignore[index]
+            self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
+
+    def _on_meas_auth(self, got: dbc.Received) -> None:
+        """MEAS_AUTH: the loop measurement's commit answered (docs/measure.md)."""
+        ack = self.measurement.auth(int(got.values["AUTH_MAC"]), in_standby=self.mode == STANDBY,  # type: ignore[index]
+                                    table=self.params.active)
+        if ack is not None:
+            self.out.send("MEAS_ACK", ack)
 
     def _cycle_gate(self, name: str, values) -> bool | None:
         """A sensor frame is used only in RUN and only for the cycle expected (docs/security.md)."""
@@ -181,11 +180,11 @@ class FswNode:
 
     # ------------------------------------------------------------------ the cycle
 
-    def _sensor_frame(self, got: dbc.Received) -> None:
+    def _sensor_frame(self, got: dbc.Received, *, imu: bool = False) -> None:
         assert got.values is not None
         if not self.rate_group.sensor_frame(int(got.values["CYCLE"])):
             return  # a frame of a cycle already run (e.g. a replay): counted, ignored
-        if got.name == "SENSORS_IMU":
+        if imu:
             self._first_sensor_stamp = got.timestamp
         cycle_set = self.sensors.add(got)
         if cycle_set is not None:
@@ -199,9 +198,8 @@ class FswNode:
         inputs = self.law.LawInputs(np.array([float(cs.values["THETA_M"])]), np.array([float(cs.values["DV_N"])]),
                                     np.array([float(cs.values["DELTA_M"])]))
         self._law_state, out = self.law.step(self._law_state, inputs, self.params.coeffs)
-        delta_c, bucket_limited, injected = self._inject(float(out.delta_c[0]), bool(out.bucket_limited[0]))
-        if self.cfg.debug_delayed(k):
-            _busy_wait(self.cfg.debug_delay_ms / 1000.0)  # debug: an injected long cycle
+        delta_c, bucket_limited, injected = inject(self._injector, float(out.delta_c[0]), bool(out.bucket_limited[0]))
+        self.cfg.debug_delay(k)  # debug: an injected long cycle
         # lockstep publishes no wall-clock figure: no clock read for them (a system call in the guest)
         realtime = self.rate_group.realtime
         t1 = self.clock() if realtime else t0
@@ -209,39 +207,14 @@ class FswNode:
         latency_s = time.time() - stamp if stamp and realtime else None
         cmd = Command(k, delta_c, int(bool(out.mag_limited[0])), int(bucket_limited))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
+        sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
+        frames = cycle_telemetry(RUN, cmd, rep, out, self.saturation.update(None if sat is None else sat[0]), injected)
         with self.out.batch():  # one system call for the cycle's frames
-            tag = k % _TAG_MOD
-            self.out.send("FSW_TLM_1", {"FSW_MODE": RUN, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
-                                        "CYCLE": k, "EXEC_TIME": rep.exec_us})
-            self.out.send("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]),
-                                        "THETA_LR": float(out.theta_lr[0])})
-            self.out.send("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]),
-                                        "BEND_OUT": float(out.filter_out[0])})
-            self.out.send("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)})
-            sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
-            self.out.send("FSW_TLM_5", {"CYCLE_TAG": tag, **self.saturation.update(None if sat is None else sat[0])})
-            self.out.send("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us})
-            if injected is not None:
-                self.out.send("FSW_TLM_MEAS", {"CYCLE_TAG": tag, "INJ": injected, "LOOP_RETURN": float(out.delta_c[0])})
+            for name, values in frames:
+                self.out.send(name, values)
             if rep.heartbeat:
                 self._heartbeat(t1)
             self._send_act_cmd(cmd)
-
-    # ------------------------------------------------------------------ loop measurement (docs/measure.md)
-
-    def _measurement_frame(self, got: dbc.Received) -> None:
-        ack = self.measurement.frame(got.name, got.payload, got.values, in_standby=self.mode == STANDBY,
-                                     table=self.params.active)
-        if ack is not None:
-            self.out.send("MEAS_ACK", ack)
-
-    def _inject(self, delta_c: float, limited: bool) -> tuple[float, bool, float | None]:
-        """(the plant's command, bucket limited, the injected value or None): δc untouched without
-        an armed injection."""
-        if self._injector is None:
-            return delta_c, limited, None
-        u, e, clipped = self._injector.step(delta_c)
-        return u, limited or clipped, e
 
     def _send_act_cmd(self, cmd: Command) -> None:
         self.out.send("ACT_CMD", {"FSW_MODE": self.mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
@@ -257,33 +230,12 @@ class FswNode:
 
     # ------------------------------------------------------------------ parameter upload
 
-    def _ack(self, of: int, index: int, txn: int, reason: str, crc: int = 0) -> None:
-        code = _REASON[reason]
-        self.out.send("PARAM_ACK", {"REASON": code, "ACK": int(reason == "OK"), "ACK_OF": of,
-                                    "PARAM_INDEX": index, "PARAM_TXN": txn & 0xFF, "TABLE_CRC": crc})
-
     def _param_auth(self, mac: int) -> None:
         """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
-        c, self._pending_commit = self._pending_commit, None
-        if c is None:
-            return
-        res = self.params.commit(int(c["PARAM_COUNT"]), freshness=int(c["FRESHNESS"]),
-                                 version=int(c["TABLE_VERSION"]), rollback=bool(c["ROLLBACK"]), mac=mac,
-                                 in_standby=self.mode == STANDBY)
-        if res.reason == "OK":
-            log.info("fsw: parameter table 0x%08X (version %d, txn %d) active", res.crc, self.params.version, res.txn)
-        elif res.reason in ("NOT_AUTHENTICATED", "STALE_FRESHNESS", "ROLLBACK"):
-            log.warning("fsw: parameter commit refused: %s", res.reason)
-        self._ack(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc)
-        if res.reason == "OK":
-            self._heartbeat(self.clock())  # echo the new CRC at once
-
-
-def _busy_wait(seconds: float) -> None:
-    """Spend ``seconds`` of wall time on the CPU, as a long law step would (not a sleep)."""
-    end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        pass
+        if (answer := self.upload.auth(mac, in_standby=self.mode == STANDBY)) is not None:
+            self.out.send("PARAM_ACK", answer[0])
+            if answer[1]:  # the table is active: echo the new CRC at once
+                self._heartbeat(self.clock())
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> int:

@@ -10,15 +10,40 @@ DBC field width. A law without counters (``float64``) gives zeros. Requirements:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from bus_defs import dbc
 
 from .law_fixed import SATURATION_SIGNALS
 
-__all__ = ["SaturationMonitor", "signal_of_first"]
+__all__ = ["SaturationMonitor", "cycle_telemetry", "signal_of_first"]
 
 _TOTAL_MAX = int(dbc.signal("FSW_TLM_5", "SAT_TOTAL").maximum)
 _CYCLE_MAX = int(dbc.signal("FSW_TLM_5", "SAT_CYCLE").maximum)
+_TAG_MOD = dbc.counter_modulus("FSW_TLM_2", "CYCLE_TAG")
+_WIDE_MAX = dbc.counter_modulus("FSW_TLM_4", "OVERRUNS") - 1  # 24 bits: saturates past 16.7 million
+
+
+def cycle_telemetry(mode: int, cmd: Any, rep: Any, out: Any, saturation: dict[str, int],
+                    injected: float | None) -> list[tuple[str, dict]]:
+    """FSW_TLM_1..6 of cycle ``cmd.cycle`` (and FSW_TLM_MEAS when ``injected``), in sending order:
+    ``cmd`` the cycle's :class:`~flight_sw.rate_group.Command`, ``rep`` its
+    :class:`~flight_sw.rate_group.CycleReport`, ``out`` the law's outputs (batch member 0),
+    ``saturation`` the FSW_TLM_5 signals of :meth:`SaturationMonitor.update`."""
+    k = cmd.cycle
+    tag = k % _TAG_MOD
+    frames = [
+        ("FSW_TLM_1", {"FSW_MODE": mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
+                       "CYCLE": k, "EXEC_TIME": rep.exec_us}),
+        ("FSW_TLM_2", {"CYCLE_TAG": tag, "ATT_ERR": float(out.error[0]), "THETA_LR": float(out.theta_lr[0])}),
+        ("FSW_TLM_3", {"CYCLE_TAG": tag, "OMEGA_FB": float(out.omega_fb[0]), "BEND_OUT": float(out.filter_out[0])}),
+        ("FSW_TLM_4", {"CYCLE_TAG": tag, "JITTER": rep.jitter_us, "OVERRUNS": min(rep.overruns, _WIDE_MAX)}),
+        ("FSW_TLM_5", {"CYCLE_TAG": tag, **saturation}),
+        ("FSW_TLM_6", {"CYCLE_TAG": tag, "LATENCY": rep.latency_us, "MAX_EXEC_TIME": rep.max_exec_us}),
+    ]
+    if injected is not None:
+        frames.append(("FSW_TLM_MEAS", {"CYCLE_TAG": tag, "INJ": injected, "LOOP_RETURN": float(out.delta_c[0])}))
+    return frames
 
 
 def signal_of_first(sat_first: int) -> str | None:
