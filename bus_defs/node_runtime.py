@@ -28,8 +28,8 @@ from . import config as bus_config
 from . import dbc
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
-__all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node", "RealtimeScheduling", "add_node_arguments",
-           "quiet_collector", "receive_filters", "run_process", "serve", "stop_event"]
+__all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node", "RealtimeScheduling", "Stopped", "add_node_arguments",
+           "quiet_collector", "receive_filters", "run_process", "serve", "stop_event", "wait_frames"]
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05
@@ -190,6 +190,35 @@ def serve(bus: can.BusABC | FrameIO, stop: threading.Event, *, handle: Callable[
             handle(msg)
         now = clock()
         poll(now)
+
+
+class Stopped(Exception):
+    """A node's run was stopped: its stop event set during :func:`wait_frames` (or, raised by the
+    node itself, a STOP/RESET arrived)."""
+
+
+def wait_frames(io: FrameIO, deadline: float, *, handle: Callable[[can.Message], None], clock: Callable[[], float],
+                done: Callable[[], bool] | None = None, stop: threading.Event | None = None,
+                idle: Callable[[float], None] | None = None, now: float | None = None) -> bool:
+    """Handle frames until ``deadline`` (False); True as soon as ``done()`` holds after a frame.
+
+    ``stop`` set: :class:`Stopped`. ``idle(now)`` runs before each wait (e.g. a heartbeat that fell
+    due during a stall). ``now``: the clock, if just read (one read per frame: a system call in the
+    guest; the answer is not followed by one)."""
+    now = clock() if now is None else now
+    while True:
+        if now >= deadline:
+            return False
+        if stop is not None and stop.is_set():
+            raise Stopped
+        if idle is not None:
+            idle(now)
+        msg = io.recv(min(deadline - now, MAX_WAIT_S))
+        if msg is not None:
+            handle(msg)
+            if done is not None and done():
+                return True
+        now = clock()
 
 
 class FrameSender:

@@ -7,7 +7,7 @@ In the manner of F Prime's ports, a node declares one input port per frame it re
                             gates={"SENSORS_IMU": self._cycle_gate})
     got = self.ports.receive(msg)        # check (Receiver), then dispatch by frame identifier
 
-Construction checks the table against the contract (docs/bus.md BUS-15): every named frame exists
+Construction checks the table against the contract (docs/bus.md BUS-23): every named frame exists
 in the DBC and lists ``node`` as a receiver, and every frame the DBC has ``node`` receive is bound
 to a handler or listed as ignored with a reason. Dispatch is by CAN identifier (an ``int`` key), not
 by comparing names. A frame reaching the node that it has no port for (a DBC frame addressed to

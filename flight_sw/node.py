@@ -1,15 +1,17 @@
 """The flight-software process: a thin bus adaptor over pure modules.
 
-Frames in reach their input ports (:class:`bus_defs.ports.InputPorts`, one per frame the DBC has FSW
-receive, dispatched by identifier) and become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, hold, timing),
-:class:`~flight_sw.param_link.ParamLink` (upload, commit) and the law of
-:func:`~flight_sw.backends.get_compiled_backend` (the compiled step of the backend where it has one, as
-``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime (serve loop,
-sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
+Frames in reach their input ports (:class:`bus_defs.ports.InputPorts`: one per frame the DBC has FSW
+receive, dispatched by identifier) and become calls of :class:`~flight_sw.rate_group.RateGroup`
+(modes, watchdog, hold, timing), :class:`~flight_sw.param_link.ParamLink` (upload, commit) and the law
+of :func:`~flight_sw.backends.get_compiled_backend` (the compiled step of the backend where it has one,
+as ``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime
+(serve loop, sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements:
+docs/fsw_process.md.
 
 Per accepted sensor set of cycle k (RUN mode): law step [→ the armed injection, docs/measure.md] →
 FSW_TLM_1..6 (k) [→ FSW_TLM_MEAS (k) when injecting] → [STATUS_FSW, FAULTS_FSW when k mod 10 = 0] →
-ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is the token that lets the plant integrate to k+1, so a run's frame sequence is deterministic.
+ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is the token that lets the plant
+integrate to k+1, so a run's frame sequence is deterministic.
 """
 
 from __future__ import annotations
@@ -62,7 +64,6 @@ class FswNode:
         self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
                                  CounterFile(self.cfg.state_file))
         self.upload = ParamLink(self.params)  # PARAM_SET, PARAM_COMMIT + PARAM_AUTH → PARAM_ACK
-        self._sensor_ids = frozenset(dbc.frame_id(n) for n in dbc.cycle_set_frames("SENSORS"))
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
         self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
@@ -77,8 +78,7 @@ class FswNode:
         self._injector = None
         #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-10), below the plant's
         self.scheduling = rt.RealtimeScheduling(self.cfg.rt_priority, log)
-        #: the input ports: every frame the DBC has FSW receive, bound to its handler (docs/fsw_process.md FSWP-14)
-        meas = self.measurement.gate
+        #: the input ports: every frame the DBC has FSW receive, bound to its handler (docs/fsw_process.md FSWP-17)
         self.ports = InputPorts("FSW", {
             "SENSORS_IMU": lambda g: self._sensor_frame(g, imu=True), "SENSORS_NOZ": self._sensor_frame,
             "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
@@ -87,21 +87,21 @@ class FswNode:
             "SIM_MAX_ALPHA": lambda g: self.results.add("SIM_MAX_ALPHA", g.payload),
             "SIM_RESULT": lambda g: self.results.add("SIM_RESULT", g.payload),
             "SIM_RESULT_AUTH": lambda g: self._result_auth(int(g.values["AUTH_MAC"])),
-            "PARAM_SET": lambda g: self.out.send("PARAM_ACK", self.upload.set(g.values, in_standby=self.mode == STANDBY)),
+            "PARAM_SET": lambda g: self.out.send("PARAM_ACK", self.upload.set(g.values, in_standby=self.standby)),
             "PARAM_COMMIT": lambda g: self.upload.commit(g.values),
             "PARAM_AUTH": lambda g: self._param_auth(int(g.values["AUTH_MAC"])),
-            "MEAS_TONE": lambda g: meas.tone(g.payload, g.values),
-            "MEAS_COMMIT": lambda g: meas.commit(g.payload, g.values),
+            "MEAS_TONE": lambda g: self.measurement.gate.tone(g.payload, g.values),
+            "MEAS_COMMIT": lambda g: self.measurement.gate.commit(g.payload, g.values),
             "MEAS_AUTH": self._on_meas_auth,
         }, gates={"SENSORS_IMU": self._cycle_gate, "SENSORS_NOZ": self._cycle_gate})
         self.rx = self.ports.rx
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
+    standby = property(lambda self: self.rate_group.mode == STANDBY, doc="in STANDBY (uploads, measurements)")
     cycles = property(lambda self: self.rate_group.cycles, doc="law steps of the current run")
     active = property(lambda self: self.params.active, doc="the active parameter table")
     active_crc = property(lambda self: self.params.active_crc, doc="CRC-32 of the active table")
     active_txn = property(lambda self: self.params.active_txn, doc="transaction of the active table")
-
     timing = property(lambda self: self.rate_group.timing, doc="timing statistics of the current run")
     law_state = property(lambda self: self._law_state, doc="the law's state of the current run (None before START)")
 
@@ -141,7 +141,7 @@ class FswNode:
 
     def _on_meas_auth(self, got: dbc.Received) -> None:
         """MEAS_AUTH: the loop measurement's commit answered (docs/measure.md)."""
-        ack = self.measurement.auth(int(got.values["AUTH_MAC"]), in_standby=self.mode == STANDBY,  # type: ignore[index]
+        ack = self.measurement.auth(int(got.values["AUTH_MAC"]), in_standby=self.standby,  # type: ignore[index]
                                     table=self.params.active)
         if ack is not None:
             self.out.send("MEAS_ACK", ack)
@@ -162,7 +162,7 @@ class FswNode:
                 self._injector = self.measurement.start(self.params.coeffs)
                 self.saturation.reset()
                 self.sensors = dbc.CycleAssembler("SENSORS")
-                for fid in self._sensor_ids:  # a run starts at cycle 0: the gate, not old counters, decides
+                for fid in self.ports.gates:  # the sensor frames: a run starts at cycle 0, the gate decides
                     self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
             self._stop_run()
@@ -232,7 +232,7 @@ class FswNode:
 
     def _param_auth(self, mac: int) -> None:
         """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
-        if (answer := self.upload.auth(mac, in_standby=self.mode == STANDBY)) is not None:
+        if (answer := self.upload.auth(mac, in_standby=self.standby)) is not None:
             self.out.send("PARAM_ACK", answer[0])
             if answer[1]:  # the table is active: echo the new CRC at once
                 self._heartbeat(self.clock())

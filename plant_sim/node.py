@@ -2,8 +2,10 @@
 
 Physics is not here: the cycle loop :class:`plant_sim.run.PlantRun` (IMU sample, truth, ZOH of δc
 with the computation delay, RK4 at the 5 ms step, Max α, divergence) is the very one the in-process
-evaluator runs, with a batch of 1. This module is the bus I/O and the run control around it; the
-serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. The transport is
+evaluator runs, with a batch of 1. This module is the bus I/O around it: the frames in reach their
+input ports (:class:`bus_defs.ports.InputPorts`, one per frame the DBC has PLANT receive), which call
+the run control (:class:`plant_sim.run_control.RunControl`); the frames out are :mod:`plant_sim.frames`;
+the serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. The transport is
 configuration: :class:`PlantNode` takes any python-can bus. Requirements: docs/plant_process.md.
 
 Lockstep cycle k: [STATUS_PLANT, FAULTS_PLANT when k mod 10 = 0] → TRUTH_1..9 (state k) →
@@ -11,23 +13,18 @@ SENSORS_IMU, SENSORS_NOZ (k) → wait for ACT_CMD with CYCLE_ECHO = k (timeout: 
 integrate t_k → t_k+1 holding δc(k−1) for the computation delay, then δc(k) → Max |α| over the two
 5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_MAX_ALPHA → SIM_RESULT.
 
-Real time: cycle k starts at the absolute due time base + k·T (one base tick, no drift); the
-sensors go out at once, and the ACT_CMD echoing k must arrive within the frame deadline (80 % of T
-of wall time, leaving the rest of the frame for the integration); it takes effect at t_k + d of
-simulated time, the same computation delay as everywhere else. A command missing the deadline is
-counted (STALE) and the previous one stays held for the whole cycle. (Waiting only d of wall time
-would make every command late when d is shorter than the flight software's response time.)
+Real time (docs/plant_process.md PLANT-7): cycle k starts at base + k·T; the ACT_CMD echoing k must
+arrive within 0.8·T of wall time (the rest of the frame is the integration's) and takes effect at
+t_k + d of simulated time; a later one is STALE and the previous stays held (waiting only d of wall
+time would make every command late when d is shorter than the flight software's response time).
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
@@ -36,80 +33,25 @@ import numpy as np
 
 from bus_defs import dbc, secoc
 from bus_defs import node_runtime as rt
-from bus_defs.measure_ctrl import MAX_RUN_CYCLES, MeasureGate, MeasureRequest
+from bus_defs.measure_ctrl import MeasureGate
+from bus_defs.ports import InputPorts
 
+from .config import default_state_path, parser, settings_from_args
+from .frames import CYCLE_MOD, RunRecord, cycle_frames, meas_plant_ack, result_signals, status_plant_signals
 from .imu import ImuSampler, SensorConfig
 from .kernel import CompiledCycle
-from .run import PlantRun, Truth
+from .run import PlantRun
+from .run_control import ABORT, HEARTBEAT, RESULT, STATE, RunControl
 from .schema import DataError
-from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model, with_rk4_step
+from .vehicle import PlantModel
 from .wind import DESIGN_WIND, RampWind
 
-__all__ = ["PlantNode", "RunRecord", "main", "parser"]
+__all__ = ["PlantNode", "RunRecord", "default_state_path", "main", "parser"]
 
 log = logging.getLogger("plant_sim.node")
 
-_STATE = {n: dbc.enum_value("STATUS_PLANT", "PLANT_STATE", n)
-          for n in ("IDLE", "READY", "RUNNING", "STOPPED", "TIMEOUT", "FAULT")}
-_CMD = {n: dbc.enum_value("SIM_CTRL", "CMD", n) for n in ("RESET", "START", "STOP")}
 _ACT_CMD_ID = dbc.frame_id("ACT_CMD")
 _REALTIME: Final = dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME")
-_NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
-_CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
-_TAG_MOD: Final = dbc.counter_modulus("TRUTH_2", "CYCLE_TAG")
-
-
-class _Abort(Exception):
-    """A SIM_CTRL STOP/RESET arrived during a run (or the node is being stopped)."""
-
-
-@dataclass
-class RunRecord:
-    """What the plant knows about the current/last run (also for tests driving the node)."""
-
-    case: int = 0
-    point: int = 0
-    condition: int = _NOMINAL
-    noise: int = 1
-    seed: int = 1
-    sim_mode: int = 0
-    cycles: int = 0
-    max_alpha_rad: float = 0.0
-    valid: bool = False
-    late_commands: int = 0
-    overruns: int = 0
-    lateness_s: list[float] = field(default_factory=list)
-
-
-def run_record_of_sim_ctrl(v: dict) -> RunRecord:
-    """A RESET's SIM_CTRL signals: what the plant is to fly and echo."""
-    return RunRecord(case=int(v["CASE_NUM"]), point=int(v["POINT"]), condition=int(v["CONDITION"]),
-                     noise=int(v["NOISE"]), seed=int(v["SEED"]), sim_mode=int(v["SIM_MODE"]))
-
-
-def status_plant_signals(state: int, info: RunRecord, cycle: int) -> dict:
-    """STATUS_PLANT: the state, the loaded run (echo of the RESET) and the cycle."""
-    return {"PLANT_STATE": state, "SIM_MODE": info.sim_mode, "NOISE": info.noise, "POINT": info.point,
-            "CASE_NUM": info.case, "CONDITION": info.condition, "CYCLE": cycle % _CYCLE_MOD,
-            "OVERRUNS": min(info.overruns, 255), "LATE_CMDS": min(info.late_commands, 255)}
-
-
-def truth_frames(k: int, T: float, tr: Truth) -> list[tuple[str, dict]]:
-    """TRUTH_1..9 of state k (batch member 0)."""
-    tag = k % _TAG_MOD
-    q = [float(v) for v in tr.q[0]]
-    return [
-        ("TRUTH_1", {"CYCLE": k % _CYCLE_MOD, "SIM_TIME": round(k * T * 1e6) / 1e6}),
-        ("TRUTH_2", {"CYCLE_TAG": tag, "ALPHA": float(tr.alpha[0]), "ALPHA_W": tr.alpha_w}),
-        ("TRUTH_3", {"CYCLE_TAG": tag, "THETA": float(tr.theta[0]), "THETA_DOT": float(tr.theta_dot[0])}),
-        ("TRUTH_4", {"CYCLE_TAG": tag, "GAMMA": float(tr.gamma[0]), "DELTA": float(tr.delta[0])}),
-        ("TRUTH_5", {"CYCLE_TAG": tag, "DELTA_DOT": float(tr.delta_dot[0]),
-                     "DELTA_C_APPLIED": float(tr.delta_c_applied[0])}),
-        ("TRUTH_6", {"CYCLE_TAG": tag, "Q1": q[0], "Q2": q[1]}),
-        ("TRUTH_7", {"CYCLE_TAG": tag, "Q3": q[2], "Q4": q[3]}),
-        ("TRUTH_8", {"CYCLE_TAG": tag, "Q5": q[4], "Q6": q[5]}),
-        ("TRUTH_9", {"CYCLE_TAG": tag, "Q7": q[6]}),
-    ]
 
 
 class PlantNode:
@@ -132,16 +74,11 @@ class PlantNode:
         self.n_cycles = int(round(wind.duration_s / self.T))
         self.io = rt.FrameIO(bus)  # the fast path: one system call per frame (docs/bus.md)
         self.out = rt.FrameSender(bus, "plant", log, self.io)
-        self.rx = dbc.Receiver("PLANT")
         #: SCHED_FIFO during a real-time run (docs/timing.md TIME-10): above the flight software's
         self.scheduling = rt.RealtimeScheduling(rt_priority, log)
         self.heartbeat = rt.Heartbeat(heartbeat_s)
-        self.state = _STATE["IDLE"]
-        self.run_info = RunRecord()
-        self._cycle = 0
+        self.control = RunControl(pm, self.cycle_model, self.n_cycles)
         self._stop: threading.Event | None = None
-        self._pending_start: int | None = None
-        self._latest_cmd: tuple[int, float] | None = None  # (echo, δc) of the newest ACT_CMD
         if not key:
             raise ValueError("the plant needs the bench key (docs/security.md)")
         self.key = key
@@ -150,9 +87,23 @@ class PlantNode:
         self.commands = secoc.CommandGate(key, freshness.accept)
         #: a measurement run (docs/measure.md): no wind, RUN_CYCLES cycles; armed for one START
         self.measure_gate = MeasureGate(key, freshness.accept)
-        self.measure_cycles: int | None = None
-        self._run_fv = 0  # freshness of the START of the last run: its result is bound to it
-        self._run_cycles: int | None = None  # the measurement run the pending START runs
+        self._running = False  # a frame handled during the transient: a STOP/RESET aborts it
+        #: the input ports: every frame the DBC has PLANT receive, bound to its handler (docs/plant_process.md PLANT-12)
+        self.ports = InputPorts("PLANT", {
+            "ACT_CMD": self._on_act_cmd,
+            "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
+            "SIM_CTRL_FV": lambda g: self.commands.freshness(int(g.values["FRESHNESS"])),
+            "SIM_CTRL_AUTH": self._on_sim_ctrl_auth,
+            "MEAS_TONE": lambda g: self.measure_gate.tone(g.payload, g.values),
+            "MEAS_COMMIT": lambda g: self.measure_gate.commit(g.payload, g.values),
+            "MEAS_AUTH": self._on_meas_auth,
+        }, gates={"ACT_CMD": lambda name, values: self.control.act_cmd_gate(int(values["CYCLE_ECHO"]))})
+        self.rx = self.ports.rx
+
+    state = property(lambda self: self.control.state, lambda self, s: setattr(self.control, "state", s),
+                     doc="STATUS_PLANT.PLANT_STATE")
+    run_info = property(lambda self: self.control.info, doc="the loaded (or last) run")
+    measure_cycles = property(lambda self: self.control.measure_cycles, doc="the measurement run armed (None: none)")
 
     # ------------------------------------------------------------------ serving
 
@@ -164,118 +115,65 @@ class PlantNode:
                  clock=self.clock)
 
     def _poll(self, now: float) -> None:
-        if self._pending_start is not None:
-            mode, self._pending_start = self._pending_start, None
+        if self.control.pending_start is not None:
+            mode, self.control.pending_start = self.control.pending_start, None
             self._run_transient(mode)
             now = self.clock()
         if self.heartbeat.is_due(now):
             self._heartbeat(now)
 
     def handle(self, msg: can.Message, *, running: bool = False) -> None:
-        """Check and act on one frame (``running``: a STOP/RESET aborts the transient)."""
-        gate = self._act_cmd_gate if msg.arbitration_id == _ACT_CMD_ID and not msg.is_extended_id else None
-        got = self.rx.check(msg, gate)
-        if not got.accepted or got.values is None:
+        """Check one frame and hand it to its input port (``running``: a STOP/RESET aborts the transient)."""
+        self._running = running
+        self.ports.receive(msg)
+
+    def _on_act_cmd(self, got: dbc.Received) -> None:
+        self.control.latest_cmd = (int(got.values["CYCLE_ECHO"]), float(got.values["DELTA_C"]))  # type: ignore[index]
+
+    def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
+        if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is None:  # type: ignore[index]
             return
-        v = got.values
-        if got.name == "ACT_CMD":
-            self._latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
-        elif got.name == "SIM_CTRL":
-            self.commands.ctrl(got.payload, v)
-        elif got.name == "SIM_CTRL_FV":
-            self.commands.freshness(int(v["FRESHNESS"]))
-        elif got.name == "SIM_CTRL_AUTH":
-            if (ctrl := self.commands.auth(int(v["AUTH_MAC"]))) is not None:
-                self._sim_ctrl(dict(ctrl), running)
-        elif got.name in ("MEAS_TONE", "MEAS_COMMIT", "MEAS_AUTH"):
-            self._measurement_frame(got)
-
-    def _act_cmd_gate(self, name: str, values) -> bool | None:
-        """ACT_CMD is used only during a run and only if it echoes a cycle newer than the last
-        command taken and not after the current one (a replay, a held re-send or a frame of another
-        run is refused before it can touch the receiver's state: docs/security.md)."""
-        if self.state != _STATE["RUNNING"]:
-            return None
-        echo = int(values["CYCLE_ECHO"])
-        behind = (self._cycle - echo) % _CYCLE_MOD  # 0: the current cycle
-        if self._latest_cmd is None:
-            return behind <= min(self._cycle, _CYCLE_MOD // 2)  # a run starts at cycle 0
-        if behind >= _CYCLE_MOD // 2:
-            return False  # ahead of the plant
-        return 0 < (echo - self._latest_cmd[0]) % _CYCLE_MOD < _CYCLE_MOD // 2
-
-    def _sim_ctrl(self, v: dict, running: bool) -> None:
-        cmd = int(v["CMD"])
-        if running and cmd in (_CMD["STOP"], _CMD["RESET"]):
-            raise _Abort
-        if cmd == _CMD["RESET"]:
-            self._reset(run_record_of_sim_ctrl(v))
-        elif cmd == _CMD["START"]:
-            if self.state == _STATE["READY"]:
-                self._pending_start = int(v["SIM_MODE"])
-                self._run_cycles, self.measure_cycles = self.measure_cycles, None  # used up by this run
-                self._run_fv = self.commands.last_released
-            else:
-                log.warning("plant: START ignored in state %s", self.state)
-        elif cmd == _CMD["STOP"] and self.state in (_STATE["STOPPED"], _STATE["TIMEOUT"]):
+        action = self.control.command(dict(ctrl), self.commands.last_released, running=self._running)
+        if action == ABORT:
+            raise rt.Stopped  # a STOP/RESET during the run
+        if action == HEARTBEAT:
+            self._heartbeat(self.clock())
+        elif action == RESULT:
             self._send_result()  # the result again, on demand
 
-    def _reset(self, info: RunRecord) -> None:
-        self.run_info = info
-        self.measure_cycles = None  # RESET disarms a measurement run
-        self._cycle = 0
-        if info.condition != _NOMINAL:
-            log.error("plant: condition %d not available (this plant flies %s only)",
-                      info.condition, self.pm.condition.name)
-            self.run_info = RunRecord()  # nothing loaded (CASE_NUM 0); the DBC lists no such condition
-            self.state = _STATE["FAULT"]
-        else:
-            self.state = _STATE["READY"]
-        self._heartbeat(self.clock())
+    def _on_meas_auth(self, got: dbc.Received) -> None:
+        """MEAS_AUTH: arm (or refuse) the measurement run and answer MEAS_PLANT_ACK (docs/measure.md)."""
+        if (req := self.measure_gate.auth(int(got.values["AUTH_MAC"]))) is not None:  # type: ignore[index]
+            reason = req if isinstance(req, str) else self.control.arm(req)
+            self.out.send("MEAS_PLANT_ACK", meas_plant_ack(req, reason, armed=self.control.measure_cycles is not None))
 
     # ------------------------------------------------------------------ the transient
 
     def _serve_until(self, deadline: float, want_echo: int | None = None, now: float | None = None) -> bool:
         """Handle frames until ``deadline``; with ``want_echo``, return True as soon as an ACT_CMD
-        echoing that cycle has arrived. ``now``: the clock, if just read (one read per frame: a
-        system call in the guest; the answer is not followed by one)."""
-        now = self.clock() if now is None else now
-        while True:
-            if now >= deadline:
-                return False
-            if self._stop is not None and self._stop.is_set():
-                raise _Abort
-            if self.heartbeat.is_due(now):  # only during a stall: runs are cycle-driven
-                self._heartbeat(now)
-            msg = self.io.recv(min(deadline - now, rt.MAX_WAIT_S))
-            if msg is not None:
-                self.handle(msg, running=True)
-                if want_echo is not None and self._latest_cmd is not None and self._latest_cmd[0] == want_echo:
-                    return True
-            now = self.clock()
+        echoing that cycle has arrived (``now``: the clock, if just read)."""
+        return rt.wait_frames(self.io, deadline, handle=lambda m: self.handle(m, running=True), clock=self.clock, now=now,
+                              done=None if want_echo is None else lambda: self.control.answered(want_echo),
+                              stop=self._stop, idle=self._heartbeat_if_due)  # only during a stall: runs are cycle-driven
 
     def _run_transient(self, sim_mode: int) -> None:
-        info = self.run_info
-        info.sim_mode = sim_mode
+        info = self.control.begin(sim_mode)
         realtime = sim_mode == _REALTIME
         imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
-        cycle_model, n_cycles = self._run_model()
+        cycle_model, n_cycles = self.control.run_model(self.T)
         run = PlantRun(cycle_model, imu, 1, self.divergence_alpha_rad)
-        self._latest_cmd = None
         self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
-        self.state = _STATE["RUNNING"]
-        end_state = _STATE["STOPPED"]
-        info.valid = False
+        end_state = STATE["STOPPED"]
         self.scheduling.set(realtime)
         base = self.clock() + (2 * self.T if realtime else 0.0)
         log.info("plant: run start (%s)", "real time" if realtime else "lockstep")
         try:
             with np.errstate(over="ignore", invalid="ignore"):
                 for k in range(n_cycles):
-                    self._cycle = k
+                    self.control.cycle = k
                     dc = self._exchange(run, base + k * self.T if realtime else None)
                     if dc is None:
-                        end_state = _STATE["TIMEOUT"]
+                        end_state = STATE["TIMEOUT"]
                         return
                     run.advance(dc)
                     info.cycles = k + 1
@@ -284,46 +182,40 @@ class PlantNode:
                         log.warning("plant: diverged at cycle %d: run invalid", k)
                         return  # info.valid stays False: a diverged run has no Max α
             info.valid = True
-        except _Abort:
-            log.warning("plant: run stopped at cycle %d", self._cycle)
-            end_state = _STATE["STOPPED"]
+        except rt.Stopped:  # a STOP/RESET, or the node is being stopped
+            log.warning("plant: run stopped at cycle %d", self.control.cycle)
+            end_state = STATE["STOPPED"]
         finally:
             self.scheduling.set(False)
-            self.state = end_state
-            self._cycle = info.cycles
+            self.control.finish(end_state)
             if self._stop is None or not self._stop.is_set():
                 self._heartbeat(self.clock())
                 self._send_result()
 
     def _exchange(self, run: PlantRun, due: float | None) -> np.ndarray | None:
         """Cycle k's frames out (real time: at ``due``), then the command of cycle k (None: timeout)."""
-        k, info = run.k, self.run_info
+        k, info, control = run.k, self.run_info, self.control
         if due is not None:
             self._serve_until(due)
-            late = self.clock() - due
-            info.lateness_s.append(late)
-            if late > self.T:
-                info.overruns += 1
-        th_m, dv, d_m = run.sample()
+            info.note_lateness(self.clock() - due, self.T)
+        sample = run.sample()
         with self.out.batch():  # one system call for the cycle's frames
             if k % 10 == 0:
                 self._heartbeat(self.clock())
-            for name, values in truth_frames(k, self.T, run.truth()):
+            for name, values in cycle_frames(k, self.T, run.truth(), sample):
                 self.out.send(name, values)
-            self.out.send("SENSORS_IMU", {"CYCLE": k % _CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])})
-            self.out.send("SENSORS_NOZ", {"CYCLE": k % _CYCLE_MOD, "DELTA_M": float(d_m[0])})
-        echo = k % _CYCLE_MOD
+        echo = k % CYCLE_MOD
         if due is not None:
-            if not self._answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
+            if not control.answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
                 info.late_commands += 1
                 self.rx.faults.stale += 1
-            return np.array([self._latest_cmd[1]]) if self._latest_cmd is not None else run.dc_prev
-        if not self._answered(echo) and not self._await_command(echo):
+            return np.array([control.latest_cmd[1]]) if control.latest_cmd is not None else run.dc_prev
+        if not control.answered(echo) and not self._await_command(echo):
             log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k, self.lockstep_timeout_s)
             self.rx.faults.stale += 1
             return None
-        assert self._latest_cmd is not None
-        return np.array([self._latest_cmd[1]])
+        assert control.latest_cmd is not None
+        return np.array([control.latest_cmd[1]])
 
     def _await_command(self, echo: int) -> bool:
         """Lockstep: wait for the ACT_CMD echoing ``echo`` up to the lockstep timeout. The clock is
@@ -332,104 +224,30 @@ class PlantNode:
         msg = self.io.recv(rt.MAX_WAIT_S)
         if msg is not None:
             self.handle(msg, running=True)
-            if self._answered(echo):
+            if self.control.answered(echo):
                 return True
         now = self.clock()
         return self._serve_until(now + self.lockstep_timeout_s, echo, now)
 
-    def _answered(self, echo: int) -> bool:
-        return self._latest_cmd is not None and self._latest_cmd[0] == echo
-
-    # ------------------------------------------------------------------ loop measurement (docs/measure.md)
-
-    def _measurement_frame(self, got: dbc.Received) -> None:
-        v = got.values
-        assert v is not None
-        if got.name == "MEAS_TONE":
-            self.measure_gate.tone(got.payload, v)
-        elif got.name == "MEAS_COMMIT":
-            self.measure_gate.commit(got.payload, v)
-        elif (req := self.measure_gate.auth(int(v["AUTH_MAC"]))) is not None:
-            reason = req if isinstance(req, str) else self._arm(req)
-            cycles = 0 if isinstance(req, str) else min(req.run_cycles, 65535)
-            signal = 0 if isinstance(req, str) or not 0 <= req.signal <= 2 else req.signal
-            self.out.send("MEAS_PLANT_ACK", {"MEAS_REASON": dbc.enum_value("MEAS_PLANT_ACK", "MEAS_REASON", reason),
-                                             "MEAS_SIGNAL": signal, "ARMED": int(self.measure_cycles is not None),
-                                             "RUN_CYCLES": cycles})
-
-    def _arm(self, req: MeasureRequest) -> str:
-        """Arm (or, with signal OFF, disarm) a wind-free run of ``req.run_cycles`` cycles."""
-        if self.state == _STATE["RUNNING"]:
-            return "NOT_IN_STANDBY"
-        if not 0 <= req.signal <= 2 or not 1 <= req.run_cycles <= MAX_RUN_CYCLES:
-            self.measure_cycles = None
-            return "BAD_CONFIG"
-        self.measure_cycles = req.run_cycles if req.signal != 0 else None
-        return "OK"
-
-    def _run_model(self) -> tuple[CompiledCycle, int]:
-        """The cycle model and length of the run starting: the design wind's, or a measurement run's
-        (the same plant with a zero wind, as long as armed)."""
-        cycles, self._run_cycles = self._run_cycles, None
-        if cycles is None:
-            return self.cycle_model, self.n_cycles
-        half = cycles * self.T / 2.0
-        return CompiledCycle(self.pm, RampWind(peak_deg=0.0, rise_s=half, fall_s=half)), cycles
-
     # ------------------------------------------------------------------ frames out
 
+    def _heartbeat_if_due(self, now: float) -> None:
+        if self.heartbeat.is_due(now):
+            self._heartbeat(now)
+
     def _heartbeat(self, now: float) -> None:
-        self.out.send("STATUS_PLANT", status_plant_signals(self.state, self.run_info, self._cycle))
+        self.out.send("STATUS_PLANT", status_plant_signals(self.state, self.run_info, self.control.cycle))
         self.out.send("FAULTS_PLANT", self.rx.faults.as_signals())
-        self.heartbeat.sent(now, running=self.state == _STATE["RUNNING"])
+        self.heartbeat.sent(now, running=self.state == STATE["RUNNING"])
 
     def _send_result(self) -> None:
         """SIM_MAX_ALPHA (Max α, the binary64 as is), then SIM_RESULT with the CRC of that frame
         (no value frame sent: CRC 0, which the tuner refuses) — docs/bus.md."""
-        info = self.run_info
-        value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": info.max_alpha_rad})
+        value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": self.run_info.max_alpha_rad})
         check = dbc.payload_crc32(value) if value is not None else 0
-        result = self.out.send("SIM_RESULT", {"VALID": int(info.valid), "PLANT_STATE": self.state,
-                                              "CYCLES": min(info.cycles, 65535), "MAX_ALPHA_CRC": check})
+        result = self.out.send("SIM_RESULT", result_signals(self.run_info, self.state, check))
         if value is not None and result is not None:  # bound to the run by its START's freshness
-            self.out.send("SIM_RESULT_AUTH", {"AUTH_MAC": secoc.result_mac(self.key, self._run_fv, value, result)})
-
-
-# ---------------------------------------------------------------------- process entry point
-
-
-def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
-    """The process's command line: the bus arguments, ``-v``, the vehicle and the run limits."""
-    p = argparse.ArgumentParser(prog=prog, description="The plant process on the CAN bus: vehicle, "
-                                "actuator, IMU, wind, RK4; SENSORS and TRUTH every 10 ms; run control.")
-    rt.add_node_arguments(p, "log run control", rt_priority=rt.PLANT_RT_PRIORITY)
-    p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
-    p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
-                   "(default: the vehicle's first)")
-    p.add_argument("--rk4-step", type=float, default=None, metavar="S",
-                   help="integrate with this RK4 step (seconds) instead of the vehicle file's; it must "
-                   "divide the cycle and the computation delay (acldt measure: 0.00125)")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
-                   help="lockstep: seconds to wait for the ACT_CMD of a cycle before the run is invalid")
-    p.add_argument("--divergence-alpha", type=float, default=1.0, metavar="RAD",
-                   help="|alpha| that ends a run as diverged (default 1 rad)")
-    g = p.add_argument_group("security (docs/security.md)")
-    g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key)")
-    g.add_argument("--insecure-bench-key", action="store_true",
-                   help="accept commands signed with the PUBLISHED default key (tests only)")
-    g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
-                   help="the last accepted command freshness value (default: $ACLDT_PLANT_STATE or "
-                   "~/.local/state/acldt/plant_freshness.json)")
-    return p
-
-
-def default_state_path() -> Path:
-    """``$ACLDT_PLANT_STATE``, else ``~/.local/state/acldt/plant_freshness.json``."""
-    if os.environ.get("ACLDT_PLANT_STATE"):
-        return Path(os.environ["ACLDT_PLANT_STATE"])
-    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
-    return base / "acldt" / "plant_freshness.json"
+            self.out.send("SIM_RESULT_AUTH", {"AUTH_MAC": secoc.result_mac(self.key, self.control.run_fv, value, result)})
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:
@@ -437,15 +255,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> in
     args = parser(prog).parse_args(argv)
 
     def build() -> Callable[[can.BusABC], PlantNode]:
-        vehicle: Vehicle = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
-        if args.rk4_step is not None:
-            vehicle = with_rk4_step(vehicle, args.rk4_step, "--rk4-step")
-        pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
-        key = secoc.resolve_key(args.key_file, insecure=args.insecure_bench_key)
-        state = args.state_file if args.state_file is not None else default_state_path()
-        secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
-        return lambda bus: PlantNode(bus, pm, lockstep_timeout_s=args.lockstep_timeout,
-                                     divergence_alpha_rad=args.divergence_alpha, key=key, freshness_file=state,
-                                     rt_priority=args.rt_priority)
+        pm, settings = settings_from_args(args)
+        return lambda bus: PlantNode(bus, pm, **settings)
 
     return rt.run_process(prog, args, build, errors=(DataError,), node="PLANT")
