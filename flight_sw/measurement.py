@@ -2,7 +2,8 @@
 authenticated commit, and handing the armed injection to the next run (docs/measure.md).
 
 The node's ports pass MEAS_TONE and MEAS_COMMIT to :attr:`MeasurementPort.gate` and MEAS_AUTH to
-:meth:`MeasurementPort.auth` (or all three to :meth:`MeasurementPort.frame`), and send the MEAS_ACK it answers; at START it asks :meth:`MeasurementPort.start` for the run's
+:meth:`MeasurementPort.auth` (or all three to :meth:`MeasurementPort.frame`) and send the MEAS_ACK
+it answers; at START it asks :meth:`MeasurementPort.start` for the run's
 :class:`~flight_sw.injection.Injector` (None when nothing is armed: the law's δc goes out untouched).
 An armed injection serves one run; RESET disarms it (:meth:`disarm`).
 

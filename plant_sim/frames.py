@@ -13,8 +13,8 @@ from bus_defs.measure_ctrl import MeasureRequest
 
 from .run import Truth
 
-__all__ = ["CYCLE_MOD", "NOMINAL", "RunRecord", "cycle_frames", "meas_plant_ack", "result_signals", "run_record_of_sim_ctrl",
-           "status_plant_signals", "truth_frames"]
+__all__ = ["CYCLE_MOD", "NOMINAL", "RunRecord", "cycle_frames", "meas_plant_ack", "result_signals",
+           "run_record_of_sim_ctrl", "status_plant_signals", "truth_frames"]
 
 NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
 CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
@@ -80,7 +80,8 @@ def cycle_frames(k: int, T: float, tr: Truth, sample: tuple) -> list[tuple[str, 
     """Cycle k's frames in sending order: TRUTH_1..9 (state k), then SENSORS_IMU and SENSORS_NOZ of
     the IMU ``sample`` (θm, Δv, δm; batch member 0)."""
     th_m, dv, d_m = sample
-    return [*truth_frames(k, T, tr), ("SENSORS_IMU", {"CYCLE": k % CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])}),
+    return [*truth_frames(k, T, tr),
+            ("SENSORS_IMU", {"CYCLE": k % CYCLE_MOD, "THETA_M": float(th_m[0]), "DV_N": float(dv[0])}),
             ("SENSORS_NOZ", {"CYCLE": k % CYCLE_MOD, "DELTA_M": float(d_m[0])})]
 
 

@@ -69,7 +69,6 @@ class PlantNode:
         self.clock = clock
         self.cycle_model = CompiledCycle(pm, wind)  # the in-process kernel's cycle (docs/kernel.md)
         self.T = self.cycle_model.T
-        self.delay_s = pm.vehicle.timing.computation_delay_s
         self.rt_deadline_s = 0.8 * self.T  # real time: wall-clock deadline of the command in a frame
         self.n_cycles = int(round(wind.duration_s / self.T))
         self.io = rt.FrameIO(bus)  # the fast path: one system call per frame (docs/bus.md)
@@ -90,7 +89,7 @@ class PlantNode:
         self._running = False  # a frame handled during the transient: a STOP/RESET aborts it
         #: the input ports: every frame the DBC has PLANT receive, bound to its handler (docs/plant_process.md PLANT-12)
         self.ports = InputPorts("PLANT", {
-            "ACT_CMD": self._on_act_cmd,
+            "ACT_CMD": lambda g: self.control.take_command(g.values),
             "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
             "SIM_CTRL_FV": lambda g: self.commands.freshness(int(g.values["FRESHNESS"])),
             "SIM_CTRL_AUTH": self._on_sim_ctrl_auth,
@@ -100,8 +99,7 @@ class PlantNode:
         }, gates={"ACT_CMD": lambda name, values: self.control.act_cmd_gate(int(values["CYCLE_ECHO"]))})
         self.rx = self.ports.rx
 
-    state = property(lambda self: self.control.state, lambda self, s: setattr(self.control, "state", s),
-                     doc="STATUS_PLANT.PLANT_STATE")
+    state = property(lambda s: s.control.state, lambda s, v: setattr(s.control, "state", v), doc="PLANT_STATE")
     run_info = property(lambda self: self.control.info, doc="the loaded (or last) run")
     measure_cycles = property(lambda self: self.control.measure_cycles, doc="the measurement run armed (None: none)")
 
@@ -115,20 +113,15 @@ class PlantNode:
                  clock=self.clock)
 
     def _poll(self, now: float) -> None:
-        if self.control.pending_start is not None:
-            mode, self.control.pending_start = self.control.pending_start, None
+        if (mode := self.control.take_start()) is not None:
             self._run_transient(mode)
             now = self.clock()
-        if self.heartbeat.is_due(now):
-            self._heartbeat(now)
+        self._heartbeat_if_due(now)
 
     def handle(self, msg: can.Message, *, running: bool = False) -> None:
-        """Check one frame and hand it to its input port (``running``: a STOP/RESET aborts the transient)."""
+        """Check one frame and hand it to its port (``running``: a STOP/RESET aborts the transient)."""
         self._running = running
         self.ports.receive(msg)
-
-    def _on_act_cmd(self, got: dbc.Received) -> None:
-        self.control.latest_cmd = (int(got.values["CYCLE_ECHO"]), float(got.values["DELTA_C"]))  # type: ignore[index]
 
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is None:  # type: ignore[index]
@@ -151,10 +144,10 @@ class PlantNode:
 
     def _serve_until(self, deadline: float, want_echo: int | None = None, now: float | None = None) -> bool:
         """Handle frames until ``deadline``; with ``want_echo``, return True as soon as an ACT_CMD
-        echoing that cycle has arrived (``now``: the clock, if just read)."""
-        return rt.wait_frames(self.io, deadline, handle=lambda m: self.handle(m, running=True), clock=self.clock, now=now,
-                              done=None if want_echo is None else lambda: self.control.answered(want_echo),
-                              stop=self._stop, idle=self._heartbeat_if_due)  # only during a stall: runs are cycle-driven
+        echoing that cycle has arrived (``now``: the clock, if just read; heartbeats: in a stall only)."""
+        done = None if want_echo is None else lambda: self.control.answered(want_echo)
+        return rt.wait_frames(self.io, deadline, handle=lambda m: self.handle(m, running=True), clock=self.clock,
+                              now=now, done=done, stop=self._stop, idle=self._heartbeat_if_due)
 
     def _run_transient(self, sim_mode: int) -> None:
         info = self.control.begin(sim_mode)
@@ -176,8 +169,7 @@ class PlantNode:
                         end_state = STATE["TIMEOUT"]
                         return
                     run.advance(dc)
-                    info.cycles = k + 1
-                    info.max_alpha_rad = float(run.max_alpha[0])
+                    info.cycles, info.max_alpha_rad = k + 1, float(run.max_alpha[0])
                     if run.all_diverged():
                         log.warning("plant: diverged at cycle %d: run invalid", k)
                         return  # info.valid stays False: a diverged run has no Max α
@@ -207,15 +199,13 @@ class PlantNode:
         echo = k % CYCLE_MOD
         if due is not None:
             if not control.answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
-                info.late_commands += 1
+                info.late_commands += 1  # the previous command stays held
                 self.rx.faults.stale += 1
-            return np.array([control.latest_cmd[1]]) if control.latest_cmd is not None else run.dc_prev
-        if not control.answered(echo) and not self._await_command(echo):
+        elif not control.answered(echo) and not self._await_command(echo):
             log.error("plant: no ACT_CMD for cycle %d within %g s: run invalid", k, self.lockstep_timeout_s)
             self.rx.faults.stale += 1
             return None
-        assert control.latest_cmd is not None
-        return np.array([control.latest_cmd[1]])
+        return np.array([control.latest_cmd[1]]) if control.latest_cmd is not None else run.dc_prev
 
     def _await_command(self, echo: int) -> bool:
         """Lockstep: wait for the ACT_CMD echoing ``echo`` up to the lockstep timeout. The clock is
@@ -230,7 +220,6 @@ class PlantNode:
         return self._serve_until(now + self.lockstep_timeout_s, echo, now)
 
     # ------------------------------------------------------------------ frames out
-
     def _heartbeat_if_due(self, now: float) -> None:
         if self.heartbeat.is_due(now):
             self._heartbeat(now)
@@ -241,8 +230,7 @@ class PlantNode:
         self.heartbeat.sent(now, running=self.state == STATE["RUNNING"])
 
     def _send_result(self) -> None:
-        """SIM_MAX_ALPHA (Max α, the binary64 as is), then SIM_RESULT with the CRC of that frame
-        (no value frame sent: CRC 0, which the tuner refuses) — docs/bus.md."""
+        """SIM_MAX_ALPHA (the binary64 Max α), SIM_RESULT with its CRC (0 if unsent), SIM_RESULT_AUTH."""
         value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": self.run_info.max_alpha_rad})
         check = dbc.payload_crc32(value) if value is not None else 0
         result = self.out.send("SIM_RESULT", result_signals(self.run_info, self.state, check))

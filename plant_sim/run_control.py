@@ -110,6 +110,15 @@ class RunControl:
             return False  # ahead of the plant
         return 0 < (echo - self.latest_cmd[0]) % CYCLE_MOD < CYCLE_MOD // 2
 
+    def take_command(self, v) -> None:
+        """An accepted ACT_CMD (the gate let it through): the newest command."""
+        self.latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
+
+    def take_start(self) -> int | None:
+        """The SIM_MODE of the START to run now (once), or None."""
+        mode, self.pending_start = self.pending_start, None
+        return mode
+
     def answered(self, echo: int) -> bool:
         """Whether the newest command echoes ``echo``."""
         return self.latest_cmd is not None and self.latest_cmd[0] == echo

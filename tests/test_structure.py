@@ -168,3 +168,17 @@ def test_no_merge_conflict_markers_are_left_in_the_tree():
             if line.startswith(("<<<<<<< ", ">>>>>>> ")) or line == "=======":
                 bad.append(f"{path.relative_to(ROOT)}:{i}")
     assert bad == []
+
+
+#: the node shells stay shells (issue 22): pure logic lives in the package's cores
+MAX_NODE_SHELL_LINES = 250
+NODE_SHELLS = ("flight_sw/node.py", "plant_sim/node.py")
+
+
+@pytest.mark.parametrize("rel", NODE_SHELLS)
+def test_the_node_shells_are_short_and_dispatch_by_ports_not_name_chains(rel: str) -> None:
+    text = (ROOT / rel).read_text(encoding="utf-8")
+    lines = text.count("\n")
+    assert lines <= MAX_NODE_SHELL_LINES, f"{rel}: {lines} lines > {MAX_NODE_SHELL_LINES}: move logic to a core"
+    chains = [n for n, line in enumerate(text.splitlines(), 1) if '.name == "' in line or ".name in (" in line]
+    assert not chains, f"{rel}: frames dispatched by name at lines {chains}: bind them to ports (bus_defs.ports)"

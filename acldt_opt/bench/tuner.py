@@ -20,6 +20,7 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
+from bus_defs.ports import InputPorts
 from bus_defs.rawcan import FrameIO, exact_filters
 from flight_sw.params import PARAMS, ParamTable
 from flight_sw.upload import commit_mac, default_key_path, load_key
@@ -141,6 +142,8 @@ def _stats(values: list[float]) -> dict[str, float]:
 RUN_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW", "STATUS_PLANT", "SEC_STATUS",
                      "FAULTS_FSW", "FAULTS_PLANT", "FSW_TLM_5")
 REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4", "FSW_TLM_6")
+#: the run's result (awaited by the run, not booked)
+RESULT_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH")
 #: during a run the tuner takes what is queued, then sleeps this long when nothing is (one wake-up a batch)
 BATCH_S: Final = 0.01
 #: a batch reads the clock once every this many frames (the guest has no vDSO: a clock read is a
@@ -212,7 +215,22 @@ class TunerClient:
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
         self._overruns = 0
         self._saturation: dict[str, Any] = {}
-
+        #: the tuner's book-keeping, one port per frame the DBC has TUNER receive (docs/bus.md BUS-23); the
+        #: watch-all receiver also hands it the other nodes' frames: counted in ports.unhandled, no state
+        book = self._book_status
+        self.ports = InputPorts("TUNER", {
+            "STATUS_FSW": book, "STATUS_PLANT": book, "FAULTS_FSW": book, "FAULTS_PLANT": book,
+            "SEC_STATUS": self._book_sec_status,
+            "FSW_TLM_1": lambda g: self._tlm["exec"].append(float(g.values["EXEC_TIME"])),  # type: ignore[index]
+            "FSW_TLM_6": lambda g: self._tlm["latency"].append(float(g.values["LATENCY"])),  # type: ignore[index]
+            "FSW_TLM_4": self._book_tlm_4, "FSW_TLM_5": self._book_saturation,
+        }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)" for n in dbc.cycle_set_frames("TRUTH")},
+                    **{n: "the recorder's; a measurement's MeasureRecorder keeps it" for n in ("FSW_TLM_2", "FSW_TLM_3",
+                                                                                                "FSW_TLM_MEAS")},
+                    **{n: "awaited by the step that sent its request (_ack, MeasureClient.arm)"
+                       for n in ("PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK")},
+                    **{n: "the run's result, awaited by _await_result" for n in RESULT_FRAMES}},
+            receiver=self.rx)
     # ------------------------------------------------------------------ receiving
 
     def _pump(self, deadline: float, until: Callable[[dbc.Received], bool] | None = None) -> dbc.Received | None:
@@ -265,26 +283,33 @@ class TunerClient:
         return self._pump(self.clock() + timeout, lambda g: g.name == name)
 
     def _book(self, got: dbc.Received) -> None:
+        """Book-keep one accepted frame: its input port (subclasses add to it)."""
+        self.ports.dispatch(got)
+
+    def _book_status(self, got: dbc.Received) -> None:
+        assert got.name is not None and got.values is not None
+        self.status[got.name] = {k: x for k, x in got.values.items() if not k.startswith("E2E_")}
+
+    def _book_sec_status(self, got: dbc.Received) -> None:
         v = got.values
         assert v is not None
-        if got.name in ("STATUS_FSW", "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT"):
-            self.status[got.name] = {k: x for k, x in v.items() if not k.startswith("E2E_")}
-        elif got.name == "SEC_STATUS" and int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
+        if int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
             # counters only grow: an older SEC_STATUS still queued never undoes a commit's
             self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
-        elif got.name == "FSW_TLM_1":
-            self._tlm["exec"].append(float(v["EXEC_TIME"]))
-        elif got.name == "FSW_TLM_6":
-            self._tlm["latency"].append(float(v["LATENCY"]))
-        elif got.name == "FSW_TLM_4":
-            self._tlm["jitter"].append(float(v["JITTER"]))
-            self._overruns = int(v["OVERRUNS"])
-        elif got.name == "FSW_TLM_5":
-            first = int(v["SAT_FIRST"])
-            mask = int(v["SAT_MASK"])
-            self._saturation = {"total": int(v["SAT_TOTAL"]), "first": dbc.enum_label("FSW_TLM_5", "SAT_FIRST", first),
-                                "signals": [dbc.enum_label("FSW_TLM_5", "SAT_FIRST", i + 1)
-                                            for i in range(mask.bit_length()) if mask >> i & 1]}
+
+    def _book_tlm_4(self, got: dbc.Received) -> None:
+        assert got.values is not None
+        self._tlm["jitter"].append(float(got.values["JITTER"]))
+        self._overruns = int(got.values["OVERRUNS"])
+
+    def _book_saturation(self, got: dbc.Received) -> None:
+        v = got.values
+        assert v is not None
+        first = int(v["SAT_FIRST"])
+        mask = int(v["SAT_MASK"])
+        self._saturation = {"total": int(v["SAT_TOTAL"]), "first": dbc.enum_label("FSW_TLM_5", "SAT_FIRST", first),
+                            "signals": [dbc.enum_label("FSW_TLM_5", "SAT_FIRST", i + 1)
+                                        for i in range(mask.bit_length()) if mask >> i & 1]}
 
     def _transmit(self, msg: can.Message) -> None:
         self.bus.send(msg)
