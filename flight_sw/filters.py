@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-# The fixed notch at the second bending mode (spec §2; study's values).
-NOTCH_ZETA_NUM = 0.11168
-NOTCH_WN_NUM = 0.70088
-NOTCH_ZETA_DEN = 0.22042
-NOTCH_WN_DEN = 0.70530
+from . import law_cycle
+# The fixed notch at the second bending mode (spec §2; study's values; defined with the law's arithmetic).
+from .law_cycle import NOTCH_DEN_W, NOTCH_NUM_W, NOTCH_WN_DEN, NOTCH_WN_NUM, NOTCH_ZETA_DEN, NOTCH_ZETA_NUM
+
+__all__ = ["NOTCH_WN_DEN", "NOTCH_WN_NUM", "NOTCH_ZETA_DEN", "NOTCH_ZETA_NUM", "bending_filter_w", "bilinear_w",
+           "eval_w", "eval_z", "lowpass_w", "sos_step"]
 
 
 def bilinear_w(num_w: np.ndarray | list[float], den_w: np.ndarray | list[float]) -> np.ndarray:
@@ -31,28 +32,15 @@ def bilinear_w(num_w: np.ndarray | list[float], den_w: np.ndarray | list[float])
     if n > 2 or n < 0:
         raise ValueError(f"section order must be 1 or 2, got {n}")
 
-    def to_z(p: np.ndarray) -> np.ndarray:
-        p = np.concatenate([np.zeros(n + 1 - len(p)), p])  # highest power first, length n+1
-        out = np.zeros(n + 1)
-        for i, c in enumerate(p):
-            k = n - i  # power of w
-            term = np.array([1.0])
-            for _ in range(k):
-                term = np.convolve(term, [1.0, -1.0])
-            for _ in range(n - k):
-                term = np.convolve(term, [1.0, 1.0])
-            out += c * term
-        return out
-
-    b = to_z(num)
-    a = to_z(den)
-    if a[0] == 0.0:
+    # the map itself is law_cycle.bilinear_1 / bilinear_2, the one the law's design runs and compiles
+    num = [float(c) for c in np.concatenate([np.zeros(n + 1 - len(num)), num])]
+    den = [float(c) for c in np.concatenate([np.zeros(n + 1 - len(den)), den])]
+    if n == 0:
+        return np.array([(0.0 + num[0] * 1.0) / (0.0 + den[0] * 1.0), 0.0, 0.0, 0.0, 0.0])
+    to_z, bilinear = (law_cycle._to_z1, law_cycle.bilinear_1) if n == 1 else (law_cycle._to_z2, law_cycle.bilinear_2)
+    if to_z(*den)[0] == 0.0:
         raise ValueError("the w-plane denominator maps to a non-causal section (pole at w = -1)")
-    b = b / a[0]
-    a = a / a[0]
-    b = np.concatenate([b, np.zeros(3 - len(b))])
-    a = np.concatenate([a, np.zeros(3 - len(a))])
-    return np.array([b[0], b[1], b[2], a[1], a[2]])
+    return np.array(bilinear(*num, *den), dtype=float)
 
 
 def lowpass_w(tau: float, T: float) -> tuple[list[float], list[float]]:
@@ -69,22 +57,17 @@ def bending_filter_w(order: int, zero: float, pole1: float, pole2: float | None,
     ``unit_dc`` scales the first section so that D(0) = 1 (K_F is then the loop's low-frequency
     gain, as the study's K_o analysis takes it; docs/flight_sw.md says why the project uses it).
     """
-    if order == 1:
-        sections = [([1.0, zero], [1.0, pole1])]
-    elif order == 4:
-        if pole2 is None:
-            raise ValueError("a fourth-order filter needs pole2")
-        lead = ([1.0, zero], list(np.convolve([1.0, pole1], [1.0, pole2])))
-        notch = ([1.0, 2 * NOTCH_ZETA_NUM * NOTCH_WN_NUM, NOTCH_WN_NUM ** 2],
-                 [1.0, 2 * NOTCH_ZETA_DEN * NOTCH_WN_DEN, NOTCH_WN_DEN ** 2])
-        sections = [lead, notch]
-    else:
+    if order not in (1, 4):
         raise ValueError(f"filter order must be 1 or 4, got {order}")
-    if unit_dc:
-        dc = float(np.real(eval_w(sections, np.array([0j]))[0]))
-        num, den = sections[0]
-        sections[0] = ([c / dc for c in num], den)
-    return sections
+    if order == 4 and pole2 is None:
+        raise ValueError("a fourth-order filter needs pole2")
+    # the first section's coefficients (and its D(0) = 1 scaling) are law_cycle.bending_lead, the design's
+    with np.errstate(divide="ignore", invalid="ignore"):  # D(0) of a section that is not scaled is unused
+        n0, n1, d1, d2 = (float(v) for v in law_cycle.bending_lead(
+            order, np.float64(zero), np.float64(pole1), np.float64(0.0 if pole2 is None else pole2), bool(unit_dc)))
+    if order == 1:
+        return [([n0, n1], [1.0, d1])]
+    return [([n0, n1], [1.0, d1, d2]), (list(NOTCH_NUM_W), list(NOTCH_DEN_W))]
 
 
 def eval_w(sections: list[tuple[list[float], list[float]]], w: np.ndarray) -> np.ndarray:
@@ -109,14 +92,9 @@ def sos_step(sos: np.ndarray, state: np.ndarray, u: np.ndarray) -> tuple[np.ndar
 
     ``sos`` has shape (..., nsec, 5), ``state`` (..., nsec, 2), ``u`` (...). Returns (y, new state).
     """
-    new = np.empty_like(state)
+    c = np.moveaxis(sos, (-2, -1), (0, 1))  # (nsec, 5, ...): the sections of law_cycle.biquad
+    s = np.moveaxis(state, (-2, -1), (0, 1)).copy()
     x = u
     for i in range(sos.shape[-2]):
-        b0, b1, b2, a1, a2 = (sos[..., i, j] for j in range(5))
-        s1 = state[..., i, 0]
-        s2 = state[..., i, 1]
-        y = b0 * x + s1
-        new[..., i, 0] = b1 * x - a1 * y + s2
-        new[..., i, 1] = b2 * x - a2 * y
-        x = y
-    return x, new
+        x = law_cycle.biquad(c[i], s[i], 0, x)
+    return x, np.moveaxis(s, (0, 1), (-2, -1))

@@ -20,8 +20,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .filters import bilinear_w, lowpass_w, sos_step
+from . import law_cycle
+from .law_cycle import NOTCH_SOS, TABLE_COLUMNS, design_filters, float_cycle
 from .params import ParamTable
+
 
 
 @dataclass(frozen=True)
@@ -49,11 +51,11 @@ class LawCoefficients:
 
 def bending_sos(table: ParamTable) -> np.ndarray:
     """The bending filter of ``table`` as biquad rows."""
-    return np.array([bilinear_w(n, d) for n, d in table.bending_sections()])
+    return design(table, 1.0).bend_sos[0]  # the bending filter does not depend on T
 
 
-def design(tables: ParamTable | Sequence[ParamTable], T: float) -> LawCoefficients:
-    """Coefficients for one table or a batch of tables (all with the same filter order)."""
+def batch(tables: ParamTable | Sequence[ParamTable]) -> tuple[list[ParamTable], int]:
+    """The tables of a batch and their one filter order (1 or 4)."""
     if isinstance(tables, ParamTable):
         tables = [tables]
     if not tables:
@@ -61,22 +63,34 @@ def design(tables: ParamTable | Sequence[ParamTable], T: float) -> LawCoefficien
     orders = {int(t.filter_order) for t in tables}
     if len(orders) != 1:
         raise ValueError(f"a batch must share one filter order, got {sorted(orders)}")
-    col = lambda name: np.array([getattr(t, name) for t in tables], dtype=float)  # noqa: E731
-    return LawCoefficients(
-        T=T,
-        theta_c=col("theta_c"),
-        k_f=col("k_f"),
-        kfb=col("kfb"),
-        kv_lr=col("kv_lr"),
-        kd_lr=col("kd_lr"),
-        c_v=col("c_v"),
-        c_d=col("c_d"),
-        mag_limit=col("mag_limit"),
-        bucket_limit=col("bucket_limit"),
-        lr_sos=np.array([[bilinear_w(*lowpass_w(t.tau_lr, T))] for t in tables]),
-        est_sos=np.array([[bilinear_w(*lowpass_w(t.tau_est, T))] for t in tables]),
-        bend_sos=np.array([bending_sos(t) for t in tables]),
-    )
+    order = orders.pop()
+    if order not in (1, 4):
+        raise ValueError(f"filter order must be 1 or 4, got {order}")
+    return list(tables), order
+
+
+def table_values(tables: Sequence[ParamTable]) -> np.ndarray:
+    """(B, len(TABLE_COLUMNS)) float64: what a design reads of each table."""
+    return np.array([[getattr(t, name) for name in TABLE_COLUMNS] for t in tables], dtype=float)
+
+
+def design(tables: ParamTable | Sequence[ParamTable], T: float) -> LawCoefficients:
+    """Coefficients for one table or a batch of tables (all with the same filter order):
+    ``law_cycle.design_filters`` on the batch."""
+    tables, order = batch(tables)
+    v = table_values(tables).T
+    B = v.shape[1]
+    rows = lambda sec: np.stack(np.broadcast_arrays(*sec, np.empty(B))[:5], axis=-1)  # noqa: E731 (B, 5)
+    with np.errstate(divide="ignore", invalid="ignore"):  # D(0) of a section that is not scaled is unused
+        lr, est, first = design_filters(v, order, T)
+    bend = [rows(first)] + ([rows(NOTCH_SOS)] if order == 4 else [])
+    return LawCoefficients(T=T, **{name: v[i].copy() for i, name in enumerate(TABLE_COLUMNS[:9])},
+                           lr_sos=rows(lr)[:, None, :], est_sos=rows(est)[:, None, :], bend_sos=np.stack(bend, axis=1))
+
+
+def columns(c: LawCoefficients) -> tuple:
+    """The scalar coefficients in ``law_cycle.L_*`` order ((B,) arrays, then T)."""
+    return (c.theta_c, c.k_f, c.kfb, c.kv_lr, c.kd_lr, c.c_v, c.c_d, c.mag_limit, c.bucket_limit, c.T)
 
 
 class LawState(NamedTuple):
@@ -119,25 +133,28 @@ def initial_state(c: LawCoefficients) -> LawState:
     )
 
 
+def state_vector(st: LawState) -> np.ndarray:
+    """(B, law_state_size(nsec)): the state in the layout of ``law_cycle`` (a new array)."""
+    b = st.theta_prev.shape[0]
+    return np.concatenate([np.reshape(a, (b, -1)) for a in st], axis=1)  # LawState's fields in layout order
+
+
+def state_of(w: np.ndarray) -> LawState:
+    """The :class:`LawState` of state vectors ``w`` (B, n) (views)."""
+    b = w.shape[0]
+    return LawState(theta_prev=w[:, law_cycle.S_THETA_PREV], rate_acc=w[:, law_cycle.S_RATE_ACC],
+                    lr=w[:, law_cycle.S_LR:law_cycle.S_LR + 2].reshape(b, 1, 2),
+                    est_low=w[:, law_cycle.S_EST_LOW:law_cycle.S_EST_LOW + 2].reshape(b, 1, 2),
+                    est_high=w[:, law_cycle.S_EST_HIGH:law_cycle.S_EST_HIGH + 2].reshape(b, 1, 2),
+                    bend=w[:, law_cycle.S_BEND:].reshape(b, -1, 2))
+
+
 def step(state: LawState, inp: LawInputs, c: LawCoefficients) -> tuple[LawState, LawOutputs]:
-    """One control cycle. Pure: returns the new state and the outputs."""
-    theta_m, dv, dm = inp
-    e = c.theta_c - theta_m
-    theta_lr, lr = sos_step(c.lr_sos, state.lr, c.kv_lr * dv + c.kd_lr * dm)
-    x = e - theta_lr
-    x_lim = np.clip(x, -c.mag_limit, c.mag_limit)
-
-    rate_low, est_low = sos_step(c.est_sos, state.est_low, (theta_m - state.theta_prev) / c.T)
-    acc = state.rate_acc + (c.c_v * dv + c.c_d * dm)
-    acc_low, est_high = sos_step(c.est_sos, state.est_high, acc)
-    omega_fb = c.kfb * (rate_low + (acc - acc_low))
-
-    u = c.k_f * (x_lim - omega_fb)
-    y, bend = sos_step(c.bend_sos, state.bend, u)
-    dc = np.clip(y, -c.bucket_limit, c.bucket_limit)
-
-    new = LawState(theta_prev=np.asarray(theta_m, dtype=float) * np.ones(c.batch), rate_acc=acc,
-                   lr=lr, est_low=est_low, est_high=est_high, bend=bend)
+    """One control cycle. Pure: returns the new state and the outputs (``law_cycle.float_cycle`` on the
+    batch: coefficients and state with the batch as their trailing axis)."""
+    w = state_vector(state)
+    dc, e, theta_lr, omega_fb, y, x = float_cycle(columns(c), c.lr_sos[:, 0].T, c.est_sos[:, 0].T,
+                                                  c.bend_sos.transpose(1, 2, 0), w.T, *inp)
     out = LawOutputs(delta_c=dc, error=e, theta_lr=theta_lr, omega_fb=omega_fb, filter_out=y,
                      mag_limited=np.abs(x) > c.mag_limit, bucket_limited=np.abs(y) > c.bucket_limit)
-    return new, out
+    return state_of(w), out

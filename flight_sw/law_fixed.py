@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import law
+from . import law, law_cycle
 from .errors import ParamError
 from .law import LawInputs, LawOutputs
 from .params import ParamTable
@@ -85,13 +85,12 @@ QUANTITIES: tuple[Quantity, ...] = (
     Quantity("inv_t", "coefficient", 7, "1/s", "1/T = 100 for the 10 ms cycle"),
 )
 _BY_NAME = {q.name: q for q in QUANTITIES}
+if tuple(q.name for q in QUANTITIES) != law_cycle.QUANTITY_ORDER:  # pragma: no cover - a guard for the next edit
+    raise ImportError("flight_sw.law_fixed: QUANTITIES and law_cycle.QUANTITY_ORDER (its Q_* rows) differ")
 
-#: Saturation counters, one per signal that can clamp (the order of ``FixedState.saturations``).
-SATURATION_SIGNALS: tuple[str, ...] = (
-    "theta_m", "dv_n", "delta_m", "error", "lr_in", "theta_lr", "x", "rate_low", "rate_acc",
-    "acc_low", "omega_fb", "u", "bend", "delta_c",
-)
-_SAT = {name: i for i, name in enumerate(SATURATION_SIGNALS)}
+#: Saturation counters, one per signal that can clamp (the order of ``FixedState.saturations``; the
+#: arithmetic's ``law_cycle.X_*``).
+SATURATION_SIGNALS: tuple[str, ...] = law_cycle.SATURATION_SIGNALS
 
 
 @dataclass(frozen=True)
@@ -146,43 +145,27 @@ def formats(word_bits: int = DEFAULT_WORD_BITS) -> dict[str, QFormat]:
 # ---------------------------------------------------------------------------------- arithmetic
 
 
-def _round_shift(acc: np.ndarray, shift: int) -> np.ndarray:
-    """acc · 2^−shift, rounded to nearest with ties toward +∞ (exact for shift ≤ 0)."""
-    if shift <= 0:
-        return acc << -shift
-    return (acc + (1 << (shift - 1))) >> shift
-
-
-def _saturate(raw: np.ndarray, q: QFormat, sat: np.ndarray, signal: str) -> np.ndarray:
-    """Clamp ``raw`` to ``q``'s word, counting each clamp in ``sat`` (modified in place)."""
-    hi, lo = raw > q.raw_max, raw < q.raw_min
-    sat[:, _SAT[signal]] += hi | lo
-    return np.clip(raw, q.raw_min, q.raw_max)
+_round_shift = law_cycle.round_shift  # acc · 2^−shift, nearest, ties toward +∞ (exact for shift ≤ 0)
 
 
 def quantise(values: np.ndarray | float, q: QFormat) -> tuple[np.ndarray, np.ndarray]:
     """(raw, saturated) of real ``values`` in format ``q``: nearest, ties toward +∞, clamped
     (±inf to the word's ends, NaN to 0; both counted as saturated)."""
-    x = np.asarray(values, dtype=float)
-    with np.errstate(invalid="ignore", over="ignore"):
-        scaled = np.floor(x * 2.0 ** q.frac_bits + 0.5)
-    over = ~((scaled <= q.raw_max) & (scaled >= q.raw_min))  # NaN compares False: counted
-    raw = np.clip(np.nan_to_num(scaled, nan=0.0, posinf=q.raw_max, neginf=q.raw_min), q.raw_min, q.raw_max)
-    return raw.astype(np.int64), over
+    return law_cycle.quantise_word(values, 2.0 ** q.frac_bits, q.raw_min, q.raw_max)
 
 
 def to_float(raw: np.ndarray, q: QFormat) -> np.ndarray:
     return raw.astype(float) * q.lsb
 
 
-def _mul(a: np.ndarray, fa: int, b: np.ndarray, fb: int, out: QFormat, sat: np.ndarray, signal: str) -> np.ndarray:
-    """a·b (raw, fractional bits fa and fb) into format ``out``: one rounding, then saturation."""
-    return _saturate(_round_shift(a * b, fa + fb - out.frac_bits), out, sat, signal)
-
-
-def _add(a: np.ndarray, b: np.ndarray, q: QFormat, sat: np.ndarray, signal: str) -> np.ndarray:
-    """a + b in the same format, saturated."""
-    return _saturate(a + b, q, sat, signal)
+def format_arrays(q: dict[str, QFormat]) -> tuple[np.ndarray, np.ndarray]:
+    """``fmt`` (frac bits, raw min, raw max; int64) and ``fsc`` (2^F, 2^−F; float64) of the formats ``q``,
+    one row per quantity in :data:`QUANTITIES` order (``law_cycle.Q_*``): what the arithmetic reads."""
+    qs = [q[name] for name in law_cycle.QUANTITY_ORDER]
+    fmt = np.array([(f.frac_bits, f.raw_min, f.raw_max) for f in qs], dtype=np.int64)
+    # quantise() scales by 2.0 ** F, to_float() multiplies by q.lsb
+    fsc = np.array([(2.0 ** f.frac_bits, f.lsb) for f in qs], dtype=np.float64)
+    return fmt, fsc
 
 
 # ---------------------------------------------------------------------------------- coefficients
@@ -300,60 +283,37 @@ def initial_state(c: FixedCoefficients) -> FixedState:
                       saturations=z((b, len(SATURATION_SIGNALS)), np.int64))
 
 
-def _biquads(sos: np.ndarray, hist: np.ndarray, u: np.ndarray, c: FixedCoefficients, q: QFormat,
-             sat: np.ndarray, signal: str) -> tuple[np.ndarray, np.ndarray]:
-    """A cascade in direct form I: one 64-bit sum and one rounding per section."""
-    fb = c.q["biquad"].frac_bits
-    new = np.empty_like(hist)
-    x = u
-    for i in range(sos.shape[-2]):
-        b0, b1, b2, a1, a2 = (sos[:, i, j] for j in range(5))
-        x1, x2, y1, y2 = (hist[:, i, j] for j in range(4))
-        acc = b0 * x + b1 * x1 + b2 * x2 - a1 * y1 - a2 * y2
-        y = _saturate(_round_shift(acc, fb), q, sat, signal)
-        new[:, i, 0], new[:, i, 1], new[:, i, 2], new[:, i, 3] = x, x1, y, y1
-        x = y
-    return x, new
+def columns(c: FixedCoefficients) -> tuple:
+    """The scalar coefficients (raw, (B,) each) in ``law_cycle.F_*`` order."""
+    return (c.theta_c, c.k_f, c.kfb, c.kv_lr, c.kd_lr, c.c_v, c.c_d, c.inv_t, c.mag_limit, c.bucket_limit)
+
+
+def state_words(st: FixedState) -> np.ndarray:
+    """(B, fixed_state_size(nsec)) int64: the state in the layout of ``law_cycle`` (a new array)."""
+    b = st.theta_prev.shape[0]
+    return np.concatenate([st.theta_prev[:, None], st.rate_acc[:, None], st.lr.reshape(b, 4),
+                           st.est_low.reshape(b, 4), st.est_high.reshape(b, 4), st.saturations,
+                           st.bend.reshape(b, -1)], axis=1).astype(np.int64, copy=False)
+
+
+def state_of(w: np.ndarray) -> FixedState:
+    """The :class:`FixedState` of state words ``w`` (B, n) (views)."""
+    b = w.shape[0]
+    hist = lambda i: w[:, i:i + 4].reshape(b, 1, 4)  # noqa: E731
+    return FixedState(theta_prev=w[:, law_cycle.SF_THETA_PREV], rate_acc=w[:, law_cycle.SF_RATE_ACC],
+                      lr=hist(law_cycle.SF_LR), est_low=hist(law_cycle.SF_EST_LOW), est_high=hist(law_cycle.SF_EST_HIGH),
+                      bend=w[:, law_cycle.SF_BEND:].reshape(b, -1, 4),
+                      saturations=w[:, law_cycle.SF_SAT:law_cycle.SF_SAT + law_cycle.N_SAT])
 
 
 def step(state: FixedState, inp: LawInputs, c: FixedCoefficients) -> tuple[FixedState, LawOutputs]:
-    """One control cycle in fixed point (pure: returns the new state and the outputs)."""
-    q = c.q
-    qa, qr, qc = q["angle"], q["rate"], q["command"]
-    sat = state.saturations.copy()
-    th, s_th = quantise(inp.theta_m, qa)
-    dv, s_dv = quantise(inp.dv_n, q["dv"])
-    dm, s_dm = quantise(inp.delta_m, q["delta"])
-    for name, s in (("theta_m", s_th), ("dv_n", s_dv), ("delta_m", s_dm)):
-        sat[:, _SAT[name]] += np.broadcast_to(s, (c.batch,))
-    th, dv, dm = (np.broadcast_to(a, (c.batch,)) for a in (th, dv, dm))
-    fdv, fdm = q["dv"].frac_bits, q["delta"].frac_bits
-
-    e = _saturate(c.theta_c - th, qa, sat, "error")
-    lr_in = _add(_mul(c.kv_lr, q["kv_lr"].frac_bits, dv, fdv, qa, sat, "lr_in"),
-                 _mul(c.kd_lr, q["kd_lr"].frac_bits, dm, fdm, qa, sat, "lr_in"), qa, sat, "lr_in")
-    theta_lr, lr = _biquads(c.lr_sos, state.lr, lr_in, c, qa, sat, "theta_lr")
-    x = _saturate(e - theta_lr, qa, sat, "x")
-    x_lim = np.clip(x, -c.mag_limit, c.mag_limit)
-
-    d_theta = _saturate(th - state.theta_prev, qa, sat, "rate_low")
-    rate_in = _mul(d_theta, qa.frac_bits, c.inv_t, q["inv_t"].frac_bits, qr, sat, "rate_low")
-    rate_low, est_low = _biquads(c.est_sos, state.est_low, rate_in, c, qr, sat, "rate_low")
-    incr = _add(_mul(c.c_v, q["c_v"].frac_bits, dv, fdv, qr, sat, "rate_acc"),
-                _mul(c.c_d, q["c_d"].frac_bits, dm, fdm, qr, sat, "rate_acc"), qr, sat, "rate_acc")
-    acc = _add(state.rate_acc, incr, qr, sat, "rate_acc")
-    acc_low, est_high = _biquads(c.est_sos, state.est_high, acc, c, qr, sat, "acc_low")
-    omega_hat = _add(rate_low, _saturate(acc - acc_low, qr, sat, "acc_low"), qr, sat, "omega_fb")
-    omega_fb = _mul(c.kfb, q["kfb"].frac_bits, omega_hat, qr.frac_bits, qa, sat, "omega_fb")
-
-    err = _saturate(x_lim - omega_fb, qa, sat, "u")
-    u = _mul(c.k_f, q["k_f"].frac_bits, err, qa.frac_bits, qc, sat, "u")
-    y, bend = _biquads(c.bend_sos, state.bend, u, c, qc, sat, "bend")
-    dc = np.clip(y, -c.bucket_limit, c.bucket_limit)
-
-    new = FixedState(theta_prev=th.copy(), rate_acc=acc, lr=lr, est_low=est_low, est_high=est_high, bend=bend,
-                     saturations=sat)
-    out = LawOutputs(delta_c=to_float(dc, qc), error=to_float(e, qa), theta_lr=to_float(theta_lr, qa),
-                     omega_fb=to_float(omega_fb, qa), filter_out=to_float(y, qc),
-                     mag_limited=np.abs(x) > c.mag_limit, bucket_limited=np.abs(y) > c.bucket_limit)
-    return new, out
+    """One control cycle in fixed point (pure: returns the new state and the outputs):
+    ``law_cycle.fixed_values`` on the batch (coefficients and state with the batch as their trailing
+    axis; the inputs broadcast to it)."""
+    fmt, fsc = format_arrays(c.q)
+    w = state_words(state)
+    inputs = (np.broadcast_to(np.asarray(v, dtype=float), (c.batch,)) for v in inp)
+    dc, e, theta_lr, omega_fb, y, mag_limited, bucket_limited = law_cycle.fixed_values(
+        columns(c), c.lr_sos[:, 0].T, c.est_sos[:, 0].T, c.bend_sos.transpose(1, 2, 0), fmt, fsc, w.T, *inputs)
+    return state_of(w), LawOutputs(delta_c=dc, error=e, theta_lr=theta_lr, omega_fb=omega_fb, filter_out=y,
+                                   mag_limited=mag_limited, bucket_limited=bucket_limited)
