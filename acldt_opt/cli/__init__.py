@@ -45,6 +45,7 @@ def _build() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``acldt`` argument parser with every subcommand registered."""
     return _build()[0]
 
 
@@ -54,6 +55,8 @@ def command_names() -> tuple[str, ...]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``acldt`` with ``argv`` (default ``sys.argv[1:]``) and return its exit code: the
+    command's own, 2 for a user mistake, 1 for a bench that could not run (:mod:`.errors`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in PASS_THROUGH:
         func = PASS_THROUGH[argv[0]][0]

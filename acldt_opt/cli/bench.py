@@ -8,6 +8,8 @@ import json
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    """``acldt bench``: time the evaluator (and with ``--optimize`` both optimisers on case 3);
+    print the figures or one JSON object. Exit 0."""
     from ..analysis.evaluator_benchmark import measure, print_figures
     from ..optimize.optimizer_benchmark import measure_optimizers
 
@@ -28,6 +30,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` subcommand to ``sub``."""
     b = sub.add_parser("bench", help="the evaluator's speed: compiled vs numpy transient, batched vs scalar "
                        "margins, JIT first-call cost (--optimize: both optimisers on case 3)")
     b.add_argument("--quick", action="store_true", help="fewer repetitions, no fresh-process JIT figures")

@@ -10,6 +10,8 @@ from . import common
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``acldt calibrate``: fit the vehicle to the study's published sets and write ``--out`` (and
+    ``--report``). Exit 0; bad ``--delays``/``--starts`` or output paths exit with 2."""
     from ..vehicle.calibrate import report, run_fit, vehicle_toml
 
     base = common.vehicle_of(args)
@@ -43,6 +45,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``calibrate`` subcommand to ``sub``."""
     c = sub.add_parser("calibrate", help="fit the vehicle to the study's published margins and Max alpha")
     c.add_argument("--out", default="vehicle.toml", metavar="FILE.toml", help="fitted vehicle (default vehicle.toml)")
     c.add_argument("--report", metavar="FILE.md", help="write the calibration report")

@@ -17,6 +17,7 @@ DEFAULT_POINT = "initial"  # every case publishes an initial point; cases 5-6 pu
 
 
 def case_number(text: str) -> int:
+    """``text`` as a published case number (argparse type; anything else is a usage error, exit 2)."""
     try:
         v = int(text)
     except ValueError:
@@ -28,6 +29,7 @@ def case_number(text: str) -> int:
 
 
 def positive_int(text: str) -> int:
+    """``text`` as a whole number >= 1 (argparse type; anything else is a usage error, exit 2)."""
     try:
         v = int(text)
     except ValueError:
@@ -38,6 +40,7 @@ def positive_int(text: str) -> int:
 
 
 def add_case(p: argparse.ArgumentParser) -> None:
+    """``--case N``: the published case (required)."""
     p.add_argument("--case", type=case_number, required=True, metavar="N",
                    help=f"published case {CASE_NUMBERS[0]}-{CASE_NUMBERS[-1]}")
 
@@ -54,6 +57,7 @@ def add_design(p: argparse.ArgumentParser, what: str = "design") -> None:
 
 
 def add_vehicle(p: argparse.ArgumentParser) -> None:
+    """``--vehicle FILE.toml``: the vehicle file (default: the package's)."""
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
 
 
@@ -67,6 +71,7 @@ def add_backend(p: argparse.ArgumentParser, default: str = DEFAULT_BACKEND) -> N
 
 
 def add_noise(p: argparse.ArgumentParser) -> None:
+    """``--no-noise``, ``--seed S``: the IMU noise and its seed."""
     p.add_argument("--no-noise", action="store_true", help="turn IMU noise off (quantisation stays)")
     p.add_argument("--seed", type=int, default=1, help="IMU noise seed (default 1)")
 
@@ -81,15 +86,18 @@ def add_condition(p: argparse.ArgumentParser) -> None:
 
 
 def add_json(p: argparse.ArgumentParser) -> None:
+    """``--json``: print one JSON object instead of text."""
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def vehicle_of(args: argparse.Namespace) -> Vehicle:
+    """The vehicle of ``--vehicle`` (the package's without it); an invalid file raises DataError (exit 2)."""
     path = getattr(args, "vehicle", None)
     return load_vehicle(path) if path else load_vehicle()
 
 
 def config_of(args: argparse.Namespace) -> TransientConfig:
+    """The transient configuration of ``--no-noise``, ``--seed`` and ``--backend`` (float64 without it)."""
     return TransientConfig(noise=not args.no_noise, seed=args.seed, backend=getattr(args, "backend", "float64"))
 
 
@@ -126,6 +134,7 @@ def output_folder(path: str, what: str) -> Path:
 
 
 def unit_of(margin: str) -> str:
+    """The unit of ``margin`` (``dB`` or ``deg``)."""
     return MARGIN_UNITS[margin]
 
 

@@ -27,6 +27,8 @@ EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
 
 
 def exit_code_of(exc: BaseException) -> int | None:
+    """The exit code of ``exc`` by :data:`EXIT_CODES` (2 or 1), or None for an error the map does
+    not know (it propagates as a traceback)."""
     for base, code in EXIT_CODES:
         if isinstance(exc, base):
             return code

@@ -21,6 +21,8 @@ def _ordinal_order(case: Case) -> str:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``acldt evaluate``: margins, true margins and Max alpha of one design of a case (text or
+    ``--json``; ``--rrd``/``--csv`` record it). Exit 0, 1 if the transient diverged, 2 for bad input."""
     case = get_case(args.case)
     design, point = common.design_of(args, case)
     evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args), condition=args.condition)
@@ -132,6 +134,8 @@ def _all_row_text(n: int, point: str, ev: Evaluation, pub) -> str:
 
 
 def cmd_evaluate_all(args: argparse.Namespace) -> int:
+    """``acldt evaluate-all``: every published point of every case beside its published values. Exit
+    0, 1 if any transient diverged, 2 for bad input."""
     vehicle = common.vehicle_of(args)
     cfg = common.config_of(args)
     rows = []
@@ -158,6 +162,8 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
 
 
 def cmd_bode(args: argparse.Namespace) -> int:
+    """``acldt bode``: write the Bode + Nichols figure of one design, margins marked. Exit 0, 2 for
+    bad input."""
     from ..analysis.plots import bode_nichols
 
     case = get_case(args.case)
@@ -175,6 +181,7 @@ def cmd_bode(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``evaluate``, ``evaluate-all`` and ``bode`` subcommands to ``sub``."""
     e = sub.add_parser("evaluate", help="margins and Max alpha of one design point of a case")
     common.add_case(e)
     common.add_design(e)

@@ -11,6 +11,8 @@ from ..errors import UsageError
 
 
 def cmd_key(args: argparse.Namespace) -> int:
+    """``acldt key init|path``: write a new bench key (mode 0600) or print where it is. Exit 0;
+    an existing key (without ``--if-missing``) or an invalid one exits with 2."""
     path = Path(args.path) if args.path else default_key_path()
     if args.action == "path":
         print(path)
@@ -24,6 +26,7 @@ def cmd_key(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``key`` subcommand to ``sub``."""
     s = sub.add_parser("key", help="the bench's secret parameter-commit key (init, path)")
     s.add_argument("action", choices=("init", "path"),
                    help="init: write a new random key (mode 0600, never overwrites); path: print where it is")

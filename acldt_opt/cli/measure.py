@@ -166,6 +166,8 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def cmd_measure(args: argparse.Namespace) -> int:
+    """``acldt measure``: measure the loop on the bench (on the bus, a guest booted where the kernel
+    has no vcan). Exit 0, 1 if the bench could not run or has no key, 2 for bad input."""
     cfg = bus_config.BusConfig.from_args(args)
     if cfg.interface != "socketcan":
         raise UsageError(f"acldt measure runs on SocketCAN (vcan), not {cfg.interface!r}")
@@ -195,6 +197,7 @@ def _seconds(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``measure`` subcommand to ``sub``."""
     s = sub.add_parser("measure", help="measure the loop on the running bench (injected dwells): margins beside "
                        "the analytic ones")
     common.add_case(s)

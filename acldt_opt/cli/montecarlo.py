@@ -66,6 +66,8 @@ def _benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
+    """``acldt montecarlo``: the dispersion campaign of one design (or ``--draw I`` alone, or
+    ``--benchmark``), its summary as text or ``--json``. Exit 0, 2 for bad input."""
     spec = _spec(args)
     if args.benchmark:
         return _benchmark(spec, args)
@@ -103,6 +105,7 @@ def _draw_index(text: str) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``montecarlo`` subcommand to ``sub``."""
     m = sub.add_parser("montecarlo", help="Monte Carlo dispersion campaign of one design (on Dask)",
                        description="Draw dispersed vehicles (acldt_opt/data/dispersions.toml), evaluate every "
                        "margin and Max alpha_eff of the design on each, and report percentiles, the probability "

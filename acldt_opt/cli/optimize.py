@@ -41,6 +41,8 @@ def _method_options(args: argparse.Namespace) -> dict:
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
+    """``acldt optimize``: optimise one case from a design (in process, robust, or ``--via-bus``). Exit
+    0 if the final design meets every constraint, 1 if not, 2 for bad input."""
     from ..analysis.cases import get_case
 
     case = get_case(args.case)
@@ -242,6 +244,8 @@ def _print_robust(out: dict) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    """``acldt report``: the six-case report (or ``--robustness``). Exit 0 if every final design meets
+    its constraints, 1 if not, 2 for bad input."""
     if not args.robustness and args.robust_design:
         raise UsageError("--robust-design is a section of the robustness report: give --robustness with it")
     if args.robustness:

@@ -38,6 +38,7 @@ def _cell(v: float | None, fmt: str, width: int = 11) -> str:
 
 
 def row_text(r: WordLengthRow) -> str:
+    """One word length of the study as a table row (or why it does not fit)."""
     if not r.fits:
         return f"{r.bits:>4}  does not fit: {r.reason}"
     errs = "".join(_cell(r.margin_errors[m], "+.2e") for m in MARGINS)
@@ -48,6 +49,7 @@ def row_text(r: WordLengthRow) -> str:
 
 
 def study_text(study: WordLengthStudy) -> str:
+    """The word-length study as a table: header, one row per word length, the bits needed."""
     head = (f"{'bits':>4}{'Max a deg':>10}{'err %':>10}" + "".join(f"{'d' + m.upper():>11}" for m in MARGINS)
             + f"{'dc open':>11}{'dc closed':>11}{'sat':>6}{'ok':>5}")
     need = study.bits_needed()
@@ -57,6 +59,8 @@ def study_text(study: WordLengthStudy) -> str:
 
 
 def cmd_quantisation(args: argparse.Namespace) -> int:
+    """``acldt quantisation``: the fixed-point law's word-length study against float64 (text or
+    ``--json``, ``--out`` a figure). Exit 0, 2 for bad input."""
     case = get_case(args.case)
     design, point = common.design_of(args, case)
     bits = parse_bits(args.bits)
@@ -84,6 +88,7 @@ def cmd_quantisation(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``quantisation`` subcommand to ``sub``."""
     q = sub.add_parser("quantisation", help="word-length study: Max alpha, margins and dc error of the "
                        "fixed-point law per word length, against float64")
     common.add_case(q)

@@ -93,6 +93,8 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    """``acldt record``: record a bus into Rerun until ``--duration`` or SIM_RESULT (on the bus, a guest
+    booted where the kernel has no vcan). Exit 0, 1 if the recording could not start, 2 for bad input."""
     cfg = bus_config.BusConfig.from_args(args)
     if not (args.rrd or args.spawn or args.connect):
         raise UsageError("give --rrd FILE, --spawn or --connect URL")
@@ -111,6 +113,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``record`` subcommand to ``sub``."""
     r = sub.add_parser("record", help="attach the bus → Rerun recorder to a bus (every frame, decoded with the DBC)")
     common.add_recording(r, "every frame on the bus")
     r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

@@ -155,6 +155,9 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def cmd_sil(args: argparse.Namespace) -> int:
+    """``acldt sil``: one transient through the bus (plant + flight software on vcan, a guest booted
+    where the kernel has none). Exit 0 if the run is valid, 1 if not or the bench could not run, 2 for
+    bad input."""
     if args.condition != "nominal":
         raise UsageError(f"acldt sil: --condition {args.condition}: the bus's SIM_CTRL.CONDITION lists only "
                          "NOMINAL (the plant node refuses others); evaluate off-nominal conditions in "
@@ -196,12 +199,15 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
 
 def plant_main(argv: list[str]) -> int:
+    """``acldt plant``: the plant process alone with ``argv`` (``python -m plant_sim``); its exit code."""
     from plant_sim.node import main
 
     return main(argv, prog="acldt plant")
 
 
 def fsw_main(argv: list[str]) -> int:
+    """``acldt fsw``: the flight-software process alone with ``argv`` (``python -m flight_sw``); its exit
+    code."""
     from flight_sw.node import main
 
     return main(argv, prog="acldt fsw")
@@ -222,6 +228,7 @@ def _percent(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``sil`` subcommand to ``sub``."""
     s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)")
     common.add_case(s)
     common.add_design(s)

@@ -25,6 +25,7 @@ KILL_HOOK_ENV = "ACLDT_BUS_TEST_KILL"
 
 
 def add_arguments(o: argparse.ArgumentParser, positive_int) -> None:
+    """Add ``--via-bus``, ``--benches``, ``--journal``, ``--resume`` and ``--wire`` to ``o``."""
     g = o.add_argument_group("through the bus")
     g.add_argument("--via-bus", action="store_true",
                    help="run every transient on the plant and flight-software processes through the CAN bus "
@@ -68,6 +69,8 @@ def method_options(args: argparse.Namespace, options: dict) -> dict:
 
 
 def kill_hook() -> tuple[str, int, int] | None:
+    """The test hook ``$ACLDT_BUS_TEST_KILL`` as (node, evaluation, cycle), or None when unset; a
+    malformed value is a usage error (exit 2)."""
     text = os.environ.get(KILL_HOOK_ENV)
     if not text:
         return None
@@ -81,12 +84,16 @@ def kill_hook() -> tuple[str, int, int] | None:
 
 
 def journal_header(args: argparse.Namespace, cfg, options: dict, design: dict, vehicle) -> dict[str, Any]:
+    """The journal's header: what a resumed run must match (case, method, law, noise, seed,
+    vehicle, options, start design as hex floats, major-iteration limit)."""
     return {"case": args.case, "method": args.method, "backend": cfg.backend, "noise": cfg.noise,
             "seed": cfg.seed, "vehicle": vehicle.name, "options": dict(sorted(options.items())),
             "start": {k: float.hex(float(v)) for k, v in sorted(design.items())}, "max_major": args.max_major}
 
 
 def default_journal(case: int, method: str) -> Path:
+    """A new journal file for ``case`` and ``method`` under ``$XDG_STATE_HOME/acldt/journals``
+    (``~/.local/state`` without it), named by the time."""
     base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
     return base / "acldt" / "journals" / f"case{case}_{method}_{time.strftime('%Y%m%d-%H%M%S')}.jsonl"
 
