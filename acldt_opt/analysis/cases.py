@@ -46,6 +46,7 @@ def margin_symbol(name: str) -> str:
 
 @dataclass(frozen=True)
 class Constraints:
+    """A case's margin constraints: per margin its required value (dB or deg) and its error range."""
     values: Mapping[str, float]  # margin name -> constraint (dB or deg)
     ranges: Mapping[str, float]  # margin name -> error range
 
@@ -62,6 +63,8 @@ class DesignPoint:
 
 @dataclass(frozen=True)
 class Case:
+    """One published case: filter order, load relief, dynamic pressure (lb/ft²), constraints and its
+    published design points."""
     number: int
     filter_order: int          # 1 or 4
     load_relief: str           # "conventional" or "alternative"
@@ -81,6 +84,7 @@ class Case:
         return tuple(names)
 
     def point(self, name: str) -> DesignPoint:
+        """The published design point ``name``; one the case does not publish is a UsageError (exit 2)."""
         if name not in self.points:
             raise UsageError(f"case {self.number} has no published '{name}' point; "
                              f"available: {', '.join(self.points)}")
@@ -247,6 +251,7 @@ _CASES: dict[int, Case] | None = None
 
 
 def get_case(n: int) -> Case:
+    """Published case ``n`` (loaded once); an unknown number is a UsageError (exit 2)."""
     global _CASES
     if _CASES is None:
         _CASES = load_cases()
@@ -267,6 +272,7 @@ def estimator_coefficients(pm: PlantModel) -> tuple[float, float]:
 
 
 def case_plant(case: Case, vehicle: Vehicle) -> PlantModel:
+    """The linear plant model of ``vehicle`` at the flight condition of the case's dynamic pressure."""
     return plant_model(vehicle, vehicle.condition_for_q(case.q_psf))
 
 

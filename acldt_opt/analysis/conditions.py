@@ -79,6 +79,7 @@ class Relaxation:
     gmb_db: float = _relax("GMB", "dB", -3.0, 3.0)
 
     def of(self, margin: str) -> float:
+        """The relaxation of margin ``name`` (``gml`` ... ``gmb``) in its unit (dB or deg)."""
         unit = "db" if margin in ("gml", "gmh", "gmb") else "deg"
         return float(getattr(self, f"{margin}_{unit}"))
 
@@ -118,10 +119,12 @@ def load_constraint_sets(text: str | None = None,
 
 
 def constraint_set_names() -> tuple[str, ...]:
+    """The names of the packaged off-nominal constraint sets, ``nominal`` first."""
     return tuple(load_constraint_sets())
 
 
 def get_constraint_set(name: str) -> Relaxation:
+    """The packaged constraint set ``name``; an unknown name is a UsageError (exit 2)."""
     known = load_constraint_sets()
     if name not in known:
         raise UsageError(f"no off-nominal constraint set {name!r}; known: {', '.join(known)}")
@@ -140,6 +143,7 @@ _CONDITIONS: dict[str, OffNominal] | None = None
 
 
 def conditions() -> dict[str, OffNominal]:
+    """The packaged off-nominal conditions by name, ``nominal`` first (loaded once)."""
     global _CONDITIONS
     if _CONDITIONS is None:
         _CONDITIONS = load_conditions()
@@ -147,10 +151,12 @@ def conditions() -> dict[str, OffNominal]:
 
 
 def condition_names() -> tuple[str, ...]:
+    """The names of the packaged off-nominal conditions, ``nominal`` first."""
     return tuple(conditions())
 
 
 def get_condition(name: str) -> OffNominal:
+    """The packaged off-nominal condition ``name``; an unknown name is a UsageError (exit 2)."""
     known = conditions()
     if name not in known:
         raise UsageError(f"no off-nominal condition {name!r}; known: {', '.join(known)}")

@@ -59,14 +59,18 @@ class Evaluator(Protocol):
     pm: PlantModel
     cfg: TransientConfig
 
-    def table(self, design: Mapping[str, float]) -> ParamTable: ...
+    def table(self, design: Mapping[str, float]) -> ParamTable:
+        """The complete flight-software table of ``design`` (the case's design keys)."""
 
-    def margins(self, tables: Sequence[ParamTable]) -> list[Margins]: ...
+    def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
+        """The five margins of each table."""
 
     def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
-                   record: bool = False) -> TransientResult: ...
+                   record: bool = False) -> TransientResult:
+        """The wind transient of each table (Max α, divergence; histories with ``record``)."""
 
-    def closed_loop_radius(self, table: ParamTable) -> float: ...
+    def closed_loop_radius(self, table: ParamTable) -> float:
+        """Largest root of the linear sampled closed loop of ``table`` (< 1: stable)."""
 
 
 class InProcessEvaluator:
@@ -100,6 +104,7 @@ class InProcessEvaluator:
         return fsw_table(self.case, design, self.nominal_pm)
 
     def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
+        """The five margins of each table by the margin engine."""
         return [self.engine.margins(t) for t in tables]
 
     def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
@@ -147,9 +152,11 @@ class Evaluation:
 
     @property
     def max_alpha_eff_deg(self) -> float:
+        """Max α_eff (deg): Max α times the condition's load factor (spec §4)."""
         return self.load_factor * self.max_alpha_deg
 
     def to_json(self) -> dict:
+        """The evaluation as a JSON-ready dict (Max α ``None`` when diverged)."""
         return {
             "case": self.case,
             "point": self.point,

@@ -79,6 +79,8 @@ def zoh(a: np.ndarray, b: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]
 
 
 def sample_plant(pm: PlantModel, lin: LinearPlant | None = None) -> SampledPlant:
+    """The plant sampled at the cycle T with the computation delay d: ZOH of the previous command
+    over d, of the new one over T − d (``lin``: the linearisation, made if not given)."""
     lin = lin or linearise(pm)
     timing = pm.vehicle.timing
     T, d = timing.sample_period_s, timing.computation_delay_s
@@ -163,4 +165,5 @@ def loop_response(sp: SampledPlant, table: ParamTable, z: np.ndarray) -> LoopRes
 
 
 def unit_circle(omega: np.ndarray, T: float) -> np.ndarray:
+    """z = e^{jωT} at each ω (rad/s) for the sample period ``T`` (s)."""
     return np.exp(1j * np.asarray(omega, dtype=float) * T)

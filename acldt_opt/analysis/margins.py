@@ -61,6 +61,7 @@ class Bands:
     gmb: tuple[float, float] = pair(*_BAND, "second bending mode peak (GMB)", lo_open=True)
 
     def of(self, name: str) -> tuple[float, float]:
+        """The (lo, hi) band of margin ``name`` (rad/s)."""
         return getattr(self, name)
 
 
@@ -86,6 +87,7 @@ def load_bands(case: int, text: str | None = None, source: str = "acldt_opt/data
 
 @dataclass(frozen=True)
 class Crossing:
+    """One crossing of the loop: frequency (rad/s), gain (dB) and phase from −180° (deg)."""
     omega: float      # rad/s
     gain_db: float
     phase_deg: float  # angle(−L): distance from −180°, signed
@@ -93,6 +95,8 @@ class Crossing:
 
 @dataclass
 class Margins:
+    """The five margins (dB or deg; ``None`` where the band has no crossing), whether PMB is
+    gain-stabilised, and the crossings found per margin."""
     gml: float | None
     pmr: float | None
     gmh: float | None
@@ -102,6 +106,7 @@ class Margins:
     crossings: dict[str, list[Crossing]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, float | None]:
+        """The five margins by name (``gml`` ... ``gmb``)."""
         return {m: getattr(self, m) for m in MARGINS}
 
 
@@ -120,6 +125,7 @@ def constraint_met(name: str, value: float | None, constraints: Constraints) -> 
 
 
 def constraints_met(margins: Margins, constraints: Constraints) -> dict[str, bool]:
+    """Per constrained margin of the case, whether ``margins`` meets it (:func:`constraint_met`)."""
     out = {}
     for m in MARGINS:
         met = constraint_met(m, getattr(margins, m), constraints)
@@ -194,6 +200,7 @@ class MarginEngine:
         return complex(self.loop(table, np.array([w]))[0])
 
     def margins(self, table: ParamTable) -> Margins:
+        """The five margins of ``table``, refined batched or scalar as the engine is set."""
         if self.refine == "batch":
             return self.margins_batched(table)
         return self.margins_scalar(table)

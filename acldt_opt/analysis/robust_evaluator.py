@@ -72,6 +72,7 @@ class RobustEvaluator:
         self._nominal = nominal
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
+        """The complete flight-software table of ``design`` (the nominal member's)."""
         return self._nominal.table(design)
 
     def margins_each(self, tables: Sequence[ParamTable]) -> list[list[Margins]]:
@@ -84,10 +85,13 @@ class RobustEvaluator:
         return worst_margins([_referred(m, self.offsets[c]) for c, m in zip(self.conditions, each)])
 
     def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
+        """Per table, the worst margins over the conditions, referred to the nominal constraints."""
         return [self.worst(each) for each in self.margins_each(tables)]
 
     def transients(self, tables: Sequence[ParamTable], cfg: TransientConfig | None = None,
                    record: bool = False) -> TransientResult:
+        """The transients: the nominal one (cost ``nominal``) or, per table, the largest Max α_eff
+        over the conditions (diverged if any diverged; histories the nominal member's)."""
         if self.cost == "nominal":
             return self._nominal.transients(tables, cfg, record)
         results = [m.transients(tables, cfg, record) for m in self.members]
@@ -104,6 +108,7 @@ class RobustEvaluator:
         return out
 
     def closed_loop_radius(self, table: ParamTable) -> float:
+        """The largest closed-loop root of ``table`` over the conditions (< 1: stable at all)."""
         return max(m.closed_loop_radius(table) for m in self.members)
 
     def evaluate_each(self, design: Mapping[str, float]) -> dict[str, dict]:

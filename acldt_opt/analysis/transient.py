@@ -44,6 +44,8 @@ RAD2DEG = 180.0 / math.pi
 
 @dataclass(frozen=True)
 class TransientConfig:
+    """How the wind transient runs: IMU noise and quantisation, seed, wind, divergence threshold,
+    wire rounding, law backend and word length, an optional test-signal injection."""
     noise: bool = True
     quantise: bool = True
     seed: int = 1

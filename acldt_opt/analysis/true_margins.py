@@ -41,6 +41,8 @@ OMEGA_MIN = 0.01  # rad/s: below the slowest rigid-body dynamics; ω = 0 is the 
 
 @dataclass(frozen=True)
 class DiskMargin:
+    """The symmetric disk margin: its size α, the gain range (dB) and phase (± deg) it guarantees,
+    and where the disk touches the critical point (rad/s)."""
     alpha: float            # the symmetric disk size
     gain_db: tuple[float, float]  # the gain range it guarantees (dB)
     phase_deg: float        # the phase it guarantees, ± (deg)
@@ -49,6 +51,8 @@ class DiskMargin:
 
 @dataclass(frozen=True)
 class TrueMargins:
+    """The margins over the whole range: the smallest destabilising gain increase and decrease (dB),
+    the delay margin (s), each with its frequency (rad/s), and the disk margin."""
     gain_up_db: float | None     # smallest destabilising gain increase (dB, > 0); None: none found
     gain_up_omega: float | None
     gain_down_db: float | None   # smallest destabilising gain decrease (dB, < 0)
@@ -58,6 +62,7 @@ class TrueMargins:
     disk: DiskMargin
 
     def to_json(self) -> dict:
+        """The true margins as a JSON-ready dict (delay in ms, frequencies in rad/s)."""
         d = self.disk
         return {"gain_up_db": self.gain_up_db, "gain_up_rad_s": self.gain_up_omega,
                 "gain_down_db": self.gain_down_db, "gain_down_rad_s": self.gain_down_omega,
@@ -92,9 +97,11 @@ class GainLoop:
         self._cache: dict[complex, float] = {}
 
     def eigenvalues(self, k: complex) -> np.ndarray:
+        """The eigenvalues of Φ_cl(k) = Φ₀ + k·ΔΦ."""
         return np.linalg.eigvals(self.phi0 + k * self.dphi)
 
     def radius(self, k: complex) -> float:
+        """The spectral radius of Φ_cl(k) (cached per k; < 1: stable)."""
         if k not in self._cache:
             self._cache[k] = float(np.max(np.abs(self.eigenvalues(k))))
         return self._cache[k]
