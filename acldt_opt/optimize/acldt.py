@@ -44,6 +44,8 @@ BASIS_RULES = ("every", "conditioned", "data")
 
 @dataclass(frozen=True)
 class AcldtOptions:
+    """The ACLDT's settings (spec §5): major and minor loops, the Minor Loop Percentage Limit, the
+    finite-difference perturbation, the inner loop, and the choices the spec leaves open (marked open)."""
     max_major: int = 30
     n_minor: int = 6  # up to six minor loops per major loop
     mlpl_start: float = 0.02  # Minor Loop Percentage Limit: 2 % ...
@@ -97,6 +99,8 @@ class Termination:
         self.rises = 0
 
     def update(self, cost: float, all_met: bool) -> str:
+        """Take one major loop's final ``cost`` (Max α, deg) and whether it met every constraint;
+        return ``"continue"``, ``"converged"`` or ``"revert"``."""
         prev, prev_met = self.prev_cost, self.prev_all_met
         self.prev_cost, self.prev_all_met = cost, all_met
         if prev is None:
@@ -169,6 +173,8 @@ def _pivot_out_slacks(Hs: np.ndarray, basis: list[int], bad: np.ndarray, usable:
 
 @dataclass
 class InnerLog:
+    """What one call's inner loop did: its iterations, the excess h at its start and end, and the
+    error ranges it loosened (margin index → range) for the call."""
     iterations: int = 0
     h_start: np.ndarray = field(default_factory=lambda: np.zeros(0))
     h_end: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -345,6 +351,8 @@ def _repair_basis(E: np.ndarray, basis: list[int]) -> list[int]:
 
 @dataclass
 class CallLog:
+    """What one minor-loop call did: its MLPL, its inner loop, the LP's result (None if not run),
+    the number of exchanges verified by a frequency run, and the design bounds hit."""
     mlpl: float
     inner: InnerLog
     lp: LPResult | None

@@ -46,6 +46,8 @@ Logger = Callable[[str], None]
 
 @dataclass(frozen=True)
 class FeasibilityOptions:
+    """The feasibility phase's settings: the error-range buffer kept, the finite-difference step
+    (scaled units), the iteration limit and the trust radius (initial, largest, smallest)."""
     buffer: float = 0.2  # the target keeps this fraction of every error range in reserve (as the SQP)
     fd_rel: float = 1e-3  # forward-difference step in scaled units
     maxiter: int = 200
@@ -83,6 +85,7 @@ class FeasibilityResult:
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self, problem: Problem) -> dict[str, Any]:
+        """The phase's outcome as a JSON-ready dict (violations in error ranges, designs by name)."""
         return {"ran": True, "feasible": self.feasible, "start_worst_violation_ranges": -self.start_worst,
                 "worst_violation_ranges": -self.worst, "binding": self.binding,
                 "start_params": problem.design(self.x0), "params": problem.design(self.x), "iterations": self.iterations,

@@ -40,6 +40,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Exchange:
+    """One exchange of the LP: the entering and leaving variable (None: a bound flip), the
+    direction, the step, the entering variable's cost gradient d_j and whether ``verify`` accepted it."""
     entering: int
     leaving: int | None  # None: a bound flip (the entering variable reached its own bound)
     direction: int  # +1 up, −1 down
@@ -50,6 +52,7 @@ class Exchange:
 
 @dataclass
 class LPResult:
+    """The LP's end point ``z``, its basis, how it stopped (``status``) and every exchange tried."""
     z: np.ndarray
     basis: list[int]
     status: str  # "optimal" | "refused" | "max_pivots" | "unbounded"

@@ -65,10 +65,12 @@ METHODS: dict[str, Method] = {
 
 
 def method_names() -> tuple[str, ...]:
+    """The names of the registered optimisation methods."""
     return tuple(METHODS)
 
 
 def get_method(name: str) -> Method:
+    """The registered method ``name``; an unknown name is a UsageError (exit 2)."""
     try:
         return METHODS[name]
     except KeyError:
@@ -119,6 +121,7 @@ class ObservedHistory(list):
         self.observer = observer
 
     def append(self, row: dict[str, Any]) -> None:
+        """Append ``row`` and hand it to the observer."""
         super().append(row)
         self.observer(row)
 

@@ -73,6 +73,9 @@ def _quiet(_: str) -> None:
 
 @dataclass(frozen=True)
 class ModernOptions:
+    """The modern methods' settings: the method (SQP, SLSQP, trust-constr), the model (smooth or
+    the evaluator's), finite-difference step, epigraph windows, iteration and stopping tolerances,
+    the error-range buffer kept."""
     method: str = "sqp"  # "sqp" (trust-region SQP, below) | "slsqp" | "trust-constr" (SciPy)
     model: str = "smooth"  # "smooth" (noise and quantisation off) | "default" (the evaluator's)
     fd_rel: float | None = None  # finite-difference step / scale(x); None: 0.1 % smooth, 1 % default
@@ -106,6 +109,7 @@ class ModernOptions:
 
     @property
     def step(self) -> float:
+        """The finite-difference step in scaled units: ``fd_rel``, else 0.1 % (smooth) or 1 %."""
         return self.fd_rel if self.fd_rel is not None else (1e-3 if self.model == "smooth" else 1e-2)
 
 
@@ -154,12 +158,15 @@ class ScaledModel:
         self.Z0 = float(np.max(peaks0[np.isfinite(peaks0)])) if np.any(np.isfinite(peaks0)) else 1.0
 
     def x(self, u: np.ndarray) -> np.ndarray:
+        """The design x of the scaled variables ``u``."""
         return self.scaling.x(u)
 
     def u(self, x: np.ndarray) -> np.ndarray:
+        """The scaled variables u of the design ``x``."""
         return self.scaling.u(x)
 
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (lower, upper) bounds of u."""
         return self.scaling.u_bounds()
 
     def _peaks_x(self, xs: list[np.ndarray]) -> np.ndarray:
@@ -167,6 +174,7 @@ class ScaledModel:
         return np.where(np.isfinite(pk), pk, self.big)
 
     def peaks(self, u: np.ndarray) -> np.ndarray:
+        """The window peaks of |α| at x(u), in units of the initial peak Z0 (a diverged window: 10)."""
         x = self.x(u)
         self.visited.append(x)
         return self._peaks_x([x])[0]
@@ -186,6 +194,7 @@ class ScaledModel:
         return x, xs, steps
 
     def peaks_jac(self, u: np.ndarray) -> np.ndarray:
+        """∂peaks/∂u by forward differences (windows × variables)."""
         x, xs, steps = self.fd_points(u)
         pk = self._peaks_x([x, *xs])
         return ((pk[1:] - pk[0]) / steps[:, None]).T  # (W, n)
@@ -197,14 +206,17 @@ class ScaledModel:
         return excess_vector(self.p, self.x(u)) + self.r_eff
 
     def excess_jac(self, u: np.ndarray) -> np.ndarray:
+        """∂excess/∂u by finite differences (constraint rows × variables)."""
         return excess_jacobian(self.p, self.scaling, u, self.opts.step)
 
     # -- the epigraph problem in v = (u, t) ----------------------------------------------------
     def constraints(self, v: np.ndarray) -> np.ndarray:
+        """The epigraph constraints at v = (u, t), each ≥ 0 when met: t − peaks(u), then excess(u)."""
         u, t = v[:-1], v[-1]
         return np.concatenate([t - self.peaks(u), self.excess(u)])
 
     def constraints_jac(self, v: np.ndarray) -> np.ndarray:
+        """The Jacobian of :meth:`constraints` with respect to v = (u, t)."""
         u = v[:-1]
         Jp = self.peaks_jac(u)
         Je = self.excess_jac(u)

@@ -145,23 +145,28 @@ class Point:
     cost: float | None = None  # Max α in degrees (inf: diverged); None: no transient run yet
 
     def met(self, problem: Problem) -> dict[str, bool]:
+        """Per constrained margin of ``problem``, whether this point meets it."""
         cons = problem.case.constraints
         return {m: bool(constraint_met(m, getattr(self.margins, m), cons)) for m in problem.margins}
 
     def n_met(self, problem: Problem) -> int:
+        """How many of ``problem``'s constraints this point meets."""
         return sum(self.met(problem).values())
 
     def all_met(self, problem: Problem) -> bool:
+        """Whether this point meets every constraint of ``problem``."""
         return self.n_met(problem) == len(problem.margins)
 
 
 @dataclass
 class Counters:
+    """How many frequency and transient runs a problem made (and in how many transient batches)."""
     frequency: int = 0
     transient: int = 0
     transient_batches: int = 0
 
     def as_dict(self) -> dict[str, int]:
+        """The frequency and transient run counts by name."""
         return {"frequency": self.frequency, "transient": self.transient}
 
 
@@ -227,20 +232,25 @@ class Problem:
 
     # -- conversions ---------------------------------------------------------------------------
     def x_of(self, design: Mapping[str, float]) -> np.ndarray:
+        """The vector of the free variables of ``design``, in ``self.names`` order."""
         return np.array([float(design[n]) for n in self.names])
 
     def design(self, x: np.ndarray) -> dict[str, float]:
+        """The complete design of ``x``: the free variables plus the case's fixed ones."""
         d = dict(self._fixed)
         d.update({n: float(v) + 0.0 for n, v in zip(self.names, x)})
         return d
 
     def table(self, x: np.ndarray):
+        """The complete flight-software table of ``x``."""
         return self.evaluator.table(self.design(x))
 
     def scale(self, x: np.ndarray) -> np.ndarray:
+        """Each variable's scale at ``x``: max(|x|, its floor)."""
         return np.maximum(np.abs(x), self.floor)
 
     def clip(self, x: np.ndarray) -> np.ndarray:
+        """``x`` clipped to the variables' bounds."""
         return np.minimum(np.maximum(x, self.lo), self.hi)
 
     def x0(self, point: str = "initial") -> np.ndarray:
@@ -253,6 +263,8 @@ class Problem:
         return np.ascontiguousarray(x, dtype=float).tobytes()
 
     def margin_set(self, x: np.ndarray) -> Margins:
+        """The margins of ``x`` (the worst over the conditions on a robust problem); one frequency run,
+        cached."""
         k = self._key(x)
         m = self._cache_m.get(k)
         if m is None:
@@ -279,6 +291,7 @@ class Problem:
         return self.sign * (G - self.C_rows)
 
     def vector(self, margins: Margins) -> np.ndarray:
+        """The constrained margins of ``margins`` as a vector (``nan`` where one is missing)."""
         return np.array(
             [np.nan if getattr(margins, m) is None else float(getattr(margins, m)) for m in self.margins]
         )
@@ -341,6 +354,7 @@ class Problem:
         return p
 
     def evaluate_many(self, xs: Sequence[np.ndarray]) -> list[Point]:
+        """Margins and Max α of several designs (the uncached transients in one batch)."""
         zs = self.costs(xs)
         pts = [self.frequency(x) for x in xs]
         for p, z in zip(pts, zs):
@@ -383,6 +397,7 @@ class Problem:
 
     # -- reporting -----------------------------------------------------------------------------
     def point_json(self, p: Point) -> dict[str, Any]:
+        """The point as a JSON-ready dict: design, margins, Max α (``None`` if diverged), constraints met."""
         z = p.cost
         return {
             "params": self.design(p.x),
@@ -393,6 +408,7 @@ class Problem:
         }
 
     def wall(self) -> float:
+        """Seconds since the problem was made or last :meth:`reset`."""
         return time.perf_counter() - self.t0
 
 
@@ -423,6 +439,8 @@ class Result:
     extra: dict[str, Any] = field(default_factory=dict)  # more top-level JSON keys (robust design: its phases)
 
     def to_json(self, problem: Problem) -> dict[str, Any]:
+        """The run as a JSON-ready dict: initial and final points, improvement (%), evaluations, wall
+        time, history, stop reason."""
         zi, zf = self.initial.cost, self.final.cost
         imp = None
         if zi and zf is not None and math.isfinite(zi) and math.isfinite(zf):
