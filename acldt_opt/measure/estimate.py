@@ -53,6 +53,7 @@ class MeasuredPoint:
 
     @property
     def gain_db(self) -> float:
+        """|L| in dB."""
         return 20.0 * math.log10(abs(self.L))
 
     @property
@@ -61,6 +62,7 @@ class MeasuredPoint:
         return math.degrees(np.angle(-self.L))
 
     def to_json(self) -> dict:
+        """The point as a JSON-ready dict (rad/s, dB, deg; coherence for a chirp)."""
         out = {"rad_s": self.omega, "role": self.role, "gain_db": self.gain_db, "phase_deg": self.phase_deg,
                "sigma_db": self.sigma_db, "sigma_deg": self.sigma_deg, "plant_amplitude_rad": self.plant_amplitude}
         if self.coherence is not None:

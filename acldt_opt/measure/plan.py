@@ -73,6 +73,8 @@ class MeasurePlan:
                                self.ramp_cycles, self.run_cycles)
 
     def to_json(self) -> dict:
+        """The plan as a JSON-ready dict: signal, cycles, amplitude at the plant (rad), the binding limit
+        and every tone."""
         return {"signal": self.signal, "run_cycles": self.run_cycles, "settle_cycles": self.settle_cycles,
                 "ramp_cycles": self.ramp_cycles, "plant_amplitude_rad": self.plant_amplitude,
                 "binding_limit": self.binding,

@@ -47,6 +47,8 @@ MISSING_RESIDUAL = 20.0  # a margin that has no crossing in its band (or a diver
 
 @dataclass(frozen=True)
 class FitParam:
+    """One vehicle quantity the fit may change: its path in the vehicle, its bounds, why those
+    bounds, and whether it is fitted on a log scale."""
     path: str      # "airframe.mass_slug", "mode.1a.zeta", "condition.q6000.velocity_fps"
     lo: float
     hi: float
@@ -54,6 +56,7 @@ class FitParam:
     log: bool = False
 
     def get(self, v: Vehicle) -> float:
+        """The quantity's value in vehicle ``v``."""
         kind, *rest = self.path.split(".")
         if kind == "airframe":
             return getattr(v.airframe, rest[0])
@@ -125,12 +128,15 @@ def n_residuals() -> int:
 
 @dataclass
 class PointResult:
+    """One published point on a vehicle: its computed margins and Max α beside the published ones."""
     case: int
     point: str
     computed: dict[str, float | None]
     published: dict[str, float]
 
     def residuals(self) -> list[float]:
+        """The point's residuals: each published margin's error in tolerances, then Max α's relative
+        error in its tolerance (a missing value counts as a large residual)."""
         out = []
         for m in MARGINS:
             if m not in self.published:
@@ -175,23 +181,28 @@ class Fit:
         self.nfev = 0
 
     def to_u(self, values: np.ndarray) -> np.ndarray:
+        """The normalised coordinates u ∈ [0, 1] of the quantities ``values``."""
         u = np.empty(len(self.params))
         for i, (p, x) in enumerate(zip(self.params, values)):
             u[i] = (math.log(x / p.lo) / math.log(p.hi / p.lo)) if p.log else (x - p.lo) / (p.hi - p.lo)
         return u
 
     def from_u(self, u: np.ndarray) -> np.ndarray:
+        """The quantities of the normalised coordinates ``u`` (clipped to [0, 1])."""
         x = np.empty(len(self.params))
         for i, (p, ui) in enumerate(zip(self.params, np.clip(u, 0.0, 1.0))):
             x[i] = p.lo * (p.hi / p.lo) ** ui if p.log else p.lo + ui * (p.hi - p.lo)
         return x
 
     def vehicle(self, x: np.ndarray, delay: float) -> Vehicle:
+        """The base vehicle with the quantities ``x`` and the computation delay ``delay`` (s)."""
         vals = {p.path: float(v) for p, v in zip(self.params, x)}
         vals["timing.computation_delay_s"] = delay
         return apply(self.base, vals)
 
     def residuals(self, u: np.ndarray, delay: float) -> np.ndarray:
+        """Every published point's residuals at ``u`` and ``delay`` (s), counted in ``nfev``; a vehicle
+        that cannot be evaluated gives large residuals."""
         self.nfev += 1
         try:
             pts = evaluate_vehicle(self.vehicle(self.from_u(u), delay), filter_unit_dc=self.filter_unit_dc)
@@ -200,6 +211,7 @@ class Fit:
         return np.array([r for p in pts for r in p.residuals()])
 
     def current(self) -> np.ndarray:
+        """The base vehicle's values of the fitted quantities."""
         return np.array([p.get(self.base) for p in self.params])
 
 
