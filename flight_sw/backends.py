@@ -39,14 +39,18 @@ COMPILED: dict[str, str] = {
 class LawBackend(Protocol):
     """What a backend module provides (see :mod:`flight_sw.law`, the float64 reference)."""
 
-    def design(self, tables: ParamTable | Sequence[ParamTable], T: float) -> Any: ...
+    def design(self, tables: ParamTable | Sequence[ParamTable], T: float) -> Any:
+        """The law's coefficients for one table or a batch of tables at the cycle ``T`` (s)."""
 
-    def initial_state(self, coeffs: Any) -> Any: ...
+    def initial_state(self, coeffs: Any) -> Any:
+        """The law's state at the start of a transient (every filter at rest)."""
 
-    def step(self, state: Any, inputs: Any, coeffs: Any) -> tuple[Any, Any]: ...
+    def step(self, state: Any, inputs: Any, coeffs: Any) -> tuple[Any, Any]:
+        """One control cycle: (new state, outputs) of ``state`` and ``inputs``; pure."""
 
 
 def backend_names() -> tuple[str, ...]:
+    """The names of the registered law backends."""
     return tuple(BACKENDS)
 
 

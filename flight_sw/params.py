@@ -24,6 +24,8 @@ from .errors import ParamError as ParamError  # re-exported: raised by every che
 
 @dataclass(frozen=True)
 class ParamSpec:
+    """One parameter of the table: its index on the bus, name, unit, default, allowed range
+    [lo, hi], meaning, whether it is a design variable, and its wire format."""
     index: int
     name: str
     unit: str
@@ -84,6 +86,7 @@ class ParamTable:
 
     @property
     def fourth_order(self) -> bool:
+        """Whether the bending filter is fourth order (else first order)."""
         return int(self.filter_order) == 4
 
     def bending_sections(self) -> list[tuple[list[float], list[float]]]:
@@ -95,9 +98,11 @@ class ParamTable:
                                 unit_dc=bool(self.filter_unit_dc))
 
     def as_dict(self) -> dict[str, float]:
+        """Every parameter by name, in the table's order."""
         return {p.name: getattr(self, p.name) for p in PARAMS}
 
     def replace(self, **changes: float) -> ParamTable:
+        """A new table with ``changes`` applied, checked again (a value out of range: ParamError)."""
         d = self.as_dict()
         d.update(changes)
         return make_table(d)
@@ -150,4 +155,5 @@ def make_table(values: Mapping[str, Any]) -> ParamTable:
 
 
 def default_table() -> ParamTable:
+    """The table of every parameter's default value."""
     return make_table({p.name: p.default for p in PARAMS})

@@ -27,6 +27,7 @@ from .vehicle import Imu, PlantModel
 
 @dataclass(frozen=True)
 class SensorConfig:
+    """Whether the IMU samples are quantised and noisy, and the noise seed."""
     quantise: bool = True
     noise: bool = True
     seed: int = 1

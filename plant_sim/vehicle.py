@@ -77,6 +77,7 @@ class BendingMode:
 
     @property
     def omega(self) -> float:
+        """The mode's natural frequency (rad/s)."""
         return 2.0 * math.pi * self.freq_hz
 
 
@@ -124,6 +125,7 @@ class Vehicle:
     conditions: tuple[FlightCondition, ...]
 
     def condition(self, name: str) -> FlightCondition:
+        """The flight condition ``name``; an unknown name is a DataError (exit 2)."""
         for c in self.conditions:
             if c.name == name:
                 return c
@@ -131,6 +133,7 @@ class Vehicle:
                         f"known: {', '.join(c.name for c in self.conditions)}")
 
     def condition_for_q(self, q_psf: float) -> FlightCondition:
+        """The flight condition at dynamic pressure ``q_psf`` (lb/ft²); none there is a DataError (exit 2)."""
         for c in self.conditions:
             if abs(c.q_psf - q_psf) < 1e-9:
                 return c
@@ -261,6 +264,7 @@ class PlantModel:
 
     @property
     def n_modes(self) -> int:
+        """The number of bending modes."""
         return len(self.w)
 
     @property

@@ -30,6 +30,7 @@ class RampWind:
 
     @property
     def duration_s(self) -> float:
+        """How long the ramp lasts, up and down (s)."""
         return self.rise_s + self.fall_s
 
 
