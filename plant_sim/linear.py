@@ -24,6 +24,7 @@ Y_THETA, Y_V, Y_DELTA, Y_ALPHA = range(4)
 
 @dataclass(frozen=True)
 class LinearPlant:
+    """The linear plant dx/dt = A·x + b·δc + e·α_w, y = C·x (20 states; outputs θ_IMU, v_IMU, δ, α)."""
     a: np.ndarray  # (20, 20)
     b: np.ndarray  # (20,)   per unit δc
     e: np.ndarray  # (20,)   per unit α_w
@@ -31,6 +32,7 @@ class LinearPlant:
 
 
 def linearise(pm: PlantModel) -> LinearPlant:
+    """The linear plant of ``pm`` about max-Q with the limiters inactive, term by term from ``eom.py``."""
     n = N_STATE
     q = slice(Q0, QD0)
     qd = slice(QD0, QD0 + N_MODES)

@@ -14,7 +14,7 @@ count too, properties included; nested functions do not):
   benchmarks are not cores.
 
 A docstring is missing when there is none, when it is empty, or when it only repeats the name
-(``Run.`` on ``run``). The names :data:`EXCLUDED` lists are skipped; each says why. Nothing
+(``Run.`` on ``run``). The files :data:`EXCLUDED` lists are skipped; each says why. Nothing
 is imported: the files are parsed with :mod:`ast`.
 """
 
@@ -45,6 +45,8 @@ CORES: dict[str, str] = {
     "plant_sim/imu.py": "IMU",
     "plant_sim/wind.py": "wind",
     "plant_sim/integrate.py": "RK4",
+    "plant_sim/plant.py": "one 10 ms cycle of those pieces (docs/plant_sim.md: the pure pieces)",
+    "plant_sim/linear.py": "equations of motion (linearised)",
     # flight_sw: "the control law (pure step function: float64 and fixed point) and its backends
     # registry, ..., w-plane filters, the parameter table, the upload protocol"; the rate group and
     # the parameter store are the process's pure logic (docs/fsw_process.md, FSWP-8, FSWP-9)
@@ -63,18 +65,21 @@ CORES: dict[str, str] = {
     "acldt_opt/analysis/law_z.py": "the linear sampled loop",
     "acldt_opt/analysis/frequency.py": "frequency response",
     "acldt_opt/analysis/margins.py": "the five margins",
+    "acldt_opt/analysis/fast_margins.py": "the five margins (batched refinement)",
     "acldt_opt/analysis/true_margins.py": "the true margins",
     "acldt_opt/analysis/transient.py": "the in-process transient",
+    "acldt_opt/analysis/linear_transient.py": "the in-process transient (exact linear loop)",
     "acldt_opt/analysis/evaluator.py": "the evaluator",
     "acldt_opt/analysis/robust_evaluator.py": "the robust evaluator",
     "acldt_opt/analysis/conditions.py": "the off-nominal conditions",
     # acldt_opt/optimize: "the optimisation problem, the method registry, the ACLDT and its LP, the
-    # modern methods, the feasibility phase"
+    # modern methods, the feasibility phase" (the evaluation journal writes files: not a core)
     "acldt_opt/optimize/problem.py": "the optimisation problem",
     "acldt_opt/optimize/methods.py": "the method registry",
     "acldt_opt/optimize/acldt.py": "the ACLDT",
     "acldt_opt/optimize/lp.py": "its LP",
     "acldt_opt/optimize/modern.py": "the modern methods",
+    "acldt_opt/optimize/scaled.py": "the modern methods and the feasibility phase (their shared pieces)",
     "acldt_opt/optimize/feasibility.py": "the feasibility phase",
     # acldt_opt/vehicle: "the fit of the vehicle to the study's published sets"
     "acldt_opt/vehicle/calibrate.py": "the vehicle calibration",
@@ -206,7 +211,8 @@ def in_scope() -> list[tuple[str, str, ast.AST]]:
     """(a) + (b) + (c), each entry once, excluded files left out."""
     files = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "acldt_opt" / "cli").glob("*.py"))
     entries = [e for rel in files for e in module_entries(rel)]
-    inits = sorted(p.relative_to(ROOT).as_posix() for pkg in PACKAGES for p in (ROOT / pkg).rglob("__init__.py"))
+    inits = sorted(p.relative_to(ROOT).as_posix()
+                   for pkg in PACKAGES for p in (ROOT / pkg).rglob("__init__.py"))
     entries += [e for init in inits for e in face_entries(init)]
     entries += [e for rel in CORES for e in module_entries(rel)]
     seen: dict[tuple[str, int], tuple[str, str, ast.AST]] = {}

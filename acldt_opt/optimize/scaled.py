@@ -31,6 +31,7 @@ class Scaling:
         self.sigma = np.where(self.logvar, 1.0, (problem.hi - problem.lo) / 10.0)
 
     def x(self, u: np.ndarray) -> np.ndarray:
+        """The design x of the scaled variables ``u``."""
         u = np.asarray(u, dtype=float)
         with np.errstate(over="ignore"):
             x = np.where(
@@ -39,12 +40,14 @@ class Scaling:
         return self.p.clip(x)
 
     def u(self, x: np.ndarray) -> np.ndarray:
+        """The scaled variables u of the design ``x``."""
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(
                 self.logvar, np.log(np.where(self.logvar, x / self.x0, 1.0)), (x - self.x0) / self.sigma
             )
 
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (lower, upper) bounds of u: the problem's bounds scaled."""
         return self.u(self.p.lo), self.u(self.p.hi)
 
 
