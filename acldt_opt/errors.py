@@ -21,6 +21,10 @@ class BenchError(AcldtError):
     """The bench could not run (a node missing, an upload refused, a reset not echoed)."""
 
 
+class VcanError(AcldtError, RuntimeError):
+    """A vcan bus cannot be provided here (:mod:`acldt_opt.bus_host`); the message says what to do about it."""
+
+
 class OptionsError(UsageError, ValueError):
     """Bad optimiser options (``AcldtOptions``, ``ModernOptions``): names the option and its range."""
 

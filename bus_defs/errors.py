@@ -18,9 +18,5 @@ class EncodeError(BusDefsError, CantoolsEncodeError):
     """A frame cannot be encoded: a signal missing, unknown, NaN, out of range or not in its table."""
 
 
-class VcanError(BusDefsError, RuntimeError):
-    """A vcan bus cannot be provided here; the message says what to do about it."""
-
-
 class BusOpenError(BusDefsError, can.CanInitializationError):
     """The configured bus cannot be opened; the message names the bus and what to do."""

@@ -29,7 +29,8 @@ from acldt_opt.bench import bus_evaluator as be
 from acldt_opt.bench.bus_evaluator import BusEvaluator, BusOptions, table_key
 from acldt_opt.errors import BenchError, UsageError
 from acldt_opt.optimize.journal import Journal
-from bus_defs import dbc, uml, vcan
+from acldt_opt.bus_host import uml, vcan
+from bus_defs import dbc
 from flight_sw.params import PARAMS, ParamTable
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from bus_defs import uml, vcan
-from bus_defs.vcan import run_on_vcan
+from acldt_opt.bus_host import uml, vcan
+from acldt_opt.bus_host.vcan import run_on_vcan
 
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = Path(__file__).resolve().parent / "fuzz_driver.py"

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from bus_defs import uml, vcan
-from bus_defs.vcan import run_on_vcan
+from acldt_opt.bus_host import uml, vcan
+from acldt_opt.bus_host.vcan import run_on_vcan
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not (vcan.native_vcan_available() or uml.uml_available()),

@@ -28,10 +28,10 @@ from pathlib import Path
 import pytest
 from conftest import CYCLIC_10MS
 
-from bus_defs import uml, vcan
+from acldt_opt.bus_host import uml, vcan
 from bus_defs.database import frame_info
 from bus_defs.recorder import entity_path
-from bus_defs.vcan import run_on_vcan
+from acldt_opt.bus_host.vcan import run_on_vcan
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan, pytest.mark.slow,

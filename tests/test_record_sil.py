@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from conftest import CYCLIC_10MS
 
-from bus_defs import dbc, uml, vcan
+from acldt_opt.bus_host import uml, vcan
+from bus_defs import dbc
 from bus_defs.database import frame_info, lookup_id
 from bus_defs.recorder import entity_path
 

@@ -1,6 +1,6 @@
 """The SIL bench on a real SocketCAN vcan (host kernel, or one User-Mode Linux guest per test).
 
-Each test is one :func:`bus_defs.vcan.run_on_vcan` call: the processes, candump, cansend and the
+Each test is one :func:`acldt_opt.bus_host.vcan.run_on_vcan` call: the processes, candump, cansend and the
 driver all run on the same bus. Requirements: docs/plant_process.md, docs/fsw_process.md.
 """
 
@@ -18,8 +18,9 @@ from conftest import CYCLIC_10MS
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.analysis.kernel_transient import simulate_compiled
 from acldt_opt.analysis.transient import TransientConfig
-from bus_defs import dbc, uml, vcan
-from bus_defs.vcan import run_on_vcan
+from acldt_opt.bus_host import uml, vcan
+from bus_defs import dbc
+from acldt_opt.bus_host.vcan import run_on_vcan
 from realtime_guard import check_real_time_held
 from plant_sim.vehicle import load_vehicle
 

@@ -2,7 +2,9 @@
 
 README.md ("Dependencies") states the rules these tests hold:
 
-* ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``;
+* ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``, and nothing that hosts a
+  bus (that is ``acldt_opt.bus_host``);
+* ``acldt_opt.bus_host`` imports nothing of the project but ``acldt_opt.errors``;
 * ``plant_sim`` and ``flight_sw`` import ``bus_defs`` only (for their bus processes), never each
   other or ``acldt_opt``;
 * inside ``acldt_opt``: ``analysis`` imports no other sub-package, ``optimize`` and ``bench`` import
@@ -128,6 +130,8 @@ RULES = [
     ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli", "acldt_opt.robust")),
     ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli", "acldt_opt.robust")),
     ("acldt_opt.errors", ("acldt_opt.",)),
+    ("acldt_opt.bus_host", ("bus_defs", "plant_sim", "flight_sw", "acldt_opt.analysis", "acldt_opt.optimize",
+                            "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record", "acldt_opt.robust")),
 ]
 
 
@@ -141,6 +145,34 @@ def test_dependencies_point_one_way(importer, forbidden):
     bad = sorted((m, t) for m, targets in graph.items() if _under(m, importer)
                  for t in targets if any(_under(t, f) for f in forbidden))
     assert not bad, f"{importer} must not import {forbidden}: {bad}"
+
+
+#: what hosting a bus takes: starting programs (``ip link``, ``modprobe``, a guest), netlink, the host package
+HOSTING_MODULES = ("subprocess", "pyroute2", "multiprocessing", "pty", "acldt_opt.bus_host")
+
+
+def _all_imports(path: Path) -> set[str]:
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+    return out
+
+
+def test_bus_defs_imports_nothing_that_hosts_a_bus():
+    """``bus_defs`` is the contract (DBC, codec, receive, E2E, SecOC, configuration); bringing up a
+    bus (a vcan link, a User-Mode Linux guest) is ``acldt_opt.bus_host``."""
+    bad = sorted((m, name) for m, path in MODULES.items() if _under(m, "bus_defs")
+                 for name in _all_imports(path) if any(_under(name, h) for h in HOSTING_MODULES))
+    assert not bad, f"bus_defs must not host a bus: {bad}"
+    texts = {m: path.read_text(encoding="utf-8") for m, path in MODULES.items() if _under(m, "bus_defs")}
+    assert not [m for m, t in texts.items() if "ip link" in t or "os.system(" in t or "os.exec" in t]
+    assert not (ROOT / "bus_defs" / "vcan.py").exists()
+    assert not (ROOT / "bus_defs" / "uml").exists()
+    assert not list((ROOT / "bus_defs").glob("*.sh")) and not list((ROOT / "bus_defs").glob("*.c"))
 
 
 def _long_functions() -> list[tuple[str, str, int]]:

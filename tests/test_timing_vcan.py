@@ -15,8 +15,9 @@ from pathlib import Path
 import can
 import pytest
 
-from bus_defs import dbc, uml, vcan
-from bus_defs.vcan import run_on_vcan
+from acldt_opt.bus_host import uml, vcan
+from bus_defs import dbc
+from acldt_opt.bus_host.vcan import run_on_vcan
 from realtime_guard import check_real_time_held
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,4 +1,4 @@
-"""Tests of bus_defs.vcan: a command runs where a vcan bus exists (host kernel or UML guest).
+"""Tests of acldt_opt.bus_host.vcan: a command runs where a vcan bus exists (host kernel or UML guest).
 
 Tests marked ``vcan`` run real commands on a real SocketCAN bus; on a host kernel without CAN
 each boots a User-Mode Linux guest (about 2 s).
@@ -20,8 +20,9 @@ from pathlib import Path
 import pytest
 from uml_procs import live_guests, wait_until
 
-from bus_defs import uml, vcan
-from bus_defs.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan, vcan_main
+from acldt_opt.bus_host import uml, vcan
+from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan
+from acldt_opt.cli.vcan import vcan_main
 from conftest import default_sigint
 
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -55,9 +56,9 @@ def test_exit_status_stdout_and_stderr_come_back(capfd: pytest.CaptureFixture[st
 @pytest.mark.vcan
 @needs_bus
 def test_exactly_one_log_line_says_which_path(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.DEBUG, logger="bus_defs.vcan")
+    caplog.set_level(logging.DEBUG, logger="acldt_opt.bus_host.vcan")
     assert run_on_vcan(["true"]) == 0
-    records = [r for r in caplog.records if r.name == "bus_defs.vcan"]
+    records = [r for r in caplog.records if r.name == "acldt_opt.bus_host.vcan"]
     assert len(records) == 1, [r.getMessage() for r in records]
     assert records[0].levelno == logging.INFO
     message = records[0].getMessage()
@@ -87,12 +88,12 @@ def test_python_can_frame_between_two_sockets(tmp_path: Path, capfd: pytest.Capt
 
             # A bus command started from here (e.g. acldt inside the guest) runs on this bus,
             # without a second guest and without a second INFO line.
-            from bus_defs.vcan import run_on_vcan
+            from acldt_opt.bus_host.vcan import run_on_vcan
             lines = []
             handler = logging.Handler()
             handler.emit = lambda record: lines.append((record.levelno, record.getMessage()))
-            logging.getLogger("bus_defs.vcan").addHandler(handler)
-            logging.getLogger("bus_defs.vcan").setLevel(logging.DEBUG)
+            logging.getLogger("acldt_opt.bus_host.vcan").addHandler(handler)
+            logging.getLogger("acldt_opt.bus_host.vcan").setLevel(logging.DEBUG)
             rc = run_on_vcan(["sh", "-c", "exit 5"])
             print("nested", rc, [level for level, _ in lines], "native" in lines[0][1])
             """
@@ -115,7 +116,7 @@ def test_terminal_is_handed_to_the_guest_and_restored() -> None:
 
     code = (
         "import fcntl, sys, termios\n"
-        "from bus_defs.vcan import run_on_vcan\n"
+        "from acldt_opt.bus_host.vcan import run_on_vcan\n"
         "attrs, flags = termios.tcgetattr(0), fcntl.fcntl(1, fcntl.F_GETFL)\n"
         "rc = run_on_vcan(['sh', '-c', 'test -t 0 && test -t 1 && echo on-a-tty; exit 4'])\n"
         "same = termios.tcgetattr(0) == attrs and fcntl.fcntl(1, fcntl.F_GETFL) == flags\n"
@@ -214,7 +215,7 @@ def test_sigkill_of_the_launcher_leaves_no_guest_and_no_folder(tmp_path: Path) -
     private_tmp = tmp_path / "tmp"
     private_tmp.mkdir()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bus_defs.vcan", "shell", "--", "sh", "-c", "echo started; sleep 120"],
+        [sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--", "sh", "-c", "echo started; sleep 120"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         env={**os.environ, "TMPDIR": str(private_tmp), "BUS_DEFS_VCAN": "uml"},
     )
@@ -237,7 +238,7 @@ def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
     private_tmp = tmp_path / "tmp"
     private_tmp.mkdir()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bus_defs.vcan", "shell", "--", "sh", "-c", "echo started; sleep 60"],
+        [sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--", "sh", "-c", "echo started; sleep 60"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -367,10 +368,10 @@ def test_uml_package_data_ships_with_the_package() -> None:
 
     root = Path(__file__).resolve().parent.parent
     data = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))
-    declared = data["tool"]["setuptools"]["package-data"]["bus_defs"]
-    for name in ("uml/shim.c", "uml/init.sh"):
-        assert name in declared, f"{name} must be package data of bus_defs"
-        assert (root / "bus_defs" / name).is_file()
+    declared = data["tool"]["setuptools"]["package-data"]["acldt_opt"]
+    for name in ("bus_host/uml/shim.c", "bus_host/uml/init.sh"):
+        assert name in declared, f"{name} must be package data of acldt_opt"
+        assert (root / "acldt_opt" / name).is_file()
     assert "PTRACE_SETREGSET" in uml.shim_source()
     template = uml.init_template()
     assert template.startswith("#!/bin/sh") and "@LAUNCH@" in template

@@ -25,9 +25,10 @@ from pathlib import Path
 import pytest
 from uml_procs import live_guests, wait_until
 
-from bus_defs import uml, vcan
-from bus_defs.uml.bench import STALE_S, UmlBench, bench_root
-from bus_defs.vcan import EXIT_TIMEOUT, Bench, NativeJob, VcanError, run_on_vcan, vcan_main
+from acldt_opt.bus_host import uml, vcan
+from acldt_opt.bus_host.uml.bench import STALE_S, UmlBench, bench_root
+from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, Bench, NativeJob, VcanError, run_on_vcan
+from acldt_opt.cli.vcan import vcan_main
 from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -79,14 +80,14 @@ def test_run_on_vcan_attaches_and_gives_back_status_and_output_exactly(
     bench: Bench, capfdbinary: pytest.CaptureFixture[bytes], caplog: pytest.LogCaptureFixture
 ) -> None:
     """VCAN-13: exit status, stdout (byte for byte) and stderr of a job come back; one INFO line."""
-    caplog.set_level(logging.DEBUG, logger="bus_defs.vcan")
+    caplog.set_level(logging.DEBUG, logger="acldt_opt.bus_host.vcan")
     code = ("import sys; sys.stdout.buffer.write(bytes(range(256)) * 2048); sys.stdout.flush();"
             "sys.stderr.write('to-stderr\\n'); sys.exit(7)")
     assert run_on_vcan([sys.executable, "-c", code], timeout=120) == 7
     out, err = capfdbinary.readouterr()
     assert out == bytes(range(256)) * 2048  # 512 KiB, nothing added, nothing lost
     assert err == b"to-stderr\n"
-    records = [r for r in caplog.records if r.name == "bus_defs.vcan"]
+    records = [r for r in caplog.records if r.name == "acldt_opt.bus_host.vcan"]
     assert len(records) == 1, [r.getMessage() for r in records]
     if bench.mode == "uml":
         assert "attached to the persistent bench on vcan0" in records[0].getMessage()
@@ -146,7 +147,7 @@ def _client(*command: str, lease_s: float | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     if lease_s is not None:
         env["BUS_DEFS_BENCH_LEASE_S"] = str(lease_s)
-    proc = subprocess.Popen([sys.executable, "-m", "bus_defs.vcan", "shell", "--attach", "--", *command],
+    proc = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--attach", "--", *command],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             preexec_fn=default_sigint)
     assert proc.stdout is not None
@@ -205,7 +206,7 @@ def test_an_interactive_shell_attaches_through_a_terminal(bench: Bench) -> None:
     pid, fd = pty.fork()
     if pid == 0:  # child: a session with the pty as its terminal
         os.environ["SHELL"] = "/bin/sh"
-        os.execv(sys.executable, [sys.executable, "-m", "bus_defs.vcan", "shell"])
+        os.execv(sys.executable, [sys.executable, "-m", "acldt_opt.cli", "vcan", "shell"])
     fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 100, 0, 0))
     output = b""
 
@@ -264,7 +265,7 @@ def test_up_status_down_of_a_second_channel(bench: Bench, capsys: pytest.Capture
         pid1, pid0 = Bench("vcan1").info().pid, bench.info().pid
         assert pid1 and pid0 and pid1 != pid0 and len(_guests_under(bench_root()) ) >= 2
         only_vcan1 = "test -e /sys/class/net/vcan1 && ! test -e /sys/class/net/vcan0 && echo started && sleep 30"
-        client = subprocess.Popen([sys.executable, "-m", "bus_defs.vcan", "shell", "--channel", "vcan1", "--attach",
+        client = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--channel", "vcan1", "--attach",
                                    "-c", only_vcan1], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         assert client.stdout is not None and client.stdout.readline() == "started\n"
         assert _wait_until(lambda: len(Bench("vcan1").info().jobs) == 1, 5)
@@ -295,9 +296,9 @@ def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: Bench, caplog
     os.killpg(old, signal.SIGKILL)
     assert _wait_until(lambda: bench.info().state == "dead", 10), bench.info()
     assert f"guest pid {old} is gone" in bench.info().reason
-    caplog.set_level(logging.INFO, logger="bus_defs.vcan")
+    caplog.set_level(logging.INFO, logger="acldt_opt.bus_host.vcan")
     assert run_on_vcan(["sh", "-c", "test -e /sys/class/net/vcan0"], timeout=180) == 0
-    messages = [r.getMessage() for r in caplog.records if r.name == "bus_defs.vcan"]
+    messages = [r.getMessage() for r in caplog.records if r.name == "acldt_opt.bus_host.vcan"]
     assert any(f"had stopped (guest pid {old} is gone); started a fresh one" in m for m in messages), messages
     new = bench.info()
     assert new.alive and new.pid != old
@@ -311,7 +312,7 @@ def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: Bench, caplog
 def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
     """VCAN-21: Bench.up(persist=False): SIGKILL of the process that started it stops the guest and
     removes its state (so tests and optimisers leave no guest behind)."""
-    code = ("from bus_defs.vcan import Bench; import time; info = Bench('vcan2').up(persist=False); "
+    code = ("from acldt_opt.bus_host.vcan import Bench; import time; info = Bench('vcan2').up(persist=False); "
             "print(info.pid, flush=True); time.sleep(120)")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:

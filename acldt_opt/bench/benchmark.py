@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from bus_defs import config as bus_config
-from bus_defs import vcan
+from acldt_opt.bus_host import vcan
 from flight_sw.backends import backend_names
 from flight_sw.config import FSW_BACKEND
 

@@ -38,7 +38,8 @@ from typing import Any
 
 import can
 
-from bus_defs import dbc, rawcan, secoc, vcan
+from acldt_opt.bus_host import vcan
+from bus_defs import dbc, rawcan, secoc
 
 from .benchmark import time_bench_runs
 from .launcher import already_on_bus, on_bus

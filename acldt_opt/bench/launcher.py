@@ -29,7 +29,7 @@ def already_on_bus(channel: str) -> bool:
 
 def on_bus(argv: Sequence[str], channel: str, timeout: float) -> int:
     """Run ``argv`` where ``channel`` exists (host vcan, or one UML guest); its exit status."""
-    from bus_defs.vcan import run_on_vcan
+    from acldt_opt.bus_host.vcan import run_on_vcan
 
     env = dict(os.environ, **{ON_BUS_MARKER: channel})
     return run_on_vcan(list(argv), channel=channel, env=env, timeout=timeout)

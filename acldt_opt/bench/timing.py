@@ -107,7 +107,7 @@ def first_call_s() -> dict[str, float]:
 
 def realtime_runs(repeat: int, timeout: float = 1200.0) -> dict[str, Any]:
     """``acldt sil --mode realtime --json`` with each backend, in one bus environment."""
-    from bus_defs.vcan import run_on_vcan
+    from acldt_opt.bus_host.vcan import run_on_vcan
 
     with tempfile.TemporaryDirectory(prefix="acldt-timing-") as tmp:
         d = Path(tmp)

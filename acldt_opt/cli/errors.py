@@ -14,7 +14,7 @@ from bus_defs.errors import BusDefsError
 from flight_sw.errors import FlightSwError
 from plant_sim.errors import PlantSimError
 
-from ..errors import BenchError, UsageError
+from ..errors import BenchError, UsageError, VcanError
 
 #: (error base, exit code), the first match wins
 EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
@@ -22,7 +22,8 @@ EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
     (FlightSwError, 2),   # ParamError: a parameter value or file out of range
     (PlantSimError, 2),   # DataError: a vehicle file that does not validate
     (BenchError, 1),      # the SIL bench could not run
-    (BusDefsError, 1),    # no vcan here, a bus that cannot be opened
+    (VcanError, 1),       # no vcan bus can be hosted here (acldt_opt.bus_host)
+    (BusDefsError, 1),    # a bus that cannot be opened
 )
 
 

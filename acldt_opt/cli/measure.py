@@ -177,7 +177,7 @@ def cmd_measure(args: argparse.Namespace) -> int:
     except BenchKeyError as exc:
         print(f"acldt measure: error: {exc}", file=sys.stderr)
         return 1
-    from bus_defs.vcan import VcanError
+    from acldt_opt.bus_host.vcan import VcanError
 
     try:
         return on_bus([sys.executable, "-m", "acldt_opt.cli", "measure", *_argv_again(args, cfg.channel)],

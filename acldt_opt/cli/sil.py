@@ -142,7 +142,7 @@ def recording_argv(args: argparse.Namespace) -> list[str]:
 
 def check_live_viewer(args: argparse.Namespace, channel: str) -> None:
     """``--spawn``/``--connect`` need the bus on this host: a User-Mode Linux guest has no network."""
-    from bus_defs.vcan import native_vcan_available
+    from acldt_opt.bus_host.vcan import native_vcan_available
 
     if (args.spawn or args.connect) and not native_vcan_available(channel):
         raise UsageError("--spawn/--connect stream to a viewer from this host, but the bus runs in a "
@@ -179,13 +179,13 @@ def cmd_sil(args: argparse.Namespace) -> int:
     check_live_viewer(args, cfg.channel)
     if args.debug_delay_cycle is not None and (args.debug_delay_cycle < 0 or not 0 <= args.debug_delay_ms <= 1000):
         raise UsageError("--debug-delay-cycle needs a cycle >= 0 and --debug-delay-ms 0..1000")
-    vcan_log = logging.getLogger("bus_defs.vcan")  # its one line says native or guest
+    vcan_log = logging.getLogger("acldt_opt.bus_host.vcan")  # its one line says native or guest
     if not logging.getLogger().handlers and not vcan_log.handlers:
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(logging.Formatter("%(message)s"))
         vcan_log.addHandler(handler)
         vcan_log.setLevel(logging.INFO)
-    from bus_defs.vcan import VcanError
+    from acldt_opt.bus_host.vcan import VcanError
 
     try:
         return on_bus([sys.executable, "-m", "acldt_opt.cli", "sil", *_argv_again(args, cfg.channel)],

@@ -1,7 +1,7 @@
 """A persistent bench under User-Mode Linux: one detached guest per channel, jobs through files.
 
 ``acldt vcan up`` starts a guest in a session of its own (it outlives the command) whose init runs
-the agent (:mod:`bus_defs.uml.agent`) once the vcan link is up. Everything goes through the
+the agent (:mod:`acldt_opt.bus_host.uml.agent`) once the vcan link is up. Everything goes through the
 channel's state folder on the host's disk (``$BUS_DEFS_BENCH_DIR`` or
 ``$XDG_STATE_HOME/acldt/bench`` or ``~/.local/state/acldt/bench``, then ``<channel>/``, mode 0700),
 which the guest sees through hostfs:
@@ -10,7 +10,7 @@ which the guest sees through hostfs:
 * ``boot/`` (host): the init script, module root, ``linux.uml`` log, the init's status files, and
   ``uml_dir`` (so nothing goes to ``~/.uml``);
 * ``ready``, ``heartbeat`` (agent), ``agent.log``; ``halt`` (host: please stop);
-* ``jobs/<id>/`` one folder per job (:class:`bus_defs.uml.jobs.FolderJob`).
+* ``jobs/<id>/`` one folder per job (:class:`acldt_opt.bus_host.uml.jobs.FolderJob`).
 
 A bench is *up* while its guest process lives and the heartbeat is fresh; *dead* once the guest is
 gone (crashed, killed) or its agent ended; *hung* if the guest lives but the heartbeat is older
@@ -34,13 +34,13 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bus_defs.uml.agent import PROTOCOL
-from bus_defs.uml.guest import GUEST_ENV_MARKER, _guest_mem, _kernel_cmdline, _tail, _uml_env, prepare
-from bus_defs.uml.jobs import FolderJob
-from bus_defs.uml.kernel import SETUP_PATH, VcanError, check_channel
-from bus_defs.uml.reaper import Reaper, group_members
-from bus_defs.uml.script import bench_init_script
-from bus_defs.uml.shim import xstate_shim
+from acldt_opt.bus_host.uml.agent import PROTOCOL
+from acldt_opt.bus_host.uml.guest import GUEST_ENV_MARKER, _guest_mem, _kernel_cmdline, _tail, _uml_env, prepare
+from acldt_opt.bus_host.uml.jobs import FolderJob
+from acldt_opt.bus_host.uml.kernel import SETUP_PATH, VcanError, check_channel
+from acldt_opt.bus_host.uml.reaper import Reaper, group_members
+from acldt_opt.bus_host.uml.script import bench_init_script
+from acldt_opt.bus_host.uml.shim import xstate_shim
 
 __all__ = ["BOOT_TIMEOUT_S", "STALE_S", "BenchInfo", "UmlBench", "bench_root"]
 

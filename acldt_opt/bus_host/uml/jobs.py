@@ -3,7 +3,7 @@
 A :class:`Job` is a command running on a bench's bus. Its stdout and stderr are two files that grow
 while it runs (:attr:`Job.stdout_path`, :attr:`Job.stderr_path`); :meth:`Job.stream` copies them to
 this process's file descriptors as they grow and returns the exit status. :class:`FolderJob` is the
-client end of the agent's protocol (:mod:`bus_defs.uml.agent`): a job folder in the bench's state
+client end of the agent's protocol (:mod:`acldt_opt.bus_host.uml.agent`): a job folder in the bench's state
 folder, a lease renewed by a thread of this process, a cancel file, a status file written last.
 """
 
@@ -24,8 +24,8 @@ import tty
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from bus_defs.uml.guest import _Signalled, _terminating_signals_raise
-from bus_defs.uml.kernel import EXIT_TIMEOUT, VcanError
+from acldt_opt.bus_host.uml.guest import _Signalled, _terminating_signals_raise
+from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, VcanError
 
 __all__ = ["DEFAULT_LEASE_S", "FolderJob", "Job", "attach", "new_job_id"]
 

@@ -6,7 +6,7 @@ runs, and ``done`` after its own clean-up. If the pipe closes without ``done`` â
 killed, whatever killed it, SIGKILL included â€” the reaper SIGKILLs that process group (only if it is
 still a ``linux.uml`` of this folder) and removes the folder. Requirement VCAN-11 (docs/vcan.md).
 
-A persistent bench started with ``persist=False`` (:mod:`bus_defs.uml.bench`) is tied to its starter
+A persistent bench started with ``persist=False`` (:mod:`acldt_opt.bus_host.uml.bench`) is tied to its starter
 the same way, with its umid: the reaper kills only processes of that umid and removes the bench's
 state folder only while its ``bench.json`` still names that umid (a newer bench there is left alone).
 """
@@ -65,7 +65,7 @@ class Reaper:
 
     def __init__(self, folder: Path, umid: str | None = None) -> None:
         read, self._write = os.pipe()
-        code = "import sys; from bus_defs.uml.reaper import main; sys.exit(main(sys.argv[1:]))"
+        code = "import sys; from acldt_opt.bus_host.uml.reaper import main; sys.exit(main(sys.argv[1:]))"
         extra = [] if umid is None else [umid]
         self.proc = subprocess.Popen([sys.executable, "-c", code, str(folder), *extra], stdin=read,
                                      stdout=subprocess.DEVNULL, start_new_session=True,

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 
-from bus_defs.uml.kernel import SETUP_PATH, UmlKernel
+from acldt_opt.bus_host.uml.kernel import SETUP_PATH, UmlKernel
 
 __all__ = ["INIT_TEMPLATE_NAME", "bench_init_script", "init_script", "init_template"]
 
@@ -25,7 +25,7 @@ _PLACEHOLDER = re.compile(r"@([A-Z_]+)@")
 
 def init_template() -> str:
     """The init script template, as shipped in the package."""
-    return resources.files("bus_defs.uml").joinpath(INIT_TEMPLATE_NAME).read_text(encoding="utf-8")
+    return resources.files("acldt_opt.bus_host.uml").joinpath(INIT_TEMPLATE_NAME).read_text(encoding="utf-8")
 
 
 def _q(value: str | os.PathLike[str]) -> str:

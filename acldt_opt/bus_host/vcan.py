@@ -3,8 +3,8 @@
 Every bus process opens ``can.Bus(interface="socketcan", channel="vcan0")``. Where the host
 kernel has SocketCAN (and we may create links) the bus is a host ``vcan`` link. On a kernel
 without CAN the same command runs, unchanged, inside a User-Mode Linux guest whose root is the
-host's ``/`` (see :mod:`bus_defs.uml`): same files, same virtual environment, same output;
-the only visible difference is one log line on the ``bus_defs.vcan`` logger.
+host's ``/`` (see :mod:`acldt_opt.bus_host.uml`): same files, same virtual environment, same output;
+the only visible difference is one log line on the ``acldt_opt.bus_host.vcan`` logger.
 
 Public API:
 
@@ -15,7 +15,9 @@ Public API:
 * :class:`Bench` - the persistent bench of a channel: ``up()``, ``down()``, ``alive()``,
   ``info()``, ``submit(argv, env, cwd) -> Job`` (``wait``, ``cancel``, ``stream``, ``returncode``,
   ``stdout_path``, ``stderr_path``).
-* :func:`vcan_main` - ``acldt vcan up|down|status|shell``.
+* :func:`bus_mode`, :func:`in_guest`, :func:`link_is_can`, :func:`link_is_up` - where the bus is.
+
+The command line ``acldt vcan up|down|status|shell`` is :mod:`acldt_opt.cli.vcan`.
 
 ``BUS_DEFS_VCAN=native|uml`` (default ``auto``) forces one path; ``BUS_DEFS_UML_MEM`` sets the
 guest's memory (default 1024M).
@@ -23,7 +25,6 @@ guest's memory (default 1024M).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import os
@@ -38,9 +39,9 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from bus_defs import uml
-from bus_defs.uml import EXIT_TIMEOUT, BenchInfo, Job, VcanError
-from bus_defs.uml.bench import BOOT_TIMEOUT_S
+from acldt_opt.bus_host import uml
+from acldt_opt.bus_host.uml import EXIT_TIMEOUT, BenchInfo, Job, VcanError
+from acldt_opt.bus_host.uml.bench import BOOT_TIMEOUT_S
 
 __all__ = [
     "EXIT_TIMEOUT",
@@ -49,15 +50,19 @@ __all__ = [
     "Job",
     "NativeJob",
     "VcanError",
+    "bus_mode",
+    "duration_text",
     "ensure_vcan",
+    "in_guest",
+    "link_is_can",
+    "link_is_up",
     "native_vcan_available",
     "remove_vcan",
     "run_native",
     "run_on_vcan",
-    "vcan_main",
 ]
 
-log = logging.getLogger("bus_defs.vcan")
+log = logging.getLogger("acldt_opt.bus_host.vcan")
 
 _ARPHRD_CAN = 280
 _IFF_UP = 0x1
@@ -87,14 +92,14 @@ def _link_exists(channel: str) -> bool:
     return _link(channel).exists()
 
 
-def _link_is_can(channel: str) -> bool:
+def link_is_can(channel: str) -> bool:
     try:
         return int((_link(channel) / "type").read_text()) == _ARPHRD_CAN
     except (OSError, ValueError):
         return False
 
 
-def _link_is_up(channel: str) -> bool:
+def link_is_up(channel: str) -> bool:
     try:
         return bool(int((_link(channel) / "flags").read_text(), 16) & _IFF_UP)
     except (OSError, ValueError):
@@ -132,7 +137,7 @@ def native_vcan_available(channel: str | None = None) -> bool:
     """
     if not _kernel_has_af_can():
         return False
-    if channel is not None and _link_is_can(channel) and _link_is_up(channel):
+    if channel is not None and link_is_can(channel) and link_is_up(channel):
         return True
     return _may_admin_links() and _vcan_driver_loaded(try_modprobe=True)
 
@@ -155,9 +160,9 @@ def ensure_vcan(channel: str = "vcan0") -> None:
     """
     uml.check_channel(channel)
     if _link_exists(channel):
-        if not _link_is_can(channel):
+        if not link_is_can(channel):
             raise VcanError(f"network interface {channel} exists but is not a CAN interface")
-        if not _link_is_up(channel):
+        if not link_is_up(channel):
             if not _may_admin_links():
                 raise VcanError(
                     f"{channel} is down and bringing it up needs root: sudo ip link set up {channel}"
@@ -186,7 +191,7 @@ def remove_vcan(channel: str = "vcan0") -> bool:
     uml.check_channel(channel)
     if not _link_exists(channel):
         return False
-    if not _link_is_can(channel):
+    if not link_is_can(channel):
         raise VcanError(f"refusing to delete {channel}: it is not a CAN interface")
     _ip("link", "delete", "dev", channel)
     return True
@@ -197,11 +202,11 @@ def remove_vcan(channel: str = "vcan0") -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-def _in_guest(channel: str) -> bool:
-    return os.environ.get(uml.GUEST_ENV_MARKER) == channel and _link_is_can(channel)
+def in_guest(channel: str) -> bool:
+    return os.environ.get(uml.GUEST_ENV_MARKER) == channel and link_is_can(channel)
 
 
-def _mode(channel: str) -> str:
+def bus_mode(channel: str) -> str:
     forced = os.environ.get(_MODE_VAR, "auto").strip().lower() or "auto"
     if forced not in ("auto", "native", "uml"):
         raise VcanError(f"{_MODE_VAR}={forced!r}: use auto, native or uml")
@@ -261,7 +266,7 @@ def run_on_vcan(
     Natively (host kernel with vcan: the link is created if needed), else on the channel's
     persistent bench if ``acldt vcan up`` started one (its guest is shared with every other command
     on the channel; a dead one is replaced first, with a WARNING), else inside a User-Mode Linux
-    guest booted for this one command; exactly one INFO line on the ``bus_defs.vcan`` logger says
+    guest booted for this one command; exactly one INFO line on the ``acldt_opt.bus_host.vcan`` logger says
     which. The command's stdout and stderr go to this process's fds 1 and 2; in a guest, stdin is
     the terminal if stdin and stdout are terminals, otherwise ``/dev/null``.
 
@@ -292,9 +297,9 @@ def run_on_vcan(
         raise VcanError(f"working folder {folder} does not exist")
     environment = dict(os.environ if env is None else env)
 
-    if _mode(channel) == "native":
+    if bus_mode(channel) == "native":
         ensure_vcan(channel)
-        level = logging.DEBUG if _in_guest(channel) else logging.INFO  # the launcher already said it
+        level = logging.DEBUG if in_guest(channel) else logging.INFO  # the launcher already said it
         log.log(level, "vcan: using the host kernel's %s (native SocketCAN)", channel)
         return run_native(argv, cwd=folder, env=environment, timeout=timeout)
 
@@ -322,7 +327,7 @@ def run_on_vcan(
     )
 
 
-def _duration(seconds: float | None) -> str:
+def duration_text(seconds: float | None) -> str:
     if seconds is None:
         return "?"
     if seconds < 60:
@@ -344,7 +349,7 @@ def _run_attached(
             "what ran on the old one is lost", bench.channel, replaced, info.pid,
         )
     log.info("vcan: attached to the persistent bench on %s (User-Mode Linux guest pid %s, up %s)",
-             bench.channel, info.pid, _duration(info.uptime_s))
+             bench.channel, info.pid, duration_text(info.uptime_s))
     terminal = os.isatty(0) and os.isatty(1)
     size = None
     if terminal:
@@ -406,7 +411,7 @@ class Bench:
     Under User-Mode Linux it is one detached guest (``acldt vcan up``) whose agent runs the jobs;
     :func:`run_on_vcan` (so ``acldt sil``, ``acldt vcan shell``, the tests) attaches to it while it
     is up. Natively it is the host's vcan link itself. Benches of different channels are separate
-    guests (separate buses). State: :func:`bus_defs.uml.bench_root` ``/<channel>/``.
+    guests (separate buses). State: :func:`acldt_opt.bus_host.uml.bench_root` ``/<channel>/``.
 
     >>> bench = Bench("vcan1"); bench.up()                       # doctest: +SKIP
     >>> with bench.submit(["candump", "-L", "vcan1"]) as job:    # doctest: +SKIP
@@ -423,7 +428,7 @@ class Bench:
     def mode(self) -> str:
         """``"native"`` (the host kernel's vcan) or ``"uml"`` (a User-Mode Linux guest)."""
         if self._mode is None:
-            self._mode = _mode(self.channel)
+            self._mode = bus_mode(self.channel)
         return self._mode
 
     def up(self, *, persist: bool = True, timeout: float = BOOT_TIMEOUT_S) -> BenchInfo:
@@ -447,7 +452,7 @@ class Bench:
 
     def info(self) -> BenchInfo:
         if self.mode == "native":
-            state = "up" if _link_is_can(self.channel) and _link_is_up(self.channel) else "absent"
+            state = "up" if link_is_can(self.channel) and link_is_up(self.channel) else "absent"
             return BenchInfo(self.channel, "native", state, kernel=platform.release())
         return self._uml.info()
 
@@ -474,182 +479,3 @@ class Bench:
                 raise VcanError(f"{self.channel} does not exist or is down: run `acldt vcan up --channel {self.channel}`")
             return NativeJob(argv, env=environment, cwd=folder)
         return self._uml.submit(argv, env=environment, cwd=folder, tty_size=tty_size)
-
-
-# --------------------------------------------------------------------------------------------
-# acldt vcan up|down|status|shell
-# --------------------------------------------------------------------------------------------
-
-_NO_BENCH = (
-    "no persistent bench on {channel}: each bus command boots a User-Mode Linux guest of its own "
-    "(its own {channel}: two commands do not see each other's frames); `acldt vcan up --channel {channel}` "
-    "starts a bench that `acldt vcan shell`, `acldt sil` and every other bus command then share"
-)
-
-
-class _UsageError(VcanError):
-    """Bad input on the command line (exit status 2)."""
-
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="acldt vcan",
-        description="The SocketCAN vcan bus: native, or a persistent User-Mode Linux bench that commands share.",
-    )
-    sub = parser.add_subparsers(dest="action", required=True, metavar="{up,down,status,shell}")
-
-    def add(name: str, help_text: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        p.add_argument("--channel", default="vcan0", help="vcan interface name (default: vcan0)")
-        return p
-
-    add("up", "create the vcan link (natively) or start the persistent bench (a User-Mode Linux guest)")
-    add("down", "delete the native vcan link, or stop the persistent bench")
-    add("status", "native or User-Mode Linux, and the persistent bench: pid, uptime, heartbeat, jobs")
-    shell = add("shell", "a shell (or, after --, one command) on the bus")
-    shell.add_argument("-c", dest="command_string", metavar="STRING", help="run STRING with /bin/sh -c")
-    shell.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this many seconds")
-    shell.add_argument("--attach", action="store_true",
-                       help="only on the persistent bench (an error if there is none), never a guest of its own")
-    shell.add_argument("command", nargs=argparse.REMAINDER, metavar="-- CMD ...", help="the command to run")
-    return parser
-
-
-def _bench_line(info: BenchInfo) -> str:
-    if info.state == "absent":
-        return _NO_BENCH.format(channel=info.channel)
-    head = f"persistent bench on {info.channel}: {info.state}"
-    facts = [f"guest pid {info.pid}" if info.pid else "", f"up {_duration(info.uptime_s)}"]
-    if info.heartbeat_age_s is not None:
-        facts.append(f"heartbeat {info.heartbeat_age_s:.1f} s ago")
-    facts.append(f"{len(info.jobs)} job(s) running" if info.state == "up" else "")
-    text = f"{head} ({', '.join(f for f in facts if f)}); state {info.folder}"
-    for job in info.jobs:
-        text += f"\n  job pid {job.get('pid')} (running {_duration(job.get('running_s'))}):"
-        text += " " + " ".join(str(a) for a in job.get("argv", []))[:120]
-    if info.state in ("dead", "hung"):
-        text += (f"\n  {info.reason}: the next bus command starts a fresh bench "
-                 f"(`acldt vcan up` does it now, `acldt vcan down` forgets it)")
-    return text
-
-
-def _status(channel: str) -> int:
-    kernel = platform.release()
-    if _mode(channel) == "native":
-        where = "inside a User-Mode Linux guest" if _in_guest(channel) else f"host kernel {kernel}"
-        if _link_is_can(channel):
-            state = "up" if _link_is_up(channel) else "down (`acldt vcan up` raises it)"
-            print(f"vcan: native SocketCAN ({where}); {channel} exists and is {state}")
-        else:
-            print(
-                f"vcan: native SocketCAN ({where}); {channel} does not exist yet (`acldt vcan up` creates it)"
-            )
-        return 0
-    guest_kernel = uml.prepare()
-    print(
-        f"vcan: the host kernel ({kernel}) has no vcan; bus commands run inside a User-Mode Linux guest "
-        f"(linux.uml {guest_kernel.version}, modules: {' '.join(name for name, _ in guest_kernel.modules)})"
-        + ("; with the XSTATE shim for this CPU's AMX state" if uml.cpu_needs_shim() else "")
-    )
-    print(_bench_line(uml.UmlBench(channel).info()))
-    return 0
-
-
-def _up(channel: str) -> int:
-    if _mode(channel) == "native":
-        ensure_vcan(channel)
-        print(f"{channel} is up (native SocketCAN, host kernel {platform.release()})")
-        return 0
-    uml.prepare()
-    start = time.monotonic()
-    info, started = uml.UmlBench(channel).up()
-    if started:
-        print(f"persistent bench on {channel} is up: User-Mode Linux guest pid {info.pid} "
-              f"(booted in {time.monotonic() - start:.1f} s); state {info.folder}")
-    else:
-        print(f"persistent bench on {channel} is already up: guest pid {info.pid}, up {_duration(info.uptime_s)}")
-    print(f"`acldt vcan shell`, `acldt sil` and every bus command on {channel} now run on this bus, so a second "
-          f"terminal sees the same frames (e.g. `acldt vcan shell -- candump -L {channel}`); "
-          f"`acldt vcan down` stops it.")
-    return 0
-
-
-def _down(channel: str) -> int:
-    if _mode(channel) == "native":
-        if _in_guest(channel):
-            print(f"{channel} belongs to this User-Mode Linux guest; it goes away when the guest halts")
-        elif remove_vcan(channel):
-            print(f"{channel} deleted")
-        else:
-            print(f"{channel} does not exist; nothing to do")
-        return 0
-    info = uml.UmlBench(channel).down()
-    if info is None:
-        print(f"no persistent bench on {channel}; nothing to do")
-    else:
-        jobs = f"; {len(info.jobs)} running job(s) were stopped" if info.jobs else ""
-        print(f"persistent bench on {channel} stopped (guest pid {info.pid}, up {_duration(info.uptime_s)}{jobs})")
-    return 0
-
-
-def _shell(channel: str, command: list[str], command_string: str | None, timeout: float | None,
-           attach: bool) -> int:
-    if command and command[0] == "--":
-        command = command[1:]
-    if command_string is not None and command:
-        raise _UsageError("give either -c STRING or -- CMD ..., not both")
-    if timeout is not None and not timeout > 0:
-        raise _UsageError(f"--timeout must be a positive number of seconds, not {timeout:g}")
-    if command_string is not None:
-        command = ["/bin/sh", "-c", command_string]
-    mode = _mode(channel)
-    if attach and mode == "uml" and not uml.UmlBench(channel).wanted():
-        raise VcanError(f"no persistent bench on {channel}: run `acldt vcan up --channel {channel}`")
-    if attach and mode == "native" and not (_link_is_can(channel) and _link_is_up(channel)):
-        raise VcanError(f"{channel} does not exist or is down: run `acldt vcan up --channel {channel}`")
-    if not command:
-        if mode == "uml" and not (os.isatty(0) and os.isatty(1)):
-            raise _UsageError(
-                "no terminal for an interactive shell in the User-Mode Linux guest; "
-                "give a command: acldt vcan shell -- CMD ... (or -c STRING)"
-            )
-        command = [os.environ.get("SHELL") or "/bin/sh"]
-    return run_on_vcan(command, channel=channel, timeout=timeout)
-
-
-def vcan_main(argv: list[str] | None = None) -> int:
-    """``acldt vcan up|down|status|shell [--channel NAME]``; returns the exit status.
-
-    ``up``/``down`` create/delete a native link, or (UML fallback) start/stop the channel's
-    persistent bench; ``status`` says which mode is available and how the bench is; ``shell``
-    runs a shell, or the command after ``--``, on the bus (the bench's, if one is up) and returns
-    its status. Exit status 2: bad input; 1: an error the message explains.
-    """
-    try:
-        args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    except SystemExit as exc:  # --help or a usage error, already printed by argparse
-        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    if not logging.getLogger().handlers and not log.handlers:
-        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    try:
-        try:
-            uml.check_channel(args.channel)
-        except VcanError as exc:
-            raise _UsageError(str(exc)) from None
-        if args.action == "status":
-            return _status(args.channel)
-        if args.action == "up":
-            return _up(args.channel)
-        if args.action == "down":
-            return _down(args.channel)
-        return _shell(args.channel, list(args.command), args.command_string, args.timeout, args.attach)
-    except VcanError as exc:
-        print(f"acldt vcan: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, _UsageError) else 1
-    except KeyboardInterrupt:
-        print("acldt vcan: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(vcan_main())

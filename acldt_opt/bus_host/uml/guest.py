@@ -3,7 +3,7 @@
 A command that needs a SocketCAN ``vcan`` bus on a host kernel without CAN runs inside a
 User-Mode Linux (UML) guest: Debian's ``linux.uml`` kernel, run as an ordinary process, whose
 root file system is the host's ``/`` (``hostfs``). The guest's init is the shell script of
-:func:`bus_defs.uml.script.init_script`, written into a private temporary folder; it mounts the
+:func:`acldt_opt.bus_host.uml.script.init_script`, written into a private temporary folder; it mounts the
 guest's own ``/proc``, ``/sys``, ``/dev/pts`` and ``/dev/shm`` (guest-only mounts: the host's
 mount table is never touched), loads the CAN modules, creates the vcan link, runs the command with
 exactly the caller's environment and working folder, writes its exit status to a regular file on
@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus_defs.uml.kernel import EXIT_TIMEOUT, UmlKernel, VcanError, check_guest_tools, find_uml
-from bus_defs.uml.reaper import Reaper
-from bus_defs.uml.script import init_script
-from bus_defs.uml.shim import cpu_needs_shim, shim_missing_message, xstate_shim
+from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, UmlKernel, VcanError, check_guest_tools, find_uml
+from acldt_opt.bus_host.uml.reaper import Reaper
+from acldt_opt.bus_host.uml.script import init_script
+from acldt_opt.bus_host.uml.shim import cpu_needs_shim, shim_missing_message, xstate_shim
 
 __all__ = ["DEFAULT_MEM", "GUEST_ENV_MARKER", "prepare", "run_in_guest"]
 

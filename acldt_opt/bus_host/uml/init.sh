@@ -1,6 +1,6 @@
 #!/bin/sh
-# bus_defs: init of a User-Mode Linux guest with a vcan bus (generated from bus_defs/uml/init.sh;
-# deleted after the run). @NAME@ placeholders are filled in, shell-quoted, by bus_defs.uml.script.
+# bus_defs: init of a User-Mode Linux guest with a vcan bus (generated from acldt_opt/bus_host/uml/init.sh;
+# deleted after the run). @NAME@ placeholders are filled in, shell-quoted, by acldt_opt.bus_host.uml.script.
 PATH=@SETUP_PATH@
 export PATH
 halt_now() {

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 
-from bus_defs.uml.kernel import VcanError
+from acldt_opt.bus_host.uml.kernel import VcanError
 
 #: The shim's C source file (package data).
 SHIM_SOURCE_NAME = "shim.c"
@@ -28,7 +28,7 @@ SHIM_SOURCE_NAME = "shim.c"
 
 def shim_source() -> str:
     """The C source of the shim, as shipped in the package."""
-    return resources.files("bus_defs.uml").joinpath(SHIM_SOURCE_NAME).read_text(encoding="utf-8")
+    return resources.files("acldt_opt.bus_host.uml").joinpath(SHIM_SOURCE_NAME).read_text(encoding="utf-8")
 
 
 #: /proc/cpuinfo flags of XSAVE components beyond UML 6.1's 2696-byte buffer.
@@ -98,7 +98,7 @@ def xstate_shim() -> Path | None:
 
     The shim is harmless where it is not needed, so it is used whenever it can be built. When it
     cannot (no C compiler), None is returned and :data:`_shim_problem` says why; a guest that
-    then dies of the XSTATE problem is reported with that reason by :func:`bus_defs.uml.run_in_guest`.
+    then dies of the XSTATE problem is reported with that reason by :func:`acldt_opt.bus_host.uml.run_in_guest`.
     """
     global _shim_problem
     name = f"uml-xstate-shim-{hashlib.sha256(shim_source().encode()).hexdigest()[:16]}.so"

@@ -10,7 +10,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from bus_defs.errors import VcanError as VcanError  # re-exported
+from acldt_opt.errors import VcanError as VcanError  # re-exported
 
 UML_PACKAGE = "user-mode-linux"
 """The Debian/Ubuntu package that provides ``/usr/bin/linux.uml`` and its modules."""
