@@ -261,7 +261,7 @@ def test_ctrl_c_stops_the_guest(tmp_path: Path) -> None:
 @pytest.mark.vcan
 @needs_bus
 def test_up_and_status(capsys: pytest.CaptureFixture[str]) -> None:
-    """Natively `up` creates the link; under UML it starts the persistent bench (test_vcan_bench.py)."""
+    """Natively `up` creates the link; under UML it starts the shared guest (test_vcan_bench.py)."""
     assert vcan_main(["status"]) == 0
     status = capsys.readouterr().out
     assert "native SocketCAN" in status or "User-Mode Linux guest (linux.uml" in status
@@ -269,7 +269,7 @@ def test_up_and_status(capsys: pytest.CaptureFixture[str]) -> None:
         assert vcan_main(["up"]) == 0
         assert "vcan0 is up" in capsys.readouterr().out
     else:
-        assert "no persistent bench on vcan0" in status and "acldt vcan up" in status
+        assert "no shared guest on vcan0" in status and "acldt vcan up" in status
 
 
 # ---------------------------------------------------------------------------------------------

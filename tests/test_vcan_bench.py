@@ -1,4 +1,4 @@
-"""The persistent bench (``acldt vcan up``): one bus that several commands share (docs/vcan.md, VCAN-12…22).
+"""The shared guest (``acldt vcan up``): one bus that several commands share (docs/vcan.md, VCAN-12…22).
 
 Tests marked ``vcan`` run real commands on a real bus. On a host kernel without CAN the module's
 bench is one User-Mode Linux guest booted once (about 2 s) and stopped in the fixture's finalizer;
@@ -26,8 +26,8 @@ import pytest
 from uml_procs import live_guests, wait_until
 
 from acldt_opt.bus_host import uml, vcan
-from acldt_opt.bus_host.uml.bench import STALE_S, UmlBench, bench_root
-from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, Bench, NativeJob, VcanError, run_on_vcan
+from acldt_opt.bus_host.uml.shared_guest import STALE_S, SharedGuest, host_root
+from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, BusHost, NativeJob, VcanError, run_on_vcan
 from acldt_opt.cli.vcan import vcan_main
 from conftest import default_sigint
 
@@ -49,24 +49,24 @@ def _wait_until(predicate, seconds: float = 10.0) -> bool:
     return wait_until(predicate, seconds)
 
 
-def _jobs(bench: Bench) -> list[dict]:
+def _jobs(bench: BusHost) -> list[dict]:
     return bench.info().jobs
 
 
 @pytest.fixture(scope="module")
 def bench():
-    """The module's persistent bench on vcan0, stopped (no guest left) at the end — and tied to
+    """The module's shared guest on vcan0, stopped (no guest left) at the end — and tied to
     this process, so that even a killed test run leaves no guest."""
     if not BUS_AVAILABLE:
         pytest.skip("neither native vcan nor user-mode-linux here")
-    b = Bench("vcan0")
+    b = BusHost("vcan0")
     info = b.up(persist=False)
     assert info.alive, info
     yield b
     if b.mode == "uml":
         assert b.down()
-        assert _wait_until(lambda: not _guests_under(bench_root()), 15), _guests_under(bench_root())
-        assert not (bench_root() / "vcan0").exists()
+        assert _wait_until(lambda: not _guests_under(host_root()), 15), _guests_under(host_root())
+        assert not (host_root() / "vcan0").exists()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -77,7 +77,7 @@ def bench():
 @pytest.mark.vcan
 @needs_bus
 def test_run_on_vcan_attaches_and_gives_back_status_and_output_exactly(
-    bench: Bench, capfdbinary: pytest.CaptureFixture[bytes], caplog: pytest.LogCaptureFixture
+    bench: BusHost, capfdbinary: pytest.CaptureFixture[bytes], caplog: pytest.LogCaptureFixture
 ) -> None:
     """VCAN-13: exit status, stdout (byte for byte) and stderr of a job come back; one INFO line."""
     caplog.set_level(logging.DEBUG, logger="acldt_opt.bus_host.vcan")
@@ -90,7 +90,7 @@ def test_run_on_vcan_attaches_and_gives_back_status_and_output_exactly(
     records = [r for r in caplog.records if r.name == "acldt_opt.bus_host.vcan"]
     assert len(records) == 1, [r.getMessage() for r in records]
     if bench.mode == "uml":
-        assert "attached to the persistent bench on vcan0" in records[0].getMessage()
+        assert "attached to the shared guest on vcan0" in records[0].getMessage()
     assert run_on_vcan(["sh", "-c", "kill -9 $$"]) == 128 + 9
     assert run_on_vcan(["no-such-command-xyz"]) == 127
     assert b"no-such-command-xyz" in capfdbinary.readouterr().err
@@ -98,7 +98,7 @@ def test_run_on_vcan_attaches_and_gives_back_status_and_output_exactly(
 
 @pytest.mark.vcan
 @needs_bus
-def test_a_jobs_environment_and_working_folder_are_exactly_the_callers(bench: Bench, tmp_path: Path) -> None:
+def test_a_jobs_environment_and_working_folder_are_exactly_the_callers(bench: BusHost, tmp_path: Path) -> None:
     """VCAN-14: the job's environment is exactly the one given (plus the guest marker), names that
     are not shell identifiers included; it runs in the given folder."""
     folder = tmp_path / "a folder with 'quotes' and spaces"
@@ -118,7 +118,7 @@ def test_a_jobs_environment_and_working_folder_are_exactly_the_callers(bench: Be
 @pytest.mark.vcan
 @needs_bus
 @needs_can_utils
-def test_two_jobs_share_one_bus(bench: Bench, tmp_path: Path) -> None:
+def test_two_jobs_share_one_bus(bench: BusHost, tmp_path: Path) -> None:
     """VCAN-12: a capture in one job sees the frames another job sends (two terminals, one bus)."""
     sender = "i=0; while [ $i -lt 400 ]; do cansend vcan0 123#DEADBEEF; sleep 0.05; i=$((i+1)); done"
     with bench.submit(["candump", "-L", "-n", "3", "vcan0"], cwd=tmp_path) as dump:
@@ -132,7 +132,7 @@ def test_two_jobs_share_one_bus(bench: Bench, tmp_path: Path) -> None:
 
 @pytest.mark.vcan
 @needs_bus
-def test_a_timeout_kills_the_job_on_the_bench(bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
+def test_a_timeout_kills_the_job_on_the_bench(bench: BusHost, caplog: pytest.LogCaptureFixture) -> None:
     """VCAN-15: a job that outlives its timeout is killed; exit status 124; the bench goes on."""
     start = time.monotonic()
     assert run_on_vcan(["sleep", "60"], timeout=2) == EXIT_TIMEOUT
@@ -157,7 +157,7 @@ def _client(*command: str, lease_s: float | None = None) -> subprocess.Popen:
 
 @pytest.mark.vcan
 @needs_uml
-def test_a_killed_client_has_its_job_killed(bench: Bench) -> None:
+def test_a_killed_client_has_its_job_killed(bench: BusHost) -> None:
     """VCAN-16: SIGKILL of the client (no handler runs): its job dies once the lease expires."""
     proc = _client("sh", "-c", "echo started; exec sleep 120", lease_s=2)
     try:
@@ -175,7 +175,7 @@ def test_a_killed_client_has_its_job_killed(bench: Bench) -> None:
 
 @pytest.mark.vcan
 @needs_uml
-def test_ctrl_c_and_sigterm_of_the_client_stop_its_job(bench: Bench) -> None:
+def test_ctrl_c_and_sigterm_of_the_client_stop_its_job(bench: BusHost) -> None:
     """VCAN-16: Ctrl-C sends the job SIGINT (it may clean up: its last words are relayed); SIGTERM
     is passed on, then kills the client as usual."""
     trap = "trap 'echo got-INT; exit 9' INT; echo started; while :; do sleep 0.1; done"
@@ -196,7 +196,7 @@ def test_ctrl_c_and_sigterm_of_the_client_stop_its_job(bench: Bench) -> None:
 
 @pytest.mark.vcan
 @needs_uml
-def test_an_interactive_shell_attaches_through_a_terminal(bench: Bench) -> None:
+def test_an_interactive_shell_attaches_through_a_terminal(bench: BusHost) -> None:
     """VCAN-17: `acldt vcan shell` at a terminal: a shell on the bench's bus with a terminal of the
     caller's size, ^C reaching it, its exit status coming back."""
     import fcntl
@@ -221,7 +221,7 @@ def test_an_interactive_shell_attaches_through_a_terminal(bench: Bench) -> None:
                     return
 
     try:
-        read_until(b"attached to the persistent bench")
+        read_until(b"attached to the shared guest")
         deadline = time.monotonic() + 60  # the guest shell's prompt: our terminal is raw by then
         while not re.search(rb"[#$] $", output) and time.monotonic() < deadline:
             read_until(b"\xff", 0.1)
@@ -253,46 +253,46 @@ def test_an_interactive_shell_attaches_through_a_terminal(bench: Bench) -> None:
 
 @pytest.mark.vcan
 @needs_uml
-def test_up_status_down_of_a_second_channel(bench: Bench, capsys: pytest.CaptureFixture[str]) -> None:
+def test_up_status_down_of_a_second_channel(bench: BusHost, capsys: pytest.CaptureFixture[str]) -> None:
     """VCAN-18, VCAN-19: `acldt vcan up/status/down` on vcan1 while vcan0's bench runs: a second
     guest, a bus of its own; status shows pid, uptime, heartbeat and jobs; down leaves nothing."""
     assert vcan_main(["up", "--channel", "vcan1"]) == 0
     try:
         up = capsys.readouterr().out
-        assert re.search(r"persistent bench on vcan1 is up: User-Mode Linux guest pid \d+ \(booted in [\d.]+ s\)", up)
+        assert re.search(r"shared guest on vcan1 is up: User-Mode Linux guest pid \d+ \(booted in [\d.]+ s\)", up)
         assert vcan_main(["up", "--channel", "vcan1"]) == 0
         assert "already up" in capsys.readouterr().out
-        pid1, pid0 = Bench("vcan1").info().pid, bench.info().pid
-        assert pid1 and pid0 and pid1 != pid0 and len(_guests_under(bench_root()) ) >= 2
+        pid1, pid0 = BusHost("vcan1").info().pid, bench.info().pid
+        assert pid1 and pid0 and pid1 != pid0 and len(_guests_under(host_root()) ) >= 2
         only_vcan1 = "test -e /sys/class/net/vcan1 && ! test -e /sys/class/net/vcan0 && echo started && sleep 30"
         client = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--channel", "vcan1", "--attach",
                                    "-c", only_vcan1], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         assert client.stdout is not None and client.stdout.readline() == "started\n"
-        assert _wait_until(lambda: len(Bench("vcan1").info().jobs) == 1, 5)
+        assert _wait_until(lambda: len(BusHost("vcan1").info().jobs) == 1, 5)
         assert vcan_main(["status", "--channel", "vcan1"]) == 0
         status = capsys.readouterr().out
-        assert re.search(rf"persistent bench on vcan1: up \(guest pid {pid1}, up [\d.]+ s, heartbeat [\d.]+ s ago, "
+        assert re.search(rf"shared guest on vcan1: up \(guest pid {pid1}, up [\d.]+ s, heartbeat [\d.]+ s ago, "
                          r"1 job\(s\) running\)", status), status
         assert "sleep 30" in status
     finally:
         assert vcan_main(["down", "--channel", "vcan1"]) == 0
-    assert "persistent bench on vcan1 stopped" in capsys.readouterr().out
+    assert "shared guest on vcan1 stopped" in capsys.readouterr().out
     assert client.wait(timeout=10) == 128 + signal.SIGTERM  # its job was stopped with the bench
     assert client.stdout is not None and client.stdout.read() == ""
-    assert not (bench_root() / "vcan1").exists()
-    assert _wait_until(lambda: pid1 not in _guests_under(bench_root()), 10)
+    assert not (host_root() / "vcan1").exists()
+    assert _wait_until(lambda: pid1 not in _guests_under(host_root()), 10)
     assert vcan_main(["down", "--channel", "vcan1"]) == 0
-    assert "no persistent bench on vcan1; nothing to do" in capsys.readouterr().out
+    assert "no shared guest on vcan1; nothing to do" in capsys.readouterr().out
     assert bench.alive()
 
 
 @pytest.mark.vcan
 @needs_uml
-def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
+def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: BusHost, caplog: pytest.LogCaptureFixture) -> None:
     """VCAN-20: the guest SIGKILLed (all its linux.uml processes): the bench is reported dead; the
     next bus command starts a fresh guest (a WARNING says so) and runs on it."""
     old = bench.info().pid
-    assert old and old in _guests_under(bench_root())
+    assert old and old in _guests_under(host_root())
     os.killpg(old, signal.SIGKILL)
     assert _wait_until(lambda: bench.info().state == "dead", 10), bench.info()
     assert f"guest pid {old} is gone" in bench.info().reason
@@ -302,29 +302,29 @@ def test_a_killed_guest_is_detected_and_a_fresh_one_started(bench: Bench, caplog
     assert any(f"had stopped (guest pid {old} is gone); started a fresh one" in m for m in messages), messages
     new = bench.info()
     assert new.alive and new.pid != old
-    assert old not in _guests_under(bench_root())
-    meta = json.loads((bench_root() / "vcan0" / "bench.json").read_text())
+    assert old not in _guests_under(host_root())
+    meta = json.loads((host_root() / "vcan0" / "bench.json").read_text())
     assert meta["persist"] is False  # the replacement of a bench tied to this process is tied too
 
 
 @pytest.mark.vcan
 @needs_uml
 def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
-    """VCAN-21: Bench.up(persist=False): SIGKILL of the process that started it stops the guest and
+    """VCAN-21: BusHost.up(persist=False): SIGKILL of the process that started it stops the guest and
     removes its state (so tests and optimisers leave no guest behind)."""
-    code = ("from acldt_opt.bus_host.vcan import Bench; import time; info = Bench('vcan2').up(persist=False); "
+    code = ("from acldt_opt.bus_host.vcan import BusHost; import time; info = BusHost('vcan2').up(persist=False); "
             "print(info.pid, flush=True); time.sleep(120)")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
         pid = int(proc.stdout.readline())
-        assert pid in _guests_under(bench_root())
+        assert pid in _guests_under(host_root())
         proc.kill()
         proc.wait(timeout=10)
     finally:
         proc.kill()
-    assert _wait_until(lambda: pid not in _guests_under(bench_root()), 15)
-    assert _wait_until(lambda: not (bench_root() / "vcan2").exists(), 15)
+    assert _wait_until(lambda: pid not in _guests_under(host_root()), 15)
+    assert _wait_until(lambda: not (host_root() / "vcan2").exists(), 15)
 
 
 @pytest.mark.vcan
@@ -332,7 +332,7 @@ def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
 @needs_can_utils
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("ACLDT_SLOW"), reason="slow (~1 min in a guest): set ACLDT_SLOW=1")
-def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Bench, tmp_path: Path) -> None:
+def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: BusHost, tmp_path: Path) -> None:
     """VCAN-12: `acldt sil --case 1 --point final` (lockstep) in one job, `candump -L vcan0` in
     another: the capture holds the run's frames (its actuator commands and its result)."""
     capture = ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), "vcan0"]  # as `acldt sil --candump`
@@ -362,11 +362,11 @@ def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: Benc
 # ---------------------------------------------------------------------------------------------
 
 
-def _fake_bench(root: Path, channel: str, **meta: object) -> UmlBench:
+def _fake_bench(root: Path, channel: str, **meta: object) -> SharedGuest:
     folder = root / channel
     (folder / "jobs").mkdir(parents=True)
     (folder / "bench.json").write_text(json.dumps({"channel": channel, "umid": "fake-umid", **meta}))
-    return UmlBench(channel, root=root)
+    return SharedGuest(channel, root=root)
 
 
 def test_a_bench_is_judged_by_its_guest_and_its_heartbeat(tmp_path: Path) -> None:
@@ -396,7 +396,7 @@ def test_a_bench_is_judged_by_its_guest_and_its_heartbeat(tmp_path: Path) -> Non
     finally:
         fake_guest.kill()
         fake_guest.wait()
-    assert UmlBench("f", root=tmp_path).info().state == "absent"
+    assert SharedGuest("f", root=tmp_path).info().state == "absent"
 
 
 def test_a_booting_bench_without_heartbeat_for_too_long_is_hung(tmp_path: Path) -> None:
@@ -417,28 +417,28 @@ def test_bench_errors_are_clear(monkeypatch: pytest.MonkeyPatch, capsys: pytest.
     monkeypatch.setenv("BUS_DEFS_BENCH_DIR", str(tmp_path))
     if not NATIVE and uml.uml_available():
         assert vcan_main(["shell", "--attach", "--channel", "vcan7", "--", "true"]) == 1
-        assert "no persistent bench on vcan7: run `acldt vcan up --channel vcan7`" in capsys.readouterr().err
-        with pytest.raises(VcanError, match="no persistent bench on vcan7: run `acldt vcan up"):
-            UmlBench("vcan7").submit(["true"], env={}, cwd="/")
+        assert "no shared guest on vcan7: run `acldt vcan up --channel vcan7`" in capsys.readouterr().err
+        with pytest.raises(VcanError, match="no shared guest on vcan7: run `acldt vcan up"):
+            SharedGuest("vcan7").submit(["true"], env={}, cwd="/")
     assert vcan_main(["up", "--channel", "bad name"]) == 2
     assert vcan_main(["shell", "--timeout", "0", "--", "true"]) == 2
     assert vcan_main(["shell", "-c", "true", "--", "true"]) == 2
     err = capsys.readouterr().err
     assert "invalid channel name" in err and "--timeout must be a positive" in err and "Traceback" not in err
     with pytest.raises(VcanError, match="non-empty list of strings"):
-        Bench("vcan7").submit("echo hi")  # type: ignore[arg-type]
+        BusHost("vcan7").submit("echo hi")  # type: ignore[arg-type]
 
 
 def test_the_bench_folder_follows_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv("BUS_DEFS_BENCH_DIR", str(tmp_path / "here"))
-    assert bench_root() == tmp_path / "here"
-    assert UmlBench("vcan3").folder == tmp_path / "here" / "vcan3"
+    assert host_root() == tmp_path / "here"
+    assert SharedGuest("vcan3").folder == tmp_path / "here" / "vcan3"
     monkeypatch.delenv("BUS_DEFS_BENCH_DIR")
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
-    assert bench_root() == tmp_path / "state" / "acldt" / "bench"
+    assert host_root() == tmp_path / "state" / "acldt" / "bench"
     monkeypatch.delenv("XDG_STATE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert bench_root() == tmp_path / "home" / ".local" / "state" / "acldt" / "bench"
+    assert host_root() == tmp_path / "home" / ".local" / "state" / "acldt" / "bench"
 
 
 def test_a_native_job_reports_like_a_guest_job(tmp_path: Path) -> None:

@@ -10,9 +10,9 @@ Public API:
 
 * :func:`native_vcan_available` - can the host kernel give us a vcan bus?
 * :func:`ensure_vcan` / :func:`remove_vcan` - create / delete a host vcan link.
-* :func:`run_on_vcan` - run a command where the bus exists (host, the persistent bench's guest,
+* :func:`run_on_vcan` - run a command where the bus exists (host, the shared guest,
   or a guest of its own); returns its status.
-* :class:`Bench` - the persistent bench of a channel: ``up()``, ``down()``, ``alive()``,
+* :class:`BusHost` - what hosts a channel's bus (the native link, or the shared guest): ``up()``, ``down()``, ``alive()``,
   ``info()``, ``submit(argv, env, cwd) -> Job`` (``wait``, ``cancel``, ``stream``, ``returncode``,
   ``stdout_path``, ``stderr_path``).
 * :func:`bus_mode`, :func:`in_guest`, :func:`link_is_can`, :func:`link_is_up` - where the bus is.
@@ -40,13 +40,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from acldt_opt.bus_host import uml
-from acldt_opt.bus_host.uml import EXIT_TIMEOUT, BenchInfo, Job, VcanError
-from acldt_opt.bus_host.uml.bench import BOOT_TIMEOUT_S
+from acldt_opt.bus_host.uml import EXIT_TIMEOUT, GuestInfo, Job, VcanError
+from acldt_opt.bus_host.uml.shared_guest import BOOT_TIMEOUT_S
 
 __all__ = [
     "EXIT_TIMEOUT",
-    "Bench",
-    "BenchInfo",
+    "BusHost",
+    "GuestInfo",
     "Job",
     "NativeJob",
     "VcanError",
@@ -264,7 +264,7 @@ def run_on_vcan(
     """Run ``argv`` where a vcan bus named ``channel`` exists; return its exit status.
 
     Natively (host kernel with vcan: the link is created if needed), else on the channel's
-    persistent bench if ``acldt vcan up`` started one (its guest is shared with every other command
+    shared guest if ``acldt vcan up`` started one (its guest is shared with every other command
     on the channel; a dead one is replaced first, with a WARNING), else inside a User-Mode Linux
     guest booted for this one command; exactly one INFO line on the ``acldt_opt.bus_host.vcan`` logger says
     which. The command's stdout and stderr go to this process's fds 1 and 2; in a guest, stdin is
@@ -304,9 +304,9 @@ def run_on_vcan(
         return run_native(argv, cwd=folder, env=environment, timeout=timeout)
 
     kernel = uml.prepare()  # fail before the log line if a guest cannot run here
-    bench = uml.UmlBench(channel)
-    if bench.wanted():  # `acldt vcan up` ran: attach to its guest (restarted if it died)
-        return _run_attached(bench, argv, cwd=folder, env=environment, timeout=timeout)
+    guest = uml.SharedGuest(channel)
+    if guest.wanted():  # `acldt vcan up` ran: attach to its guest (restarted if it died)
+        return _run_attached(guest, argv, cwd=folder, env=environment, timeout=timeout)
     why = (
         "host kernel has no vcan"
         if os.environ.get(_MODE_VAR, "auto").lower() != "uml"
@@ -339,17 +339,17 @@ def duration_text(seconds: float | None) -> str:
 
 
 def _run_attached(
-    bench: uml.UmlBench, argv: Sequence[str], *, cwd: str, env: Mapping[str, str], timeout: float | None
+    guest: uml.SharedGuest, argv: Sequence[str], *, cwd: str, env: Mapping[str, str], timeout: float | None
 ) -> int:
-    """``run_on_vcan`` on the channel's persistent bench: a job on its guest, streamed here."""
-    info, replaced = bench.ensure()
+    """``run_on_vcan`` on the channel's shared guest: a job on its guest, streamed here."""
+    info, replaced = guest.ensure()
     if replaced:
         log.warning(
-            "vcan: the persistent bench on %s had stopped (%s); started a fresh one (guest pid %s); "
-            "what ran on the old one is lost", bench.channel, replaced, info.pid,
+            "vcan: the shared guest on %s had stopped (%s); started a fresh one (guest pid %s); "
+            "what ran on the old one is lost", guest.channel, replaced, info.pid,
         )
-    log.info("vcan: attached to the persistent bench on %s (User-Mode Linux guest pid %s, up %s)",
-             bench.channel, info.pid, duration_text(info.uptime_s))
+    log.info("vcan: attached to the shared guest on %s (User-Mode Linux guest pid %s, up %s)",
+             guest.channel, info.pid, duration_text(info.uptime_s))
     terminal = os.isatty(0) and os.isatty(1)
     size = None
     if terminal:
@@ -359,20 +359,20 @@ def _run_attached(
             size = os.terminal_size((80, 24))
 
     def timed_out(seconds: float) -> None:
-        log.error("vcan: %s did not finish within %g s; it was killed on the persistent bench (exit status %d)",
+        log.error("vcan: %s did not finish within %g s; it was killed on the shared guest (exit status %d)",
                   argv[0], seconds, EXIT_TIMEOUT)
 
-    job = bench.submit(argv, env=env, cwd=cwd, tty_size=size)
+    job = guest.submit(argv, env=env, cwd=cwd, tty_size=size)
     return uml.jobs.attach(job, terminal=terminal, timeout=timeout, on_timeout=timed_out)
 
 
 # --------------------------------------------------------------------------------------------
-# The persistent bench: one bus that several commands share
+# The shared guest: one bus that several commands share
 # --------------------------------------------------------------------------------------------
 
 
 class NativeJob(Job):
-    """A job on the host's own vcan (the native bench): a host process, output in two files."""
+    """A job on the host's own vcan (the native bus host): a host process, output in two files."""
 
     def __init__(self, argv: Sequence[str], *, env: Mapping[str, str], cwd: str) -> None:
         self.argv = list(argv)
@@ -405,23 +405,23 @@ class NativeJob(Job):
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
-class Bench:
-    """The persistent bench of one channel: a bus that outlives commands, so several share it.
+class BusHost:
+    """What hosts one channel's bus: a bus that outlives commands, so several share it.
 
     Under User-Mode Linux it is one detached guest (``acldt vcan up``) whose agent runs the jobs;
     :func:`run_on_vcan` (so ``acldt sil``, ``acldt vcan shell``, the tests) attaches to it while it
     is up. Natively it is the host's vcan link itself. Benches of different channels are separate
-    guests (separate buses). State: :func:`acldt_opt.bus_host.uml.bench_root` ``/<channel>/``.
+    guests (separate buses). State: :func:`acldt_opt.bus_host.uml.host_root` ``/<channel>/``.
 
-    >>> bench = Bench("vcan1"); bench.up()                       # doctest: +SKIP
-    >>> with bench.submit(["candump", "-L", "vcan1"]) as job:    # doctest: +SKIP
+    >>> guest = BusHost("vcan1"); guest.up()                       # doctest: +SKIP
+    >>> with guest.submit(["candump", "-L", "vcan1"]) as job:    # doctest: +SKIP
     ...     job.wait(5); job.cancel(); print(job.wait(), job.stdout_path.read_text())
     """
 
     def __init__(self, channel: str = "vcan0", *, root: str | os.PathLike[str] | None = None) -> None:
         uml.check_channel(channel)
         self.channel = channel
-        self._uml = uml.UmlBench(channel, root=root)
+        self._uml = uml.SharedGuest(channel, root=root)
         self._mode: str | None = None
 
     @property
@@ -431,8 +431,8 @@ class Bench:
             self._mode = bus_mode(self.channel)
         return self._mode
 
-    def up(self, *, persist: bool = True, timeout: float = BOOT_TIMEOUT_S) -> BenchInfo:
-        """Start the bench (a dead or hung one is replaced); a no-op if it is up. ``persist=False``:
+    def up(self, *, persist: bool = True, timeout: float = BOOT_TIMEOUT_S) -> GuestInfo:
+        """Start the shared guest (a dead or hung one is replaced); a no-op if it is up. ``persist=False``:
         stop it when this process ends, however it ends. Raises :class:`VcanError`."""
         if self.mode == "native":
             ensure_vcan(self.channel)
@@ -441,19 +441,19 @@ class Bench:
         return self._uml.up(timeout=timeout, persist=persist)[0]
 
     def down(self) -> bool:
-        """Stop the bench (running jobs get SIGTERM, then SIGKILL); False if there was none."""
+        """Stop the shared guest (running jobs get SIGTERM, then SIGKILL); False if there was none."""
         if self.mode == "native":
             return remove_vcan(self.channel)
         return self._uml.down() is not None
 
     def alive(self) -> bool:
-        """True if jobs can run on the bench now (a UML bench: guest there, heartbeat fresh)."""
+        """True if jobs can run on the bus now (the shared guest: guest there, heartbeat fresh)."""
         return self.info().alive
 
-    def info(self) -> BenchInfo:
+    def info(self) -> GuestInfo:
         if self.mode == "native":
             state = "up" if link_is_can(self.channel) and link_is_up(self.channel) else "absent"
-            return BenchInfo(self.channel, "native", state, kernel=platform.release())
+            return GuestInfo(self.channel, "native", state, kernel=platform.release())
         return self._uml.info()
 
     def submit(
@@ -464,10 +464,10 @@ class Bench:
         cwd: str | os.PathLike[str] | None = None,
         tty_size: os.terminal_size | None = None,
     ) -> Job:
-        """Start ``argv`` on the bench's bus, in ``cwd`` (default: here) with exactly ``env``
+        """Start ``argv`` on the shared guest's bus, in ``cwd`` (default: here) with exactly ``env``
         (default: ``os.environ``); stdin is ``/dev/null`` (UML: a terminal of ``tty_size`` if given).
         The job runs alongside any other; its :meth:`Job.close` kills it if needed and deletes its
-        output. Raises :class:`VcanError` if the bench is not up."""
+        output. Raises :class:`VcanError` if the shared guest is not up."""
         if isinstance(argv, (str, bytes)) or not argv or not all(isinstance(a, str) for a in argv):
             raise VcanError(f"give the command as a non-empty list of strings, not {argv!r}")
         folder = os.path.abspath(os.fspath(cwd) if cwd is not None else os.getcwd())

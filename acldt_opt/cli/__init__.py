@@ -27,7 +27,7 @@ from .errors import run_reporting_errors
 #: commands that hand their whole argument list to another program's own parser (so their
 #: ``--help`` is that program's)
 PASS_THROUGH: dict[str, tuple[Callable[[list[str]], int], str]] = {
-    "vcan": (vcan.vcan_main, "the vcan bus: up/down (native link or persistent bench), status, shell (acldt vcan --help)"),
+    "vcan": (vcan.vcan_main, "the vcan bus: up/down (native link or shared guest), status, shell (acldt vcan --help)"),
     "plant": (sil.plant_main, "the plant process alone (python -m plant_sim; acldt plant --help)"),
     "fsw": (sil.fsw_main, "the flight-software process alone (python -m flight_sw; acldt fsw --help)"),
 }

@@ -14,7 +14,7 @@ import sys
 import time
 
 from ..bus_host import uml
-from ..bus_host.uml import BenchInfo
+from ..bus_host.uml import GuestInfo
 from ..bus_host.vcan import (
     VcanError,
     bus_mode,
@@ -29,9 +29,9 @@ from ..bus_host.vcan import (
 )
 
 _NO_BENCH = (
-    "no persistent bench on {channel}: each bus command boots a User-Mode Linux guest of its own "
+    "no shared guest on {channel}: each bus command boots a User-Mode Linux guest of its own "
     "(its own {channel}: two commands do not see each other's frames); `acldt vcan up --channel {channel}` "
-    "starts a bench that `acldt vcan shell`, `acldt sil` and every other bus command then share"
+    "starts a shared guest that `acldt vcan shell`, `acldt sil` and every other bus command then share"
 )
 
 
@@ -42,7 +42,7 @@ class _UsageError(VcanError):
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="acldt vcan",
-        description="The SocketCAN vcan bus: native, or a persistent User-Mode Linux bench that commands share.",
+        description="The SocketCAN vcan bus: native, or a persistent User-Mode Linux shared guest that commands share.",
     )
     sub = parser.add_subparsers(dest="action", required=True, metavar="{up,down,status,shell}")
 
@@ -51,22 +51,22 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--channel", default="vcan0", help="vcan interface name (default: vcan0)")
         return p
 
-    add("up", "create the vcan link (natively) or start the persistent bench (a User-Mode Linux guest)")
-    add("down", "delete the native vcan link, or stop the persistent bench")
-    add("status", "native or User-Mode Linux, and the persistent bench: pid, uptime, heartbeat, jobs")
+    add("up", "create the vcan link (natively) or start the shared guest (a User-Mode Linux guest)")
+    add("down", "delete the native vcan link, or stop the shared guest")
+    add("status", "native or User-Mode Linux, and the shared guest: pid, uptime, heartbeat, jobs")
     shell = add("shell", "a shell (or, after --, one command) on the bus")
     shell.add_argument("-c", dest="command_string", metavar="STRING", help="run STRING with /bin/sh -c")
     shell.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this many seconds")
     shell.add_argument("--attach", action="store_true",
-                       help="only on the persistent bench (an error if there is none), never a guest of its own")
+                       help="only on the shared guest (an error if there is none), never a guest of its own")
     shell.add_argument("command", nargs=argparse.REMAINDER, metavar="-- CMD ...", help="the command to run")
     return parser
 
 
-def _bench_line(info: BenchInfo) -> str:
+def _guest_line(info: GuestInfo) -> str:
     if info.state == "absent":
         return _NO_BENCH.format(channel=info.channel)
-    head = f"persistent bench on {info.channel}: {info.state}"
+    head = f"shared guest on {info.channel}: {info.state}"
     facts = [f"guest pid {info.pid}" if info.pid else "", f"up {duration_text(info.uptime_s)}"]
     if info.heartbeat_age_s is not None:
         facts.append(f"heartbeat {info.heartbeat_age_s:.1f} s ago")
@@ -76,7 +76,7 @@ def _bench_line(info: BenchInfo) -> str:
         text += f"\n  job pid {job.get('pid')} (running {duration_text(job.get('running_s'))}):"
         text += " " + " ".join(str(a) for a in job.get("argv", []))[:120]
     if info.state in ("dead", "hung"):
-        text += (f"\n  {info.reason}: the next bus command starts a fresh bench "
+        text += (f"\n  {info.reason}: the next bus command starts a fresh shared guest "
                  f"(`acldt vcan up` does it now, `acldt vcan down` forgets it)")
     return text
 
@@ -99,7 +99,7 @@ def _status(channel: str) -> int:
         f"(linux.uml {guest_kernel.version}, modules: {' '.join(name for name, _ in guest_kernel.modules)})"
         + ("; with the XSTATE shim for this CPU's AMX state" if uml.cpu_needs_shim() else "")
     )
-    print(_bench_line(uml.UmlBench(channel).info()))
+    print(_guest_line(uml.SharedGuest(channel).info()))
     return 0
 
 
@@ -110,12 +110,12 @@ def _up(channel: str) -> int:
         return 0
     uml.prepare()
     start = time.monotonic()
-    info, started = uml.UmlBench(channel).up()
+    info, started = uml.SharedGuest(channel).up()
     if started:
-        print(f"persistent bench on {channel} is up: User-Mode Linux guest pid {info.pid} "
+        print(f"shared guest on {channel} is up: User-Mode Linux guest pid {info.pid} "
               f"(booted in {time.monotonic() - start:.1f} s); state {info.folder}")
     else:
-        print(f"persistent bench on {channel} is already up: guest pid {info.pid}, up {duration_text(info.uptime_s)}")
+        print(f"shared guest on {channel} is already up: guest pid {info.pid}, up {duration_text(info.uptime_s)}")
     print(f"`acldt vcan shell`, `acldt sil` and every bus command on {channel} now run on this bus, so a second "
           f"terminal sees the same frames (e.g. `acldt vcan shell -- candump -L {channel}`); "
           f"`acldt vcan down` stops it.")
@@ -131,12 +131,12 @@ def _down(channel: str) -> int:
         else:
             print(f"{channel} does not exist; nothing to do")
         return 0
-    info = uml.UmlBench(channel).down()
+    info = uml.SharedGuest(channel).down()
     if info is None:
-        print(f"no persistent bench on {channel}; nothing to do")
+        print(f"no shared guest on {channel}; nothing to do")
     else:
         jobs = f"; {len(info.jobs)} running job(s) were stopped" if info.jobs else ""
-        print(f"persistent bench on {channel} stopped (guest pid {info.pid}, up {duration_text(info.uptime_s)}{jobs})")
+        print(f"shared guest on {channel} stopped (guest pid {info.pid}, up {duration_text(info.uptime_s)}{jobs})")
     return 0
 
 
@@ -151,8 +151,8 @@ def _shell(channel: str, command: list[str], command_string: str | None, timeout
     if command_string is not None:
         command = ["/bin/sh", "-c", command_string]
     mode = bus_mode(channel)
-    if attach and mode == "uml" and not uml.UmlBench(channel).wanted():
-        raise VcanError(f"no persistent bench on {channel}: run `acldt vcan up --channel {channel}`")
+    if attach and mode == "uml" and not uml.SharedGuest(channel).wanted():
+        raise VcanError(f"no shared guest on {channel}: run `acldt vcan up --channel {channel}`")
     if attach and mode == "native" and not (link_is_can(channel) and link_is_up(channel)):
         raise VcanError(f"{channel} does not exist or is down: run `acldt vcan up --channel {channel}`")
     if not command:
@@ -169,8 +169,8 @@ def vcan_main(argv: list[str] | None = None) -> int:
     """``acldt vcan up|down|status|shell [--channel NAME]``; returns the exit status.
 
     ``up``/``down`` create/delete a native link, or (UML fallback) start/stop the channel's
-    persistent bench; ``status`` says which mode is available and how the bench is; ``shell``
-    runs a shell, or the command after ``--``, on the bus (the bench's, if one is up) and returns
+    shared guest; ``status`` says which mode is available and how the shared guest is; ``shell``
+    runs a shell, or the command after ``--``, on the bus (the shared guest's, if one is up) and returns
     its status. Exit status 2: bad input; 1: an error the message explains.
     """
     try:

@@ -7,7 +7,7 @@ Linux guest (Debian's ``linux.uml``) whose root is the host's ``/``. Modules:
 * :mod:`acldt_opt.bus_host.uml.shim` — the AMX XSTATE ``LD_PRELOAD`` shim, built from ``shim.c``;
 * :mod:`acldt_opt.bus_host.uml.script` — the guest's init, filled in from ``init.sh``;
 * :mod:`acldt_opt.bus_host.uml.guest` — booting the guest, relaying its consoles, its exit status;
-* :mod:`acldt_opt.bus_host.uml.bench` — the persistent bench: one detached guest per channel, with
+* :mod:`acldt_opt.bus_host.uml.shared_guest` — the shared guest: one detached guest per channel, with
   :mod:`acldt_opt.bus_host.uml.agent` (run inside it) executing the jobs of :mod:`acldt_opt.bus_host.uml.jobs`.
 
 ``shim.c`` and ``init.sh`` are package data files of this sub-package.
@@ -15,7 +15,7 @@ Linux guest (Debian's ``linux.uml``) whose root is the host's ``/``. Modules:
 
 from __future__ import annotations
 
-from acldt_opt.bus_host.uml.bench import BenchInfo, UmlBench, bench_root
+from acldt_opt.bus_host.uml.shared_guest import GuestInfo, SharedGuest, host_root
 from acldt_opt.bus_host.uml.guest import DEFAULT_MEM, GUEST_ENV_MARKER, prepare, run_in_guest
 from acldt_opt.bus_host.uml.kernel import (
     EXIT_TIMEOUT,
@@ -28,22 +28,22 @@ from acldt_opt.bus_host.uml.kernel import (
     uml_available,
 )
 from acldt_opt.bus_host.uml.jobs import FolderJob, Job
-from acldt_opt.bus_host.uml.script import bench_init_script, init_script, init_template
+from acldt_opt.bus_host.uml.script import shared_guest_init_script, init_script, init_template
 from acldt_opt.bus_host.uml.shim import cpu_needs_shim, shim_source, xstate_shim
 
 __all__ = [
-    "BenchInfo",
+    "GuestInfo",
     "DEFAULT_MEM",
     "EXIT_TIMEOUT",
     "FolderJob",
     "GUEST_ENV_MARKER",
     "Job",
     "UML_PACKAGE",
-    "UmlBench",
+    "SharedGuest",
     "UmlKernel",
     "VcanError",
-    "bench_init_script",
-    "bench_root",
+    "shared_guest_init_script",
+    "host_root",
     "check_channel",
     "check_guest_tools",
     "cpu_needs_shim",

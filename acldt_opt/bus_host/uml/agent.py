@@ -1,4 +1,4 @@
-"""The persistent bench's agent: it runs inside a User-Mode Linux guest and executes jobs on its bus.
+"""The shared guest's agent: it runs inside a User-Mode Linux guest and executes jobs on its bus.
 
 The guest's init starts it (``python -I agent.py STATE CHANNEL``) once the vcan link is up. It uses
 the standard library only and imports nothing of ``bus_defs``: it is run as a script, by path.
@@ -6,7 +6,7 @@ the standard library only and imports nothing of ``bus_defs``: it is run as a sc
 The job channel is the state folder ``STATE`` on the host's disk, seen through hostfs (regular
 files only: FIFOs do not work through hostfs; a host file created or replaced is seen at its next
 lookup, since hostfs keeps no negative or stale dentries — measured: 2-6 ms). Protocol
-(docs/vcan.md, "The persistent bench"):
+(docs/vcan.md, "The shared guest"):
 
 * ``STATE/jobs/<id>/`` appears atomically (the client writes it under a dot name, then renames it).
   ``job.json`` holds ``argv``, ``env``, ``cwd``, ``lease_s`` and ``tty`` (``null`` or
@@ -43,7 +43,7 @@ import threading
 import time
 from pathlib import Path
 
-#: The job protocol's version; a client refuses a bench that speaks another one.
+#: The job protocol's version; a client refuses a shared guest that speaks another one.
 PROTOCOL = 1
 POLL_S = 0.025  # how often the jobs folder is looked at (the attach latency's share)
 POLICE_S = 0.1  # how often cancel files, leases and the halt request are
@@ -224,7 +224,7 @@ class Agent:
                 self.failed[name] = Lease(self.jobs_dir / name / "lease", 5.0)
                 with contextlib.suppress(OSError):
                     with open(self.jobs_dir / name / "stderr", "ab") as err:
-                        err.write(f"acldt vcan: the bench could not start the job: {exc}\n".encode())
+                        err.write(f"acldt vcan: the shared guest could not start the job: {exc}\n".encode())
                     write_atomic(self.jobs_dir / name / "status", b"125\n")
 
     def start(self, jid: str) -> None:

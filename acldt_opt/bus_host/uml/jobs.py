@@ -1,9 +1,9 @@
-"""Jobs on a persistent bench, seen from the host: submit, stream, wait, cancel.
+"""Jobs on a shared guest, seen from the host: submit, stream, wait, cancel.
 
-A :class:`Job` is a command running on a bench's bus. Its stdout and stderr are two files that grow
+A :class:`Job` is a command running on a shared guest's bus. Its stdout and stderr are two files that grow
 while it runs (:attr:`Job.stdout_path`, :attr:`Job.stderr_path`); :meth:`Job.stream` copies them to
 this process's file descriptors as they grow and returns the exit status. :class:`FolderJob` is the
-client end of the agent's protocol (:mod:`acldt_opt.bus_host.uml.agent`): a job folder in the bench's state
+client end of the agent's protocol (:mod:`acldt_opt.bus_host.uml.agent`): a job folder in the shared guest's state
 folder, a lease renewed by a thread of this process, a cancel file, a status file written last.
 """
 
@@ -112,7 +112,7 @@ def _write_all(fd: int, data: bytes) -> bool:
 
 
 class Job:
-    """A command running on a bench's bus.
+    """A command running on a shared guest's bus.
 
     Attributes: ``id``, ``argv``, ``stdout_path``, ``stderr_path`` (files that grow while it runs),
     ``returncode`` (``None`` while it runs; then the exit status: the command's, 128+N after signal
@@ -210,7 +210,7 @@ class Job:
 
 
 class FolderJob(Job):
-    """The client end of a job on a User-Mode Linux bench (one folder in its state folder)."""
+    """The client end of a job on a User-Mode Linux shared guest (one folder in its state folder)."""
 
     def __init__(
         self,
@@ -225,8 +225,8 @@ class FolderJob(Job):
     ) -> None:
         """Write the job folder (then rename it into ``jobs_dir``: the agent sees it whole).
 
-        ``alive`` returns ``None`` while the bench lives, else why not (checked once a second
-        while waiting: a bench that dies under a job is a :class:`VcanError`).
+        ``alive`` returns ``None`` while the shared guest lives, else why not (checked once a second
+        while waiting: a shared guest that dies under a job is a :class:`VcanError`).
         """
         self.id = new_job_id()
         self.argv = list(argv)
@@ -274,7 +274,7 @@ class FolderJob(Job):
             if why is not None and (self.folder / "status").exists():
                 return self.poll()  # it finished just now
             if why is not None:
-                raise VcanError(f"the persistent bench stopped while {self.argv[0]} ran ({why})")
+                raise VcanError(f"the shared guest stopped while {self.argv[0]} ran ({why})")
         return None
 
     def cancel(self, sig: int = signal.SIGTERM) -> None:

@@ -6,9 +6,9 @@ runs, and ``done`` after its own clean-up. If the pipe closes without ``done`` â
 killed, whatever killed it, SIGKILL included â€” the reaper SIGKILLs that process group (only if it is
 still a ``linux.uml`` of this folder) and removes the folder. Requirement VCAN-11 (docs/vcan.md).
 
-A persistent bench started with ``persist=False`` (:mod:`acldt_opt.bus_host.uml.bench`) is tied to its starter
-the same way, with its umid: the reaper kills only processes of that umid and removes the bench's
-state folder only while its ``bench.json`` still names that umid (a newer bench there is left alone).
+A shared guest started with ``persist=False`` (:mod:`acldt_opt.bus_host.uml.shared_guest`) is tied to its starter
+the same way, with its umid: the reaper kills only processes of that umid and removes the shared guest's
+state folder only while its ``bench.json`` still names that umid (a newer shared guest there is left alone).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def _is_our_guest(pgid: int, folder: Path, umid: str | None = None) -> bool:
 
 
 def _still_ours(folder: Path, umid: str | None) -> bool:
-    """One-shot folders are always ours; a bench's only while its bench.json names our umid."""
+    """One-shot folders are always ours; a shared guest's only while its bench.json names our umid."""
     if umid is None:
         return True
     try:

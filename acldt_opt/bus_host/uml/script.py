@@ -16,7 +16,7 @@ from pathlib import Path
 
 from acldt_opt.bus_host.uml.kernel import SETUP_PATH, UmlKernel
 
-__all__ = ["INIT_TEMPLATE_NAME", "bench_init_script", "init_script", "init_template"]
+__all__ = ["INIT_TEMPLATE_NAME", "shared_guest_init_script", "init_script", "init_template"]
 
 #: The init script template (package data).
 INIT_TEMPLATE_NAME = "init.sh"
@@ -109,8 +109,8 @@ def init_script(
     return _fill(values)
 
 
-def bench_init_script(*, kernel: UmlKernel, channel: str, folder: Path, state: Path, agent: Path) -> str:
-    """The init of a persistent bench's guest: set up the bus, run the agent (``agent``, a script
+def shared_guest_init_script(*, kernel: UmlKernel, channel: str, folder: Path, state: Path, agent: Path) -> str:
+    """The init of the shared guest: set up the bus, run the agent (``agent``, a script
     run with this Python) on the state folder ``state`` until it returns, report, halt.
 
     The guest's consoles are all ``null``: the agent's output goes to ``state/agent.log``."""

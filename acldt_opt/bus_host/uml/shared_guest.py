@@ -1,4 +1,4 @@
-"""A persistent bench under User-Mode Linux: one detached guest per channel, jobs through files.
+"""A shared guest under User-Mode Linux: one detached guest per channel, jobs through files.
 
 ``acldt vcan up`` starts a guest in a session of its own (it outlives the command) whose init runs
 the agent (:mod:`acldt_opt.bus_host.uml.agent`) once the vcan link is up. Everything goes through the
@@ -12,7 +12,7 @@ which the guest sees through hostfs:
 * ``ready``, ``heartbeat`` (agent), ``agent.log``; ``halt`` (host: please stop);
 * ``jobs/<id>/`` one folder per job (:class:`acldt_opt.bus_host.uml.jobs.FolderJob`).
 
-A bench is *up* while its guest process lives and the heartbeat is fresh; *dead* once the guest is
+A shared guest is *up* while its guest process lives and the heartbeat is fresh; *dead* once the guest is
 gone (crashed, killed) or its agent ended; *hung* if the guest lives but the heartbeat is older
 than :data:`STALE_S`. The lock file ``.<channel>.lock`` beside the folder serialises start, stop
 and restart between processes.
@@ -39,12 +39,12 @@ from acldt_opt.bus_host.uml.guest import GUEST_ENV_MARKER, _guest_mem, _kernel_c
 from acldt_opt.bus_host.uml.jobs import FolderJob
 from acldt_opt.bus_host.uml.kernel import SETUP_PATH, VcanError, check_channel
 from acldt_opt.bus_host.uml.reaper import Reaper, group_members
-from acldt_opt.bus_host.uml.script import bench_init_script
+from acldt_opt.bus_host.uml.script import shared_guest_init_script
 from acldt_opt.bus_host.uml.shim import xstate_shim
 
-__all__ = ["BOOT_TIMEOUT_S", "STALE_S", "BenchInfo", "UmlBench", "bench_root"]
+__all__ = ["BOOT_TIMEOUT_S", "STALE_S", "GuestInfo", "SharedGuest", "host_root"]
 
-#: How long a bench may take to boot (a loaded shared machine: normally ~2 s).
+#: How long a shared guest may take to boot (a loaded shared machine: normally ~2 s).
 BOOT_TIMEOUT_S = 120.0
 #: A guest whose agent has not written its heartbeat (every 0.5 s) for this long is hung.
 STALE_S = 5.0
@@ -53,25 +53,25 @@ DOWN_GRACE_S = 10.0
 
 _AGENT = Path(__file__).resolve().with_name("agent.py")
 _ROOT_VAR = "BUS_DEFS_BENCH_DIR"
-_reapers: dict[Path, Reaper] = {}  # benches tied to this process's life (up(persist=False))
+_reapers: dict[Path, Reaper] = {}  # shared guests tied to this process's life (up(persist=False))
 
 
-def bench_root() -> Path:
-    """Where the benches' state folders live: ``$BUS_DEFS_BENCH_DIR``, else
+def host_root() -> Path:
+    """Where the shared guests' state folders live: ``$BUS_DEFS_BENCH_DIR``, else
     ``$XDG_STATE_HOME/acldt/bench``, else ``~/.local/state/acldt/bench``."""
     if os.environ.get(_ROOT_VAR):
         return Path(os.environ[_ROOT_VAR]).expanduser().absolute()
     state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(state).absolute() / "acldt" / "bench"
+    return Path(state).absolute() / "acldt" / "bench"  # the folder keeps its name: a guest started by an older checkout stays findable
 
 
 @dataclass
-class BenchInfo:
-    """What is known about a channel's persistent bench.
+class GuestInfo:
+    """What is known about a channel's shared guest.
 
     ``state``: ``"up"`` (attachable), ``"booting"``, ``"dead"`` (guest gone), ``"hung"`` (guest
     there, heartbeat stale), ``"incompatible"`` (started by a bus_defs with another job protocol),
-    ``"absent"`` (no bench: commands boot a guest of their own).
+    ``"absent"`` (no shared guest: commands boot a guest of their own).
     """
 
     channel: str
@@ -147,13 +147,13 @@ def _kill_guest(pid: int | None, umid: str) -> None:
         time.sleep(0.05)
 
 
-class UmlBench:
-    """The persistent User-Mode Linux bench of one channel (see the module docstring)."""
+class SharedGuest:
+    """The persistent User-Mode Linux shared guest of one channel (see the module docstring)."""
 
     def __init__(self, channel: str = "vcan0", *, root: str | os.PathLike[str] | None = None) -> None:
         check_channel(channel)
         self.channel = channel
-        self.root = Path(root).absolute() if root is not None else bench_root()
+        self.root = Path(root).absolute() if root is not None else host_root()
         self.folder = self.root / channel
         self.meta, self.jobs = self.folder / "bench.json", self.folder / "jobs"
         self.boot = self.folder / "boot"
@@ -173,9 +173,9 @@ class UmlBench:
             return {}
         return meta if isinstance(meta, dict) else {}
 
-    def info(self) -> BenchInfo:
+    def info(self) -> GuestInfo:
         meta = self._meta()
-        info = BenchInfo(self.channel, "uml", "absent", self.folder)
+        info = GuestInfo(self.channel, "uml", "absent", self.folder)
         if meta is None:
             return info
         info.pid, info.started = meta.get("pid"), meta.get("started")
@@ -187,7 +187,7 @@ class UmlBench:
         info.state, info.reason = self._judge(meta, info)
         return info
 
-    def _judge(self, meta: dict, info: BenchInfo) -> tuple[str, str]:
+    def _judge(self, meta: dict, info: GuestInfo) -> tuple[str, str]:
         umid = str(meta.get("umid", ""))
         booting = info.started is not None and time.time() - info.started < BOOT_TIMEOUT_S
         if not meta or not umid:
@@ -234,23 +234,23 @@ class UmlBench:
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
 
-    def _compatible(self, info: BenchInfo) -> BenchInfo:
-        """``info``, unless it is a bench this code cannot use (another protocol version): VcanError."""
+    def _compatible(self, info: GuestInfo) -> GuestInfo:
+        """``info``, unless it is a shared guest this code cannot use (another protocol version): VcanError."""
         if info.state == "incompatible":
-            raise VcanError(f"the persistent bench on {self.channel} cannot be used: {info.reason}")
+            raise VcanError(f"the shared guest on {self.channel} cannot be used: {info.reason}")
         return info
 
-    def _current(self, timeout: float) -> BenchInfo:
-        """The bench's info, once a booting one is ready; an incompatible one is refused."""
+    def _current(self, timeout: float) -> GuestInfo:
+        """The shared guest's info, once a booting one is ready; an incompatible one is refused."""
         info = self.info()
         if info.state == "booting":
             info = self._wait_ready(timeout)
         return self._compatible(info)
 
-    def up(self, *, timeout: float = BOOT_TIMEOUT_S, persist: bool = True) -> tuple[BenchInfo, bool]:
-        """Make sure the bench runs; (its info, True if this call started it).
+    def up(self, *, timeout: float = BOOT_TIMEOUT_S, persist: bool = True) -> tuple[GuestInfo, bool]:
+        """Make sure the shared guest runs; (its info, True if this call started it).
 
-        A dead or hung bench is cleaned up and replaced. ``persist=False``: the bench is stopped
+        A dead or hung shared guest is cleaned up and replaced. ``persist=False``: the shared guest is stopped
         when this process ends, however it ends (SIGKILL included), by a reaper process.
         """
         with self._locked():
@@ -260,10 +260,10 @@ class UmlBench:
             self._forget(info)
             return self._start(timeout, persist), True
 
-    def ensure(self, *, timeout: float = BOOT_TIMEOUT_S) -> tuple[BenchInfo, str | None]:
-        """The attach path: (info of a live bench, why the previous one had to be replaced or None).
+    def ensure(self, *, timeout: float = BOOT_TIMEOUT_S) -> tuple[GuestInfo, str | None]:
+        """The attach path: (info of a live shared guest, why the previous one had to be replaced or None).
 
-        The replacement is persistent, unless the dead bench was tied to this very process."""
+        The replacement is persistent, unless the dead shared guest was tied to this very process."""
         info = self._current(timeout)
         if info.alive:
             return info, None
@@ -272,14 +272,14 @@ class UmlBench:
             if again.alive:
                 return again, None
             if not self.wanted():  # `down` ran meanwhile
-                raise VcanError(f"the persistent bench on {self.channel} was stopped")
+                raise VcanError(f"the shared guest on {self.channel} was stopped")
             meta = self._meta() or {}
             tied_here = meta.get("persist") is False and meta.get("started_by") == os.getpid()
             self._forget(again)
             return self._start(timeout, persist=not tied_here), again.reason or again.state
 
-    def down(self, *, grace: float = DOWN_GRACE_S) -> BenchInfo | None:
-        """Stop the bench (its jobs get SIGTERM, then SIGKILL), remove its state; its last info."""
+    def down(self, *, grace: float = DOWN_GRACE_S) -> GuestInfo | None:
+        """Stop the shared guest (its jobs get SIGTERM, then SIGKILL), remove its state; its last info."""
         if not self.folder.exists():
             return None
         with self._locked():
@@ -299,8 +299,8 @@ class UmlBench:
             self._forget(info)
             return info
 
-    def _forget(self, info: BenchInfo) -> None:
-        """Kill what is left of a bench and remove its state folder."""
+    def _forget(self, info: GuestInfo) -> None:
+        """Kill what is left of a shared guest and remove its state folder."""
         meta = self._meta() or {}
         umid = str(meta.get("umid", ""))
         _kill_guest(info.pid or (_find_guest(umid, timeout=0.0) if umid else None), umid)
@@ -309,7 +309,7 @@ class UmlBench:
         if reaper is not None:
             reaper.done()
 
-    def _wait_ready(self, timeout: float) -> BenchInfo:
+    def _wait_ready(self, timeout: float) -> GuestInfo:
         deadline = time.monotonic() + timeout
         while True:
             info = self.info()
@@ -322,19 +322,19 @@ class UmlBench:
         tmp.write_text(json.dumps(dict(meta)))
         os.replace(tmp, self.meta)
 
-    def _start(self, timeout: float, persist: bool) -> BenchInfo:
+    def _start(self, timeout: float, persist: bool) -> GuestInfo:
         kernel = prepare()
         shim = xstate_shim()
         mem = _guest_mem()
         if re.search(r"\s", str(self.folder)):
-            raise VcanError(f"the bench folder {self.folder} contains white space; set {_ROOT_VAR} to a plain path")
+            raise VcanError(f"the shared guest folder {self.folder} contains white space; set {_ROOT_VAR} to a plain path")
         self.folder.mkdir(parents=True, mode=0o700)
         self.jobs.mkdir(mode=0o700)
         modroot = self.boot / "modroot" / "lib" / "modules"
         modroot.mkdir(parents=True)
         (modroot / kernel.version).symlink_to(kernel.module_dir)
         init = self.boot / "init.sh"
-        init.write_text(bench_init_script(kernel=kernel, channel=self.channel, folder=self.boot,
+        init.write_text(shared_guest_init_script(kernel=kernel, channel=self.channel, folder=self.boot,
                                           state=self.folder, agent=_AGENT))
         init.chmod(0o755)
         umid = f"bus_defs-bench-{self.channel}-{secrets.token_hex(3)}"
@@ -375,7 +375,7 @@ class UmlBench:
         details = _tail(self.boot / "setup.log") if step else ""
         details = details or _tail(self.folder / "agent.log") or _tail(self.boot / "linux.uml.log")
         what = f"could not set up the bus ({step})" if step else f"did not come up: {why}"
-        return f"the persistent bench on {self.channel} {what}" + (f":\n{details}" if details else "")
+        return f"the shared guest on {self.channel} {what}" + (f":\n{details}" if details else "")
 
     # -- jobs --------------------------------------------------------------------------------
 
@@ -388,12 +388,12 @@ class UmlBench:
         tty_size: os.terminal_size | None = None,
         lease_s: float | None = None,
     ) -> FolderJob:
-        """Run ``argv`` on this bench's bus in ``cwd`` with exactly ``env`` (plus the guest marker)."""
+        """Run ``argv`` on this shared guest's bus in ``cwd`` with exactly ``env`` (plus the guest marker)."""
         if not self.alive():
             info = self.info()
             if info.state == "absent":
-                raise VcanError(f"no persistent bench on {self.channel}: run `acldt vcan up --channel {self.channel}`")
-            raise VcanError(f"the persistent bench on {self.channel} is {info.state} ({info.reason})")
+                raise VcanError(f"no shared guest on {self.channel}: run `acldt vcan up --channel {self.channel}`")
+            raise VcanError(f"the shared guest on {self.channel} is {info.state} ({info.reason})")
         for bad in ("/proc", "/sys", "/dev"):
             if cwd == bad or cwd.startswith(bad + "/"):
                 raise VcanError(f"cannot run in {cwd}: inside the guest, {bad} is the guest's own")
@@ -403,4 +403,4 @@ class UmlBench:
             return FolderJob(self.jobs, argv, env=job_env, cwd=cwd, tty_size=tty_size, lease_s=lease_s,
                              alive=self._why_not_alive)
         except OSError as exc:  # e.g. `down` removed the folder just now
-            raise VcanError(f"could not hand the job to the persistent bench on {self.channel}: {exc}") from None
+            raise VcanError(f"could not hand the job to the shared guest on {self.channel}: {exc}") from None
