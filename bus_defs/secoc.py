@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import os
 import secrets
 import stat
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Final
 
 from .errors import BusDefsError
+from .freshness import FRESHNESS_MAX, CounterStore
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
            "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path", "init_key",
@@ -118,32 +118,24 @@ def mac_equal(a: int, b: int) -> bool:
 
 class LastFreshness:
     """A receiver's last accepted freshness value, in a JSON file (``None``: memory only), written
-    atomically before the message it belongs to is acted on."""
+    atomically before the message it belongs to is acted on (:class:`bus_defs.freshness.CounterStore`)."""
 
     def __init__(self, path: Path | None) -> None:
-        self.path = Path(path) if path is not None else None
-        self.value = 0
-        if self.path is not None and self.path.exists():
-            try:
-                self.value = int(json.loads(self.path.read_text(encoding="utf-8"))["freshness"])
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                raise BenchKeyError(f"freshness file {self.path} is unreadable ({exc}); restore it, or "
-                                    "remove it together with re-keying the bench") from None
+        self.store = CounterStore(path, {"freshness": FRESHNESS_MAX}, _freshness_file_damaged)
+        self.path = self.store.path
+        self.value = self.store.load()["freshness"]
 
     def accept(self, freshness: int) -> bool:
         """True (and stored) if ``freshness`` is above the last accepted value."""
-        if not self.value < freshness <= 0xFFFFFFFF:
+        if not self.value < freshness <= FRESHNESS_MAX:
             return False
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            with open(tmp, "w", encoding="utf-8") as f:
-                json.dump({"freshness": freshness}, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+        self.store.store({"freshness": freshness})
         self.value = freshness
         return True
+
+
+def _freshness_file_damaged(path: Path, why: str) -> BenchKeyError:
+    return BenchKeyError(f"freshness file {path} {why}; restore it, or remove it together with re-keying the bench")
 
 
 #: Domains of the control messages' MACs.

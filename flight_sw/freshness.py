@@ -4,16 +4,18 @@ active table's version (docs/security.md).
 Both only ever grow (a table version may go back only through an authenticated ROLLBACK commit), and
 both survive RESET and a restart of the process: :class:`CounterFile` keeps them in a small JSON file,
 written atomically (temporary file, ``fsync``, ``rename``) before the commit that moved them is
-acknowledged. Without a file (unit tests) they live in memory only.
+acknowledged. Without a file (unit tests) they live in memory only. The file is the bus-wide counter
+store, :class:`bus_defs.freshness.CounterStore` (the plant's freshness file is the same store).
 """
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
+
+from bus_defs.freshness import FRESHNESS_MAX, CounterStore
 
 from .errors import ParamError
 
@@ -21,7 +23,7 @@ __all__ = ["ENV_STATE_FILE", "CounterFile", "SecurityCounters", "default_state_p
 
 #: Environment variable naming the counter file.
 ENV_STATE_FILE: Final = "ACLDT_FSW_STATE"
-FRESHNESS_MAX: Final = 0xFFFFFFFF
+VERSION_MAX: Final = 0xFFFF
 
 
 def default_state_path() -> Path:
@@ -41,34 +43,24 @@ class SecurityCounters:
     version: int = 0
 
 
+def _counter_file_damaged(path: Path, why: str) -> ParamError:
+    if why.startswith("is unreadable"):
+        # never start from zero silently: that would re-open every recorded commit to replay
+        return ParamError(f"flight-software counter file {path} {why}; it must not be reset by hand: restore it, "
+                          "or remove it together with re-keying the bench (`acldt key init` on a new key file)")
+    return ParamError(f"flight-software counter file {path} {why}")
+
+
 class CounterFile:
     """Load and store :class:`SecurityCounters`; ``path=None`` keeps them in memory only."""
 
     def __init__(self, path: Path | None) -> None:
-        self.path = Path(path) if path is not None else None
+        self._store = CounterStore(path, {"freshness": FRESHNESS_MAX, "version": VERSION_MAX}, _counter_file_damaged)
+        self.path = self._store.path
 
     def load(self) -> SecurityCounters:
-        if self.path is None or not self.path.exists():
-            return SecurityCounters()
-        try:
-            data = json.loads(self.path.read_text(encoding="utf-8"))
-            counters = SecurityCounters(int(data["freshness"]), int(data["version"]))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            # never start from zero silently: that would re-open every recorded commit to replay
-            raise ParamError(f"flight-software counter file {self.path} is unreadable ({exc}); "
-                             "it must not be reset by hand: restore it, or remove it together with "
-                             "re-keying the bench (`acldt key init` on a new key file)") from None
-        if not (0 <= counters.freshness <= FRESHNESS_MAX and 0 <= counters.version <= 0xFFFF):
-            raise ParamError(f"flight-software counter file {self.path} holds values out of range")
-        return counters
+        values = self._store.load()
+        return SecurityCounters(values["freshness"], values["version"])
 
     def store(self, counters: SecurityCounters) -> None:
-        if self.path is None:
-            return
-        self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump({"freshness": counters.freshness, "version": counters.version}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        self._store.store({"freshness": counters.freshness, "version": counters.version})

@@ -27,9 +27,9 @@ from acldt_opt.analysis.evaluator import InProcessEvaluator, wire_alpha_history
 from acldt_opt.analysis.transient import RAD2DEG, TransientConfig
 from acldt_opt.bench import bus_evaluator as be
 from acldt_opt.bench.bus_evaluator import BusEvaluator, BusOptions, table_key
+from acldt_opt.bus_host import uml, vcan
 from acldt_opt.errors import BenchError, UsageError
 from acldt_opt.optimize.journal import Journal
-from acldt_opt.bus_host import uml, vcan
 from bus_defs import dbc
 from flight_sw.params import PARAMS, ParamTable
 
@@ -48,6 +48,30 @@ def _tables(inner, n=3):
 
 
 # ---------------------------------------------------------------------------------- no bus needed
+
+def test_a_worker_request_with_an_out_of_range_value_is_refused_with_a_clear_message(inner):
+    """Every table is built through flight_sw.params.make_table, also the bench worker's from a request:
+    an out-of-range value is refused before anything runs (no attempt, no restart), and says which."""
+    from acldt_opt.bench import worker
+
+    spec = PARAMS[0]
+    values = {p.name: float.hex(float(getattr(_tables(inner, 1)[0], p.name))) for p in PARAMS}
+    good = {"seq": 7, "table": values, "noise": False, "seed": 0}
+    assert isinstance(worker.request_table(good), ParamTable)
+    bad = dict(good, table=dict(values, **{spec.name: float.hex(spec.hi * 10 + 1)}))
+
+    class NoBench:  # a refused request must not touch the bench
+        def __getattr__(self, name):
+            raise AssertionError(f"the bench was used ({name}) for a refused request")
+
+    rep = worker.evaluate(NoBench(), bad)
+    assert rep["ok"] is False and rep["refused"] is True and rep["attempts"] == 0 and rep["restarts"] == 0
+    assert rep["error"].startswith("request 7 refused: ")
+    assert f"'{spec.name}'" in rep["error"] and "out of range" in rep["error"]
+    missing = dict(good, table={k: v for k, v in values.items() if k != spec.name})
+    assert "missing parameter(s): " + spec.name in worker.evaluate(NoBench(), missing)["error"]
+    assert "not name -> float.hex" in worker.evaluate(NoBench(), dict(good, table={spec.name: 1.5}))["error"]
+
 
 def test_journal_round_trip_partial_last_line_and_header_check(tmp_path):
     path = tmp_path / "j.jsonl"

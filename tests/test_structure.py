@@ -4,7 +4,8 @@ README.md ("Dependencies") states the rules these tests hold:
 
 * ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``, and nothing that hosts a
   bus (that is ``acldt_opt.bus_host``);
-* ``acldt_opt.bus_host`` imports nothing of the project but ``acldt_opt.errors``;
+* ``acldt_opt.bus_host`` imports nothing of the project but ``acldt_opt.errors`` and
+  ``bus_defs.atomic``;
 * ``plant_sim`` and ``flight_sw`` import ``bus_defs`` only (for their bus processes), never each
   other or ``acldt_opt``;
 * inside ``acldt_opt``: ``analysis`` imports no other sub-package, ``optimize`` and ``bench`` import
@@ -130,8 +131,6 @@ RULES = [
     ("acldt_opt.optimize", ("acldt_opt.bench", "acldt_opt.cli", "acldt_opt.robust")),
     ("acldt_opt.bench", ("acldt_opt.optimize", "acldt_opt.cli", "acldt_opt.robust")),
     ("acldt_opt.errors", ("acldt_opt.",)),
-    ("acldt_opt.bus_host", ("bus_defs", "plant_sim", "flight_sw", "acldt_opt.analysis", "acldt_opt.optimize",
-                            "acldt_opt.bench", "acldt_opt.cli", "acldt_opt.record", "acldt_opt.robust")),
 ]
 
 
@@ -160,6 +159,13 @@ def _all_imports(path: Path) -> set[str]:
             out.add(node.module)
             out.update(f"{node.module}.{a.name}" for a in node.names)
     return out
+
+
+def test_the_bus_host_imports_only_the_errors_and_the_atomic_write_of_the_project():
+    allowed = ("acldt_opt.bus_host", "acldt_opt.errors", "bus_defs.atomic")
+    bad = sorted((m, t) for m, targets in import_graph().items() if _under(m, "acldt_opt.bus_host")
+                 for t in targets if not any(_under(t, a) for a in allowed))
+    assert not bad, f"acldt_opt.bus_host may import only {allowed} of the project: {bad}"
 
 
 def test_bus_defs_imports_nothing_that_hosts_a_bus():

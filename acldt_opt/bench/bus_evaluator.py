@@ -317,6 +317,8 @@ class BusEvaluator:
                 self._restart(w, why, req)
             return
         w.pending = None
+        if rep.get("refused"):
+            raise BenchError(f"bench {w.index}: {rep.get('error')}")
         if not rep.get("ok"):
             raise BenchError(f"bench {w.index}: the transient failed on every attempt: {rep.get('error')} "
                              f"(log: {w.folder / 'worker.log'})")

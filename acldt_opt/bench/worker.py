@@ -43,10 +43,12 @@ from typing import Any, Final
 import can
 
 from bus_defs import config as bus_config
+from bus_defs.atomic import write_atomic
 from bus_defs import dbc
 from bus_defs.node_runtime import CAN_RTR_FLAG
 from flight_sw.config import FSW_BACKEND
-from flight_sw.params import ParamTable
+from flight_sw.errors import ParamError
+from flight_sw.params import ParamTable, make_table
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 from plant_sim.vehicle import load_vehicle
 
@@ -65,11 +67,9 @@ TUNER_FRAMES: Final = ("TRUTH_1", "TRUTH_2", "SIM_MAX_ALPHA", "SIM_RESULT", "SIM
                        "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT", "SEC_STATUS", "PARAM_ACK")
 
 
-def write_json(path: Path, data: Any) -> None:
-    """Write ``data`` to ``path`` whole: a temporary file beside it, then rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data), encoding="utf-8")
-    os.replace(tmp, path)
+def write_json(path: Path, data: Any, *, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` whole (:func:`bus_defs.atomic.write_atomic`)."""
+    write_atomic(path, json.dumps(data), durable=durable)
 
 
 def read_json(path: Path) -> Any | None:
@@ -198,9 +198,25 @@ def diverged_result(r: SilResult) -> bool:
             and (alpha is None or not math.isfinite(alpha) or alpha > 0.5))
 
 
+def request_table(req: dict) -> ParamTable | str:
+    """The request's table, checked by :func:`flight_sw.params.make_table`; else why it is refused."""
+    try:
+        values = {k: float.fromhex(v) for k, v in req["table"].items()}
+        return make_table(values)
+    except ParamError as exc:
+        return f"request {req.get('seq')} refused: {exc}"
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        return f"request {req.get('seq')} refused: its table is not name -> float.hex ({exc!r})"
+
+
 def evaluate(bench: Bench, req: dict) -> dict:
-    """One request, with up to :data:`ATTEMPTS` tries (the nodes restarted after a failed one)."""
-    table = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
+    """One request, with up to :data:`ATTEMPTS` tries (the nodes restarted after a failed one). A table
+    :func:`flight_sw.params.make_table` refuses (a value out of range, a parameter missing or unknown)
+    is never run: the reply says ``refused`` and why."""
+    table = request_table(req)
+    if isinstance(table, str):
+        log(table)
+        return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": table}
     kill = req.get("kill")
     error = ""
     errors: list[str] = []  # why each failed attempt failed (in the reply, the journal and the log)
@@ -256,7 +272,7 @@ def serve(args: argparse.Namespace) -> int:
     def beat(**changes: Any) -> None:
         with lock:
             status.update(changes, beat=status["beat"] + 1)
-            write_json(folder / "status.json", status)
+            write_json(folder / "status.json", status, durable=False)  # a heartbeat
 
     beat()
     done = threading.Event()

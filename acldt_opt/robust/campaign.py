@@ -15,11 +15,12 @@ to import this project.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
+
+from bus_defs.atomic import write_atomic
 
 from ..errors import UsageError
 from .montecarlo import CampaignSpec, chunks, evaluate_draws
@@ -42,9 +43,9 @@ def _write_part(out: Path, cols: dict[str, list]) -> None:
     import pyarrow.parquet as pq
 
     name = f"part-{min(cols['draw']):07d}-{len(cols['draw']):05d}.parquet"
-    tmp = out / f".{name}.tmp"
-    pq.write_table(pa.table(cols), tmp)
-    os.replace(tmp, out / name)
+    buf = pa.BufferOutputStream()
+    pq.write_table(pa.table(cols), buf)
+    write_atomic(out / name, buf.getvalue().to_pybytes())
 
 
 def prepare_output(out: Path, spec: CampaignSpec, resume: bool) -> list[int]:

@@ -59,7 +59,11 @@ def log(message: str) -> None:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``path`` so that a reader sees either nothing or all of it (write, then rename)."""
+    """Write ``path`` so that a reader sees either nothing or all of it (write, then rename).
+
+    The guest's copy of :func:`bus_defs.atomic.write_atomic` (``durable=False``): this script runs
+    as ``python -I agent.py`` inside the guest, standard library only, and imports nothing of the
+    project; what it writes (status, heartbeat, ready) is worthless after a crash of the guest."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from acldt_opt.bus_host.uml.guest import _Signalled, _terminating_signals_raise
 from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, VcanError
+from bus_defs.atomic import write_atomic
 
 __all__ = ["DEFAULT_LEASE_S", "FolderJob", "Job", "attach", "new_job_id"]
 
@@ -279,9 +280,7 @@ class FolderJob(Job):
 
     def cancel(self, sig: int = signal.SIGTERM) -> None:
         with contextlib.suppress(OSError):
-            tmp = self.folder / f".cancel.{os.getpid()}"
-            tmp.write_text(f"{int(sig)}\n")
-            os.replace(tmp, self.folder / "cancel")
+            write_atomic(self.folder / "cancel", f"{int(sig)}\n", durable=False)
 
     def close(self) -> None:
         if self.returncode is None and self.folder.exists() and not (self.folder / "status").exists():
@@ -297,9 +296,8 @@ class FolderJob(Job):
         """Terminal jobs: ``data`` for the job's terminal (or, with ``winch``, its new size)."""
         self._input_seq += 1
         name = f"{self._input_seq:010d}" + (".winch" if winch is not None else "")
-        tmp = self.folder / "in" / f".{name}"
-        tmp.write_bytes(data if winch is None else f"{winch.lines} {winch.columns}".encode())
-        os.replace(tmp, self.folder / "in" / name)
+        write_atomic(self.folder / "in" / name, data if winch is None else f"{winch.lines} {winch.columns}",
+                     durable=False)  # terminal input: worthless after a crash
 
     def stream_terminal(
         self, timeout: float | None = None, on_timeout: Callable[[float], None] | None = None

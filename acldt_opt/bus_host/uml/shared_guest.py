@@ -41,6 +41,7 @@ from acldt_opt.bus_host.uml.kernel import SETUP_PATH, VcanError, check_channel
 from acldt_opt.bus_host.uml.reaper import Reaper, group_members
 from acldt_opt.bus_host.uml.script import shared_guest_init_script
 from acldt_opt.bus_host.uml.shim import xstate_shim
+from bus_defs.atomic import write_atomic
 
 __all__ = ["BOOT_TIMEOUT_S", "STALE_S", "GuestInfo", "SharedGuest", "host_root"]
 
@@ -318,9 +319,7 @@ class SharedGuest:
             time.sleep(0.02)
 
     def _write_meta(self, meta: Mapping[str, object]) -> None:
-        tmp = self.folder / ".bench.json.tmp"
-        tmp.write_text(json.dumps(dict(meta)))
-        os.replace(tmp, self.meta)
+        write_atomic(self.meta, json.dumps(dict(meta)))
 
     def _start(self, timeout: float, persist: bool) -> GuestInfo:
         kernel = prepare()

@@ -21,6 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 from acldt_opt.bus_host.uml.kernel import VcanError
+from bus_defs.atomic import write_atomic
 
 #: The shim's C source file (package data).
 SHIM_SOURCE_NAME = "shim.c"
@@ -77,7 +78,7 @@ def _build_shim(target: Path) -> None:
         )
         if proc.returncode != 0:
             raise VcanError(f"compiling it failed:\n{proc.stderr.strip()}")
-        os.replace(out, target)  # atomic: concurrent builders race harmlessly
+        write_atomic(target, out.read_bytes(), mode=0o755)  # atomic: concurrent builders race harmlessly
 
 
 def cpu_needs_shim() -> bool:
