@@ -46,6 +46,7 @@ class LawCoefficients:
 
     @property
     def batch(self) -> int:
+        """The number of parameter sets (batch members)."""
         return len(self.k_f)
 
 
@@ -105,12 +106,16 @@ class LawState(NamedTuple):
 
 
 class LawInputs(NamedTuple):
+    """One cycle's sensor inputs of the law, one value per batch member."""
+
     theta_m: np.ndarray  # rad
     dv_n: np.ndarray     # ft/s over the last cycle
     delta_m: np.ndarray  # rad
 
 
 class LawOutputs(NamedTuple):
+    """One cycle's outputs of the law: the command and the intermediate signals telemetry shows."""
+
     delta_c: np.ndarray        # rad, the command
     error: np.ndarray          # e = θ_c − θ_m
     theta_lr: np.ndarray       # load-relief attitude offset

@@ -106,25 +106,31 @@ class QFormat:
 
     @property
     def lsb(self) -> float:
+        """The value of one least significant bit."""
         return 2.0 ** -self.frac_bits
 
     @property
     def raw_max(self) -> int:
+        """The largest raw word of the format."""
         return (1 << (self.int_bits + self.frac_bits)) - 1
 
     @property
     def raw_min(self) -> int:
+        """The smallest raw word of the format."""
         return -(1 << (self.int_bits + self.frac_bits))
 
     @property
     def max(self) -> float:
+        """The largest value the format holds."""
         return self.raw_max * self.lsb
 
     @property
     def guard(self) -> int:
+        """Bits of the word above the integer bits (headroom), beside sign, integer and fraction."""
         return self.word - 1 - self.int_bits - self.frac_bits
 
     def label(self) -> str:
+        """The format as text, e.g. ``Q3.28 (+1 guard)``."""
         return f"Q{self.int_bits}.{self.frac_bits}" + (f" (+{self.guard} guard)" if self.guard else "")
 
 
@@ -155,6 +161,7 @@ def quantise(values: np.ndarray | float, q: QFormat) -> tuple[np.ndarray, np.nda
 
 
 def to_float(raw: np.ndarray, q: QFormat) -> np.ndarray:
+    """The values of raw words of format ``q``."""
     return raw.astype(float) * q.lsb
 
 
@@ -200,10 +207,12 @@ class FixedCoefficients:
 
     @property
     def batch(self) -> int:
+        """The number of parameter sets (batch members)."""
         return len(self.k_f)
 
     @property
     def T(self) -> float:
+        """The sample period (s)."""
         return self.exact.T
 
 
@@ -275,6 +284,7 @@ class FixedState(NamedTuple):
 
 
 def initial_state(c: FixedCoefficients) -> FixedState:
+    """The zero state of every batch member (steady flight, filters at rest)."""
     b = c.batch
     z = np.zeros
     return FixedState(theta_prev=z(b, np.int64), rate_acc=z(b, np.int64), lr=z((b, 1, 4), np.int64),

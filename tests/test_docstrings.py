@@ -93,22 +93,7 @@ _REWRITTEN = "being rewritten in issue 22 work, documented at merge"
 EXCLUDED: dict[str, str] = {
     "plant_sim/kernel.py": _REWRITTEN,
     "plant_sim/eom.py": _REWRITTEN,
-    "plant_sim/node.py": _REWRITTEN,
-    "flight_sw/kernel.py": _REWRITTEN,
-    "flight_sw/law.py": _REWRITTEN,
-    "flight_sw/law_fixed.py": _REWRITTEN,
-    "flight_sw/filters.py": _REWRITTEN,
-    "flight_sw/node.py": _REWRITTEN,
-    "flight_sw/freshness.py": _REWRITTEN,
-    "bus_defs/vcan.py": _REWRITTEN,
-    "bus_defs/uml/*": _REWRITTEN,
-    "bus_defs/secoc.py": _REWRITTEN,
-    "bus_defs/node_runtime.py": _REWRITTEN,
     "acldt_opt/analysis/kernel_transient.py": _REWRITTEN,
-    "acldt_opt/bench/tuner.py": _REWRITTEN,
-    "acldt_opt/bench/worker.py": _REWRITTEN,
-    "acldt_opt/bench/bus_evaluator.py": _REWRITTEN,
-    "acldt_opt/bench/launcher.py": _REWRITTEN,
 }
 
 _FUNCS = (ast.FunctionDef, ast.AsyncFunctionDef)

@@ -1,9 +1,9 @@
-"""Jobs on a persistent bench, seen from the host: submit, stream, wait, cancel.
+"""Jobs on a shared guest, seen from the host: submit, stream, wait, cancel.
 
-A :class:`Job` is a command running on a bench's bus. Its stdout and stderr are two files that grow
+A :class:`Job` is a command running on a shared guest's bus. Its stdout and stderr are two files that grow
 while it runs (:attr:`Job.stdout_path`, :attr:`Job.stderr_path`); :meth:`Job.stream` copies them to
 this process's file descriptors as they grow and returns the exit status. :class:`FolderJob` is the
-client end of the agent's protocol (:mod:`bus_defs.uml.agent`): a job folder in the bench's state
+client end of the agent's protocol (:mod:`acldt_opt.bus_host.uml.agent`): a job folder in the shared guest's state
 folder, a lease renewed by a thread of this process, a cancel file, a status file written last.
 """
 
@@ -24,8 +24,9 @@ import tty
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from bus_defs.uml.guest import _Signalled, _terminating_signals_raise
-from bus_defs.uml.kernel import EXIT_TIMEOUT, VcanError
+from acldt_opt.bus_host.uml.guest import _Signalled, _terminating_signals_raise
+from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, VcanError
+from bus_defs.atomic import write_atomic
 
 __all__ = ["DEFAULT_LEASE_S", "FolderJob", "Job", "attach", "new_job_id"]
 
@@ -112,7 +113,7 @@ def _write_all(fd: int, data: bytes) -> bool:
 
 
 class Job:
-    """A command running on a bench's bus.
+    """A command running on a shared guest's bus.
 
     Attributes: ``id``, ``argv``, ``stdout_path``, ``stderr_path`` (files that grow while it runs),
     ``returncode`` (``None`` while it runs; then the exit status: the command's, 128+N after signal
@@ -126,6 +127,7 @@ class Job:
     returncode: int | None = None
 
     def poll(self) -> int | None:  # pragma: no cover - abstract
+        """The command's exit status once it has ended, else None (does not wait)."""
         raise NotImplementedError
 
     def cancel(self, sig: int = signal.SIGTERM) -> None:  # pragma: no cover - abstract
@@ -210,7 +212,7 @@ class Job:
 
 
 class FolderJob(Job):
-    """The client end of a job on a User-Mode Linux bench (one folder in its state folder)."""
+    """The client end of a job on a User-Mode Linux shared guest (one folder in its state folder)."""
 
     def __init__(
         self,
@@ -225,8 +227,8 @@ class FolderJob(Job):
     ) -> None:
         """Write the job folder (then rename it into ``jobs_dir``: the agent sees it whole).
 
-        ``alive`` returns ``None`` while the bench lives, else why not (checked once a second
-        while waiting: a bench that dies under a job is a :class:`VcanError`).
+        ``alive`` returns ``None`` while the shared guest lives, else why not (checked once a second
+        while waiting: a shared guest that dies under a job is a :class:`VcanError`).
         """
         self.id = new_job_id()
         self.argv = list(argv)
@@ -261,6 +263,7 @@ class FolderJob(Job):
                 os.utime(self.folder / "lease")
 
     def poll(self) -> int | None:
+        """The exit status the agent wrote into the job folder, else None (does not wait)."""
         if self.returncode is not None:
             return self.returncode
         try:
@@ -274,16 +277,16 @@ class FolderJob(Job):
             if why is not None and (self.folder / "status").exists():
                 return self.poll()  # it finished just now
             if why is not None:
-                raise VcanError(f"the persistent bench stopped while {self.argv[0]} ran ({why})")
+                raise VcanError(f"the shared guest stopped while {self.argv[0]} ran ({why})")
         return None
 
     def cancel(self, sig: int = signal.SIGTERM) -> None:
+        """Ask the agent to send ``sig`` to the job (a ``cancel`` file in the job folder)."""
         with contextlib.suppress(OSError):
-            tmp = self.folder / f".cancel.{os.getpid()}"
-            tmp.write_text(f"{int(sig)}\n")
-            os.replace(tmp, self.folder / "cancel")
+            write_atomic(self.folder / "cancel", f"{int(sig)}\n", durable=False)
 
     def close(self) -> None:
+        """Kill a job that is still running and wait briefly for the agent to confirm it."""
         if self.returncode is None and self.folder.exists() and not (self.folder / "status").exists():
             self.cancel(signal.SIGKILL)
             with contextlib.suppress(VcanError):
@@ -297,9 +300,8 @@ class FolderJob(Job):
         """Terminal jobs: ``data`` for the job's terminal (or, with ``winch``, its new size)."""
         self._input_seq += 1
         name = f"{self._input_seq:010d}" + (".winch" if winch is not None else "")
-        tmp = self.folder / "in" / f".{name}"
-        tmp.write_bytes(data if winch is None else f"{winch.lines} {winch.columns}".encode())
-        os.replace(tmp, self.folder / "in" / name)
+        write_atomic(self.folder / "in" / name, data if winch is None else f"{winch.lines} {winch.columns}",
+                     durable=False)  # terminal input: worthless after a crash
 
     def stream_terminal(
         self, timeout: float | None = None, on_timeout: Callable[[float], None] | None = None
