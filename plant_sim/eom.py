@@ -31,6 +31,8 @@ the opposite signs, which would make the hinge-line force inconsistent with the 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .actuator import accelerations
@@ -47,6 +49,28 @@ STATE_NAMES: tuple[str, ...] = (
     + tuple(f"q{i + 1}" for i in range(N_MODES))
     + tuple(f"q{i + 1}_dot" for i in range(N_MODES))
 )
+
+
+class Coefficients(NamedTuple):
+    """The precomputed coefficients of :class:`Dynamics` (what :meth:`Dynamics.rates` multiplies by).
+
+    Scalars are floats; the per-mode fields are arrays of shape (n_modes,) (read-only views)."""
+
+    na_m: float          # N_α / M
+    f_m: float           # F / M
+    twd_m: float         # m_n·l_n / M (tail-wags-dog force per δ̈)
+    fsig_m: np.ndarray   # F·σ_NHL,i / M
+    fl_i: float          # F·l_cg / I
+    nl_i: float          # N_α·l_cp / I
+    twd_i: float         # (m_n·l_n·l_cg + J_n) / I
+    fq_i: np.ndarray     # F·(l_cg·σ_NHL,i + φ_NHL,i) / I
+    damp: np.ndarray     # 2ζ_i·ω_i
+    stiff: np.ndarray    # ω_i²
+    mf: np.ndarray       # F·φ_NHL,i / GM_i
+    mtwd: np.ndarray     # (m_n·l_n·φ_NHL,i − J_n·σ_NHL,i) / GM_i
+    inv_v: float         # 1 / V
+    l_imu: float         # l_IMU
+    phi_imu: np.ndarray  # φ_IMU,i
 
 
 class Dynamics:
@@ -77,6 +101,20 @@ class Dynamics:
         self._inv_v = 1.0 / pm.v
         self._l_imu = pm.l_imu
         self._phi_imu = pm.phi_imu
+
+    def coefficients(self) -> Coefficients:
+        """The coefficients :meth:`rates` uses, by name (the compiled kernel packs these)."""
+
+        def ro(a: np.ndarray) -> np.ndarray:
+            v = np.asarray(a, dtype=float).view()
+            v.setflags(write=False)
+            return v
+
+        return Coefficients(
+            na_m=float(self._na_m), f_m=float(self._f_m), twd_m=float(self._twd_m), fsig_m=ro(self._fsig_m),
+            fl_i=float(self._fl_i), nl_i=float(self._nl_i), twd_i=float(self._twd_i), fq_i=ro(self._fq_i),
+            damp=ro(self._damp), stiff=ro(self._stiff), mf=ro(self._mf), mtwd=ro(self._mtwd),
+            inv_v=float(self._inv_v), l_imu=float(self._l_imu), phi_imu=ro(self._phi_imu))
 
     def rates(self, x: np.ndarray, dc: np.ndarray | float, alpha_w: float) -> tuple[np.ndarray, np.ndarray]:
         pm = self.pm

@@ -63,33 +63,22 @@ class PlantPack(NamedTuple):
 
 
 def pack_plant(pm: PlantModel, wind: RampWind) -> PlantPack:
-    """Pack ``pm`` and ``wind`` (the coefficients are those of :class:`plant_sim.eom.Dynamics`)."""
-    dyn = Dynamics(pm)
+    """Pack ``pm`` and ``wind`` (the coefficients are those of :meth:`plant_sim.eom.Dynamics.coefficients`)."""
+    c = Dynamics(pm).coefficients()
     timing = pm.vehicle.timing
     imu = pm.vehicle.imu
     h = timing.rk4_step_s
     p = np.zeros(N_P)
-    p[P_NA_M] = dyn._na_m
-    p[P_F_M] = dyn._f_m
-    p[P_TWD_M] = dyn._twd_m
-    p[P_FL_I] = dyn._fl_i
-    p[P_NL_I] = dyn._nl_i
-    p[P_TWD_I] = dyn._twd_i
-    p[P_INV_V] = dyn._inv_v
-    p[P_L_IMU] = dyn._l_imu
+    p[P_NA_M], p[P_F_M], p[P_TWD_M] = c.na_m, c.f_m, c.twd_m
+    p[P_FL_I], p[P_NL_I], p[P_TWD_I] = c.fl_i, c.nl_i, c.twd_i
+    p[P_INV_V], p[P_L_IMU] = c.inv_v, c.l_imu
     p[P_ACT_W], p[P_ACT_Z], p[P_ACT_LIM], p[P_ACT_RATE] = pm.act_w, pm.act_z, pm.act_lim, pm.act_rate
     p[P_W_PEAK_DEG], p[P_W_RISE], p[P_W_FALL] = wind.peak_deg, wind.rise_s, wind.fall_s
     p[P_T], p[P_H] = timing.sample_period_s, h
     p[P_TH_LSB], p[P_DV_PULSE], p[P_DL_LSB] = imu.theta_lsb_rad, imu.dv_pulse_fps, imu.delta_lsb_rad
     md = np.zeros((N_MD, pm.n_modes))
-    md[M_FSIG_M] = dyn._fsig_m
-    md[M_FQ_I] = dyn._fq_i
-    md[M_DAMP] = dyn._damp
-    md[M_STIFF] = dyn._stiff
-    md[M_MF] = dyn._mf
-    md[M_MTWD] = dyn._mtwd
-    md[M_PHI_IMU] = dyn._phi_imu
-    md[M_SIG_IMU] = pm.sig_imu
+    md[M_FSIG_M], md[M_FQ_I], md[M_DAMP], md[M_STIFF] = c.fsig_m, c.fq_i, c.damp, c.stiff
+    md[M_MF], md[M_MTWD], md[M_PHI_IMU], md[M_SIG_IMU] = c.mf, c.mtwd, c.phi_imu, pm.sig_imu
     n_sub = int(round(timing.sample_period_s / h))
     n_delay = int(round(timing.computation_delay_s / h))
     sigma = np.array([imu.theta_noise_rad, imu.dv_noise_fps, imu.delta_noise_rad])
@@ -158,151 +147,53 @@ def wind_alpha(p, t):
 
 
 @njit(cache=True)
-def derivs(p, md, x, dc, aw, xdot):
-    """Write dx/dt into ``xdot`` for state ``x``, held command ``dc``, wind α ``aw``; return α."""
-    w = p[P_ACT_W]
-    z = p[P_ACT_Z]
-    lim = p[P_ACT_LIM]
-    rate = p[P_ACT_RATE]
-    d = x[DEL]
-    dd = x[DELD]
-    # actuator.accelerations
+def _actuator_rates(d, dd, dc, w, z, lim, rate):
+    """:func:`plant_sim.actuator.accelerations` for one member: (dδ/dt, δ̈) of deflection ``d``, rate
+    state ``dd`` and held command ``dc``, with the rate stop and the deflection stops."""
     dd_eff = _clip(dd, -rate, rate)
     ddd = w * w * (dc - d) - 2.0 * z * w * dd_eff
     if (dd >= rate and ddd > 0.0) or (dd <= -rate and ddd < 0.0):
         ddd = 0.0
-    at_hi = d >= lim
-    at_lo = d <= -lim
-    if at_hi:
+    if d >= lim:
         if dd_eff > 0.0:
             dd_eff = 0.0
         if dd_eff >= 0.0 and ddd > 0.0:
             ddd = 0.0
-    elif at_lo:
+    elif d <= -lim:
         if dd_eff < 0.0:
             dd_eff = 0.0
         if dd_eff <= 0.0 and ddd < 0.0:
             ddd = 0.0
-    # eom.Dynamics.rates
-    nm = md.shape[1]
-    alpha = x[TH] - x[GAM] + aw
-    sd = math.sin(d)
-    s_fsig = dot_rows(md, M_FSIG_M, x, Q0)
-    s_fq = dot_rows(md, M_FQ_I, x, Q0)
-    ay = p[P_NA_M] * alpha - p[P_F_M] * sd - p[P_TWD_M] * ddd + s_fsig
-    thdd = p[P_FL_I] * sd + p[P_NL_I] * alpha + p[P_TWD_I] * ddd - s_fq
-    s_imu = 0.0
-    for i in range(nm):
-        qdd = (-md[M_DAMP, i] * x[QD0 + i] - md[M_STIFF, i] * x[Q0 + i] - md[M_MF, i] * sd
-               - md[M_MTWD, i] * ddd)
-        xdot[QD0 + i] = qdd
-        xdot[Q0 + i] = x[QD0 + i]
-        s_imu = _fma(qdd, md[M_PHI_IMU, i], s_imu)
-    xdot[TH] = x[THD]
-    xdot[THD] = thdd
-    xdot[GAM] = ay * p[P_INV_V]
-    xdot[DEL] = dd_eff
-    xdot[DELD] = ddd
-    xdot[VIMU] = ay + p[P_L_IMU] * thdd + s_imu
-    return alpha
+    return dd_eff, ddd
 
 
 @njit(cache=True)
-def project(p, x):
-    """actuator.project in place: clip δ̇ to the rate limit, stop at the deflection limits."""
-    lim = p[P_ACT_LIM]
-    rate = p[P_ACT_RATE]
-    d = x[DEL]
-    dd = _clip(x[DELD], -rate, rate)
+def _project(d, dd, lim, rate):
+    """:func:`plant_sim.actuator.project` for one member: (δ, δ̇) clipped into the limits after a step."""
+    dd = _clip(dd, -rate, rate)
     if d >= lim and dd > 0.0:
         dd = 0.0
     elif d <= -lim and dd < 0.0:
         dd = 0.0
-    x[DEL] = _clip(d, -lim, lim)
-    x[DELD] = dd
-
-
-@njit(cache=True)
-def rk4_step(p, md, x, t, h, dc, work):
-    """One RK4 step of length ``h`` from ``t`` on command ``dc``, in place, then the actuator
-    projection. ``work`` is scratch of shape (5, n_state)."""
-    n = x.shape[0]
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xs = work[4]
-    hh = 0.5 * h
-    derivs(p, md, x, dc, wind_alpha(p, t), k1)
-    for j in range(n):
-        xs[j] = x[j] + hh * k1[j]
-    derivs(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2)
-    for j in range(n):
-        xs[j] = x[j] + hh * k2[j]
-    derivs(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3)
-    for j in range(n):
-        xs[j] = x[j] + h * k3[j]
-    derivs(p, md, xs, dc, wind_alpha(p, t + h), k4)
-    h6 = h / 6.0
-    for j in range(n):
-        x[j] = x[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    project(p, x)
-
-
-@njit(cache=True)
-def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, alphas):
-    """PlantCycle.advance in place: integrate t_k → t_{k+1}; write α at each step end into
-    ``alphas`` (length ≥ n_sub) and return the largest |α| of them (NaN if any is NaN)."""
-    T = p[P_T]
-    h = p[P_H]
-    t = k * T
-    amax = 0.0
-    for s in range(n_sub):
-        dc = dc_prev if s < n_delay else dc_new
-        rk4_step(p, md, x, t, h, dc, work)
-        t = k * T + (s + 1) * h
-        a = x[TH] - x[GAM] + wind_alpha(p, t)
-        alphas[s] = a
-        aa = abs(a)
-        if not (aa <= amax) and amax == amax:  # NaN propagates and sticks, as in np.maximum
-            amax = aa
-    return amax
-
-
-@njit(cache=True)
-def imu_sample(p, md, x, n_th, n_v, n_dl, quantise):
-    """(θ_m, v_m, δ_m) at the current sample for noise values (n_θ, n_v, n_δ); v_m is the pulse
-    reading P[v_IMU + n_v] — ΔV_N is v_m minus the previous sample's v_m (0 at the first sample)."""
-    th = (x[TH] + dot_rows(md, M_SIG_IMU, x, Q0)) + n_th
-    v = x[VIMU] + n_v
-    dl = x[DEL] + n_dl
-    if quantise:
-        lsb = p[P_TH_LSB]
-        if lsb > 0.0:
-            th = lsb * math.floor(th / lsb + 0.5)
-        pulse = p[P_DV_PULSE]
-        if pulse > 0.0:
-            v = pulse * math.floor(v / pulse)
-        lsb = p[P_DL_LSB]
-        if lsb > 0.0:
-            dl = lsb * math.floor(dl / lsb + 0.5)
-    return th, v, dl
+    return _clip(d, -lim, lim), dd
 
 
 # --------------------------------------------------------------- blocks of members (batch layout)
 #
-# The scalar functions above are latency-bound (one RK4 stage depends on the last: ~60 ns a stage).
-# For batches, the same arithmetic runs on a block of M independent members in lockstep, state
-# layout (N_STATE, M) with the member index innermost in every loop, so the members' chains overlap
-# and the compiler vectorises across them (~3x the throughput at M = 32). Each member's operations
-# and their order are exactly those of :func:`derivs` / :func:`rk4_step` / :func:`project` (tested
-# bit-equal); only the loop nesting differs.
+# The plant runs on a block of M independent members in lockstep, state layout (N_STATE, M) with the
+# member index innermost in every loop, so the members' chains overlap and the compiler vectorises
+# across them (~3x the throughput of one member at a time at M = 32). One state is a block of one
+# (M = 1: :func:`advance_cycle`, :class:`CompiledPlantCycle`). Each member's operations and their
+# order are those of :meth:`plant_sim.eom.Dynamics.rates`, :func:`plant_sim.integrate.rk4_step` and
+# :func:`plant_sim.actuator.project` (tested bit-equal to member-by-member runs and to the numpy
+# cycle); only the loop nesting is the kernel's own.
 
 
 @njit(cache=True)
 def derivs_block(p, md, x, dc, aw, xdot, tmp):
-    """:func:`derivs` for the members (columns) of ``x`` (N_STATE, M) on commands ``dc`` (M,);
-    ``tmp`` is scratch of shape (4, M)."""
+    """dx/dt of the equations of motion (actuator stops included) into ``xdot`` for the members
+    (columns) of ``x`` (N_STATE, M) on held commands ``dc`` (M,) and wind α ``aw``; ``tmp`` is scratch
+    of shape (4, M) (its row 3 holds each member's α on return)."""
     M = x.shape[1]
     w = p[P_ACT_W]
     z = p[P_ACT_Z]
@@ -315,21 +206,7 @@ def derivs_block(p, md, x, dc, aw, xdot, tmp):
     al = tmp[3]
     for m in range(M):
         d = x[DEL, m]
-        dd = x[DELD, m]
-        dd_eff = _clip(dd, -rate, rate)
-        ddd = w * w * (dc[m] - d) - 2.0 * z * w * dd_eff
-        if (dd >= rate and ddd > 0.0) or (dd <= -rate and ddd < 0.0):
-            ddd = 0.0
-        if d >= lim:
-            if dd_eff > 0.0:
-                dd_eff = 0.0
-            if dd_eff >= 0.0 and ddd > 0.0:
-                ddd = 0.0
-        elif d <= -lim:
-            if dd_eff < 0.0:
-                dd_eff = 0.0
-            if dd_eff <= 0.0 and ddd < 0.0:
-                ddd = 0.0
+        dd_eff, ddd = _actuator_rates(d, x[DELD, m], dc[m], w, z, lim, rate)
         xdot[DEL, m] = dd_eff
         xdot[DELD, m] = ddd
         al[m] = x[TH, m] - x[GAM, m] + aw
@@ -370,8 +247,18 @@ def derivs_block(p, md, x, dc, aw, xdot, tmp):
 
 
 @njit(cache=True)
+def _stage(xs, x, c, k):
+    """xs = x + c·k elementwise (an RK4 stage's state), (N_STATE, M)."""
+    n, M = x.shape
+    for j in range(n):
+        for m in range(M):
+            xs[j, m] = x[j, m] + c * k[j, m]
+
+
+@njit(cache=True)
 def rk4_block(p, md, x, t, h, dc, work, tmp):
-    """:func:`rk4_step` (with the projection) for a block; ``work`` (5, N_STATE, M), ``tmp`` (4, M)."""
+    """One classical RK4 step of length ``h`` from ``t`` on commands ``dc`` for a block, in place,
+    then the actuator projection; ``work`` (5, N_STATE, M), ``tmp`` (4, M) are scratch."""
     n, M = x.shape
     k1 = work[0]
     k2 = work[1]
@@ -380,17 +267,11 @@ def rk4_block(p, md, x, t, h, dc, work, tmp):
     xs = work[4]
     hh = 0.5 * h
     derivs_block(p, md, x, dc, wind_alpha(p, t), k1, tmp)
-    for j in range(n):
-        for m in range(M):
-            xs[j, m] = x[j, m] + hh * k1[j, m]
+    _stage(xs, x, hh, k1)
     derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2, tmp)
-    for j in range(n):
-        for m in range(M):
-            xs[j, m] = x[j, m] + hh * k2[j, m]
+    _stage(xs, x, hh, k2)
     derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3, tmp)
-    for j in range(n):
-        for m in range(M):
-            xs[j, m] = x[j, m] + h * k3[j, m]
+    _stage(xs, x, h, k3)
     derivs_block(p, md, xs, dc, wind_alpha(p, t + h), k4, tmp)
     h6 = h / 6.0
     for j in range(n):
@@ -399,23 +280,20 @@ def rk4_block(p, md, x, t, h, dc, work, tmp):
     lim = p[P_ACT_LIM]
     rate = p[P_ACT_RATE]
     for m in range(M):
-        d = x[DEL, m]
-        dd = _clip(x[DELD, m], -rate, rate)
-        if d >= lim and dd > 0.0:
-            dd = 0.0
-        elif d <= -lim and dd < 0.0:
-            dd = 0.0
-        x[DEL, m] = _clip(d, -lim, lim)
-        x[DELD, m] = dd
+        x[DEL, m], x[DELD, m] = _project(x[DEL, m], x[DELD, m], lim, rate)
 
 
 @njit(cache=True)
-def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax):
-    """:func:`advance_cycle` for a block: ``amax`` (M,) is raised to the largest |α| of each member
-    over the cycle's step ends (NaN propagates); ``dcs`` (M,) is scratch."""
+def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas):
+    """PlantCycle.advance for a block, in place: integrate t_k → t_{k+1}, ``n_delay`` steps on
+    ``dc_prev`` (M,), the rest on ``dc_new`` (M,). ``amax`` (M,) is raised to the largest |α| of each
+    member over the cycle's step ends (NaN propagates and sticks, as in np.maximum); when ``alphas``
+    has rows (shape (n_sub, M); (0, M) skips it), step end s's α goes to ``alphas[s]``. ``work``
+    (5, N_STATE, M), ``tmp`` (4, M) and ``dcs`` (M,) are scratch."""
     T = p[P_T]
     h = p[P_H]
     M = x.shape[1]
+    keep = alphas.shape[0] > 0
     t = k * T
     for s in range(n_sub):
         src = dc_prev if s < n_delay else dc_new
@@ -425,9 +303,45 @@ def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, 
         t = k * T + (s + 1) * h
         aw = wind_alpha(p, t)
         for m in range(M):
-            aa = abs(x[TH, m] - x[GAM, m] + aw)
+            a = x[TH, m] - x[GAM, m] + aw
+            if keep:
+                alphas[s, m] = a
+            aa = abs(a)
             if not (aa <= amax[m]) and amax[m] == amax[m]:  # NaN sticks
                 amax[m] = aa
+
+
+@njit(cache=True)
+def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, cmd, alphas):
+    """:func:`advance_block` for ONE state ``x`` (N_STATE,), a block of one: the commands are floats,
+    α at each step end goes to ``alphas`` (n_sub,); returns the largest |α| of them (NaN if any is
+    NaN). ``work`` (5, N_STATE, 1), ``tmp`` (4, 1) and ``cmd`` (4, 1) are scratch."""
+    cmd[0, 0] = dc_prev
+    cmd[1, 0] = dc_new
+    cmd[3, 0] = 0.0
+    advance_block(p, md, n_sub, n_delay, x.reshape((N_STATE, 1)), k, cmd[0], cmd[1], work, tmp, cmd[2],
+                  cmd[3], alphas.reshape((alphas.shape[0], 1)))
+    return cmd[3, 0]
+
+
+@njit(cache=True)
+def imu_sample(p, md, x, n_th, n_v, n_dl, quantise):
+    """(θ_m, v_m, δ_m) at the current sample for noise values (n_θ, n_v, n_δ); v_m is the pulse
+    reading P[v_IMU + n_v] — ΔV_N is v_m minus the previous sample's v_m (0 at the first sample)."""
+    th = (x[TH] + dot_rows(md, M_SIG_IMU, x, Q0)) + n_th
+    v = x[VIMU] + n_v
+    dl = x[DEL] + n_dl
+    if quantise:
+        lsb = p[P_TH_LSB]
+        if lsb > 0.0:
+            th = lsb * math.floor(th / lsb + 0.5)
+        pulse = p[P_DV_PULSE]
+        if pulse > 0.0:
+            v = pulse * math.floor(v / pulse)
+        lsb = p[P_DL_LSB]
+        if lsb > 0.0:
+            dl = lsb * math.floor(dl / lsb + 0.5)
+    return th, v, dl
 
 
 # ------------------------------------------------------------------------- per-cycle Python wrapper
@@ -439,7 +353,9 @@ class CompiledPlantCycle:
 
     def __init__(self, pm: PlantModel, wind: RampWind):
         self.pack = pack_plant(pm, wind)
-        self._work = np.zeros((5, N_STATE))
+        self._work = np.zeros((5, N_STATE, 1))
+        self._tmp = np.zeros((4, 1))
+        self._cmd = np.zeros((4, 1))
         self.alphas = np.zeros(self.pack.n_sub)
 
     def initial_state(self) -> np.ndarray:
@@ -450,7 +366,7 @@ class CompiledPlantCycle:
         largest |α| over the cycle's step ends (each is in ``self.alphas``)."""
         pk = self.pack
         amax = advance_cycle(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, float(dc_prev), float(dc_new),
-                             self._work, self.alphas)
+                             self._work, self._tmp, self._cmd, self.alphas)
         return x, amax
 
 

@@ -29,56 +29,49 @@ from collections.abc import Sequence
 
 import numpy as np
 from numba import njit
-from numba.core import caching
 
 from flight_sw import kernel as lk
 from flight_sw import law_fixed
 from flight_sw.params import ParamTable
+from plant_sim import eom
 from plant_sim import kernel as pk
-from plant_sim.eom import GAM, N_MODES, N_STATE, Q0, TH
+from plant_sim.eom import DEL, GAM, N_MODES, N_STATE, Q0, TH
 from plant_sim.vehicle import PlantModel
 
 from .transient import HISTORY_SIGNALS, RAD2DEG, TransientConfig, TransientResult, wire_table
 
 # ------------------------------------------------------------------------------ on-disk JIT cache
-# numba keys a cached function on the content of ITS OWN source file only, but ``_run`` inlines the
-# njit functions of plant_sim/kernel.py and flight_sw/kernel.py: editing those would leave a stale
-# ``_run`` in the cache. This locator (used for this file only) stamps the cache with the hash of all
-# three files, so a change in any of them recompiles ``_run``.
-_THIS_FILE = os.path.abspath(__file__)
-_KERNEL_DEPS = (_THIS_FILE, os.path.abspath(pk.__file__), os.path.abspath(lk.__file__))
+# numba keys a cached function on ITS OWN source file only (mtime and size), but ``_run`` takes the
+# compiled code of plant_sim/kernel.py and flight_sw/kernel.py (and the constants of plant_sim/eom.py)
+# into its own: editing one of those would leave a stale ``_run`` in the cache. So ``_run`` carries
+# :data:`_DEPS_STAMP`, a hash of those sources, as a compile-time constant (numba freezes module
+# globals into the machine code, and a cached ``_run`` keeps the value it was compiled with) and
+# compares it with the stamp the caller passes (computed from the files at import): a ``_run``
+# compiled from other sources returns False at once, and :func:`_call_fresh` then recompiles it
+# (``Dispatcher.recompile``, which empties its cache index first) and calls again. Public numba
+# API only; tests/test_kernel.py holds the scheme on a callee edited between two processes.
+_KERNEL_DEPS = tuple(os.path.abspath(m.__file__) for m in (pk, lk, eom))
 
 
-class _DepsStampMixin:
-    def get_source_stamp(self):
-        h = hashlib.sha256()
-        for path in _KERNEL_DEPS:
-            with open(path, "rb") as f:
-                h.update(f.read())
-        return h.digest()
-
-    @classmethod
-    def from_function(cls, py_func, py_file):
-        if os.path.abspath(py_file) != _THIS_FILE:
-            return None
-        return super().from_function(py_func, py_file)
+def deps_stamp(paths: Sequence[str]) -> int:
+    """A signed 64-bit hash of the contents of ``paths`` (in order), for baking into compiled code."""
+    h = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as f:
+            h.update(f.read())
+    return int.from_bytes(h.digest()[:8], "little", signed=True)
 
 
-class _UserProvidedDepsLocator(_DepsStampMixin, caching.UserProvidedCacheLocator):
-    pass
+_DEPS_STAMP = deps_stamp(_KERNEL_DEPS)
 
 
-class _InTreeDepsLocator(_DepsStampMixin, caching.InTreeCacheLocator):
-    pass
-
-
-class _UserWideDepsLocator(_DepsStampMixin, caching.UserWideCacheLocator):
-    pass
-
-
-for _cls in reversed((_UserProvidedDepsLocator, _InTreeDepsLocator, _UserWideDepsLocator)):
-    if _cls not in caching.CacheImpl._locator_classes:
-        caching.CacheImpl._locator_classes.insert(0, _cls)
+def _call_fresh(kernel, stamp: int, *args) -> None:
+    """``kernel(stamp, *args)``; once more after ``kernel.recompile()`` if the cached machine code was
+    compiled from other dependency sources (it returns False without touching its arguments)."""
+    if not kernel(stamp, *args):
+        kernel.recompile()
+        if not kernel(stamp, *args):
+            raise RuntimeError(f"{kernel.__name__}: the recompiled kernel does not carry the dependency stamp")
 
 
 # Rows of the wire table: (lsb, min, max) of THETA_M, DV_N, DELTA_M, DELTA_C.
@@ -137,7 +130,7 @@ def wire_round(v, wf, row):
     return np.rint(v / lsb) * lsb
 
 
-@njit(cache=True)
+@njit  # not cached by itself: compiled into ``_run`` (whose cache carries the dependency stamp)
 def _law(fixed, lp, fp, b, s, sw, th_m, dv, d_m):
     """One law cycle of member ``b``: the fixed-point step on ``fp`` (a :class:`flight_sw.kernel.FixedPack`
     as a tuple) and the raw state ``sw`` when ``fixed``, else the float64 step on ``lp`` (a
@@ -150,79 +143,46 @@ def _law(fixed, lp, fp, b, s, sw, th_m, dv, d_m):
     return dc, e, theta_lr, omega_fb
 
 
+@njit  # compiled into ``_run``, as ``_law``
+def _record(hr, p, t, x, dc, th_m, dv, d_m, e, theta_lr, omega_fb):
+    """One member's history row of cycle k (state ``x`` (N_STATE,) at t = ``t``)."""
+    aw = pk.wind_alpha(p, t)
+    hr[H_ALPHA] = x[TH] - x[GAM] + aw
+    hr[H_ALPHA_W] = aw
+    hr[H_THETA] = x[TH]
+    hr[H_GAMMA] = x[GAM]
+    hr[H_DELTA] = x[DEL]
+    hr[H_DELTA_C] = dc
+    hr[H_THETA_M] = th_m
+    hr[H_DV_N] = dv
+    hr[H_DELTA_M] = d_m
+    hr[H_ERROR] = e
+    hr[H_THETA_LR] = theta_lr
+    hr[H_OMEGA_FB] = omega_fb
+    for i in range(N_MODES):
+        hr[H_Q1 + i] = x[Q0 + i]
+
+
 @njit(cache=True)
-def _run(p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise, wire, wf, div_alpha,
-         record, max_alpha, div_cycle, hist):
-    """The fused loop over the batch (the law of :func:`_law`); fills ``max_alpha`` (rad, inf when
-    diverged), ``div_cycle`` (the cycle at whose end a member diverged, −1 if never) and, when
-    ``record``, ``hist`` (n_cycles, B, N_H)."""
+def _run(stamp, p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise, wire, wf, div_alpha,
+         record, block, max_alpha, div_cycle, hist):
+    """The fused loop over the batch (the law of :func:`_law`), the plant advanced ``block`` members
+    at a time in lockstep (:func:`plant_sim.kernel.advance_block`; a single run is a block of one),
+    the IMU and the law per member. Fills ``max_alpha`` (rad, inf when diverged), ``div_cycle`` (the
+    cycle at whose end a member diverged, −1 if never) and, when ``record``, ``hist`` (n_cycles, B,
+    N_H); a block ends when all its members have diverged, unless ``record``. Returns False, touching
+    nothing, when ``stamp`` is not the :data:`_DEPS_STAMP` this machine code was compiled with."""
+    if stamp != _DEPS_STAMP:
+        return False
     B = fp[0].shape[0] if fixed else lp[0].shape[0]
     nsec = fp[3].shape[1] if fixed else lp[3].shape[1]
     T = p[pk.P_T]
-    x = np.zeros(N_STATE)
-    s = np.zeros(lk.S_BEND + 2 * nsec)
-    sw = np.zeros(lk.SF_BEND + 4 * nsec, dtype=np.int64)
-    work = np.zeros((5, N_STATE))
-    alphas = np.zeros(n_sub)
-    for b in range(B):
-        x[:] = 0.0
-        s[:] = 0.0
-        sw[:] = 0
-        dc_prev = 0.0
-        v_prev = 0.0
-        amax = 0.0
-        div_cycle[b] = -1
-        for k in range(n_cycles):
-            th_m, v_m, d_m = pk.imu_sample(p, md, x, noise[k, 0], noise[k, 1], noise[k, 2], quantise)
-            dv = 0.0 if k == 0 else v_m - v_prev
-            v_prev = v_m
-            if wire:
-                th_m = wire_round(th_m, wf, W_THETA_M)
-                dv = wire_round(dv, wf, W_DV_N)
-                d_m = wire_round(d_m, wf, W_DELTA_M)
-            dc, e, theta_lr, omega_fb = _law(fixed, lp, fp, b, s, sw, th_m, dv, d_m)
-            if wire:
-                dc = wire_round(dc, wf, W_DELTA_C)
-            if record:
-                aw = pk.wind_alpha(p, k * T)
-                hr = hist[k, b]
-                hr[H_ALPHA] = x[TH] - x[GAM] + aw
-                hr[H_ALPHA_W] = aw
-                hr[H_THETA] = x[TH]
-                hr[H_GAMMA] = x[GAM]
-                hr[H_DELTA] = x[3]
-                hr[H_DELTA_C] = dc
-                hr[H_THETA_M] = th_m
-                hr[H_DV_N] = dv
-                hr[H_DELTA_M] = d_m
-                hr[H_ERROR] = e
-                hr[H_THETA_LR] = theta_lr
-                hr[H_OMEGA_FB] = omega_fb
-                for i in range(N_MODES):
-                    hr[H_Q1 + i] = x[Q0 + i]
-            a = pk.advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc, work, alphas)
-            dc_prev = dc
-            if not (a <= amax) and amax == amax:  # NaN sticks, as in np.maximum
-                amax = a
-            if div_cycle[b] < 0 and not (amax <= div_alpha):
-                div_cycle[b] = k
-                if not record:
-                    break
-        max_alpha[b] = math.inf if div_cycle[b] >= 0 else amax
-
-
-@njit(cache=True)
-def _run_blocks(p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise, wire, wf, div_alpha,
-                block, max_alpha, div_cycle):
-    """``_run`` without recording, the plant advanced ``block`` members at a time in lockstep
-    (:func:`plant_sim.kernel.advance_block`); the IMU and the law per member, as in ``_run``."""
-    B = fp[0].shape[0] if fixed else lp[0].shape[0]
-    nsec = fp[3].shape[1] if fixed else lp[3].shape[1]
     for b0 in range(0, B, block):
         M = min(block, B - b0)
         x = np.zeros((N_STATE, M))
         work = np.zeros((5, N_STATE, M))
         tmp = np.zeros((4, M))
+        no_alphas = np.zeros((0, M))
         s = np.zeros((M, lk.S_BEND + 2 * nsec))
         sw = np.zeros((M, lk.SF_BEND + 4 * nsec), dtype=np.int64)
         xm = np.zeros(N_STATE)
@@ -245,20 +205,23 @@ def _run_blocks(p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise,
                     th_m = wire_round(th_m, wf, W_THETA_M)
                     dv = wire_round(dv, wf, W_DV_N)
                     d_m = wire_round(d_m, wf, W_DELTA_M)
-                dc, _e, _lr, _fb = _law(fixed, lp, fp, b0 + m, s[m], sw[m], th_m, dv, d_m)
+                dc, e, theta_lr, omega_fb = _law(fixed, lp, fp, b0 + m, s[m], sw[m], th_m, dv, d_m)
                 if wire:
                     dc = wire_round(dc, wf, W_DELTA_C)
                 dc_new[m] = dc
-            pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax)
+                if record:
+                    _record(hist[k, b0 + m], p, k * T, xm, dc, th_m, dv, d_m, e, theta_lr, omega_fb)
+            pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, no_alphas)
             for m in range(M):
                 dc_prev[m] = dc_new[m]
                 if div_cycle[b0 + m] < 0 and not (amax[m] <= div_alpha):
                     div_cycle[b0 + m] = k
                     alive -= 1
-            if alive == 0:
+            if alive == 0 and not record:
                 break
         for m in range(M):
             max_alpha[b0 + m] = math.inf if div_cycle[b0 + m] >= 0 else amax[m]
+    return True
 
 
 BLOCK = 64  # members per lockstep block of a batch (batch 1024, ms/run: 8: 0.24, 16: 0.18, 32: 0.14,
@@ -270,8 +233,8 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
                       block: int | None = None) -> TransientResult:
     """The closed-loop transient for one table or a batch (see the module doc).
 
-    ``block``: members advanced in lockstep (default: one at a time for a single table or when
-    recording, :data:`BLOCK` otherwise; the result is the same bit for bit either way)."""
+    ``block``: members advanced in lockstep (default :data:`BLOCK`; a single table is a block of
+    one; the result is the same bit for bit for every block size)."""
     if cfg.backend not in KERNEL_BACKENDS:
         raise ValueError(f"the kernel compiles the {', '.join(KERNEL_BACKENDS)} law, not {cfg.backend!r}")
     if isinstance(tables, ParamTable):
@@ -293,16 +256,12 @@ def simulate_compiled(pm: PlantModel, tables: ParamTable | Sequence[ParamTable],
     div_cycle = np.empty(B, dtype=np.int64)
     hist = np.zeros((n_cycles if record else 0, B, N_H))
     wf = wire_formats() if cfg.wire else np.zeros((4, 3))
-    if block is None:
-        block = 1 if (record or B == 1) else BLOCK
-    if block > 1 and not record:
-        _run_blocks(pp.p, pp.md, pp.n_sub, pp.n_delay, fixed, tuple(lp), tuple(fp), noise, n_cycles,
-                    bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), int(block),
-                    max_alpha, div_cycle)
-    else:
-        _run(pp.p, pp.md, pp.n_sub, pp.n_delay, fixed, tuple(lp), tuple(fp), noise, n_cycles,
-             bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
-             max_alpha, div_cycle, hist)
+    block = BLOCK if block is None else int(block)
+    if block < 1:
+        raise ValueError(f"block must be at least 1, not {block}")
+    _call_fresh(_run, _DEPS_STAMP, pp.p, pp.md, pp.n_sub, pp.n_delay, fixed, tuple(lp), tuple(fp), noise,
+                n_cycles, bool(cfg.quantise), bool(cfg.wire), wf, float(cfg.divergence_alpha_rad), bool(record),
+                block, max_alpha, div_cycle, hist)
     diverged = div_cycle >= 0
     result = TransientResult(max_alpha_deg=np.where(diverged, np.inf, max_alpha * RAD2DEG),
                              diverged=diverged)
