@@ -1,25 +1,29 @@
 """Compiled (numba) plant cycle: the same arithmetic as :mod:`plant_sim.eom`, :mod:`plant_sim.actuator`,
 :mod:`plant_sim.integrate`, :mod:`plant_sim.plant`, :mod:`plant_sim.wind` and :mod:`plant_sim.imu`,
-on one state vector of float64 scalars.
+in ONE compiled form: a block of M members in lockstep (state (N_STATE, M)); one state is a block of one.
 
-The numpy modules stay the readable reference; this module reproduces them operation by operation
-(same coefficients, same evaluation order, no fast-math, so no FMA contraction), so a run through it
-agrees with the reference to rounding (the mode sums are written as plain loops where numpy calls
-BLAS; that is the only intended difference).
+The numpy modules stay the readable reference (the oracle); this module reproduces them operation by
+operation (same coefficients, same evaluation order, no fast-math, so no FMA contraction), so a run
+through it agrees with the reference to rounding (the mode sums are written as plain loops with one
+fused multiply-add per term where numpy calls BLAS; that is the only intended difference).
 
 A :class:`PlantModel` and a :class:`RampWind` are packed once by :func:`pack_plant` into a
-:class:`PlantPack` (plain arrays and ints, what a numba function can take). The njit functions:
+:class:`PlantPack` (plain arrays and ints, what a numba function can take), from the public
+:meth:`plant_sim.eom.Dynamics.coefficients`. The njit functions:
 
-* :func:`derivs` — dx/dt and α of the equations of motion (actuator stops included);
-* :func:`rk4_step` — one classical RK4 step followed by the actuator projection;
-* :func:`advance_cycle` — one autopilot cycle t_k → t_{k+1}: ``n_delay`` steps on δc(k−1), the rest
-  on δc(k), returning max |α| over the step ends (and writing each step end's α);
-* :func:`imu_sample` — θ_m, the pulse-count reading P[v_IMU + n_v] and δ_m for given noise values.
+* :func:`derivs_block` — dx/dt of the equations of motion for a block (the actuator stops of
+  :func:`_actuator_rates`, written once);
+* :func:`rk4_block` — one classical RK4 step followed by the actuator projection (:func:`_project`);
+* :func:`advance_block` — one autopilot cycle t_k → t_{k+1}: ``n_delay`` steps on δc(k−1), the rest
+  on δc(k), raising each member's max |α| over the step ends (optionally writing each step end's α);
+* :func:`advance_cycle` — :func:`advance_block` for one state vector (a block of one);
+* :func:`imu_sample` — θ_m, the pulse-count reading P[v_IMU + n_v] and δ_m of one member for given
+  noise values.
 
 The sensor noise is NOT drawn here: :func:`noise_table` draws it with the same seeded numpy generator
 and order as :class:`plant_sim.imu.ImuSampler`, and the kernels take it as an array. The same compiled
-functions are meant to serve the in-process evaluator (``acldt_opt.analysis.kernel_transient``) and a plant
-process stepping one cycle at a time (:class:`CompiledPlantCycle`).
+functions serve the in-process evaluator (``acldt_opt.analysis.kernel_transient``, blocks of 64) and a
+plant process stepping one cycle at a time (:class:`CompiledPlantCycle`, a block of one).
 
 Compilation is cached on disk (``cache=True``: numba writes next to this file, in ``__pycache__``).
 """
@@ -123,12 +127,8 @@ def dot_rows(md, row, x, off):
 
 @njit(cache=True)
 def _clip(x, lo, hi):
-    # np.clip semantics, NaN passes through
-    if x < lo:
-        return lo
-    if x > hi:
-        return hi
-    return x
+    """np.clip for one float (a NaN passes through: both comparisons are false)."""
+    return lo if x < lo else (hi if x > hi else x)
 
 
 @njit(cache=True)

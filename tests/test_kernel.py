@@ -23,7 +23,8 @@ from acldt_opt.analysis.margins import MarginEngine, load_bands
 from acldt_opt.analysis.transient import HISTORY_SIGNALS, TransientConfig, simulate
 from conftest import PUBLISHED_POINTS, point_table
 from plant_sim.imu import ImuSampler, SensorConfig
-from plant_sim.kernel import CompiledPlantCycle, noise_table, pack_plant
+from plant_sim.eom import N_STATE
+from plant_sim.kernel import CompiledPlantCycle, advance_block, noise_table, pack_plant
 from plant_sim.plant import PlantCycle
 from plant_sim.wind import DESIGN_WIND
 
@@ -180,6 +181,29 @@ def test_compiled_plant_cycle_equals_the_numpy_cycle(pm_nominal):
         np.testing.assert_allclose(x, x_ref[0], rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(cc.alphas, [a[0] for a in alphas], rtol=1e-12, atol=1e-15)
         assert amax == max(abs(a[0]) for a in alphas)
+
+
+def test_a_block_of_members_is_its_members_stepped_one_at_a_time(pm_nominal):
+    """The one compiled plant form: a block of M members in lockstep equals each member stepped as a
+    block of one (CompiledPlantCycle), bit for bit — state, α at every step end, Max |α|."""
+    M = 3
+    ones = [CompiledPlantCycle(pm_nominal, DESIGN_WIND) for _ in range(M)]
+    pk = ones[0].pack
+    x = np.zeros((N_STATE, M))
+    work, tmp, dcs = np.zeros((5, N_STATE, M)), np.zeros((4, M)), np.zeros(M)
+    alphas = np.zeros((pk.n_sub, M))
+    xs = [c.initial_state() for c in ones]
+    rng = np.random.default_rng(2)
+    dc_prev = np.zeros(M)
+    for k in range(80):
+        dc = rng.uniform(-0.15, 0.15, M)
+        amax = np.zeros(M)
+        advance_block(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, dc_prev, dc, work, tmp, dcs, amax, alphas)
+        for m, c in enumerate(ones):
+            _, a = c.advance(xs[m], k, dc_prev[m], dc[m])
+            assert xs[m].tobytes() == x[:, m].tobytes() and a == amax[m]
+            assert c.alphas.tobytes() == alphas[:, m].tobytes()
+        dc_prev = dc
 
 
 # ---------------------------------------------------------------------------------------- margins

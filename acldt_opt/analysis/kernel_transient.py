@@ -9,14 +9,13 @@ the IMU noise drawn by numpy with the same seeded stream (:func:`plant_sim.kerne
 passed in, and ``cfg.wire`` (binary32 parameter table, DBC wire rounding of θ_m, ΔV_N, δ_m and δc:
 clamp to the DBC range, nearest LSB, ties to even — the LSBs and ranges are read from the DBC once).
 
-Batch members are independent (they share only the noise). A single table (or ``record=True``) runs
-through ``_run``: one member after the other, each to the end or to its divergence
-(|α| > ``cfg.divergence_alpha_rad`` or NaN: Max α = inf). A batch runs through ``_run_blocks``: the
-plant of :data:`BLOCK` members advanced in lockstep (``plant_sim.kernel.advance_block``, the same
-arithmetic per member in a vectorisable layout), a block ending when all its members have diverged;
-the result is bit-equal to ``_run``'s. With ``record=True`` every member runs on until the cycle at
-which the whole batch has diverged, as the reference does, and the per-cycle histories have the
-reference's shape (n_cycles_run, B).
+Batch members are independent (they share only the noise). Every run goes through ONE loop, ``_run``:
+the plant of :data:`BLOCK` members (or fewer: a single table is a block of one) advanced in lockstep
+(``plant_sim.kernel.advance_block``, the one compiled plant form), the IMU and the law per member, a
+block ending when all its members have diverged (|α| > ``cfg.divergence_alpha_rad`` or NaN: Max α =
+inf); the result is bit-equal for every block size. With ``record=True`` every member runs on to the
+end, and the per-cycle histories are cut at the cycle at which the whole batch has diverged, as the
+reference does: shape (n_cycles_run, B).
 """
 
 from __future__ import annotations

@@ -11,7 +11,9 @@ meets them cold; inside the one-CPU User-Mode Linux guest, under a loaded host, 
 software then took longer than the tuner's 60 s heartbeat wait (seen 16 December 2026). With the
 cache filled on the host, every process loads in ~1.5 s (docs/kernel.md). The cache lives next to
 the sources (``__pycache__``), so it is per checkout; numba recompiles by itself when a source file
-changes, so running this again is always safe (a few seconds when everything is cached).
+changes (and the fused transient loop when a kernel it calls changes: its dependency stamp,
+docs/kernel.md "The numba cache"), so running this again is always safe (a few seconds when
+everything is cached).
 """
 
 from __future__ import annotations
