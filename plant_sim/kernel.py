@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import literally, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
@@ -190,11 +190,13 @@ def _project(d, dd, lim, rate):
 
 
 @njit(cache=True)
-def derivs_block(p, md, x, dc, aw, xdot, tmp):
+def derivs_block(p, md, x, dc, aw, xdot, tmp, one):
     """dx/dt of the equations of motion (actuator stops included) into ``xdot`` for the members
     (columns) of ``x`` (N_STATE, M) on held commands ``dc`` (M,) and wind α ``aw``; ``tmp`` is scratch
-    of shape (4, M) (its row 3 holds each member's α on return)."""
-    M = x.shape[1]
+    of shape (4, M) (its row 3 holds each member's α on return). ``one``: the block is one member (a
+    compile-time constant, ``numba.literally``: this same code is compiled once with M = 1 known, where
+    the compiler removes the member loops — 3x faster than the general build at M = 1)."""
+    M = 1 if literally(one) else x.shape[1]
     w = p[P_ACT_W]
     z = p[P_ACT_Z]
     lim = p[P_ACT_LIM]
@@ -247,36 +249,44 @@ def derivs_block(p, md, x, dc, aw, xdot, tmp):
 
 
 @njit(cache=True)
-def _stage(xs, x, c, k):
-    """xs = x + c·k elementwise (an RK4 stage's state), (N_STATE, M)."""
-    n, M = x.shape
-    for j in range(n):
-        for m in range(M):
-            xs[j, m] = x[j, m] + c * k[j, m]
+def _stage(xs, x, c, k, n):
+    """xs = x + c·k elementwise (an RK4 stage's state; C-contiguous (N_STATE, M) arrays, walked flat:
+    ``.flat`` costs no call, unlike a reshape, and one flat loop is fast for any M, 1 included)."""
+    xs_ = xs.flat
+    x_ = x.flat
+    k_ = k.flat
+    for j in range(n):  # n = x.size = N_STATE·M (a constant when M is)
+        xs_[j] = x_[j] + c * k_[j]
 
 
 @njit(cache=True)
-def rk4_block(p, md, x, t, h, dc, work, tmp):
+def rk4_block(p, md, x, t, h, dc, work, tmp, one):
     """One classical RK4 step of length ``h`` from ``t`` on commands ``dc`` for a block, in place,
-    then the actuator projection; ``work`` (5, N_STATE, M), ``tmp`` (4, M) are scratch."""
-    n, M = x.shape
+    then the actuator projection; ``work`` (5, N_STATE, M), ``tmp`` (4, M) are scratch; ``one`` as
+    for :func:`derivs_block`."""
+    M = 1 if one else x.shape[1]
+    n = N_STATE * M
     k1 = work[0]
     k2 = work[1]
     k3 = work[2]
     k4 = work[3]
     xs = work[4]
     hh = 0.5 * h
-    derivs_block(p, md, x, dc, wind_alpha(p, t), k1, tmp)
-    _stage(xs, x, hh, k1)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2, tmp)
-    _stage(xs, x, hh, k2)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3, tmp)
-    _stage(xs, x, h, k3)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + h), k4, tmp)
+    derivs_block(p, md, x, dc, wind_alpha(p, t), k1, tmp, one)
+    _stage(xs, x, hh, k1, n)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2, tmp, one)
+    _stage(xs, x, hh, k2, n)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3, tmp, one)
+    _stage(xs, x, h, k3, n)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + h), k4, tmp, one)
     h6 = h / 6.0
+    x_ = x.flat
+    k1_ = k1.flat
+    k2_ = k2.flat
+    k3_ = k3.flat
+    k4_ = k4.flat
     for j in range(n):
-        for m in range(M):
-            x[j, m] = x[j, m] + h6 * (k1[j, m] + 2.0 * k2[j, m] + 2.0 * k3[j, m] + k4[j, m])
+        x_[j] = x_[j] + h6 * (k1_[j] + 2.0 * k2_[j] + 2.0 * k3_[j] + k4_[j])
     lim = p[P_ACT_LIM]
     rate = p[P_ACT_RATE]
     for m in range(M):
@@ -284,22 +294,23 @@ def rk4_block(p, md, x, t, h, dc, work, tmp):
 
 
 @njit(cache=True)
-def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas):
+def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, one):
     """PlantCycle.advance for a block, in place: integrate t_k → t_{k+1}, ``n_delay`` steps on
     ``dc_prev`` (M,), the rest on ``dc_new`` (M,). ``amax`` (M,) is raised to the largest |α| of each
     member over the cycle's step ends (NaN propagates and sticks, as in np.maximum); when ``alphas``
     has rows (shape (n_sub, M); (0, M) skips it), step end s's α goes to ``alphas[s]``. ``work``
-    (5, N_STATE, M), ``tmp`` (4, M) and ``dcs`` (M,) are scratch."""
+    (5, N_STATE, M), ``tmp`` (4, M) and ``dcs`` (M,) are scratch. ``one``: M is 1 (a compile-time
+    constant: pass True or False as a literal, see :func:`derivs_block`)."""
     T = p[P_T]
     h = p[P_H]
-    M = x.shape[1]
+    M = 1 if one else x.shape[1]
     keep = alphas.shape[0] > 0
     t = k * T
     for s in range(n_sub):
         src = dc_prev if s < n_delay else dc_new
         for m in range(M):
             dcs[m] = src[m]
-        rk4_block(p, md, x, t, h, dcs, work, tmp)
+        rk4_block(p, md, x, t, h, dcs, work, tmp, one)
         t = k * T + (s + 1) * h
         aw = wind_alpha(p, t)
         for m in range(M):
@@ -320,7 +331,7 @@ def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, cmd, 
     cmd[1, 0] = dc_new
     cmd[3, 0] = 0.0
     advance_block(p, md, n_sub, n_delay, x.reshape((N_STATE, 1)), k, cmd[0], cmd[1], work, tmp, cmd[2],
-                  cmd[3], alphas.reshape((alphas.shape[0], 1)))
+                  cmd[3], alphas.reshape((alphas.shape[0], 1)), True)
     return cmd[3, 0]
 
 

@@ -198,7 +198,7 @@ def test_a_block_of_members_is_its_members_stepped_one_at_a_time(pm_nominal):
     for k in range(80):
         dc = rng.uniform(-0.15, 0.15, M)
         amax = np.zeros(M)
-        advance_block(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, dc_prev, dc, work, tmp, dcs, amax, alphas)
+        advance_block(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, dc_prev, dc, work, tmp, dcs, amax, alphas, False)
         for m, c in enumerate(ones):
             _, a = c.advance(xs[m], k, dc_prev[m], dc[m])
             assert xs[m].tobytes() == x[:, m].tobytes() and a == amax[m]
