@@ -36,7 +36,6 @@ from typing import NamedTuple
 import numpy as np
 from llvmlite import ir
 from numba import literally, njit, types
-from numba.core import cgutils
 from numba.extending import intrinsic
 
 from .eom import DEL, DELD, GAM, N_STATE, Q0, QD0, TH, THD, VIMU, Dynamics
@@ -107,8 +106,9 @@ def _fma(typingctx, a, b, c):
     sig = types.float64(types.float64, types.float64, types.float64)
 
     def codegen(context, builder, signature, args):
+        # llvmlite's public declare_intrinsic (get-or-insert of "llvm.fma.f64")
         d = ir.DoubleType()
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64")
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
         return builder.call(fn, args)
 
     return sig, codegen
