@@ -48,7 +48,7 @@ from .transient import HISTORY_SIGNALS, RAD2DEG, TransientConfig, TransientResul
 # compares it with the stamp the caller passes (computed from the files at import): a ``_run``
 # compiled from other sources returns False at once, and :func:`_call_fresh` then recompiles it
 # (``Dispatcher.recompile``, which empties its cache index first) and calls again. Public numba
-# API only; tests/test_kernel.py holds the scheme on a callee edited between two processes.
+# API only; tests/test_kernel_cache.py holds the scheme on a callee edited between two processes.
 _KERNEL_DEPS = tuple(os.path.abspath(m.__file__) for m in (pk, lk, eom))
 
 
