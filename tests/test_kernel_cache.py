@@ -67,7 +67,7 @@ def test_an_edited_callee_is_not_taken_from_a_stale_cache(tmp_path):
 
 def test_the_fused_loop_carries_the_stamp_of_its_dependency_sources():
     deps = {Path(p).name for p in kt._KERNEL_DEPS}
-    assert deps == {"kernel.py", "eom.py"} and len(kt._KERNEL_DEPS) == 3
+    assert deps == {"kernel.py", "law_cycle.py", "eom.py"} and len(kt._KERNEL_DEPS) == 4
     assert kt._DEPS_STAMP == kt.deps_stamp(kt._KERNEL_DEPS)
     # a stamp that is not the compiled one: the loop refuses before touching anything
     import numpy as np
