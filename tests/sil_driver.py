@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+import can
+
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc
@@ -78,14 +80,15 @@ def inject() -> dict:
         proc = _sil()
         imu = _wait_cycle(bus, 100)
         assert imu is not None
-        imu_id = f"{dbc.frame_id('SENSORS_IMU'):03X}"
+        imu_id = dbc.frame_id("SENSORS_IMU")
         corrupt = bytes([imu[0] ^ 0x5A]) + imu[1:]
-        frames = [f"{imu_id}#{corrupt.hex()}", f"{imu_id}#{imu[:4].hex()}", f"{imu_id}#{imu.hex()}",
-                  "555#0011223344556677"]
-        for frame in frames:
-            subprocess.run(["cansend", CHANNEL, frame], check=True, timeout=30)
+        frames = [(imu_id, corrupt), (imu_id, imu[:4]), (imu_id, imu), (0x555, bytes.fromhex("0011223344556677"))]
+        # sent from this process's socket at once: four `cansend` processes took longer than the rest
+        # of the 500-cycle lockstep run in a loaded one-CPU guest, and frames after the run count nothing
+        for arb, data in frames:
+            bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         result = _finish(proc)
-        result["injected"] = frames
+        result["injected"] = [f"{arb:03X}#{data.hex()}" for arb, data in frames]
         return result
     finally:
         bus.shutdown()

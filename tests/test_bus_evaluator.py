@@ -202,7 +202,8 @@ def test_a_worker_that_dies_is_restarted_and_the_evaluation_completes(inner, tmp
     assert np.array_equal(got.history["alpha"], ref.history["alpha"])
 
 
-@pytest.mark.parametrize("mode, message", [("die", "exited with status 9"), ("hang", "unchanged for 2 s"),
+@pytest.mark.parametrize("mode, message", [("die", "exited with status 9"),
+                                           pytest.param("hang", "unchanged for 2 s", marks=pytest.mark.slow),
                                            ("fail", "failed on every attempt")])
 def test_a_broken_bench_raises_a_clear_bench_error_after_bounded_restarts(inner, tmp_path, monkeypatch, mode, message):
     with _stand_in(tmp_path, monkeypatch, mode, restarts=1) as ev, pytest.raises(BenchError, match=message) as err:

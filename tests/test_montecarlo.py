@@ -80,6 +80,7 @@ def test_wilson_interval():
     assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.236593, abs=1e-5)
 
 
+@pytest.mark.campaign
 def test_campaign_on_a_local_dask_cluster_equals_serial(vehicle):
     spec = _spec(vehicle, runs=200)
     serial = run_campaign(spec, None, scheduler="serial", quiet=True)
@@ -88,6 +89,7 @@ def test_campaign_on_a_local_dask_cluster_equals_serial(vehicle):
     assert _numbers(local) == _numbers(serial)
 
 
+@pytest.mark.campaign
 def test_campaign_on_an_external_scheduler_equals_serial(vehicle):
     from distributed import LocalCluster
 
@@ -105,6 +107,7 @@ def _parts(out):
     return sorted(out.glob("part-*.parquet"))
 
 
+@pytest.mark.campaign
 def test_an_interrupted_campaign_resumes_with_nothing_lost_or_repeated(vehicle, tmp_path):
     out = tmp_path / "mc.parquet"
     # 600 draws: ~11 s here, long enough that a stalled poll (a clean CI run once saw 120 draws, 2 s,

@@ -1,6 +1,7 @@
-"""Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14): ``acldt sil
---mode realtime`` without and with ``--rrd``, alternately, twice each, in one User-Mode Linux guest
-(so that both see the same host). During a real-time run the recorder only keeps the frames; it
+"""Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14). In CI: one recorded
+real-time run holds every frame, made after the run. The cost is a statistic (opt-in, ``-m optin``, and
+``python -m acldt_opt.bench.recorder_benchmark --realtime``): ``acldt sil --mode realtime`` without and
+with ``--rrd``, alternately, twice each, in one User-Mode Linux guest (so that both see the same host). During a real-time run the recorder only keeps the frames; it
 decodes and writes them after the run.
 
 What can fail honestly: the host is shared, so one run may get a burst of load the other did not;
@@ -45,30 +46,43 @@ from realtime_guard import check_real_time_held  # noqa: E402
 ORDER = ("without_1", "with_1", "without_2", "with_2")
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
-    d = tmp_path_factory.mktemp("rt_rrd")
+def _realtime_runs(d: Path, order: tuple[str, ...]) -> dict[str, dict | None]:
+    """``acldt sil --mode realtime`` once per name of ``order`` in one guest (``with_*``: ``--rrd``)."""
     base = [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--mode", "realtime",
             "--json", "--quiet"]
     cmds = []
-    for name in ORDER:
+    for name in order:
         argv = base + (["--rrd", str(d / f"{name}.rrd")] if name.startswith("with_") else [])
         cmds.append(" ".join(shlex.quote(a) for a in argv) + f" > {shlex.quote(str(d / name))}.json")
     run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=1500)  # exit status: judged below
     out = {}
-    for name in ORDER:
+    for name in order:
         f = d / f"{name}.json"
         out[name] = json.loads(f.read_text()) if f.exists() and f.stat().st_size else None
-    return d, out
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
+    """One recorded real-time run: what the recording must hold (the comparison of overruns with and
+    without a recording is a statistic: the opt-in test below and the recorder benchmark measure it)."""
+    d = tmp_path_factory.mktemp("rt_rrd1")
+    return d, _realtime_runs(d, ("with_1",))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
+    d = tmp_path_factory.mktemp("rt_rrd")
+    return d, _realtime_runs(d, ORDER)
 
 
 def _late(r: dict) -> int:
     return r["load"]["late_commands"]
 
 
-def test_a_real_time_recording_is_made_after_the_run_with_every_frame_and_wall_time(runs) -> None:
-    d, out = runs
-    for name in ("with_1", "with_2"):
+def test_a_real_time_recording_is_made_after_the_run_with_every_frame_and_wall_time(recorded_run) -> None:
+    d, out = recorded_run
+    for name in out:
         r = out[name]
         assert r is not None, name
         assert r["recording"]["after_run"] is True and r["recording"]["not_kept"] == 0, r["recording"]
@@ -87,6 +101,7 @@ def test_a_real_time_recording_is_made_after_the_run_with_every_frame_and_wall_t
         assert len(series(st, "/events/sim_ctrl", "cycle", "TextLog:text")[1]) >= 2  # RESET, START
 
 
+@pytest.mark.optin  # four real-time runs (~2 min): `python -m acldt_opt.bench.recorder_benchmark --realtime`
 def test_a_real_time_run_with_a_recording_has_no_more_overruns_than_one_without(runs) -> None:
     _, out = runs
     assert all(out[n] is not None for n in ORDER), {n: out[n] is None for n in ORDER}

@@ -188,6 +188,7 @@ def test_every_method_runs_on_the_batched_margin_refinement():
         assert make_problem(name, 3).evaluator.engine.refine == "batch"
 
 
+@pytest.mark.slow
 def test_acldt_case3_reproduces_the_published_report():
     """docs/optimizer_report: ACLDT case 3 (from every admissible initial basis, the best of 21 runs
     kept) ends at 0.3602 deg after 11971 frequency and 2933 transient runs on the batched margin

@@ -423,6 +423,7 @@ def test_fsw_tlm_5_carries_the_fixed_laws_saturation_counters_and_float64_sends_
     assert tlm[0]["SAT_CYCLE"] == tlm[0]["SAT_TOTAL"] and tlm[1]["SAT_CYCLE"] == tlm[1]["SAT_TOTAL"] - tlm[0]["SAT_TOTAL"]
 
 
+@pytest.mark.realtime
 def test_the_debug_delay_makes_its_cycle_an_overrun_in_real_time(buses) -> None:
     _, _, table = _case()
     up = Upload(buses, clock=time.monotonic, debug_delay_cycle=1, debug_delay_ms=15.0)
@@ -663,6 +664,7 @@ class PolicyClock:
         return time.monotonic()
 
 
+@pytest.mark.realtime
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="SCHED_FIFO needs root here")
 def test_both_nodes_run_a_real_time_run_under_sched_fifo_the_plant_above_and_lockstep_under_the_normal_policy(
         buses) -> None:
