@@ -20,6 +20,10 @@ Every import counts, also those inside functions: a lazy import hides a cycle, i
 from __future__ import annotations
 
 import ast
+import io
+import keyword
+import re
+import tokenize
 from pathlib import Path
 
 import pytest
@@ -242,3 +246,84 @@ def test_the_node_shells_are_short_and_dispatch_by_ports_not_name_chains(rel: st
     assert lines <= MAX_NODE_SHELL_LINES, f"{rel}: {lines} lines > {MAX_NODE_SHELL_LINES}: move logic to a core"
     chains = [n for n, line in enumerate(text.splitlines(), 1) if '.name == "' in line or ".name in (" in line]
     assert not chains, f"{rel}: frames dispatched by name at lines {chains}: bind them to ports (bus_defs.ports)"
+
+
+# --- no physics twice --------------------------------------------------------------------------------
+#: the compiled kernels, the one definition of the law they compile, and the numpy oracles beside them
+PHYSICS = ("plant_sim/kernel.py", "acldt_opt/analysis/kernel_transient.py", "flight_sw/kernel.py",
+           "flight_sw/law_cycle.py", "flight_sw/law.py", "flight_sw/law_fixed.py", "flight_sw/filters.py",
+           "plant_sim/eom.py", "plant_sim/actuator.py", "plant_sim/integrate.py", "plant_sim/plant.py",
+           "plant_sim/imu.py", "plant_sim/wind.py")
+RUN = 6  # lines: the issue's rule ("no six-line duplicate inside or between the kernels")
+_SUBSCRIPT = re.compile(r"\[[^\[\]]*\]")
+
+
+def _shapes(text: str) -> list[tuple[int, str]]:
+    """(line, shape) of each statement line: names become N, numbers 0, strings S, every subscript
+    ``[]`` (``x[DEL]`` and ``x[DEL, m]`` are one shape: a scalar and a block form of the same
+    arithmetic); docstrings, imports, decorators, field declarations and loop headers are left out
+    (they declare, the lines between them compute)."""
+    out: list[tuple[int, str]] = []
+    cur: list[str] = []
+    start = 0
+    for tok in tokenize.generate_tokens(io.StringIO(text).readline):
+        kind, s = tok.type, tok.string
+        if kind in (tokenize.COMMENT, tokenize.NL, tokenize.INDENT, tokenize.DEDENT, tokenize.ENCODING):
+            continue
+        if kind in (tokenize.NEWLINE, tokenize.ENDMARKER):
+            if cur:
+                out.append((start, " ".join(cur)))
+            cur = []
+            continue
+        if not cur:
+            start = tok.start[0]
+        cur.append("N" if kind == tokenize.NAME and not keyword.iskeyword(s) else "0" if kind == tokenize.NUMBER
+                   else "S" if kind == tokenize.STRING else s)
+    kept = []
+    for line, shape in out:
+        while (collapsed := _SUBSCRIPT.sub("[]", shape)) != shape:
+            shape = collapsed
+        if (shape == "S" or shape.startswith(("import ", "from ", "@")) or not shape.strip("()[]{}:,. ")
+                or (shape.startswith("N :") and " = " not in shape)
+                or (shape.startswith("for N in N (") and shape.endswith(":"))):
+            continue
+        kept.append((line, shape))
+    return kept
+
+
+def duplicate_runs(texts: dict[str, str], n: int = RUN) -> list[tuple[tuple[str, int], tuple[str, int]]]:
+    """Pairs of places ((file, first line), (file, first line)) where ``n`` statement lines of the same
+    shape stand twice; a run of near-identical lines (a table of assignments) is not a duplicate, nor
+    is a run overlapping itself."""
+    seen: dict[tuple[str, ...], list[tuple[str, int, int]]] = {}
+    for name, text in texts.items():
+        lines = _shapes(text)
+        for i in range(len(lines) - n + 1):
+            window = tuple(shape for _, shape in lines[i:i + n])
+            if len(set(window)) > n // 2:
+                seen.setdefault(window, []).append((name, lines[i][0], lines[i + n - 1][0]))
+    pairs = []
+    for where in seen.values():
+        for i, (fa, sa, ea) in enumerate(where):
+            for fb, sb, _ in where[i + 1:]:
+                if not (fa == fb and sb <= ea):
+                    pairs.append(((fa, sa), (fb, sb)))
+    return pairs
+
+
+def test_no_physics_is_written_twice_inside_or_between_the_kernels():
+    """Issue 22: the plant's physics has one compiled form (the block kernel, a block of one for one
+    state), the law one definition (flight_sw/law_cycle.py, compiled and run by the numpy oracles)."""
+    texts = {p: (ROOT / p).read_text(encoding="utf-8") for p in PHYSICS}
+    assert duplicate_runs(texts) == []
+
+
+def test_the_duplicate_finder_finds_the_same_arithmetic_in_a_scalar_and_a_block_form():
+    scalar = ("def f(p, x, xdot):\n    d = x[DEL]\n    dd = clip(x[DELD], -r, r)\n    a = w * w * (c - d) - 2.0 * z * w * dd\n"
+              "    if d >= lim and a > 0.0:\n        a = 0.0\n    xdot[DEL] = dd\n    xdot[DELD] = a\n    return a\n")
+    block = ("def g(q, y, ydot, M):\n    for m in range(M):\n        e = y[DEL, m]\n        ee = clip(y[DELD, m], -s, s)\n"
+             "        b = v * v * (k - e) - 2.0 * u * v * ee\n        if e >= top and b > 0.0:\n            b = 0.0\n"
+             "        ydot[DEL, m] = ee\n        ydot[DELD, m] = b\n")
+    assert duplicate_runs({"a.py": scalar, "b.py": block})
+    assert duplicate_runs({"a.py": scalar + "\n\n" + scalar.replace("def f", "def h")})  # inside one file too
+    assert not duplicate_runs({"a.py": "x = 1\n" * 20})  # a table of like assignments is not physics
