@@ -327,3 +327,36 @@ def test_the_duplicate_finder_finds_the_same_arithmetic_in_a_scalar_and_a_block_
     assert duplicate_runs({"a.py": scalar, "b.py": block})
     assert duplicate_runs({"a.py": scalar + "\n\n" + scalar.replace("def f", "def h")})  # inside one file too
     assert not duplicate_runs({"a.py": "x = 1\n" * 20})  # a table of like assignments is not physics
+
+
+# --- the tiers and the test command (docs/testing.md) ---------------------------------------------
+def test_the_tiers_follow_the_markers():
+    """TEST-1: collect the suite's markers in a child pytest: an unmarked test is fast, a vcan, realtime,
+    campaign, slow or optin one is not, and an optin test is skipped unless -m names optin."""
+    import subprocess
+    import sys
+
+    def ids(*args: str) -> set[str]:
+        out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
+                              *args, str(ROOT / "tests" / "test_structure.py"), str(ROOT / "tests" / "test_vcan.py"),
+                              str(ROOT / "tests" / "test_optimize_modern.py")],
+                             capture_output=True, text=True, cwd=ROOT, check=False).stdout
+        return {line.strip() for line in out.splitlines() if "::" in line}
+
+    fast, everything = ids("-m", "fast"), ids()
+    assert any("test_structure.py::" in t for t in fast)
+    on_the_bus = "tests/test_vcan.py::test_python_can_frame_between_two_sockets"  # marked vcan
+    assert on_the_bus in everything and on_the_bus not in fast
+    optin = "tests/test_optimize_modern.py::test_modern_beats_acldt_on_case_2_with_fewer_transient_runs"
+    assert optin in everything and optin not in fast
+    skipped = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", optin],
+                             capture_output=True, text=True, cwd=ROOT, check=False).stdout
+    assert "1 skipped" in skipped and "-m optin" in skipped, skipped
+
+
+def test_the_test_command_lints_first_and_ci_calls_it():
+    """TEST-2."""
+    test_sh = (ROOT / "tools" / "test.sh").read_text(encoding="utf-8")
+    assert test_sh.index("ruff check") < test_sh.index("-m pytest")
+    assert "tools/test.sh" in (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    assert "ruff==" in (ROOT / "pyproject.toml").read_text(encoding="utf-8")
