@@ -7,7 +7,8 @@ stays the reference in tests/test_codec.py (docs/bus.md, BUS-18).
 One rounding rule everywhere: a scaled value goes to the nearest LSB, ties to even (Python's
 :func:`round`, as cantools' encoder does; :func:`wire_value` reproduces it with ``numpy.rint``).
 Encoding is strict: a missing signal, a value outside the DBC ``[min|max]`` or a number an
-enumeration does not list raises :class:`EncodeError`. Enumerations decode to their integer (encoding accepts the label too).
+enumeration does not list raises :class:`EncodeError`. Enumerations decode to their integer (encoding
+accepts the label too).
 """
 
 from __future__ import annotations

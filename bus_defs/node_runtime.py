@@ -28,8 +28,9 @@ from . import config as bus_config
 from . import dbc
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
-__all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node", "RealtimeScheduling", "Stopped", "add_node_arguments",
-           "quiet_collector", "receive_filters", "run_process", "serve", "stop_event", "wait_frames"]
+__all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node",
+           "RealtimeScheduling", "Stopped", "add_node_arguments", "quiet_collector", "receive_filters", "run_process",
+           "serve", "stop_event", "wait_frames"]
 
 #: The serve loop never blocks longer than this in one ``recv`` (so a stop is seen promptly).
 MAX_WAIT_S = 0.05

@@ -8,9 +8,10 @@ vDSO) and python-can spends ~220 µs per frame on each side (``select`` before e
 ``send`` and a receive one ``recv`` (docs/bus.md, "The fast path").
 
 * On a SocketCAN bus (``bus.socket`` is an ``AF_CAN`` socket) frames are the kernel's
-  ``struct can_frame`` (16 bytes); a cycle's frames go out in one ``sendmmsg`` (:meth:`FrameIO.batch`). A long wait blocks in the kernel with ``SO_RCVTIMEO`` (set only
-  when the wanted timeout changes): one system call, not ``select`` + ``recv``; a short (timed)
-  wait is ``select`` + a non-blocking ``recv`` (``SO_RCVTIMEO`` counts in jiffies).
+  ``struct can_frame`` (16 bytes); a cycle's frames go out in one ``sendmmsg`` (:meth:`FrameIO.batch`).
+  A long wait blocks in the kernel with ``SO_RCVTIMEO`` (set only when the wanted timeout changes):
+  one system call, not ``select`` + ``recv``; a short (timed) wait is ``select`` + a non-blocking
+  ``recv`` (``SO_RCVTIMEO`` counts in jiffies).
   Receive timestamps are the kernel's (``SO_TIMESTAMPNS``, wall time, as python-can's) for a node
   that asks for them (``timestamps=True``: ``recvmsg``, ~35 µs more a frame in the guest); others
   get ``timestamp`` 0.0.
@@ -33,8 +34,8 @@ from typing import Final
 
 import can
 
-__all__ = ["COARSE_S", "CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame", "exact_filters",
-           "pack_filters", "raw_socket"]
+__all__ = ["COARSE_S", "CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame",
+           "exact_filters", "pack_filters", "raw_socket"]
 
 #: linux/can.h: flags in the 32-bit ``can_id`` of ``struct can_frame`` and of a filter
 CAN_EFF_FLAG: Final = 0x80000000
@@ -159,7 +160,8 @@ class FrameIO:
         self.bus = bus
         self.timestamps = timestamps
         sock = getattr(bus, "socket", None)
-        self.sock: socket.socket | None = sock if isinstance(sock, socket.socket) and sock.family == socket.AF_CAN else None
+        self.sock: socket.socket | None = (sock if isinstance(sock, socket.socket) and sock.family == socket.AF_CAN
+                                           else None)
         self._timeout: float | None = -1.0  # the SO_RCVTIMEO in force (-1: not set yet)
         self._batch: list[bytes] | None = None  # frames held by batch()
         self._multi: _MultiSend | None = None

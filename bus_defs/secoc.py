@@ -23,8 +23,8 @@ from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
-           "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path", "init_key",
-           "load_key", "mac64", "mac_equal", "resolve_key", "result_mac"]
+           "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
+           "init_key", "load_key", "mac64", "mac_equal", "resolve_key", "result_mac"]
 
 #: Width of every MAC on the bus.
 MAC_BITS: Final = 64

@@ -10,8 +10,8 @@ from pathlib import Path
 from bus_defs import node_runtime
 
 from .backends import backend_names, check_backend
-from .rate_group import RateGroupConfig
 from .freshness import default_state_path
+from .rate_group import RateGroupConfig
 from .upload import resolve_key
 
 __all__ = ["FSW_BACKEND", "FswConfig", "config_from_args", "parser"]

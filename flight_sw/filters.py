@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import law_cycle
+
 # The fixed notch at the second bending mode (spec §2; study's values; defined with the law's arithmetic).
 from .law_cycle import NOTCH_DEN_W, NOTCH_NUM_W, NOTCH_WN_DEN, NOTCH_WN_NUM, NOTCH_ZETA_DEN, NOTCH_ZETA_NUM
 

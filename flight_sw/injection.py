@@ -57,7 +57,8 @@ SINE_FRAC: Final = 30   # sine and envelope: Q1.30
 _TABLE_BITS: Final = 10  # quarter-wave entries
 _FRAC_BITS: Final = TURN_BITS - 2 - _TABLE_BITS  # interpolation bits below the table index
 #: sin(π/2 · i/2¹⁰) in Q1.30, i = 0 … 2¹⁰ (+ one repeat, so that index + 1 always exists)
-_QUARTER: Final = np.concatenate([np.floor(np.sin(np.arange((1 << _TABLE_BITS) + 1) * (math.pi / 2) / (1 << _TABLE_BITS))
+_QUARTER: Final = np.concatenate([np.floor(np.sin(np.arange((1 << _TABLE_BITS) + 1) * (math.pi / 2)
+                                                  / (1 << _TABLE_BITS))
                                            * (1 << SINE_FRAC) + 0.5), [1 << SINE_FRAC]]).astype(np.int64)
 
 

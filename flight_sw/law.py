@@ -25,7 +25,6 @@ from .law_cycle import NOTCH_SOS, TABLE_COLUMNS, design_filters, float_cycle
 from .params import ParamTable
 
 
-
 @dataclass(frozen=True)
 class LawCoefficients:
     """Difference-equation coefficients for a batch of B parameter tables (arrays of shape (B,))."""

@@ -311,7 +311,8 @@ def state_of(w: np.ndarray) -> FixedState:
     b = w.shape[0]
     hist = lambda i: w[:, i:i + 4].reshape(b, 1, 4)  # noqa: E731
     return FixedState(theta_prev=w[:, law_cycle.SF_THETA_PREV], rate_acc=w[:, law_cycle.SF_RATE_ACC],
-                      lr=hist(law_cycle.SF_LR), est_low=hist(law_cycle.SF_EST_LOW), est_high=hist(law_cycle.SF_EST_HIGH),
+                      lr=hist(law_cycle.SF_LR), est_low=hist(law_cycle.SF_EST_LOW),
+                      est_high=hist(law_cycle.SF_EST_HIGH),
                       bend=w[:, law_cycle.SF_BEND:].reshape(b, -1, 4),
                       saturations=w[:, law_cycle.SF_SAT:law_cycle.SF_SAT + law_cycle.N_SAT])
 

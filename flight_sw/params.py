@@ -21,7 +21,6 @@ from typing import Any
 from .errors import ParamError as ParamError  # re-exported: raised by every check here
 
 
-
 @dataclass(frozen=True)
 class ParamSpec:
     """One parameter of the table: its index on the bus, name, unit, default, allowed range

@@ -24,8 +24,17 @@ import struct
 from collections.abc import Sequence
 from typing import Final
 
-from bus_defs.secoc import (BENCH_KEY, ENV_KEY_FILE, KEY_BYTES, MAC_BITS, BenchKeyError, default_key_path,
-                            init_key, load_key, resolve_key)
+from bus_defs.secoc import (
+    BENCH_KEY,
+    ENV_KEY_FILE,
+    KEY_BYTES,
+    MAC_BITS,
+    BenchKeyError,
+    default_key_path,
+    init_key,
+    load_key,
+    resolve_key,
+)
 
 __all__ = ["BENCH_KEY", "DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "BenchKeyError", "commit_mac",
            "default_key_path", "init_key", "load_key", "resolve_key", "staged_bytes"]  # key: bus_defs.secoc

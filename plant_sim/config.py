@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
-
 from typing import Any
 
 from bus_defs import node_runtime as rt

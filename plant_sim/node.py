@@ -235,7 +235,8 @@ class PlantNode:
         check = dbc.payload_crc32(value) if value is not None else 0
         result = self.out.send("SIM_RESULT", result_signals(self.run_info, self.state, check))
         if value is not None and result is not None:  # bound to the run by its START's freshness
-            self.out.send("SIM_RESULT_AUTH", {"AUTH_MAC": secoc.result_mac(self.key, self.control.run_fv, value, result)})
+            self.out.send("SIM_RESULT_AUTH",
+                          {"AUTH_MAC": secoc.result_mac(self.key, self.control.run_fv, value, result)})
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:

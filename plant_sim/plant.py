@@ -44,7 +44,7 @@ class PlantCycle:
             dc = dc_prev if s < self.n_delay else dc_new
             wind = self.wind.alpha_w
 
-            def f(tt: float, xx: np.ndarray, dc=dc) -> np.ndarray:
+            def f(tt: float, xx: np.ndarray, dc=dc, wind=wind) -> np.ndarray:
                 return dyn.rates(xx, dc, wind(tt))[0]
 
             x = rk4_step(f, t, x, h)

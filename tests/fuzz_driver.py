@@ -190,7 +190,8 @@ def fuzz() -> dict:
 
 
 def _sil_argv(*extra: str) -> list[str]:
-    return [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--json", "--quiet", *extra]
+    return [sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "4", "--point", "final", "--json", "--quiet",
+            *extra]
 
 
 def rtflood() -> dict:

@@ -250,8 +250,8 @@ def test_acldt_through_the_bus_ends_where_the_in_process_wire_run_does(tmp_path)
     """One ACLDT major loop (14 transients) with every transient on two benches: the in-process wire
     run's design, counts and Max α, bit for bit; the journal has a line per bus evaluation."""
     journal = tmp_path / "acldt.jsonl"
-    run = subprocess.run(_optimize("--via-bus", "--benches", "2", "--journal", str(journal), "--basis-rule", "conditioned",
-                                   method="acldt"),
+    run = subprocess.run(_optimize("--via-bus", "--benches", "2", "--journal", str(journal),
+                                   "--basis-rule", "conditioned", method="acldt"),
                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
                          timeout=900)
     assert run.returncode == 0, run.stderr
@@ -267,15 +267,17 @@ def test_acldt_through_the_bus_ends_where_the_in_process_wire_run_does(tmp_path)
 @pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")
 def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     """A short SQP through the bus: the flight software SIGKILLed mid-run at the 3rd evaluation (the
-    bench restarts its nodes and runs it again; the hook counts one bench's evaluations and fires when the tuner hears cycle 5 — the
-    tuner is not in the lockstep loop and lags the nodes, so a later cycle could come after the run), the optimisation interrupted with SIGINT once the
-    journal holds 6 evaluations, then resumed: nothing journaled is run again, and the result is the
+    bench restarts its nodes and runs it again; the hook counts one bench's evaluations and fires when
+    the tuner hears cycle 5 — the tuner is not in the lockstep loop and lags the nodes, so a later
+    cycle could come after the run), the optimisation interrupted with SIGINT once the journal holds
+    6 evaluations, then resumed: nothing journaled is run again, and the result is the
     in-process wire run's, bit for bit."""
     journal = tmp_path / "run.jsonl"
     env = dict(os.environ, ACLDT_BUS_TEST_KILL="fsw:3:5", PYTHONPATH=str(ROOT))
     first = subprocess.Popen(_optimize("--via-bus", "--benches", "2", "--journal", str(journal)), cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # even if started in the background
+                             # even if started in the background
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline and first.poll() is None:
         lines = journal.read_text().splitlines() if journal.exists() else []
@@ -329,7 +331,8 @@ def test_the_report_shows_the_bus_run_beside_the_in_process_one(tmp_path):
 
     bus = run(0.338, 66, model="default", margins_source="analytic", transients_source="bus",
               bus={"benches": 2, "bus_runs": 60, "replayed": 0, "node_restarts": 0, "worker_restarts": 0,
-                   "mean_serve_s": 6.0, "mean_upload_s": 0.2, "mean_lockstep_s": 5.7, "mean_transport_overhead_s": 0.03})
+                   "mean_serve_s": 6.0, "mean_upload_s": 0.2, "mean_lockstep_s": 5.7,
+                   "mean_transport_overhead_s": 0.03})
     (tmp_path / "case1_sqp_bus.json").write_text(json.dumps(bus))
     (tmp_path / "case1_sqp_wire.json").write_text(json.dumps(run(0.338, 66, model="default")))
     md = tmp_path / "report.md"

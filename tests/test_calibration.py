@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from acldt_opt.vehicle.calibrate import ALPHA_TOL_REL, FIT_PARAMS, TOLERANCE, evaluate_vehicle
 from acldt_opt.analysis.cases import MARGINS
+from acldt_opt.vehicle.calibrate import ALPHA_TOL_REL, FIT_PARAMS, TOLERANCE, evaluate_vehicle
 
 GOLDEN = Path(__file__).parent / "golden" / "calibrated_vehicle_results.toml"
 

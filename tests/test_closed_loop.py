@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import PUBLISHED_POINTS, point_table
 
 from acldt_opt.analysis.cases import CASE_NUMBERS
 from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
 from acldt_opt.analysis.transient import TransientConfig, simulate
-from conftest import PUBLISHED_POINTS, point_table
 
 
 @pytest.mark.parametrize("n,point", PUBLISHED_POINTS)

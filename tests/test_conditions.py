@@ -7,8 +7,13 @@ import json
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, get_case
-from acldt_opt.analysis.conditions import (condition_names, get_condition, load_conditions, load_factor,
-                                           off_nominal_plant)
+from acldt_opt.analysis.conditions import (
+    condition_names,
+    get_condition,
+    load_conditions,
+    load_factor,
+    off_nominal_plant,
+)
 from acldt_opt.analysis.evaluator import InProcessEvaluator, evaluate
 from acldt_opt.analysis.transient import TransientConfig
 from acldt_opt.cli import main
@@ -119,7 +124,8 @@ def test_robustness_report_table_and_plot(tmp_path, capsys):
     md = (tmp_path / "robustness.md").read_text()
     assert (tmp_path / "robustness.png").stat().st_size > 10_000
     rows = json.loads((tmp_path / "robustness.json").read_text())["rows"]
-    assert [(r["point"], r["condition"]) for r in rows] == [(p, c) for p in ("initial", "final") for c in condition_names()]
+    assert [(r["point"], r["condition"]) for r in rows] == [(p, c) for p in ("initial", "final")
+                                                            for c in condition_names()]
     for r in rows:
         nominal = next(x for x in rows if x["point"] == r["point"] and x["condition"] == "nominal")
         assert r["pct_max_alpha_eff_deg"] == pytest.approx(

@@ -12,9 +12,9 @@ import errno
 import math
 import re
 import shutil
+import struct
 import subprocess
 import sys
-import struct
 import uuid
 import zlib
 from collections.abc import Iterator

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.cases import CASE_NUMBERS, get_case
-from flight_sw.filters import (bending_filter_w, bilinear_w, eval_w, eval_z, lowpass_w, sos_step)
+from flight_sw.filters import bending_filter_w, bilinear_w, eval_w, eval_z, lowpass_w, sos_step
 
 T = 0.01
 OMEGA = np.concatenate([np.linspace(0.05, 300.0, 400), [67.7, 122.742]])

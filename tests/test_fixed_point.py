@@ -12,8 +12,7 @@ import pytest
 
 from acldt_opt.analysis import quantisation as qz
 from acldt_opt.analysis.cases import CASE_NUMBERS, MARGINS, case_plant, fsw_table, get_case
-from acldt_opt.analysis.frequency import combine
-from acldt_opt.analysis.law_z import (accumulator_highpass, combine_z, estimator_dc_error, law_coefficients)
+from acldt_opt.analysis.law_z import accumulator_highpass, combine_z, estimator_dc_error, law_coefficients
 from acldt_opt.analysis.margins import MarginEngine, load_bands
 from acldt_opt.analysis.transient import TransientConfig, simulate
 from acldt_opt.cli import main

@@ -7,12 +7,21 @@ import math
 
 import numpy as np
 import pytest
+from conftest import point_table
 
 from flight_sw import law, law_fixed
-from flight_sw.injection import (HEADROOM, MAX_TONES, FixedSine, InjectionConfig, Injector, Tone, check,
-                                 injected_omega, phase_increment, phase_turns)
-
-from conftest import point_table
+from flight_sw.injection import (
+    HEADROOM,
+    MAX_TONES,
+    FixedSine,
+    InjectionConfig,
+    Injector,
+    Tone,
+    check,
+    injected_omega,
+    phase_increment,
+    phase_turns,
+)
 
 T = 0.01
 
@@ -50,7 +59,8 @@ def test_a_dwell_is_the_sum_of_its_tones_at_their_injected_frequencies(table, ar
     lsb = 2.0 ** -law_fixed.formats()["command"].frac_bits
     for k in range(400):
         u, e, limited = inj.step(0.0)
-        ref = sum(t.amplitude * math.sin(injected_omega(t.omega, T) * k * T + phase_turns(t.phase) * 2 * math.pi / 2 ** 32)
+        ref = sum(t.amplitude * math.sin(injected_omega(t.omega, T) * k * T
+                                         + phase_turns(t.phase) * 2 * math.pi / 2 ** 32)
                   for t in tones)
         assert abs(e - ref) < (1e-12 if arith == "float64" else 4 * lsb + 3e-7 * 1.7e-3)
         assert u == e and not limited

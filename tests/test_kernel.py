@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import PUBLISHED_POINTS, point_table
 
 from acldt_opt.analysis.cases import fsw_table, get_case
 from acldt_opt.analysis.kernel_transient import simulate_compiled, wire_formats
 from acldt_opt.analysis.margins import MarginEngine, load_bands
 from acldt_opt.analysis.transient import HISTORY_SIGNALS, TransientConfig, simulate
-from conftest import PUBLISHED_POINTS, point_table
-from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.eom import N_STATE
+from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.kernel import CompiledPlantCycle, advance_block, noise_table, pack_plant
 from plant_sim.plant import PlantCycle
 from plant_sim.wind import DESIGN_WIND
@@ -62,8 +62,8 @@ def test_wire_mode_max_alpha(vehicle, n, point):
 
 
 def test_wire_rounding_equals_the_dbc_wire_value():
-    from bus_defs.dbc import wire_value
     from acldt_opt.analysis.kernel_transient import WIRE_SIGNALS, wire_round
+    from bus_defs.dbc import wire_value
 
     wf = wire_formats()
     rng = np.random.default_rng(3)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import PUBLISHED_POINTS, point_table
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,7 +31,6 @@ from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
 from acldt_opt.analysis.kernel_transient import KERNEL_BACKENDS, simulate_compiled
 from acldt_opt.analysis.transient import HISTORY_SIGNALS, TransientConfig, simulate
-from conftest import PUBLISHED_POINTS, point_table
 from flight_sw import kernel as lk
 from flight_sw import law, law_fixed
 from flight_sw.backends import COMPILED, LawBackend, get_backend, get_compiled_backend

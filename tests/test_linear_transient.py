@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import point_table
 
 from acldt_opt.analysis.linear_transient import law_state_space, max_alpha_linear
 from acldt_opt.analysis.transient import TransientConfig, simulate
-from conftest import point_table
 from flight_sw import law
 
 

@@ -7,14 +7,19 @@ import math
 
 import numpy as np
 import pytest
+from conftest import PUBLISHED_POINTS, point_table
 
 from acldt_opt.analysis.cases import MARGINS
-from acldt_opt.measure.estimate import (MeasuredPoint, chirp_points, delay_margins, fit_dwell,
-                                             measured_margins, resonance_peak)
 from acldt_opt.analysis.margins import MarginEngine, load_bands
+from acldt_opt.measure.estimate import (
+    MeasuredPoint,
+    chirp_points,
+    delay_margins,
+    fit_dwell,
+    measured_margins,
+    resonance_peak,
+)
 from acldt_opt.measure.plan import plan_dwell
-
-from conftest import PUBLISHED_POINTS, point_table
 
 T = 0.01
 
@@ -39,15 +44,16 @@ def test_a_dwell_fit_recovers_every_tone_within_its_stated_uncertainty() -> None
     for seed in range(8):
         k, r, u = _record(L, omega, 800, 2e-5, seed)
         pts = fit_dwell(k, r, u, omega, T)
-        for p, l in zip(pts, L):
-            errors.append(abs(p.L - l) / abs(l))
+        for p, exact_l in zip(pts, L):
+            errors.append(abs(p.L - exact_l) / abs(exact_l))
             sigmas.append(math.radians(p.sigma_deg))
     errors, sigmas = np.array(errors), np.array(sigmas)
     assert np.all(errors < 4 * sigmas)
     assert 0.5 < np.sqrt(np.mean(errors ** 2)) / np.sqrt(np.mean(sigmas ** 2)) < 2.0  # the figure is honest
     k, r, u = _record(L, omega, 800, 0.0, 0)
     exact = fit_dwell(k, r, u, omega, T)
-    assert max(abs(p.L - l) / abs(l) for p, l in zip(exact, L)) < 1e-9  # trend and tones separate exactly
+    # trend and tones separate exactly
+    assert max(abs(p.L - exact_l) / abs(exact_l) for p, exact_l in zip(exact, L)) < 1e-9
 
 
 def test_a_delay_in_the_loop_shows_as_its_phase_at_every_frequency() -> None:
@@ -100,8 +106,8 @@ def test_the_margins_of_the_planned_points_on_the_analytic_loop_are_the_analytic
     engine = MarginEngine(pm, load_bands(n))
     plan = plan_dwell(engine, table, settle_s=7.0)
     omega = np.array([t.omega for t in plan.tones])
-    points = [MeasuredPoint(omega=w, L=complex(l), role=t.role)
-              for w, l, t in zip(omega, engine.loop(table, omega), plan.tones)]
+    points = [MeasuredPoint(omega=w, L=complex(lw), role=t.role)
+              for w, lw, t in zip(omega, engine.loop(table, omega), plan.tones)]
     got, ref = measured_margins(points, engine.bands), engine.margins(table)
     for m in MARGINS:
         tol = 0.02 if m in ("pmr", "pmb") else 0.005

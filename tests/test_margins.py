@@ -18,12 +18,12 @@ import math
 import control
 import numpy as np
 import pytest
+from conftest import PUBLISHED_POINTS, point_table
 
 from acldt_opt.analysis.cases import CASE_NUMBERS, Constraints, case_plant, fsw_table, get_case
 from acldt_opt.analysis.cycle_map import closed_loop_eigenvalues
 from acldt_opt.analysis.frequency import law_terms, loop_response, sample_plant, unit_circle
 from acldt_opt.analysis.margins import Bands, MarginEngine, constraint_met, load_bands
-from conftest import PUBLISHED_POINTS, point_table
 from flight_sw.law import bending_sos, design
 from plant_sim.eom import DEL, N_STATE, Dynamics
 from plant_sim.linear import linearise
@@ -133,7 +133,8 @@ def _winding(pm, table, gain, r):
     theta = np.unique(np.concatenate([np.linspace(-math.pi, math.pi, 200001), near0, -near0]))
     for w in pm.w:  # dense around the lightly damped modes
         th = w * T
-        theta = np.concatenate([theta, np.linspace(th - 0.02, th + 0.02, 4001), -np.linspace(th - 0.02, th + 0.02, 4001)])
+        theta = np.concatenate([theta, np.linspace(th - 0.02, th + 0.02, 4001),
+                                -np.linspace(th - 0.02, th + 0.02, 4001)])
     theta = np.unique(theta)
     z = r * np.exp(1j * theta)
     f = 1.0 + gain * loop_response(sp, table, z).loop
@@ -281,8 +282,9 @@ def test_constraint_rule():
 
 
 def test_first_order_cases_report_gmb_without_constraining_it(capsys):
-    from acldt_opt.cli import main
     import json
+
+    from acldt_opt.cli import main
 
     assert main(["evaluate", "--case", "1", "--json", "--no-noise"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -6,16 +6,15 @@ from __future__ import annotations
 import matplotlib
 import numpy as np
 import pytest
+from conftest import point_table
 
 from acldt_opt.analysis.cases import get_case
-from acldt_opt.measure.estimate import MeasuredPoint, measured_margins
+from acldt_opt.analysis.frequency import sample_plant_rk4
 from acldt_opt.analysis.margins import MarginEngine, load_bands
+from acldt_opt.cli import command_names, main
+from acldt_opt.measure.estimate import MeasuredPoint, measured_margins
 from acldt_opt.measure.plan import plan_dwell
 from acldt_opt.measure.plot import draw_measurement
-from acldt_opt.analysis.frequency import sample_plant_rk4
-from acldt_opt.cli import command_names, main
-
-from conftest import point_table
 
 matplotlib.use("Agg")
 
@@ -47,8 +46,8 @@ def test_the_picture_draws_the_measured_points_over_the_analytic_curves(vehicle)
     bench = MarginEngine(pm, load_bands(4), sp=sample_plant_rk4(pm))
     plan = plan_dwell(engine, table, settle_s=7.0)
     omega = np.array([t.omega for t in plan.tones])
-    points = [MeasuredPoint(omega=w, L=complex(l), role=t.role, sigma_db=0.05, sigma_deg=0.3)
-              for w, l, t in zip(omega, bench.loop(table, omega), plan.tones)]
+    points = [MeasuredPoint(omega=w, L=complex(lw), role=t.role, sigma_db=0.05, sigma_deg=0.3)
+              for w, lw, t in zip(omega, bench.loop(table, omega), plan.tones)]
     fig = plt.figure()
     drawn = draw_measurement(fig, engine=engine, bench=bench, table=table, analytic=engine.margins(table),
                              measured=measured_margins(points, engine.bands), points=points, case=get_case(4),

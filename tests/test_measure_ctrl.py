@@ -75,7 +75,8 @@ def test_the_mac_covers_every_tone_and_the_commit(what: str) -> None:
 
 def test_the_mac_ignores_only_the_e2e_fields_of_the_tones() -> None:
     tones, commit, _ = _frames()
-    restamped = [dbc.encode("MEAS_TONE", {k: v for k, v in dbc.decode("MEAS_TONE", t).items() if not k.startswith("E2E")},
+    restamped = [dbc.encode("MEAS_TONE",
+                            {k: v for k, v in dbc.decode("MEAS_TONE", t).items() if not k.startswith("E2E")},
                             counter=9) for t in tones]
     assert restamped != tones
     assert measure_mac(KEY, 10, commit, restamped) == measure_mac(KEY, 10, commit, tones)

@@ -8,6 +8,8 @@ import math
 
 import can
 import numpy as np
+import test_sil_nodes
+from test_sil_nodes import KEY, Upload, _bench, _case
 
 from acldt_opt.analysis.transient import wire_table
 from acldt_opt.measure.runner import MeasureClient
@@ -18,7 +20,8 @@ from flight_sw.injection import Injector, Tone
 from flight_sw.node import RUN, STANDBY
 from plant_sim.node import PlantNode
 
-from test_sil_nodes import KEY, Upload, _bench, _case, buses, channel  # noqa: F401 - the fixtures
+# the fixtures, bound by assignment (a test's ``buses`` parameter then redefines no import: F811)
+buses, channel = test_sil_nodes.buses, test_sil_nodes.channel
 
 TONES = (Tone(2.96, 1e-3, 0.0), Tone(38.1, 5e-4, 1.0), Tone(63.06, 5e-4, 2.0))
 
@@ -142,7 +145,7 @@ def test_disarmed_the_injection_changes_nothing_to_the_last_bit(buses) -> None:
                 for m in meas_frames(c.tx, fresh=c.next_freshness()):
                     c._transmit(m)
                 acks: set[str] = set()  # both nodes answer, in either order (the FSW arms before its MEAS_ACK)
-                while len(acks) < 2 and (got := c._pump(c.clock() + 5, lambda g: g.name in (
+                while len(acks) < 2 and (got := c._pump(c.clock() + 5, lambda g, acks=acks: g.name in (
                         "MEAS_ACK", "MEAS_PLANT_ACK") and g.name not in acks)) is not None:
                     acks.add(got.name)
                 assert acks == {"MEAS_ACK", "MEAS_PLANT_ACK"}

@@ -13,13 +13,11 @@ below the exact model's: the RK4 integrator's damping of the second bending mode
 
 from __future__ import annotations
 
-
 import pytest
+from conftest import PUBLISHED_POINTS
 
 from acldt_opt.analysis.cases import MARGINS, get_case
 from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
-
-from conftest import PUBLISHED_POINTS
 
 GMB_BENCH_TOL = 0.25  # dB: the resonance fit through five points a bin apart, after 3.5 time constants
 GMB_MODEL_GAP = (-2.5, -1.2)  # dB: measured − exact model, the integrator's extra damping of mode 2

@@ -23,9 +23,9 @@ from pathlib import Path
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 from acldt_opt.bus_host import uml, vcan
 from acldt_opt.bus_host.vcan import run_on_vcan
+from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_process
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()

@@ -11,6 +11,7 @@ import time
 
 import pyarrow.parquet as pq
 import pytest
+from conftest import default_sigint
 
 from acldt_opt.analysis.cases import case_plant, get_case
 from acldt_opt.cli import main
@@ -18,7 +19,6 @@ from acldt_opt.robustness.campaign import run_campaign
 from acldt_opt.robustness.dispersion import dispersed_plant, draw, load_dispersions
 from acldt_opt.robustness.montecarlo import CampaignSpec, evaluate_draws, summarise, wilson
 from plant_sim.schema import DataError
-from conftest import default_sigint
 
 TIMING = ("build_ms", "margins_ms", "transient_ms")
 
@@ -43,7 +43,8 @@ def test_a_draw_depends_only_on_seed_and_index():
 
 def test_a_draw_reruns_alone(vehicle):
     spec = _spec(vehicle, runs=6)
-    assert _numbers(evaluate_draws(spec, [4])) == _numbers({k: v[4:5] for k, v in evaluate_draws(spec, range(6)).items()})
+    assert _numbers(evaluate_draws(spec, [4])) == _numbers({k: v[4:5]
+                                                            for k, v in evaluate_draws(spec, range(6)).items()})
 
 
 def test_dispersed_plant_applies_the_draw(vehicle):
@@ -114,8 +115,8 @@ def test_an_interrupted_campaign_resumes_with_nothing_lost_or_repeated(vehicle, 
     # finish before three parts were seen) still interrupts the campaign midway
     argv = ["montecarlo", "--case", "1", "--point", "final", "--runs", str(RESUME_RUNS), "--seed", "11", "--chunk", "5",
             "--scheduler", "serial", "--out", str(out), "--quiet"]
-    p = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         preexec_fn=default_sigint)
+    p = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *argv], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, preexec_fn=default_sigint)
     deadline = time.monotonic() + 90
     while len(_parts(out)) < 3 and time.monotonic() < deadline and p.poll() is None:
         time.sleep(0.05)
@@ -144,7 +145,8 @@ def test_montecarlo_json_and_draw(capsys):
     assert out["runs"] == 6
     assert set(out["percentiles"]) == {"max_alpha_eff_deg", "max_alpha_deg", "gml", "pmr", "gmh", "pmb", "gmb"}
     assert set(out["p_violation"]) == {"gml", "pmr", "gmh", "pmb", "all"}
-    assert all(v["interval"] == "wilson" and 0 <= v["ci95"][0] <= v["ci95"][1] <= 1 for v in out["p_violation"].values())
+    assert all(v["interval"] == "wilson" and 0 <= v["ci95"][0] <= v["ci95"][1] <= 1
+               for v in out["p_violation"].values())
     worst = out["worst"][0]
     assert main(["montecarlo", "--case", "1", "--draw", str(worst["draw"]), "--seed", "4"]) == 0
     one = json.loads(capsys.readouterr().out)

@@ -12,8 +12,8 @@ import pytest
 from acldt_opt.optimize.acldt import (
     LOAD_RELIEF_GAINS,
     AcldtOptions,
-    admissible_bases,
     Termination,
+    admissible_bases,
     conditioned_basis,
     inner_loop,
     linear_optimiser,
@@ -354,8 +354,8 @@ def test_every_basis_runs_acldt_once_from_each_admissible_basis_and_keeps_the_be
         assert res.evaluations[k] > sum(st["evaluations"][k] for st in starts)
     # the caller's history heard every start's rows, tagged; the result's history is the chosen run's
     assert {row["start"] for row in heard} == set(range(1, len(starts) + 1))
-    assert [r for r in heard if r["start"] == res.extra["chosen_basis_start"]] == [{**r, "start": res.extra["chosen_basis_start"]}
-                                                                            for r in res.history]
+    assert [r for r in heard if r["start"] == res.extra["chosen_basis_start"]] == [
+        {**r, "start": res.extra["chosen_basis_start"]} for r in res.history]
 
 
 def test_inner_loop_to_the_constraint_restores_a_margin_inside_its_range_and_keeps_its_best_iterate():
@@ -387,7 +387,7 @@ def test_evaluation_counts_and_the_trace(case1_run):
     assert len(res.history) <= 4
 
 
-# --- the six cases (slow; the brentq refinement opt-in: -m optin; `acldt report` shows the same) ------------------------------
+# --- the six cases (slow; the brentq refinement opt-in: -m optin; `acldt report` shows the same) ----------------------
 
 
 def _study_target(case: int) -> float:

@@ -106,7 +106,8 @@ def test_bad_arguments_exit_2_with_a_clear_message(capsys, argv, message):
 
 @pytest.mark.parametrize("argv,message", [
     (["optimize", "--case", "1", "--rtol", "0.5"], "method 'acldt' takes no option rtol"),
-    (["optimize", "--case", "1", "--method", "sqp", "--basis-rule", "every"], "method 'sqp' takes no option basis_rule"),
+    (["optimize", "--case", "1", "--method", "sqp", "--basis-rule", "every"],
+     "method 'sqp' takes no option basis_rule"),
 ])
 def test_an_option_of_another_method_is_a_clear_error(capsys, argv, message):
     rc = main(argv)
@@ -197,7 +198,8 @@ def test_the_reports_modern_run_is_one_command(capsys):
     from acldt_opt.report import MODERN_OPTIONS
     from acldt_opt.robustness.design import run_design
 
-    rc = main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--rtol", "0", "--json", "--quiet"])
+    rc = main(["optimize", "--case", "2", "--method", "sqp", "--feasibility", "auto", "--rtol", "0", "--json",
+               "--quiet"])
     out = json.loads(capsys.readouterr().out)
     ref = run_design(make_problem("sqp", 2), "sqp", starts=("start",), **MODERN_OPTIONS)
     assert rc == 0 and out["feasibility"]["ran"] and out["final"]["all_constraints_met"]

@@ -4,12 +4,12 @@ on results made up for it: what passes, what skips by default, what fails on a d
 from __future__ import annotations
 
 import pytest
-
 import realtime_guard
 from realtime_guard import check_real_time_held
 
 LATE_REASON = ("timing did not hold: more than 25 commands late, the result is not the design's (30 of 500 "
-               "commands late, bus load 1,756 frames/s (0.9 x the bench's own 1,970), fault counters grown: PLANT STALE +32)")
+               "commands late, bus load 1,756 frames/s (0.9 x the bench's own 1,970), fault counters grown: "
+               "PLANT STALE +32)")
 
 
 def _result(late: int, runs: list[tuple[bool, str]]) -> dict:

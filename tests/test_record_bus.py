@@ -11,12 +11,12 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 
+from rrd_readback import entities, series, store  # noqa: E402
+
 from acldt_opt.errors import BenchError  # noqa: E402
 from acldt_opt.record.bus import BusRecording  # noqa: E402
 from bus_defs import dbc  # noqa: E402
 from bus_defs.recorder import FrameCapture  # noqa: E402
-
-from rrd_readback import entities, series, store  # noqa: E402
 
 EVENTS = ("mode", "param", "lost", "e2e", "sim_ctrl")
 
@@ -24,8 +24,9 @@ EVENTS = ("mode", "param", "lost", "e2e", "sim_ctrl")
 def _frames() -> list[can.Message]:
     """A real-time START, 40 cycles, status changes, a commit, a lost and a corrupt frame."""
     tx = dbc.Encoder()
-    start = {"CMD": dbc.enum_value("SIM_CTRL", "CMD", "START"), "SIM_MODE": dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME"),
-             "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 0, "SEED": 1}
+    start = {"CMD": dbc.enum_value("SIM_CTRL", "CMD", "START"),
+             "SIM_MODE": dbc.enum_value("SIM_CTRL", "SIM_MODE", "REALTIME"), "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+             "CONDITION": 0, "SEED": 1}
     status = {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}
     out = [tx.message("PARAM_COMMIT", {"PARAM_COUNT": 9, "ROLLBACK": 0, "TABLE_VERSION": 3, "FRESHNESS": 41}),
            tx.message("SIM_CTRL", start)]
@@ -33,11 +34,13 @@ def _frames() -> list[can.Message]:
         out += [tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.001 * k, "DV_N": 0.5}),
                 tx.message("TRUTH_1", {"CYCLE": k, "SIM_TIME": k * 0.01}),
                 tx.message("TRUTH_2", {"CYCLE_TAG": k % 16, "ALPHA": 0.01 * np.sin(k), "ALPHA_W": 0.02}),
-                tx.message("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": k, "DELTA_C": 1e-3 * k})]
+                tx.message("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": k,
+                                       "DELTA_C": 1e-3 * k})]
         if k % 10 == 0:
             out.append(tx.message("STATUS_FSW", {**status, "FSW_MODE": 0 if k == 0 else 1}))
-            out.append(tx.message("STATUS_PLANT", {"PLANT_STATE": 2, "SIM_MODE": 1, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
-                                                   "CONDITION": 0, "CYCLE": k, "OVERRUNS": 0, "LATE_CMDS": k // 10}))
+            out.append(tx.message("STATUS_PLANT", {"PLANT_STATE": 2, "SIM_MODE": 1, "NOISE": 1, "POINT": 1,
+                                                   "CASE_NUM": 4, "CONDITION": 0, "CYCLE": k, "OVERRUNS": 0,
+                                                   "LATE_CMDS": k // 10}))
     tx.encode("STATUS_FSW", status)  # one lost
     out.append(tx.message("STATUS_FSW", status))
     bad = tx.message("STATUS_FSW", status)
@@ -51,7 +54,8 @@ def _frames() -> list[can.Message]:
 
 def _record(path, after_run: bool) -> dict:
     # (a recording id of its own: Rerun keeps the time context per recording id and thread)
-    rec = BusRecording(f"test-{'after' if after_run else 'live'}", rrd=path, after_run=after_run, wall_time=True, delta_limit_rad=0.1)
+    rec = BusRecording(f"test-{'after' if after_run else 'live'}", rrd=path, after_run=after_run, wall_time=True,
+                       delta_limit_rad=0.1)
     for m in _frames():
         rec.listener.on_message_received(m)
     return rec.finish()
@@ -90,7 +94,8 @@ def test_during_the_run_only_the_frames_are_kept_and_no_rerun_stream_exists(tmp_
     assert isinstance(rec.listener, FrameCapture)
     for m in _frames():
         rec.listener.on_message_received(m)
-    assert opened == [] and rec.frames == len(_frames()) and len(rec.listener) == len(_frames())  # kept, nothing decoded, no stream (no threads)
+    # kept, nothing decoded, no stream (no threads)
+    assert opened == [] and rec.frames == len(_frames()) and len(rec.listener) == len(_frames())
     assert rec.finish()["frames"] == len(_frames()) and opened == [1]
 
 

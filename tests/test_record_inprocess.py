@@ -12,13 +12,13 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 
+from rrd_readback import entities, series, store  # noqa: E402
+
 from acldt_opt.analysis.cases import get_case  # noqa: E402
 from acldt_opt.analysis.evaluator import InProcessEvaluator, evaluate  # noqa: E402
 from acldt_opt.analysis.transient import HISTORY_SIGNALS, RAD2DEG  # noqa: E402
 from acldt_opt.cli import main  # noqa: E402
 from acldt_opt.record.transient import entity  # noqa: E402
-
-from rrd_readback import entities, series, store  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,8 @@ def test_evaluate_recording_alpha_equals_the_evaluator_history(eval4, vehicle):
     np.testing.assert_array_equal(alpha, ev.transient.history["alpha"][:, 0] * RAD2DEG)
     np.testing.assert_allclose(t, ev.transient.t, atol=1e-9)
     assert len(t) == 500
-    for sig in ("alpha_w", "delta", "delta_c", "theta", "theta_m", "theta_lr", "omega_fb", *(f"q{i}" for i in range(1, 8))):
+    for sig in ("alpha_w", "delta", "delta_c", "theta", "theta_m", "theta_lr", "omega_fb",
+                *(f"q{i}" for i in range(1, 8))):
         _, v = series(st, entity(sig), "cycle")
         assert len(v) == 500, sig
     _, lim = series(st, "/transient/actuator/limit_pos", "sim_time")

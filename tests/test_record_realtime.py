@@ -1,8 +1,8 @@
 """Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14). In CI: one recorded
 real-time run holds every frame, made after the run. The cost is a statistic (opt-in, ``-m optin``, and
 ``python -m acldt_opt.bench.recorder_benchmark --realtime``): ``acldt sil --mode realtime`` without and
-with ``--rrd``, alternately, twice each, in one User-Mode Linux guest (so that both see the same host). During a real-time run the recorder only keeps the frames; it
-decodes and writes them after the run.
+with ``--rrd``, alternately, twice each, in one User-Mode Linux guest (so that both see the same host).
+During a real-time run the recorder only keeps the frames; it decodes and writes them after the run.
 
 What can fail honestly: the host is shared, so one run may get a burst of load the other did not;
 a recorder that takes CPU at the nodes' deadlines costs every recorded run, a burst only one. So the
@@ -30,9 +30,9 @@ import pytest
 from conftest import CYCLIC_10MS
 
 from acldt_opt.bus_host import uml, vcan
+from acldt_opt.bus_host.vcan import run_on_vcan
 from bus_defs.database import frame_info
 from bus_defs.recorder import entity_path
-from acldt_opt.bus_host.vcan import run_on_vcan
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan, pytest.mark.slow,
@@ -40,8 +40,8 @@ pytestmark = [pytest.mark.vcan, pytest.mark.slow,
                                  reason="neither native vcan nor user-mode-linux here")]
 pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
-from rrd_readback import series, store  # noqa: E402
 from realtime_guard import check_real_time_held  # noqa: E402
+from rrd_readback import series, store  # noqa: E402
 
 ORDER = ("without_1", "with_1", "without_2", "with_2")
 

@@ -26,7 +26,6 @@ pytest.importorskip("datafusion")
 from rrd_readback import series, store  # noqa: E402
 
 
-
 @pytest.fixture(scope="module")
 def sil_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     d = tmp_path_factory.mktemp("sil_rrd")

@@ -13,11 +13,11 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 
+from rrd_readback import entities, series, store  # noqa: E402
+
 from bus_defs import dbc  # noqa: E402
 from bus_defs.database import frame_info  # noqa: E402
 from bus_defs.recorder import RecorderError, RerunRecorder, close_stream, entity_path, open_stream  # noqa: E402
-
-from rrd_readback import entities, series, store  # noqa: E402
 
 CYCLES = 60
 
@@ -128,7 +128,8 @@ def test_wall_time_follows_realtime_sim_ctrl(tmp_path):
 
 def test_a_notifier_drives_the_recorder_on_a_virtual_bus(tmp_path):
     channel = f"rec-{id(tmp_path)}"
-    with can.Bus(interface="virtual", channel=channel) as rx_bus, can.Bus(interface="virtual", channel=channel) as tx_bus:
+    with (can.Bus(interface="virtual", channel=channel) as rx_bus,
+          can.Bus(interface="virtual", channel=channel) as tx_bus):
         rec = open_stream("test", rrd=tmp_path / "n.rrd")
         recorder = RerunRecorder(rec)
         notifier = can.Notifier(rx_bus, [recorder], timeout=0.05)

@@ -10,8 +10,14 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.cases import MARGINS, get_case
-from acldt_opt.analysis.conditions import (NOMINAL, condition_names, constraint_set_names, get_constraint_set,
-                                           load_constraint_sets, offnominal_constraints)
+from acldt_opt.analysis.conditions import (
+    NOMINAL,
+    condition_names,
+    constraint_set_names,
+    get_constraint_set,
+    load_constraint_sets,
+    offnominal_constraints,
+)
 from acldt_opt.analysis.margins import constraint_met
 from acldt_opt.analysis.robust_evaluator import RobustEvaluator
 from acldt_opt.analysis.transient import TransientConfig
@@ -19,7 +25,7 @@ from acldt_opt.cli import main
 from acldt_opt.errors import UsageError
 from acldt_opt.optimize.feasibility import restore_feasibility
 from acldt_opt.optimize.methods import make_problem, run_method
-from acldt_opt.robustness.design import robust_json, run_design
+from acldt_opt.robustness.design import run_design
 from plant_sim.schema import DataError
 
 CFG = TransientConfig(noise=False)
@@ -183,7 +189,7 @@ def test_robust_optimize_json_names_conditions_constraints_and_per_condition_res
     for design in ("initial", "final"):
         s = r[design]
         assert set(s["per_condition"]) == set(r["conditions"])
-        for c, e in s["per_condition"].items():
+        for e in s["per_condition"].values():
             assert set(e) >= {"max_alpha_deg", "max_alpha_eff_deg", "load_factor", "margins", "constraints_met",
                               "all_constraints_met", "closed_loop_stable"}
             assert set(e["margins"]) == set(MARGINS)

@@ -18,8 +18,8 @@ import pytest
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc
-from bus_defs.database import lookup_id
 from bus_defs.config import BusConfig, open_bus
+from bus_defs.database import lookup_id
 from flight_sw import node as fsw_node
 from flight_sw.freshness import CounterFile
 from flight_sw.node import STANDBY, FswConfig, FswNode
@@ -129,7 +129,7 @@ def test_a_recorded_upload_replayed_after_a_later_one_never_becomes_active_again
         attacker.send(m)
     assert "OK" not in _commit_answers(tuner) and bench.fsw.active_crc == crc_b
     enc = dbc.Encoder()
-    for i in range(16):  # the attacker's E2E counters catch up with any history
+    for _ in range(16):  # the attacker's E2E counters catch up with any history
         enc.next_counter("PARAM_SET")
     _replay(attacker, a_frames, enc)
     assert _commit_answers(tuner) == ["STALE_FRESHNESS"]

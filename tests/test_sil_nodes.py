@@ -19,22 +19,22 @@ import numpy as np
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
-from acldt_opt.bench.tuner import TunerClient
 from acldt_opt.analysis.kernel_transient import simulate_compiled
 from acldt_opt.analysis.transient import TransientConfig, simulate
+from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc, secoc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw import law
-from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
 from flight_sw.law_fixed import SATURATION_SIGNALS
+from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
 from flight_sw.params import PARAMS
 from flight_sw.upload import BENCH_KEY, commit_mac
-
-KEY = bytes(range(100, 132))  # the tests' own bench key (the public one is refused: docs/security.md)
 from plant_sim.imu import ImuSampler, SensorConfig
 from plant_sim.node import PlantNode
 from plant_sim.plant import PlantCycle
 from plant_sim.vehicle import default_vehicle
+
+KEY = bytes(range(100, 132))  # the tests' own bench key (the public one is refused: docs/security.md)
 
 
 @pytest.fixture
@@ -298,7 +298,8 @@ class Upload:
                                            "CONDITION": 0, "SEED": 1})
         fv = self.node.params.freshness + 1 if freshness is None else freshness
         return self.send_frames([msg, self.tx.message("SIM_CTRL_FV", {"FRESHNESS": fv}),
-                                 self.tx.message("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})])
+                                 self.tx.message("SIM_CTRL_AUTH",
+                                                 {"AUTH_MAC": secoc.ctrl_mac(key, fv, bytes(msg.data))})])
 
     def send_frames(self, msgs: list[can.Message]) -> list[dbc.Received]:
         for m in msgs:
@@ -420,7 +421,8 @@ def test_fsw_tlm_5_carries_the_fixed_laws_saturation_counters_and_float64_sends_
     assert tlm[-1]["SAT_MASK"] == sum(1 << i for i, c in enumerate(counts) if c)
     first = dbc.enum_label("FSW_TLM_5", "SAT_FIRST", int(tlm[0]["SAT_FIRST"]))
     assert first == SATURATION_SIGNALS[next(i for i, c in enumerate(counts) if c)].upper()
-    assert tlm[0]["SAT_CYCLE"] == tlm[0]["SAT_TOTAL"] and tlm[1]["SAT_CYCLE"] == tlm[1]["SAT_TOTAL"] - tlm[0]["SAT_TOTAL"]
+    assert (tlm[0]["SAT_CYCLE"] == tlm[0]["SAT_TOTAL"]
+            and tlm[1]["SAT_CYCLE"] == tlm[1]["SAT_TOTAL"] - tlm[0]["SAT_TOTAL"])
 
 
 @pytest.mark.realtime
@@ -487,7 +489,7 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     held = [r for r in out if r.name == "ACT_CMD"][0].values["DELTA_C"]
     wd = up.node.cfg.lockstep_watchdog_s
     n = up.node.cfg.hold_cycles
-    for i in range(n):
+    for _ in range(n):
         clock.t += wd * 1.01
         up.node.poll()
         cmds = [r for r in _drain(up.bus) if r.name == "ACT_CMD"]

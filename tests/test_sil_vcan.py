@@ -14,14 +14,14 @@ from pathlib import Path
 import can
 import pytest
 from conftest import CYCLIC_10MS
+from realtime_guard import check_real_time_held
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.analysis.kernel_transient import simulate_compiled
 from acldt_opt.analysis.transient import TransientConfig
 from acldt_opt.bus_host import uml, vcan
-from bus_defs import dbc
 from acldt_opt.bus_host.vcan import run_on_vcan
-from realtime_guard import check_real_time_held
+from bus_defs import dbc
 from plant_sim.vehicle import load_vehicle
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import can
 import pytest
+from realtime_guard import check_real_time_held
 
 from acldt_opt.bus_host import uml, vcan
-from bus_defs import dbc
 from acldt_opt.bus_host.vcan import run_on_vcan
-from realtime_guard import check_real_time_held
+from bus_defs import dbc
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -104,5 +104,6 @@ def test_an_injected_15_ms_cycle_is_an_overrun_and_the_plant_holds_the_last_comm
     # ... and held the last one that met its deadline: over cycle k it applied δc(k − 1) — or an older
     # one if the host also made k − 1 late — never δc(k); TRUTH_5 of k + 1 says so
     assert applied[k + 1] != cmd[k]
-    assert applied[k + 1] in [cmd[j] for j in range(k - 3, k) if j in cmd], (applied[k + 1], [cmd.get(j) for j in range(k - 3, k + 1)])
+    assert applied[k + 1] in [cmd[j] for j in range(k - 3, k) if j in cmd], (applied[k + 1],
+                                                                              [cmd.get(j) for j in range(k - 3, k + 1)])
     assert r["valid"] and r["cycles"] == 500

@@ -18,12 +18,12 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import default_sigint
 from uml_procs import live_guests, wait_until
 
 from acldt_opt.bus_host import uml, vcan
 from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, VcanError, run_on_vcan
 from acldt_opt.cli.vcan import vcan_main
-from conftest import default_sigint
 
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 needs_bus = pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")

@@ -23,13 +23,13 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import default_sigint
 from uml_procs import live_guests, wait_until
 
 from acldt_opt.bus_host import uml, vcan
 from acldt_opt.bus_host.uml.shared_guest import STALE_S, SharedGuest, host_root
 from acldt_opt.bus_host.vcan import EXIT_TIMEOUT, BusHost, NativeJob, VcanError, run_on_vcan
 from acldt_opt.cli.vcan import vcan_main
-from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -105,7 +105,8 @@ def test_a_jobs_environment_and_working_folder_are_exactly_the_callers(bench: Bu
     folder.mkdir()
     env = {"PATH": os.environ["PATH"], "VALUE": "a b 'c' \"d\" $HOME `x` \\ ;\nsecond line", "EMPTY": "",
            "BASH_FUNC_f%%": "() {  echo f\n}", "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
-    code = "import os, sys; sys.stdout.buffer.write(os.getcwd().encode() + b'\\n' + open('/proc/self/environ', 'rb').read())"
+    code = ("import os, sys; sys.stdout.buffer.write(os.getcwd().encode() + b'\\n' "
+            "+ open('/proc/self/environ', 'rb').read())")
     with bench.submit([sys.executable, "-c", code], env=env, cwd=folder) as job:
         assert job.wait(timeout=120) == 0, job.stderr_path.read_text()
         where, _, environ = job.stdout_path.read_bytes().partition(b"\n")
@@ -265,8 +266,9 @@ def test_up_status_down_of_a_second_channel(bench: BusHost, capsys: pytest.Captu
         pid1, pid0 = BusHost("vcan1").info().pid, bench.info().pid
         assert pid1 and pid0 and pid1 != pid0 and len(_guests_under(host_root()) ) >= 2
         only_vcan1 = "test -e /sys/class/net/vcan1 && ! test -e /sys/class/net/vcan0 && echo started && sleep 30"
-        client = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--channel", "vcan1", "--attach",
-                                   "-c", only_vcan1], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        client = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", "vcan", "shell", "--channel", "vcan1",
+                                   "--attach", "-c", only_vcan1], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                  text=True)
         assert client.stdout is not None and client.stdout.readline() == "started\n"
         assert _wait_until(lambda: len(BusHost("vcan1").info().jobs) == 1, 5)
         assert vcan_main(["status", "--channel", "vcan1"]) == 0

@@ -30,7 +30,8 @@ def test_default_vehicle_loads(vehicle):
 
 def test_out_of_range_value_names_key_and_range(raw):
     raw["airframe"]["mass_slug"] = -5.0
-    with pytest.raises(DataError, match=r"\[airframe\]: 'mass_slug' = -5.0 is out of range; allowed \[500, 100000\] slug"):
+    with pytest.raises(DataError,
+                       match=r"\[airframe\]: 'mass_slug' = -5.0 is out of range; allowed \[500, 100000\] slug"):
         vehicle_from_dict(raw, "v.toml")
 
 

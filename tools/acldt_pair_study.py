@@ -1,6 +1,7 @@
 """The experiments behind docs/optimizer.md "Where the alternative load relief's advantage lies".
 
-    .venv/bin/python tools/acldt_pair_study.py seeds [--seeds 1,2,3,4,5] [--kd-floor F] [--kv-floor F] [--refine batch|scalar] [--bases -1|0|K]
+    .venv/bin/python tools/acldt_pair_study.py seeds [--seeds 1,2,3,4,5] [--kd-floor F] [--kv-floor F]
+        [--refine batch|scalar] [--bases -1|0|K]
     .venv/bin/python tools/acldt_pair_study.py families
 
 ``seeds``: ACLDT on the six cases with the IMU noise seed as the only change (and, optionally, other
@@ -61,7 +62,8 @@ def seeds(args: argparse.Namespace) -> None:
             z[n] = (cost, 100 * (1 - r.final.cost / r.initial.cost), [c for _, c in runs])
         lead = [100 * (1 - z[a][0] / z[c][0]) for c, a in PAIRS]
         print(f"seed {seed}: " + " ".join(f"{n}: {z[n][0]:.4f} ({z[n][1]:.0f} %)"
-                                         + (" [" + " ".join(f"{c:.3f}" for c in z[n][2]) + "]" if args.bases > 0 else "")
+                                         + (" [" + " ".join(f"{c:.3f}" for c in z[n][2]) + "]"
+                                            if args.bases > 0 else "")
                                          for n in z)
               + " | alternative lower by " + " ".join(f"{v:+.1f} %" for v in lead)
               + f" | pairs won {sum(v > 0 for v in lead)} of 3", flush=True)

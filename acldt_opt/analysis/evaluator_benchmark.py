@@ -19,14 +19,13 @@ this machine (OpenBLAS threading). A benchmark, not a test: it prints figures, i
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -112,7 +111,8 @@ def measure(quick: bool = False, jit: bool = True) -> dict[str, Any]:
 
 def print_figures(r: dict[str, Any]) -> None:
     print("transient: case 3 initial, 5 s, RK4 5 ms, 7 modes, noise on (seed 1), float64 law")
-    print(f"  numpy reference, single   {r['reference_numpy_ms']:9.3f} ms/run   (best {r['reference_numpy_best_ms']:.3f})")
+    print(f"  numpy reference, single   {r['reference_numpy_ms']:9.3f} ms/run   (best "
+          f"{r['reference_numpy_best_ms']:.3f})")
     print(f"  compiled, single          {r['transient_single_ms']:9.3f} ms/run   (best "
           f"{r['transient_single_best_ms']:.3f})   {r['ratio_numpy_to_single']:6.0f}x the numpy path")
     print(f"  compiled, batch of 1024   {r['transient_batch_ms_per_run']:9.3f} ms/run   (best "

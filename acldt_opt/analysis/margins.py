@@ -16,8 +16,8 @@ The response is evaluated on a grid that is logarithmic over the whole band plus
 bending-mode frequency, and each crossing found on the grid is refined; the GMB peak too. By default
 all of them are refined together in one compiled call (``refine="batch"``, :mod:`acldt_opt.analysis.fast_margins`);
 ``MarginEngine(..., refine="scalar")`` is the reference: ``brentq`` per crossing and a bounded scalar
-search for the peak (the two agree to < 1e-8 dB/deg on the published points, tests/test_kernel.py). ω = 0 is never evaluated (the θ = γ drift mode puts a pole
-of the loop at z = 1).
+search for the peak (the two agree to < 1e-8 dB/deg on the published points, tests/test_kernel.py).
+ω = 0 is never evaluated (the θ = γ drift mode puts a pole of the loop at z = 1).
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from .cases import CASE_NUMBERS, MARGINS, Case, Constraints
 from .fast_margins import LawW, LawZ
 from .frequency import SampledPlant, combine, loop_response, sample_plant, unit_circle
 from .law_z import combine_z, law_coefficients
-
 
 _BAND = (0.0, 1.0e4, "rad/s")
 

@@ -24,8 +24,8 @@ from flight_sw.filters import eval_z
 from flight_sw.params import ParamError, ParamTable
 
 from .cases import MARGINS
-from .margins import MarginEngine, Margins
 from .kernel_transient import simulate_compiled
+from .margins import MarginEngine, Margins
 from .transient import TransientConfig
 
 #: the three filters of the law, by their coefficient field

@@ -32,7 +32,7 @@ from scipy.optimize import brentq
 from flight_sw.params import ParamTable
 
 from .cycle_map import closed_loop_matrix, neutral_directions
-from .margins import Margins, MarginEngine, frequency_grid
+from .margins import MarginEngine, Margins, frequency_grid
 
 __all__ = ["DiskMargin", "GainLoop", "TrueMargins", "delay_of_crossing", "true_margins", "warnings"]
 
@@ -187,7 +187,8 @@ def warnings(study: Margins, met: dict[str, bool], true: TrueMargins) -> list[st
     if met.get("gmh") and true.gain_up_db is not None and study.gmh is not None and true.gain_up_db < -study.gmh - 1e-9:
         out.append(f"GMH {study.gmh:.2f} dB is met, but a gain increase of {true.gain_up_db:.2f} dB destabilises "
                    f"the loop at {true.gain_up_omega:.1f} rad/s")
-    if met.get("gml") and true.gain_down_db is not None and study.gml is not None and -true.gain_down_db < study.gml - 1e-9:
+    if (met.get("gml") and true.gain_down_db is not None and study.gml is not None
+            and -true.gain_down_db < study.gml - 1e-9):
         out.append(f"GML {study.gml:.2f} dB is met, but a gain decrease of {-true.gain_down_db:.2f} dB destabilises "
                    f"the loop at {true.gain_down_omega:.1f} rad/s")
     return out

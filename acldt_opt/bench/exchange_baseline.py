@@ -41,8 +41,8 @@ import can
 from acldt_opt.bus_host import vcan
 from bus_defs import dbc, rawcan, secoc
 
-from .lockstep_benchmark import time_bench_runs
 from .launcher import already_on_bus, on_bus
+from .lockstep_benchmark import time_bench_runs
 
 VARIANTS = ("raw", "raw-nofilter", "python-can", "raw-mmsg")
 _HEARTBEAT_EVERY = 10  # cycles per 100 ms heartbeat (STATUS/FAULTS/SEC_STATUS)
@@ -173,7 +173,8 @@ def private_bench(folder: Path) -> None:
 def _measure(args: argparse.Namespace) -> dict[str, Any]:
     plan = cycle_plan()
     out: dict[str, Any] = {"where": "User-Mode Linux guest" if os.environ.get("BUS_DEFS_VCAN_GUEST") else "native vcan",
-                           "frames_per_cycle": plan.frames_per_cycle, "cycles": args.cycles, "floor_ms": {}, "bench": {}}
+                           "frames_per_cycle": plan.frames_per_cycle, "cycles": args.cycles, "floor_ms": {},
+                           "bench": {}}
     floors: dict[str, list[float]] = {v: [] for v in args.variants}
     for v in args.variants:  # before the bench …
         floors[v].append(floor_ms_per_cycle(v, args.channel, args.cycles))

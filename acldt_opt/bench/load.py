@@ -104,7 +104,8 @@ def merge_loads(loads: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             for k, v in counters.items():
                 grown[node][k] = max(grown[node].get(k, 0), v) if k == "SATURATED" else grown[node].get(k, 0) + v
     tuner = sum(x["tuner_frames"] for x in loads)
-    return {**dict(loads[-1]), "wall_s": wall, "bus_frames": bus, "bus_frames_per_s": None if bus is None else bus / wall,
+    return {**dict(loads[-1]), "wall_s": wall, "bus_frames": bus,
+            "bus_frames_per_s": None if bus is None else bus / wall,
             "tuner_frames": tuner, "tuner_frames_per_s": tuner / wall,
             "tuner_cpu_s": sum(x["tuner_cpu_s"] for x in loads),
             "late_commands": sum(x["late_commands"] for x in loads),

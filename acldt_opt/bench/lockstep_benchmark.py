@@ -19,8 +19,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from bus_defs import config as bus_config
 from acldt_opt.bus_host import vcan
+from bus_defs import config as bus_config
 from flight_sw.backends import backend_names
 from flight_sw.config import FSW_BACKEND
 
@@ -123,7 +123,8 @@ def _exactness(runs: BenchRuns) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.lockstep_benchmark", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.lockstep_benchmark",
+                                description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--case", type=int, default=4, choices=range(3, 5))
     p.add_argument("--channel", default="vcan0")
@@ -133,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if already_on_bus(args.channel):
         return _on_bus(args)
-    argv2 = [sys.executable, "-m", "acldt_opt.bench.lockstep_benchmark", "--runs", str(args.runs), "--case", str(args.case),
-             "--channel", args.channel, "--backend", args.backend] + (["--json"] if args.json else [])
+    argv2 = [sys.executable, "-m", "acldt_opt.bench.lockstep_benchmark", "--runs", str(args.runs),
+             "--case", str(args.case), "--channel", args.channel,
+             "--backend", args.backend] + (["--json"] if args.json else [])
     try:
         return on_bus(argv2, args.channel, timeout=1800)
     except (vcan.VcanError, subprocess.SubprocessError) as exc:

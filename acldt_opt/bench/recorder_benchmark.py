@@ -79,8 +79,8 @@ def cost_per_frame(cycles: int = CYCLES) -> dict[str, float]:
         close_stream(rec)
     per_cycle = len(frames) // cycles
     return {"frames": len(frames), "frames_per_cycle": per_cycle, "decode_only_us": decode * 1e6,
-            "recorder_us": total * 1e6, "ratio": total / decode, "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100,
-            "capture_us": kept * 1e6}
+            "recorder_us": total * 1e6, "ratio": total / decode,
+            "cpu_share_at_100Hz_pct": total * per_cycle * 100 * 100, "capture_us": kept * 1e6}
 
 
 def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
@@ -94,7 +94,8 @@ def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
     for i in range(1, pairs + 1):
         runs[f"without_{i}"] = acldt
         runs[f"with_{i}"] = [*acldt, "--rrd", str(out_dir / f"rt{i}.rrd")]
-    script = "; ".join(f"{' '.join(shlex.quote(a) for a in argv)} > {out_dir / (k + '.json')}" for k, argv in runs.items())
+    script = "; ".join(f"{' '.join(shlex.quote(a) for a in argv)} > {out_dir / (k + '.json')}"
+                       for k, argv in runs.items())
     on_bus(["sh", "-c", script], "vcan0", timeout=600 * pairs)
     out = {}
     for k in runs:
@@ -185,9 +186,11 @@ def receive_loop(channel: str = "vcan0", cycles: int = 400, rounds: int = 3) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark",
+                                description=__doc__.split("\n\n")[0])
     p.add_argument("--realtime", action="store_true", help="also compare real-time SIL runs with and without --rrd")
-    p.add_argument("--pairs", type=int, default=2, help="--realtime: runs without and with --rrd, alternately (default 2)")
+    p.add_argument("--pairs", type=int, default=2,
+                   help="--realtime: runs without and with --rrd, alternately (default 2)")
     p.add_argument("--receive-loop", action="store_true",
                    help="also time a tuner-like receive loop on the bus (guest) without and with FrameCapture")
     p.add_argument("--send-cycles", type=int, help=argparse.SUPPRESS)

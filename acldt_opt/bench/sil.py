@@ -92,7 +92,8 @@ def _lower_the_tuner(run: SilRun, say: Progress) -> None:
 
 
 def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *, vehicle_path: str | None = None,
-                  rk4_step_s: float | None = None, lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND, fsw_debug: tuple[str, ...] = (),
+                  rk4_step_s: float | None = None, lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND,
+                  fsw_debug: tuple[str, ...] = (),
                   key_file: Path | None = None, state_file: Path | None = None, fifo: bool = True,
                   stdout: Any = None) -> list[tuple[str, list[str], Any]]:
     """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight

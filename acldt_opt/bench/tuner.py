@@ -8,7 +8,6 @@ unit tests over the ``virtual`` interface with the two nodes in threads.
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
@@ -224,7 +223,8 @@ class TunerClient:
             "FSW_TLM_1": lambda g: self._tlm["exec"].append(float(g.values["EXEC_TIME"])),  # type: ignore[index]
             "FSW_TLM_6": lambda g: self._tlm["latency"].append(float(g.values["LATENCY"])),  # type: ignore[index]
             "FSW_TLM_4": self._book_tlm_4, "FSW_TLM_5": self._book_saturation,
-        }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)" for n in dbc.cycle_set_frames("TRUTH")},
+        }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)"
+                       for n in dbc.cycle_set_frames("TRUTH")},
                     **{n: "the recorder's; a measurement's MeasureRecorder keeps it" for n in ("FSW_TLM_2", "FSW_TLM_3",
                                                                                                 "FSW_TLM_MEAS")},
                     **{n: "awaited by the step that sent its request (_ack, MeasureClient.arm)"
@@ -337,7 +337,8 @@ class TunerClient:
             got = self._pump(deadline, lambda g: g.name in ("STATUS_FSW", "STATUS_PLANT"))
             if got is None:
                 missing = {"STATUS_FSW": "flight software", "STATUS_PLANT": "plant"}
-                raise SilError(f"no heartbeat from the {' and the '.join(missing[m] for m in sorted(set(missing) - seen))} "
+                raise SilError("no heartbeat from the "
+                               f"{' and the '.join(missing[m] for m in sorted(set(missing) - seen))} "
                                f"within {timeout:g} s")
             assert got.name is not None
             seen.add(got.name)
@@ -467,7 +468,9 @@ class TunerClient:
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
         """SIM_CTRL RESET and wait for the plant to echo READY with what was loaded."""
         self.sim_ctrl("RESET", mode=mode, case=case, point=point, noise=noise, seed=seed)
-        got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_PLANT" and int(g.values["CASE_NUM"]) == case  # type: ignore[index]
+        got = self._pump(self.clock() + timeout,
+                         lambda g: g.name == "STATUS_PLANT"
+                         and int(g.values["CASE_NUM"]) == case  # type: ignore[index]
                          and int(g.values["PLANT_STATE"]) in (_READY, _PLANT_FAULT))  # type: ignore[index]
         if got is None:
             raise SilError(f"the plant did not report READY within {timeout:g} s of RESET: it refuses run control "
@@ -546,8 +549,8 @@ class TunerClient:
                                                                       "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW"))
             now = self.clock()
             if got is None:
-                return False, ("no progress for %g s (plant or flight software silent)" % progress_timeout
-                               if now >= due else "run exceeded %g s" % total_timeout), None, 0
+                return False, (f"no progress for {progress_timeout:g} s (plant or flight software silent)"
+                               if now >= due else f"run exceeded {total_timeout:g} s"), None, 0
             v = got.values
             assert v is not None
             if got.name in ("TRUTH_1", "STATUS_PLANT"):  # progress (a lean run hears the heartbeats only)

@@ -43,8 +43,8 @@ from typing import Any, Final
 import can
 
 from bus_defs import config as bus_config
-from bus_defs.atomic import write_atomic
 from bus_defs import dbc
+from bus_defs.atomic import write_atomic
 from bus_defs.node_runtime import CAN_RTR_FLAG
 from flight_sw.config import FSW_BACKEND
 from flight_sw.errors import ParamError

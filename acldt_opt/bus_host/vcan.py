@@ -12,8 +12,8 @@ Public API:
 * :func:`ensure_vcan` / :func:`remove_vcan` - create / delete a host vcan link.
 * :func:`run_on_vcan` - run a command where the bus exists (host, the shared guest,
   or a guest of its own); returns its status.
-* :class:`BusHost` - what hosts a channel's bus (the native link, or the shared guest): ``up()``, ``down()``, ``alive()``,
-  ``info()``, ``submit(argv, env, cwd) -> Job`` (``wait``, ``cancel``, ``stream``, ``returncode``,
+* :class:`BusHost` - what hosts a channel's bus (the native link, or the shared guest): ``up()``, ``down()``,
+  ``alive()``, ``info()``, ``submit(argv, env, cwd) -> Job`` (``wait``, ``cancel``, ``stream``, ``returncode``,
   ``stdout_path``, ``stderr_path``).
 * :func:`bus_mode`, :func:`in_guest`, :func:`link_is_can`, :func:`link_is_up` - where the bus is.
 
@@ -33,9 +33,7 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -476,6 +474,7 @@ class BusHost:
         environment = dict(os.environ if env is None else env)
         if self.mode == "native":
             if not self.alive():
-                raise VcanError(f"{self.channel} does not exist or is down: run `acldt vcan up --channel {self.channel}`")
+                raise VcanError(f"{self.channel} does not exist or is down: "
+                                f"run `acldt vcan up --channel {self.channel}`")
             return NativeJob(argv, env=environment, cwd=folder)
         return self._uml.submit(argv, env=environment, cwd=folder, tty_size=tty_size)

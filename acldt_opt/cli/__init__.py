@@ -3,8 +3,8 @@
 ``evaluate``, ``evaluate-all``, ``bode`` (:mod:`.evaluate`); ``optimize``, ``report``
 (:mod:`.optimize`); ``calibrate`` (:mod:`.calibrate`); ``bench`` (:mod:`.bench`); ``quantisation``
 (:mod:`.quantisation`); ``montecarlo`` (:mod:`.montecarlo`); ``sil`` and the two bus processes ``plant`` /
-``fsw`` (:mod:`.sil`); ``measure`` (:mod:`.measure`); ``record`` (:mod:`.record`); ``vcan`` (:mod:`.vcan`). User mistakes exit
-with code 2 and one clear message, never a traceback (:mod:`.errors`).
+``fsw`` (:mod:`.sil`); ``measure`` (:mod:`.measure`); ``record`` (:mod:`.record`); ``vcan`` (:mod:`.vcan`).
+User mistakes exit with code 2 and one clear message, never a traceback (:mod:`.errors`).
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ COMMAND_MODULES: dict[str, str] = {
 #: commands that hand their whole argument list to another program's own parser (so their
 #: ``--help`` is that program's): (module, its entry point, the line of ``acldt --help``)
 PASS_THROUGH: dict[str, tuple[str, str, str]] = {
-    "vcan": ("vcan", "vcan_main", "the vcan bus: up/down (native link or shared guest), status, shell (acldt vcan --help)"),
+    "vcan": ("vcan", "vcan_main",
+             "the vcan bus: up/down (native link or shared guest), status, shell (acldt vcan --help)"),
     "plant": ("sil", "plant_main", "the plant process alone (python -m plant_sim; acldt plant --help)"),
     "fsw": ("sil", "fsw_main", "the flight-software process alone (python -m flight_sw; acldt fsw --help)"),
 }

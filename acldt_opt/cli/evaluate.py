@@ -47,7 +47,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"case {case.number} ({_ordinal_order(case)}, {case.load_relief} load relief, "
           f"Q = {case.q_psf:g} lb/ft^2), point: {point}")
     cond = "" if ev.condition == "nominal" else f"; off-nominal condition {ev.condition} (flight software nominal)"
-    print(f"vehicle: {ev.vehicle}{cond}; backend {cfg.backend}; noise {'on (seed %d)' % cfg.seed if cfg.noise else 'off'}")
+    print(f"vehicle: {ev.vehicle}{cond}; backend {cfg.backend}; "
+          f"noise {f'on (seed {cfg.seed:d})' if cfg.noise else 'off'}")
     print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
     print(margin_table(ev, case, published))
     pub = published.get("max_alpha_deg")
@@ -141,7 +142,7 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
     rows = []
     if not args.json:
         print(f"vehicle {vehicle.name}; backend {cfg.backend}; noise "
-              f"{'on (seed %d)' % cfg.seed if cfg.noise else 'off'}; each cell: computed (published)")
+              f"{f'on (seed {cfg.seed:d})' if cfg.noise else 'off'}; each cell: computed (published)")
         print(f"{'case':<5}{'point':<8}{'Max alpha deg':>20}{'GML dB':>16}{'PMR deg':>16}{'GMH dB':>16}"
               f"{'PMB deg':>17}{'GMB dB':>17}{'met':>6}")
     for n in CASE_NUMBERS:
@@ -156,8 +157,8 @@ def cmd_evaluate_all(args: argparse.Namespace) -> int:
             if not args.json:
                 print(_all_row_text(n, point, ev, dp.published), flush=True)
     if args.json:
-        print(json.dumps({"vehicle": vehicle.name, "condition": args.condition, "backend": cfg.backend, "noise": cfg.noise, "seed": cfg.seed,
-                          "points": rows}, indent=2))
+        print(json.dumps({"vehicle": vehicle.name, "condition": args.condition, "backend": cfg.backend,
+                          "noise": cfg.noise, "seed": cfg.seed, "points": rows}, indent=2))
     return 1 if any(r["max_alpha_deg"] is None for r in rows) else 0
 
 

@@ -20,8 +20,8 @@ from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import MARGIN_UNITS, MARGINS, get_case
 from ..bench.launcher import already_on_bus, on_bus
-from ..measure.runner import MEASURE_RK4_STEP_S, MeasureResult, MeasureRun, engines, measure, measured_vehicle
 from ..errors import BenchError, UsageError
+from ..measure.runner import MEASURE_RK4_STEP_S, MeasureResult, MeasureRun, engines, measure, measured_vehicle
 from . import common
 
 

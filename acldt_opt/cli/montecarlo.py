@@ -113,7 +113,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_case(m)
     common.add_design(m)
     m.add_argument("--runs", type=common.positive_int, default=1000, metavar="K", help="number of draws (default 1000)")
-    m.add_argument("--seed", type=int, default=1, help="campaign seed (default 1); draw I uses SeedSequence(S, spawn_key=(I,))")
+    m.add_argument("--seed", type=int, default=1,
+                   help="campaign seed (default 1); draw I uses SeedSequence(S, spawn_key=(I,))")
     m.add_argument("--draw", type=_draw_index, metavar="I", help="re-run draw I of the campaign alone and print it")
     m.add_argument("--scheduler", default="local", metavar="ADDRESS",
                    help=f"'local' (a local Dask cluster, default), '{SERIAL}' (in this process) or a running "

@@ -235,7 +235,8 @@ def _print_robust(out: dict) -> None:
             v = e["margins"][m]
             cells.append(f"{'none' if v is None else f'{v:.3f}':>8}{' ' if e['constraints_met'][m] else '*'}")
         a, ae = e["max_alpha_deg"], e["max_alpha_eff_deg"]
-        print(f"    {c:<12} {'-' if a is None else f'{a:.5f}':>8} {'-' if ae is None else f'{ae:.5f}':>9} " + " ".join(cells))
+        print(f"    {c:<12} {'-' if a is None else f'{a:.5f}':>8} {'-' if ae is None else f'{ae:.5f}':>9} "
+              + " ".join(cells))
     print("    constraint   " + " ".join(f"{m.upper()} {r['constraints']['nominal'][m]:g}"
                                            + (f" (off-nominal {r['constraints'][r['conditions'][-1]][m]:g})"
                                               if r["constraint_set"] != "nominal" else "") for m in margins))
@@ -388,8 +389,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--offnominal-constraints", choices=_constraint_sets(), default=None,
                    help="with --robust-design: the off-nominal constraint values (default nominal: the case's own)")
     r.add_argument("--robust-cost", choices=("worst", "nominal"), default=None,
-                   help="with --robust-design: minimise the worst-case Max alpha_eff (default) or the nominal Max alpha")
-    r.add_argument("--bus", metavar="DIR", help="add a section per optimisation through the bus: DIR/caseN_METHOD_bus.json "
+                   help="with --robust-design: minimise the worst-case Max alpha_eff (default) "
+                   "or the nominal Max alpha")
+    r.add_argument("--bus", metavar="DIR",
+                   help="add a section per optimisation through the bus: DIR/caseN_METHOD_bus.json "
                    "(acldt optimize --via-bus --json) beside DIR/caseN_METHOD_wire.json (the same in process, --wire)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     common.add_vehicle(r)

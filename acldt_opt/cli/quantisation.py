@@ -78,7 +78,7 @@ def cmd_quantisation(args: argparse.Namespace) -> int:
         cfg = evaluator.cfg
         print(f"case {case.number}, point {point}: fixed-point law per word length against float64 "
               f"(Max alpha {study.reference_max_alpha_deg:.4f} deg); noise "
-              f"{'on (seed %d)' % cfg.seed if cfg.noise else 'off'}; margin errors in dB / deg, dc errors in rad")
+              f"{f'on (seed {cfg.seed:d})' if cfg.noise else 'off'}; margin errors in dB / deg, dc errors in rad")
         print(study_text(study))
     if out:
         from ..analysis.quantisation_plot import word_length_plot

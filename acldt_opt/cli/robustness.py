@@ -7,8 +7,8 @@ import json
 import sys
 
 from ..analysis.cases import CASE_NUMBERS
-from ..robustness.offnominal import robustness_markdown, robustness_plot, robustness_rows
 from ..errors import UsageError
+from ..robustness.offnominal import robustness_markdown, robustness_plot, robustness_rows
 from . import common
 
 

@@ -90,7 +90,8 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
           f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
     if in_process is not None:
         print(f"in-process (wire) Max alpha: {in_process:.10f} deg; bit-exact: {'yes' if out['bit_exact'] else 'NO'}")
-    print("frames seen" + ("" if args.watch_bus or args.rrd or args.spawn or args.connect else " (the tuner's kernel filters pass only what it "
+    print("frames seen" + ("" if args.watch_bus or args.rrd or args.spawn or args.connect
+                           else " (the tuner's kernel filters pass only what it "
                            "consumes; --watch-bus for every frame)") + ": "
           + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
     errors = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in r.e2e_errors.items())

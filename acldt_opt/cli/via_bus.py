@@ -31,7 +31,8 @@ def add_arguments(o: argparse.ArgumentParser, positive_int) -> None:
                    help="run every transient on the plant and flight-software processes through the CAN bus "
                    "(vcan; a User-Mode Linux guest per bench where the kernel has none); margins stay analytic")
     g.add_argument("--benches", type=positive_int, metavar="N", default=None,
-                   help=f"--via-bus: N benches side by side, each on its own bus (default: the cores, {os.cpu_count()})")
+                   help="--via-bus: N benches side by side, each on its own bus "
+                   f"(default: the cores, {os.cpu_count()})")
     g.add_argument("--journal", metavar="FILE.jsonl", default=None,
                    help="--via-bus: the evaluation journal, one line per evaluation (default: a new file in "
                    "$XDG_STATE_HOME/acldt/journals, named in the output)")

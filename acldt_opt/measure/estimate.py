@@ -19,7 +19,8 @@ its next input — bus, deadline, plant, sensors — is inside L.
   γ²_eu·γ²_er per frequency.
 
 :func:`measured_margins` finds the five margins on the measured points with the margin engine's own
-crossing detection and worst-crossing rule (:func:`acldt_opt.analysis.margins.band_crossings`, :func:`acldt_opt.analysis.margins.summarise`);
+crossing detection and worst-crossing rule (:func:`acldt_opt.analysis.margins.band_crossings`,
+:func:`acldt_opt.analysis.margins.summarise`);
 a crossing is refined by linear interpolation between its two points, the GMB peak by a local
 resonance fit (one lightly damped pole, Levy's linear least squares) through the points in its band.
 """

@@ -1,6 +1,7 @@
 """The picture of a loop measurement: the measured points over the analytic Bode and Nichols curves.
 
-:func:`draw_measurement` draws the analytic loop with its margins marked (:func:`acldt_opt.analysis.plots.draw_bode_nichols`),
+:func:`draw_measurement` draws the analytic loop with its margins marked
+(:func:`acldt_opt.analysis.plots.draw_bode_nichols`),
 the bench model's curve (the same engine on the plant as the bench integrates it, dashed) and each
 measured point (with its 1-σ bar) and measured crossing over them; it returns what it drew.
 """
@@ -47,7 +48,7 @@ def draw_measurement(fig: Any, engine: MarginEngine, bench: MarginEngine, table:
     ax_p.errorbar(om, phase, yerr=[p.sigma_deg for p in pts], fmt="D", ms=4, color=_MEASURED, ecolor=_MEASURED,
                   zorder=6)
     ax_n.plot([-180.0 + p.phase_deg for p in pts], gain, "D", ms=4, color=_MEASURED, zorder=6, label="measured")
-    for name, crossings in measured.crossings.items():
+    for crossings in measured.crossings.values():
         for c in crossings:
             ax_g.plot(c.omega, c.gain_db, "x", color="navy", ms=8, mew=2, zorder=7)
             ax_n.plot(-180.0 + c.phase_deg, c.gain_db, "x", color="navy", ms=8, mew=2, zorder=7)

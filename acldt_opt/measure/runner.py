@@ -224,7 +224,8 @@ class MeasureJob:
     plan: MeasurePlan
 
 
-def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob], progress: Progress | None = None) -> list[MeasureRecord]:
+def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
+                    progress: Progress | None = None) -> list[MeasureRecord]:
     """Every job in one bench: start the nodes, then per job upload, RESET, arm, START … SIM_RESULT.
     Runs where the bus is (the CLI re-executes itself there). Raises :class:`SilError`/:class:`BenchError`."""
     say = progress or (lambda _: None)
@@ -306,7 +307,8 @@ class MeasureResult:
     computation_delay_s: float = 0.0
     rk4_step_s: float = 0.0  # the plant's integration step in the measured runs
     warnings: list[str] = field(default_factory=list)
-    bench_model_loop: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)  # at the points
+    # at the points
+    bench_model_loop: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)
 
     def delay(self) -> dict:
         """The delay figures: the bench's effective delay from the measured phase (against the bench
@@ -335,7 +337,8 @@ class MeasureResult:
         diff = _difference(m, a)
         return {
             "case": self.case, "point": self.point, "backend": self.backend, "mode": self.mode,
-            "signal": self.plan.signal.lower(), "plant_rk4_step_s": self.rk4_step_s, "margins": m, "analytic": a, "difference": diff,
+            "signal": self.plan.signal.lower(), "plant_rk4_step_s": self.rk4_step_s, "margins": m, "analytic": a,
+            "difference": diff,
             "bench_model": b, "difference_bench_model": _difference(m, b),
             "tolerance": dict(TOLERANCE),
             "within_tolerance": {k: None if v is None else abs(v) <= _tolerance(k) for k, v in diff.items()},
@@ -370,7 +373,8 @@ def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
     if np.any(late[window]):
         n_late = int(np.sum(late[window]))
         out.append(f"{n_late} commands of the window missed the plant's deadline (held one cycle)"
-                   + ("; the host did not hold real time: this is not the designed loop" if n_late > 0.2 * expected else ""))
+                   + ("; the host did not hold real time: this is not the designed loop"
+                      if n_late > 0.2 * expected else ""))
     top = float(dbc.signal("FSW_TLM_6", "LATENCY").maximum)
     if len(record.latency_us) and np.max(record.latency_us) >= top:
         out.append(f"the latency reached its field's limit ({top / 1e3:.3f} ms): the real one was larger")

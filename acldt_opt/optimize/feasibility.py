@@ -23,10 +23,10 @@ the negated rows, forward-difference Jacobians in the optimisers' scaled variabl
 Hessian of the Lagrangian); a step is kept when it achieves at least 10 % of the predicted rise of
 the worst row. (A plain linear programme on the same rows zigzags between two binding rows with a
 collapsing trust region: case 2 stalled 0.35 ranges short after 183 iterations; the curvature
-model reaches feasibility on all six cases in 3–25 iterations.) It stops as soon as s ≥ 0 (the nearest feasible point along the path, not the
-most robust one: the optimiser that follows trades the spare margin for Max α), or when the trust
-region or the predicted gain vanishes — then the point of smallest worst violation is returned and
-the result says the constraints cannot be met from this start.
+model reaches feasibility on all six cases in 3–25 iterations.) It stops as soon as s ≥ 0 (the nearest
+feasible point along the path, not the most robust one: the optimiser that follows trades the spare
+margin for Max α), or when the trust region or the predicted gain vanishes — then the point of
+smallest worst violation is returned and the result says the constraints cannot be met from this start.
 """
 
 from __future__ import annotations
@@ -88,7 +88,8 @@ class FeasibilityResult:
         """The phase's outcome as a JSON-ready dict (violations in error ranges, designs by name)."""
         return {"ran": True, "feasible": self.feasible, "start_worst_violation_ranges": -self.start_worst,
                 "worst_violation_ranges": -self.worst, "binding": self.binding,
-                "start_params": problem.design(self.x0), "params": problem.design(self.x), "iterations": self.iterations,
+                "start_params": problem.design(self.x0), "params": problem.design(self.x),
+                "iterations": self.iterations,
                 "frequency_runs": self.frequency_runs, "wall_s": self.wall_s, "message": self.message,
                 "history": self.history}
 

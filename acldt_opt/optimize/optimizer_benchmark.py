@@ -13,8 +13,8 @@ import argparse
 from collections.abc import Sequence
 from typing import Any
 
-from ..analysis.evaluator_benchmark import best_of
 from ..analysis.cases import CASE_NUMBERS
+from ..analysis.evaluator_benchmark import best_of
 from .methods import make_problem, method_names, run_method
 from .problem import Problem
 

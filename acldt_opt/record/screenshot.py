@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
-import signal
 import http.server
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys

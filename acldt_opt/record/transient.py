@@ -61,7 +61,8 @@ def log_transient(rec: Any, result: TransientResult, *, delta_limit_rad: float, 
             continue
         path = entity(signal, root)
         rec.log(path, rr.SeriesLines(names=f"{signal} [{LAYOUT[signal][1]}]"), static=True)
-        rr.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=series_in_units(result, signal, member)),
+        rr.send_columns(path, indexes=index,
+                        columns=rr.Scalars.columns(scalars=series_in_units(result, signal, member)),
                         recording=rec)
     lim = delta_limit_rad * RAD2DEG
     for name, value in (("limit_pos", lim), ("limit_neg", -lim)):

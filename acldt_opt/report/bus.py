@@ -45,7 +45,8 @@ def bus_section(bus: Mapping[str, Any], wire: Mapping[str, Any], in_process: Map
         f"{bus['transients_source']}`); model `{bus.get('model')}`, {bus['backend']} law. Beside it the same "
         "optimisation in process with the bus's wire rounding (`--wire`), which the bus reproduces bit for bit.",
         "",
-        "| run | transients | final Max α (deg) | (hex) | constraints met | transient runs | frequency runs | optimiser wall (s) |",
+        "| run | transients | final Max α (deg) | (hex) | constraints met | transient runs | frequency runs "
+        "| optimiser wall (s) |",
         "|---|---|---|---|---|---|---|---|",
         _row("via bus", bus, f"bus, {b['benches']} bench(es)"),
         _row("in process, wire", wire, "in process"),

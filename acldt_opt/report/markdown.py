@@ -74,7 +74,8 @@ def _md_header(results: Mapping[str, Any], modern: str, png_name: str) -> list[s
         "same evaluator. Below: Max α over the transient runs spent, one point per iterate; "
         f"{method_name(modern)}'s iterates show its noise-free model's Max α, the stars its final design "
         "on the evaluator; ACLDT's iterates are its chosen start's (counted from that run's own start), its "
-        "star at the transient runs of the whole search over every initial basis. Each case's margin histories, final Bode plots and time histories follow at the end."
+        "star at the transient runs of the whole search over every initial basis. Each case's margin histories, "
+        "final Bode plots and time histories follow at the end."
     )
     L.append("")
 
@@ -188,7 +189,8 @@ def _md_alternative(cases: dict[int, dict[str, dict]]) -> list[str]:
                 else "no published finals"
             )
             L.append(
-                f"| {c}, {alt} | {method_name(method)} | {num(zc)} | {num(za)} | {num(_pct(zc, za), '{:+.1f}')} | {pub} |"
+                f"| {c}, {alt} | {method_name(method)} | {num(zc)} | {num(za)} | "
+                f"{num(_pct(zc, za), '{:+.1f}')} | {pub} |"
             )
     L.append("")
     L.append(

@@ -76,7 +76,10 @@ def run_cases(
             }
         for method in ("acldt", modern):
             problem = make_problem(method, case, vehicle, cfg)
-            say = (lambda s, n=n, m=method: progress(f"case {n} {m}: {s}"))
+
+            def say(s, n=n, m=method):
+                return progress(f"case {n} {m}: {s}")
+
             if method == "acldt":  # its global step: every admissible initial basis (docs/optimizer.md)
                 res = run_method(problem, method, max_major=max_major, progress=say)
             else:  # from where the published start violates a constraint, the phase first; to convergence

@@ -61,7 +61,8 @@ def prepare_output(out: Path, spec: CampaignSpec, resume: bool) -> list[int]:
         try:
             stored = json.loads(ident_file.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
-            raise UsageError(f"--out {out}: no readable {IDENTITY_FILE} ({exc}); not a campaign of acldt montecarlo") from exc
+            raise UsageError(f"--out {out}: no readable {IDENTITY_FILE} ({exc}); "
+                             "not a campaign of acldt montecarlo") from exc
         diff = sorted(k for k in identity if k != "runs" and stored.get(k) != identity[k])
         if diff:
             raise UsageError(f"--resume: {out} is a different campaign (differs in {', '.join(diff)}); "

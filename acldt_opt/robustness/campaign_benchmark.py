@@ -27,7 +27,8 @@ def measure(spec: CampaignSpec, chunk: int = 25, workers: tuple[int, ...] = (1, 
         first: list[float] = []
         t0 = time.perf_counter()
         run_campaign(spec, None, workers=w, chunk=chunk, quiet=True,
-                     on_part=lambda _c: first.append(time.perf_counter() - t0) if not first else None)
+                     on_part=lambda _c, first=first, t0=t0: (first.append(time.perf_counter() - t0)
+                                                             if not first else None))
         wall = time.perf_counter() - t0
         out[f"local_{w}_draws_per_s"] = spec.runs / wall
         out[f"local_{w}_ratio"] = out[f"local_{w}_draws_per_s"] / serial

@@ -58,7 +58,8 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
         raise UsageError(f"feasibility must be one of {', '.join(FEASIBILITY)}, got {feasibility!r}")
     bad = [s for s in starts if s not in STARTS]
     if bad or not starts:
-        raise UsageError(f"unknown start(s) {', '.join(map(repr, bad)) or '(none given)'}; available: {', '.join(STARTS)}")
+        raise UsageError(f"unknown start(s) {', '.join(map(repr, bad)) or '(none given)'}; "
+                         f"available: {', '.join(STARTS)}")
     progress, log = progress or _quiet, log or _quiet
     nominal_options = dict(options)  # the nominal-only design runs with the method's usual rules
     robust = len(problem.conditions) > 1  # else a nominal design through the phase (optimize --feasibility)
@@ -108,7 +109,8 @@ def _start_points(problem: Problem, method: str, start: np.ndarray, starts: Sequ
             nominal = make_problem(method, problem.case, problem.vehicle, problem.cfg)
             res = run_method(nominal, method, start, max_major=max_major, **options)
             spent = {k: spent[k] + res.evaluations[k] for k in spent}
-            progress(f"robust design: the nominal-only {method} design from the start: Max alpha {res.final.cost:.5f} deg")
+            progress(f"robust design: the nominal-only {method} design from the start: "
+                     f"Max alpha {res.final.cost:.5f} deg")
             points.append((name, res.final.x))
     return points, spent
 

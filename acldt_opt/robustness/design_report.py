@@ -108,7 +108,8 @@ def robust_design_markdown(doc: dict[str, Any]) -> str:
         ev = r["evaluations"] or {}
         out.append(f"| {r['case']} | {r['design']} | {_f(r['nominal_max_alpha_deg'])} | "
                    f"{_f(r['worst_max_alpha_eff_deg'])} ({r['worst_condition'] or '–'}) | "
-                   f"{'lost' if r['worst_excess_ranges'] is None else format(r['worst_excess_ranges'], '+.2f')} | {len(r['not_met'])}"
+                   f"{'lost' if r['worst_excess_ranges'] is None else format(r['worst_excess_ranges'], '+.2f')} | "
+                   f"{len(r['not_met'])}"
                    f"{': ' + ', '.join(r['not_met']) if 0 < len(r['not_met']) <= 4 else ''} | "
                    f"{_f(r['wall_s'], 1)} | {ev.get('transient', '–')} |")
     out.append("")
@@ -124,7 +125,8 @@ def _case_table(n: int, rows: Sequence[dict], constraints: dict[str, dict]) -> l
                          else f", off-nominal {constraints[next(c for c in constraints if c != NOMINAL)][m]:g}") + ")"
                       for m in margins)
     out = [f"### Case {n}", "", "`*`: not met at that condition.", "",
-           f"| design | condition | Max α (deg) | Max α_eff (deg) | {head} |", "|---|---|---|---|" + "---|" * len(margins)]
+           f"| design | condition | Max α (deg) | Max α_eff (deg) | {head} |",
+           "|---|---|---|---|" + "---|" * len(margins)]
     for r in rows:
         for c, e in r["per_condition"].items():
             cells = [("none" if e["margins"][m] is None else f"{e['margins'][m]:.3f}")

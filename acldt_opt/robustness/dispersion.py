@@ -114,10 +114,12 @@ def dispersed_plant(nominal: PlantModel, factors: Mapping[str, float]) -> PlantM
                             zeta=m.zeta * factors.get(f"mode_zeta_{i + 1}", 1.0),
                             gen_mass_slug=m.gen_mass_slug / factors.get(f"mode_gain_{i + 1}", 1.0))
         for i, m in enumerate(vehicle.modes))
-    act = dataclasses.replace(vehicle.actuator, omega_rad_s=vehicle.actuator.omega_rad_s * factors.get("actuator_omega", 1.0))
+    act = dataclasses.replace(vehicle.actuator,
+                              omega_rad_s=vehicle.actuator.omega_rad_s * factors.get("actuator_omega", 1.0))
     k = factors.get("sensor_noise", 1.0)
     imu = dataclasses.replace(vehicle.imu, theta_noise_rad=vehicle.imu.theta_noise_rad * k,
-                              dv_noise_fps=vehicle.imu.dv_noise_fps * k, delta_noise_rad=vehicle.imu.delta_noise_rad * k)
+                              dv_noise_fps=vehicle.imu.dv_noise_fps * k,
+                              delta_noise_rad=vehicle.imu.delta_noise_rad * k)
     t = vehicle.timing
     steps = int(factors.get("delay_steps", round(t.computation_delay_s / t.rk4_step_s)))
     delay = steps * t.rk4_step_s

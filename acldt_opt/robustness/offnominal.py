@@ -72,7 +72,8 @@ def robustness_markdown(rows: Sequence[dict]) -> str:
         case_rows = [r for r in rows if r["case"] == n]
         margins = [m for m in MARGINS if any(r[m] is not None for r in case_rows)]
         out += [f"## Case {n}", "",
-                "| design | condition | Max α_eff (deg) | " + " | ".join(f"{m.upper()} ({margin_symbol(m)})" for m in margins) + " |",
+                "| design | condition | Max α_eff (deg) | "
+                + " | ".join(f"{m.upper()} ({margin_symbol(m)})" for m in margins) + " |",
                 "|---|---|---|" + "---|" * len(margins)]
         for r in case_rows:
             cells = [_cell(r["max_alpha_eff_deg"], r["d_max_alpha_eff_deg"], r["pct_max_alpha_eff_deg"], 4)]

@@ -15,8 +15,8 @@ Linux guest (Debian's ``linux.uml``) whose root is the host's ``/``. Modules:
 
 from __future__ import annotations
 
-from acldt_opt.bus_host.uml.shared_guest import GuestInfo, SharedGuest, host_root
 from acldt_opt.bus_host.uml.guest import DEFAULT_MEM, GUEST_ENV_MARKER, prepare, run_in_guest
+from acldt_opt.bus_host.uml.jobs import FolderJob, Job
 from acldt_opt.bus_host.uml.kernel import (
     EXIT_TIMEOUT,
     UML_PACKAGE,
@@ -27,8 +27,8 @@ from acldt_opt.bus_host.uml.kernel import (
     find_uml,
     uml_available,
 )
-from acldt_opt.bus_host.uml.jobs import FolderJob, Job
-from acldt_opt.bus_host.uml.script import shared_guest_init_script, init_script, init_template
+from acldt_opt.bus_host.uml.script import init_script, init_template, shared_guest_init_script
+from acldt_opt.bus_host.uml.shared_guest import GuestInfo, SharedGuest, host_root
 from acldt_opt.bus_host.uml.shim import cpu_needs_shim, shim_source, xstate_shim
 
 __all__ = [

@@ -63,7 +63,8 @@ def host_root() -> Path:
     if os.environ.get(_ROOT_VAR):
         return Path(os.environ[_ROOT_VAR]).expanduser().absolute()
     state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(state).absolute() / "acldt" / "bench"  # the folder keeps its name: a guest started by an older checkout stays findable
+    # the folder keeps its name: a guest started by an older checkout stays findable
+    return Path(state).absolute() / "acldt" / "bench"
 
 
 @dataclass
@@ -330,7 +331,8 @@ class SharedGuest:
         shim = xstate_shim()
         mem = _guest_mem()
         if re.search(r"\s", str(self.folder)):
-            raise VcanError(f"the shared guest folder {self.folder} contains white space; set {_ROOT_VAR} to a plain path")
+            raise VcanError(f"the shared guest folder {self.folder} contains white space; "
+                            f"set {_ROOT_VAR} to a plain path")
         self.folder.mkdir(parents=True, mode=0o700)
         self.jobs.mkdir(mode=0o700)
         modroot = self.boot / "modroot" / "lib" / "modules"
