@@ -42,7 +42,8 @@ from .transient import HISTORY_SIGNALS, RAD2DEG, TransientConfig, TransientResul
 # ------------------------------------------------------------------------------ on-disk JIT cache
 # numba keys a cached function on ITS OWN source file only (mtime and size), but ``_run`` takes the
 # compiled code of plant_sim/kernel.py and flight_sw/kernel.py (with flight_sw/law_cycle.py, the law's
-# one definition, and the constants of plant_sim/eom.py) into its own: editing one of those would leave a stale ``_run`` in the cache. So ``_run`` carries
+# one definition, and the constants of plant_sim/eom.py) into its own: editing one of those would
+# leave a stale ``_run`` in the cache. So ``_run`` carries
 # :data:`_DEPS_STAMP`, a hash of those sources, as a compile-time constant (numba freezes module
 # globals into the machine code, and a cached ``_run`` keeps the value it was compiled with) and
 # compares it with the stamp the caller passes (computed from the files at import): a ``_run``
