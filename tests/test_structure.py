@@ -319,11 +319,14 @@ def test_no_physics_is_written_twice_inside_or_between_the_kernels():
 
 
 def test_the_duplicate_finder_finds_the_same_arithmetic_in_a_scalar_and_a_block_form():
-    scalar = ("def f(p, x, xdot):\n    d = x[DEL]\n    dd = clip(x[DELD], -r, r)\n"
-              "    a = w * w * (c - d) - 2.0 * z * w * dd\n    if d >= lim and a > 0.0:\n        a = 0.0\n    xdot[DEL] = dd\n    xdot[DELD] = a\n    return a\n")
-    block = ("def g(q, y, ydot, M):\n    for m in range(M):\n        e = y[DEL, m]\n"
-             "        ee = clip(y[DELD, m], -s, s)\n        b = v * v * (k - e) - 2.0 * u * v * ee\n        if e >= top and b > 0.0:\n            b = 0.0\n"
-             "        ydot[DEL, m] = ee\n        ydot[DELD, m] = b\n")
+    scalar = "\n".join([
+        "def f(p, x, xdot):", "    d = x[DEL]", "    dd = clip(x[DELD], -r, r)",
+        "    a = w * w * (c - d) - 2.0 * z * w * dd", "    if d >= lim and a > 0.0:", "        a = 0.0",
+        "    xdot[DEL] = dd", "    xdot[DELD] = a", "    return a", ""])
+    block = "\n".join([
+        "def g(q, y, ydot, M):", "    for m in range(M):", "        e = y[DEL, m]", "        ee = clip(y[DELD, m], -s, s)",
+        "        b = v * v * (k - e) - 2.0 * u * v * ee", "        if e >= top and b > 0.0:", "            b = 0.0",
+        "        ydot[DEL, m] = ee", "        ydot[DELD, m] = b", ""])
     assert duplicate_runs({"a.py": scalar, "b.py": block})
     assert duplicate_runs({"a.py": scalar + "\n\n" + scalar.replace("def f", "def h")})  # inside one file too
     assert not duplicate_runs({"a.py": "x = 1\n" * 20})  # a table of like assignments is not physics
