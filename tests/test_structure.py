@@ -324,7 +324,8 @@ def test_the_duplicate_finder_finds_the_same_arithmetic_in_a_scalar_and_a_block_
         "    a = w * w * (c - d) - 2.0 * z * w * dd", "    if d >= lim and a > 0.0:", "        a = 0.0",
         "    xdot[DEL] = dd", "    xdot[DELD] = a", "    return a", ""])
     block = "\n".join([
-        "def g(q, y, ydot, M):", "    for m in range(M):", "        e = y[DEL, m]", "        ee = clip(y[DELD, m], -s, s)",
+        "def g(q, y, ydot, M):", "    for m in range(M):", "        e = y[DEL, m]",
+        "        ee = clip(y[DELD, m], -s, s)",
         "        b = v * v * (k - e) - 2.0 * u * v * ee", "        if e >= top and b > 0.0:", "            b = 0.0",
         "        ydot[DEL, m] = ee", "        ydot[DELD, m] = b", ""])
     assert duplicate_runs({"a.py": scalar, "b.py": block})
