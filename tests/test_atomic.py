@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_defs import atomic
+from bus_defs import mailbox as atomic  # the implementation (bus_defs.atomic re-exports it)
 from bus_defs.atomic import write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,9 +74,9 @@ def test_the_mode_is_the_umask_s_unless_given(tmp_path: Path) -> None:
     assert stat.S_IMODE((tmp_path / "b").stat().st_mode) == 0o600
 
 
-def test_os_replace_is_written_out_only_in_the_helper_and_the_guest_agent() -> None:
-    """One atomic write: every other module calls write_atomic (the agent runs stdlib-only in the guest)."""
-    allowed = {ROOT / "bus_defs" / "atomic.py", ROOT / "acldt_opt" / "bus_host" / "uml" / "agent.py"}
+def test_os_replace_is_written_out_only_in_the_file_transport() -> None:
+    """One atomic write: every other module calls write_atomic, the guest's agent too (it loads bus_defs/mailbox.py)."""
+    allowed = {ROOT / "bus_defs" / "mailbox.py"}
     users = sorted(str(p.relative_to(ROOT)) for pkg in ("bus_defs", "plant_sim", "flight_sw", "acldt_opt")
                    for p in (ROOT / pkg).rglob("*.py") if "os.replace(" in p.read_text(encoding="utf-8")
                    and p not in allowed)

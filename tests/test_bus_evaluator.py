@@ -146,7 +146,7 @@ from pathlib import Path
 from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
 from acldt_opt.analysis.transient import RAD2DEG, TransientConfig
-from acldt_opt.bench.worker import write_json, read_json
+from bus_defs.mailbox import post_json, read_json
 from flight_sw.params import ParamTable
 folder = Path(sys.argv[sys.argv.index("--dir") + 1])
 mode = os.environ["STAND_IN_MODE"]
@@ -154,13 +154,13 @@ count = folder.parent / "starts"
 starts = int(count.read_text()) + 1 if count.exists() else 1
 count.write_text(str(starts))
 ev = InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True))
-write_json(folder / "status.json", {"beat": 1, "state": "ready"})
+post_json(folder / "status.json", {"beat": 1, "state": "ready"})
 seq, beat = 1, 1
 while not (folder / "stop").exists():
     req = read_json(folder / f"req-{seq:06d}.json")
     if req is None:
         beat += 1
-        write_json(folder / "status.json", {"beat": beat, "state": "ready"})
+        post_json(folder / "status.json", {"beat": beat, "state": "ready"})
         time.sleep(0.01)
         continue
     if mode == "die" or (mode == "die-once" and starts == 1):
@@ -169,7 +169,7 @@ while not (folder / "stop").exists():
         time.sleep(3600)
     t = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
     r = ev.transients([t], record=True)
-    write_json(folder / f"rep-{seq:06d}.json", {"seq": seq, "ok": mode != "fail", "error": "stand-in fails",
+    post_json(folder / f"rep-{seq:06d}.json", {"seq": seq, "ok": mode != "fail", "error": "stand-in fails",
         "valid": True, "diverged": False, "reason": "completed", "cycles": 500,
         "max_alpha_rad": float.hex(float(r.max_alpha_deg[0]) / (180.0 / 3.141592653589793)),
         "alpha_rad": [float.hex(float(a)) for a in r.history["alpha"][:, 0]], "attempts": 1, "restarts": 0,

@@ -5,8 +5,9 @@ closed-loop radius and its tables are those of the in-process evaluator it wraps
 output says ``"margins_source": "analytic"``); its transients run on N benches, each a plant +
 flight-software pair on its own bus (host vcan0 … vcanN-1 natively; under User-Mode Linux each in its
 own one-CPU guest), driven by a :mod:`~acldt_opt.bench.worker` through request and reply files in a
-run folder. A batch of tables (the SQP's finite differences) is spread over the benches, each bench
-taking the next table as soon as it is free, so they run side by side.
+run folder (the project's one file transport, :mod:`bus_defs.mailbox`). A batch of tables (the SQP's
+finite differences) is spread over the benches, each bench taking the next table as soon as it is
+free, so they run side by side.
 
 The bus reproduces ``InProcessEvaluator`` with ``TransientConfig(wire=True)`` bit for bit: Max α is
 the plant's binary64, the α history that of TRUTH_2 (which the in-process wire evaluator rounds the
@@ -40,6 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from bus_defs.mailbox import Flag, HeartbeatWatcher, post_json, read_json
 from flight_sw.freshness import default_state_path
 from flight_sw.params import PARAMS, ParamTable
 from plant_sim.node import default_state_path as plant_state_path
@@ -50,7 +52,6 @@ from ..analysis.margins import Margins
 from ..analysis.transient import RAD2DEG, TransientConfig, TransientResult
 from ..errors import BenchError, UsageError
 from .launcher import die_with_parent
-from .worker import read_json, write_json
 
 Progress = Callable[[str], None]
 
@@ -92,7 +93,7 @@ class _Worker:
         self.seq = 0
         self.restarts = 0
         self.pending: tuple[int, str, dict, float] | None = None  # (batch slot, key, request, sent at)
-        self._beat = (-1, 0.0)
+        self._beat = HeartbeatWatcher(0.0, initial=-1)  # status.json's beat, judged by change
 
     def start(self) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -104,7 +105,7 @@ class _Worker:
                                      env=self.env, start_new_session=True, preexec_fn=die_with_parent)
         logf.close()
         self.seq = 0
-        self._beat = (-1, time.monotonic())
+        self._beat.restart(initial=-1)
 
     def status(self) -> dict[str, Any]:
         return read_json(self.folder / "status.json") or {}
@@ -115,18 +116,14 @@ class _Worker:
         if self.proc.poll() is not None:
             err = self.status().get("error")
             return f"worker exited with status {self.proc.returncode}" + (f": {err}" if err else "")
-        beat = int(self.status().get("beat", -1))
-        now = time.monotonic()
-        if beat != self._beat[0]:
-            self._beat = (beat, now)
-        elif now - self._beat[1] > beat_timeout:
+        if self._beat.stale(int(self.status().get("beat", -1)), timeout=beat_timeout):
             return f"worker status unchanged for {beat_timeout:g} s"
         return None
 
     def send(self, slot: int, key: str, req: dict) -> None:
         self.seq += 1
         req = dict(req, seq=self.seq)
-        write_json(self.folder / f"req-{self.seq:06d}.json", req)
+        post_json(self.folder / f"req-{self.seq:06d}.json", req)
         self.pending = (slot, key, req, time.monotonic())
 
     def reply(self) -> dict | None:
@@ -138,7 +135,7 @@ class _Worker:
     def stop(self, grace: float = 10.0) -> None:
         if self.proc is None:
             return
-        (self.folder / "stop").touch()
+        Flag(self.folder / "stop").set()
         try:
             self.proc.wait(timeout=grace)
         except subprocess.TimeoutExpired:

@@ -4,8 +4,8 @@
 re-executes itself where the bus is (host vcan, or its own User-Mode Linux guest: one CPU each),
 starts the two nodes and keeps them running, and serves requests that the host-side
 :class:`~acldt_opt.bench.bus_evaluator.BusEvaluator` puts into ``DIR`` (a folder both sides see; the
-guest's root is the host's ``/``). The transport is plain files, each written whole and renamed into
-place, polled every :data:`POLL_S`:
+guest's root is the host's ``/``). The transport is the project's one (:mod:`bus_defs.mailbox`): plain
+files, each written whole and renamed into place, polled every :data:`POLL_S`:
 
 * ``req-NNNNNN.json`` (host → worker): ``{"seq", "table": {name: float.hex}, "noise", "seed"}`` and,
   test hook only, ``"kill": {"node": "fsw"|"plant", "at_cycle": K}`` (SIGKILL that node when the run
@@ -13,9 +13,11 @@ place, polled every :data:`POLL_S`:
 * ``rep-NNNNNN.json`` (worker → host): ``{"seq", "ok", "max_alpha_rad": hex, "valid", "diverged",
   "reason", "cycles", "alpha_rad": [hex per cycle], "attempts", "restarts", "run_s", "serve_s"}`` or
   ``{"seq", "ok": false, "error": ...}`` after :data:`ATTEMPTS` failed attempts;
-* ``status.json`` (worker, every poll): ``{"beat", "state", "pid", "nodes": {name: pid}, "runs",
-  "restarts", "error"}``; the host judges the worker alive by ``beat`` changing;
-* ``stop`` (host): the worker stops its nodes and exits.
+* ``status.json`` (worker, every :data:`BEAT_S` and at every change of state: a
+  :class:`~bus_defs.mailbox.Heartbeat`): ``{"beat", "state", "pid", "nodes": {name: pid}, "runs",
+  "restarts", "error"}``; the host judges the worker alive by ``beat`` changing
+  (:class:`~bus_defs.mailbox.HeartbeatWatcher`);
+* ``stop`` (host, a :class:`~bus_defs.mailbox.Flag`): the worker stops its nodes and exits.
 
 One evaluation: upload the table (authenticated commit, echoed CRC checked:
 :meth:`~acldt_opt.bench.tuner.TunerClient.upload`), RESET (case, ``custom`` point, lockstep, noise,
@@ -30,12 +32,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any, Final
@@ -44,7 +44,7 @@ import can
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
-from bus_defs.atomic import write_atomic
+from bus_defs.mailbox import Flag, Heartbeat, post_json, wait_json
 from bus_defs.node_runtime import CAN_RTR_FLAG
 from flight_sw.config import FSW_BACKEND
 from flight_sw.errors import ParamError
@@ -65,19 +65,6 @@ IDLE_EXIT_S: Final = 3600.0  # exit when no request came for this long (an aband
 #: the frames the tuner needs: progress, the result, the α history, status, security counters, ACKs
 TUNER_FRAMES: Final = ("TRUTH_1", "TRUTH_2", "SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW",
                        "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT", "SEC_STATUS", "PARAM_ACK")
-
-
-def write_json(path: Path, data: Any, *, durable: bool = True) -> None:
-    """Write ``data`` to ``path`` whole (:func:`bus_defs.atomic.write_atomic`)."""
-    write_atomic(path, json.dumps(data), durable=durable)
-
-
-def read_json(path: Path) -> Any | None:
-    """The JSON of ``path``, or None when it is not there (yet)."""
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        return None
 
 
 class AlphaHistory(can.Listener):
@@ -264,62 +251,46 @@ def log(line: str) -> None:
 
 def serve(args: argparse.Namespace) -> int:
     folder = Path(args.dir)
-    status: dict[str, Any] = {"beat": 0, "state": "starting", "pid": os.getpid(), "nodes": {}, "runs": 0,
-                              "restarts": 0, "error": None}
-
-    lock = threading.Lock()
-
-    def beat(**changes: Any) -> None:
-        with lock:
-            status.update(changes, beat=status["beat"] + 1)
-            write_json(folder / "status.json", status, durable=False)  # a heartbeat
-
-    beat()
-    done = threading.Event()
-
-    def beating() -> None:  # the host takes a worker whose status stops changing for hung
-        while not done.wait(BEAT_S):
-            beat()
-
-    threading.Thread(target=beating, daemon=True).start()
+    status = Heartbeat(folder / "status.json", {"state": "starting", "pid": os.getpid(), "nodes": {}, "runs": 0,
+                                                "restarts": 0, "error": None})
+    status.beat()
+    status.start(BEAT_S)  # the host takes a worker whose status stops changing for hung
     try:
         bench = Bench(args)
     except (BenchError, OSError, ValueError) as exc:
-        done.set()
-        beat(state="failed", error=f"cannot open the bench: {exc}")
+        status.stop()
+        status.beat(state="failed", error=f"cannot open the bench: {exc}")
         return 1
     try:
         bench.start()
-        beat(state="ready", nodes={n: p.pid for n, p in bench.procs.items()})
-        return _loop(folder, bench, beat, status)
+        status.beat(state="ready", nodes={n: p.pid for n, p in bench.procs.items()})
+        return _loop(folder, bench, status)
     except SilError as exc:
-        beat(state="failed", error=str(exc))
+        status.beat(state="failed", error=str(exc))
         return 1
     finally:
-        done.set()
+        status.stop()
         bench.close()
 
 
-def _loop(folder: Path, bench: Bench, beat, status: dict) -> int:
-    seq, last_request = 1, time.monotonic()
-    while not (folder / "stop").exists():
+def _loop(folder: Path, bench: Bench, status: Heartbeat) -> int:
+    stop = Flag(folder / "stop")
+    seq = 1
+    while not stop.is_set():
         req_path = folder / f"req-{seq:06d}.json"
-        req = read_json(req_path)
-        now = time.monotonic()
+        req = wait_json(req_path, IDLE_EXIT_S, poll_s=POLL_S, until=stop.is_set)
         if req is None:
-            if now - last_request > IDLE_EXIT_S:
-                log(f"no request for {IDLE_EXIT_S:g} s: exiting")
-                return 0
-            time.sleep(POLL_S)
-            continue
-        beat(state="busy")
+            if stop.is_set():
+                break
+            log(f"no request for {IDLE_EXIT_S:g} s: exiting")
+            return 0
+        status.beat(state="busy")
         reply = evaluate(bench, req)
-        write_json(folder / f"rep-{seq:06d}.json", reply)
+        post_json(folder / f"rep-{seq:06d}.json", reply)
         req_path.unlink(missing_ok=True)
-        beat(state="ready", runs=status["runs"] + 1, restarts=bench.restarts,
-             nodes={n: p.pid for n, p in bench.procs.items()})
+        status.beat(state="ready", runs=status.fields["runs"] + 1, restarts=bench.restarts,
+                    nodes={n: p.pid for n, p in bench.procs.items()})
         seq += 1
-        last_request = time.monotonic()
     return 0
 
 

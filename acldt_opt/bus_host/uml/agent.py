@@ -1,7 +1,10 @@
 """The shared guest's agent: it runs inside a User-Mode Linux guest and executes jobs on its bus.
 
 The guest's init starts it (``python -I agent.py STATE CHANNEL``) once the vcan link is up. It uses
-the standard library only and imports nothing of ``bus_defs``: it is run as a script, by path.
+the standard library only: it is run as a script, by path, isolated (no ``sys.path`` entry for the
+project). Its file transport (atomic writes, flag files, the heartbeat, the lease watcher) is the
+project's one, ``bus_defs/mailbox.py``, itself standard library only, loaded by its path
+(:data:`MAILBOX_PATH`, beside this package in the source tree and in an installed one).
 
 The job channel is the state folder ``STATE`` on the host's disk, seen through hostfs (regular
 files only: FIFOs do not work through hostfs; a host file created or replaced is seen at its next
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import importlib.util
 import json
 import os
 import select
@@ -42,6 +46,7 @@ import termios
 import threading
 import time
 from pathlib import Path
+from types import ModuleType
 
 #: The job protocol's version; a client refuses a shared guest that speaks another one.
 PROTOCOL = 1
@@ -54,20 +59,30 @@ TTY_POLL_S = 0.02  # terminal input poll (keystroke latency share)
 _PR_SET_CHILD_SUBREAPER = 36
 
 
+#: The file transport (bus_defs/mailbox.py): acldt_opt/bus_host/uml/agent.py → the folder holding both packages.
+MAILBOX_PATH = Path(__file__).resolve().parents[3] / "bus_defs" / "mailbox.py"
+
+
+def _load_mailbox() -> ModuleType:
+    """``bus_defs/mailbox.py`` loaded by its path (``python -I``: the project is not importable here)."""
+    spec = importlib.util.spec_from_file_location("_acldt_agent_mailbox", MAILBOX_PATH)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"the file transport {MAILBOX_PATH} cannot be loaded")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+mailbox = _load_mailbox()
+
+
 def log(message: str) -> None:
     print(f"{time.strftime('%H:%M:%S')} agent: {message}", flush=True)
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``path`` so that a reader sees either nothing or all of it (write, then rename).
-
-    The guest's copy of :func:`bus_defs.atomic.write_atomic` (``durable=False``): this script runs
-    as ``python -I agent.py`` inside the guest, standard library only, and imports nothing of the
-    project; what it writes (status, heartbeat, ready) is worthless after a crash of the guest."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+def post_status(folder: Path, status: int) -> None:
+    """A job's exit status, whole (not durably: what the agent writes is worthless after a crash of the guest)."""
+    mailbox.write_atomic(folder / "status", f"{status}\n", durable=False)
 
 
 def exit_status(wait_status: int) -> int:
@@ -102,17 +117,14 @@ class Lease:
 
     def __init__(self, path: Path, lease_s: float) -> None:
         self.path, self.lease_s = path, lease_s
-        self.mtime: float | None = None
-        self.changed = time.monotonic()
+        self.watch = mailbox.HeartbeatWatcher(lease_s + 1.0, initial=None)  # the mtime, judged by change
 
     def expired(self) -> bool:
         try:
             mtime = os.stat(self.path).st_mtime
         except FileNotFoundError:
             return True
-        if mtime != self.mtime:
-            self.mtime, self.changed = mtime, time.monotonic()
-        return time.monotonic() - self.changed > self.lease_s + 1.0
+        return self.watch.stale(mtime)
 
 
 class TtyRelay(threading.Thread):
@@ -166,6 +178,7 @@ class Job:
     def __init__(self, jid: str, folder: Path, spec: dict) -> None:
         self.id, self.folder, self.spec = jid, folder, spec
         self.lease = Lease(folder / "lease", float(spec.get("lease_s", 5.0)))
+        self.cancel = mailbox.Flag(folder / "cancel")  # the client's: a signal number
         self.pid = 0
         self.started = time.monotonic()
         self.cancel_sent: float | None = None
@@ -199,10 +212,14 @@ class Agent:
     def __init__(self, state: Path, channel: str) -> None:
         self.state, self.channel = state, channel
         self.jobs_dir = state / "jobs"
+        self.halt_flag = mailbox.Flag(state / "halt")
+        self.beats = mailbox.Heartbeat(state / "heartbeat", {
+            "time": 0.0, "protocol": PROTOCOL, "agent_pid": os.getpid(), "started": time.time(),
+            "channel": channel, "jobs": []}, counter=None)
         self.running: dict[int, Job] = {}  # pid → job
         self.finished: dict[str, Lease] = {}  # status written, folder still there
         self.failed: dict[str, Lease] = {}
-        self.t0 = time.time()
+        self.t0 = self.beats.fields["started"]
         self.last_beat = 0.0
         self.changed = False  # a job started or ended: the heartbeat says so at once
         self.last_police = 0.0
@@ -229,7 +246,7 @@ class Agent:
                 with contextlib.suppress(OSError):
                     with open(self.jobs_dir / name / "stderr", "ab") as err:
                         err.write(f"acldt vcan: the shared guest could not start the job: {exc}\n".encode())
-                    write_atomic(self.jobs_dir / name / "status", b"125\n")
+                    post_status(self.jobs_dir / name, 125)
 
     def start(self, jid: str) -> None:
         folder = self.jobs_dir / jid
@@ -261,7 +278,7 @@ class Agent:
             err.write(f"acldt vcan: {where} {exc.filename or argv[0]}: {exc.strerror}\n".encode())
             err.close()
             self.failed[jid] = job.lease
-            write_atomic(folder / "status", b"127\n" if isinstance(exc, FileNotFoundError) else b"126\n")
+            post_status(folder, 127 if isinstance(exc, FileNotFoundError) else 126)
             return
         err.close()
         job.pid = job.proc.pid
@@ -283,7 +300,7 @@ class Agent:
         if job.proc is not None:
             job.proc.returncode = status  # reaped by us, not by Popen
         with contextlib.suppress(OSError):  # the folder may be gone (client or `down` removed it)
-            write_atomic(job.folder / "status", f"{status}\n".encode())
+            post_status(job.folder, status)
         self.finished[job.id] = job.lease
         self.changed = True
         log(f"job {job.id}: exit status {status}")
@@ -311,15 +328,17 @@ class Agent:
                 continue
             sig = None
             try:
-                sig = int((job.folder / "cancel").read_text().strip() or signal.SIGTERM)
-                why = f"cancelled by its client (signal {sig})"
-            except FileNotFoundError:
+                text = job.cancel.read()
+                if text is not None:
+                    sig = int(text.strip() or signal.SIGTERM)
+                    why = f"cancelled by its client (signal {sig})"
+            except (OSError, ValueError):
+                text, sig, why = "", signal.SIGTERM, "cancelled by its client"
+            if text is None:
                 if not job.folder.exists():
                     sig, why = signal.SIGKILL, "its folder is gone"
                 elif job.lease.expired():
                     sig, why = signal.SIGKILL, f"its client's lease expired ({job.lease.lease_s:g} s)"
-            except (OSError, ValueError):
-                sig, why = signal.SIGTERM, "cancelled by its client"
             if sig is not None:
                 log(f"job {job.id}: {why}")
                 with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -340,10 +359,7 @@ class Agent:
 
     def heartbeat(self) -> None:
         now = time.time()
-        beat = {"time": now, "protocol": PROTOCOL, "agent_pid": os.getpid(), "started": self.t0,
-                "channel": self.channel,
-                "jobs": [j.summary() for j in self.running.values()]}
-        write_atomic(self.state / "heartbeat", json.dumps(beat).encode())
+        self.beats.beat(time=now, jobs=[j.summary() for j in self.running.values()])
         self.last_beat, self.changed = now, False
 
     def halt(self) -> None:
@@ -370,7 +386,7 @@ class Agent:
         now = time.monotonic()
         if now - self.last_police >= POLICE_S:
             self.last_police = now
-            if (self.state / "halt").exists():
+            if self.halt_flag.is_set():
                 return False
             self.reap()  # in case a SIGCHLD was missed
             self.police()
@@ -392,9 +408,8 @@ class Agent:
         signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
         self.jobs_dir.mkdir(exist_ok=True)
         self.heartbeat()
-        write_atomic(self.state / "ready", json.dumps(
-            {"agent_pid": os.getpid(), "time": time.time(), "kernel": os.uname().release,
-             "protocol": PROTOCOL}).encode())
+        mailbox.post_json(self.state / "ready", {"agent_pid": os.getpid(), "time": time.time(),
+                                                 "kernel": os.uname().release, "protocol": PROTOCOL}, durable=False)
         log(f"ready on {self.channel}")
         woken, serving = False, True
         while serving:

@@ -4,7 +4,8 @@ A :class:`Job` is a command running on a shared guest's bus. Its stdout and stde
 while it runs (:attr:`Job.stdout_path`, :attr:`Job.stderr_path`); :meth:`Job.stream` copies them to
 this process's file descriptors as they grow and returns the exit status. :class:`FolderJob` is the
 client end of the agent's protocol (:mod:`acldt_opt.bus_host.uml.agent`): a job folder in the shared guest's state
-folder, a lease renewed by a thread of this process, a cancel file, a status file written last.
+folder, a lease renewed by a thread of this process, a cancel file, a status file written last, all
+on the project's one file transport (:mod:`bus_defs.mailbox`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 
 from acldt_opt.bus_host.uml.guest import _Signalled, _terminating_signals_raise
 from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, VcanError
-from bus_defs.atomic import write_atomic
+from bus_defs.mailbox import Flag, read_text, write_atomic
 
 __all__ = ["DEFAULT_LEASE_S", "FolderJob", "Job", "attach", "new_job_id"]
 
@@ -239,6 +240,7 @@ class FolderJob(Job):
         self._checked = time.monotonic()
         self._stop = threading.Event()
         self._input_seq = 0
+        self._cancel = Flag(self.folder / "cancel")
         spec = {"argv": self.argv, "env": dict(env), "cwd": cwd, "lease_s": self.lease_s,
                 "tty": None if tty_size is None else {"rows": tty_size.lines, "cols": tty_size.columns},
                 "client_pid": os.getpid(), "submitted": time.time()}
@@ -266,11 +268,10 @@ class FolderJob(Job):
         """The exit status the agent wrote into the job folder, else None (does not wait)."""
         if self.returncode is not None:
             return self.returncode
-        try:
-            self.returncode = int((self.folder / "status").read_text().strip())
-            return self.returncode
-        except (FileNotFoundError, ValueError):
-            pass
+        with contextlib.suppress(ValueError):
+            if (status := read_text(self.folder / "status")) is not None:
+                self.returncode = int(status.strip())
+                return self.returncode
         if self._alive is not None and time.monotonic() - self._checked >= 1.0:
             self._checked = time.monotonic()
             why = self._alive() if self.folder.exists() else "its job folder was removed"
@@ -283,7 +284,7 @@ class FolderJob(Job):
     def cancel(self, sig: int = signal.SIGTERM) -> None:
         """Ask the agent to send ``sig`` to the job (a ``cancel`` file in the job folder)."""
         with contextlib.suppress(OSError):
-            write_atomic(self.folder / "cancel", f"{int(sig)}\n", durable=False)
+            self._cancel.set(f"{int(sig)}\n")
 
     def close(self) -> None:
         """Kill a job that is still running and wait briefly for the agent to confirm it."""
