@@ -12,7 +12,8 @@ A :class:`PlantModel` and a :class:`RampWind` are packed once by :func:`pack_pla
 :meth:`plant_sim.eom.Dynamics.coefficients`. The njit functions:
 
 * :func:`derivs_block` — dx/dt of the equations of motion for a block (the actuator stops of
-  :func:`_actuator_rates`, written once);
+  :func:`_actuator_rates`, the rigid-body and modal rates of :func:`_rigid_rates` /
+  :func:`_mode_rate`, written once; one member in locals: :func:`derivs_member`);
 * :func:`rk4_block` — one classical RK4 step followed by the actuator projection (:func:`_project`);
 * :func:`advance_block` — one autopilot cycle t_k → t_{k+1}: ``n_delay`` steps on δc(k−1), the rest
   on δc(k), raising each member's max |α| over the step ends (optionally writing each step end's α);
@@ -35,7 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 from llvmlite import ir
-from numba import literally, njit, types
+from numba import njit, types
 from numba.extending import intrinsic
 
 from .eom import DEL, DELD, GAM, N_STATE, Q0, QD0, TH, THD, VIMU, Dynamics
@@ -180,136 +181,170 @@ def _project(d, dd, lim, rate):
 
 # --------------------------------------------------------------- blocks of members (batch layout)
 #
-# The plant runs on a block of M independent members in lockstep, state layout (N_STATE, M) with the
-# member index innermost in every loop, so the members' chains overlap and the compiler vectorises
-# across them (~3x the throughput of one member at a time at M = 32). One state is a block of one
-# (M = 1: :func:`advance_cycle`, :class:`CompiledPlantCycle`). Each member's operations and their
-# order are those of :meth:`plant_sim.eom.Dynamics.rates`, :func:`plant_sim.integrate.rk4_step` and
-# :func:`plant_sim.actuator.project` (tested bit-equal to member-by-member runs and to the numpy
-# cycle); only the loop nesting is the kernel's own.
+# The plant runs on a block of M independent members in lockstep, state layout (N_STATE, M). Each
+# member's arithmetic is written once, in the member functions :func:`_rigid_rates` (actuator stops,
+# α, sin δ and the rigid-body rates) and :func:`_mode_coeffs` / :func:`_mode_rate` (one bending
+# mode's q̈); the operations and their order are those of :meth:`plant_sim.eom.Dynamics.rates`,
+# :func:`plant_sim.integrate.rk4_step` and :func:`plant_sim.actuator.project` (tested bit-equal to
+# member-by-member runs and to the numpy cycle). Only the loop nesting around them differs:
+#
+# * M > 1 (:func:`_derivs_members`): the mode loops run with the member index innermost, the
+#   per-member partial sums in ``tmp`` rows, so the members' chains overlap and the compiler
+#   vectorises across them (a loop of :func:`derivs_member` over the members, not vectorised, was
+#   measured ~1.8x slower at M = 64);
+# * M = 1 (:func:`derivs_member`, one column): the sums and partial results are locals, in
+#   registers (the ``tmp`` rows' stores and reloads cost ~1/3 of a derivative at M = 1).
+#
+# The block functions take ``one`` (M is 1). :func:`advance_block` inlines its body
+# (:func:`_advance`, :func:`rk4_block`, :func:`derivs_block`: ``inline="always"``) twice, with
+# ``one`` the constant True and False, so the M = 1 build is compiled with M known (every member
+# loop drops out) and the general one without the member path; :func:`advance_cycle` inlines the
+# M = 1 build alone. (Before, a ``numba.literally`` flag was passed down through separately
+# compiled functions: each derivative was a call of ~50 flattened array fields.)
 
 
-@njit(cache=True)
-def derivs_block(p, md, x, dc, aw, xdot, tmp, one):
-    """dx/dt of the equations of motion (actuator stops included) into ``xdot`` for the members
-    (columns) of ``x`` (N_STATE, M) on held commands ``dc`` (M,) and wind α ``aw``; ``tmp`` is scratch
-    of shape (4, M) (its row 3 holds each member's α on return). ``one``: the block is one member (a
-    compile-time constant, ``numba.literally``: this same code is compiled once with M = 1 known, where
-    the compiler removes the member loops — 3x faster than the general build at M = 1)."""
-    M = 1 if literally(one) else x.shape[1]
-    w = p[P_ACT_W]
-    z = p[P_ACT_Z]
-    lim = p[P_ACT_LIM]
-    rate = p[P_ACT_RATE]
-    nm = md.shape[1]
-    sd_ = tmp[0]
-    s1 = tmp[1]
-    s2 = tmp[2]
-    al = tmp[3]
+@njit(inline="always")
+def _mode_coeffs(md, i):
+    """(−damping, stiffness, δ force, δ̈ force, φ_IMU) of mode ``i``: the terms of its q̈ and IMU sum."""
+    return -md[M_DAMP, i], md[M_STIFF, i], md[M_MF, i], md[M_MTWD, i], md[M_PHI_IMU, i]
+
+
+@njit(inline="always")
+def _mode_rate(c, qd, q, sd, ddd):
+    """q̈ of one mode (coefficients ``c`` of :func:`_mode_coeffs`, rate ``qd``, displacement ``q``)
+    for sin δ ``sd`` and δ̈ ``ddd``."""
+    return c[0] * qd - c[1] * q - c[2] * sd - c[3] * ddd
+
+
+@njit(inline="always")
+def _rigid_rates(p, x, m, dc, aw, s_fsig, s_fq, xdot):
+    """The actuator and rigid-body rows of dx/dt of member ``m`` into ``xdot`` (the IMU row without
+    its modal sum Σ φ_IMU·q̈), given the mode sums Σ fsig·q and Σ fq·q; returns (sin δ, δ̈)."""
+    d = x[DEL, m]
+    dd_eff, ddd = _actuator_rates(d, x[DELD, m], dc, p[P_ACT_W], p[P_ACT_Z], p[P_ACT_LIM], p[P_ACT_RATE])
+    a = x[TH, m] - x[GAM, m] + aw
+    sd = math.sin(d)
+    ay = p[P_NA_M] * a - p[P_F_M] * sd - p[P_TWD_M] * ddd + s_fsig
+    thdd = p[P_FL_I] * sd + p[P_NL_I] * a + p[P_TWD_I] * ddd - s_fq
+    xdot[DEL, m] = dd_eff
+    xdot[DELD, m] = ddd
+    xdot[TH, m] = x[THD, m]
+    xdot[THD, m] = thdd
+    xdot[GAM, m] = ay * p[P_INV_V]
+    xdot[VIMU, m] = ay + p[P_L_IMU] * thdd  # + Σ φ_IMU·q̈, added by the caller
+    return sd, ddd
+
+
+@njit(inline="always")
+def derivs_member(p, md, x, m, dc, aw, xdot):
+    """dx/dt of member (column) ``m`` of ``x`` into column ``m`` of ``xdot``, on held command ``dc``
+    and wind α ``aw``: the partial sums are locals."""
+    s_fsig = 0.0
+    s_fq = 0.0
+    for i in range(md.shape[1]):
+        q = x[Q0 + i, m]
+        s_fsig = _fma(q, md[M_FSIG_M, i], s_fsig)
+        s_fq = _fma(q, md[M_FQ_I, i], s_fq)
+    sd, ddd = _rigid_rates(p, x, m, dc, aw, s_fsig, s_fq, xdot)
+    s_imu = 0.0
+    for i in range(md.shape[1]):
+        c = _mode_coeffs(md, i)
+        qd = x[QD0 + i, m]
+        qdd = _mode_rate(c, qd, x[Q0 + i, m], sd, ddd)
+        xdot[QD0 + i, m] = qdd
+        xdot[Q0 + i, m] = qd
+        s_imu = _fma(qdd, c[4], s_imu)
+    xdot[VIMU, m] = xdot[VIMU, m] + s_imu
+
+
+@njit(inline="always")
+def _derivs_members(p, md, x, dc, aw, xdot, tmp):
+    """:func:`derivs_member` for every member, the mode loops member-innermost (partial sums in
+    ``tmp`` rows: 0 Σ fsig·q then Σ φ_IMU·q̈, 1 Σ fq·q, 2 sin δ, 3 δ̈)."""
+    M = x.shape[1]
+    s1 = tmp[0]
+    s2 = tmp[1]
+    sd_ = tmp[2]
+    ddd_ = tmp[3]
     for m in range(M):
-        d = x[DEL, m]
-        dd_eff, ddd = _actuator_rates(d, x[DELD, m], dc[m], w, z, lim, rate)
-        xdot[DEL, m] = dd_eff
-        xdot[DELD, m] = ddd
-        al[m] = x[TH, m] - x[GAM, m] + aw
-        sd_[m] = math.sin(d)
         s1[m] = 0.0
         s2[m] = 0.0
-    for i in range(nm):
+    for i in range(md.shape[1]):
         c1 = md[M_FSIG_M, i]
         c2 = md[M_FQ_I, i]
         for m in range(M):
-            q = x[Q0 + i, m]
-            s1[m] = _fma(q, c1, s1[m])
-            s2[m] = _fma(q, c2, s2[m])
+            s1[m] = _fma(x[Q0 + i, m], c1, s1[m])
+            s2[m] = _fma(x[Q0 + i, m], c2, s2[m])
     for m in range(M):
-        sd = sd_[m]
-        ddd = xdot[DELD, m]
-        a = al[m]
-        ay = p[P_NA_M] * a - p[P_F_M] * sd - p[P_TWD_M] * ddd + s1[m]
-        thdd = p[P_FL_I] * sd + p[P_NL_I] * a + p[P_TWD_I] * ddd - s2[m]
-        xdot[TH, m] = x[THD, m]
-        xdot[THD, m] = thdd
-        xdot[GAM, m] = ay * p[P_INV_V]
-        xdot[VIMU, m] = ay + p[P_L_IMU] * thdd  # + Σ φ_IMU·q̈ below
+        sd_[m], ddd_[m] = _rigid_rates(p, x, m, dc[m], aw, s1[m], s2[m], xdot)
         s1[m] = 0.0
-    for i in range(nm):
-        c_d = -md[M_DAMP, i]
-        c_s = md[M_STIFF, i]
-        c_f = md[M_MF, i]
-        c_t = md[M_MTWD, i]
-        c_p = md[M_PHI_IMU, i]
+    for i in range(md.shape[1]):
+        c = _mode_coeffs(md, i)
         for m in range(M):
-            qdd = c_d * x[QD0 + i, m] - c_s * x[Q0 + i, m] - c_f * sd_[m] - c_t * xdot[DELD, m]
+            qdd = _mode_rate(c, x[QD0 + i, m], x[Q0 + i, m], sd_[m], ddd_[m])
             xdot[QD0 + i, m] = qdd
             xdot[Q0 + i, m] = x[QD0 + i, m]
-            s1[m] = _fma(qdd, c_p, s1[m])
+            s1[m] = _fma(qdd, c[4], s1[m])
     for m in range(M):
         xdot[VIMU, m] = xdot[VIMU, m] + s1[m]
 
 
-@njit(cache=True)
-def _stage(xs, x, c, k, n):
-    """xs = x + c·k elementwise (an RK4 stage's state; C-contiguous (N_STATE, M) arrays, walked flat:
-    ``.flat`` costs no call, unlike a reshape, and one flat loop is fast for any M, 1 included)."""
-    xs_ = xs.flat
-    x_ = x.flat
-    k_ = k.flat
-    for j in range(n):  # n = x.size = N_STATE·M (a constant when M is)
-        xs_[j] = x_[j] + c * k_[j]
+@njit(cache=True, inline="always")
+def derivs_block(p, md, x, dc, aw, xdot, tmp, one):
+    """dx/dt of the equations of motion (actuator stops included) into ``xdot`` for the members
+    (columns) of ``x`` (N_STATE, M) on held commands ``dc`` (M,) and wind α ``aw``; ``tmp`` is scratch
+    of shape (4, M) (not used when ``one``). ``one``: the block is one member, :func:`derivs_member` on
+    column 0 (inlined into its callers, where ``one`` is a constant: see :func:`advance_block`)."""
+    if one:
+        derivs_member(p, md, x, 0, dc[0], aw, xdot)
+    else:
+        _derivs_members(p, md, x, dc, aw, xdot, tmp)
 
 
-@njit(cache=True)
+@njit(inline="always")
+def _stage(work, r, x, c, M):
+    """work[4] = x + c·work[r] (an RK4 stage's state; (N_STATE, M) rows of ``work``)."""
+    for j in range(N_STATE):
+        for m in range(M):
+            work[4, j, m] = x[j, m] + c * work[r, j, m]
+
+
+@njit(cache=True, inline="always")
 def rk4_block(p, md, x, t, h, dc, work, tmp, one):
     """One classical RK4 step of length ``h`` from ``t`` on commands ``dc`` for a block, in place,
-    then the actuator projection; ``work`` (5, N_STATE, M), ``tmp`` (4, M) are scratch; ``one`` as
-    for :func:`derivs_block`."""
+    then the actuator projection; ``work`` (5, N_STATE, M) holds k1..k4 and the stage state, ``tmp``
+    (4, M) is scratch; ``one`` as for :func:`derivs_block`."""
     M = 1 if one else x.shape[1]
-    n = N_STATE * M
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xs = work[4]
     hh = 0.5 * h
-    derivs_block(p, md, x, dc, wind_alpha(p, t), k1, tmp, one)
-    _stage(xs, x, hh, k1, n)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k2, tmp, one)
-    _stage(xs, x, hh, k2, n)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), k3, tmp, one)
-    _stage(xs, x, h, k3, n)
-    derivs_block(p, md, xs, dc, wind_alpha(p, t + h), k4, tmp, one)
+    xs = work[4]
+    derivs_block(p, md, x, dc, wind_alpha(p, t), work[0], tmp, one)
+    _stage(work, 0, x, hh, M)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), work[1], tmp, one)
+    _stage(work, 1, x, hh, M)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + 0.5 * h), work[2], tmp, one)
+    _stage(work, 2, x, h, M)
+    derivs_block(p, md, xs, dc, wind_alpha(p, t + h), work[3], tmp, one)
     h6 = h / 6.0
-    x_ = x.flat
-    k1_ = k1.flat
-    k2_ = k2.flat
-    k3_ = k3.flat
-    k4_ = k4.flat
-    for j in range(n):
-        x_[j] = x_[j] + h6 * (k1_[j] + 2.0 * k2_[j] + 2.0 * k3_[j] + k4_[j])
+    for j in range(N_STATE):
+        for m in range(M):
+            x[j, m] = x[j, m] + h6 * (work[0, j, m] + 2.0 * work[1, j, m] + 2.0 * work[2, j, m] + work[3, j, m])
     lim = p[P_ACT_LIM]
     rate = p[P_ACT_RATE]
     for m in range(M):
         x[DEL, m], x[DELD, m] = _project(x[DEL, m], x[DELD, m], lim, rate)
 
 
-@njit(cache=True)
-def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, one):
-    """PlantCycle.advance for a block, in place: integrate t_k → t_{k+1}, ``n_delay`` steps on
-    ``dc_prev`` (M,), the rest on ``dc_new`` (M,). ``amax`` (M,) is raised to the largest |α| of each
-    member over the cycle's step ends (NaN propagates and sticks, as in np.maximum); when ``alphas``
-    has rows (shape (n_sub, M); (0, M) skips it), step end s's α goes to ``alphas[s]``. ``work``
-    (5, N_STATE, M), ``tmp`` (4, M) and ``dcs`` (M,) are scratch. ``one``: M is 1 (a compile-time
-    constant: pass True or False as a literal, see :func:`derivs_block`)."""
+@njit(inline="always")
+def _advance(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, one):
+    """:func:`advance_block`'s body, inlined there twice: with ``one`` the constant True and False."""
     T = p[P_T]
     h = p[P_H]
     M = 1 if one else x.shape[1]
     keep = alphas.shape[0] > 0
     t = k * T
     for s in range(n_sub):
-        src = dc_prev if s < n_delay else dc_new
         for m in range(M):
-            dcs[m] = src[m]
+            dcs[m] = dc_prev[m] if s < n_delay else dc_new[m]
         rk4_block(p, md, x, t, h, dcs, work, tmp, one)
         t = k * T + (s + 1) * h
         aw = wind_alpha(p, t)
@@ -323,16 +358,40 @@ def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, 
 
 
 @njit(cache=True)
-def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, cmd, alphas):
-    """:func:`advance_block` for ONE state ``x`` (N_STATE,), a block of one: the commands are floats,
-    α at each step end goes to ``alphas`` (n_sub,); returns the largest |α| of them (NaN if any is
-    NaN). ``work`` (5, N_STATE, 1), ``tmp`` (4, 1) and ``cmd`` (4, 1) are scratch."""
-    cmd[0, 0] = dc_prev
-    cmd[1, 0] = dc_new
-    cmd[3, 0] = 0.0
-    advance_block(p, md, n_sub, n_delay, x.reshape((N_STATE, 1)), k, cmd[0], cmd[1], work, tmp, cmd[2],
-                  cmd[3], alphas.reshape((alphas.shape[0], 1)), True)
-    return cmd[3, 0]
+def advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, one):
+    """PlantCycle.advance for a block, in place: integrate t_k → t_{k+1}, ``n_delay`` steps on
+    ``dc_prev`` (M,), the rest on ``dc_new`` (M,). ``amax`` (M,) is raised to the largest |α| of each
+    member over the cycle's step ends (NaN propagates and sticks, as in np.maximum); when ``alphas``
+    has rows (shape (n_sub, M); (0, M) skips it), step end s's α goes to ``alphas[s]``. ``work``
+    (5, N_STATE, M), ``tmp`` (4, M) and ``dcs`` (M,) are scratch (``tmp`` is not used when ``one``).
+    ``one``: M is 1. The body (:func:`_advance`, with :func:`rk4_block` and :func:`derivs_block`) is
+    inlined once per value of ``one`` with that value a constant, so the M = 1 build is compiled with
+    M known (the member loops drop out, the member path keeps its sums in registers)."""
+    if one:
+        _advance(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, True)
+    else:
+        _advance(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, alphas, False)
+
+
+@njit(cache=True)
+def advance_cycle(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, col):
+    """:func:`advance_block` for ONE state ``x`` (N_STATE,), a block of one, in place: the commands
+    are floats; returns the largest |α| over the cycle's step ends (NaN if any is NaN). ``work``
+    (5, N_STATE, 1) is scratch; ``col`` (N_STATE + n_sub + 4, 1) is the block's column: rows
+    [0, N_STATE) its state (x is copied in and out: a reshaped view costs more than the copy),
+    then α at each step end (n_sub rows, left there), then the commands, scratch and the max."""
+    xb = col[:N_STATE]
+    ab = col[N_STATE:N_STATE + n_sub]
+    cm = col[N_STATE + n_sub:]
+    for j in range(N_STATE):
+        xb[j, 0] = x[j]
+    cm[0, 0] = dc_prev
+    cm[1, 0] = dc_new
+    cm[3, 0] = 0.0
+    _advance(p, md, n_sub, n_delay, xb, k, cm[0], cm[1], work, work[0], cm[2], cm[3], ab, True)  # tmp: unused
+    for j in range(N_STATE):
+        x[j] = xb[j, 0]
+    return cm[3, 0]
 
 
 @njit(cache=True)
@@ -364,10 +423,10 @@ class CompiledPlantCycle:
 
     def __init__(self, pm: PlantModel, wind: RampWind):
         self.pack = pack_plant(pm, wind)
+        n_sub = self.pack.n_sub
         self._work = np.zeros((5, N_STATE, 1))
-        self._tmp = np.zeros((4, 1))
-        self._cmd = np.zeros((4, 1))
-        self.alphas = np.zeros(self.pack.n_sub)
+        self._col = np.zeros((N_STATE + n_sub + 4, 1))
+        self.alphas = self._col[N_STATE:N_STATE + n_sub, 0]  # α at each step end of the last cycle (a view)
 
     def initial_state(self) -> np.ndarray:
         return np.zeros(N_STATE)
@@ -377,7 +436,7 @@ class CompiledPlantCycle:
         largest |α| over the cycle's step ends (each is in ``self.alphas``)."""
         pk = self.pack
         amax = advance_cycle(pk.p, pk.md, pk.n_sub, pk.n_delay, x, k, float(dc_prev), float(dc_new),
-                             self._work, self._tmp, self._cmd, self.alphas)
+                             self._work, self._col)
         return x, amax
 
 

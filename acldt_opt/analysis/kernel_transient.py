@@ -210,10 +210,8 @@ def _run(stamp, p, md, n_sub, n_delay, fixed, lp, fp, noise, n_cycles, quantise,
                 dc_new[m] = dc
                 if record:
                     _record(hist[k, b0 + m], p, k * T, xm, dc, th_m, dv, d_m, e, theta_lr, omega_fb)
-            if M == 1:  # the same kernel, compiled with the block's width known (plant_sim.kernel.derivs_block)
-                pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, no_alphas, True)
-            else:
-                pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, no_alphas, False)
+            # M == 1: the kernel's build with the block's width known (plant_sim.kernel.advance_block)
+            pk.advance_block(p, md, n_sub, n_delay, x, k, dc_prev, dc_new, work, tmp, dcs, amax, no_alphas, M == 1)
             for m in range(M):
                 dc_prev[m] = dc_new[m]
                 if div_cycle[b0 + m] < 0 and not (amax[m] <= div_alpha):
