@@ -9,7 +9,8 @@ arithmetic, :mod:`flight_sw.law_cycle` — the same Python functions the numpy r
   rule, saturation counted, never wrapped), equal to it bit for bit.
 
 How: every function of ``law_cycle`` is registered with ``numba.extending.register_jitable`` (numba
-compiles the Python function itself when jit code calls it), and its three helpers that must differ
+compiles the Python function itself when jit code calls it; the cycles themselves with
+``inline="always"``, compiled into their caller: see below), and its three helpers that must differ
 on scalars (``clip``, ``select``, ``quantise_word``) get their scalar implementations here with
 ``numba.extending.overload``. The filter design of :func:`pack_tables` is ``law.design_filters``,
 compiled the same way.
@@ -54,11 +55,22 @@ if _got != LAW_CYCLE_SHA256:  # pragma: no cover - a guard for the next edit
                       "(so that every cached kernel recompiles with the new arithmetic)")
 
 # -------------------------------------------------------------------- the one arithmetic, compiled
-for _fn in (law_cycle.biquad, law_cycle.float_cycle, law_cycle.round_shift, law_cycle.saturate, law_cycle.mul,
-            law_cycle.quantise_input, law_cycle.biquad_df1, law_cycle.fixed_cycle, law_cycle.fixed_values,
-            law_cycle._to_z1, law_cycle._to_z2, law_cycle.bilinear_1, law_cycle.bilinear_2, law_cycle.lowpass,
-            law_cycle.bending_lead, law_cycle.bending_first, law_cycle.design_filters):
+# The three cycles compile INTO the function that calls them (numba-IR inlining, ``inline="always"``),
+# as the pre-law_cycle kernels had their arithmetic written in ``law_step``/``fixed_law_step``: called as
+# a separate function (LLVM declines to inline one of their size), a cycle takes every array view it is
+# given by reference count — atomic NRT_incref/decref pairs on both sides of the call, which numba's
+# pruning cannot remove — and that made the float64 step 1.6x the inline code's time (112 against
+# 68 ns, this host) and the fixed one, two calls deep, 1.9x. The small helpers stay separate functions:
+# LLVM inlines them and their reference counts are pruned (inlining them at the IR level too only
+# multiplies the compile time: ~10x for the fixed step). tests/test_kernel.py holds it (no call into
+# law_cycle is left).
+_INLINED = (law_cycle.float_cycle, law_cycle.fixed_cycle, law_cycle.fixed_values)
+for _fn in (law_cycle.biquad, law_cycle.round_shift, law_cycle.saturate, law_cycle.mul, law_cycle.quantise_input,
+            law_cycle.biquad_df1, law_cycle._to_z1, law_cycle._to_z2, law_cycle.bilinear_1, law_cycle.bilinear_2,
+            law_cycle.lowpass, law_cycle.bending_lead, law_cycle.bending_first, law_cycle.design_filters):
     register_jitable(_fn)
+for _fn in _INLINED:
+    register_jitable(inline="always")(_fn)
 
 
 @overload(law_cycle.clip)

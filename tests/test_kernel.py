@@ -250,3 +250,33 @@ def test_scalar_engine_is_the_reference_path(vehicle):
     assert eng.margins(table).as_dict() == eng.margins_scalar(table).as_dict()
     with pytest.raises(ValueError):
         MarginEngine(pm, load_bands(2), refine="fast")
+
+
+def test_the_compiled_law_cycles_are_inlined_into_their_caller():
+    """The law cycles compile into their caller's own function, helpers included (flight_sw/kernel.py:
+    ``register_jitable(inline="always")``): a call to a separate law_cycle function takes every array
+    view by reference count (atomic NRT_incref/decref pairs), which cost 1.6x on the float64 step and
+    1.9x on the fixed one while the cycles were calls."""
+    import re
+
+    from numba import njit
+
+    from flight_sw import kernel as lk
+    from flight_sw import law_cycle
+    from flight_sw.params import default_table
+
+    @njit
+    def float_step(scal, lr, est, bend, s):  # uncached: inspect_llvm needs the code compiled here
+        return law_cycle.float_cycle(scal[0], lr[0], est[0], bend[0], s, 0.1, 0.2, 0.3)
+
+    @njit
+    def fixed_step(scal, lr, est, bend, fmt, fsc, s):
+        return law_cycle.fixed_values(scal[0], lr[0], est[0], bend[0], fmt, fsc, s, 0.1, 0.2, 0.3)
+
+    p = lk.pack_tables([default_table()], 0.01)
+    float_step(p.scal, p.lr, p.est, p.bend, lk.initial_state(p)[0])
+    fp = lk.pack_fixed_tables([default_table()], 0.01)[1]
+    fixed_step(fp.scal, fp.lr, fp.est, fp.bend, fp.fmt, fp.fsc, np.zeros(lk.fixed_state_size(fp.nsec), np.int64))
+    for f in (float_step, fixed_step):
+        ir = f.inspect_llvm(f.signatures[0])
+        assert not re.search(r"\b(call|define)\b[^\n]*@_ZN\d*flight_sw\d+law_cycle", ir), f.__name__
