@@ -117,6 +117,8 @@ class Dynamics:
             inv_v=float(self._inv_v), l_imu=float(self._l_imu), phi_imu=ro(self._phi_imu))
 
     def rates(self, x: np.ndarray, dc: np.ndarray | float, alpha_w: float) -> tuple[np.ndarray, np.ndarray]:
+        """(dx/dt, α) of the equations of motion for states ``x`` (..., 20) on the held nozzle command
+        ``dc`` (rad) in the wind angle of attack ``alpha_w`` (rad); the actuator stops included."""
         pm = self.pm
         d = x[..., DEL]
         dd_eff, ddd = accelerations(d, x[..., DELD], dc, pm.act_w, pm.act_z, pm.act_lim, pm.act_rate)

@@ -31,7 +31,7 @@ from acldt_opt.bus_host import uml, vcan
 from acldt_opt.errors import BenchError, UsageError
 from acldt_opt.optimize.journal import Journal
 from bus_defs import dbc
-from flight_sw.params import PARAMS, ParamTable
+from flight_sw.params import PARAMS, ParamTable, make_table
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
@@ -147,7 +147,7 @@ from acldt_opt.analysis.cases import get_case
 from acldt_opt.analysis.evaluator import InProcessEvaluator
 from acldt_opt.analysis.transient import RAD2DEG, TransientConfig
 from bus_defs.mailbox import post_json, read_json
-from flight_sw.params import ParamTable
+from flight_sw.params import make_table
 folder = Path(sys.argv[sys.argv.index("--dir") + 1])
 mode = os.environ["STAND_IN_MODE"]
 count = folder.parent / "starts"
@@ -167,7 +167,7 @@ while not (folder / "stop").exists():
         sys.exit(9)
     if mode == "hang":
         time.sleep(3600)
-    t = ParamTable(**{k: float.fromhex(v) for k, v in req["table"].items()})
+    t = make_table({k: float.fromhex(v) for k, v in req["table"].items()})
     r = ev.transients([t], record=True)
     post_json(folder / f"rep-{seq:06d}.json", {"seq": seq, "ok": mode != "fail", "error": "stand-in fails",
         "valid": True, "diverged": False, "reason": "completed", "cycles": 500,
@@ -312,7 +312,7 @@ def test_kill_the_flight_software_interrupt_and_resume(tmp_path):
     assert resumed["margins_source"] == "analytic" and resumed["transients_source"] == "bus"
     # every journaled transient, from both benches, is the in-process wire evaluator's, bit for bit
     inner = InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True))
-    tables = [ParamTable(**{k: float.fromhex(v) for k, v in r["table"].items()}) for r in rows2[1:]]
+    tables = [make_table({k: float.fromhex(v) for k, v in r["table"].items()}) for r in rows2[1:]]
     ref_runs = inner.transients(tables, record=True)
     assert {r["bench"] for r in rows2[1:]} == {0, 1}
     for j, r in enumerate(rows2[1:]):

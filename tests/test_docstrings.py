@@ -88,13 +88,8 @@ CORES: dict[str, str] = {
     "acldt_opt/measure/estimate.py": "the estimate and its margins",
 }
 
-#: files being rewritten in issue 22 work now: documented at merge, skipped here
-_REWRITTEN = "being rewritten in issue 22 work, documented at merge"
-EXCLUDED: dict[str, str] = {
-    "plant_sim/kernel.py": _REWRITTEN,
-    "plant_sim/eom.py": _REWRITTEN,
-    "acldt_opt/analysis/kernel_transient.py": _REWRITTEN,
-}
+#: files left out of the rule, each with the reason (none today)
+EXCLUDED: dict[str, str] = {}
 
 _FUNCS = (ast.FunctionDef, ast.AsyncFunctionDef)
 
