@@ -58,6 +58,7 @@ def test_a_flood_during_a_lockstep_run_leaves_max_alpha_bit_exact(tmp_path: Path
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_flood_during_a_real_time_run_leaves_it_valid_or_reports_the_load(tmp_path: Path) -> None:
     """SEC-11: a real-time run under the flood of SEC-5 (unknown ids, random payloads on every
     identifier the nodes receive, replays, at the sender's maximum rate) is either valid with its

@@ -29,7 +29,7 @@ from acldt_opt.measure.runner import MEASURE_RK4_STEP_S, TOLERANCE, measure_in_p
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
-pytestmark = [pytest.mark.vcan, pytest.mark.slow,
+pytestmark = [pytest.mark.vcan, pytest.mark.realtime, pytest.mark.slow,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 DELAY_MS = 2.0
 SHORT = ("--settle", "3", "--window", "5")  # 800 cycles: enough for the crossings, not for GMB (docs/measure.md)

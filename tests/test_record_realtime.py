@@ -35,7 +35,7 @@ from bus_defs.database import frame_info
 from bus_defs.recorder import entity_path
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = [pytest.mark.vcan, pytest.mark.slow,
+pytestmark = [pytest.mark.vcan, pytest.mark.realtime, pytest.mark.slow,
               pytest.mark.skipif(not (vcan.native_vcan_available() or uml.uml_available()),
                                  reason="neither native vcan nor user-mode-linux here")]
 pytest.importorskip("rerun")

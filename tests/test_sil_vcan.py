@@ -194,6 +194,7 @@ def test_parameter_uploads_are_nacked_with_their_reasons_on_the_process(tmp_path
     assert r["fsw_exit"] == 0
 
 
+@pytest.mark.realtime
 def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
     out = tmp_path / "rt.json"
     cmd = _acldt("sil", "--case", "4", "--point", "final", "--mode", "realtime", "--json") + f" > {out}"

@@ -22,7 +22,7 @@ from bus_defs import dbc
 
 ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
-pytestmark = [pytest.mark.vcan, pytest.mark.slow,
+pytestmark = [pytest.mark.vcan, pytest.mark.realtime, pytest.mark.slow,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 500
 REPEAT = 6  # six back-to-back 5 s transients: 30 s of real time (docs/timing.md, TIME-3)
