@@ -10,12 +10,15 @@
 # Each phase is a pytest session of its own; the suite fails if any phase fails.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bash "$here/tools/setup.sh"
+# ACLDT_TEST_PYTEST: another pytest command (tests/test_structure.py runs the phases on a stand-in)
+if [ -z "${ACLDT_TEST_PYTEST:-}" ]; then
+  bash "$here/tools/setup.sh"
+fi
 cd "$here"
 .venv/bin/ruff check --quiet .
 # one BLAS thread (the project's matrices are small; see acldt_opt/cli/__init__.py): 3x faster here
 export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
-pytest=(.venv/bin/python -m pytest)
+read -r -a pytest <<< "${ACLDT_TEST_PYTEST:-.venv/bin/python -m pytest}"
 
 selects=0
 for a in "$@"; do
