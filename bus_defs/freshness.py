@@ -2,7 +2,7 @@
 value (both nodes) and, for the flight software, its active table's version.
 
 :class:`CounterStore` keeps named non-negative integers in a small JSON object file, written with
-:func:`bus_defs.atomic.write_atomic` (temporary file, ``fsync``, rename, ``fsync`` of the folder)
+(:func:`bus_defs.mailbox.post_json`: temporary file, ``fsync``, rename, ``fsync`` of the folder)
 before the caller acts on them; ``path=None`` keeps them in memory only (unit tests). A missing file
 is all zeros; a file that cannot be read, lacks a counter or holds one out of its range is never
 taken as zero (that would re-open every recorded command to replay): the caller's ``unreadable``
@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Final
 
-from .atomic import write_atomic
+from .mailbox import post_json
 
 __all__ = ["FRESHNESS_MAX", "CounterStore"]
 
@@ -60,4 +60,4 @@ class CounterStore:
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        write_atomic(self.path, json.dumps({name: int(values[name]) for name in self.limits}))
+        post_json(self.path, {name: int(values[name]) for name in self.limits})

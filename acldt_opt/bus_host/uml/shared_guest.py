@@ -41,7 +41,7 @@ from acldt_opt.bus_host.uml.kernel import SETUP_PATH, VcanError, check_channel
 from acldt_opt.bus_host.uml.reaper import Reaper, group_members
 from acldt_opt.bus_host.uml.script import shared_guest_init_script
 from acldt_opt.bus_host.uml.shim import xstate_shim
-from bus_defs.atomic import write_atomic
+from bus_defs.mailbox import post_json
 
 __all__ = ["BOOT_TIMEOUT_S", "STALE_S", "GuestInfo", "SharedGuest", "host_root"]
 
@@ -324,7 +324,7 @@ class SharedGuest:
             time.sleep(0.02)
 
     def _write_meta(self, meta: Mapping[str, object]) -> None:
-        write_atomic(self.meta, json.dumps(dict(meta)))
+        post_json(self.meta, dict(meta))
 
     def _start(self, timeout: float, persist: bool) -> GuestInfo:
         kernel = prepare()
