@@ -13,16 +13,26 @@ tuner's side of run control) and :class:`flight_sw.freshness.CounterFile` are th
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Final
 
 from .mailbox import post_json
 
-__all__ = ["FRESHNESS_MAX", "CounterStore"]
+__all__ = ["FRESHNESS_MAX", "CounterStore", "state_path"]
 
 #: FRESHNESS is a 32-bit unsigned field on the bus.
 FRESHNESS_MAX: Final = 0xFFFFFFFF
+
+
+def state_path(name: str, env_var: str | None = None) -> Path:
+    """Where the bench keeps persisted state: ``$<env_var>`` if it is set, else
+    ``$XDG_STATE_HOME/acldt/<name>`` (``~/.local/state/acldt/<name>`` without it)."""
+    if env_var and os.environ.get(env_var):
+        return Path(os.environ[env_var])
+    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
+    return base / "acldt" / name
 
 
 def _default_error(path: Path, why: str) -> Exception:

@@ -10,12 +10,11 @@ store, :class:`bus_defs.freshness.CounterStore` (the plant's freshness file is t
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from bus_defs.freshness import FRESHNESS_MAX, CounterStore
+from bus_defs.freshness import FRESHNESS_MAX, CounterStore, state_path
 
 from .errors import ParamError
 
@@ -28,10 +27,7 @@ VERSION_MAX: Final = 0xFFFF
 
 def default_state_path() -> Path:
     """``$ACLDT_FSW_STATE``, else ``$XDG_STATE_HOME/acldt/fsw_counters.json`` (``~/.local/state/...``)."""
-    if os.environ.get(ENV_STATE_FILE):
-        return Path(os.environ[ENV_STATE_FILE])
-    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
-    return base / "acldt" / "fsw_counters.json"
+    return state_path("fsw_counters.json", ENV_STATE_FILE)
 
 
 @dataclass(frozen=True)

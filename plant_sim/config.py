@@ -4,12 +4,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 from typing import Any
 
 from bus_defs import node_runtime as rt
 from bus_defs import secoc
+from bus_defs.freshness import state_path
 
 from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model, with_rk4_step
 
@@ -44,10 +44,7 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
 
 def default_state_path() -> Path:
     """``$ACLDT_PLANT_STATE``, else ``~/.local/state/acldt/plant_freshness.json``."""
-    if os.environ.get("ACLDT_PLANT_STATE"):
-        return Path(os.environ["ACLDT_PLANT_STATE"])
-    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
-    return base / "acldt" / "plant_freshness.json"
+    return state_path("plant_freshness.json", "ACLDT_PLANT_STATE")
 
 
 def settings_from_args(args: argparse.Namespace) -> tuple[PlantModel, dict[str, Any]]:

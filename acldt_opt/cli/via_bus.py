@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bus_defs.freshness import state_path
+
 from ..errors import UsageError
 
 #: the environment variable of the kill-and-continue test hook: NODE:EVALUATION:CYCLE (e.g.
@@ -95,8 +97,7 @@ def journal_header(args: argparse.Namespace, cfg, options: dict, design: dict, v
 def default_journal(case: int, method: str) -> Path:
     """A new journal file for ``case`` and ``method`` under ``$XDG_STATE_HOME/acldt/journals``
     (``~/.local/state`` without it), named by the time."""
-    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
-    return base / "acldt" / "journals" / f"case{case}_{method}_{time.strftime('%Y%m%d-%H%M%S')}.jsonl"
+    return state_path(f"journals/case{case}_{method}_{time.strftime('%Y%m%d-%H%M%S')}.jsonl")
 
 
 def _terminate(*_: object) -> None:
