@@ -19,13 +19,14 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Protocol
 
 import can
 
 from . import config as bus_config
-from . import dbc
+from . import dbc, secoc
+from .cycle_auth import CycleSigner
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
 __all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node",
@@ -261,6 +262,30 @@ class FrameSender:
         except can.CanError as exc:
             self.log.warning("%s: send %s failed: %s", self.who, name, exc)
         return None
+
+
+    def send_group(self, signer: CycleSigner, run_freshness: int, cycle: int,
+                   frames: Iterable[tuple[str, dict]], flags: int = 0) -> list[bytes] | None:
+        """Send ``frames`` (the ones ``signer``'s authenticator covers, of cycle ``cycle``), then that
+        authenticator (docs/security.md); their payloads, or None when one could not be sent (then no
+        authenticator goes out: the receiver uses nothing of the cycle)."""
+        payloads = [self.send(name, values) for name, values in frames]
+        if any(p is None for p in payloads):
+            return None
+        sent = [p for p in payloads if p is not None]
+        mac = signer.mac(run_freshness, cycle, sent, flags)
+        fields = {"CYCLE_ECHO" if signer.auth_frame == "ACT_AUTH" else "CYCLE": cycle & 0xFFFF, "AUTH_MAC": mac}
+        if signer.optional:
+            fields["MEAS"] = flags & 1
+        return sent if self.send(signer.auth_frame, fields) is not None else None
+
+    def send_report(self, key: bytes, auth_frame: str, run_freshness: int, frames: Iterable[tuple[str, dict]]) -> None:
+        """Send a run's report ``frames`` then their 64-bit authenticator ``auth_frame``, bound to the
+        run by its START's freshness (:func:`bus_defs.secoc.report_mac`)."""
+        payloads = [self.send(name, values) for name, values in frames]
+        if all(p is not None for p in payloads):
+            mac = secoc.report_mac(key, auth_frame, run_freshness, payloads)  # type: ignore[arg-type]
+            self.send(auth_frame, {"AUTH_MAC": mac})
 
 
 class Heartbeat:

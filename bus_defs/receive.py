@@ -16,6 +16,7 @@ import can
 
 from bus_defs import e2e
 from bus_defs.codec import Value, decode, payload_crc32
+from bus_defs.cycle_auth import authenticated_frames
 from bus_defs.database import (
     COUNTER_SIGNAL,
     CRC_SIGNAL,
@@ -28,6 +29,7 @@ from bus_defs.database import (
     load_db,
     lookup_id,
 )
+from bus_defs.database import frame_id as lookup_id_of
 
 __all__ = [
     "CheckedPair",
@@ -141,9 +143,12 @@ class Receiver:
     :param node: the DBC node this receiver belongs to (``PLANT``, ``FSW``, ``TUNER``,
         ``RECORDER``); frames not addressed to it are :attr:`FrameCheck.IGNORED`. ``None``
         checks every frame.
+    :param deferred: frames whose E2E counter is checked only once their MAC verified
+        (:meth:`confirm`); default: every frame a MAC decides on (:func:`bus_defs.cycle_auth.authenticated_frames`),
+        so that no frame without authentication advances the counter history (docs/security.md).
     """
 
-    def __init__(self, node: str | None = None) -> None:
+    def __init__(self, node: str | None = None, deferred: frozenset[str] | None = None) -> None:
         nodes = {n.name for n in load_db().nodes}
         if node is not None and node not in nodes:
             raise ValueError(f"unknown node {node!r}; nodes: {', '.join(sorted(nodes))}")
@@ -155,6 +160,7 @@ class Receiver:
         #: every frame handed to :meth:`check` (the base the counters account against)
         self.seen = 0
         self._checker = e2e.CounterChecker()
+        self._deferred = frozenset(lookup_id_of(n) for n in (authenticated_frames() if deferred is None else deferred))
 
     def check(self, msg: can.Message, gate: CycleGate | None = None) -> Received:
         """Check one frame from ``bus.recv()``; never raises for bad input.
@@ -189,7 +195,7 @@ class Receiver:
             if not verdict:
                 self.faults.out_of_cycle += 1
                 return Received(FrameCheck.OUT_OF_CYCLE, fid, name, timestamp=stamp)
-        if frame.data_id is not None:
+        if frame.data_id is not None and fid not in self._deferred:
             result = self._checker.check(fid, data, frame.data_id)
             status, lost = FrameCheck[result.status.name], result.lost
             if result.status is e2e.E2EStatus.CRC_ERROR:
@@ -199,6 +205,19 @@ class Receiver:
                 self.faults.counter += 1
             self.faults.lost += lost
         return Received(status, fid, name, values if values is not None else decode(name, data), lost, stamp, data)
+
+    def confirm(self, frame_id: int, payload: bytes) -> int:
+        """An authenticated frame's E2E counter, checked now (its MAC verified): the frames lost
+        before it (counted as LOST and CTR_ERR, as :meth:`check` counts them for other frames)."""
+        name = lookup_id(frame_id)
+        data_id = frame_info(name).data_id if name is not None else None
+        if data_id is None:
+            return 0
+        result = self._checker.check(frame_id, payload, data_id)
+        if result.status in _E2E_FAULT:
+            self.faults.counter += 1
+        self.faults.lost += result.lost
+        return result.lost
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget one frame's (or every frame's) counter history (the fault counters are kept)."""

@@ -12,19 +12,24 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import itertools
 import os
 import secrets
 import stat
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Final
 
+from .cycle_auth import covered
+from .database import frame_info
 from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
-           "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
-           "init_key", "load_key", "mac64", "mac_equal", "resolve_key", "result_mac"]
+           "AnswerCheck", "CommandGate", "LastFreshness", "PARAM_ACK_DOMAIN", "SEC_STATUS_DOMAIN",
+           "REPORT_DOMAINS", "ReportCheck", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
+           "init_key", "load_key", "mac64", "mac_equal", "param_ack_mac", "report_mac", "resolve_key", "result_mac",
+           "sec_status_mac"]
 
 #: Width of every MAC on the bus.
 MAC_BITS: Final = 64
@@ -154,9 +159,30 @@ def ctrl_mac(key: bytes, freshness: int, sim_ctrl: bytes) -> int:
     return mac64(key, CTRL_DOMAIN, freshness, authenticated_bytes(sim_ctrl))
 
 
-def result_mac(key: bytes, start_freshness: int, max_alpha: bytes, sim_result: bytes) -> int:
-    """SIM_RESULT_AUTH.AUTH_MAC of a result, bound to the run by its START's freshness value."""
-    return mac64(key, RESULT_DOMAIN, start_freshness, bytes(max_alpha), authenticated_bytes(sim_result))
+#: Domains of the 64-bit report authenticators (the frames each covers: the DBC's ``Authenticates``).
+REPORT_DOMAINS: Final = {"SIM_RESULT_AUTH": RESULT_DOMAIN, "FSW_REPORT_AUTH": b"acldt-fsw-report/1"}
+
+
+def _covered_bytes(name: str, payload: bytes) -> bytes:
+    """A frame as a MAC covers it: all 8 bytes without an E2E header (SIM_MAX_ALPHA), else
+    :func:`authenticated_bytes`."""
+    return bytes(payload) if frame_info(name).data_id is None else authenticated_bytes(payload)
+
+
+def report_mac(key: bytes, auth_frame: str, start_freshness: int, payloads: Sequence[bytes]) -> int:
+    """AUTH_MAC of report authenticator ``auth_frame`` (SIM_RESULT_AUTH, FSW_REPORT_AUTH) over its
+    covered frames' ``payloads`` (in DBC order), bound to the run by its START's freshness value."""
+    names = covered(auth_frame)
+    if len(payloads) != len(names):
+        raise ValueError(f"{auth_frame} covers {len(names)} frames ({', '.join(names)}), got {len(payloads)}")
+    return mac64(key, REPORT_DOMAINS[auth_frame], start_freshness,
+                 *(_covered_bytes(n, p) for n, p in zip(names, payloads, strict=True)))
+
+
+def result_mac(key: bytes, start_freshness: int, max_alpha: bytes, sim_result: bytes, plant_report: bytes) -> int:
+    """SIM_RESULT_AUTH.AUTH_MAC of a result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT), bound to the run
+    by its START's freshness value."""
+    return report_mac(key, "SIM_RESULT_AUTH", start_freshness, (max_alpha, sim_result, plant_report))
 
 
 class CommandGate:
@@ -197,30 +223,77 @@ class CommandGate:
         return ctrl[1]
 
 
-class ResultCheck:
-    """Collects the last few SIM_MAX_ALPHA and SIM_RESULT payloads; :meth:`auth` finds the pair a
-    SIM_RESULT_AUTH vouches for (so that a forged frame slipped in between cannot hide the genuine
-    result), bound to the run by ``start_freshness``."""
+class ReportCheck:
+    """Collects the last few payloads of each frame report authenticator ``auth_frame`` covers
+    (SIM_RESULT_AUTH: SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT; FSW_REPORT_AUTH: the three
+    FSW_REPORT frames); :meth:`auth` finds the set its MAC vouches for, so that a forged frame
+    slipped in between cannot hide the genuine report, bound to the run by ``start_freshness``."""
 
     KEEP: Final = 4
 
-    def __init__(self, key: bytes) -> None:
+    def __init__(self, key: bytes, auth_frame: str = "SIM_RESULT_AUTH") -> None:
         self.key = key
+        self.auth_frame = auth_frame
+        self.frames = covered(auth_frame)
         self.refused = 0
-        self._alpha: list[bytes] = []
-        self._result: list[bytes] = []
+        self._kept: dict[str, list[bytes]] = {n: [] for n in self.frames}
 
     def add(self, name: str, payload: bytes) -> None:
-        store = self._alpha if name == "SIM_MAX_ALPHA" else self._result
+        store = self._kept[name]
         store.append(bytes(payload))
         del store[: -self.KEEP]
 
-    def auth(self, mac: int, start_freshness: int) -> tuple[bytes, bytes] | None:
-        """(SIM_MAX_ALPHA payload, SIM_RESULT payload) authenticated by ``mac``, or None (counted)."""
-        for result in reversed(self._result):
-            for alpha in reversed(self._alpha):
-                if mac_equal(mac, result_mac(self.key, start_freshness, alpha, result)):
-                    self._alpha, self._result = [], []
-                    return alpha, result
+    def auth(self, mac: int, start_freshness: int) -> dict[str, bytes] | None:
+        """The payloads (frame name → bytes) authenticated by ``mac``, or None (counted)."""
+        if all(self._kept[n] for n in self.frames):
+            for combo in itertools.product(*(reversed(self._kept[n]) for n in self.frames)):
+                if mac_equal(mac, report_mac(self.key, self.auth_frame, start_freshness, combo)):
+                    self._kept = {n: [] for n in self.frames}
+                    return dict(zip(self.frames, combo, strict=True))
         self.refused += 1
         return None
+
+
+#: Domains of the flight software's answers to the tuner (docs/security.md).
+SEC_STATUS_DOMAIN: Final = b"acldt-sec-status/1"
+PARAM_ACK_DOMAIN: Final = b"acldt-param-ack/1"
+
+
+def sec_status_mac(key: bytes, sec_status: bytes) -> int:
+    """SEC_STATUS_AUTH.AUTH_MAC of a SEC_STATUS payload (its own FRESHNESS is the freshness value:
+    a replayed old one can only tell a lower counter, which costs a tuner one refused commit)."""
+    freshness = int.from_bytes(sec_status[2:6], "little")
+    return mac64(key, SEC_STATUS_DOMAIN, freshness, authenticated_bytes(sec_status))
+
+
+def param_ack_mac(key: bytes, commit_freshness: int, param_ack: bytes) -> int:
+    """PARAM_ACK_AUTH.AUTH_MAC of the PARAM_ACK answering the commit sent with ``commit_freshness``
+    (its reason and table CRC, bound to that commit)."""
+    return mac64(key, PARAM_ACK_DOMAIN, commit_freshness, authenticated_bytes(param_ack))
+
+
+class AnswerCheck:
+    """The last few payloads of one frame (PARAM_ACK, SEC_STATUS); :meth:`auth` finds the one a MAC
+    vouches for (``mac_of(payload)``), so that a forged frame before the genuine one hides nothing."""
+
+    KEEP: Final = 4
+
+    def __init__(self) -> None:
+        self.kept: list[bytes] = []
+        self.refused = 0
+
+    def add(self, payload: bytes) -> None:
+        self.kept.append(bytes(payload))
+        del self.kept[: -self.KEEP]
+
+    def auth(self, mac: int, mac_of: Callable[[bytes], int]) -> bytes | None:
+        for payload in reversed(self.kept):
+            if mac_equal(mac, mac_of(payload)):
+                self.kept.remove(payload)
+                return payload
+        self.refused += 1
+        return None
+
+
+#: The plant's result check (SIM_RESULT_AUTH).
+ResultCheck = ReportCheck

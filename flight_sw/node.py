@@ -1,17 +1,12 @@
 """The flight-software process: a thin bus adaptor over pure modules.
 
-Frames in reach their input ports (:class:`bus_defs.ports.InputPorts`: one per frame the DBC has FSW
-receive, dispatched by identifier) and become calls of :class:`~flight_sw.rate_group.RateGroup`
-(modes, watchdog, hold, timing), :class:`~flight_sw.param_link.ParamLink` (upload, commit) and the law
-of :func:`~flight_sw.backends.get_compiled_backend` (the compiled step of the backend where it has one,
-as ``fixed`` has: :data:`flight_sw.kernel.FIXED_KERNEL`); their answers become frames. The runtime
-(serve loop, sending, heartbeats, process entry) is :mod:`bus_defs.node_runtime`. Requirements:
-docs/fsw_process.md.
-
-Per accepted sensor set of cycle k (RUN mode): law step [→ the armed injection, docs/measure.md] →
-FSW_TLM_1..6 (k) [→ FSW_TLM_MEAS (k) when injecting] → [STATUS_FSW, FAULTS_FSW when k mod 10 = 0] →
-ACT_CMD (CYCLE_ECHO = k). ACT_CMD goes last: in lockstep it is the token that lets the plant
-integrate to k+1, so a run's frame sequence is deterministic.
+Frames in reach their input ports (:class:`bus_defs.ports.InputPorts`, one per frame the DBC has FSW
+receive) and become calls of :class:`~flight_sw.rate_group.RateGroup` (modes, watchdog, timing),
+:class:`~flight_sw.param_link.ParamLink` (upload), :class:`~flight_sw.cycle_link.CycleLink` (the
+authenticated cycle frames and the run's report) and the law of :func:`~flight_sw.backends.get_compiled_backend`;
+their answers become frames. The runtime is :mod:`bus_defs.node_runtime`. Requirements: docs/fsw_process.md.
+A cycle k, on the sensor set its SENSORS_AUTH vouches for: law step [→ the armed injection] →
+FSW_TLM_1..6 [, FSW_TLM_MEAS], FSW_TLM_AUTH → [heartbeats when k mod 10 = 0] → ACT_CMD, ACT_AUTH.
 """
 
 from __future__ import annotations
@@ -31,11 +26,12 @@ from bus_defs.ports import InputPorts
 
 from .backends import get_backend, get_compiled_backend
 from .config import FswConfig, config_from_args, parser
+from .cycle_link import CycleLink
 from .freshness import CounterFile
 from .measurement import MeasurementPort, inject
 from .param_link import ParamLink
 from .param_store import ParamStore
-from .rate_group import CYCLE_MOD, FAULT, RUN, STANDBY, Command, RateGroup
+from .rate_group import FAULT, RUN, STANDBY, Command, RateGroup
 from .telemetry import SaturationMonitor, cycle_telemetry
 
 __all__ = ["FAULT", "RUN", "STANDBY", "FswConfig", "FswNode", "main"]
@@ -59,7 +55,6 @@ class FswNode:
         # the fast path (docs/bus.md); kernel receive times: the sensor-to-command latency starts there
         self.io = rt.FrameIO(bus, timestamps=True)
         self.out = rt.FrameSender(bus, "fsw", log, self.io)
-        self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
         self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
                                  CounterFile(self.cfg.state_file))
@@ -67,8 +62,11 @@ class FswNode:
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
         self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
-        #: SIM_MAX_ALPHA / SIM_RESULT awaiting their SIM_RESULT_AUTH
-        self.results = secoc.ResultCheck(self.cfg.key)
+        #: SIM_MAX_ALPHA / SIM_RESULT / PLANT_REPORT awaiting their SIM_RESULT_AUTH
+        self.results = secoc.ReportCheck(self.cfg.key, "SIM_RESULT_AUTH")
+        result = {n: (lambda g: self.results.add(g.name, g.payload)) for n in self.results.frames}
+        #: the run's authenticated cycle frames: sensors in, commands, telemetry and the report out
+        self.link = CycleLink(self.cfg.key)
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self.saturation = SaturationMonitor()
@@ -81,19 +79,18 @@ class FswNode:
         #: the input ports: every frame the DBC has FSW receive, bound to its handler (docs/fsw_process.md FSWP-17)
         self.ports = InputPorts("FSW", {
             "SENSORS_IMU": lambda g: self._sensor_frame(g, imu=True), "SENSORS_NOZ": self._sensor_frame,
+            "SENSORS_AUTH": lambda g: self._cycle(self.link.sensor_auth(g, self.rx.confirm)), **result,
             "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
             "SIM_CTRL_FV": lambda g: self.commands.freshness(int(g.values["FRESHNESS"])),
             "SIM_CTRL_AUTH": self._on_sim_ctrl_auth,
-            "SIM_MAX_ALPHA": lambda g: self.results.add("SIM_MAX_ALPHA", g.payload),
-            "SIM_RESULT": lambda g: self.results.add("SIM_RESULT", g.payload),
-            "SIM_RESULT_AUTH": lambda g: self._result_auth(int(g.values["AUTH_MAC"])),
+            "SIM_RESULT_AUTH": lambda g: self._stop_run(self.results.auth(int(g.values["AUTH_MAC"]), self._run_fv)),
             "PARAM_SET": lambda g: self.out.send("PARAM_ACK", self.upload.set(g.values, in_standby=self.standby)),
             "PARAM_COMMIT": lambda g: self.upload.commit(g.values),
             "PARAM_AUTH": lambda g: self._param_auth(int(g.values["AUTH_MAC"])),
             "MEAS_TONE": lambda g: self.measurement.gate.tone(g.payload, g.values),
             "MEAS_COMMIT": lambda g: self.measurement.gate.commit(g.payload, g.values),
             "MEAS_AUTH": self._on_meas_auth,
-        }, gates={"SENSORS_IMU": self._cycle_gate, "SENSORS_NOZ": self._cycle_gate})
+        }, gates={"SENSORS_IMU": self._cycle_gate, "SENSORS_NOZ": self._cycle_gate, "SENSORS_AUTH": self._cycle_gate})
         self.rx = self.ports.rx
 
     mode = property(lambda self: self.rate_group.mode, doc="STANDBY, RUN or FAULT")
@@ -107,8 +104,7 @@ class FswNode:
 
     @property
     def faults(self) -> dbc.FaultCounters:
-        """FAULTS_FSW: the receiver's counters with the rate group's STALE (frames refused by the
-        cycle gate are added to STALE on the wire)."""
+        """FAULTS_FSW: the receiver's counters with the rate group's STALE (and the gate's refusals)."""
         return dataclasses.replace(self.rx.faults, stale=self.rate_group.stale)
 
     # ------------------------------------------------------------------ serving
@@ -124,9 +120,10 @@ class FswNode:
         now = self.clock() if now is None else now
         action = self.rate_group.poll(now)
         if action is not None and action.hold is not None:
-            self._send_act_cmd(action.hold)  # hold the last command
+            self.link.hold(self.out, action.hold, self.mode)  # hold the last command
         elif action is not None and action.faulted:
             self.scheduling.set(False)
+            self.link.send_report(self.out, self.rate_group, self.params)  # the run ends: what flew
             self._heartbeat(now)
         if self.heartbeat.is_due(now):
             self._heartbeat(now)
@@ -158,39 +155,42 @@ class FswNode:
         elif cmd == _CMD["START"]:
             if self.rate_group.start(self.clock(), realtime=realtime, table_loaded=self.params.coeffs is not None):
                 self._run_fv = self.commands.last_released
+                self.link.start(self._run_fv)
                 self._law_state = self.law.initial_state(self.params.coeffs)
                 self._injector = self.measurement.start(self.params.coeffs)
                 self.saturation.reset()
-                self.sensors = dbc.CycleAssembler("SENSORS")
                 for fid in self.ports.gates:  # the sensor frames: a run starts at cycle 0, the gate decides
                     self.rx.reset(fid)
         elif cmd == _CMD["STOP"]:
             self._stop_run()
         self.scheduling.set(self.mode == RUN and self.rate_group.realtime)
 
-    def _result_auth(self, mac: int) -> None:
-        """The plant's result ends the run only if authenticated for this run's START."""
-        if self.results.auth(mac, self._run_fv) is not None:
-            self._stop_run()
-
-    def _stop_run(self) -> None:
+    def _stop_run(self, result: object = True) -> None:
+        """STOP, or the plant's result (``result``: None unless authenticated for this run's START)."""
+        if result is None:
+            return
         self.scheduling.set(False)
+        cycles = self.rate_group.cycles
         if self.rate_group.stop():
+            self.link.send_report(self.out, self.rate_group, self.params, cycles=cycles)  # what flew
             self._heartbeat(self.clock())  # final counters of the run at once
 
     # ------------------------------------------------------------------ the cycle
 
     def _sensor_frame(self, got: dbc.Received, *, imu: bool = False) -> None:
-        assert got.values is not None
-        if not self.rate_group.sensor_frame(int(got.values["CYCLE"])):
+        """A sensor frame of the expected cycle: a candidate until its SENSORS_AUTH (docs/security.md)."""
+        assert got.values is not None and got.name is not None
+        k = int(got.values["CYCLE"])
+        if not self.rate_group.sensor_frame(k):
             return  # a frame of a cycle already run (e.g. a replay): counted, ignored
-        if imu:
+        if imu and self._first_sensor_stamp is None:
             self._first_sensor_stamp = got.timestamp
-        cycle_set = self.sensors.add(got)
-        if cycle_set is not None:
-            self._cycle(cycle_set)
+        self.link.sensor_frame(got)
 
-    def _cycle(self, cs: dbc.CycleSet) -> None:
+    def _cycle(self, cs: dbc.CycleSet | None) -> None:
+        """The law's cycle on an authenticated sensor set (None: nothing to run yet)."""
+        if cs is None:
+            return
         t0 = self.clock()
         k = int(cs.cycle)
         if not self.rate_group.begin_cycle(k):
@@ -208,24 +208,23 @@ class FswNode:
         cmd = Command(k, delta_c, int(bool(out.mag_limited[0])), int(bucket_limited))
         rep = self.rate_group.end_cycle(cmd, t0, t1, latency_s)
         sat = getattr(self._law_state, "saturations", None)  # the fixed law's counters; float64 has none
-        frames = cycle_telemetry(RUN, cmd, rep, out, self.saturation.update(None if sat is None else sat[0]), injected)
+        self.link.saturation = self.saturation.update(None if sat is None else sat[0])
+        frames = cycle_telemetry(RUN, cmd, rep, out, self.link.saturation, injected)
+        self._first_sensor_stamp = None
         with self.out.batch():  # one system call for the cycle's frames
-            for name, values in frames:
-                self.out.send(name, values)
+            self.link.send_telemetry(self.out, k, frames, injected is not None)
             if rep.heartbeat:
                 self._heartbeat(t1)
-            self._send_act_cmd(cmd)
-
-    def _send_act_cmd(self, cmd: Command) -> None:
-        self.out.send("ACT_CMD", {"FSW_MODE": self.mode, "MAG_LIM": cmd.mag_limited, "BUCKET_LIM": cmd.bucket_limited,
-                                  "CYCLE_ECHO": cmd.cycle % CYCLE_MOD, "DELTA_C": cmd.delta_c})
+            self.link.send_command(self.out, cmd, self.mode)
 
     def _heartbeat(self, now: float) -> None:
         self.out.send("STATUS_FSW", {"FSW_MODE": self.mode, "PARAM_CRC": self.active_crc,
                                      "OVERRUNS": min(self.rate_group.published_overruns, 255),
                                      "PARAM_TXN": self.active_txn})
         self.out.send("FAULTS_FSW", self.faults.as_signals())
-        self.out.send("SEC_STATUS", {"FRESHNESS": self.params.freshness, "TABLE_VERSION": self.params.version})
+        sec = self.out.send("SEC_STATUS", {"FRESHNESS": self.params.freshness, "TABLE_VERSION": self.params.version})
+        if sec is not None:
+            self.out.send("SEC_STATUS_AUTH", {"AUTH_MAC": secoc.sec_status_mac(self.cfg.key, sec)})
         self.heartbeat.sent(now, running=self.mode == RUN)
 
     # ------------------------------------------------------------------ parameter upload
@@ -233,7 +232,9 @@ class FswNode:
     def _param_auth(self, mac: int) -> None:
         """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
         if (answer := self.upload.auth(mac, in_standby=self.standby)) is not None:
-            self.out.send("PARAM_ACK", answer[0])
+            ack = self.out.send("PARAM_ACK", answer[0])
+            if ack is not None:  # the tuner trusts the answer only with its authenticator
+                self.out.send("PARAM_ACK_AUTH", {"AUTH_MAC": secoc.param_ack_mac(self.cfg.key, answer[2], ack)})
             if answer[1]:  # the table is active: echo the new CRC at once
                 self._heartbeat(self.clock())
 

@@ -47,9 +47,10 @@ class ParamLink:
         """PARAM_COMMIT: kept until its PARAM_AUTH."""
         self.pending_commit = dict(v)
 
-    def auth(self, mac: int, *, in_standby: bool) -> tuple[dict, bool] | None:
+    def auth(self, mac: int, *, in_standby: bool) -> tuple[dict, bool, int] | None:
         """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored: None);
-        (the PARAM_ACK signals, whether the table is now active)."""
+        (the PARAM_ACK signals, whether the table is now active, the commit's freshness value: the
+        answer's authenticator is bound to it)."""
         c, self.pending_commit = self.pending_commit, None
         if c is None:
             return None
@@ -60,4 +61,4 @@ class ParamLink:
             log.info("fsw: parameter table 0x%08X (version %d, txn %d) active", res.crc, self.store.version, res.txn)
         elif res.reason in ("NOT_AUTHENTICATED", "STALE_FRESHNESS", "ROLLBACK"):
             log.warning("fsw: parameter commit refused: %s", res.reason)
-        return ack_signals(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc), res.reason == "OK"
+        return ack_signals(_ACK_OF_COMMIT, 0, res.txn, res.reason, res.crc), res.reason == "OK", int(c["FRESHNESS"])

@@ -16,7 +16,7 @@ from bus_defs import dbc
 
 from .law_fixed import SATURATION_SIGNALS
 
-__all__ = ["SaturationMonitor", "cycle_telemetry", "signal_of_first"]
+__all__ = ["SaturationMonitor", "cycle_telemetry", "run_report", "signal_of_first"]
 
 _TOTAL_MAX = int(dbc.signal("FSW_TLM_5", "SAT_TOTAL").maximum)
 _CYCLE_MAX = int(dbc.signal("FSW_TLM_5", "SAT_CYCLE").maximum)
@@ -44,6 +44,16 @@ def cycle_telemetry(mode: int, cmd: Any, rep: Any, out: Any, saturation: dict[st
     if injected is not None:
         frames.append(("FSW_TLM_MEAS", {"CYCLE_TAG": tag, "INJ": injected, "LOOP_RETURN": float(out.delta_c[0])}))
     return frames
+
+
+def run_report(mode: int, version: int, crc: int, cycles: int, overruns: int, refused: dict[str, int],
+               saturation: dict[str, int]) -> list[tuple[str, dict]]:
+    """FSW_REPORT, FSW_REPORT_2, FSW_REPORT_3 of a run that ended in ``mode`` (RUN or FAULT): the table
+    that flew (``version``, ``crc``), the law steps and overruns, what the sensor gate refused
+    (``refused``: AUTH_FAIL, CONFLICTS, CTR_JUMPS, saturated) and the last saturation digest."""
+    return [("FSW_REPORT", {"FSW_MODE": mode, "TABLE_VERSION": version, "TABLE_CRC": crc}),
+            ("FSW_REPORT_2", {"CYCLES": min(cycles, 65535), "OVERRUNS": min(overruns, 255), **refused}),
+            ("FSW_REPORT_3", saturation or {"SAT_TOTAL": 0, "SAT_FIRST": 0, "SAT_MASK": 0, "SAT_CYCLE": 0})]
 
 
 def signal_of_first(sat_first: int) -> str | None:

@@ -14,7 +14,7 @@ from bus_defs.measure_ctrl import MeasureRequest
 from .run import Truth
 
 __all__ = ["CYCLE_MOD", "NOMINAL", "RunRecord", "cycle_frames", "meas_plant_ack", "result_signals",
-           "run_record_of_sim_ctrl", "status_plant_signals", "truth_frames"]
+           "report_signals", "result_frames", "run_record_of_sim_ctrl", "status_plant_signals", "truth_frames"]
 
 NOMINAL: Final = dbc.enum_value("SIM_CTRL", "CONDITION", "NOMINAL")
 CYCLE_MOD: Final = dbc.counter_modulus("SENSORS_IMU", "CYCLE")
@@ -93,6 +93,25 @@ def meas_plant_ack(req: MeasureRequest | str, reason: str, *, armed: bool) -> di
     signal = 0 if refused or not 0 <= req.signal <= 2 else req.signal  # type: ignore[union-attr]
     return {"MEAS_REASON": dbc.enum_value("MEAS_PLANT_ACK", "MEAS_REASON", reason), "MEAS_SIGNAL": signal,
             "ARMED": int(armed), "RUN_CYCLES": cycles}
+
+
+def report_signals(info: RunRecord, refused: dict[str, int]) -> dict:
+    """PLANT_REPORT: the run's late commands and overruns (real time; the validity verdict's, inside the
+    authenticated result) and what the command gate refused (``refused``: AUTH_FAIL, CONFLICTS, CTR_JUMPS)."""
+    return {"LATE_CMDS": min(info.late_commands, 65535), "OVERRUNS": min(info.overruns, 255), **refused}
+
+
+def result_frames(info: RunRecord, state: int, refused: dict[str, int]) -> list[tuple[str, dict]]:
+    """A run's result in sending order (SIM_RESULT_AUTH covers the three): SIM_MAX_ALPHA (the binary64
+    Max α), SIM_RESULT with the CRC-32 of SIM_MAX_ALPHA's bytes (0 if Max α cannot be encoded, e.g.
+    NaN), PLANT_REPORT (:func:`report_signals`)."""
+    alpha = {"MAX_ALPHA": info.max_alpha_rad}
+    try:
+        crc = dbc.payload_crc32(dbc.encode("SIM_MAX_ALPHA", alpha, saturate=True))
+    except dbc.EncodeError:
+        crc = 0
+    return [("SIM_MAX_ALPHA", alpha), ("SIM_RESULT", result_signals(info, state, crc)),
+            ("PLANT_REPORT", report_signals(info, refused))]
 
 
 def result_signals(info: RunRecord, state: int, max_alpha_crc: int) -> dict:

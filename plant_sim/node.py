@@ -5,18 +5,15 @@ with the computation delay, RK4 at the 5 ms step, Max α, divergence) is the ver
 evaluator runs, with a batch of 1. This module is the bus I/O around it: the frames in reach their
 input ports (:class:`bus_defs.ports.InputPorts`, one per frame the DBC has PLANT receive), which call
 the run control (:class:`plant_sim.run_control.RunControl`); the frames out are :mod:`plant_sim.frames`;
-the serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. The transport is
-configuration: :class:`PlantNode` takes any python-can bus. Requirements: docs/plant_process.md.
+the serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. Requirements: docs/plant_process.md.
 
-Lockstep cycle k: [STATUS_PLANT, FAULTS_PLANT when k mod 10 = 0] → TRUTH_1..9 (state k) →
-SENSORS_IMU, SENSORS_NOZ (k) → wait for ACT_CMD with CYCLE_ECHO = k (timeout: run invalid) →
-integrate t_k → t_k+1 holding δc(k−1) for the computation delay, then δc(k) → Max |α| over the two
-5 ms step ends. After the last cycle: STATUS_PLANT (STOPPED) → SIM_MAX_ALPHA → SIM_RESULT.
+Lockstep cycle k: [heartbeats when k mod 10 = 0] → TRUTH_1..9, TRUTH_AUTH → SENSORS_IMU, SENSORS_NOZ,
+SENSORS_AUTH → wait for the ACT_CMD echoing k that its ACT_AUTH vouches for (docs/security.md; timeout:
+run invalid) → integrate t_k → t_k+1 (δc(k−1) for the computation delay, then δc(k)) → Max |α|. After
+the last cycle: STATUS_PLANT → SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT → SIM_RESULT_AUTH.
 
-Real time (docs/plant_process.md PLANT-7): cycle k starts at base + k·T; the ACT_CMD echoing k must
-arrive within 0.8·T of wall time (the rest of the frame is the integration's) and takes effect at
-t_k + d of simulated time; a later one is STALE and the previous stays held (waiting only d of wall
-time would make every command late when d is shorter than the flight software's response time).
+Real time (docs/plant_process.md PLANT-7): cycle k starts at base + k·T; the command echoing k must
+arrive within 0.8·T of wall time and takes effect at t_k + d; a later one is late (the previous held).
 """
 
 from __future__ import annotations
@@ -37,7 +34,8 @@ from bus_defs.measure_ctrl import MeasureGate
 from bus_defs.ports import InputPorts
 
 from .config import default_state_path, parser, settings_from_args
-from .frames import CYCLE_MOD, RunRecord, cycle_frames, meas_plant_ack, result_signals, status_plant_signals
+from .cycle_link import CycleLink
+from .frames import CYCLE_MOD, RunRecord, cycle_frames, meas_plant_ack, status_plant_signals
 from .imu import ImuSampler, SensorConfig
 from .kernel import CompiledCycle
 from .run import PlantRun
@@ -86,17 +84,20 @@ class PlantNode:
         self.commands = secoc.CommandGate(key, freshness.accept)
         #: a measurement run (docs/measure.md): no wind, RUN_CYCLES cycles; armed for one START
         self.measure_gate = MeasureGate(key, freshness.accept)
+        self.link = CycleLink(key)  # the run's authenticated frames: commands in, cycle frames and result out
         self._running = False  # a frame handled during the transient: a STOP/RESET aborts it
         #: the input ports: every frame the DBC has PLANT receive, bound to its handler (docs/plant_process.md PLANT-12)
         self.ports = InputPorts("PLANT", {
-            "ACT_CMD": lambda g: self.control.take_command(g.values),
+            "ACT_CMD": self.link.command_frame,
+            "ACT_AUTH": lambda g: self.control.take_command(self.link.command_auth(g, self.rx.confirm)),
             "SIM_CTRL": lambda g: self.commands.ctrl(g.payload, g.values),
             "SIM_CTRL_FV": lambda g: self.commands.freshness(int(g.values["FRESHNESS"])),
             "SIM_CTRL_AUTH": self._on_sim_ctrl_auth,
             "MEAS_TONE": lambda g: self.measure_gate.tone(g.payload, g.values),
             "MEAS_COMMIT": lambda g: self.measure_gate.commit(g.payload, g.values),
             "MEAS_AUTH": self._on_meas_auth,
-        }, gates={"ACT_CMD": lambda name, values: self.control.act_cmd_gate(int(values["CYCLE_ECHO"]))})
+        }, gates={name: lambda _, values: self.control.act_cmd_gate(int(values["CYCLE_ECHO"]))
+                  for name in ("ACT_CMD", "ACT_AUTH")})
         self.rx = self.ports.rx
 
     state = property(lambda s: s.control.state, lambda s, v: setattr(s.control, "state", v), doc="PLANT_STATE")
@@ -156,6 +157,7 @@ class PlantNode:
         cycle_model, n_cycles = self.control.run_model(self.T)
         run = PlantRun(cycle_model, imu, 1, self.divergence_alpha_rad)
         self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
+        self.link.start(self.control.run_fv)  # commands of this run only: bound to its START
         end_state = STATE["STOPPED"]
         self.scheduling.set(realtime)
         base = self.clock() + (2 * self.T if realtime else 0.0)
@@ -194,8 +196,7 @@ class PlantNode:
         with self.out.batch():  # one system call for the cycle's frames
             if k % 10 == 0:
                 self._heartbeat(self.clock())
-            for name, values in cycle_frames(k, self.T, run.truth(), sample):
-                self.out.send(name, values)
+            self.link.send_cycle(self.out, k, cycle_frames(k, self.T, run.truth(), sample))
         echo = k % CYCLE_MOD
         if due is not None:
             if not control.answered(echo) and not self._serve_until(due + self.rt_deadline_s, want_echo=echo):
@@ -230,13 +231,7 @@ class PlantNode:
         self.heartbeat.sent(now, running=self.state == STATE["RUNNING"])
 
     def _send_result(self) -> None:
-        """SIM_MAX_ALPHA (the binary64 Max α), SIM_RESULT with its CRC (0 if unsent), SIM_RESULT_AUTH."""
-        value = self.out.send("SIM_MAX_ALPHA", {"MAX_ALPHA": self.run_info.max_alpha_rad})
-        check = dbc.payload_crc32(value) if value is not None else 0
-        result = self.out.send("SIM_RESULT", result_signals(self.run_info, self.state, check))
-        if value is not None and result is not None:  # bound to the run by its START's freshness
-            self.out.send("SIM_RESULT_AUTH",
-                          {"AUTH_MAC": secoc.result_mac(self.key, self.control.run_fv, value, result)})
+        self.link.send_result(self.out, self.run_info, self.state)
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:

@@ -111,8 +111,10 @@ class RunControl:
         return 0 < (echo - self.latest_cmd[0]) % CYCLE_MOD < CYCLE_MOD // 2
 
     def take_command(self, v) -> None:
-        """An accepted ACT_CMD (the gate let it through): the newest command."""
-        self.latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
+        """An authenticated ACT_CMD (the gate let it through, its ACT_AUTH vouched for it): the newest
+        command; None (nothing authenticated) changes nothing."""
+        if v is not None:
+            self.latest_cmd = (int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))
 
     def take_start(self) -> int | None:
         """The SIM_MODE of the START to run now (once), or None."""

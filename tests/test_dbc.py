@@ -95,7 +95,7 @@ NO_UNIT = {None, ""}
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
 UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH",
-               "MEAS_COMMIT", "MEAS_AUTH"}
+               "MEAS_COMMIT", "MEAS_AUTH", "FSW_REPORT_AUTH", "SEC_STATUS_AUTH", "PARAM_ACK_AUTH"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -171,9 +171,9 @@ def test_every_node_but_the_recorder_sends_and_receives() -> None:
 
 
 PRIORITY_CLASSES = [
-    ("run control", ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT")),
+    ("run control and results", ("SIM_CTRL", "SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT", "FSW_REPORT")),
     ("sensor data", ("SENSORS_",)),
-    ("actuator command", ("ACT_CMD",)),
+    ("actuator command", ("ACT_CMD", "ACT_AUTH")),
     ("status", ("STATUS_", "FAULTS_", "SEC_STATUS")),
     ("telemetry and truth", ("FSW_TLM_", "TRUTH_")),
     ("parameters", ("PARAM_",)),
@@ -207,7 +207,7 @@ def test_set_member_order_and_param_order() -> None:
 
 
 def _cyclic_10ms(name: str) -> bool:
-    return name.startswith(("SENSORS_", "ACT_CMD", "FSW_TLM_", "TRUTH_"))
+    return name.startswith(("SENSORS_", "ACT_CMD", "ACT_AUTH", "FSW_TLM_", "TRUTH_"))
 
 
 def _cyclic_100ms(name: str) -> bool:
@@ -225,7 +225,8 @@ def test_cycle_times_match_the_rate_groups() -> None:
             assert name in ("SIM_CTRL", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_MAX_ALPHA", "SIM_RESULT",
                             "SIM_RESULT_AUTH", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
                             "PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK", "MEAS_TONE", "MEAS_COMMIT",
-                            "MEAS_AUTH"), name
+                            "MEAS_AUTH", "PLANT_REPORT", "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3",
+                            "FSW_REPORT_AUTH", "PARAM_ACK_AUTH"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 

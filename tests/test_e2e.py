@@ -187,7 +187,7 @@ def _sensors_nozzle(cycle: int) -> dict[str, float]:
 
 def test_over_a_virtual_bus_loss_repeat_corruption_and_wrap(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
     tx_bus, rx_bus = bus_pair
-    encoder, receiver = dbc.Encoder(), dbc.Receiver(node="FSW")
+    encoder, receiver = dbc.Encoder(), dbc.Receiver(node="FSW", deferred=frozenset())  # counters checked at once
 
     def exchange(msg: can.Message) -> dbc.Received:
         tx_bus.send(msg)

@@ -12,7 +12,8 @@ import test_sil_nodes
 from test_sil_nodes import KEY, _case
 
 from acldt_opt.bench.tuner import TunerClient
-from bus_defs import dbc
+from bus_defs import dbc, secoc
+from bus_defs.cycle_auth import CycleSigner
 from bus_defs.ports import InputPorts, PortError, dbc_receives
 from flight_sw.node import STANDBY, FswConfig, FswNode
 from plant_sim.node import PlantNode
@@ -118,11 +119,31 @@ def test_the_plant_counts_a_frame_it_has_no_port_for_and_nothing_changes(buses) 
 def test_the_tuner_books_by_port_and_counts_other_nodes_frames(buses) -> None:
     tuner = TunerClient(buses(), key=KEY)
     tx = dbc.Encoder()
-    tuner._take(tx.message("SEC_STATUS", {"FRESHNESS": 41, "TABLE_VERSION": 3}))
-    tuner._take(tx.message("SEC_STATUS", {"FRESHNESS": 40, "TABLE_VERSION": 2}))  # older: never undoes
+    def sec_status(fv: int, version: int, key: bytes = KEY) -> None:
+        msg = tx.message("SEC_STATUS", {"FRESHNESS": fv, "TABLE_VERSION": version})
+        tuner._take(msg)
+        tuner._take(tx.message("SEC_STATUS_AUTH", {"AUTH_MAC": secoc.sec_status_mac(key, bytes(msg.data))}))
+
+    sec_status(41, 3)
+    sec_status(40, 2)  # older: never undoes
     assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3)
-    tuner._take(tx.message("FSW_TLM_4", {"CYCLE_TAG": 0, "JITTER": 12.0, "OVERRUNS": 2}))
-    assert tuner._tlm["jitter"] == [12.0] and tuner._overruns == 2
+    tuner._take(tx.message("SEC_STATUS", {"FRESHNESS": 0xFFFFFFFE, "TABLE_VERSION": 9}))  # forged, no authenticator
+    sec_status(0xFFFFFFF0, 9, key=b"not the bench key")  # forged, a made-up authenticator
+    assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3)
+    # telemetry is booked only for a cycle its FSW_TLM_AUTH vouches for
+    tuner.tlm_auth.start(5)
+    tlm = [tx.message("FSW_TLM_1", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE": 0, "EXEC_TIME": 300}),
+           tx.message("FSW_TLM_2", {"CYCLE_TAG": 0, "ATT_ERR": 0.0, "THETA_LR": 0.0}),
+           tx.message("FSW_TLM_3", {"CYCLE_TAG": 0, "OMEGA_FB": 0.0, "BEND_OUT": 0.0}),
+           tx.message("FSW_TLM_4", {"CYCLE_TAG": 0, "JITTER": 12.0, "OVERRUNS": 2}),
+           tx.message("FSW_TLM_5", {"CYCLE_TAG": 0, "SAT_TOTAL": 0, "SAT_FIRST": 0, "SAT_MASK": 0, "SAT_CYCLE": 0}),
+           tx.message("FSW_TLM_6", {"CYCLE_TAG": 0, "LATENCY": 400, "MAX_EXEC_TIME": 300})]
+    for m in tlm:
+        tuner._take(m)
+    assert tuner._tlm["jitter"] == []
+    mac = CycleSigner(KEY, "FSW_TLM_AUTH").mac(5, 0, [bytes(m.data) for m in tlm])
+    tuner._take(tx.message("FSW_TLM_AUTH", {"MEAS": 0, "CYCLE": 0, "AUTH_MAC": mac}))
+    assert tuner._tlm["jitter"] == [12.0] and tuner._overruns == 2 and tuner._tlm["latency"] == [400.0]
     assert tuner.ports.unhandled == 0
     tuner._take(tx.message("SENSORS_NOZ", {"CYCLE": 0, "DELTA_M": 0.0}))  # the watch-all tuner hears it, books nothing
     assert tuner.ports.unhandled == 1 and tuner.counts["SENSORS_NOZ"] == 1

@@ -50,13 +50,29 @@ def test_the_result_check_finds_the_genuine_pair_behind_a_forged_frame() -> None
     alpha = dbc.encode("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.0123})
     result = dbc.encode("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
                                        "MAX_ALPHA_CRC": dbc.payload_crc32(alpha)}, counter=2)
+    report = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                         "CTR_JUMPS": 0}, counter=1)
+    forged_report = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                                "CTR_JUMPS": 0}, counter=2)  # the same content re-stamped
     check = secoc.ResultCheck(KEY)
     check.add("SIM_MAX_ALPHA", alpha)
     check.add("SIM_RESULT", result)
+    check.add("PLANT_REPORT", report)
     check.add("SIM_MAX_ALPHA", bytes(8))  # forged, slipped in between
-    assert check.auth(secoc.result_mac(KEY, 41, alpha, result), start_freshness=40) is None  # other run
-    assert check.auth(secoc.result_mac(KEY, 40, alpha, result), start_freshness=40) == (alpha, result)
+    check.add("PLANT_REPORT", forged_report)
+    assert check.auth(secoc.result_mac(KEY, 41, alpha, result, report), start_freshness=40) is None  # other run
+    found = check.auth(secoc.result_mac(KEY, 40, alpha, result, report), start_freshness=40)
+    assert found is not None and (found["SIM_MAX_ALPHA"], found["SIM_RESULT"]) == (alpha, result)
     assert check.refused == 1
+    late = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                       "CTR_JUMPS": 0}, counter=3)
+    with pytest.raises(ValueError, match="covers 3 frames"):
+        secoc.report_mac(KEY, "SIM_RESULT_AUTH", 40, (alpha, result))
+    # the MAC covers the report's content: a late-commands count changed by one is another MAC
+    changed = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 1, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                          "CTR_JUMPS": 0}, counter=3)
+    assert secoc.result_mac(KEY, 40, alpha, result, late) == secoc.result_mac(KEY, 40, alpha, result, report)
+    assert secoc.result_mac(KEY, 40, alpha, result, changed) != secoc.result_mac(KEY, 40, alpha, result, report)
 
 
 def test_the_last_freshness_value_persists_and_only_grows(tmp_path) -> None:

@@ -16,7 +16,7 @@ import can
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
-from acldt_opt.bench.tuner import TunerClient
+from acldt_opt.bench.tuner import SilError, TunerClient
 from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from bus_defs.database import lookup_id
@@ -154,12 +154,15 @@ def test_a_made_up_table_signed_with_the_public_key_is_refused(bench) -> None:
     good = TunerClient(bench.bus(), key=KEY)
     crc = good.upload(_table())
     forger = TunerClient(bench.bus(), key=BENCH_KEY)
+    # it cannot authenticate SEC_STATUS, but it reads the counters off the bus as anyone can
+    forger.fsw_freshness, forger.fsw_version = good.fsw_freshness, good.fsw_version
     forged = _table().replace(k_f=9.9, kfb=0.0)
     forger.new_transaction()
     values = [getattr(forged, p.name) for p in PARAMS]
     for p, v in zip(PARAMS, values, strict=True):
         assert forger.set_param(p.index, v) == "OK"  # staging is not activation
-    assert forger.commit(values)[0] == "NOT_AUTHENTICATED"
+    with pytest.raises(SilError, match="no authenticated PARAM_ACK"):  # nor can it read the answer's authenticator
+        forger.commit(values, timeout=2.0)
     assert bench.fsw.active_crc == crc
 
 

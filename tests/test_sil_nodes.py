@@ -24,6 +24,7 @@ from acldt_opt.analysis.transient import TransientConfig, simulate
 from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc, secoc
 from bus_defs.config import BusConfig, open_bus
+from bus_defs.cycle_auth import CycleSigner
 from flight_sw import law
 from flight_sw.law_fixed import SATURATION_SIGNALS
 from flight_sw.node import FAULT, RUN, STANDBY, FswConfig, FswNode
@@ -199,7 +200,8 @@ def test_a_lean_tuner_hears_only_what_it_consumes_and_gets_the_same_run(buses) -
     assert float.hex(lean.max_alpha_deg) == float.hex(full.max_alpha_deg)
     assert lean.saturation == full.saturation and lean.node_faults == full.node_faults
     assert set(lean.frame_counts) <= run_filters_names("lockstep")
-    assert lean.frame_counts["FSW_TLM_5"] == 500 and "TRUTH_1" not in lean.frame_counts
+    assert lean.frame_counts["FSW_REPORT_3"] == 1 and "TRUTH_1" not in lean.frame_counts
+    assert "FSW_TLM_5" not in lean.frame_counts  # the saturation digest comes in the authenticated report
     assert full.frame_counts["TRUTH_1"] == 500
 
 
@@ -382,9 +384,19 @@ def _running_fsw(buses, backend: str = "fixed"):
     return up
 
 
-def _sensors(up: Upload, k: int) -> list[can.Message]:
-    return [up.tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.001 * k, "DV_N": 0.0}),
-            up.tx.message("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": 0.0})]
+def _sensors(up: Upload, k: int, *, theta_m: float | None = None, dv_n: float = 0.0,
+             delta_m: float = 0.0) -> list[can.Message]:
+    """SENSORS_IMU, SENSORS_NOZ and their SENSORS_AUTH of cycle k, as the plant sends them in this run."""
+    msgs = [up.tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.001 * k if theta_m is None else theta_m,
+                                          "DV_N": dv_n}),
+            up.tx.message("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": delta_m})]
+    return [*msgs, _sensor_auth(up, k, msgs)]
+
+
+def _sensor_auth(up: Upload, k: int, msgs: list[can.Message], key: bytes = KEY) -> can.Message:
+    """The plant's SENSORS_AUTH over ``msgs`` (SENSORS_IMU, SENSORS_NOZ of cycle k) for the running run."""
+    mac = CycleSigner(key, "SENSORS_AUTH").mac(up.node.link.sensors.run_freshness, k, [bytes(m.data) for m in msgs])
+    return up.tx.message("SENSORS_AUTH", {"CYCLE": k, "AUTH_MAC": mac})
 
 
 def _send_raw(up: Upload, msgs: list[can.Message]) -> list[dbc.Received]:
@@ -396,12 +408,13 @@ def _send_raw(up: Upload, msgs: list[can.Message]) -> list[dbc.Received]:
 
 def test_a_cycle_runs_on_a_complete_sensor_set_and_ends_with_act_cmd(buses) -> None:
     up = _running_fsw(buses)
-    imu, noz = _sensors(up, 0)
+    imu, noz, auth = _sensors(up, 0)
     assert not [r for r in _send_raw(up, [imu]) if r.name == "ACT_CMD"], "half a set never runs a cycle"
-    out = _send_raw(up, [noz])
+    assert not [r for r in _send_raw(up, [noz]) if r.name == "ACT_CMD"], "nor a set without its authenticator"
+    out = _send_raw(up, [auth])
     names = [r.name for r in out]
-    assert names[-1] == "ACT_CMD" and out[-1].values["CYCLE_ECHO"] == 0
-    assert names[:6] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5", "FSW_TLM_6"]
+    assert names[-2:] == ["ACT_CMD", "ACT_AUTH"] and out[-2].values["CYCLE_ECHO"] == out[-1].values["CYCLE_ECHO"] == 0
+    assert names[:7] == ["FSW_TLM_1", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_4", "FSW_TLM_5", "FSW_TLM_6", "FSW_TLM_AUTH"]
 
 
 @pytest.mark.parametrize("backend", ["fixed", "float64"])
@@ -409,8 +422,7 @@ def test_fsw_tlm_5_carries_the_fixed_laws_saturation_counters_and_float64_sends_
     up = _running_fsw(buses, backend)
     k, tlm = 0, []
     for k in range(3):  # far outside the Q formats of the load-relief input and the rate estimate
-        msgs = [up.tx.message("SENSORS_IMU", {"CYCLE": k, "THETA_M": 0.9, "DV_N": 15.0}),
-                up.tx.message("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": 0.12})]
+        msgs = _sensors(up, k, theta_m=0.9, dv_n=15.0, delta_m=0.12)
         tlm += [r.values for r in _send_raw(up, msgs) if r.name == "FSW_TLM_5"]
     assert len(tlm) == 3 and all(t["CYCLE_TAG"] == i for i, t in enumerate(tlm))
     if backend == "float64":
@@ -458,16 +470,18 @@ def test_timing_fields_are_wide_enough_for_a_stalled_guest(buses) -> None:
 
 def test_bad_frames_are_counted_and_ignored(buses) -> None:
     up = _running_fsw(buses)
-    imu, noz = _sensors(up, 0)
+    imu, noz, auth = _sensors(up, 0)
     corrupt = can.Message(arbitration_id=imu.arbitration_id, data=bytes([imu.data[0] ^ 0xFF]) + bytes(imu.data[1:]),
                           is_extended_id=False)
     short = can.Message(arbitration_id=imu.arbitration_id, data=bytes(imu.data[:4]), is_extended_id=False)
     unknown = can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False)
-    out = _send_raw(up, [imu, imu, corrupt, short, unknown])  # imu twice: a replayed counter
+    out = _send_raw(up, [imu, imu, corrupt, short, unknown])  # imu twice: the same content, kept once
     assert not [r for r in out if r.name == "ACT_CMD"]
     f = up.node.faults
-    assert (f.crc, f.wrong_dlc, f.unknown_id, f.counter) == (1, 1, 1, 1)
-    out = _send_raw(up, [noz])
+    # the E2E counter of an authenticated frame is checked only after its MAC (docs/security.md): no CTR_ERR here
+    assert (f.crc, f.wrong_dlc, f.unknown_id, f.counter) == (1, 1, 1, 0)
+    assert up.node.link.sensors.counters.conflicts == 0  # a verbatim repeat is no conflict
+    out = _send_raw(up, [noz, auth])
     assert [r for r in out if r.name == "ACT_CMD"][0].values["CYCLE_ECHO"] == 0  # the good set still runs
     assert up.node.mode == RUN
 
@@ -478,8 +492,8 @@ def test_a_stale_set_is_counted_and_ignored(buses) -> None:
     _send_raw(up, _sensors(up, 1))
     out = _send_raw(up, _sensors(up, 1))  # fresh counters, old cycle
     assert not [r for r in out if r.name == "ACT_CMD"]
-    assert up.node.faults.out_of_cycle == 2  # each frame of the old cycle, refused by the cycle gate
-    assert up.node.faults.as_signals()["STALE"] == 2  # on the wire: STALE
+    assert up.node.faults.out_of_cycle == 3  # each frame of the old cycle (and its authenticator), refused by the gate
+    assert up.node.faults.as_signals()["STALE"] == 3  # on the wire: STALE
 
 
 def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) -> None:
@@ -523,14 +537,14 @@ def test_a_replayed_sensor_frame_is_dropped_and_the_genuine_next_one_still_runs(
         out = _send_raw(up, msgs)
         assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [k]
     assert recorded is not None
-    imu_101, noz_101 = _sensors(up, 101)
+    imu_101, noz_101, auth_101 = _sensors(up, 101)
     assert dbc.e2e.counter_of(bytes(recorded.data)) == dbc.e2e.counter_of(bytes(imu_101.data))
     before = dataclasses.replace(up.node.faults)
     out = _send_raw(up, [recorded])
     assert not [r for r in out if r.name == "ACT_CMD"]
     after = up.node.faults
     assert after.out_of_cycle == before.out_of_cycle + 1 and after.counter == before.counter
-    out = _send_raw(up, [imu_101, noz_101])
+    out = _send_raw(up, [imu_101, noz_101, auth_101])
     assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [101]
     assert up.node.mode == RUN and up.node.faults.counter == before.counter
 
@@ -540,9 +554,10 @@ def test_sensor_frames_outside_a_run_or_of_another_cycle_never_touch_the_receive
     _send_raw(up, _sensors(up, 0))
     for k in (0, 2, 5, 900):  # already run, one cycle too far, further, far ahead (another run)
         _send_raw(up, _sensors(up, k))
-    assert up.node.faults.out_of_cycle == 8 and up.node.faults.counter == 0
-    out = _send_raw(up, _sensors(up, 1))  # E2E counters jumped (LOST) but the set runs
+    assert up.node.faults.out_of_cycle == 12 and up.node.faults.counter == 0
+    out = _send_raw(up, _sensors(up, 1))  # E2E counters jumped (LOST) but the set runs …
     assert [r.values["CYCLE_ECHO"] for r in out if r.name == "ACT_CMD"] == [1]
+    assert up.node.link.sensors.counters.ctr_jumps == 2  # … and the jump is in the run's report (a fault)
 
 
 class Replayer(threading.Thread):
@@ -620,13 +635,21 @@ def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> 
     alpha = up.tx.message("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.01})
     result = up.tx.message("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
                                           "MAX_ALPHA_CRC": dbc.payload_crc32(bytes(alpha.data))})
-    up.send_frames([alpha, result])  # the issue: this alone put the FSW in STANDBY mid-run
-    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data))
+    report = up.tx.message("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                            "CTR_JUMPS": 0})
+    up.send_frames([alpha, result, report])  # the issue: SIM_RESULT alone put the FSW in STANDBY mid-run
+    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data), bytes(report.data))
     up.send_frames([up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": old_run})])  # another run's result
     assert up.node.mode == RUN and up.node.results.refused == 1
-    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data))
-    up.send_frames([alpha, result, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
+    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data), bytes(report.data))
+    out = up.send_frames([alpha, result, report, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
     assert up.node.mode == STANDBY
+    # … and the flight software reports the run it flew, authenticated for this START
+    names = [r.name for r in out]
+    assert names[:4] == ["FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "FSW_REPORT_AUTH"]
+    rep = [r for r in out if r.name in ("FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3")]
+    assert secoc.report_mac(KEY, "FSW_REPORT_AUTH", start_fv, [r.payload for r in rep]) == out[3].values["AUTH_MAC"]
+    assert rep[0].values["TABLE_CRC"] == up.node.active_crc and rep[0].values["TABLE_VERSION"] == up.node.params.version
 
 
 def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:

@@ -53,11 +53,12 @@ class CyclePlan:
     """The frames of one lockstep cycle, from the DBC: what each side sends, in the bench's order,
     and what each consumes."""
 
-    plant_cyclic: tuple[str, ...]  # TRUTH_* then the SENSORS set
+    plant_cyclic: tuple[str, ...]  # TRUTH_*, TRUTH_AUTH, then the SENSORS set and SENSORS_AUTH
     plant_heartbeat: tuple[str, ...]
-    fsw_cyclic: tuple[str, ...]  # FSW_TLM_* then ACT_CMD
+    fsw_cyclic: tuple[str, ...]  # FSW_TLM_*, FSW_TLM_AUTH, then ACT_CMD and ACT_AUTH
     fsw_heartbeat: tuple[str, ...]
-    sensors: tuple[str, ...]
+    sensors: tuple[str, ...]  # what the flight software waits for: the SENSORS set and its authenticator
+    command: tuple[str, ...] = ("ACT_CMD", "ACT_AUTH")  # what the plant waits for
 
     @property
     def frames_per_cycle(self) -> float:
@@ -69,10 +70,11 @@ def cycle_plan() -> CyclePlan:
     def sent(node: str, period_s: float) -> list[str]:
         return [n for n in dbc.frame_names() if node in dbc.message(n).senders and dbc.cycle_time(n) == period_s]
 
-    sensors = dbc.cycle_set_frames("SENSORS")
+    sensors = (*dbc.cycle_set_frames("SENSORS"), "SENSORS_AUTH")  # the authenticator frames are the bench's
+    command = ("ACT_CMD", "ACT_AUTH")                                  # too (docs/security.md): in the floor
     plant = [n for n in sent("PLANT", 0.01) if n not in sensors] + list(sensors)
-    fsw = [n for n in sent("FSW", 0.01) if n != "ACT_CMD"] + ["ACT_CMD"]
-    return CyclePlan(tuple(plant), tuple(sent("PLANT", 0.1)), tuple(fsw), tuple(sent("FSW", 0.1)), sensors)
+    fsw = [n for n in sent("FSW", 0.01) if n not in command] + list(command)
+    return CyclePlan(tuple(plant), tuple(sent("PLANT", 0.1)), tuple(fsw), tuple(sent("FSW", 0.1)), sensors, command)
 
 
 class _Link:
@@ -125,12 +127,13 @@ def _fsw_side(variant: str, channel: str, cycles: int) -> int:
     plan = cycle_plan()
     link = _Link(variant, channel, plan.sensors)
     cyclic, beat = link.frames(plan.fsw_cyclic), link.frames(plan.fsw_heartbeat)
-    ready = link.frames(("ACT_CMD",))
+    ready = link.frames(plan.command)
     link.send_all(ready)  # tells the plant side this socket is bound
+    n_cmd = len(plan.command)
     for k in range(cycles):
         link.wait(len(plan.sensors))
         if k % _HEARTBEAT_EVERY == 0:
-            link.send_all(cyclic[:-1] + beat + cyclic[-1:])  # ACT_CMD last, as the node does
+            link.send_all(cyclic[:-n_cmd] + beat + cyclic[-n_cmd:])  # the command last, as the node does
         else:
             link.send_all(cyclic)
     link.close()
@@ -140,16 +143,16 @@ def _fsw_side(variant: str, channel: str, cycles: int) -> int:
 def floor_ms_per_cycle(variant: str, channel: str, cycles: int) -> float:
     """Time ``cycles`` lockstep cycles of the bare exchange; ms per cycle."""
     plan = cycle_plan()
-    link = _Link(variant, channel, ("ACT_CMD",))
+    link = _Link(variant, channel, plan.command)
     cyclic, beat = link.frames(plan.plant_cyclic), link.frames(plan.plant_heartbeat)
     child = subprocess.Popen([sys.executable, "-m", "acldt_opt.bench.exchange_baseline", "--fsw-side", variant,
                               "--channel", channel, "--cycles", str(cycles)])
     try:
-        link.wait(1)  # the other side is up
+        link.wait(len(plan.command))  # the other side is up
         t0 = time.perf_counter()
         for k in range(cycles):
             link.send_all(beat + cyclic if k % _HEARTBEAT_EVERY == 0 else cyclic)
-            link.wait(1)
+            link.wait(len(plan.command))
         elapsed = time.perf_counter() - t0
         if child.wait(timeout=30) != 0:
             raise RuntimeError(f"the echoing side of the {variant} exchange failed")

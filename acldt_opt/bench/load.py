@@ -6,7 +6,7 @@ frame deadline is not applied (the previous one is held for the cycle), so every
 the trajectory away from the lockstep one (with none late the two are the same to the last bit).
 The tuner therefore reports, beside Max α, what it saw of the load — the frames per second on the
 interface (the kernel's counter: every sender and identifier, those the filters drop included), the
-frames it received itself, its own CPU time, the plant's late commands (``STATUS_PLANT.LATE_CMDS``)
+frames it received itself, its own CPU time, the plant's late commands (``PLANT_REPORT.LATE_CMDS``, authenticated)
 and how much each node's fault counters grew — and :func:`judge` marks a real-time run invalid when
 more than :data:`MAX_LATE_FRACTION` of its commands were late, saying why.
 """
@@ -32,7 +32,7 @@ MAX_LATE_FRACTION: Final = 0.05
 NOMINAL_FRAMES_PER_S: Final = sum(1.0 / ct for n in dbc.frame_names() if (ct := dbc.cycle_time(n)))
 #: The counters of FAULTS_<node> (8 bits on the wire, saturating at 255).
 FAULT_COUNTERS: Final = ("LOST", "STALE", "CRC_ERR", "CTR_ERR", "UNKNOWN_ID", "WRONG_DLC")
-_LATE_TOP: Final = dbc.counter_modulus("STATUS_PLANT", "LATE_CMDS") - 1
+_LATE_TOP: Final = dbc.counter_modulus("PLANT_REPORT", "LATE_CMDS") - 1
 
 
 def interface_frames(bus: can.BusABC) -> Callable[[], int | None]:

@@ -19,6 +19,7 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
+from bus_defs.cycle_auth import AuthCounters, CycleVerifier
 from bus_defs.ports import InputPorts
 from bus_defs.rawcan import FrameIO, exact_filters
 from flight_sw.params import PARAMS, ParamTable
@@ -70,6 +71,11 @@ class SilResult:
     #: what the run saw of the load (acldt_opt.bench.load.load_report): bus frames/s, late commands, faults grown
     load: dict[str, Any] = field(default_factory=dict)
     recording: dict[str, Any] = field(default_factory=dict)  # the bus recording, if any (acldt_opt.record.bus)
+    #: what each receiver refused on the bus during the run (AUTH_FAIL, CONFLICTS, CTR_JUMPS), from the
+    #: nodes' authenticated reports and the tuner's own telemetry check (docs/security.md)
+    bus_security: dict[str, Any] = field(default_factory=dict)
+    #: the table the flight software reports it flew (authenticated): {"crc", "version"}
+    table_flown: dict[str, Any] | None = None
 
     @property
     def max_alpha_deg(self) -> float | None:
@@ -83,7 +89,8 @@ class SilResult:
                 "table_crc": f"0x{self.table_crc:08X}", "fsw_mode": self.fsw_mode,
                 "frame_counts": self.frame_counts, "e2e_errors": self.e2e_errors,
                 "node_faults": self.node_faults, "timing": self.timing, "saturation": self.saturation,
-                "wall_s": self.wall_s, "load": self.load, **({"recording": self.recording} if self.recording else {}),
+                "wall_s": self.wall_s, "load": self.load, "bus_security": self.bus_security,
+                "table_flown": self.table_flown, **({"recording": self.recording} if self.recording else {}),
                 **({"runs": self.runs} if self.runs else {})}
 
     def max_alpha_deg_hex(self) -> str | None:
@@ -135,14 +142,19 @@ def _stats(values: list[float]) -> dict[str, float]:
             "max": float(a.max()), "min": float(a.min())}
 
 
-#: what the tuner consumes during a run (lean: docs/bus.md, "The fast path"): the result, the
-#: heartbeats (progress, fault counters, the FAULT mode), the saturation digest; real time adds the
-#: timing telemetry. Everything else stays in the kernel (CAN_RAW_FILTER).
-RUN_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW", "STATUS_PLANT", "SEC_STATUS",
-                     "FAULTS_FSW", "FAULTS_PLANT", "FSW_TLM_5")
-REALTIME_FRAMES: Final = ("FSW_TLM_1", "FSW_TLM_4", "FSW_TLM_6")
-#: the run's result (awaited by the run, not booked)
-RESULT_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH")
+#: the run's results, each awaited with its authenticator (by the run, not booked): the plant's
+#: (SIM_RESULT_AUTH) and the flight software's report of what flew (FSW_REPORT_AUTH)
+PLANT_RESULT_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT", "SIM_RESULT_AUTH")
+FSW_REPORT_FRAMES: Final = ("FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "FSW_REPORT_AUTH")
+RESULT_FRAMES: Final = PLANT_RESULT_FRAMES + FSW_REPORT_FRAMES
+#: what the tuner consumes during a run (lean: docs/bus.md, "The fast path"): the results, the
+#: heartbeats (progress, fault counters: diagnostics only, docs/security.md); real time adds the timing
+#: telemetry with its authenticator. Everything else stays in the kernel (CAN_RAW_FILTER).
+RUN_FRAMES: Final = RESULT_FRAMES + ("STATUS_FSW", "STATUS_PLANT", "SEC_STATUS", "SEC_STATUS_AUTH", "FAULTS_FSW",
+                                     "FAULTS_PLANT")
+REALTIME_FRAMES: Final = tuple(dbc.cycle_set_frames("FSW_TLM")) + ("FSW_TLM_MEAS", "FSW_TLM_AUTH")
+#: how long the tuner waits, after the plant's authenticated result, for the flight software's report
+FSW_REPORT_WAIT_S: Final = 2.0
 #: during a run the tuner takes what is queued, then sleeps this long when nothing is (one wake-up a batch)
 BATCH_S: Final = 0.01
 #: a batch reads the clock once every this many frames (the guest has no vDSO: a clock read is a
@@ -208,25 +220,27 @@ class TunerClient:
         self.fsw_freshness: int | None = None
         self.fsw_version = 0
         self._sent_freshness = 0
+        self._sec_status = secoc.AnswerCheck()  # SEC_STATUS payloads awaiting their SEC_STATUS_AUTH
         self._run_fv = 0  # the freshness value of the last START: the plant's result is bound to it
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
         self._overruns = 0
         self._saturation: dict[str, Any] = {}
+        #: the timing telemetry of a run, used only once FSW_TLM_AUTH vouches for its cycle
+        self.tlm_auth = CycleVerifier(self.key, "FSW_TLM_AUTH")
+        self._tlm_cycle: int | None = None
         #: the tuner's book-keeping, one port per frame the DBC has TUNER receive (docs/bus.md BUS-23); the
         #: watch-all receiver also hands it the other nodes' frames: counted in ports.unhandled, no state
         book = self._book_status
         self.ports = InputPorts("TUNER", {
             "STATUS_FSW": book, "STATUS_PLANT": book, "FAULTS_FSW": book, "FAULTS_PLANT": book,
-            "SEC_STATUS": self._book_sec_status,
-            "FSW_TLM_1": lambda g: self._tlm["exec"].append(float(g.values["EXEC_TIME"])),  # type: ignore[index]
-            "FSW_TLM_6": lambda g: self._tlm["latency"].append(float(g.values["LATENCY"])),  # type: ignore[index]
-            "FSW_TLM_4": self._book_tlm_4, "FSW_TLM_5": self._book_saturation,
+            "SEC_STATUS": lambda g: self._sec_status.add(g.payload), "SEC_STATUS_AUTH": self._book_sec_status,
+            **{n: self._tlm_frame for n in (*dbc.cycle_set_frames("FSW_TLM"), "FSW_TLM_MEAS")},
+            "FSW_TLM_AUTH": self._tlm_auth,
         }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)"
-                       for n in dbc.cycle_set_frames("TRUTH")},
-                    **{n: "the recorder's; a measurement's MeasureRecorder keeps it" for n in ("FSW_TLM_2", "FSW_TLM_3",
-                                                                                                "FSW_TLM_MEAS")},
+                       for n in (*dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")},
+                    "PARAM_ACK_AUTH": "awaited with its PARAM_ACK (commit)",
                     **{n: "awaited by the step that sent its request (_ack, MeasureClient.arm)"
                        for n in ("PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK")},
                     **{n: "the run's result, awaited by _await_result" for n in RESULT_FRAMES}},
@@ -264,6 +278,11 @@ class TunerClient:
             if got is not None and until is not None and until(got):
                 return got
 
+    @property
+    def run_freshness(self) -> int:
+        """The freshness value of the last START: every authenticated frame of that run is bound to it."""
+        return self._run_fv
+
     def _take(self, msg: Any) -> dbc.Received | None:
         """Check, count and book-keep one received frame; the frame if its values may be used."""
         for listener in self.listeners:
@@ -278,6 +297,11 @@ class TunerClient:
             return got
         return None
 
+    def _await_sec_status(self, timeout: float) -> bool:
+        """Receive until an authenticated SEC_STATUS is booked (True) or ``timeout`` passes."""
+        self._pump(self.clock() + timeout, lambda g: g.name == "SEC_STATUS_AUTH" and self.fsw_freshness is not None)
+        return self.fsw_freshness is not None
+
     def wait_for(self, name: str, timeout: float) -> dbc.Received | None:
         """Receive (and book-keep) until a frame ``name`` is accepted; None after ``timeout`` seconds."""
         return self._pump(self.clock() + timeout, lambda g: g.name == name)
@@ -291,25 +315,47 @@ class TunerClient:
         self.status[got.name] = {k: x for k, x in got.values.items() if not k.startswith("E2E_")}
 
     def _book_sec_status(self, got: dbc.Received) -> None:
-        v = got.values
-        assert v is not None
+        """SEC_STATUS_AUTH: the flight software's counters, from the SEC_STATUS it vouches for only
+        (a forged SEC_STATUS never moves the tuner's freshness: docs/security.md)."""
+        payload = self._sec_status.auth(int(got.values["AUTH_MAC"]), lambda p: secoc.sec_status_mac(self.key, p))  # type: ignore[index]
+        if payload is None:
+            return
+        v = dbc.decode("SEC_STATUS", payload)
         if int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
             # counters only grow: an older SEC_STATUS still queued never undoes a commit's
             self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
 
-    def _book_tlm_4(self, got: dbc.Received) -> None:
-        assert got.values is not None
-        self._tlm["jitter"].append(float(got.values["JITTER"]))
-        self._overruns = int(got.values["OVERRUNS"])
+    def _tlm_frame(self, got: dbc.Received) -> None:
+        """An FSW_TLM frame: a candidate of its cycle (FSW_TLM_1 carries the cycle, the others its low
+        bits) until FSW_TLM_AUTH vouches for it."""
+        v = got.values
+        assert v is not None and got.name is not None
+        if "CYCLE" in v:
+            self._tlm_cycle = int(v["CYCLE"])
+        elif self._tlm_cycle is None or self._tlm_cycle % 16 != int(v["CYCLE_TAG"]):
+            return  # not of the cycle being sent: never authenticated
+        self.tlm_auth.frame(got.name, self._tlm_cycle, got.payload)
 
-    def _book_saturation(self, got: dbc.Received) -> None:
+    def _tlm_auth(self, got: dbc.Received) -> None:
+        """FSW_TLM_AUTH: the timing of an authenticated cycle is booked (exec, latency, jitter, overruns)."""
         v = got.values
         assert v is not None
-        first = int(v["SAT_FIRST"])
-        mask = int(v["SAT_MASK"])
-        self._saturation = {"total": int(v["SAT_TOTAL"]), "first": dbc.enum_label("FSW_TLM_5", "SAT_FIRST", first),
-                            "signals": [dbc.enum_label("FSW_TLM_5", "SAT_FIRST", i + 1)
-                                        for i in range(mask.bit_length()) if mask >> i & 1]}
+        released = self.tlm_auth.auth(int(v["CYCLE"]), int(v["AUTH_MAC"]), int(v["MEAS"]))
+        if released is None:
+            return
+        tlm = {n: dbc.decode(n, p) for n, p in released.items()}
+        self._tlm["exec"].append(float(tlm["FSW_TLM_1"]["EXEC_TIME"]))
+        self._tlm["latency"].append(float(tlm["FSW_TLM_6"]["LATENCY"]))
+        self._tlm["jitter"].append(float(tlm["FSW_TLM_4"]["JITTER"]))
+        self._overruns = int(tlm["FSW_TLM_4"]["OVERRUNS"])
+
+    @staticmethod
+    def _saturation_of(v: Any) -> dict[str, Any]:
+        """The saturation digest of FSW_REPORT_3 (the run's, authenticated) as the result shows it."""
+        first, mask = int(v["SAT_FIRST"]), int(v["SAT_MASK"])
+        return {"total": int(v["SAT_TOTAL"]), "first": dbc.enum_label("FSW_REPORT_3", "SAT_FIRST", first),
+                "signals": [dbc.enum_label("FSW_REPORT_3", "SAT_FIRST", i + 1)
+                            for i in range(mask.bit_length()) if mask >> i & 1]}
 
     def _transmit(self, msg: can.Message) -> None:
         self.bus.send(msg)
@@ -352,6 +398,30 @@ class TunerClient:
             raise SilError(f"no PARAM_ACK for {of} {index} (txn {self.txn}) within {timeout:g} s")
         return dict(got.values)  # type: ignore[arg-type]
 
+    def _commit_answer(self, freshness: int, timeout: float) -> dict:
+        """The PARAM_ACK answering the commit sent with ``freshness``, as its PARAM_ACK_AUTH vouches
+        for it (a forged "COMMIT OK" before the genuine answer is skipped; docs/security.md)."""
+        want = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
+        answers = secoc.AnswerCheck()
+        found: list[bytes] = []
+
+        def until(g: dbc.Received) -> bool:
+            v = g.values
+            assert v is not None
+            if g.name == "PARAM_ACK" and int(v["ACK_OF"]) == want and int(v["PARAM_TXN"]) == self.txn:
+                answers.add(g.payload)
+            elif g.name == "PARAM_ACK_AUTH":
+                got = answers.auth(int(v["AUTH_MAC"]), lambda p: secoc.param_ack_mac(self.key, freshness, p))
+                if got is not None:
+                    found.append(got)
+                    return True
+            return False
+
+        if self._pump(self.clock() + timeout, until) is None:
+            forged = f" ({answers.refused} forged answers refused)" if answers.refused else ""
+            raise SilError(f"no authenticated PARAM_ACK for the commit (txn {self.txn}) within {timeout:g} s{forged}")
+        return dict(dbc.decode("PARAM_ACK", found[0]))
+
     def send_param(self, index: int, value: float, *, strict: bool = True) -> None:
         """One PARAM_SET of the current transaction (``strict=False`` lets ±inf through)."""
         values = {"PARAM_TXN": self.txn, "PARAM_INDEX": index, dbc.param_signal(index): value}
@@ -382,9 +452,11 @@ class TunerClient:
         raise AssertionError("unreachable")  # pragma: no cover
 
     def security_counters(self, timeout: float = 10.0) -> tuple[int, int]:
-        """The flight software's (freshness, table version), waiting for a SEC_STATUS if none seen."""
-        if self.fsw_freshness is None and self.wait_for("SEC_STATUS", timeout) is None:
-            raise SilError(f"no SEC_STATUS from the flight software within {timeout:g} s")
+        """The flight software's (freshness, table version), waiting for an authenticated SEC_STATUS
+        if none seen."""
+        if self.fsw_freshness is None and not self._await_sec_status(timeout):
+            raise SilError(f"no authenticated SEC_STATUS from the flight software within {timeout:g} s "
+                           "(is it running with the same bench key?)")
         assert self.fsw_freshness is not None
         return self.fsw_freshness, self.fsw_version
 
@@ -408,7 +480,7 @@ class TunerClient:
         self._send("PARAM_COMMIT", {"PARAM_COUNT": count, "ROLLBACK": int(rollback), "TABLE_VERSION": version,
                                     "FRESHNESS": freshness})
         self._send("PARAM_AUTH", {"AUTH_MAC": mac})
-        ack = self._ack("COMMIT", 0, timeout)
+        ack = self._commit_answer(freshness, timeout)
         reason = dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
         if reason not in ("NOT_IN_STANDBY", "INCOMPLETE_TABLE", "NOT_AUTHENTICATED", "STALE_FRESHNESS"):
             self.fsw_freshness = max(self.fsw_freshness or 0, freshness)  # used up by the flight software
@@ -445,7 +517,7 @@ class TunerClient:
         """One above the larger of the flight software's (SEC_STATUS; waited for up to 1 s if none
         seen yet) and the last one this tuner sent."""
         if self.fsw_freshness is None:
-            self.wait_for("SEC_STATUS", 1.0)
+            self._await_sec_status(1.0)
         fresh = max(self.fsw_freshness or 0, self._sent_freshness) + 1
         if fresh > 0xFFFFFFFF:
             raise SilError("the freshness value is exhausted: re-key the bench (docs/security.md)")
@@ -463,6 +535,8 @@ class TunerClient:
         self._send("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(self.key, fresh, bytes(msg.data))})
         if cmd == "START":
             self._run_fv = fresh
+            self.tlm_auth.start(fresh)
+            self._tlm_cycle = None
         return fresh
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
@@ -510,73 +584,154 @@ class TunerClient:
         probe = LoadProbe.take(self._bus_frames, self.status, self.clock)
         start = self.clock()
         self.sim_ctrl("START", mode=mode)
-        valid, reason, max_alpha, cycles = self._await_result(start, progress_timeout, total_timeout, progress)
+        ends = self._await_result(start, progress_timeout, total_timeout, progress)
         wall = self.clock() - start
-        # Let the nodes' next heartbeats (their final fault counters) arrive, then say we are done.
+        # Let the nodes' next heartbeats (their final fault counters: diagnostics) arrive, then say we are done.
         self._pump(self.clock() + 0.25)
-        plant = self.status.get("STATUS_PLANT", {})
-        load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock),
-                           late_commands=int(plant.get("LATE_CMDS", 0)),
-                           cycles=max(cycles, int(plant.get("CYCLE", 0))),  # the plant may have run on (FSW FAULT)
+        plant = ends.plant_report or {}
+        late = int(plant.get("LATE_CMDS", 0))  # inside the authenticated result, never a status frame's
+        load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock), late_commands=late,
+                           cycles=max(ends.cycles, int(self.status.get("STATUS_PLANT", {}).get("CYCLE", 0))),
                            tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
+        valid, reason = ends.verdict(table_crc, self.fsw_version, self.tlm_auth.counters)
         if mode == "realtime":
             valid, reason = judge(valid, reason, load)
         self._evaluations += 1
         self._tuner_status("DONE" if valid else "FAULT")
-        fsw_mode = self.status.get("STATUS_FSW", {}).get("FSW_MODE")
         samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
                    "jitter": list(self._tlm["jitter"][1:])}  # the first cycle has no period
         overruns = {"fsw": self._overruns, "plant": int(plant.get("OVERRUNS", 0))}
+        fsw = ends.fsw_report or {}
         return SilResult(
-            valid=valid, reason=reason, max_alpha_rad=max_alpha if valid else (max_alpha or None),
-            cycles=cycles, table_crc=table_crc, mode=mode, frame_counts=dict(sorted(self.counts.items())),
+            valid=valid, reason=reason, max_alpha_rad=ends.max_alpha if valid else (ends.max_alpha or None),
+            cycles=ends.cycles, table_crc=table_crc, mode=mode, frame_counts=dict(sorted(self.counts.items())),
             e2e_errors={k: dict(c) for k, c in self.errors.items()},
             node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
             timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
-            samples=samples, overruns=overruns, saturation=dict(self._saturation), load=load,
-            fsw_mode=dbc.enum_label("STATUS_FSW", "FSW_MODE", int(fsw_mode)) if fsw_mode is not None else "?")
+            samples=samples, overruns=overruns, saturation=self._saturation_of(fsw) if "SAT_TOTAL" in fsw else {},
+            load=load, bus_security=ends.security(self.tlm_auth.counters), table_flown=ends.table_flown(),
+            fsw_mode=dbc.enum_label("FSW_REPORT", "FSW_MODE", int(fsw["FSW_MODE"])) if "FSW_MODE" in fsw else "?")
 
     def _await_result(self, start: float, progress_timeout: float, total_timeout: float,
-                      progress: Callable[[str], None] | None) -> tuple[bool, str, float | None, int]:
-        """(valid, reason, Max α, cycles) of the run just started: at its authenticated result, an
-        FSW FAULT (cycles 0), or when no TRUTH_1 came for ``progress_timeout`` (cycles 0)."""
+                      progress: Callable[[str], None] | None) -> RunEnd:
+        """The run just started, as its authenticated reports tell it: the plant's result
+        (SIM_RESULT_AUTH over SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT) and the flight software's report
+        of what flew (FSW_REPORT_AUTH), both bound to this START. Returns at both, at the flight
+        software's report of a FAULT, :data:`FSW_REPORT_WAIT_S` after the plant's result without
+        the flight software's, or when no TRUTH_1/STATUS_PLANT came for ``progress_timeout``."""
         end = start + total_timeout
         due = start + progress_timeout
-        result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
-        authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
+        ends = RunEnd()
+        plant = secoc.ReportCheck(self.key, "SIM_RESULT_AUTH")  # forged frames between cannot hide the genuine
+        fsw = secoc.ReportCheck(self.key, "FSW_REPORT_AUTH")
+        wanted = ("TRUTH_1", "STATUS_PLANT", *RESULT_FRAMES)
         while True:
-            got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "STATUS_PLANT", "SIM_MAX_ALPHA",
-                                                                      "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW"))
+            got = self._pump(min(due, end), lambda g: g.name in wanted)
             now = self.clock()
             if got is None:
-                return False, (f"no progress for {progress_timeout:g} s (plant or flight software silent)"
-                               if now >= due else f"run exceeded {total_timeout:g} s"), None, 0
+                if ends.plant_report is not None:
+                    ends.missing = f"no authenticated report from the flight software within {FSW_REPORT_WAIT_S:g} s " \
+                                   "of the plant's result"
+                elif now >= due:
+                    ends.missing = f"no progress for {progress_timeout:g} s (plant or flight software silent)"
+                else:
+                    ends.missing = f"run exceeded {total_timeout:g} s"
+                return ends
             v = got.values
-            assert v is not None
+            assert v is not None and got.name is not None
             if got.name in ("TRUTH_1", "STATUS_PLANT"):  # progress (a lean run hears the heartbeats only)
-                due = now + progress_timeout
+                if ends.plant_report is None:
+                    due = now + progress_timeout
                 k = int(v["CYCLE"])
                 if progress is not None and k % 100 == 0 and k and (got.name == "TRUTH_1" or not self.watch_all):
                     progress(f"cycle {k}")
-            elif got.name == "STATUS_FSW" and int(v["FSW_MODE"]) == _FSW_FAULT:
-                return False, "flight software in FAULT", None, 0
-            elif got.name in ("SIM_MAX_ALPHA", "SIM_RESULT"):
-                authentic.add(got.name, got.payload)
+            elif got.name in plant.frames:
+                plant.add(got.name, got.payload)
+            elif got.name in fsw.frames:
+                fsw.add(got.name, got.payload)
             elif got.name == "SIM_RESULT_AUTH":
-                pair_bytes = authentic.auth(int(v["AUTH_MAC"]), self._run_fv)
-                if pair_bytes is None:
-                    continue  # forged or of another run: the genuine result is still awaited
-                alpha_bytes, result_bytes = pair_bytes
-                check = dbc.decode("SIM_RESULT", result_bytes)
-                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_MAX_ALPHA"), "SIM_MAX_ALPHA",
-                                               dbc.decode("SIM_MAX_ALPHA", alpha_bytes), payload=alpha_bytes))
-                pair = result.add(dbc.Received(dbc.FrameCheck.OK, dbc.frame_id("SIM_RESULT"), "SIM_RESULT",
-                                               check, payload=result_bytes))
-                assert pair is not None
-                cycles = int(pair.check["CYCLES"])
-                state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(pair.check["PLANT_STATE"]))
-                if not pair.verified:
-                    return False, "SIM_MAX_ALPHA missing or does not match SIM_RESULT.MAX_ALPHA_CRC", None, cycles
-                valid = bool(pair.check["VALID"])
-                return (valid, "completed" if valid else f"plant reports the run invalid ({state})",
-                        float(pair.value["MAX_ALPHA"]), cycles)  # type: ignore[index]
+                if ends.plant_report is None and (found := plant.auth(int(v["AUTH_MAC"]), self._run_fv)) is not None:
+                    ends.take_plant(found)
+                    due = now + FSW_REPORT_WAIT_S
+            elif got.name == "FSW_REPORT_AUTH":
+                if ends.fsw_report is None and (found := fsw.auth(int(v["AUTH_MAC"]), self._run_fv)) is not None:
+                    ends.take_fsw(found)
+            ends.refused = plant.refused + fsw.refused
+            if ends.fsw_report is not None and (ends.plant_report is not None or ends.fsw_faulted):
+                return ends
+
+
+@dataclass
+class RunEnd:
+    """What a run's authenticated reports say (:meth:`TunerClient._await_result`), and the verdict."""
+
+    max_alpha: float | None = None
+    alpha_checked: bool = False
+    plant_valid: bool = False
+    plant_state: str = "?"
+    cycles: int = 0
+    plant_report: dict[str, Any] | None = None
+    fsw_report: dict[str, Any] | None = None
+    refused: int = 0  # report authenticators that vouched for nothing (forged)
+    missing: str = ""
+
+    def take_plant(self, found: dict[str, bytes]) -> None:
+        check = dbc.decode("SIM_RESULT", found["SIM_RESULT"])
+        self.alpha_checked = dbc.payload_crc32(found["SIM_MAX_ALPHA"]) == int(check["MAX_ALPHA_CRC"])
+        self.max_alpha = float(dbc.decode("SIM_MAX_ALPHA", found["SIM_MAX_ALPHA"])["MAX_ALPHA"])
+        self.plant_valid = bool(check["VALID"])
+        self.plant_state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(check["PLANT_STATE"]))
+        self.cycles = int(check["CYCLES"])
+        self.plant_report = dict(dbc.decode("PLANT_REPORT", found["PLANT_REPORT"]))
+
+    def take_fsw(self, found: dict[str, bytes]) -> None:
+        self.fsw_report = {k: v for name, p in found.items() for k, v in dbc.decode(name, p).items()
+                           if not k.startswith("E2E_")}
+
+    @property
+    def fsw_faulted(self) -> bool:
+        return self.fsw_report is not None and int(self.fsw_report["FSW_MODE"]) == _FSW_FAULT
+
+    def table_flown(self) -> dict[str, Any] | None:
+        """The table the flight software says flew (authenticated), or None."""
+        if self.fsw_report is None:
+            return None
+        return {"crc": f"0x{int(self.fsw_report['TABLE_CRC']):08X}", "version": int(self.fsw_report["TABLE_VERSION"])}
+
+    def security(self, tuner: AuthCounters) -> dict[str, Any]:
+        """What each receiver refused on the bus during the run (authenticated counts; the tuner's own)."""
+        pick = ("AUTH_FAIL", "CONFLICTS", "CTR_JUMPS")
+        out: dict[str, Any] = {"tuner": {"AUTH_FAIL": tuner.auth_fail + self.refused,
+                                         "CONFLICTS": tuner.conflicts + tuner.dropped, "CTR_JUMPS": tuner.ctr_jumps}}
+        for who, rep in (("plant", self.plant_report), ("fsw", self.fsw_report)):
+            out[who] = None if rep is None else {k: int(rep[k]) for k in pick}
+        return out
+
+    def verdict(self, table_crc: int, table_version: int, tuner: AuthCounters) -> tuple[bool, str]:
+        """(valid, reason): valid only with both authenticated reports, the committed table flown, the
+        plant's run completed, Max α vouched for, and nothing refused on the bus by any receiver."""
+        sec = self.security(tuner)
+        attack = {who: c for who, c in sec.items() if c and (c["AUTH_FAIL"] or c["CONFLICTS"])}
+        if attack:  # first: whatever else went wrong, the bus was attacked (or badly faulty)
+            what = "; ".join(f"{who}: {c['CONFLICTS']} conflicting frames, {c['AUTH_FAIL']} failed authenticators"
+                             for who, c in attack.items())
+            return False, f"attack on the bus (frames without the key): {what}"
+        if self.fsw_faulted:
+            return False, "flight software in FAULT (its authenticated report)"
+        if self.plant_report is None:
+            return False, self.missing or "no authenticated result from the plant"
+        if not self.plant_valid:
+            return False, f"plant reports the run invalid ({self.plant_state})"
+        if self.fsw_report is None:
+            return False, self.missing or "no authenticated report from the flight software"
+        if not self.alpha_checked:
+            return False, "SIM_MAX_ALPHA does not match SIM_RESULT.MAX_ALPHA_CRC"
+        crc, version = int(self.fsw_report["TABLE_CRC"]), int(self.fsw_report["TABLE_VERSION"])
+        if crc != table_crc or (table_version and version != table_version):
+            return False, (f"the table that flew (CRC 0x{crc:08X}, version {version}) is not the one committed "
+                           f"(CRC 0x{table_crc:08X}, version {table_version}): result refused")
+        jumps = {who: c["CTR_JUMPS"] for who, c in sec.items() if c and c["CTR_JUMPS"]}
+        if jumps:
+            return False, "fault on the bus: authenticated frames lost (E2E counter jumps: " + \
+                ", ".join(f"{who} {n}" for who, n in jumps.items()) + ")"
+        return True, "completed"

@@ -37,6 +37,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
@@ -44,6 +45,7 @@ import can
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
+from bus_defs.cycle_auth import CycleVerifier
 from bus_defs.mailbox import Flag, Heartbeat, post_json, wait_json
 from bus_defs.node_runtime import CAN_RTR_FLAG
 from flight_sw.config import FSW_BACKEND
@@ -56,27 +58,30 @@ from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
 from .launcher import already_on_bus, on_bus, processes
 from .sil import node_commands
-from .tuner import SilError, SilResult, TunerClient
+from .tuner import RUN_FRAMES, SilError, SilResult, TunerClient
 
 POLL_S: Final = 0.01  # request polling period
 BEAT_S: Final = 0.5  # status.json this often (a thread of its own)
 ATTEMPTS: Final = 3  # tries of one evaluation (restarting the nodes in between)
 IDLE_EXIT_S: Final = 3600.0  # exit when no request came for this long (an abandoned run folder)
-#: the frames the tuner needs: progress, the result, the α history, status, security counters, ACKs
-TUNER_FRAMES: Final = ("TRUTH_1", "TRUTH_2", "SIM_MAX_ALPHA", "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW",
-                       "STATUS_PLANT", "FAULTS_FSW", "FAULTS_PLANT", "SEC_STATUS", "PARAM_ACK")
+#: the frames the tuner needs: the results and their authenticators, status, security counters, ACKs,
+#: and the α history (the TRUTH frames with their authenticator: α is taken only from authenticated cycles)
+TUNER_FRAMES: Final = (*RUN_FRAMES, "PARAM_ACK", "PARAM_ACK_AUTH", *dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")
 
 
 class AlphaHistory(can.Listener):
     """TRUTH_1 (cycle) and TRUTH_2 (α) of one run: α in rad per cycle, as the bus carries it; and
     the test hook that SIGKILLs a node when the run reaches a cycle."""
 
-    def __init__(self) -> None:
+    def __init__(self, key: bytes, run_freshness: Callable[[], int]) -> None:
         self.rx = dbc.Receiver(None)
-        self._ids = {dbc.frame_id("TRUTH_1"): "TRUTH_1", dbc.frame_id("TRUTH_2"): "TRUTH_2"}
+        self._ids = {dbc.frame_id(n): n for n in (*dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")}
         self.alpha: dict[int, float] = {}
         self.cycle = -1
         self.kill_at: tuple[int, int] | None = None  # (cycle, pid)
+        #: α of a cycle is taken only when TRUTH_AUTH vouches for the cycle's TRUTH frames (docs/security.md)
+        self.truth = CycleVerifier(key, "TRUTH_AUTH")
+        self._run_freshness = run_freshness
 
     @property
     def frame_ids(self) -> frozenset[int]:
@@ -101,8 +106,16 @@ class AlphaHistory(can.Listener):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(self.kill_at[1], signal.SIGKILL)
                 self.kill_at = None
-        elif self.cycle >= 0 and int(got.values["CYCLE_TAG"]) == self.cycle % 16:
-            self.alpha[self.cycle] = float(got.values["ALPHA"])
+        if got.name == "TRUTH_AUTH":
+            if self.truth.run_freshness != self._run_freshness():  # a new run: its START binds the MACs
+                self.truth.start(self._run_freshness())
+            released = self.truth.auth(int(got.values["CYCLE"]), int(got.values["AUTH_MAC"]))
+            if released is not None:
+                k = int(got.values["CYCLE"])
+                self.alpha[k] = float(dbc.decode("TRUTH_2", released["TRUTH_2"])["ALPHA"])
+        elif self.cycle >= 0 and (got.name == "TRUTH_1" or int(got.values["CYCLE_TAG"]) == self.cycle % 16):
+            assert got.name is not None
+            self.truth.frame(got.name, self.cycle, got.payload)
 
     def series(self, cycles: int, fill: bool = False) -> list[float] | None:
         """α at cycles 0 … ``cycles``-1; None when one is missing, unless ``fill`` (a diverged run,
@@ -129,7 +142,7 @@ class Bench:
         self.bus = bus_config.open_bus(bus)
         self.bus.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False}
                               for n in TUNER_FRAMES])
-        self.history = AlphaHistory()
+        self.history = AlphaHistory(self.key, lambda: self.client.run_freshness)
         # lean: during a run the kernel lets through what the tuner and the history consume
         self.client = TunerClient(self.bus, key=self.key, listeners=[self.history], watch_all=False)
         self._stack = contextlib.ExitStack()

@@ -54,9 +54,10 @@ _TAG_MOD = dbc.counter_modulus("FSW_TLM_MEAS", "CYCLE_TAG")
 
 
 #: frames a measurement's tuner does not need: its socket's kernel filter drops them (the guest's one CPU
-#: is shared by the three processes; every frame the tuner decodes slows the loop)
-UNHEARD = ("SENSORS_IMU", "SENSORS_NOZ", "FSW_TLM_2", "FSW_TLM_3", "FSW_TLM_5", "TRUTH_2", "TRUTH_3", "TRUTH_6",
-           "TRUTH_7", "TRUTH_8", "TRUTH_9")
+#: is shared by the three processes; every frame the tuner decodes slows the loop). The FSW_TLM frames
+#: are all heard: the tuner uses a cycle's telemetry only with its FSW_TLM_AUTH, which covers the six.
+UNHEARD = ("SENSORS_IMU", "SENSORS_NOZ", "SENSORS_AUTH", "TRUTH_2", "TRUTH_3", "TRUTH_6", "TRUTH_7", "TRUTH_8",
+           "TRUTH_9", "TRUTH_AUTH")
 
 
 def measurement_filters() -> list[dict]:

@@ -1,0 +1,242 @@
+"""Authenticated cyclic data, pure: one authenticator frame per sender, group and cycle (SecOC style).
+
+Which frame authenticates which is the DBC's (attribute ``Authenticates`` of each authenticator frame,
+the covered frames in MAC order): SENSORS_AUTH covers SENSORS_IMU and SENSORS_NOZ, ACT_AUTH covers
+ACT_CMD, TRUTH_AUTH the nine TRUTH frames, FSW_TLM_AUTH the six FSW_TLM frames (and FSW_TLM_MEAS when
+its ``MEAS`` bit is set). The sender sends a cycle's covered frames, then their authenticator:
+
+    AUTH_MAC = the 32 most significant bits of HMAC-SHA-256(key,
+               domain ‖ 0 ‖ run freshness (4 bytes LE) ‖ k mod 2¹⁶ (2 bytes LE) ‖ flags (1 byte) ‖
+               each covered frame's bytes 1..7 with the E2E counter nibble zeroed, in MAC order)
+
+with ``domain`` = ``"acldt-cycle/1/" + the authenticator's name`` (so no authenticator is valid as
+another's, and none as a command's or a result's), the run freshness the freshness value of the run's
+START (both nodes act on START only when it is authentic and fresh, so a frame of another run never
+verifies) and the cycle k (so a frame of another cycle never verifies either). docs/security.md.
+
+The receiver's :class:`CycleVerifier` keeps, per cycle and covered frame, up to :data:`KEEP` distinct
+payloads (a second, different payload for the same frame and cycle is a *conflict*: counted); on the
+authenticator it tries the combinations (at most :data:`TRY_BUDGET` MACs) and releases the set the MAC
+vouches for — so a forged frame that arrived first is dropped and the genuine one still used. A
+failed authenticator (no combination verifies) is counted and the candidates are kept for the genuine
+one. Nothing of the receiver's state (E2E counters, the cycle it expects) advances before a release.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import hmac
+import itertools
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Final
+
+from .codec import decode
+from .database import frame_id, frame_names, message
+
+__all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "TRY_BUDGET", "AuthCounters", "CycleSigner",
+           "CycleVerifier", "authenticated_frames", "authenticator_of", "covered", "mac_covered_frames",
+           "merge_counters", "saturated"]
+
+#: The DBC attribute of an authenticator frame: the frames it covers, in MAC order.
+AUTHENTICATES: Final = "Authenticates"
+#: Width of a cyclic authenticator's MAC (AUTH_MAC of SENSORS_AUTH, ACT_AUTH, TRUTH_AUTH, FSW_TLM_AUTH).
+CYCLE_MAC_BITS: Final = 32
+#: Distinct payloads kept per frame and cycle (more: dropped, and counted as conflicts).
+KEEP: Final = 4
+#: MACs tried at most for one authenticator frame (the combinations of the candidates).
+TRY_BUDGET: Final = 64
+#: Covered frames that are present only when the authenticator's flag says so (bit 0: FSW_TLM_MEAS).
+OPTIONAL: Final = {"FSW_TLM_AUTH": ("FSW_TLM_MEAS",)}
+#: Cycles with candidates kept at most (older ones are dropped: their authenticator is overdue).
+_PENDING_CYCLES: Final = 4
+
+
+@functools.cache
+def _attribute_table() -> dict[str, tuple[str, ...]]:
+    table = {}
+    for name in frame_names():
+        attr = (message(name).dbc.attributes or {}).get(AUTHENTICATES)  # type: ignore[union-attr]
+        if attr is not None and str(attr.value).strip():
+            table[name] = tuple(str(attr.value).split())
+    return table
+
+
+def covered(auth_frame: str) -> tuple[str, ...]:
+    """The frames authenticator ``auth_frame`` covers, in MAC order (the DBC's ``Authenticates``)."""
+    try:
+        return _attribute_table()[auth_frame]
+    except KeyError:
+        raise KeyError(f"{auth_frame} authenticates no frame (DBC attribute {AUTHENTICATES})") from None
+
+
+def authenticator_of(frame: str) -> str | None:
+    """The authenticator frame that covers ``frame``, or None (a frame no MAC covers)."""
+    return next((a for a, names in _attribute_table().items() if frame in names), None)
+
+
+@functools.cache
+def mac_covered_frames() -> frozenset[str]:
+    """Every frame some MAC covers: their E2E counters are checked only after authentication."""
+    return frozenset(n for names in _attribute_table().values() for n in names)
+
+
+@functools.cache
+def authenticated_frames() -> frozenset[str]:
+    """Every frame a MAC decides on: the covered ones and the authenticators themselves. Their E2E
+    counters advance only after authentication (:meth:`bus_defs.receive.Receiver.confirm`), never on
+    receipt: a forged frame with the expected counter must not make the genuine one a "repeat"."""
+    return mac_covered_frames() | frozenset(_attribute_table())
+
+
+def _content(payload: bytes) -> bytes:
+    """What a MAC covers of an E2E-protected frame: bytes 1..7, the E2E counter nibble zeroed."""
+    return bytes([payload[1] & 0xF0]) + bytes(payload[2:8])
+
+
+class CycleSigner:
+    """The MAC of one authenticator frame (``auth_frame``) under ``key``; :meth:`mac` of a cycle."""
+
+    def __init__(self, key: bytes, auth_frame: str) -> None:
+        self.auth_frame = auth_frame
+        self.frames = covered(auth_frame)
+        self.optional = OPTIONAL.get(auth_frame, ())
+        self._base = hmac.new(key, b"acldt-cycle/1/" + auth_frame.encode() + b"\0", hashlib.sha256)
+
+    def names(self, flags: int = 0) -> tuple[str, ...]:
+        """The frames covered with ``flags`` (bit 0: the optional frames present)."""
+        if flags & 1 or not self.optional:
+            return self.frames
+        return tuple(n for n in self.frames if n not in self.optional)
+
+    def mac(self, run_freshness: int, cycle: int, payloads: Sequence[bytes], flags: int = 0) -> int:
+        """AUTH_MAC of cycle ``cycle``'s covered frames ``payloads`` (in :meth:`names` order)."""
+        h = self._base.copy()
+        h.update((run_freshness & 0xFFFFFFFF).to_bytes(4, "little") + (cycle & 0xFFFF).to_bytes(2, "little")
+                 + bytes([flags & 0xFF]))
+        for p in payloads:
+            h.update(_content(p))
+        return int.from_bytes(h.digest()[: CYCLE_MAC_BITS // 8], "big")
+
+
+@dataclass(slots=True)
+class AuthCounters:
+    """What a verifier saw in one run (exact; saturated on the wire).
+
+    :ivar verified: cycles released (their authenticator verified).
+    :ivar auth_fail: authenticator frames that verified no candidate set (forged, or its frames lost).
+    :ivar conflicts: frames with a second, different payload for the same frame and cycle.
+    :ivar dropped: candidates beyond :data:`KEEP` for one frame and cycle, or of a cycle dropped
+        unverified (its authenticator never came).
+    :ivar ctr_jumps: released frames whose E2E counter skipped values (:meth:`CycleVerifier.jump`).
+    """
+
+    verified: int = 0
+    auth_fail: int = 0
+    conflicts: int = 0
+    dropped: int = 0
+    ctr_jumps: int = 0
+
+    @property
+    def attacked(self) -> bool:
+        """Whether anything seen can only be an attack (or a fault) on the bus."""
+        return bool(self.auth_fail or self.conflicts or self.dropped)
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class CycleVerifier:
+    """The receiver side of one authenticator frame: candidates per cycle, released on a right MAC.
+
+    ``start(run_freshness)`` at each run's START; ``frame(name, cycle, payload)`` for every covered
+    frame that passed the CRC and the node's cycle gate; ``auth(cycle, mac, flags)`` for the
+    authenticator frame: the released payloads (name → payload) or None (counted).
+    """
+
+    def __init__(self, key: bytes, auth_frame: str) -> None:
+        self.signer = CycleSigner(key, auth_frame)
+        self.auth_frame = auth_frame
+        self.run_freshness = 0
+        self.counters = AuthCounters()
+        self._pending: dict[int, dict[str, list[bytes]]] = {}
+
+    def start(self, run_freshness: int) -> None:
+        """A new run bound to ``run_freshness``: no candidates, counters from zero."""
+        self.run_freshness = run_freshness
+        self.counters = AuthCounters()
+        self._pending = {}
+
+    def frame(self, name: str, cycle: int, payload: bytes) -> None:
+        """A covered frame of ``cycle`` (CRC good, gate passed): a candidate until the authenticator."""
+        cycle &= 0xFFFF
+        slot = self._pending.get(cycle)
+        if slot is None:
+            if len(self._pending) >= _PENDING_CYCLES:  # the oldest cycle's authenticator never came
+                oldest = next(iter(self._pending))
+                self.counters.dropped += sum(len(v) for v in self._pending.pop(oldest).values())
+            slot = self._pending[cycle] = {}
+        kept = slot.setdefault(name, [])
+        content = _content(payload)
+        if any(_content(p) == content for p in kept):
+            return  # the same content (a re-send, or a replay re-stamped): nothing new
+        if kept:
+            self.counters.conflicts += 1
+        if len(kept) >= KEEP:
+            self.counters.dropped += 1
+            return
+        kept.append(bytes(payload))
+
+    def auth(self, cycle: int, mac: int, flags: int = 0) -> dict[str, bytes] | None:
+        """The payloads of ``cycle`` that ``mac`` vouches for (the cycle then forgotten), or None."""
+        cycle &= 0xFFFF
+        slot = self._pending.get(cycle, {})
+        names = self.signer.names(flags)
+        if all(n in slot for n in names):
+            sign = self.signer.mac
+            for tried, combo in enumerate(itertools.product(*(reversed(slot[n]) for n in names))):
+                if tried >= TRY_BUDGET:
+                    break
+                if 0 <= mac < 1 << CYCLE_MAC_BITS and hmac.compare_digest(
+                        sign(self.run_freshness, cycle, combo, flags).to_bytes(4, "big"), mac.to_bytes(4, "big")):
+                    del self._pending[cycle]
+                    self.counters.verified += 1
+                    return dict(zip(names, combo, strict=True))
+        self.counters.auth_fail += 1
+        return None
+
+    def release(self, cycle: int, mac: int, confirm: Callable[[int, bytes], int],
+                flags: int = 0) -> dict[str, tuple[bytes, Mapping]] | None:
+        """:meth:`auth`, then each released frame's E2E counter checked (``confirm(frame id, payload)``
+        → frames lost: :meth:`jump`) and its signals decoded: name → (payload, values); or None."""
+        released = self.auth(cycle, mac, flags)
+        if released is None:
+            return None
+        out = {}
+        for name, payload in released.items():
+            self.jump(confirm(frame_id(name), payload))
+            out[name] = (payload, decode(name, payload))
+        return out
+
+    def jump(self, lost: int) -> None:
+        """A released frame's E2E counter skipped ``lost`` values (frames lost: a fault on the bus)."""
+        if lost:
+            self.counters.ctr_jumps += 1
+
+
+def merge_counters(parts: Iterable[AuthCounters]) -> AuthCounters:
+    """The sum of several verifiers' counters."""
+    total = AuthCounters()
+    for c in parts:
+        for k, v in c.as_dict().items():
+            setattr(total, k, getattr(total, k) + v)
+    return total
+
+
+def saturated(counters: AuthCounters | Mapping[str, int], top: int = 255) -> dict[str, int]:
+    """The counters as 8-bit wire fields (AUTH_FAIL, CONFLICTS, CTR_JUMPS), saturating at ``top``.
+    ``dropped`` goes on the wire with the conflicts (both are frames beyond the genuine one)."""
+    c = counters.as_dict() if isinstance(counters, AuthCounters) else dict(counters)
+    return {"AUTH_FAIL": min(c["auth_fail"], top), "CONFLICTS": min(c["conflicts"] + c["dropped"], top),
+            "CTR_JUMPS": min(c["ctr_jumps"], top)}

@@ -1,0 +1,113 @@
+"""Authenticated cyclic data (bus_defs/cycle_auth.py, docs/security.md SEC-13): the signer's MAC covers
+every covered frame's content, the run and the cycle; the verifier releases the genuine set behind
+forged frames, counts conflicts and failed authenticators, and never releases a forged set."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from bus_defs import dbc
+from bus_defs.cycle_auth import (
+    KEEP,
+    TRY_BUDGET,
+    CycleSigner,
+    CycleVerifier,
+    authenticator_of,
+    covered,
+    mac_covered_frames,
+    saturated,
+)
+
+pytestmark = pytest.mark.fast
+
+KEY = bytes(range(32))
+
+
+def _sensors(k: int, theta: float = 0.001, counter: int = 0) -> list[bytes]:
+    return [dbc.encode("SENSORS_IMU", {"CYCLE": k, "THETA_M": theta, "DV_N": 0.5}, counter=counter),
+            dbc.encode("SENSORS_NOZ", {"CYCLE": k, "DELTA_M": 0.002}, counter=counter)]
+
+
+def test_the_dbc_names_what_each_authenticator_covers() -> None:
+    assert covered("SENSORS_AUTH") == ("SENSORS_IMU", "SENSORS_NOZ")
+    assert covered("ACT_AUTH") == ("ACT_CMD",)
+    assert covered("TRUTH_AUTH") == tuple(dbc.cycle_set_frames("TRUTH"))
+    assert covered("FSW_TLM_AUTH")[:6] == tuple(dbc.cycle_set_frames("FSW_TLM"))
+    assert authenticator_of("ACT_CMD") == "ACT_AUTH" and authenticator_of("STATUS_FSW") is None
+    # every frame a node acts on in a run, and every report a result comes from, is covered by a MAC
+    for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT",
+                 "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "PARAM_ACK", "SEC_STATUS", "SIM_CTRL", "TRUTH_2",
+                 "FSW_TLM_4"):
+        assert name in mac_covered_frames(), name
+    with pytest.raises(KeyError, match="authenticates no frame"):
+        covered("STATUS_FSW")
+
+
+def test_the_mac_covers_content_run_and_cycle_and_ignores_only_the_e2e_counter() -> None:
+    sign = CycleSigner(KEY, "SENSORS_AUTH")
+    base = sign.mac(7, 3, _sensors(3))
+    assert sign.mac(7, 3, _sensors(3, counter=9)) == base  # the E2E counter (re-stamped freely) is not covered
+    assert sign.mac(8, 3, _sensors(3)) != base  # another run
+    assert sign.mac(7, 4, _sensors(3)) != base  # another cycle
+    assert sign.mac(7, 3, _sensors(3, theta=0.0011)) != base  # one LSB of θm
+    assert CycleSigner(b"other key" * 4, "SENSORS_AUTH").mac(7, 3, _sensors(3)) != base
+    act = dbc.encode("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 3, "DELTA_C": 0.01})
+    assert CycleSigner(KEY, "ACT_AUTH").mac(7, 3, [act]) != CycleSigner(KEY, "TRUTH_AUTH").mac(7, 3, [act])
+    assert 0 <= base < 2 ** 32
+
+
+def test_the_genuine_set_is_released_behind_forged_frames_and_counted() -> None:
+    sign, ver = CycleSigner(KEY, "SENSORS_AUTH"), CycleVerifier(KEY, "SENSORS_AUTH")
+    ver.start(7)
+    genuine = _sensors(5)
+    forged = _sensors(5, theta=0.2)  # valid E2E, the right cycle, arriving first
+    ver.frame("SENSORS_IMU", 5, forged[0])
+    ver.frame("SENSORS_IMU", 5, genuine[0])
+    ver.frame("SENSORS_NOZ", 5, genuine[1])
+    assert ver.counters.conflicts == 1
+    attacker = CycleSigner(b"not the bench key" * 2, "SENSORS_AUTH")  # knows the scheme, not the key
+    assert ver.auth(5, attacker.mac(7, 5, forged[:1] + genuine[1:])) is None
+    assert ver.counters.auth_fail == 1
+    got = ver.auth(5, sign.mac(7, 5, genuine))
+    assert got == {"SENSORS_IMU": genuine[0], "SENSORS_NOZ": genuine[1]}
+    assert ver.counters.verified == 1 and ver.counters.attacked
+    assert ver.auth(5, sign.mac(7, 5, genuine)) is None  # released once: a replayed authenticator frees nothing
+    assert saturated(ver.counters) == {"AUTH_FAIL": 2, "CONFLICTS": 1, "CTR_JUMPS": 0}
+
+
+def test_a_forged_set_never_verifies_and_a_flood_of_candidates_is_bounded() -> None:
+    sign, ver = CycleSigner(KEY, "SENSORS_AUTH"), CycleVerifier(KEY, "SENSORS_AUTH")
+    ver.start(1)
+    rng = random.Random(3)
+    for _ in range(50):  # random payloads with valid E2E on both frames: KEEP kept, the rest dropped and counted
+        ver.frame("SENSORS_IMU", 0, _sensors(0, theta=rng.uniform(-0.5, 0.5))[0])
+        ver.frame("SENSORS_NOZ", 0, _sensors(0)[1])
+    assert ver.counters.conflicts == 49 and ver.counters.dropped == 50 - KEEP
+    for _ in range(200):  # random MACs: none releases anything
+        assert ver.auth(0, rng.getrandbits(32)) is None
+    assert ver.counters.auth_fail == 200 and KEEP ** 2 <= TRY_BUDGET
+    genuine = _sensors(1)
+    ver.frame("SENSORS_IMU", 1, genuine[0])
+    ver.frame("SENSORS_NOZ", 1, genuine[1])
+    assert ver.auth(1, sign.mac(1, 1, genuine)) is not None  # the next cycle is unaffected
+
+
+def test_an_authenticator_of_another_run_or_cycle_releases_nothing() -> None:
+    sign, ver = CycleSigner(KEY, "ACT_AUTH"), CycleVerifier(KEY, "ACT_AUTH")
+    act = dbc.encode("ACT_CMD", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE_ECHO": 9, "DELTA_C": 0.01})
+    ver.start(100)
+    ver.frame("ACT_CMD", 9, act)
+    assert ver.auth(9, sign.mac(99, 9, [act])) is None  # recorded in the previous run
+    assert ver.auth(8, sign.mac(100, 8, [act])) is None  # another cycle
+    assert ver.auth(9, sign.mac(100, 9, [act])) == {"ACT_CMD": act}
+    ver.start(101)  # a new run forgets everything
+    assert ver.counters.auth_fail == 0 and ver.auth(9, sign.mac(101, 9, [act])) is None
+
+
+def test_the_optional_frame_is_covered_only_when_flagged() -> None:
+    sign = CycleSigner(KEY, "FSW_TLM_AUTH")
+    assert "FSW_TLM_MEAS" not in sign.names(0) and sign.names(1)[-1] == "FSW_TLM_MEAS"
+    six = [bytes(8)] * 6
+    assert sign.mac(1, 2, six, 0) != sign.mac(1, 2, six + [bytes(8)], 1)
