@@ -28,6 +28,7 @@ import functools
 import hashlib
 import hmac
 import itertools
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Final
@@ -35,7 +36,7 @@ from typing import Final
 from .codec import decode
 from .database import frame_id, frame_names, message
 
-__all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "TRY_BUDGET", "AuthCounters", "CycleSigner",
+__all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "RECENT", "TRY_BUDGET", "AuthCounters", "CycleSigner",
            "CycleVerifier", "authenticated_frames", "authenticator_of", "covered", "mac_covered_frames",
            "merge_counters", "saturated"]
 
@@ -51,6 +52,8 @@ TRY_BUDGET: Final = 64
 OPTIONAL: Final = {"FSW_TLM_AUTH": ("FSW_TLM_MEAS",)}
 #: Cycles with candidates kept at most (older ones are dropped: their authenticator is overdue).
 _PENDING_CYCLES: Final = 4
+#: Released contents remembered per frame (a verbatim replay of one of them is a replay, not a conflict).
+RECENT: Final = 32
 
 
 @functools.cache
@@ -130,6 +133,9 @@ class AuthCounters:
     :ivar dropped: candidates beyond :data:`KEEP` for one frame and cycle, or of a cycle dropped
         unverified (its authenticator never came).
     :ivar ctr_jumps: released frames whose E2E counter skipped values (:meth:`CycleVerifier.jump`).
+    :ivar replayed: frames and authenticators of a cycle already released (dropped), and candidates with
+        the very content of a frame released in the last :data:`RECENT` cycles (kept: a tagged frame's
+        value may repeat; a replay of authenticated traffic, never a conflict: the MAC decides).
     """
 
     verified: int = 0
@@ -137,6 +143,7 @@ class AuthCounters:
     conflicts: int = 0
     dropped: int = 0
     ctr_jumps: int = 0
+    replayed: int = 0
 
     @property
     def attacked(self) -> bool:
@@ -158,19 +165,28 @@ class CycleVerifier:
     def __init__(self, key: bytes, auth_frame: str) -> None:
         self.signer = CycleSigner(key, auth_frame)
         self.auth_frame = auth_frame
-        self.run_freshness = 0
-        self.counters = AuthCounters()
-        self._pending: dict[int, dict[str, list[bytes]]] = {}
+        self.start(0)
 
     def start(self, run_freshness: int) -> None:
         """A new run bound to ``run_freshness``: no candidates, counters from zero."""
         self.run_freshness = run_freshness
         self.counters = AuthCounters()
         self._pending = {}
+        self.last_released: int | None = None
+        self._recent: dict[str, deque[bytes]] = {}
+
+    def is_new(self, cycle: int) -> bool:
+        """Whether ``cycle`` is after the last one released (in the 16-bit cycle's half range)."""
+        return self.last_released is None or 0 < ((cycle - self.last_released) & 0xFFFF) < 0x8000
 
     def frame(self, name: str, cycle: int, payload: bytes) -> None:
         """A covered frame of ``cycle`` (CRC good, gate passed): a candidate until the authenticator."""
         cycle &= 0xFFFF
+        content = _content(payload)
+        if not self.is_new(cycle):
+            self.counters.replayed += 1  # a cycle already released: the MAC would refuse it, no conflict
+            return
+        recent = self._recent.get(name, ())
         slot = self._pending.get(cycle)
         if slot is None:
             if len(self._pending) >= _PENDING_CYCLES:  # the oldest cycle's authenticator never came
@@ -178,11 +194,12 @@ class CycleVerifier:
                 self.counters.dropped += sum(len(v) for v in self._pending.pop(oldest).values())
             slot = self._pending[cycle] = {}
         kept = slot.setdefault(name, [])
-        content = _content(payload)
         if any(_content(p) == content for p in kept):
             return  # the same content (a re-send, or a replay re-stamped): nothing new
-        if kept:
-            self.counters.conflicts += 1
+        if content in recent:
+            self.counters.replayed += 1  # a content released before (a replay, or a value that repeats)
+        elif any(_content(p) not in recent for p in kept):
+            self.counters.conflicts += 1  # two new contents for one frame and cycle: one is forged
         if len(kept) >= KEEP:
             self.counters.dropped += 1
             return
@@ -191,6 +208,9 @@ class CycleVerifier:
     def auth(self, cycle: int, mac: int, flags: int = 0) -> dict[str, bytes] | None:
         """The payloads of ``cycle`` that ``mac`` vouches for (the cycle then forgotten), or None."""
         cycle &= 0xFFFF
+        if not self.is_new(cycle):
+            self.counters.replayed += 1  # an authenticator of a cycle already released
+            return None
         slot = self._pending.get(cycle, {})
         names = self.signer.names(flags)
         if all(n in slot for n in names):
@@ -200,8 +220,12 @@ class CycleVerifier:
                     break
                 if 0 <= mac < 1 << CYCLE_MAC_BITS and hmac.compare_digest(
                         sign(self.run_freshness, cycle, combo, flags).to_bytes(4, "big"), mac.to_bytes(4, "big")):
-                    del self._pending[cycle]
+                    for old in [c for c in self._pending if not 0 < ((c - cycle) & 0xFFFF) < 0x8000]:
+                        del self._pending[old]  # this cycle and any before it: done
                     self.counters.verified += 1
+                    self.last_released = cycle
+                    for n, p in zip(names, combo, strict=True):
+                        self._recent.setdefault(n, deque(maxlen=RECENT)).append(_content(p))
                     return dict(zip(names, combo, strict=True))
         self.counters.auth_fail += 1
         return None

@@ -16,7 +16,7 @@ from bus_defs import dbc
 from bus_defs.cycle_auth import CycleSigner, CycleVerifier, saturated
 
 from .param_store import ParamStore
-from .rate_group import CYCLE_MOD, FAULT, RUN, Command, RateGroup
+from .rate_group import CYCLE_MOD, FAULT, STANDBY, Command, RateGroup
 from .telemetry import run_report
 
 __all__ = ["CycleLink"]
@@ -87,6 +87,6 @@ class CycleLink:
         table that flew (``params``), the run's counters, what the sensor gate refused, the saturation
         digest; FSW_REPORT_AUTH over them, bound to the run's START."""
         out.send_report(self.key, "FSW_REPORT_AUTH", self.run_freshness, run_report(
-            FAULT if rate_group.mode == FAULT else RUN, params.version, params.active_crc,
+            FAULT if rate_group.mode == FAULT else STANDBY, params.version, params.active_crc,
             rate_group.cycles if cycles is None else cycles, rate_group.published_overruns,
             saturated(self.sensors.counters), self.saturation))

@@ -74,7 +74,14 @@ def test_the_genuine_set_is_released_behind_forged_frames_and_counted() -> None:
     assert got == {"SENSORS_IMU": genuine[0], "SENSORS_NOZ": genuine[1]}
     assert ver.counters.verified == 1 and ver.counters.attacked
     assert ver.auth(5, sign.mac(7, 5, genuine)) is None  # released once: a replayed authenticator frees nothing
-    assert saturated(ver.counters) == {"AUTH_FAIL": 2, "CONFLICTS": 1, "CTR_JUMPS": 0}
+    ver.frame("SENSORS_IMU", 5, genuine[0])  # a replay of a released cycle: no candidate, no conflict
+    nxt = _sensors(6)
+    ver.frame("SENSORS_IMU", 6, genuine[0])  # a content released before, at the next cycle: kept, no conflict
+    ver.frame("SENSORS_IMU", 6, nxt[0])
+    ver.frame("SENSORS_NOZ", 6, nxt[1])
+    assert ver.counters.replayed == 3 and ver.counters.conflicts == 1
+    assert ver.auth(6, sign.mac(7, 6, nxt)) is not None  # the genuine one behind it
+    assert saturated(ver.counters) == {"AUTH_FAIL": 1, "CONFLICTS": 1, "CTR_JUMPS": 0}
 
 
 def test_a_forged_set_never_verifies_and_a_flood_of_candidates_is_bounded() -> None:

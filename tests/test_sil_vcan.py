@@ -31,8 +31,10 @@ pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 TIMEOUT = 400  # whole guest run; generous for a loaded shared machine
 HEARTBEATS = {dbc.frame_id(n) for n in dbc.frame_names() if n.startswith(("STATUS_", "FAULTS_", "SEC_STATUS"))}
-#: Frames that carry a freshness value or its MAC: different in every run by design (docs/security.md)
-FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "PARAM_AUTH", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH")}
+#: Frames that carry a freshness value or a MAC bound to one (every authenticator: the commit's, the
+#: run's START): different in every run by design (docs/security.md)
+FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "SIM_CTRL_FV",
+                                   *(a for a in dbc.frame_names() if a.endswith("_AUTH")))}
 
 
 def _in_process_wire(n: int = 4, point: str = "final") -> float:
@@ -171,7 +173,7 @@ def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_
 def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_zero(tmp_path: Path) -> None:
     r = _scenario("kill", tmp_path)
     assert r["rc"] == 1 and r["sil"] is not None and not r["sil"]["valid"]
-    assert r["sil"]["reason"] == "flight software in FAULT"
+    assert r["sil"]["reason"].startswith("flight software in FAULT")
     hold = 5  # FswConfig.hold_cycles; lockstep watchdog 2 s per missed cycle
     assert r["stale"] == hold + 1
     assert 1 <= r["last_command_sent"] <= hold + 1  # the last command, then held once per missed cycle

@@ -331,6 +331,9 @@ class TunerClient:
         v = got.values
         assert v is not None and got.name is not None
         if "CYCLE" in v:
+            if not self.tlm_auth.is_new(int(v["CYCLE"])):
+                self.tlm_auth.counters.replayed += 1  # a cycle already booked: a replay
+                return
             self._tlm_cycle = int(v["CYCLE"])
         elif self._tlm_cycle is None or self._tlm_cycle % 16 != int(v["CYCLE_TAG"]):
             return  # not of the cycle being sent: never authenticated

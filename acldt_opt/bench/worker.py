@@ -100,15 +100,17 @@ class AlphaHistory(can.Listener):
         got = self.rx.check(msg)
         if got.values is None or not got.accepted:
             return
+        if self.truth.run_freshness != self._run_freshness():  # a new run: its START binds the MACs
+            self.truth.start(self._run_freshness())
         if got.name == "TRUTH_1":
+            if not self.truth.is_new(int(got.values["CYCLE"])):
+                return  # a cycle already authenticated: a replay
             self.cycle = int(got.values["CYCLE"])
             if self.kill_at is not None and self.cycle >= self.kill_at[0]:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(self.kill_at[1], signal.SIGKILL)
                 self.kill_at = None
         if got.name == "TRUTH_AUTH":
-            if self.truth.run_freshness != self._run_freshness():  # a new run: its START binds the MACs
-                self.truth.start(self._run_freshness())
             released = self.truth.auth(int(got.values["CYCLE"]), int(got.values["AUTH_MAC"]))
             if released is not None:
                 k = int(got.values["CYCLE"])
