@@ -7,7 +7,8 @@ before the caller acts on them; ``path=None`` keeps them in memory only (unit te
 is all zeros; a file that cannot be read, lacks a counter or holds one out of its range is never
 taken as zero (that would re-open every recorded command to replay): the caller's ``unreadable``
 error is raised, with its own message. Both :class:`bus_defs.secoc.LastFreshness` (the plant, the
-tuner's side of run control) and :class:`flight_sw.freshness.CounterFile` are this store.
+tuner's side of run control) and :class:`flight_sw.freshness.CounterFile` are this store;
+:func:`in_window` is the one freshness rule of every receiver (:data:`FRESHNESS_WINDOW`).
 """
 
 from __future__ import annotations
@@ -20,10 +21,22 @@ from typing import Final
 
 from .mailbox import post_json
 
-__all__ = ["FRESHNESS_MAX", "CounterStore", "state_path"]
+__all__ = ["FRESHNESS_MAX", "FRESHNESS_WINDOW", "CounterStore", "in_window", "state_path"]
 
 #: FRESHNESS is a 32-bit unsigned field on the bus.
 FRESHNESS_MAX: Final = 0xFFFFFFFF
+#: How far ahead of the last accepted value a receiver accepts a freshness value (docs/security.md,
+#: "Freshness window"): far more than any gap a genuine sender skips between two of its messages
+#: (values used by the other receiver, a few refused attempts), tiny against 2**32, so that one
+#: authentic but absurd jump (a tuner fooled by a forged SEC_STATUS of 0xFFFFFFFE) is refused and can
+#: never use the counter up.
+FRESHNESS_WINDOW: Final = 1 << 16
+
+
+def in_window(last: int, value: int) -> bool:
+    """True if ``value`` may follow the last accepted freshness value ``last``: above it, at most
+    :data:`FRESHNESS_WINDOW` ahead, and a 32-bit value."""
+    return last < value <= min(last + FRESHNESS_WINDOW, FRESHNESS_MAX)
 
 
 def state_path(name: str, env_var: str | None = None) -> Path:

@@ -6,7 +6,8 @@ TONE_COUNT, RAMP, RUN_CYCLES, FRESHNESS} and MEAS_AUTH {AUTH_MAC} = the 64 most 
 HMAC-SHA-256(key, ``"acldt-measure/1"`` ‖ 0 ‖ FRESHNESS ‖ MEAS_COMMIT bytes 0..3 ‖ each staged
 MEAS_TONE's bytes 1..7 without the E2E counter nibble, in index order). :class:`MeasureGate` holds
 the staged frames and releases the request only when it is complete, the MAC is right and the
-receiver's ``consume(freshness)`` accepts the freshness value (above the last one, stored). What the
+receiver's ``consume(freshness)`` accepts the freshness value (above the last one and within the
+window, stored). What the
 request means (tones, the run) is each node's business: this module knows only the wire.
 """
 
@@ -48,46 +49,63 @@ class MeasureRequest:
 
 
 class MeasureGate:
-    """Stages MEAS_TONE frames and the MEAS_COMMIT; :meth:`auth` answers its MEAS_AUTH with the
-    request or the DBC reason label of the refusal (``INCOMPLETE``, ``NOT_AUTHENTICATED``,
-    ``STALE_FRESHNESS``, in that order; an authentic, fresh commit uses its freshness value up).
-    Every attempt clears what was staged."""
+    """Stages MEAS_TONE frames (by index: the last of each) and the last :data:`KEEP` MEAS_COMMITs;
+    :meth:`auth` answers a MEAS_AUTH with the request or the DBC reason label of the refusal
+    (``INCOMPLETE``, ``NOT_AUTHENTICATED``, ``STALE_FRESHNESS``, in that order; an authentic, fresh
+    commit uses its freshness value up).
+
+    The commits are tried newest first, so that a forged MEAS_COMMIT slipped in between the genuine
+    one and its MEAS_AUTH cannot hide it. A refused MEAS_AUTH clears nothing (a forged one does not
+    cancel the genuine commit whose MEAS_AUTH follows); an authentic commit whose freshness value is
+    refused (a replay) is dropped. A released request clears everything staged; the commits held
+    and not chosen are counted in :attr:`refused`, like every refusal."""
+
+    #: MEAS_COMMIT payloads kept
+    KEEP: Final = 4
 
     def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
         self.key = key
         self.consume = consume
         self.refused = 0
         self._tones: dict[int, tuple[bytes, Mapping]] = {}
-        self._commit: tuple[bytes, Mapping] | None = None
+        self._commits: list[tuple[bytes, Mapping]] = []
 
     def tone(self, payload: bytes, values: Mapping) -> None:
         self._tones[int(values["TONE_INDEX"])] = (bytes(payload), values)
 
     def commit(self, payload: bytes, values: Mapping) -> None:
-        self._commit = (bytes(payload), values)
+        self._commits.append((bytes(payload), values))
+        if len(self._commits) > self.KEEP:
+            self.refused += len(self._commits) - self.KEEP  # pushed out: never authenticated
+            del self._commits[: -self.KEEP]
 
     def clear(self) -> None:
-        self._tones, self._commit = {}, None
+        self._tones, self._commits = {}, []
 
     def auth(self, mac: int) -> MeasureRequest | str | None:
         """The request, a refusal reason, or None for a MEAS_AUTH with no MEAS_COMMIT before it."""
-        commit, tones = self._commit, self._tones
-        self.clear()
-        if commit is None:
+        if not self._commits:
             self.refused += 1
             return None
-        payload, v = commit
-        count = int(v["TONE_COUNT"])
-        if any(i not in tones for i in range(count)):
-            self.refused += 1
-            return "INCOMPLETE"
-        fresh = int(v["FRESHNESS"])
-        staged = [tones[i][0] for i in range(count)]
-        if not secoc.mac_equal(mac, measure_mac(self.key, fresh, payload, staged)):
-            self.refused += 1
-            return "NOT_AUTHENTICATED"
-        if not self.consume(fresh):
-            self.refused += 1
-            return "STALE_FRESHNESS"
-        return MeasureRequest(signal=int(v["MEAS_SIGNAL"]), ramp=int(v["RAMP"]), run_cycles=int(v["RUN_CYCLES"]),
-                              freshness=fresh, tones=tuple(tones[i][1] for i in range(count)))
+        tones = self._tones
+        reason = None
+        for commit in reversed(self._commits):
+            payload, v = commit
+            count = int(v["TONE_COUNT"])
+            if any(i not in tones for i in range(count)):
+                reason = reason or "INCOMPLETE"
+                continue
+            reason = reason or "NOT_AUTHENTICATED"
+            fresh = int(v["FRESHNESS"])
+            if not secoc.mac_equal(mac, measure_mac(self.key, fresh, payload, [tones[i][0] for i in range(count)])):
+                continue
+            self._commits.remove(commit)
+            if not self.consume(fresh):
+                self.refused += 1
+                return "STALE_FRESHNESS"
+            self.refused += len(self._commits)  # held, not chosen
+            self.clear()
+            return MeasureRequest(signal=int(v["MEAS_SIGNAL"]), ramp=int(v["RAMP"]), run_cycles=int(v["RUN_CYCLES"]),
+                                  freshness=fresh, tones=tuple(tones[i][1] for i in range(count)))
+        self.refused += 1  # vouches for no commit held: what is staged stays for the genuine MEAS_AUTH
+        return reason

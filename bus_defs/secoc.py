@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Final
 
 from .errors import BusDefsError
-from .freshness import FRESHNESS_MAX, CounterStore
+from .freshness import FRESHNESS_MAX, CounterStore, in_window
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
            "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
@@ -126,8 +126,10 @@ class LastFreshness:
         self.value = self.store.load()["freshness"]
 
     def accept(self, freshness: int) -> bool:
-        """True (and stored) if ``freshness`` is above the last accepted value."""
-        if not self.value < freshness <= FRESHNESS_MAX:
+        """True (and stored) if ``freshness`` is above the last accepted value and at most
+        :data:`bus_defs.freshness.FRESHNESS_WINDOW` ahead of it (:func:`bus_defs.freshness.in_window`);
+        a value outside the window changes nothing, on disk or here."""
+        if not in_window(self.value, freshness):
             return False
         self.store.store({"freshness": freshness})
         self.value = freshness
@@ -160,10 +162,22 @@ def result_mac(key: bytes, start_freshness: int, max_alpha: bytes, sim_result: b
 
 
 class CommandGate:
-    """Holds a SIM_CTRL until its SIM_CTRL_FV and SIM_CTRL_AUTH have arrived; releases it only when
-    the MAC is right and ``consume(freshness)`` accepts the freshness value (above the last one,
-    stored). Anything out of order, forged or replayed is counted in :attr:`refused`, never acted on.
+    """Holds SIM_CTRL payloads and SIM_CTRL_FV values until a SIM_CTRL_AUTH vouches for one pair;
+    releases that command only when the MAC is right and ``consume(freshness)`` accepts the
+    freshness value (above the last one and within the window, stored).
+
+    It keeps the last :data:`KEEP` of each, so that a forged SIM_CTRL or SIM_CTRL_FV slipped in
+    between the genuine frames cannot hide them: on SIM_CTRL_AUTH the pairs (a SIM_CTRL and an
+    FV received after it) are tried newest first. A SIM_CTRL_AUTH that vouches for no pair is
+    counted in :attr:`refused` and clears nothing (a forged one does not cancel the genuine command
+    whose AUTH follows); an authentic pair whose freshness value is refused (a replay) is counted and
+    dropped. When a command is released every other frame held is counted in :attr:`refused` (it was
+    not chosen) and forgotten; so is one pushed out of the last :data:`KEEP`. Nothing unauthenticated
+    is ever acted on.
     """
+
+    #: SIM_CTRL payloads and SIM_CTRL_FV values kept (each)
+    KEEP: Final = 4
 
     def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
         self.key = key
@@ -171,30 +185,44 @@ class CommandGate:
         self.refused = 0
         #: the freshness value of the last command released (a run's START binds its result to it)
         self.last_released = 0
-        self._ctrl: tuple[bytes, Mapping] | None = None
-        self._fv: int | None = None
+        self._seq = 0  # arrival order: an FV pairs only with a SIM_CTRL received before it
+        self._ctrls: list[tuple[int, bytes, Mapping]] = []
+        self._fvs: list[tuple[int, int]] = []
+
+    def _keep(self, held: list) -> None:
+        if len(held) > self.KEEP:
+            self.refused += len(held) - self.KEEP  # pushed out: never authenticated
+            del held[: -self.KEEP]
 
     def ctrl(self, payload: bytes, values: Mapping) -> None:
-        if self._ctrl is not None:
-            self.refused += 1  # the previous one never got its authenticator
-        self._ctrl, self._fv = (bytes(payload), values), None
+        self._seq += 1
+        self._ctrls.append((self._seq, bytes(payload), values))
+        self._keep(self._ctrls)
 
     def freshness(self, value: int) -> None:
-        if self._ctrl is None or self._fv is not None:
-            self.refused += 1
-            self._ctrl, self._fv = None, None
-            return
-        self._fv = value
+        self._seq += 1
+        self._fvs.append((self._seq, int(value)))
+        self._keep(self._fvs)
 
     def auth(self, mac: int) -> Mapping | None:
         """The command's signals when authentic and fresh, else None (counted)."""
-        ctrl, fv = self._ctrl, self._fv
-        self._ctrl, self._fv = None, None
-        if ctrl is None or fv is None or not mac_equal(mac, ctrl_mac(self.key, fv, ctrl[0])) or not self.consume(fv):
-            self.refused += 1
-            return None
-        self.last_released = fv
-        return ctrl[1]
+        for c in reversed(self._ctrls):
+            for f in reversed(self._fvs):
+                if f[0] < c[0]:
+                    break  # the FVs are in arrival order: none further back follows this SIM_CTRL
+                if not mac_equal(mac, ctrl_mac(self.key, f[1], c[1])):
+                    continue
+                self._ctrls.remove(c)
+                self._fvs.remove(f)
+                if not self.consume(f[1]):
+                    self.refused += 1  # authentic but replayed (or beyond the window): dropped
+                    return None
+                self.refused += len(self._ctrls) + len(self._fvs)  # held, not chosen
+                self._ctrls, self._fvs = [], []
+                self.last_released = f[1]
+                return c[2]
+        self.refused += 1  # vouches for nothing held: forged, or no command pending; what is held stays
+        return None
 
 
 class ResultCheck:

@@ -11,7 +11,8 @@ and the answers into PARAM_ACK frames.
 * COMMIT (PARAM_COMMIT + PARAM_AUTH), checked in this order: NOT_IN_STANDBY, INCOMPLETE_TABLE
   (count ≠ the table's size or a slot missing), NOT_AUTHENTICATED (the 64-bit MAC of
   :mod:`flight_sw.upload` over freshness, version, count, rollback flag and the staged values),
-  STALE_FRESHNESS (FRESHNESS not above the last accepted one: a replay), ROLLBACK (TABLE_VERSION not
+  STALE_FRESHNESS (FRESHNESS not above the last accepted one — a replay — or more than
+  :data:`bus_defs.freshness.FRESHNESS_WINDOW` above it: nothing is used up), ROLLBACK (TABLE_VERSION not
   above the active one without the ROLLBACK flag), OUT_OF_RANGE (the table as a whole or the law's
   design refuses it), else OK: the staged table becomes active.
 * An authenticated, fresh commit consumes its freshness value whatever follows (so it can never be
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from bus_defs.dbc import param_table_crc
+from bus_defs.freshness import in_window
 
 from .freshness import CounterFile, SecurityCounters
 from .params import PARAMS, ParamError, ParamTable, check_value, make_table
@@ -115,7 +117,7 @@ class ParamStore:
                 commit_mac(self.key, freshness=freshness, version=version, count=count, rollback=rollback,
                            values=values).to_bytes(8, "big")):
             reason = "NOT_AUTHENTICATED"
-        elif freshness <= self.counters.freshness:
+        elif not in_window(self.counters.freshness, freshness):  # a replay, or a jump beyond the window
             reason = "STALE_FRESHNESS"
         else:
             # authentic and fresh: the freshness value is used up, whatever the answer
@@ -137,8 +139,9 @@ class ParamStore:
 
     def consume_freshness(self, freshness: int) -> bool:
         """Another authenticated message (a SIM_CTRL) used ``freshness``: True (stored) if above the
-        last accepted one — one counter for every message of the tuner."""
-        if not self.counters.freshness < freshness <= 0xFFFFFFFF:
+        last accepted one and within :data:`bus_defs.freshness.FRESHNESS_WINDOW` of it — one counter
+        for every message of the tuner. Outside the window nothing changes."""
+        if not in_window(self.counters.freshness, freshness):
             return False
         self._store(SecurityCounters(freshness, self.counters.version))
         return True

@@ -58,7 +58,7 @@ def test_refusals_come_in_order_incomplete_unauthenticated_stale_and_use_nothing
     assert counter.last == 0
     assert isinstance(_feed(gate, tones, commit, mac), MeasureRequest)
     assert _feed(gate, tones, commit, mac) == "STALE_FRESHNESS"  # the recorded commit replayed
-    assert gate.refused == 4
+    assert gate.refused == 7  # 3 refusals, the 3 older copies of the commit held and not chosen, the replay
     assert gate.auth(mac) is None  # a lone MEAS_AUTH: nothing to answer
 
 
@@ -80,3 +80,28 @@ def test_the_mac_ignores_only_the_e2e_fields_of_the_tones() -> None:
                             counter=9) for t in tones]
     assert restamped != tones
     assert measure_mac(KEY, 10, commit, restamped) == measure_mac(KEY, 10, commit, tones)
+
+
+@pytest.mark.parametrize("attack", ["commit", "auth", "both"])
+def test_a_forged_commit_or_auth_between_the_genuine_ones_does_not_deny_the_measurement(attack: str) -> None:
+    """SEC-14 for measurements: a forged MEAS_COMMIT after the genuine one (the longest run, the last
+    freshness value; MEAS_COMMIT has no E2E: anyone can make one), a forged MEAS_AUTH before the genuine one: the
+    genuine commit is released exactly once, the replay is still refused."""
+    counter = Counter()
+    gate = MeasureGate(KEY, counter)
+    tones, commit, mac = _frames(fresh=30)
+    for t in tones:
+        gate.tone(t, dbc.decode("MEAS_TONE", t))
+    gate.commit(commit, dbc.decode("MEAS_COMMIT", commit))
+    if attack in ("commit", "both"):
+        forged = dbc.encode("MEAS_COMMIT", {"MEAS_SIGNAL": 1, "TONE_COUNT": 3, "RAMP": 100, "RUN_CYCLES": 20000,
+                                            "FRESHNESS": 0xFFFFFFFF})
+        gate.commit(forged, dbc.decode("MEAS_COMMIT", forged))
+    if attack in ("auth", "both"):
+        assert gate.auth(mac ^ 0xFF00) == "NOT_AUTHENTICATED" and counter.last == 0
+    got = gate.auth(mac)
+    assert isinstance(got, MeasureRequest) and (got.freshness, got.run_cycles) == (30, 1500)
+    assert counter.last == 30
+    assert gate.refused == {"commit": 1, "auth": 1, "both": 2}[attack]
+    assert gate.auth(mac) is None  # released once: nothing is held any more
+    assert _feed(gate, tones, commit, mac) == "STALE_FRESHNESS"  # the recorded commit replayed

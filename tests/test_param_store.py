@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from bus_defs.dbc import param_table_crc
+from bus_defs.freshness import FRESHNESS_WINDOW
 from flight_sw import law
 from flight_sw.errors import ParamError
 from flight_sw.freshness import CounterFile, SecurityCounters
@@ -249,3 +250,26 @@ def test_every_reason_is_a_dbc_label() -> None:
 
     for reason in REASONS:
         dbc.enum_value("PARAM_ACK", "REASON", reason)
+
+
+@pytest.mark.parametrize("jump", [1 << 31, "max", FRESHNESS_WINDOW + 1])
+def test_an_authentic_commit_beyond_the_freshness_window_is_stale_and_changes_nothing(tmp_path, jump) -> None:
+    """SEC-13: a tuner-signed commit (right MAC) whose freshness value is last + 2**31, 0xFFFFFFFF or
+    one beyond FRESHNESS_WINDOW — a tuner fooled by a forged SEC_STATUS — is STALE_FRESHNESS like a
+    replay: the counter file is unchanged, nothing is active; so is a SIM_CTRL's; last + 1 and last +
+    FRESHNESS_WINDOW are accepted."""
+    path = tmp_path / "counters.json"
+    store = _store(CounterFile(path))
+    _stage(store, 1)
+    assert _commit(store, freshness=1000).reason == "OK"
+    before, active = path.read_bytes(), _snapshot(store)
+    value = 0xFFFFFFFF if jump == "max" else 1000 + jump
+    _stage(store, 2, _table_b())
+    assert _commit(store, values=_table_b(), freshness=value).reason == "STALE_FRESHNESS"
+    assert not store.consume_freshness(value)
+    assert path.read_bytes() == before and _snapshot(store) == active and store.freshness == 1000
+    assert CounterFile(path).load() == SecurityCounters(1000, 1)
+    assert _commit(store, values=_table_b(), freshness=1001).reason == "OK"  # last + 1
+    assert _commit(store, values=_table_b(), freshness=1001 + FRESHNESS_WINDOW).reason == "OK"  # last + WINDOW
+    assert store.consume_freshness(1001 + 2 * FRESHNESS_WINDOW)
+    assert CounterFile(path).load() == SecurityCounters(1001 + 2 * FRESHNESS_WINDOW, 3)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from bus_defs import dbc, secoc
+from bus_defs.freshness import FRESHNESS_MAX, FRESHNESS_WINDOW, in_window
 
 KEY = bytes(range(50, 82))
 
@@ -31,19 +32,77 @@ def test_the_command_gate_releases_only_an_authentic_fresh_command_in_order() ->
     payload = _ctrl()
     mac = secoc.ctrl_mac(KEY, 7, payload)
     assert gate.auth(mac) is None  # no command pending
-    gate.freshness(7)  # no command pending
+    gate.freshness(7)  # no command pending: an FV pairs only with a SIM_CTRL before it
     gate.ctrl(payload, {"CMD": 1})
-    assert gate.auth(mac) is None  # no freshness value yet
-    gate.ctrl(payload, {"CMD": 1})
+    assert gate.auth(mac) is None  # no freshness value after the command yet
     gate.freshness(7)
     assert gate.auth(mac ^ 1) is None  # wrong MAC
-    gate.ctrl(payload, {"CMD": 1})
-    gate.freshness(7)
+    assert gate.refused == 3 and seen == []  # nothing released, nothing used up
     assert gate.auth(mac) == {"CMD": 1} and gate.last_released == 7 and seen == [7]
+    assert gate.refused == 4  # the lone FV, held and not chosen
     gate.ctrl(payload, {"CMD": 1})
     gate.freshness(7)
     assert gate.auth(mac) is None  # replayed: freshness used up
     assert gate.refused == 5
+    gate.freshness(8)
+    assert gate.auth(secoc.ctrl_mac(KEY, 8, payload)) is None  # the replayed SIM_CTRL was dropped with its FV
+    assert gate.refused == 6 and seen == [7]
+
+
+def _gate() -> tuple[secoc.CommandGate, list[int]]:
+    seen: list[int] = []
+    fresh = secoc.LastFreshness(None)
+    return secoc.CommandGate(KEY, lambda fv: fresh.accept(fv) and not seen.append(fv)), seen
+
+
+def _forged_ctrl() -> bytes:
+    """A SIM_CTRL with a good E2E CRC (anyone can make one): a STOP where the tuner sent a RESET."""
+    return _ctrl("STOP", counter=5)
+
+
+@pytest.mark.parametrize("attack", ["ctrl", "fv", "auth", "all"])
+def test_a_forged_frame_between_the_genuine_ones_does_not_deny_the_command(attack: str) -> None:
+    """SEC-14: a forged SIM_CTRL after the genuine one, a forged SIM_CTRL_FV after the genuine FV, a
+    forged SIM_CTRL_AUTH before the genuine AUTH (or all three): the genuine command is released
+    exactly once, a forged frame is counted only when it is not chosen, the replay is still refused."""
+    gate, seen = _gate()
+    genuine = _ctrl("RESET", counter=1)
+    mac = secoc.ctrl_mac(KEY, 40, genuine)
+    gate.ctrl(genuine, {"CMD": "RESET"})
+    if attack in ("ctrl", "all"):
+        gate.ctrl(_forged_ctrl(), {"CMD": "STOP"})
+    gate.freshness(40)
+    if attack in ("fv", "all"):
+        gate.freshness(0xFFFFFFFF)
+    if attack in ("auth", "all"):
+        assert gate.auth(secoc.ctrl_mac(KEY, 41, _forged_ctrl()) ^ 0x5A) is None
+        assert gate.auth(0) is None  # a second one: still nothing cleared
+    forged_auths = 2 if attack in ("auth", "all") else 0
+    assert gate.refused == forged_auths and seen == []
+    assert gate.auth(mac) == {"CMD": "RESET"} and seen == [40] and gate.last_released == 40
+    assert gate.refused == forged_auths + {"ctrl": 1, "fv": 1, "auth": 0, "all": 2}[attack]
+    assert gate.auth(mac) is None  # the genuine AUTH again: nothing pending, released once
+    for _ in range(2):  # the recorded command replayed (re-stamped E2E): its freshness is used up
+        gate.ctrl(_ctrl("RESET", counter=9), {"CMD": "RESET"})
+        gate.freshness(40)
+        assert gate.auth(mac) is None
+    assert seen == [40]
+
+
+def test_the_command_gate_keeps_the_last_few_of_each() -> None:
+    gate, seen = _gate()
+    genuine = _ctrl("RESET", counter=1)
+    gate.ctrl(genuine, {"CMD": "RESET"})
+    for k in range(secoc.CommandGate.KEEP - 1):  # forged after it: the genuine one is still held
+        gate.ctrl(_ctrl("STOP", counter=k + 2), {"CMD": "STOP"})
+    gate.freshness(3)
+    assert gate.auth(secoc.ctrl_mac(KEY, 3, genuine)) == {"CMD": "RESET"} and seen == [3]
+    assert gate.refused == secoc.CommandGate.KEEP - 1
+    gate.ctrl(genuine, {"CMD": "RESET"})  # a flood of KEEP forged commands pushes it out (bus-load DoS)
+    for k in range(secoc.CommandGate.KEEP):
+        gate.ctrl(_ctrl("STOP", counter=k + 2), {"CMD": "STOP"})
+    gate.freshness(4)
+    assert gate.auth(secoc.ctrl_mac(KEY, 4, genuine)) is None and seen == [3]
 
 
 def test_the_result_check_finds_the_genuine_pair_behind_a_forged_frame() -> None:
@@ -68,3 +127,34 @@ def test_the_last_freshness_value_persists_and_only_grows(tmp_path) -> None:
     path.write_text("nonsense")
     with pytest.raises(secoc.BenchKeyError, match="unreadable"):
         secoc.LastFreshness(path)
+
+
+@pytest.mark.parametrize("jump", [1 << 31, "max", FRESHNESS_WINDOW + 1])
+def test_the_plant_freshness_accepts_only_a_window_ahead_and_a_jump_changes_nothing(tmp_path, jump) -> None:
+    """SEC-13 at the plant: an authentic command (tuner-signed) with a freshness value beyond
+    FRESHNESS_WINDOW — last + 2**31, 0xFFFFFFFF — is refused like a replay, counted, and leaves the
+    counter file as it was; last + 1 and last + FRESHNESS_WINDOW are accepted."""
+    path = tmp_path / "plant.json"
+    f = secoc.LastFreshness(path)
+    assert f.accept(100)
+    before = path.read_bytes()
+    value = 0xFFFFFFFF if jump == "max" else 100 + jump
+    gate = secoc.CommandGate(KEY, f.accept)
+    payload = _ctrl()
+    gate.ctrl(payload, {"CMD": 1})
+    gate.freshness(value)
+    assert gate.auth(secoc.ctrl_mac(KEY, value, payload)) is None and gate.refused == 1
+    assert path.read_bytes() == before and secoc.LastFreshness(path).value == f.value == 100
+    gate.ctrl(payload, {"CMD": 1})
+    gate.freshness(101)
+    assert gate.auth(secoc.ctrl_mac(KEY, 101, payload)) == {"CMD": 1}
+    assert f.accept(101 + FRESHNESS_WINDOW) and secoc.LastFreshness(path).value == 101 + FRESHNESS_WINDOW
+    assert not f.accept(101 + 2 * FRESHNESS_WINDOW + 1)
+
+
+def test_the_window_is_tiny_against_the_32_bit_counter() -> None:
+    """The one window of every receiver: one authentic jump can use up at most 1 / 65 536 of the counter."""
+    assert FRESHNESS_WINDOW == 1 << 16 and FRESHNESS_WINDOW * 65536 == FRESHNESS_MAX + 1
+    assert in_window(0, 1) and in_window(0, FRESHNESS_WINDOW) and not in_window(0, FRESHNESS_WINDOW + 1)
+    assert not in_window(5, 5) and not in_window(5, 4)
+    assert in_window(FRESHNESS_MAX - 1, FRESHNESS_MAX) and not in_window(FRESHNESS_MAX, FRESHNESS_MAX + 1)

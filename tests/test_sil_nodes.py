@@ -610,7 +610,8 @@ def test_commands_act_only_when_authentic_and_fresh(buses) -> None:
     up.ctrl("START")
     assert up.node.mode == RUN
     up.ctrl("STOP", freshness=recorded)  # the recorded STOP replayed (re-stamped E2E, same MAC)
-    assert up.node.mode == RUN and up.node.commands.refused == 3
+    # the public key's AUTH; the lone and the public key's SIM_CTRL and FV, not chosen by the genuine STOP; the replay
+    assert up.node.mode == RUN and up.node.commands.refused == 5
 
 
 def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> None:
@@ -643,14 +644,14 @@ def test_the_plant_obeys_only_authenticated_fresh_commands(buses) -> None:
     idle, ready = (dbc.enum_value("STATUS_PLANT", "PLANT_STATE", s) for s in ("IDLE", "READY"))
     for m in [tx.message("SIM_CTRL", reset), *command(5, BENCH_KEY)]:  # no authenticator; the public key
         plant.handle(m)
-    assert plant.state == idle and plant.commands.refused == 2
+    assert plant.state == idle and plant.commands.refused == 1  # the AUTH; the frames held are counted when not chosen
     for m in command(5):
         plant.handle(m)
     assert plant.state == ready
     plant.state = idle
     for m in command(5):  # the same command replayed (re-stamped E2E, same freshness and MAC)
         plant.handle(m)
-    assert plant.state == idle and plant.commands.refused == 3
+    assert plant.state == idle and plant.commands.refused == 5  # + the 3 frames not chosen, the replay
 
 
 # ------------------------------------------------------------------ real-time scheduling (docs/timing.md TIME-10)
