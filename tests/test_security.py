@@ -10,13 +10,14 @@ from __future__ import annotations
 import os
 import stat
 import threading
+import time
 import uuid
 
 import can
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
-from acldt_opt.bench.tuner import TunerClient
+from acldt_opt.bench.tuner import SilError, TunerClient
 from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from bus_defs.database import lookup_id
@@ -327,3 +328,97 @@ def test_frames_already_queued_are_taken_without_waiting_a_batch_period(bench, m
     assert sleeps == []  # twenty frames, each taken at once
     tuner.wait_for("TRUTH_1", 0.05)  # nothing queued: now it sleeps (batch periods up to the deadline)
     assert sleeps and max(sleeps) <= tuner_mod.BATCH_S
+
+
+# ------------------------------------------------------------------ not deniable by a few frames (SEC-13..15)
+
+def _overwrite_a_staged_value(bench: Bench, index: int, value: float, times: int) -> tuple[TunerClient, list[str]]:
+    """A recording tuner whose genuine PARAM_SET ``index`` is, once acknowledged, overwritten in the same
+    transaction by the attacker (a valid value; an E2E frame with a counter that leaves the tuner's
+    next one acceptable) — in the first ``times`` transactions. Returns the tuner and its commits' answers."""
+    tuner, sent = _recording_tuner(bench)
+    attacker = bench.bus()
+    set_param, commit = tuner.set_param, tuner.commit
+    left = [times]
+    answers: list[str] = []
+
+    def overwritten(i: int, v: float, **kw) -> str:
+        reason = set_param(i, v, **kw)
+        if i == index and left[0] > 0:
+            left[0] -= 1
+            last = next(m for m in reversed(sent) if lookup_id(m.arbitration_id) == "PARAM_SET")
+            ctr = (int(dbc.decode("PARAM_SET", bytes(last.data))["E2E_CTR"]) + 8) % 16
+            forged = dbc.encode("PARAM_SET", {"PARAM_TXN": tuner.txn, "PARAM_INDEX": index,
+                                              dbc.param_signal(index): value}, counter=ctr)
+            attacker.send(can.Message(arbitration_id=dbc.frame_id("PARAM_SET"), data=forged, is_extended_id=False))
+            deadline = time.monotonic() + 5
+            while bench.fsw.params.staged.get(index) != value and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert bench.fsw.params.staged.get(index) == value, "the forged PARAM_SET was not staged"
+        return reason
+
+    def answered(*args, **kw):
+        got = commit(*args, **kw)
+        answers.append(got[0])
+        return got
+
+    tuner.set_param = overwritten  # type: ignore[method-assign]
+    tuner.commit = answered  # type: ignore[method-assign]
+    return tuner, answers
+
+
+def test_a_forged_param_set_costs_the_upload_one_retry(bench) -> None:
+    """SEC-15: a forged PARAM_SET overwrites a staged value (k_f = 9.5) once: the first commit is
+    NOT_AUTHENTICATED, the tuner stages the whole table again in a new transaction and the upload
+    succeeds; the forged value never becomes active."""
+    bench.start_fsw()
+    tuner, answers = _overwrite_a_staged_value(bench, 0, 9.5, times=1)
+    table = _table()
+    assert table.k_f != 9.5
+    txn = tuner.txn
+    crc = tuner.upload(table)
+    assert answers == ["NOT_AUTHENTICATED", "OK"] and tuner.txn == txn + 2
+    assert crc == bench.fsw.active_crc == dbc.param_table_crc([getattr(table, p.name) for p in PARAMS])
+    assert bench.fsw.params.active.k_f == pytest.approx(table.k_f)
+
+
+def test_an_upload_overwritten_twice_says_it_retried(bench) -> None:
+    bench.start_fsw()
+    tuner, answers = _overwrite_a_staged_value(bench, 0, 9.5, times=2)
+    with pytest.raises(SilError, match="NOT_AUTHENTICATED after one retry"):
+        tuner.upload(_table())
+    assert answers == ["NOT_AUTHENTICATED", "NOT_AUTHENTICATED"] and bench.fsw.active is None
+
+
+def _forge_sec_status(bench: Bench, freshness: int) -> None:
+    attacker = bench.bus()
+    for ctr in (0, 1):  # one of two consecutive counters follows whatever the tuner saw last
+        data = dbc.encode("SEC_STATUS", {"FRESHNESS": freshness, "TABLE_VERSION": 7}, counter=ctr)
+        attacker.send(can.Message(arbitration_id=dbc.frame_id("SEC_STATUS"), data=data, is_extended_id=False))
+
+
+def test_a_forged_sec_status_never_uses_the_counter_up(bench) -> None:
+    """SEC-13 on the bus: a forged SEC_STATUS of 0xFFFFFFFE. A tuner that has seen a commit accepted does
+    not believe it (more than FRESHNESS_WINDOW above) and uploads on; a new tuner is fooled into an
+    authentic commit with freshness 0xFFFFFFFF, which the flight software refuses (STALE_FRESHNESS: beyond
+    its window) with its counter file unchanged — the counter is never used up."""
+    bench.start_fsw()
+    tuner = TunerClient(bench.bus(), key=KEY)
+    tuner.upload(_table())
+    _forge_sec_status(bench, 0xFFFFFFFE)
+    tuner._pump(tuner.clock() + 0.3)
+    assert tuner.unbelieved_sec_status >= 1 and tuner.fsw_freshness == bench.fsw.params.freshness == 1
+    crc = tuner.upload(_table(k_f=2.5))
+    assert crc == bench.fsw.active_crc and bench.fsw.params.freshness == 2
+    before = bench.state_file.read_bytes()
+    fooled = TunerClient(bench.bus(), key=KEY)
+    assert fooled.wait_for("SEC_STATUS", 5) is not None
+    _forge_sec_status(bench, 0xFFFFFFFE)
+    fooled._pump(fooled.clock() + 0.3)
+    assert fooled.fsw_freshness == 0xFFFFFFFE  # nothing to check it against yet
+    with pytest.raises(SilError, match="STALE_FRESHNESS"):
+        fooled.upload(_table(k_f=3.0))
+    assert bench.state_file.read_bytes() == before and bench.fsw.params.freshness == 2
+    assert bench.fsw.active_crc == crc
+    assert tuner.upload(_table(k_f=3.0)) == bench.fsw.active_crc  # the counter goes on from 3
+    assert bench.fsw.params.freshness == 3

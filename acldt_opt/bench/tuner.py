@@ -19,6 +19,7 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
+from bus_defs.freshness import FRESHNESS_WINDOW
 from bus_defs.ports import InputPorts
 from bus_defs.rawcan import FrameIO, exact_filters
 from flight_sw.params import PARAMS, ParamTable
@@ -208,6 +209,10 @@ class TunerClient:
         self.fsw_freshness: int | None = None
         self.fsw_version = 0
         self._sent_freshness = 0
+        #: the last freshness value the flight software is known to have used up (a commit's answer;
+        #: None before the first): a SEC_STATUS more than FRESHNESS_WINDOW above it is not believed
+        self._accepted_freshness: int | None = None
+        self.unbelieved_sec_status = 0  # SEC_STATUS frames so refused (forged: docs/security.md)
         self._run_fv = 0  # the freshness value of the last START: the plant's result is bound to it
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
@@ -293,6 +298,11 @@ class TunerClient:
     def _book_sec_status(self, got: dbc.Received) -> None:
         v = got.values
         assert v is not None
+        if self._accepted_freshness is not None and int(v["FRESHNESS"]) > self._accepted_freshness + FRESHNESS_WINDOW:
+            # beyond any counter the flight software can have reached since the last commit the tuner
+            # saw it accept: forged (E2E only), and it would make every value the tuner draws stale
+            self.unbelieved_sec_status += 1
+            return
         if int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
             # counters only grow: an older SEC_STATUS still queued never undoes a commit's
             self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
@@ -412,6 +422,7 @@ class TunerClient:
         reason = dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
         if reason not in ("NOT_IN_STANDBY", "INCOMPLETE_TABLE", "NOT_AUTHENTICATED", "STALE_FRESHNESS"):
             self.fsw_freshness = max(self.fsw_freshness or 0, freshness)  # used up by the flight software
+            self._accepted_freshness = max(self._accepted_freshness or 0, freshness)
             if reason == "OK":
                 self.fsw_version = version
         return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"])), int(ack["TABLE_CRC"])
@@ -421,18 +432,29 @@ class TunerClient:
         return self.txn
 
     def upload(self, table: ParamTable, *, timeout: float = 10.0) -> int:
-        """Upload a complete table, commit it and wait for the echo of its CRC in STATUS_FSW."""
+        """Upload a complete table, commit it and wait for the echo of its CRC in STATUS_FSW.
+
+        A commit answered NOT_AUTHENTICATED — a staged value overwritten by a PARAM_SET someone else
+        put on the bus (E2E only: docs/security.md) — is retried once: the whole table staged again
+        in a new transaction, committed with a new freshness value."""
         self._tuner_status("UPLOADING")
-        self.new_transaction()
         values = [getattr(table, p.name) for p in PARAMS]
-        for spec, value in zip(PARAMS, values, strict=True):
-            reason = self.set_param(spec.index, value, timeout=timeout)
-            if reason != "OK":
-                raise SilError(f"PARAM_SET {spec.name} = {value!r} refused: {reason}")
         crc = dbc.param_table_crc(values)
-        reason, echoed = self.commit(values, timeout=timeout)
+        retried = False
+        while True:
+            self.new_transaction()
+            for spec, value in zip(PARAMS, values, strict=True):
+                reason = self.set_param(spec.index, value, timeout=timeout)
+                if reason != "OK":
+                    raise SilError(f"PARAM_SET {spec.name} = {value!r} refused: {reason}")
+            reason, echoed = self.commit(values, timeout=timeout)
+            if reason != "NOT_AUTHENTICATED" or retried:
+                break
+            retried = True
         if reason != "OK":
-            raise SilError(f"PARAM_COMMIT refused: {reason}")
+            again = (" after one retry (the first commit was NOT_AUTHENTICATED: a staged value overwritten; "
+                     "the whole table was staged again in a new transaction)") if retried else ""
+            raise SilError(f"PARAM_COMMIT refused: {reason}{again}")
         if echoed != crc:
             raise SilError(f"PARAM_COMMIT acknowledged with CRC 0x{echoed:08X}, sent 0x{crc:08X}")
         got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_FSW"
@@ -443,7 +465,8 @@ class TunerClient:
 
     def next_freshness(self) -> int:
         """One above the larger of the flight software's (SEC_STATUS; waited for up to 1 s if none
-        seen yet) and the last one this tuner sent."""
+        seen yet) and the last one this tuner sent. Once a commit has been accepted, a SEC_STATUS more
+        than FRESHNESS_WINDOW above its freshness value is not believed (:meth:`_book_sec_status`)."""
         if self.fsw_freshness is None:
             self.wait_for("SEC_STATUS", 1.0)
         fresh = max(self.fsw_freshness or 0, self._sent_freshness) + 1
