@@ -68,19 +68,27 @@ class MeasureGate:
         self.consume = consume
         self.refused = 0
         self._tones: dict[int, tuple[bytes, Mapping]] = {}
-        self._commits: list[tuple[bytes, Mapping]] = []
+        self._seq = 0
+        self._commits: list[tuple[int, bytes, Mapping]] = []  # (arrival number, payload, signals)
+        #: the MAC of each commit held (by arrival number) over the tones staged, computed once: a flood
+        #: of forged MEAS_AUTHs costs no HMAC after the first; a new tone makes them be computed again
+        self._macs: dict[int, int] = {}
 
     def tone(self, payload: bytes, values: Mapping) -> None:
         self._tones[int(values["TONE_INDEX"])] = (bytes(payload), values)
+        self._macs = {}
 
     def commit(self, payload: bytes, values: Mapping) -> None:
-        self._commits.append((bytes(payload), values))
+        self._seq += 1
+        self._commits.append((self._seq, bytes(payload), values))
         if len(self._commits) > self.KEEP:
             self.refused += len(self._commits) - self.KEEP  # pushed out: never authenticated
+            for gone in self._commits[: -self.KEEP]:
+                self._macs.pop(gone[0], None)
             del self._commits[: -self.KEEP]
 
     def clear(self) -> None:
-        self._tones, self._commits = {}, []
+        self._tones, self._commits, self._macs = {}, [], {}
 
     def auth(self, mac: int) -> MeasureRequest | str | None:
         """The request, a refusal reason, or None for a MEAS_AUTH with no MEAS_COMMIT before it."""
@@ -90,16 +98,19 @@ class MeasureGate:
         tones = self._tones
         reason = None
         for commit in reversed(self._commits):
-            payload, v = commit
+            seq, payload, v = commit
             count = int(v["TONE_COUNT"])
             if any(i not in tones for i in range(count)):
                 reason = reason or "INCOMPLETE"
                 continue
             reason = reason or "NOT_AUTHENTICATED"
             fresh = int(v["FRESHNESS"])
-            if not secoc.mac_equal(mac, measure_mac(self.key, fresh, payload, [tones[i][0] for i in range(count)])):
+            if seq not in self._macs:
+                self._macs[seq] = measure_mac(self.key, fresh, payload, [tones[i][0] for i in range(count)])
+            if not secoc.mac_equal(mac, self._macs[seq]):
                 continue
             self._commits.remove(commit)
+            self._macs.pop(seq)
             if not self.consume(fresh):
                 self.refused += 1
                 return "STALE_FRESHNESS"

@@ -188,6 +188,8 @@ class CommandGate:
         self._seq = 0  # arrival order: an FV pairs only with a SIM_CTRL received before it
         self._ctrls: list[tuple[int, bytes, Mapping]] = []
         self._fvs: list[tuple[int, int]] = []
+        #: the MAC of each pair held, computed once: a flood of forged AUTHs costs no HMAC after the first
+        self._macs: dict[tuple[int, int], int] = {}
 
     def _keep(self, held: list) -> None:
         if len(held) > self.KEEP:
@@ -210,7 +212,10 @@ class CommandGate:
             for f in reversed(self._fvs):
                 if f[0] < c[0]:
                     break  # the FVs are in arrival order: none further back follows this SIM_CTRL
-                if not mac_equal(mac, ctrl_mac(self.key, f[1], c[1])):
+                pair = (c[0], f[0])
+                if pair not in self._macs:
+                    self._macs[pair] = ctrl_mac(self.key, f[1], c[1])
+                if not mac_equal(mac, self._macs[pair]):
                     continue
                 self._ctrls.remove(c)
                 self._fvs.remove(f)
@@ -218,10 +223,13 @@ class CommandGate:
                     self.refused += 1  # authentic but replayed (or beyond the window): dropped
                     return None
                 self.refused += len(self._ctrls) + len(self._fvs)  # held, not chosen
-                self._ctrls, self._fvs = [], []
+                self._ctrls, self._fvs, self._macs = [], [], {}
                 self.last_released = f[1]
                 return c[2]
         self.refused += 1  # vouches for nothing held: forged, or no command pending; what is held stays
+        if len(self._macs) > 2 * self.KEEP * self.KEEP:  # forget the pairs no longer held
+            held_c, held_f = {c[0] for c in self._ctrls}, {f[0] for f in self._fvs}
+            self._macs = {k: m for k, m in self._macs.items() if k[0] in held_c and k[1] in held_f}
         return None
 
 

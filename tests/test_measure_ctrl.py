@@ -105,3 +105,22 @@ def test_a_forged_commit_or_auth_between_the_genuine_ones_does_not_deny_the_meas
     assert gate.refused == {"commit": 1, "auth": 1, "both": 2}[attack]
     assert gate.auth(mac) is None  # released once: nothing is held any more
     assert _feed(gate, tones, commit, mac) == "STALE_FRESHNESS"  # the recorded commit replayed
+
+
+def test_a_flood_of_forged_meas_auths_costs_no_mac_after_the_first(monkeypatch) -> None:
+    from bus_defs import measure_ctrl
+
+    counter = Counter()
+    gate = MeasureGate(KEY, counter)
+    tones, commit, mac = _frames(fresh=30)
+    for t in tones:
+        gate.tone(t, dbc.decode("MEAS_TONE", t))
+    for _ in range(MeasureGate.KEEP):
+        gate.commit(commit, dbc.decode("MEAS_COMMIT", commit))
+    calls = []
+    real = measure_ctrl.measure_mac
+    monkeypatch.setattr(measure_ctrl, "measure_mac", lambda *a: calls.append(a) or real(*a))
+    for forged in range(1000):
+        assert gate.auth(forged) == "NOT_AUTHENTICATED"
+    assert len(calls) == MeasureGate.KEEP
+    assert isinstance(gate.auth(mac), MeasureRequest) and counter.last == 30

@@ -158,3 +158,23 @@ def test_the_window_is_tiny_against_the_32_bit_counter() -> None:
     assert in_window(0, 1) and in_window(0, FRESHNESS_WINDOW) and not in_window(0, FRESHNESS_WINDOW + 1)
     assert not in_window(5, 5) and not in_window(5, 4)
     assert in_window(FRESHNESS_MAX - 1, FRESHNESS_MAX) and not in_window(FRESHNESS_MAX, FRESHNESS_MAX + 1)
+
+
+def test_a_flood_of_forged_auths_costs_no_mac_after_the_first(monkeypatch) -> None:
+    """The gate keeps the MAC of each pair it holds: forged SIM_CTRL_AUTHs (which now clear nothing)
+    cost 16 HMACs at most once, not at every frame; the genuine AUTH still releases the command."""
+    gate, seen = _gate()
+    genuine = _ctrl("RESET", counter=1)
+    for k in range(secoc.CommandGate.KEEP - 1):
+        gate.ctrl(_ctrl("STOP", counter=k + 2), {"CMD": "STOP"})
+    gate.ctrl(genuine, {"CMD": "RESET"})
+    for fv in (0xFFFFFFFF, 0xFFFFFFFE, 12):
+        gate.freshness(fv)
+    mac = secoc.ctrl_mac(KEY, 12, genuine)
+    calls = []
+    real = secoc.ctrl_mac
+    monkeypatch.setattr(secoc, "ctrl_mac", lambda *a: calls.append(a) or real(*a))
+    for forged in range(1000):
+        assert gate.auth(forged) is None
+    assert len(calls) <= secoc.CommandGate.KEEP ** 2
+    assert gate.auth(mac) == {"CMD": "RESET"} and seen == [12]
