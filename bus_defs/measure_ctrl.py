@@ -53,12 +53,14 @@ class MeasureGate:
     ``STALE_FRESHNESS``, in that order; an authentic, fresh commit uses its freshness value up).
     Every attempt clears what was staged."""
 
-    def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
-        self.key = key
+    def __init__(self, key: bytes | secoc.KeySource, consume: Callable[[int], bool]) -> None:
+        self._key = key  # the key, or a key ring (its current key at each commit)
         self.consume = consume
         self.refused = 0
         self._tones: dict[int, tuple[bytes, Mapping]] = {}
         self._commit: tuple[bytes, Mapping] | None = None
+
+    key = property(lambda self: secoc.key_of(self._key), doc="the key now (a key ring's current one)")
 
     def tone(self, payload: bytes, values: Mapping) -> None:
         self._tones[int(values["TONE_INDEX"])] = (bytes(payload), values)

@@ -15,16 +15,17 @@ import hmac
 import os
 import secrets
 import stat
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Final
+from typing import Final, Protocol
 
 from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
-           "CommandGate", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
-           "init_key", "load_key", "mac64", "mac_equal", "resolve_key", "result_mac"]
+           "CommandGate", "KeySource", "LastFreshness", "ResultCheck", "authenticated_bytes", "ctrl_mac",
+           "default_key_path", "init_key", "key_of", "load_key", "load_keys", "mac64", "mac_equal", "resolve_key",
+           "result_mac"]
 
 #: Width of every MAC on the bus.
 MAC_BITS: Final = 64
@@ -39,6 +40,13 @@ KEY_BYTES: Final = 32
 
 class BenchKeyError(BusDefsError, ValueError):
     """No usable bench key (missing, unreadable, too open, or the public one)."""
+
+
+class KeySource(Protocol):
+    """Anything with a :attr:`current` key (:class:`bus_defs.keyring.KeyRing`)."""
+
+    @property
+    def current(self) -> bytes: ...
 
 
 def default_key_path(environ: Mapping[str, str] | None = None) -> Path:
@@ -58,8 +66,8 @@ def init_key(path: Path, *, exist_ok: bool = False) -> bool:
     path = Path(path)
     if path.exists():
         if not exist_ok:
-            raise BenchKeyError(f"{path} exists; remove it first to make a new bench key (every tuner and "
-                            "flight software of this bench must then use the new one)")
+            raise BenchKeyError(f"{path} exists; `acldt key rotate` replaces it by a new bench key (the running "
+                            "nodes take it at their next RESET)")
         load_key(path)
         return False
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -71,28 +79,49 @@ def init_key(path: Path, *, exist_ok: bool = False) -> bool:
 
 
 def load_key(path: Path) -> bytes:
-    """The key in ``path``: refused if missing, readable by group or others, short, or public."""
+    """The newest key in ``path`` (its first line): refused if missing, readable by group or others,
+    short, or public (:func:`load_keys`)."""
+    return load_keys(path)[0]
+
+
+def load_keys(path: Path) -> tuple[bytes, ...]:
+    """Every key in ``path``, newest first: one hex key a line (``acldt key rotate`` keeps the
+    previous key as the second line, docs/security.md). Refused if missing, readable by group or
+    others, or if any line is not hex, is short or is the public key. No message names a key."""
     path = Path(path)
     try:
         st = path.stat()
-        text = path.read_text(encoding="ascii").strip()
+        text = path.read_bytes()
     except FileNotFoundError:
         raise BenchKeyError(f"no bench key at {path}: create one with `acldt key init` "
                         f"(or name another file with ${ENV_KEY_FILE})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BenchKeyError(f"bench key {path} cannot be read: {exc}") from None
+    except OSError as exc:
+        raise BenchKeyError(f"bench key {path} cannot be read: {exc.strerror or type(exc).__name__}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise BenchKeyError(f"bench key {path} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): "
                         f"`chmod 600 {path}`")
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise BenchKeyError(f"bench key {path} is not hex text (make one with `acldt key init`)") from None
-    if len(key) < 16:
-        raise BenchKeyError(f"bench key {path} has {len(key)} bytes; at least 16 are needed")
-    if hmac.compare_digest(key, BENCH_KEY):
-        raise BenchKeyError(f"bench key {path} is the published default key")
-    return key
+    lines = [line.strip() for line in text.split(b"\n") if line.strip()]
+    if not lines:
+        raise BenchKeyError(f"bench key {path} is empty (make one with `acldt key init`)")
+    keys = []
+    for n, line in enumerate(lines, 1):
+        try:
+            key = bytes.fromhex(line.decode("ascii"))
+        except ValueError:  # UnicodeDecodeError included; neither message is shown (it quotes the text)
+            raise BenchKeyError(f"bench key {path}: line {n} is not hex text "
+                                "(make one with `acldt key init`)") from None
+        if len(key) < 16:
+            raise BenchKeyError(f"bench key {path}: line {n} has {len(key)} bytes; at least 16 are needed")
+        if hmac.compare_digest(key, BENCH_KEY):
+            raise BenchKeyError(f"bench key {path}: line {n} is the published default key")
+        keys.append(key)
+    return tuple(keys)
+
+
+def key_of(source: bytes | KeySource) -> bytes:
+    """The key to use now of ``source``: the key itself, or a key ring's current key
+    (:class:`bus_defs.keyring.KeyRing`), read at each use so that an adopted key is used at once."""
+    return source if isinstance(source, bytes | bytearray) else source.current
 
 
 def resolve_key(path: Path | None, *, insecure: bool) -> bytes:
@@ -163,11 +192,16 @@ class CommandGate:
     """Holds a SIM_CTRL until its SIM_CTRL_FV and SIM_CTRL_AUTH have arrived; releases it only when
     the MAC is right and ``consume(freshness)`` accepts the freshness value (above the last one,
     stored). Anything out of order, forged or replayed is counted in :attr:`refused`, never acted on.
+
+    ``keys``: the key, or a callable giving the keys to try for a command's signals (a node's key
+    ring: :func:`bus_defs.keyring.command_keys`); :attr:`last_key` is the one the last released
+    command was authenticated with.
     """
 
-    def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
-        self.key = key
+    def __init__(self, keys: bytes | Callable[[Mapping], Iterable[bytes]], consume: Callable[[int], bool]) -> None:
+        self.keys = (lambda _values, key=bytes(keys): (key,)) if isinstance(keys, bytes | bytearray) else keys
         self.consume = consume
+        self.last_key: bytes | None = None
         self.refused = 0
         #: the freshness value of the last command released (a run's START binds its result to it)
         self.last_released = 0
@@ -190,10 +224,12 @@ class CommandGate:
         """The command's signals when authentic and fresh, else None (counted)."""
         ctrl, fv = self._ctrl, self._fv
         self._ctrl, self._fv = None, None
-        if ctrl is None or fv is None or not mac_equal(mac, ctrl_mac(self.key, fv, ctrl[0])) or not self.consume(fv):
+        key = None if ctrl is None or fv is None else next(
+            (k for k in self.keys(ctrl[1]) if mac_equal(mac, ctrl_mac(k, fv, ctrl[0]))), None)
+        if ctrl is None or fv is None or key is None or not self.consume(fv):
             self.refused += 1
             return None
-        self.last_released = fv
+        self.last_released, self.last_key = fv, key
         return ctrl[1]
 
 
@@ -203,9 +239,10 @@ class ResultCheck:
     result), bound to the run by ``start_freshness``."""
 
     KEEP: Final = 4
+    key = property(lambda self: key_of(self._key), doc="the key now (a key ring's current one)")
 
-    def __init__(self, key: bytes) -> None:
-        self.key = key
+    def __init__(self, key: bytes | KeySource) -> None:
+        self._key = key
         self.refused = 0
         self._alpha: list[bytes] = []
         self._result: list[bytes] = []

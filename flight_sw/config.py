@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_defs import node_runtime
+from bus_defs.keyring import KeyRing, resolve_ring
 
 from .backends import backend_names, check_backend
 from .freshness import default_state_path
 from .rate_group import RateGroupConfig
-from .upload import resolve_key
 
 __all__ = ["FSW_BACKEND", "FswConfig", "config_from_args", "parser"]
 
@@ -27,7 +27,8 @@ class FswConfig:
     :ivar period_s, lockstep_watchdog_s, realtime_watchdog_factor, hold_cycles: those of
         :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
     :ivar heartbeat_s: STATUS/FAULTS period when not running.
-    :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; required).
+    :ivar key: the bench key (:mod:`flight_sw.upload`; required), or the key ring over the key file
+        (:class:`bus_defs.keyring.KeyRing`: ``acldt key rotate`` is then taken at a RESET). Not in the ``repr``.
     :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`), ``fixed`` by default.
     :ivar state_file: where the freshness value and table version persist (:mod:`flight_sw.freshness`;
         ``None``: in memory only, for tests).
@@ -46,7 +47,7 @@ class FswConfig:
     realtime_watchdog_factor: float = 1.5
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
-    key: bytes = b""
+    key: bytes | KeyRing = field(default=b"", repr=False)
     backend: str = FSW_BACKEND
     state_file: Path | None = None
     numpy_law: bool = False
@@ -116,7 +117,7 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("security (docs/security.md)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
                    help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
-                   "make one with `acldt key init`)")
+                   "make one with `acldt key init`; `acldt key rotate` is taken at the next RESET)")
     g.add_argument("--insecure-bench-key", action="store_true",
                    help="accept commits signed with the PUBLISHED default key (tests only: anyone on the bus can "
                    "then upload a table)")
@@ -127,7 +128,7 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> FswConfig:
     """The settings of parsed arguments (``ValueError`` on bad ones, also a missing or public key)."""
-    key = resolve_key(args.key_file, insecure=args.insecure_bench_key)
+    key = resolve_ring(args.key_file, insecure=args.insecure_bench_key)
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
                      hold_cycles=args.hold_cycles, key=key, backend=args.backend,
                      state_file=args.state_file if args.state_file is not None else default_state_path(),

@@ -20,6 +20,7 @@ from typing import Any
 
 from bus_defs import dbc
 from bus_defs.measure_ctrl import MeasureGate, MeasureRequest
+from bus_defs.secoc import KeySource
 
 from .injection import SIGNALS, InjectionConfig, Injector, Tone, check
 
@@ -36,7 +37,7 @@ def config_of_request(req: MeasureRequest) -> InjectionConfig:
 class MeasurementPort:
     """Staging, authentication and arming of the injection (one run at a time)."""
 
-    def __init__(self, key: bytes, consume: Callable[[int], bool], period_s: float) -> None:
+    def __init__(self, key: bytes | KeySource, consume: Callable[[int], bool], period_s: float) -> None:
         self.gate = MeasureGate(key, consume)
         self.T = period_s
         self.armed: InjectionConfig | None = None

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from bus_defs.dbc import param_table_crc
+from bus_defs.secoc import KeySource, key_of
 
 from .freshness import CounterFile, SecurityCounters
 from .params import PARAMS, ParamError, ParamTable, check_value, make_table
@@ -55,16 +56,18 @@ class CommitResult:
 class ParamStore:
     """Staged and active parameter tables.
 
-    :param key: the commit key (:func:`flight_sw.upload.resolve_key`).
+    :param key: the commit key (:func:`flight_sw.upload.resolve_key`), or the node's key ring
+        (:class:`bus_defs.keyring.KeyRing`: its current key at each commit).
     :param design: the law's design of one table (e.g. ``lambda t: law.design(t, T)``); it may refuse
         a table with :class:`ValueError` (OUT_OF_RANGE). Its result is kept as :attr:`coeffs`.
     :param counters: where the freshness value and the table version persist (default: memory).
     """
 
-    def __init__(self, key: bytes, design: Callable[[ParamTable], Any], counters: CounterFile | None = None) -> None:
+    def __init__(self, key: bytes | KeySource, design: Callable[[ParamTable], Any],
+                 counters: CounterFile | None = None) -> None:
         if not key:
             raise ValueError("the parameter store needs a commit key")
-        self.key = key
+        self._key = key
         self.design = design
         self.counter_file = counters if counters is not None else CounterFile(None)
         self.counters: SecurityCounters = self.counter_file.load()
@@ -74,6 +77,8 @@ class ParamStore:
         self.coeffs: Any = None
         self.staged: dict[int, float] = {}
         self.staged_txn: int | None = None
+
+    key = property(lambda self: key_of(self._key), doc="the commit key now (a key ring's current one)")
 
     def set(self, txn: int, index: int, value: float, *, in_standby: bool) -> str:
         """Stage parameter ``index`` = ``value`` in transaction ``txn``; return the ACK reason."""

@@ -7,8 +7,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from bus_defs import keyring, secoc
 from bus_defs import node_runtime as rt
-from bus_defs import secoc
 from bus_defs.freshness import state_path
 
 from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model, with_rk4_step
@@ -33,7 +33,8 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
                    help="|alpha| that ends a run as diverged (default 1 rad)")
     g = p.add_argument_group("security (docs/security.md)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key)")
+                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   "`acldt key rotate` is taken at the next RESET)")
     g.add_argument("--insecure-bench-key", action="store_true",
                    help="accept commands signed with the PUBLISHED default key (tests only)")
     g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
@@ -54,7 +55,7 @@ def settings_from_args(args: argparse.Namespace) -> tuple[PlantModel, dict[str, 
     if args.rk4_step is not None:
         vehicle = with_rk4_step(vehicle, args.rk4_step, "--rk4-step")
     pm = plant_model(vehicle, args.condition or vehicle.conditions[0].name)
-    key = secoc.resolve_key(args.key_file, insecure=args.insecure_bench_key)
+    key = keyring.resolve_ring(args.key_file, insecure=args.insecure_bench_key)
     state = args.state_file if args.state_file is not None else default_state_path()
     secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
     return pm, {"lockstep_timeout_s": args.lockstep_timeout, "divergence_alpha_rad": args.divergence_alpha,

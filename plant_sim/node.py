@@ -31,7 +31,7 @@ from typing import Final
 import can
 import numpy as np
 
-from bus_defs import dbc, secoc
+from bus_defs import dbc, keyring, secoc
 from bus_defs import node_runtime as rt
 from bus_defs.measure_ctrl import MeasureGate
 from bus_defs.ports import InputPorts
@@ -59,7 +59,7 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
-                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes,
+                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes | keyring.KeyRing,
                  freshness_file: Path | None = None, rt_priority: int = 0) -> None:
         self.bus = bus
         self.pm = pm
@@ -80,12 +80,14 @@ class PlantNode:
         self._stop: threading.Event | None = None
         if not key:
             raise ValueError("the plant needs the bench key (docs/security.md)")
-        self.key = key
+        #: the bench key: every MAC made or checked uses its current key (:attr:`key`); a RESET may
+        #: adopt a rotated one (docs/security.md, key rotation)
+        self.keys = keyring.as_ring(key)
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         freshness = secoc.LastFreshness(freshness_file)  # one counter for run control and measurements
-        self.commands = secoc.CommandGate(key, freshness.accept)
+        self.commands = secoc.CommandGate(keyring.command_keys(self.keys), freshness.accept)
         #: a measurement run (docs/measure.md): no wind, RUN_CYCLES cycles; armed for one START
-        self.measure_gate = MeasureGate(key, freshness.accept)
+        self.measure_gate = MeasureGate(self.keys, freshness.accept)
         self._running = False  # a frame handled during the transient: a STOP/RESET aborts it
         #: the input ports: every frame the DBC has PLANT receive, bound to its handler (docs/plant_process.md PLANT-12)
         self.ports = InputPorts("PLANT", {
@@ -99,6 +101,7 @@ class PlantNode:
         }, gates={"ACT_CMD": lambda name, values: self.control.act_cmd_gate(int(values["CYCLE_ECHO"]))})
         self.rx = self.ports.rx
 
+    key = property(lambda self: self.keys.current, doc="the bench key now (the result's MAC)")
     state = property(lambda s: s.control.state, lambda s, v: setattr(s.control, "state", v), doc="PLANT_STATE")
     run_info = property(lambda self: self.control.info, doc="the loaded (or last) run")
     measure_cycles = property(lambda self: self.control.measure_cycles, doc="the measurement run armed (None: none)")
@@ -126,6 +129,8 @@ class PlantNode:
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is None:  # type: ignore[index]
             return
+        if self.commands.last_key is not None and self.keys.adopt(self.commands.last_key):  # only a RESET may
+            log.info("took the rotated bench key at RESET; the previous key is no longer accepted")
         action = self.control.command(dict(ctrl), self.commands.last_released, running=self._running)
         if action == ABORT:
             raise rt.Stopped  # a STOP/RESET during the run

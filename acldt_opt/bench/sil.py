@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from bus_defs import config as bus_config
+from bus_defs.keyring import KeyRing
 from bus_defs.node_runtime import quiet_collector, receive_filters
 from flight_sw.config import FSW_BACKEND
-from flight_sw.upload import BenchKeyError, default_key_path, load_key
+from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
 
 from ..analysis.cases import get_case
@@ -153,7 +154,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     table = ev.table(run.design)
     key_file = run.key_file or default_key_path()
     try:
-        key = load_key(key_file)
+        key = KeyRing(key_file)  # its newest key; a rotation is taken at the next RESET
     except BenchKeyError as exc:
         raise BenchError(str(exc)) from None
     commands = node_commands(run.bus, vehicle, ev.pm, vehicle_path=run.vehicle_path,

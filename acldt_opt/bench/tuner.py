@@ -19,10 +19,11 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
+from bus_defs.keyring import KeyRing, as_ring
 from bus_defs.ports import InputPorts
 from bus_defs.rawcan import FrameIO, exact_filters
 from flight_sw.params import PARAMS, ParamTable
-from flight_sw.upload import commit_mac, default_key_path, load_key
+from flight_sw.upload import commit_mac, default_key_path
 
 from ..analysis.transient import RAD2DEG
 from ..errors import BenchError
@@ -183,7 +184,7 @@ class TunerClient:
         through reaches every listener; each keeps what it needs.
     """
 
-    def __init__(self, bus: can.BusABC, *, key: bytes | None = None,
+    def __init__(self, bus: can.BusABC, *, key: bytes | KeyRing | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  listeners: Sequence[can.Listener] = (), watch_all: bool = True) -> None:
         self.bus = bus
@@ -195,7 +196,9 @@ class TunerClient:
         self.io = FrameIO(bus, timestamps=self.listen_ids is None)
         self._batch_s = 0.0  # > 0 during a run
         bus_config.enlarge_receive_buffer(bus)
-        self.key = key if key is not None else load_key(default_key_path())
+        #: the bench key (None: the key file's ring); the tuner takes the file's newest key at each RESET
+        #: and when the nodes have started (docs/security.md, key rotation)
+        self.keys = as_ring(key) if key is not None else KeyRing(default_key_path())
         self.clock = clock
         self._bus_frames = interface_frames(bus)  # every frame on the interface (bus load), where counted
         self.tx = dbc.Encoder()
@@ -329,8 +332,11 @@ class TunerClient:
 
     # ------------------------------------------------------------------ steps
 
+    key = property(lambda self: self.keys.current, doc="the key every MAC the tuner makes or checks uses now")
+
     def wait_nodes(self, timeout: float = 60.0) -> None:
-        """Wait for a heartbeat of the flight software and of the plant."""
+        """Wait for a heartbeat of the flight software and of the plant (nodes just started: they
+        have read the key file's newest key, which the tuner then takes too)."""
         deadline = self.clock() + timeout
         seen: set[str] = set()
         while seen != {"STATUS_FSW", "STATUS_PLANT"}:
@@ -342,6 +348,7 @@ class TunerClient:
                                f"within {timeout:g} s")
             assert got.name is not None
             seen.add(got.name)
+        self.keys.adopt_newest()
 
     def _ack(self, of: str, index: int, timeout: float) -> dict:
         want = dbc.enum_value("PARAM_ACK", "ACK_OF", of)
@@ -458,6 +465,8 @@ class TunerClient:
         msg = self.tx.message("SIM_CTRL", {"CMD": _CMD[cmd], "SIM_MODE": _MODES[mode], "NOISE": int(noise),
                                            "POINT": _POINTS[point], "CASE_NUM": case, "CONDITION": 0, "SEED": seed})
         fresh = self.next_freshness()
+        if cmd == "RESET":  # the nodes take a rotated key at a RESET authenticated with it
+            self.keys.adopt_newest()
         self._transmit(msg)
         self._send("SIM_CTRL_FV", {"FRESHNESS": fresh})
         self._send("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(self.key, fresh, bytes(msg.data))})
@@ -543,7 +552,7 @@ class TunerClient:
         end = start + total_timeout
         due = start + progress_timeout
         result = dbc.CheckedPair()  # SIM_MAX_ALPHA, trusted only with SIM_RESULT's CRC of it …
-        authentic = secoc.ResultCheck(self.key)  # … and with the plant's SIM_RESULT_AUTH for this START
+        authentic = secoc.ResultCheck(self.keys)  # … and with the plant's SIM_RESULT_AUTH for this START
         while True:
             got = self._pump(min(due, end), lambda g: g.name in ("TRUTH_1", "STATUS_PLANT", "SIM_MAX_ALPHA",
                                                                       "SIM_RESULT", "SIM_RESULT_AUTH", "STATUS_FSW"))

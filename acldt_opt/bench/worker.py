@@ -44,12 +44,13 @@ import can
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
+from bus_defs.keyring import KeyRing
 from bus_defs.mailbox import Flag, Heartbeat, post_json, wait_json
 from bus_defs.node_runtime import CAN_RTR_FLAG
 from flight_sw.config import FSW_BACKEND
 from flight_sw.errors import ParamError
 from flight_sw.params import ParamTable, make_table
-from flight_sw.upload import BenchKeyError, default_key_path, load_key
+from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.vehicle import load_vehicle
 
 from ..analysis.cases import case_plant, get_case
@@ -120,7 +121,7 @@ class Bench:
         self.case = get_case(args.case)
         vehicle = load_vehicle(args.vehicle) if args.vehicle else load_vehicle()
         try:
-            self.key = load_key(default_key_path())
+            self.key = KeyRing(default_key_path())  # its newest key; a rotation is taken at the next RESET
         except BenchKeyError as exc:
             raise BenchError(str(exc)) from None
         bus = bus_config.BusConfig(interface="socketcan", channel=args.channel)

@@ -24,12 +24,13 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
+from bus_defs.keyring import KeyRing
 from bus_defs.measure_ctrl import measure_mac
 from bus_defs.node_runtime import receive_filters
 from flight_sw.config import FSW_BACKEND
 from flight_sw.injection import SIGNALS
 from flight_sw.params import ParamTable
-from flight_sw.upload import BenchKeyError, default_key_path, load_key
+from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.vehicle import Vehicle, load_vehicle, with_rk4_step
 
 from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
@@ -232,7 +233,7 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
     vehicle = run.vehicle()
     key_file = run.key_file or default_key_path()
     try:
-        key = load_key(key_file)
+        key = KeyRing(key_file)  # its newest key; a rotation is taken at the next RESET
     except BenchKeyError as exc:
         raise BenchError(str(exc)) from None
     pm = case_plant(get_case(jobs[0].case), vehicle)
