@@ -3,6 +3,7 @@ new key at the next RESET, and no key in any output."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import secrets
@@ -279,3 +280,38 @@ def test_the_node_processes_print_no_key(key_file, tmp_path, module: str) -> Non
             proc.kill()
     assert "receive counters" in out, out
     _assert_no_key(out, *secoc.load_keys(key_file))
+
+
+# ------------------------------------------------------------------ on the bus: the guest sees the host's file
+
+
+@pytest.mark.vcan
+def test_nodes_on_the_bus_take_a_key_rotated_on_the_host_at_the_next_reset(key_file, tmp_path) -> None:
+    """SEC-13 where the bench runs (a host vcan, or the User-Mode Linux guest whose root is the host's
+    ``/`` through hostfs: the nodes read the very key file the host rotates, no copy): the node
+    processes started on the old key take the key ``acldt key rotate`` wrote on the host at the next
+    RESET, run with it, then refuse a commit with the old key; their output names no key."""
+    from acldt_opt.bus_host import uml, vcan
+
+    if not (vcan.native_vcan_available() or uml.uml_available()):
+        pytest.skip("neither native vcan nor user-mode-linux here")
+    sync, out, log = tmp_path / "sync", tmp_path / "seen.json", tmp_path / "nodes.log"
+    sync.mkdir()
+    script = f"{sys.executable} {ROOT / 'tests' / 'keys_driver.py'} {key_file} {sync} {out} > {log} 2>&1"
+    rc: list[int] = []
+    guest = threading.Thread(target=lambda: rc.append(vcan.run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900)))
+    guest.start()
+    try:
+        assert _until(lambda: (sync / "ready").exists() or not guest.is_alive(), timeout=900), "no first run"
+        assert (sync / "ready").exists(), log.read_text() if log.exists() else "no log"
+        rotate_key(key_file)  # on the host
+        (sync / "rotated").write_text("")
+    finally:
+        guest.join(900)
+    assert rc == [0], log.read_text()
+    seen = json.loads(out.read_text())
+    assert seen == {"run_before": True, "upload_before_reset": True, "tuner_still_old": True,
+                    "tuner_took_the_newest": True, "run_after": True, "upload_after": True,
+                    "old_key_commit": "NOT_AUTHENTICATED"}, log.read_text()
+    text = log.read_text()
+    _assert_no_key(text + out.read_text(), *secoc.load_keys(key_file))
