@@ -13,13 +13,15 @@ one too; a node tries them only for a RESET (:func:`command_keys`) and :meth:`Ke
 key the RESET was authenticated with. The tuner signs everything with its current key and takes the
 file's newest at each RESET and when the nodes have (re)started (:meth:`KeyRing.adopt_newest`).
 
-Pure: no logging, no printing; no message and no ``repr`` shows a key.
+Pure (it logs only through the logger it is given, :func:`take_released_key`); no message and no
+``repr`` shows a key.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hmac
+import logging
 import os
 import secrets
 from collections.abc import Callable, Mapping
@@ -29,7 +31,10 @@ from typing import Final
 from . import dbc
 from .secoc import KEY_BYTES, BenchKeyError, default_key_path, load_keys, resolve_key
 
-__all__ = ["KeyRing", "as_ring", "command_keys", "resolve_ring", "rotate_key"]
+__all__ = ["ADOPTED", "KeyRing", "as_ring", "command_keys", "resolve_ring", "rotate_key", "take_released_key"]
+
+#: What a node logs when it takes a rotated key (never the key).
+ADOPTED: Final = "took the rotated bench key at RESET; the previous key is no longer accepted"
 
 _RESET: Final = dbc.enum_value("SIM_CTRL", "CMD", "RESET")
 
@@ -56,7 +61,7 @@ class KeyRing:
         self.path = None if path is None else Path(path)
         if self.path is None:
             if not key:
-                raise ValueError("a key ring without a file needs its key")
+                raise ValueError("no bench key given (docs/security.md)")
             self._file_keys: tuple[bytes, ...] = (bytes(key),)
             self._signature: tuple[int, ...] | None = None
         else:
@@ -142,6 +147,17 @@ def command_keys(ring: KeyRing) -> Callable[[Mapping], tuple[bytes, ...]]:
     candidates for a RESET (the one handshake at which a rotated key is taken), the current key only
     for any other command."""
     return lambda values: ring.candidates() if int(values["CMD"]) == _RESET else (ring.current,)
+
+
+def take_released_key(ring: KeyRing, key: bytes | None, logger: logging.Logger) -> bool:
+    """After a command the node's :class:`~bus_defs.secoc.CommandGate` released with ``key``
+    (:attr:`~bus_defs.secoc.CommandGate.last_key`): the ring adopts it (only a RESET may have used
+    another key than the current one, :func:`command_keys`); True, and :data:`ADOPTED` logged, if it
+    is a change."""
+    if key is None or not ring.adopt(key):
+        return False
+    logger.info(ADOPTED)
+    return True
 
 
 def rotate_key(path: Path) -> None:

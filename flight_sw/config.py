@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_defs import node_runtime
-from bus_defs.keyring import KeyRing, resolve_ring
+from bus_defs.keyring import KeyRing, as_ring, resolve_ring
 
 from .backends import backend_names, check_backend
 from .freshness import default_state_path
@@ -28,7 +28,8 @@ class FswConfig:
         :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
     :ivar heartbeat_s: STATUS/FAULTS period when not running.
     :ivar key: the bench key (:mod:`flight_sw.upload`; required), or the key ring over the key file
-        (:class:`bus_defs.keyring.KeyRing`: ``acldt key rotate`` is then taken at a RESET). Not in the ``repr``.
+        (:class:`bus_defs.keyring.KeyRing`: ``acldt key rotate`` is then taken at a RESET); held as a key
+        ring (bytes: a ring of that one key). Not in the ``repr``.
     :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`), ``fixed`` by default.
     :ivar state_file: where the freshness value and table version persist (:mod:`flight_sw.freshness`;
         ``None``: in memory only, for tests).
@@ -47,7 +48,7 @@ class FswConfig:
     realtime_watchdog_factor: float = 1.5
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
-    key: bytes | KeyRing = field(default=b"", repr=False)
+    key: bytes | KeyRing = field(default=b"", repr=False)  # a KeyRing after __post_init__
     backend: str = FSW_BACKEND
     state_file: Path | None = None
     numpy_law: bool = False
@@ -60,6 +61,7 @@ class FswConfig:
         check_backend(self.backend)
         if not self.key:
             raise ValueError("the flight software needs a commit key (FswConfig.key)")
+        object.__setattr__(self, "key", as_ring(self.key))  # every holder reads its current key at each use
         if self.debug_delay_cycle is not None and self.debug_delay_cycle < 0:
             raise ValueError(f"--debug-delay-cycle must be a cycle number >= 0, not {self.debug_delay_cycle}")
         if not 0.0 <= self.debug_delay_ms <= 1000.0:

@@ -61,22 +61,20 @@ class FswNode:
         self.out = rt.FrameSender(bus, "fsw", log, self.io)
         self.sensors = dbc.CycleAssembler("SENSORS")
         self.rate_group = RateGroup(self.cfg.rate_group())
-        #: the bench key: every MAC made or checked uses its current key; a RESET may adopt a rotated one
-        self.keys = keyring.as_ring(self.cfg.key)
-        self.params = ParamStore(self.keys, lambda t: self.law.design(t, self.cfg.period_s),
+        self.params = ParamStore(self.cfg.key, lambda t: self.law.design(t, self.cfg.period_s),
                                  CounterFile(self.cfg.state_file))
         self.upload = ParamLink(self.params)  # PARAM_SET, PARAM_COMMIT + PARAM_AUTH → PARAM_ACK
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
-        self.commands = secoc.CommandGate(keyring.command_keys(self.keys), self.params.consume_freshness)
+        self.commands = secoc.CommandGate(keyring.command_keys(self.cfg.key), self.params.consume_freshness)
         self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
         #: SIM_MAX_ALPHA / SIM_RESULT awaiting their SIM_RESULT_AUTH
-        self.results = secoc.ResultCheck(self.keys)
+        self.results = secoc.ResultCheck(self.cfg.key)
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self.saturation = SaturationMonitor()
         self._first_sensor_stamp: float | None = None
         #: the loop-measurement injection (docs/measure.md): armed by MEAS_COMMIT + MEAS_AUTH, one run
-        self.measurement = MeasurementPort(self.keys, self.params.consume_freshness, self.cfg.period_s)
+        self.measurement = MeasurementPort(self.cfg.key, self.params.consume_freshness, self.cfg.period_s)
         self._injector = None
         #: SCHED_FIFO while a real-time run is in RUN (docs/timing.md TIME-10), below the plant's
         self.scheduling = rt.RealtimeScheduling(self.cfg.rt_priority, log)
@@ -139,7 +137,7 @@ class FswNode:
 
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is not None:  # type: ignore[index]
-            _take_rotated_key(self.keys, self.commands.last_key)  # only a RESET may have used another key
+            keyring.take_released_key(self.cfg.key, self.commands.last_key, log)  # a RESET's rotated key
             self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
 
     def _on_meas_auth(self, got: dbc.Received) -> None:
@@ -239,12 +237,6 @@ class FswNode:
             self.out.send("PARAM_ACK", answer[0])
             if answer[1]:  # the table is active: echo the new CRC at once
                 self._heartbeat(self.clock())
-
-
-def _take_rotated_key(ring: keyring.KeyRing, key: bytes | None) -> None:
-    """A RESET authenticated with the key file's newer key: the node uses it from now on."""
-    if key is not None and ring.adopt(key):
-        log.info("took the rotated bench key at RESET; the previous key is no longer accepted")
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m flight_sw") -> int:

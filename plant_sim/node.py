@@ -78,11 +78,7 @@ class PlantNode:
         self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.control = RunControl(pm, self.cycle_model, self.n_cycles)
         self._stop: threading.Event | None = None
-        if not key:
-            raise ValueError("the plant needs the bench key (docs/security.md)")
-        #: the bench key: every MAC made or checked uses its current key (:attr:`key`); a RESET may
-        #: adopt a rotated one (docs/security.md, key rotation)
-        self.keys = keyring.as_ring(key)
+        self.keys = keyring.as_ring(key)  # every MAC uses its current key (:attr:`key`); a RESET may rotate it
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         freshness = secoc.LastFreshness(freshness_file)  # one counter for run control and measurements
         self.commands = secoc.CommandGate(keyring.command_keys(self.keys), freshness.accept)
@@ -129,8 +125,7 @@ class PlantNode:
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is None:  # type: ignore[index]
             return
-        if self.commands.last_key is not None and self.keys.adopt(self.commands.last_key):  # only a RESET may
-            log.info("took the rotated bench key at RESET; the previous key is no longer accepted")
+        keyring.take_released_key(self.keys, self.commands.last_key, log)  # a RESET's rotated key
         action = self.control.command(dict(ctrl), self.commands.last_released, running=self._running)
         if action == ABORT:
             raise rt.Stopped  # a STOP/RESET during the run

@@ -211,7 +211,7 @@ def test_running_nodes_take_the_rotated_key_at_the_next_reset_and_then_refuse_th
         rotate_key(key_file)
         new = secoc.load_key(key_file)
         # until the RESET: the old key everywhere (the tuner's upload before its RESET included)
-        assert tuner.upload(table) == crc and fsw.keys.current == plant.keys.current == tuner.key == old
+        assert tuner.upload(table) == crc and fsw.cfg.key.current == plant.keys.current == tuner.key == old
         early = _sender(buses(), tuner, new)  # the new key is not valid before the handshake …
         early.fsw_freshness = tuner.fsw_freshness
         early.new_transaction()
@@ -229,11 +229,11 @@ def test_running_nodes_take_the_rotated_key_at_the_next_reset_and_then_refuse_th
         forger._sent_freshness = tuner._sent_freshness + 10
         forger.sim_ctrl("RESET", case=4, point="final")
         assert _until(lambda: (fsw.commands.refused, plant.commands.refused) == (refused[0] + 2, refused[1] + 2))
-        assert fsw.keys.current == plant.keys.current == old
+        assert fsw.cfg.key.current == plant.keys.current == old
         tuner._sent_freshness = forger._sent_freshness
         # the RESET: signed with the new key, both nodes adopt it, the run uses it end to end
         tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
-        assert tuner.key == new and _until(lambda: fsw.keys.current == plant.keys.current == new)
+        assert tuner.key == new and _until(lambda: fsw.cfg.key.current == plant.keys.current == new)
         result = tuner.run(mode="lockstep", table_crc=crc)
         # the plant's result MAC made with the new key, checked with it by the tuner and the FSW (back in STANDBY)
         assert result.valid and result.cycles == 500 and _until(lambda: fsw.mode == STANDBY)
@@ -250,8 +250,8 @@ def test_running_nodes_take_the_rotated_key_at_the_next_reset_and_then_refuse_th
             stale.reset(case=4, point="final", mode="lockstep", noise=True, seed=1, timeout=0.5)
         stale.sim_ctrl("STOP")
         assert _until(lambda: (fsw.commands.refused, plant.commands.refused) == (refused[0] + 2, refused[1] + 2))
-        assert fsw.keys.current == plant.keys.current == new
-        holders = [fsw.keys, fsw.cfg, fsw.params, fsw.commands, fsw.results, fsw.measurement, plant.keys,
+        assert fsw.cfg.key.current == plant.keys.current == new
+        holders = [fsw.cfg.key, fsw.cfg, fsw.params, fsw.commands, fsw.results, fsw.measurement, plant.keys,
                    plant.commands, plant.measure_gate, tuner.keys]
         _assert_no_key(" ".join(map(repr, holders)), old, new)
     finally:
@@ -272,7 +272,7 @@ def test_the_node_processes_print_no_key(key_file, tmp_path, module: str) -> Non
                              f"keys-{uuid.uuid4().hex}", "--key-file", str(key_file), "--verbose"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        time.sleep(3.0)
+        time.sleep(2.0)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
     finally:
