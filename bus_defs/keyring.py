@@ -19,16 +19,15 @@ Pure (it logs only through the logger it is given, :func:`take_released_key`); n
 
 from __future__ import annotations
 
-import contextlib
 import hmac
 import logging
-import os
 import secrets
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Final
 
 from . import dbc
+from .atomic import write_atomic
 from .secoc import KEY_BYTES, BenchKeyError, default_key_path, load_keys, resolve_key
 
 __all__ = ["ADOPTED", "KeyRing", "as_ring", "command_keys", "resolve_ring", "rotate_key", "take_released_key"]
@@ -166,23 +165,4 @@ def rotate_key(path: Path) -> None:
     no usable key to rotate (then nothing is written)."""
     path = Path(path)
     old = load_keys(path)[0]
-    text = f"{secrets.token_hex(KEY_BYTES)}\n{old.hex()}\n".encode("ascii")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o600)  # whatever the umask: never readable by others, not even briefly
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    write_atomic(path, f"{secrets.token_hex(KEY_BYTES)}\n{old.hex()}\n", encoding="ascii", mode=0o600)

@@ -62,13 +62,16 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str, *, encoding: s
     """Replace ``path`` by ``data`` (``str``: encoded with ``encoding``) all at once.
 
     ``durable``: ``fsync`` the file before the rename and its folder after it (default). ``mode``:
-    the new file's permission bits (default: ``0o666`` less the umask, like ``open``). Raises what
+    the new file's permission bits (default: ``0o666`` less the umask, like ``open``); the temporary file
+    is created with no more than them, so that a secret is never readable by others, not even briefly
+    (the bench key: :func:`bus_defs.keyring.rotate_key`). Raises what
     the writing raised; the old file (if any) is then unchanged and no temporary file is left.
     """
     path = Path(path)
     payload = data.encode(encoding) if isinstance(data, str) else bytes(data)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(tmp, flags, 0o666 if mode is None else mode)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(payload)
