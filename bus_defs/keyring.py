@@ -9,9 +9,10 @@ A :class:`KeyRing` is what a node signs and checks with: :attr:`KeyRing.current`
 by every holder (the parameter store, the command gate, the result check, the measurement gate), so
 that a key adopted is used by all of them at once. :meth:`KeyRing.candidates` is the current key and,
 when the file's newest key differs (the file is re-read when it changed: inode, size, times), that
-one too; a node tries them only for a RESET (:func:`command_keys`) and :meth:`KeyRing.adopt`\\ s the
-key the RESET was authenticated with. The tuner signs everything with its current key and takes the
-file's newest at each RESET and when the nodes have (re)started (:meth:`KeyRing.adopt_newest`).
+one too; a node tries them only for a RESET (:func:`command_keys`) and adopts the key the RESET
+was authenticated with (:meth:`KeyRing.adopt`, :func:`take_released_key`). The tuner signs
+everything with its current key and takes the file's newest at each RESET and when the nodes have
+(re)started (:meth:`KeyRing.adopt_newest`).
 
 Pure (it logs only through the logger it is given, :func:`take_released_key`); no message and no
 ``repr`` shows a key.
