@@ -31,7 +31,7 @@ import itertools
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Final
+from typing import Any, Final
 
 from .codec import decode
 from .database import frame_id, frame_names, message
@@ -101,11 +101,21 @@ def _content(payload: bytes) -> bytes:
 class CycleSigner:
     """The MAC of one authenticator frame (``auth_frame``) under ``key``; :meth:`mac` of a cycle."""
 
-    def __init__(self, key: bytes, auth_frame: str) -> None:
+    def __init__(self, key: bytes | Any, auth_frame: str) -> None:
         self.auth_frame = auth_frame
         self.frames = covered(auth_frame)
         self.optional = OPTIONAL.get(auth_frame, ())
-        self._base = hmac.new(key, b"acldt-cycle/1/" + auth_frame.encode() + b"\0", hashlib.sha256)
+        self._source = key  # the key, or a key ring (its current key, read at each MAC: a RESET may rotate it)
+        self._key: bytes | None = None
+        self._base: Any = None
+
+    def _keyed(self) -> Any:
+        """The HMAC keyed with the current key (made again only when the key changed)."""
+        key = self._source if isinstance(self._source, bytes | bytearray) else self._source.current
+        if self._key is None or key != self._key:
+            self._key = key
+            self._base = hmac.new(key, b"acldt-cycle/1/" + self.auth_frame.encode() + b"\0", hashlib.sha256)
+        return self._base
 
     def names(self, flags: int = 0) -> tuple[str, ...]:
         """The frames covered with ``flags`` (bit 0: the optional frames present)."""
@@ -115,7 +125,7 @@ class CycleSigner:
 
     def mac(self, run_freshness: int, cycle: int, payloads: Sequence[bytes], flags: int = 0) -> int:
         """AUTH_MAC of cycle ``cycle``'s covered frames ``payloads`` (in :meth:`names` order)."""
-        h = self._base.copy()
+        h = self._keyed().copy()
         h.update((run_freshness & 0xFFFFFFFF).to_bytes(4, "little") + (cycle & 0xFFFF).to_bytes(2, "little")
                  + bytes([flags & 0xFF]))
         for p in payloads:
@@ -162,7 +172,7 @@ class CycleVerifier:
     authenticator frame: the released payloads (name → payload) or None (counted).
     """
 
-    def __init__(self, key: bytes, auth_frame: str) -> None:
+    def __init__(self, key: bytes | Any, auth_frame: str) -> None:
         self.signer = CycleSigner(key, auth_frame)
         self.auth_frame = auth_frame
         self.start(0)

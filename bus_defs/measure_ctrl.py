@@ -63,8 +63,8 @@ class MeasureGate:
     #: MEAS_COMMIT payloads kept
     KEEP: Final = 4
 
-    def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
-        self.key = key
+    def __init__(self, key: bytes | secoc.KeySource, consume: Callable[[int], bool]) -> None:
+        self._key = key  # the key, or a key ring (its current key at each commit)
         self.consume = consume
         self.refused = 0
         self._tones: dict[int, tuple[bytes, Mapping]] = {}
@@ -73,6 +73,8 @@ class MeasureGate:
         #: the MAC of each commit held (by arrival number) over the tones staged, computed once: a flood
         #: of forged MEAS_AUTHs costs no HMAC after the first; a new tone makes them be computed again
         self._macs: dict[int, int] = {}
+
+    key = property(lambda self: secoc.key_of(self._key), doc="the key now (a key ring's current one)")
 
     def tone(self, payload: bytes, values: Mapping) -> None:
         self._tones[int(values["TONE_INDEX"])] = (bytes(payload), values)

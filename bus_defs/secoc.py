@@ -16,9 +16,9 @@ import itertools
 import os
 import secrets
 import stat
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Final
+from typing import Final, Protocol
 
 from .cycle_auth import covered
 from .database import frame_info
@@ -26,10 +26,10 @@ from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore, in_window
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
-           "AnswerCheck", "CommandGate", "LastFreshness", "PARAM_ACK_DOMAIN", "SEC_STATUS_DOMAIN",
+           "AnswerCheck", "CommandGate", "KeySource", "LastFreshness", "PARAM_ACK_DOMAIN", "SEC_STATUS_DOMAIN",
            "REPORT_DOMAINS", "ReportCheck", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
-           "init_key", "load_key", "mac64", "mac_equal", "param_ack_mac", "report_mac", "resolve_key", "result_mac",
-           "sec_status_mac"]
+           "init_key", "key_of", "load_key", "load_keys", "mac64", "mac_equal", "param_ack_mac", "report_mac",
+           "resolve_key", "result_mac", "sec_status_mac"]
 
 #: Width of every MAC on the bus.
 MAC_BITS: Final = 64
@@ -44,6 +44,13 @@ KEY_BYTES: Final = 32
 
 class BenchKeyError(BusDefsError, ValueError):
     """No usable bench key (missing, unreadable, too open, or the public one)."""
+
+
+class KeySource(Protocol):
+    """Anything with a :attr:`current` key (:class:`bus_defs.keyring.KeyRing`)."""
+
+    @property
+    def current(self) -> bytes: ...
 
 
 def default_key_path(environ: Mapping[str, str] | None = None) -> Path:
@@ -63,8 +70,8 @@ def init_key(path: Path, *, exist_ok: bool = False) -> bool:
     path = Path(path)
     if path.exists():
         if not exist_ok:
-            raise BenchKeyError(f"{path} exists; remove it first to make a new bench key (every tuner and "
-                            "flight software of this bench must then use the new one)")
+            raise BenchKeyError(f"{path} exists; `acldt key rotate` replaces it by a new bench key (the running "
+                            "nodes take it at their next RESET)")
         load_key(path)
         return False
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -76,28 +83,49 @@ def init_key(path: Path, *, exist_ok: bool = False) -> bool:
 
 
 def load_key(path: Path) -> bytes:
-    """The key in ``path``: refused if missing, readable by group or others, short, or public."""
+    """The newest key in ``path`` (its first line): refused if missing, readable by group or others,
+    short, or public (:func:`load_keys`)."""
+    return load_keys(path)[0]
+
+
+def load_keys(path: Path) -> tuple[bytes, ...]:
+    """Every key in ``path``, newest first: one hex key a line (``acldt key rotate`` keeps the
+    previous key as the second line, docs/security.md). Refused if missing, readable by group or
+    others, or if any line is not hex, is short or is the public key. No message names a key."""
     path = Path(path)
     try:
         st = path.stat()
-        text = path.read_text(encoding="ascii").strip()
+        text = path.read_bytes()
     except FileNotFoundError:
         raise BenchKeyError(f"no bench key at {path}: create one with `acldt key init` "
                         f"(or name another file with ${ENV_KEY_FILE})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise BenchKeyError(f"bench key {path} cannot be read: {exc}") from None
+    except OSError as exc:
+        raise BenchKeyError(f"bench key {path} cannot be read: {exc.strerror or type(exc).__name__}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise BenchKeyError(f"bench key {path} is readable by others (mode {stat.S_IMODE(st.st_mode):04o}): "
                         f"`chmod 600 {path}`")
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise BenchKeyError(f"bench key {path} is not hex text (make one with `acldt key init`)") from None
-    if len(key) < 16:
-        raise BenchKeyError(f"bench key {path} has {len(key)} bytes; at least 16 are needed")
-    if hmac.compare_digest(key, BENCH_KEY):
-        raise BenchKeyError(f"bench key {path} is the published default key")
-    return key
+    lines = [line.strip() for line in text.split(b"\n") if line.strip()]
+    if not lines:
+        raise BenchKeyError(f"bench key {path} is empty (make one with `acldt key init`)")
+    keys = []
+    for n, line in enumerate(lines, 1):
+        try:
+            key = bytes.fromhex(line.decode("ascii"))
+        except ValueError:  # UnicodeDecodeError included; neither message is shown (it quotes the text)
+            raise BenchKeyError(f"bench key {path}: line {n} is not hex text "
+                                "(make one with `acldt key init`)") from None
+        if len(key) < 16:
+            raise BenchKeyError(f"bench key {path}: line {n} has {len(key)} bytes; at least 16 are needed")
+        if hmac.compare_digest(key, BENCH_KEY):
+            raise BenchKeyError(f"bench key {path}: line {n} is the published default key")
+        keys.append(key)
+    return tuple(keys)
+
+
+def key_of(source: bytes | KeySource) -> bytes:
+    """The key to use now of ``source``: the key itself, or a key ring's current key
+    (:class:`bus_defs.keyring.KeyRing`), read at each use so that an adopted key is used at once."""
+    return source if isinstance(source, bytes | bytearray) else source.current
 
 
 def resolve_key(path: Path | None, *, insecure: bool) -> bytes:
@@ -108,10 +136,10 @@ def resolve_key(path: Path | None, *, insecure: bool) -> bytes:
     return load_key(path if path is not None else default_key_path())
 
 
-def mac64(key: bytes, domain: bytes, freshness: int, *data: bytes) -> int:
+def mac64(key: bytes | KeySource, domain: bytes, freshness: int, *data: bytes) -> int:
     """The 64 most significant bits of HMAC-SHA-256(key, domain ‖ 0 ‖ freshness (4 bytes LE) ‖ data…)."""
     message = domain + b"\0" + (freshness & 0xFFFFFFFF).to_bytes(4, "little") + b"".join(data)
-    return int.from_bytes(hmac.new(key, message, hashlib.sha256).digest()[: MAC_BITS // 8], "big")
+    return int.from_bytes(hmac.new(key_of(key), message, hashlib.sha256).digest()[: MAC_BITS // 8], "big")
 
 
 def mac_equal(a: int, b: int) -> bool:
@@ -200,14 +228,19 @@ class CommandGate:
     dropped. When a command is released every other frame held is counted in :attr:`refused` (it was
     not chosen) and forgotten; so is one pushed out of the last :data:`KEEP`. Nothing unauthenticated
     is ever acted on.
+
+    ``keys``: the key, or a callable giving the keys to try for a command's signals (a node's key
+    ring: :func:`bus_defs.keyring.command_keys`); :attr:`last_key` is the one the last released
+    command was authenticated with.
     """
 
     #: SIM_CTRL payloads and SIM_CTRL_FV values kept (each)
     KEEP: Final = 4
 
-    def __init__(self, key: bytes, consume: Callable[[int], bool]) -> None:
-        self.key = key
+    def __init__(self, keys: bytes | Callable[[Mapping], Iterable[bytes]], consume: Callable[[int], bool]) -> None:
+        self.keys = (lambda _values, key=bytes(keys): (key,)) if isinstance(keys, bytes | bytearray) else keys
         self.consume = consume
+        self.last_key: bytes | None = None
         self.refused = 0
         #: the freshness value of the last command released (a run's START binds its result to it)
         self.last_released = 0
@@ -215,7 +248,7 @@ class CommandGate:
         self._ctrls: list[tuple[int, bytes, Mapping]] = []
         self._fvs: list[tuple[int, int]] = []
         #: the MAC of each pair held, computed once: a flood of forged AUTHs costs no HMAC after the first
-        self._macs: dict[tuple[int, int], int] = {}
+        self._macs: dict[tuple[int, int, bytes], int] = {}
 
     def _keep(self, held: list) -> None:
         if len(held) > self.KEEP:
@@ -238,10 +271,15 @@ class CommandGate:
             for f in reversed(self._fvs):
                 if f[0] < c[0]:
                     break  # the FVs are in arrival order: none further back follows this SIM_CTRL
-                pair = (c[0], f[0])
-                if pair not in self._macs:
-                    self._macs[pair] = ctrl_mac(self.key, f[1], c[1])
-                if not mac_equal(mac, self._macs[pair]):
+                key = None
+                for k in self.keys(c[2]):  # the current key (a RESET: also a rotated one)
+                    pair = (c[0], f[0], k)
+                    if pair not in self._macs:
+                        self._macs[pair] = ctrl_mac(k, f[1], c[1])
+                    if mac_equal(mac, self._macs[pair]):
+                        key = k
+                        break
+                if key is None:
                     continue
                 self._ctrls.remove(c)
                 self._fvs.remove(f)
@@ -250,10 +288,10 @@ class CommandGate:
                     return None
                 self.refused += len(self._ctrls) + len(self._fvs)  # held, not chosen
                 self._ctrls, self._fvs, self._macs = [], [], {}
-                self.last_released = f[1]
+                self.last_released, self.last_key = f[1], key
                 return c[2]
         self.refused += 1  # vouches for nothing held: forged, or no command pending; what is held stays
-        if len(self._macs) > 2 * self.KEEP * self.KEEP:  # forget the pairs no longer held
+        if len(self._macs) > 4 * self.KEEP * self.KEEP:  # forget the pairs no longer held
             held_c, held_f = {c[0] for c in self._ctrls}, {f[0] for f in self._fvs}
             self._macs = {k: m for k, m in self._macs.items() if k[0] in held_c and k[1] in held_f}
         return None
@@ -266,9 +304,10 @@ class ReportCheck:
     slipped in between cannot hide the genuine report, bound to the run by ``start_freshness``."""
 
     KEEP: Final = 4
+    key = property(lambda self: key_of(self._key), doc="the key now (a key ring's current one)")
 
-    def __init__(self, key: bytes, auth_frame: str = "SIM_RESULT_AUTH") -> None:
-        self.key = key
+    def __init__(self, key: bytes | KeySource, auth_frame: str = "SIM_RESULT_AUTH") -> None:
+        self._key = key
         self.auth_frame = auth_frame
         self.frames = covered(auth_frame)
         self.refused = 0

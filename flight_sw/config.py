@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_defs import node_runtime
+from bus_defs.keyring import KeyRing, as_ring, resolve_ring
 
 from .backends import backend_names, check_backend
 from .freshness import default_state_path
 from .rate_group import RateGroupConfig
-from .upload import resolve_key
 
 __all__ = ["FSW_BACKEND", "FswConfig", "config_from_args", "parser"]
 
@@ -27,7 +27,9 @@ class FswConfig:
     :ivar period_s, lockstep_watchdog_s, realtime_watchdog_factor, hold_cycles: those of
         :class:`flight_sw.rate_group.RateGroupConfig` (the launcher passes the vehicle's T).
     :ivar heartbeat_s: STATUS/FAULTS period when not running.
-    :ivar key: the parameter-commit key (:mod:`flight_sw.upload`; required).
+    :ivar key: the bench key (:mod:`flight_sw.upload`; required), or the key ring over the key file
+        (:class:`bus_defs.keyring.KeyRing`: ``acldt key rotate`` is then taken at a RESET); held as a key
+        ring (bytes: a ring of that one key). Not in the ``repr``.
     :ivar backend: the control law's numeric backend (:mod:`flight_sw.backends`), ``fixed`` by default.
     :ivar state_file: where the freshness value and table version persist (:mod:`flight_sw.freshness`;
         ``None``: in memory only, for tests).
@@ -46,7 +48,7 @@ class FswConfig:
     realtime_watchdog_factor: float = 1.5
     hold_cycles: int = 5
     heartbeat_s: float = 0.1
-    key: bytes = b""
+    key: bytes | KeyRing = field(default=b"", repr=False)  # a KeyRing after __post_init__
     backend: str = FSW_BACKEND
     state_file: Path | None = None
     numpy_law: bool = False
@@ -59,6 +61,7 @@ class FswConfig:
         check_backend(self.backend)
         if not self.key:
             raise ValueError("the flight software needs a commit key (FswConfig.key)")
+        object.__setattr__(self, "key", as_ring(self.key))  # every holder reads its current key at each use
         if self.debug_delay_cycle is not None and self.debug_delay_cycle < 0:
             raise ValueError(f"--debug-delay-cycle must be a cycle number >= 0, not {self.debug_delay_cycle}")
         if not 0.0 <= self.debug_delay_ms <= 1000.0:
@@ -116,7 +119,7 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("security (docs/security.md)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
                    help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
-                   "make one with `acldt key init`)")
+                   "make one with `acldt key init`; `acldt key rotate` is taken at the next RESET)")
     g.add_argument("--insecure-bench-key", action="store_true",
                    help="accept commits signed with the PUBLISHED default key (tests only: anyone on the bus can "
                    "then upload a table)")
@@ -127,7 +130,7 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> FswConfig:
     """The settings of parsed arguments (``ValueError`` on bad ones, also a missing or public key)."""
-    key = resolve_key(args.key_file, insecure=args.insecure_bench_key)
+    key = resolve_ring(args.key_file, insecure=args.insecure_bench_key)
     return FswConfig(period_s=args.period, lockstep_watchdog_s=args.lockstep_watchdog,
                      hold_cycles=args.hold_cycles, key=key, backend=args.backend,
                      state_file=args.state_file if args.state_file is not None else default_state_path(),

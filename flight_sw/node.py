@@ -20,7 +20,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
-from bus_defs import dbc, secoc
+from bus_defs import dbc, keyring, secoc
 from bus_defs import node_runtime as rt
 from bus_defs.ports import InputPorts
 
@@ -60,13 +60,12 @@ class FswNode:
                                  CounterFile(self.cfg.state_file))
         self.upload = ParamLink(self.params)  # PARAM_SET, PARAM_COMMIT + PARAM_AUTH → PARAM_ACK
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
-        self.commands = secoc.CommandGate(self.cfg.key, self.params.consume_freshness)
+        self.commands = secoc.CommandGate(keyring.command_keys(self.cfg.key), self.params.consume_freshness)
         self._run_fv = 0  # freshness of the START of the current run: binds the plant's result to it
         #: SIM_MAX_ALPHA / SIM_RESULT / PLANT_REPORT awaiting their SIM_RESULT_AUTH
         self.results = secoc.ReportCheck(self.cfg.key, "SIM_RESULT_AUTH")
         result = {n: (lambda g: self.results.add(g.name, g.payload)) for n in self.results.frames}
-        #: the run's authenticated cycle frames: sensors in, commands, telemetry and the report out
-        self.link = CycleLink(self.cfg.key)
+        self.link = CycleLink(self.cfg.key)  # the run's authenticated frames: sensors in, commands, report out
         self.heartbeat = rt.Heartbeat(self.cfg.heartbeat_s)
         self._law_state = None
         self.saturation = SaturationMonitor()
@@ -134,6 +133,7 @@ class FswNode:
 
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is not None:  # type: ignore[index]
+            keyring.take_released_key(self.cfg.key, self.commands.last_key, log)  # a RESET's rotated key
             self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
 
     def _on_meas_auth(self, got: dbc.Received) -> None:

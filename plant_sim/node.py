@@ -28,7 +28,7 @@ from typing import Final
 import can
 import numpy as np
 
-from bus_defs import dbc, secoc
+from bus_defs import dbc, keyring, secoc
 from bus_defs import node_runtime as rt
 from bus_defs.measure_ctrl import MeasureGate
 from bus_defs.ports import InputPorts
@@ -57,7 +57,7 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
-                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes,
+                 heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes | keyring.KeyRing,
                  freshness_file: Path | None = None, rt_priority: int = 0) -> None:
         self.bus = bus
         self.pm = pm
@@ -76,15 +76,13 @@ class PlantNode:
         self.heartbeat = rt.Heartbeat(heartbeat_s)
         self.control = RunControl(pm, self.cycle_model, self.n_cycles)
         self._stop: threading.Event | None = None
-        if not key:
-            raise ValueError("the plant needs the bench key (docs/security.md)")
-        self.key = key
+        self.keys = keyring.as_ring(key)  # every MAC uses its current key (:attr:`key`); a RESET may rotate it
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
         freshness = secoc.LastFreshness(freshness_file)  # one counter for run control and measurements
-        self.commands = secoc.CommandGate(key, freshness.accept)
+        self.commands = secoc.CommandGate(keyring.command_keys(self.keys), freshness.accept)
         #: a measurement run (docs/measure.md): no wind, RUN_CYCLES cycles; armed for one START
-        self.measure_gate = MeasureGate(key, freshness.accept)
-        self.link = CycleLink(key)  # the run's authenticated frames: commands in, cycle frames and result out
+        self.measure_gate = MeasureGate(self.keys, freshness.accept)
+        self.link = CycleLink(self.keys)  # the run's authenticated frames: commands in, cycle frames and result out
         self._running = False  # a frame handled during the transient: a STOP/RESET aborts it
         #: the input ports: every frame the DBC has PLANT receive, bound to its handler (docs/plant_process.md PLANT-12)
         self.ports = InputPorts("PLANT", {
@@ -100,6 +98,7 @@ class PlantNode:
                   for name in ("ACT_CMD", "ACT_AUTH")})
         self.rx = self.ports.rx
 
+    key = property(lambda self: self.keys.current, doc="the bench key now (the result's MAC)")
     state = property(lambda s: s.control.state, lambda s, v: setattr(s.control, "state", v), doc="PLANT_STATE")
     run_info = property(lambda self: self.control.info, doc="the loaded (or last) run")
     measure_cycles = property(lambda self: self.control.measure_cycles, doc="the measurement run armed (None: none)")
@@ -127,6 +126,7 @@ class PlantNode:
     def _on_sim_ctrl_auth(self, got: dbc.Received) -> None:
         if (ctrl := self.commands.auth(int(got.values["AUTH_MAC"]))) is None:  # type: ignore[index]
             return
+        keyring.take_released_key(self.keys, self.commands.last_key, log)  # a RESET's rotated key
         action = self.control.command(dict(ctrl), self.commands.last_released, running=self._running)
         if action == ABORT:
             raise rt.Stopped  # a STOP/RESET during the run
