@@ -16,6 +16,11 @@
 * ``rtflood`` — the same flood during a real-time run (``--mode realtime``), after one real-time
   run without it in the same guest (``quiet``): the flooded run must stay valid or end reporting the
   load it saw (docs/security.md SEC-11).
+* ``forge`` — the issue's forger (docs/security.md SEC-24): ``acldt sil`` in ``FORGE_MODE`` (lockstep or
+  realtime) while a sender that knows the DBC but not the key forges ``FORGE_FRAME`` (SENSORS_IMU: θm
+  + ``FORGE_BIAS_DEG``; ACT_CMD: δc + the bias) with a valid CRC and the next E2E counter, for the
+  cycle about to come, sent the moment the previous step's frame is seen (ACT_AUTH of cycle k for the
+  sensors of k+1; SENSORS_AUTH of k for the command of k), so that it arrives before the genuine frame.
 """
 
 from __future__ import annotations
@@ -256,7 +261,48 @@ def flood(*extra: str) -> dict:
     return out
 
 
+def forge() -> dict:
+    mode = os.environ.get("FORGE_MODE", "lockstep")
+    frame = os.environ.get("FORGE_FRAME", "SENSORS_IMU")
+    bias = float(os.environ.get("FORGE_BIAS_DEG", "0.5")) * 3.141592653589793 / 180.0
+    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
+    trigger, echo = ("ACT_AUTH", "CYCLE_ECHO") if frame == "SENSORS_IMU" else ("SENSORS_AUTH", "CYCLE")
+    watch = open_bus(BusConfig(channel=CHANNEL))
+    watch.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in (trigger, frame)])
+    proc = subprocess.Popen(_sil_argv("--mode", mode), stdout=subprocess.PIPE, text=True, env=env)
+    last: dict | None = None  # the genuine frame's last signals and E2E counter
+    sent = 0
+    try:
+        while proc.poll() is None:
+            m = watch.recv(timeout=0.2)
+            if m is None:
+                continue
+            name = DBC_IDS[m.arbitration_id]
+            if name == frame:
+                last = dbc.decode(frame, bytes(m.data))
+                continue
+            if last is None:
+                continue
+            k = int(dbc.decode(trigger, bytes(m.data))[echo]) + (1 if frame == "SENSORS_IMU" else 0)
+            values = {n: v for n, v in last.items() if not n.startswith("E2E_")}
+            if frame == "SENSORS_IMU":
+                values.update(CYCLE=k % 65536, THETA_M=float(values["THETA_M"]) + bias)
+            else:
+                values.update(CYCLE_ECHO=k % 65536, DELTA_C=float(values["DELTA_C"]) + bias)
+            counter = (int(last["E2E_CTR"]) + 1) % 16
+            watch.send(can.Message(arbitration_id=dbc.frame_id(frame), is_extended_id=False,
+                                   data=dbc.encode(frame, values, counter=counter, saturate=True)))
+            sent += 1
+        stdout, _ = proc.communicate(timeout=60)
+    finally:
+        watch.shutdown()
+        if proc.poll() is None:
+            proc.kill()
+    return {"mode": mode, "frame": frame, "sent": sent, "rc": proc.returncode,
+            "sil": json.loads(stdout) if stdout.strip() else None}
+
+
 if __name__ == "__main__":
     scenario, path = sys.argv[1], sys.argv[2]
-    result = {"fuzz": fuzz, "flood": flood, "rtflood": rtflood}[scenario]()
+    result = {"fuzz": fuzz, "flood": flood, "rtflood": rtflood, "forge": forge}[scenario]()
     Path(path).write_text(json.dumps(result, indent=2))

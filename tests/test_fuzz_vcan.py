@@ -85,3 +85,30 @@ def test_a_flood_during_a_real_time_run_leaves_it_valid_or_reports_the_load(tmp_
         reason = sil["reason"]
         assert "commands late" in reason and "frames/s" in reason and "fault counters grown" in reason, reason
         assert "CRC_ERR" in reason, reason
+
+
+@pytest.mark.parametrize("frame", ["SENSORS_IMU", "ACT_CMD"])
+def test_forged_frames_sent_first_in_lockstep_end_invalid_naming_the_attack_with_the_genuine_max_alpha(
+        tmp_path: Path, frame: str) -> None:
+    """SEC-24, the issue's table on vcan, lockstep: a forger without the key races the genuine frame
+    of every cycle with a 0.5° bias. Whatever it wins, the genuine frames are used (Max α bit-exact
+    with the in-process twin) and the run is invalid, its reason naming the attack."""
+    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="lockstep", FORGE_FRAME=frame)
+    sil = r["sil"]
+    assert r["sent"] > 400 and sil is not None, r
+    assert sil["max_alpha_equals_in_process"] is True, sil  # the genuine figure, to the last bit
+    assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
+    who = "fsw" if frame == "SENSORS_IMU" else "plant"
+    assert sil["bus_security"][who]["CONFLICTS"] > 0, sil["bus_security"]
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+@pytest.mark.parametrize("frame", ["SENSORS_IMU", "ACT_CMD"])
+def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figure(tmp_path: Path, frame: str) -> None:
+    """SEC-24 in real time: the forger's frames arrive ~a cycle ahead of the genuine ones; the run is
+    reported invalid naming the attack (the genuine frames used), never valid."""
+    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAME=frame)
+    sil = r["sil"]
+    assert r["sent"] > 400 and sil is not None, r
+    assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]

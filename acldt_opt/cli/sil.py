@@ -79,7 +79,10 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
     if in_process is not None:
         out["in_process_wire_max_alpha_deg"] = in_process
         hexes = [run["max_alpha_deg_hex"] for run in r.runs] or [r.max_alpha_deg_hex()]
-        out["bit_exact"] = r.valid and all(h == float.hex(in_process) for h in hexes)
+        # the figure the bus computed equals the twin's to the last bit (an invalid run's too: an attack
+        # reported must not have changed it); bit_exact: that, and the run valid
+        out["max_alpha_equals_in_process"] = all(h == float.hex(in_process) for h in hexes)
+        out["bit_exact"] = r.valid and out["max_alpha_equals_in_process"]
     if args.json:
         print(json.dumps(out, indent=2))
         return
