@@ -311,6 +311,7 @@ class ReportCheck:
         self.auth_frame = auth_frame
         self.frames = covered(auth_frame)
         self.refused = 0
+        self.unmatched = 0
         self._kept: dict[str, list[bytes]] = {n: [] for n in self.frames}
 
     def add(self, name: str, payload: bytes) -> None:
@@ -319,12 +320,17 @@ class ReportCheck:
         del store[: -self.KEEP]
 
     def auth(self, mac: int, start_freshness: int) -> dict[str, bytes] | None:
-        """The payloads (frame name → bytes) authenticated by ``mac``, or None (counted)."""
-        if all(self._kept[n] for n in self.frames):
-            for combo in itertools.product(*(reversed(self._kept[n]) for n in self.frames)):
-                if mac_equal(mac, report_mac(self.key, self.auth_frame, start_freshness, combo)):
-                    self._kept = {n: [] for n in self.frames}
-                    return dict(zip(self.frames, combo, strict=True))
+        """The payloads (frame name → bytes) authenticated by ``mac``, or None. Counted in :attr:`refused`
+        when it vouches for none of a complete set of candidates (a forged report or authenticator);
+        an authenticator with no report to check (junk on its identifier, no E2E header to tell) is
+        counted in :attr:`unmatched` only."""
+        if not all(self._kept[n] for n in self.frames):
+            self.unmatched += 1
+            return None
+        for combo in itertools.product(*(reversed(self._kept[n]) for n in self.frames)):
+            if mac_equal(mac, report_mac(self.key, self.auth_frame, start_freshness, combo)):
+                self._kept = {n: [] for n in self.frames}
+                return dict(zip(self.frames, combo, strict=True))
         self.refused += 1
         return None
 

@@ -20,7 +20,9 @@
   realtime) while a sender that knows the DBC but not the key forges ``FORGE_FRAME`` (SENSORS_IMU: θm
   + ``FORGE_BIAS_DEG``; ACT_CMD: δc + the bias) with a valid CRC and the next E2E counter, for the
   cycle about to come, sent the moment the previous step's frame is seen (ACT_AUTH of cycle k for the
-  sensors of k+1; SENSORS_AUTH of k for the command of k), so that it arrives before the genuine frame.
+  sensors of k+1; SENSORS_AUTH of k for the command of k), so that it arrives before the genuine frame;
+  or (``FORGE_FRAME=STATUS_PLANT``) follows every STATUS_PLANT with a copy saying LATE_CMDS = 0, while
+  ``FORGE_SIL_ARGS`` (e.g. a 400 ms stall of the flight software) makes commands late.
 """
 
 from __future__ import annotations
@@ -266,10 +268,12 @@ def forge() -> dict:
     frame = os.environ.get("FORGE_FRAME", "SENSORS_IMU")
     bias = float(os.environ.get("FORGE_BIAS_DEG", "0.5")) * 3.141592653589793 / 180.0
     env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
-    trigger, echo = ("ACT_AUTH", "CYCLE_ECHO") if frame == "SENSORS_IMU" else ("SENSORS_AUTH", "CYCLE")
+    trigger, echo = {"SENSORS_IMU": ("ACT_AUTH", "CYCLE_ECHO"), "ACT_CMD": ("SENSORS_AUTH", "CYCLE"),
+                     "STATUS_PLANT": ("STATUS_PLANT", "CYCLE")}[frame]
     watch = open_bus(BusConfig(channel=CHANNEL))
     watch.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in (trigger, frame)])
-    proc = subprocess.Popen(_sil_argv("--mode", mode), stdout=subprocess.PIPE, text=True, env=env)
+    extra = tuple(os.environ.get("FORGE_SIL_ARGS", "").split())
+    proc = subprocess.Popen(_sil_argv("--mode", mode, *extra), stdout=subprocess.PIPE, text=True, env=env)
     last: dict | None = None  # the genuine frame's last signals and E2E counter
     sent = 0
     try:
@@ -278,6 +282,13 @@ def forge() -> dict:
             if m is None:
                 continue
             name = DBC_IDS[m.arbitration_id]
+            if frame == "STATUS_PLANT":  # every heartbeat followed by one that says no command was late
+                v = dbc.decode(frame, bytes(m.data))
+                forged = {n: x for n, x in v.items() if not n.startswith("E2E_")} | {"LATE_CMDS": 0, "OVERRUNS": 0}
+                watch.send(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=dbc.encode(
+                    frame, forged, counter=(int(v["E2E_CTR"]) + 1) % 16, saturate=True)))
+                sent += 1
+                continue
             if name == frame:
                 last = dbc.decode(frame, bytes(m.data))
                 continue

@@ -10,6 +10,7 @@ never a key. The nodes' output goes to this process's stdout and stderr.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +33,9 @@ def main(key_file: Path, sync: Path, out: Path) -> None:
     pm = case_plant(case, vehicle)
     table = fsw_table(case, case.point("final").params, pm)
     seen: dict = {}
+    # the plant's freshness file of this bench, beside the flight software's (both start from zero: a
+    # plant file another test of the session moved on would refuse this bench's commands)
+    os.environ["ACLDT_PLANT_STATE"] = str(sync / "plant.json")
     bus, other = open_bus(bus_cfg), None
     try:
         with processes(node_commands(bus_cfg, vehicle, pm, key_file=key_file, state_file=sync / "fsw.json",

@@ -112,3 +112,16 @@ def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figu
     sil = r["sil"]
     assert r["sent"] > 400 and sil is not None, r
     assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_a_forged_status_never_hides_late_commands_in_real_time(tmp_path: Path) -> None:
+    """The issue's row: real time with a 400 ms stall of the flight software, every STATUS_PLANT followed
+    by a forged one saying LATE_CMDS = 0: the run is invalid for its late commands (counted inside the
+    plant's authenticated result), the forgery changes nothing."""
+    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAME="STATUS_PLANT",
+                  FORGE_SIL_ARGS="--debug-delay-cycle 100 --debug-delay-ms 400")
+    sil = r["sil"]
+    assert r["sent"] > 20 and sil is not None, r
+    assert not sil["valid"] and sil["load"]["late_commands"] > sil["load"]["late_allowed"], (sil["reason"], sil["load"])
