@@ -17,11 +17,11 @@
   run without it in the same guest (``quiet``): the flooded run must stay valid or end reporting the
   load it saw (docs/security.md SEC-11).
 * ``forge`` — the issue's forger (docs/security.md SEC-24): ``acldt sil`` in ``FORGE_MODE`` (lockstep or
-  realtime) while a sender that knows the DBC but not the key forges ``FORGE_FRAME`` (SENSORS_IMU: θm
+  realtime) while a sender that knows the DBC but not the key forges each frame of ``FORGE_FRAMES`` (SENSORS_IMU: θm
   + ``FORGE_BIAS_DEG``; ACT_CMD: δc + the bias) with a valid CRC and the next E2E counter, for the
   cycle about to come, sent the moment the previous step's frame is seen (ACT_AUTH of cycle k for the
   sensors of k+1; SENSORS_AUTH of k for the command of k), so that it arrives before the genuine frame;
-  or (``FORGE_FRAME=STATUS_PLANT``) follows every STATUS_PLANT with a copy saying LATE_CMDS = 0, while
+  or (``STATUS_PLANT``) follows every STATUS_PLANT with a copy saying LATE_CMDS = 0, while
   ``FORGE_SIL_ARGS`` (e.g. a 400 ms stall of the flight software) makes commands late.
 """
 
@@ -264,8 +264,12 @@ def flood(*extra: str) -> dict:
 
 
 def forge() -> dict:
+    """Each frame of ``FORGE_FRAMES`` (comma-separated) forged in a run of its own, in one guest."""
+    return {frame: _forge(frame) for frame in os.environ.get("FORGE_FRAMES", "SENSORS_IMU").split(",")}
+
+
+def _forge(frame: str) -> dict:
     mode = os.environ.get("FORGE_MODE", "lockstep")
-    frame = os.environ.get("FORGE_FRAME", "SENSORS_IMU")
     bias = float(os.environ.get("FORGE_BIAS_DEG", "0.5")) * 3.141592653589793 / 180.0
     env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
     trigger, echo = {"SENSORS_IMU": ("ACT_AUTH", "CYCLE_ECHO"), "ACT_CMD": ("SENSORS_AUTH", "CYCLE"),

@@ -87,41 +87,38 @@ def test_a_flood_during_a_real_time_run_leaves_it_valid_or_reports_the_load(tmp_
         assert "CRC_ERR" in reason, reason
 
 
-@pytest.mark.parametrize("frame", ["SENSORS_IMU", "ACT_CMD"])
 def test_forged_frames_sent_first_in_lockstep_end_invalid_naming_the_attack_with_the_genuine_max_alpha(
-        tmp_path: Path, frame: str) -> None:
+        tmp_path: Path) -> None:
     """SEC-24, the issue's table on vcan, lockstep: a forger without the key races the genuine frame
-    of every cycle with a 0.5° bias. Whatever it wins, the genuine frames are used (Max α bit-exact
-    with the in-process twin) and the run is invalid, its reason naming the attack."""
-    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="lockstep", FORGE_FRAME=frame)
-    sil = r["sil"]
-    assert r["sent"] > 400 and sil is not None, r
-    assert sil["max_alpha_equals_in_process"] is True, sil  # the genuine figure, to the last bit
-    assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
-    who = "fsw" if frame == "SENSORS_IMU" else "plant"
-    assert sil["bus_security"][who]["CONFLICTS"] > 0, sil["bus_security"]
+    of every cycle with a 0.5° bias (SENSORS_IMU in one run, ACT_CMD in another). Whatever it wins,
+    the genuine frames are used (Max α bit-exact with the in-process twin) and the run is invalid,
+    its reason naming the attack and the node that saw it."""
+    runs = _scenario("forge", tmp_path, timeout=900, FORGE_MODE="lockstep", FORGE_FRAMES="SENSORS_IMU,ACT_CMD")
+    for frame, who in (("SENSORS_IMU", "fsw"), ("ACT_CMD", "plant")):
+        r = runs[frame]
+        sil = r["sil"]
+        assert r["sent"] > 400 and sil is not None, r
+        assert sil["max_alpha_equals_in_process"] is True, sil  # the genuine figure, to the last bit
+        assert not sil["valid"] and "attack on the bus" in sil["reason"] and who in sil["reason"], sil["reason"]
+        assert sil["bus_security"][who]["CONFLICTS"] > 0, sil["bus_security"]
 
 
 @pytest.mark.slow
 @pytest.mark.realtime
-@pytest.mark.parametrize("frame", ["SENSORS_IMU", "ACT_CMD"])
-def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figure(tmp_path: Path, frame: str) -> None:
-    """SEC-24 in real time: the forger's frames arrive ~a cycle ahead of the genuine ones; the run is
-    reported invalid naming the attack (the genuine frames used), never valid."""
-    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAME=frame)
-    sil = r["sil"]
-    assert r["sent"] > 400 and sil is not None, r
-    assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
-
-
-@pytest.mark.slow
-@pytest.mark.realtime
-def test_a_forged_status_never_hides_late_commands_in_real_time(tmp_path: Path) -> None:
-    """The issue's row: real time with a 400 ms stall of the flight software, every STATUS_PLANT followed
-    by a forged one saying LATE_CMDS = 0: the run is invalid for its late commands (counted inside the
-    plant's authenticated result), the forgery changes nothing."""
-    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAME="STATUS_PLANT",
-                  FORGE_SIL_ARGS="--debug-delay-cycle 100 --debug-delay-ms 400")
+def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figure(tmp_path: Path) -> None:
+    """SEC-24 in real time: the forger's frames arrive ahead of the genuine ones; the run is reported
+    invalid naming the attack (the genuine frames used), never valid. Then the issue's last real-time
+    row: a 400 ms stall of the flight software, every STATUS_PLANT followed by a forged one saying
+    LATE_CMDS = 0: the run is invalid for its late commands (counted inside the plant's authenticated
+    result), the forgery changes nothing."""
+    runs = _scenario("forge", tmp_path, timeout=900, FORGE_MODE="realtime", FORGE_FRAMES="SENSORS_IMU,ACT_CMD")
+    for frame in ("SENSORS_IMU", "ACT_CMD"):
+        r = runs[frame]
+        sil = r["sil"]
+        assert r["sent"] > 400 and sil is not None, r
+        assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
+    r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAMES="STATUS_PLANT",
+                  FORGE_SIL_ARGS="--debug-delay-cycle 100 --debug-delay-ms 400")["STATUS_PLANT"]
     sil = r["sil"]
     assert r["sent"] > 20 and sil is not None, r
     assert not sil["valid"] and sil["load"]["late_commands"] > sil["load"]["late_allowed"], (sil["reason"], sil["load"])
