@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_sil_vcan import _in_process_wire
 
 from acldt_opt.bus_host import uml, vcan
 from acldt_opt.bus_host.vcan import run_on_vcan
@@ -106,8 +107,10 @@ def test_forged_frames_sent_first_in_lockstep_end_invalid_naming_the_attack_with
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figure(tmp_path: Path) -> None:
-    """SEC-24 in real time: the forger's frames arrive ahead of the genuine ones; the run is reported
-    invalid naming the attack (the genuine frames used), never valid. Then the issue's last real-time
+    """SEC-24 in real time: the forger races the genuine frames (the sensors' a cycle ahead: it wins;
+    the command's right after the sensors: the flight software, under SCHED_FIFO, usually answers
+    first). A run where a forged frame came first is reported invalid naming the attack; a valid run
+    has the genuine figure (equal to the in-process twin's when no command was late). Then the issue's last real-time
     row: a 400 ms stall of the flight software, every STATUS_PLANT followed by a forged one saying
     LATE_CMDS = 0: the run is invalid for its late commands (counted inside the plant's authenticated
     result), the forgery changes nothing."""
@@ -116,7 +119,13 @@ def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figu
         r = runs[frame]
         sil = r["sil"]
         assert r["sent"] > 400 and sil is not None, r
-        assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
+        attacked = any(c and (c["CONFLICTS"] or c["AUTH_FAIL"]) for c in sil["bus_security"].values())
+        if attacked:
+            assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
+        elif sil["valid"] and sil["load"]["late_commands"] == 0:  # no forgery won: the genuine figure (the
+            # twin here runs on the host, the bench in the guest: 1e-9, where a 0.5 deg forgery moves it 1e-1)
+            assert sil["max_alpha_deg"] == pytest.approx(_in_process_wire(), rel=1e-9), sil["max_alpha_deg"]
+    assert "attack on the bus" in runs["SENSORS_IMU"]["sil"]["reason"]  # a cycle ahead, the forger wins
     r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAMES="STATUS_PLANT",
                   FORGE_SIL_ARGS="--debug-delay-cycle 100 --debug-delay-ms 400")["STATUS_PLANT"]
     sil = r["sil"]
