@@ -18,7 +18,7 @@ from pathlib import Path
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.launcher import processes
 from acldt_opt.bench.sil import node_commands
-from acldt_opt.bench.tuner import TunerClient
+from acldt_opt.bench.tuner import SilError, TunerClient
 from bus_defs import secoc
 from bus_defs.config import BusConfig, open_bus
 from bus_defs.keyring import KeyRing
@@ -69,7 +69,11 @@ def main(key_file: Path, sync: Path, out: Path) -> None:
             values = [getattr(table, p.name) for p in PARAMS]
             for p, v in zip(PARAMS, values, strict=True):
                 stale.set_param(p.index, v)
-            seen["old_key_commit"] = stale.commit(values)[0]
+            try:
+                seen["old_key_commit"] = stale.commit(values, timeout=3.0)[0]
+            except SilError as exc:  # the answer is authenticated with the new key: nothing the old key can read
+                unread = "no authenticated PARAM_ACK" in str(exc)
+                seen["old_key_commit"] = "no authenticated answer" if unread else str(exc)
     finally:
         bus.shutdown()
         if other is not None:

@@ -316,6 +316,7 @@ def test_nodes_on_the_bus_take_a_key_rotated_on_the_host_at_the_next_reset(key_f
     seen = json.loads(out.read_text())
     assert seen == {"run_before": True, "upload_before_reset": True, "tuner_still_old": True,
                     "tuner_took_the_newest": True, "run_after": True, "upload_after": True,
-                    "old_key_commit": "NOT_AUTHENTICATED"}, log.read_text()
+                    "old_key_commit": "no authenticated answer"}, log.read_text()
     text = log.read_text()
+    assert "parameter commit refused: NOT_AUTHENTICATED" in text  # the flight software's own word on it
     _assert_no_key(text + out.read_text(), *secoc.load_keys(key_file))
