@@ -25,6 +25,11 @@ class VcanError(AcldtError, RuntimeError):
     """A vcan bus cannot be provided here (:mod:`acldt_opt.bus_host`); the message says what to do about it."""
 
 
+class DesignError(UsageError, ValueError):
+    """A starting design the optimiser cannot work from (e.g. too few design variables whose
+    perturbation gives finite margins): names the variables and what to change."""
+
+
 class OptionsError(UsageError, ValueError):
     """Bad optimiser options (``AcldtOptions``, ``ModernOptions``): names the option and its range."""
 

@@ -283,3 +283,14 @@ def test_the_text_summary_names_the_search(capsys):
     out = capsys.readouterr().out
     assert re.search(r"search: every \(project extension: (\d+) bases, best kept\): one ACLDT run from each of "
                      r"\1 initial bases, the best kept: start \d+ \(basis [\w ]+, 1 major loops\)", out)
+
+
+def test_a_starting_design_without_usable_variables_is_a_clear_error(capsys, tmp_path):
+    """The issue's one traceback among 116 probes: zero = pole1 (in range) has the ACLDT find no usable
+    design variable for its basis; now exit 2 and a line that names the variables and the cause."""
+    p = tmp_path / "cancelled.toml"
+    p.write_text("k_f = 2.0634\nzero = 0.0001\npole1 = 0.0001\ntau_est = 0.2415\nkfb = 0.15102\nkv_lr = 0.1931\n"
+                 "kd_lr = 0.0\ntau_lr = 1.0392\n")
+    assert main(["optimize", "--case", "1", "--params", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "usable design variables" in err and "zero = pole1" in err and "Traceback" not in err

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..analysis.cases import constraints_text
-from ..errors import check_option
+from ..errors import DesignError, check_option
 from .lp import LPResult, bounded_simplex
 from .methods import ObservedHistory
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
@@ -287,7 +287,10 @@ def _basis_quality(dH_scaled: np.ndarray, cols: Sequence[int]) -> float:
 def _basis_candidates(names: Sequence[str], m: int, usable: np.ndarray) -> list[tuple[int, ...]]:
     cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
     if len(cands) < m:
-        raise ValueError(f"fewer than {m} usable design variables for the basis")
+        bad = [nm for i, nm in enumerate(names) if not usable[i]]
+        raise DesignError(f"the starting design has {len(cands)} usable design variables, the ACLDT's basis needs {m}: "
+                          f"perturbing {', '.join(bad) or 'none'} gives a margin without a crossing or a non-finite cost "
+                          "(a cancelled pole-zero pair, zero = pole1, does that); start from another design")
     return list(combinations(cands, m))
 
 
