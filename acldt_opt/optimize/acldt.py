@@ -288,9 +288,10 @@ def _basis_candidates(names: Sequence[str], m: int, usable: np.ndarray) -> list[
     cands = [i for i, nm in enumerate(names) if nm not in LOAD_RELIEF_GAINS and usable[i]]
     if len(cands) < m:
         bad = [nm for i, nm in enumerate(names) if not usable[i]]
-        raise DesignError(f"the starting design has {len(cands)} usable design variables, the ACLDT's basis needs {m}: "
-                          f"perturbing {', '.join(bad) or 'none'} gives a margin without a crossing or a non-finite cost "
-                          "(a cancelled pole-zero pair, zero = pole1, does that); start from another design")
+        raise DesignError(f"the starting design has {len(cands)} usable design variables, the ACLDT's basis needs "
+                          f"{m}: perturbing {', '.join(bad) or 'none'} gives a margin without a crossing or a "
+                          "non-finite cost (a cancelled pole-zero pair, zero = pole1, does that); start from another "
+                          "design")
     return list(combinations(cands, m))
 
 
