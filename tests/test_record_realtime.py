@@ -92,7 +92,7 @@ def test_a_real_time_recording_is_made_after_the_run_with_every_frame_and_wall_t
         for frame in CYCLIC_10MS:
             for sig in frame_info(frame).signals:
                 got = len(series(st, entity_path(frame, sig), "cycle")[0])  # (one row per cycle value)
-                if frame == "ACT_CMD":  # the flight software's held re-sends echo a cycle already sent
+                if frame in ("ACT_CMD", "ACT_AUTH"):  # the flight software's held re-sends echo a cycle already sent
                     assert n - 1 <= got <= r["frame_counts"][frame], (frame, sig, got)
                 else:
                     assert got == r["frame_counts"][frame], (frame, sig, got)
