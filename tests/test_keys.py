@@ -1,4 +1,4 @@
-"""Key rotation (docs/security.md SEC-13): ``acldt key rotate``, the key ring, the nodes taking the
+"""Key rotation (docs/security.md SEC-16): ``acldt key rotate``, the key ring, the nodes taking the
 new key at the next RESET, and no key in any output."""
 
 from __future__ import annotations
@@ -187,7 +187,7 @@ def _sender(bus: can.BusABC, tuner: TunerClient, key: bytes) -> TunerClient:
 
 def test_running_nodes_take_the_rotated_key_at_the_next_reset_and_then_refuse_the_old(
         buses, key_file, tmp_path, caplog) -> None:
-    """SEC-13: both nodes started on the old key keep it (uploads, runs) after ``acldt key rotate``
+    """SEC-16: both nodes started on the old key keep it (uploads, runs) after ``acldt key rotate``
     until a RESET authenticated with the new key; they adopt it there, and from then on refuse
     commits and commands made with the old key; a RESET with a random key is refused. Nothing the
     nodes or the tuner log, and no ``repr`` of their key holders, shows a key."""
@@ -291,7 +291,7 @@ def test_the_node_processes_print_no_key(key_file, tmp_path, module: str) -> Non
 
 @pytest.mark.vcan
 def test_nodes_on_the_bus_take_a_key_rotated_on_the_host_at_the_next_reset(key_file, tmp_path) -> None:
-    """SEC-13 where the bench runs (a host vcan, or the User-Mode Linux guest whose root is the host's
+    """SEC-16 where the bench runs (a host vcan, or the User-Mode Linux guest whose root is the host's
     ``/`` through hostfs: the nodes read the very key file the host rotates, no copy): the node
     processes started on the old key take the key ``acldt key rotate`` wrote on the host at the next
     RESET, run with it, then refuse a commit with the old key; their output names no key."""
