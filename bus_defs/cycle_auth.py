@@ -37,8 +37,8 @@ from .codec import decode
 from .database import frame_id, frame_names, message
 
 __all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "RECENT", "TRY_BUDGET", "AuthCounters", "CycleSigner",
-           "CycleVerifier", "authenticated_frames", "authenticator_of", "covered", "mac_covered_frames",
-           "merge_counters", "saturated"]
+           "CycleVerifier", "authenticated_bytes", "authenticated_frames", "authenticator_of", "covered",
+           "mac_covered_frames", "merge_counters", "saturated"]
 
 #: The DBC attribute of an authenticator frame: the frames it covers, in MAC order.
 AUTHENTICATES: Final = "Authenticates"
@@ -93,9 +93,11 @@ def authenticated_frames() -> frozenset[str]:
     return mac_covered_frames() | frozenset(_attribute_table())
 
 
-def _content(payload: bytes) -> bytes:
-    """What a MAC covers of an E2E-protected frame: bytes 1..7, the E2E counter nibble zeroed."""
+def authenticated_bytes(payload: bytes) -> bytes:
+    """What a MAC covers of an E2E-protected frame: bytes 1..7 with the E2E counter nibble zeroed
+    (the CRC and the counter are E2E's, re-stamped freely; everything else is covered)."""
     return bytes([payload[1] & 0xF0]) + bytes(payload[2:8])
+
 
 
 class CycleSigner:
@@ -129,7 +131,7 @@ class CycleSigner:
         h.update((run_freshness & 0xFFFFFFFF).to_bytes(4, "little") + (cycle & 0xFFFF).to_bytes(2, "little")
                  + bytes([flags & 0xFF]))
         for p in payloads:
-            h.update(_content(p))
+            h.update(authenticated_bytes(p))
         return int.from_bytes(h.digest()[: CYCLE_MAC_BITS // 8], "big")
 
 
@@ -192,7 +194,7 @@ class CycleVerifier:
     def frame(self, name: str, cycle: int, payload: bytes) -> None:
         """A covered frame of ``cycle`` (CRC good, gate passed): a candidate until the authenticator."""
         cycle &= 0xFFFF
-        content = _content(payload)
+        content = authenticated_bytes(payload)
         if not self.is_new(cycle):
             self.counters.replayed += 1  # a cycle already released: the MAC would refuse it, no conflict
             return
@@ -204,11 +206,11 @@ class CycleVerifier:
                 self.counters.dropped += sum(len(v) for v in self._pending.pop(oldest).values())
             slot = self._pending[cycle] = {}
         kept = slot.setdefault(name, [])
-        if any(_content(p) == content for p in kept):
+        if any(authenticated_bytes(p) == content for p in kept):
             return  # the same content (a re-send, or a replay re-stamped): nothing new
         if content in recent:
             self.counters.replayed += 1  # a content released before (a replay, or a value that repeats)
-        elif any(_content(p) not in recent for p in kept):
+        elif any(authenticated_bytes(p) not in recent for p in kept):
             self.counters.conflicts += 1  # two new contents for one frame and cycle: one is forged
         if len(kept) >= KEEP:
             self.counters.dropped += 1
@@ -235,7 +237,7 @@ class CycleVerifier:
                     self.counters.verified += 1
                     self.last_released = cycle
                     for n, p in zip(names, combo, strict=True):
-                        self._recent.setdefault(n, deque(maxlen=RECENT)).append(_content(p))
+                        self._recent.setdefault(n, deque(maxlen=RECENT)).append(authenticated_bytes(p))
                     return dict(zip(names, combo, strict=True))
         self.counters.auth_fail += 1
         return None

@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Final, Protocol
 
-from .cycle_auth import covered
+from .cycle_auth import authenticated_bytes, covered
 from .database import frame_info
 from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore, in_window
@@ -176,12 +176,6 @@ def _freshness_file_damaged(path: Path, why: str) -> BenchKeyError:
 #: Domains of the control messages' MACs.
 CTRL_DOMAIN: Final = b"acldt-sim-ctrl/1"
 RESULT_DOMAIN: Final = b"acldt-sim-result/1"
-
-
-def authenticated_bytes(payload: bytes) -> bytes:
-    """What a MAC covers of an E2E-protected frame: bytes 1..7 with the E2E counter nibble zeroed
-    (the CRC and the counter are E2E's, re-stamped freely; everything else is covered)."""
-    return bytes([payload[1] & 0xF0]) + bytes(payload[2:8])
 
 
 def ctrl_mac(key: bytes, freshness: int, sim_ctrl: bytes) -> int:
