@@ -29,7 +29,7 @@ import hashlib
 import hmac
 import itertools
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Final
 
@@ -38,7 +38,7 @@ from .database import frame_id, frame_names, message
 
 __all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "RECENT", "TRY_BUDGET", "AuthCounters", "CycleSigner",
            "CycleVerifier", "authenticated_bytes", "authenticated_frames", "authenticator_of", "covered",
-           "mac_covered_frames", "merge_counters", "saturated"]
+           "mac_covered_frames", "saturated"]
 
 #: The DBC attribute of an authenticator frame: the frames it covers, in MAC order.
 AUTHENTICATES: Final = "Authenticates"
@@ -107,6 +107,8 @@ class CycleSigner:
         self.auth_frame = auth_frame
         self.frames = covered(auth_frame)
         self.optional = OPTIONAL.get(auth_frame, ())
+        #: the authenticator's cycle field (CYCLE, or ACT_AUTH's CYCLE_ECHO as ACT_CMD names it)
+        self.cycle_signal = next(s.name for s in message(auth_frame).signals if s.name in ("CYCLE", "CYCLE_ECHO"))
         self._source = key  # the key, or a key ring (its current key, read at each MAC: a RESET may rotate it)
         self._key: bytes | None = None
         self._base: Any = None
@@ -259,15 +261,6 @@ class CycleVerifier:
         """A released frame's E2E counter skipped ``lost`` values (frames lost: a fault on the bus)."""
         if lost:
             self.counters.ctr_jumps += 1
-
-
-def merge_counters(parts: Iterable[AuthCounters]) -> AuthCounters:
-    """The sum of several verifiers' counters."""
-    total = AuthCounters()
-    for c in parts:
-        for k, v in c.as_dict().items():
-            setattr(total, k, getattr(total, k) + v)
-    return total
 
 
 def saturated(counters: AuthCounters | Mapping[str, int], top: int = 255) -> dict[str, int]:

@@ -274,7 +274,7 @@ class FrameSender:
             return None
         sent = [p for p in payloads if p is not None]
         mac = signer.mac(run_freshness, cycle, sent, flags)
-        fields = {"CYCLE_ECHO" if signer.auth_frame == "ACT_AUTH" else "CYCLE": cycle & 0xFFFF, "AUTH_MAC": mac}
+        fields = {signer.cycle_signal: cycle & 0xFFFF, "AUTH_MAC": mac}
         if signer.optional:
             fields["MEAS"] = flags & 1
         return sent if self.send(signer.auth_frame, fields) is not None else None
