@@ -234,7 +234,6 @@ class TunerClient:
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
         self._overruns = 0
-        self._saturation: dict[str, Any] = {}
         #: the timing telemetry of a run, used only once FSW_TLM_AUTH vouches for its cycle
         self.tlm_auth = CycleVerifier(self.keys, "FSW_TLM_AUTH")
         self._tlm_cycle: int | None = None
@@ -600,7 +599,6 @@ class TunerClient:
         self.counts.clear()
         self.errors.clear()
         self._tlm = {"exec": [], "latency": [], "jitter": []}
-        self._saturation = {}
         self._tuner_state = _TUNER["RUNNING"]
         before = self.bus.filters
         if not self.watch_all:  # in the kernel on SocketCAN
