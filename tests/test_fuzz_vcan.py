@@ -123,8 +123,10 @@ def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figu
         if attacked:
             assert not sil["valid"] and "attack on the bus" in sil["reason"], sil["reason"]
         elif sil["valid"] and sil["load"]["late_commands"] == 0:  # no forgery won: the genuine figure (the
-            # twin here runs on the host, the bench in the guest: 1e-9, where a 0.5 deg forgery moves it 1e-1)
-            assert sil["max_alpha_deg"] == pytest.approx(_in_process_wire(), rel=1e-9), sil["max_alpha_deg"]
+            # twin here runs on the host, the bench in the guest: 1e-9, where a 0.5 deg forgery moves it 1e-1),
+            # with the law the bench flew (the fixed and float64 laws differ by 2e-4 relative)
+            assert sil["max_alpha_deg"] == pytest.approx(_in_process_wire(backend=sil["backend"]), rel=1e-9), (
+                sil["max_alpha_deg"], sil["backend"])
     assert "attack on the bus" in runs["SENSORS_IMU"]["sil"]["reason"]  # a cycle ahead, the forger wins
     r = _scenario("forge", tmp_path, timeout=600, FORGE_MODE="realtime", FORGE_FRAMES="STATUS_PLANT",
                   FORGE_SIL_ARGS="--debug-delay-cycle 100 --debug-delay-ms 400")["STATUS_PLANT"]

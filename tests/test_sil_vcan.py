@@ -37,11 +37,12 @@ FRESH = {dbc.frame_id(n) for n in ("PARAM_COMMIT", "SIM_CTRL_FV",
                                    *(a for a in dbc.frame_names() if a.endswith("_AUTH")))}
 
 
-def _in_process_wire(n: int = 4, point: str = "final") -> float:
+def _in_process_wire(n: int = 4, point: str = "final", backend: str = "float64") -> float:
+    """This test process's own in-process wire Max α (deg) of case ``n`` at ``point`` with ``backend``'s law."""
     case = get_case(n)
     pm = case_plant(case, load_vehicle())  # read now, not the session's cached vehicle
     table = fsw_table(case, case.point(point).params, pm)
-    return float(simulate_compiled(pm, table, TransientConfig(wire=True)).max_alpha_deg[0])
+    return float(simulate_compiled(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0])
 
 
 def _acldt(*args: str) -> str:
