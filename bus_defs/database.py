@@ -176,10 +176,15 @@ def enum_value(frame: str, signal_name: str, label: str) -> int:
     raise KeyError(f"{frame}.{signal_name} has no value {label!r}")
 
 
-def enum_label(frame: str, signal_name: str, value: int) -> str:
-    """The label of integer ``value`` in the value table of ``signal_name`` in ``frame``."""
+def enum_label(frame: str, signal_name: str, value: int, *, strict: bool = True) -> str:
+    """The label of integer ``value`` in the value table of ``signal_name`` in ``frame``.
+
+    A value outside the table is :class:`KeyError`, or, with ``strict=False`` (a frame no MAC vouched
+    for: anyone can put any bits on the bus), the number followed by ``?``."""
     choices = signal(frame, signal_name).choices
     if choices is None or value not in choices:
+        if not strict:
+            return f"{value}?"
         raise KeyError(f"{frame}.{signal_name} has no value {value}")
     return str(choices[value])
 

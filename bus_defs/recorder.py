@@ -334,8 +334,8 @@ class RerunRecorder(can.Listener):
                     "WARN", got.timestamp)
 
     def _sim_ctrl(self, values: Mapping[str, Any]) -> None:
-        cmd = enum_label("SIM_CTRL", "CMD", int(values["CMD"]))
-        mode = enum_label("SIM_CTRL", "SIM_MODE", int(values["SIM_MODE"]))
+        cmd = enum_label("SIM_CTRL", "CMD", int(values["CMD"]), strict=False)
+        mode = enum_label("SIM_CTRL", "SIM_MODE", int(values["SIM_MODE"]), strict=False)
         if self.wall_time is None and mode == "REALTIME":
             self.wall_time = True
         if cmd == "RESET":
@@ -350,13 +350,13 @@ class RerunRecorder(can.Listener):
                 old = self._modes.get((frame, sig))
                 if old != v:
                     self._modes[(frame, sig)] = v
-                    before = "-" if old is None else enum_label(frame, sig, old)
-                    self._event("mode", f"{frame}.{sig}: {before} -> {enum_label(frame, sig, v)}")
+                    before = "-" if old is None else enum_label(frame, sig, old, strict=False)
+                    self._event("mode", f"{frame}.{sig}: {before} -> {enum_label(frame, sig, v, strict=False)}")
         if name == "PARAM_COMMIT":
             self._event("param", f"PARAM_COMMIT of {int(values['PARAM_COUNT'])} parameters, "
                         f"version {int(values['TABLE_VERSION'])}, freshness {int(values['FRESHNESS'])}"
                         + (" (rollback)" if int(values["ROLLBACK"]) else ""))
-        elif name == "PARAM_ACK" and enum_label("PARAM_ACK", "ACK_OF", int(values["ACK_OF"])) == "COMMIT":
-            reason = enum_label("PARAM_ACK", "REASON", int(values["REASON"]))
+        elif name == "PARAM_ACK" and enum_label("PARAM_ACK", "ACK_OF", int(values["ACK_OF"]), strict=False) == "COMMIT":
+            reason = enum_label("PARAM_ACK", "REASON", int(values["REASON"]), strict=False)
             self._event("param", f"PARAM_ACK COMMIT: {reason}, table CRC 0x{int(values['TABLE_CRC']):08X}",
                         "INFO" if reason == "OK" else "WARN")

@@ -52,12 +52,12 @@ class ForgeFirst:
 
 
 def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None], *, case: int = 4,
-         point: str = "final"):
+         point: str = "final", listeners: tuple = ()):
     """Case 4 final in lockstep with ``attack(plant, fsw, attacker_bus)`` armed after the upload."""
     _, pm, table = _case(case, point)
     stop, threads, plant, fsw = _bench(buses, pm)
     try:
-        tuner = TunerClient(buses(), key=KEY)
+        tuner = TunerClient(buses(), key=KEY, listeners=listeners)
         tuner.wait_nodes(10)
         crc = tuner.upload(table)
         forger = attack(plant, fsw, buses())
@@ -219,3 +219,45 @@ def test_an_attacker_without_the_key_cannot_read_an_answer_as_genuine(buses) -> 
         for t in threads:
             t.join(5)
     assert fsw.params.coeffs is None  # nothing was committed
+
+
+#: frames with a value outside the DBC's value table of an enumeration (anyone can put any bits there)
+OUT_OF_TABLE = (("SIM_CTRL", {"CMD": 15, "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4, "CONDITION": 7,
+                              "SEED": 1}),
+                ("STATUS_PLANT", {"PLANT_STATE": 15, "SIM_MODE": 0, "NOISE": 1, "POINT": 1, "CASE_NUM": 4,
+                                  "CONDITION": 7, "CYCLE": 0, "OVERRUNS": 0, "LATE_CMDS": 0}),
+                ("STATUS_FSW", {"FSW_MODE": 3, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0}),
+                ("STATUS_TUNER", {"TUNER_STATE": 15, "PARAM_TXN": 0, "EVALUATIONS": 0}),
+                ("PARAM_ACK", {"REASON": 15, "ACK": 1, "ACK_OF": 1, "PARAM_INDEX": 0, "PARAM_TXN": 0, "TABLE_CRC": 0}))
+
+
+def _send_out_of_table(atk: can.BusABC) -> None:
+    for name, values in OUT_OF_TABLE:
+        for ctr in range(2):
+            atk.send(dbc.can_message(name, dbc.encode(name, values, ctr, strict=False)))
+
+
+def test_a_recording_tuner_takes_values_outside_every_value_table_and_goes_on(buses, tmp_path) -> None:
+    """``acldt sil --rrd``: the recorder hears every frame through the tuner; frames whose enumerations
+    carry a value the DBC does not list (SIM_CTRL.CMD 15, a PLANT_STATE, FSW_MODE, TUNER_STATE, REASON
+    of 15) are recorded with the number (``15?``) — they once raised KeyError in the tuner's receive
+    loop and ended ``acldt sil`` — and the run is valid and bit-exact."""
+    pytest.importorskip("rerun")
+    from bus_defs.recorder import RerunRecorder, close_stream, open_stream
+
+    stream = open_stream("attack", rrd=tmp_path / "r.rrd")
+    recorder = RerunRecorder(stream)
+    texts: list[str] = []
+    event = recorder._event
+    recorder._event = lambda kind, text, *a, **kw: (texts.append(text), event(kind, text, *a, **kw))[1]
+
+    def attack(plant, fsw, atk):
+        _send_out_of_table(atk)
+        return None
+
+    result, _, genuine = _run(buses, attack, listeners=(recorder,))
+    recorder.stop()
+    close_stream(stream)
+    assert result.valid and float.hex(result.max_alpha_deg) == float.hex(genuine)
+    assert any("SIM_CTRL 15?" in t for t in texts) and any("-> 15?" in t for t in texts)
+    assert any("PARAM_ACK COMMIT: 15?" in t for t in texts)
