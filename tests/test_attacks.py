@@ -9,6 +9,7 @@ The real-time rows run on vcan in tests/test_fuzz_vcan.py (the guest's forger)."
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 
 import can
@@ -34,7 +35,7 @@ class ForgeFirst:
     CRC, the genuine frame's E2E counter (what the receiver expects next), the right cycle. No key."""
 
     def __init__(self, node_bus: can.BusABC, attacker: can.BusABC, name: str,
-                 forge: Callable[[dict], dict | None]) -> None:
+                 forge: Callable[[dict], dict | None], *, strict: bool = True) -> None:
         self.fid, self.name, self.sent = dbc.frame_id(name), name, 0
         send = node_bus.send
 
@@ -43,7 +44,8 @@ class ForgeFirst:
                 values = {k: v for k, v in dbc.decode(name, bytes(msg.data)).items() if not k.startswith("E2E_")}
                 forged = forge(values)
                 if forged is not None:
-                    payload = dbc.encode(name, forged, counter=e2e.counter_of(bytes(msg.data)), saturate=True)
+                    payload = dbc.encode(name, forged, counter=e2e.counter_of(bytes(msg.data)), saturate=strict,
+                                         strict=strict)  # not strict: any bits, a value the DBC does not list
                     attacker.send(can.Message(arbitration_id=self.fid, data=payload, is_extended_id=False))
                     self.sent += 1
             send(msg, timeout)
@@ -52,17 +54,23 @@ class ForgeFirst:
 
 
 def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None], *, case: int = 4,
-         point: str = "final", listeners: tuple = ()):
-    """Case 4 final in lockstep with ``attack(plant, fsw, attacker_bus)`` armed after the upload."""
+         point: str = "final", listeners: tuple = (), during: str = "run", tuner: Callable | None = None,
+         fsw_kw: dict | None = None):
+    """Case 4 final in lockstep with ``attack(plant, fsw, attacker_bus)`` armed after the upload (``during``
+    the ``"upload"``: before it; ``tuner(plant, fsw, tuner)``: a last word on the tuner)."""
     _, pm, table = _case(case, point)
-    stop, threads, plant, fsw = _bench(buses, pm)
+    stop, threads, plant, fsw = _bench(buses, pm, fsw_kw=fsw_kw)
     try:
-        tuner = TunerClient(buses(), key=KEY, listeners=listeners)
-        tuner.wait_nodes(10)
-        crc = tuner.upload(table)
-        forger = attack(plant, fsw, buses())
-        tuner.reset(case=case, point=point, mode="lockstep", noise=True, seed=1)
-        result = tuner.run(mode="lockstep", table_crc=crc)
+        client = TunerClient(buses(), key=KEY, listeners=listeners)
+        if tuner is not None:
+            tuner(plant, fsw, client)
+        client.wait_nodes(10)
+        forger = attack(plant, fsw, buses()) if during == "upload" else None
+        crc = client.upload(table)
+        if during == "run":
+            forger = attack(plant, fsw, buses())
+        client.reset(case=case, point=point, mode="lockstep", noise=True, seed=1)
+        result = client.run(mode="lockstep", table_crc=crc)
     finally:
         stop.set()
         for t in threads:
@@ -261,3 +269,94 @@ def test_a_recording_tuner_takes_values_outside_every_value_table_and_goes_on(bu
     assert result.valid and float.hex(result.max_alpha_deg) == float.hex(genuine)
     assert any("SIM_CTRL 15?" in t for t in texts) and any("-> 15?" in t for t in texts)
     assert any("PARAM_ACK COMMIT: 15?" in t for t in texts)
+
+
+# ------------------------------------------------------------------ the upload: a forged frame costs at most one retry
+
+_OUT_OF_RANGE = dbc.enum_value("PARAM_ACK", "REASON", "OUT_OF_RANGE")
+
+
+def _valid_and_genuine(result, genuine_deg: float) -> None:
+    assert result.valid, result.reason
+    assert float.hex(result.max_alpha_deg) == float.hex(genuine_deg)
+
+
+def test_forged_refusals_of_every_param_set_neither_end_nor_break_the_upload(buses) -> None:
+    """Each PARAM_SET answered first by a forged PARAM_ACK (E2E only): REASON OUT_OF_RANGE, or 15 (no
+    label in the DBC). The answers pace the upload and decide nothing: before, the first ended it
+    ("PARAM_SET … refused"), the second raised KeyError out of the tuner."""
+    def forge(v: dict) -> dict | None:
+        if int(v["ACK_OF"]) != 0:
+            return None
+        return {**v, "ACK": 0, "REASON": _OUT_OF_RANGE if int(v["PARAM_INDEX"]) % 2 else 15}
+
+    result, forger, genuine = _run(buses, lambda plant, fsw, atk: ForgeFirst(fsw.bus, atk, "PARAM_ACK", forge,
+                                                                             strict=False), during="upload")
+    assert forger.sent == len(PARAMS)
+    _valid_and_genuine(result, genuine)
+
+
+def test_a_forged_param_set_of_another_transaction_before_the_commit_costs_one_retry(buses) -> None:
+    """A PARAM_SET of another transaction just before the commit starts a new staged table at the flight
+    software: the commit is INCOMPLETE_TABLE (its answer, for that transaction, once never reached the
+    tuner, which waited for its own transaction's); the tuner stages the table again and commits."""
+    answers: list[str] = []
+
+    def hook(plant, fsw, client) -> None:
+        commit, atk = client.commit, buses()
+
+        def forged_first(values, **kw):
+            if not answers:
+                atk.send(dbc.Encoder().message("PARAM_SET", {"PARAM_TXN": (client.txn + 100) % 256, "PARAM_INDEX": 0,
+                                                             "K_F": 1.0}))
+                time.sleep(0.05)  # staged at the flight software before the commit
+            got = commit(values, **kw)
+            answers.append(got[0])
+            return got
+
+        client.commit = forged_first
+
+    result, _, genuine = _run(buses, lambda plant, fsw, atk: None, tuner=hook)
+    assert answers == ["INCOMPLETE_TABLE", "OK"]
+    _valid_and_genuine(result, genuine)
+
+
+def test_forged_status_fsw_frames_with_the_next_counter_do_not_deny_the_upload(buses) -> None:
+    """Every STATUS_FSW preceded by a forged one with the counter the tuner expects (the genuine one is
+    then an E2E repeat) saying another table: the upload, which once waited for STATUS_FSW to echo the
+    table's CRC, completes on the authenticated commit answer alone."""
+    result, forger, genuine = _run(buses, lambda plant, fsw, atk: ForgeFirst(
+        fsw.bus, atk, "STATUS_FSW", lambda v: {**v, "PARAM_CRC": 0x0BADC0DE}), during="upload")
+    assert forger.sent > 0
+    _valid_and_genuine(result, genuine)
+
+
+def test_a_replayed_older_sec_status_costs_a_new_tuner_one_retry(buses) -> None:
+    """A genuine SEC_STATUS + SEC_STATUS_AUTH recorded before the last upload, replayed to a new tuner
+    before it heard the flight software's current one: its commit is STALE_FRESHNESS (once the upload's
+    end); it learns the current counter from the next authenticated SEC_STATUS and commits again."""
+    _, pm, table = _case(4, "final")
+    stop, threads, _, fsw = _bench(buses, pm, fsw_kw={"heartbeat_s": 0.5})
+    spy, atk = buses(), buses()
+    names = {dbc.frame_id(n): n for n in ("SEC_STATUS", "SEC_STATUS_AUTH")}
+    try:
+        TunerClient(buses(), key=KEY).upload(table)
+        recorded = []
+        while len(recorded) < 2 and (m := spy.recv(5)) is not None:
+            if names.get(m.arbitration_id) == ("SEC_STATUS", "SEC_STATUS_AUTH")[len(recorded)]:
+                recorded.append(m)
+        TunerClient(buses(), key=KEY).upload(table.replace(k_f=table.k_f * 1.01))  # the counter moves on
+        while (m := spy.recv(5)) is not None and names.get(m.arbitration_id) != "SEC_STATUS_AUTH":
+            pass  # a heartbeat just went: the next one is 0.5 s away
+        fresh = TunerClient(buses(), key=KEY)
+        for m in recorded:
+            atk.send(m)
+        answers: list[str] = []
+        commit = fresh.commit
+        fresh.commit = lambda values, **kw: answers.append((got := commit(values, **kw))[0]) or got
+        crc = fresh.upload(table)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    assert answers == ["STALE_FRESHNESS", "OK"] and fsw.active_crc == crc

@@ -134,10 +134,11 @@ def _wire_evaluator(pm, table, backend: str) -> float:
     return float(simulate_compiled(pm, table, TransientConfig(wire=True, backend=backend)).max_alpha_deg[0])
 
 
-def _bench(buses, pm, backend: str = "fixed", **plant_kw):
+def _bench(buses, pm, backend: str = "fixed", fsw_kw: dict | None = None, **plant_kw):
     stop = threading.Event()
     plant = PlantNode(buses(), pm, key=KEY, **plant_kw)
-    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s, backend=backend))
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s, backend=backend,
+                                     **(fsw_kw or {})))
     threads = [threading.Thread(target=n.run, args=(stop,), daemon=True) for n in (plant, fsw)]
     for t in threads:
         t.start()

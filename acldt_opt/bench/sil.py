@@ -2,7 +2,7 @@
 the tuner.
 
 :func:`node_commands` is how the bench starts its two nodes (and ``candump``); :func:`run_sil`
-starts them, uploads the table and checks the echoed CRC, resets the plant, runs the transient,
+starts them, uploads the table and checks the CRC its authenticated answer gives, resets the plant, runs the transient,
 collects Max α from the result frames and stops everything. In lockstep it also runs the in-process
 wire evaluator (``TransientConfig(wire=True)``), which must agree to the last bit. It runs where
 the bus is: ``acldt sil`` re-executes itself there first (:mod:`acldt_opt.bench.launcher`).

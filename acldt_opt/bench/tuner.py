@@ -155,6 +155,8 @@ RESULT_FRAMES: Final = PLANT_RESULT_FRAMES + FSW_REPORT_FRAMES
 RUN_FRAMES: Final = RESULT_FRAMES + ("STATUS_FSW", "STATUS_PLANT", "SEC_STATUS", "SEC_STATUS_AUTH", "FAULTS_FSW",
                                      "FAULTS_PLANT")
 REALTIME_FRAMES: Final = tuple(dbc.cycle_set_frames("FSW_TLM")) + ("FSW_TLM_MEAS", "FSW_TLM_AUTH")
+#: the commit answers after which an upload is retried once (:meth:`TunerClient.upload`)
+RETRY_REASONS: Final = ("NOT_AUTHENTICATED", "INCOMPLETE_TABLE", "STALE_FRESHNESS")
 #: how long the tuner waits, after the plant's authenticated result, for the flight software's report
 FSW_REPORT_WAIT_S: Final = 2.0
 #: during a run the tuner takes what is queued, then sleeps this long when nothing is (one wake-up a batch)
@@ -427,7 +429,7 @@ class TunerClient:
         def until(g: dbc.Received) -> bool:
             v = g.values
             assert v is not None
-            if g.name == "PARAM_ACK" and int(v["ACK_OF"]) == want and int(v["PARAM_TXN"]) == self.txn:
+            if g.name == "PARAM_ACK" and int(v["ACK_OF"]) == want:  # bound to the commit by its authenticator
                 answers.add(g.payload)
             elif g.name == "PARAM_ACK_AUTH":
                 got = answers.auth(int(v["AUTH_MAC"]), lambda p: secoc.param_ack_mac(self.key, freshness, p))
@@ -467,7 +469,7 @@ class TunerClient:
                     raise SilError(f"no PARAM_ACK for SET {index} (txn {self.txn}) after {attempts} attempts "
                                    f"within {timeout:g} s") from None
                 continue
-            return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]))
+            return dbc.enum_label("PARAM_ACK", "REASON", int(ack["REASON"]), strict=False)  # E2E only
         raise AssertionError("unreachable")  # pragma: no cover
 
     def security_counters(self, timeout: float = 10.0) -> tuple[int, int]:
@@ -513,36 +515,49 @@ class TunerClient:
         return self.txn
 
     def upload(self, table: ParamTable, *, timeout: float = 10.0) -> int:
-        """Upload a complete table, commit it and wait for the echo of its CRC in STATUS_FSW.
+        """Upload a complete table and commit it; its CRC once the flight software's authenticated
+        answer (PARAM_ACK with PARAM_ACK_AUTH) says the table is active.
 
-        A commit answered NOT_AUTHENTICATED — a staged value overwritten by a PARAM_SET someone else
-        put on the bus (E2E only: docs/security.md) — is retried once: the whole table staged again
-        in a new transaction, committed with a new freshness value."""
+        The PARAM_SET answers are E2E only: they pace the upload and decide nothing (a forged refusal
+        neither ends it nor, with a value outside the table, breaks it); a value the flight software
+        really refused shows in the commit's answer (INCOMPLETE_TABLE). A commit answered
+        :data:`RETRY_REASONS` — the staged table disturbed by a PARAM_SET someone else put on the
+        bus (E2E only: docs/security.md), or a freshness value taken from a replayed SEC_STATUS — is
+        retried once: the whole table staged again in a new transaction, committed with a new
+        freshness value (after STALE_FRESHNESS, once an authenticated SEC_STATUS tells a counter at
+        least the refused value)."""
         self._tuner_status("UPLOADING")
         values = [getattr(table, p.name) for p in PARAMS]
         crc = dbc.param_table_crc(values)
-        retried = False
+        first = ""
         while True:
             self.new_transaction()
-            for spec, value in zip(PARAMS, values, strict=True):
-                reason = self.set_param(spec.index, value, timeout=timeout)
-                if reason != "OK":
-                    raise SilError(f"PARAM_SET {spec.name} = {value!r} refused: {reason}")
+            refused = {spec.name: reason for spec, value in zip(PARAMS, values, strict=True)
+                       if (reason := self.set_param(spec.index, value, timeout=timeout)) != "OK"}
             reason, echoed = self.commit(values, timeout=timeout)
-            if reason != "NOT_AUTHENTICATED" or retried:
+            if reason not in RETRY_REASONS or first or not self._may_retry(reason, timeout):
                 break
-            retried = True
+            first = reason
         if reason != "OK":
-            again = (" after one retry (the first commit was NOT_AUTHENTICATED: a staged value overwritten; "
-                     "the whole table was staged again in a new transaction)") if retried else ""
-            raise SilError(f"PARAM_COMMIT refused: {reason}{again}")
+            again = (f" after one retry (the first commit was {first}: the whole table was staged again in a new "
+                     "transaction)") if first else ""
+            sets = "; PARAM_SET answers (E2E only) refused " + ", ".join(
+                f"{n}: {r}" for n, r in refused.items()) if refused else ""
+            raise SilError(f"PARAM_COMMIT refused: {reason}{again}{sets}")
         if echoed != crc:
             raise SilError(f"PARAM_COMMIT acknowledged with CRC 0x{echoed:08X}, sent 0x{crc:08X}")
-        got = self._pump(self.clock() + timeout, lambda g: g.name == "STATUS_FSW"
-                         and int(g.values["PARAM_CRC"]) == crc and int(g.values["PARAM_TXN"]) == self.txn)  # type: ignore[index]
-        if got is None:
-            raise SilError(f"STATUS_FSW never echoed the table CRC 0x{crc:08X}")
         return crc
+
+    def _may_retry(self, reason: str, timeout: float) -> bool:
+        """Whether a commit answered ``reason`` may be retried: always, but a STALE_FRESHNESS only once an
+        authenticated SEC_STATUS tells a counter at least the refused value (the tuner started from an
+        older one, replayed; a value refused beyond the window is not retried)."""
+        if reason != "STALE_FRESHNESS":
+            return True
+        refused = self._sent_freshness
+        if (self.fsw_freshness or 0) < refused:
+            self._pump(self.clock() + timeout, lambda g: (self.fsw_freshness or 0) >= refused)
+        return (self.fsw_freshness or 0) >= refused
 
     def next_freshness(self) -> int:
         """One above the larger of the flight software's (SEC_STATUS; waited for up to 1 s if none

@@ -19,7 +19,7 @@ files, each written whole and renamed into place, polled every :data:`POLL_S`:
   (:class:`~bus_defs.mailbox.HeartbeatWatcher`);
 * ``stop`` (host, a :class:`~bus_defs.mailbox.Flag`): the worker stops its nodes and exits.
 
-One evaluation: upload the table (authenticated commit, echoed CRC checked:
+One evaluation: upload the table (authenticated commit, the CRC of its authenticated answer checked:
 :meth:`~acldt_opt.bench.tuner.TunerClient.upload`), RESET (case, ``custom`` point, lockstep, noise,
 seed), the lockstep run, STOP; Max α is the plant's binary64 SIM_MAX_ALPHA (authenticated), the α
 history is TRUTH_2.ALPHA of every cycle (24-bit wire format, 2⁻²⁰ rad). A node that died (its process
