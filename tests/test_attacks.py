@@ -32,22 +32,30 @@ DEG = math.pi / 180.0
 class ForgeFirst:
     """An attacker on its own bus that, each time ``node_bus`` is about to send frame ``name``, sends a
     forged copy first (``forge(values)`` → the forged signals, or None to let that one pass): a valid
-    CRC, the genuine frame's E2E counter (what the receiver expects next), the right cycle. No key."""
+    CRC, the genuine frame's E2E counter (what the receiver expects next), the right cycle. No key.
+    ``after``: the forged copy right after the genuine frame, with the next counter (the receiver's
+    E2E check then takes the genuine frame that follows for a repeat)."""
 
     def __init__(self, node_bus: can.BusABC, attacker: can.BusABC, name: str,
-                 forge: Callable[[dict], dict | None], *, strict: bool = True) -> None:
+                 forge: Callable[[dict], dict | None], *, strict: bool = True, after: bool = False) -> None:
         self.fid, self.name, self.sent = dbc.frame_id(name), name, 0
         send = node_bus.send
 
         def send_after_forging(msg: can.Message, timeout: float | None = None) -> None:
+            forged = None
             if msg.arbitration_id == self.fid and not msg.is_extended_id:
                 values = {k: v for k, v in dbc.decode(name, bytes(msg.data)).items() if not k.startswith("E2E_")}
                 forged = forge(values)
-                if forged is not None:
-                    payload = dbc.encode(name, forged, counter=e2e.counter_of(bytes(msg.data)), saturate=strict,
-                                         strict=strict)  # not strict: any bits, a value the DBC does not list
-                    attacker.send(can.Message(arbitration_id=self.fid, data=payload, is_extended_id=False))
-                    self.sent += 1
+            if forged is not None:
+                ctr = (e2e.counter_of(bytes(msg.data)) + int(after)) % 16
+                payload = dbc.encode(name, forged, counter=ctr, saturate=strict,
+                                     strict=strict)  # not strict: any bits, a value the DBC does not list
+                if after:
+                    send(msg, timeout)
+                attacker.send(can.Message(arbitration_id=self.fid, data=payload, is_extended_id=False))
+                self.sent += 1
+                if after:
+                    return
             send(msg, timeout)
 
         node_bus.send = send_after_forging  # type: ignore[method-assign]
@@ -360,3 +368,36 @@ def test_a_replayed_older_sec_status_costs_a_new_tuner_one_retry(buses) -> None:
         for t in threads:
             t.join(5)
     assert answers == ["STALE_FRESHNESS", "OK"] and fsw.active_crc == crc
+
+
+# ------------------------------------------------------------------ the verdict: only authenticated figures
+
+def test_a_forged_status_plant_cycle_never_widens_the_late_commands_allowed(buses) -> None:
+    """Real time: a run's late commands are judged against its cycles as the plant's authenticated result
+    gives them, never a STATUS_PLANT's CYCLE. Every STATUS_PLANT is followed by a forged one saying CYCLE
+    65535 (once booked: 3 276 late commands allowed); a 50-cycle run with 30 more late commands than it
+    had (the plant's count, inside its authenticated report) is invalid: 2.5 allowed."""
+    _, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    plant.control.n_cycles = 50
+    finish = plant.control.finish
+
+    def late_finish(end_state: int) -> None:
+        plant.control.info.late_commands += 30
+        finish(end_state)
+
+    plant.control.finish = late_finish
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        forger = ForgeFirst(plant.bus, buses(), "STATUS_PLANT", lambda v: {**v, "CYCLE": 65535}, after=True)
+        tuner.reset(case=4, point="final", mode="realtime", noise=True, seed=1)
+        result = tuner.run(mode="realtime", table_crc=crc)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    assert forger.sent > 0 and result.cycles == 50
+    assert result.load["cycles"] == 50 and result.load["late_allowed"] == pytest.approx(2.5)
+    assert result.load["late_commands"] >= 30 and not result.valid and "timing did not hold" in result.reason

@@ -638,9 +638,10 @@ class TunerClient:
         self._pump(self.clock() + 0.25)
         plant = ends.plant_report or {}
         late = int(plant.get("LATE_CMDS", 0))  # inside the authenticated result, never a status frame's
+        # the late commands allowed: a fraction of the cycles the authenticated result says ran, never a heartbeat's
         load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock), late_commands=late,
-                           cycles=max(ends.cycles, int(self.status.get("STATUS_PLANT", {}).get("CYCLE", 0))),
-                           tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
+                           cycles=ends.cycles, tuner_frames=sum(self.counts.values()),
+                           max_late_fraction=max_late_fraction)
         valid, reason = ends.verdict(table_crc, self.fsw_version, self.tlm_auth.counters)
         if mode == "realtime":
             valid, reason = judge(valid, reason, load)
