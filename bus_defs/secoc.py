@@ -20,16 +20,17 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Final, Protocol
 
+from .codec import decode
 from .cycle_auth import authenticated_bytes, covered
 from .database import frame_info
 from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore, in_window
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
-           "AnswerCheck", "CommandGate", "KeySource", "LastFreshness", "PARAM_ACK_DOMAIN", "SEC_STATUS_DOMAIN",
+           "AnswerCheck", "CommandGate", "KeySource", "LastFreshness", "PARAM_ACK_DOMAIN",
            "REPORT_DOMAINS", "ReportCheck", "ResultCheck", "authenticated_bytes", "ctrl_mac", "default_key_path",
            "init_key", "key_of", "load_key", "load_keys", "mac64", "mac_equal", "param_ack_mac", "report_mac",
-           "resolve_key", "result_mac", "sec_status_mac"]
+           "resolve_key", "result_mac"]
 
 #: Width of every MAC on the bus.
 MAC_BITS: Final = 64
@@ -183,8 +184,11 @@ def ctrl_mac(key: bytes, freshness: int, sim_ctrl: bytes) -> int:
     return mac64(key, CTRL_DOMAIN, freshness, authenticated_bytes(sim_ctrl))
 
 
-#: Domains of the 64-bit report authenticators (the frames each covers: the DBC's ``Authenticates``).
-REPORT_DOMAINS: Final = {"SIM_RESULT_AUTH": RESULT_DOMAIN, "FSW_REPORT_AUTH": b"acldt-fsw-report/1"}
+#: Domains of the 64-bit report authenticators (the frames each covers: the DBC's ``Authenticates``): a
+#: run's reports, and the heartbeats (the flight software's bound to its own counter, SEC_STATUS.FRESHNESS;
+#: the plant's to the last command it obeyed)
+REPORT_DOMAINS: Final = {"SIM_RESULT_AUTH": RESULT_DOMAIN, "FSW_REPORT_AUTH": b"acldt-fsw-report/1",
+                         "SEC_STATUS_AUTH": b"acldt-sec-status/2", "STATUS_PLANT_AUTH": b"acldt-plant-status/1"}
 
 
 def _covered_bytes(name: str, payload: bytes) -> bytes:
@@ -294,8 +298,10 @@ class CommandGate:
 class ReportCheck:
     """Collects the last few payloads of each frame report authenticator ``auth_frame`` covers
     (SIM_RESULT_AUTH: SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT; FSW_REPORT_AUTH: the three
-    FSW_REPORT frames); :meth:`auth` finds the set its MAC vouches for, so that a forged frame
-    slipped in between cannot hide the genuine report, bound to the run by ``start_freshness``."""
+    FSW_REPORT frames; the heartbeats' SEC_STATUS_AUTH and STATUS_PLANT_AUTH); :meth:`auth` finds
+    the set its MAC vouches for, so that a forged frame slipped in between cannot hide the genuine
+    report, bound to the run by ``start_freshness``. The MAC of each set held is computed once: a
+    flood of forged authenticators costs compares, not HMACs."""
 
     KEEP: Final = 4
     key = property(lambda self: key_of(self._key), doc="the key now (a key ring's current one)")
@@ -304,41 +310,49 @@ class ReportCheck:
         self._key = key
         self.auth_frame = auth_frame
         self.frames = covered(auth_frame)
+        #: the covered frame whose FRESHNESS is the freshness value (SEC_STATUS), if any
+        self._fresh = next((n for n in self.frames if "FRESHNESS" in frame_info(n).signals), None)
         self.refused = 0
         self.unmatched = 0
         self._kept: dict[str, list[bytes]] = {n: [] for n in self.frames}
+        self._macs: dict[tuple, int] = {}
 
     def add(self, name: str, payload: bytes) -> None:
         store = self._kept[name]
         store.append(bytes(payload))
         del store[: -self.KEEP]
 
-    def auth(self, mac: int, start_freshness: int) -> dict[str, bytes] | None:
+    def _freshness(self, combo: tuple[bytes, ...], given: int | None) -> int:
+        if given is not None or self._fresh is None:
+            return int(given or 0)
+        return int(decode(self._fresh, combo[self.frames.index(self._fresh)])["FRESHNESS"])
+
+    def auth(self, mac: int, start_freshness: int | None = None) -> dict[str, bytes] | None:
         """The payloads (frame name → bytes) authenticated by ``mac``, or None. Counted in :attr:`refused`
         when it vouches for none of a complete set of candidates (a forged report or authenticator);
         an authenticator with no report to check (junk on its identifier, no E2E header to tell) is
-        counted in :attr:`unmatched` only."""
+        counted in :attr:`unmatched` only. ``start_freshness`` None: the freshness value is the
+        covered frame's own FRESHNESS (SEC_STATUS)."""
         if not all(self._kept[n] for n in self.frames):
             self.unmatched += 1
             return None
+        key = self.key
         for combo in itertools.product(*(reversed(self._kept[n]) for n in self.frames)):
-            if mac_equal(mac, report_mac(self.key, self.auth_frame, start_freshness, combo)):
-                self._kept = {n: [] for n in self.frames}
+            fresh = self._freshness(combo, start_freshness)
+            memo = (key, fresh, combo)
+            if memo not in self._macs:
+                self._macs[memo] = report_mac(key, self.auth_frame, fresh, combo)
+            if mac_equal(mac, self._macs[memo]):
+                self._kept, self._macs = {n: [] for n in self.frames}, {}
                 return dict(zip(self.frames, combo, strict=True))
         self.refused += 1
+        if len(self._macs) > 4 * self.KEEP ** len(self.frames):  # forget the sets no longer held
+            self._macs = {}
         return None
 
 
-#: Domains of the flight software's answers to the tuner (docs/security.md).
-SEC_STATUS_DOMAIN: Final = b"acldt-sec-status/1"
+#: Domain of the flight software's answer to a commit (docs/security.md).
 PARAM_ACK_DOMAIN: Final = b"acldt-param-ack/1"
-
-
-def sec_status_mac(key: bytes, sec_status: bytes) -> int:
-    """SEC_STATUS_AUTH.AUTH_MAC of a SEC_STATUS payload (its own FRESHNESS is the freshness value:
-    a replayed old one can only tell a lower counter, which costs a tuner one refused commit)."""
-    freshness = int.from_bytes(sec_status[2:6], "little")
-    return mac64(key, SEC_STATUS_DOMAIN, freshness, authenticated_bytes(sec_status))
 
 
 def param_ack_mac(key: bytes, commit_freshness: int, param_ack: bytes) -> int:
@@ -348,7 +362,7 @@ def param_ack_mac(key: bytes, commit_freshness: int, param_ack: bytes) -> int:
 
 
 class AnswerCheck:
-    """The last few payloads of one frame (PARAM_ACK, SEC_STATUS); :meth:`auth` finds the one a MAC
+    """The last few payloads of one frame (PARAM_ACK); :meth:`auth` finds the one a MAC
     vouches for (``mac_of(payload)``), so that a forged frame before the genuine one hides nothing."""
 
     KEEP: Final = 4

@@ -3,8 +3,9 @@
 :class:`CycleLink` holds one run's authentication state: the SENSORS_AUTH verifier (a sensor set is
 used only once its authenticator vouches for it; a forged frame that came first is dropped and
 counted), the signers of ACT_AUTH and FSW_TLM_AUTH, the last command sent (the watchdog's hold sends
-its very bytes again), and the run's end report (FSW_REPORT_1..3, FSW_REPORT_AUTH: the table that
-flew). The node (:mod:`flight_sw.node`) hands it frames and a sender (:class:`bus_defs.node_runtime.FrameSender`).
+its very bytes again), the run's end report (FSW_REPORT_1..3, FSW_REPORT_AUTH: the table that
+flew) and the authenticated heartbeat (STATUS_FSW, FAULTS_FSW, SEC_STATUS, SEC_STATUS_AUTH). The
+node (:mod:`flight_sw.node`) hands it frames and a sender (:class:`bus_defs.node_runtime.FrameSender`).
 """
 
 from __future__ import annotations
@@ -81,6 +82,15 @@ class CycleLink:
             out.io.send(_ACT_CMD, self.last_act[1])
             out.send("ACT_AUTH", {"CYCLE_ECHO": cmd.cycle % CYCLE_MOD,
                                   "AUTH_MAC": self.act.mac(self.run_freshness, cmd.cycle, self.last_act[1:])})
+
+    def send_heartbeat(self, out: Any, mode: int, params: ParamStore, overruns: int, faults: dbc.FaultCounters) -> None:
+        """The heartbeat: STATUS_FSW (mode, the active table), FAULTS_FSW, SEC_STATUS (the counters), then
+        SEC_STATUS_AUTH over the three, bound to the freshness value SEC_STATUS tells (docs/security.md)."""
+        out.send_report(self.key, "SEC_STATUS_AUTH", params.freshness, [
+            ("STATUS_FSW", {"FSW_MODE": mode, "PARAM_CRC": params.active_crc, "OVERRUNS": min(overruns, 255),
+                            "PARAM_TXN": params.active_txn}),
+            ("FAULTS_FSW", faults.as_signals()),
+            ("SEC_STATUS", {"FRESHNESS": params.freshness, "TABLE_VERSION": params.version})])
 
     def send_report(self, out: Any, rate_group: RateGroup, params: ParamStore, cycles: int | None = None) -> None:
         """The run's end (``rate_group`` in FAULT, or just stopped after ``cycles`` law steps): the

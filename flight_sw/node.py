@@ -218,13 +218,7 @@ class FswNode:
             self.link.send_command(self.out, cmd, self.mode)
 
     def _heartbeat(self, now: float) -> None:
-        self.out.send("STATUS_FSW", {"FSW_MODE": self.mode, "PARAM_CRC": self.active_crc,
-                                     "OVERRUNS": min(self.rate_group.published_overruns, 255),
-                                     "PARAM_TXN": self.active_txn})
-        self.out.send("FAULTS_FSW", self.faults.as_signals())
-        sec = self.out.send("SEC_STATUS", {"FRESHNESS": self.params.freshness, "TABLE_VERSION": self.params.version})
-        if sec is not None:
-            self.out.send("SEC_STATUS_AUTH", {"AUTH_MAC": secoc.sec_status_mac(self.cfg.key, sec)})
+        self.link.send_heartbeat(self.out, self.mode, self.params, self.rate_group.published_overruns, self.faults)
         self.heartbeat.sent(now, running=self.mode == RUN)
 
     # ------------------------------------------------------------------ parameter upload

@@ -2,8 +2,9 @@
 
 :class:`CycleLink` holds one run's authentication state: the ACT_AUTH verifier (a command is taken
 only once its authenticator vouches for it; a forged ACT_CMD that came first is dropped and counted),
-the signers of TRUTH_AUTH and SENSORS_AUTH, and the run's result with what the gate refused
-(SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, SIM_RESULT_AUTH). The node (:mod:`plant_sim.node`) hands it
+the signers of TRUTH_AUTH and SENSORS_AUTH, the run's result with what the gate refused
+(SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, SIM_RESULT_AUTH), and the authenticated heartbeat
+(STATUS_PLANT, FAULTS_PLANT, STATUS_PLANT_AUTH). The node (:mod:`plant_sim.node`) hands it
 frames and a sender (:class:`bus_defs.node_runtime.FrameSender`).
 """
 
@@ -50,6 +51,12 @@ class CycleLink:
         SENSORS_NOZ, SENSORS_AUTH."""
         for signer in self.signers:
             out.send_group(signer, self.run_freshness, k, [f for f in frames if f[0] in signer.frames])
+
+    def send_heartbeat(self, out: Any, status: dict, faults: dbc.FaultCounters, freshness: int) -> None:
+        """The heartbeat: STATUS_PLANT (``status``), FAULTS_PLANT, then STATUS_PLANT_AUTH over both, bound to
+        the last command obeyed by its ``freshness`` (the answer to a RESET, a run's progress: docs/security.md)."""
+        out.send_report(self.key, "STATUS_PLANT_AUTH", freshness,
+                        [("STATUS_PLANT", status), ("FAULTS_PLANT", faults.as_signals())])
 
     def send_result(self, out: Any, info: RunRecord, state: int) -> None:
         """The result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT), then SIM_RESULT_AUTH bound to the run's START."""

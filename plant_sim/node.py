@@ -226,8 +226,8 @@ class PlantNode:
             self._heartbeat(now)
 
     def _heartbeat(self, now: float) -> None:
-        self.out.send("STATUS_PLANT", status_plant_signals(self.state, self.run_info, self.control.cycle))
-        self.out.send("FAULTS_PLANT", self.rx.faults.as_signals())
+        self.link.send_heartbeat(self.out, status_plant_signals(self.state, self.run_info, self.control.cycle),
+                                 self.rx.faults, self.commands.last_released)
         self.heartbeat.sent(now, running=self.state == STATE["RUNNING"])
 
     def _send_result(self) -> None:

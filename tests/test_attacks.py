@@ -9,6 +9,7 @@ The real-time rows run on vcan in tests/test_fuzz_vcan.py (the guest's forger)."
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 
@@ -19,7 +20,9 @@ from test_sil_nodes import KEY, _bench, _case, _wire_evaluator
 
 from acldt_opt.bench.tuner import SilError, TunerClient
 from bus_defs import dbc, e2e
+from flight_sw.node import FswConfig, FswNode
 from flight_sw.params import PARAMS
+from plant_sim.node import PlantNode
 
 pytestmark = pytest.mark.fast
 
@@ -63,7 +66,7 @@ class ForgeFirst:
 
 def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None], *, case: int = 4,
          point: str = "final", listeners: tuple = (), during: str = "run", tuner: Callable | None = None,
-         fsw_kw: dict | None = None):
+         fsw_kw: dict | None = None, run_kw: dict | None = None):
     """Case 4 final in lockstep with ``attack(plant, fsw, attacker_bus)`` armed after the upload (``during``
     the ``"upload"``: before it; ``tuner(plant, fsw, tuner)``: a last word on the tuner)."""
     _, pm, table = _case(case, point)
@@ -78,7 +81,7 @@ def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None
         if during == "run":
             forger = attack(plant, fsw, buses())
         client.reset(case=case, point=point, mode="lockstep", noise=True, seed=1)
-        result = client.run(mode="lockstep", table_crc=crc)
+        result = client.run(mode="lockstep", table_crc=crc, **(run_kw or {}))
     finally:
         stop.set()
         for t in threads:
@@ -340,18 +343,19 @@ def test_forged_status_fsw_frames_with_the_next_counter_do_not_deny_the_upload(b
 
 
 def test_a_replayed_older_sec_status_costs_a_new_tuner_one_retry(buses) -> None:
-    """A genuine SEC_STATUS + SEC_STATUS_AUTH recorded before the last upload, replayed to a new tuner
+    """A genuine heartbeat (…, SEC_STATUS, SEC_STATUS_AUTH) recorded before the last upload, replayed to a new tuner
     before it heard the flight software's current one: its commit is STALE_FRESHNESS (once the upload's
     end); it learns the current counter from the next authenticated SEC_STATUS and commits again."""
     _, pm, table = _case(4, "final")
     stop, threads, _, fsw = _bench(buses, pm, fsw_kw={"heartbeat_s": 0.5})
     spy, atk = buses(), buses()
-    names = {dbc.frame_id(n): n for n in ("SEC_STATUS", "SEC_STATUS_AUTH")}
+    beat = ("STATUS_FSW", "FAULTS_FSW", "SEC_STATUS", "SEC_STATUS_AUTH")  # the heartbeat, authenticated
+    names = {dbc.frame_id(n): n for n in beat}
     try:
         TunerClient(buses(), key=KEY).upload(table)
         recorded = []
-        while len(recorded) < 2 and (m := spy.recv(5)) is not None:
-            if names.get(m.arbitration_id) == ("SEC_STATUS", "SEC_STATUS_AUTH")[len(recorded)]:
+        while len(recorded) < len(beat) and (m := spy.recv(5)) is not None:
+            if names.get(m.arbitration_id) == beat[len(recorded)]:
                 recorded.append(m)
         TunerClient(buses(), key=KEY).upload(table.replace(k_f=table.k_f * 1.01))  # the counter moves on
         while (m := spy.recv(5)) is not None and names.get(m.arbitration_id) != "SEC_STATUS_AUTH":
@@ -401,3 +405,116 @@ def test_a_forged_status_plant_cycle_never_widens_the_late_commands_allowed(buse
     assert forger.sent > 0 and result.cycles == 50
     assert result.load["cycles"] == 50 and result.load["late_allowed"] == pytest.approx(2.5)
     assert result.load["late_commands"] >= 30 and not result.valid and "timing did not hold" in result.reason
+
+
+# ------------------------------------------------------------------ the heartbeats: authenticated, or nothing
+
+_READY = dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "READY")
+_RESET = dbc.enum_value("SIM_CTRL", "CMD", "RESET")
+
+
+def test_the_reset_handshake_completes_only_on_both_nodes_authenticated_answers(buses) -> None:
+    """The tuner's first RESET pushed out of both nodes' command gates (four forged SIM_CTRLs between it and
+    its SIM_CTRL_FV: never obeyed), and every STATUS_PLANT followed by a forged one saying READY with the
+    case loaded: the handshake once completed on the forgery (the plant never reset, the START ignored, the
+    run lost); it waits for the nodes' authenticated answers, sends the RESET again, and the run is valid."""
+    pushed: list[int] = []
+
+    def hook(plant, fsw, client) -> None:
+        send, atk, tx = client.bus.send, buses(), dbc.Encoder()
+
+        def send_then_push_out(msg: can.Message, timeout: float | None = None) -> None:
+            send(msg, timeout)
+            if msg.arbitration_id == dbc.frame_id("SIM_CTRL") and int(dbc.decode("SIM_CTRL", bytes(msg.data))["CMD"]) \
+                    == _RESET and not pushed:
+                values = {k: v for k, v in dbc.decode("SIM_CTRL", bytes(msg.data)).items() if not k.startswith("E2E_")}
+                for seed in range(2, 6):
+                    atk.send(tx.message("SIM_CTRL", {**values, "SEED": seed}))
+                pushed.append(1)
+
+        client.bus.send = send_then_push_out
+        ForgeFirst(plant.bus, atk, "STATUS_PLANT", lambda v: {**v, "PLANT_STATE": _READY, "CASE_NUM": 4}, after=True)
+
+    result, _, genuine = _run(buses, lambda plant, fsw, atk: None, tuner=hook, run_kw={"progress_timeout": 3.0})
+    assert pushed
+    _valid_and_genuine(result, genuine)
+
+
+def test_forged_fault_counters_never_reach_a_valid_runs_figures(buses) -> None:
+    """FAULTS_PLANT and FAULTS_FSW forged before every genuine one (CRC_ERR 200, LOST 100): the run's
+    node_faults and load.faults_grown (``acldt sil --json``) are the nodes' authenticated counters."""
+    def attack(plant, fsw, atk):
+        ForgeFirst(fsw.bus, atk, "FAULTS_FSW", lambda v: {**v, "CRC_ERR": 200, "LOST": 100})
+        return ForgeFirst(plant.bus, atk, "FAULTS_PLANT", lambda v: {**v, "CRC_ERR": 200, "LOST": 100})
+
+    result, forger, genuine = _run(buses, attack)
+    assert forger.sent > 10
+    _valid_and_genuine(result, genuine)
+    assert result.node_faults["PLANT"]["CRC_ERR"] == result.node_faults["FSW"]["CRC_ERR"] == 0
+    assert result.node_faults["PLANT"]["LOST"] == result.node_faults["FSW"]["LOST"] == 0
+    assert result.load["faults_grown"] == {"FSW": {}, "PLANT": {}}
+
+
+def test_forged_plant_heartbeats_never_keep_a_silent_plants_run_waiting(buses) -> None:
+    """The plant stops after the RESET; an attacker sends STATUS_PLANT (RUNNING, a growing CYCLE) every
+    50 ms: the run ends for no progress after ``progress_timeout`` (once: only at its total timeout)."""
+    _, pm, table = _case(4, "final")
+    stops = {"plant": threading.Event(), "fsw": threading.Event()}
+    plant = PlantNode(buses(), pm, key=KEY)
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s))
+    threads = {n: threading.Thread(target=node.run, args=(stops[n],), daemon=True)
+               for n, node in (("plant", plant), ("fsw", fsw))}
+    for t in threads.values():
+        t.start()
+    atk, tx, forging = buses(), dbc.Encoder(), threading.Event()
+
+    def forge() -> None:
+        k = 0
+        while not forging.wait(0.05):
+            k += 10
+            atk.send(tx.message("STATUS_PLANT", {"PLANT_STATE": "RUNNING", "SIM_MODE": 0, "NOISE": 1, "POINT": 1,
+                                                 "CASE_NUM": 4, "CONDITION": 0, "CYCLE": k, "OVERRUNS": 0,
+                                                 "LATE_CMDS": 0}))
+
+    forger = threading.Thread(target=forge, daemon=True)
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        stops["plant"].set()
+        threads["plant"].join(5)
+        forger.start()
+        result = tuner.run(mode="lockstep", table_crc=crc, progress_timeout=1.0, total_timeout=8.0)
+    finally:
+        forging.set()
+        for s in stops.values():
+            s.set()
+        for t in threads.values():
+            t.join(5)
+    assert not result.valid and "no progress" in result.reason and result.wall_s < 5.0
+
+
+def test_forged_heartbeats_do_not_stand_for_a_flight_software_not_up_yet(buses) -> None:
+    """STATUS_FSW and STATUS_PLANT forged before the flight software has started (1.5 s later): the tuner
+    waits for its authenticated heartbeat, then uploads within a 1 s answer timeout (once: it took the
+    forgery for the node, and the upload found no authenticated SEC_STATUS within that second)."""
+    _, pm, table = _case(4, "final")
+    stop = threading.Event()
+    plant = PlantNode(buses(), pm, key=KEY)
+    fsw = FswNode(buses(), FswConfig(key=KEY, period_s=pm.vehicle.timing.sample_period_s))
+    threads = [threading.Thread(target=plant.run, args=(stop,), daemon=True),
+               threading.Thread(target=lambda: stop.wait(1.5) or fsw.run(stop), daemon=True)]
+    atk, tx = buses(), dbc.Encoder()
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        for t in threads:
+            t.start()
+        atk.send(tx.message("STATUS_FSW", {"FSW_MODE": "STANDBY", "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0}))
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table, timeout=1.0)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    assert crc == fsw.active_crc

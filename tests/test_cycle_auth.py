@@ -35,7 +35,9 @@ def test_the_dbc_names_what_each_authenticator_covers() -> None:
     assert covered("ACT_AUTH") == ("ACT_CMD",)
     assert covered("TRUTH_AUTH") == tuple(dbc.cycle_set_frames("TRUTH"))
     assert covered("FSW_TLM_AUTH")[:6] == tuple(dbc.cycle_set_frames("FSW_TLM"))
-    assert authenticator_of("ACT_CMD") == "ACT_AUTH" and authenticator_of("STATUS_FSW") is None
+    assert authenticator_of("ACT_CMD") == "ACT_AUTH" and authenticator_of("STATUS_TUNER") is None
+    assert authenticator_of("STATUS_FSW") == "SEC_STATUS_AUTH"
+    assert authenticator_of("FAULTS_PLANT") == "STATUS_PLANT_AUTH"
     # every frame a node acts on in a run, and every report a result comes from, is covered by a MAC
     for name in ("SENSORS_IMU", "SENSORS_NOZ", "ACT_CMD", "SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT",
                  "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "PARAM_ACK", "SEC_STATUS", "SIM_CTRL", "TRUTH_2",

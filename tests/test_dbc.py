@@ -95,7 +95,8 @@ NO_UNIT = {None, ""}
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
 UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH",
-               "MEAS_COMMIT", "MEAS_AUTH", "FSW_REPORT_AUTH", "SEC_STATUS_AUTH", "PARAM_ACK_AUTH"}
+               "MEAS_COMMIT", "MEAS_AUTH", "FSW_REPORT_AUTH", "SEC_STATUS_AUTH", "PARAM_ACK_AUTH",
+               "STATUS_PLANT_AUTH"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]

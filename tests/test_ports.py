@@ -119,17 +119,27 @@ def test_the_plant_counts_a_frame_it_has_no_port_for_and_nothing_changes(buses) 
 def test_the_tuner_books_by_port_and_counts_other_nodes_frames(buses) -> None:
     tuner = TunerClient(buses(), key=KEY)
     tx = dbc.Encoder()
-    def sec_status(fv: int, version: int, key: bytes = KEY) -> None:
-        msg = tx.message("SEC_STATUS", {"FRESHNESS": fv, "TABLE_VERSION": version})
-        tuner._take(msg)
-        tuner._take(tx.message("SEC_STATUS_AUTH", {"AUTH_MAC": secoc.sec_status_mac(key, bytes(msg.data))}))
+    faults = {k: 0 for k in dbc.FaultCounters().as_signals()}
 
-    sec_status(41, 3)
+    def sec_status(fv: int, version: int, key: bytes = KEY, lost: int = 0) -> None:
+        """The flight software's heartbeat: STATUS_FSW, FAULTS_FSW, SEC_STATUS, SEC_STATUS_AUTH over the three."""
+        beat = [tx.message("STATUS_FSW", {"FSW_MODE": 0, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0}),
+                tx.message("FAULTS_FSW", {**faults, "LOST": lost}),
+                tx.message("SEC_STATUS", {"FRESHNESS": fv, "TABLE_VERSION": version})]
+        for m in beat:
+            tuner._take(m)
+        mac = secoc.report_mac(key, "SEC_STATUS_AUTH", fv, [bytes(m.data) for m in beat])
+        tuner._take(tx.message("SEC_STATUS_AUTH", {"AUTH_MAC": mac}))
+
+    sec_status(41, 3, lost=2)
     sec_status(40, 2)  # older: never undoes
-    assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3)
+    assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3) and tuner.status["FAULTS_FSW"]["LOST"] == 2
     tuner._take(tx.message("SEC_STATUS", {"FRESHNESS": 0xFFFFFFFE, "TABLE_VERSION": 9}))  # forged, no authenticator
-    sec_status(0xFFFFFFF0, 9, key=b"not the bench key")  # forged, a made-up authenticator
-    assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3)
+    tuner._take(tx.message("FAULTS_FSW", {**faults, "LOST": 200}))
+    sec_status(0xFFFFFFF0, 9, key=b"not the bench key", lost=100)  # forged, a made-up authenticator
+    assert (tuner.fsw_freshness, tuner.fsw_version) == (41, 3) and tuner.status["FAULTS_FSW"]["LOST"] == 2
+    sec_status(41, 3, lost=1)  # a replay of an earlier heartbeat of the same counter: not booked either
+    assert tuner.status["FAULTS_FSW"]["LOST"] == 2
     # telemetry is booked only for a cycle its FSW_TLM_AUTH vouches for
     tuner.tlm_auth.start(5)
     tlm = [tx.message("FSW_TLM_1", {"FSW_MODE": 1, "MAG_LIM": 0, "BUCKET_LIM": 0, "CYCLE": 0, "EXEC_TIME": 300}),

@@ -93,14 +93,20 @@ def test_a_tagged_frame_keeps_its_cycle_when_an_older_cycle_of_another_sender_co
 
 
 def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
+    """(STATUS_TUNER: a frame whose E2E counter the recorder checks on receipt; a MAC-covered one's, e.g.
+    STATUS_FSW's, is checked only once authenticated, which the recorder, without the key, never does.)"""
     tx = dbc.Encoder()
-    frames = [tx.message("STATUS_FSW", {"FSW_MODE": 0, "PARAM_CRC": 0, "OVERRUNS": 0, "PARAM_TXN": 0})]
+
+    def status(state: str) -> can.Message:
+        return tx.message("STATUS_TUNER", {"TUNER_STATE": state, "PARAM_TXN": 1, "EVALUATIONS": 0})
+
+    frames = [status("IDLE")]
     frames.append(tx.message("PARAM_COMMIT", {"PARAM_COUNT": 9, "ROLLBACK": 0, "TABLE_VERSION": 3,
                                                 "FRESHNESS": 41}))
-    frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
-    tx.encode("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1})  # one lost
-    frames.append(tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1}))
-    bad = tx.message("STATUS_FSW", {"FSW_MODE": 1, "PARAM_CRC": 0x1234, "OVERRUNS": 0, "PARAM_TXN": 1})
+    frames.append(status("RUNNING"))
+    tx.encode("STATUS_TUNER", {"TUNER_STATE": "RUNNING", "PARAM_TXN": 1, "EVALUATIONS": 0})  # one lost
+    frames.append(status("RUNNING"))
+    bad = status("RUNNING")
     bad.data = bytearray(bad.data)
     bad.data[7] ^= 0xFF
     frames.append(bad)
@@ -108,10 +114,10 @@ def test_e2e_errors_lost_frames_modes_and_commits_are_events(tmp_path):
     st = store(tmp_path / "r.rrd")
     texts = {kind: list(series(st, f"/events/{kind}", "log_time", "TextLog:text")[1])
              for kind in ("mode", "param", "lost", "e2e")}
-    assert texts["mode"] == ["STATUS_FSW.FSW_MODE: - -> STANDBY", "STATUS_FSW.FSW_MODE: STANDBY -> RUN"]
+    assert texts["mode"] == ["STATUS_TUNER.TUNER_STATE: - -> IDLE", "STATUS_TUNER.TUNER_STATE: IDLE -> RUNNING"]
     assert texts["param"] == ["PARAM_COMMIT of 9 parameters, version 3, freshness 41"]
-    assert texts["lost"] == ["STATUS_FSW: LOST (1 frames lost)"]
-    assert texts["e2e"] == ["STATUS_FSW: CRC_ERROR"]
+    assert texts["lost"] == ["STATUS_TUNER: LOST (1 frames lost)"]
+    assert texts["e2e"] == ["STATUS_TUNER: CRC_ERROR"]
 
 
 def test_wall_time_follows_realtime_sim_ctrl(tmp_path):

@@ -150,11 +150,15 @@ PLANT_RESULT_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT", "SI
 FSW_REPORT_FRAMES: Final = ("FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "FSW_REPORT_AUTH")
 RESULT_FRAMES: Final = PLANT_RESULT_FRAMES + FSW_REPORT_FRAMES
 #: what the tuner consumes during a run (lean: docs/bus.md, "The fast path"): the results, the
-#: heartbeats (progress, fault counters: diagnostics only, docs/security.md); real time adds the timing
+#: authenticated heartbeats (progress, fault counters, the counters a commit needs); real time adds the timing
 #: telemetry with its authenticator. Everything else stays in the kernel (CAN_RAW_FILTER).
-RUN_FRAMES: Final = RESULT_FRAMES + ("STATUS_FSW", "STATUS_PLANT", "SEC_STATUS", "SEC_STATUS_AUTH", "FAULTS_FSW",
-                                     "FAULTS_PLANT")
+RUN_FRAMES: Final = RESULT_FRAMES + ("STATUS_FSW", "STATUS_PLANT", "STATUS_PLANT_AUTH", "SEC_STATUS", "SEC_STATUS_AUTH",
+                                     "FAULTS_FSW", "FAULTS_PLANT")
 REALTIME_FRAMES: Final = tuple(dbc.cycle_set_frames("FSW_TLM")) + ("FSW_TLM_MEAS", "FSW_TLM_AUTH")
+#: the heartbeat fields that only grow while a node runs (a booked heartbeat is never replaced by an older one)
+_GROWING: Final = ("CYCLE", "LOST", "STALE", "CRC_ERR", "CTR_ERR", "UNKNOWN_ID", "WRONG_DLC")
+#: a RESET without both nodes' authenticated answer is sent again after this long (a lost or pushed-out one)
+RESET_RESEND_S: Final = 1.0
 #: the commit answers after which an upload is retried once (:meth:`TunerClient.upload`)
 RETRY_REASONS: Final = ("NOT_AUTHENTICATED", "INCOMPLETE_TABLE", "STALE_FRESHNESS")
 #: how long the tuner waits, after the plant's authenticated result, for the flight software's report
@@ -220,13 +224,21 @@ class TunerClient:
         self.rx = dbc.Receiver(None)  # check every frame on the bus (E2E statistics)
         self.counts: Counter[str] = Counter()
         self.errors: dict[str, Counter[str]] = {}
+        #: the nodes' last authenticated heartbeats (STATUS_*, FAULTS_*), frame name → signals
         self.status: dict[str, dict] = {}
         self.txn = 0
         #: the flight software's last accepted freshness value and table version (from SEC_STATUS)
         self.fsw_freshness: int | None = None
         self.fsw_version = 0
         self._sent_freshness = 0
-        self._sec_status = secoc.AnswerCheck()  # SEC_STATUS payloads awaiting their SEC_STATUS_AUTH
+        #: the heartbeats awaiting their authenticator: the flight software's (SEC_STATUS_AUTH, bound to the
+        #: counter SEC_STATUS tells) and the plant's (STATUS_PLANT_AUTH, bound to the last command it obeyed)
+        self._beats = {"FSW": secoc.ReportCheck(self.keys, "SEC_STATUS_AUTH"),
+                       "PLANT": secoc.ReportCheck(self.keys, "STATUS_PLANT_AUTH")}
+        #: the freshness value each node's booked heartbeat is bound to (None: none booked)
+        self.beat_epoch: dict[str, int | None] = {"FSW": None, "PLANT": None}
+        self.plant_beats = 0  # authenticated plant heartbeats booked (a run's progress)
+        self._cmd_fv = 0  # the freshness value of the last command sent: the plant's heartbeats are bound to it
         #: the last freshness value the flight software is known to have used up (a commit's answer;
         #: None before the first): a SEC_STATUS more than FRESHNESS_WINDOW above it is not believed
         self._accepted_freshness: int | None = None
@@ -241,13 +253,12 @@ class TunerClient:
         self._tlm_cycle: int | None = None
         #: the tuner's book-keeping, one port per frame the DBC has TUNER receive (docs/bus.md BUS-23); the
         #: watch-all receiver also hands it the other nodes' frames: counted in ports.unhandled, no state
-        book = self._book_status
         self.ports = InputPorts("TUNER", {
-            "STATUS_FSW": book, "STATUS_PLANT": book, "FAULTS_FSW": book, "FAULTS_PLANT": book,
-            "SEC_STATUS": lambda g: self._sec_status.add(g.payload), "SEC_STATUS_AUTH": self._book_sec_status,
+            **{n: (lambda g, c=beat: c.add(g.name, g.payload)) for beat in self._beats.values() for n in beat.frames},
+            "SEC_STATUS_AUTH": self._book_sec_status, "STATUS_PLANT_AUTH": self._book_plant_status,
             **{n: self._tlm_frame for n in (*dbc.cycle_set_frames("FSW_TLM"), "FSW_TLM_MEAS")},
             "FSW_TLM_AUTH": self._tlm_auth,
-        }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)"
+        }, ignored={**{n: "the listeners' (the recorder, the bus evaluator's α history)"
                        for n in (*dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")},
                     "PARAM_ACK_AUTH": "awaited with its PARAM_ACK (commit)",
                     **{n: "awaited by the step that sent its request (_ack, MeasureClient.arm)"
@@ -319,25 +330,43 @@ class TunerClient:
         """Book-keep one accepted frame: its input port (subclasses add to it)."""
         self.ports.dispatch(got)
 
-    def _book_status(self, got: dbc.Received) -> None:
-        assert got.name is not None and got.values is not None
-        self.status[got.name] = {k: x for k, x in got.values.items() if not k.startswith("E2E_")}
+    def _book_beat(self, node: str, found: dict[str, bytes], epoch: int) -> bool:
+        """Book ``node``'s authenticated heartbeat (frame name → payload) bound to freshness ``epoch``,
+        unless it is older than the one booked: of an earlier epoch, or in the same one with a cycle or
+        a fault counter below the booked (a replay of the node's own earlier heartbeat)."""
+        new = {n: {k: x for k, x in dbc.decode(n, p).items() if not k.startswith("E2E_")} for n, p in found.items()}
+        booked = self.beat_epoch[node]
+        if booked is not None and (epoch < booked or epoch == booked and any(
+                int(v[k]) < int(self.status.get(n, {}).get(k, 0)) for n, v in new.items() for k in _GROWING if k in v)):
+            return False
+        self.status.update(new)
+        self.beat_epoch[node] = epoch
+        return True
+
+    def _book_plant_status(self, got: dbc.Received) -> None:
+        """STATUS_PLANT_AUTH: the plant's heartbeat, booked only when authenticated for the last command sent."""
+        found = self._beats["PLANT"].auth(int(got.values["AUTH_MAC"]), self._cmd_fv)  # type: ignore[index]
+        if found is not None and self._book_beat("PLANT", found, self._cmd_fv):
+            self.plant_beats += 1
 
     def _book_sec_status(self, got: dbc.Received) -> None:
-        """SEC_STATUS_AUTH: the flight software's counters, from the SEC_STATUS it vouches for only
-        (a forged SEC_STATUS never moves the tuner's freshness: docs/security.md)."""
-        payload = self._sec_status.auth(int(got.values["AUTH_MAC"]), lambda p: secoc.sec_status_mac(self.key, p))  # type: ignore[index]
-        if payload is None:
+        """SEC_STATUS_AUTH: the flight software's heartbeat and counters, from the frames it vouches for
+        only (a forged SEC_STATUS never moves the tuner's freshness, a forged STATUS_FSW or FAULTS_FSW is
+        never booked: docs/security.md)."""
+        found = self._beats["FSW"].auth(int(got.values["AUTH_MAC"]))  # type: ignore[index]
+        if found is None:
             return
-        v = dbc.decode("SEC_STATUS", payload)
-        if self._accepted_freshness is not None and int(v["FRESHNESS"]) > self._accepted_freshness + FRESHNESS_WINDOW:
+        v = dbc.decode("SEC_STATUS", found["SEC_STATUS"])
+        fresh = int(v["FRESHNESS"])
+        if self._accepted_freshness is not None and fresh > self._accepted_freshness + FRESHNESS_WINDOW:
             # beyond any counter the flight software can have reached since the last commit the tuner
             # saw it accept (a second line of defence behind SEC_STATUS_AUTH: docs/security.md)
             self.unbelieved_sec_status += 1
             return
-        if int(v["FRESHNESS"]) >= (self.fsw_freshness or 0):
+        self._book_beat("FSW", found, fresh)
+        if fresh >= (self.fsw_freshness or 0):
             # counters only grow: an older SEC_STATUS still queued never undoes a commit's
-            self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
+            self.fsw_freshness, self.fsw_version = fresh, int(v["TABLE_VERSION"])
 
     def _tlm_frame(self, got: dbc.Received) -> None:
         """An FSW_TLM frame: a candidate of its cycle (FSW_TLM_1 carries the cycle, the others its low
@@ -396,7 +425,9 @@ class TunerClient:
 
     def wait_nodes(self, timeout: float = 60.0) -> None:
         """Wait for a heartbeat of the flight software and of the plant (nodes just started: they
-        have read the key file's newest key, which the tuner then takes too)."""
+        have read the key file's newest key, which the tuner then takes too), then for the flight
+        software's authenticated one (a forged heartbeat does not stand for a node that is not up yet;
+        the plant's answer is authenticated at the RESET)."""
         deadline = self.clock() + timeout
         seen: set[str] = set()
         while seen != {"STATUS_FSW", "STATUS_PLANT"}:
@@ -409,6 +440,9 @@ class TunerClient:
             assert got.name is not None
             seen.add(got.name)
         self.keys.adopt_newest()
+        if self.fsw_freshness is None and not self._await_sec_status(max(deadline - self.clock(), 0.0)):
+            raise SilError(f"no authenticated heartbeat from the flight software within {timeout:g} s "
+                           "(is it running with the same bench key?)")
 
     def _ack(self, of: str, index: int, timeout: float) -> dict:
         want = dbc.enum_value("PARAM_ACK", "ACK_OF", of)
@@ -582,6 +616,7 @@ class TunerClient:
         self._transmit(msg)
         self._send("SIM_CTRL_FV", {"FRESHNESS": fresh})
         self._send("SIM_CTRL_AUTH", {"AUTH_MAC": secoc.ctrl_mac(self.key, fresh, bytes(msg.data))})
+        self._cmd_fv = fresh
         if cmd == "START":
             self._run_fv = fresh
             self.tlm_auth.start(fresh)
@@ -589,20 +624,38 @@ class TunerClient:
         return fresh
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
-        """SIM_CTRL RESET and wait for the plant to echo READY with what was loaded."""
-        self.sim_ctrl("RESET", mode=mode, case=case, point=point, noise=noise, seed=seed)
-        got = self._pump(self.clock() + timeout,
-                         lambda g: g.name == "STATUS_PLANT"
-                         and int(g.values["CASE_NUM"]) == case  # type: ignore[index]
-                         and int(g.values["PLANT_STATE"]) in (_READY, _PLANT_FAULT))  # type: ignore[index]
-        if got is None:
-            raise SilError(f"the plant did not report READY within {timeout:g} s of RESET: it refuses run control "
-                           "whose freshness value it has already passed, which happens when its counter file "
-                           "($ACLDT_PLANT_STATE, default ~/.local/state/acldt/plant_freshness.json) ran ahead of "
-                           "the flight software's ($ACLDT_FSW_STATE) — e.g. after runs with another counter file; "
-                           "use the same pair of files, or remove both (docs/security.md, limits)")
-        if int(got.values["PLANT_STATE"]) != _READY:  # type: ignore[index]
+        """SIM_CTRL RESET, and wait for both nodes' authenticated answers: the plant's heartbeat bound to
+        the RESET, READY with what was loaded; the flight software's counter at the RESET's freshness
+        value (when the tuner knows a flight software: its authenticated SEC_STATUS). A RESET not so
+        answered within :data:`RESET_RESEND_S` (lost, or pushed out of a node's command gate by forged
+        frames) is sent again, with a new freshness value, until ``timeout``."""
+        deadline = self.clock() + timeout
+        while True:
+            fresh = self.sim_ctrl("RESET", mode=mode, case=case, point=point, noise=noise, seed=seed)
+            if self._reset_answered(fresh, case) or self._pump(
+                    min(self.clock() + RESET_RESEND_S, deadline), lambda g, f=fresh: self._reset_answered(f, case)):
+                break
+            if self.clock() >= deadline:
+                raise SilError(self._reset_refused(fresh, timeout))
+        if int(self.status["STATUS_PLANT"]["PLANT_STATE"]) != _READY:
             raise SilError("the plant refused the RESET (state FAULT; see its log)")
+
+    def _reset_answered(self, fresh: int, case: int) -> bool:
+        """Whether both nodes answered the RESET sent with ``fresh`` (authenticated heartbeats)."""
+        plant = self.status.get("STATUS_PLANT", {})
+        return (self.beat_epoch["PLANT"] == fresh and int(plant.get("CASE_NUM", -1)) == case
+                and int(plant.get("PLANT_STATE", -1)) in (_READY, _PLANT_FAULT)
+                and (self.beat_epoch["FSW"] is None or (self.fsw_freshness or 0) >= fresh))
+
+    def _reset_refused(self, fresh: int, timeout: float) -> str:
+        if self.beat_epoch["PLANT"] == fresh:
+            return (f"the flight software did not take the RESET within {timeout:g} s (no authenticated "
+                    "heartbeat with its freshness value; see its log)")
+        return (f"the plant did not report READY within {timeout:g} s of RESET (no authenticated answer): it "
+                "refuses run control whose freshness value it has already passed, which happens when its counter "
+                "file ($ACLDT_PLANT_STATE, default ~/.local/state/acldt/plant_freshness.json) ran ahead of the "
+                "flight software's ($ACLDT_FSW_STATE) — e.g. after runs with another counter file; use the same "
+                "pair of files, or remove both (docs/security.md, limits)")
 
     def run(self, *, mode: str, table_crc: int, progress_timeout: float = 20.0,
             total_timeout: float = 600.0, progress: Callable[[str], None] | None = None,
@@ -667,13 +720,15 @@ class TunerClient:
         (SIM_RESULT_AUTH over SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT) and the flight software's report
         of what flew (FSW_REPORT_AUTH), both bound to this START. Returns at both, at the flight
         software's report of a FAULT, :data:`FSW_REPORT_WAIT_S` after the plant's result without
-        the flight software's, or when no TRUTH_1/STATUS_PLANT came for ``progress_timeout``."""
+        the flight software's, or when no authenticated plant heartbeat of this run came for
+        ``progress_timeout``."""
         end = start + total_timeout
         due = start + progress_timeout
         ends = RunEnd()
         plant = secoc.ReportCheck(self.keys, "SIM_RESULT_AUTH")  # forged frames between cannot hide the genuine
         fsw = secoc.ReportCheck(self.keys, "FSW_REPORT_AUTH")
-        wanted = ("TRUTH_1", "STATUS_PLANT", *RESULT_FRAMES)
+        wanted = ("STATUS_PLANT_AUTH", *RESULT_FRAMES)
+        beats = self.plant_beats
         while True:
             got = self._pump(min(due, end), lambda g: g.name in wanted)
             now = self.clock()
@@ -688,11 +743,14 @@ class TunerClient:
                 return ends
             v = got.values
             assert v is not None and got.name is not None
-            if got.name in ("TRUTH_1", "STATUS_PLANT"):  # progress (a lean run hears the heartbeats only)
+            if got.name == "STATUS_PLANT_AUTH":  # progress: the plant's heartbeat authenticated for this START
+                if self.plant_beats == beats or self.beat_epoch["PLANT"] != self._run_fv:
+                    continue
+                beats = self.plant_beats
                 if ends.plant_report is None:
                     due = now + progress_timeout
-                k = int(v["CYCLE"])
-                if progress is not None and k % 100 == 0 and k and (got.name == "TRUTH_1" or not self.watch_all):
+                k = int(self.status["STATUS_PLANT"]["CYCLE"])
+                if progress is not None and k % 100 == 0 and k:
                     progress(f"cycle {k}")
             elif got.name in plant.frames:
                 plant.add(got.name, got.payload)
