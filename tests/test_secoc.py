@@ -194,3 +194,27 @@ def test_a_flood_of_forged_auths_costs_no_mac_after_the_first(monkeypatch) -> No
         assert gate.auth(forged) is None
     assert len(calls) <= secoc.CommandGate.KEEP ** 2
     assert gate.auth(mac) == {"CMD": "RESET"} and seen == [12]
+
+
+def test_a_flood_of_forged_report_authenticators_costs_no_mac_after_the_first(monkeypatch) -> None:
+    """A report check (the tuner's, the flight software's SIM_RESULT_AUTH during a run) holding four of
+    each covered frame keeps the MAC of each set it holds: a thousand forged authenticators cost the
+    64 HMACs once, not at every frame; the genuine authenticator still finds the genuine report."""
+    alpha = dbc.encode("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.0123})
+    result = dbc.encode("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
+                                       "MAX_ALPHA_CRC": dbc.payload_crc32(alpha)})
+    report = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
+                                         "CTR_JUMPS": 0})
+    check = secoc.ResultCheck(KEY)
+    for name, genuine in (("SIM_MAX_ALPHA", alpha), ("SIM_RESULT", result), ("PLANT_REPORT", report)):
+        check.add(name, genuine)
+        for k in range(secoc.ReportCheck.KEEP - 1):
+            check.add(name, bytes([k + 1]) * 8)  # forged, after the genuine one
+    calls = []
+    real = secoc.report_mac
+    monkeypatch.setattr(secoc, "report_mac", lambda *a: calls.append(a) or real(*a))
+    for forged in range(1000):
+        assert check.auth(forged, 40) is None
+    assert len(calls) <= secoc.ReportCheck.KEEP ** 3 and check.refused == 1000
+    found = check.auth(real(KEY, "SIM_RESULT_AUTH", 40, (alpha, result, report)), 40)
+    assert found == {"SIM_MAX_ALPHA": alpha, "SIM_RESULT": result, "PLANT_REPORT": report}
