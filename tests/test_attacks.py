@@ -518,3 +518,73 @@ def test_forged_heartbeats_do_not_stand_for_a_flight_software_not_up_yet(buses) 
         for t in threads:
             t.join(5)
     assert crc == fsw.active_crc
+
+
+# ------------------------------------------------------------------ odd frames: nothing raises
+
+def _random_frame(rng) -> can.Message:
+    """A frame of the threat model: a DBC identifier with a random payload and a valid CRC (most), an
+    unknown or 29-bit identifier, a wrong DLC, a remote or an error frame."""
+    from bus_defs.database import frame_info
+
+    name = rng.choice(dbc.frame_names())
+    fid, r = dbc.frame_id(name), rng.random()
+    data = bytes(rng.randrange(256) for _ in range(8))
+    if r < 0.05:
+        return can.Message(arbitration_id=rng.randrange(1 << 29), data=data, is_extended_id=True)
+    if r < 0.10:
+        return can.Message(arbitration_id=rng.randrange(0x800), data=data[:rng.randrange(9)], is_extended_id=False)
+    if r < 0.15:
+        return can.Message(arbitration_id=fid, is_remote_frame=True, dlc=rng.randrange(9), is_extended_id=False)
+    if r < 0.18:
+        return can.Message(arbitration_id=fid, is_error_frame=True, is_extended_id=False)
+    if r < 0.22:
+        return can.Message(arbitration_id=fid, data=data[:rng.choice([0, 1, 7])], is_extended_id=False)
+    if (did := frame_info(name).data_id) is not None:
+        data = e2e.protect(data, did, rng.randrange(16))
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+def test_random_frames_during_uploads_resets_and_runs_raise_nothing_and_change_no_figure(buses) -> None:
+    """A fuzzer (random payloads with a valid CRC on every DBC identifier, unknown and 29-bit
+    identifiers, wrong DLCs, remote and error frames, ~200 a second) during two evaluations of the bus
+    evaluator's loop (upload, RESET, lockstep run, STOP): no node and no tuner step raises anything but
+    the bench's SilError, no node stops, and every Max α reported is the genuine one (a run is valid, or
+    invalid saying it was attacked)."""
+    import random
+
+    _, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    rng, atk, quiet = random.Random(24), buses(), threading.Event()
+
+    def fuzz() -> None:
+        while not quiet.wait(0.005):
+            atk.send(_random_frame(rng))
+
+    fuzzer = threading.Thread(target=fuzz, daemon=True)
+    outcomes = []
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        fuzzer.start()
+        for _ in range(2):
+            try:
+                tuner.wait_nodes(10)
+                crc = tuner.upload(table)
+                tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+                outcomes.append(tuner.run(mode="lockstep", table_crc=crc, progress_timeout=5.0))
+                tuner.sim_ctrl("STOP")
+            except SilError as exc:  # a denial (the bench says so), never a crash
+                outcomes.append(str(exc))
+        alive = [t.is_alive() for t in threads]
+    finally:
+        quiet.set()
+        stop.set()
+        for t in threads:
+            t.join(5)
+    genuine = _wire_evaluator(pm, table, "fixed")
+    assert alive == [True, True]
+    runs = [r for r in outcomes if not isinstance(r, str)]
+    assert runs, outcomes
+    for r in runs:
+        assert r.max_alpha_deg is None or float.hex(r.max_alpha_deg) == float.hex(genuine), r.reason
+        assert r.valid or "attack on the bus" in r.reason or "no " in r.reason, r.reason
