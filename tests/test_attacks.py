@@ -66,9 +66,10 @@ class ForgeFirst:
 
 def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None], *, case: int = 4,
          point: str = "final", listeners: tuple = (), during: str = "run", tuner: Callable | None = None,
-         fsw_kw: dict | None = None, run_kw: dict | None = None):
-    """Case 4 final in lockstep with ``attack(plant, fsw, attacker_bus)`` armed after the upload (``during``
-    the ``"upload"``: before it; ``tuner(plant, fsw, tuner)``: a last word on the tuner)."""
+         fsw_kw: dict | None = None, run_kw: dict | None = None, mode: str = "lockstep"):
+    """Case 4 final in lockstep (or ``mode``) with ``attack(plant, fsw, attacker_bus)`` armed after the
+    upload (``during`` the ``"upload"``: before it; ``tuner(plant, fsw, tuner)``: a last word on the
+    tuner and the nodes)."""
     _, pm, table = _case(case, point)
     stop, threads, plant, fsw = _bench(buses, pm, fsw_kw=fsw_kw)
     try:
@@ -80,8 +81,8 @@ def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None
         crc = client.upload(table)
         if during == "run":
             forger = attack(plant, fsw, buses())
-        client.reset(case=case, point=point, mode="lockstep", noise=True, seed=1)
-        result = client.run(mode="lockstep", table_crc=crc, **(run_kw or {}))
+        client.reset(case=case, point=point, mode=mode, noise=True, seed=1)
+        result = client.run(mode=mode, table_crc=crc, **(run_kw or {}))
     finally:
         stop.set()
         for t in threads:
@@ -381,27 +382,19 @@ def test_a_forged_status_plant_cycle_never_widens_the_late_commands_allowed(buse
     gives them, never a STATUS_PLANT's CYCLE. Every STATUS_PLANT is followed by a forged one saying CYCLE
     65535 (once booked: 3 276 late commands allowed); a 50-cycle run with 30 more late commands than it
     had (the plant's count, inside its authenticated report) is invalid: 2.5 allowed."""
-    _, pm, table = _case(4, "final")
-    stop, threads, plant, fsw = _bench(buses, pm)
-    plant.control.n_cycles = 50
-    finish = plant.control.finish
+    def thirty_late(plant, fsw, client) -> None:
+        plant.control.n_cycles = 50
+        finish = plant.control.finish
 
-    def late_finish(end_state: int) -> None:
-        plant.control.info.late_commands += 30
-        finish(end_state)
+        def late_finish(end_state: int) -> None:
+            plant.control.info.late_commands += 30
+            finish(end_state)
 
-    plant.control.finish = late_finish
-    try:
-        tuner = TunerClient(buses(), key=KEY)
-        tuner.wait_nodes(10)
-        crc = tuner.upload(table)
-        forger = ForgeFirst(plant.bus, buses(), "STATUS_PLANT", lambda v: {**v, "CYCLE": 65535}, after=True)
-        tuner.reset(case=4, point="final", mode="realtime", noise=True, seed=1)
-        result = tuner.run(mode="realtime", table_crc=crc)
-    finally:
-        stop.set()
-        for t in threads:
-            t.join(5)
+        plant.control.finish = late_finish
+
+    result, forger, _ = _run(buses, lambda plant, fsw, atk: ForgeFirst(
+        plant.bus, atk, "STATUS_PLANT", lambda v: {**v, "CYCLE": 65535}, after=True), tuner=thirty_late,
+        mode="realtime")
     assert forger.sent > 0 and result.cycles == 50
     assert result.load["cycles"] == 50 and result.load["late_allowed"] == pytest.approx(2.5)
     assert result.load["late_commands"] >= 30 and not result.valid and "timing did not hold" in result.reason
