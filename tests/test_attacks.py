@@ -581,3 +581,55 @@ def test_random_frames_during_uploads_resets_and_runs_raise_nothing_and_change_n
     for r in runs:
         assert r.max_alpha_deg is None or float.hex(r.max_alpha_deg) == float.hex(genuine), r.reason
         assert r.valid or "attack on the bus" in r.reason or "no " in r.reason, r.reason
+
+
+def test_an_earlier_runs_frames_replayed_during_a_later_run_are_never_obeyed(buses) -> None:
+    """The same bench, the same key: every frame of a recorded evaluation (its upload, RESET, START, the
+    cycles, STOP, the results, reports and heartbeats; older freshness values) replayed, in order, during
+    the next one. No node obeys an old command (the run goes its 500 cycles, the table stays), the tuner
+    takes no old answer, result or heartbeat, and Max α is the genuine one (the run invalid: the replayed
+    authenticators failed)."""
+    _, pm, table = _case(4, "final")
+    stop, threads, plant, fsw = _bench(buses, pm)
+    spy, atk, replaying = buses(), buses(), threading.Event()
+    recorded: list[can.Message] = []
+    try:
+        tuner = TunerClient(buses(), key=KEY)
+        tuner.wait_nodes(10)
+        crc = tuner.upload(table)
+        while spy.recv(0) is not None:
+            pass
+        crc = tuner.upload(table)  # the evaluation recorded
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        first = tuner.run(mode="lockstep", table_crc=crc)
+        tuner.sim_ctrl("STOP")
+        end = time.monotonic() + 0.3  # the STOP's answer, a heartbeat or two
+        while (m := spy.recv(0.05)) is not None or time.monotonic() < end:
+            if m is not None:
+                recorded.append(m)
+
+        cyclic = {dbc.frame_id(n) for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010}
+        # the old commands, answers, results and heartbeats first (the old STOP lands mid-run), then the cycles
+        recorded.sort(key=lambda m: m.arbitration_id in cyclic)
+
+        def replay() -> None:
+            for m in recorded:
+                if replaying.is_set():
+                    return
+                atk.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False))
+                time.sleep(0.0005)
+
+        crc = tuner.upload(table)
+        tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
+        replayer = threading.Thread(target=replay, daemon=True)
+        replayer.start()
+        second = tuner.run(mode="lockstep", table_crc=crc)
+    finally:
+        replaying.set()
+        stop.set()
+        for t in threads:
+            t.join(5)
+    assert len(recorded) > 10_000 and first.valid
+    assert second.cycles == 500 and second.table_flown["crc"] == first.table_flown["crc"] == f"0x{fsw.active_crc:08X}"
+    assert float.hex(second.max_alpha_deg) == float.hex(first.max_alpha_deg)
+    assert second.valid or "attack on the bus" in second.reason, second.reason
