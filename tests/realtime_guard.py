@@ -16,6 +16,10 @@ injected overrun is detected) is checked before the guard in every test.
 
 FAULTS_PLANT's STALE saturates at 255: over more than 1275 cycles (the 30 s run) a saturated count
 cannot tell 10 % late from 50 %, and the validity of every 5 s run decides instead.
+
+A run the bench found invalid names the cause it measured on the host (docs/timing.md TIME-12): when
+that is "the host's" (the guest waited for a host CPU, or the hypervisor stole it) the test skips
+even when strict — no change to the bench can help it — and says so.
 """
 
 from __future__ import annotations
@@ -58,6 +62,8 @@ def check_real_time_held(r: dict) -> None:
     what = f"{late} of {r['cycles']} commands missed the plant's deadline; host load {load:.1f} per CPU"
     if misses:
         what += f"; a run invalid: {misses[0]}"
+    if any("cause: the host's" in m for m in misses):
+        pytest.skip(f"the host stalled the guest (measured on the host, TIME-12): {what}")
     if load > OVERLOAD_PER_CPU:
         pytest.skip(f"host truly overloaded for real time: {what}")
     if not STRICT:

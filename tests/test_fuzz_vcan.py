@@ -25,9 +25,11 @@ pytestmark = [pytest.mark.vcan,
 
 
 def _scenario(name: str, tmp_path: Path, timeout: float, **env: str) -> dict:
+    """The driver's scenario ``name`` in one guest (real-time ones: the guest under SCHED_FIFO on the host)."""
     out = tmp_path / f"{name}.json"
+    realtime = name == "rtflood" or env.get("FORGE_MODE") == "realtime"
     rc = run_on_vcan([sys.executable, str(DRIVER), name, str(out)], cwd=ROOT, timeout=timeout,
-                     env={**os.environ, **env})
+                     env={**os.environ, **env}, realtime=realtime)
     assert rc == 0, f"driver {name} exited {rc}"
     result = json.loads(out.read_text())
     print(f"\n{name} figures: " + json.dumps({k: v for k, v in result.items() if not k.endswith("_err")}))
@@ -133,3 +135,5 @@ def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figu
     sil = r["sil"]
     assert r["sent"] > 20 and sil is not None, r
     assert not sil["valid"] and sil["load"]["late_commands"] > sil["load"]["late_allowed"], (sil["reason"], sil["load"])
+    # the stall was the flight software's own busy wait, the guest had its host CPU: the bench's fault (TIME-12)
+    assert sil["host"]["measured"] and "cause: the bench's" in sil["reason"], (sil["reason"], sil["host"])

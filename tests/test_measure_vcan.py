@@ -48,7 +48,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
             "rt_delay": (*base, *RT, "--debug-delay-cycle", "0", "--debug-delay-ms", str(DELAY_MS),
                          "--debug-delay-every")}
     cmd = "; ".join(f"{_acldt(*args)} > {d / name}.json 2> {d / name}.err" for name, args in jobs.items())
-    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=1500)
+    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=1500, realtime=True)
     out = {}
     for name in jobs:
         text = (d / f"{name}.json").read_text()

@@ -52,3 +52,14 @@ def test_mostly_late_skips_by_default_and_fails_when_strict_unless_truly_overloa
     quiet_host.setattr(realtime_guard, "host_load_per_cpu", lambda: 2.5)
     with pytest.raises(pytest.skip.Exception, match="truly overloaded"):
         check_real_time_held(r)
+
+
+def test_a_run_the_host_stalled_skips_even_when_strict_and_one_the_bench_was_late_fails(quiet_host) -> None:
+    """TIME-12: the cause measured on the host decides: the host's stall is never the bench's failure."""
+    host = LATE_REASON + "; cause: the host's: it stalled the guest (worst 100 ms: 64 ms waiting ...)"
+    bench = LATE_REASON + "; cause: the bench's: the host gave the guest its CPU (worst 100 ms: 2 ms ...)"
+    quiet_host.setattr(realtime_guard, "STRICT", True)
+    with pytest.raises(pytest.skip.Exception, match="the host stalled the guest"):
+        check_real_time_held(_result(30, [(True, "completed"), (False, host)]))
+    with pytest.raises(pytest.fail.Exception, match="real time did not hold"):
+        check_real_time_held(_result(30, [(True, "completed"), (False, bench)]))

@@ -54,7 +54,7 @@ def _realtime_runs(d: Path, order: tuple[str, ...]) -> dict[str, dict | None]:
     for name in order:
         argv = base + (["--rrd", str(d / f"{name}.rrd")] if name.startswith("with_") else [])
         cmds.append(" ".join(shlex.quote(a) for a in argv) + f" > {shlex.quote(str(d / name))}.json")
-    run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=1500)  # exit status: judged below
+    run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=1500, realtime=True)  # exit status: judged below
     out = {}
     for name in order:
         f = d / f"{name}.json"
@@ -135,7 +135,7 @@ def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: 
               f"i=0; until grep -q 'acldt record: recording' {shlex.quote(str(err))} || [ $i -gt 600 ]; "
               "do sleep 0.2; i=$((i+1)); done; "  # listening (at most 2 minutes)
               f"{q(shlex.quote(a) for a in sil)} > {shlex.quote(str(out))}; wait")
-    run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900)
+    run_on_vcan(["sh", "-c", script], cwd=ROOT, timeout=900, realtime=True)
     r = json.loads(out.read_text())
     assert "keeping the frames to decode them at the end (SCHED_IDLE)" in err.read_text(), err.read_text()
     st = store(rrd)

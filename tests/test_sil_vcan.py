@@ -201,7 +201,7 @@ def test_parameter_uploads_are_nacked_with_their_reasons_on_the_process(tmp_path
 def test_realtime_run_completes_and_reports_its_timing(tmp_path: Path) -> None:
     out = tmp_path / "rt.json"
     cmd = _acldt("sil", "--case", "4", "--point", "final", "--mode", "realtime", "--json") + f" > {out}"
-    rc = run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT)
+    rc = run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT, realtime=True)
     r = json.loads(out.read_text())
     # the timing statistics are reported whatever happened
     t = r["timing"]

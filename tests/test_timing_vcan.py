@@ -40,7 +40,7 @@ def realtime_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict,
     cmd = (f"{_acldt(*base, '--repeat', str(REPEAT))} > {d / 'rt30.json'}; "
            f"{_acldt(*base, '--debug-delay-cycle', str(DELAY_CYCLE), '--candump', str(d / 'delay.log'))}"
            f" > {d / 'delay.json'}")
-    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT)  # exit status: judged per test below
+    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=TIMEOUT, realtime=True)  # exit status: judged per test below
     return d, json.loads((d / "rt30.json").read_text()), json.loads((d / "delay.json").read_text())
 
 

@@ -17,6 +17,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Final
 
+from ..bus_host.host_watch import HostScheduling
 from ..errors import BenchError
 
 ON_BUS_MARKER: Final = "ACLDT_SIL_ON_BUS"
@@ -27,12 +28,15 @@ def already_on_bus(channel: str) -> bool:
     return os.environ.get(ON_BUS_MARKER) == channel
 
 
-def on_bus(argv: Sequence[str], channel: str, timeout: float) -> int:
-    """Run ``argv`` where ``channel`` exists (host vcan, or one UML guest); its exit status."""
+def on_bus(argv: Sequence[str], channel: str, timeout: float | None, *,
+           realtime: bool | HostScheduling = False) -> int:
+    """Run ``argv`` where ``channel`` exists (host vcan, or one UML guest); its exit status.
+    ``realtime``: a guest runs under SCHED_FIFO on the host (or the scheduling given), its stalls
+    recorded (docs/timing.md TIME-11)."""
     from acldt_opt.bus_host.vcan import run_on_vcan
 
     env = dict(os.environ, **{ON_BUS_MARKER: channel})
-    return run_on_vcan(list(argv), channel=channel, env=env, timeout=timeout)
+    return run_on_vcan(list(argv), channel=channel, env=env, timeout=timeout, realtime=realtime)
 
 
 def die_with_parent() -> None:  # pragma: no cover - runs in the child

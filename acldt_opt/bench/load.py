@@ -23,13 +23,18 @@ import can
 
 from bus_defs import dbc
 
-__all__ = ["MAX_LATE_FRACTION", "NOMINAL_FRAMES_PER_S", "LoadProbe", "describe", "interface_frames", "judge",
-           "load_report", "merge_loads"]
+__all__ = ["HOST_STALL_MS", "MAX_LATE_FRACTION", "NOMINAL_FRAMES_PER_S", "LoadProbe", "cause", "describe",
+           "interface_frames", "judge", "load_report", "merge_hosts", "merge_loads"]
 
 #: A real-time run with more late commands than this fraction of its cycles is invalid.
 MAX_LATE_FRACTION: Final = 0.05
 #: The bench's own traffic: every cyclic frame of the DBC at its cycle time (frames per second).
 NOMINAL_FRAMES_PER_S: Final = sum(1.0 / ct for n in dbc.frame_names() if (ct := dbc.cycle_time(n)))
+#: A host stall: more than this (ms) of the guest waiting for a host CPU or stolen by the hypervisor
+#: within one window of the host timeline (100 ms, ten cycles). The plant's deadline leaves a command
+#: ~8 ms; a host that takes a fifth of ten cycles from a guest that needs a third of its CPU makes
+#: several of them late, where a quiet host's worst window is 1-5 ms (docs/timing.md TIME-12).
+HOST_STALL_MS: Final = 20.0
 #: The counters of FAULTS_<node> (8 bits on the wire, saturating at 255).
 FAULT_COUNTERS: Final = ("LOST", "STALE", "CRC_ERR", "CTR_ERR", "UNKNOWN_ID", "WRONG_DLC")
 _LATE_TOP: Final = dbc.counter_modulus("PLANT_REPORT", "LATE_CMDS") - 1
@@ -127,12 +132,40 @@ def describe(load: Mapping[str, Any]) -> str:
     return f"{late}, {bus}, fault counters grown: {grown or 'none'}"
 
 
-def judge(valid: bool, reason: str, load: Mapping[str, Any]) -> tuple[bool, str]:
+def cause(host: Mapping[str, Any] | None) -> str:
+    """Whose fault late commands were, from what the host did during the run
+    (:func:`acldt_opt.bus_host.host_watch.host_during`): the host's when its worst window took at least
+    :data:`HOST_STALL_MS` from the guest, else the bench's."""
+    if not host or not host.get("measured"):
+        return f"cause not measured ({(host or {}).get('why', 'no host figures')})"
+    worst = (f"worst {1e3 * host['window_s']:.0f} ms: {host['worst_window_ms']:g} ms waiting for a host CPU or "
+             f"stolen by the hypervisor, at {host['worst_window_at_s']} s; whole run: {host['guest_wait_ms']:g} ms "
+             f"waiting, {host['steal_ms']:g} ms stolen; guest {host['scheduling']}")
+    if host["worst_window_ms"] >= HOST_STALL_MS:
+        return f"the host's: it stalled the guest ({worst})"
+    return f"the bench's: the host gave the guest its CPU ({worst})"
+
+
+def merge_hosts(hosts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Back-to-back runs' host figures as one: totals summed, the worst window of any run."""
+    measured = [h for h in hosts if h.get("measured")]
+    if len(hosts) == 1 or not measured:
+        return dict(hosts[-1]) if hosts else {}
+    worst = max(measured, key=lambda h: h["worst_window_ms"])
+    return {**worst, "samples": sum(h["samples"] for h in measured),
+            "steal_ms": round(sum(h["steal_ms"] for h in measured), 1),
+            "guest_wait_ms": round(sum(h["guest_wait_ms"] for h in measured), 1),
+            "largest_sample_gap_ms": max((h["largest_sample_gap_ms"] or 0.0) for h in measured)}
+
+
+def judge(valid: bool, reason: str, load: Mapping[str, Any],
+          host: Mapping[str, Any] | None = None) -> tuple[bool, str]:
     """A real-time run's validity and reason: invalid when more commands were late than allowed; an
-    invalid run's reason ends with the load it saw (never a silently wrong result)."""
+    invalid run's reason ends with the load it saw (never a silently wrong result), and a run invalid
+    for its timing says whose fault it was (:func:`cause`)."""
     if valid and load["late_commands"] > load["late_allowed"]:
         return False, (f"timing did not hold: more than {load['late_allowed']:g} commands late, the result is "
-                       f"not the design's ({describe(load)})")
+                       f"not the design's ({describe(load)}); cause: {cause(host)}")
     if not valid:
         return False, f"{reason} ({describe(load)})"
     return True, reason

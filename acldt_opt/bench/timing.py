@@ -118,7 +118,7 @@ def realtime_runs(repeat: int, timeout: float = 1200.0) -> dict[str, Any]:
                     "realtime", "--json", "--quiet", "--repeat", str(repeat), "--backend", backend,
                     *(() if compiled or backend not in COMPILED else ("--fsw-numpy-law",))]
             cmds.append(" ".join(shlex.quote(a) for a in argv) + f" > {shlex.quote(str(d / b))}.json")
-        run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=timeout)
+        run_on_vcan(["sh", "-c", "; ".join(cmds)], cwd=ROOT, timeout=timeout, realtime=True)
         out = {}
         for b in BACKENDS:
             f = d / f"{b}.json"

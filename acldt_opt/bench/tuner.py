@@ -8,6 +8,7 @@ unit tests over the ``virtual`` interface with the two nodes in threads.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
@@ -28,8 +29,9 @@ from flight_sw.params import PARAMS, ParamTable
 from flight_sw.upload import commit_mac, default_key_path
 
 from ..analysis.transient import RAD2DEG
+from ..bus_host.host_watch import HOST_TIMELINE_ENV, host_during
 from ..errors import BenchError
-from .load import MAX_LATE_FRACTION, LoadProbe, interface_frames, judge, load_report, merge_loads
+from .load import MAX_LATE_FRACTION, LoadProbe, interface_frames, judge, load_report, merge_hosts, merge_loads
 
 __all__ = ["BATCH_S", "RUN_FRAMES", "SilError", "SilResult", "TunerClient", "merge_runs", "run_filters", "timing_of"]
 
@@ -78,6 +80,8 @@ class SilResult:
     bus_security: dict[str, Any] = field(default_factory=dict)
     #: the table the flight software reports it flew (authenticated): {"crc", "version"}
     table_flown: dict[str, Any] | None = None
+    #: real time: what the host did to the guest during the run (acldt_opt.bus_host.host_watch.host_during)
+    host: dict[str, Any] = field(default_factory=dict)
 
     @property
     def max_alpha_deg(self) -> float | None:
@@ -92,7 +96,8 @@ class SilResult:
                 "frame_counts": self.frame_counts, "e2e_errors": self.e2e_errors,
                 "node_faults": self.node_faults, "timing": self.timing, "saturation": self.saturation,
                 "wall_s": self.wall_s, "load": self.load, "bus_security": self.bus_security,
-                "table_flown": self.table_flown, **({"recording": self.recording} if self.recording else {}),
+                "table_flown": self.table_flown, **({"host": self.host} if self.host else {}),
+                **({"recording": self.recording} if self.recording else {}),
                 **({"runs": self.runs} if self.runs else {})}
 
     def max_alpha_deg_hex(self) -> str | None:
@@ -103,7 +108,8 @@ class SilResult:
         return {"valid": self.valid, "reason": self.reason, "cycles": self.cycles,
                 "max_alpha_deg_hex": None if self.max_alpha_deg is None else float.hex(self.max_alpha_deg),
                 "overruns": self.overruns, "saturation": self.saturation,
-                "late_commands": self.load.get("late_commands"), "late_allowed": self.load.get("late_allowed")}
+                "late_commands": self.load.get("late_commands"), "late_allowed": self.load.get("late_allowed"),
+                **({"host": self.host} if self.host else {})}
 
 
 def timing_of(samples: dict[str, list[float]], overruns: dict[str, int]) -> dict[str, Any]:
@@ -132,7 +138,8 @@ def merge_runs(results: Sequence[SilResult]) -> SilResult:
         frame_counts=dict(sorted(frame_counts.items())), wall_s=sum(r.wall_s for r in results),
         timing=timing_of(samples, overruns) if last.mode == "realtime" else None,
         samples=samples, overruns=overruns, runs=[r.summary() for r in results],
-        load=merge_loads([r.load for r in results]) if all(r.load for r in results) else last.load)
+        load=merge_loads([r.load for r in results]) if all(r.load for r in results) else last.load,
+        host=merge_hosts([r.host for r in results]) if all(r.host for r in results) else last.host)
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -230,6 +237,8 @@ class TunerClient:
         self._accepted_freshness: int | None = None
         self.unbelieved_sec_status = 0  # SEC_STATUS frames so refused (forged: docs/security.md)
         self._run_fv = 0  # the freshness value of the last START: the plant's result is bound to it
+        #: real time: the host's timeline of the guest's stalls (written on the host: docs/timing.md TIME-11)
+        self.host_timeline: str | None = os.environ.get(HOST_TIMELINE_ENV)
         self._tuner_state = _TUNER["IDLE"]
         self._evaluations = 0
         self._tlm: dict[str, list[float]] = {"exec": [], "latency": [], "jitter": []}
@@ -615,10 +624,11 @@ class TunerClient:
     def _run(self, mode: str, table_crc: int, progress_timeout: float, total_timeout: float,
              progress: Callable[[str], None] | None, max_late_fraction: float) -> SilResult:
         probe = LoadProbe.take(self._bus_frames, self.status, self.clock)
-        start = self.clock()
+        start, wall_start = self.clock(), time.time()
         self.sim_ctrl("START", mode=mode)
         ends = self._await_result(start, progress_timeout, total_timeout, progress)
         wall = self.clock() - start
+        host = host_during(self.host_timeline, wall_start, time.time()) if mode == "realtime" else {}
         # Let the nodes' next heartbeats (their final fault counters: diagnostics) arrive, then say we are done.
         self._pump(self.clock() + 0.25)
         plant = ends.plant_report or {}
@@ -628,7 +638,7 @@ class TunerClient:
                            tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
         valid, reason = ends.verdict(table_crc, self.fsw_version, self.tlm_auth.counters)
         if mode == "realtime":
-            valid, reason = judge(valid, reason, load)
+            valid, reason = judge(valid, reason, load, host)
         self._evaluations += 1
         self._tuner_status("DONE" if valid else "FAULT")
         samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
@@ -642,7 +652,7 @@ class TunerClient:
             node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
             timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
             samples=samples, overruns=overruns, saturation=self._saturation_of(fsw) if "SAT_TOTAL" in fsw else {},
-            load=load, bus_security=ends.security(self.tlm_auth.counters), table_flown=ends.table_flown(),
+            load=load, bus_security=ends.security(self.tlm_auth.counters), table_flown=ends.table_flown(), host=host,
             fsw_mode=dbc.enum_label("FSW_REPORT", "FSW_MODE", int(fsw["FSW_MODE"])) if "FSW_MODE" in fsw else "?")
 
     def _await_result(self, start: float, progress_timeout: float, total_timeout: float,

@@ -38,6 +38,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from acldt_opt.bus_host import uml
+from acldt_opt.bus_host.host_watch import HostScheduling
 from acldt_opt.bus_host.uml import EXIT_TIMEOUT, GuestInfo, Job, VcanError
 from acldt_opt.bus_host.uml.shared_guest import BOOT_TIMEOUT_S
 
@@ -258,6 +259,7 @@ def run_on_vcan(
     cwd: str | os.PathLike[str] | None = None,
     env: Mapping[str, str] | None = None,
     timeout: float | None = None,
+    realtime: bool | HostScheduling = False,
 ) -> int:
     """Run ``argv`` where a vcan bus named ``channel`` exists; return its exit status.
 
@@ -277,6 +279,10 @@ def run_on_vcan(
         timeout: seconds for the whole call (in a one-shot guest, boot included). On expiry the
             command (or the one-shot guest) is killed, an error is logged and :data:`EXIT_TIMEOUT`
             (124) returned.
+        realtime: the command runs real-time work: a one-shot guest runs on the host under
+            SCHED_FIFO pinned to one CPU (where the host permits it; or as the
+            :class:`~acldt_opt.bus_host.host_watch.HostScheduling` given says) and the host's stalls
+            are recorded for the command (:mod:`acldt_opt.bus_host.host_watch`, docs/timing.md TIME-11).
 
     Returns:
         The command's exit status; 128+N if a signal N killed it; 127 if it was not found.
@@ -321,7 +327,8 @@ def run_on_vcan(
         )
 
     return uml.run_in_guest(
-        argv, channel=channel, cwd=folder, env=environment, timeout=timeout, on_timeout=timed_out
+        argv, channel=channel, cwd=folder, env=environment, timeout=timeout, on_timeout=timed_out,
+        host=realtime if isinstance(realtime, HostScheduling) else HostScheduling() if realtime else None,
     )
 
 

@@ -183,7 +183,7 @@ def cmd_measure(args: argparse.Namespace) -> int:
 
     try:
         return on_bus([sys.executable, "-m", "acldt_opt.cli", "measure", *_argv_again(args, cfg.channel)],
-                      cfg.channel, timeout=args.timeout)
+                      cfg.channel, timeout=args.timeout, realtime=args.mode == "realtime")
     except VcanError as exc:
         print(f"acldt measure: error: {exc}", file=sys.stderr)
         return 1

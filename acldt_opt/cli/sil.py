@@ -27,6 +27,7 @@ from ..bench.load import MAX_LATE_FRACTION
 from ..bench.load import describe as describe_load
 from ..bench.sil import SilRun, run_sil
 from ..bench.tuner import SilResult
+from ..bus_host.host_watch import HostScheduling
 from ..errors import BenchError, UsageError
 from . import common
 
@@ -107,6 +108,11 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
         print(f"FAULTS_{node}: " + ", ".join(f"{k} {v}" for k, v in faults.items() if not k.startswith("E2E")))
     if r.load and r.mode == "realtime":
         print(f"load: {describe_load(r.load)}; tuner CPU {r.load['tuner_cpu_s']:.2f} s")
+    if r.host and r.mode == "realtime":
+        h = r.host
+        print("host: " + (f"guest {h['scheduling']}; {h['guest_wait_ms']:g} ms waiting for a host CPU, "
+                          f"{h['steal_ms']:g} ms stolen by the hypervisor, worst 100 ms {h['worst_window_ms']:g} ms"
+                          if h.get("measured") else f"not measured ({h.get('why')})"))
     for key, s in (r.timing or {}).items():
         if key == "overruns":
             print(f"overruns: flight software {s['fsw']}, plant {s['plant']}")
@@ -196,7 +202,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
     try:
         return on_bus([sys.executable, "-m", "acldt_opt.cli", "sil", *_argv_again(args, cfg.channel)],
-                      cfg.channel, timeout=args.timeout)
+                      cfg.channel, timeout=args.timeout,
+                      realtime=args.mode == "realtime" and HostScheduling(fifo=args.rt_scheduling == "fifo"))
     except VcanError as exc:
         print(f"acldt sil: error: {exc}", file=sys.stderr)
         return 1
@@ -269,8 +276,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the tuner's (and recorder's) niceness once the nodes run, 0..19 (default: 19 in real "
                         "time, 0 in lockstep; docs/timing.md)")
     s.add_argument("--rt-scheduling", choices=("fifo", "normal"), default="fifo",
-                   help="real time: the nodes run under SCHED_FIFO, the plant above the flight software (fifo, "
-                        "the default), or under the normal policy (docs/timing.md TIME-10)")
+                   help="real time: the nodes run under SCHED_FIFO, the plant above the flight software, and a "
+                        "guest booted for the run under SCHED_FIFO on the host pinned to one CPU (fifo, the "
+                        "default), or all under the normal policy (docs/timing.md TIME-10, TIME-11)")
     s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for both processes' first heartbeat (default 60)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",

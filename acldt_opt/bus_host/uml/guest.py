@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from acldt_opt.bus_host.host_watch import HOST_TIMELINE_ENV, HostScheduling, HostTimeline
 from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, UmlKernel, VcanError, check_guest_tools, find_uml
 from acldt_opt.bus_host.uml.reaper import Reaper
 from acldt_opt.bus_host.uml.script import init_script
@@ -172,6 +173,7 @@ class _Guest:
         log: Path,
         stdin: int | None,
         pass_fds: Sequence[int],
+        host: HostScheduling | None = None,
     ) -> None:
         with open(log, "wb") as out:
             self.proc = subprocess.Popen(
@@ -182,6 +184,7 @@ class _Guest:
                 pass_fds=tuple(pass_fds),
                 env=dict(env),
                 start_new_session=True,
+                preexec_fn=host.preexec if host is not None and host.fifo else None,
             )
         try:
             self._pidfd: int | None = os.pidfd_open(self.proc.pid)
@@ -252,16 +255,21 @@ def run_in_guest(
     env: Mapping[str, str],
     timeout: float | None,
     on_timeout: Callable[[float], None] | None = None,
+    host: HostScheduling | None = None,
 ) -> int:
     """Boot a UML guest with ``channel`` up, run ``argv`` in it, return the command's exit status.
 
     ``timeout`` (seconds) covers the whole guest, boot included; on expiry the guest is killed,
     ``on_timeout(timeout)`` is called and :data:`EXIT_TIMEOUT` returned. Ctrl-C kills the guest
     before ``KeyboardInterrupt`` propagates; SIGTERM/SIGHUP kill it and are then re-delivered.
+    ``host`` (real-time work): the guest runs under that scheduling on the host, and a
+    :class:`~acldt_opt.bus_host.host_watch.HostTimeline` of the host's stalls is written for the
+    command to read (its path in ``$ACLDT_HOST_TIMELINE``; docs/timing.md TIME-11).
     Raises :class:`VcanError` when the guest cannot be started or fails before running the command.
     """
     try:
-        return _run_in_guest(argv, channel=channel, cwd=cwd, env=env, timeout=timeout, on_timeout=on_timeout)
+        return _run_in_guest(argv, channel=channel, cwd=cwd, env=env, timeout=timeout, on_timeout=on_timeout,
+                             host=host)
     except _Signalled as exc:  # the guest is gone by now: die the way the signal meant
         signal.raise_signal(exc.signum)
         raise SystemExit(128 + exc.signum) from None
@@ -413,6 +421,7 @@ def _run_in_guest(
     env: Mapping[str, str],
     timeout: float | None,
     on_timeout: Callable[[float], None] | None,
+    host: HostScheduling | None = None,
 ) -> int:
     kernel = prepare()
     shim = xstate_shim()
@@ -424,6 +433,9 @@ def _run_in_guest(
     _guest_mem()  # a bad size is an error before anything is created
     folder = Path(tempfile.mkdtemp(prefix="bus_defs-vcan-"))
     guest: _Guest | None = None
+    timeline: HostTimeline | None = None
+    if host is not None:
+        guest_env[HOST_TIMELINE_ENV] = str(folder / "host_timeline")
     reaper = Reaper(folder)  # kills the guest and removes the folder if we are killed (even SIGKILL)
     try:
         if re.search(r"\s", str(folder)):
@@ -442,8 +454,10 @@ def _run_in_guest(
         cmdline = _kernel_cmdline(kernel, folder, init, launch.consoles)
         with _terminal_restored((0, 1, 2) if launch.interactive else ()), _terminating_signals_raise():
             guest = _Guest(cmdline, env=_uml_env(folder, shim), log=folder / "linux.uml.log",
-                           stdin=launch.stdin, pass_fds=launch.child_fds)
+                           stdin=launch.stdin, pass_fds=launch.child_fds, host=host)
             reaper.guest_started(guest.proc.pid)
+            if host is not None:
+                timeline = HostTimeline(guest.proc.pid, folder / "host_timeline").start()
             launch.started()
             if not _wait(guest, folder, timeout):
                 if on_timeout is not None:
@@ -453,6 +467,8 @@ def _run_in_guest(
             t.join(timeout=10)
         return _outcome(folder, guest)
     finally:
+        if timeline is not None:
+            timeline.stop()
         if guest is not None:
             guest.stop()
         launch.close()

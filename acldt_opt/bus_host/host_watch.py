@@ -1,0 +1,184 @@
+"""What the host does to a real-time guest: its scheduling on the host, and the host's stalls.
+
+The whole bench of a real-time run shares the one CPU of a User-Mode Linux guest, and the guest is
+itself a few ordinary processes of the host. Two things outside the guest can then make commands
+late, and no scheduling inside it can help: the host running other work on the guest's CPU (the
+guest's processes wait on the host's run queue), and the hypervisor taking the host's CPUs away
+(steal time). Both are measured here, on the host, so that an invalid real-time run can say whose
+fault it was (docs/timing.md, TIME-11 and TIME-12):
+
+* :class:`HostScheduling` puts the guest on the host's SCHED_FIFO at a low real-time priority,
+  pinned to one CPU, before the guest's kernel starts (every process it forks inherits both);
+  where the host does not permit it the guest runs under the normal policy and the report says so.
+* :class:`HostTimeline` samples, every :data:`SAMPLE_S`, the host's steal time (``/proc/stat``) and
+  how long the guest's processes waited for a host CPU (``/proc/<pid>/schedstat``, summed over the
+  guest's process tree), into a text file the guest can read (its root file system is the host's).
+* :func:`host_during` reads that file for the wall-clock window of one run and summarises it:
+  totals, the worst :data:`WINDOW_S` window and where it was. It reads no clock: pure but for the
+  file. The kernel books a wait when it ends (the process runs again), so one long stall shows up
+  whole in the window where it ended.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "WINDOW_S", "HostScheduling", "HostTimeline", "host_during",
+           "summarise"]
+
+#: The environment variable that names the timeline file inside the guest.
+HOST_TIMELINE_ENV: Final = "ACLDT_HOST_TIMELINE"
+#: How often the timeline samples the host (s).
+SAMPLE_S: Final = 0.005
+#: The window of the worst stall: about ten cycles, the time a stall needs to make commands late.
+WINDOW_S: Final = 0.1
+#: The guest's real-time priority on the host: above every normal process, below the host's own
+#: real-time threads (migration, watchdogs at 99) and well below what a node uses inside the guest.
+HOST_PRIORITY: Final = 10
+_TICK_S: Final = 1.0 / os.sysconf("SC_CLK_TCK")  # /proc/stat counts in these
+_RESCAN_EVERY: Final = 20  # samples between re-reading the guest's process tree
+
+
+@dataclass(frozen=True)
+class HostScheduling:
+    """How the guest is to run on the host: SCHED_FIFO at ``priority`` pinned to ``cpu`` (the last
+    CPU this process may use, by default), or under the normal policy (``fifo=False``)."""
+
+    fifo: bool = True
+    priority: int = HOST_PRIORITY
+    cpu: int | None = None
+
+    def target_cpu(self) -> int:
+        return self.cpu if self.cpu is not None else max(os.sched_getaffinity(0))
+
+    def preexec(self) -> None:  # pragma: no cover - runs in the child between fork and exec
+        """In the child before exec: pin and raise; silently left as it is where not permitted
+        (:meth:`describe` then reports what the child got)."""
+        if not self.fifo:
+            return
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, {self.target_cpu()})
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+
+    @staticmethod
+    def describe(pid: int) -> str:
+        """What process ``pid`` runs under: e.g. ``SCHED_FIFO 10 on CPU 1`` or ``normal on CPUs 0-1``."""
+        try:
+            policy, cpus = os.sched_getscheduler(pid), sorted(os.sched_getaffinity(pid))
+            prio = os.sched_getparam(pid).sched_priority
+        except OSError as exc:
+            return f"unknown ({exc.strerror})"
+        where = f"CPU {cpus[0]}" if len(cpus) == 1 else f"CPUs {cpus[0]}-{cpus[-1]}"
+        return f"SCHED_FIFO {prio} on {where}" if policy == os.SCHED_FIFO else f"normal on {where}"
+
+
+def _steal_ticks() -> int:
+    with open("/proc/stat", encoding="ascii") as f:
+        return int(f.readline().split()[8])
+
+
+def _tree(root: int) -> list[int]:
+    """``root`` and every process below it (``/proc/<pid>/task/<tid>/children``)."""
+    out, i = [root], 0
+    while i < len(out):
+        pid = out[i]
+        i += 1
+        with contextlib.suppress(OSError):
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with contextlib.suppress(OSError), open(f"/proc/{pid}/task/{tid}/children", encoding="ascii") as f:
+                    out.extend(int(x) for x in f.read().split())
+    return out
+
+
+def _waits_ns(pids: Iterable[int]) -> dict[int, int]:
+    """Each live process's total time waiting on a run queue (ns, ``schedstat``'s second field)."""
+    out = {}
+    for pid in pids:
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            out[pid] = int(Path(f"/proc/{pid}/schedstat").read_text(encoding="ascii").split()[1])
+    return out
+
+
+class HostTimeline:
+    """A thread that writes, every :data:`SAMPLE_S`, one line ``t steal_ms wait_ms`` to ``path``: the
+    wall-clock time, the host's steal time and the time the process tree of ``root`` (the guest) waited
+    for a host CPU — the longest wait of any of its processes — both since the previous line. The
+    first line is ``# <scheduling>`` (:meth:`HostScheduling.describe`)."""
+
+    def __init__(self, root: int, path: Path, *, period_s: float = SAMPLE_S) -> None:
+        self.root, self.path, self.period_s = root, Path(path), period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="host-timeline", daemon=True)
+
+    def start(self) -> HostTimeline:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2)
+
+    def _loop(self) -> None:
+        with contextlib.suppress(OSError), open(self.path, "w", encoding="ascii", buffering=1) as out:
+            out.write(f"# {HostScheduling.describe(self.root)}\n")
+            pids, n = _tree(self.root), 0
+            waits, steal = _waits_ns(pids), _steal_ticks()
+            while not self._stop.wait(self.period_s):
+                n += 1
+                if n % _RESCAN_EVERY == 0:
+                    pids = _tree(self.root)
+                now_waits, now_steal = _waits_ns(pids), _steal_ticks()
+                # the guest has one CPU: the longest wait of its processes is the time it lost (a new
+                # process counts from now; the sum would count the same stall once per runnable process)
+                waited = min(max((w - waits.get(p, w) for p, w in now_waits.items()), default=0), 10**9)
+                out.write(f"{time.time():.4f} {(now_steal - steal) * _TICK_S * 1e3:.0f} {waited / 1e6:.3f}\n")
+                waits, steal = now_waits, now_steal
+
+
+def summarise(rows: Sequence[tuple[float, float, float]], t0: float, t1: float, scheduling: str = "?",
+              window_s: float = WINDOW_S) -> dict[str, Any]:
+    """The host during ``[t0, t1]`` from timeline rows (t, steal_ms, wait_ms): totals, the worst
+    ``window_s`` of steal + wait and where it began (s after ``t0``), the largest gap between samples."""
+    inside = [r for r in rows if t0 <= r[0] <= t1]
+    worst, worst_at, j, acc = 0.0, None, 0, 0.0
+    for t, s, w in inside:  # two pointers over the window that ends at this sample
+        acc += s + w
+        while inside[j][0] <= t - window_s:
+            acc -= inside[j][1] + inside[j][2]
+            j += 1
+        if acc > worst:
+            worst, worst_at = acc, inside[j][0] - t0
+    gaps = [b[0] - a[0] for a, b in zip(inside, inside[1:])]
+    return {"measured": bool(inside), "scheduling": scheduling, "samples": len(inside),
+            "steal_ms": round(sum(r[1] for r in inside), 1), "guest_wait_ms": round(sum(r[2] for r in inside), 1),
+            "worst_window_ms": round(worst, 1), "window_s": window_s,
+            "worst_window_at_s": None if worst_at is None else round(worst_at, 3),
+            "largest_sample_gap_ms": round(1e3 * max(gaps), 1) if gaps else None}
+
+
+def host_during(path: str | os.PathLike[str] | None, t0: float, t1: float) -> dict[str, Any]:
+    """What the host did during ``[t0, t1]`` (wall clock), from the timeline at ``path``; ``measured``
+    False (and why) where there is none (a native bus, a shared guest, no file)."""
+    if not path:
+        return {"measured": False, "why": f"no host timeline ({HOST_TIMELINE_ENV} unset: native bus or shared guest)"}
+    try:
+        lines = Path(path).read_text(encoding="ascii").splitlines()
+    except OSError as exc:
+        return {"measured": False, "why": f"host timeline {path}: {exc.strerror}"}
+    scheduling = lines[0][2:] if lines and lines[0].startswith("# ") else "?"
+    rows = []
+    for line in lines:
+        parts = line.split()
+        if len(parts) == 3 and not line.startswith("#"):
+            with contextlib.suppress(ValueError):
+                rows.append((float(parts[0]), float(parts[1]), float(parts[2])))
+    return summarise(rows, t0, t1, scheduling)

@@ -1,0 +1,104 @@
+"""What the host does to a real-time guest (acldt_opt/bus_host/host_watch.py, docs/timing.md TIME-11,
+TIME-12): the timeline's summary, the cause a late run is given, the guest's scheduling on the host."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from acldt_opt.bench.load import HOST_STALL_MS, cause, judge, merge_hosts
+from acldt_opt.bus_host.host_watch import SAMPLE_S, HostScheduling, HostTimeline, host_during, summarise
+
+LOAD = {"late_commands": 40, "late_allowed": 25.0, "late_saturated": False, "cycles": 500,
+        "bus_frames_per_s": 2380.0, "nominal_frames_per_s": 2380.0, "faults_grown": {"FSW": {}, "PLANT": {}}}
+
+
+def _rows(t0: float, n: int, stall_at: int | None = None, stall_ms: float = 0.0) -> list[tuple[float, float, float]]:
+    """``n`` samples 5 ms apart from ``t0``, 0.1 ms waited each; ``stall_ms`` of waiting spread over the
+    ten samples from ``stall_at``."""
+    return [(t0 + SAMPLE_S * i, 0.0, 0.1 + (stall_ms / 10 if stall_at is not None and stall_at <= i < stall_at + 10
+                                                else 0.0)) for i in range(n)]
+
+
+def test_the_summary_finds_the_worst_window_and_where_it_began() -> None:
+    rows = _rows(1000.0, 1000, stall_at=400, stall_ms=60.0)  # 5 s; 60 ms of waiting at 2.0-2.05 s
+    h = summarise(rows, 1000.0, 1005.0, "SCHED_FIFO 10 on CPU 1")
+    assert h["measured"] and h["samples"] == 1000 and h["scheduling"] == "SCHED_FIFO 10 on CPU 1"
+    assert h["guest_wait_ms"] == pytest.approx(0.1 * 1000 + 60.0)
+    assert h["worst_window_ms"] == pytest.approx(60.0 + 0.1 * 20, abs=0.2)  # the stall and the 0.1 ms around it
+    assert 1.94 <= h["worst_window_at_s"] <= 2.0
+    assert h["largest_sample_gap_ms"] == pytest.approx(5.0)
+    # the window is the run's: a stall before it is not the run's
+    assert summarise(rows, 1003.0, 1005.0)["worst_window_ms"] < 3.0
+
+
+def test_a_late_run_is_the_hosts_fault_only_when_the_host_took_the_cpu() -> None:
+    stalled = summarise(_rows(0.0, 1000, stall_at=100, stall_ms=HOST_STALL_MS + 5), 0.0, 5.0, "normal on CPUs 0-1")
+    quiet = summarise(_rows(0.0, 1000), 0.0, 5.0, "SCHED_FIFO 10 on CPU 1")
+    assert cause(stalled).startswith("the host's: it stalled the guest (worst 100 ms: 27 ms")
+    assert cause(quiet).startswith("the bench's: the host gave the guest its CPU (worst 100 ms: 2")
+    assert "guest SCHED_FIFO 10 on CPU 1" in cause(quiet)
+    assert cause({"measured": False, "why": "no host timeline"}) == "cause not measured (no host timeline)"
+    valid, reason = judge(True, "completed", LOAD, stalled)
+    assert not valid and reason.startswith("timing did not hold") and "; cause: the host's" in reason
+    assert judge(True, "completed", {**LOAD, "late_commands": 3}, stalled) == (True, "completed")
+    # a run invalid for another reason is not given a timing cause
+    assert "cause" not in judge(False, "flight software in FAULT", LOAD, stalled)[1]
+
+
+def test_back_to_back_runs_sum_the_host_and_keep_the_worst_window() -> None:
+    a = summarise(_rows(0.0, 1000, stall_at=100, stall_ms=30.0), 0.0, 5.0)
+    b = summarise(_rows(10.0, 1000), 10.0, 15.0)
+    m = merge_hosts([a, b])
+    assert m["worst_window_ms"] == a["worst_window_ms"] and m["samples"] == 2000
+    assert m["guest_wait_ms"] == pytest.approx(a["guest_wait_ms"] + b["guest_wait_ms"])
+
+
+def test_no_timeline_is_said_not_measured(tmp_path: Path) -> None:
+    assert host_during(None, 0.0, 1.0)["measured"] is False
+    missing = host_during(tmp_path / "none", 0.0, 1.0)
+    assert missing["measured"] is False and "No such file" in missing["why"]
+
+
+def test_the_timeline_of_a_real_process_tree_is_written_and_read_back(tmp_path: Path) -> None:
+    """On this host: a busy child and its parent, sampled for half a second."""
+    child = subprocess.Popen([sys.executable, "-c", "import time\nt=time.time()\nwhile time.time()-t<2: pass"])
+    try:
+        path = tmp_path / "timeline"
+        t0 = time.time()
+        line = HostTimeline(os.getpid(), path).start()
+        time.sleep(0.5)
+        line.stop()
+        h = host_during(path, t0, time.time())
+    finally:
+        child.kill()
+        child.wait()
+    assert h["measured"] and h["samples"] >= 20, h  # 100 expected; a loaded CI host is slower
+    assert h["scheduling"].startswith(("normal on", "SCHED_FIFO")) and h["guest_wait_ms"] >= 0.0
+    assert path.read_text().splitlines()[0].startswith("# ")
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root (or CAP_SYS_NICE) on this host")
+def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inherit_both() -> None:
+    sched = HostScheduling()
+    proc = subprocess.Popen(["sh", "-c", "sleep 5 & wait"], preexec_fn=sched.preexec)
+    try:
+        time.sleep(0.3)
+        kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        want = f"SCHED_FIFO 10 on CPU {sched.target_cpu()}"
+        assert HostScheduling.describe(proc.pid) == want
+        assert kids and HostScheduling.describe(int(kids[0])) == want
+    finally:
+        proc.kill()
+        proc.wait()
+    normal = subprocess.Popen(["sleep", "5"], preexec_fn=HostScheduling(fifo=False).preexec)
+    try:
+        assert HostScheduling.describe(normal.pid).startswith("normal on")
+    finally:
+        normal.kill()
+        normal.wait()
