@@ -30,15 +30,15 @@ import hmac
 import itertools
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Final
 
 from .codec import decode
-from .database import frame_id, frame_names, message
+from .database import CYCLE_TAG_SIGNAL, counter_modulus, frame_id, frame_names, message
 
 __all__ = ["AUTHENTICATES", "CYCLE_MAC_BITS", "KEEP", "OPTIONAL", "RECENT", "TRY_BUDGET", "AuthCounters", "CycleSigner",
            "CycleVerifier", "authenticated_bytes", "authenticated_frames", "authenticator_of", "covered",
-           "mac_covered_frames", "saturated"]
+           "mac_covered_frames", "merged", "saturated"]
 
 #: The DBC attribute of an authenticator frame: the frames it covers, in MAC order.
 AUTHENTICATES: Final = "Authenticates"
@@ -168,6 +168,11 @@ class AuthCounters:
         return asdict(self)
 
 
+def merged(*counters: AuthCounters) -> AuthCounters:
+    """The sum of several verifiers' counters (one receiver checking several authenticators)."""
+    return AuthCounters(**{f.name: sum(getattr(c, f.name) for c in counters) for f in fields(AuthCounters)})
+
+
 class CycleVerifier:
     """The receiver side of one authenticator frame: candidates per cycle, released on a right MAC.
 
@@ -179,6 +184,9 @@ class CycleVerifier:
     def __init__(self, key: bytes | Any, auth_frame: str) -> None:
         self.signer = CycleSigner(key, auth_frame)
         self.auth_frame = auth_frame
+        #: the modulus of the covered frames' CYCLE_TAG (the cycle's low bits), if any carries one
+        self._tag_mod = next((counter_modulus(n, CYCLE_TAG_SIGNAL) for n in self.signer.frames
+                              if any(s.name == CYCLE_TAG_SIGNAL for s in message(n).signals)), None)
         self.start(0)
 
     def start(self, run_freshness: int) -> None:
@@ -218,6 +226,19 @@ class CycleVerifier:
             self.counters.dropped += 1
             return
         kept.append(bytes(payload))
+
+    def offer(self, name: str, values: Mapping[str, Any], payload: bytes) -> None:
+        """A covered frame by its signals: one with the whole cycle (``CYCLE``, ``CYCLE_ECHO``) is a
+        candidate of that cycle (:meth:`frame`); one with only its low bits (``CYCLE_TAG``: the rest of
+        a set whose first frame has the cycle) a candidate of each cycle with candidates held and those
+        low bits. A tagged frame of no such cycle (its set's first frame not seen: a forgery sent ahead,
+        a lost frame) is not of a cycle being sent, and ignored, as the nodes' cycle gates do."""
+        if CYCLE_TAG_SIGNAL not in values:
+            self.frame(name, int(values[self.signer.cycle_signal]), payload)
+            return
+        tag = int(values[CYCLE_TAG_SIGNAL])
+        for cycle in [c for c in self._pending if self._tag_mod and c % self._tag_mod == tag]:
+            self.frame(name, cycle, payload)
 
     def auth(self, cycle: int, mac: int, flags: int = 0) -> dict[str, bytes] | None:
         """The payloads of ``cycle`` that ``mac`` vouches for (the cycle then forgotten), or None."""

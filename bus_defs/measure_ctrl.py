@@ -9,6 +9,12 @@ the staged frames and releases the request only when it is complete, the MAC is 
 receiver's ``consume(freshness)`` accepts the freshness value (above the last one and within the
 window, stored). What the
 request means (tones, the run) is each node's business: this module knows only the wire.
+
+Each node answers every MEAS_AUTH that closes a commit (MEAS_ACK from the flight software,
+MEAS_PLANT_ACK from the plant) and authenticates its answer (MEAS_ACK_AUTH, MEAS_PLANT_ACK_AUTH:
+:func:`answer_mac`), bound to the MEAS_AUTH it answers by that frame's 64-bit MAC — which the tuner
+computed over one fresh commit, so an answer is never valid for another request, and an answer to a
+forged MEAS_AUTH is never taken for the answer to the genuine one.
 """
 
 from __future__ import annotations
@@ -19,7 +25,8 @@ from typing import Final
 
 from . import secoc
 
-__all__ = ["MAX_RUN_CYCLES", "MEAS_DOMAIN", "MeasureGate", "MeasureRequest", "measure_mac"]
+__all__ = ["ANSWER_DOMAINS", "MAX_RUN_CYCLES", "MEAS_DOMAIN", "MeasureGate", "MeasureRequest", "answer_mac",
+           "measure_mac"]
 
 #: The longest measurement run both nodes accept (200 s: the plant's wind-free run is a zero ramp wind
 #: of 2 x 100 s, the longest ramp its wind data allow).
@@ -28,12 +35,23 @@ MAX_RUN_CYCLES: Final = 20000
 MEAS_DOMAIN: Final = b"acldt-measure/1"
 #: Bytes of MEAS_COMMIT the MAC covers besides the freshness value (MEAS_SIGNAL … RUN_CYCLES).
 _COMMIT_BYTES: Final = 4
+#: Domains of the answers' authenticators: one per sender (the flight software's, the plant's).
+ANSWER_DOMAINS: Final = {"MEAS_ACK_AUTH": b"acldt-meas-ack/1", "MEAS_PLANT_ACK_AUTH": b"acldt-meas-plant-ack/1"}
 
 
 def measure_mac(key: bytes, freshness: int, commit: bytes, tones: list[bytes]) -> int:
     """MEAS_AUTH.AUTH_MAC of the MEAS_COMMIT payload ``commit`` and the staged MEAS_TONE payloads."""
     return secoc.mac64(key, MEAS_DOMAIN, freshness, bytes(commit[:_COMMIT_BYTES]),
                        *(secoc.authenticated_bytes(t) for t in tones))
+
+
+def answer_mac(key: bytes | secoc.KeySource, auth_frame: str, request_mac: int, answer: bytes) -> int:
+    """AUTH_MAC of ``auth_frame`` (MEAS_ACK_AUTH, MEAS_PLANT_ACK_AUTH) over the ``answer`` payload
+    (MEAS_ACK, MEAS_PLANT_ACK: bytes 1..7 without the E2E counter) to the MEAS_AUTH whose AUTH_MAC
+    was ``request_mac`` (its 8 bytes, little endian, after a freshness field of 0: the request's MAC
+    is the freshness, unique to the one fresh commit it was made for)."""
+    return secoc.mac64(key, ANSWER_DOMAINS[auth_frame], 0, (request_mac & (1 << 64) - 1).to_bytes(8, "little"),
+                       secoc.authenticated_bytes(answer))
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ import can
 
 from . import config as bus_config
 from . import dbc, secoc
-from .cycle_auth import CycleSigner
+from .cycle_auth import CycleSigner, authenticator_of
 from .rawcan import CAN_EFF_FLAG, CAN_RTR_FLAG, FrameIO, exact_filters  # noqa: F401 (flags re-exported)
 
 __all__ = ["FSW_RT_PRIORITY", "MAX_WAIT_S", "PLANT_RT_PRIORITY", "FrameIO", "FrameSender", "Heartbeat", "Node",
@@ -286,6 +286,18 @@ class FrameSender:
         if all(p is not None for p in payloads):
             mac = secoc.report_mac(key, auth_frame, run_freshness, payloads)  # type: ignore[arg-type]
             self.send(auth_frame, {"AUTH_MAC": mac})
+
+    def send_answer(self, name: str, values: dict, mac_of: Callable[[bytes], int]) -> bytes | None:
+        """Send the answer ``name`` (PARAM_ACK, MEAS_ACK, MEAS_PLANT_ACK), then its 64-bit authenticator
+        (the DBC's, e.g. PARAM_ACK_AUTH) with ``mac_of(the answer's payload)``: the tuner trusts an
+        answer only with it (docs/security.md). The answer's payload, or None when it was not sent."""
+        auth = authenticator_of(name)
+        if auth is None:
+            raise ValueError(f"{name} has no authenticator in the DBC (attribute Authenticates)")
+        payload = self.send(name, values)
+        if payload is not None:
+            self.send(auth, {"AUTH_MAC": mac_of(payload)})
+        return payload
 
 
 class Heartbeat:

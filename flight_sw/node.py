@@ -22,6 +22,7 @@ import numpy as np
 
 from bus_defs import dbc, keyring, secoc
 from bus_defs import node_runtime as rt
+from bus_defs.measure_ctrl import answer_mac
 from bus_defs.ports import InputPorts
 
 from .backends import get_backend, get_compiled_backend
@@ -137,11 +138,10 @@ class FswNode:
             self._sim_ctrl(int(ctrl["CMD"]), realtime=int(ctrl["SIM_MODE"]) == _REALTIME)
 
     def _on_meas_auth(self, got: dbc.Received) -> None:
-        """MEAS_AUTH: the loop measurement's commit answered (docs/measure.md)."""
-        ack = self.measurement.auth(int(got.values["AUTH_MAC"]), in_standby=self.standby,  # type: ignore[index]
-                                    table=self.params.active)
-        if ack is not None:
-            self.out.send("MEAS_ACK", ack)
+        """MEAS_AUTH: the loop measurement's commit answered, MEAS_ACK + MEAS_ACK_AUTH (docs/measure.md)."""
+        mac = int(got.values["AUTH_MAC"])  # type: ignore[index]
+        if (ack := self.measurement.auth(mac, in_standby=self.standby, table=self.params.active)) is not None:
+            self.out.send_answer("MEAS_ACK", ack, lambda p: answer_mac(self.cfg.key, "MEAS_ACK_AUTH", mac, p))
 
     def _cycle_gate(self, name: str, values) -> bool | None:
         """A sensor frame is used only in RUN and only for the cycle expected (docs/security.md)."""
@@ -231,10 +231,8 @@ class FswNode:
 
     def _param_auth(self, mac: int) -> None:
         """PARAM_AUTH: answer the PARAM_COMMIT just before it (a lone PARAM_AUTH is ignored)."""
-        if (answer := self.upload.auth(mac, in_standby=self.standby)) is not None:
-            ack = self.out.send("PARAM_ACK", answer[0])
-            if ack is not None:  # the tuner trusts the answer only with its authenticator
-                self.out.send("PARAM_ACK_AUTH", {"AUTH_MAC": secoc.param_ack_mac(self.cfg.key, answer[2], ack)})
+        if (answer := self.upload.auth(mac, in_standby=self.standby)) is not None:  # trusted with its authenticator
+            self.out.send_answer("PARAM_ACK", answer[0], lambda p: secoc.param_ack_mac(self.cfg.key, answer[2], p))
             if answer[1]:  # the table is active: echo the new CRC at once
                 self._heartbeat(self.clock())
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from bus_defs import dbc, keyring, secoc
 from bus_defs import node_runtime as rt
-from bus_defs.measure_ctrl import MeasureGate
+from bus_defs.measure_ctrl import MeasureGate, answer_mac
 from bus_defs.ports import InputPorts
 
 from .config import default_state_path, parser, settings_from_args
@@ -136,10 +136,12 @@ class PlantNode:
             self._send_result()  # the result again, on demand
 
     def _on_meas_auth(self, got: dbc.Received) -> None:
-        """MEAS_AUTH: arm (or refuse) the measurement run and answer MEAS_PLANT_ACK (docs/measure.md)."""
-        if (req := self.measure_gate.auth(int(got.values["AUTH_MAC"]))) is not None:  # type: ignore[index]
+        """MEAS_AUTH: arm (or refuse) the measurement run, answered with MEAS_PLANT_ACK(_AUTH) (docs/measure.md)."""
+        mac = int(got.values["AUTH_MAC"])  # type: ignore[index]
+        if (req := self.measure_gate.auth(mac)) is not None:
             reason = req if isinstance(req, str) else self.control.arm(req)
-            self.out.send("MEAS_PLANT_ACK", meas_plant_ack(req, reason, armed=self.control.measure_cycles is not None))
+            ack = meas_plant_ack(req, reason, armed=self.control.measure_cycles is not None)
+            self.out.send_answer("MEAS_PLANT_ACK", ack, lambda p: answer_mac(self.keys, "MEAS_PLANT_ACK_AUTH", mac, p))
 
     # ------------------------------------------------------------------ the transient
 

@@ -23,6 +23,9 @@
   sensors of k+1; SENSORS_AUTH of k for the command of k), so that it arrives before the genuine frame;
   or (``STATUS_PLANT``) follows every STATUS_PLANT with a copy saying LATE_CMDS = 0, while
   ``FORGE_SIL_ARGS`` (e.g. a 400 ms stall of the flight software) makes commands late.
+* ``measureforge`` — the same forger during ``acldt measure --case 4 --point final`` (lockstep,
+  docs/security.md SEC-25): on each SENSORS_AUTH of cycle k it sends the cycle's FSW_TLM_1, FSW_TLM_MEAS
+  (e and r + ``FORGE_BIAS_DEG``) and ACT_CMD (δc + the bias), ahead of the flight software's.
 """
 
 from __future__ import annotations
@@ -270,15 +273,34 @@ def forge() -> dict:
 
 def _forge(frame: str) -> dict:
     mode = os.environ.get("FORGE_MODE", "lockstep")
-    bias = float(os.environ.get("FORGE_BIAS_DEG", "0.5")) * 3.141592653589793 / 180.0
-    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
-    trigger, echo = {"SENSORS_IMU": ("ACT_AUTH", "CYCLE_ECHO"), "ACT_CMD": ("SENSORS_AUTH", "CYCLE"),
-                     "STATUS_PLANT": ("STATUS_PLANT", "CYCLE")}[frame]
-    watch = open_bus(BusConfig(channel=CHANNEL))
-    watch.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in (trigger, frame)])
+    bias = _bias()
     extra = tuple(os.environ.get("FORGE_SIL_ARGS", "").split())
-    proc = subprocess.Popen(_sil_argv("--mode", mode, *extra), stdout=subprocess.PIPE, text=True, env=env)
-    last: dict | None = None  # the genuine frame's last signals and E2E counter
+    if frame == "STATUS_PLANT":  # every heartbeat followed by one that says no command was late
+        trigger, echo, forgers = "STATUS_PLANT", "CYCLE", {frame: lambda v, k: {**v, "LATE_CMDS": 0, "OVERRUNS": 0}}
+    elif frame == "SENSORS_IMU":  # the sensors of k + 1 when the command of k is seen
+        trigger, echo, forgers = "ACT_AUTH", "CYCLE_ECHO", {frame: lambda v, k: {
+            **v, "CYCLE": (k + 1) % 65536, "THETA_M": float(v["THETA_M"]) + bias}}
+    else:  # the command of k when the sensors of k are seen
+        trigger, echo, forgers = "SENSORS_AUTH", "CYCLE", {frame: lambda v, k: {
+            **v, "CYCLE_ECHO": k % 65536, "DELTA_C": float(v["DELTA_C"]) + bias}}
+    sent, rc, out = _race(_sil_argv("--mode", mode, *extra), trigger, echo, forgers)
+    return {"mode": mode, "frame": frame, "sent": sent, "rc": rc, "sil": out}
+
+
+def _bias() -> float:
+    return float(os.environ.get("FORGE_BIAS_DEG", "0.5")) * 3.141592653589793 / 180.0
+
+
+def _race(argv: list[str], trigger: str, echo: str, forgers: dict) -> tuple[int, int | None, dict | None]:
+    """Run ``argv`` (on the bus) while a forger without the key, each time it sees ``trigger`` (cycle
+    field ``echo``: k), sends each frame of ``forgers`` made from that frame's last genuine signals by
+    ``forgers[name](signals, k)``, with a valid CRC and the next E2E counter. (frames sent, exit status,
+    the command's JSON output)."""
+    env = dict(os.environ, ACLDT_SIL_ON_BUS=CHANNEL)
+    watch = open_bus(BusConfig(channel=CHANNEL))
+    watch.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF, "extended": False} for n in {trigger, *forgers}])
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env)
+    last: dict[str, dict] = {}  # each genuine frame's last signals and E2E counter
     sent = 0
     try:
         while proc.poll() is None:
@@ -286,38 +308,44 @@ def _forge(frame: str) -> dict:
             if m is None:
                 continue
             name = DBC_IDS[m.arbitration_id]
-            if frame == "STATUS_PLANT":  # every heartbeat followed by one that says no command was late
-                v = dbc.decode(frame, bytes(m.data))
-                forged = {n: x for n, x in v.items() if not n.startswith("E2E_")} | {"LATE_CMDS": 0, "OVERRUNS": 0}
-                watch.send(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=dbc.encode(
-                    frame, forged, counter=(int(v["E2E_CTR"]) + 1) % 16, saturate=True)))
-                sent += 1
+            values = dbc.decode(name, bytes(m.data))
+            if name in forgers:
+                last[name] = values
+            if name != trigger:
                 continue
-            if name == frame:
-                last = dbc.decode(frame, bytes(m.data))
-                continue
-            if last is None:
-                continue
-            k = int(dbc.decode(trigger, bytes(m.data))[echo]) + (1 if frame == "SENSORS_IMU" else 0)
-            values = {n: v for n, v in last.items() if not n.startswith("E2E_")}
-            if frame == "SENSORS_IMU":
-                values.update(CYCLE=k % 65536, THETA_M=float(values["THETA_M"]) + bias)
-            else:
-                values.update(CYCLE_ECHO=k % 65536, DELTA_C=float(values["DELTA_C"]) + bias)
-            counter = (int(last["E2E_CTR"]) + 1) % 16
-            watch.send(can.Message(arbitration_id=dbc.frame_id(frame), is_extended_id=False,
-                                   data=dbc.encode(frame, values, counter=counter, saturate=True)))
-            sent += 1
+            k = int(values[echo])
+            for frame, forge in forgers.items():
+                if frame in last:
+                    genuine = {n: v for n, v in last[frame].items() if not n.startswith("E2E_")}
+                    watch.send(can.Message(arbitration_id=dbc.frame_id(frame), is_extended_id=False, data=dbc.encode(
+                        frame, forge(genuine, k), counter=(int(last[frame]["E2E_CTR"]) + 1) % 16, saturate=True)))
+                    sent += 1
         stdout, _ = proc.communicate(timeout=60)
     finally:
         watch.shutdown()
         if proc.poll() is None:
             proc.kill()
-    return {"mode": mode, "frame": frame, "sent": sent, "rc": proc.returncode,
-            "sil": json.loads(stdout) if stdout.strip() else None}
+    return sent, proc.returncode, json.loads(stdout) if stdout.strip() else None
+
+
+def measureforge() -> dict:
+    """``acldt measure --case 4 --point final`` in lockstep while the forger, on each SENSORS_AUTH of cycle
+    k (before the flight software's cycle k), sends the cycle's FSW_TLM_1 and FSW_TLM_MEAS (e and r
+    + ``FORGE_BIAS_DEG``) and ACT_CMD (δc + the bias): each frame the record is taken from, first."""
+    bias = _bias()
+    forgers = {
+        "FSW_TLM_1": lambda v, k: {**v, "CYCLE": k % 65536},
+        "FSW_TLM_MEAS": lambda v, k: {**v, "CYCLE_TAG": k % 16, "INJ": float(v["INJ"]) + bias,
+                                      "LOOP_RETURN": float(v["LOOP_RETURN"]) + bias},
+        "ACT_CMD": lambda v, k: {**v, "CYCLE_ECHO": k % 65536, "DELTA_C": float(v["DELTA_C"]) + bias},
+    }
+    argv = [sys.executable, "-m", "acldt_opt.cli", "measure", "--case", "4", "--point", "final", "--json", "--quiet"]
+    sent, rc, out = _race(argv, "SENSORS_AUTH", "CYCLE", forgers)
+    return {"sent": sent, "rc": rc, "measure": out}
 
 
 if __name__ == "__main__":
     scenario, path = sys.argv[1], sys.argv[2]
-    result = {"fuzz": fuzz, "flood": flood, "rtflood": rtflood, "forge": forge}[scenario]()
+    scenarios = {"fuzz": fuzz, "flood": flood, "rtflood": rtflood, "forge": forge, "measureforge": measureforge}
+    result = scenarios[scenario]()
     Path(path).write_text(json.dumps(result, indent=2))

@@ -31,24 +31,30 @@ DEG = math.pi / 180.0
 class ForgeFirst:
     """An attacker on its own bus that, each time ``node_bus`` is about to send frame ``name``, sends a
     forged copy first (``forge(values)`` → the forged signals, or None to let that one pass): a valid
-    CRC, the genuine frame's E2E counter (what the receiver expects next), the right cycle. No key."""
+    CRC, the genuine frame's E2E counter (what the receiver expects next), the right cycle. No key.
+    ``after``: the forged copy right after the genuine frame instead (the next E2E counter), before
+    whatever the node sends next (its authenticator)."""
 
     def __init__(self, node_bus: can.BusABC, attacker: can.BusABC, name: str,
-                 forge: Callable[[dict], dict | None]) -> None:
+                 forge: Callable[[dict], dict | None], *, after: bool = False) -> None:
         self.fid, self.name, self.sent = dbc.frame_id(name), name, 0
         send = node_bus.send
 
-        def send_after_forging(msg: can.Message, timeout: float | None = None) -> None:
+        def send_with_forgery(msg: can.Message, timeout: float | None = None) -> None:
+            if after:
+                send(msg, timeout)
             if msg.arbitration_id == self.fid and not msg.is_extended_id:
                 values = {k: v for k, v in dbc.decode(name, bytes(msg.data)).items() if not k.startswith("E2E_")}
                 forged = forge(values)
                 if forged is not None:
-                    payload = dbc.encode(name, forged, counter=e2e.counter_of(bytes(msg.data)), saturate=True)
+                    counter = (e2e.counter_of(bytes(msg.data)) + int(after)) % 16
+                    payload = dbc.encode(name, forged, counter=counter, saturate=True)
                     attacker.send(can.Message(arbitration_id=self.fid, data=payload, is_extended_id=False))
                     self.sent += 1
-            send(msg, timeout)
+            if not after:
+                send(msg, timeout)
 
-        node_bus.send = send_after_forging  # type: ignore[method-assign]
+        node_bus.send = send_with_forgery  # type: ignore[method-assign]
 
 
 def _run(buses, attack: Callable[[object, object, can.BusABC], ForgeFirst | None], *, case: int = 4,

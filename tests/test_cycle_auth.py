@@ -17,6 +17,7 @@ from bus_defs.cycle_auth import (
     authenticator_of,
     covered,
     mac_covered_frames,
+    merged,
     saturated,
 )
 
@@ -118,3 +119,44 @@ def test_the_optional_frame_is_covered_only_when_flagged() -> None:
     assert "FSW_TLM_MEAS" not in sign.names(0) and sign.names(1)[-1] == "FSW_TLM_MEAS"
     six = [bytes(8)] * 6
     assert sign.mac(1, 2, six, 0) != sign.mac(1, 2, six + [bytes(8)], 1)
+
+
+def _truth(k: int, delta: float = 0.001, t: float = 0.0) -> dict[str, bytes]:
+    """TRUTH_1…9 of cycle k (zeros but TRUTH_4's δ and TRUTH_1's time), as the plant sends them."""
+    out = {}
+    for name in covered("TRUTH_AUTH"):
+        values = {s.name: 0.0 for s in dbc.message(name).signals if not s.name.startswith("E2E_")}
+        values.update({"CYCLE": k} if "CYCLE" in values else {"CYCLE_TAG": k % 16})
+        values.update({"DELTA": delta} if name == "TRUTH_4" else {"SIM_TIME": t} if name == "TRUTH_1" else {})
+        out[name] = dbc.encode(name, values)
+    return out
+
+
+def _offer(ver: CycleVerifier, frames: dict[str, bytes]) -> None:
+    for name, payload in frames.items():
+        ver.offer(name, dbc.decode(name, payload), payload)
+
+
+def test_a_tagged_frame_is_a_candidate_of_the_pending_cycles_with_its_low_bits() -> None:
+    """CycleVerifier.offer (the tuner's telemetry check, a measurement's recorder): a frame with the whole
+    cycle is a candidate of that cycle; one with its low 4 bits of each cycle with candidates held and
+    those bits; one of no such cycle (sent before its cycle's first frame) is ignored, uncounted. Nothing
+    but a release moves the verifier: a forged first frame of another cycle hides nothing."""
+    sign, ver = CycleSigner(KEY, "TRUTH_AUTH"), CycleVerifier(KEY, "TRUTH_AUTH")
+    ver.start(7)
+    genuine, forged = _truth(19), _truth(19, delta=0.1)
+    ver.offer("TRUTH_4", dbc.decode("TRUTH_4", forged["TRUTH_4"]), forged["TRUTH_4"])  # before TRUTH_1: no cycle
+    assert ver.counters == type(ver.counters)()
+    header = _truth(35, t=9.0)["TRUTH_1"]  # a forged first frame of cycle 35 (the same low bits as 19), first
+    ver.offer("TRUTH_1", dbc.decode("TRUTH_1", header), header)
+    _offer(ver, {"TRUTH_1": genuine["TRUTH_1"]})
+    ver.offer("TRUTH_4", dbc.decode("TRUTH_4", forged["TRUTH_4"]), forged["TRUTH_4"])  # of 19 and 35 now
+    _offer(ver, {n: p for n, p in genuine.items() if n != "TRUTH_1"})
+    assert ver.counters.conflicts == 2  # the forged TRUTH_4 beside the genuine one, in cycles 19 and 35
+    got = ver.auth(19, sign.mac(7, 19, list(genuine.values())))
+    assert got == genuine and ver.last_released == 19
+    for k in range(20, 36):  # the next cycles, genuine, up to 35: its genuine set released behind the forged one
+        _offer(ver, _truth(k, delta=0.001 * k))
+        assert ver.auth(k, sign.mac(7, k, list(_truth(k, delta=0.001 * k).values()))) is not None, k
+    assert ver.counters.verified == 17 and ver.counters.conflicts == 4  # TRUTH_1 and TRUTH_4 of 35: the forged
+    assert merged(ver.counters, ver.counters).verified == 34

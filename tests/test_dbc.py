@@ -95,7 +95,8 @@ NO_UNIT = {None, ""}
 PARAM_FRAME = "PARAM_SET"
 #: Frames without an E2E header: all 64 bits are payload, checked end to end another way.
 UNPROTECTED = {"PARAM_COMMIT", "PARAM_AUTH", "SIM_MAX_ALPHA", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_RESULT_AUTH",
-               "MEAS_COMMIT", "MEAS_AUTH", "FSW_REPORT_AUTH", "SEC_STATUS_AUTH", "PARAM_ACK_AUTH"}
+               "MEAS_COMMIT", "MEAS_AUTH", "FSW_REPORT_AUTH", "SEC_STATUS_AUTH", "PARAM_ACK_AUTH", "MEAS_ACK_AUTH",
+               "MEAS_PLANT_ACK_AUTH"}
 
 
 def _signal(frame: str, signal: str):  # type: ignore[no-untyped-def]
@@ -226,7 +227,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
                             "SIM_RESULT_AUTH", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
                             "PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK", "MEAS_TONE", "MEAS_COMMIT",
                             "MEAS_AUTH", "PLANT_REPORT", "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3",
-                            "FSW_REPORT_AUTH", "PARAM_ACK_AUTH"), name
+                            "FSW_REPORT_AUTH", "PARAM_ACK_AUTH", "MEAS_ACK_AUTH", "MEAS_PLANT_ACK_AUTH"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name
 

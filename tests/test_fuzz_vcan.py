@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 from test_sil_vcan import _in_process_wire
 
+from acldt_opt.analysis.cases import MARGINS, get_case
 from acldt_opt.bus_host import uml, vcan
 from acldt_opt.bus_host.vcan import run_on_vcan
+from acldt_opt.measure.runner import measure_in_process
 
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = Path(__file__).resolve().parent / "fuzz_driver.py"
@@ -133,3 +135,26 @@ def test_forged_frames_sent_first_in_real_time_never_end_valid_with_another_figu
     sil = r["sil"]
     assert r["sent"] > 20 and sil is not None, r
     assert not sil["valid"] and sil["load"]["late_commands"] > sil["load"]["late_allowed"], (sil["reason"], sil["load"])
+
+
+@pytest.mark.slow
+def test_forged_measurement_frames_sent_first_leave_the_genuine_measurement_and_say_attacked(tmp_path: Path) -> None:
+    """SEC-25 on vcan: ``acldt measure --case 4 --point final`` in lockstep while a forger without the
+    key sends, ahead of each cycle's genuine frames, FSW_TLM_1 and FSW_TLM_MEAS (e and r + 0.5°) and
+    ACT_CMD (δc + 0.5°). The measurement is the genuine one to the last bit (the in-process twin's
+    margins, MEAS-7), the injection flew in every cycle, and the run is reported invalid naming the
+    attack (exit status 1); had no forged frame been seen, it would be valid."""
+    r = _scenario("measureforge", tmp_path, timeout=900)
+    m = r["measure"]
+    assert r["sent"] > 3000 and m is not None, r
+    (twin,) = measure_in_process([(4, "final", dict(get_case(4).point("final").params))], backend="fixed")
+    want = twin.measured.as_dict()
+    assert {k: float.hex(m["margins"][k]) for k in MARGINS} == {k: float.hex(want[k]) for k in MARGINS}
+    rec = m["record"]
+    assert rec["injected_cycles"] == rec["cycles_recorded"] == m["plan"]["run_cycles"], rec
+    seen = {who: c for who, c in m["bus_security"].items() if c and (c["CONFLICTS"] or c["AUTH_FAIL"])}
+    print(f"\nmeasurement: {m['reason']}; what each receiver saw: {m['bus_security']}; "
+          f"the record's checks: {rec['authentication']}")
+    assert seen, m["bus_security"]  # the forged ACT_CMDs at least: the plant's and the recorder's checks
+    assert not m["valid"] and r["rc"] == 1 and "attack on the bus" in m["reason"], (m["reason"], r["rc"])
+    assert all(who in m["reason"] for who in seen), m["reason"]

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from bus_defs import dbc
-from bus_defs.measure_ctrl import MeasureGate, MeasureRequest, measure_mac
+from bus_defs.cycle_auth import authenticator_of
+from bus_defs.measure_ctrl import MeasureGate, MeasureRequest, answer_mac, measure_mac
 
 KEY = bytes(range(7, 39))
 
@@ -124,3 +125,20 @@ def test_a_flood_of_forged_meas_auths_costs_no_mac_after_the_first(monkeypatch) 
         assert gate.auth(forged) == "NOT_AUTHENTICATED"
     assert len(calls) == MeasureGate.KEEP
     assert isinstance(gate.auth(mac), MeasureRequest) and counter.last == 30
+
+
+def test_the_answer_mac_binds_each_nodes_answer_to_the_meas_auth_answered() -> None:
+    """MEAS_ACK_AUTH / MEAS_PLANT_ACK_AUTH (docs/security.md SEC-25): over the answer without its E2E
+    counter, bound to the answered MEAS_AUTH's MAC; the two senders' domains differ."""
+    signals = {"MEAS_REASON": 0, "MEAS_SIGNAL": 1, "ARMED": 1, "TONE_COUNT": 3, "RUN_CYCLES": 1500}
+    ack = dbc.encode("MEAS_ACK", signals, counter=2)
+    _, _, mac = _frames()
+    base = answer_mac(KEY, "MEAS_ACK_AUTH", mac, ack)
+    again = dbc.encode("MEAS_ACK", signals, counter=9)  # re-stamped: the same answer
+    assert answer_mac(KEY, "MEAS_ACK_AUTH", mac, again) == base
+    assert answer_mac(KEY, "MEAS_ACK_AUTH", mac ^ 1, ack) != base  # the answer to another request
+    assert answer_mac(KEY, "MEAS_PLANT_ACK_AUTH", mac, ack) != base  # the other node's
+    assert answer_mac(bytes(32), "MEAS_ACK_AUTH", mac, ack) != base
+    refused = dbc.encode("MEAS_ACK", {**signals, "MEAS_REASON": 3, "ARMED": 0}, counter=2)
+    assert answer_mac(KEY, "MEAS_ACK_AUTH", mac, refused) != base
+    assert [authenticator_of(n) for n in ("MEAS_ACK", "MEAS_PLANT_ACK")] == ["MEAS_ACK_AUTH", "MEAS_PLANT_ACK_AUTH"]

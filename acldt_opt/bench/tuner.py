@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
-from bus_defs.cycle_auth import AuthCounters, CycleVerifier
+from bus_defs.cycle_auth import AuthCounters, CycleVerifier, authenticator_of
 from bus_defs.freshness import FRESHNESS_WINDOW
 from bus_defs.keyring import KeyRing, as_ring
 from bus_defs.ports import InputPorts
@@ -236,20 +236,20 @@ class TunerClient:
         self._overruns = 0
         #: the timing telemetry of a run, used only once FSW_TLM_AUTH vouches for its cycle
         self.tlm_auth = CycleVerifier(self.keys, "FSW_TLM_AUTH")
-        self._tlm_cycle: int | None = None
         #: the tuner's book-keeping, one port per frame the DBC has TUNER receive (docs/bus.md BUS-23); the
         #: watch-all receiver also hands it the other nodes' frames: counted in ports.unhandled, no state
         book = self._book_status
         self.ports = InputPorts("TUNER", {
             "STATUS_FSW": book, "STATUS_PLANT": book, "FAULTS_FSW": book, "FAULTS_PLANT": book,
             "SEC_STATUS": lambda g: self._sec_status.add(g.payload), "SEC_STATUS_AUTH": self._book_sec_status,
-            **{n: self._tlm_frame for n in (*dbc.cycle_set_frames("FSW_TLM"), "FSW_TLM_MEAS")},
+            **{n: lambda g: self.tlm_auth.offer(g.name, g.values, g.payload)  # a candidate until FSW_TLM_AUTH
+               for n in (*dbc.cycle_set_frames("FSW_TLM"), "FSW_TLM_MEAS")},
             "FSW_TLM_AUTH": self._tlm_auth,
         }, ignored={**{n: "the recorder's (TRUTH_1 also marks progress: _await_result)"
                        for n in (*dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")},
-                    "PARAM_ACK_AUTH": "awaited with its PARAM_ACK (commit)",
-                    **{n: "awaited by the step that sent its request (_ack, MeasureClient.arm)"
-                       for n in ("PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK")},
+                    **{n: "awaited by the step that sent its request (_ack, _answers; MeasureClient.arm)"
+                       for n in ("PARAM_ACK", "PARAM_ACK_AUTH", "MEAS_ACK", "MEAS_ACK_AUTH", "MEAS_PLANT_ACK",
+                                 "MEAS_PLANT_ACK_AUTH")},
                     **{n: "the run's result, awaited by _await_result" for n in RESULT_FRAMES}},
             receiver=self.rx)
     # ------------------------------------------------------------------ receiving
@@ -289,6 +289,12 @@ class TunerClient:
     def run_freshness(self) -> int:
         """The freshness value of the last START: every authenticated frame of that run is bound to it."""
         return self._run_fv
+
+    def own_counters(self) -> dict[str, AuthCounters]:
+        """The tuner side's authentication counters of the run, by who checked (the verdict's and
+        ``bus_security``'s: any conflict or failed authenticator makes the run invalid). Here the
+        timing telemetry's check (FSW_TLM_AUTH); a subclass that checks more adds its own."""
+        return {"tuner": self.tlm_auth.counters}
 
     def _take(self, msg: Any) -> dbc.Received | None:
         """Check, count and book-keep one received frame; the frame if its values may be used."""
@@ -337,28 +343,18 @@ class TunerClient:
             # counters only grow: an older SEC_STATUS still queued never undoes a commit's
             self.fsw_freshness, self.fsw_version = int(v["FRESHNESS"]), int(v["TABLE_VERSION"])
 
-    def _tlm_frame(self, got: dbc.Received) -> None:
-        """An FSW_TLM frame: a candidate of its cycle (FSW_TLM_1 carries the cycle, the others its low
-        bits) until FSW_TLM_AUTH vouches for it."""
-        v = got.values
-        assert v is not None and got.name is not None
-        if "CYCLE" in v:
-            if not self.tlm_auth.is_new(int(v["CYCLE"])):
-                self.tlm_auth.counters.replayed += 1  # a cycle already booked: a replay
-                return
-            self._tlm_cycle = int(v["CYCLE"])
-        elif self._tlm_cycle is None or self._tlm_cycle % 16 != int(v["CYCLE_TAG"]):
-            return  # not of the cycle being sent: never authenticated
-        self.tlm_auth.frame(got.name, self._tlm_cycle, got.payload)
-
     def _tlm_auth(self, got: dbc.Received) -> None:
-        """FSW_TLM_AUTH: the timing of an authenticated cycle is booked (exec, latency, jitter, overruns)."""
+        """FSW_TLM_AUTH: the cycle's telemetry it vouches for (FSW_TLM_1 carries the cycle, the others its
+        low bits: :meth:`bus_defs.cycle_auth.CycleVerifier.offer`) is booked; nothing before."""
         v = got.values
         assert v is not None
         released = self.tlm_auth.auth(int(v["CYCLE"]), int(v["AUTH_MAC"]), int(v["MEAS"]))
-        if released is None:
-            return
-        tlm = {n: dbc.decode(n, p) for n, p in released.items()}
+        if released is not None:
+            self._tlm_released(int(v["CYCLE"]), {n: dbc.decode(n, p) for n, p in released.items()})
+
+    def _tlm_released(self, cycle: int, tlm: Mapping[str, Mapping[str, Any]]) -> None:
+        """An authenticated cycle's telemetry (frame name → signals): its timing (exec, latency, jitter,
+        overruns); a subclass books more of it (the measurement's recorder)."""
         self._tlm["exec"].append(float(tlm["FSW_TLM_1"]["EXEC_TIME"]))
         self._tlm["latency"].append(float(tlm["FSW_TLM_6"]["LATENCY"]))
         self._tlm["jitter"].append(float(tlm["FSW_TLM_4"]["JITTER"]))
@@ -417,29 +413,41 @@ class TunerClient:
             raise SilError(f"no PARAM_ACK for {of} {index} (txn {self.txn}) within {timeout:g} s")
         return dict(got.values)  # type: ignore[arg-type]
 
+    def _answers(self, want: Mapping[str, Callable[[bytes], int]], timeout: float,
+                 keep: Callable[[dbc.Received], bool] = lambda _: True) -> tuple[dict[str, bytes], int]:
+        """The answers ``want`` names (PARAM_ACK, MEAS_ACK, MEAS_PLANT_ACK → the MAC of a payload its
+        authenticator must carry), each only as its authenticator (the DBC's: PARAM_ACK_AUTH, …) vouches
+        for it: the last few answers ``keep`` accepts are kept (:class:`bus_defs.secoc.AnswerCheck`), so
+        that a forged answer before the genuine one is skipped (docs/security.md). Returns the payloads
+        authenticated within ``timeout`` (by answer frame) and how many authenticators vouched for none
+        (forged, or the answer to another request)."""
+        checks = {name: secoc.AnswerCheck() for name in want}
+        auths = {authenticator_of(name): name for name in want}
+        found: dict[str, bytes] = {}
+
+        def until(g: dbc.Received) -> bool:
+            if g.name in checks and keep(g):
+                checks[g.name].add(g.payload)
+            elif g.name in auths and (name := auths[g.name]) not in found:
+                got = checks[name].auth(int(g.values["AUTH_MAC"]), want[name])  # type: ignore[index]
+                if got is not None:
+                    found[name] = got
+            return len(found) == len(want)
+
+        self._pump(self.clock() + timeout, until)
+        return found, sum(c.refused for c in checks.values())
+
     def _commit_answer(self, freshness: int, timeout: float) -> dict:
         """The PARAM_ACK answering the commit sent with ``freshness``, as its PARAM_ACK_AUTH vouches
         for it (a forged "COMMIT OK" before the genuine answer is skipped; docs/security.md)."""
         want = dbc.enum_value("PARAM_ACK", "ACK_OF", "COMMIT")
-        answers = secoc.AnswerCheck()
-        found: list[bytes] = []
-
-        def until(g: dbc.Received) -> bool:
-            v = g.values
-            assert v is not None
-            if g.name == "PARAM_ACK" and int(v["ACK_OF"]) == want and int(v["PARAM_TXN"]) == self.txn:
-                answers.add(g.payload)
-            elif g.name == "PARAM_ACK_AUTH":
-                got = answers.auth(int(v["AUTH_MAC"]), lambda p: secoc.param_ack_mac(self.key, freshness, p))
-                if got is not None:
-                    found.append(got)
-                    return True
-            return False
-
-        if self._pump(self.clock() + timeout, until) is None:
-            forged = f" ({answers.refused} forged answers refused)" if answers.refused else ""
+        found, refused = self._answers(
+            {"PARAM_ACK": lambda p: secoc.param_ack_mac(self.key, freshness, p)}, timeout,
+            keep=lambda g: int(g.values["ACK_OF"]) == want and int(g.values["PARAM_TXN"]) == self.txn)  # type: ignore[index]
+        if "PARAM_ACK" not in found:
+            forged = f" ({refused} forged answers refused)" if refused else ""
             raise SilError(f"no authenticated PARAM_ACK for the commit (txn {self.txn}) within {timeout:g} s{forged}")
-        return dict(dbc.decode("PARAM_ACK", found[0]))
+        return dict(dbc.decode("PARAM_ACK", found["PARAM_ACK"]))
 
     def send_param(self, index: int, value: float, *, strict: bool = True) -> None:
         """One PARAM_SET of the current transaction (``strict=False`` lets ±inf through)."""
@@ -570,7 +578,6 @@ class TunerClient:
         if cmd == "START":
             self._run_fv = fresh
             self.tlm_auth.start(fresh)
-            self._tlm_cycle = None
         return fresh
 
     def reset(self, *, case: int, point: str, mode: str, noise: bool, seed: int, timeout: float = 10.0) -> None:
@@ -626,7 +633,8 @@ class TunerClient:
         load = load_report(probe, LoadProbe.take(self._bus_frames, self.status, self.clock), late_commands=late,
                            cycles=max(ends.cycles, int(self.status.get("STATUS_PLANT", {}).get("CYCLE", 0))),
                            tuner_frames=sum(self.counts.values()), max_late_fraction=max_late_fraction)
-        valid, reason = ends.verdict(table_crc, self.fsw_version, self.tlm_auth.counters)
+        own = self.own_counters()
+        valid, reason = ends.verdict(table_crc, self.fsw_version, own)
         if mode == "realtime":
             valid, reason = judge(valid, reason, load)
         self._evaluations += 1
@@ -642,7 +650,7 @@ class TunerClient:
             node_faults={n: dict(self.status[f"FAULTS_{n}"]) for n in ("FSW", "PLANT") if f"FAULTS_{n}" in self.status},
             timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
             samples=samples, overruns=overruns, saturation=self._saturation_of(fsw) if "SAT_TOTAL" in fsw else {},
-            load=load, bus_security=ends.security(self.tlm_auth.counters), table_flown=ends.table_flown(),
+            load=load, bus_security=ends.security(own), table_flown=ends.table_flown(),
             fsw_mode=dbc.enum_label("FSW_REPORT", "FSW_MODE", int(fsw["FSW_MODE"])) if "FSW_MODE" in fsw else "?")
 
     def _await_result(self, start: float, progress_timeout: float, total_timeout: float,
@@ -731,19 +739,22 @@ class RunEnd:
             return None
         return {"crc": f"0x{int(self.fsw_report['TABLE_CRC']):08X}", "version": int(self.fsw_report["TABLE_VERSION"])}
 
-    def security(self, tuner: AuthCounters) -> dict[str, Any]:
-        """What each receiver refused on the bus during the run (authenticated counts; the tuner's own)."""
+    def security(self, own: Mapping[str, AuthCounters]) -> dict[str, Any]:
+        """What each receiver refused on the bus during the run: the nodes' authenticated counts, and
+        ``own``, the tuner side's verifiers by who checked (``tuner``: its telemetry check, with the
+        forged reports; a measurement's ``recorder``: :meth:`TunerClient.own_counters`)."""
         pick = ("AUTH_FAIL", "CONFLICTS", "CTR_JUMPS")
-        out: dict[str, Any] = {"tuner": {"AUTH_FAIL": tuner.auth_fail + self.refused,
-                                         "CONFLICTS": tuner.conflicts + tuner.dropped, "CTR_JUMPS": tuner.ctr_jumps}}
+        out: dict[str, Any] = {who: {"AUTH_FAIL": c.auth_fail + (self.refused if who == "tuner" else 0),
+                                     "CONFLICTS": c.conflicts + c.dropped, "CTR_JUMPS": c.ctr_jumps}
+                               for who, c in own.items()}
         for who, rep in (("plant", self.plant_report), ("fsw", self.fsw_report)):
             out[who] = None if rep is None else {k: int(rep[k]) for k in pick}
         return out
 
-    def verdict(self, table_crc: int, table_version: int, tuner: AuthCounters) -> tuple[bool, str]:
+    def verdict(self, table_crc: int, table_version: int, own: Mapping[str, AuthCounters]) -> tuple[bool, str]:
         """(valid, reason): valid only with both authenticated reports, the committed table flown, the
         plant's run completed, Max α vouched for, and nothing refused on the bus by any receiver."""
-        sec = self.security(tuner)
+        sec = self.security(own)
         attack = {who: c for who, c in sec.items() if c and (c["AUTH_FAIL"] or c["CONFLICTS"])}
         if attack:  # first: whatever else went wrong, the bus was attacked (or badly faulty)
             what = "; ".join(f"{who}: {c['CONFLICTS']} conflicting frames, {c['AUTH_FAIL']} failed authenticators"

@@ -3,8 +3,9 @@
 Checks its arguments here, then re-executes itself on the bus (natively or in the User-Mode Linux
 guest, as ``acldt sil``) and runs :func:`acldt_opt.measure.runner.measure` there: the injection armed
 in the flight software, one wind-free run, the loop transfer estimated at each test frequency, the
-five margins found from the measured points (docs/measure.md). Exit status 0 for a measurement, 1
-when the bench could not run, 2 for a usage error.
+five margins found from the measured points (docs/measure.md). Exit status 0 for a valid measurement,
+1 for an invalid one (still reported: an attack on the bus, too many late commands) or when the bench
+could not run, 2 for a usage error.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ def _run_here(args: argparse.Namespace) -> int:
         print(json.dumps({**result.to_json(), "margin_units": dict(MARGIN_UNITS)}, indent=2))
     else:
         print(report_text(result))
-    return 0
+    return 0 if result.valid else 1  # invalid (an attack, too many late commands): reported, and exit 1
 
 
 def _picture(args: argparse.Namespace, r: MeasureResult, design: dict) -> None:
@@ -131,6 +132,8 @@ def report_text(r: MeasureResult) -> str:
         lines.append(f"sensor-to-command latency (FSW_TLM_1): p50 {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms, "
                      f"max {q['max']:.2f} ms; the model assumes {1e3 * r.computation_delay_s:.1f} ms")
     lines += [f"warning: {w}" for w in r.warnings]
+    if not r.valid:
+        lines.append(f"INVALID: {r.reason}")
     return "\n".join(lines)
 
 
@@ -167,7 +170,8 @@ def _check(args: argparse.Namespace) -> None:
 
 def cmd_measure(args: argparse.Namespace) -> int:
     """``acldt measure``: measure the loop on the bench (on the bus, a guest booted where the kernel
-    has no vcan). Exit 0, 1 if the bench could not run or has no key, 2 for bad input."""
+    has no vcan). Exit 0, 1 if the bench could not run, has no key or the measurement is invalid (reported:
+    an attack on the bus, too many late commands), 2 for bad input."""
     cfg = bus_config.BusConfig.from_args(args)
     if cfg.interface != "socketcan":
         raise UsageError(f"acldt measure runs on SocketCAN (vcan), not {cfg.interface!r}")

@@ -1,20 +1,21 @@
 """The loop measurement on the running bench: arm the injection, run, record, estimate (docs/measure.md).
 
 :class:`MeasureClient` is the tuner with the measurement commit (MEAS_TONE…, MEAS_COMMIT, MEAS_AUTH
-and both nodes' answers); its :class:`MeasureRecorder` gets every frame the tuner accepts and keeps, per
-cycle, what the estimate needs (FSW_TLM_MEAS e and r, ACT_CMD u, FSW_TLM_1 limiter flags and latency,
-TRUTH_4/5 nozzle angle, rate and the command the plant applied). :func:`measure_session` runs any
-number of measurements in one bench (one pair of node processes, one guest); :func:`measure` is
-``acldt measure``: plan from the analytic loop, run, estimate, compare. :func:`measure_in_process` is
-the same without the bus (:func:`simulated_record`: the in-process wire loop with the injection, which
-gives a lockstep run's record to the last bit).
+and both nodes' authenticated answers); its :class:`MeasureRecorder` gets every frame the tuner accepts
+and keeps, per cycle, what the estimate needs — only from cycles an authenticator vouched for
+(docs/security.md): FSW_TLM_MEAS e and r, FSW_TLM_1 limiter flags, FSW_TLM_6 latency (FSW_TLM_AUTH), ACT_CMD
+u (ACT_AUTH), TRUTH_4/5 nozzle angle, rate and the command the plant applied (TRUTH_AUTH).
+:func:`measure_session` runs any number of measurements in one bench (one pair of node processes,
+one guest); :func:`measure` is ``acldt measure``: plan from the analytic loop, run, estimate, compare.
+:func:`measure_in_process` is the same without the bus (:func:`simulated_record`: the in-process wire
+loop with the injection, which gives a lockstep run's record to the last bit).
 """
 
 from __future__ import annotations
 
 import math
 import subprocess
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,8 +25,9 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc
+from bus_defs.cycle_auth import AuthCounters, CycleVerifier, authenticator_of, merged
 from bus_defs.keyring import KeyRing
-from bus_defs.measure_ctrl import measure_mac
+from bus_defs.measure_ctrl import answer_mac, measure_mac
 from bus_defs.node_runtime import receive_filters
 from flight_sw.config import FSW_BACKEND
 from flight_sw.injection import SIGNALS
@@ -51,14 +53,14 @@ Progress = Callable[[str], None]
 #: times smaller, and what the measurement then shows is the flight software's (docs/measure.md).
 #: ``None`` flies the vehicle file's step (the spec's 5 ms, the grid of every Max α).
 MEASURE_RK4_STEP_S = 0.00125
-_TAG_MOD = dbc.counter_modulus("FSW_TLM_MEAS", "CYCLE_TAG")
 
 
 #: frames a measurement's tuner does not need: its socket's kernel filter drops them (the guest's one CPU
-#: is shared by the three processes; every frame the tuner decodes slows the loop). The FSW_TLM frames
-#: are all heard: the tuner uses a cycle's telemetry only with its FSW_TLM_AUTH, which covers the six.
-UNHEARD = ("SENSORS_IMU", "SENSORS_NOZ", "SENSORS_AUTH", "TRUTH_2", "TRUTH_3", "TRUTH_6", "TRUTH_7", "TRUTH_8",
-           "TRUTH_9", "TRUTH_AUTH")
+#: is shared by the three processes; every frame the tuner decodes slows the loop). Every frame the
+#: record is taken from is heard *with the rest of its authenticated group*: FSW_TLM_1…6 and FSW_TLM_MEAS
+#: with FSW_TLM_AUTH, ACT_CMD with ACT_AUTH, TRUTH_1…9 with TRUTH_AUTH (the MAC covers all nine).
+UNHEARD = ("SENSORS_IMU", "SENSORS_NOZ", "SENSORS_AUTH")
+_WHO = {"MEAS_ACK": "flight software", "MEAS_PLANT_ACK": "plant"}
 
 
 def measurement_filters() -> list[dict]:
@@ -68,28 +70,54 @@ def measurement_filters() -> list[dict]:
 
 class MeasureClient(TunerClient):
     """The tuner with the measurement commit (docs/measure.md, docs/security.md); every frame it
-    accepts also goes to its :class:`MeasureRecorder` (decoded once)."""
+    accepts also goes to its :class:`MeasureRecorder` (decoded once), and the cycles of telemetry its
+    FSW_TLM_AUTH check releases."""
 
     def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
         super().__init__(bus, **kwargs)
-        self.recorder = MeasureRecorder()
+        self.recorder = MeasureRecorder(self.keys)
+        #: the commits ``arm`` sent for the last plan (2: the first was refused NOT_AUTHENTICATED)
+        self.commits = 0
 
     def _book(self, got: dbc.Received) -> None:
         super()._book(got)
         self.recorder.book(got)
 
+    def _tlm_released(self, cycle: int, tlm: Mapping[str, Mapping[str, Any]]) -> None:
+        super()._tlm_released(cycle, tlm)
+        self.recorder.telemetry(cycle, tlm)
+
+    def sim_ctrl(self, cmd: str, **kwargs: Any) -> int:
+        fresh = super().sim_ctrl(cmd, **kwargs)
+        if cmd == "START":  # the run's frames are authenticated with its START's freshness value
+            self.recorder.start(fresh)
+        return fresh
+
+    def own_counters(self) -> dict[str, AuthCounters]:
+        """The telemetry check's (``tuner``) and the recorder's (``recorder``: ACT_AUTH, TRUTH_AUTH)."""
+        return {**super().own_counters(), "recorder": merged(*(v.counters for v in self.recorder.verifiers.values()))}
+
     def arm(self, plan: MeasurePlan, *, timeout: float = 10.0, attempts: int = 3) -> None:
         """Stage the plan's tones, commit them with a fresh authenticated MEAS_COMMIT + MEAS_AUTH and
-        wait until the flight software and the plant both answer OK and armed (a commit answered
-        INCOMPLETE — a tone frame lost — is sent again, up to ``attempts`` times)."""
+        wait until the flight software and the plant both answer OK and armed — each answer taken only
+        as its authenticator vouches for it as the answer to that MEAS_AUTH (MEAS_ACK_AUTH,
+        MEAS_PLANT_ACK_AUTH: a forged answer decides nothing). A commit answered INCOMPLETE (a tone
+        frame lost) is sent again, up to ``attempts`` times; one answered NOT_AUTHENTICATED (a staged
+        tone overwritten by a MEAS_TONE without the key: docs/security.md) once, every tone staged
+        again with a new freshness value."""
+        retried = False
         for attempt in range(1, attempts + 1):
+            self.commits = attempt
             answers = self._commit_measurement(plan, timeout)
             reasons = {n: dbc.enum_label(n, "MEAS_REASON", int(v["MEAS_REASON"])) for n, v in answers.items()}
             if all(r == "OK" and int(answers[n]["ARMED"]) == 1 for n, r in reasons.items()):
                 return
-            if "INCOMPLETE" not in reasons.values() or attempt == attempts:
-                who = {"MEAS_ACK": "flight software", "MEAS_PLANT_ACK": "plant"}
-                raise SilError("measurement refused: " + ", ".join(f"{who[n]} {r}" for n, r in reasons.items()))
+            again = "INCOMPLETE" in reasons.values() or ("NOT_AUTHENTICATED" in reasons.values() and not retried)
+            if not again or attempt == attempts:
+                raise SilError("measurement refused: " + ", ".join(f"{_WHO[n]} {r}" for n, r in reasons.items())
+                               + (" after one retry (the first commit was NOT_AUTHENTICATED: a staged tone "
+                                  "overwritten; every tone was staged again)" if retried else ""))
+            retried = retried or "NOT_AUTHENTICATED" in reasons.values()
 
     def _commit_measurement(self, plan: MeasurePlan, timeout: float) -> dict[str, dict]:
         inj = plan.injection()
@@ -103,21 +131,19 @@ class MeasureClient(TunerClient):
             self._transmit(msg)
         mac = measure_mac(self.key, fresh, bytes(commit.data), [bytes(m.data) for m in tones])
         self._send("MEAS_AUTH", {"AUTH_MAC": mac})
-        answers: dict[str, dict] = {}
-        deadline = self.clock() + timeout
-        while len(answers) < 2:
-            got = self._pump(deadline, lambda g: g.name in ("MEAS_ACK", "MEAS_PLANT_ACK"))
-            if got is None:
-                missing = {"MEAS_ACK": "flight software", "MEAS_PLANT_ACK": "plant"}.keys() - answers.keys()
-                raise SilError(f"no answer to the measurement commit from {', '.join(sorted(missing))} "
-                               f"within {timeout:g} s")
-            answers[str(got.name)] = dict(got.values or {})
-        return answers
+        found, refused = self._answers({n: (lambda p, a=str(authenticator_of(n)): answer_mac(self.key, a, mac, p))
+                                        for n in _WHO}, timeout)
+        if len(found) < len(_WHO):
+            forged = f" ({refused} answers without the right authenticator refused)" if refused else ""
+            raise SilError(f"no authenticated answer to the measurement commit from "
+                           f"{', '.join(_WHO[n] for n in _WHO if n not in found)} within {timeout:g} s{forged}")
+        return {n: dict(dbc.decode(n, p)) for n, p in found.items()}
 
 
 @dataclass
 class MeasureRecord:
-    """Per-cycle samples of one measurement run (cycles with e, r and u all received)."""
+    """Per-cycle samples of one measurement run: the cycles whose e, r (FSW_TLM_MEAS) and u (ACT_CMD)
+    were all authenticated (FSW_TLM_AUTH with MEAS = 1, ACT_AUTH)."""
 
     k: np.ndarray
     e: np.ndarray
@@ -129,60 +155,91 @@ class MeasureRecord:
     max_delta: float = 0.0  # largest |δ| (TRUTH_4) and |δ̇| (TRUTH_5) of the run
     max_delta_rate: float = 0.0
     result: SilResult | None = None
+    #: authenticated cycles with the injection in them (FSW_TLM_AUTH with MEAS = 1): the injection flew
+    injected_cycles: int = 0
+    #: what each check of the record saw (verified, auth_fail, conflicts, dropped, ctr_jumps, replayed),
+    #: by authenticator; empty in process
+    authentication: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         late = np.isfinite(self.applied) & (self.applied != self.u)
         return {"cycles_recorded": int(len(self.k)), "limited_cycles": int(np.sum(self.limited)),
                 "late_commands": int(np.sum(late)), "max_delta_rad": self.max_delta,
-                "max_delta_rate_rad_s": self.max_delta_rate}
+                "max_delta_rate_rad_s": self.max_delta_rate, "injected_cycles": self.injected_cycles,
+                "authentication": self.authentication}
 
 
 class MeasureRecorder:
-    """Keeps, from the frames the tuner accepted, what a measurement's estimate needs."""
+    """Keeps what a measurement's estimate needs, from authenticated cycles only (docs/security.md): the
+    telemetry (e, r, limiter flags, latency) of the cycles the tuner's FSW_TLM_AUTH check releases
+    (:meth:`telemetry`), the command of each cycle its ACT_AUTH vouches for, and the plant's truth
+    (applied command, δ, δ̇) of each cycle its TRUTH_AUTH vouches for; a frame is a candidate until then,
+    and a forged one never enters the record (the verifiers count it: the run is then invalid)."""
 
-    def __init__(self) -> None:
+    def __init__(self, key: bytes | KeyRing) -> None:
+        self.verifiers = {a: CycleVerifier(key, a) for a in ("ACT_AUTH", "TRUTH_AUTH")}
         self.reset()
 
     def reset(self) -> None:
-        self._tlm_k: int | None = None
-        self._truth_k: int | None = None
         self._cols: dict[str, dict[int, float]] = {n: {} for n in ("e", "r", "u", "lim", "lat", "applied")}
         self.max_delta = self.max_delta_rate = 0.0
+        self.injected = 0
+
+    def start(self, run_freshness: int) -> None:
+        """A run's START: nothing recorded, the checks bound to the run's freshness value."""
+        self.reset()
+        for v in self.verifiers.values():
+            v.start(run_freshness)
 
     def book(self, got: dbc.Received) -> None:
-        v, c = got.values, self._cols
-        assert v is not None
-        if got.name == "FSW_TLM_1":
-            self._tlm_k = int(v["CYCLE"])
-            c["lim"][self._tlm_k] = float(int(v["MAG_LIM"]) or int(v["BUCKET_LIM"]))
-        elif got.name == "FSW_TLM_6" and self._tlm_k is not None:
-            k = self._tlm_k - ((self._tlm_k - int(v["CYCLE_TAG"])) % _TAG_MOD)
-            c["lat"][k] = float(v["LATENCY"])
-        elif got.name == "FSW_TLM_MEAS" and self._tlm_k is not None:
-            k = self._tlm_k - ((self._tlm_k - int(v["CYCLE_TAG"])) % _TAG_MOD)
-            c["e"][k], c["r"][k] = float(v["INJ"]), float(v["LOOP_RETURN"])
-        elif got.name == "ACT_CMD":
-            c["u"].setdefault(int(v["CYCLE_ECHO"]), float(v["DELTA_C"]))  # the first: not a held re-send
-        elif got.name == "TRUTH_1":
-            self._truth_k = int(v["CYCLE"])
-        elif got.name == "TRUTH_4":
-            self.max_delta = max(self.max_delta, abs(float(v["DELTA"])))
-        elif got.name == "TRUTH_5" and self._truth_k is not None:
-            self.max_delta_rate = max(self.max_delta_rate, abs(float(v["DELTA_DOT"])))
-            if self._truth_k > 0:
-                c["applied"][self._truth_k - 1] = float(v["DELTA_C_APPLIED"])
+        """A frame the tuner accepted: a candidate of its cycle, or an authenticator that releases one."""
+        v, name = got.values, got.name
+        assert v is not None and name is not None
+        if name in self.verifiers:
+            verifier = self.verifiers[name]
+            released = verifier.auth(int(v[verifier.signer.cycle_signal]), int(v["AUTH_MAC"]))
+            if released is not None:
+                self._released(int(v[verifier.signer.cycle_signal]), released)
+            return
+        verifier = self.verifiers.get(authenticator_of(name) or "")
+        if verifier is not None:
+            verifier.offer(name, v, got.payload)
 
-    def record(self, result: SilResult | None = None) -> MeasureRecord:
+    def _released(self, k: int, frames: Mapping[str, bytes]) -> None:
+        c = self._cols
+        if "ACT_CMD" in frames:
+            c["u"][k] = float(dbc.decode("ACT_CMD", frames["ACT_CMD"])["DELTA_C"])
+            return
+        delta, rates = dbc.decode("TRUTH_4", frames["TRUTH_4"]), dbc.decode("TRUTH_5", frames["TRUTH_5"])
+        self.max_delta = max(self.max_delta, abs(float(delta["DELTA"])))
+        self.max_delta_rate = max(self.max_delta_rate, abs(float(rates["DELTA_DOT"])))
+        if k > 0:
+            c["applied"][k - 1] = float(rates["DELTA_C_APPLIED"])
+
+    def telemetry(self, k: int, tlm: Mapping[str, Mapping[str, Any]]) -> None:
+        """The telemetry of cycle ``k`` that FSW_TLM_AUTH vouched for (frame name → signals)."""
+        c = self._cols
+        c["lim"][k] = float(int(tlm["FSW_TLM_1"]["MAG_LIM"]) or int(tlm["FSW_TLM_1"]["BUCKET_LIM"]))
+        c["lat"][k] = float(tlm["FSW_TLM_6"]["LATENCY"])
+        if "FSW_TLM_MEAS" in tlm:
+            c["e"][k], c["r"][k] = float(tlm["FSW_TLM_MEAS"]["INJ"]), float(tlm["FSW_TLM_MEAS"]["LOOP_RETURN"])
+            self.injected += 1
+
+    def record(self, result: SilResult | None = None, telemetry: AuthCounters | None = None) -> MeasureRecord:
+        """The record so far; ``telemetry``: the FSW_TLM_AUTH check's counters (the tuner's)."""
         c = self._cols
         ks = np.array(sorted(set(c["e"]) & set(c["r"]) & set(c["u"])), dtype=int)
 
         def col(name: str, default: float) -> np.ndarray:
             return np.array([c[name].get(int(k), default) for k in ks], dtype=float)
 
+        checks = {**({"FSW_TLM_AUTH": telemetry} if telemetry is not None else {}), **{
+            a: v.counters for a, v in self.verifiers.items()}}
         return MeasureRecord(k=ks, e=col("e", 0.0), r=col("r", 0.0), u=col("u", 0.0),
                              limited=col("lim", 0.0) > 0, latency_us=col("lat", 0.0),
                              applied=col("applied", math.nan), max_delta=self.max_delta,
-                             max_delta_rate=self.max_delta_rate, result=result)
+                             max_delta_rate=self.max_delta_rate, result=result, injected_cycles=self.injected,
+                             authentication={a: n.as_dict() for a, n in checks.items()})
 
 
 @dataclass(frozen=True)
@@ -207,6 +264,12 @@ class MeasureRun:
     def vehicle(self) -> Vehicle:
         """The vehicle the bench flies: the file's (or the package's), with :attr:`rk4_step_s` if set."""
         return measured_vehicle(self.vehicle_path, self.rk4_step_s)
+
+
+def attacked(result: SilResult) -> bool:
+    """Whether any receiver of the run (a node, the tuner, the measurement's recorder) saw a conflicting
+    frame or a failed authenticator: frames without the key (docs/security.md)."""
+    return any(c and (c["AUTH_FAIL"] or c["CONFLICTS"]) for c in result.bus_security.values())
 
 
 def measured_vehicle(vehicle_path: str | None = None, rk4_step_s: float | None = None) -> Vehicle:
@@ -253,7 +316,7 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
         say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
         with processes(commands):
             client = MeasureClient(bus, key=key)
-            recorder = client.recorder
+            recorder = client.recorder  # started at each START (MeasureClient.sim_ctrl)
             client.wait_nodes(timeout=run.start_timeout)
             for job in jobs:
                 crc = client.upload(job.table)
@@ -261,12 +324,12 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
                 client.arm(job.plan)
                 say(f"case {job.case} {job.point}: {len(job.plan.tones)} tone(s), {job.plan.run_cycles} cycles "
                     f"({run.mode})")
-                recorder.reset()
                 result = client.run(mode=run.mode, table_crc=crc, progress_timeout=run.progress_timeout,
                                     total_timeout=max(600.0, 0.2 * job.plan.run_cycles), progress=say)
                 client.sim_ctrl("STOP", mode=run.mode)
-                records.append(recorder.record(result))
-                if not result.valid and run.mode == "lockstep":  # real time: what it recorded is reported
+                records.append(recorder.record(result, client.tlm_auth.counters))
+                if not result.valid and run.mode == "lockstep" and not attacked(result):
+                    # real time, or an attack (the record has only authenticated cycles): reported, invalid
                     raise SilError(f"case {job.case} {job.point}: the measurement run failed: {result.reason}")
     finally:
         bus.shutdown()
@@ -312,6 +375,17 @@ class MeasureResult:
     # at the points
     bench_model_loop: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=complex), repr=False)
 
+    @property
+    def valid(self) -> bool:
+        """The run's verdict (:class:`~acldt_opt.bench.tuner.SilResult`): False for an attack on the bus
+        (the record then holds only authenticated cycles, and the result says so), a real-time run
+        with too many late commands, or one that did not complete. In process: True."""
+        return self.record.result is None or self.record.result.valid
+
+    @property
+    def reason(self) -> str:
+        return "in process" if self.record.result is None else self.record.result.reason
+
     def delay(self) -> dict:
         """The delay figures: the bench's effective delay from the measured phase (against the bench
         model), and per 0 dB crossover — measured (``crossovers``) and the model's (``model_crossovers``,
@@ -339,6 +413,8 @@ class MeasureResult:
         diff = _difference(m, a)
         return {
             "case": self.case, "point": self.point, "backend": self.backend, "mode": self.mode,
+            "valid": self.valid, "reason": self.reason,
+            "bus_security": {} if self.record.result is None else self.record.result.bus_security,
             "signal": self.plan.signal.lower(), "plant_rk4_step_s": self.rk4_step_s, "margins": m, "analytic": a,
             "difference": diff,
             "bench_model": b, "difference_bench_model": _difference(m, b),
@@ -359,8 +435,11 @@ def _checks(record: MeasureRecord, plan: MeasurePlan, pm: Any) -> list[str]:
     """What makes a record nonlinear or incomplete, in words."""
     out = []
     if record.result is not None and not record.result.valid:
-        out.append(f"the run did not complete ({record.result.reason}, {record.result.cycles} cycles): "
-                   "the estimate uses what was recorded")
+        out.append(f"the run is invalid ({record.result.reason}, {record.result.cycles} cycles): "
+                   "the estimate uses what was recorded (authenticated cycles only)")
+    if record.injected_cycles < plan.run_cycles:
+        out.append(f"the injection flew in {record.injected_cycles} of the run's {plan.run_cycles} cycles "
+                   "(authenticated FSW_TLM_MEAS)")
     window = record.k >= plan.settle_cycles
     expected = plan.run_cycles - plan.settle_cycles
     if int(np.sum(window)) < 0.95 * expected:
@@ -452,7 +531,7 @@ def simulated_record(job: MeasureJob, pm: Any, *, backend: str, noise: bool = Fa
     k = np.arange(len(h["delta_c"]))
     return MeasureRecord(k=k, e=h["injected"][:, 0], r=h["law_delta_c"][:, 0], u=h["delta_c"][:, 0],
                          limited=np.zeros(len(k), dtype=bool), latency_us=np.zeros(len(k)), applied=h["delta_c"][:, 0],
-                         max_delta=float(np.max(np.abs(h["delta"]))))
+                         max_delta=float(np.max(np.abs(h["delta"]))), injected_cycles=len(k))
 
 
 def measure_in_process(points: Sequence[tuple[int, str, dict]], *, backend: str, signal: str = "dwell",
