@@ -160,3 +160,42 @@ def test_a_tagged_frame_is_a_candidate_of_the_pending_cycles_with_its_low_bits()
         assert ver.auth(k, sign.mac(7, k, list(_truth(k, delta=0.001 * k).values()))) is not None, k
     assert ver.counters.verified == 17 and ver.counters.conflicts == 4  # TRUTH_1 and TRUTH_4 of 35: the forged
     assert merged(ver.counters, ver.counters).verified == 34
+
+
+def test_the_bus_evaluators_alpha_history_takes_alpha_only_from_authenticated_cycles() -> None:
+    """The α series `optimize --via-bus` is computed from (acldt_opt.bench.worker.AlphaHistory): a
+    forged TRUTH_2 sent ahead of the genuine one (valid E2E, another α) and a forged TRUTH_1 of a cycle
+    with the same low bits, right after the genuine one, move nothing (before, the forged TRUTH_1 moved
+    the history's cycle and the genuine frames were filed under it: the cycle was never released); the
+    genuine α of every cycle is taken once TRUTH_AUTH vouches for it."""
+    import can
+
+    from acldt_opt.bench.worker import AlphaHistory
+
+    fv = 77
+    hist, sign = AlphaHistory(KEY, lambda: fv), CycleSigner(KEY, "TRUTH_AUTH")
+
+    def send(name: str, payload: bytes) -> None:
+        hist.on_message_received(can.Message(arbitration_id=dbc.frame_id(name), data=payload, is_extended_id=False))
+
+    def frames(k: int, alpha: float) -> dict[str, bytes]:
+        out = {}
+        for name in covered("TRUTH_AUTH"):
+            values = {s.name: 0.0 for s in dbc.message(name).signals if not s.name.startswith("E2E_")}
+            values.update({"CYCLE": k} if "CYCLE" in values else {"CYCLE_TAG": k % 16})
+            values.update({"ALPHA": alpha} if name == "TRUTH_2" else {})
+            out[name] = dbc.encode(name, values, counter=k % 16)
+        return out
+
+    for k in range(5):
+        genuine, forged = frames(k, 0.002 + 0.001 * k), frames(k, 0.5)
+        send("TRUTH_1", genuine["TRUTH_1"])
+        send("TRUTH_1", frames(k + 16, 0.0)["TRUTH_1"])  # forged: a cycle ahead with the same low bits
+        send("TRUTH_2", forged["TRUTH_2"])  # forged, first
+        for name, payload in genuine.items():
+            if name != "TRUTH_1":
+                send(name, payload)
+        mac = sign.mac(fv, k, [genuine[n] for n in sign.names()])
+        send("TRUTH_AUTH", dbc.encode("TRUTH_AUTH", {"CYCLE": k, "AUTH_MAC": mac}, counter=k % 16))
+    assert hist.series(5) == pytest.approx([0.002 + 0.001 * k for k in range(5)], abs=1e-6)
+    assert hist.truth.counters.verified == 5 and hist.truth.counters.conflicts >= 5  # each forged TRUTH_2 at least

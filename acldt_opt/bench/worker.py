@@ -78,7 +78,6 @@ class AlphaHistory(can.Listener):
         self.rx = dbc.Receiver(None)
         self._ids = {dbc.frame_id(n): n for n in (*dbc.cycle_set_frames("TRUTH"), "TRUTH_AUTH")}
         self.alpha: dict[int, float] = {}
-        self.cycle = -1
         self.kill_at: tuple[int, int] | None = None  # (cycle, pid)
         #: α of a cycle is taken only when TRUTH_AUTH vouches for the cycle's TRUTH frames (docs/security.md)
         self.truth = CycleVerifier(key, "TRUTH_AUTH")
@@ -92,7 +91,6 @@ class AlphaHistory(can.Listener):
     def clear(self) -> None:
         """Before a run: no α yet, and no counter history (the nodes may have been restarted)."""
         self.alpha.clear()
-        self.cycle = -1
         self.rx.reset()
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -103,22 +101,22 @@ class AlphaHistory(can.Listener):
             return
         if self.truth.run_freshness != self._run_freshness():  # a new run: its START binds the MACs
             self.truth.start(self._run_freshness())
-        if got.name == "TRUTH_1":
-            if not self.truth.is_new(int(got.values["CYCLE"])):
-                return  # a cycle already authenticated: a replay
-            self.cycle = int(got.values["CYCLE"])
-            if self.kill_at is not None and self.cycle >= self.kill_at[0]:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(self.kill_at[1], signal.SIGKILL)
-                self.kill_at = None
         if got.name == "TRUTH_AUTH":
             released = self.truth.auth(int(got.values["CYCLE"]), int(got.values["AUTH_MAC"]))
             if released is not None:
                 k = int(got.values["CYCLE"])
                 self.alpha[k] = float(dbc.decode("TRUTH_2", released["TRUTH_2"])["ALPHA"])
-        elif self.cycle >= 0 and (got.name == "TRUTH_1" or int(got.values["CYCLE_TAG"]) == self.cycle % 16):
-            assert got.name is not None
-            self.truth.frame(got.name, self.cycle, got.payload)
+            return
+        if got.name == "TRUTH_1":
+            k = int(got.values["CYCLE"])
+            if not self.truth.is_new(k):
+                return  # a cycle already authenticated: a replay
+            if self.kill_at is not None and k >= self.kill_at[0]:  # the test hook (a forged cycle may fire it)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.kill_at[1], signal.SIGKILL)
+                self.kill_at = None
+        # a candidate of its cycle until TRUTH_AUTH vouches for it: no state moves on the frame itself
+        self.truth.offer(str(got.name), got.values, got.payload)
 
     def series(self, cycles: int, fill: bool = False) -> list[float] | None:
         """α at cycles 0 … ``cycles``-1; None when one is missing, unless ``fill`` (a diverged run,
