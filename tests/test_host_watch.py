@@ -102,3 +102,13 @@ def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inhe
     finally:
         normal.kill()
         normal.wait()
+
+
+def test_time_blocked_in_the_hosts_io_counts_as_the_hosts(tmp_path: Path) -> None:
+    """A guest process in state D (a hostfs write the host's disk holds up): the timeline's fourth column."""
+    rows = [(0.005 * i, 0.0, 0.0, 5.0 if 200 <= i < 210 else 0.0) for i in range(1000)]
+    path = tmp_path / "timeline"
+    path.write_text("# normal on CPUs 0-1\n" + "".join(" ".join(f"{x:g}" for x in r) + "\n" for r in rows))
+    h = host_during(path, 0.0, 5.0)
+    assert h["io_blocked_ms"] == pytest.approx(50.0) and h["worst_window_ms"] == pytest.approx(50.0)
+    assert cause(h).startswith("the host's") and "50 ms blocked" in cause(h)

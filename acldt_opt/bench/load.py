@@ -138,9 +138,10 @@ def cause(host: Mapping[str, Any] | None) -> str:
     :data:`HOST_STALL_MS` from the guest, else the bench's."""
     if not host or not host.get("measured"):
         return f"cause not measured ({(host or {}).get('why', 'no host figures')})"
-    worst = (f"worst {1e3 * host['window_s']:.0f} ms: {host['worst_window_ms']:g} ms waiting for a host CPU or "
-             f"stolen by the hypervisor, at {host['worst_window_at_s']} s; whole run: {host['guest_wait_ms']:g} ms "
-             f"waiting, {host['steal_ms']:g} ms stolen; guest {host['scheduling']}")
+    worst = (f"worst {1e3 * host['window_s']:.0f} ms: {host['worst_window_ms']:g} ms waiting for a host CPU, "
+             f"stolen by the hypervisor or blocked in the host's I/O, at {host['worst_window_at_s']} s; whole run: "
+             f"{host['guest_wait_ms']:g} ms waiting, {host['steal_ms']:g} ms stolen, "
+             f"{host.get('io_blocked_ms', 0.0):g} ms blocked; guest {host['scheduling']}")
     if host["worst_window_ms"] >= HOST_STALL_MS:
         return f"the host's: it stalled the guest ({worst})"
     return f"the bench's: the host gave the guest its CPU ({worst})"
@@ -155,6 +156,7 @@ def merge_hosts(hosts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {**worst, "samples": sum(h["samples"] for h in measured),
             "steal_ms": round(sum(h["steal_ms"] for h in measured), 1),
             "guest_wait_ms": round(sum(h["guest_wait_ms"] for h in measured), 1),
+            "io_blocked_ms": round(sum(h.get("io_blocked_ms", 0.0) for h in measured), 1),
             "largest_sample_gap_ms": max((h["largest_sample_gap_ms"] or 0.0) for h in measured)}
 
 

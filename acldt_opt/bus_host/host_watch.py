@@ -10,9 +10,11 @@ fault it was (docs/timing.md, TIME-11 and TIME-12):
 * :class:`HostScheduling` puts the guest on the host's SCHED_FIFO at a low real-time priority,
   pinned to one CPU, before the guest's kernel starts (every process it forks inherits both);
   where the host does not permit it the guest runs under the normal policy and the report says so.
-* :class:`HostTimeline` samples, every :data:`SAMPLE_S`, the host's steal time (``/proc/stat``) and
-  how long the guest's processes waited for a host CPU (``/proc/<pid>/schedstat``, summed over the
-  guest's process tree), into a text file the guest can read (its root file system is the host's).
+* :class:`HostTimeline` samples, every :data:`SAMPLE_S`, the host's steal time (``/proc/stat``),
+  how long the guest's processes waited for a host CPU (``/proc/<pid>/schedstat``) and whether one
+  of them was blocked in the host's I/O (state ``D`` in ``/proc/<pid>/stat``: a hostfs write the
+  host's disk holds up, memory reclaim), into a text file the guest can read (its root file system
+  is the host's).
 * :func:`host_during` reads that file for the wall-clock window of one run and summarises it:
   totals, the worst :data:`WINDOW_S` window and where it was. It reads no clock: pure but for the
   file. The kernel books a wait when it ends (the process runs again), so one long stall shows up
@@ -98,6 +100,15 @@ def _tree(root: int) -> list[int]:
     return out
 
 
+def _blocked(pids: Iterable[int]) -> bool:
+    """Whether one of ``pids`` is in uninterruptible sleep (``D``: waiting for the host's I/O) now."""
+    for pid in pids:
+        with contextlib.suppress(OSError, IndexError):
+            if Path(f"/proc/{pid}/stat").read_text(encoding="ascii").rsplit(")", 1)[1].split()[0] == "D":
+                return True
+    return False
+
+
 def _waits_ns(pids: Iterable[int]) -> dict[int, int]:
     """Each live process's total time waiting on a run queue (ns, ``schedstat``'s second field)."""
     out = {}
@@ -108,10 +119,11 @@ def _waits_ns(pids: Iterable[int]) -> dict[int, int]:
 
 
 class HostTimeline:
-    """A thread that writes, every :data:`SAMPLE_S`, one line ``t steal_ms wait_ms`` to ``path``: the
-    wall-clock time, the host's steal time and the time the process tree of ``root`` (the guest) waited
-    for a host CPU — the longest wait of any of its processes — both since the previous line. The
-    first line is ``# <scheduling>`` (:meth:`HostScheduling.describe`)."""
+    """A thread that writes, every :data:`SAMPLE_S`, one line ``t steal_ms wait_ms blocked_ms`` to
+    ``path``: the wall-clock time, the host's steal time and the time the process tree of ``root`` (the
+    guest) waited for a host CPU — the longest wait of any of its processes — both since the previous
+    line, and the time since the previous line if one of them is blocked in the host's I/O now (a
+    sampled estimate). The first line is ``# <scheduling>`` (:meth:`HostScheduling.describe`)."""
 
     def __init__(self, root: int, path: Path, *, period_s: float = SAMPLE_S) -> None:
         self.root, self.path, self.period_s = root, Path(path), period_s
@@ -131,7 +143,7 @@ class HostTimeline:
         with contextlib.suppress(OSError), open(self.path, "w", encoding="ascii", buffering=1) as out:
             out.write(f"# {HostScheduling.describe(self.root)}\n")
             pids, n = _tree(self.root), 0
-            waits, steal = _waits_ns(pids), _steal_ticks()
+            waits, steal, last = _waits_ns(pids), _steal_ticks(), time.time()
             while not self._stop.wait(self.period_s):
                 n += 1
                 if n % _RESCAN_EVERY == 0:
@@ -140,26 +152,29 @@ class HostTimeline:
                 # the guest has one CPU: the longest wait of its processes is the time it lost (a new
                 # process counts from now; the sum would count the same stall once per runnable process)
                 waited = min(max((w - waits.get(p, w) for p, w in now_waits.items()), default=0), 10**9)
-                out.write(f"{time.time():.4f} {(now_steal - steal) * _TICK_S * 1e3:.0f} {waited / 1e6:.3f}\n")
-                waits, steal = now_waits, now_steal
+                now = time.time()
+                blocked = (now - last) * 1e3 if _blocked(pids) else 0.0
+                out.write(f"{now:.4f} {(now_steal - steal) * _TICK_S * 1e3:.0f} {waited / 1e6:.3f} {blocked:.1f}\n")
+                waits, steal, last = now_waits, now_steal, now
 
 
-def summarise(rows: Sequence[tuple[float, float, float]], t0: float, t1: float, scheduling: str = "?",
+def summarise(rows: Sequence[tuple[float, ...]], t0: float, t1: float, scheduling: str = "?",
               window_s: float = WINDOW_S) -> dict[str, Any]:
-    """The host during ``[t0, t1]`` from timeline rows (t, steal_ms, wait_ms): totals, the worst
-    ``window_s`` of steal + wait and where it began (s after ``t0``), the largest gap between samples."""
-    inside = [r for r in rows if t0 <= r[0] <= t1]
+    """The host during ``[t0, t1]`` from timeline rows (t, steal_ms, wait_ms[, blocked_ms]): totals, the
+    worst ``window_s`` of all three and where it began (s after ``t0``), the largest gap between samples."""
+    inside = [(r[0], r[1], r[2], r[3] if len(r) > 3 else 0.0) for r in rows if t0 <= r[0] <= t1]
     worst, worst_at, j, acc = 0.0, None, 0, 0.0
-    for t, s, w in inside:  # two pointers over the window that ends at this sample
-        acc += s + w
+    for t, s, w, b in inside:  # two pointers over the window that ends at this sample
+        acc += s + w + b
         while inside[j][0] <= t - window_s:
-            acc -= inside[j][1] + inside[j][2]
+            acc -= sum(inside[j][1:])
             j += 1
         if acc > worst:
             worst, worst_at = acc, inside[j][0] - t0
     gaps = [b[0] - a[0] for a, b in zip(inside, inside[1:])]
     return {"measured": bool(inside), "scheduling": scheduling, "samples": len(inside),
             "steal_ms": round(sum(r[1] for r in inside), 1), "guest_wait_ms": round(sum(r[2] for r in inside), 1),
+            "io_blocked_ms": round(sum(r[3] for r in inside), 1),
             "worst_window_ms": round(worst, 1), "window_s": window_s,
             "worst_window_at_s": None if worst_at is None else round(worst_at, 3),
             "largest_sample_gap_ms": round(1e3 * max(gaps), 1) if gaps else None}
@@ -178,7 +193,7 @@ def host_during(path: str | os.PathLike[str] | None, t0: float, t1: float) -> di
     rows = []
     for line in lines:
         parts = line.split()
-        if len(parts) == 3 and not line.startswith("#"):
+        if len(parts) in (3, 4) and not line.startswith("#"):
             with contextlib.suppress(ValueError):
-                rows.append((float(parts[0]), float(parts[1]), float(parts[2])))
+                rows.append(tuple(float(x) for x in parts))
     return summarise(rows, t0, t1, scheduling)
