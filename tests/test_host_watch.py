@@ -112,3 +112,11 @@ def test_time_blocked_in_the_hosts_io_counts_as_the_hosts(tmp_path: Path) -> Non
     h = host_during(path, 0.0, 5.0)
     assert h["io_blocked_ms"] == pytest.approx(50.0) and h["worst_window_ms"] == pytest.approx(50.0)
     assert cause(h).startswith("the host's") and "50 ms blocked" in cause(h)
+
+
+def test_on_a_host_of_one_cpu_the_guest_is_not_made_real_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A real-time guest pinned to a host's only CPU could leave the host nothing: it stays normal."""
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert not HostScheduling().applies() and not HostScheduling(fifo=False).applies()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    assert HostScheduling().applies()

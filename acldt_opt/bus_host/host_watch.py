@@ -60,10 +60,16 @@ class HostScheduling:
     def target_cpu(self) -> int:
         return self.cpu if self.cpu is not None else max(os.sched_getaffinity(0))
 
+    def applies(self) -> bool:
+        """SCHED_FIFO is asked for and this process may use two CPUs or more: on a host of one, a
+        real-time guest pinned to it would leave the host nothing when the kernel does not throttle
+        real-time tasks (``sched_rt_runtime_us`` -1)."""
+        return self.fifo and len(os.sched_getaffinity(0)) >= 2
+
     def preexec(self) -> None:  # pragma: no cover - runs in the child between fork and exec
         """In the child before exec: pin and raise; silently left as it is where not permitted
         (:meth:`describe` then reports what the child got)."""
-        if not self.fifo:
+        if not self.applies():
             return
         with contextlib.suppress(OSError):
             os.sched_setaffinity(0, {self.target_cpu()})

@@ -184,7 +184,7 @@ class _Guest:
                 pass_fds=tuple(pass_fds),
                 env=dict(env),
                 start_new_session=True,
-                preexec_fn=host.preexec if host is not None and host.fifo else None,
+                preexec_fn=host.preexec if host is not None and host.applies() else None,
             )
         try:
             self._pidfd: int | None = os.pidfd_open(self.proc.pid)
