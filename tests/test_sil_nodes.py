@@ -230,6 +230,29 @@ def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> 
     assert result.frame_counts["SENSORS_IMU"] == 1  # cycle 0 only: it never integrates without ACT_CMD
 
 
+def test_a_plant_that_refuses_the_reset_is_reported_at_once(buses) -> None:
+    """The plant's authenticated answer to a RESET it cannot fly (FAULT, nothing loaded: CASE_NUM 0)
+    ends the handshake with that reason, not a timeout."""
+    from acldt_opt.bench.tuner import SilError
+    from plant_sim.run_control import RunControl
+
+    _, pm, _ = _case(4, "final")
+    stop = threading.Event()
+    plant = PlantNode(buses(), pm, key=KEY)
+    plant.control.reset = lambda info: RunControl.reset(plant.control, dataclasses.replace(info, condition=1))
+    thread = threading.Thread(target=plant.run, args=(stop,), daemon=True)
+    thread.start()
+    tuner = TunerClient(buses(), key=KEY)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(SilError, match="refused the RESET"):
+            tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1, timeout=5.0)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert time.monotonic() - t0 < 2.0
+
+
 def test_plant_refuses_a_condition_it_does_not_fly(buses) -> None:
     _, pm, _ = _case(4, "final")
     plant = PlantNode(buses(), pm, key=KEY)

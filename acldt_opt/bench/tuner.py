@@ -659,8 +659,9 @@ class TunerClient:
     def _reset_answered(self, fresh: int, case: int) -> bool:
         """Whether both nodes answered the RESET sent with ``fresh`` (authenticated heartbeats)."""
         plant = self.status.get("STATUS_PLANT", {})
-        return (self.beat_epoch["PLANT"] == fresh and int(plant.get("CASE_NUM", -1)) == case
-                and int(plant.get("PLANT_STATE", -1)) in (_READY, _PLANT_FAULT)
+        state = int(plant.get("PLANT_STATE", -1))  # FAULT: a condition it does not fly, nothing loaded (CASE_NUM 0)
+        return (self.beat_epoch["PLANT"] == fresh
+                and (state == _PLANT_FAULT or state == _READY and int(plant.get("CASE_NUM", -1)) == case)
                 and (self.beat_epoch["FSW"] is None or (self.fsw_freshness or 0) >= fresh))
 
     def _reset_refused(self, fresh: int, timeout: float) -> str:
