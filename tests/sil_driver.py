@@ -143,7 +143,7 @@ def nack() -> dict:
         good = c.upload(table)
         out["good_crc"] = good == crc
         c.new_transaction()
-        out["out_of_range"] = c.set_param(0, 1e6)
+        out["out_of_range"] = c.set_param(0, 1e6, strict=False)  # past the DBC range: not strict
         out["nan"] = c.set_param(1, float("nan"))
         out["inf"] = c.set_param(2, float("inf"), strict=False)
         c.new_transaction()

@@ -578,14 +578,14 @@ def test_param_set_multiplexes_32_float32_slots() -> None:
 
 
 def test_param_values_travel_as_little_endian_binary32_and_nan_is_encodable() -> None:
-    for index, value in [(0, 0.1), (5, -1.5e-3), (31, 123456.789), (9, math.nan)]:
+    for index, value in [(0, 0.1), (5, 1.5e-3), (31, 123456.789), (9, math.nan)]:
         values = {"PARAM_TXN": 7, "PARAM_INDEX": index, dbc.param_signal(index): value}
         payload = dbc.encode("PARAM_SET", values, counter=index)
         assert payload[4:8] == struct.pack("<f", value), "the FSW must be able to see a NaN"
 
 
 def test_table_crc_is_crc32_of_the_wire_bytes_in_index_order() -> None:
-    table = [1.25, -0.5, 0.1, 3.0e-4]
+    table = [1.25, 0.5, 0.1, 3.0]  # K_F, ZERO, POLE1, POLE2: inside their ranges either way round
     wire = b"".join(
         dbc.encode("PARAM_SET", {"PARAM_TXN": 1, "PARAM_INDEX": i, dbc.param_signal(i): v})[4:8]
         for i, v in enumerate(table)
@@ -771,24 +771,59 @@ def test_no_frame_or_signal_name_is_a_c_keyword() -> None:
             assert sig.name.lower() not in C_KEYWORDS, f"{name}.{sig.name}"
 
 
+def _cantools(*args: str, cwd: Path | None = None) -> bytes:
+    """The standard output of the ``cantools`` command line (as a user runs it), as bytes."""
+    proc = subprocess.run([sys.executable, "-m", "cantools", *args], cwd=cwd, capture_output=True, check=False,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr.decode(errors="replace")
+    return proc.stdout
+
+
+def test_the_dbc_is_ascii_so_every_tool_reads_the_same_text() -> None:
+    # cantools and CANdb++ read a DBC as cp1252, editors often as UTF-8: ASCII reads the same in all
+    raw = dbc.DBC_PATH.read_bytes()
+    bad = [(n, line) for n, line in enumerate(raw.splitlines(), 1) if not line.isascii()]
+    assert not bad, f"non-ASCII DBC lines (docs/bus.md, 'Encoding'): {bad[:3]}"
+    import cantools
+
+    as_utf8 = cantools.database.load_file(dbc.DBC_PATH, database_format="dbc", encoding="utf-8")
+    for ours, theirs in zip(dbc.load_db().messages, as_utf8.messages, strict=True):
+        assert ours.comment == theirs.comment
+        assert [s.comment for s in ours.signals] == [s.comment for s in theirs.signals]
+
+
+def test_every_frame_and_signal_is_commented() -> None:
+    for name in dbc.frame_names():
+        assert dbc.message(name).comment, name
+        for sig in dbc.message(name).signals:
+            assert sig.comment and sig.comment.strip(), f"{name}.{sig.name} has no comment"
+
+
+def test_cantools_dump_shows_no_garbled_character() -> None:
+    out = _cantools("dump", str(dbc.DBC_PATH))
+    text = out.decode("ascii")  # raises on any byte past ASCII (a mis-decoded Greek letter is two)
+    assert "PARAM_SET" in text and "SEC_STATUS" in text
+    assert not re.search(r"[\x00-\x08\x0b-\x1f\x7f]", text), "control characters in the dump"
+
+
 def test_cantools_generated_c_source_compiles_with_warnings_as_errors(tmp_path: Path) -> None:
     gcc = shutil.which("gcc")
     if gcc is None:
-        pytest.skip("gcc is not installed: cannot compile the cantools-generated C source")
-    from cantools.database.can.c_source import generate
-
-    header, source, _fuzzer_c, _fuzzer_mk = generate(
-        dbc.load_db(), "boost_sil", "boost_sil.h", "boost_sil.c", "boost_sil_fuzzer.c"
-    )
-    (tmp_path / "boost_sil.h").write_text(header)
-    (tmp_path / "boost_sil.c").write_text(source)
+        pytest.skip("gcc is not installed (tools/setup.sh installs it): cannot compile the generated C source")
+    _cantools("generate_c_source", str(dbc.DBC_PATH), cwd=tmp_path)
+    header = (tmp_path / "boost_sil.h").read_bytes().decode("ascii")  # the comments too: nothing garbled
     proc = subprocess.run(
-        [gcc, "-c", "-std=c99", "-Wall", "-Wextra", "-Werror", "boost_sil.c", "-o", "boost_sil.o"],
+        [gcc, "-c", "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "boost_sil.c", "-o", "boost_sil.o"],
         cwd=tmp_path, capture_output=True, text=True, check=False, timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     assert "double max_alpha;" in header, "MAX_ALPHA is one binary64 signal"
     assert "case_num" in header
+    # the parameter slots carry the flight software's ranges, not the whole binary32 range (spares do)
+    for name in dbc.param_signals():
+        member = re.search(rf"Range: ([^\n]*)\n(?:[^\n]*\n){{3}} +float {name.lower()};", header)
+        assert member, name
+        assert ("e+38" in member[1]) == name.startswith("SPARE_"), f"{name}: {member[1]}"
 
 
 def test_decoded_signals_carry_only_physical_units() -> None:

@@ -335,7 +335,10 @@ def test_a_good_upload_is_acknowledged_and_echoed_in_status(buses) -> None:
 ], ids=["out-of-range", "nan", "inf", "filter-order", "bad-index"])
 def test_bad_parameter_values_are_nacked_with_their_reason(buses, index: int, value: float, reason: str) -> None:
     up = Upload(buses)
-    assert up.set(index, value, strict=not math.isinf(value)) == reason
+    # ±inf and a value past the DBC's range (the parameter's own) need the non-strict encoder: a strict
+    # tuner cannot even send them, the flight software refuses them all the same
+    strict = index >= len(PARAMS) or math.isnan(value) or PARAMS[index].lo <= value <= PARAMS[index].hi
+    assert up.set(index, value, strict=strict) == reason
 
 
 def test_bad_commits_are_nacked_and_never_touch_the_active_table(buses) -> None:
