@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -361,6 +362,32 @@ def test_init_script_is_valid_shell_for_awkward_input(tmp_path: Path) -> None:
         path.write_text(script)
         assert subprocess.run(["sh", "-n", str(path)], check=False, capture_output=True).returncode == 0
         assert "'$(rm -rf /)'" in script and "'X='\"'\"'; halt -f; '\"'\"''" in script
+
+
+def test_the_observer_says_what_the_bus_carried_and_passes_the_status_on(tmp_path: Path) -> None:
+    """VCAN-24: ``acldt vcan shell``'s observer runs the command, gives back its status (128+N after a
+    signal, 127 not found) and then says what the interface carried meanwhile (here ``lo``, which every
+    host has: the same statistics file as a vcan's); the guests raise the observers' default buffer."""
+    from acldt_opt.bus_host import observe
+
+    script = Path(observe.__file__)
+    assert observe.tx_packets("lo") is not None and observe.tx_packets("no-such-link") is None
+
+    def run(*command: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-I", str(script), "--channel", "lo", "--", *command],
+                              capture_output=True, text=True, timeout=60, check=False)
+
+    done = run("sh", "-c", "echo out; exit 3")
+    assert (done.returncode, done.stdout) == (3, "out\n")
+    assert re.fullmatch(r"acldt vcan shell: lo carried \d+ frames while the command ran \(the interface's "
+                        r"tx_packets\); a capture of all of them has as many lines\n", done.stderr), done.stderr
+    killed = run("sh", "-c", "kill -TERM $$")
+    assert killed.returncode == 128 + signal.SIGTERM and "lo carried" in killed.stderr
+    missing = run("no-such-command-xyz")
+    assert missing.returncode == 127 and "no-such-command-xyz: command not found" in missing.stderr
+    assert "not readable" in observe.carried_line("p", "vcan0", None, 5)
+    script_text = uml.init_template()
+    assert "@RCVBUF@ >/proc/sys/net/core/rmem_default" in script_text and observe.OBSERVER_RCVBUF == 32 << 20
 
 
 def test_uml_package_data_ships_with_the_package() -> None:

@@ -162,7 +162,9 @@ def test_a_killed_client_has_its_job_killed(bench: BusHost) -> None:
     """VCAN-16: SIGKILL of the client (no handler runs): its job dies once the lease expires."""
     proc = _client("sh", "-c", "echo started; exec sleep 120", lease_s=2)
     try:
-        assert _wait_until(lambda: [j["argv"][0] for j in _jobs(bench)] == ["sh"], 5), _jobs(bench)
+        # the shell's command runs under its observer (acldt_opt/bus_host/observe.py): the command follows "--"
+        assert _wait_until(lambda: [j["argv"][j["argv"].index("--") + 1] for j in _jobs(bench)] == ["sh"], 5), (
+            _jobs(bench))
         proc.kill()
         proc.wait(timeout=10)
         killed_at = time.monotonic()
@@ -329,34 +331,63 @@ def test_a_bench_tied_to_its_process_goes_with_it(tmp_path: Path) -> None:
     assert _wait_until(lambda: not (host_root() / "vcan2").exists(), 15)
 
 
+def _acldt_proc(*args: str, **kw) -> subprocess.Popen:
+    """``acldt ARGS`` in a second terminal (a process of its own, output in pipes)."""
+    return subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint, **kw)
+
+
 @pytest.mark.vcan
 @needs_bus
 @needs_can_utils
-@pytest.mark.slow
-@pytest.mark.optin  # ~1 min in a guest
-def test_a_sil_run_and_a_capture_in_another_terminal_share_the_bench(bench: BusHost, tmp_path: Path) -> None:
-    """VCAN-12: `acldt sil --case 1 --point final` (lockstep) in one job, `candump -L vcan0` in
-    another: the capture holds the run's frames (its actuator commands and its result)."""
-    capture = ["stdbuf", "-oL", "candump", "-L", "-r", str(16 << 20), "vcan0"]  # as `acldt sil --candump`
-    with bench.submit(capture, cwd=tmp_path) as dump:
-        time.sleep(1.0)  # candump has its socket
-        rc = run_on_vcan([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "1", "--point", "final",
-                          "--json"], cwd=ROOT, timeout=600)
-        assert rc == 0
-        size, since = -1, time.monotonic()  # under load candump lags the bus: let it catch up
-        while time.monotonic() - since < 1.0:
-            if dump.stdout_path.stat().st_size != size:
-                size, since = dump.stdout_path.stat().st_size, time.monotonic()
-            time.sleep(0.1)
-        dump.cancel(signal.SIGINT)
-        dump.wait(timeout=10)
-        frames = dump.stdout_path.read_text().splitlines()
-        (tmp_path / "capture.log").write_text("\n".join(frames))
+@pytest.mark.slow  # ~1 min in the guest
+def test_observers_in_other_terminals_get_every_frame_of_a_run_and_say_so(bench: BusHost, tmp_path: Path) -> None:
+    """VCAN-12, VCAN-24: with the shared guest up, a plain `candump -L vcan0` typed in `acldt vcan shell`
+    (no -r: the guest's default receive buffer), `acldt record` and the candump of `acldt sil --candump`
+    each get every frame of a lockstep run (500 of 500 of every 10 ms frame), and each says so."""
     from bus_defs import dbc
 
-    ids = {int(line.split()[2].split("#")[0], 16) for line in frames if "#" in line}
-    assert {dbc.frame_id("ACT_CMD"), dbc.frame_id("SIM_RESULT")} <= ids
-    assert sum(f" {dbc.frame_id('ACT_CMD'):03X}#" in line for line in frames) >= 500
+    plain = tmp_path / "plain.log"
+    shell = _acldt_proc("vcan", "shell", "--attach", "--", "sh", "-c", f"echo started; exec candump -L vcan0 > {plain}")
+    record = None
+    try:
+        assert shell.stdout is not None and shell.stdout.readline() == "started\n"
+        record = _acldt_proc("record", "--rrd", str(tmp_path / "run.rrd"), "--until-result", "--timeout", "600")
+        assert record.stderr is not None
+        while "acldt record: recording" not in (line := record.stderr.readline()):
+            assert line, "acldt record ended before recording"
+        time.sleep(1.0)  # both observers hold their sockets
+        sil = subprocess.run([sys.executable, "-m", "acldt_opt.cli", "sil", "--case", "1", "--point", "final",
+                              "--no-compare", "--candump", str(tmp_path / "sil.log")],
+                             capture_output=True, text=True, timeout=600, check=False)
+        assert sil.returncode == 0, sil.stderr
+        _, record_err = record.communicate(timeout=120)
+        assert record.returncode == 0, record_err
+        time.sleep(1.0)  # the plain candump writes out what it still holds
+        shell.send_signal(signal.SIGINT)
+        _, shell_err = shell.communicate(timeout=60)
+    finally:
+        for proc in (shell, record):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    lines = [line for line in plain.read_text().splitlines() if "#" in line]
+    counts: dict[str, int] = {}
+    for line in lines:
+        name = dbc.frame_name(int(line.split()[2].split("#")[0], 16))
+        counts[name] = counts.get(name, 0) + 1
+    cyclic = [n for n in dbc.frame_names() if dbc.cycle_time(n) == 0.010 and n != "FSW_TLM_MEAS"]
+    assert {n: counts.get(n, 0) for n in cyclic} == dict.fromkeys(cyclic, 500), "the plain candump lost frames"
+    # ... and each observer says so: the shell what the bus carried (all of it in the capture),
+    carried = re.search(r"vcan0 carried (\d+) frames while the command ran", shell_err)
+    assert carried and int(carried[1]) == len(lines), shell_err
+    # the recorder what it saw against the bus's count and the run's cycles,
+    said = re.search(r"saw (\d+) of the (\d+) frames vcan0 carried while recording .*: none lost; "
+                     r"every 10 ms frame 500 of 500 \(22 frames\)", record_err)
+    assert said and int(said[1]) >= int(said[2]) > 500 * 22, record_err
+    # the bench what it sent, and what its own candump holds against it
+    assert "bus: the bench sent each of its 22 10 ms frames 500 times (once a cycle); vcan0 carried" in sil.stdout
+    assert re.search(r"candump \S+: \d+ frames; every 10 ms frame 500 of 500 \(22 frames\)", sil.stdout), sil.stdout
 
 
 # ---------------------------------------------------------------------------------------------

@@ -14,7 +14,9 @@ import time
 
 from bus_defs import config as bus_config
 
+from ..bench import observers
 from ..bench.launcher import already_on_bus, on_bus
+from ..bus_host.observe import tx_packets
 from ..errors import UsageError
 from . import common
 from .sil import check_live_viewer, recording_argv
@@ -45,10 +47,13 @@ def _record_here(args: argparse.Namespace) -> int:
     except BenchError as exc:
         print(f"acldt record: error: {exc}", file=sys.stderr)
         return 1
-    bus = bus_config.open_bus(bus_config.BusConfig.from_args(args))
+    cfg = bus_config.BusConfig.from_args(args)
+    bus = bus_config.open_bus(cfg)
     bus_config.enlarge_receive_buffer(bus)
     done = _Until(args.until_result)
-    notifier = can.Notifier(bus, [rec.listener, done], timeout=0.1)
+    seen = observers.FrameCounter()
+    before = tx_packets(cfg.channel)
+    notifier = can.Notifier(bus, [rec.listener, done, seen], timeout=0.1)
     end = time.monotonic() + args.duration if args.duration else None
     print("acldt record: recording" + (f" for {args.duration:g} s" if end else "")
           + (" until SIM_RESULT" if args.until_result else "")
@@ -61,15 +66,43 @@ def _record_here(args: argparse.Namespace) -> int:
         pass
     finally:
         notifier.stop()
+        after = tx_packets(cfg.channel)
+        _drain(bus, [rec.listener, done, seen])
         bus.shutdown()
         summary = rec.finish()
     print(f"acldt record: {summary['frames']} frames, {summary['events']} events"
           + (f" -> {args.rrd}" if args.rrd else ""), file=sys.stderr)
+    print(f"acldt record: {_seen_line(cfg.channel, seen, before, after, done.cycles)}", file=sys.stderr)
     return 0
 
 
+def _drain(bus, listeners) -> None:
+    """Hand the listeners what is still queued on the socket once recording stopped."""
+    while (msg := bus.recv(timeout=0.02)) is not None:
+        for listener in listeners:
+            listener(msg)
+
+
+def _seen_line(channel: str, seen: observers.FrameCounter, before: int | None, after: int | None,
+               cycles: int | None) -> str:
+    """Frames seen against the bus's count (tx_packets while recording) and, after a whole run
+    (its START and its SIM_RESULT seen), each 10 ms frame against the run's cycles."""
+    if before is None or after is None:
+        text = f"saw {seen.total} frames (the interface's frame count is not readable here)"
+    else:
+        carried = after - before
+        lost = carried - seen.total
+        text = (f"saw {seen.total} of the {carried} frames {channel} carried while recording (tx_packets)"
+                + (f": {lost} LOST" if lost > 0 else ": none lost"))
+    if cycles is not None:
+        text += "; " + observers.describe(observers.completeness(seen.by_id, cycles))
+    return text
+
+
 class _Until:
-    """A listener that notes the first SIM_RESULT frame with a good E2E CRC (``--until-result``)."""
+    """A listener that notes the first SIM_RESULT frame with a good E2E CRC (``--until-result``: stop
+    there) and, if the run's START was seen before it, the run's CYCLES (what each 10 ms frame is
+    compared with, summed over the runs whose START it saw)."""
 
     def __init__(self, active: bool) -> None:
         from bus_defs import dbc
@@ -77,15 +110,29 @@ class _Until:
 
         self.active = active
         self.result_id = dbc.frame_id("SIM_RESULT")
+        self.ctrl_id = dbc.frame_id("SIM_CTRL")
         self.data_id = frame_info("SIM_RESULT").data_id
+        self.ctrl_data_id = frame_info("SIM_CTRL").data_id
+        self.started = False
         self.seen = False
+        self.cycles: int | None = None
 
     def __call__(self, msg) -> None:  # python-can accepts a callable as a listener
-        from bus_defs import e2e
+        from bus_defs import dbc, e2e
 
-        if (self.active and msg.arbitration_id == self.result_id and not msg.is_extended_id and len(msg.data) == 8
-                and e2e.verify_crc(bytes(msg.data), self.data_id)):
-            self.seen = True
+        if msg.is_extended_id or len(msg.data) != 8 or msg.arbitration_id not in (self.result_id, self.ctrl_id):
+            return
+        data = bytes(msg.data)
+        if msg.arbitration_id == self.ctrl_id:
+            if e2e.verify_crc(data, self.ctrl_data_id):
+                self.started = dbc.enum_label("SIM_CTRL", "CMD", int(dbc.decode("SIM_CTRL", data)["CMD"])) == "START"
+            return
+        if self.seen or not e2e.verify_crc(data, self.data_id):
+            return
+        if self.started:  # a run's result (a STOP after it asks for the same result again: not counted)
+            self.cycles = (self.cycles or 0) + int(dbc.decode("SIM_RESULT", data)["CYCLES"])
+            self.started = False
+        self.seen = self.active
 
 
 def _terminate(signum: int, frame: object) -> None:

@@ -22,12 +22,14 @@ from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path, load_key
 
 from ..analysis.cases import get_case
+from ..bench import observers
 from ..bench.launcher import already_on_bus, on_bus
 from ..bench.load import MAX_LATE_FRACTION
 from ..bench.load import describe as describe_load
 from ..bench.sil import SilRun, run_sil
 from ..bench.tuner import SilResult
 from ..bus_host.host_watch import HostScheduling
+from ..bus_host.observe import tx_packets
 from ..errors import BenchError, UsageError
 from . import common
 
@@ -66,17 +68,32 @@ def _run_here(args: argparse.Namespace) -> int:
                  key_file=args.key_file, state_file=args.state_file, watch_bus=args.watch_bus,
                  max_late_fraction=args.max_late / 100.0, tuner_nice=args.tuner_nice,
                  fifo=args.rt_scheduling == "fifo")
+    before = tx_packets(run.bus.channel)
     try:
         result, in_process = run_sil(run, _progress(args.quiet))
     except BenchError as exc:
         print(f"acldt sil: error: {exc}", file=sys.stderr)
         return 1
-    _report(args, case.number, point, result, in_process)
+    after = tx_packets(run.bus.channel)
+    _report(args, case.number, point, result, in_process, _bus_count(args, run.bus.channel, result, before, after))
     return 0 if result.valid else 1
 
 
-def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_process: float | None) -> None:
-    out = {"case": case, "point": point, "backend": args.backend, "fsw_step": _fsw_step(args), **r.to_json()}
+def _bus_count(args: argparse.Namespace, channel: str, r: SilResult, before: int | None, after: int | None) -> dict:
+    """The bench's count (what it sent: each 10 ms frame once a cycle; all the bus carried during the
+    run, by the interface's tx_packets) and, with ``--candump``, what the capture holds against it."""
+    out: dict = {"channel": channel, "frames": None if before is None or after is None else after - before,
+                 "each_10ms_frame": r.cycles}
+    if args.candump:
+        counts = observers.capture_counts(args.candump)
+        out["candump"] = {"frames": sum(counts.values()), **observers.completeness(counts, r.cycles)}
+    return out
+
+
+def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_process: float | None,
+            bus: dict) -> None:
+    out = {"case": case, "point": point, "backend": args.backend, "fsw_step": _fsw_step(args), **r.to_json(),
+           "bus": bus}
     if in_process is not None:
         out["in_process_wire_max_alpha_deg"] = in_process
         hexes = [run["max_alpha_deg_hex"] for run in r.runs] or [r.max_alpha_deg_hex()]
@@ -98,6 +115,13 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
                            else " (the tuner's kernel filters pass only what it "
                            "consumes; --watch-bus for every frame)") + ": "
           + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
+    carried = "" if bus["frames"] is None else f"; {bus['channel']} carried {bus['frames']} frames during the run"
+    print(f"bus: the bench sent each of its {len(observers.cyclic_frames(measurement=False))} 10 ms frames "
+          f"{r.cycles} times "
+          f"(once a cycle){carried}")
+    if "candump" in bus:
+        c = bus["candump"]
+        print(f"candump {args.candump}: {c['frames']} frames; {observers.describe(c)}")
     errors = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in r.e2e_errors.items())
     print(f"E2E errors seen by the tuner: {errors or 'none'}")
     if r.recording:

@@ -13,7 +13,7 @@ import platform
 import sys
 import time
 
-from ..bus_host import uml
+from ..bus_host import observe, uml
 from ..bus_host.uml import GuestInfo
 from ..bus_host.vcan import (
     VcanError,
@@ -63,6 +63,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: list) -> list:
+    """The command of a job, without the observer ``acldt vcan shell`` runs it through."""
+    if len(argv) > 2 and str(argv[2]) == observe.__file__ and "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv
+
+
 def _guest_line(info: GuestInfo) -> str:
     if info.state == "absent":
         return _NO_BENCH.format(channel=info.channel)
@@ -74,7 +81,7 @@ def _guest_line(info: GuestInfo) -> str:
     text = f"{head} ({', '.join(f for f in facts if f)}); state {info.folder}"
     for job in info.jobs:
         text += f"\n  job pid {job.get('pid')} (running {duration_text(job.get('running_s'))}):"
-        text += " " + " ".join(str(a) for a in job.get("argv", []))[:120]
+        text += " " + " ".join(str(a) for a in _command_of(job.get("argv", [])))[:120]
     if info.state in ("dead", "hung"):
         text += (f"\n  {info.reason}: the next bus command starts a fresh shared guest "
                  f"(`acldt vcan up` does it now, `acldt vcan down` forgets it)")
@@ -162,7 +169,9 @@ def _shell(channel: str, command: list[str], command_string: str | None, timeout
                 "give a command: acldt vcan shell -- CMD ... (or -c STRING)"
             )
         command = [os.environ.get("SHELL") or "/bin/sh"]
-    return run_on_vcan(command, channel=channel, timeout=timeout)
+    # run by path (standard library only): at the end it says how many frames the bus carried meanwhile
+    observer = [sys.executable, "-I", observe.__file__, "--channel", channel, "--"]
+    return run_on_vcan([*observer, *command], channel=channel, timeout=timeout)
 
 
 def vcan_main(argv: list[str] | None = None) -> int:

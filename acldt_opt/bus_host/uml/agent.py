@@ -186,7 +186,7 @@ class Job:
         self.proc: subprocess.Popen | None = None
 
     def summary(self) -> dict:
-        return {"id": self.id, "pid": self.pid, "argv": self.spec["argv"][:8],
+        return {"id": self.id, "pid": self.pid, "argv": self.spec["argv"][:16],
                 "running_s": round(time.monotonic() - self.started, 1),
                 "tty": bool(self.spec.get("tty")), "cancelled": self.cancel_sent is not None}
 

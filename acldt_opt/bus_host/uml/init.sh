@@ -35,6 +35,9 @@ fi
 ip link set lo up
 ip link add dev @CHANNEL@ type vcan || fail @FAIL_ADD@
 ip link set up @CHANNEL@ || fail @FAIL_UP@
+# every reader of the bus keeps a whole lockstep run without asking (acldt_opt/bus_host/observe.py)
+echo @RCVBUF@ >/proc/sys/net/core/rmem_max && echo @RCVBUF@ >/proc/sys/net/core/rmem_default ||
+    echo 'init: could not raise the default receive buffer: observers may lose frames'
 cd @CWD@ || fail @FAIL_CD@
 @LAUNCH@
 rc=$?

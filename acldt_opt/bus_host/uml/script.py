@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 
+from acldt_opt.bus_host.observe import OBSERVER_RCVBUF
 from acldt_opt.bus_host.uml.kernel import SETUP_PATH, UmlKernel
 
 __all__ = ["INIT_TEMPLATE_NAME", "shared_guest_init_script", "init_script", "init_template"]
@@ -73,6 +74,7 @@ def _common(kernel: UmlKernel, channel: str, cwd: str, folder: Path) -> dict[str
             for name, path in kernel.modules
         ),
         "CHANNEL": _q(channel),
+        "RCVBUF": str(int(OBSERVER_RCVBUF)),
         "FAIL_ADD": _q(f"ip link add dev {channel} type vcan"),
         "FAIL_UP": _q(f"ip link set up {channel}"),
         "CWD": _q(cwd),
