@@ -14,12 +14,12 @@ tuner's side of run control) and :class:`flight_sw.freshness.CounterFile` are th
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Final
 
 from .mailbox import post_json
+from .state import state_file
 
 __all__ = ["FRESHNESS_MAX", "FRESHNESS_WINDOW", "CounterStore", "in_window", "state_path"]
 
@@ -40,12 +40,9 @@ def in_window(last: int, value: int) -> bool:
 
 
 def state_path(name: str, env_var: str | None = None) -> Path:
-    """Where the bench keeps persisted state: ``$<env_var>`` if it is set, else
-    ``$XDG_STATE_HOME/acldt/<name>`` (``~/.local/state/acldt/<name>`` without it)."""
-    if env_var and os.environ.get(env_var):
-        return Path(os.environ[env_var])
-    base = Path(os.environ["XDG_STATE_HOME"]) if os.environ.get("XDG_STATE_HOME") else Path.home() / ".local" / "state"
-    return base / "acldt" / name
+    """Where the bench keeps persisted state: ``$<env_var>`` if it is set, else the checkout's (or
+    ``$ACLDT_STATE_DIR``'s) ``<name>``, else ``$XDG_STATE_HOME/acldt/<name>`` (:mod:`bus_defs.state`)."""
+    return state_file(name, env_var)
 
 
 def _default_error(path: Path, why: str) -> Exception:

@@ -24,6 +24,7 @@ from .cycle_auth import authenticated_bytes, covered
 from .database import frame_info
 from .errors import BusDefsError
 from .freshness import FRESHNESS_MAX, CounterStore, in_window
+from .state import state_file
 
 __all__ = ["BENCH_KEY", "CTRL_DOMAIN", "ENV_KEY_FILE", "KEY_BYTES", "MAC_BITS", "RESULT_DOMAIN", "BenchKeyError",
            "AnswerCheck", "CommandGate", "KeySource", "LastFreshness", "PARAM_ACK_DOMAIN", "SEC_STATUS_DOMAIN",
@@ -54,12 +55,9 @@ class KeySource(Protocol):
 
 
 def default_key_path(environ: Mapping[str, str] | None = None) -> Path:
-    """``$ACLDT_BENCH_KEY`` if set, else ``$XDG_CONFIG_HOME/acldt/bench.key`` (``~/.config/...``)."""
-    env = os.environ if environ is None else environ
-    if env.get(ENV_KEY_FILE):
-        return Path(env[ENV_KEY_FILE])
-    base = Path(env["XDG_CONFIG_HOME"]) if env.get("XDG_CONFIG_HOME") else Path.home() / ".config"
-    return base / "acldt" / "bench.key"
+    """``$ACLDT_BENCH_KEY`` if set, else ``bench.key`` in the checkout's ``.acldt/`` (or in
+    ``$ACLDT_STATE_DIR``), else ``$XDG_CONFIG_HOME/acldt/bench.key`` (:mod:`bus_defs.state`)."""
+    return state_file("bench.key", ENV_KEY_FILE, kind="config", environ=environ)
 
 
 def init_key(path: Path, *, exist_ok: bool = False) -> bool:

@@ -118,14 +118,15 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
     """``--key-file``, ``--insecure-bench-key`` and ``--state-file`` (docs/security.md)."""
     g = p.add_argument_group("security (docs/security.md)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY, else bench.key in "
+                   "$ACLDT_STATE_DIR or the checkout's .acldt/; `acldt key path` prints it; "
                    "make one with `acldt key init`; `acldt key rotate` is taken at the next RESET)")
     g.add_argument("--insecure-bench-key", action="store_true",
                    help="accept commits signed with the PUBLISHED default key (tests only: anyone on the bus can "
                    "then upload a table)")
     g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
-                   help="persisted freshness value and table version (default: $ACLDT_FSW_STATE or "
-                   "~/.local/state/acldt/fsw_counters.json)")
+                   help="persisted freshness value and table version (default: $ACLDT_FSW_STATE, else "
+                   "fsw_counters.json in $ACLDT_STATE_DIR or the checkout's .acldt/)")
 
 
 def config_from_args(args: argparse.Namespace) -> FswConfig:

@@ -26,7 +26,7 @@ VERSION_MAX: Final = 0xFFFF
 
 
 def default_state_path() -> Path:
-    """``$ACLDT_FSW_STATE``, else ``$XDG_STATE_HOME/acldt/fsw_counters.json`` (``~/.local/state/...``)."""
+    """``$ACLDT_FSW_STATE``, else ``fsw_counters.json`` where the state lives (:mod:`bus_defs.state`)."""
     return state_path("fsw_counters.json", ENV_STATE_FILE)
 
 

@@ -33,18 +33,19 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
                    help="|alpha| that ends a run as diverged (default 1 rad)")
     g = p.add_argument_group("security (docs/security.md)")
     g.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                   help="the bench's secret key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   help="the bench's secret key (default: $ACLDT_BENCH_KEY, else bench.key in "
+                   "$ACLDT_STATE_DIR or the checkout's .acldt/; `acldt key path` prints it; "
                    "`acldt key rotate` is taken at the next RESET)")
     g.add_argument("--insecure-bench-key", action="store_true",
                    help="accept commands signed with the PUBLISHED default key (tests only)")
     g.add_argument("--state-file", type=Path, default=None, metavar="FILE",
-                   help="the last accepted command freshness value (default: $ACLDT_PLANT_STATE or "
-                   "~/.local/state/acldt/plant_freshness.json)")
+                   help="the last accepted command freshness value (default: $ACLDT_PLANT_STATE, else "
+                   "plant_freshness.json in $ACLDT_STATE_DIR or the checkout's .acldt/)")
     return p
 
 
 def default_state_path() -> Path:
-    """``$ACLDT_PLANT_STATE``, else ``~/.local/state/acldt/plant_freshness.json``."""
+    """``$ACLDT_PLANT_STATE``, else ``plant_freshness.json`` where the state lives (:mod:`bus_defs.state`)."""
     return state_path("plant_freshness.json", "ACLDT_PLANT_STATE")
 
 

@@ -57,7 +57,7 @@ def point_table(vehicle, n: int, point: str, **changes: float):
 @pytest.fixture(scope="session", autouse=True)
 def bench_key_for_tests(tmp_path_factory):
     """Every test (and every process it starts) uses a key and a counter file of its own session,
-    never the user's ~/.config/acldt/bench.key or ~/.local/state/acldt (docs/security.md)."""
+    never the checkout's .acldt/ or the user's (README, "State"; docs/security.md)."""
     from flight_sw.freshness import ENV_STATE_FILE
     from flight_sw.upload import ENV_KEY_FILE, init_key
 

@@ -4,8 +4,9 @@ README.md ("Dependencies") states the rules these tests hold:
 
 * ``bus_defs`` imports none of ``plant_sim``, ``flight_sw``, ``acldt_opt``, and nothing that hosts a
   bus (that is ``acldt_opt.bus_host``);
-* ``acldt_opt.bus_host`` imports nothing of the project but ``acldt_opt.errors`` and the file
-  transport (``bus_defs.mailbox``, ``bus_defs.atomic``: standard library only, the guest's agent loads it by path);
+* ``acldt_opt.bus_host`` imports nothing of the project but ``acldt_opt.errors``, the file
+  transport (``bus_defs.mailbox``, ``bus_defs.atomic``: standard library only, the guest's agent loads it by path)
+  and where the state lives (``bus_defs.state``, standard library only);
 * ``plant_sim`` and ``flight_sw`` import ``bus_defs`` only (for their bus processes), never each
   other or ``acldt_opt``;
 * inside ``acldt_opt``, bottom to top: ``analysis`` imports no other sub-package; ``record``,
@@ -188,7 +189,8 @@ def _all_imports(path: Path) -> set[str]:
 
 
 def test_the_bus_host_imports_only_the_errors_and_the_file_transport_of_the_project():
-    allowed = ("acldt_opt.bus_host", "acldt_opt.errors", "bus_defs.atomic", "bus_defs.mailbox")
+    # bus_defs.state: where the shared guests' folders live (with the key and the counters; stdlib only)
+    allowed = ("acldt_opt.bus_host", "acldt_opt.errors", "bus_defs.atomic", "bus_defs.mailbox", "bus_defs.state")
     bad = sorted((m, t) for m, targets in import_graph().items() if _under(m, "acldt_opt.bus_host")
                  for t in targets if not any(_under(t, a) for a in allowed))
     assert not bad, f"acldt_opt.bus_host may import only {allowed} of the project: {bad}"

@@ -463,10 +463,19 @@ def test_bench_errors_are_clear(monkeypatch: pytest.MonkeyPatch, capsys: pytest.
 
 
 def test_the_bench_folder_follows_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """VCAN-22: $BUS_DEFS_BENCH_DIR, else $ACLDT_STATE_DIR/bench, else the checkout's .acldt/bench, else
+    (an installed package) $XDG_STATE_HOME/acldt/bench, else ~/.local/state/acldt/bench."""
+    from bus_defs import state
+
     monkeypatch.setenv("BUS_DEFS_BENCH_DIR", str(tmp_path / "here"))
     assert host_root() == tmp_path / "here"
     assert SharedGuest("vcan3").folder == tmp_path / "here" / "vcan3"
     monkeypatch.delenv("BUS_DEFS_BENCH_DIR")
+    monkeypatch.setenv("ACLDT_STATE_DIR", str(tmp_path / "all"))
+    assert host_root() == tmp_path / "all" / "bench"
+    monkeypatch.delenv("ACLDT_STATE_DIR", raising=False)
+    assert host_root() == ROOT / ".acldt" / "bench"  # this checkout's own
+    monkeypatch.setattr(state, "checkout_root", lambda: None)  # as an installed package
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     assert host_root() == tmp_path / "state" / "acldt" / "bench"
     monkeypatch.delenv("XDG_STATE_HOME")

@@ -8,7 +8,7 @@ package is the machinery around it (docs/vcan.md):
 * :mod:`acldt_opt.bus_host.uml` — the User-Mode Linux guest: kernel, shim, init, one-shot guest,
   reaper, and the persistent guest several terminals share (``acldt vcan up``) with its agent and jobs.
 
-It imports nothing of the project but :mod:`acldt_opt.errors` and the file transport
-(:mod:`bus_defs.mailbox`, :mod:`bus_defs.atomic`; ``tests/test_structure.py``). Its
-command line is :mod:`acldt_opt.cli.vcan` (``acldt vcan up|down|status|shell``).
+It imports nothing of the project but :mod:`acldt_opt.errors`, the file transport
+(:mod:`bus_defs.mailbox`, :mod:`bus_defs.atomic`) and where state lives (:mod:`bus_defs.state`;
+``tests/test_structure.py``). Its command line is :mod:`acldt_opt.cli.vcan` (``acldt vcan up|down|status|shell``).
 """

@@ -35,6 +35,28 @@ COMMAND_MODULES: dict[str, str] = {
     "sil": "sil", "measure": "measure", "record": "record", "key": "key",
 }
 
+#: each command's line in ``acldt --help``, in its order: the top-level help is built from this table
+#: alone, so that it imports no command module (under 0.1 s instead of 2-4 s; each module's own
+#: ``help=`` is the same text, which tests/test_cli.py keeps in step)
+COMMAND_HELP: dict[str, str] = {
+    "evaluate": "margins and Max alpha of one design point of a case",
+    "evaluate-all": "all ten published points beside the published Max alpha",
+    "bode": "Bode and Nichols plots of the loop with the margins marked",
+    "optimize": "optimise a case's design parameters (ACLDT or a modern method)",
+    "report": "the six-case table: ACLDT and a modern method from the published starting points "
+              "(report.md, report.png)",
+    "montecarlo": "Monte Carlo dispersion campaign of one design (on Dask)",
+    "calibrate": "fit the vehicle to the study's published margins and Max alpha",
+    "bench": "the evaluator's speed: compiled vs numpy transient, batched vs scalar margins, JIT first-call "
+             "cost (--optimize: both optimisers on case 3)",
+    "quantisation": "word-length study: Max alpha, margins and dc error of the fixed-point law per word length, "
+                    "against float64",
+    "sil": "one transient through the CAN bus (plant + flight software processes on vcan)",
+    "measure": "measure the loop on the running bench (injected dwells): margins beside the analytic ones",
+    "record": "attach the bus → Rerun recorder to a bus (every frame, decoded with the DBC)",
+    "key": "the bench's secret key (init, rotate, path)",
+}
+
 #: commands that hand their whole argument list to another program's own parser (so their
 #: ``--help`` is that program's): (module, its entry point, the line of ``acldt --help``)
 PASS_THROUGH: dict[str, tuple[str, str, str]] = {
@@ -45,14 +67,17 @@ PASS_THROUGH: dict[str, tuple[str, str, str]] = {
 }
 
 
+_DESCRIPTION = "A software-in-the-loop bench for a launch-vehicle load-relief autopilot, and the ACLDT design tool " \
+               "that tunes it."
+
+
 def _module(name: str) -> ModuleType:
     return importlib.import_module(f"{__name__}.{name}")
 
 
 def _build(only: str | None = None) -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     """The parser with every command (``only``: with the module of that one command alone)."""
-    p = argparse.ArgumentParser(prog="acldt", description="A software-in-the-loop bench for a launch-vehicle "
-                                "load-relief autopilot, and the ACLDT design tool that tunes it.")
+    p = argparse.ArgumentParser(prog="acldt", description=_DESCRIPTION)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = [COMMAND_MODULES[only]] if only else list(dict.fromkeys(COMMAND_MODULES.values()))
     for name in modules:
@@ -61,6 +86,18 @@ def _build(only: str | None = None) -> tuple[argparse.ArgumentParser, argparse._
         for name, (_, _, what) in PASS_THROUGH.items():
             sub.add_parser(name, help=what, add_help=False)
     return p, sub
+
+
+def _top_level() -> argparse.ArgumentParser:
+    """The parser of ``acldt`` without a command, ``acldt --help`` or an unknown command: every command
+    listed from :data:`COMMAND_HELP` and :data:`PASS_THROUGH`, no command module imported."""
+    p = argparse.ArgumentParser(prog="acldt", description=_DESCRIPTION)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, what in COMMAND_HELP.items():
+        sub.add_parser(name, help=what, add_help=False)
+    for name, (_, _, what) in PASS_THROUGH.items():
+        sub.add_parser(name, help=what, add_help=False)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,8 +123,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in PASS_THROUGH:
         func = pass_through(argv[0])
         return run_reporting_errors(f"acldt {argv[0]}", lambda: func(argv[1:]))
-    only = argv[0] if argv and argv[0] in COMMAND_MODULES else None
-    args = _build(only)[0].parse_args(argv)
+    if not argv or argv[0] not in COMMAND_MODULES:
+        _top_level().parse_args(argv)  # prints the help, or the usage error (exit 2), and exits
+    args = _build(argv[0])[0].parse_args(argv)
     return run_reporting_errors("acldt", lambda: args.func(args))
 
 

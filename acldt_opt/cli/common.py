@@ -133,6 +133,15 @@ def output_folder(path: str, what: str) -> Path:
     return p
 
 
+def report_folder(out: str | None, name: str) -> Path:
+    """``--out`` as a checked output folder, or ``out/NAME`` by default (``out/``, git-ignored, made if
+    missing): a report never lands in a folder git would offer to commit."""
+    if out is not None:
+        return output_folder(out, "the output folder")
+    Path("out").mkdir(exist_ok=True)
+    return output_folder(str(Path("out") / name), "the output folder")
+
+
 def unit_of(margin: str) -> str:
     """The unit of ``margin`` (``dB`` or ``deg``)."""
     return MARGIN_UNITS[margin]

@@ -7,30 +7,37 @@ traceback for either.
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Callable
 
-from bus_defs.errors import BusDefsError
-from flight_sw.errors import FlightSwError
-from plant_sim.errors import PlantSimError
 
-from ..errors import BenchError, UsageError, VcanError
+@functools.cache
+def exit_codes() -> tuple[tuple[type[BaseException], int], ...]:
+    """(error base, exit code) pairs, the first match wins. Imported when an error is met, not before:
+    ``acldt --help`` loads none of the packages (python-can and cantools among them)."""
+    from bus_defs.errors import BusDefsError
+    from bus_defs.secoc import BenchKeyError
+    from flight_sw.errors import FlightSwError
+    from plant_sim.errors import PlantSimError
 
-#: (error base, exit code), the first match wins
-EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
-    (UsageError, 2),
-    (FlightSwError, 2),   # ParamError: a parameter value or file out of range
-    (PlantSimError, 2),   # DataError: a vehicle file that does not validate
-    (BenchError, 1),      # the SIL bench could not run
-    (VcanError, 1),       # no vcan bus can be hosted here (acldt_opt.bus_host)
-    (BusDefsError, 1),    # a bus that cannot be opened
-)
+    from ..errors import BenchError, UsageError, VcanError
+
+    return (
+        (UsageError, 2),
+        (BenchKeyError, 2),   # no usable bench key: `acldt key init` (a set-up mistake, like a bad argument)
+        (FlightSwError, 2),   # ParamError: a parameter value or file out of range
+        (PlantSimError, 2),   # DataError: a vehicle file that does not validate
+        (BenchError, 1),      # the SIL bench could not run
+        (VcanError, 1),       # no vcan bus can be hosted here (acldt_opt.bus_host)
+        (BusDefsError, 1),    # a bus that cannot be opened
+    )
 
 
 def exit_code_of(exc: BaseException) -> int | None:
-    """The exit code of ``exc`` by :data:`EXIT_CODES` (2 or 1), or None for an error the map does
+    """The exit code of ``exc`` by :func:`exit_codes` (2 or 1), or None for an error the map does
     not know (it propagates as a traceback)."""
-    for base, code in EXIT_CODES:
+    for base, code in exit_codes():
         if isinstance(exc, base):
             return code
     return None

@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 
 from bus_defs.keyring import rotate_key
+from bus_defs.state import STATE_HELP
 from flight_sw.upload import BenchKeyError, default_key_path, init_key
 
 from ..errors import UsageError
@@ -39,12 +40,13 @@ def cmd_key(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``key`` subcommand to ``sub``."""
-    s = sub.add_parser("key", help="the bench's secret key (init, rotate, path)")
+    s = sub.add_parser("key", help="the bench's secret key (init, rotate, path)", epilog=STATE_HELP)
     s.add_argument("action", choices=("init", "rotate", "path"),
                    help="init: write a new random key (mode 0600, never overwrites); rotate: replace the key by a "
                    "new random one, keeping the old as the previous key (the running nodes take the new one at "
                    "their next RESET); path: print where it is")
-    s.add_argument("--path", metavar="FILE", help="key file (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key)")
+    s.add_argument("--path", metavar="FILE", help="key file (default: $ACLDT_BENCH_KEY, else bench.key in "
+                   "$ACLDT_STATE_DIR or the checkout's .acldt/)")
     s.add_argument("--if-missing", action="store_true",
                    help="init: keep an existing (valid) key instead of refusing")
     s.set_defaults(func=cmd_key)

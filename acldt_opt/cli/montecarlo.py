@@ -96,6 +96,11 @@ def _benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     """``acldt montecarlo``: the dispersion campaign of one design (or ``--draw I`` alone, or
     ``--benchmark``), its summary as text or ``--json``. Exit 0, 2 for bad input."""
+    if args.resume and not args.out:
+        raise UsageError("--resume finishes the campaign in --out FILE.parquet: give --out")
+    alone = "--draw" if args.draw is not None else "--benchmark" if args.benchmark else None
+    if alone and (args.out or args.resume):
+        raise UsageError(f"{alone} writes no campaign: it takes neither --out nor --resume")
     spec = _spec(args)
     if args.benchmark:
         return _benchmark(spec, args)

@@ -270,12 +270,17 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise UsageError("--robust-design is a section of the robustness report: give --robustness with it")
     robustness_cli.check_montecarlo_options(args)
     if args.robustness:
+        ignored = [flag for flag, value in (("--results", args.results), ("--bus", args.bus), ("--modern", args.modern))
+                   if value is not None]
+        if ignored:
+            raise UsageError(f"{', '.join(ignored)}: part of the six-case report, not of --robustness")
         from .robustness import cmd_robustness_report
 
         return cmd_robustness_report(args)
+    robustness_cli.robust_design_settings(args)  # its options without --robust-design: exit 2
     from ..report import build_report, run_cases
 
-    out = common.output_folder(args.out, "the output folder")
+    out = common.report_folder(args.out, "report")
     if args.results:
         p = Path(args.results)
         try:
@@ -294,7 +299,8 @@ def cmd_report(args: argparse.Namespace) -> int:
                 print(line, file=sys.stderr, flush=True)
 
         results = run_cases(
-            cases, modern=args.modern, vehicle=common.vehicle_of(args), max_major=args.max_major, progress=progress
+            cases, modern=args.modern or "sqp", vehicle=common.vehicle_of(args), max_major=args.max_major,
+            progress=progress,
         )
         (out / "results.json").write_text(json.dumps(results, indent=1))
     md, png = build_report(results, out, vehicle=common.vehicle_of(args))
@@ -398,8 +404,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE.json",
         help="build the report from a previous run's results.json instead of running the optimisers",
     )
-    r.add_argument("--out", default="report", metavar="DIR", help="output folder (default ./report)")
-    r.add_argument("--modern", choices=tuple(m for m in METHODS if m != "acldt"), default="sqp",
+    r.add_argument("--out", metavar="DIR", help="output folder (default out/report; with --robustness out/robustness; "
+                   "out/ is git-ignored)")
+    r.add_argument("--modern", choices=tuple(m for m in METHODS if m != "acldt"), default=None,
                    help="the modern method (default sqp)")
     r.add_argument("--max-major", type=common.positive_int, metavar="K", help="bound both methods' loops (testing)")
     r.add_argument("--robustness", action="store_true", help="instead: each case's initial and final design under "

@@ -21,14 +21,14 @@ from . import common
 
 def cmd_robustness_report(args: argparse.Namespace) -> int:
     """Write robustness.md, robustness.png and robustness.json into ``--out``."""
-    out = common.output_folder(args.out, "the output folder")
+    out = common.report_folder(args.out, "robustness")
     cases = sorted(set(args.cases)) if args.cases else list(CASE_NUMBERS)
 
     def progress(line: str) -> None:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
-    design = _robust_design_settings(args)
+    design = robust_design_settings(args)
     mc_cases, mc_runs, mc_delays = _montecarlo_settings(args, cases)
     rows = robustness_rows(cases, common.vehicle_of(args), progress=progress)
     md = out / "robustness.md"
@@ -99,7 +99,7 @@ def _montecarlo_settings(args: argparse.Namespace, cases: list[int]) -> tuple[li
     return mc_cases, runs, delays
 
 
-def _robust_design_settings(args: argparse.Namespace) -> dict | None:
+def robust_design_settings(args: argparse.Namespace) -> dict | None:
     """``--robust-design`` and its settings; the settings without it are a usage error."""
     given = [f"--{k.replace('_', '-')}" for k in ("robust_method", "offnominal_constraints", "robust_cost")
              if getattr(args, k, None) is not None]

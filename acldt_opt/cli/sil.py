@@ -17,9 +17,10 @@ import sys
 from pathlib import Path
 
 from bus_defs import config as bus_config
+from bus_defs.state import STATE_HELP
 from flight_sw.backends import COMPILED
 from flight_sw.config import FSW_BACKEND
-from flight_sw.upload import BenchKeyError, default_key_path, load_key
+from flight_sw.upload import default_key_path, load_key
 
 from ..analysis.cases import get_case
 from ..bench import observers
@@ -208,11 +209,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
     if args.candump:
         common.output_file(args.candump, "--candump")
     common.recording_target(args)
-    try:
-        load_key(args.key_file or default_key_path())  # before a guest boots: the bench key
-    except BenchKeyError as exc:
-        print(f"acldt sil: error: {exc}", file=sys.stderr)
-        return 1
+    load_key(args.key_file or default_key_path())  # before a guest boots: no usable key is bad input (exit 2)
     check_live_viewer(args, cfg.channel)
     if args.debug_delay_cycle is not None and (args.debug_delay_cycle < 0 or not 0 <= args.debug_delay_ms <= 1000):
         raise UsageError("--debug-delay-cycle needs a cycle >= 0 and --debug-delay-ms 0..1000")
@@ -264,7 +261,8 @@ def _percent(text: str) -> float:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``sil`` subcommand to ``sub``."""
-    s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)")
+    s = sub.add_parser("sil", help="one transient through the CAN bus (plant + flight software processes on vcan)",
+                       epilog=STATE_HELP)
     common.add_case(s)
     common.add_design(s)
     s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -308,10 +306,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
                    help="whole command, guest boot included (default 900)")
     s.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY or ~/.config/acldt/bench.key; "
+                   help="the bench's secret commit key (default: $ACLDT_BENCH_KEY, else bench.key in "
+                   "$ACLDT_STATE_DIR or the checkout's .acldt/; `acldt key path` prints it; "
                    "`acldt key init` makes one)")
     s.add_argument("--state-file", type=Path, default=None, metavar="FILE",
                    help="the flight software's persisted freshness/version counters (default: "
-                   "$ACLDT_FSW_STATE or ~/.local/state/acldt/fsw_counters.json)")
+                   "$ACLDT_FSW_STATE, else fsw_counters.json in $ACLDT_STATE_DIR or the checkout's .acldt/)")
     bus_config.add_bus_arguments(s)
     s.set_defaults(func=cmd_sil)

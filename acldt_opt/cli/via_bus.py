@@ -37,7 +37,7 @@ def add_arguments(o: argparse.ArgumentParser, positive_int) -> None:
                    f"(default: the cores, {os.cpu_count()})")
     g.add_argument("--journal", metavar="FILE.jsonl", default=None,
                    help="--via-bus: the evaluation journal, one line per evaluation (default: a new file in "
-                   "$XDG_STATE_HOME/acldt/journals, named in the output)")
+                   "journals/ of $ACLDT_STATE_DIR or the checkout's .acldt/, named in the output)")
     g.add_argument("--resume", metavar="JOURNAL", default=None,
                    help="--via-bus: continue the run of JOURNAL: its evaluations are replayed, not run again")
     o.add_argument("--wire", action="store_true",
@@ -95,8 +95,8 @@ def journal_header(args: argparse.Namespace, cfg, options: dict, design: dict, v
 
 
 def default_journal(case: int, method: str) -> Path:
-    """A new journal file for ``case`` and ``method`` under ``$XDG_STATE_HOME/acldt/journals``
-    (``~/.local/state`` without it), named by the time."""
+    """A new journal file for ``case`` and ``method`` under ``journals/`` where the state lives
+    (:mod:`bus_defs.state`), named by the time."""
     return state_path(f"journals/case{case}_{method}_{time.strftime('%Y%m%d-%H%M%S')}.jsonl")
 
 

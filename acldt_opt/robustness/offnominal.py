@@ -49,9 +49,11 @@ def robustness_rows(cases: Sequence[int], vehicle: Vehicle | None = None,
                     row[f"d_{k}"], row[f"pct_{k}"] = _change(row[k], base[k])
                 rows.append(row)
             if progress:
-                a = [r["pct_max_alpha_eff_deg"] for r in rows[-len(condition_names()):]]
-                progress(f"robustness: case {n} {point}: Max alpha_eff change "
-                         + ", ".join("-" if x is None else f"{x:+.1f} %" for x in a[1:]))
+                mine = rows[-len(condition_names()):]
+                progress(f"robustness: case {n} {point}: Max alpha_eff change from nominal: "
+                         + ", ".join(f"{r['condition']} " + ("-" if r["pct_max_alpha_eff_deg"] is None
+                                                             else f"{r['pct_max_alpha_eff_deg']:+.1f} %")
+                                     for r in mine[1:]))
     return rows
 
 

@@ -2,8 +2,8 @@
 
 ``acldt vcan up`` starts a guest in a session of its own (it outlives the command) whose init runs
 the agent (:mod:`acldt_opt.bus_host.uml.agent`) once the vcan link is up. Everything goes through the
-channel's state folder on the host's disk (``$BUS_DEFS_BENCH_DIR`` or
-``$XDG_STATE_HOME/acldt/bench`` or ``~/.local/state/acldt/bench``, then ``<channel>/``, mode 0700),
+channel's state folder on the host's disk (``$BUS_DEFS_BENCH_DIR``, else ``bench/`` where the state
+lives, :func:`host_root`; then ``<channel>/``, mode 0700),
 which the guest sees through hostfs:
 
 * ``bench.json`` (host): channel, the guest's pid and umid, when it started, kernel version;
@@ -42,6 +42,7 @@ from acldt_opt.bus_host.uml.reaper import Reaper, group_members
 from acldt_opt.bus_host.uml.script import shared_guest_init_script
 from acldt_opt.bus_host.uml.shim import xstate_shim
 from bus_defs.mailbox import post_json
+from bus_defs.state import state_file
 
 __all__ = ["BOOT_TIMEOUT_S", "STALE_S", "GuestInfo", "SharedGuest", "host_root"]
 
@@ -58,13 +59,10 @@ _reapers: dict[Path, Reaper] = {}  # shared guests tied to this process's life (
 
 
 def host_root() -> Path:
-    """Where the shared guests' state folders live: ``$BUS_DEFS_BENCH_DIR``, else
-    ``$XDG_STATE_HOME/acldt/bench``, else ``~/.local/state/acldt/bench``."""
-    if os.environ.get(_ROOT_VAR):
-        return Path(os.environ[_ROOT_VAR]).expanduser().absolute()
-    state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    # the folder keeps its name: a guest started by an older checkout stays findable
-    return Path(state).absolute() / "acldt" / "bench"
+    """Where the shared guests' state folders live: ``$BUS_DEFS_BENCH_DIR``, else ``bench`` in the
+    checkout's ``.acldt/`` (or in ``$ACLDT_STATE_DIR``), else ``$XDG_STATE_HOME/acldt/bench``
+    (:mod:`bus_defs.state`): each checkout has its own shared guests."""
+    return state_file("bench", _ROOT_VAR).absolute()
 
 
 @dataclass
