@@ -101,3 +101,25 @@ def test_sil_help_names_every_state_variable(capsys):
     for var in ("ACLDT_STATE_DIR", "ACLDT_BENCH_KEY", "ACLDT_FSW_STATE", "ACLDT_PLANT_STATE", "BUS_DEFS_BENCH_DIR"):
         assert f"${var}" in text, var
     assert "checkout's .acldt/" in text
+
+
+def test_the_main_jobs_summary_lines_come_from_what_each_step_wrote(tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        import main_summary
+    finally:
+        sys.path.remove(str(ROOT / "tools"))
+    run = tmp_path / "run.json"
+    run.write_text('{"initial": {"max_alpha_deg": 0.7341}, "final": {"max_alpha_deg": 0.347, '
+                   '"all_constraints_met": true}, "evaluations": {"transient": 62}, "wall_s": 171.6}')
+    assert main_summary.main(["optimize", str(run), "through the bus"]) == 0
+    assert capsys.readouterr().out == ("through the bus: Max alpha 0.7341 -> 0.3470 deg, every constraint met, "
+                                       "62 transients, 172 s\n")
+    assert main_summary.main(["optimize", str(tmp_path / "missing.json"), "x"]) == 1  # the step failed
+    log = tmp_path / "step.log"
+    log.write_text("noise\ncase 1 sqp: Max alpha 1 -> 0.5 deg\nwrote out/report/report.md\nmore noise\n")
+    assert main_summary.main(["lines", str(log), "^(case [1-6] |wrote )"]) == 0
+    assert capsys.readouterr().out == "case 1 sqp: Max alpha 1 -> 0.5 deg\nwrote out/report/report.md\n"
+    assert main_summary.main(["lines", str(log), "^nothing"]) == 1
+    text = (ROOT / "tools" / "main.sh").read_text()
+    assert text.count("\nstep ") == 6 and "out/<step>.log" in text and "in all" in text
