@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job (set-up included), outputs in ./out; a few lines per step here, each step's whole output
-# in out/<step>.log (README: about 9 minutes from a fresh clone on 2 cores, 6 once set up):
+# in out/<step>.log (README: about 5½ minutes from a fresh clone on 2 cores, 3½ once set up):
 #   1. set-up (tools/setup.sh: system packages, .venv, the numba cache);
 #   2. the ten published design points of the six cases on the calibrated vehicle, margins and Max α
 #      beside the published values;
