@@ -345,6 +345,7 @@ def test_observers_in_other_terminals_get_every_frame_of_a_run_and_say_so(bench:
     """VCAN-12, VCAN-24: with the shared guest up, a plain `candump -L vcan0` typed in `acldt vcan shell`
     (no -r: the guest's default receive buffer), `acldt record` and the candump of `acldt sil --candump`
     each get every frame of a lockstep run (500 of 500 of every 10 ms frame), and each says so."""
+    from acldt_opt.bench.launcher import settle_capture
     from bus_defs import dbc
 
     plain = tmp_path / "plain.log"
@@ -363,7 +364,7 @@ def test_observers_in_other_terminals_get_every_frame_of_a_run_and_say_so(bench:
         assert sil.returncode == 0, sil.stderr
         _, record_err = record.communicate(timeout=120)
         assert record.returncode == 0, record_err
-        time.sleep(1.0)  # the plain candump writes out what it still holds
+        settle_capture(plain, quiet_s=1.0, timeout=60)  # the plain candump catches up (Ctrl-C drops its queue)
         shell.send_signal(signal.SIGINT)
         _, shell_err = shell.communicate(timeout=60)
     finally:

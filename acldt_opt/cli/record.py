@@ -67,7 +67,7 @@ def _record_here(args: argparse.Namespace) -> int:
     finally:
         notifier.stop()
         after = tx_packets(cfg.channel)
-        _drain(bus, [rec.listener, done, seen])
+        _drain(bus, [rec.listener, done, seen], until=time.time())
         bus.shutdown()
         summary = rec.finish()
     print(f"acldt record: {summary['frames']} frames, {summary['events']} events"
@@ -76,9 +76,12 @@ def _record_here(args: argparse.Namespace) -> int:
     return 0
 
 
-def _drain(bus, listeners) -> None:
-    """Hand the listeners what is still queued on the socket once recording stopped."""
-    while (msg := bus.recv(timeout=0.02)) is not None:
+def _drain(bus, listeners, until: float) -> None:
+    """Hand the listeners what is still queued on the socket once recording stopped: every frame
+    received by the time ``until`` (wall clock, the frames' timestamps), waiting up to 0.1 s for one
+    (a frame the interface counted may reach the socket a moment later), 2 s at most."""
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and (msg := bus.recv(timeout=0.1)) is not None and msg.timestamp <= until:
         for listener in listeners:
             listener(msg)
 
