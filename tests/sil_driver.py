@@ -25,7 +25,7 @@ import can
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc
-from bus_defs.config import BusConfig, open_bus
+from bus_defs.config import BusConfig, enlarge_receive_buffer, open_bus
 from flight_sw.params import PARAMS
 from plant_sim.vehicle import default_vehicle
 
@@ -94,34 +94,60 @@ def inject() -> dict:
         bus.shutdown()
 
 
-def kill() -> dict:
-    bus = open_bus(BusConfig(channel=CHANNEL))
+def _kill_once(bus) -> dict:
+    truth_id = dbc.frame_id("TRUTH_1")
+    # Only TRUTH_1 while the run is watched for its cycle 100: a reader that decodes every frame of a
+    # lockstep run in the same one-CPU guest fell 400 cycles behind under load (CI), and its kill came
+    # after the run had ended.
+    bus.set_filters([{"can_id": truth_id, "can_mask": 0x7FF, "extended": False}])
+    proc = _sil()
+    _wait_cycle(bus, 1)
+    children = _children(proc.pid)  # looked up before cycle 100: the kill follows the cycle at once
+    plant = [p for p, cmd in children.items() if b"plant_sim" in cmd]
+    fsw = [p for p, cmd in children.items() if b"flight_sw" in cmd]
+    assert len(plant) == 1 and len(fsw) == 1, children
+    _wait_cycle(bus, 100)
+    t_kill = time.monotonic()
     try:
-        proc = _sil()
-        _wait_cycle(bus, 100)
-        children = _children(proc.pid)
-        plant = [p for p, cmd in children.items() if b"plant_sim" in cmd]
-        fsw = [p for p, cmd in children.items() if b"flight_sw" in cmd]
-        assert len(plant) == 1 and len(fsw) == 1, children
-        t_kill = time.monotonic()
         os.kill(plant[0], signal.SIGKILL)
-        rx = dbc.Receiver(None)
-        t_fault, stale, echoes = None, None, []
-        while proc.poll() is None and time.monotonic() - t_kill < 120:
-            msg = bus.recv(timeout=0.2)
-            if msg is None:
-                continue
-            got = rx.check(msg)
-            if got.name == "ACT_CMD" and got.values is not None:
-                echoes.append(int(got.values["CYCLE_ECHO"]))
-            if got.name == "STATUS_FSW" and got.accepted and int(got.values["FSW_MODE"]) == 2 and t_fault is None:
-                t_fault = time.monotonic() - t_kill
-            if got.name == "FAULTS_FSW" and got.accepted and t_fault is not None and stale is None:
-                stale = int(got.values["STALE"])
-        result = _finish(proc)
-        result.update(t_fault=t_fault, t_exit=time.monotonic() - t_kill, stale=stale,
-                      last_command_sent=echoes.count(max(echoes)) if echoes else 0,
-                      fsw_left=Path(f"/proc/{fsw[0]}").exists())
+    except ProcessLookupError:  # the run ended (and its plant with it) before the kill
+        return {"rc": _finish(proc)["rc"], "sil": None, "last_truth_cycle": 499}
+    last_truth = 100  # the last cycle the plant flew: what is still queued tells
+    while (msg := bus.recv(timeout=0.05)) is not None:
+        if msg.arbitration_id == truth_id:
+            last_truth = max(last_truth, int(dbc.decode("TRUTH_1", bytes(msg.data))["CYCLE"]))
+    bus.set_filters(None)
+    rx = dbc.Receiver(None)
+    t_fault, stale, echoes = None, None, []
+    while proc.poll() is None and time.monotonic() - t_kill < 120:
+        msg = bus.recv(timeout=0.2)
+        if msg is None:
+            continue
+        got = rx.check(msg)
+        if got.name == "ACT_CMD" and got.values is not None:
+            echoes.append(int(got.values["CYCLE_ECHO"]))
+        if got.name == "STATUS_FSW" and got.accepted and int(got.values["FSW_MODE"]) == 2 and t_fault is None:
+            t_fault = time.monotonic() - t_kill
+        if got.name == "FAULTS_FSW" and got.accepted and t_fault is not None and stale is None:
+            stale = int(got.values["STALE"])
+    result = _finish(proc)
+    result.update(t_fault=t_fault, t_exit=time.monotonic() - t_kill, stale=stale, last_truth_cycle=last_truth,
+                  last_command_sent=echoes.count(max(echoes)) if echoes else 0,
+                  fsw_left=Path(f"/proc/{fsw[0]}").exists())
+    return result
+
+
+def kill(attempts: int = 3) -> dict:
+    """The plant killed in the run; a kill that came after the run's last cycle (the plant flew all
+    500: nothing was tested) is tried again, up to ``attempts`` times, and the tries are reported."""
+    bus = open_bus(BusConfig(channel=CHANNEL))
+    enlarge_receive_buffer(bus)
+    try:
+        for attempt in range(1, attempts + 1):
+            result = _kill_once(bus)
+            result["attempt"] = attempt
+            if result["last_truth_cycle"] < 499:
+                break
         return result
     finally:
         bus.shutdown()

@@ -173,6 +173,7 @@ def test_injected_bad_frames_are_counted_and_ignored_and_the_run_gives_the_same_
 
 def test_killing_the_plant_faults_the_fsw_in_bounded_cycles_and_sil_exits_non_zero(tmp_path: Path) -> None:
     r = _scenario("kill", tmp_path)
+    assert r["last_truth_cycle"] < 499, f"the kill came after the run's last cycle in {r['attempt']} tries"
     assert r["rc"] == 1 and r["sil"] is not None and not r["sil"]["valid"]
     assert r["sil"]["reason"].startswith("flight software in FAULT")
     hold = 5  # FswConfig.hold_cycles; lockstep watchdog 2 s per missed cycle
