@@ -34,11 +34,13 @@ def one_run(arm: str, out: Path) -> dict[str, Any]:
     """One real-time run in a guest of its own under ``arm``'s host scheduling; its JSON (or an error)."""
     load = os.getloadavg()[0]
     with open(out, "w") as f:
-        rc = subprocess.run([sys.executable, "-c", _CHILD, arm, *SIL], stdout=f, stderr=subprocess.DEVNULL).returncode
+        run = subprocess.run([sys.executable, "-c", _CHILD, arm, *SIL], stdout=f, stderr=subprocess.PIPE, text=True)
+    rc = run.returncode
     try:
         r = json.loads(out.read_text())
-    except ValueError:
-        return {"arm": arm, "rc": rc, "error": "no JSON", "load": load}
+    except ValueError:  # the run's own last words say why (e.g. no bench key: `acldt key init`)
+        said = [line for line in run.stderr.splitlines() if line.strip()]
+        return {"arm": arm, "rc": rc, "error": f"no JSON: {said[-1] if said else 'nothing on stderr'}", "load": load}
     jit = (r.get("timing") or {}).get("abs_jitter_us", {})
     host = r.get("host", {})
     return {"arm": arm, "rc": rc, "load": load, "valid": r["valid"], "late": r["load"]["late_commands"],
@@ -93,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
                             f"{r['p99_jitter_us']:7.0f} us  max {r['max_jitter_us']:7.0f} us  host worst 100 ms "
                             f"{r['worst_window_ms']} ms, steal {r['steal_ms']} ms  ({r['scheduling']}; "
                             f"{time.monotonic() - t0:.0f} s)"), flush=True)
+                    if "error" in r and len(rows) == 1:  # the first run could not fly: none will
+                        print(f"host_rt_benchmark: stopped: the first run gave {r['error']}", file=sys.stderr)
+                        return 1
     finally:
         if hog is not None:
             hog.kill()
