@@ -25,6 +25,7 @@ reads from a :class:`can.Message`.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import select
 import socket
@@ -34,8 +35,8 @@ from typing import Final
 
 import can
 
-__all__ = ["COARSE_S", "CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "RawFrame",
-           "exact_filters", "pack_filters", "raw_socket"]
+__all__ = ["COARSE_S", "CAN_EFF_FLAG", "CAN_ERR_FLAG", "CAN_FRAME", "CAN_RTR_FLAG", "FrameIO", "MultiRecv",
+           "RawFrame", "control_of", "exact_filters", "pack_filters", "raw_socket", "timestamp_of"]
 
 #: linux/can.h: flags in the 32-bit ``can_id`` of ``struct can_frame`` and of a filter
 CAN_EFF_FLAG: Final = 0x80000000
@@ -55,6 +56,8 @@ COARSE_S: Final = 0.05
 _TIMESPEC: Final = struct.Struct("@ll")
 _SO_TIMESTAMPNS: Final = getattr(socket, "SO_TIMESTAMPNS", 35)
 _ANC_SIZE: Final = socket.CMSG_SPACE(_TIMESPEC.size)
+#: ``struct cmsghdr``: cmsg_len (size_t), cmsg_level, cmsg_type (int)
+_CMSG_HEAD: Final = struct.Struct("@Nii")
 
 
 def exact_filters(ids: Iterable[int]) -> list[dict]:
@@ -104,6 +107,37 @@ class RawFrame:
         return len(self.data)
 
 
+def _mmsg_vector(n: int, control: int = 0):
+    """``n`` ``struct mmsghdr`` (ctypes), each with one ``struct can_frame`` buffer (and ``control``
+    bytes of ancillary data): (ctypes, the vector, its type, the frames' buffer, the controls' buffer)."""
+    import ctypes
+
+    class IoVec(ctypes.Structure):
+        _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+    class MsgHdr(ctypes.Structure):
+        _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.POINTER(IoVec)),
+                    ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                    ("flags", ctypes.c_int)]
+
+    class MMsgHdr(ctypes.Structure):
+        _fields_ = [("hdr", MsgHdr), ("len", ctypes.c_uint)]
+
+    buf = ctypes.create_string_buffer(_CAN_MTU * n)
+    ctl = ctypes.create_string_buffer(max(control * n, 1))
+    iov = (IoVec * n)()
+    msgs = (MMsgHdr * n)()
+    base, ctl_base = ctypes.addressof(buf), ctypes.addressof(ctl)
+    for i in range(n):
+        iov[i].base, iov[i].len = base + _CAN_MTU * i, _CAN_MTU
+        msgs[i].hdr.iov = ctypes.pointer(iov[i])
+        msgs[i].hdr.iovlen = 1
+        if control:
+            msgs[i].hdr.control, msgs[i].hdr.controllen = ctl_base + control * i, control
+    msgs._keep = iov  # the frames' iovecs live as long as the vector
+    return ctypes, msgs, MMsgHdr, buf, ctl
+
+
 class _MultiSend:
     """``sendmmsg(2)`` through ctypes (Python has no binding): up to :data:`MAX_BATCH` frames in one
     system call, in order — what the kernel does for each is exactly a ``send``."""
@@ -111,34 +145,13 @@ class _MultiSend:
     MAX_BATCH = 32
 
     def __init__(self, fd: int) -> None:
-        import ctypes
-
-        class IoVec(ctypes.Structure):
-            _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
-
-        class MsgHdr(ctypes.Structure):
-            _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.POINTER(IoVec)),
-                        ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
-                        ("flags", ctypes.c_int)]
-
-        class MMsgHdr(ctypes.Structure):
-            _fields_ = [("hdr", MsgHdr), ("len", ctypes.c_uint)]
-
+        ctypes, self.msgs, mmsghdr, self.buf, _ = _mmsg_vector(self.MAX_BATCH)
         libc = ctypes.CDLL(None, use_errno=True)
         self._sendmmsg = libc.sendmmsg
-        self._sendmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(MMsgHdr), ctypes.c_uint, ctypes.c_int]
+        self._sendmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(mmsghdr), ctypes.c_uint, ctypes.c_int]
         self._sendmmsg.restype = ctypes.c_int
         self._ctypes = ctypes
         self.fd = fd
-        n = self.MAX_BATCH
-        self.buf = ctypes.create_string_buffer(_CAN_MTU * n)
-        self.iov = (IoVec * n)()
-        self.msgs = (MMsgHdr * n)()
-        base = ctypes.addressof(self.buf)
-        for i in range(n):
-            self.iov[i].base, self.iov[i].len = base + _CAN_MTU * i, _CAN_MTU
-            self.msgs[i].hdr.iov = ctypes.pointer(self.iov[i])
-            self.msgs[i].hdr.iovlen = 1
 
     def send(self, frames: bytes, count: int) -> int:
         """Send ``count`` packed ``struct can_frame`` (``frames``, 16 bytes each); frames sent."""
@@ -148,6 +161,59 @@ class _MultiSend:
             err = self._ctypes.get_errno()
             raise can.CanOperationError(f"Failed to transmit: {os.strerror(err)}", err)
         return sent
+
+
+class MultiRecv:
+    """``recvmmsg(2)`` through ctypes: every frame queued on a raw CAN socket (up to ``max_batch``) with
+    its kernel receive time (``SO_TIMESTAMPNS``, turned on here) in one non-blocking system call,
+    into buffers allocated once: :attr:`frames` (``struct can_frame``, 16 bytes each) and
+    :attr:`controls` (:data:`CONTROL_SIZE` bytes of ancillary data each). Nothing per frame in Python."""
+
+    #: bytes of ancillary data per frame: one ``cmsghdr`` with a ``struct timespec``
+    CONTROL_SIZE: Final = _ANC_SIZE
+
+    def __init__(self, sock: socket.socket, max_batch: int = 256) -> None:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        ctypes, self._msgs, mmsghdr, self.frames, self.controls = _mmsg_vector(max_batch, self.CONTROL_SIZE)
+        libc = ctypes.CDLL(None, use_errno=True)
+        self._recvmmsg = libc.recvmmsg
+        self._recvmmsg.argtypes = [ctypes.c_int, ctypes.POINTER(mmsghdr), ctypes.c_uint, ctypes.c_int,
+                                   ctypes.c_void_p]
+        self._recvmmsg.restype = ctypes.c_int
+        self._ctypes = ctypes
+        self.fd = sock.fileno()
+        self.max_batch = max_batch
+        self._used = 0
+
+    def recv(self) -> int:
+        """Take what is queued (at most ``max_batch``) into the buffers; how many frames (0: none)."""
+        for i in range(self._used):  # the kernel wrote back the lengths of the last call's controls
+            self._msgs[i].hdr.controllen = self.CONTROL_SIZE
+        n = self._recvmmsg(self.fd, self._msgs, self.max_batch, socket.MSG_DONTWAIT, None)
+        if n < 0:
+            err = self._ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                n = 0
+            else:
+                raise can.CanOperationError(f"Failed to receive: {os.strerror(err)}", err)
+        self._used = n
+        return n
+
+
+def timestamp_of(control: bytes) -> float:
+    """The receive time in one frame's ancillary data from :class:`MultiRecv` (0.0 if it has none)."""
+    length, level, kind = _CMSG_HEAD.unpack_from(control)
+    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and length >= _CMSG_HEAD.size + _TIMESPEC.size:
+        sec, nsec = _TIMESPEC.unpack_from(control, _CMSG_HEAD.size)
+        return sec + nsec * 1e-9
+    return 0.0
+
+
+def control_of(stamp: float) -> bytes:
+    """The ancillary data a frame received at ``stamp`` has (:class:`MultiRecv`'s layout)."""
+    sec = int(stamp)
+    head = _CMSG_HEAD.pack(_CMSG_HEAD.size + _TIMESPEC.size, socket.SOL_SOCKET, _SO_TIMESTAMPNS)
+    return (head + _TIMESPEC.pack(sec, round((stamp - sec) * 1e9))).ljust(_ANC_SIZE, b"\0")
 
 
 class FrameIO:
