@@ -10,7 +10,10 @@ decoded signal goes to ``/bus/<FRAME>/<SIGNAL>`` (names as written in the DBC) o
 * ``wall_time`` — the frame's receive timestamp, in real-time mode (``wall_time=True``, or once a
   ``SIM_CTRL`` with ``SIM_MODE = REALTIME`` is seen when ``wall_time=None``).
 
-Values are buffered per entity and sent with Rerun's columnar ``send_columns`` every
+Values are logged in the project's display units (:func:`display_unit`: an angle in degrees, an
+angular rate in deg/s, everything else in its DBC unit), as every recording of the project logs
+them, so that a bus recording overlays the in-process one (docs/rerun.md, the unit policy); the DBC
+and the wire stay in radians. Values are buffered per entity and sent with Rerun's columnar ``send_columns`` every
 ``flush_frames`` frames (and on :meth:`stop`), so a frame costs a decode and a few list appends.
 Events go to ``/events/<kind>`` as ``TextLog`` entries: E2E errors and lost frames (checked by
 :class:`bus_defs.receive.Receiver`), flight-software and plant mode changes, simulation commands,
@@ -21,7 +24,8 @@ no decoding, no Rerun stream and its threads), so that recording costs the nodes
 deadlines; :meth:`FrameCapture.replay` hands the kept frames to a :class:`RerunRecorder` after the
 run. The recording is the same as a live one (same entities, values, ``cycle``/``sim_time``/
 ``wall_time`` and events, from the frames' own receive timestamps); only Rerun's automatic
-``log_time`` is the time of the conversion.
+``log_time`` is the time of the conversion. (A bench in a guest is recorded by the host: its
+frames come through a file, :mod:`bus_defs.tap`.)
 
 Nothing here knows a control law or physics. ``rerun`` is imported only when a recorder or a stream
 is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
@@ -29,10 +33,11 @@ is made, so the bus nodes (which import ``bus_defs``) never pay its import time.
 
 from __future__ import annotations
 
+import contextlib
+import math
 import struct
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Final
 
 import can
@@ -47,13 +52,16 @@ from bus_defs.database import (
     frame_info,
     frame_names,
 )
-from bus_defs.errors import BusDefsError
 from bus_defs.receive import FrameCheck, Received, Receiver
+from bus_defs.rerun_stream import APP_ID, RecorderError, ViewerError, close_stream, open_stream, rerun_module
 
-__all__ = ["APP_ID", "FrameCapture", "RecorderError", "RerunRecorder", "close_stream", "entity_path", "open_stream"]
+__all__ = ["APP_ID", "DEG_PER_RAD", "FrameCapture", "RecorderError", "RerunRecorder", "ViewerError", "close_stream",
+           "display_unit", "entity_path", "open_stream", "signal_display"]
 
-#: The Rerun application id of every recording this project writes.
-APP_ID: Final = "acldt_sil"
+#: Degrees per radian: the one conversion of the display units (:func:`display_unit`).
+DEG_PER_RAD: Final = 180.0 / math.pi
+#: DBC unit → (the unit a recording shows, the factor): angles where a person reads them in degrees
+_DISPLAY: Final = {"rad": ("deg", DEG_PER_RAD), "rad/s": ("deg/s", DEG_PER_RAD)}
 #: Signals with the cycle counter (``CYCLE`` of a cycle set's header; ``CYCLE_ECHO`` of ``ACT_CMD``).
 _CYCLE_SIGNALS: Final = (CYCLE_SIGNAL, "CYCLE_ECHO")
 #: The DBC's cycle sets (``CycleSet``): a tagged frame's cycle is reconciled with its own set's header.
@@ -63,8 +71,16 @@ _MODE_SIGNALS: Final = (("STATUS_FSW", "FSW_MODE"), ("STATUS_PLANT", "PLANT_STAT
                         ("STATUS_TUNER", "TUNER_STATE"))
 
 
-class RecorderError(BusDefsError, RuntimeError):
-    """A recording cannot be written or a viewer cannot be reached; the message says why."""
+def display_unit(unit: str) -> tuple[str, float]:
+    """(the unit a recording shows, the factor from ``unit``): radians and radians per second in
+    degrees and deg/s, every other unit (ft, ft/s, us, gains) as it is (the project's unit policy for
+    recordings, docs/rerun.md; the bus itself carries the DBC's units)."""
+    return _DISPLAY.get(unit, (unit, 1.0))
+
+
+def signal_display(frame: str, signal: str) -> tuple[str, float]:
+    """:func:`display_unit` of DBC signal ``frame.signal``."""
+    return display_unit(frame_info(frame).message.get_signal_by_name(signal).unit or "")
 
 
 def entity_path(frame: str, signal: str) -> str:
@@ -75,45 +91,6 @@ def entity_path(frame: str, signal: str) -> str:
 def _base_period() -> float:
     periods = [p for p in (cycle_time(n) for n in frame_names()) if p]
     return min(periods)
-
-
-def open_stream(recording_id: str | None = None, *, rrd: str | Path | None = None, spawn: bool = False,
-                connect: str | None = None, blueprint: Any = None, app_id: str = APP_ID) -> Any:
-    """A Rerun ``RecordingStream`` writing to ``rrd`` and/or streaming to a viewer.
-
-    ``spawn`` starts a local viewer (``rerun`` on the PATH); ``connect`` is a viewer's gRPC URL
-    (``rerun+http://HOST:9876/proxy``). ``blueprint`` is sent as the default layout.
-
-    :raises RecorderError: when the file cannot be written or no viewer can be reached.
-    """
-    import rerun as rr
-
-    rec = rr.RecordingStream(app_id, recording_id=recording_id)
-    sinks: list[Any] = []
-    try:
-        if spawn:
-            rec.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
-        if connect:
-            sinks.append(rr.GrpcSink(connect))
-        if rrd is not None:
-            sinks.append(rr.FileSink(str(rrd)))
-        if not sinks:
-            raise RecorderError("nothing to record to: give a .rrd file, spawn or connect")
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
-    except RecorderError:
-        raise
-    except Exception as exc:  # rerun raises plain RuntimeError/OSError/ValueError for these
-        what = "start a Rerun viewer (is `rerun` installed and a display reachable?)" if spawn else (
-            f"reach the Rerun viewer at {connect}" if connect else f"write {rrd}")
-        raise RecorderError(f"cannot {what}: {exc}") from exc
-    return rec
-
-
-def close_stream(recording: Any, timeout_s: float = 30.0) -> None:
-    """Send everything still queued and close the sinks (a ``.rrd`` file gets its footer)."""
-    recording.flush(timeout_sec=timeout_s)
-    recording.disconnect()
 
 
 #: One kept frame: receive timestamp, identifier, flags (extended, remote, error), DLC, 8 data bytes.
@@ -152,21 +129,14 @@ class FrameCapture(can.Listener):
             self._full.append(self._buf)
             self._buf = bytearray(_RECORD.size * self.chunk)
             self._n = 0
-        flags = (_EXTENDED if msg.is_extended_id else 0) | (_REMOTE if msg.is_remote_frame else 0) | (
-            _ERROR if msg.is_error_frame else 0)
-        _RECORD.pack_into(self._buf, self._n * _RECORD.size, msg.timestamp, msg.arbitration_id, flags, msg.dlc,
-                          bytes(msg.data[:8]))
+        _pack_frame(self._buf, self._n * _RECORD.size, msg)
         self._n += 1
 
     def messages(self) -> Iterator[can.Message]:
         """The kept frames as python-can messages, in the order heard."""
         for buf in [*self._full, self._buf]:
             n = self.chunk if buf is not self._buf else self._n
-            for stamp, fid, flags, dlc, data in _RECORD.iter_unpack(memoryview(buf)[:n * _RECORD.size]):
-                remote = bool(flags & _REMOTE)
-                yield can.Message(timestamp=stamp, arbitration_id=fid, is_extended_id=bool(flags & _EXTENDED),
-                                  is_remote_frame=remote, is_error_frame=bool(flags & _ERROR), dlc=dlc,
-                                  data=None if remote else data[:dlc], check=False)
+            yield from _unpack_frames(memoryview(buf)[:n * _RECORD.size])
 
     def replay(self, recorder: RerunRecorder) -> None:
         """Every kept frame into ``recorder``, in the order heard, then :meth:`RerunRecorder.stop`."""
@@ -177,11 +147,28 @@ class FrameCapture(can.Listener):
         recorder.stop()
 
 
+def _pack_frame(buf: bytearray, offset: int, msg: can.Message) -> None:
+    """``msg`` as one 22-byte record (receive timestamp, identifier, flags, DLC, data) at ``offset``."""
+    flags = (_EXTENDED if msg.is_extended_id else 0) | (_REMOTE if msg.is_remote_frame else 0) | (
+        _ERROR if msg.is_error_frame else 0)
+    _RECORD.pack_into(buf, offset, msg.timestamp, msg.arbitration_id, flags, msg.dlc, bytes(msg.data[:8]))
+
+
+def _unpack_frames(data: bytes | memoryview) -> Iterator[can.Message]:
+    """The python-can messages of whole records in ``data`` (22 bytes each: :func:`pack_frame`)."""
+    for stamp, fid, flags, dlc, payload in _RECORD.iter_unpack(data):
+        remote = bool(flags & _REMOTE)
+        yield can.Message(timestamp=stamp, arbitration_id=fid, is_extended_id=bool(flags & _EXTENDED),
+                          is_remote_frame=remote, is_error_frame=bool(flags & _ERROR), dlc=dlc,
+                          data=None if remote else payload[:dlc], check=False)
+
+
 @dataclass(slots=True)
 class _Column:
     cycle: list[int] = field(default_factory=list)
     wall: list[float] = field(default_factory=list)
     value: list[float] = field(default_factory=list)
+    scale: float = 1.0  # DBC unit → display unit
 
 
 class RerunRecorder(can.Listener):
@@ -191,12 +178,16 @@ class RerunRecorder(can.Listener):
     :param flush_frames: frames buffered between two columnar sends.
     :param wall_time: log the ``wall_time`` timeline: ``True``, ``False``, or ``None`` (from the
         first ``SIM_CTRL`` that says real time).
+    :param colors: the series colour of some entities (``/bus/<FRAME>/<SIGNAL>`` → RGB); Rerun picks the rest.
+    :param widths: the series line width of some entities (UI points).
     """
 
-    def __init__(self, recording: Any, *, flush_frames: int = 2000, wall_time: bool | None = None) -> None:
-        import rerun as rr
-
-        self._rr = rr
+    def __init__(self, recording: Any, *, flush_frames: int = 2000, wall_time: bool | None = None,
+                 colors: Mapping[str, tuple[int, int, int]] | None = None,
+                 widths: Mapping[str, float] | None = None) -> None:
+        self._rr = rerun_module()
+        self.colors = dict(colors or {})
+        self.widths = dict(widths or {})
         self.recording = recording
         self.flush_frames = flush_frames
         self.wall_time = wall_time
@@ -220,11 +211,16 @@ class RerunRecorder(can.Listener):
         self._declare_series()
 
     def _declare_series(self) -> None:
-        """Static names (with units) per signal, so the viewer's legends read ``ALPHA [rad]``."""
+        """Static names (with display units) per signal, so the viewer's legends read ``ALPHA [deg]``,
+        and the colours and widths asked for (entity path → RGB, UI points)."""
         for name in frame_names():
             for sig in frame_info(name).message.signals:
-                label = f"{name}.{sig.name}" + (f" [{sig.unit}]" if sig.unit else "")
-                self.recording.log(entity_path(name, sig.name), self._rr.SeriesLines(names=label), static=True)
+                unit, _ = display_unit(sig.unit or "")
+                label = f"{name}.{sig.name}" + (f" [{unit}]" if unit else "")
+                path = entity_path(name, sig.name)
+                color, width = self.colors.get(path), self.widths.get(path)
+                self.recording.log(path, self._rr.SeriesLines(names=label, colors=None if color is None else [color],
+                                                              widths=None if width is None else [width]), static=True)
 
     # ------------------------------------------------------------------ can.Listener
 
@@ -250,11 +246,13 @@ class RerunRecorder(can.Listener):
         self._event(kind, text, level)
 
     def stop(self) -> None:
-        """Send what is buffered and flush the stream (the listener ignores frames afterwards)."""
+        """Send what is buffered and start the stream's flush (the listener ignores frames afterwards;
+        :func:`close_stream` waits for it and says what a viewer that went away did not get)."""
         if self._stopped:
             return
         self.flush()
-        self.recording.flush()
+        with contextlib.suppress(RuntimeError):  # a viewer gone: close_stream reports it
+            self.recording.flush(timeout_sec=0.0)
         self._stopped = True
 
     # ------------------------------------------------------------------ recording
@@ -287,7 +285,8 @@ class RerunRecorder(can.Listener):
         for sig, value in values.items():
             col = columns.get(sig)
             if col is None:
-                col = columns[sig] = self._buffers[entity_path(name, sig)] = _Column()
+                col = columns[sig] = self._buffers[entity_path(name, sig)] = _Column(
+                    scale=signal_display(name, sig)[1])
             col.cycle.append(k)
             col.wall.append(stamp)
             col.value.append(value)
@@ -308,7 +307,7 @@ class RerunRecorder(can.Listener):
             if wall:
                 indexes.append(rr.TimeColumn("wall_time", timestamp=np.asarray(col.wall, dtype=np.float64)))
             rr.send_columns(path, indexes=indexes,
-                            columns=rr.Scalars.columns(scalars=np.asarray(col.value, dtype=np.float64)),
+                            columns=rr.Scalars.columns(scalars=np.asarray(col.value, dtype=np.float64) * col.scale),
                             recording=self.recording)
             col.cycle.clear()
             col.wall.clear()

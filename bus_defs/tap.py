@@ -54,29 +54,35 @@ def idle_priority() -> str:
 
 def tap(channel: str, path: str | os.PathLike[str], *, every_s: float = 0.1,
         stop: Callable[[], bool] = lambda: False, on_batch: Callable[[memoryview, int], bool] | None = None) -> int:
-    """Append every frame on ``channel`` to ``path`` (which must exist) until ``stop()``, then what is
-    still queued; ``on_batch(frames, n)`` sees each batch's ``struct can_frame`` buffer and may end the
-    tap by returning True. The frames written."""
+    """Append every frame on ``channel`` to ``path`` (which must exist) until ``stop()``; ``on_batch(frames,
+    n)`` sees each batch's ``struct can_frame`` buffer and may end the tap by returning True. Once ended,
+    what reaches the socket within ``every_s`` more is still taken (a frame the interface has counted may
+    be queued a moment later). The frames written."""
     sock = raw_socket(channel, None, rcvbuf=RCVBUF)
     rx = MultiRecv(sock)
     fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-    total, c = 0, rx.CONTROL_SIZE
+    c = rx.CONTROL_SIZE
     frames, controls = memoryview(rx.frames), memoryview(rx.controls)
+    total, ending = 0, False
+
+    def drain() -> bool:
+        nonlocal total
+        ended = False
+        while (n := rx.recv()) > 0:
+            os.writev(fd, [HEADER.pack(n, c), frames[:n * _FRAME], controls[:n * c]])
+            total += n
+            ended = bool(on_batch is not None and on_batch(frames, n)) or ended
+            if n < rx.max_batch:
+                break
+        return ended
+
     try:
-        done = False
         while True:
-            last = done or stop()
-            while (n := rx.recv()) > 0:
-                os.writev(fd, [HEADER.pack(n, c), frames[:n * _FRAME], controls[:n * c]])
-                total += n
-                if on_batch is not None and on_batch(frames, n):
-                    last = True
-                if n < rx.max_batch:
-                    break
-            if last:
-                return total
+            ending = stop() or drain() or ending
             time.sleep(every_s)
-            done = stop()
+            if ending:
+                drain()
+                return total
     finally:
         os.close(fd)
         sock.close()

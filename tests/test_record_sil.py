@@ -1,5 +1,7 @@
-"""The bus recording of a SIL run (docs/rerun.md REC-8, REC-9): ``acldt sil --rrd`` on vcan (host or
-one User-Mode Linux guest) read back with rerun-sdk and compared with the candump log of the same run."""
+"""The bus recording of a SIL run (docs/rerun.md REC-8, REC-9, REC-16): ``acldt sil --rrd`` on vcan (host or
+one User-Mode Linux guest: the recording is made by the command on the host from the frames the bench
+forwards) read back with rerun-sdk and compared with the candump log of the same run and with the
+in-process run of the same design it holds beside the bench's signals."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from conftest import CYCLIC_10MS
 from acldt_opt.bus_host import uml, vcan
 from bus_defs import dbc
 from bus_defs.database import frame_info, lookup_id
-from bus_defs.recorder import entity_path
+from bus_defs.recorder import entity_path, signal_display
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(not (vcan.native_vcan_available() or uml.uml_available()),
@@ -53,9 +55,9 @@ def test_sil_recording_holds_every_signal_of_every_cyclic_frame_equal_to_candump
     for name in CYCLIC_10MS:
         for sig in sorted(frame_info(name).signals):
             t, values = series(st, entity_path(name, sig), "sim_time")
-            want = [row[sig] for row in log[name]]
+            want = np.asarray([row[sig] for row in log[name]], dtype=float) * signal_display(name, sig)[1]
             assert len(t) == 500, (name, sig, len(t))
-            np.testing.assert_array_equal(values, np.asarray(want, dtype=float), err_msg=f"{name}.{sig}")
+            np.testing.assert_array_equal(values, want, err_msg=f"{name}.{sig}")  # in the display unit
             np.testing.assert_allclose(t, np.arange(500) * 0.01, atol=1e-9, err_msg=f"{name}.{sig}")
 
 
@@ -69,3 +71,26 @@ def test_sil_recording_holds_the_heartbeats_and_the_events(sil_run) -> None:
     assert any("PARAM_COMMIT" in p for p in params) and any("PARAM_ACK COMMIT: OK" in p for p in params)
     _, modes = series(st, "/events/mode", "log_time", "TextLog:text")
     assert any("STATUS_FSW.FSW_MODE" in m and "-> RUN" in m for m in modes)
+
+
+def test_sil_recording_overlays_the_bench_on_the_in_process_run_of_the_same_design(sil_run) -> None:
+    """REC-16: the model's histories are in the SIL recording under the evaluate recording's entities, on
+    the same timelines and in the same units as the bench's signals, so that each bench signal lies on its
+    model signal: a lockstep bench equals the model to half a wire LSB (α to the bit)."""
+    from acldt_opt.record import blueprint, signals
+    from acldt_opt.record.transient import entity
+
+    d, _ = sil_run
+    st = store(d / "case4.rrd")
+    for name in signals.BUS:
+        frame, sig = signals.BUS[name]
+        tb, bench = series(st, signals.bus_entity(name), "sim_time")
+        tm, model = series(st, entity(name), "sim_time")
+        assert len(model) == 500, name
+        np.testing.assert_allclose(tb, tm, rtol=0, atol=1e-9, err_msg=name)
+        lsb = frame_info(frame).message.get_signal_by_name(sig).scale * signal_display(frame, sig)[1]
+        np.testing.assert_allclose(bench, model, rtol=0, atol=0.5 * lsb + 1e-12, err_msg=name)
+    np.testing.assert_array_equal(*(series(st, e, "sim_time")[1] for e in ("/bus/TRUTH_2/ALPHA", entity("alpha"))))
+    views = blueprint.overlay_views()
+    assert len(views) == len(blueprint.LOOPS)
+

@@ -17,7 +17,16 @@ from rrd_readback import entities, series, store  # noqa: E402
 
 from bus_defs import dbc  # noqa: E402
 from bus_defs.database import frame_info  # noqa: E402
-from bus_defs.recorder import RecorderError, RerunRecorder, close_stream, entity_path, open_stream  # noqa: E402
+from bus_defs.recorder import (  # noqa: E402
+    DEG_PER_RAD,
+    RecorderError,
+    RerunRecorder,
+    close_stream,
+    display_unit,
+    entity_path,
+    open_stream,
+    signal_display,
+)
 
 CYCLES = 60
 
@@ -58,8 +67,26 @@ def test_every_signal_is_logged_on_sim_time_and_cycle(tmp_path):
     k, alpha = series(st, "/bus/TRUTH_2/ALPHA", "cycle")
     np.testing.assert_array_equal(k, np.arange(CYCLES))
     want = [dbc.decode("TRUTH_2", m.data)["ALPHA"] for m in frames if m.arbitration_id == dbc.frame_id("TRUTH_2")]
-    np.testing.assert_array_equal(alpha, want)
+    np.testing.assert_array_equal(alpha, np.asarray(want) * DEG_PER_RAD)  # the DBC's rad, shown in degrees
     assert "/bus/TRUTH_2/ALPHA" in entities(st)
+
+
+def test_every_angle_is_logged_in_degrees_and_every_other_unit_as_the_dbc_has_it(tmp_path):
+    """The unit policy (REC-15): the bus carries the DBC's units; a recording shows an angle (rad) in
+    degrees and an angular rate (rad/s) in deg/s, as the in-process recordings do, and names the unit."""
+    tx = dbc.Encoder()
+    frames = [m for k in range(CYCLES) for m in _cycle_frames(tx, k)]
+    _record(tmp_path / "r.rrd", frames)
+    st = store(tmp_path / "r.rrd")
+    for frame, sig, unit, scale in (("TRUTH_2", "ALPHA", "deg", DEG_PER_RAD), ("SENSORS_IMU", "THETA_M", "deg",
+                                                                             DEG_PER_RAD),
+                                    ("ACT_CMD", "DELTA_C", "deg", DEG_PER_RAD), ("SENSORS_IMU", "DV_N", "ft/s", 1.0)):
+        want = [dbc.decode(frame, m.data)[sig] * scale for m in frames if m.arbitration_id == dbc.frame_id(frame)]
+        np.testing.assert_array_equal(series(st, entity_path(frame, sig), "cycle")[1], want, err_msg=sig)
+        (label,) = series(st, entity_path(frame, sig), "cycle", "SeriesLines:names")[1][:1] or [None]
+        assert label == f"{frame}.{sig} [{unit}]", label
+    assert display_unit("rad/s") == ("deg/s", DEG_PER_RAD) and display_unit("us") == ("us", 1.0)
+    assert signal_display("FSW_TLM_3", "OMEGA_FB") == ("deg", DEG_PER_RAD)  # an angle (KFB x rate), not a rate
 
 
 def test_cycle_tag_frames_after_the_next_header_keep_their_cycle(tmp_path):

@@ -53,8 +53,8 @@ def processes(commands: list[tuple[str, list[str], Any]]) -> Iterator[dict[str, 
         for name, argv, stdout in commands:
             procs[name] = subprocess.Popen(argv, stdout=stdout, start_new_session=True,
                                            preexec_fn=die_with_parent)
-            if name == "candump":
-                _wait_for_socket(procs[name])
+            if name in ("candump", "tap"):  # it must hear the run's first frame
+                _wait_for_socket(procs[name], name)
         yield procs
     finally:
         for proc in procs.values():
@@ -84,8 +84,9 @@ def settle_capture(path: Path, quiet_s: float = 0.5, timeout: float = 10.0) -> N
         time.sleep(0.05)
 
 
-def _wait_for_socket(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    """Wait until ``proc`` (candump) holds a socket, so that it sees the first frame of the run."""
+def _wait_for_socket(proc: subprocess.Popen, name: str = "candump", timeout: float = 10.0) -> None:
+    """Wait until ``proc`` (``name``: candump, the tap) holds a socket, so that it sees the first frame of
+    the run."""
     deadline = time.monotonic() + timeout
     fd_dir = Path(f"/proc/{proc.pid}/fd")
     while time.monotonic() < deadline and proc.poll() is None:
@@ -95,4 +96,4 @@ def _wait_for_socket(proc: subprocess.Popen, timeout: float = 10.0) -> None:
                 return
         time.sleep(0.01)
     if proc.poll() is not None:
-        raise BenchError(f"candump exited at once (status {proc.returncode})")
+        raise BenchError(f"{name} exited at once (status {proc.returncode})")

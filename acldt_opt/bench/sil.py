@@ -21,6 +21,8 @@ from typing import Any
 from bus_defs import config as bus_config
 from bus_defs.keyring import KeyRing
 from bus_defs.node_runtime import quiet_collector, receive_filters
+from bus_defs.rerun_stream import Serve
+from bus_defs.tap import count_frames
 from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
@@ -29,7 +31,8 @@ from ..analysis.cases import get_case
 from ..analysis.evaluator import InProcessEvaluator
 from ..analysis.transient import TransientConfig
 from ..errors import BenchError
-from ..record.bus import BusRecording
+from ..record.bus import BusRecording, run_recording
+from ..record.model import ModelRun
 from .launcher import processes, settle_capture
 from .load import MAX_LATE_FRACTION
 from .tuner import SilResult, TunerClient, merge_runs
@@ -61,6 +64,8 @@ class SilRun:
     rrd: Path | None = None  # a Rerun recording of every frame (bus_defs.recorder)
     spawn: bool = False  # stream it to a viewer started here
     connect: str | None = None  # stream it to a viewer at this URL
+    serve: Serve | None = None  # serve it from this process (--serve)
+    forward: Path | None = None  # only forward the frames to this file: the recorder is the host's (record.live)
     key_file: Path | None = None  # the bench key (None: flight_sw.upload.default_key_path())
     state_file: Path | None = None  # the FSW's persisted counters (None: flight_sw.freshness default)
     watch_bus: bool = False  # the tuner receives every frame during a run (always when recording)
@@ -72,14 +77,14 @@ class SilRun:
 
 
 def _recording(run: SilRun, delta_limit_rad: float) -> BusRecording | None:
-    """The run's bus recording, or None when it records nothing. In real time the frames are only
-    kept during the run and recorded after it (docs/rerun.md, REC-12): the recorder takes no CPU the
-    nodes need at their deadlines."""
-    if run.rrd is None and not run.spawn and not run.connect:
-        return None
-    return BusRecording(f"sil_case{run.case}_{run.point}_{run.mode}", rrd=run.rrd, spawn=run.spawn,
-                        connect=run.connect, after_run=run.mode == "realtime", wall_time=run.mode == "realtime",
-                        delta_limit_rad=delta_limit_rad)
+    """The run's bus recording here, with the model beside the bench (REC-16), or None when it records
+    nothing here (a forwarded run is recorded by the host: :func:`tap_command`). In real time the
+    frames are only kept during the run and recorded after it (docs/rerun.md, REC-12): the recorder
+    takes no CPU the nodes need at their deadlines."""
+    model = ModelRun(run.case, run.design, noise=run.noise, seed=run.seed, backend=run.backend,
+                     vehicle_path=run.vehicle_path)
+    return run_recording(f"sil_case{run.case}_{run.point}_{run.mode}", run.mode, rrd=run.rrd, spawn=run.spawn,
+                         connect=run.connect, serve=run.serve, delta_limit_rad=delta_limit_rad, model=model)
 
 
 def _lower_the_tuner(run: SilRun, say: Progress) -> None:
@@ -127,6 +132,11 @@ def candump_command(channel: str, log_file: Any) -> tuple[str, list[str], Any]:
     return ("candump", ["stdbuf", "-o", "64K", "candump", "-L", "-r", str(16 << 20), channel], log_file)
 
 
+def tap_command(channel: str, path: Path) -> tuple[str, list[str], Any]:
+    """The tap that forwards every frame to ``path``, where the host's recorder follows it (REC-14)."""
+    return ("tap", [sys.executable, "-m", "bus_defs.tap", "--channel", channel, "--out", str(path)], None)
+
+
 def repeated_runs(client: TunerClient, run: SilRun, crc: int, say: Progress) -> SilResult:
     """``run.repeat`` back-to-back transients (RESET, START ... SIM_RESULT, STOP), merged."""
     results = []
@@ -164,6 +174,8 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
     log_file = open(run.candump, "wb") if run.candump else None  # noqa: SIM115 - closed in finally
     if log_file is not None:
         commands.insert(0, candump_command(run.bus.channel, log_file))
+    if run.forward is not None:
+        commands.insert(0, tap_command(run.bus.channel, run.forward))
     recording = _recording(run, ev.pm.act_lim)
     result: SilResult | None = None
     try:
@@ -196,7 +208,12 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
                 result.recording = done
             say(f"recorded {done['frames']} frames" + (f" into {run.rrd}" if run.rrd else "")
                 + (f" ({done['convert_s']:.1f} s after the run)" if done["after_run"] else ""))
+            if recording.warning:
+                say(f"warning: {recording.warning}")
     assert result is not None
+    if run.forward is not None:
+        result.recording = {"forwarded": count_frames(run.forward), "to": str(run.forward)}
+        say(f"the tap forwarded {result.recording['forwarded']} frames to the recorder on the host")
     in_process = None
     if run.mode == "lockstep" and run.compare:
         say("in-process wire evaluation for the bit-exact comparison")

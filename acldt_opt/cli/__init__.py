@@ -126,7 +126,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv or argv[0] not in COMMAND_MODULES:
         _top_level().parse_args(argv)  # prints the help, or the usage error (exit 2), and exits
     args = _build(argv[0])[0].parse_args(argv)
-    return run_reporting_errors("acldt", lambda: args.func(args))
+    try:
+        return run_reporting_errors("acldt", lambda: args.func(args))
+    finally:
+        if getattr(args, "serve", False):  # --serve: kept up once the report is out (docs/rerun.md)
+            from ..record.session import finish_serving
+
+            finish_serving()
 
 
 if __name__ == "__main__":  # pragma: no cover

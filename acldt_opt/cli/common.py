@@ -152,13 +152,52 @@ def fmt_margin(margin: str, value: float | None, width: int = 9, digits: int = 3
     return f"{'none':>{width}}" if value is None else f"{value:{width}.{digits}f} {unit_of(margin)}"
 
 
-def add_recording(p: argparse.ArgumentParser, what: str) -> None:
-    """``--rrd FILE``, ``--spawn``, ``--connect URL``: a Rerun recording of ``what`` (docs/rerun.md)."""
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {v}")
+    return v
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 s, got {text}")
+    return v
+
+
+def add_recording(p: argparse.ArgumentParser, what: str, *, bus: bool = False) -> None:
+    """``--rrd FILE`` and one live viewer (``--spawn``, ``--connect URL`` or ``--serve`` with its ports):
+    a Rerun recording of ``what`` (docs/rerun.md); ``bus``: also the hidden option by which a bench
+    command re-executed on the bus forwards its frames to the recorder on the host."""
     p.add_argument("--rrd", metavar="FILE.rrd", help=f"write a Rerun recording of {what} (open it with "
                    "`rerun FILE.rrd`); its folder must exist")
-    p.add_argument("--spawn", action="store_true", help="stream the recording live to a Rerun viewer started here")
-    p.add_argument("--connect", metavar="URL", help="stream the recording live to a running Rerun viewer "
-                   "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument("--spawn", action="store_true", help="stream the recording live to a Rerun viewer started "
+                      "here (needs a display)")
+    live.add_argument("--connect", metavar="URL", help="stream the recording live to a running Rerun viewer "
+                      "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+    live.add_argument("--serve", action="store_true", help="serve the recording live from here: Rerun's web viewer "
+                      "and gRPC server; open the printed URL in a browser (over SSH: forward both ports, "
+                      "docs/rerun.md)")
+    p.add_argument("--web-port", type=_port, default=9090, metavar="PORT",
+                   help="--serve: the web viewer's HTTP port (default 9090; 0: a free one)")
+    p.add_argument("--grpc-port", type=_port, default=9876, metavar="PORT",
+                   help="--serve: the gRPC port the recording is served on (default 9876; 0: a free one)")
+    p.add_argument("--serve-bind", default="127.0.0.1", metavar="ADDR",
+                   help="--serve: the address the recording is served on (default 127.0.0.1: this machine and "
+                   "SSH forwards only; 0.0.0.0 for every interface)")
+    p.add_argument("--keep-serving", type=_seconds, default=None, metavar="S",
+                   help="--serve: once done, keep serving S seconds for a browser opened late (default: until "
+                   "Ctrl-C)")
+    if bus:
+        p.add_argument("--forward-frames", metavar="FILE", help=argparse.SUPPRESS)
 
 
 def recording_target(args: argparse.Namespace) -> Path | None:
@@ -167,12 +206,57 @@ def recording_target(args: argparse.Namespace) -> Path | None:
     return output_file(rrd, "--rrd") if rrd else None
 
 
+def serve_of(args: argparse.Namespace):
+    """The ``--serve`` server with its ports checked free (0 resolved), or ``None``; a port taken is a
+    usage error (exit 2)."""
+    from bus_defs.rerun_stream import Serve, ViewerError
+
+    if not getattr(args, "serve", False):
+        return None
+    try:
+        return Serve(grpc_port=args.grpc_port, web_port=args.web_port, bind=args.serve_bind).resolved()
+    except ViewerError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def records(args: argparse.Namespace) -> bool:
+    """Whether the command is asked for a recording (a file or a live viewer)."""
+    return bool(getattr(args, "rrd", None) or getattr(args, "spawn", False) or getattr(args, "connect", None)
+                or getattr(args, "serve", False))
+
+
+def say_to_stderr(prog: str):
+    """A progress printer: ``prog: line`` on stderr."""
+    import sys
+
+    def say(line: str) -> None:
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+    return say
+
+
 def recording_of(args: argparse.Namespace, name: str, blueprint=None):
-    """The recording context of ``--rrd``/``--spawn``/``--connect`` (yields ``None`` without them)."""
+    """The recording context of ``--rrd`` and the live viewer options (yields ``None`` without them); a
+    served recording stays up until the command has printed its report (``main`` calls
+    :func:`acldt_opt.record.session.finish_serving`)."""
     from ..record import recording
 
     return recording(name, rrd=recording_target(args), spawn=getattr(args, "spawn", False),
-                     connect=getattr(args, "connect", None), blueprint=blueprint)
+                     connect=getattr(args, "connect", None), serve=serve_of(args),
+                     keep_serving_s=getattr(args, "keep_serving", None), blueprint=blueprint,
+                     say=say_to_stderr(f"acldt {getattr(args, 'command', '')}".strip()), defer=True)
+
+
+def host_recording(args: argparse.Namespace, name: str, *, wall_time: bool | None = None, model=None):
+    """The recording a bench command makes here while it re-executes itself on the bus (the frames
+    forwarded: :class:`acldt_opt.record.live.HostRecording`), or ``None`` when it records nothing."""
+    if not records(args):
+        return None
+    from ..record.live import HostRecording
+
+    rrd = recording_target(args)
+    return HostRecording(name, rrd=rrd.resolve() if rrd else None, spawn=args.spawn, connect=args.connect,
+                         serve=serve_of(args), keep_serving_s=args.keep_serving, wall_time=wall_time, model=model,
+                         say=say_to_stderr(f"acldt {getattr(args, 'command', '')}".strip()))
 
 
 def bench_argv(args: argparse.Namespace, channel: str) -> list[str]:

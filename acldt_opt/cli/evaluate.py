@@ -27,10 +27,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     design, point = common.design_of(args, case)
     evaluator = InProcessEvaluator(case, common.vehicle_of(args), common.config_of(args), condition=args.condition)
     csv_dir = common.output_folder(args.csv, "--csv") if args.csv else None
-    recorded = args.rrd or args.spawn or args.connect or csv_dir
-    ev = evaluate(evaluator, design, point=point, record=bool(recorded))
-    if recorded:
-        _record(args, ev, evaluator, point, csv_dir)
+    if not common.records(args):
+        return _evaluate(args, evaluator, design, point, csv_dir=csv_dir)
+    from ..record.blueprint import evaluation_blueprint
+
+    common.recording_target(args)  # check the file (and the viewer: recording_of) before the work
+    with common.recording_of(args, f"evaluate_case{case.number}_{point}", evaluation_blueprint()) as rec:
+        return _evaluate(args, evaluator, design, point, rec=rec, csv_dir=csv_dir)  # (--serve: served after)
+
+
+def _evaluate(args: argparse.Namespace, evaluator: InProcessEvaluator, design: dict, point: str, *, rec=None,
+              csv_dir=None) -> int:
+    """Evaluate, record into ``rec`` and/or ``csv_dir``, and report (text or JSON); the exit status."""
+    case = evaluator.case
+    ev = evaluate(evaluator, design, point=point, record=rec is not None or csv_dir is not None)
+    if rec is not None or csv_dir is not None:
+        from ..record.evaluation import record_evaluation
+
+        record_evaluation(ev, evaluator, rec=rec, csv_dir=csv_dir)
     true = true_margins(evaluator.engine, evaluator.table(design))
     notes = margin_warnings(ev.margins, dict(ev.constraints_met), true)
     published = case.points[point].published if point in case.points else {}
@@ -66,15 +80,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     met = ev.constraints_met
     print(constraints_text(met))
     return 1 if ev.diverged else 0
-
-
-def _record(args: argparse.Namespace, ev: Evaluation, evaluator: InProcessEvaluator, point: str, csv_dir) -> None:
-    from ..record.blueprint import evaluation_blueprint
-    from ..record.evaluation import record_evaluation
-
-    common.recording_target(args)  # check the file before the work
-    with common.recording_of(args, f"evaluate_case{ev.case}_{point}", evaluation_blueprint()) as rec:
-        record_evaluation(ev, evaluator, rec=rec, csv_dir=csv_dir)
 
 
 def true_margin_line(t: TrueMargins) -> str:

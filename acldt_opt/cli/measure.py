@@ -11,6 +11,7 @@ could not run, 2 for a usage error.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -62,7 +63,9 @@ def _run_here(args: argparse.Namespace) -> int:
                      backend=args.backend, vehicle_path=args.vehicle, rk4_step_s=_rk4_step_s(args),
                      fsw_debug=_fsw_debug(args),
                      node_output=not args.json, progress_timeout=args.progress_timeout,
-                     key_file=args.key_file, state_file=args.state_file)
+                     key_file=args.key_file, state_file=args.state_file,
+                     rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
+                     serve=common.serve_of(args), forward=Path(args.forward_frames) if args.forward_frames else None)
     try:
         (result,) = measure(run, [(case.number, point, design)], signal=args.signal,
                             plan_options=_plan_options(args), progress=_say(args.quiet))
@@ -137,9 +140,10 @@ def report_text(r: MeasureResult) -> str:
     return "\n".join(lines)
 
 
-def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
-    """The arguments again (paths made absolute), to re-execute on the bus."""
-    out = common.bench_argv(args, channel)
+def _argv_again(args: argparse.Namespace, channel: str, host=None) -> list[str]:
+    """The arguments again (paths made absolute), to re-execute on the bus (the frames forwarded to
+    ``host``, the recording made here, if any)."""
+    out = common.bench_argv(args, channel) + (host.argv() if host is not None else [])
     out += ["--signal", args.signal, "--window", repr(args.window), "--rk4-step-ms", repr(args.rk4_step_ms)]
     for flag, value in (("--settle", args.settle), ("--duration", args.duration)):
         if value is not None:
@@ -158,6 +162,7 @@ def _check(args: argparse.Namespace) -> None:
     measured_vehicle(args.vehicle, _rk4_step_s(args))  # a bad file or step: DataError, exit 2
     if args.out:
         common.output_file(args.out, "--out")
+    common.recording_target(args)
     for name, value, lo, hi in (("--window", args.window, 2.0, 60.0), ("--settle", args.settle, 1.0, 120.0),
                                 ("--duration", args.duration, 5.0, 199.0)):
         if value is not None and not lo <= value <= hi:
@@ -185,9 +190,12 @@ def cmd_measure(args: argparse.Namespace) -> int:
         return 1
     from acldt_opt.bus_host.vcan import VcanError
 
+    host = common.host_recording(args, f"measure_case{args.case}_{common.design_of(args)[1]}",
+                                 wall_time=args.mode == "realtime")  # made here from the forwarded frames
     try:
-        return on_bus([sys.executable, "-m", "acldt_opt.cli", "measure", *_argv_again(args, cfg.channel)],
-                      cfg.channel, timeout=args.timeout, realtime=args.mode == "realtime")
+        with host or contextlib.nullcontext():
+            return on_bus([sys.executable, "-m", "acldt_opt.cli", "measure", *_argv_again(args, cfg.channel, host)],
+                          cfg.channel, timeout=args.timeout, realtime=args.mode == "realtime")
     except VcanError as exc:
         print(f"acldt measure: error: {exc}", file=sys.stderr)
         return 1
@@ -209,6 +217,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     common.add_backend(s, FSW_BACKEND)
     common.add_json(s)
+    common.add_recording(s, "every frame on the bus during the measurement", bus=True)
     s.add_argument("--out", metavar="FILE.png", help="the measured points over the analytic Bode and Nichols curves")
     s.add_argument("--signal", choices=("dwell", "chirp"), default="dwell",
                    help="dwell: tones at the analytic crossings and either side, at once (default); chirp: a "

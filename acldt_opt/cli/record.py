@@ -8,31 +8,20 @@ after ``--duration`` seconds, at the first ``SIM_RESULT`` with ``--until-result`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import time
 
 from bus_defs import config as bus_config
+from bus_defs.tap import count_frames, idle_priority, tap
 
 from ..bench import observers
 from ..bench.launcher import already_on_bus, on_bus
 from ..bus_host.observe import tx_packets
 from ..errors import UsageError
 from . import common
-from .sil import check_live_viewer, recording_argv
-
-
-def _idle_priority() -> str:
-    """Lower this process (and the threads it starts) to the idle class (``SCHED_IDLE``, else nice
-    19): a recorder beside a real-time run must never take the CPU the nodes need."""
-    import os
-
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
-    except (AttributeError, OSError):
-        os.nice(19)
-        return "nice 19"
+from .sil import recording_argv
 
 
 def _record_here(args: argparse.Namespace) -> int:
@@ -41,9 +30,12 @@ def _record_here(args: argparse.Namespace) -> int:
     from ..errors import BenchError
     from ..record.bus import BusRecording
 
-    priority = _idle_priority() if args.after_run else None
+    if args.forward_frames:
+        return _forward_here(args)
+    priority = idle_priority() if args.after_run else None
     try:
-        rec = BusRecording("record", rrd=args.rrd, spawn=args.spawn, connect=args.connect, after_run=args.after_run)
+        rec = BusRecording("record", rrd=args.rrd, spawn=args.spawn, connect=args.connect,
+                           serve=common.serve_of(args), after_run=args.after_run)
     except BenchError as exc:
         print(f"acldt record: error: {exc}", file=sys.stderr)
         return 1
@@ -55,10 +47,7 @@ def _record_here(args: argparse.Namespace) -> int:
     before = tx_packets(cfg.channel)
     notifier = can.Notifier(bus, [rec.listener, done, seen], timeout=0.1)
     end = time.monotonic() + args.duration if args.duration else None
-    print("acldt record: recording" + (f" for {args.duration:g} s" if end else "")
-          + (" until SIM_RESULT" if args.until_result else "")
-          + (f", keeping the frames to decode them at the end ({priority})" if priority else "")
-          + " (Ctrl-C stops)", file=sys.stderr, flush=True)
+    _say_recording(args, f", keeping the frames to decode them at the end ({priority})" if priority else "")
     try:
         while (end is None or time.monotonic() < end) and not done.seen:
             time.sleep(0.05)
@@ -100,6 +89,48 @@ def _seen_line(channel: str, seen: observers.FrameCounter, before: int | None, a
     if cycles is not None:
         text += "; " + observers.describe(observers.completeness(seen.by_id, cycles))
     return text
+
+
+def _say_recording(args: argparse.Namespace, how: str) -> None:
+    print("acldt record: recording" + (f" for {args.duration:g} s" if args.duration else "")
+          + (" until SIM_RESULT" if args.until_result else "") + how + " (Ctrl-C stops)", file=sys.stderr, flush=True)
+
+
+def _forward_here(args: argparse.Namespace) -> int:
+    """On the bus for a recording on the host: the tap alone (bus_defs.tap), at idle priority, until
+    ``--duration`` or SIM_RESULT (each batch's frames looked at), or SIGTERM / Ctrl-C; then what it saw
+    against the bus's count, as a recording here says it."""
+    from bus_defs.rawcan import CAN_FRAME, RawFrame
+
+    priority = idle_priority()
+    cfg = bus_config.BusConfig.from_args(args)
+    done, seen = _Until(args.until_result), observers.FrameCounter()
+    end = time.monotonic() + args.duration if args.duration else None
+    counts: dict[str, int | None] = {"before": tx_packets(cfg.channel), "after": None}
+
+    def ended(now: bool) -> bool:
+        if now and counts["after"] is None:  # the bus's count when the tap decides to stop (it drains after)
+            counts["after"] = tx_packets(cfg.channel)
+        return now
+
+    def batch(frames: memoryview, n: int) -> bool:
+        for can_id, dlc, data in CAN_FRAME.iter_unpack(frames[:n * CAN_FRAME.size]):
+            msg = RawFrame(can_id, data[:dlc], 0.0)
+            seen(msg)
+            done(msg)
+        return ended(done.seen)
+
+    _say_recording(args, f", forwarding the frames to the recorder on the host ({priority})")
+    try:
+        tap(cfg.channel, args.forward_frames, on_batch=batch,
+            stop=lambda: ended(end is not None and time.monotonic() >= end))
+    except KeyboardInterrupt:
+        ended(True)
+    print(f"acldt record: forwarded {count_frames(args.forward_frames)} frames to the recorder on the host",
+          file=sys.stderr)
+    print(f"acldt record: {_seen_line(cfg.channel, seen, counts['before'], counts['after'], done.cycles)}",
+          file=sys.stderr)
+    return 0
 
 
 class _Until:
@@ -146,26 +177,26 @@ def cmd_record(args: argparse.Namespace) -> int:
     """``acldt record``: record a bus into Rerun until ``--duration`` or SIM_RESULT (on the bus, a guest
     booted where the kernel has no vcan). Exit 0, 1 if the recording could not start, 2 for bad input."""
     cfg = bus_config.BusConfig.from_args(args)
-    if not (args.rrd or args.spawn or args.connect):
-        raise UsageError("give --rrd FILE, --spawn or --connect URL")
+    if not common.records(args):
+        raise UsageError("give --rrd FILE, --spawn, --connect URL or --serve")
     if args.duration is None and not args.until_result:
         raise UsageError("give --duration S or --until-result (or both)")
     common.recording_target(args)
     signal.signal(signal.SIGTERM, _terminate)
     if cfg.interface != "socketcan" or already_on_bus(cfg.channel):
         return _record_here(args)
-    check_live_viewer(args, cfg.channel)
-    argv = ["--can-channel", cfg.channel, *recording_argv(args)]
+    host = common.host_recording(args, "record")  # made here from the forwarded frames (REC-14)
+    argv = ["--can-channel", cfg.channel, *recording_argv(args, host)]
     argv += ["--duration", repr(args.duration)] if args.duration is not None else []
     argv += ["--until-result"] if args.until_result else []
-    argv += ["--after-run"] if args.after_run else []
-    return on_bus([sys.executable, "-m", "acldt_opt.cli", "record", *argv], cfg.channel, timeout=args.timeout)
+    with host or contextlib.nullcontext():
+        return on_bus([sys.executable, "-m", "acldt_opt.cli", "record", *argv], cfg.channel, timeout=args.timeout)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``record`` subcommand to ``sub``."""
     r = sub.add_parser("record", help="attach the bus → Rerun recorder to a bus (every frame, decoded with the DBC)")
-    common.add_recording(r, "every frame on the bus")
+    common.add_recording(r, "every frame on the bus", bus=True)
     r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     r.add_argument("--until-result", action="store_true", help="stop at the first SIM_RESULT frame")
     r.add_argument("--after-run", action="store_true",

@@ -10,6 +10,7 @@ bench that could not run, 2 for a usage error.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
@@ -32,6 +33,7 @@ from ..bench.tuner import SilResult
 from ..bus_host.host_watch import HostScheduling
 from ..bus_host.observe import tx_packets
 from ..errors import BenchError, UsageError
+from ..record.model import ModelRun
 from . import common
 
 
@@ -66,6 +68,7 @@ def _run_here(args: argparse.Namespace) -> int:
                  repeat=args.repeat, fsw_debug=_fsw_debug(args),
                  progress_timeout=args.progress_timeout, start_timeout=args.start_timeout,
                  rrd=Path(args.rrd) if args.rrd else None, spawn=args.spawn, connect=args.connect,
+                 serve=common.serve_of(args), forward=Path(args.forward_frames) if args.forward_frames else None,
                  key_file=args.key_file, state_file=args.state_file, watch_bus=args.watch_bus,
                  max_late_fraction=args.max_late / 100.0, tuner_nice=args.tuner_nice,
                  fifo=args.rt_scheduling == "fifo")
@@ -112,7 +115,7 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
           f"table CRC 0x{r.table_crc:08X}, {r.wall_s:.2f} s wall")
     if in_process is not None:
         print(f"in-process (wire) Max alpha: {in_process:.10f} deg; bit-exact: {'yes' if out['bit_exact'] else 'NO'}")
-    print("frames seen" + ("" if args.watch_bus or args.rrd or args.spawn or args.connect
+    print("frames seen" + ("" if args.watch_bus or args.rrd or args.spawn or args.connect or args.serve
                            else " (the tuner's kernel filters pass only what it "
                            "consumes; --watch-bus for every frame)") + ": "
           + ", ".join(f"{k} {v}" for k, v in r.frame_counts.items()))
@@ -127,7 +130,8 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
     print(f"E2E errors seen by the tuner: {errors or 'none'}")
     if r.recording:
         rec = r.recording
-        print(f"recording: {rec['frames']} frames, {rec['events']} events"
+        print(f"recording: {rec['forwarded']} frames forwarded to the recorder on the host" if "forwarded" in rec else
+              f"recording: {rec['frames']} frames, {rec['events']} events"
               + (f", decoded and written after the run ({rec['convert_s']:.1f} s)" if rec["after_run"] else ", live"))
     for node, faults in r.node_faults.items():
         print(f"FAULTS_{node}: " + ", ".join(f"{k} {v}" for k, v in faults.items() if not k.startswith("E2E")))
@@ -150,8 +154,9 @@ def _report(args: argparse.Namespace, case: int, point: str, r: SilResult, in_pr
                                                            f"{', '.join(sat['signals'])}" if sat["total"] else ""))
 
 
-def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
-    """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus."""
+def _argv_again(args: argparse.Namespace, channel: str, host=None) -> list[str]:
+    """The ``acldt sil`` arguments of ``args`` again (paths made absolute), to re-execute on the bus;
+    with ``host`` (the recording made here) the frames are forwarded to it instead of recorded there."""
     out = common.bench_argv(args, channel)
     out += ["--repeat", str(args.repeat), "--lockstep-timeout", repr(args.lockstep_timeout),
             "--start-timeout", repr(args.start_timeout), "--max-late", repr(args.max_late)]
@@ -159,30 +164,17 @@ def _argv_again(args: argparse.Namespace, channel: str) -> list[str]:
     out += ["--rt-scheduling", args.rt_scheduling]
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
-    out += recording_argv(args)
+    out += recording_argv(args, host)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet),
                                   ("--fsw-numpy-law", args.fsw_numpy_law), ("--watch-bus", args.watch_bus)) if on]
     return out
 
 
-def recording_argv(args: argparse.Namespace) -> list[str]:
-    """``--rrd`` (made absolute: the guest's root is the host's, so the file comes back), ``--spawn``,
-    ``--connect`` again, to re-execute on the bus."""
-    out = ["--rrd", str(Path(args.rrd).resolve())] if args.rrd else []
-    out += ["--spawn"] if args.spawn else []
-    out += ["--connect", args.connect] if args.connect else []
-    return out
-
-
-def check_live_viewer(args: argparse.Namespace, channel: str) -> None:
-    """``--spawn``/``--connect`` need the bus on this host: a User-Mode Linux guest has no network."""
-    from acldt_opt.bus_host.vcan import native_vcan_available
-
-    if (args.spawn or args.connect) and not native_vcan_available(channel):
-        raise UsageError("--spawn/--connect stream to a viewer from this host, but the bus runs in a "
-                         "User-Mode Linux guest here (no network inside): record with --rrd FILE and open it "
-                         "with `rerun FILE`")
+def recording_argv(args: argparse.Namespace, host=None) -> list[str]:
+    """What the command re-executed on the bus is told to record: the frames forwarded to ``host``
+    (:class:`acldt_opt.record.live.HostRecording`, the recording made here), else nothing."""
+    return host.argv() if host is not None else []
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -210,7 +202,6 @@ def cmd_sil(args: argparse.Namespace) -> int:
         common.output_file(args.candump, "--candump")
     common.recording_target(args)
     load_key(args.key_file or default_key_path())  # before a guest boots: no usable key is bad input (exit 2)
-    check_live_viewer(args, cfg.channel)
     if args.debug_delay_cycle is not None and (args.debug_delay_cycle < 0 or not 0 <= args.debug_delay_ms <= 1000):
         raise UsageError("--debug-delay-cycle needs a cycle >= 0 and --debug-delay-ms 0..1000")
     vcan_log = logging.getLogger("acldt_opt.bus_host.vcan")  # its one line says native or guest
@@ -221,10 +212,16 @@ def cmd_sil(args: argparse.Namespace) -> int:
         vcan_log.setLevel(logging.INFO)
     from acldt_opt.bus_host.vcan import VcanError
 
+    # the recording is made here, from the frames the bench forwards (the guest has no network: REC-14)
+    design, point = common.design_of(args)
+    host = common.host_recording(args, f"sil_case{args.case}_{point}_{args.mode}", wall_time=args.mode == "realtime",
+                                 model=ModelRun(args.case, design, noise=not args.no_noise, seed=args.seed,
+                                                backend=args.backend, vehicle_path=args.vehicle))
     try:
-        return on_bus([sys.executable, "-m", "acldt_opt.cli", "sil", *_argv_again(args, cfg.channel)],
-                      cfg.channel, timeout=args.timeout,
-                      realtime=args.mode == "realtime" and HostScheduling(fifo=args.rt_scheduling == "fifo"))
+        with host or contextlib.nullcontext():
+            return on_bus([sys.executable, "-m", "acldt_opt.cli", "sil", *_argv_again(args, cfg.channel, host)],
+                          cfg.channel, timeout=args.timeout,
+                          realtime=args.mode == "realtime" and HostScheduling(fifo=args.rt_scheduling == "fifo"))
     except VcanError as exc:
         print(f"acldt sil: error: {exc}", file=sys.stderr)
         return 1
@@ -267,7 +264,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     common.add_design(s)
     s.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     s.add_argument("--candump", metavar="FILE.log", help="capture the bus with candump -L into FILE.log")
-    common.add_recording(s, "every frame on the bus, decoded with the DBC")
+    common.add_recording(s, "every frame on the bus, decoded with the DBC, beside the in-process run of the design",
+                         bus=True)
     common.add_json(s)
     common.add_noise(s)
     common.add_vehicle(s)

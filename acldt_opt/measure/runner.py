@@ -29,6 +29,7 @@ from bus_defs.cycle_auth import AuthCounters, CycleVerifier, authenticator_of, m
 from bus_defs.keyring import KeyRing
 from bus_defs.measure_ctrl import answer_mac, measure_mac
 from bus_defs.node_runtime import receive_filters
+from bus_defs.rerun_stream import Serve
 from flight_sw.config import FSW_BACKEND
 from flight_sw.injection import SIGNALS
 from flight_sw.params import ParamTable
@@ -39,9 +40,10 @@ from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
 from ..analysis.margins import MarginEngine, Margins, load_bands
 from ..bench.launcher import processes
-from ..bench.sil import node_commands
+from ..bench.sil import node_commands, tap_command
 from ..bench.tuner import SilError, SilResult, TunerClient
 from ..errors import BenchError
+from ..record.bus import run_recording
 from .estimate import MeasuredPoint, chirp_points, delay_margins, fit_dwell, measured_margins
 from .plan import MeasurePlan, plan_chirp, plan_dwell
 
@@ -260,6 +262,13 @@ class MeasureRun:
     start_timeout: float = 60.0
     key_file: Path | None = None
     state_file: Path | None = None
+    #: a recording of every frame (docs/rerun.md): a file or a live viewer here, or (``forward``) a tap's
+    #: file that the host's recorder follows
+    rrd: Path | None = None
+    spawn: bool = False
+    connect: str | None = None
+    serve: Serve | None = None
+    forward: Path | None = None
 
     def vehicle(self) -> Vehicle:
         """The vehicle the bench flies: the file's (or the package's), with :attr:`rk4_step_s` if set."""
@@ -309,13 +318,17 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
                              lockstep_timeout=run.lockstep_timeout,
                              backend=run.backend, fsw_debug=run.fsw_debug, key_file=key_file,
                              state_file=run.state_file, stdout=None if run.node_output else subprocess.DEVNULL)
+    if run.forward is not None:  # the host records: a tap forwards every frame (REC-14), the tuner stays lean
+        commands.insert(0, tap_command(run.bus.channel, run.forward))
+    recording = run_recording(f"measure_case{jobs[0].case}_{jobs[0].point}", run.mode, rrd=run.rrd, spawn=run.spawn,
+                              connect=run.connect, serve=run.serve)
     bus = bus_config.open_bus(run.bus)
-    bus.set_filters(measurement_filters())
+    bus.set_filters(measurement_filters() if recording is None else receive_filters(None))  # a recording: all
     records = []
     try:
         say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
         with processes(commands):
-            client = MeasureClient(bus, key=key)
+            client = MeasureClient(bus, key=key, listeners=[recording.listener] if recording is not None else [])
             recorder = client.recorder  # started at each START (MeasureClient.sim_ctrl)
             client.wait_nodes(timeout=run.start_timeout)
             for job in jobs:
@@ -333,6 +346,8 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
                     raise SilError(f"case {job.case} {job.point}: the measurement run failed: {result.reason}")
     finally:
         bus.shutdown()
+        if recording is not None:
+            say(f"recorded {recording.finish()['frames']} frames")
     return records
 
 

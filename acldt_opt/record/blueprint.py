@@ -6,7 +6,12 @@
 * :func:`optimizer_blueprint` — Max α, each margin against its constraint line and the parameter
   vector on ``iteration``, each major loop's Bode and the current Nichols curve;
 * :func:`bus_blueprint` — the SIL bus recording: the same loops from the DBC signals
-  (``/bus/<FRAME>/<SIGNAL>``), flight-software timing and the event log.
+  (``/bus/<FRAME>/<SIGNAL>``), each drawn over the in-process run of the same design where the
+  recording holds it (``/transient/...``, :mod:`.model`: :func:`overlay_views`), flight-software
+  timing and the event log.
+
+Every loop view is in the recordings' display units (angles in degrees: docs/rerun.md, the unit
+policy), so a bench's signal and the model's share one axis.
 """
 
 from __future__ import annotations
@@ -14,6 +19,8 @@ from __future__ import annotations
 from typing import Any
 
 from ..analysis.margins import MARGINS
+from .signals import bus_entity
+from .transient import entity
 
 
 def _rrb() -> Any:
@@ -39,12 +46,12 @@ def _nichols(name: str, origin: str) -> Any:
 
 def transient_views(root: str = "/transient") -> list[Any]:
     return [
-        _series("alpha and wind alpha_w", [f"{root}/alpha/**"]),
-        _series("nozzle delta, command delta_c, limits", [f"{root}/actuator/**"]),
-        _series("attitude theta, theta_m, error", [f"{root}/attitude/**"]),
-        _series("load relief theta_LR", [f"{root}/load_relief/theta_lr"]),
-        _series("rate feedback omega_FB", [f"{root}/rate/**"]),
-        _series("bending q1..q7", [f"{root}/bending/**"]),
+        _series("alpha and wind alpha_w [deg]", [f"{root}/alpha/**"]),
+        _series("nozzle delta, command delta_c, measured delta_m, limits [deg]", [f"{root}/actuator/**"]),
+        _series("attitude theta, theta_m, gamma, error [deg]", [f"{root}/attitude/**"]),
+        _series("load relief theta_LR [deg]", [f"{root}/load_relief/theta_lr"]),
+        _series("rate feedback omega_FB [deg]", [f"{root}/rate/**"]),
+        _series("bending q1..q7 [ft]", [f"{root}/bending/**"]),
     ]
 
 
@@ -86,24 +93,32 @@ def optimizer_blueprint(root: str = "/optimize") -> Any:
         rrb.TimePanel(timeline="iteration"))
 
 
+#: the loop views: (title, unit, the loop signals it shows, more entities of the bench's recording)
+LOOPS: tuple[tuple[str, str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("alpha and wind alpha_w", "deg", ("alpha", "alpha_w"), ()),
+    ("nozzle delta, command delta_c, measured delta_m, limits", "deg", ("delta", "delta_c", "delta_m"),
+     ("/limits/**",)),
+    ("attitude theta, theta_m, gamma, error", "deg", ("theta", "theta_m", "gamma", "error"), ()),
+    ("load relief theta_LR", "deg", ("theta_lr",), ()),
+    ("rate feedback omega_FB", "deg", ("omega_fb",), ()),
+    ("bending q1..q7", "ft", tuple(f"q{i}" for i in range(1, 8)), ()),
+)
+
+
+def overlay_views() -> list[Any]:
+    """Each loop view with the bench's bus signals (``/bus/...``) over the model's (``/transient/...``)."""
+    return [_series(f"{title} [{unit}]: bench over model", [e for s in signals for e in (entity(s), bus_entity(s))]
+                    + list(more)) for title, unit, signals, more in LOOPS]
+
+
 def bus_blueprint() -> Any:
     rrb = _rrb()
     b = "/bus"
-    loops = [
-        _series("alpha and alpha_w [rad]", [f"{b}/TRUTH_2/ALPHA", f"{b}/TRUTH_2/ALPHA_W"]),
-        _series("nozzle delta, command delta_c [rad]", [f"{b}/TRUTH_4/DELTA", f"{b}/ACT_CMD/DELTA_C",
-                                                        f"{b}/SENSORS_NOZ/DELTA_M", "/limits/**"]),
-        _series("attitude theta, theta_m, error [rad]", [f"{b}/TRUTH_3/THETA", f"{b}/SENSORS_IMU/THETA_M",
-                                                         f"{b}/FSW_TLM_2/ATT_ERR"]),
-        _series("load relief theta_LR [rad], dV_N", [f"{b}/FSW_TLM_2/THETA_LR"]),
-        _series("rate feedback omega_FB, bending filter", [f"{b}/FSW_TLM_3/**"]),
-        _series("bending coordinates [ft]", [f"{b}/TRUTH_6/**", f"{b}/TRUTH_7/**", f"{b}/TRUTH_8/**",
-                                             f"{b}/TRUTH_9/**", f"- {b}/**/E2E_*", f"- {b}/**/CYCLE_TAG"]),
-    ]
     timing = [_series("flight software timing [us]", [f"{b}/FSW_TLM_1/EXEC_TIME", f"{b}/FSW_TLM_6/LATENCY",
                                                       f"{b}/FSW_TLM_4/JITTER", f"{b}/FSW_TLM_6/MAX_EXEC_TIME"]),
               _series("overruns", [f"{b}/FSW_TLM_4/OVERRUNS", f"{b}/STATUS_PLANT/OVERRUNS"]),
               rrb.TextLogView(name="events", origin="/events")]
-    return rrb.Blueprint(rrb.Tabs(rrb.Grid(*loops, name="loops"), rrb.Grid(*timing, name="timing and events"),
+    return rrb.Blueprint(rrb.Tabs(rrb.Grid(*overlay_views(), name="loops: bench over model"),
+                                  rrb.Grid(*timing, name="timing and events"),
                                   rrb.TimeSeriesView(name="every signal", origin="/bus")),
-                         rrb.TimePanel(timeline="sim_time"))
+                         rrb.TimePanel(timeline="sim_time"), collapse_panels=False)

@@ -1,9 +1,11 @@
 """The in-process transient's per-cycle histories as Rerun time series.
 
-Entities (degrees, one series each) under ``/transient``, grouped as a control engineer reads them:
-``alpha/{alpha,alpha_w}``, ``actuator/{delta,delta_c,limit_pos,limit_neg}``, ``attitude/{theta,
-theta_m}``, ``load_relief/{theta_lr,dv_n}``, ``rate/omega_fb``, ``error/error``, ``bending/q1..q7``
-(ft), on the timelines ``sim_time`` (t_k) and ``cycle`` (k).
+Entities under ``/transient`` (one series each, in the recordings' display units: angles in degrees,
+``dv_n`` in ft/s, the bending coordinates in ft), grouped as a control engineer reads them:
+``alpha/{alpha,alpha_w}``, ``actuator/{delta,delta_c,delta_m,limit_pos,limit_neg}``,
+``attitude/{theta,theta_m,gamma,error}``, ``load_relief/{theta_lr,dv_n}``, ``rate/omega_fb``,
+``bending/q1..q7``, on the timelines ``sim_time`` (t_k) and ``cycle`` (k). Each signal in its colour
+(:mod:`.signals`); beside a bench's bus recording, in the model's shade.
 """
 
 from __future__ import annotations
@@ -13,25 +15,29 @@ from typing import Any, Final
 
 import numpy as np
 
+from bus_defs.recorder import display_unit
 from plant_sim.eom import N_MODES
 
-from ..analysis.transient import RAD2DEG, TransientResult
+from ..analysis.transient import TransientResult
+from .signals import COLOR, LIMIT, MODEL_WIDTH, model_color
 
-#: history signal → (entity under /transient, unit, scale from the history's unit)
+_DEG, _FT_S, _FT = display_unit("rad"), display_unit("ft/s"), display_unit("ft")
+#: history signal → (entity under /transient, unit, scale from the history's unit): the history's SI-like
+#: units (rad, ft/s, ft, as the DBC's) shown by the one unit policy of every recording (docs/rerun.md)
 LAYOUT: Final[Mapping[str, tuple[str, str, float]]] = {
-    "alpha": ("alpha/alpha", "deg", RAD2DEG),
-    "alpha_w": ("alpha/alpha_w", "deg", RAD2DEG),
-    "delta": ("actuator/delta", "deg", RAD2DEG),
-    "delta_c": ("actuator/delta_c", "deg", RAD2DEG),
-    "delta_m": ("actuator/delta_m", "deg", RAD2DEG),
-    "theta": ("attitude/theta", "deg", RAD2DEG),
-    "theta_m": ("attitude/theta_m", "deg", RAD2DEG),
-    "gamma": ("attitude/gamma", "deg", RAD2DEG),
-    "error": ("attitude/error", "deg", RAD2DEG),
-    "theta_lr": ("load_relief/theta_lr", "deg", RAD2DEG),
-    "dv_n": ("load_relief/dv_n", "ft/s", 1.0),
-    "omega_fb": ("rate/omega_fb", "deg", RAD2DEG),
-    **{f"q{i}": (f"bending/q{i}", "ft", 1.0) for i in range(1, N_MODES + 1)},
+    "alpha": ("alpha/alpha", *_DEG),
+    "alpha_w": ("alpha/alpha_w", *_DEG),
+    "delta": ("actuator/delta", *_DEG),
+    "delta_c": ("actuator/delta_c", *_DEG),
+    "delta_m": ("actuator/delta_m", *_DEG),
+    "theta": ("attitude/theta", *_DEG),
+    "theta_m": ("attitude/theta_m", *_DEG),
+    "gamma": ("attitude/gamma", *_DEG),
+    "error": ("attitude/error", *_DEG),
+    "theta_lr": ("load_relief/theta_lr", *_DEG),
+    "dv_n": ("load_relief/dv_n", *_FT_S),
+    "omega_fb": ("rate/omega_fb", *_DEG),
+    **{f"q{i}": (f"bending/q{i}", *_FT) for i in range(1, N_MODES + 1)},
 }
 ROOT: Final = "/transient"
 
@@ -47,8 +53,9 @@ def series_in_units(result: TransientResult, signal: str, member: int = 0) -> np
 
 
 def log_transient(rec: Any, result: TransientResult, *, delta_limit_rad: float, member: int = 0,
-                  root: str = ROOT) -> None:
-    """Send every recorded history of ``result`` (one ``send_columns`` per signal) and the ±δ limit."""
+                  root: str = ROOT, beside_bench: bool = False) -> None:
+    """Send every recorded history of ``result`` (one ``send_columns`` per signal) and the ±δ limit;
+    ``beside_bench``: as the model under a bench's bus recording (lighter, wider, named "(model)")."""
     import rerun as rr
 
     t = np.asarray(result.t, dtype=float)
@@ -60,14 +67,19 @@ def log_transient(rec: Any, result: TransientResult, *, delta_limit_rad: float, 
         if signal not in LAYOUT:
             continue
         path = entity(signal, root)
-        rec.log(path, rr.SeriesLines(names=f"{signal} [{LAYOUT[signal][1]}]"), static=True)
+        if beside_bench:  # the model's shade, wider, under the bench's line (signals.py)
+            style = rr.SeriesLines(names=f"{signal} (model) [{LAYOUT[signal][1]}]", colors=[model_color(signal)],
+                                   widths=MODEL_WIDTH)
+        else:
+            style = rr.SeriesLines(names=f"{signal} [{LAYOUT[signal][1]}]", colors=[COLOR[signal]])
+        rec.log(path, style, static=True)
         rr.send_columns(path, indexes=index,
                         columns=rr.Scalars.columns(scalars=series_in_units(result, signal, member)),
                         recording=rec)
-    lim = delta_limit_rad * RAD2DEG
+    lim = delta_limit_rad * _DEG[1]
     for name, value in (("limit_pos", lim), ("limit_neg", -lim)):
         path = f"{root}/actuator/{name}"
-        rec.log(path, rr.SeriesLines(names=f"{'+' if value > 0 else '-'}{lim:g} deg limit", colors=[200, 40, 40],
+        rec.log(path, rr.SeriesLines(names=f"{'+' if value > 0 else '-'}{lim:g} deg limit", colors=[LIMIT],
                                      widths=1.0), static=True)
         rr.send_columns(path, indexes=[rr.TimeColumn("cycle", sequence=cycles[[0, -1]]),
                                        rr.TimeColumn("sim_time", duration=t[[0, -1]])],
