@@ -12,7 +12,12 @@
    the sums; the host's load average before and after;
 3. ``--receive-loop``: on the bus (guest), a tuner-like receive loop (``recv`` and check of every
    frame, 17 frames every 10 ms from a sender process) without and with ``FrameCapture``,
-   alternately three times: the CPU per received frame of each (what the capture adds in the guest).
+   alternately three times: the CPU per received frame of each (what the capture adds in the guest);
+4. ``--live [--pairs N]``: real-time ``acldt sil`` runs started here (the bench in a guest of its own
+   where the kernel has no vcan), without and with ``--serve`` and a client reading the served stream
+   (:func:`served_sil_run`; the bench forwards its frames to the recorder here, docs/rerun.md REC-14),
+   alternately: per run the overruns, the late commands, the host's verdict on the run, and how late
+   the frames were decoded here.
 """
 
 from __future__ import annotations
@@ -20,11 +25,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import urllib.request
 from pathlib import Path
 
 from bus_defs import dbc
@@ -114,6 +123,90 @@ def realtime_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
     return out
 
 
+SIL_REALTIME = ("sil", "--case", "4", "--point", "final", "--mode", "realtime", "--json", "--quiet")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def served_sil_run(out_dir: Path, extra: list[str] | None = None, timeout: float = 900.0) -> dict:
+    """``acldt sil --mode realtime --serve`` from this host, watched: once the URL is printed, the web
+    viewer's page is fetched and Rerun's own client (``rerun download``) reads the served stream until
+    the server closes (into ``out_dir/client/output.rrd``). The run's JSON, with ``host_lines`` (the
+    command's stderr), ``host_recording`` (its recording's line, parsed: frames, live, lag_p50_s),
+    ``page_status`` and ``client_exit``."""
+    from bus_defs.rerun_stream import rerun_executable
+
+    web, grpc = _free_port(), _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "acldt_opt.cli", *SIL_REALTIME, "--serve", "--web-port", str(web),
+                             "--grpc-port", str(grpc), "--keep-serving", "0", *(extra or [])],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    serving = threading.Event()
+
+    def read_stderr() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line.rstrip("\n"))
+            if "serving live: open" in line:
+                serving.set()
+        serving.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
+    client, status = None, None
+    try:
+        serving.wait(120)
+        if proc.poll() is None:  # served before the guest boots
+            with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
+                status = r.status
+            client = subprocess.Popen([rerun_executable() or "rerun", "download", "-o", str(out_dir / "client"),
+                                       f"rerun+http://127.0.0.1:{grpc}/proxy"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert proc.stdout is not None
+        out = proc.stdout.read()  # (stderr is the reader's)
+        proc.wait(timeout=timeout)
+        if client is not None:
+            client.wait(timeout=60)  # it reads until the server closes
+    finally:
+        for p in (proc, client):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    reader.join(10)
+    r = json.loads(out) if out.strip() else {"valid": None}
+    line = next((x for x in lines if "recorded on the host:" in x), "")
+    m = re.search(r"recorded on the host: (\d+) frames \((\d+) live, while the bench ran; decoded here ([\d.]+) s",
+                  line)
+    host = {"frames": int(m.group(1)), "live": int(m.group(2)), "lag_p50_s": float(m.group(3))} if m else None
+    return {**r, "host_lines": lines, "host_recording": host, "page_status": status,
+            "client_exit": client and client.returncode}
+
+
+def _row(r: dict) -> dict:
+    t = r.get("timing") or {}
+    return {"valid": r.get("valid"), "reason": r.get("reason"), "cycles": r.get("cycles"),
+            "overruns": t.get("overruns"), "late_commands": r.get("load", {}).get("late_commands"),
+            "host": {k: (r.get("host") or {}).get(k) for k in ("guest_wait_ms", "io_blocked_ms", "worst_window_ms")},
+            "host_recording": r.get("host_recording")}
+
+
+def live_comparison(out_dir: Path, pairs: int = 2) -> dict[str, dict]:
+    """Real-time SIL runs started here, without and with ``--serve`` watched by a client, alternately."""
+    runs = {}
+    for i in range(1, pairs + 1):
+        done = subprocess.run([sys.executable, "-m", "acldt_opt.cli", *SIL_REALTIME], capture_output=True, text=True,
+                              timeout=900)
+        runs[f"without_{i}"] = _row(json.loads(done.stdout) if done.stdout.strip() else {})
+        d = out_dir / f"served_{i}"
+        d.mkdir()
+        runs[f"served_{i}"] = _row(served_sil_run(d))
+    return runs
+
+
 def _report_receive_loop() -> None:
     """:func:`receive_loop` in one bus environment (a guest here), its figures printed."""
     from ..bench.launcher import on_bus
@@ -191,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--realtime", action="store_true", help="also compare real-time SIL runs with and without --rrd")
     p.add_argument("--pairs", type=int, default=2,
                    help="--realtime: runs without and with --rrd, alternately (default 2)")
+    p.add_argument("--live", action="store_true",
+                   help="also compare real-time SIL runs started here without and with --serve (watched live)")
     p.add_argument("--receive-loop", action="store_true",
                    help="also time a tuner-like receive loop on the bus (guest) without and with FrameCapture")
     p.add_argument("--send-cycles", type=int, help=argparse.SUPPRESS)
@@ -210,6 +305,16 @@ def main(argv: list[str] | None = None) -> int:
           f"(real time, FrameCapture): {c['capture_us']:.2f} us per frame")
     if args.receive_loop:
         _report_receive_loop()
+    if args.live:
+        print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
+        with tempfile.TemporaryDirectory(dir="/tmp") as d:
+            live = live_comparison(Path(d), args.pairs)
+        print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
+        for k, v in live.items():
+            print(f"real time {k}: valid {v['valid']}, {v['cycles']} cycles, overruns {v['overruns']}, late commands "
+                  f"{v['late_commands']}; host {v['host']}"
+                  + (f"; recorded here {v['host_recording']}" if v["host_recording"] else "")
+                  + ("" if v["valid"] else f"; {v['reason']}"))
     if args.realtime:
         print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
         with tempfile.TemporaryDirectory(dir="/tmp") as d:
