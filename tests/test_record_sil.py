@@ -1,11 +1,12 @@
-"""The bus recording of a SIL run (docs/rerun.md REC-8, REC-9, REC-16): ``acldt sil --rrd`` on vcan (host or
-one User-Mode Linux guest: the recording is made by the command on the host from the frames the bench
-forwards) read back with rerun-sdk and compared with the candump log of the same run and with the
-in-process run of the same design it holds beside the bench's signals."""
+"""The bus recording of a SIL run (docs/rerun.md REC-8, REC-9, REC-16, REC-18): ``acldt sil --rrd`` on vcan
+(host or one User-Mode Linux guest: the recording is made by the command on the host from the frames the
+bench forwards) read back with rerun-sdk and compared with the candump log of the same run and with the
+in-process run of the same design it holds beside the bench's signals; its screenshot shows the overlay."""
 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -94,3 +95,20 @@ def test_sil_recording_overlays_the_bench_on_the_in_process_run_of_the_same_desi
     views = blueprint.overlay_views()
     assert len(views) == len(blueprint.LOOPS)
 
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="no Chromium here")
+def test_the_overlay_screenshot_of_a_sil_recording_is_drawn(sil_run, tmp_path) -> None:
+    """REC-18: the screenshot tool waits until the bus recording is drawn (it once shot a bus recording
+    with 272 KiB of 2.5 MB loaded and called it a success); the README's overlay picture is such a shot."""
+    from PIL import Image
+
+    from acldt_opt.record.screenshot import MIN_SERIES_PIXELS, screenshot, series_pixels
+
+    d, _ = sil_run
+    png = screenshot(d / "case4.rrd", tmp_path / "shot.png", timeout_s=300)
+    assert Image.open(png).size == (1600, 1000)
+    assert series_pixels(png.read_bytes()) >= 2 * MIN_SERIES_PIXELS
+    committed = ROOT / "docs" / "rerun_sil_overlay_case4.png"
+    assert Image.open(committed).size == (1600, 1000) and series_pixels(committed.read_bytes()) >= 2 * MIN_SERIES_PIXELS
+    assert "docs/rerun_sil_overlay_case4.png" in (ROOT / "README.md").read_text()
