@@ -50,7 +50,7 @@ def test_a_real_time_run_watched_live_has_no_more_overruns_than_one_without(tmp_
     # what the client read while it was served holds every TRUTH_1 the tuner saw, on wall_time too
     st = store(tmp_path / "client" / "output.rrd")
     k, _ = series(st, "/bus/TRUTH_1/CYCLE", "cycle")
-    n = r1["frame_counts"]["TRUTH_1"]
+    n = r1["cycles"]  # (a lean tuner does not hear TRUTH_1)
     assert len(k) >= n > 0, (len(k), n)
     assert len(series(st, "/bus/TRUTH_1/CYCLE", "wall_time")[0]) == len(k)
     assert len(series(st, "/transient/alpha/alpha", "sim_time")[0]) == 500  # the model beside it

@@ -225,6 +225,21 @@ def records(args: argparse.Namespace) -> bool:
                 or getattr(args, "serve", False))
 
 
+def recording_argv(args: argparse.Namespace, host=None) -> list[str]:
+    """What a bench command re-executed on the bus is told to record: the frames forwarded to ``host``
+    (the recording made here), else the recording options again (``--rrd`` made absolute: the guest's
+    root is the host's)."""
+    if host is not None:
+        return host.argv()
+    out = ["--rrd", str(Path(args.rrd).resolve())] if getattr(args, "rrd", None) else []
+    out += ["--spawn"] if getattr(args, "spawn", False) else []
+    out += ["--connect", args.connect] if getattr(args, "connect", None) else []
+    if getattr(args, "serve", False):
+        out += ["--serve", "--web-port", str(args.web_port), "--grpc-port", str(args.grpc_port),
+                "--serve-bind", args.serve_bind]
+    return out
+
+
 def say_to_stderr(prog: str):
     """A progress printer: ``prog: line`` on stderr."""
     import sys
@@ -248,8 +263,14 @@ def recording_of(args: argparse.Namespace, name: str, blueprint=None):
 
 def host_recording(args: argparse.Namespace, name: str, *, wall_time: bool | None = None, model=None):
     """The recording a bench command makes here while it re-executes itself on the bus (the frames
-    forwarded: :class:`acldt_opt.record.live.HostRecording`), or ``None`` when it records nothing."""
-    if not records(args):
+    forwarded: :class:`acldt_opt.record.live.HostRecording`), or ``None`` when it records nothing here:
+    nothing asked, or this is itself the one-CPU guest (a command started inside it records on the
+    bus, after the run in real time: REC-12)."""
+    from bus_defs.config import BusConfig
+
+    from ..bus_host.vcan import in_guest
+
+    if not records(args) or in_guest(BusConfig.from_args(args).channel):
         return None
     from ..record.live import HostRecording
 

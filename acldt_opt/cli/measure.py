@@ -143,7 +143,7 @@ def report_text(r: MeasureResult) -> str:
 def _argv_again(args: argparse.Namespace, channel: str, host=None) -> list[str]:
     """The arguments again (paths made absolute), to re-execute on the bus (the frames forwarded to
     ``host``, the recording made here, if any)."""
-    out = common.bench_argv(args, channel) + (host.argv() if host is not None else [])
+    out = common.bench_argv(args, channel) + common.recording_argv(args, host)
     out += ["--signal", args.signal, "--window", repr(args.window), "--rk4-step-ms", repr(args.rk4_step_ms)]
     for flag, value in (("--settle", args.settle), ("--duration", args.duration)):
         if value is not None:

@@ -21,7 +21,6 @@ from ..bench.launcher import already_on_bus, on_bus
 from ..bus_host.observe import tx_packets
 from ..errors import UsageError
 from . import common
-from .sil import recording_argv
 
 
 def _record_here(args: argparse.Namespace) -> int:
@@ -177,7 +176,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     """``acldt record``: record a bus into Rerun until ``--duration`` or SIM_RESULT (on the bus, a guest
     booted where the kernel has no vcan). Exit 0, 1 if the recording could not start, 2 for bad input."""
     cfg = bus_config.BusConfig.from_args(args)
-    if not common.records(args):
+    if not (common.records(args) or args.forward_frames):  # (forwarding: the recording is the host's)
         raise UsageError("give --rrd FILE, --spawn, --connect URL or --serve")
     if args.duration is None and not args.until_result:
         raise UsageError("give --duration S or --until-result (or both)")
@@ -186,9 +185,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     if cfg.interface != "socketcan" or already_on_bus(cfg.channel):
         return _record_here(args)
     host = common.host_recording(args, "record")  # made here from the forwarded frames (REC-14)
-    argv = ["--can-channel", cfg.channel, *recording_argv(args, host)]
+    argv = ["--can-channel", cfg.channel, *common.recording_argv(args, host)]
     argv += ["--duration", repr(args.duration)] if args.duration is not None else []
     argv += ["--until-result"] if args.until_result else []
+    argv += ["--after-run"] if args.after_run and host is None else []  # (forwarded: the host decodes as they come)
     with host or contextlib.nullcontext():
         return on_bus([sys.executable, "-m", "acldt_opt.cli", "record", *argv], cfg.channel, timeout=args.timeout)
 

@@ -164,17 +164,11 @@ def _argv_again(args: argparse.Namespace, channel: str, host=None) -> list[str]:
     out += ["--rt-scheduling", args.rt_scheduling]
     if args.candump:
         out += ["--candump", str(Path(args.candump).resolve())]
-    out += recording_argv(args, host)
+    out += common.recording_argv(args, host)
     out += [flag for flag, on in (("--json", args.json), ("--no-noise", args.no_noise),
                                   ("--no-compare", args.no_compare), ("--quiet", args.quiet),
                                   ("--fsw-numpy-law", args.fsw_numpy_law), ("--watch-bus", args.watch_bus)) if on]
     return out
-
-
-def recording_argv(args: argparse.Namespace, host=None) -> list[str]:
-    """What the command re-executed on the bus is told to record: the frames forwarded to ``host``
-    (:class:`acldt_opt.record.live.HostRecording`, the recording made here), else nothing."""
-    return host.argv() if host is not None else []
 
 
 def _terminate(signum: int, frame: object) -> None:
