@@ -1,4 +1,5 @@
-"""Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14). In CI: one recorded
+"""Recording a real-time run costs it no overrun (docs/rerun.md REC-12, issue 14), and watching it live from
+the host neither (REC-14, at the end). In CI: one recorded
 real-time run holds every frame, made after the run. The cost is a statistic (opt-in, ``-m optin``, and
 ``python -m acldt_opt.bench.recorder_benchmark --realtime``): ``acldt sil --mode realtime`` without and
 with ``--rrd``, alternately, twice each, in one User-Mode Linux guest (so that both see the same host).
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -42,6 +44,8 @@ pytest.importorskip("rerun")
 pytest.importorskip("datafusion")
 from realtime_guard import check_real_time_held  # noqa: E402
 from rrd_readback import series, store  # noqa: E402
+
+from acldt_opt.bench.recorder_benchmark import SIL_REALTIME, served_sil_run  # noqa: E402
 
 ORDER = ("without_1", "with_1", "without_2", "with_2")
 
@@ -143,3 +147,48 @@ def test_acldt_record_after_the_run_records_a_real_time_run_beside_it(tmp_path: 
     # every cycle the plant ran, from 0 (at least those the tuner saw: it stops listening at its verdict)
     assert len(k) >= r["frame_counts"]["TRUTH_1"] > 0 and list(k) == list(range(len(k))), (len(k), r["frame_counts"])
     assert len(series(st, "/bus/TRUTH_1/CYCLE", "wall_time")[0]) == len(k)  # REALTIME seen in SIM_CTRL
+
+
+# ---------------------------------------------------------------------------------------------
+# Watched live from the host (docs/rerun.md REC-14): ``acldt sil --mode realtime --serve`` started on the
+# host, the bench in a guest of its own forwarding its frames through a tap to the recorder in the host's
+# command, which serves them; a client reads the served stream while the run goes on. Against a run
+# without: no more overruns and late commands. One pair (without, then watched) to keep CI short; the
+# comparison comes last, after the recording is checked, with the allowance above and behind the
+# real-time guard. ``python -m acldt_opt.bench.recorder_benchmark --live --pairs N`` measures more pairs.
+# ---------------------------------------------------------------------------------------------
+
+
+def test_a_real_time_run_watched_live_has_no_more_overruns_than_one_without(tmp_path: Path) -> None:
+    without = subprocess.run([sys.executable, "-m", "acldt_opt.cli", *SIL_REALTIME], cwd=ROOT, capture_output=True,
+                             text=True, timeout=900)
+    assert without.stdout, without.stderr[-2000:]
+    r0 = json.loads(without.stdout)
+    r1 = served_sil_run(tmp_path, ["--rrd", str(tmp_path / "served.rrd")])
+    host = r1["host_recording"]
+    assert r1.get("valid") is not None and host is not None and r1["page_status"] == 200, r1["host_lines"][-20:]
+    assert r1["client_exit"] == 0
+    # in the guest a tap only forwarded (no Rerun stream there); every frame came to the host while the bench ran
+    assert r1["recording"]["forwarded"] == host["frames"], (r1["recording"], host)
+    assert host["live"] >= 0.9 * host["frames"] and host["lag_p50_s"] < 2.0, host
+    # what the client read while it was served holds every TRUTH_1 the tuner saw, on wall_time too
+    st = store(tmp_path / "client" / "output.rrd")
+    k, _ = series(st, "/bus/TRUTH_1/CYCLE", "cycle")
+    n = r1["cycles"]  # (a lean tuner does not hear TRUTH_1)
+    assert len(k) >= n > 0, (len(k), n)
+    assert len(series(st, "/bus/TRUTH_1/CYCLE", "wall_time")[0]) == len(k)
+    assert len(series(st, "/transient/alpha/alpha", "sim_time")[0]) == 500  # the model beside it
+    assert len(series(store(tmp_path / "served.rrd"), "/bus/TRUTH_1/CYCLE", "cycle")[0]) == len(k)
+    rows = {name: (r["timing"]["overruns"], r["load"]["late_commands"], r["cycles"], r["reason"])
+            for name, r in (("without", r0), ("watched", r1))}
+    print("\n" + "\n".join(f"{n}: overruns {o}, late {late} of {c}: {why}" for n, (o, late, c, why) in rows.items())
+          + f"\nrecorded on the host: {host}")
+    for r in (r0, r1):  # overruns compare only over whole runs (a diverged run stops counting early)
+        if r["cycles"] != 500:
+            pytest.skip(f"host too loaded for real time (a run ended at cycle {r['cycles']}: {r['reason']})")
+    for r in (r0, r1):
+        check_real_time_held(r)
+    for what, count in (("overruns", lambda r: sum(r["timing"]["overruns"].values())),
+                        ("late commands", lambda r: r["load"]["late_commands"])):
+        allowance = 0.01 * 500 + 2 + 0.25 * count(r0)
+        assert count(r1) <= count(r0) + allowance, (what, rows)

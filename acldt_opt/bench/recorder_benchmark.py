@@ -278,6 +278,15 @@ def receive_loop(channel: str = "vcan0", cycles: int = 400, rounds: int = 3) -> 
     return out
 
 
+def _under_load_average(comparison, pairs: int) -> dict[str, dict]:
+    """``comparison(folder, pairs)`` in a temporary folder, the host's load average printed before and after."""
+    print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
+    with tempfile.TemporaryDirectory(dir="/tmp") as d:
+        out = comparison(Path(d), pairs)
+    print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m acldt_opt.bench.recorder_benchmark",
                                 description=__doc__.split("\n\n")[0])
@@ -306,20 +315,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.receive_loop:
         _report_receive_loop()
     if args.live:
-        print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
-        with tempfile.TemporaryDirectory(dir="/tmp") as d:
-            live = live_comparison(Path(d), args.pairs)
-        print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
+        live = _under_load_average(live_comparison, args.pairs)
         for k, v in live.items():
             print(f"real time {k}: valid {v['valid']}, {v['cycles']} cycles, overruns {v['overruns']}, late commands "
                   f"{v['late_commands']}; host {v['host']}"
                   + (f"; recorded here {v['host_recording']}" if v["host_recording"] else "")
                   + ("" if v["valid"] else f"; {v['reason']}"))
     if args.realtime:
-        print(f"host load average (1, 5, 15 min) before: {os.getloadavg()}")
-        with tempfile.TemporaryDirectory(dir="/tmp") as d:
-            rt = realtime_comparison(Path(d), args.pairs)
-        print(f"host load average (1, 5, 15 min) after: {os.getloadavg()}")
+        rt = _under_load_average(realtime_comparison, args.pairs)
         for k, v in rt.items():
             if v["valid"] is None:
                 print(f"real time {k} --rrd: no result")

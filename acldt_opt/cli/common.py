@@ -152,24 +152,22 @@ def fmt_margin(margin: str, value: float | None, width: int = 9, digits: int = 3
     return f"{'none':>{width}}" if value is None else f"{value:{width}.{digits}f} {unit_of(margin)}"
 
 
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {v}")
-    return v
+def _within(convert, lo: float, hi: float, what: str):
+    """An argparse type: ``text`` converted and within [lo, hi] (anything else a usage error, exit 2)."""
+    def parse(text: str):
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not lo <= v <= hi:
+            bounds = f"within {lo:g}..{hi:g}" if hi < float("inf") else f"at least {lo:g}"
+            raise argparse.ArgumentTypeError(f"{what} must be {bounds}, got {text}")
+        return v
+    return parse
 
 
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0 s, got {text}")
-    return v
+_port = _within(int, 0, 65535, "a port number")
+_seconds = _within(float, 0.0, float("inf"), "seconds")
 
 
 def add_recording(p: argparse.ArgumentParser, what: str, *, bus: bool = False) -> None:
