@@ -58,7 +58,7 @@ summary lines out/published.log '^(vehicle|case|[1-6] )'
 step 3 "SIL: case 4 final through the bus (lockstep)" sil.log bash -c \
   '.venv/bin/acldt key init --if-missing &&
    .venv/bin/acldt sil --case 4 --point final --candump out/sil_case4_final.log --rrd out/sil_case4_final.rrd'
-summary lines out/sil.log '^(acldt sil: case|Max alpha|in-process|bus:|candump|recording:|new bench key)'
+summary lines out/sil.log '^(acldt sil: case|Max alpha|in-process|bus:|candump|acldt sil: recorded on the host|new bench key)'
 
 rm -f out/bus/case1_sqp.jsonl out/bus/case1_sqp_bus.failed.json
 step 4 "case 1 SQP through the bus (every transient on the flight software) and in process (--wire)" \
