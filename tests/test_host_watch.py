@@ -12,7 +12,14 @@ from pathlib import Path
 import pytest
 
 from acldt_opt.bench.load import HOST_STALL_MS, cause, judge, merge_hosts
-from acldt_opt.bus_host.host_watch import SAMPLE_S, HostScheduling, HostTimeline, host_during, summarise
+from acldt_opt.bus_host.host_watch import (
+    SAMPLE_S,
+    HostScheduling,
+    HostTimeline,
+    fifo_guest_cpus,
+    host_during,
+    summarise,
+)
 
 LOAD = {"late_commands": 40, "late_allowed": 25.0, "late_saturated": False, "cycles": 500,
         "bus_frames_per_s": 2380.0, "nominal_frames_per_s": 2380.0, "faults_grown": {"FSW": {}, "PLANT": {}}}
@@ -102,6 +109,29 @@ def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inhe
     finally:
         normal.kill()
         normal.wait()
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or len(os.sched_getaffinity(0)) < 2,
+                    reason="SCHED_FIFO needs root, and a choice of CPU needs two")
+def test_a_second_real_time_guest_takes_a_cpu_no_other_real_time_guest_holds(tmp_path: Path) -> None:
+    """Two guests pinned to one core share its real-time budget and wait for each other: the second
+    one's CPU is another (a stand-in named linux.uml, under SCHED_FIFO on the last CPU)."""
+    last = max(os.sched_getaffinity(0))
+    assert HostScheduling().target_cpu() == last or last in fifo_guest_cpus()
+    fake = tmp_path / "linux.uml"
+    fake.symlink_to("/bin/sleep")
+    held = subprocess.Popen([str(fake), "30"], preexec_fn=HostScheduling(cpu=last).preexec)
+    try:
+        time.sleep(0.2)
+        assert last in fifo_guest_cpus()
+        chosen = HostScheduling().resolved()
+        assert chosen.cpu is not None and chosen.cpu != last and chosen.cpu in os.sched_getaffinity(0)
+        assert HostScheduling(cpu=last).resolved().cpu == last  # a CPU given is kept
+        assert HostScheduling(fifo=False).resolved().cpu is None  # the normal policy pins nothing
+    finally:
+        held.kill()
+        held.wait()
+    assert last not in fifo_guest_cpus()
 
 
 def test_time_blocked_in_the_hosts_io_counts_as_the_hosts(tmp_path: Path) -> None:

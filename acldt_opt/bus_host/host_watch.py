@@ -24,6 +24,7 @@ fault it was (docs/timing.md, TIME-11 and TIME-12):
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import threading
 import time
@@ -32,8 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
-__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "WINDOW_S", "HostScheduling", "HostTimeline", "host_during",
-           "summarise"]
+__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "WINDOW_S", "HostScheduling", "HostTimeline", "fifo_guest_cpus",
+           "host_during", "summarise"]
 
 #: The environment variable that names the timeline file inside the guest.
 HOST_TIMELINE_ENV: Final = "ACLDT_HOST_TIMELINE"
@@ -58,7 +59,20 @@ class HostScheduling:
     cpu: int | None = None
 
     def target_cpu(self) -> int:
-        return self.cpu if self.cpu is not None else max(os.sched_getaffinity(0))
+        """The CPU given, else the highest CPU this process may use that no other real-time guest
+        holds, else the last: two guests pinned to one core would share its real-time budget
+        (950 ms a second) and wait for each other, while the other core has room."""
+        if self.cpu is not None:
+            return self.cpu
+        allowed = sorted(os.sched_getaffinity(0))
+        held = fifo_guest_cpus()
+        free = [c for c in allowed if c not in held]
+        return max(free) if free else max(allowed)
+
+    def resolved(self) -> HostScheduling:
+        """This scheduling with its CPU chosen now, in the parent (the child between fork and exec
+        must not scan ``/proc``)."""
+        return self if self.cpu is not None or not self.applies() else dataclasses.replace(self, cpu=self.target_cpu())
 
     def applies(self) -> bool:
         """SCHED_FIFO is asked for and this process may use two CPUs or more: on a host of one, a
@@ -71,8 +85,8 @@ class HostScheduling:
         (:meth:`describe` then reports what the child got)."""
         if not self.applies():
             return
-        with contextlib.suppress(OSError):
-            os.sched_setaffinity(0, {self.target_cpu()})
+        with contextlib.suppress(OSError):  # the CPU chosen by resolved(); no /proc scan in the child
+            os.sched_setaffinity(0, {self.cpu if self.cpu is not None else max(os.sched_getaffinity(0))})
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
 
@@ -86,6 +100,29 @@ class HostScheduling:
             return f"unknown ({exc.strerror})"
         where = f"CPU {cpus[0]}" if len(cpus) == 1 else f"CPUs {cpus[0]}-{cpus[-1]}"
         return f"SCHED_FIFO {prio} on {where}" if policy == os.SCHED_FIFO else f"normal on {where}"
+
+
+def fifo_guest_cpus() -> set[int]:
+    """The CPUs that a running real-time guest (a ``linux.uml`` process under SCHED_FIFO, pinned to
+    one CPU) holds now."""
+    held: set[int] = set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        pid = int(entry)
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+                stat = f.read()
+            if stat[stat.find("(") + 1:stat.rfind(")")] != "linux.uml":
+                continue
+            if os.sched_getscheduler(pid) != os.SCHED_FIFO:
+                continue
+            cpus = os.sched_getaffinity(pid)
+        except OSError:
+            continue
+        if len(cpus) == 1:
+            held |= cpus
+    return held
 
 
 def _steal_ticks() -> int:

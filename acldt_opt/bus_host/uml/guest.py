@@ -175,6 +175,7 @@ class _Guest:
         pass_fds: Sequence[int],
         host: HostScheduling | None = None,
     ) -> None:
+        host = host.resolved() if host is not None else None  # the CPU chosen here, not in the child
         with open(log, "wb") as out:
             self.proc = subprocess.Popen(
                 list(cmdline),
