@@ -18,6 +18,7 @@ from acldt_opt.bus_host.host_watch import (
     HostTimeline,
     fifo_guest_cpus,
     host_during,
+    kernel_rt_throttled,
     summarise,
 )
 
@@ -132,6 +133,25 @@ def test_a_second_real_time_guest_takes_a_cpu_no_other_real_time_guest_holds(tmp
         held.kill()
         held.wait()
     assert last not in fifo_guest_cpus()
+
+
+def test_a_late_run_in_a_guest_whose_kernel_throttled_its_real_time_tasks_says_so(tmp_path: Path) -> None:
+    """The kernel logs "RT throttling activated" once a boot: the guest's log is read after the run
+    (in a guest booted for the command, the command's), and a late run the host did not stall names it."""
+    log = tmp_path / "kmsg"
+    log.write_text("6,1,2,-;vcan: Virtual CAN interface driver\n")
+    assert kernel_rt_throttled(str(log)) is False
+    log.write_text("6,1,2,-;vcan: Virtual CAN interface driver\n4,2,3,-;sched: RT throttling activated\n")
+    assert kernel_rt_throttled(str(log)) is True
+    assert kernel_rt_throttled(str(tmp_path / "none")) is None
+    rows = [(0.005 * i, 0.0, 0.5, 0.0) for i in range(1000)]
+    h = summarise(rows, 0.0, 5.0, "SCHED_FIFO 10 on CPU 1")
+    assert cause(h).startswith("the bench's: the host gave the guest its CPU (")
+    h["guest_rt_throttled"] = True
+    assert "the guest's kernel throttled its real-time tasks" in cause(h)
+    assert merge_hosts([dict(h, guest_rt_throttled=False), h])["guest_rt_throttled"] is True
+    h["worst_window_ms"] = 2 * HOST_STALL_MS  # the host's stall comes first: it is what the guest lost
+    assert cause(h).startswith("the host's")
 
 
 def test_time_blocked_in_the_hosts_io_counts_as_the_hosts(tmp_path: Path) -> None:

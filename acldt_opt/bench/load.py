@@ -144,6 +144,9 @@ def cause(host: Mapping[str, Any] | None) -> str:
              f"{host.get('io_blocked_ms', 0.0):g} ms blocked; guest {host['scheduling']}")
     if host["worst_window_ms"] >= HOST_STALL_MS:
         return f"the host's: it stalled the guest ({worst})"
+    if host.get("guest_rt_throttled"):
+        return (f"the bench's: the host gave the guest its CPU, and the guest's kernel throttled its real-time "
+                f"tasks (its RT throttling, 950 ms a second, stops them for the rest of the second) ({worst})")
     return f"the bench's: the host gave the guest its CPU ({worst})"
 
 
@@ -157,7 +160,8 @@ def merge_hosts(hosts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             "steal_ms": round(sum(h["steal_ms"] for h in measured), 1),
             "guest_wait_ms": round(sum(h["guest_wait_ms"] for h in measured), 1),
             "io_blocked_ms": round(sum(h.get("io_blocked_ms", 0.0) for h in measured), 1),
-            "largest_sample_gap_ms": max((h["largest_sample_gap_ms"] or 0.0) for h in measured)}
+            "largest_sample_gap_ms": max((h["largest_sample_gap_ms"] or 0.0) for h in measured),
+            "guest_rt_throttled": any(h.get("guest_rt_throttled") for h in measured)}
 
 
 def judge(valid: bool, reason: str, load: Mapping[str, Any],

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import os
 import threading
 import time
@@ -34,7 +35,7 @@ from pathlib import Path
 from typing import Any, Final
 
 __all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "WINDOW_S", "HostScheduling", "HostTimeline", "fifo_guest_cpus",
-           "host_during", "summarise"]
+           "host_during", "kernel_rt_throttled", "summarise"]
 
 #: The environment variable that names the timeline file inside the guest.
 HOST_TIMELINE_ENV: Final = "ACLDT_HOST_TIMELINE"
@@ -223,6 +224,35 @@ def summarise(rows: Sequence[tuple[float, ...]], t0: float, t1: float, schedulin
             "largest_sample_gap_ms": round(1e3 * max(gaps), 1) if gaps else None}
 
 
+#: what the kernel logs (once a boot) when it first throttles real-time tasks
+RT_THROTTLED_LINE: Final = "RT throttling activated"
+
+
+def kernel_rt_throttled(kmsg: str = "/dev/kmsg") -> bool | None:
+    """Whether this kernel has throttled its real-time tasks since it booted (its log says so once),
+    ``None`` where the log cannot be read. In a guest booted for one command it is that command's."""
+    try:
+        fd = os.open(kmsg, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError:
+        return None
+    try:
+        while True:
+            try:
+                record = os.read(fd, 8192)
+            except BlockingIOError:  # the end of the log
+                return False
+            except OSError as exc:
+                if exc.errno == errno.EPIPE:  # a record overwritten while reading: go on
+                    continue
+                return None
+            if not record:
+                return False
+            if RT_THROTTLED_LINE.encode() in record:
+                return True
+    finally:
+        os.close(fd)
+
+
 def host_during(path: str | os.PathLike[str] | None, t0: float, t1: float) -> dict[str, Any]:
     """What the host did during ``[t0, t1]`` (wall clock), from the timeline at ``path``; ``measured``
     False (and why) where there is none (a native bus, a shared guest, no file)."""
@@ -239,4 +269,6 @@ def host_during(path: str | os.PathLike[str] | None, t0: float, t1: float) -> di
         if len(parts) in (3, 4) and not line.startswith("#"):
             with contextlib.suppress(ValueError):
                 rows.append(tuple(float(x) for x in parts))
-    return summarise(rows, t0, t1, scheduling)
+    out = summarise(rows, t0, t1, scheduling)
+    out["guest_rt_throttled"] = kernel_rt_throttled()  # the guest's own kernel: the timeline's file is the guest's
+    return out
