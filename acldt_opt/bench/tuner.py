@@ -670,9 +670,9 @@ class TunerClient:
                     "heartbeat with its freshness value; see its log)")
         return (f"the plant did not report READY within {timeout:g} s of RESET (no authenticated answer): it "
                 "refuses run control whose freshness value it has already passed, which happens when its counter "
-                "file ($ACLDT_PLANT_STATE, default ~/.local/state/acldt/plant_freshness.json) ran ahead of the "
-                "flight software's ($ACLDT_FSW_STATE) — e.g. after runs with another counter file; use the same "
-                "pair of files, or remove both (docs/security.md, limits)")
+                "file ($ACLDT_PLANT_STATE, default plant_freshness.json beside the key: `acldt key path`) ran "
+                "ahead of the flight software's ($ACLDT_FSW_STATE) — e.g. after runs with another counter file; "
+                "use the same pair of files, or remove both (docs/security.md, limits)")
 
     def run(self, *, mode: str, table_crc: int, progress_timeout: float = 20.0,
             total_timeout: float = 600.0, progress: Callable[[str], None] | None = None,
