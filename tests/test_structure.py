@@ -150,6 +150,7 @@ RULES = [
     ("acldt_opt.measure", _not("measure", "analysis", "bench", "record", "bus_host")),
     ("acldt_opt.report", _not("report", "analysis", "optimize", "robustness")),
     ("acldt_opt.errors", ("acldt_opt.",)),
+    ("acldt_opt.cluster", _not()),  # the one way to a Dask cluster: of the project only acldt_opt.errors
 ]
 
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
 
 from ..analysis.cases import CASE_NUMBERS
+from ..cluster import LOCAL, SERIAL
 from ..errors import UsageError
 from ..optimize.acldt import BASIS_RULES, SEARCHES, met_finals
 from ..optimize.methods import METHODS, make_problem, run_method
@@ -46,6 +49,37 @@ def _method_options(args: argparse.Namespace) -> dict:
     return opts
 
 
+def _check_scheduler(args: argparse.Namespace, robust: dict | None) -> None:
+    """Refuse ``--scheduler``/``--workers`` where they do nothing (exit 2, before any work): they run the
+    starts of ACLDT's every-basis search as Dask tasks, in process."""
+    if args.workers is not None and args.scheduler != LOCAL:
+        raise UsageError(f"--workers {args.workers}: the size of the local cluster; give --scheduler local with it "
+                         "(a running scheduler has its own workers)")
+    if args.scheduler == SERIAL:
+        return
+    if args.method != "acldt" or args.search != "every":
+        raise UsageError(f"--scheduler {args.scheduler}: runs the starts of ACLDT's every-basis search as Dask tasks; "
+                         "give --method acldt --search every (one run has one start)")
+    other = [flag for flag, on in (("--via-bus", args.via_bus), ("--robust", robust),
+                                   ("--feasibility", args.feasibility is not None)) if on]
+    if other:
+        raise UsageError(f"--scheduler {args.scheduler} with {other[0]}: the search on Dask runs in process, on the "
+                         "nominal problem; give one or the other")
+
+
+@contextlib.contextmanager
+def _starts_map(args: argparse.Namespace, options: dict, progress):
+    """``options`` with the search's ``starts_map`` on the cluster of ``--scheduler`` (as is: serial)."""
+    if args.scheduler == SERIAL:
+        yield options
+        return
+    from ..cluster import completed, dask_client, workers_of
+
+    with dask_client(args.scheduler, args.workers or 2) as client:
+        progress(f"dask: {workers_of(client)} worker(s) at {client.scheduler.address}; one task per start")
+        yield dict(options, starts_map=functools.partial(completed, client))
+
+
 def cmd_optimize(args: argparse.Namespace) -> int:
     """``acldt optimize``: optimise one case from a design (in process, robust, or ``--via-bus``). Exit
     0 if the final design meets every constraint, 1 if not, 2 for bad input."""
@@ -64,6 +98,7 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     design, point = common.design_of(args, case)
     common.recording_target(args)  # check --rrd before the work
     robust = _robust_args(args)
+    _check_scheduler(args, robust)
     if robust and args.via_bus:
         raise UsageError("--robust cannot run --via-bus: a robust design flies every off-nominal condition, the "
                          "plant process flies one vehicle; run the robust design in process")
@@ -86,7 +121,8 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         if args.via_bus:
             header = via_bus.journal_header(args, cfg, options, design, problem.vehicle)
             problem, bus, journal = via_bus.bus_problem(args, problem, header, progress)
-        res = _run_recorded(args, problem, x0, progress, log, options, robust)
+        with _starts_map(args, options, progress) as run_options:
+            res = _run_recorded(args, problem, x0, progress, log, run_options, robust)
     except KeyboardInterrupt:
         if journal is None:
             raise
@@ -363,6 +399,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--basis-rule", type=_basis_rule, choices=BASIS_RULES, default=None,
                    help="acldt only, one run: its initial basis: the study's rule, the best-conditioned one "
                         "without the load-relief gains (conditioned, default), or acldt.toml's per-case one (data)")
+    o.add_argument("--scheduler", default=SERIAL, metavar="ADDRESS",
+                   help=f"acldt --search every only: where its runs go, one Dask task per start: '{SERIAL}' (one "
+                   f"after the other in this process, default), '{LOCAL}' (a local cluster of --workers processes) "
+                   "or a running scheduler's address tcp://HOST:PORT; the same result either way")
+    o.add_argument("--workers", type=common.positive_int, default=None, metavar="N",
+                   help="with --scheduler local: its worker processes (default 2)")
     o.add_argument("--rtol", type=_fraction, default=None, metavar="R",
                    help="modern methods only: stop when a step gains less than this fraction of Max alpha "
                         "(default 0.01; 0: iterate until the method stalls, as the six-case report runs it)")

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from itertools import combinations
 from typing import Any
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..analysis.cases import constraints_text
-from ..errors import DesignError, check_option
+from ..errors import DesignError, OptionsError, check_option
 from .lp import LPResult, bounded_simplex
 from .methods import ObservedHistory
 from .problem import Point, Problem, Result, Sensitivities, format_row, history_entry
@@ -495,15 +495,20 @@ def run_acldt(
     progress: Logger = _quiet,
     log: Logger = _quiet,
     history: list[dict] | None = None,
+    starts_map: StartsMap | None = None,
 ) -> Result:
     """Optimise ``problem`` from ``x0`` (default: the published initial point) with the ACLDT;
     the trace rows are appended to ``history`` (default: a new list). By default (``search="single"``)
     one run, as the study ran its tool, from ``basis`` or the rule's basis (``basis_rule``; default the
     study's rule, "conditioned"). With ``search="every"`` (and no ``basis`` given) the project's
     extension: one run from every admissible initial basis, the best final kept
-    (:func:`run_every_basis`). ``result.extra["search"]`` names the search (:func:`search_json`)."""
+    (:func:`run_every_basis`; ``starts_map``: its runs as tasks, e.g. on Dask, the same result).
+    ``result.extra["search"]`` names the search (:func:`search_json`)."""
     if basis is None and options.search == "every":
-        return run_every_basis(problem, x0, options, progress=progress, log=log, history=history)
+        return run_every_basis(problem, x0, options, progress=progress, log=log, history=history,
+                               starts_map=starts_map)
+    if starts_map is not None:
+        raise OptionsError("starts_map runs the starts of search='every' as tasks; one run has one start")
     return _run_one(problem, x0, options, basis, progress, log, history)
 
 
@@ -537,6 +542,11 @@ def start_bases(problem: Problem, x: np.ndarray, rel: float = AcldtOptions.pertu
     return admissible_bases(list(problem.names), dH, sens.usable)
 
 
+#: runs the starts of a search elsewhere: ``starts_map(fn, shared, items)`` yields ``(i, fn(shared, items[i]))``
+#: for every i, in any order (:func:`acldt_opt.cluster.completed` on a Dask client); None: one after the other here
+StartsMap = Callable[[Callable[[Any, Any], Any], Any, Sequence[Any]], Iterable[tuple[int, Any]]]
+
+
 def run_every_basis(
     problem: Problem,
     x0: np.ndarray | None = None,
@@ -544,6 +554,7 @@ def run_every_basis(
     progress: Logger = _quiet,
     log: Logger = _quiet,
     history: list[dict] | None = None,
+    starts_map: StartsMap | None = None,
 ) -> Result:
     """The ACLDT's global step (docs/optimizer.md choice 13): linearise at the start, then one whole
     ACLDT run from each admissible initial basis (:func:`admissible_bases`, best-conditioned first)
@@ -557,7 +568,13 @@ def run_every_basis(
     ``extra["chosen_basis_start"]`` the chosen one (1-based, in that list's order), ``extra["search"]``
     the search (:func:`search_json`: the project's extension, its runs, the chosen run's major loops, the
     major loops of all runs and the chosen run's own evaluations). The caller's ``history`` hears every
-    start's rows, each tagged ``start``."""
+    start's rows, each tagged ``start``.
+
+    With ``starts_map`` the runs are independent tasks (docs/optimizer.md, "The search on Dask"): each
+    runs on a copy of ``problem`` and records what it says; ``progress`` hears a run's lines when it
+    finishes (in the order the runs finish, then ``runs done``), ``log`` and ``history`` in the order of
+    the starts once every earlier start has finished, so the result, the log and the history are the
+    serial run's bit for bit."""
     one = replace(options, search="single", basis_rule=STUDY_BASIS_RULE)
     t0 = time.perf_counter()
     problem.reset()
@@ -566,36 +583,104 @@ def run_every_basis(
     bases = start_bases(problem, x, options.perturbation)
     spent = problem.count.as_dict()
     log(f"ACLDT over every admissible initial basis: {len(bases)} starts")
-    runs: list[Result] = []
-    for k, cols in enumerate(bases, 1):
-        B = [names[j] for j in cols]
-        log(f"=== start {k}/{len(bases)}: basis {B}")
-        tag = f"start {k:2d}/{len(bases)}"
-        own = [] if history is None else ObservedHistory(lambda row, k=k: history.append({**row, "start": k}))
-        res = _run_one(problem, x, one, B, lambda line, tag=tag: progress(f"{tag} {line}"), log, own)
-        runs.append(res)
+    starts = [[names[j] for j in cols] for cols in bases]
+    if starts_map is None:
+        runs = [_start_run(problem, x, one, B, k, len(starts), progress, log, history)
+                for k, B in enumerate(starts, 1)]
+    else:
+        runs = _mapped_runs(problem, x, one, starts, starts_map, progress, log, history)
+    for res in runs:
         spent = {key: spent[key] + res.evaluations[key] for key in spent}
-        progress(f"{tag} ended (basis {' '.join(B)}): Max alpha {res.final.cost:.5f} deg, "
-                 f"{constraints_text(res.final.met(problem))}, {len(res.history) - 1} major loops, {res.stop_reason}")
     chosen = min(range(len(runs)), key=lambda k: _rank(problem, runs[k].final))  # a run's own order of merit
-    starts = [{"basis": [names[j] for j in cols], "final_max_alpha_deg": r.final.cost,
-               "all_constraints_met": r.final.all_met(problem), "major_loops": len(r.history) - 1,
-               "stop_reason": r.stop_reason, "evaluations": dict(r.evaluations)}
-              for cols, r in zip(bases, runs)]
+    summary = [{"basis": B, "final_max_alpha_deg": r.final.cost,
+                "all_constraints_met": r.final.all_met(problem), "major_loops": len(r.history) - 1,
+                "stop_reason": r.stop_reason, "evaluations": dict(r.evaluations)}
+               for B, r in zip(starts, runs)]
     best = runs[chosen]
     own_evaluations = dict(best.evaluations)
     best.evaluations = spent
     best.wall_s = time.perf_counter() - t0
-    search = search_json("every", basis_rule=None, initial_basis=starts[chosen]["basis"], runs=len(runs),
-                         major_loops=starts[chosen]["major_loops"], chosen_run=chosen + 1,
-                         major_loops_all_runs=sum(st["major_loops"] for st in starts),
+    search = search_json("every", basis_rule=None, initial_basis=summary[chosen]["basis"], runs=len(runs),
+                         major_loops=summary[chosen]["major_loops"], chosen_run=chosen + 1,
+                         major_loops_all_runs=sum(st["major_loops"] for st in summary),
                          chosen_run_evaluations=own_evaluations)
-    best.extra = {"search": search, "basis_starts": starts, "chosen_basis_start": chosen + 1}
-    msg = (f"best of {len(bases)} starts: start {chosen + 1} (basis {' '.join(starts[chosen]['basis'])}), "
+    best.extra = {"search": search, "basis_starts": summary, "chosen_basis_start": chosen + 1}
+    msg = (f"best of {len(bases)} starts: start {chosen + 1} (basis {' '.join(summary[chosen]['basis'])}), "
            f"Max alpha {best.final.cost:.5f} deg, {constraints_text(best.final.met(problem))}")
     progress(msg)
     log(msg)
     return best
+
+
+def _start_run(problem: Problem, x: np.ndarray, one: AcldtOptions, B: list[str], k: int, n: int,
+               progress: Logger, log: Logger, history: list[dict] | None) -> Result:
+    """Start ``k`` of ``n`` of the every-basis search: one whole run from basis ``B``, its progress
+    lines tagged ``start k/n`` and its history rows ``start``."""
+    log(f"=== start {k}/{n}: basis {B}")
+    tag = f"start {k:2d}/{n}"
+    own = [] if history is None else ObservedHistory(lambda row: history.append({**row, "start": k}))
+    res = _run_one(problem, x, one, B, lambda line: progress(f"{tag} {line}"), log, own)
+    progress(f"{tag} ended (basis {' '.join(B)}): Max alpha {res.final.cost:.5f} deg, "
+             f"{constraints_text(res.final.met(problem))}, {len(res.history) - 1} major loops, {res.stop_reason}")
+    return res
+
+
+@dataclass(frozen=True)
+class _StartTask:
+    """What every start of a mapped search shares: the problem (pickled: each task runs on its own
+    copy), the start, the one run's options, the number of starts and the caller's BLAS threads."""
+    problem: bytes
+    x: np.ndarray
+    one: AcldtOptions
+    n: int
+    blas_threads: int | None
+
+
+def _blas_threads() -> int | None:
+    """This process's BLAS thread count (None where threadpoolctl finds no BLAS): one ACLDT run depends
+    on it (docs/optimizer.md, "Found on the way"), so a task runs with the caller's."""
+    from threadpoolctl import threadpool_info
+
+    counts = [lib["num_threads"] for lib in threadpool_info() if lib.get("user_api") == "blas"]
+    return max(counts) if counts else None
+
+
+def _run_start_task(task: _StartTask, start: tuple[int, list[str]]) -> tuple[Result, list[str], list[str], list[dict]]:
+    """One start of a mapped search (a task on a worker): the run, and what it said to progress, to
+    the log and to the history, in order."""
+    import pickle
+
+    from threadpoolctl import threadpool_limits
+
+    k, B = start
+    said: tuple[list[str], list[str], list[dict]] = ([], [], [])
+    with threadpool_limits(limits=task.blas_threads, user_api="blas"):
+        res = _start_run(pickle.loads(task.problem), task.x, task.one, B, k, task.n, said[0].append,
+                         said[1].append, said[2])
+    res.history = list(res.history)  # a plain list: the observer stays here
+    return (res, *said)
+
+
+def _mapped_runs(problem: Problem, x: np.ndarray, one: AcldtOptions, starts: list[list[str]], starts_map: StartsMap,
+                 progress: Logger, log: Logger, history: list[dict] | None) -> list[Result]:
+    """The starts as tasks of ``starts_map``: progress as each finishes, log and history in start order."""
+    import pickle
+
+    task = _StartTask(pickle.dumps(problem), x, one, len(starts), _blas_threads())
+    done: dict[int, tuple[Result, list[str], list[str], list[dict]]] = {}
+    told = 0
+    for i, out in starts_map(_run_start_task, task, list(enumerate(starts, 1))):
+        done[i] = out
+        for line in out[1]:
+            progress(line)
+        progress(f"runs done: {len(done)}/{len(starts)}")
+        while told in done:  # the log and the history in the order of the starts, as the serial search
+            for line in done[told][2]:
+                log(line)
+            for row in done[told][3] if history is not None else ():
+                history.append(row)  # one by one: an observed history hears each
+            told += 1
+    return [done[i][0] for i in range(len(starts))]
 
 
 def met_finals(starts: Sequence[dict]) -> list[float]:
@@ -715,8 +800,8 @@ def _one_run_search(trace: Sequence[dict], given_basis: bool, rule: str) -> dict
 def run_method(problem: Problem, x0: np.ndarray | None = None, *, method: str = "acldt",
                max_major: int | None = None, progress: Logger = _quiet, log: Logger = _quiet,
                constraints: str = "inequality", basis_rule: str = STUDY_BASIS_RULE, search: str = "single",
-               history: list[dict] | None = None) -> Result:
+               history: list[dict] | None = None, starts_map: StartsMap | None = None) -> Result:
     """The registry's entry point (:mod:`acldt_opt.optimize.methods`)."""
     opts = AcldtOptions(constraints=constraints, basis_rule=basis_rule, search=search,
                         **({"max_major": max_major} if max_major else {}))
-    return run_acldt(problem, x0, opts, progress=progress, log=log, history=history)
+    return run_acldt(problem, x0, opts, progress=progress, log=log, history=history, starts_map=starts_map)

@@ -55,7 +55,7 @@ METHODS: dict[str, Method] = {
         Method("acldt", "acldt_opt.optimize.acldt", "run_method",
                "the study's Automated Control Loop Design Tool (bounded-simplex LP loops), one run from the "
                "study's basis rule (--search every: the project's search from every initial basis)",
-               ("constraints", "basis_rule", "search"), margin_refine=ACLDT_MARGIN_REFINE),
+               ("constraints", "basis_rule", "search", "starts_map"), margin_refine=ACLDT_MARGIN_REFINE),
         Method("sqp", "acldt_opt.optimize.modern", "run_method",
                "the modern trust-region SQP on an epigraph of window peaks", ("model", "rtol")),
         Method("slsqp", "acldt_opt.optimize.modern", "run_method",

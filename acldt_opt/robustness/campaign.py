@@ -24,10 +24,10 @@ from pathlib import Path
 
 from bus_defs.atomic import write_atomic
 
+from ..cluster import SERIAL, completed, dask_client
 from ..errors import UsageError
 from .montecarlo import CampaignSpec, chunks, evaluate_draws
 
-SERIAL = "serial"
 IDENTITY_FILE = "_campaign.json"
 
 
@@ -123,29 +123,9 @@ def _serial(spec: CampaignSpec, parts: list[list[int]]) -> Iterable[dict[str, li
 
 
 def _dask(spec: CampaignSpec, parts: list[list[int]], scheduler: str | None, workers: int) -> Iterable[dict[str, list]]:
-    from distributed import Client, LocalCluster, as_completed
-
-    if scheduler is None:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-        client = Client(cluster)
-    else:
-        cluster = None
-        try:
-            client = Client(scheduler, timeout="10s")
-        except OSError as exc:
-            raise UsageError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
-    try:
-        spec_f = client.scatter(spec, broadcast=True)
-        futures = [client.submit(evaluate_draws, spec_f, part, pure=False) for part in parts]
-        try:
-            for fut in as_completed(futures):
-                yield fut.result()
-        finally:
-            client.cancel(futures)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    with dask_client(scheduler, workers) as client:
+        for _, cols in completed(client, evaluate_draws, spec, parts):
+            yield cols
 
 
 def run_campaign(spec: CampaignSpec, out: Path | None, *, scheduler: str | None = None, workers: int = 2,
