@@ -55,14 +55,16 @@ def measure_search_scaling(case_number: int = 3, workers: int = 2, max_major: in
                            repeat: int = 1) -> dict[str, Any]:
     """ACLDT's every-basis search of one case serially and on a local Dask cluster of ``workers``, in
     this process, one BLAS thread everywhere, ``repeat`` times in turn (serial, then Dask): each pair's
-    wall times (the cluster's start and warm-up apart) and ratio, whether the finals are the same bit for
-    bit, and the load average before and after."""
+    wall times (the cluster's start and warm-up apart) and ratio, the CPU seconds of the serial run, of
+    the client and of each worker during the Dask run (the bound on free cores: serial CPU over the busiest
+    process's, which a shared host's load does not change), whether the finals are the same bit for bit,
+    and the load average before and after."""
     from threadpoolctl import threadpool_limits
 
     from ..cluster import completed, dask_client
 
     load_before = os.getloadavg()
-    pairs, same = [], True
+    pairs, same, cpu = [], True, []
     with threadpool_limits(limits=1, user_api="blas"):
         _warm(case_number)
         t0 = time.perf_counter()
@@ -71,14 +73,18 @@ def measure_search_scaling(case_number: int = 3, workers: int = 2, max_major: in
             client.run(_warm, case_number)
             t_warm = time.perf_counter() - t0 - t_start
             for _ in range(repeat):
+                c0 = time.process_time()
                 serial = run_method(make_problem("acldt", case_number), "acldt", search="every", max_major=max_major)
+                c1, w0 = time.process_time(), client.run(time.process_time)
                 dask = run_method(make_problem("acldt", case_number), "acldt", search="every", max_major=max_major,
                                   starts_map=functools.partial(completed, client))
+                w1 = client.run(time.process_time)
                 pairs.append((serial.wall_s, dask.wall_s))
+                cpu.append((c1 - c0, time.process_time() - c1, [w1[w] - w0[w] for w in sorted(w0)]))
                 same = same and serial.final.cost.hex() == dask.final.cost.hex() and \
                     bool((serial.final.x == dask.final.x).all()) and _finals(serial) == _finals(dask)
     return {"case": case_number, "workers": workers, "runs": len(serial.extra["basis_starts"]), "pairs": pairs,
-            "speed_up": [s / d for s, d in pairs], "cluster_start_s": t_start, "warm_up_s": t_warm,
+            "cpu_s": cpu, "speed_up": [s / d for s, d in pairs], "cluster_start_s": t_start, "warm_up_s": t_warm,
             "final_max_alpha_deg": serial.final.cost, "same_finals": same,
             "load_before": load_before, "load_after": os.getloadavg()}
 
@@ -91,8 +97,10 @@ def print_search_scaling(r: dict[str, Any]) -> None:
     print(f"ACLDT every-basis search, case {r['case']}, {r['runs']} runs, serial vs {r['workers']} Dask workers "
           f"(load average {load(r['load_before'])} before, {load(r['load_after'])} after, {os.cpu_count()} cores; "
           f"cluster start {r['cluster_start_s']:.1f} s and worker warm-up {r['warm_up_s']:.1f} s not counted)")
-    for k, ((s, d), x) in enumerate(zip(r["pairs"], r["speed_up"]), 1):
-        print(f"  pair {k}: serial {s:6.2f} s, {r['workers']} workers {d:6.2f} s: {x:.2f}x")
+    for k, ((s, d), x, (cs, cc, cw)) in enumerate(zip(r["pairs"], r["speed_up"], r["cpu_s"]), 1):
+        print(f"  pair {k}: serial {s:6.2f} s, {r['workers']} workers {d:6.2f} s: {x:.2f}x; CPU serial {cs:.2f} s, "
+              f"workers {' + '.join(f'{c:.2f}' for c in cw)} s, client {cc:.2f} s: on {r['workers']} free cores "
+              f"{cs / max(max(cw), cc):.2f}x")
     print(f"  final Max alpha {r['final_max_alpha_deg']:.5f} deg; every pair's finals (the chosen and every run's) "
           f"the same bit for bit: {r['same_finals']}")
 
