@@ -125,7 +125,7 @@ def fuzz() -> dict:
             send(msg)
 
         tuner.bus.send = tap  # type: ignore[method-assign]
-        tuner.wait_nodes(60)
+        tuner.wait_nodes()
         crc = tuner.upload(_table())
         out["crc_before"] = crc
         captured: list[can.Message] = []  # genuine traffic to replay (heartbeats and answers)

@@ -41,7 +41,7 @@ def main(key_file: Path, sync: Path, out: Path) -> None:
         with processes(node_commands(bus_cfg, vehicle, pm, key_file=key_file, state_file=sync / "fsw.json",
                                      stdout=sys.stdout)):
             tuner = TunerClient(bus, key=KeyRing(key_file))
-            tuner.wait_nodes(120)
+            tuner.wait_nodes()
             crc = tuner.upload(table)
             tuner.reset(case=4, point="final", mode="lockstep", noise=True, seed=1)
             seen["run_before"] = tuner.run(mode="lockstep", table_crc=crc).valid

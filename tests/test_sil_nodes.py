@@ -756,3 +756,33 @@ def test_both_nodes_run_a_real_time_run_under_sched_fifo_the_plant_above_and_loc
         assert seen["realtime"][n].count(fifo[n]) >= 400, (n, set(seen["realtime"][n]))  # every cycle
         assert seen["realtime"][n][-1] == normal[n]  # back to the normal policy after the run
         assert set(seen["realtime"][n]) == {fifo[n], normal[n]}
+
+
+def test_a_node_that_exits_before_its_first_heartbeat_ends_the_wait_at_once_and_a_long_start_says_so(
+        buses, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A node's start is its imports (over a minute in a guest on a loaded host: the wait is long), but a
+    node that is gone ends it at once, naming it; a start that takes long says so as it goes."""
+    import subprocess
+    import sys
+
+    from acldt_opt.bench import tuner as tuner_mod
+    from acldt_opt.bench.launcher import node_exited
+    from acldt_opt.bench.tuner import SilError
+
+    tuner = TunerClient(buses(), key=KEY)
+    dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    dead.wait()
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(SilError, match=r"^the flight software exited with status 3 before its first heartbeat"):
+            tuner.wait_nodes(120, exited=node_exited({"plant": alive, "fsw": dead}))
+        assert time.monotonic() - t0 < 5
+        monkeypatch.setattr(tuner_mod, "START_SAY_EVERY_S", 0.5)
+        said: list[str] = []
+        with pytest.raises(SilError, match=r"no heartbeat from the flight software and the plant within 2 s"):
+            tuner.wait_nodes(2, exited=node_exited({"plant": alive}), say=said.append)
+        assert said and said[0].startswith("still waiting for the flight software and the plant to start (")
+    finally:
+        alive.kill()
+        alive.wait()

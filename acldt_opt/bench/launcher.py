@@ -13,7 +13,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Final
 
@@ -43,6 +43,21 @@ def die_with_parent() -> None:  # pragma: no cover - runs in the child
     """In a child: get SIGTERM when the driver dies, whatever kills it (no orphans)."""
     with contextlib.suppress(Exception):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+#: how a bench names its node processes to a person
+NODE_NAMES: Final = {"plant": "the plant", "fsw": "the flight software"}
+
+
+def node_exited(procs: dict[str, subprocess.Popen]) -> Callable[[], str | None]:
+    """A check for :meth:`~acldt_opt.bench.tuner.TunerClient.wait_nodes`: which node process of
+    ``procs`` has exited, and how (``None`` while both run)."""
+    def check() -> str | None:
+        for name, proc in procs.items():
+            if name in NODE_NAMES and proc.poll() is not None:
+                return f"{NODE_NAMES[name]} exited with status {proc.returncode}"
+        return None
+    return check
 
 
 @contextlib.contextmanager

@@ -33,9 +33,9 @@ from ..analysis.transient import TransientConfig
 from ..errors import BenchError
 from ..record.bus import BusRecording, run_recording
 from ..record.model import ModelRun
-from .launcher import processes, settle_capture
+from .launcher import node_exited, processes, settle_capture
 from .load import MAX_LATE_FRACTION
-from .tuner import SilResult, TunerClient, merge_runs
+from .tuner import START_TIMEOUT_S, SilResult, TunerClient, merge_runs
 
 Progress = Callable[[str], None]
 
@@ -60,7 +60,7 @@ class SilRun:
     node_output: bool = True  # let the nodes' own log lines through to the terminal
     lockstep_timeout: float = 5.0
     progress_timeout: float = 20.0
-    start_timeout: float = 60.0
+    start_timeout: float = START_TIMEOUT_S
     rrd: Path | None = None  # a Rerun recording of every frame (bus_defs.recorder)
     spawn: bool = False  # stream it to a viewer started here
     connect: str | None = None  # stream it to a viewer at this URL
@@ -183,12 +183,12 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
         bus.set_filters(receive_filters(None))  # the DBC's frames only (in the kernel: docs/security.md)
         try:
             say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
-            with processes(commands):
+            with processes(commands) as procs:
                 _lower_the_tuner(run, say)
                 client = TunerClient(bus, key=key, listeners=[recording.listener] if recording is not None else [],
                                      watch_all=run.watch_bus)
                 quiet_collector()  # no full collection over the whole heap in the middle of a run
-                client.wait_nodes(timeout=run.start_timeout)
+                client.wait_nodes(timeout=run.start_timeout, exited=node_exited(procs), say=say)
                 say("both nodes up; uploading the parameter table")
                 crc = client.upload(table)
                 say(f"table 0x{crc:08X} active")

@@ -47,6 +47,12 @@ _TUNER = {n: dbc.enum_value("STATUS_TUNER", "TUNER_STATE", n)
           for n in ("IDLE", "UPLOADING", "RUNNING", "DONE", "FAULT")}
 
 
+#: how long a bench waits for the nodes' first heartbeats (their imports: seconds on a quiet host, over a
+#: minute in a one-CPU guest on a loaded host; a node that exits ends the wait at once)
+START_TIMEOUT_S: Final = 180.0
+#: how often a start that takes long says so
+START_SAY_EVERY_S: Final = 20.0
+
 class SilError(BenchError):
     """The bench could not run (a node missing, an upload refused, a reset not echoed)."""
 
@@ -428,22 +434,38 @@ class TunerClient:
 
     key = property(lambda self: self.keys.current, doc="the key every MAC the tuner makes or checks uses now")
 
-    def wait_nodes(self, timeout: float = 60.0) -> None:
+    def wait_nodes(self, timeout: float = START_TIMEOUT_S, *, exited: Callable[[], str | None] | None = None,
+                   say: Callable[[str], None] | None = None) -> None:
         """Wait for a heartbeat of the flight software and of the plant (nodes just started: they
         have read the key file's newest key, which the tuner then takes too), then for the flight
         software's authenticated one (a forged heartbeat does not stand for a node that is not up yet;
-        the plant's answer is authenticated at the RESET)."""
-        deadline = self.clock() + timeout
+        the plant's answer is authenticated at the RESET).
+
+        A node's start is mostly its imports: seconds on a quiet host, a minute or more in a guest on a
+        loaded one. ``exited()`` (the nodes' processes: what ended, or None) ends the wait at once when
+        a node is gone; ``say`` is told every :data:`START_SAY_EVERY_S` that the wait goes on."""
+        start = self.clock()
+        deadline, next_say = start + timeout, start + START_SAY_EVERY_S
         seen: set[str] = set()
+        missing = {"STATUS_FSW": "flight software", "STATUS_PLANT": "plant"}
         while seen != {"STATUS_FSW", "STATUS_PLANT"}:
-            got = self._pump(deadline, lambda g: g.name in ("STATUS_FSW", "STATUS_PLANT"))
-            if got is None:
-                missing = {"STATUS_FSW": "flight software", "STATUS_PLANT": "plant"}
+            gone = exited() if exited is not None else None
+            if gone is not None:
+                raise SilError(f"{gone} before its first heartbeat (its output above says why)")
+            now = self.clock()
+            if now >= deadline:
                 raise SilError("no heartbeat from the "
                                f"{' and the '.join(missing[m] for m in sorted(set(missing) - seen))} "
                                f"within {timeout:g} s")
-            assert got.name is not None
-            seen.add(got.name)
+            if say is not None and now >= next_say:
+                waiting = " and the ".join(missing[m] for m in sorted(set(missing) - seen))
+                say(f"still waiting for the {waiting} to start ({now - start:.0f} s; host load "
+                    f"{os.getloadavg()[0]:.1f})")
+                next_say += START_SAY_EVERY_S
+            got = self._pump(min(deadline, now + 1.0), lambda g: g.name in ("STATUS_FSW", "STATUS_PLANT"))
+            if got is not None:
+                assert got.name is not None
+                seen.add(got.name)
         self.keys.adopt_newest()
         if self.fsw_freshness is None and not self._await_sec_status(max(deadline - self.clock(), 0.0)):
             raise SilError(f"no authenticated heartbeat from the flight software within {timeout:g} s "

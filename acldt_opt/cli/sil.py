@@ -293,8 +293,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="real time: the nodes run under SCHED_FIFO, the plant above the flight software, and a "
                         "guest booted for the run under SCHED_FIFO on the host pinned to one CPU (fifo, the "
                         "default), or all under the normal policy (docs/timing.md TIME-10, TIME-11)")
-    s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
-                   help="seconds to wait for both processes' first heartbeat (default 60)")
+    s.add_argument("--start-timeout", type=float, default=180.0, metavar="S",
+                   help="seconds to wait for both processes' first heartbeat (default 180: their imports take "
+                        "over a minute in a guest on a loaded host; a node that exits ends the wait at once)")
     s.add_argument("--timeout", type=float, default=900.0, metavar="S",
                    help="whole command, guest boot included (default 900)")
     s.add_argument("--key-file", type=Path, default=None, metavar="FILE",

@@ -39,9 +39,9 @@ from plant_sim.vehicle import Vehicle, load_vehicle, with_rk4_step
 from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
 from ..analysis.margins import MarginEngine, Margins, load_bands
-from ..bench.launcher import processes
+from ..bench.launcher import node_exited, processes
 from ..bench.sil import node_commands, tap_command
-from ..bench.tuner import SilError, SilResult, TunerClient
+from ..bench.tuner import START_TIMEOUT_S, SilError, SilResult, TunerClient
 from ..errors import BenchError
 from ..record.bus import run_recording
 from .estimate import MeasuredPoint, chirp_points, delay_margins, fit_dwell, measured_margins
@@ -259,7 +259,7 @@ class MeasureRun:
     node_output: bool = True
     lockstep_timeout: float = 5.0
     progress_timeout: float = 20.0
-    start_timeout: float = 60.0
+    start_timeout: float = START_TIMEOUT_S
     key_file: Path | None = None
     state_file: Path | None = None
     #: a recording of every frame (docs/rerun.md): a file or a live viewer here, or (``forward``) a tap's
@@ -327,10 +327,10 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
     records = []
     try:
         say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
-        with processes(commands):
+        with processes(commands) as procs:
             client = MeasureClient(bus, key=key, listeners=[recording.listener] if recording is not None else [])
             recorder = client.recorder  # started at each START (MeasureClient.sim_ctrl)
-            client.wait_nodes(timeout=run.start_timeout)
+            client.wait_nodes(timeout=run.start_timeout, exited=node_exited(procs), say=say)
             for job in jobs:
                 crc = client.upload(job.table)
                 client.reset(case=job.case, point=job.point, mode=run.mode, noise=run.noise, seed=run.seed)
