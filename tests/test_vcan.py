@@ -179,10 +179,14 @@ def test_environment_and_working_folder_arrive(tmp_path: Path, capfd: pytest.Cap
         "BUS_DEFS_TEST_VALUE": "a b 'c' \"d\" $HOME `x` \\ ;\nsecond line",
         "EMPTY": "",
     }
-    rc = run_on_vcan(["sh", "-c", "pwd > where.txt; exec env -0"], cwd=folder, env=env)
+    rc = run_on_vcan(["sh", "-c", "pwd > where.txt; cat /proc/sys/kernel/sched_rt_runtime_us > rt.txt; exec env -0"],
+                     cwd=folder, env=env)
     out, _ = capfd.readouterr()
     assert rc == 0
     assert (folder / "where.txt").read_text() == f"{folder}\n"
+    # the guest does not throttle its real-time tasks: its tick-counting clock books a node a whole
+    # 10 ms tick a wake-up, and the throttle then stopped real-time runs 50-70 ms a second (TIME-13)
+    assert (folder / "rt.txt").read_text() == "-1\n" or vcan.native_vcan_available("vcan0")  # native: the host's own
     got = dict(item.split("=", 1) for item in out.split("\0") if item)
     for key, value in env.items():
         assert got.get(key) == value, key

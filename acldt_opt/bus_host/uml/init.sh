@@ -38,6 +38,11 @@ ip link set up @CHANNEL@ || fail @FAIL_UP@
 # every reader of the bus keeps a whole lockstep run without asking (acldt_opt/bus_host/observe.py)
 echo @RCVBUF@ >/proc/sys/net/core/rmem_max && echo @RCVBUF@ >/proc/sys/net/core/rmem_default ||
     echo 'init: could not raise the default receive buffer: observers may lose frames'
+# no real-time throttling inside the guest: its scheduler clock counts in ticks, so a node that wakes at
+# each 10 ms deadline is booked a whole tick, the nodes "use" 950 ms a second and the kernel stops them
+# for 50-70 ms (docs/timing.md, "Stalls the host did not cause"); the host still throttles the guest
+echo -1 >/proc/sys/kernel/sched_rt_runtime_us ||
+    echo 'init: could not turn off the guest real-time throttling: real-time runs may stall'
 cd @CWD@ || fail @FAIL_CD@
 @LAUNCH@
 rc=$?
