@@ -50,14 +50,15 @@ def dask_client(scheduler: str | None, workers: int = 2) -> Iterator[Any]:
 
 
 def completed(client: Any, fn: Callable[[Any, Any], Any], shared: Any,
-              items: Sequence[Any]) -> Iterable[tuple[int, Any]]:
+              items: Sequence[Any], retries: int = 0) -> Iterable[tuple[int, Any]]:
     """Run ``fn(shared, item)`` for every item as one task each on ``client`` (``shared`` sent to every
-    worker once) and yield ``(index, result)`` in the order the tasks finish; a task's exception is
-    raised here; the tasks not yet collected are cancelled when the caller stops early."""
+    worker once) and yield ``(index, result)`` in the order the tasks finish; a task that fails or whose
+    worker dies runs again up to ``retries`` times, then its exception is raised here; the tasks not yet
+    collected are cancelled when the caller stops early."""
     from distributed import as_completed
 
     shared_f = client.scatter(shared, broadcast=True)
-    futures = [client.submit(fn, shared_f, item, pure=False) for item in items]
+    futures = [client.submit(fn, shared_f, item, pure=False, retries=retries) for item in items]
     index = {f.key: i for i, f in enumerate(futures)}
     try:
         for fut in as_completed(futures):

@@ -209,6 +209,23 @@ def load_vehicle(path: str | Path | None = None) -> Vehicle:
     return vehicle_from_dict(data, source)
 
 
+def vehicle_toml(vehicle: Vehicle, header: str = "") -> str:
+    """The vehicle as a TOML document in the package's format (every float as ``repr``, so that
+    :func:`load_vehicle` of the text gives the same numbers to the last bit)."""
+    import tomli_w
+
+    doc = {
+        "name": vehicle.name,
+        "airframe": dataclasses.asdict(vehicle.airframe),
+        "actuator": dataclasses.asdict(vehicle.actuator),
+        "imu": dataclasses.asdict(vehicle.imu),
+        "timing": dataclasses.asdict(vehicle.timing),
+        "mode": [dataclasses.asdict(m) for m in vehicle.modes],
+        "condition": [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in vehicle.conditions],
+    }
+    return "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + "\n" + tomli_w.dumps(doc)
+
+
 def with_rk4_step(vehicle: Vehicle, rk4_step_s: float, where: str = "rk4_step_s") -> Vehicle:
     """``vehicle`` integrated with another RK4 step (everything else the same): a simulation-fidelity
     setting, not a property of the vehicle. The step must divide the sample period and the

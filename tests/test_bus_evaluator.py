@@ -182,12 +182,12 @@ def _stand_in(tmp_path, monkeypatch, mode, **options):
     script = tmp_path / "stand_in.py"
     script.write_text(STAND_IN)
     monkeypatch.setenv("STAND_IN_MODE", mode)
-    real = be._Worker.__init__
+    real = be.BenchProcess.__init__
 
     def init(self, index, folder, argv, env):
         real(self, index, folder, [sys.executable, str(script), *argv[3:]], dict(env, PYTHONPATH=str(ROOT)))
 
-    monkeypatch.setattr(be._Worker, "__init__", init)
+    monkeypatch.setattr(be.BenchProcess, "__init__", init)
     options.setdefault("beat_timeout", 2.0 if mode == "hang" else 20.0)  # a loaded machine: no false "hung"
     opts = BusOptions(run_dir=tmp_path / "run", boot_timeout=120, eval_timeout=120, **options)
     return BusEvaluator(InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True)), opts)

@@ -81,8 +81,10 @@ class BusOptions:
     kill_node_at: tuple[str, int, int] | None = None  # test hook: (node, evaluation number, cycle)
 
 
-class _Worker:
-    """One bench's worker process (and its guest), its folder and its request sequence."""
+class BenchProcess:
+    """One bench's worker process (and its guest), its folder and its request sequence: the host side
+    of :mod:`acldt_opt.bench.worker`, used by :class:`BusEvaluator` (N at once, polled) and by the Dask
+    bench plugin (one per Dask worker, :meth:`call`)."""
 
     def __init__(self, index: int, folder: Path, argv: list[str], env: dict[str, str]) -> None:
         self.index = index
@@ -120,6 +122,44 @@ class _Worker:
             return f"worker status unchanged for {beat_timeout:g} s"
         return None
 
+    def overdue(self, beat_timeout: float, eval_timeout: float) -> str | None:
+        """None while the pending request may still be answered; else why the worker is taken for
+        dead (it exited, stopped beating, or the request is older than ``eval_timeout``)."""
+        why = self.alive(beat_timeout)
+        if why is None and self.pending is not None and time.monotonic() - self.pending[3] > eval_timeout:
+            why = f"no reply within {eval_timeout:g} s"
+        return why
+
+    def wait_ready(self, boot_timeout: float) -> None:
+        """Wait until the worker serves; :class:`BenchError` (the worker killed) if it failed, died or
+        did not get ready within ``boot_timeout``."""
+        deadline = time.monotonic() + boot_timeout
+        while True:
+            st = self.status()
+            if st.get("state") == "ready":
+                return
+            dead = self.alive(boot_timeout)
+            if st.get("state") == "failed" or dead is not None or time.monotonic() > deadline:
+                why = st.get("error") or dead or f"not ready within {boot_timeout:g} s"
+                self.kill()
+                raise BenchError(f"bench {self.index} did not start: {why} (log: {self.folder / 'worker.log'})")
+            time.sleep(0.05)
+
+    def call(self, req: dict, *, beat_timeout: float, eval_timeout: float, poll_s: float = 0.005) -> dict | str:
+        """Send ``req`` and wait for its reply; the reply, or (a string) why the worker is taken for
+        dead before it answered (the caller replaces the bench)."""
+        self.send(0, "", req)
+        while True:
+            rep = self.reply()
+            if rep is not None:
+                self.pending = None
+                return rep
+            why = self.overdue(beat_timeout, eval_timeout)
+            if why is not None:
+                self.pending = None
+                return why
+            time.sleep(poll_s)
+
     def send(self, slot: int, key: str, req: dict) -> None:
         self.seq += 1
         req = dict(req, seq=self.seq)
@@ -142,6 +182,16 @@ class _Worker:
             self.kill()
         self.proc = None
 
+    def terminate(self) -> None:
+        """Ask the worker to stop (its stop flag, SIGTERM to its process group) without waiting: its
+        guest halts on its own (a Dask worker's teardown has a few seconds only)."""
+        if self.proc is None:
+            return
+        Flag(self.folder / "stop").set()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGTERM)
+        self.proc = None
+
     def kill(self) -> None:
         if self.proc is None:
             return
@@ -158,6 +208,25 @@ class _Worker:
 def _bench_state(path: Path, index: int) -> str:
     """A bench's own persisted counter file beside the configured one (``name.benchK.json``)."""
     return str(path.with_name(f"{path.stem}.bench{index}{path.suffix}"))
+
+
+def bench_process(index: int, folder: Path, *, case: int, channel: str, backend: str,
+                  vehicle_path: str | None = None, env: Mapping[str, str | None] | None = None) -> BenchProcess:
+    """The (not yet started) worker of bench ``index`` serving ``folder`` on ``channel``; ``env``
+    changes this process's environment for it (None removes a variable)."""
+    argv = [sys.executable, "-m", "acldt_opt.bench.worker", "--dir", str(folder), "--case", str(case),
+            "--channel", channel, "--backend", backend]
+    if vehicle_path:
+        argv += ["--vehicle", str(Path(vehicle_path).resolve())]
+    environ = dict(os.environ)
+    for k, v in (env or {}).items():
+        if v is None:
+            environ.pop(k, None)
+        else:
+            environ[k] = v
+    environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[2]),
+                                                        environ.get("PYTHONPATH")) if p)
+    return BenchProcess(index, folder, argv, environ)
 
 
 class BusEvaluator:
@@ -232,16 +301,11 @@ class BusEvaluator:
             raise BenchError("the bus flies the design wind on the flight software's backend "
                              f"{base.backend!r} only (asked: {cfg.backend!r}, word bits {cfg.word_bits})")
 
-    def _worker(self, i: int, vehicle_path: str | None) -> _Worker:
-        argv = [sys.executable, "-m", "acldt_opt.bench.worker", "--dir", str(self.run_dir / f"bench{i}"),
-                "--case", str(self.case.number), "--channel", f"vcan{i}", "--backend", self.cfg.backend]
-        if vehicle_path:
-            argv += ["--vehicle", str(Path(vehicle_path).resolve())]
-        env = dict(os.environ, ACLDT_FSW_STATE=_bench_state(default_state_path(), i),
-                   ACLDT_PLANT_STATE=_bench_state(plant_state_path(), i))
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[2]),
-                                                        env.get("PYTHONPATH")) if p)
-        return _Worker(i, self.run_dir / f"bench{i}", argv, env)
+    def _worker(self, i: int, vehicle_path: str | None) -> BenchProcess:
+        env = {"ACLDT_FSW_STATE": _bench_state(default_state_path(), i),
+               "ACLDT_PLANT_STATE": _bench_state(plant_state_path(), i)}
+        return bench_process(i, self.run_dir / f"bench{i}", case=self.case.number, channel=f"vcan{i}",
+                             backend=self.cfg.backend, vehicle_path=vehicle_path, env=env)
 
     def start(self) -> None:
         """Start every bench and wait until each serves (the guests boot side by side)."""
@@ -254,21 +318,8 @@ class BusEvaluator:
             w.start()
         t0 = time.monotonic()
         for w in self.workers:
-            self._wait_ready(w)
+            w.wait_ready(self.options.boot_timeout)
         self.say(f"bus: {len(self.workers)} bench(es) ready in {time.monotonic() - t0:.1f} s")
-
-    def _wait_ready(self, w: _Worker) -> None:
-        deadline = time.monotonic() + self.options.boot_timeout
-        while True:
-            st = w.status()
-            if st.get("state") == "ready":
-                return
-            dead = w.alive(self.options.boot_timeout)
-            if st.get("state") == "failed" or dead is not None or time.monotonic() > deadline:
-                why = st.get("error") or dead or f"not ready within {self.options.boot_timeout:g} s"
-                w.kill()
-                raise BenchError(f"bench {w.index} did not start: {why} (log: {w.folder / 'worker.log'})")
-            time.sleep(0.05)
 
     def _request(self, table: ParamTable, cfg: TransientConfig) -> dict:
         req: dict[str, Any] = {"table": {p.name: float.hex(float(getattr(table, p.name))) for p in PARAMS},
@@ -302,14 +353,12 @@ class BusEvaluator:
             if busy:
                 time.sleep(0.005)
 
-    def _poll(self, w: _Worker, todo: dict[str, ParamTable]) -> None:
+    def _poll(self, w: BenchProcess, todo: dict[str, ParamTable]) -> None:
         assert w.pending is not None
         _, key, req, sent = w.pending
         rep = w.reply()
         if rep is None:
-            why = w.alive(self.options.beat_timeout)
-            if why is None and time.monotonic() - sent > self.options.eval_timeout:
-                why = f"no reply within {self.options.eval_timeout:g} s"
+            why = w.overdue(self.options.beat_timeout, self.options.eval_timeout)
             if why is not None:
                 self._restart(w, why, req)
             return
@@ -342,7 +391,7 @@ class BusEvaluator:
         if self.journal is not None:
             self.journal.add(key, row)
 
-    def _restart(self, w: _Worker, why: str, req: dict) -> None:
+    def _restart(self, w: BenchProcess, why: str, req: dict) -> None:
         if w.restarts >= self.options.restarts:
             raise BenchError(f"bench {w.index} is broken: {why}; restarted {w.restarts} time(s) already "
                              f"(log: {w.folder / 'worker.log'})")
@@ -353,7 +402,7 @@ class BusEvaluator:
         w.kill()
         w.pending = None
         w.start()
-        self._wait_ready(w)
+        w.wait_ready(self.options.boot_timeout)
         w.send(slot, key, {k: v for k, v in req.items() if k not in ("seq", "kill")})
 
     @staticmethod

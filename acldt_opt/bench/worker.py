@@ -10,6 +10,9 @@ files, each written whole and renamed into place, polled every :data:`POLL_S`:
 * ``req-NNNNNN.json`` (host → worker): ``{"seq", "table": {name: float.hex}, "noise", "seed"}`` and,
   test hook only, ``"kill": {"node": "fsw"|"plant", "at_cycle": K}`` (SIGKILL that node when the run
   reaches cycle K: the kill-and-continue test, which cannot reach a pid inside the guest);
+  ``"vehicle": {"path": FILE.toml, "condition": NAME}`` (optional: the vehicle the plant flies from this
+  request on; the plant process is started again with it, the flight software keeps running: a
+  Monte Carlo draw's dispersed vehicle, docs/scaling.md);
 * ``rep-NNNNNN.json`` (worker → host): ``{"seq", "ok", "max_alpha_rad": hex, "valid", "diverged",
   "reason", "cycles", "alpha_rad": [hex per cycle], "attempts", "restarts", "run_s", "serve_s"}`` or
   ``{"seq", "ok": false, "error": ...}`` after :data:`ATTEMPTS` failed attempts;
@@ -53,7 +56,8 @@ from flight_sw.config import FSW_BACKEND
 from flight_sw.errors import ParamError
 from flight_sw.params import ParamTable, make_table
 from flight_sw.upload import BenchKeyError, default_key_path
-from plant_sim.vehicle import load_vehicle
+from plant_sim.schema import DataError
+from plant_sim.vehicle import load_vehicle, plant_model
 
 from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
@@ -132,45 +136,75 @@ class Bench:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.case = get_case(args.case)
-        vehicle = load_vehicle(args.vehicle) if args.vehicle else load_vehicle()
         try:
             self.key = KeyRing(default_key_path())  # its newest key; a rotation is taken at the next RESET
         except BenchKeyError as exc:
             raise BenchError(str(exc)) from None
-        bus = bus_config.BusConfig(interface="socketcan", channel=args.channel)
-        self.commands = node_commands(bus, vehicle, case_plant(self.case, vehicle), vehicle_path=args.vehicle,
-                                      backend=args.backend, stdout=None)
-        self.bus = bus_config.open_bus(bus)
+        self.bus_config = bus_config.BusConfig(interface="socketcan", channel=args.channel)
+        #: the vehicle file and flight condition the plant flies (a request may hand over another)
+        self.flying: tuple[str | None, str | None] = (args.vehicle, None)
+        self.commands = self._commands(*self.flying)
+        self.bus = bus_config.open_bus(self.bus_config)
         self.bus.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False}
                               for n in TUNER_FRAMES])
         self.history = AlphaHistory(self.key, lambda: self.client.run_freshness)
         # lean: during a run the kernel lets through what the tuner and the history consume
         self.client = TunerClient(self.bus, key=self.key, listeners=[self.history], watch_all=False)
-        self._stack = contextlib.ExitStack()
+        self._stacks: dict[str, contextlib.ExitStack] = {}
         self.procs: dict[str, Any] = {}
         self.restarts = 0
         self.phases: dict[str, float] = {}  # the last evaluation's upload, reset and run times
 
-    def start(self) -> None:
-        self.procs = self._stack.enter_context(processes(self.commands))
+    def _commands(self, vehicle_path: str | None, condition: str | None) -> list[tuple[str, list[str], Any]]:
+        vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
+        pm = plant_model(vehicle, condition) if condition else case_plant(self.case, vehicle)
+        return node_commands(self.bus_config, vehicle, pm, vehicle_path=vehicle_path, backend=self.args.backend,
+                             stdout=None)
+
+    def _start_nodes(self, names: tuple[str, ...]) -> None:
+        for name, argv, out in self.commands:
+            if name in names:
+                stack = self._stacks[name] = contextlib.ExitStack()
+                self.procs.update(stack.enter_context(processes([(name, argv, out)])))
         self.client.wait_nodes(timeout=self.args.start_timeout)
 
-    def stop(self) -> None:
-        self._stack.close()
-        self._stack = contextlib.ExitStack()
-        self.procs = {}
-
-    def restart(self, why: str) -> None:
-        log(f"restarting the nodes: {why}")
-        self.stop()
-        self.restarts += 1
+    def _stop_nodes(self, names: tuple[str, ...]) -> None:
+        for name in names:
+            stack = self._stacks.pop(name, None)
+            if stack is not None:
+                stack.close()
+            self.procs.pop(name, None)
         # the old nodes' last heartbeats are still queued on the tuner's socket: drop them, so that
         # the heartbeats start() waits for are the new nodes' (sent from their serve loops: they
         # listen), not a dead node's
         while self.bus.recv(timeout=0.0) is not None:
             pass
         self.client.rx.reset()  # the new nodes' E2E counters start afresh
+
+    def start(self) -> None:
+        self._start_nodes(("plant", "fsw"))
+
+    def stop(self) -> None:
+        self._stop_nodes(("plant", "fsw"))
+
+    def restart(self, why: str) -> None:
+        log(f"restarting the nodes: {why}")
+        self.stop()
+        self.restarts += 1
         self.start()
+
+    def fly(self, vehicle_path: str | None, condition: str | None) -> float:
+        """Hand the plant the vehicle (file) and condition a request names: the plant process is
+        started again with them (the flight software keeps running: it does not know the vehicle).
+        The seconds it took (0 when the plant already flies them)."""
+        if (vehicle_path, condition) == self.flying:
+            return 0.0
+        t0 = time.perf_counter()
+        self.commands = self._commands(vehicle_path, condition)
+        self.flying = (vehicle_path, condition)
+        self._stop_nodes(("plant",))
+        self._start_nodes(("plant",))
+        return time.perf_counter() - t0
 
     def dead(self) -> list[str]:
         return [name for name, p in self.procs.items() if p.poll() is not None]
@@ -219,6 +253,16 @@ def evaluate(bench: Bench, req: dict) -> dict:
         log(table)
         return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": table}
     kill = req.get("kill")
+    flying = bench.flying
+    if req.get("vehicle") is not None:  # the draw's vehicle (and condition), handed to the plant below
+        try:
+            flying = (str(req["vehicle"]["path"]), str(req["vehicle"]["condition"]))
+            plant_model(load_vehicle(flying[0]), flying[1])
+        except (DataError, KeyError, TypeError) as exc:
+            why = f"request {req.get('seq')} refused: its vehicle cannot be flown ({exc})"
+            log(why)
+            return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": why}
+    plant_s = 0.0
     error = ""
     errors: list[str] = []  # why each failed attempt failed (in the reply, the journal and the log)
     restarts0 = bench.restarts
@@ -227,9 +271,10 @@ def evaluate(bench: Bench, req: dict) -> dict:
         dead = bench.dead()
         if dead:
             bench.restart(f"{' and '.join(dead)} not running")
-        if kill is not None and attempt == 1:
-            bench.history.kill_at = (int(kill["at_cycle"]), bench.procs[kill["node"]].pid)
         try:
+            plant_s += bench.fly(*flying)  # the request's vehicle (the plant started again with it)
+            if kill is not None and attempt == 1:
+                bench.history.kill_at = (int(kill["at_cycle"]), bench.procs[kill["node"]].pid)
             t_run = time.perf_counter()
             r, alpha = bench.run_once(table, bool(req["noise"]), int(req["seed"]))
             run_s = time.perf_counter() - t_run
@@ -247,7 +292,8 @@ def evaluate(bench: Bench, req: dict) -> dict:
                     "max_alpha_rad": float.hex(float(r.max_alpha_rad)) if r.max_alpha_rad is not None else None,
                     "cycles": r.cycles, "alpha_rad": [float.hex(a) for a in alpha], "attempts": attempt,
                     "restarts": bench.restarts - restarts0, "run_s": run_s, "serve_s": time.perf_counter() - t0,
-                    "phases": {k: round(v, 4) for k, v in bench.phases.items()}, "errors": errors,
+                    "phases": {**{k: round(v, 4) for k, v in bench.phases.items()}, "plant_start_s": round(plant_s, 4)},
+                    "errors": errors,
                     "table_crc": f"0x{r.table_crc:08X}"}
         error = (f"attempt {attempt}: run {r.reason}, {r.cycles} cycles"
                  + ("" if alpha is not None else ", α history incomplete")

@@ -12,7 +12,9 @@ from . import common
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``acldt calibrate``: fit the vehicle to the study's published sets and write ``--out`` (and
     ``--report``). Exit 0; bad ``--delays``/``--starts`` or output paths exit with 2."""
-    from ..vehicle.calibrate import report, run_fit, vehicle_toml
+    from plant_sim.vehicle import vehicle_toml
+
+    from ..vehicle.calibrate import report, run_fit
 
     base = common.vehicle_of(args)
     try:

@@ -28,15 +28,20 @@ def case_number(text: str) -> int:
     return v
 
 
-def positive_int(text: str) -> int:
-    """``text`` as a whole number >= 1 (argparse type; anything else is a usage error, exit 2)."""
+def positive_int(text: str, least: int = 1) -> int:
+    """``text`` as a whole number >= ``least`` (argparse type; anything else is a usage error, exit 2)."""
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    if v < least:
+        raise argparse.ArgumentTypeError(f"must be at least {least}, got {v}")
     return v
+
+
+def non_negative_int(text: str) -> int:
+    """``text`` as a whole number >= 0 (argparse type; anything else is a usage error, exit 2)."""
+    return positive_int(text, least=0)
 
 
 def add_case(p: argparse.ArgumentParser) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from plant_sim.schema import DataError
 
 from ..analysis.cases import get_case
 from ..errors import UsageError
-from ..robustness.campaign import SERIAL, run_campaign
+from ..robustness.campaign import SERIAL, DaskOptions, run_campaign
 from ..robustness.dispersion import delay_steps, load_dispersions
 from ..robustness.figures import figures_table, summarise
 from ..robustness.montecarlo import CampaignSpec, evaluate_draws
@@ -48,7 +49,8 @@ def _spec(args: argparse.Namespace) -> CampaignSpec:
     vehicle = common.vehicle_of(args)
     return CampaignSpec(case=case.number, point=point, design=design, runs=args.runs, seed=args.seed,
                         vehicle=vehicle, dispersions=dispersions, noise=not args.no_noise,
-                        delays_ms=delays_of(args.delay_ms, vehicle))
+                        delays_ms=delays_of(args.delay_ms, vehicle),
+                        evaluator="bus" if getattr(args, "via_bus", False) else "in-process")
 
 
 def print_summary(s: dict, spec: CampaignSpec, wall: float | None = None) -> None:
@@ -93,6 +95,31 @@ def _benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
     return 0
 
 
+def _bus_benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
+    from ..robustness.campaign_benchmark import measure_bus
+
+    transient, dask = _bus(args, spec)
+    b = measure_bus(spec, transient, lambda: _bus(args, spec)[1].plugin)
+    b["load_average"] = list(os.getloadavg())
+    if args.json:
+        print(json.dumps(b, indent=2))
+        return 0
+    print(f"{b['runs']} draws of case {spec.case} through the bus, one draw a task, a bench per worker "
+          f"({BUS_BACKEND} law); load average {' '.join(f'{x:.2f}' for x in b['load_average'])} (1, 5, 15 min)")
+    for w in b["workers"]:
+        r = b[f"w{w}"]
+        print(f"{w} worker(s): {r['draws_per_s']:.3f} draws/s ({r['ratio']:.2f}x), "
+              f"steady {r['steady_draws_per_s']:.3f} draws/s ({r['steady_ratio']:.2f}x); wall {r['wall_s']:.1f} s, "
+              f"first draw back after {r['first_draw_s']:.1f} s (the benches' boot); checked {r['checked']}, "
+              f"{'all bit for bit' if r['checked_all_match'] else 'SOME DIFFER'}")
+        m = r["ms_per_draw"]
+        print(f"   per draw (ms): lockstep run {m['lockstep']:.0f}, plant restart {m['plant_restart']:.0f}, "
+              f"rest of the bench {m['bench_other']:.0f}, file transport {m['transport']:.0f}, "
+              f"in process (margins, check) {m['in_process']:.0f}, scheduler and idle {m['scheduler_idle']:.0f}")
+    print(f"Parquet: {b['parquet_ms_per_part']:.1f} ms per part (one draw)")
+    return 0
+
+
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     """``acldt montecarlo``: the dispersion campaign of one design (or ``--draw I`` alone, or
     ``--benchmark``), its summary as text or ``--json``. Exit 0, 2 for bad input."""
@@ -101,7 +128,11 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     alone = "--draw" if args.draw is not None else "--benchmark" if args.benchmark else None
     if alone and (args.out or args.resume):
         raise UsageError(f"{alone} writes no campaign: it takes neither --out nor --resume")
+    if args.draw is not None and args.via_bus:
+        raise UsageError("--draw runs in process: without --via-bus (its row beside the bus's: --check-every)")
     spec = _spec(args)
+    if args.benchmark and args.via_bus:
+        return _bus_benchmark(spec, args)
     if args.benchmark:
         return _benchmark(spec, args)
     if args.draw is not None:
@@ -113,19 +144,69 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         return 0
     out = Path(args.out) if args.out else None
     scheduler = args.scheduler
+    transient, dask = _bus(args, spec) if args.via_bus else (None, DaskOptions())
     t0 = time.perf_counter()
     cols = run_campaign(spec, out, scheduler=None if scheduler == "local" else scheduler, workers=args.workers,
-                        chunk=args.chunk, resume=args.resume, quiet=args.quiet or args.json)
+                        chunk=args.chunk or (1 if args.via_bus else 25), resume=args.resume,
+                        quiet=args.quiet or args.json, transient=transient, dask=dask)
     wall = time.perf_counter() - t0
     s = summarise(cols, spec.case, spec.seed, spec.point, n_worst=args.worst)
+    bus = bus_summary(cols) if args.via_bus else None
     if args.json:
         print(json.dumps({"case": spec.case, "point": spec.point, "seed": spec.seed, "scheduler": scheduler,
-                          "out": str(out) if out else None, "wall_s": wall, **s}, indent=2))
+                          "out": str(out) if out else None, "wall_s": wall, **({"bus": bus} if bus else {}), **s},
+                         indent=2))
     else:
         print_summary(s, spec, wall)
+        if bus is not None:
+            print_bus(bus)
         if out:
             print(f"results: {out} (Parquet dataset, one row per draw)")
     return 0
+
+
+def _bus(args: argparse.Namespace, spec: CampaignSpec):
+    """The bus campaign's transient and its Dask options (a bench per worker, retries, reconnection)."""
+    from ..bench.dask_bench import BenchPlugin, BenchSpec, BusTransient
+
+    if args.scheduler == SERIAL:
+        raise UsageError("--via-bus runs on Dask workers (a bench each): --scheduler local or tcp://HOST:PORT, "
+                         f"not {SERIAL}")
+    bench = BenchSpec(case=spec.case, backend=BUS_BACKEND, beat_timeout=args.bench_beat_timeout,
+                      eval_timeout=args.bench_eval_timeout)
+    return (BusTransient(check_every=args.check_every, backend=BUS_BACKEND),
+            DaskOptions(plugin=BenchPlugin(bench), retries=args.retries, reconnect_s=args.reconnect_s))
+
+
+#: the law the flight software flies in a campaign on the bus (the in-process campaign's, bit-exact)
+BUS_BACKEND = "float64"
+
+
+def bus_summary(cols: dict[str, list]) -> dict:
+    """What the campaign's rows say about the bus: draws flown there, the table CRCs that flew, the
+    draws checked against the in-process wire evaluator and whether every one matched bit for bit."""
+    rows = range(len(cols.get("draw", [])))
+    checked = [i for i in rows if cols["checked"][i]]
+    differ = sorted({int(cols["draw"][i]) for i in checked if not cols["check_match"][i]})
+    return {"margins_source": "analytic", "transients_source": "bus", "backend": BUS_BACKEND,
+            "rows": len(rows), "on_bus": sum(1 for i in rows if cols["evaluator"][i] == "bus"),
+            "table_crcs": sorted(set(cols["table_crc"])), "workers": sorted(set(cols["bus_worker"])),
+            "checked": len(checked), "checked_all_match": not differ, "checked_differ": differ,
+            "node_restarts": int(sum(cols["node_restarts"])),
+            "mean_ms": {k: sum(cols[k]) / max(1, len(rows))
+                        for k in ("bus_lockstep_ms", "plant_start_ms", "bus_round_trip_ms", "transient_ms")}}
+
+
+def print_bus(b: dict) -> None:
+    """The bus lines of the text summary."""
+    m = b["mean_ms"]
+    print(f"transients on the bus: {b['on_bus']} of {b['rows']} draw-scenarios on the flight software "
+          f"({b['backend']} law, table {', '.join(b['table_crcs'])}); margins analytic (in process)")
+    print(f"per draw on the bus ({len(b['workers'])} bench(es)): lockstep run {m['bus_lockstep_ms']:.0f} ms, plant "
+          f"restart with the draw's vehicle {m['plant_start_ms']:.0f} ms, round trip {m['bus_round_trip_ms']:.0f} ms")
+    verdict = ("all bit for bit (float.hex of Max alpha)" if b["checked_all_match"]
+               else f"{len(b['checked_differ'])} DIFFER (draws {b['checked_differ'][:10]})")
+    print(f"checked against the in-process wire evaluator: {b['checked']} draw-scenario(s), {verdict}")
 
 
 def _draw_index(text: str) -> int:
@@ -159,7 +240,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"'local' (a local Dask cluster, default), '{SERIAL}' (in this process) or a running "
                    "scheduler's address tcp://HOST:PORT")
     m.add_argument("--workers", type=common.positive_int, default=2, help="workers of the local cluster (default 2)")
-    m.add_argument("--chunk", type=common.positive_int, default=25, help="draws per task (default 25)")
+    m.add_argument("--chunk", type=common.positive_int, default=None,
+                   help="draws per task (default 25; with --via-bus 1)")
     m.add_argument("--out", metavar="FILE.parquet", help="stream the results into this Parquet dataset (a folder)")
     m.add_argument("--resume", action="store_true", help="finish the campaign already in --out")
     m.add_argument("--worst", type=common.positive_int, default=5, help="how many worst draws to list (default 5)")
@@ -168,6 +250,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     m.add_argument("--benchmark", action="store_true", help="instead: draws/s serially and on a local cluster of "
                    "1 and 2 workers (--runs draws each), ratios to serial")
+    b = m.add_argument_group("through the bus (docs/scaling.md)")
+    b.add_argument("--via-bus", action="store_true",
+                   help="fly every draw's transient on the flight software through the bus: a bench (plant + flight "
+                   "software on their own vcan) on each Dask worker, the draw's dispersed vehicle in the plant "
+                   "process, the nominal table uploaded and authenticated; margins stay analytic")
+    b.add_argument("--check-every", type=common.non_negative_int, default=10, metavar="K",
+                   help="with --via-bus: fly draws 0, K, 2K, ... in process too (the wire evaluator) and compare "
+                   "Max alpha bit for bit (default 10; 0: none)")
+    b.add_argument("--retries", type=common.non_negative_int, default=2,
+                   help="with --via-bus: a draw whose bench or worker was lost runs again this many times (default 2)")
+    b.add_argument("--reconnect-s", type=float, default=300.0, metavar="S",
+                   help="with --via-bus and tcp://: wait this long for a scheduler that went away, then submit what "
+                   "is missing (default 300)")
+    b.add_argument("--bench-beat-timeout", type=float, default=30.0, metavar="S",
+                   help="a bench whose heartbeat stops for this long is hung: replaced, the draw retried (default 30)")
+    b.add_argument("--bench-eval-timeout", type=float, default=120.0, metavar="S",
+                   help="a draw on a bench that takes longer is retried on a new bench (default 120)")
     common.add_vehicle(m)
     common.add_json(m)
     m.set_defaults(func=cmd_montecarlo)

@@ -16,17 +16,19 @@ to import this project.
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 from bus_defs.atomic import write_atomic
 
-from ..cluster import SERIAL, completed, dask_client
+from ..cluster import LOCAL, SERIAL, completed, dask_client
 from ..errors import UsageError
-from .montecarlo import CampaignSpec, chunks, evaluate_draws
+from .montecarlo import CampaignSpec, Transient, chunks, evaluate_draws
 
 IDENTITY_FILE = "_campaign.json"
 
@@ -65,10 +67,11 @@ def prepare_output(out: Path, spec: CampaignSpec, resume: bool) -> list[int]:
         except (OSError, json.JSONDecodeError) as exc:
             raise UsageError(f"--out {out}: no readable {IDENTITY_FILE} ({exc}); "
                              "not a campaign of acldt montecarlo") from exc
-        diff = sorted(k for k in identity if k != "runs" and stored.get(k) != identity[k])
+        diff = sorted(k for k in set(identity) | set(stored) if k != "runs" and stored.get(k) != identity.get(k))
         if diff:
             raise UsageError(f"--resume: {out} is a different campaign (differs in {', '.join(diff)}); "
-                             "use the same case, design, seed, vehicle, noise, dispersions and --delay-ms")
+                             "use the same case, design, seed, vehicle, noise, dispersions, --delay-ms and "
+                             "--via-bus or not")
         for tmp in out.glob(".*.tmp"):
             tmp.unlink()
     elif not out.parent.is_dir():
@@ -117,24 +120,74 @@ class Progress:
         self.stream.flush()
 
 
-def _serial(spec: CampaignSpec, parts: list[list[int]]) -> Iterable[dict[str, list]]:
+def _serial(spec: CampaignSpec, parts: list[list[int]], transient: Transient | None) -> Iterable[dict[str, list]]:
     for part in parts:
-        yield evaluate_draws(spec, part)
+        yield evaluate_draws(spec, part, transient)
 
 
-def _dask(spec: CampaignSpec, parts: list[list[int]], scheduler: str | None, workers: int) -> Iterable[dict[str, list]]:
-    with dask_client(scheduler, workers) as client:
-        for _, cols in completed(client, evaluate_draws, spec, parts):
-            yield cols
+@dataclass(frozen=True)
+class DaskOptions:
+    """How a campaign runs on Dask beyond the scheduler: a worker ``plugin`` registered first (the
+    benches: :class:`acldt_opt.bench.dask_bench.BenchPlugin`), ``retries`` of a task that failed or
+    whose worker died, and (a scheduler at an address) how long to wait for it when it went away:
+    the client connects again and submits what is missing."""
+
+    plugin: object | None = None
+    retries: int = 0
+    reconnect_s: float = 0.0
+
+
+def _scheduler_lost() -> tuple[type[BaseException], ...]:
+    import asyncio
+    import concurrent.futures
+
+    from distributed.comm.core import CommClosedError
+
+    return (CommClosedError, concurrent.futures.CancelledError, asyncio.CancelledError, OSError, TimeoutError)
+
+
+def _dask(spec: CampaignSpec, parts: list[list[int]], scheduler: str | None, workers: int,
+          transient: Transient | None, opts: DaskOptions) -> Iterable[dict[str, list]]:
+    """The parts on Dask (:mod:`acldt_opt.cluster`), each as it finishes; with ``opts.reconnect_s``, a
+    running scheduler that went away is connected to again (for that long) and the parts not yet
+    returned are submitted again."""
+    fn = evaluate_draws if transient is None else functools.partial(evaluate_draws, transient=transient)
+    todo = dict(enumerate(parts))
+    remote = scheduler is not None and scheduler != LOCAL
+    deadline = time.monotonic()  # the first connection: the cluster module's timeout only
+    while todo:
+        try:
+            with dask_client(scheduler, workers) as client:
+                if opts.plugin is not None:
+                    client.register_plugin(opts.plugin)
+                if remote and opts.reconnect_s > 0:
+                    client.wait_for_workers(1, timeout=max(10.0, opts.reconnect_s))
+                keys = list(todo)
+                for i, cols in completed(client, fn, spec, [todo[k] for k in keys], retries=opts.retries):
+                    del todo[keys[i]]
+                    yield cols
+        except UsageError:
+            if not remote or time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)  # the scheduler is not back yet
+        except _scheduler_lost() as exc:
+            if not remote or opts.reconnect_s <= 0:
+                raise
+            print(f"montecarlo: the scheduler {scheduler} was lost ({type(exc).__name__}: {exc}); "
+                  f"connecting again to submit the {sum(len(p) for p in todo.values())} draws still missing",
+                  file=sys.stderr, flush=True)
+            deadline = time.monotonic() + opts.reconnect_s
 
 
 def run_campaign(spec: CampaignSpec, out: Path | None, *, scheduler: str | None = None, workers: int = 2,
                  chunk: int = 25, resume: bool = False, quiet: bool = False,
-                 on_part: Callable[[dict[str, list]], None] | None = None) -> dict[str, list]:
+                 on_part: Callable[[dict[str, list]], None] | None = None,
+                 transient: Transient | None = None, dask: DaskOptions = DaskOptions()) -> dict[str, list]:
     """Compute the campaign's missing draws in chunks of ``chunk`` and return every draw's columns.
 
     With ``out``, each finished chunk is written at once (see the module doc); without, the results
-    are only returned.
+    are only returned. ``transient``: where the transients fly (default in process; the bus:
+    :class:`acldt_opt.bench.dask_bench.BusTransient`, with its plugin in ``dask``).
     """
     todo = prepare_output(out, spec, resume) if out is not None else list(range(spec.runs))
     parts = chunks(todo, chunk)
@@ -142,7 +195,8 @@ def run_campaign(spec: CampaignSpec, out: Path | None, *, scheduler: str | None 
     if not parts:
         stream: Iterable[dict[str, list]] = iter(())
     else:
-        stream = _serial(spec, parts) if scheduler == SERIAL else _dask(spec, parts, scheduler, workers)
+        stream = (_serial(spec, parts, transient) if scheduler == SERIAL
+                  else _dask(spec, parts, scheduler, workers, transient, dask))
     collected: dict[str, list] = {}
     for cols in stream:
         if out is not None:

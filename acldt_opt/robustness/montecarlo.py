@@ -18,9 +18,11 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
+from flight_sw.params import ParamTable
 from plant_sim.vehicle import Vehicle
 
 from ..analysis.cases import MARGINS, case_plant, get_case
@@ -49,6 +51,8 @@ class CampaignSpec:
     noise: bool = True
     #: the computation-delay scenarios (ms), each flown on every draw; empty: the vehicle's own delay
     delays_ms: tuple[float, ...] = ()
+    #: where the transients fly: "in-process", or "bus" (a campaign of either is resumed only as such)
+    evaluator: str = "in-process"
 
     def __post_init__(self) -> None:
         t = self.vehicle.timing
@@ -63,16 +67,28 @@ class CampaignSpec:
         """The JSON-able identity of the campaign (stored beside the results)."""
         return {"case": self.case, "point": self.point, "design": dict(self.design), "runs": self.runs,
                 "seed": self.seed, "vehicle": self.vehicle.name, "noise": self.noise,
-                "dispersions": repr(self.dispersions), "delays_ms": list(self.delays_ms)}
+                "dispersions": repr(self.dispersions), "delays_ms": list(self.delays_ms),
+                **({} if self.evaluator == "in-process" else {"evaluator": self.evaluator})}
 
 
-def result_columns(case_n: int, n_modes: int) -> tuple[str, ...]:
-    """The columns of :func:`evaluate_draws`, one row per (draw, delay scenario)."""
+class Transient(Protocol):
+    """Where a draw's transient flies instead of in process (the bus: :class:`acldt_opt.bench.dask_bench.
+    BusTransient`): ``(evaluator of the draw's plant, table, draw) -> (Max α deg, diverged, extra
+    columns)``; :attr:`columns` names the extra columns."""
+
+    columns: tuple[str, ...]
+
+    def __call__(self, ev: InProcessEvaluator, table: ParamTable, draw: int) -> tuple[float, bool, dict]: ...
+
+
+def result_columns(case_n: int, n_modes: int, extra: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The columns of :func:`evaluate_draws`, one row per (draw, delay scenario) (``extra``: a
+    :class:`Transient`'s)."""
     met = tuple(f"met_{m}" for m in get_case(case_n).constraints.values)
     return ("draw", "delay_ms", *factor_columns(n_modes), "max_alpha_deg", "max_alpha_eff_deg", "diverged",
             *MARGINS, "pmb_gain_stabilised", "pmb_peak_db", "pmb_peak_phase_deg",
             "closed_loop_radius", "unstable", "unstable_omega_rad_s",
-            *met, "all_met", "build_ms", "margins_ms", "roots_ms", "transient_ms")
+            *met, "all_met", "build_ms", "margins_ms", "roots_ms", "transient_ms", *extra)
 
 
 def closed_loop_roots(pm, table) -> tuple[float, float]:
@@ -84,7 +100,8 @@ def closed_loop_roots(pm, table) -> tuple[float, float]:
     return float(abs(roots[k])), float(abs(np.angle(roots[k]))) / pm.vehicle.timing.sample_period_s
 
 
-def _one(spec: CampaignSpec, nominal, index: int, factors: Mapping[str, float], delay_ms: float) -> dict:
+def _one(spec: CampaignSpec, nominal, index: int, factors: Mapping[str, float], delay_ms: float,
+         transient: Transient | None = None) -> dict:
     case = get_case(spec.case)
     t0 = time.perf_counter()
     pm = dispersed_plant(nominal, factors, delay_ms)
@@ -96,9 +113,13 @@ def _one(spec: CampaignSpec, nominal, index: int, factors: Mapping[str, float], 
     t2 = time.perf_counter()
     radius, w_root = closed_loop_roots(pm, table)
     t3 = time.perf_counter()
-    res = ev.transients([table])
+    extra: dict = {}
+    if transient is None:
+        res = ev.transients([table])
+        alpha, diverged = float(res.max_alpha_deg[0]), bool(res.diverged[0])
+    else:
+        alpha, diverged, extra = transient(ev, table, index)
     t4 = time.perf_counter()
-    alpha, diverged = float(res.max_alpha_deg[0]), bool(res.diverged[0])
     met = constraints_met(margins, case.constraints)
     unstable = not radius < 1.0
     row = {"draw": index, "delay_ms": float(delay_ms), **factors,
@@ -114,24 +135,26 @@ def _one(spec: CampaignSpec, nominal, index: int, factors: Mapping[str, float], 
     row.update({f"met_{m}": bool(ok) for m, ok in met.items()})
     row["all_met"] = bool(all(met.values())) and not diverged  # the nominal constraints; instability is `unstable`
     row.update(build_ms=1e3 * (t1 - t0), margins_ms=1e3 * (t2 - t1), roots_ms=1e3 * (t3 - t2),
-               transient_ms=1e3 * (t4 - t3))
+               transient_ms=1e3 * (t4 - t3), **extra)
     return row
 
 
-def evaluate_draws(spec: CampaignSpec, indices: Sequence[int]) -> dict[str, list]:
+def evaluate_draws(spec: CampaignSpec, indices: Sequence[int], transient: Transient | None = None) -> dict[str, list]:
     """Result columns (:func:`result_columns`) of draws ``indices`` of campaign ``spec``: one row per
-    draw and delay scenario (draw-major), every scenario flying the same dispersed vehicle."""
+    draw and delay scenario (draw-major), every scenario flying the same dispersed vehicle; the
+    transients in process, or where ``transient`` flies them (the margins stay analytic)."""
     from threadpoolctl import threadpool_limits
 
     nominal = case_plant(get_case(spec.case), spec.vehicle)
-    cols: dict[str, list] = {c: [] for c in result_columns(spec.case, nominal.n_modes)}
+    extra = transient.columns if transient is not None else ()
+    cols: dict[str, list] = {c: [] for c in result_columns(spec.case, nominal.n_modes, extra)}
     # one BLAS thread: the matrices are small, and a threaded OpenBLAS makes the build ~15x slower on a
     # busy machine (Dask workers already run with one; docs/robustness.md)
     with threadpool_limits(limits=1, user_api="blas"):
         for i in indices:
             factors = draw(spec.dispersions, spec.seed, int(i), nominal.n_modes)
             for d in spec.delays_ms:
-                row = _one(spec, nominal, int(i), factors, d)
+                row = _one(spec, nominal, int(i), factors, d, transient)
                 for c in cols:
                     cols[c].append(row[c])
     return cols

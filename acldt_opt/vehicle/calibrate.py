@@ -424,19 +424,3 @@ def offnominal_report(vehicle: Vehicle) -> list[str]:
     for n, trends in case_trends(cells).items():
         lines.append(f"| {n} | " + " | ".join("✓" if ok else "✗" for _, ok in trends) + " |")
     return lines
-
-
-def vehicle_toml(vehicle: Vehicle, header: str) -> str:
-    """The vehicle as a TOML document in the package's format."""
-    import tomli_w
-
-    doc = {
-        "name": vehicle.name,
-        "airframe": dataclasses.asdict(vehicle.airframe),
-        "actuator": dataclasses.asdict(vehicle.actuator),
-        "imu": dataclasses.asdict(vehicle.imu),
-        "timing": dataclasses.asdict(vehicle.timing),
-        "mode": [dataclasses.asdict(m) for m in vehicle.modes],
-        "condition": [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in vehicle.conditions],
-    }
-    return "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + "\n" + tomli_w.dumps(doc)
