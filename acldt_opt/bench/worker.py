@@ -63,7 +63,7 @@ from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
 from .launcher import already_on_bus, on_bus, processes
 from .sil import node_commands
-from .tuner import RUN_FRAMES, SilError, SilResult, TunerClient
+from .tuner import RUN_FRAMES, START_TIMEOUT_S, SilError, SilResult, TunerClient
 
 POLL_S: Final = 0.01  # request polling period
 BEAT_S: Final = 0.5  # status.json this often (a thread of its own)
@@ -361,7 +361,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--backend", default=FSW_BACKEND)
     p.add_argument("--vehicle", default=None)
-    p.add_argument("--start-timeout", type=float, default=60.0)
+    p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S)
     p.add_argument("--progress-timeout", type=float, default=10.0)
     return p.parse_args(argv)
 
