@@ -93,7 +93,7 @@ def test_the_timeline_of_a_real_process_tree_is_written_and_read_back(tmp_path: 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root (or CAP_SYS_NICE) on this host")
 def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inherit_both() -> None:
-    sched = HostScheduling()
+    sched = HostScheduling().resolved()  # the CPU chosen as a guest's is (another real-time guest may hold one)
     proc = subprocess.Popen(["sh", "-c", "sleep 5 & wait"], preexec_fn=sched.preexec)
     try:
         time.sleep(0.3)
@@ -117,8 +117,9 @@ def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inhe
 def test_a_second_real_time_guest_takes_a_cpu_no_other_real_time_guest_holds(tmp_path: Path) -> None:
     """Two guests pinned to one core share its real-time budget and wait for each other: the second
     one's CPU is another (a stand-in named linux.uml, under SCHED_FIFO on the last CPU)."""
-    last = max(os.sched_getaffinity(0))
-    assert HostScheduling().target_cpu() == last or last in fifo_guest_cpus()
+    allowed = sorted(os.sched_getaffinity(0))
+    last, others = allowed[-1], fifo_guest_cpus()  # other sessions' real-time guests may hold CPUs already
+    assert HostScheduling().target_cpu() == max([c for c in allowed if c not in others] or [last])
     fake = tmp_path / "linux.uml"
     fake.symlink_to("/bin/sleep")
     held = subprocess.Popen([str(fake), "30"], preexec_fn=HostScheduling(cpu=last).preexec)
@@ -126,13 +127,14 @@ def test_a_second_real_time_guest_takes_a_cpu_no_other_real_time_guest_holds(tmp
         time.sleep(0.2)
         assert last in fifo_guest_cpus()
         chosen = HostScheduling().resolved()
-        assert chosen.cpu is not None and chosen.cpu != last and chosen.cpu in os.sched_getaffinity(0)
+        free = [c for c in allowed if c not in others | {last}]
+        assert chosen.cpu == (max(free) if free else last)
         assert HostScheduling(cpu=last).resolved().cpu == last  # a CPU given is kept
         assert HostScheduling(fifo=False).resolved().cpu is None  # the normal policy pins nothing
     finally:
         held.kill()
         held.wait()
-    assert last not in fifo_guest_cpus()
+    assert last not in fifo_guest_cpus() - others
 
 
 def test_a_late_run_in_a_guest_whose_kernel_throttled_its_real_time_tasks_says_so(tmp_path: Path) -> None:
