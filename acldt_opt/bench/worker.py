@@ -61,7 +61,7 @@ from plant_sim.vehicle import load_vehicle, plant_model
 
 from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
-from .launcher import already_on_bus, on_bus, processes
+from .launcher import already_on_bus, node_exited, on_bus, processes
 from .sil import node_commands
 from .tuner import RUN_FRAMES, START_TIMEOUT_S, SilError, SilResult, TunerClient
 
@@ -166,7 +166,7 @@ class Bench:
             if name in names:
                 stack = self._stacks[name] = contextlib.ExitStack()
                 self.procs.update(stack.enter_context(processes([(name, argv, out)])))
-        self.client.wait_nodes(timeout=self.args.start_timeout)
+        self.client.wait_nodes(timeout=self.args.start_timeout, exited=node_exited(self.procs))
 
     def _stop_nodes(self, names: tuple[str, ...]) -> None:
         for name in names:
