@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from acldt_opt.bench.load import HOST_STALL_MS, cause, judge, merge_hosts
+from acldt_opt.bench.load import HOST_STALL_MS, cause, judge, late_spans, merge_hosts
 from acldt_opt.bus_host.host_watch import (
     SAMPLE_S,
     HostScheduling,
@@ -57,6 +57,51 @@ def test_a_late_run_is_the_hosts_fault_only_when_the_host_took_the_cpu() -> None
     assert judge(True, "completed", {**LOAD, "late_commands": 3}, stalled) == (True, "completed")
     # a run invalid for another reason is not given a timing cause
     assert "cause" not in judge(False, "flight software in FAULT", LOAD, stalled)[1]
+
+
+def test_the_summary_lists_every_stretch_of_the_run_the_host_stalled() -> None:
+    rows = _rows(0.0, 1000, stall_at=20, stall_ms=30.0) + _rows(5.0, 0)
+    rows[600:610] = [(t, 0.0, w + 4.0) for t, _, w in rows[600:610]]  # a second stall at 3.0-3.05 s
+    h = summarise(rows, 0.0, 5.0)
+    assert len(h["stalls"]) == 2, h["stalls"]
+    (a0, a1, ams), (b0, b1, bms) = h["stalls"]
+    assert a0 < 0.1 < a1 < 0.3 and ams == pytest.approx(30.0 + 0.1 * 20, abs=0.2)
+    assert b0 < 3.0 < b1 < 3.2 and bms >= HOST_STALL_MS
+    assert summarise(_rows(0.0, 1000), 0.0, 5.0)["stalls"] == []
+
+
+def test_late_commands_are_placed_in_time_from_the_plants_heartbeats() -> None:
+    """Heartbeats every ten cycles (cycle, late so far, received): the late commands' stretches, cycle k
+    at k·10 ms after the least delayed heartbeat; what the 8-bit count could not say, from the result."""
+    beats = [(k, 0 if k < 110 else min(255, k - 100), 100.0 + 0.01 * k + (0.05 if k == 50 else 0.002))
+             for k in range(10, 501, 10)]
+    spans = late_spans(beats, total=300, cycles=500, t0=100.0, period_s=0.01)
+    assert spans[0] == pytest.approx([1.002, 1.102, 10.0])
+    assert sum(n for *_, n in spans) == 300 and spans[-1][2] == 300 - 255
+    assert late_spans([], total=7, cycles=500, t0=0.0, period_s=0.01) == [[0.0, 5.0, 7.0]]
+    assert late_spans([(10, 0, 0.1)], total=0, cycles=500, t0=0.0, period_s=0.01) == []
+    # a heartbeat taken in late (a stalled guest, a busy tuner): its stretch reaches to when it was taken in
+    assert late_spans([(10, 0, 0.102), (20, 5, 0.9)], total=5, cycles=30, t0=0.0, period_s=0.01) == [
+        pytest.approx([0.102, 0.9, 5.0])]
+
+
+def test_late_commands_are_the_hosts_only_where_the_host_stalled_when_they_were_late() -> None:
+    """CI's stop 29: a 400 ms stall of the flight software at 1 s (50 commands late) and a 33 ms host
+    stall at the run's start: the bench's, not the host's. A stall when they were late: the host's."""
+    early = summarise(_rows(0.0, 1000, stall_at=0, stall_ms=33.0), 0.0, 5.0, "SCHED_FIFO 10 on CPU 1")
+    at_1s = summarise(_rows(0.0, 1000, stall_at=200, stall_ms=300.0), 0.0, 5.0, "normal on CPUs 0-1")
+    late = [[1.0, 1.1, 10.0], [1.1, 1.2, 10.0], [1.2, 1.3, 10.0], [1.3, 1.4, 10.0], [1.4, 1.5, 10.0]]
+    load = {**LOAD, "late_commands": 50}
+    assert cause(early).startswith("the host's")  # without the times, the worst window decides
+    assert cause(early, load, late).startswith("the bench's: the host gave the guest its CPU (worst 100 ms: 3")
+    assert cause(at_1s, load, late).startswith("the host's: it stalled the guest when the commands were late")
+    # partly: 20 of 50 at a stall, 30 (more than the 25 allowed) elsewhere
+    mixed = late[:2] + [[3.0, 3.1, 10.0], [3.1, 3.2, 10.0], [3.2, 3.3, 10.0]]
+    assert "for 30 of the 50 late commands; the host's stalls explain 20" in cause(at_1s, load, mixed)
+    valid, reason = judge(True, "completed", load, early, late)
+    assert not valid and "; cause: the bench's" in reason
+    merged = merge_hosts([early, at_1s])
+    assert merged["stalls"] is None and cause(merged, load, late).startswith("the host's: it stalled the guest (")
 
 
 def test_back_to_back_runs_sum_the_host_and_keep_the_worst_window() -> None:

@@ -23,18 +23,20 @@ import can
 
 from bus_defs import dbc
 
+from ..bus_host.host_watch import STALL_MS
+
 __all__ = ["HOST_STALL_MS", "MAX_LATE_FRACTION", "NOMINAL_FRAMES_PER_S", "LoadProbe", "cause", "describe",
-           "interface_frames", "judge", "load_report", "merge_hosts", "merge_loads"]
+           "interface_frames", "judge", "late_spans", "load_report", "merge_hosts", "merge_loads"]
 
 #: A real-time run with more late commands than this fraction of its cycles is invalid.
 MAX_LATE_FRACTION: Final = 0.05
 #: The bench's own traffic: every cyclic frame of the DBC at its cycle time (frames per second).
 NOMINAL_FRAMES_PER_S: Final = sum(1.0 / ct for n in dbc.frame_names() if (ct := dbc.cycle_time(n)))
-#: A host stall: more than this (ms) of the guest waiting for a host CPU or stolen by the hypervisor
-#: within one window of the host timeline (100 ms, ten cycles). The plant's deadline leaves a command
-#: ~8 ms; a host that takes a fifth of ten cycles from a guest that needs a third of its CPU makes
-#: several of them late, where a quiet host's worst window is 1-5 ms (docs/timing.md TIME-12).
-HOST_STALL_MS: Final = 20.0
+#: A host stall (ms taken from the guest in one 100 ms window of the host timeline: the timeline's own figure).
+HOST_STALL_MS: Final = STALL_MS
+#: How far (s) around a host stall a late command is held against it: the heartbeat that counts it
+#: comes up to ten cycles later, and a bench catches up on the queue a stall left for some cycles more.
+STALL_REACH_S: Final = (0.1, 0.2)
 #: The counters of FAULTS_<node> (8 bits on the wire, saturating at 255).
 FAULT_COUNTERS: Final = ("LOST", "STALE", "CRC_ERR", "CTR_ERR", "UNKNOWN_ID", "WRONG_DLC")
 _LATE_TOP: Final = dbc.counter_modulus("PLANT_REPORT", "LATE_CMDS") - 1
@@ -132,22 +134,60 @@ def describe(load: Mapping[str, Any]) -> str:
     return f"{late}, {bus}, fault counters grown: {grown or 'none'}"
 
 
-def cause(host: Mapping[str, Any] | None) -> str:
+def late_spans(beats: Sequence[tuple[int, int, float]], *, total: int, cycles: int, t0: float,
+               period_s: float) -> list[list[float]]:
+    """When a real-time run's commands were late, from the plant's authenticated heartbeats of the run
+    (``(cycle, LATE_CMDS so far, wall-clock time taken in)``): ``[from_s, to_s, n]`` stretches (s after
+    ``t0``, the wall-clock time of the START) in which ``n`` more commands were late, the last one
+    closed by the run's ``total`` (its authenticated result: the heartbeat's count saturates at 255).
+    A stretch runs from its first cycle, put at ``k·period_s`` after the heartbeat least delayed on its
+    way (a plant that slipped its schedule puts it earlier still), to the later of its last cycle so
+    put and the time the heartbeat that counted it was taken in: it holds the cycles, never less."""
+    if not beats:
+        return [[0.0, cycles * period_s, float(total)]] if total else []
+    anchor = min(t - k * period_s for k, _, t in beats) - t0
+    spans, k0, n0, seen = [], 0, 0, anchor
+    for k, n, t in sorted(beats):
+        if n > n0:
+            spans.append([round(anchor + k0 * period_s, 3), round(max(anchor + k * period_s, t - t0), 3),
+                          float(n - n0)])
+        k0, n0, seen = k, max(n0, n), max(seen, t - t0)
+    if total > n0:
+        spans.append([round(anchor + k0 * period_s, 3), round(max(anchor + max(cycles, k0) * period_s, seen), 3),
+                      float(total - n0)])
+    return spans
+
+
+def cause(host: Mapping[str, Any] | None, load: Mapping[str, Any] | None = None,
+          late: Sequence[Sequence[float]] | None = None) -> str:
     """Whose fault late commands were, from what the host did during the run
-    (:func:`acldt_opt.bus_host.host_watch.host_during`): the host's when its worst window took at least
-    :data:`HOST_STALL_MS` from the guest, else the bench's."""
+    (:func:`acldt_opt.bus_host.host_watch.host_during`). With the run's ``load`` and when its commands
+    were late (:func:`late_spans`): the host's when the commands late outside its stalls (widened by
+    :data:`STALL_REACH_S`) were no more than the run allows, else the bench's, saying how many the host's
+    stalls explain. Without them: the host's when its worst window took at least :data:`HOST_STALL_MS`."""
     if not host or not host.get("measured"):
         return f"cause not measured ({(host or {}).get('why', 'no host figures')})"
     worst = (f"worst {1e3 * host['window_s']:.0f} ms: {host['worst_window_ms']:g} ms waiting for a host CPU, "
              f"stolen by the hypervisor or blocked in the host's I/O, at {host['worst_window_at_s']} s; whole run: "
              f"{host['guest_wait_ms']:g} ms waiting, {host['steal_ms']:g} ms stolen, "
              f"{host.get('io_blocked_ms', 0.0):g} ms blocked; guest {host['scheduling']}")
-    if host["worst_window_ms"] >= HOST_STALL_MS:
-        return f"the host's: it stalled the guest ({worst})"
-    if host.get("guest_rt_throttled"):
-        return (f"the bench's: the host gave the guest its CPU, and the guest's kernel throttled its real-time "
-                f"tasks (its RT throttling, 950 ms a second, stops them for the rest of the second) ({worst})")
-    return f"the bench's: the host gave the guest its CPU ({worst})"
+    bench = ("the bench's: the host gave the guest its CPU, and the guest's kernel throttled its real-time "
+             "tasks (its RT throttling, 950 ms a second, stops them for the rest of the second)"
+             if host.get("guest_rt_throttled") else "the bench's: the host gave the guest its CPU")
+    if load is None or late is None or host.get("stalls") is None:
+        if host["worst_window_ms"] >= HOST_STALL_MS:
+            return f"the host's: it stalled the guest ({worst})"
+        return f"{bench} ({worst})"
+    before, after = STALL_REACH_S
+    stalls = host["stalls"]
+    held = sum(n for a, b, n in late if any(a <= hi + after and b >= lo - before for lo, hi, _ in stalls))
+    total = sum(n for _, _, n in late)
+    if stalls and total - held <= load["late_allowed"]:
+        return f"the host's: it stalled the guest when the commands were late ({worst})"
+    if held:
+        return (f"{bench} for {total - held:g} of the {total:g} late commands; the host's stalls explain "
+                f"{held:g} ({worst})")
+    return f"{bench} ({worst})"
 
 
 def merge_hosts(hosts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -161,17 +201,18 @@ def merge_hosts(hosts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             "guest_wait_ms": round(sum(h["guest_wait_ms"] for h in measured), 1),
             "io_blocked_ms": round(sum(h.get("io_blocked_ms", 0.0) for h in measured), 1),
             "largest_sample_gap_ms": max((h["largest_sample_gap_ms"] or 0.0) for h in measured),
-            "guest_rt_throttled": any(h.get("guest_rt_throttled") for h in measured)}
+            "guest_rt_throttled": any(h.get("guest_rt_throttled") for h in measured),
+            "stalls": None}  # each run's stalls are times in that run: they do not add up
 
 
 def judge(valid: bool, reason: str, load: Mapping[str, Any],
-          host: Mapping[str, Any] | None = None) -> tuple[bool, str]:
+          host: Mapping[str, Any] | None = None, late: Sequence[Sequence[float]] | None = None) -> tuple[bool, str]:
     """A real-time run's validity and reason: invalid when more commands were late than allowed; an
     invalid run's reason ends with the load it saw (never a silently wrong result), and a run invalid
     for its timing says whose fault it was (:func:`cause`)."""
     if valid and load["late_commands"] > load["late_allowed"]:
         return False, (f"timing did not hold: more than {load['late_allowed']:g} commands late, the result is "
-                       f"not the design's ({describe(load)}); cause: {cause(host)}")
+                       f"not the design's ({describe(load)}); cause: {cause(host, load, late)}")
     if not valid:
         return False, f"{reason} ({describe(load)})"
     return True, reason

@@ -31,7 +31,16 @@ from flight_sw.upload import commit_mac, default_key_path
 from ..analysis.transient import RAD2DEG
 from ..bus_host.host_watch import HOST_TIMELINE_ENV, host_during
 from ..errors import BenchError
-from .load import MAX_LATE_FRACTION, LoadProbe, interface_frames, judge, load_report, merge_hosts, merge_loads
+from .load import (
+    MAX_LATE_FRACTION,
+    LoadProbe,
+    interface_frames,
+    judge,
+    late_spans,
+    load_report,
+    merge_hosts,
+    merge_loads,
+)
 
 __all__ = ["BATCH_S", "RUN_FRAMES", "SilError", "SilResult", "TunerClient", "merge_runs", "run_filters", "timing_of"]
 
@@ -43,6 +52,7 @@ _FSW_FAULT: Final = dbc.enum_value("STATUS_FSW", "FSW_MODE", "FAULT")
 _FSW_STANDBY: Final = dbc.enum_value("STATUS_FSW", "FSW_MODE", "STANDBY")
 _READY: Final = dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "READY")
 _PLANT_FAULT: Final = dbc.enum_value("STATUS_PLANT", "PLANT_STATE", "FAULT")
+_CYCLE_S: Final = float(dbc.cycle_time("SENSORS_IMU"))  # the loop's period (s)
 _TUNER = {n: dbc.enum_value("STATUS_TUNER", "TUNER_STATE", n)
           for n in ("IDLE", "UPLOADING", "RUNNING", "DONE", "FAULT")}
 
@@ -738,7 +748,8 @@ class TunerClient:
         own = self.own_counters()
         valid, reason = ends.verdict(table_crc, self.fsw_version, own)
         if mode == "realtime":
-            valid, reason = judge(valid, reason, load, host)
+            late_at = late_spans(ends.beats, total=late, cycles=ends.cycles, t0=wall_start, period_s=_CYCLE_S)
+            valid, reason = judge(valid, reason, load, host, late_at)
         self._evaluations += 1
         self._tuner_status("DONE" if valid else "FAULT")
         samples = {"exec": list(self._tlm["exec"]), "latency": list(self._tlm["latency"]),
@@ -791,6 +802,7 @@ class TunerClient:
                 if ends.plant_report is None:
                     due = now + progress_timeout
                 k = int(self.status["STATUS_PLANT"]["CYCLE"])
+                ends.beats.append((k, int(self.status["STATUS_PLANT"]["LATE_CMDS"]), time.time()))
                 if progress is not None and k % 100 == 0 and k:
                     progress(f"cycle {k}")
             elif got.name in plant.frames:
@@ -822,6 +834,8 @@ class RunEnd:
     fsw_report: dict[str, Any] | None = None
     refused: int = 0  # report authenticators that vouched for nothing (forged)
     missing: str = ""
+    #: the plant's authenticated heartbeats of the run: (cycle, late commands so far, wall-clock time received)
+    beats: list[tuple[int, int, float]] = field(default_factory=list)
 
     def take_plant(self, found: dict[str, bytes]) -> None:
         check = dbc.decode("SIM_RESULT", found["SIM_RESULT"])

@@ -16,9 +16,11 @@ fault it was (docs/timing.md, TIME-11 and TIME-12):
   host's disk holds up, memory reclaim), into a text file the guest can read (its root file system
   is the host's).
 * :func:`host_during` reads that file for the wall-clock window of one run and summarises it:
-  totals, the worst :data:`WINDOW_S` window and where it was. It reads no clock: pure but for the
-  file. The kernel books a wait when it ends (the process runs again), so one long stall shows up
-  whole in the window where it ended.
+  totals, the worst :data:`WINDOW_S` window and where it was, and every stretch of the run in which
+  a window took at least :data:`STALL_MS` from the guest (``stalls``: what a late command is held
+  against, :func:`acldt_opt.bench.load.cause`). It reads no clock: pure but for the file. The
+  kernel books a wait when it ends (the process runs again), so one long stall shows up whole in the
+  window where it ended.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
-__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "WINDOW_S", "HostScheduling", "HostTimeline", "fifo_guest_cpus",
+__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "STALL_MS", "WINDOW_S", "HostScheduling", "HostTimeline", "fifo_guest_cpus",
            "host_during", "kernel_rt_throttled", "summarise"]
 
 #: The environment variable that names the timeline file inside the guest.
@@ -43,6 +45,11 @@ HOST_TIMELINE_ENV: Final = "ACLDT_HOST_TIMELINE"
 SAMPLE_S: Final = 0.005
 #: The window of the worst stall: about ten cycles, the time a stall needs to make commands late.
 WINDOW_S: Final = 0.1
+#: A host stall: more than this (ms) of the guest waiting for a host CPU, stolen by the hypervisor or
+#: blocked in the host's I/O within one :data:`WINDOW_S` window (ten cycles). The plant's deadline
+#: leaves a command ~8 ms; a host that takes a fifth of ten cycles from a guest that needs a third of
+#: its CPU makes several of them late, where a quiet host's worst window is 1-5 ms (docs/timing.md TIME-12).
+STALL_MS: Final = 20.0
 #: The guest's real-time priority on the host: above every normal process, below the host's own
 #: real-time threads (migration, watchdogs at 99) and well below what a node uses inside the guest.
 HOST_PRIORITY: Final = 10
@@ -203,11 +210,15 @@ class HostTimeline:
 
 
 def summarise(rows: Sequence[tuple[float, ...]], t0: float, t1: float, scheduling: str = "?",
-              window_s: float = WINDOW_S) -> dict[str, Any]:
+              window_s: float = WINDOW_S, stall_ms: float = STALL_MS) -> dict[str, Any]:
     """The host during ``[t0, t1]`` from timeline rows (t, steal_ms, wait_ms[, blocked_ms]): totals, the
-    worst ``window_s`` of all three and where it began (s after ``t0``), the largest gap between samples."""
+    worst ``window_s`` of all three and where it began (s after ``t0``), the largest gap between samples,
+    and ``stalls``: the stretches ``[from_s, to_s, ms]`` (s after ``t0``, merged where they overlap) in
+    which a window took at least ``stall_ms``. A wait is booked when it ends, so a stretch reaches back
+    from the sample that booked it by the window or by the time booked, whichever is longer."""
     inside = [(r[0], r[1], r[2], r[3] if len(r) > 3 else 0.0) for r in rows if t0 <= r[0] <= t1]
     worst, worst_at, j, acc = 0.0, None, 0, 0.0
+    stalls: list[list[float]] = []
     for t, s, w, b in inside:  # two pointers over the window that ends at this sample
         acc += s + w + b
         while inside[j][0] <= t - window_s:
@@ -215,13 +226,20 @@ def summarise(rows: Sequence[tuple[float, ...]], t0: float, t1: float, schedulin
             j += 1
         if acc > worst:
             worst, worst_at = acc, inside[j][0] - t0
+        if acc >= stall_ms:
+            lo, hi = t - t0 - max(window_s, acc / 1e3), t - t0
+            if stalls and lo <= stalls[-1][1]:
+                stalls[-1][1], stalls[-1][2] = hi, max(stalls[-1][2], acc)
+            else:
+                stalls.append([lo, hi, acc])
     gaps = [b[0] - a[0] for a, b in zip(inside, inside[1:])]
     return {"measured": bool(inside), "scheduling": scheduling, "samples": len(inside),
             "steal_ms": round(sum(r[1] for r in inside), 1), "guest_wait_ms": round(sum(r[2] for r in inside), 1),
             "io_blocked_ms": round(sum(r[3] for r in inside), 1),
             "worst_window_ms": round(worst, 1), "window_s": window_s,
             "worst_window_at_s": None if worst_at is None else round(worst_at, 3),
-            "largest_sample_gap_ms": round(1e3 * max(gaps), 1) if gaps else None}
+            "largest_sample_gap_ms": round(1e3 * max(gaps), 1) if gaps else None,
+            "stalls": [[round(a, 3), round(b, 3), round(ms, 1)] for a, b, ms in stalls]}
 
 
 #: what the kernel logs (once a boot) when it first throttles real-time tasks
