@@ -205,10 +205,11 @@ def report_mac(key: bytes, auth_frame: str, start_freshness: int, payloads: Sequ
                  *(_covered_bytes(n, p) for n, p in zip(names, payloads, strict=True)))
 
 
-def result_mac(key: bytes, start_freshness: int, max_alpha: bytes, sim_result: bytes, plant_report: bytes) -> int:
-    """SIM_RESULT_AUTH.AUTH_MAC of a result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT), bound to the run
-    by its START's freshness value."""
-    return report_mac(key, "SIM_RESULT_AUTH", start_freshness, (max_alpha, sim_result, plant_report))
+def result_mac(key: bytes, start_freshness: int, max_alpha: bytes, sim_result: bytes, plant_report: bytes,
+               plant_report_2: bytes) -> int:
+    """SIM_RESULT_AUTH.AUTH_MAC of a result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, PLANT_REPORT_2),
+    bound to the run by its START's freshness value."""
+    return report_mac(key, "SIM_RESULT_AUTH", start_freshness, (max_alpha, sim_result, plant_report, plant_report_2))
 
 
 class CommandGate:
@@ -295,7 +296,7 @@ class CommandGate:
 
 class ReportCheck:
     """Collects the last few payloads of each frame report authenticator ``auth_frame`` covers
-    (SIM_RESULT_AUTH: SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT; FSW_REPORT_AUTH: the three
+    (SIM_RESULT_AUTH: SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, PLANT_REPORT_2; FSW_REPORT_AUTH: the three
     FSW_REPORT frames; the heartbeats' SEC_STATUS_AUTH and STATUS_PLANT_AUTH); :meth:`auth` finds
     the set its MAC vouches for, so that a forged frame slipped in between cannot hide the genuine
     report, bound to the run by ``start_freshness``. The MAC of each set held is computed once: a

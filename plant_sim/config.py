@@ -4,6 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -11,9 +14,23 @@ from bus_defs import keyring, secoc
 from bus_defs import node_runtime as rt
 from bus_defs.freshness import state_path
 
-from .vehicle import PlantModel, Vehicle, default_vehicle, load_vehicle, plant_model, with_rk4_step
+from .kernel import CompiledCycle
+from .schema import DataError, parse_toml
+from .vehicle import (
+    PlantModel,
+    Vehicle,
+    default_vehicle,
+    load_vehicle,
+    plant_model,
+    vehicle_from_dict,
+    with_rk4_step,
+)
+from .wind import RampWind
 
-__all__ = ["default_state_path", "parser", "settings_from_args"]
+#: the package's vehicle file (plant_sim/vehicle.py load_vehicle)
+DEFAULT_VEHICLE = "data/representative.toml"
+
+__all__ = ["VehicleSlot", "default_state_path", "parser", "settings_from_args"]
 
 
 def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
@@ -24,6 +41,10 @@ def parser(prog: str = "python -m plant_sim") -> argparse.ArgumentParser:
     p.add_argument("--vehicle", metavar="FILE.toml", help="vehicle file (default: the package's)")
     p.add_argument("--condition", metavar="NAME", help="flight condition of the vehicle, e.g. q4670 "
                    "(default: the vehicle's first)")
+    p.add_argument("--vehicle-slot", type=Path, default=None, metavar="FILE.json",
+                   help='the vehicle a bench hands over between runs: {"vehicle": FILE.toml, "condition": NAME}, '
+                   "read at every RESET (written whole and renamed into place); the run's result names what flew "
+                   "(docs/plant_process.md PLANT-14)")
     p.add_argument("--rk4-step", type=float, default=None, metavar="S",
                    help="integrate with this RK4 step (seconds) instead of the vehicle file's; it must "
                    "divide the cycle and the computation delay (acldt measure: 0.00125)")
@@ -59,5 +80,64 @@ def settings_from_args(args: argparse.Namespace) -> tuple[PlantModel, dict[str, 
     key = keyring.resolve_ring(args.key_file, insecure=args.insecure_bench_key)
     state = args.state_file if args.state_file is not None else default_state_path()
     secoc.LastFreshness(state)  # a damaged file stops the start here, with its message
+    slot = None if args.vehicle_slot is None else VehicleSlot(args.vehicle_slot, args.rk4_step)
     return pm, {"lockstep_timeout_s": args.lockstep_timeout, "divergence_alpha_rad": args.divergence_alpha,
-                "key": key, "freshness_file": state, "rt_priority": args.rt_priority}
+                "key": key, "freshness_file": state, "rt_priority": args.rt_priority, "vehicle_slot": slot}
+
+
+@dataclass
+class VehicleSlot:
+    """The vehicle a bench hands the plant between runs, without starting the process again (a Monte
+    Carlo draw's dispersed vehicle: docs/scaling.md). ``path`` holds ``{"vehicle": FILE.toml,
+    "condition": NAME}`` (``null``: the package's vehicle); the plant reads it and the vehicle file at
+    every RESET and flies what they say from that RESET on (with ``rk4_step``, the process's
+    ``--rk4-step``, if given). The bench learns what flew from the run's authenticated result
+    (PLANT_REPORT_2.VEHICLE_CRC), never from the slot: a slot read late or not at all cannot pass for
+    the vehicle handed over."""
+
+    path: Path
+    rk4_step: float | None = None
+    _taken: tuple[bytes, bytes] | None = field(default=None, repr=False)
+
+    def take(self) -> PlantModel | None:
+        """The plant model the slot names now, or None when it names what was taken last (or there is
+        no slot file yet). Raises :class:`DataError` naming the slot on one that cannot be flown."""
+        try:
+            slot = self.path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise DataError(f"vehicle slot {self.path}: {exc.strerror}") from exc
+        try:
+            doc = json.loads(slot)
+            named, condition = doc["vehicle"], str(doc["condition"])
+            vehicle_path = None if named is None else Path(str(named))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise DataError(f'vehicle slot {self.path}: not {{"vehicle": FILE.toml or null, "condition": NAME}} '
+                            f"({exc!r})") from exc
+        try:
+            text = (resources.files("plant_sim").joinpath(DEFAULT_VEHICLE).read_bytes() if vehicle_path is None
+                    else vehicle_path.read_bytes())
+        except OSError as exc:
+            raise DataError(f"vehicle slot {self.path}: cannot read {vehicle_path}: {exc.strerror}") from exc
+        if (slot, text) == self._taken:
+            return None
+        source = f"plant_sim/{DEFAULT_VEHICLE}" if vehicle_path is None else str(vehicle_path)
+        vehicle = vehicle_from_dict(parse_toml(text.decode("utf-8", errors="replace"), source), source)
+        if self.rk4_step is not None:
+            vehicle = with_rk4_step(vehicle, self.rk4_step, "--rk4-step")
+        pm = plant_model(vehicle, condition)
+        self._taken = (slot, text)
+        return pm
+
+    def fly(self, wind: RampWind, period_s: float) -> tuple[PlantModel, CompiledCycle] | None:
+        """:meth:`take`, with the cycle model the plant flies it with (``wind``); a vehicle sampled at
+        another period than the process's ``period_s`` is refused (a bench's cycle is fixed)."""
+        pm = self.take()
+        if pm is None:
+            return None
+        cycle_model = CompiledCycle(pm, wind)
+        if cycle_model.T != period_s:
+            raise DataError(f"vehicle slot {self.path}: its vehicle samples every {cycle_model.T:g} s, this "
+                            f"process every {period_s:g} s (start the plant with that vehicle)")
+        return pm, cycle_model

@@ -58,7 +58,8 @@ class CycleLink:
         out.send_report(self.key, "STATUS_PLANT_AUTH", freshness,
                         [("STATUS_PLANT", status), ("FAULTS_PLANT", faults.as_signals())])
 
-    def send_result(self, out: Any, info: RunRecord, state: int) -> None:
-        """The result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT), then SIM_RESULT_AUTH bound to the run's START."""
+    def send_result(self, out: Any, info: RunRecord, state: int, vehicle_crc: int) -> None:
+        """The result (SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, PLANT_REPORT_2 naming the vehicle flown), then
+        SIM_RESULT_AUTH bound to the run's START."""
         out.send_report(self.key, "SIM_RESULT_AUTH", self.run_freshness,
-                        result_frames(info, state, saturated(self.commands.counters)))
+                        result_frames(info, state, saturated(self.commands.counters), vehicle_crc))

@@ -101,17 +101,18 @@ def report_signals(info: RunRecord, refused: dict[str, int]) -> dict:
     return {"LATE_CMDS": min(info.late_commands, 65535), "OVERRUNS": min(info.overruns, 255), **refused}
 
 
-def result_frames(info: RunRecord, state: int, refused: dict[str, int]) -> list[tuple[str, dict]]:
-    """A run's result in sending order (SIM_RESULT_AUTH covers the three): SIM_MAX_ALPHA (the binary64
+def result_frames(info: RunRecord, state: int, refused: dict[str, int], vehicle_crc: int) -> list[tuple[str, dict]]:
+    """A run's result in sending order (SIM_RESULT_AUTH covers the four): SIM_MAX_ALPHA (the binary64
     Max α), SIM_RESULT with the CRC-32 of SIM_MAX_ALPHA's bytes (0 if Max α cannot be encoded, e.g.
-    NaN), PLANT_REPORT (:func:`report_signals`)."""
+    NaN), PLANT_REPORT (:func:`report_signals`), PLANT_REPORT_2 with ``vehicle_crc``, what the plant
+    flew (:func:`plant_sim.vehicle.flown_crc`)."""
     alpha = {"MAX_ALPHA": info.max_alpha_rad}
     try:
         crc = dbc.payload_crc32(dbc.encode("SIM_MAX_ALPHA", alpha, saturate=True))
     except dbc.EncodeError:
         crc = 0
     return [("SIM_MAX_ALPHA", alpha), ("SIM_RESULT", result_signals(info, state, crc)),
-            ("PLANT_REPORT", report_signals(info, refused))]
+            ("PLANT_REPORT", report_signals(info, refused)), ("PLANT_REPORT_2", {"VEHICLE_CRC": vehicle_crc})]
 
 
 def result_signals(info: RunRecord, state: int, max_alpha_crc: int) -> dict:

@@ -10,7 +10,8 @@ the serve loop, sending and heartbeats are :mod:`bus_defs.node_runtime`. Require
 Lockstep cycle k: [heartbeats when k mod 10 = 0] → TRUTH_1..9, TRUTH_AUTH → SENSORS_IMU, SENSORS_NOZ,
 SENSORS_AUTH → wait for the ACT_CMD echoing k that its ACT_AUTH vouches for (docs/security.md; timeout:
 run invalid) → integrate t_k → t_k+1 (δc(k−1) for the computation delay, then δc(k)) → Max |α|. After
-the last cycle: STATUS_PLANT → SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT → SIM_RESULT_AUTH.
+the last cycle: STATUS_PLANT → SIM_MAX_ALPHA, SIM_RESULT, PLANT_REPORT, PLANT_REPORT_2 (the vehicle
+flown) → SIM_RESULT_AUTH.
 
 Real time (docs/plant_process.md PLANT-7): cycle k starts at base + k·T; the command echoing k must
 arrive within 0.8·T of wall time and takes effect at t_k + d; a later one is late (the previous held).
@@ -33,7 +34,7 @@ from bus_defs import node_runtime as rt
 from bus_defs.measure_ctrl import MeasureGate, answer_mac
 from bus_defs.ports import InputPorts
 
-from .config import default_state_path, parser, settings_from_args
+from .config import VehicleSlot, default_state_path, parser, settings_from_args
 from .cycle_link import CycleLink
 from .frames import CYCLE_MOD, RunRecord, cycle_frames, meas_plant_ack, status_plant_signals
 from .imu import ImuSampler, SensorConfig
@@ -58,9 +59,9 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, pm: PlantModel, *, wind: RampWind = DESIGN_WIND,
                  lockstep_timeout_s: float = 5.0, divergence_alpha_rad: float = 1.0,
                  heartbeat_s: float = 0.1, clock: Callable[[], float] = time.monotonic, key: bytes | keyring.KeyRing,
-                 freshness_file: Path | None = None, rt_priority: int = 0) -> None:
+                 freshness_file: Path | None = None, rt_priority: int = 0,
+                 vehicle_slot: VehicleSlot | None = None) -> None:
         self.bus = bus
-        self.pm = pm
         self.wind = wind
         self.lockstep_timeout_s = lockstep_timeout_s
         self.divergence_alpha_rad = divergence_alpha_rad
@@ -74,7 +75,7 @@ class PlantNode:
         #: SCHED_FIFO during a real-time run (docs/timing.md TIME-10): above the flight software's
         self.scheduling = rt.RealtimeScheduling(rt_priority, log)
         self.heartbeat = rt.Heartbeat(heartbeat_s)
-        self.control = RunControl(pm, self.cycle_model, self.n_cycles)
+        self.control = RunControl(pm, self.cycle_model, self.n_cycles, vehicle_slot)  # PLANT-14: the slot
         self._stop: threading.Event | None = None
         self.keys = keyring.as_ring(key)  # every MAC uses its current key (:attr:`key`); a RESET may rotate it
         #: SIM_CTRL acted on only when authentic and fresh (docs/security.md)
@@ -99,6 +100,7 @@ class PlantNode:
         self.rx = self.ports.rx
 
     key = property(lambda self: self.keys.current, doc="the bench key now (the result's MAC)")
+    pm = property(lambda self: self.control.pm, doc="what the plant flies (a RESET may hand over another)")
     state = property(lambda s: s.control.state, lambda s, v: setattr(s.control, "state", v), doc="PLANT_STATE")
     run_info = property(lambda self: self.control.info, doc="the loaded (or last) run")
     measure_cycles = property(lambda self: self.control.measure_cycles, doc="the measurement run armed (None: none)")
@@ -155,7 +157,7 @@ class PlantNode:
     def _run_transient(self, sim_mode: int) -> None:
         info = self.control.begin(sim_mode)
         realtime = sim_mode == _REALTIME
-        imu = ImuSampler(self.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
+        imu = ImuSampler(self.control.pm, SensorConfig(quantise=True, noise=bool(info.noise), seed=info.seed))
         cycle_model, n_cycles = self.control.run_model(self.T)
         run = PlantRun(cycle_model, imu, 1, self.divergence_alpha_rad)
         self.rx.reset(_ACT_CMD_ID)  # the cycle gate, not an old run's counters, decides
@@ -233,7 +235,7 @@ class PlantNode:
         self.heartbeat.sent(now, running=self.state == STATE["RUNNING"])
 
     def _send_result(self) -> None:
-        self.link.send_result(self.out, self.run_info, self.state)
+        self.link.send_result(self.out, self.run_info, self.state, self.control.vehicle_crc)
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant_sim") -> int:

@@ -16,9 +16,11 @@ from typing import Final
 from bus_defs import dbc
 from bus_defs.measure_ctrl import MAX_RUN_CYCLES, MeasureRequest
 
+from .config import VehicleSlot
 from .frames import CYCLE_MOD, NOMINAL, RunRecord, run_record_of_sim_ctrl
 from .kernel import CompiledCycle
-from .vehicle import PlantModel
+from .schema import DataError
+from .vehicle import PlantModel, flown_crc
 from .wind import RampWind
 
 __all__ = ["ABORT", "CMD", "HEARTBEAT", "RESULT", "STATE", "RunControl"]
@@ -38,9 +40,13 @@ class RunControl:
     """The plant's run-control state: ``state``, ``info`` (the loaded run), ``cycle``, the pending
     START, the measurement run armed (``measure_cycles``) and the newest command (``latest_cmd``)."""
 
-    def __init__(self, pm: PlantModel, cycle_model: CompiledCycle, n_cycles: int) -> None:
+    def __init__(self, pm: PlantModel, cycle_model: CompiledCycle, n_cycles: int,
+                 slot: VehicleSlot | None = None) -> None:
         self.pm = pm
         self.cycle_model = cycle_model
+        #: what the plant flies, named in every result (PLANT_REPORT_2.VEHICLE_CRC, authenticated)
+        self.vehicle_crc = flown_crc(pm)
+        self.slot = slot  # a vehicle handed over, taken at a RESET (docs/plant_process.md PLANT-14)
         self.n_cycles = n_cycles
         self.state = STATE["IDLE"]
         self.info = RunRecord()
@@ -72,10 +78,19 @@ class RunControl:
         return None
 
     def reset(self, info: RunRecord) -> None:
-        """RESET: load the run (READY), or FAULT for a condition this plant does not fly."""
+        """RESET: take the vehicle the slot hands over, if it changed; load the run (READY), or FAULT
+        for a condition this plant does not fly or a vehicle handed over that it cannot."""
         self.info = info
         self.measure_cycles = None  # RESET disarms a measurement run
         self.cycle = 0
+        try:
+            taken = None if self.slot is None else self.slot.fly(self.cycle_model.wind, self.cycle_model.T)
+        except DataError as exc:
+            self.refuse(str(exc))
+            return
+        if taken is not None:
+            self.fly(*taken)
+            log.info("plant: flying vehicle CRC 0x%08X from this RESET on", self.vehicle_crc)
         if info.condition != NOMINAL:
             log.error("plant: condition %d not available (this plant flies %s only)",
                       info.condition, self.pm.condition.name)
@@ -83,6 +98,17 @@ class RunControl:
             self.state = STATE["FAULT"]
         else:
             self.state = STATE["READY"]
+
+    def fly(self, pm: PlantModel, cycle_model: CompiledCycle) -> None:
+        """From the next run on, the plant flies ``pm`` (a vehicle handed over at a RESET)."""
+        self.pm, self.cycle_model, self.vehicle_crc = pm, cycle_model, flown_crc(pm)
+
+    def refuse(self, why: str) -> None:
+        """The RESET just taken cannot be flown (``why``: a vehicle handed over that cannot): FAULT,
+        nothing loaded."""
+        log.error("plant: RESET refused: %s", why)
+        self.info = RunRecord()
+        self.state = STATE["FAULT"]
 
     def begin(self, sim_mode: int) -> RunRecord:
         """A transient starts in ``sim_mode``: RUNNING, no command yet, not valid until completed."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -224,6 +225,14 @@ def vehicle_toml(vehicle: Vehicle, header: str = "") -> str:
         "condition": [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in vehicle.conditions],
     }
     return "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + "\n" + tomli_w.dumps(doc)
+
+
+def flown_crc(pm: PlantModel) -> int:
+    """The identity of what a plant flies: the CRC-32 of the vehicle as :func:`vehicle_toml` writes it
+    (every number to the last bit, the RK4 step included) and of the flight condition's name. The plant
+    sends it in its authenticated result (PLANT_REPORT_2.VEHICLE_CRC), the tuner compares it with the
+    vehicle it handed over (docs/plant_process.md PLANT-14)."""
+    return zlib.crc32(f"{vehicle_toml(pm.vehicle)}\n# flown at {pm.condition.name}\n".encode())
 
 
 def with_rk4_step(vehicle: Vehicle, rk4_step_s: float, where: str = "rk4_step_s") -> Vehicle:

@@ -226,7 +226,7 @@ def test_cycle_times_match_the_rate_groups() -> None:
             assert name in ("SIM_CTRL", "SIM_CTRL_FV", "SIM_CTRL_AUTH", "SIM_MAX_ALPHA", "SIM_RESULT",
                             "SIM_RESULT_AUTH", "PARAM_SET", "PARAM_COMMIT", "PARAM_AUTH",
                             "PARAM_ACK", "MEAS_ACK", "MEAS_PLANT_ACK", "MEAS_TONE", "MEAS_COMMIT",
-                            "MEAS_AUTH", "PLANT_REPORT", "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3",
+                            "MEAS_AUTH", "PLANT_REPORT", "PLANT_REPORT_2", "FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3",
                             "FSW_REPORT_AUTH", "PARAM_ACK_AUTH", "MEAS_ACK_AUTH", "MEAS_PLANT_ACK_AUTH"), name
             assert dbc.cycle_time(name) is None, f"{name} is on demand"
             assert dbc.message(name).send_type == "Spontaneous", name

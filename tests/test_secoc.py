@@ -113,25 +113,31 @@ def test_the_result_check_finds_the_genuine_pair_behind_a_forged_frame() -> None
                                          "CTR_JUMPS": 0}, counter=1)
     forged_report = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
                                                 "CTR_JUMPS": 0}, counter=2)  # the same content re-stamped
+    flown = dbc.encode("PLANT_REPORT_2", {"VEHICLE_CRC": 0x1234ABCD}, counter=1)
     check = secoc.ResultCheck(KEY)
     check.add("SIM_MAX_ALPHA", alpha)
     check.add("SIM_RESULT", result)
     check.add("PLANT_REPORT", report)
+    check.add("PLANT_REPORT_2", flown)
     check.add("SIM_MAX_ALPHA", bytes(8))  # forged, slipped in between
     check.add("PLANT_REPORT", forged_report)
-    assert check.auth(secoc.result_mac(KEY, 41, alpha, result, report), start_freshness=40) is None  # other run
-    found = check.auth(secoc.result_mac(KEY, 40, alpha, result, report), start_freshness=40)
+    assert check.auth(secoc.result_mac(KEY, 41, alpha, result, report, flown), start_freshness=40) is None  # other run
+    found = check.auth(secoc.result_mac(KEY, 40, alpha, result, report, flown), start_freshness=40)
     assert found is not None and (found["SIM_MAX_ALPHA"], found["SIM_RESULT"]) == (alpha, result)
     assert check.refused == 1
     late = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
                                        "CTR_JUMPS": 0}, counter=3)
-    with pytest.raises(ValueError, match="covers 3 frames"):
+    with pytest.raises(ValueError, match="covers 4 frames"):
         secoc.report_mac(KEY, "SIM_RESULT_AUTH", 40, (alpha, result))
     # the MAC covers the report's content: a late-commands count changed by one is another MAC
     changed = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 1, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
                                           "CTR_JUMPS": 0}, counter=3)
-    assert secoc.result_mac(KEY, 40, alpha, result, late) == secoc.result_mac(KEY, 40, alpha, result, report)
-    assert secoc.result_mac(KEY, 40, alpha, result, changed) != secoc.result_mac(KEY, 40, alpha, result, report)
+    genuine = secoc.result_mac(KEY, 40, alpha, result, report, flown)
+    assert secoc.result_mac(KEY, 40, alpha, result, late, flown) == genuine
+    assert secoc.result_mac(KEY, 40, alpha, result, changed, flown) != genuine
+    # ... and the vehicle the plant says it flew: another vehicle's CRC is another MAC (PLANT-14)
+    other = dbc.encode("PLANT_REPORT_2", {"VEHICLE_CRC": 0x1234ABCC}, counter=1)
+    assert secoc.result_mac(KEY, 40, alpha, result, report, other) != genuine
 
 
 def test_the_last_freshness_value_persists_and_only_grows(tmp_path) -> None:
@@ -199,14 +205,17 @@ def test_a_flood_of_forged_auths_costs_no_mac_after_the_first(monkeypatch) -> No
 def test_a_flood_of_forged_report_authenticators_costs_no_mac_after_the_first(monkeypatch) -> None:
     """A report check (the tuner's, the flight software's SIM_RESULT_AUTH during a run) holding four of
     each covered frame keeps the MAC of each set it holds: a thousand forged authenticators cost the
-    64 HMACs once, not at every frame; the genuine authenticator still finds the genuine report."""
+    256 HMACs (four of each of the four frames) once, not at every frame; the genuine authenticator
+    still finds the genuine report."""
     alpha = dbc.encode("SIM_MAX_ALPHA", {"MAX_ALPHA": 0.0123})
     result = dbc.encode("SIM_RESULT", {"VALID": 1, "PLANT_STATE": "STOPPED", "CYCLES": 500,
                                        "MAX_ALPHA_CRC": dbc.payload_crc32(alpha)})
     report = dbc.encode("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
                                          "CTR_JUMPS": 0})
+    flown = dbc.encode("PLANT_REPORT_2", {"VEHICLE_CRC": 0x1234ABCD})
     check = secoc.ResultCheck(KEY)
-    for name, genuine in (("SIM_MAX_ALPHA", alpha), ("SIM_RESULT", result), ("PLANT_REPORT", report)):
+    for name, genuine in (("SIM_MAX_ALPHA", alpha), ("SIM_RESULT", result), ("PLANT_REPORT", report),
+                          ("PLANT_REPORT_2", flown)):
         check.add(name, genuine)
         for k in range(secoc.ReportCheck.KEEP - 1):
             check.add(name, bytes([k + 1]) * 8)  # forged, after the genuine one
@@ -215,6 +224,7 @@ def test_a_flood_of_forged_report_authenticators_costs_no_mac_after_the_first(mo
     monkeypatch.setattr(secoc, "report_mac", lambda *a: calls.append(a) or real(*a))
     for forged in range(1000):
         assert check.auth(forged, 40) is None
-    assert len(calls) <= secoc.ReportCheck.KEEP ** 3 and check.refused == 1000
-    found = check.auth(real(KEY, "SIM_RESULT_AUTH", 40, (alpha, result, report)), 40)
-    assert found == {"SIM_MAX_ALPHA": alpha, "SIM_RESULT": result, "PLANT_REPORT": report}
+    assert len(calls) <= secoc.ReportCheck.KEEP ** 4 and check.refused == 1000
+    found = check.auth(real(KEY, "SIM_RESULT_AUTH", 40, (alpha, result, report, flown)), 40)
+    assert found == {"SIM_MAX_ALPHA": alpha, "SIM_RESULT": result, "PLANT_REPORT": report,
+                     "PLANT_REPORT_2": flown}

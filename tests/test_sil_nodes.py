@@ -665,12 +665,15 @@ def test_a_result_ends_the_run_only_when_authenticated_for_this_start(buses) -> 
                                           "MAX_ALPHA_CRC": dbc.payload_crc32(bytes(alpha.data))})
     report = up.tx.message("PLANT_REPORT", {"LATE_CMDS": 0, "OVERRUNS": 0, "AUTH_FAIL": 0, "CONFLICTS": 0,
                                             "CTR_JUMPS": 0})
-    up.send_frames([alpha, result, report])  # the issue: SIM_RESULT alone put the FSW in STANDBY mid-run
-    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data), bytes(report.data))
+    flown = up.tx.message("PLANT_REPORT_2", {"VEHICLE_CRC": 0x1234ABCD})
+    up.send_frames([alpha, result, report, flown])  # the issue: SIM_RESULT alone put the FSW in STANDBY mid-run
+    old_run = secoc.result_mac(KEY, start_fv - 1, bytes(alpha.data), bytes(result.data), bytes(report.data),
+                               bytes(flown.data))
     up.send_frames([up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": old_run})])  # another run's result
     assert up.node.mode == RUN and up.node.results.refused == 1
-    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data), bytes(report.data))
-    out = up.send_frames([alpha, result, report, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
+    good = secoc.result_mac(KEY, start_fv, bytes(alpha.data), bytes(result.data), bytes(report.data),
+                            bytes(flown.data))
+    out = up.send_frames([alpha, result, report, flown, up.tx.message("SIM_RESULT_AUTH", {"AUTH_MAC": good})])
     assert up.node.mode == STANDBY
     # … and the flight software reports the run it flew, authenticated for this START
     names = [r.name for r in out]

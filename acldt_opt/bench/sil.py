@@ -25,7 +25,7 @@ from bus_defs.rerun_stream import Serve
 from bus_defs.tap import count_frames
 from flight_sw.config import FSW_BACKEND
 from flight_sw.upload import BenchKeyError, default_key_path
-from plant_sim.vehicle import PlantModel, Vehicle, load_vehicle
+from plant_sim.vehicle import PlantModel, Vehicle, flown_crc, load_vehicle, plant_model, with_rk4_step
 
 from ..analysis.cases import get_case
 from ..analysis.evaluator import InProcessEvaluator
@@ -101,11 +101,13 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
                   rk4_step_s: float | None = None, lockstep_timeout: float = 5.0, backend: str = FSW_BACKEND,
                   fsw_debug: tuple[str, ...] = (),
                   key_file: Path | None = None, state_file: Path | None = None, fifo: bool = True,
-                  stdout: Any = None) -> list[tuple[str, list[str], Any]]:
+                  vehicle_slot: Path | None = None, stdout: Any = None) -> list[tuple[str, list[str], Any]]:
     """The (name, argv, stdout) of the plant and flight-software processes of a bench (the flight
     software with the bench key file, never the public key; ``rk4_step_s``: the plant's integration
     step instead of the vehicle file's; ``fifo``: the nodes' default SCHED_FIFO priorities in
-    real-time runs, else none)."""
+    real-time runs, else none; ``vehicle_slot``: the file through which the bench hands the plant
+    another vehicle at a RESET, :class:`plant_sim.config.VehicleSlot`). What the plant so started
+    flies: :func:`plant_flies`."""
     bus_args = ["--can-interface", bus.interface, "--can-channel", bus.channel]
     py = sys.executable
     key_arg = ["--key-file", str(Path(key_file or default_key_path()).resolve())]
@@ -115,6 +117,8 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
         plant += ["--vehicle", str(Path(vehicle_path).resolve())]
     if rk4_step_s is not None:
         plant += ["--rk4-step", repr(rk4_step_s)]
+    if vehicle_slot is not None:
+        plant += ["--vehicle-slot", str(Path(vehicle_slot).resolve())]
     fsw = [py, "-m", "flight_sw", *bus_args, "--period", repr(vehicle.timing.sample_period_s),
            "--backend", backend, *key_arg, *fsw_debug]
     if state_file is not None:
@@ -123,6 +127,14 @@ def node_commands(bus: bus_config.BusConfig, vehicle: Vehicle, pm: PlantModel, *
         plant += ["--rt-priority", "0"]
         fsw += ["--rt-priority", "0"]
     return [("plant", plant, stdout), ("fsw", fsw, stdout)]
+
+
+def plant_flies(vehicle: Vehicle, pm: PlantModel, rk4_step_s: float | None = None) -> int:
+    """The vehicle CRC (:func:`plant_sim.vehicle.flown_crc`) a plant started by :func:`node_commands`
+    with ``vehicle`` at ``pm``'s condition names in its results: what the tuner expects
+    (:attr:`~acldt_opt.bench.tuner.TunerClient.vehicle_crc`)."""
+    flown = vehicle if rk4_step_s is None else with_rk4_step(vehicle, rk4_step_s)
+    return flown_crc(plant_model(flown, pm.condition.name))
 
 
 def candump_command(channel: str, log_file: Any) -> tuple[str, list[str], Any]:
@@ -187,6 +199,7 @@ def run_sil(run: SilRun, progress: Progress | None = None) -> tuple[SilResult, f
                 _lower_the_tuner(run, say)
                 client = TunerClient(bus, key=key, listeners=[recording.listener] if recording is not None else [],
                                      watch_all=run.watch_bus)
+                client.vehicle_crc = plant_flies(vehicle, ev.pm)  # a result naming another vehicle is refused
                 quiet_collector()  # no full collection over the whole heap in the middle of a run
                 client.wait_nodes(timeout=run.start_timeout, exited=node_exited(procs), say=say)
                 say("both nodes up; uploading the parameter table")

@@ -20,7 +20,7 @@ import numpy as np
 
 from bus_defs import config as bus_config
 from bus_defs import dbc, secoc
-from bus_defs.cycle_auth import AuthCounters, CycleVerifier, authenticator_of
+from bus_defs.cycle_auth import AuthCounters, CycleVerifier, authenticator_of, covered
 from bus_defs.freshness import FRESHNESS_WINDOW
 from bus_defs.keyring import KeyRing, as_ring
 from bus_defs.ports import InputPorts
@@ -96,6 +96,8 @@ class SilResult:
     bus_security: dict[str, Any] = field(default_factory=dict)
     #: the table the flight software reports it flew (authenticated): {"crc", "version"}
     table_flown: dict[str, Any] | None = None
+    #: what the plant reports it flew (authenticated, PLANT_REPORT_2): {"crc"} (plant_sim.vehicle.flown_crc)
+    vehicle_flown: dict[str, Any] | None = None
     #: real time: what the host did to the guest during the run (acldt_opt.bus_host.host_watch.host_during)
     host: dict[str, Any] = field(default_factory=dict)
 
@@ -112,7 +114,8 @@ class SilResult:
                 "frame_counts": self.frame_counts, "e2e_errors": self.e2e_errors,
                 "node_faults": self.node_faults, "timing": self.timing, "saturation": self.saturation,
                 "wall_s": self.wall_s, "load": self.load, "bus_security": self.bus_security,
-                "table_flown": self.table_flown, **({"host": self.host} if self.host else {}),
+                "table_flown": self.table_flown, "vehicle_flown": self.vehicle_flown,
+                **({"host": self.host} if self.host else {}),
                 **({"recording": self.recording} if self.recording else {}),
                 **({"runs": self.runs} if self.runs else {})}
 
@@ -169,7 +172,7 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 #: the run's results, each awaited with its authenticator (by the run, not booked): the plant's
 #: (SIM_RESULT_AUTH) and the flight software's report of what flew (FSW_REPORT_AUTH)
-PLANT_RESULT_FRAMES: Final = ("SIM_MAX_ALPHA", "SIM_RESULT", "PLANT_REPORT", "SIM_RESULT_AUTH")
+PLANT_RESULT_FRAMES: Final = (*covered("SIM_RESULT_AUTH"), "SIM_RESULT_AUTH")
 FSW_REPORT_FRAMES: Final = ("FSW_REPORT", "FSW_REPORT_2", "FSW_REPORT_3", "FSW_REPORT_AUTH")
 RESULT_FRAMES: Final = PLANT_RESULT_FRAMES + FSW_REPORT_FRAMES
 #: what the tuner consumes during a run (lean: docs/bus.md, "The fast path"): the results, the
@@ -253,6 +256,9 @@ class TunerClient:
         #: the flight software's last accepted freshness value and table version (from SEC_STATUS)
         self.fsw_freshness: int | None = None
         self.fsw_version = 0
+        #: the vehicle the plant is to fly (plant_sim.vehicle.flown_crc; None: not checked): a run whose
+        #: authenticated result names another is refused (:meth:`expect_vehicle`)
+        self.vehicle_crc: int | None = None
         self._sent_freshness = 0
         #: the heartbeats awaiting their authenticator: the flight software's (SEC_STATUS_AUTH, bound to the
         #: counter SEC_STATUS tells) and the plant's (STATUS_PLANT_AUTH, bound to the last command it obeyed)
@@ -746,7 +752,7 @@ class TunerClient:
                            cycles=ends.cycles, tuner_frames=sum(self.counts.values()),
                            max_late_fraction=max_late_fraction)
         own = self.own_counters()
-        valid, reason = ends.verdict(table_crc, self.fsw_version, own)
+        valid, reason = ends.verdict(table_crc, self.fsw_version, own, self.vehicle_crc)
         if mode == "realtime":
             late_at = late_spans(ends.beats, total=late, cycles=ends.cycles, t0=wall_start, period_s=_CYCLE_S)
             valid, reason = judge(valid, reason, load, host, late_at)
@@ -764,6 +770,7 @@ class TunerClient:
             timing=timing_of(samples, overruns) if mode == "realtime" else None, wall_s=wall,
             samples=samples, overruns=overruns, saturation=self._saturation_of(fsw) if "SAT_TOTAL" in fsw else {},
             load=load, bus_security=ends.security(own), table_flown=ends.table_flown(), host=host,
+            vehicle_flown=None if ends.vehicle_crc is None else {"crc": f"0x{ends.vehicle_crc:08X}"},
             fsw_mode=dbc.enum_label("FSW_REPORT", "FSW_MODE", int(fsw["FSW_MODE"])) if "FSW_MODE" in fsw else "?")
 
     def _await_result(self, start: float, progress_timeout: float, total_timeout: float,
@@ -834,6 +841,7 @@ class RunEnd:
     fsw_report: dict[str, Any] | None = None
     refused: int = 0  # report authenticators that vouched for nothing (forged)
     missing: str = ""
+    vehicle_crc: int | None = None  # what the plant says it flew (PLANT_REPORT_2, authenticated)
     #: the plant's authenticated heartbeats of the run: (cycle, late commands so far, wall-clock time received)
     beats: list[tuple[int, int, float]] = field(default_factory=list)
 
@@ -845,6 +853,7 @@ class RunEnd:
         self.plant_state = dbc.enum_label("SIM_RESULT", "PLANT_STATE", int(check["PLANT_STATE"]))
         self.cycles = int(check["CYCLES"])
         self.plant_report = dict(dbc.decode("PLANT_REPORT", found["PLANT_REPORT"]))
+        self.vehicle_crc = int(dbc.decode("PLANT_REPORT_2", found["PLANT_REPORT_2"])["VEHICLE_CRC"])
 
     def take_fsw(self, found: dict[str, bytes]) -> None:
         self.fsw_report = {k: v for name, p in found.items() for k, v in dbc.decode(name, p).items()
@@ -872,9 +881,11 @@ class RunEnd:
             out[who] = None if rep is None else {k: int(rep[k]) for k in pick}
         return out
 
-    def verdict(self, table_crc: int, table_version: int, own: Mapping[str, AuthCounters]) -> tuple[bool, str]:
+    def verdict(self, table_crc: int, table_version: int, own: Mapping[str, AuthCounters],
+                vehicle_crc: int | None = None) -> tuple[bool, str]:
         """(valid, reason): valid only with both authenticated reports, the committed table flown, the
-        plant's run completed, Max α vouched for, and nothing refused on the bus by any receiver."""
+        vehicle handed over flown (``vehicle_crc``, when given), the plant's run completed, Max α
+        vouched for, and nothing refused on the bus by any receiver."""
         sec = self.security(own)
         attack = {who: c for who, c in sec.items() if c and (c["AUTH_FAIL"] or c["CONFLICTS"])}
         if attack:  # first: whatever else went wrong, the bus was attacked (or badly faulty)
@@ -895,6 +906,9 @@ class RunEnd:
         if crc != table_crc or (table_version and version != table_version):
             return False, (f"the table that flew (CRC 0x{crc:08X}, version {version}) is not the one committed "
                            f"(CRC 0x{table_crc:08X}, version {table_version}): result refused")
+        if vehicle_crc is not None and self.vehicle_crc != vehicle_crc:
+            return False, (f"the vehicle that flew (CRC 0x{self.vehicle_crc or 0:08X}) is not the one handed over "
+                           f"(CRC 0x{vehicle_crc:08X}): result refused")
         jumps = {who: c["CTR_JUMPS"] for who, c in sec.items() if c and c["CTR_JUMPS"]}
         if jumps:
             return False, "fault on the bus: authenticated frames lost (E2E counter jumps: " + \

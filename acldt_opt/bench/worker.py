@@ -11,8 +11,10 @@ files, each written whole and renamed into place, polled every :data:`POLL_S`:
   test hook only, ``"kill": {"node": "fsw"|"plant", "at_cycle": K}`` (SIGKILL that node when the run
   reaches cycle K: the kill-and-continue test, which cannot reach a pid inside the guest);
   ``"vehicle": {"path": FILE.toml, "condition": NAME}`` (optional: the vehicle the plant flies from this
-  request on; the plant process is started again with it, the flight software keeps running: a
-  Monte Carlo draw's dispersed vehicle, docs/scaling.md);
+  request on, handed over through the plant's vehicle slot, ``DIR/vehicle-slot.json``, taken at the
+  next RESET; both processes keep running; the run's authenticated result must name it
+  (PLANT_REPORT_2.VEHICLE_CRC) or the attempt fails: a Monte Carlo draw's dispersed vehicle,
+  docs/scaling.md);
 * ``rep-NNNNNN.json`` (worker → host): ``{"seq", "ok", "max_alpha_rad": hex, "valid", "diverged",
   "reason", "cycles", "alpha_rad": [hex per cycle], "attempts", "restarts", "run_s", "serve_s"}`` or
   ``{"seq", "ok": false, "error": ...}`` after :data:`ATTEMPTS` failed attempts;
@@ -57,12 +59,12 @@ from flight_sw.errors import ParamError
 from flight_sw.params import ParamTable, make_table
 from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.schema import DataError
-from plant_sim.vehicle import load_vehicle, plant_model
+from plant_sim.vehicle import flown_crc, load_vehicle, plant_model
 
 from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
 from .launcher import already_on_bus, node_exited, on_bus, processes
-from .sil import node_commands
+from .sil import node_commands, plant_flies
 from .tuner import RUN_FRAMES, START_TIMEOUT_S, SilError, SilResult, TunerClient
 
 POLL_S: Final = 0.01  # request polling period
@@ -143,6 +145,9 @@ class Bench:
         self.bus_config = bus_config.BusConfig(interface="socketcan", channel=args.channel)
         #: the vehicle file and flight condition the plant flies (a request may hand over another)
         self.flying: tuple[str | None, str | None] = (args.vehicle, None)
+        #: where the plant takes another vehicle at a RESET (plant_sim.config.VehicleSlot); none yet
+        self.slot = Path(args.dir) / "vehicle-slot.json"
+        self.slot.unlink(missing_ok=True)
         self.commands = self._commands(*self.flying)
         self.bus = bus_config.open_bus(self.bus_config)
         self.bus.set_filters([{"can_id": dbc.frame_id(n), "can_mask": 0x7FF | CAN_RTR_FLAG, "extended": False}
@@ -158,8 +163,9 @@ class Bench:
     def _commands(self, vehicle_path: str | None, condition: str | None) -> list[tuple[str, list[str], Any]]:
         vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
         pm = plant_model(vehicle, condition) if condition else case_plant(self.case, vehicle)
+        self.vehicle_crc = plant_flies(vehicle, pm)
         return node_commands(self.bus_config, vehicle, pm, vehicle_path=vehicle_path, backend=self.args.backend,
-                             stdout=None)
+                             vehicle_slot=self.slot, stdout=None)
 
     def _start_nodes(self, names: tuple[str, ...]) -> None:
         for name, argv, out in self.commands:
@@ -194,16 +200,18 @@ class Bench:
         self.start()
 
     def fly(self, vehicle_path: str | None, condition: str | None) -> float:
-        """Hand the plant the vehicle (file) and condition a request names: the plant process is
-        started again with them (the flight software keeps running: it does not know the vehicle).
-        The seconds it took (0 when the plant already flies them)."""
+        """Hand the plant the vehicle (file) and condition a request names: written into its vehicle
+        slot, which it takes at the next RESET (neither process restarts); the run's result must
+        name it (:attr:`TunerClient.vehicle_crc`). The seconds it took (0 when already handed over)."""
         if (vehicle_path, condition) == self.flying:
             return 0.0
         t0 = time.perf_counter()
-        self.commands = self._commands(vehicle_path, condition)
+        vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
+        pm = plant_model(vehicle, condition) if condition else case_plant(self.case, vehicle)
+        path = str(Path(vehicle_path).resolve()) if vehicle_path else None  # None: the package's vehicle
+        post_json(self.slot, {"vehicle": path, "condition": pm.condition.name}, durable=False)
+        self.vehicle_crc = flown_crc(pm)
         self.flying = (vehicle_path, condition)
-        self._stop_nodes(("plant",))
-        self._start_nodes(("plant",))
         return time.perf_counter() - t0
 
     def dead(self) -> list[str]:
@@ -217,6 +225,7 @@ class Bench:
         t0 = time.perf_counter()
         crc = self.client.upload(table)
         t1 = time.perf_counter()
+        self.client.vehicle_crc = self.vehicle_crc  # a result naming another vehicle is refused
         self.client.reset(case=self.case.number, point="custom", mode="lockstep", noise=noise, seed=seed)
         self.history.clear()
         t2 = time.perf_counter()

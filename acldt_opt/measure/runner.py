@@ -40,7 +40,7 @@ from ..analysis.cases import MARGINS, case_plant, fsw_table, get_case
 from ..analysis.frequency import sample_plant_rk4
 from ..analysis.margins import MarginEngine, Margins, load_bands
 from ..bench.launcher import node_exited, processes
-from ..bench.sil import node_commands, tap_command
+from ..bench.sil import node_commands, plant_flies, tap_command
 from ..bench.tuner import START_TIMEOUT_S, SilError, SilResult, TunerClient
 from ..errors import BenchError
 from ..record.bus import run_recording
@@ -329,6 +329,7 @@ def measure_session(run: MeasureRun, jobs: Sequence[MeasureJob],
         say(f"starting the plant and the flight software ({run.backend} law) on {run.bus.channel}")
         with processes(commands) as procs:
             client = MeasureClient(bus, key=key, listeners=[recording.listener] if recording is not None else [])
+            client.vehicle_crc = plant_flies(vehicle, pm, run.rk4_step_s)  # a result naming another is refused
             recorder = client.recorder  # started at each START (MeasureClient.sim_ctrl)
             client.wait_nodes(timeout=run.start_timeout, exited=node_exited(procs), say=say)
             for job in jobs:
