@@ -264,7 +264,7 @@ def test_a_campaign_on_two_benches_is_bit_exact_and_survives_a_dask_worker_kille
     nominal = case_plant(get_case(3), load_vehicle())
     assert set(cols) == set(result_columns(3, nominal.n_modes, BusTransient.columns))
     assert len(set(cols["table_crc"])) == 1  # the one nominal table flew every draw
-    assert all(p > 0 for p in cols["plant_start_ms"])  # each draw's vehicle in a new plant process
+    assert all(p > 0 for p in cols["vehicle_handover_ms"])  # each draw's vehicle in a new plant process
     benches = str(root / "acldt-dask-benches")
     assert _gone([p for p, (_, cmd) in _procs().items() if "acldt_opt.bench.worker" in cmd and benches in cmd
                   and "linux.uml" not in cmd]), "a bench outlived its worker"

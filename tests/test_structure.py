@@ -370,9 +370,10 @@ def test_the_test_command_lints_first_and_ci_calls_it():
 
 
 def test_the_phased_suite_runs_every_tier_once_and_fails_if_any_session_fails(tmp_path):
-    """TEST-2: tools/test.sh without a selection runs the three sessions (bus beside host, then real
-    time alone), sums their summaries, and exits non-zero when any one fails; a selection is one
-    session. A stand-in pytest records each call and exits as told."""
+    """TEST-2: tools/test.sh without a selection runs the four sessions (the bus tests beside the
+    host's and then the host lane's bus file, then real time alone), sums their summaries, and exits
+    non-zero when any one fails; a selection is one session. A stand-in pytest records each call and
+    exits as told."""
     import os
     import subprocess
 
@@ -383,6 +384,7 @@ def test_the_phased_suite_runs_every_tier_once_and_fails_if_any_session_fails(tm
         f'echo "$*" >> {calls}\n'
         'case "$*" in\n'
         '  *"not vcan and not realtime"*) echo "10 passed in 2.0s"; exit 0 ;;\n'
+        '  *"vcan and not realtime"*" tests/test_dask_bench.py"*) echo "4 passed in 1.0s"; exit "${FAIL_LANE:-0}" ;;\n'
         '  *"vcan and not realtime"*) echo "3 passed, 1 skipped in 1.0s"; exit "${FAIL_BUS:-0}" ;;\n'
         '  *"-m realtime"*) echo "2 passed in 3.0s"; exit "${FAIL_RT:-0}" ;;\n'
         '  *) echo "1 passed in 0.1s"; exit 0 ;;\n'
@@ -397,9 +399,11 @@ def test_the_phased_suite_runs_every_tier_once_and_fails_if_any_session_fails(tm
     r = run("-q")
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(calls.read_text().splitlines()) == sorted(
-        ["-m vcan and not realtime -q", "-m not vcan and not realtime -q", "-m realtime -q"])
-    assert r.stdout.splitlines()[-1] == "total: 15 passed, 0 failed, 1 skipped"
+        ["-m vcan and not realtime --ignore=tests/test_dask_bench.py -q", "-m not vcan and not realtime -q",
+         "-m vcan and not realtime -q tests/test_dask_bench.py", "-m realtime -q"])
+    assert r.stdout.splitlines()[-1] == "total: 19 passed, 0 failed, 1 skipped"
     assert run("-q", FAIL_BUS="1").returncode == 1  # a failed bus session fails the suite
+    assert run("-q", FAIL_LANE="1").returncode == 1  # so does the host lane's bus session
     assert run(FAIL_RT="2").returncode == 1  # so does a failed real-time session
     assert run(FAIL_RT="5").returncode == 0  # "no test collected" is not a failure
     r = run("-m", "fast")

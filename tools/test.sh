@@ -2,12 +2,13 @@
 # Runs the lint and the whole test suite (set-up included). Extra arguments go to pytest
 # (`bash tools/test.sh -m fast`: the inner loop, under 3 minutes; docs/testing.md).
 #
-# The whole suite (no -m, -k or test path among the arguments) runs in three phases, so that the two
+# The whole suite (no -m, -k or test path among the arguments) runs in two phases, so that the two
 # cores are both used and nothing shares the machine with a real-time run:
-#   1. `-m "vcan and not realtime"` (the lockstep bus tests: the one-CPU guest) beside
-#      `-m "not vcan and not realtime"` (the host's tests): one core each;
+#   1. two lanes, one core each: `-m "vcan and not realtime"` (the lockstep bus tests: the one-CPU
+#      guest) but for the files of $host_lane_bus, beside `-m "not vcan and not realtime"` (the
+#      host's tests) and then the bus tests of $host_lane_bus (so that both lanes end about together);
 #   2. `-m realtime` alone (the wall-clock runs, in the guest and over the in-process bus).
-# Each phase is a pytest session of its own; the suite fails if any phase fails.
+# Each lane's part is a pytest session of its own; the suite fails if any session fails.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # ACLDT_TEST_PYTEST: another pytest command (tests/test_structure.py runs the phases on a stand-in)
@@ -36,12 +37,20 @@ fi
 ok() { [ "$1" -eq 0 ] || [ "$1" -eq 5 ]; }
 logs="$(mktemp -d -t acldt-tests.XXXXXX)"
 trap 'rm -rf "$logs"' EXIT
-echo "tools/test.sh: phase 1 of 2: the lockstep bus tests (their output follows the host's) beside the host's tests"
-"${pytest[@]}" -m "vcan and not realtime" "$@" > "$logs/bus" 2>&1 &
+# the bus tests that run on the host's lane after the host's tests (docs/testing.md, "Budgets": the
+# host's tests take about half the bus tests' time, so the lanes end together with this file moved)
+host_lane_bus=(tests/test_dask_bench.py)
+ignore=()
+for f in "${host_lane_bus[@]}"; do ignore+=("--ignore=$f"); done
+echo "tools/test.sh: phase 1 of 2: the lockstep bus tests (their output follows the host's) beside the host's tests, then ${host_lane_bus[*]}'s bus tests"
+"${pytest[@]}" -m "vcan and not realtime" "${ignore[@]}" "$@" > "$logs/bus" 2>&1 &
 bus_pid=$!
 set +e
 "${pytest[@]}" -m "not vcan and not realtime" "$@" 2>&1 | tee "$logs/host"
 host_rc=${PIPESTATUS[0]}
+echo "tools/test.sh: the bus tests of the host's lane (${host_lane_bus[*]})"
+"${pytest[@]}" -m "vcan and not realtime" "$@" "${host_lane_bus[@]}" 2>&1 | tee "$logs/host_bus"
+host_bus_rc=${PIPESTATUS[0]}
 wait "$bus_pid"
 bus_rc=$?
 echo "tools/test.sh: the lockstep bus tests:"
@@ -51,7 +60,7 @@ echo "tools/test.sh: phase 2 of 2: the real-time tests, alone"
 rt_rc=${PIPESTATUS[0]}
 set -e
 failed=0
-for phase in "host:$host_rc" "bus:$bus_rc" "realtime:$rt_rc"; do
+for phase in "host:$host_rc" "host lane's bus:$host_bus_rc" "bus:$bus_rc" "realtime:$rt_rc"; do
   ok "${phase#*:}" || { echo "tools/test.sh: the ${phase%%:*} tests failed (exit status ${phase#*:})" >&2; failed=1; }
 done
 # one closing line for the three sessions: the sums of their pytest summaries
@@ -60,5 +69,5 @@ awk '/ in [0-9.]+s/ && /(passed|failed|error|skipped)/ {
          if (w == "passed") p += n; else if (w == "failed") f += n; else if (w == "skipped") s += n
          else if (w == "error" || w == "errors") e += n } }
      END { printf "total: %d passed, %d failed, %d skipped\n", p, f + e, s }' \
-  "$logs/host" "$logs/bus" "$logs/realtime"
+  "$logs/host" "$logs/host_bus" "$logs/bus" "$logs/realtime"
 exit "$failed"

@@ -227,7 +227,7 @@ class BusTransient:
     #: the columns it adds to a campaign's rows
     columns: ClassVar[tuple[str, ...]] = (
         "evaluator", "table_crc", "bus_worker", "bench_start", "attempts", "node_restarts", "bus_lockstep_ms",
-        "plant_start_ms", "bus_serve_ms", "bus_round_trip_ms", "checked", "check_match", "max_alpha_hex",
+        "vehicle_handover_ms", "bus_serve_ms", "bus_round_trip_ms", "checked", "check_match", "max_alpha_hex",
         "check_alpha_hex")
 
     def __call__(self, ev: InProcessEvaluator, table: ParamTable, draw: int) -> tuple[float, bool, dict]:
@@ -243,7 +243,7 @@ class BusTransient:
         extra = {"evaluator": "bus", "table_crc": rep["table_crc"], "bus_worker": rep["worker"],
                  "bench_start": int(rep["bench_start"]), "attempts": int(rep["attempts"]),
                  "node_restarts": int(rep["restarts"]), "bus_lockstep_ms": 1e3 * float(phases.get("lockstep_s", 0.0)),
-                 "plant_start_ms": 1e3 * float(phases.get("plant_start_s", 0.0)),
+                 "vehicle_handover_ms": 1e3 * float(phases.get("vehicle_handover_s", 0.0)),
                  "bus_serve_ms": 1e3 * float(rep["serve_s"]),
                  "bus_round_trip_ms": 1e3 * float(rep["round_trip_s"]), "checked": checked,
                  "check_match": None if ref is None else float.hex(ref) == float.hex(alpha),

@@ -281,7 +281,7 @@ def evaluate(bench: Bench, req: dict) -> dict:
         if dead:
             bench.restart(f"{' and '.join(dead)} not running")
         try:
-            plant_s += bench.fly(*flying)  # the request's vehicle (the plant started again with it)
+            plant_s += bench.fly(*flying)  # the request's vehicle, into the plant's slot (taken at the RESET)
             if kill is not None and attempt == 1:
                 bench.history.kill_at = (int(kill["at_cycle"]), bench.procs[kill["node"]].pid)
             t_run = time.perf_counter()
@@ -301,7 +301,8 @@ def evaluate(bench: Bench, req: dict) -> dict:
                     "max_alpha_rad": float.hex(float(r.max_alpha_rad)) if r.max_alpha_rad is not None else None,
                     "cycles": r.cycles, "alpha_rad": [float.hex(a) for a in alpha], "attempts": attempt,
                     "restarts": bench.restarts - restarts0, "run_s": run_s, "serve_s": time.perf_counter() - t0,
-                    "phases": {**{k: round(v, 4) for k, v in bench.phases.items()}, "plant_start_s": round(plant_s, 4)},
+                    "phases": {**{k: round(v, 4) for k, v in bench.phases.items()},
+                               "vehicle_handover_s": round(plant_s, 4)},
                     "errors": errors,
                     "table_crc": f"0x{r.table_crc:08X}"}
         error = (f"attempt {attempt}: run {r.reason}, {r.cycles} cycles"

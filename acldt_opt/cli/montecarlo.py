@@ -113,7 +113,7 @@ def _bus_benchmark(spec: CampaignSpec, args: argparse.Namespace) -> int:
               f"first draw back after {r['first_draw_s']:.1f} s (the benches' boot); checked {r['checked']}, "
               f"{'all bit for bit' if r['checked_all_match'] else 'SOME DIFFER'}")
         m = r["ms_per_draw"]
-        print(f"   per draw (ms): lockstep run {m['lockstep']:.0f}, plant restart {m['plant_restart']:.0f}, "
+        print(f"   per draw (ms): lockstep run {m['lockstep']:.0f}, vehicle hand-over {m['vehicle_handover']:.0f}, "
               f"rest of the bench {m['bench_other']:.0f}, file transport {m['transport']:.0f}, "
               f"in process (margins, check) {m['in_process']:.0f}, scheduler and idle {m['scheduler_idle']:.0f}")
     print(f"Parquet: {b['parquet_ms_per_part']:.1f} ms per part (one draw)")
@@ -194,7 +194,7 @@ def bus_summary(cols: dict[str, list]) -> dict:
             "checked": len(checked), "checked_all_match": not differ, "checked_differ": differ,
             "node_restarts": int(sum(cols["node_restarts"])),
             "mean_ms": {k: sum(cols[k]) / max(1, len(rows))
-                        for k in ("bus_lockstep_ms", "plant_start_ms", "bus_round_trip_ms", "transient_ms")}}
+                        for k in ("bus_lockstep_ms", "vehicle_handover_ms", "bus_round_trip_ms", "transient_ms")}}
 
 
 def print_bus(b: dict) -> None:
@@ -202,8 +202,9 @@ def print_bus(b: dict) -> None:
     m = b["mean_ms"]
     print(f"transients on the bus: {b['on_bus']} of {b['rows']} draw-scenarios on the flight software "
           f"({b['backend']} law, table {', '.join(b['table_crcs'])}); margins analytic (in process)")
-    print(f"per draw on the bus ({len(b['workers'])} bench(es)): lockstep run {m['bus_lockstep_ms']:.0f} ms, plant "
-          f"restart with the draw's vehicle {m['plant_start_ms']:.0f} ms, round trip {m['bus_round_trip_ms']:.0f} ms")
+    print(f"per draw on the bus ({len(b['workers'])} bench(es)): lockstep run {m['bus_lockstep_ms']:.0f} ms, the "
+          f"draw's vehicle handed to the plant {m['vehicle_handover_ms']:.0f} ms, round trip "
+          f"{m['bus_round_trip_ms']:.0f} ms")
     verdict = ("all bit for bit (float.hex of Max alpha)" if b["checked_all_match"]
                else f"{len(b['checked_differ'])} DIFFER (draws {b['checked_differ'][:10]})")
     print(f"checked against the in-process wire evaluator: {b['checked']} draw-scenario(s), {verdict}")

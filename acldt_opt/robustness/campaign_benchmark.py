@@ -61,8 +61,8 @@ def measure_bus(spec: CampaignSpec, transient: Transient, plugin_of: Callable[[]
     """A campaign through the bus on a local cluster of each worker count (a new cluster and new
     benches each: ``plugin_of()``), one draw per task: draws/s overall (the benches' boot included)
     and in the steady state (from the w-th draw back to the last), each as a ratio to the first
-    worker count's, and the cost of a draw: on the bench (lockstep run, the plant's restart with the
-    draw's vehicle, the rest of the bench worker's serve time), the file transport, the in-process
+    worker count's, and the cost of a draw: on the bench (lockstep run, the draw's vehicle handed to
+    the plant, the rest of the bench worker's serve time), the file transport, the in-process
     part of the task (plant and margin engine build, margins, roots, the wire check), the scheduler's
     share and the Parquet write."""
     from .campaign import DaskOptions, run_campaign
@@ -81,7 +81,7 @@ def measure_bus(spec: CampaignSpec, transient: Transient, plugin_of: Callable[[]
         seen: set = set()
         steady_rows = [i for i, b in enumerate(cols["bus_worker"]) if b in seen or seen.add(b)] or list(range(n))
         mean = {k: sum(cols[k][i] for i in steady_rows) / len(steady_rows)
-                for k in ("bus_lockstep_ms", "plant_start_ms", "bus_serve_ms", "bus_round_trip_ms", "build_ms",
+                for k in ("bus_lockstep_ms", "vehicle_handover_ms", "bus_serve_ms", "bus_round_trip_ms", "build_ms",
                           "margins_ms", "roots_ms", "transient_ms")}
         task_ms = mean["build_ms"] + mean["margins_ms"] + mean["roots_ms"] + mean["transient_ms"]
         steady = (n - w) / (back[-1] - back[w - 1]) if n > w and back[-1] > back[w - 1] else float("nan")
@@ -92,8 +92,8 @@ def measure_bus(spec: CampaignSpec, transient: Transient, plugin_of: Callable[[]
             "steady_draws": len(steady_rows), "wall_s": wall, "first_draw_s": back[0] - t0, "draws_per_s": n / wall,
             "steady_draws_per_s": steady,
             "ms_per_draw": {
-                "lockstep": mean["bus_lockstep_ms"], "plant_restart": mean["plant_start_ms"],
-                "bench_other": mean["bus_serve_ms"] - mean["bus_lockstep_ms"] - mean["plant_start_ms"],
+                "lockstep": mean["bus_lockstep_ms"], "vehicle_handover": mean["vehicle_handover_ms"],
+                "bench_other": mean["bus_serve_ms"] - mean["bus_lockstep_ms"] - mean["vehicle_handover_ms"],
                 "transport": mean["bus_round_trip_ms"] - mean["bus_serve_ms"],
                 "in_process": task_ms - mean["bus_round_trip_ms"], "task": task_ms, "scheduler_idle": idle_ms},
             "checked": sum(1 for c in cols["checked"] if c),
