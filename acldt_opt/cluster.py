@@ -49,22 +49,40 @@ def dask_client(scheduler: str | None, workers: int = 2) -> Iterator[Any]:
             cluster.close()
 
 
-def completed(client: Any, fn: Callable[[Any, Any], Any], shared: Any,
-              items: Sequence[Any], retries: int = 0) -> Iterable[tuple[int, Any]]:
+def completed(client: Any, fn: Callable[[Any, Any], Any], shared: Any, items: Sequence[Any], retries: int = 0,
+              window: int | Callable[[], int] | None = None) -> Iterable[tuple[int, Any]]:
     """Run ``fn(shared, item)`` for every item as one task each on ``client`` (``shared`` sent to every
     worker once) and yield ``(index, result)`` in the order the tasks finish; a task that fails or whose
     worker dies runs again up to ``retries`` times, then its exception is raised here; the tasks not yet
-    collected are cancelled when the caller stops early."""
+    collected are cancelled when the caller stops early. With ``window`` (a number, or a function
+    asked at every refill: a cluster that grows gets more), at most that many tasks are in flight, the
+    next submitted as each finishes: a million draws are never a million futures in the client and the
+    scheduler, and a lost scheduler loses at most a window of tasks (docs/scaling.md, "Projection")."""
     from distributed import as_completed
 
-    shared_f = client.scatter(shared, broadcast=True)
-    futures = [client.submit(fn, shared_f, item, pure=False, retries=retries) for item in items]
-    index = {f.key: i for i, f in enumerate(futures)}
+    shared_f = client.scatter(shared, broadcast=True, hash=False)  # its own key: never one a caller just released
+    live: dict[str, tuple[int, Any]] = {}  # the tasks submitted and not yet collected, by key
+    following = iter(range(len(items)))
+    limit = (lambda: len(items)) if window is None else window if callable(window) else (lambda: window)
+
+    def refill() -> list[Any]:
+        new = []
+        while len(live) < max(1, limit()) and (i := next(following, None)) is not None:
+            fut = client.submit(fn, shared_f, items[i], pure=False, retries=retries)
+            live[fut.key] = (i, fut)
+            new.append(fut)
+        return new
+
+    queue = as_completed(refill())
     try:
-        for fut in as_completed(futures):
-            yield index[fut.key], fut.result()
+        for fut in queue:
+            i, _ = live.pop(fut.key)
+            result = fut.result()
+            for nxt in refill():  # keep the window full before handing the result back
+                queue.add(nxt)
+            yield i, result
     finally:
-        client.cancel(futures)
+        client.cancel([f for _, f in live.values()])
 
 
 def workers_of(client: Any) -> int:

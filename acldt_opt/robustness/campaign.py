@@ -26,7 +26,7 @@ from pathlib import Path
 
 from bus_defs.atomic import write_atomic
 
-from ..cluster import LOCAL, SERIAL, completed, dask_client
+from ..cluster import LOCAL, SERIAL, completed, dask_client, workers_of
 from ..errors import UsageError
 from .montecarlo import CampaignSpec, Transient, chunks, evaluate_draws
 
@@ -125,6 +125,12 @@ def _serial(spec: CampaignSpec, parts: list[list[int]], transient: Transient | N
         yield evaluate_draws(spec, part, transient)
 
 
+#: tasks in flight per worker (the submission window, :func:`acldt_opt.cluster.completed`): enough that
+#: a worker never waits for its next task, few enough that the client and the scheduler hold a few
+#: futures per worker, not one per draw of the campaign (docs/scaling.md, SCALE-9)
+WINDOW_PER_WORKER = 4
+
+
 @dataclass(frozen=True)
 class DaskOptions:
     """How a campaign runs on Dask beyond the scheduler: a worker ``plugin`` registered first (the
@@ -163,7 +169,9 @@ def _dask(spec: CampaignSpec, parts: list[list[int]], scheduler: str | None, wor
                 if remote and opts.reconnect_s > 0:
                     client.wait_for_workers(1, timeout=max(10.0, opts.reconnect_s))
                 keys = list(todo)
-                for i, cols in completed(client, fn, spec, [todo[k] for k in keys], retries=opts.retries):
+                window = lambda c=client: WINDOW_PER_WORKER * max(workers_of(c), 1)  # noqa: E731 - asked at each refill
+                for i, cols in completed(client, fn, spec, [todo[k] for k in keys], retries=opts.retries,
+                                         window=window):
                     del todo[keys[i]]
                     yield cols
         except UsageError:
