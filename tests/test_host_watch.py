@@ -13,12 +13,14 @@ import pytest
 
 from acldt_opt.bench.load import HOST_STALL_MS, cause, judge, late_spans, merge_hosts
 from acldt_opt.bus_host.host_watch import (
+    LOCKSTEP,
     SAMPLE_S,
     HostScheduling,
     HostTimeline,
     fifo_guest_cpus,
     host_during,
     kernel_rt_throttled,
+    pinned_guests,
     summarise,
 )
 
@@ -155,6 +157,40 @@ def test_the_guest_runs_under_sched_fifo_pinned_to_one_cpu_and_its_children_inhe
     finally:
         normal.kill()
         normal.wait()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="a pin needs two CPUs to choose from")
+def test_a_lockstep_guest_is_pinned_to_the_cpu_with_fewest_guests_under_the_normal_policy(tmp_path: Path) -> None:
+    """TIME-14: every guest that is not a real-time one runs pinned to one host CPU under the normal
+    policy (its kernel and its processes hand the one virtual CPU to each other: on one host CPU, no
+    wake-up of another); the CPU is the one with the fewest guests pinned to it, not a real-time
+    guest's; its children inherit the pin."""
+    allowed = sorted(os.sched_getaffinity(0))
+    before = pinned_guests()  # other sessions' guests may be pinned already
+    first = LOCKSTEP.resolved()
+    assert first.cpu in allowed and not first.fifo
+    free = [c for c in allowed if c not in fifo_guest_cpus()]
+    if free:
+        assert before.get(first.cpu, 0) == min(before.get(c, 0) for c in free)
+    fake = tmp_path / "linux.uml"
+    fake.symlink_to("/bin/sleep")
+    held = subprocess.Popen([str(fake), "30"], preexec_fn=first.preexec, start_new_session=True)
+    kid = subprocess.Popen(["sh", "-c", "sleep 5 & wait"], preexec_fn=first.preexec)
+    try:
+        time.sleep(0.3)
+        assert HostScheduling.describe(held.pid) == f"normal on CPU {first.cpu}"
+        kids = Path(f"/proc/{kid.pid}/task/{kid.pid}/children").read_text().split()
+        assert kids and HostScheduling.describe(int(kids[0])) == f"normal on CPU {first.cpu}"
+        assert pinned_guests().get(first.cpu, 0) == before.get(first.cpu, 0) + 1
+        second = LOCKSTEP.resolved()  # the other CPU now has fewer (unless other sessions' guests say otherwise)
+        counts, free = pinned_guests(), [c for c in allowed if c not in fifo_guest_cpus()]
+        if free:
+            assert counts.get(second.cpu, 0) == min(counts.get(c, 0) for c in free)
+    finally:
+        for p in (held, kid):
+            p.kill()
+            p.wait()
+    assert not HostScheduling(fifo=False).applies() and HostScheduling(fifo=False).resolved().cpu is None
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or len(os.sched_getaffinity(0)) < 2,

@@ -36,7 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
-__all__ = ["HOST_TIMELINE_ENV", "SAMPLE_S", "STALL_MS", "WINDOW_S", "HostScheduling", "HostTimeline", "fifo_guest_cpus",
+__all__ = ["HOST_TIMELINE_ENV", "LOCKSTEP", "SAMPLE_S", "STALL_MS", "WINDOW_S", "HostScheduling", "HostTimeline",
+           "fifo_guest_cpus", "pinned_guests",
            "host_during", "kernel_rt_throttled", "summarise"]
 
 #: The environment variable that names the timeline file inside the guest.
@@ -59,23 +60,30 @@ _RESCAN_EVERY: Final = 20  # samples between re-reading the guest's process tree
 
 @dataclass(frozen=True)
 class HostScheduling:
-    """How the guest is to run on the host: SCHED_FIFO at ``priority`` pinned to ``cpu`` (the last
-    CPU this process may use, by default), or under the normal policy (``fifo=False``)."""
+    """How the guest is to run on the host: SCHED_FIFO at ``priority`` pinned to ``cpu`` (chosen by
+    :meth:`target_cpu` when not given), or under the normal policy (``fifo=False``), pinned to one
+    CPU all the same with ``pin`` (a lockstep guest: :data:`LOCKSTEP`)."""
 
     fifo: bool = True
     priority: int = HOST_PRIORITY
     cpu: int | None = None
+    pin: bool = False
 
     def target_cpu(self) -> int:
-        """The CPU given, else the highest CPU this process may use that no other real-time guest
-        holds, else the last: two guests pinned to one core would share its real-time budget
-        (950 ms a second) and wait for each other, while the other core has room."""
+        """The CPU given, else the best this process may use, ties to the highest. A real-time
+        guest: one that no other real-time guest holds, else the last (two guests pinned to one
+        core would share its real-time budget, 950 ms a second, and wait for each other while the
+        other core has room). A pinned lockstep guest: one no real-time guest holds, with the
+        fewest guests pinned to it."""
         if self.cpu is not None:
             return self.cpu
         allowed = sorted(os.sched_getaffinity(0))
         held = fifo_guest_cpus()
-        free = [c for c in allowed if c not in held]
-        return max(free) if free else max(allowed)
+        if self.fifo:
+            free = [c for c in allowed if c not in held]
+            return max(free) if free else max(allowed)
+        pinned = pinned_guests()
+        return min(allowed, key=lambda c: (c in held, pinned.get(c, 0), -c))
 
     def resolved(self) -> HostScheduling:
         """This scheduling with its CPU chosen now, in the parent (the child between fork and exec
@@ -83,20 +91,21 @@ class HostScheduling:
         return self if self.cpu is not None or not self.applies() else dataclasses.replace(self, cpu=self.target_cpu())
 
     def applies(self) -> bool:
-        """SCHED_FIFO is asked for and this process may use two CPUs or more: on a host of one, a
-        real-time guest pinned to it would leave the host nothing when the kernel does not throttle
-        real-time tasks (``sched_rt_runtime_us`` -1)."""
-        return self.fifo and len(os.sched_getaffinity(0)) >= 2
+        """SCHED_FIFO or a pin is asked for and this process may use two CPUs or more: on a host of
+        one, a real-time guest pinned to it would leave the host nothing when the kernel does not
+        throttle real-time tasks (``sched_rt_runtime_us`` -1), and a pin changes nothing."""
+        return (self.fifo or self.pin) and len(os.sched_getaffinity(0)) >= 2
 
     def preexec(self) -> None:  # pragma: no cover - runs in the child between fork and exec
-        """In the child before exec: pin and raise; silently left as it is where not permitted
-        (:meth:`describe` then reports what the child got)."""
+        """In the child before exec: pin (and raise, SCHED_FIFO); silently left as it is where not
+        permitted (:meth:`describe` then reports what the child got)."""
         if not self.applies():
             return
         with contextlib.suppress(OSError):  # the CPU chosen by resolved(); no /proc scan in the child
             os.sched_setaffinity(0, {self.cpu if self.cpu is not None else max(os.sched_getaffinity(0))})
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+        if self.fifo:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
 
     @staticmethod
     def describe(pid: int) -> str:
@@ -110,10 +119,8 @@ class HostScheduling:
         return f"SCHED_FIFO {prio} on {where}" if policy == os.SCHED_FIFO else f"normal on {where}"
 
 
-def fifo_guest_cpus() -> set[int]:
-    """The CPUs that a running real-time guest (a ``linux.uml`` process under SCHED_FIFO, pinned to
-    one CPU) holds now."""
-    held: set[int] = set()
+def _guests() -> Iterable[tuple[int, int, frozenset[int]]]:
+    """Every running guest kernel's processes (``linux.uml``): (pid, policy, CPUs it may use)."""
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
@@ -123,14 +130,34 @@ def fifo_guest_cpus() -> set[int]:
                 stat = f.read()
             if stat[stat.find("(") + 1:stat.rfind(")")] != "linux.uml":
                 continue
-            if os.sched_getscheduler(pid) != os.SCHED_FIFO:
-                continue
-            cpus = os.sched_getaffinity(pid)
+            yield pid, os.sched_getscheduler(pid), frozenset(os.sched_getaffinity(pid))
         except OSError:
             continue
+
+
+def pinned_guests() -> dict[int, int]:
+    """How many running guests are pinned to each CPU (a guest: the ``linux.uml`` processes of one
+    session, its kernel's and its processes' address spaces)."""
+    sessions: dict[int, set[int]] = {}
+    for pid, _, cpus in _guests():
         if len(cpus) == 1:
-            held |= cpus
-    return held
+            with contextlib.suppress(OSError):
+                sessions.setdefault(next(iter(cpus)), set()).add(os.getsid(pid))
+    return {cpu: len(s) for cpu, s in sessions.items()}
+
+
+#: A lockstep guest's scheduling on the host: the normal policy, pinned to one CPU. A guest's kernel
+#: and its processes are host processes that hand the one virtual CPU to each other at every system
+#: call and switch; on two host CPUs each hand-over is a wake-up of the other CPU (in this machine's
+#: own virtual machine, an interrupt between virtual CPUs). Measured: `acldt sil` in a one-shot guest
+#: 72-76 s unpinned, 27-32 s pinned; a campaign draw's lockstep run 2187 → 1495 ms (docs/vcan.md).
+LOCKSTEP: Final = HostScheduling(fifo=False, pin=True)
+
+
+def fifo_guest_cpus() -> set[int]:
+    """The CPUs that a running real-time guest (a ``linux.uml`` process under SCHED_FIFO, pinned to
+    one CPU) holds now."""
+    return {next(iter(cpus)) for _, policy, cpus in _guests() if policy == os.SCHED_FIFO and len(cpus) == 1}
 
 
 def _steal_ticks() -> int:

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from acldt_opt.bus_host.host_watch import HOST_TIMELINE_ENV, HostScheduling, HostTimeline
+from acldt_opt.bus_host.host_watch import HOST_TIMELINE_ENV, LOCKSTEP, HostScheduling, HostTimeline
 from acldt_opt.bus_host.uml.kernel import EXIT_TIMEOUT, UmlKernel, VcanError, check_guest_tools, find_uml
 from acldt_opt.bus_host.uml.reaper import Reaper
 from acldt_opt.bus_host.uml.script import init_script
@@ -454,8 +454,9 @@ def _run_in_guest(
         init.chmod(0o755)
         cmdline = _kernel_cmdline(kernel, folder, init, launch.consoles)
         with _terminal_restored((0, 1, 2) if launch.interactive else ()), _terminating_signals_raise():
+            # a lockstep guest is pinned to one host CPU too (LOCKSTEP: 2-3x faster than left to roam)
             guest = _Guest(cmdline, env=_uml_env(folder, shim), log=folder / "linux.uml.log",
-                           stdin=launch.stdin, pass_fds=launch.child_fds, host=host)
+                           stdin=launch.stdin, pass_fds=launch.child_fds, host=host if host is not None else LOCKSTEP)
             reaper.guest_started(guest.proc.pid)
             if host is not None:
                 timeline = HostTimeline(guest.proc.pid, folder / "host_timeline").start()

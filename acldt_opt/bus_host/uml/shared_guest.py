@@ -34,6 +34,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from acldt_opt.bus_host.host_watch import LOCKSTEP
 from acldt_opt.bus_host.uml.agent import PROTOCOL
 from acldt_opt.bus_host.uml.guest import GUEST_ENV_MARKER, _guest_mem, _kernel_cmdline, _tail, _uml_env, prepare
 from acldt_opt.bus_host.uml.jobs import FolderJob
@@ -367,9 +368,11 @@ class SharedGuest:
     def _launch(self, cmdline: Sequence[str], env: Mapping[str, str]) -> None:
         """Start linux.uml detached: ``setsid -f`` forks, so it is nobody's child here (no zombie)."""
         setsid = shutil.which("setsid", path=SETUP_PATH) or "setsid"
+        pin = LOCKSTEP.resolved()  # one host CPU, the CPU chosen here (docs/vcan.md, "One host CPU a guest")
         with open(self.boot / "linux.uml.log", "ab") as log:
             subprocess.run([setsid, "-f", *cmdline], env=dict(env), stdin=subprocess.DEVNULL, stdout=log,
-                           stderr=subprocess.STDOUT, check=False, timeout=30)
+                           stderr=subprocess.STDOUT, check=False, timeout=30,
+                           preexec_fn=pin.preexec if pin.applies() else None)
 
     def _failure(self, why: str) -> str:
         step = ""
