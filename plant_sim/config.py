@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -23,12 +22,10 @@ from .vehicle import (
     load_vehicle,
     plant_model,
     vehicle_from_dict,
+    vehicle_text,
     with_rk4_step,
 )
 from .wind import RampWind
-
-#: the package's vehicle file (plant_sim/vehicle.py load_vehicle)
-DEFAULT_VEHICLE = "data/representative.toml"
 
 __all__ = ["VehicleSlot", "default_state_path", "parser", "settings_from_args"]
 
@@ -97,7 +94,7 @@ class VehicleSlot:
 
     path: Path
     rk4_step: float | None = None
-    _taken: tuple[bytes, bytes] | None = field(default=None, repr=False)
+    _taken: tuple[bytes, str] | None = field(default=None, repr=False)
 
     def take(self) -> PlantModel | None:
         """The plant model the slot names now, or None when it names what was taken last (or there is
@@ -116,14 +113,12 @@ class VehicleSlot:
             raise DataError(f'vehicle slot {self.path}: not {{"vehicle": FILE.toml or null, "condition": NAME}} '
                             f"({exc!r})") from exc
         try:
-            text = (resources.files("plant_sim").joinpath(DEFAULT_VEHICLE).read_bytes() if vehicle_path is None
-                    else vehicle_path.read_bytes())
-        except OSError as exc:
-            raise DataError(f"vehicle slot {self.path}: cannot read {vehicle_path}: {exc.strerror}") from exc
+            text, source = vehicle_text(vehicle_path)
+        except DataError as exc:
+            raise DataError(f"vehicle slot {self.path}: {exc}") from exc
         if (slot, text) == self._taken:
             return None
-        source = f"plant_sim/{DEFAULT_VEHICLE}" if vehicle_path is None else str(vehicle_path)
-        vehicle = vehicle_from_dict(parse_toml(text.decode("utf-8", errors="replace"), source), source)
+        vehicle = vehicle_from_dict(parse_toml(text, source), source)
         if self.rk4_step is not None:
             vehicle = with_rk4_step(vehicle, self.rk4_step, "--rk4-step")
         pm = plant_model(vehicle, condition)

@@ -194,20 +194,23 @@ def vehicle_from_dict(data: dict[str, Any], source: str) -> Vehicle:
     )
 
 
+def vehicle_text(path: str | Path | None = None) -> tuple[str, str]:
+    """A vehicle file's text and the name its errors give (``None``: the package's default vehicle);
+    a file that cannot be read is a DataError naming it."""
+    if path is None:
+        return (resources.files("plant_sim").joinpath("data/representative.toml").read_text(),
+                "plant_sim/data/representative.toml")
+    p = Path(path)
+    try:
+        return p.read_text(), str(p)
+    except OSError as exc:
+        raise DataError(f"cannot read vehicle file {p}: {exc.strerror}") from exc
+
+
 def load_vehicle(path: str | Path | None = None) -> Vehicle:
     """Load and validate a vehicle file; ``None`` loads the package's default vehicle."""
-    if path is None:
-        text = resources.files("plant_sim").joinpath("data/representative.toml").read_text()
-        source = "plant_sim/data/representative.toml"
-    else:
-        p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as exc:
-            raise DataError(f"cannot read vehicle file {p}: {exc.strerror}") from exc
-        source = str(p)
-    data = parse_toml(text, source)
-    return vehicle_from_dict(data, source)
+    text, source = vehicle_text(path)
+    return vehicle_from_dict(parse_toml(text, source), source)
 
 
 def vehicle_toml(vehicle: Vehicle, header: str = "") -> str:

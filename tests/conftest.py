@@ -94,3 +94,24 @@ def default_sigint() -> None:
     inherited (a shell's background job starts with SIGINT ignored, and an ignored signal stays
     ignored across exec: Python then never raises KeyboardInterrupt)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture
+def buses():
+    """A factory of python-can ``virtual`` buses on one private channel, each node its own (the fast
+    node tests' bus); all shut down after the test. (tests/test_sil_nodes.py has its own, on its
+    ``channel`` fixture.)"""
+    import uuid
+
+    from bus_defs.config import BusConfig, open_bus
+
+    channel = BusConfig(interface="virtual", channel=f"test-{uuid.uuid4().hex}")
+    opened = []
+
+    def factory():
+        opened.append(open_bus(channel))
+        return opened[-1]
+
+    yield factory
+    for bus in opened:
+        bus.shutdown()

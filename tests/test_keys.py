@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -23,7 +23,6 @@ import pytest
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
 from acldt_opt.bench.tuner import SilError, TunerClient
 from bus_defs import dbc, secoc
-from bus_defs.config import BusConfig, open_bus
 from bus_defs.keyring import KeyRing, command_keys, rotate_key
 from flight_sw.node import STANDBY, FswConfig, FswNode
 from flight_sw.params import PARAMS
@@ -153,20 +152,6 @@ def test_only_a_reset_may_use_the_rotated_key(key_file) -> None:
 
 
 # ------------------------------------------------------------------ the nodes
-
-
-@pytest.fixture
-def buses() -> Iterator[Callable[[], can.BusABC]]:
-    channel = BusConfig(interface="virtual", channel=f"keys-{uuid.uuid4().hex}")
-    opened: list[can.BusABC] = []
-
-    def factory() -> can.BusABC:
-        opened.append(open_bus(channel))
-        return opened[-1]
-
-    yield factory
-    for bus in opened:
-        bus.shutdown()
 
 
 def _until(cond: Callable[[], bool], timeout: float = 5.0) -> bool:

@@ -6,11 +6,8 @@ from __future__ import annotations
 
 import json
 import threading
-import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
-import can
 import pytest
 
 from acldt_opt.analysis.cases import case_plant, fsw_table, get_case
@@ -19,7 +16,7 @@ from acldt_opt.analysis.transient import TransientConfig
 from acldt_opt.bench.sil import node_commands, plant_flies
 from acldt_opt.bench.tuner import TunerClient
 from acldt_opt.robustness.dispersion import dispersed_plant
-from bus_defs.config import BusConfig, open_bus
+from bus_defs.config import BusConfig
 from flight_sw.node import FswConfig, FswNode
 from plant_sim.config import VehicleSlot, parser, settings_from_args
 from plant_sim.node import PlantNode
@@ -82,20 +79,6 @@ def test_the_plant_command_line_takes_a_slot_and_the_tuner_expects_what_the_plan
     step = with_rk4_step(default_vehicle(), 0.00125)
     assert plant_flies(default_vehicle(), pm, 0.00125) == flown_crc(plant_model(step, pm.condition.name))
     assert plant_flies(default_vehicle(), pm, 0.00125) != plant_flies(default_vehicle(), pm)
-
-
-@pytest.fixture
-def buses() -> Iterator:
-    channel = BusConfig(interface="virtual", channel=f"slot-{uuid.uuid4().hex}")
-    opened: list[can.BusABC] = []
-
-    def factory() -> can.BusABC:
-        opened.append(open_bus(channel))
-        return opened[-1]
-
-    yield factory
-    for b in opened:
-        b.shutdown()
 
 
 def test_a_vehicle_handed_over_at_a_reset_flies_and_the_result_names_it(buses, tmp_path: Path) -> None:

@@ -59,7 +59,7 @@ from flight_sw.errors import ParamError
 from flight_sw.params import ParamTable, make_table
 from flight_sw.upload import BenchKeyError, default_key_path
 from plant_sim.schema import DataError
-from plant_sim.vehicle import flown_crc, load_vehicle, plant_model
+from plant_sim.vehicle import PlantModel, Vehicle, flown_crc, load_vehicle, plant_model
 
 from ..analysis.cases import case_plant, get_case
 from ..errors import BenchError
@@ -160,9 +160,13 @@ class Bench:
         self.restarts = 0
         self.phases: dict[str, float] = {}  # the last evaluation's upload, reset and run times
 
+    def _plant(self, vehicle_path: str | None, condition: str | None) -> tuple[Vehicle, PlantModel]:
+        """The vehicle file (None: the package's) at ``condition`` (None: the case's); DataError if not."""
+        vehicle = load_vehicle(vehicle_path) if vehicle_path is not None else load_vehicle()
+        return vehicle, plant_model(vehicle, condition) if condition is not None else case_plant(self.case, vehicle)
+
     def _commands(self, vehicle_path: str | None, condition: str | None) -> list[tuple[str, list[str], Any]]:
-        vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
-        pm = plant_model(vehicle, condition) if condition else case_plant(self.case, vehicle)
+        vehicle, pm = self._plant(vehicle_path, condition)
         self.vehicle_crc = plant_flies(vehicle, pm)
         return node_commands(self.bus_config, vehicle, pm, vehicle_path=vehicle_path, backend=self.args.backend,
                              vehicle_slot=self.slot, stdout=None)
@@ -201,14 +205,14 @@ class Bench:
 
     def fly(self, vehicle_path: str | None, condition: str | None) -> float:
         """Hand the plant the vehicle (file) and condition a request names: written into its vehicle
-        slot, which it takes at the next RESET (neither process restarts); the run's result must
-        name it (:attr:`TunerClient.vehicle_crc`). The seconds it took (0 when already handed over)."""
+        slot, which it takes at the next RESET (neither process restarts; a restarted plant takes it
+        at its first); the run's result must name it (:attr:`TunerClient.vehicle_crc`). The seconds it
+        took (0 when already handed over); DataError, nothing written, for one that cannot be flown."""
         if (vehicle_path, condition) == self.flying:
             return 0.0
         t0 = time.perf_counter()
-        vehicle = load_vehicle(vehicle_path) if vehicle_path else load_vehicle()
-        pm = plant_model(vehicle, condition) if condition else case_plant(self.case, vehicle)
-        path = str(Path(vehicle_path).resolve()) if vehicle_path else None  # None: the package's vehicle
+        _, pm = self._plant(vehicle_path, condition)
+        path = str(Path(vehicle_path).resolve()) if vehicle_path is not None else None  # None: the package's vehicle
         post_json(self.slot, {"vehicle": path, "condition": pm.condition.name}, durable=False)
         self.vehicle_crc = flown_crc(pm)
         self.flying = (vehicle_path, condition)
@@ -262,26 +266,23 @@ def evaluate(bench: Bench, req: dict) -> dict:
         log(table)
         return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": table}
     kill = req.get("kill")
-    flying = bench.flying
-    if req.get("vehicle") is not None:  # the draw's vehicle (and condition), handed to the plant below
-        try:
-            flying = (str(req["vehicle"]["path"]), str(req["vehicle"]["condition"]))
-            plant_model(load_vehicle(flying[0]), flying[1])
-        except (DataError, KeyError, TypeError) as exc:
-            why = f"request {req.get('seq')} refused: its vehicle cannot be flown ({exc})"
-            log(why)
-            return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": why}
-    plant_s = 0.0
+    t0 = time.perf_counter()
+    try:  # the draw's vehicle (and condition), into the plant's slot: taken at the RESET, kept by a restart
+        flying = bench.flying if req.get("vehicle") is None else (str(req["vehicle"]["path"]),
+                                                                   str(req["vehicle"]["condition"]))
+        plant_s = bench.fly(*flying)
+    except (DataError, KeyError, TypeError) as exc:
+        why = f"request {req.get('seq')} refused: its vehicle cannot be flown ({exc})"
+        log(why)
+        return {"seq": req.get("seq"), "ok": False, "refused": True, "attempts": 0, "restarts": 0, "error": why}
     error = ""
     errors: list[str] = []  # why each failed attempt failed (in the reply, the journal and the log)
     restarts0 = bench.restarts
-    t0 = time.perf_counter()
     for attempt in range(1, ATTEMPTS + 1):
         dead = bench.dead()
         if dead:
             bench.restart(f"{' and '.join(dead)} not running")
         try:
-            plant_s += bench.fly(*flying)  # the request's vehicle, into the plant's slot (taken at the RESET)
             if kill is not None and attempt == 1:
                 bench.history.kill_at = (int(kill["at_cycle"]), bench.procs[kill["node"]].pid)
             t_run = time.perf_counter()
