@@ -150,7 +150,7 @@ def pinned_guests() -> dict[int, int]:
 #: and its processes are host processes that hand the one virtual CPU to each other at every system
 #: call and switch; on two host CPUs each hand-over is a wake-up of the other CPU (in this machine's
 #: own virtual machine, an interrupt between virtual CPUs). Measured: `acldt sil` in a one-shot guest
-#: 72-76 s unpinned, 27-32 s pinned; a campaign draw's lockstep run 2187 → 1495 ms (docs/vcan.md).
+#: 85-87 s unpinned, 29-34 s pinned (alternated A/B); a campaign draw's lockstep run 2187 → 1495 ms (docs/vcan.md).
 LOCKSTEP: Final = HostScheduling(fifo=False, pin=True)
 
 
