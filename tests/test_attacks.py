@@ -582,6 +582,16 @@ def test_random_frames_during_uploads_resets_and_runs_raise_nothing_and_change_n
         assert r.valid or "attack on the bus" in r.reason or "no " in r.reason, r.reason
 
 
+def _nodes_state(plant: PlantNode, fsw: FswNode) -> dict:
+    """What each node's run state was at the end (a failed attack test says where the loop stopped)."""
+    return {"fsw": {"mode": fsw.mode, "last_cycle": fsw.rate_group.last_cycle, "run_fv": fsw.link.run_freshness,
+                    "released_fv": fsw.commands.last_released, "sensors": fsw.link.sensors.counters.as_dict(),
+                    "sensors_last": fsw.link.sensors.last_released, "faults": fsw.faults.as_signals()},
+            "plant": {"state": plant.state, "cycle": plant.control.cycle, "run_fv": plant.link.run_freshness,
+                      "released_fv": plant.commands.last_released, "latest_cmd": plant.control.latest_cmd,
+                      "commands": plant.link.commands.counters.as_dict(), "faults": plant.rx.faults.as_signals()}}
+
+
 def test_an_earlier_runs_frames_replayed_during_a_later_run_are_never_obeyed(buses) -> None:
     """The same bench, the same key: every frame of a recorded evaluation (its upload, RESET, START, the
     cycles, STOP, the results, reports and heartbeats; older freshness values) replayed, in order, during
@@ -629,6 +639,7 @@ def test_an_earlier_runs_frames_replayed_during_a_later_run_are_never_obeyed(bus
         for t in threads:
             t.join(5)
     assert len(recorded) > 10_000 and first.valid
-    assert second.cycles == 500 and second.table_flown["crc"] == first.table_flown["crc"] == f"0x{fsw.active_crc:08X}"
+    assert second.cycles == 500, (second.reason, _nodes_state(plant, fsw))
+    assert second.table_flown["crc"] == first.table_flown["crc"] == f"0x{fsw.active_crc:08X}"
     assert float.hex(second.max_alpha_deg) == float.hex(first.max_alpha_deg)
     assert second.valid or "attack on the bus" in second.reason, second.reason
