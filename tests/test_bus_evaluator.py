@@ -193,6 +193,7 @@ def _stand_in(tmp_path, monkeypatch, mode, **options):
     return BusEvaluator(InProcessEvaluator(get_case(1), cfg=TransientConfig(wire=True)), opts)
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_a_worker_that_dies_is_restarted_and_the_evaluation_completes(inner, tmp_path, monkeypatch):
     with _stand_in(tmp_path, monkeypatch, "die-once", benches=2) as ev:
         got = ev.transients(_tables(inner), record=True)

@@ -259,6 +259,7 @@ def test_scalar_engine_is_the_reference_path(vehicle):
         MarginEngine(pm, load_bands(2), refine="fast")
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_the_compiled_law_cycles_are_inlined_into_their_caller():
     """The law cycles compile into their caller's own function, helpers included (flight_sw/kernel.py:
     ``register_jitable(inline="always")``): a call to a separate law_cycle function takes every array

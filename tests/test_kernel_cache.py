@@ -16,6 +16,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from acldt_opt.analysis import kernel_transient as kt
 
 CALLEE = "from numba import njit\n\n\n@njit(cache=True)\ndef f():\n    return {value}\n"
@@ -52,6 +54,7 @@ def _run(folder: Path) -> tuple[int, int]:
     return int(out[0]), int(out[1])
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_an_edited_callee_is_not_taken_from_a_stale_cache(tmp_path):
     (tmp_path / "caller.py").write_text(CALLER)
     (tmp_path / "callee.py").write_text(CALLEE.format(value=1))

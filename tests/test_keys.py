@@ -170,6 +170,7 @@ def _sender(bus: can.BusABC, tuner: TunerClient, key: bytes) -> TunerClient:
     return other
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_running_nodes_take_the_rotated_key_at_the_next_reset_and_then_refuse_the_old(
         buses, key_file, tmp_path, caplog) -> None:
     """SEC-16: both nodes started on the old key keep it (uploads, runs) after ``acldt key rotate``

@@ -48,6 +48,7 @@ def _table(backend: str, results) -> str:
     return "\n".join(rows)
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_the_measured_margins_equal_the_analytic_ones_within_the_stated_tolerance(measured) -> None:
     backend, results = measured
     print("\n" + _table(backend, results))

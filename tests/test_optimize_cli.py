@@ -179,6 +179,7 @@ def test_a_bad_params_file_is_a_clear_error(capsys, tmp_path):
     assert rc == 2 and "missing key(s)" in err
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_report_from_runs_and_from_a_results_file(capsys, tmp_path):
     out1, out2 = tmp_path / "r1", tmp_path / "r2"
     rc = main(["report", "--cases", "1", "--max-major", "1", "--quiet", "--out", str(out1)])

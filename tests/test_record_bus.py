@@ -61,6 +61,7 @@ def _record(path, after_run: bool) -> dict:
     return rec.finish()
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_a_recording_made_after_the_run_equals_the_live_one(tmp_path) -> None:
     live, after = _record(tmp_path / "live.rrd", False), _record(tmp_path / "after.rrd", True)
     assert (live["after_run"], after["after_run"]) == (False, True)

@@ -400,6 +400,7 @@ def _forge_sec_status(bench: Bench, freshness: int) -> None:
         attacker.send(can.Message(arbitration_id=dbc.frame_id("SEC_STATUS"), data=data, is_extended_id=False))
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_a_forged_sec_status_never_uses_the_counter_up(bench) -> None:
     """SEC-13/SEC-22 on the bus: a forged SEC_STATUS of 0xFFFFFFFE. No tuner believes it (it has no valid
     SEC_STATUS_AUTH), an old one nor a new one; and a tuner that signs 0xFFFFFFFF anyway (the key's

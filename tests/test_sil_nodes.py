@@ -212,6 +212,7 @@ def run_filters_names(mode: str) -> set[str]:
     return {dbc.frame_name(f["can_id"]) for f in run_filters(mode)}
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_plant_times_out_without_commands_and_reports_the_run_invalid(buses) -> None:
     _, pm, _ = _case(4, "final")
     stop = threading.Event()
@@ -551,6 +552,7 @@ def test_missing_sensors_hold_the_last_command_for_n_cycles_then_fault(buses) ->
     assert up.node.mode == STANDBY
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_a_replayed_sensor_frame_is_dropped_and_the_genuine_next_one_still_runs(buses) -> None:
     """SEC-3: SENSORS_IMU of cycle 85 replayed at cycle 100 (its 4-bit E2E counter equals the next
     genuine frame's): counted (STALE), dropped without touching the receiver's counter history, and

@@ -337,6 +337,7 @@ def test_the_duplicate_finder_finds_the_same_arithmetic_in_a_scalar_and_a_block_
 
 
 # --- the tiers and the test command (docs/testing.md) ---------------------------------------------
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_the_tiers_follow_the_markers():
     """TEST-1: collect the suite's markers in a child pytest: an unmarked test is fast, a vcan, realtime,
     campaign, slow or optin one is not, and an optin test is skipped unless -m names optin."""
@@ -407,4 +408,6 @@ def test_the_phased_suite_runs_every_tier_once_and_fails_if_any_session_fails(tm
     assert run(FAIL_RT="2").returncode == 1  # so does a failed real-time session
     assert run(FAIL_RT="5").returncode == 0  # "no test collected" is not a failure
     r = run("-m", "fast")
-    assert r.returncode == 0 and calls.read_text().splitlines() == ["-m fast"]  # a selection: one session
+    assert r.returncode == 0 and calls.read_text().splitlines() == ["-m fast -n 2"]  # a selection: one session,
+    r = run("-m", "fast", "-n", "0")  # the inner loop on both cores unless told otherwise
+    assert r.returncode == 0 and calls.read_text().splitlines() == ["-m fast -n 0"]

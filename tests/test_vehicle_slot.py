@@ -81,6 +81,7 @@ def test_the_plant_command_line_takes_a_slot_and_the_tuner_expects_what_the_plan
     assert plant_flies(default_vehicle(), pm, 0.00125) != plant_flies(default_vehicle(), pm)
 
 
+@pytest.mark.slow  # over 4 s here: out of the inner loop (docs/testing.md)
 def test_a_vehicle_handed_over_at_a_reset_flies_and_the_result_names_it(buses, tmp_path: Path) -> None:
     """PLANT-14: the running plant takes the slot's vehicle at the next RESET (no restart); the run's
     Max α is the in-process wire evaluator's of that vehicle to the last bit; the authenticated result

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Runs the lint and the whole test suite (set-up included). Extra arguments go to pytest
-# (`bash tools/test.sh -m fast`: the inner loop, under 3 minutes; docs/testing.md).
+# (`bash tools/test.sh -m fast`: the inner loop, on both cores, under 3 minutes; docs/testing.md).
 #
 # The whole suite (no -m, -k or test path among the arguments) runs in two phases, so that the two
 # cores are both used and nothing shares the machine with a real-time run:
@@ -30,7 +30,13 @@ for a in "$@"; do
   esac
 done
 if [ "$selects" -eq 1 ] || [ "${ACLDT_TEST_PHASES:-1}" = "0" ]; then
-  exec "${pytest[@]}" "$@"
+  # the inner loop (`-m fast`) on both cores (pytest-xdist) unless -n is given: 2.4 min here, 6.3 on one
+  workers=()
+  if [ "${1:-}" = "-m" ] && [ "${2:-}" = "fast" ]; then
+    workers=(-n 2)
+    for a in "$@"; do case "$a" in -n|-n*|--numprocesses*) workers=() ;; esac; done
+  fi
+  exec "${pytest[@]}" "$@" "${workers[@]}"
 fi
 
 # pytest's exit status 5 is "no test collected": a phase with nothing to run has not failed
