@@ -34,7 +34,6 @@ from importlib import resources
 from typing import Any
 
 import numpy as np
-from scipy.optimize import brentq, minimize_scalar
 
 from flight_sw.backends import DEFAULT_BACKEND, check_backend
 from flight_sw.law import LawCoefficients
@@ -258,6 +257,10 @@ class MarginEngine:
 
     def margins_scalar(self, table: ParamTable) -> Margins:
         """The reference refinement: brentq per crossing, bounded minimize_scalar for the GMB peak."""
+        # here, not at the top: scipy.optimize is 4.5 s of imports in the one-CPU guest (0.3 s on the host),
+        # and the bench's processes (acldt sil, the bench worker) use the batch refinement only
+        from scipy.optimize import brentq, minimize_scalar
+
         om = self.omega
         L = self.loop(table)
         gain = 20.0 * np.log10(np.abs(L))
