@@ -99,8 +99,8 @@ def default_sigint() -> None:
 @pytest.fixture
 def buses():
     """A factory of python-can ``virtual`` buses on one private channel, each node its own (the fast
-    node tests' bus); all shut down after the test. (tests/test_sil_nodes.py has its own, on its
-    ``channel`` fixture.)"""
+    node tests' bus: the in-process benches of test_sil_nodes, test_attacks, test_ports, …); all shut
+    down after the test."""
     import uuid
 
     from bus_defs.config import BusConfig, open_bus

@@ -15,7 +15,6 @@ from collections.abc import Callable
 
 import can
 import pytest
-import test_sil_nodes
 from test_sil_nodes import KEY, _bench, _case, _wire_evaluator
 
 from acldt_opt.bench.tuner import SilError, TunerClient
@@ -26,8 +25,6 @@ from plant_sim.node import PlantNode
 
 pytestmark = pytest.mark.fast
 
-# the fixtures, bound by assignment (a test's ``buses`` parameter then redefines no import: F811)
-buses, channel = test_sil_nodes.buses, test_sil_nodes.channel
 
 DEG = math.pi / 180.0
 

@@ -20,7 +20,6 @@ from collections.abc import Callable, Iterator
 import can
 import numpy as np
 import pytest
-import test_sil_nodes
 from test_attacks import DEG, ForgeFirst
 from test_measure_nodes import TONES
 from test_sil_nodes import KEY, _bench, _case
@@ -31,9 +30,6 @@ from acldt_opt.measure.runner import MeasureClient, MeasureRecord
 from bus_defs import dbc
 from bus_defs.config import BusConfig, open_bus
 from flight_sw.injection import Tone
-
-# the fixtures, bound by assignment (a test's ``buses`` parameter then redefines no import: F811)
-buses, channel = test_sil_nodes.buses, test_sil_nodes.channel
 
 RUN = 300
 

@@ -8,7 +8,6 @@ import math
 
 import can
 import numpy as np
-import test_sil_nodes
 from test_sil_nodes import KEY, Upload, _bench, _case
 
 from acldt_opt.analysis.transient import wire_table
@@ -19,9 +18,6 @@ from flight_sw import law_fixed
 from flight_sw.injection import Injector, Tone
 from flight_sw.node import RUN, STANDBY
 from plant_sim.node import PlantNode
-
-# the fixtures, bound by assignment (a test's ``buses`` parameter then redefines no import: F811)
-buses, channel = test_sil_nodes.buses, test_sil_nodes.channel
 
 TONES = (Tone(2.96, 1e-3, 0.0), Tone(38.1, 5e-4, 1.0), Tone(63.06, 5e-4, 2.0))
 

@@ -8,7 +8,6 @@ import dataclasses
 
 import can
 import pytest
-import test_sil_nodes
 from test_sil_nodes import KEY, _case
 
 from acldt_opt.bench.tuner import TunerClient
@@ -17,9 +16,6 @@ from bus_defs.cycle_auth import CycleSigner
 from bus_defs.ports import InputPorts, PortError, dbc_receives
 from flight_sw.node import STANDBY, FswConfig, FswNode
 from plant_sim.node import PlantNode
-
-# the fixtures, bound by assignment (a test's ``buses`` parameter then redefines no import: F811)
-buses, channel = test_sil_nodes.buses, test_sil_nodes.channel
 
 
 def _noop(got: dbc.Received) -> None:

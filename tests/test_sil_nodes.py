@@ -11,8 +11,6 @@ import math
 import os
 import threading
 import time
-import uuid
-from collections.abc import Iterator
 
 import can
 import numpy as np
@@ -23,7 +21,6 @@ from acldt_opt.analysis.kernel_transient import simulate_compiled
 from acldt_opt.analysis.transient import TransientConfig, simulate
 from acldt_opt.bench.tuner import TunerClient
 from bus_defs import dbc, secoc
-from bus_defs.config import BusConfig, open_bus
 from bus_defs.cycle_auth import CycleSigner
 from flight_sw import law
 from flight_sw.law_fixed import SATURATION_SIGNALS
@@ -36,24 +33,6 @@ from plant_sim.plant import PlantCycle
 from plant_sim.vehicle import default_vehicle
 
 KEY = bytes(range(100, 132))  # the tests' own bench key (the public one is refused: docs/security.md)
-
-
-@pytest.fixture
-def channel() -> BusConfig:
-    return BusConfig(interface="virtual", channel=f"sil-{uuid.uuid4().hex}")
-
-
-@pytest.fixture
-def buses(channel: BusConfig) -> Iterator[list[can.BusABC]]:
-    opened: list[can.BusABC] = []
-
-    def factory() -> can.BusABC:
-        opened.append(open_bus(channel))
-        return opened[-1]
-
-    yield factory  # type: ignore[misc]
-    for bus in opened:
-        bus.shutdown()
 
 
 def _case(n: int = 4, point: str = "final"):
