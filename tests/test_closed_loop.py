@@ -55,7 +55,8 @@ def test_batch_matches_single_runs(vehicle):
     batch = simulate(pm, [t1, t2], TransientConfig())
     for j, t in enumerate((t1, t2)):
         single = simulate(pm, t, TransientConfig())
-        assert batch.max_alpha_deg[j] == pytest.approx(single.max_alpha_deg[0], rel=1e-12)
+        # the same arithmetic in a batch of two (numpy's reductions may order sums differently)
+        assert batch.max_alpha_deg[j] == pytest.approx(single.max_alpha_deg[0], rel=1e-10)
 
 
 def test_noise_and_quantisation_change_max_alpha_only_slightly(vehicle):

@@ -46,8 +46,10 @@ def test_each_condition_applies_exactly_the_spec_percentages(vehicle, name, case
     nom_q, off_q = _quantities(nominal), _quantities(off)
     for key, base in nom_q.items():
         assert off_q[key] == pytest.approx(base * (1 + SPEC[name].get(key, 0) / 100), rel=1e-12), key
-    # nothing else changes: modes, actuator, IMU, timing, geometry of the IMU and nozzle
-    assert off.l_imu == nominal.l_imu and off.twd_inertia != 0
+    # the cg moves along the body by Δl_cg, so the IMU (fixed to the structure) ends Δl_cg nearer it
+    assert off.l_imu == pytest.approx(nominal.l_imu - (off.l_cg - nominal.l_cg), rel=1e-12)
+    # nothing else changes: modes, actuator, IMU sensors, timing, the nozzle
+    assert off.twd_inertia != 0 and (off.m_n, off.j_n, off.l_n) == (nominal.m_n, nominal.j_n, nominal.l_n)
     assert (off.w == nominal.w).all() and (off.gm == nominal.gm).all()
     assert off.vehicle.imu == nominal.vehicle.imu and off.vehicle.timing == nominal.vehicle.timing
 
@@ -66,14 +68,26 @@ def test_load_factor_is_the_spec_ratio(vehicle):
     assert load_factor(off, pm) == pytest.approx(expected, rel=1e-12)
 
 
-def test_flight_software_table_stays_nominal(vehicle):
+def test_the_flight_software_is_told_the_conditions_thrust_and_mass_properties_only(vehicle):
+    """ROB-3: the table's c_D follows the thrust acceleration F/M of a thrust condition (c_V = M·l_cp /
+    (I + M·l_cp·l_IMU) does not move: M and I change together); an aerodynamic condition's table is the
+    nominal one; the design parameters are unchanged; a dispersed plant (``plant=``) is not told."""
     case = get_case(3)
     design = case.point("initial").params
     nom = InProcessEvaluator(case, vehicle)
+    base = nom.table(design)
     for name in SPEC:
         off = InProcessEvaluator(case, vehicle, condition=name, engine=nom.engine)
-        assert off.table(design) == nom.table(design)
+        t = off.table(design)
         assert off.pm is not nom.pm and off.nominal_pm.f == nom.pm.f
+        assert t.replace(c_v=base.c_v, c_d=base.c_d) == base  # only the estimator coefficients differ
+        fm = (1 + SPEC[name].get("f", 0) / 100) / (1 + SPEC[name].get("m", 0) / 100)
+        assert t.c_d == pytest.approx(base.c_d * fm, rel=1e-12), name
+        assert t.c_v == pytest.approx(base.c_v, rel=1e-12), name
+        assert (t == base) == (fm == 1.0), name
+        assert off.as_told(base) == t and nom.as_told(t) == base
+        dispersed = InProcessEvaluator(case, vehicle, plant=off.pm, engine=nom.engine)
+        assert dispersed.table(design) == base
 
 
 def test_off_nominal_evaluation_reports_alpha_eff(vehicle):

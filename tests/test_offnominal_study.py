@@ -106,9 +106,11 @@ def test_trends_and_their_residuals():
     cells += [OffNominalCell(3, c, "max_alpha_eff", 0.0, 5.0 if c[0] == "h" else -5.0)
               for c in ("high_aero", "low_aero")]
     r = trend_residuals(cells)
-    assert len(r) == 2  # the margin trends; the load trends are fitted as the Max α_eff cells
+    assert len(r) == len(TRENDS) == 6  # every trend is a hinge, the load trends too
     assert r[0] == pytest.approx(0.1 / 0.3)  # GMB 0.1 dB the wrong way
     assert r[1] == 0.0
+    assert r[2] == pytest.approx(1.0) and r[3] == pytest.approx(1.0)  # loads fall 1 point with thrust both ways
+    assert r[4] == r[5] == 0.0  # and rise with aero
 
 
 def test_the_calibrated_vehicle_meets_what_the_calibration_achieved(cells):
@@ -121,7 +123,7 @@ def test_the_calibrated_vehicle_meets_what_the_calibration_achieved(cells):
 
 
 ACHIEVED_MARGINS = 35
-ACHIEVED_ALPHA = 4
+ACHIEVED_ALPHA = 8
 
 
 def test_the_robustness_report_puts_ours_beside_the_study(tmp_path):

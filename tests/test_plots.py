@@ -56,7 +56,8 @@ def test_every_margin_has_a_pass_fail_label_and_a_failing_design_shows_as_failin
         else:
             assert label.endswith(": not constrained")
     assert met["pmr"] is False and "PMR" in labels[1] and labels[1].endswith("FAIL")
-    assert "not met: PMR" in ax_g.get_title()
+    title = ax_g.get_title()
+    assert "not met: " in title and "PMR" in title.split("not met: ")[1].split(", ")
     # the failing margin's annotation on the phase plot, in the fail colour
     pmr = [t for t in ax_p.texts if t.get_text().startswith("PMR")]
     assert len(pmr) == 1 and "FAIL" in pmr[0].get_text() and pmr[0].get_color() == "crimson"

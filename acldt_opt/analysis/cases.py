@@ -275,7 +275,8 @@ def case_plant(case: Case, vehicle: Vehicle) -> PlantModel:
 
 def fsw_table(case: Case, design: Mapping[str, float], pm: PlantModel) -> ParamTable:
     """The complete flight-software table for ``design`` on ``case``: the design parameters plus the
-    estimator coefficients derived from the (nominal) vehicle and the case's filter order."""
+    estimator coefficients derived from ``pm`` (the plant the flight software is told: the nominal
+    one, or an off-nominal condition's thrust and mass properties) and the case's filter order."""
     c_v, c_d = estimator_coefficients(pm)
     values: dict[str, Any] = {p.name: p.default for p in BY_NAME.values()}
     values.update(design)

@@ -2,9 +2,16 @@
 
 A condition is a set of percentage changes of F, M, I_yy, l_cg, V, Q, C_Nα and l_cp applied to the
 vehicle and the flight condition a case uses (``acldt_opt/data/offnominal.toml``, validated by
-:class:`OffNominalData`). ``nominal`` is the condition with every change 0. The flight software is
-*not* told: the table's estimator coefficients c_V, c_D stay those of the nominal plant
-(:class:`~acldt_opt.analysis.evaluator.InProcessEvaluator` builds the table from its nominal plant).
+:class:`OffNominalData`). ``nominal`` is the condition with every change 0. A change of l_cg is a move
+of the cg along the body: the IMU, fixed to the structure, moves the other way relative to the cg
+(l_IMU − Δl_cg); the cp arm l_cp is held, as the study's table holds it (:func:`scaled`).
+
+What the flight software is told of a condition (docs/vehicle.md, "What the flight software knows"):
+its table's estimator coefficients c_V, c_D are derived from the condition's thrust, mass and pitch
+inertia (:data:`TOLD`: the motor's predicted performance and the vehicle's mass properties, known at
+launch) with the nominal geometry and aerodynamics (:func:`told_plant`); the design parameters are
+flown unchanged. A dispersed plant (Monte Carlo, :mod:`acldt_opt.robustness.dispersion`) is not told:
+its table is the nominal one.
 
 Loads under an off-nominal condition are compared through the effective angle of attack
 α_eff = L·α' with L = S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg)) (:func:`load_factor`),
@@ -163,20 +170,38 @@ def scaled(vehicle: Vehicle, cond: FlightCondition, factors: Mapping[str, float]
            name: str | None = None) -> tuple[Vehicle, FlightCondition]:
     """``vehicle`` and ``cond`` with the quantities of :data:`QUANTITIES` multiplied by ``factors``
     (missing keys: 1). C_Nα and l_cp are scaled where they take effect: the condition's values
-    when it overrides the airframe's, the airframe's otherwise (the result always states them)."""
+    when it overrides the airframe's, the airframe's otherwise (the result always states them). A
+    change of l_cg moves the cg along the body, so the IMU's arm l_IMU changes by −Δl_cg (the IMU is
+    fixed to the structure); l_cp is held (the study lists it and leaves it unchanged)."""
     unknown = sorted(set(factors) - set(QUANTITIES))
     if unknown:
         raise ValueError(f"unknown quantities {unknown}; known: {list(QUANTITIES)}")
     f = {k: float(factors.get(k, 1.0)) for k in QUANTITIES}
     a = vehicle.airframe
     s_cna, l_cp = cond.aero(a)
+    l_cg = a.l_cg_ft * f["l_cg"]
     airframe = dataclasses.replace(a, thrust_lbf=a.thrust_lbf * f["thrust"], mass_slug=a.mass_slug * f["mass"],
                                    pitch_inertia_slugft2=a.pitch_inertia_slugft2 * f["pitch_inertia"],
-                                   l_cg_ft=a.l_cg_ft * f["l_cg"])
+                                   l_cg_ft=l_cg, l_imu_ft=a.l_imu_ft - (l_cg - a.l_cg_ft))
     new_cond = dataclasses.replace(cond, name=name or cond.name, q_psf=cond.q_psf * f["q"],
                                    velocity_fps=cond.velocity_fps * f["velocity"],
                                    s_cna_ft2=s_cna * f["c_na"], l_cp_ft=l_cp * f["l_cp"])
     return dataclasses.replace(vehicle, airframe=airframe, conditions=(new_cond,)), new_cond
+
+
+#: the quantities of a condition the flight software's table is derived from (the rest nominal)
+TOLD = ("thrust", "mass", "pitch_inertia")
+
+
+def told_plant(pm: PlantModel, name: str) -> PlantModel:
+    """The plant the flight software's table is derived for when the nominal plant ``pm`` flies
+    condition ``name``: ``pm`` with the condition's changes of :data:`TOLD` only (docs/vehicle.md)."""
+    if name == NOMINAL:
+        return pm
+    factors = get_condition(name).factors()
+    vehicle, cond = scaled(pm.vehicle, pm.condition, {k: factors[k] for k in TOLD},
+                           name=f"{pm.condition.name}/{name} (as told)")
+    return plant_model(vehicle, cond)
 
 
 def off_nominal_plant(pm: PlantModel, name: str) -> PlantModel:

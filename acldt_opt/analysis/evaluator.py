@@ -11,10 +11,11 @@ Max α from the batched closed-loop simulation (or, for the calibration's fit, f
 linear loop), the control law chosen by ``cfg.backend``.
 
 Off-nominal evaluation (spec §7, :mod:`.conditions`): ``condition=NAME`` flies the loop on the case's
-plant under that condition (or ``plant=`` on any plant, e.g. a Monte Carlo draw), while the flight
-software's table — its estimator coefficients c_V, c_D — stays the one derived from the nominal plant:
-the flight software does not know the vehicle is off-nominal. ``load_factor`` turns Max α into
-Max α_eff (spec §4; 1 on the nominal plant).
+plant under that condition (or ``plant=`` on any plant, e.g. a Monte Carlo draw). The flight
+software's table — its estimator coefficients c_V, c_D — is derived from what it is told of the
+condition: the condition's thrust, mass and pitch inertia with the nominal geometry and aerodynamics
+(:func:`~acldt_opt.analysis.conditions.told_plant`); a plant given as ``plant=`` is not told (the
+nominal plant's table). ``load_factor`` turns Max α into Max α_eff (spec §4; 1 on the nominal plant).
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ import numpy as np
 from flight_sw.params import ParamTable
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
-from .cases import MARGIN_UNITS, Case, case_plant, fsw_table
-from .conditions import NOMINAL, load_factor, off_nominal_plant
+from .cases import MARGIN_UNITS, Case, case_plant, estimator_coefficients, fsw_table
+from .conditions import NOMINAL, load_factor, off_nominal_plant, told_plant
 from .cycle_map import spectral_radius
 from .kernel_transient import KERNEL_BACKENDS, simulate_compiled
 from .linear_transient import max_alpha_linear
@@ -87,11 +88,15 @@ class InProcessEvaluator:
         self.vehicle = vehicle or default_vehicle()
         self.cfg = cfg
         self.transient_model = transient_model
-        #: the plant the flight software is designed for (its table's c_V, c_D come from it)
+        #: the plant the flight software is designed for
         self.nominal_pm = case_plant(case, self.vehicle)
         #: the plant the loop flies: the nominal one, under ``condition``, or ``plant``
         self.pm = plant if plant is not None else off_nominal_plant(self.nominal_pm, condition)
         self.condition = condition if plant is None else getattr(plant.condition, "name", "custom")
+        #: the plant the table's c_V, c_D are derived from: the nominal one told the condition's
+        #: thrust, mass and inertia (a ``plant=`` is not told)
+        self.told_pm = self.nominal_pm if plant is not None else told_plant(self.nominal_pm, condition)
+        self._told = estimator_coefficients(self.told_pm)
         #: Max α_eff / Max α (spec §4)
         self.load_factor = load_factor(self.pm, self.nominal_pm)
         # the margins are those of the law cfg.backend runs (its quantised coefficients for fixed point)
@@ -100,8 +105,14 @@ class InProcessEvaluator:
 
     def table(self, design: Mapping[str, float]) -> ParamTable:
         """The complete flight-software table of ``design`` (the case's design parameters), with the
-        estimator coefficients of the nominal plant whatever plant the loop flies."""
-        return fsw_table(self.case, design, self.nominal_pm)
+        estimator coefficients derived from what the flight software is told (``told_pm``)."""
+        return fsw_table(self.case, design, self.told_pm)
+
+    def as_told(self, table: ParamTable) -> ParamTable:
+        """``table`` (another condition's table of the same design) with this condition's estimator
+        coefficients: what this condition's flight software flies."""
+        c_v, c_d = self._told
+        return table if (table.c_v, table.c_d) == (c_v, c_d) else table.replace(c_v=c_v, c_d=c_d)
 
     def margins(self, tables: Sequence[ParamTable]) -> list[Margins]:
         """The five margins of each table by the margin engine."""

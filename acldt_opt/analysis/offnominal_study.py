@@ -142,12 +142,13 @@ def study_trends(values: dict[str, dict[str, float | None]]) -> list[tuple[str, 
     return out
 
 
-#: how far a trend may go the wrong way before its residual is 1 (a hinge: 0 while the trend holds)
-TREND_SCALE = {"gmb": 0.3, "pmb": 1.0}
+#: how far a trend may go the wrong way before its residual is 1 (a hinge: 0 while the trend holds);
+#: Max α_eff in points of its change from nominal
+TREND_SCALE = {"gmb": 0.3, "pmb": 1.0, "max_alpha_eff": 1.0}
 
-#: the trends the calibration fits as hinges: the margin trends (the load trends are the Max α_eff
-#: cells themselves, fitted by value)
-FITTED_TRENDS = tuple(t for t in TRENDS if t[3] != "max_alpha_eff")
+#: the trends the calibration fits as hinges: all of them (a Max α_eff cell within its 10 points of
+#: the study's does not fix the sign of a 7-point change; the hinge does, and costs nothing once it holds)
+FITTED_TRENDS = TRENDS
 
 
 def _values(cells: Sequence[OffNominalCell]) -> dict[int, dict[str, dict[str, float | None]]]:

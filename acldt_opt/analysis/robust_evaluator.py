@@ -1,8 +1,9 @@
 """An evaluator over several flight conditions at once: the robust-design problem (spec §7).
 
 :class:`RobustEvaluator` implements the :class:`~acldt_opt.analysis.evaluator.Evaluator` interface
-over the nominal condition and the four off-nominal ones (or any subset): it flies each table on
-every condition's plant (the flight software's table stays the nominal one) and returns
+over the nominal condition and the four off-nominal ones (or any subset): it flies each table's
+design on every condition's plant (each condition's flight software with the estimator
+coefficients it is told, :meth:`~acldt_opt.analysis.evaluator.InProcessEvaluator.as_told`) and returns
 
 * **margins** — per margin, the worst over the conditions (GML, PMR, PMB: the smallest; GMH, GMB:
   the largest, i.e. the closest to 0 dB), each with the crossings of the condition that sets it; a
@@ -77,7 +78,7 @@ class RobustEvaluator:
 
     def margins_each(self, tables: Sequence[ParamTable]) -> list[list[Margins]]:
         """Per table, the margins under each condition (in ``self.conditions`` order)."""
-        per = [m.margins(tables) for m in self.members]  # per condition, per table
+        per = [m.margins([m.as_told(t) for t in tables]) for m in self.members]  # per condition, per table
         return [[p[i] for p in per] for i in range(len(tables))]
 
     def worst(self, each: Sequence[Margins]) -> Margins:
@@ -94,7 +95,7 @@ class RobustEvaluator:
         over the conditions (diverged if any diverged; histories the nominal member's)."""
         if self.cost == "nominal":
             return self._nominal.transients(tables, cfg, record)
-        results = [m.transients(tables, cfg, record) for m in self.members]
+        results = [m.transients([m.as_told(t) for t in tables], cfg, record) for m in self.members]
         eff = np.array([m.load_factor * r.max_alpha_deg for m, r in zip(self.members, results)])
         diverged = np.any([r.diverged for r in results], axis=0)
         out = TransientResult(max_alpha_deg=np.where(diverged, np.inf, eff.max(axis=0)), diverged=diverged)
@@ -109,7 +110,7 @@ class RobustEvaluator:
 
     def closed_loop_radius(self, table: ParamTable) -> float:
         """The largest closed-loop root of ``table`` over the conditions (< 1: stable at all)."""
-        return max(m.closed_loop_radius(table) for m in self.members)
+        return max(m.closed_loop_radius(m.as_told(table)) for m in self.members)
 
     def evaluate_each(self, design: Mapping[str, float]) -> dict[str, dict]:
         """``design`` judged under every condition against that condition's own constraint values:

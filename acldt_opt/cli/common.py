@@ -87,7 +87,7 @@ def add_condition(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--condition", choices=condition_names(), default="nominal",
                    help="off-nominal condition the loop flies (default nominal); the flight software's "
-                   "estimator stays the nominal vehicle's")
+                   "estimator is told the condition's thrust, mass and inertia (docs/robustness.md)")
 
 
 def add_json(p: argparse.ArgumentParser) -> None:

@@ -70,7 +70,8 @@ def robustness_markdown(rows: Sequence[dict]) -> str:
     out = ["# Robustness: off-nominal conditions (spec §7)", "",
            "Each cell: value (change from the same design at nominal: absolute, percent of |nominal|). "
            "Max α_eff is Max α scaled by the normal-load ratio (spec §4). Noise off; the flight software's "
-           "estimator (c_V, c_D) stays the nominal vehicle's under every condition. `*`: a constraint not met.", ""]
+           "estimator (c_V, c_D) is derived from the condition's thrust, mass and inertia (what it is told), the "
+           "design is flown unchanged. `*`: a constraint not met.", ""]
     for n in sorted({r["case"] for r in rows}):
         case_rows = [r for r in rows if r["case"] == n]
         margins = [m for m in MARGINS if any(r[m] is not None for r in case_rows)]

@@ -56,6 +56,15 @@ ALPHA_TOL_REL = 0.05
 MISSING_RESIDUAL = 20.0  # a margin that has no crossing in its band (or a diverged run)
 #: the weight of an off-nominal residual beside a nominal one (docs/vehicle.md, "Weights")
 OFF_WEIGHT = 0.7
+#: how much steeper a residual grows past its target (|r| > 1) than inside it: the targets are counts
+#: of cells within tolerance, so a cell just outside costs more than one well inside gains
+BEYOND = 2.0
+
+
+def steep(r: float) -> float:
+    """A residual in tolerances, ``BEYOND`` times steeper past 1 (a target missed)."""
+    a = abs(r)
+    return r if a <= 1.0 else math.copysign(a + BEYOND * (a - 1.0), r)
 
 #: the fit's path of the nozzle's radius of gyration k_n (J_n = m_n·k_n², not a key of the vehicle file)
 NOZZLE_GYRATION = "airframe.nozzle_gyration_ft"
@@ -175,9 +184,9 @@ class PointResult:
             if m not in self.published:
                 continue
             v = self.computed[m]
-            out.append(MISSING_RESIDUAL if v is None else (v - self.published[m]) / TOLERANCE[m])
+            out.append(MISSING_RESIDUAL if v is None else steep((v - self.published[m]) / TOLERANCE[m]))
         a, ap = self.computed["max_alpha_deg"], self.published["max_alpha_deg"]
-        out.append(MISSING_RESIDUAL if a is None or not math.isfinite(a) else (a / ap - 1) / ALPHA_TOL_REL)
+        out.append(MISSING_RESIDUAL if a is None or not math.isfinite(a) else steep((a / ap - 1) / ALPHA_TOL_REL))
         return out
 
 
@@ -247,7 +256,7 @@ class Fit:
             cells = evaluate_offnominal(vehicle) if self.offnominal else []
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             return np.full(n_residuals() if self.offnominal else n_nominal_residuals(), MISSING_RESIDUAL)
-        off = [c.residual() for c in cells if c.left is None] + (trend_residuals(cells) if cells else [])
+        off = [steep(c.residual()) for c in cells if c.left is None] + (trend_residuals(cells) if cells else [])
         return np.array([r for p in pts for r in p.residuals()] + [self.off_weight * r for r in off])
 
     def current(self) -> np.ndarray:
