@@ -18,6 +18,7 @@ from acldt_opt.analysis.offnominal_study import (
     TRENDS,
     OffNominalCell,
     evaluate_offnominal,
+    lowfreq_alpha_eff_change,
     study_trends,
     summary,
     trend_residuals,
@@ -143,3 +144,19 @@ def test_the_robustness_report_puts_ours_beside_the_study(tmp_path):
     # a report without cases 3-4 has no study section
     assert main(["report", "--robustness", "--cases", "1", "--out", str(tmp_path / "one"), "--quiet"]) == 0
     assert "study" not in json.loads((tmp_path / "one" / "robustness.json").read_text())
+
+
+def test_the_studys_own_low_frequency_analysis_has_case_3s_loads_flat_with_thrust(vehicle):
+    """docs/vehicle.md, "Off-nominal": on this vehicle (K_o 1.81, K_LR 3.66 for case 3's final design;
+    the study's 1.71, 3.48) spec §8's low-frequency analysis moves Max α_eff by under 1 % under either
+    thrust condition, against the study's printed +6.6 % and −6.7 %; the aerodynamic conditions move it
+    the study's way. The full model's changes are cells of the fit (held elsewhere)."""
+    pub = published_offnominal()[3]
+    for cond in ("high_thrust", "low_thrust"):
+        ours = lowfreq_alpha_eff_change(vehicle, 3, "final", cond)
+        study = 100.0 * (pub[cond]["max_alpha_eff"] / pub["nominal"]["max_alpha_eff"] - 1.0)
+        assert abs(ours) < 1.0 and abs(study) > 6.0, (cond, ours, study)
+    assert lowfreq_alpha_eff_change(vehicle, 3, "final", "high_aero") > 3.0
+    assert lowfreq_alpha_eff_change(vehicle, 3, "final", "low_aero") < -3.0
+    with pytest.raises(ValueError, match="conventional"):
+        lowfreq_alpha_eff_change(vehicle, 4, "final", "high_thrust")

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 from plant_sim.vehicle import Vehicle
 
-from .cases import MARGINS, get_case
-from .conditions import NOMINAL, published_offnominal
+from .cases import MARGINS, case_plant, get_case
+from .conditions import NOMINAL, load_factor, off_nominal_plant, published_offnominal
 from .evaluator import InProcessEvaluator
 from .transient import TransientConfig
 
@@ -119,6 +119,28 @@ def evaluate_offnominal(vehicle: Vehicle, full: bool = False) -> list[OffNominal
                             "max_alpha_eff": None if res.diverged[0] else float(res.max_alpha_deg[0]) * ev.load_factor}
         out += case_cells(n, values)
     return out
+
+
+def lowfreq_alpha_eff_change(vehicle: Vehicle, n: int, point: str, condition: str) -> float:
+    """Max α_eff's change (percent) from nominal under ``condition`` by the study's own low-frequency
+    analysis (spec §8) of a conventional load relief: α/α_w ≈ K_o/(1 + K_o·K_LR), with
+    K_o = K_F·F·l_cg/(K_F·F·l_cg − N_α·l_cp) and K_LR = KV_LR·N_α·(l_cp + l_cg)·T/(M·l_cg) of the flown
+    plant, the design unchanged; the estimator does not enter it. A check of what the study's tables
+    say the physics does, independent of the full model (docs/vehicle.md, "Off-nominal")."""
+    case = get_case(n)
+    if case.load_relief != "conventional":
+        raise ValueError(f"case {n}: the low-frequency formula here is the conventional load relief's")
+    d = case.point(point).params
+    nominal = case_plant(case, vehicle)
+    T = vehicle.timing.sample_period_s
+
+    def ratio(pm) -> float:
+        k_o = d["k_f"] * pm.f * pm.l_cg / (d["k_f"] * pm.f * pm.l_cg - pm.n_alpha * pm.l_cp)
+        k_lr = d["kv_lr"] * pm.n_alpha * (pm.l_cp + pm.l_cg) * T / (pm.m * pm.l_cg)
+        return k_o / (1.0 + k_o * k_lr)
+
+    off = off_nominal_plant(nominal, condition)
+    return 100.0 * (load_factor(off, nominal) * ratio(off) / ratio(nominal) - 1.0)
 
 
 #: the trends both of the study's tables show: (what, condition above, condition below, quantity)
