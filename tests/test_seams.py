@@ -191,9 +191,10 @@ def test_every_method_runs_on_the_batched_margin_refinement():
 @pytest.mark.slow
 def test_acldt_case3_reproduces_the_published_report():
     """docs/optimizer_report: ACLDT case 3 as the study ran it (one run from the study's basis rule, the
-    default) ends at 0.3501 deg after 797 frequency and 198 transient runs on the batched margin
-    refinement, on issue 23's vehicle (the every-basis search: 0.3487 deg after 12340/3057; on issue 4's
-    vehicle the one run ended at 0.3620 deg after 1309/339).
+    default) ends at 0.3542 deg after 575 frequency and 149 transient runs on the batched margin
+    refinement, on issue 23's vehicle as refitted on 25 December 2026 (the every-basis search: 0.3433 deg
+    after 11363/2782; on issue 23's first vehicle the one run ended at 0.3501 deg after 797/198, on issue
+    4's at 0.3620 deg after 1309/339).
 
     The run is deterministic on one host (held here: a second run in the same process is bit-equal),
     but its path is not portable at the last bit: the LP's exchanges branch on margins that differ at
@@ -208,6 +209,6 @@ def test_acldt_case3_reproduces_the_published_report():
     again = run_method(make_problem("acldt", 3), "acldt")
     assert float.hex(again.final.cost) == float.hex(res.final.cost)
     assert again.evaluations == res.evaluations
-    assert res.final.cost == pytest.approx(0.3501, rel=0.01)
-    assert res.evaluations["frequency"] <= 1.5 * 797 and res.evaluations["transient"] <= 1.5 * 198
+    assert res.final.cost == pytest.approx(0.3542, rel=0.01)
+    assert res.evaluations["frequency"] <= 1.5 * 575 and res.evaluations["transient"] <= 1.5 * 149
     assert res.final.all_met(problem)
