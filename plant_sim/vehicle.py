@@ -40,6 +40,10 @@ class Airframe:
     nozzle_mass_slug: float = param(0.0, 500.0, "slug", "nozzle mass m_n")
     nozzle_inertia_slugft2: float = param(0.0, 1.0e4, "slug*ft^2", "nozzle inertia about its own cg J_n")
     nozzle_l_ft: float = param(0.0, 20.0, "ft", "nozzle cg aft of the hinge line l_n")
+    cna_speed_exponent: float = param(
+        -3.0, 1.0, "", "d ln C_Na / d ln V at the same altitude (Mach number proportional to V): under a change "
+        "of air speed V -> V' the normal-force slope is C_Na*(V'/V)**k (0: independent of Mach; the study's "
+        "thrust conditions, docs/vehicle.md)", default=0.0)
 
 
 @dataclass(frozen=True)

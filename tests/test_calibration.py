@@ -64,8 +64,8 @@ def test_targets_are_declared_as_in_the_issue():
 
 
 # The worst absolute error per quantity that the committed calibration achieves, rounded up (dB, deg,
-# fraction of Max α on the linear loop; docs/calibration_report.md: 0.14, 0.75, 0.12, 1.34, 0.05 and
-# 3.6 %). Each is inside the issue's target (0.15 dB, 1°, 0.15 dB, 2°, 0.2 dB, 5 %).
+# fraction of Max α on the linear loop; docs/calibration_report.md: 0.13, 0.79, 0.13, 1.38, 0.05 and
+# 3.9 %). Each is inside the issue's target (0.15 dB, 1°, 0.15 dB, 2°, 0.2 dB, 5 %).
 ACHIEVED = {"gml": 0.15, "pmr": 0.8, "gmh": 0.13, "pmb": 1.5, "gmb": 0.06, "max_alpha_deg": 0.04}
 
 

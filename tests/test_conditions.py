@@ -44,8 +44,13 @@ def test_each_condition_applies_exactly_the_spec_percentages(vehicle, name, case
     nominal = case_plant(get_case(case_n), vehicle)
     off = off_nominal_plant(nominal, name)
     nom_q, off_q = _quantities(nominal), _quantities(off)
+    # C_Na also follows the change of speed as the vehicle says: (V'/V)**k (docs/vehicle.md)
+    k = vehicle.airframe.cna_speed_exponent
+    assert k < 0  # the fitted vehicle has one: the check below is not vacuous
+    mach = (1 + SPEC[name].get("v", 0) / 100) ** k
     for key, base in nom_q.items():
-        assert off_q[key] == pytest.approx(base * (1 + SPEC[name].get(key, 0) / 100), rel=1e-12), key
+        expected = base * (1 + SPEC[name].get(key, 0) / 100) * (mach if key == "c_n" else 1.0)
+        assert off_q[key] == pytest.approx(expected, rel=1e-12), key
     # the cg moves along the body by Δl_cg, so the IMU (fixed to the structure) ends Δl_cg nearer it
     assert off.l_imu == pytest.approx(nominal.l_imu - (off.l_cg - nominal.l_cg), rel=1e-12)
     # nothing else changes: modes, actuator, IMU sensors, timing, the nozzle
@@ -66,6 +71,32 @@ def test_load_factor_is_the_spec_ratio(vehicle):
     lcp, lcg = pm.l_cp, pm.l_cg
     expected = 1.1 * 1.1 * (1 + 1.1 * lcp / lcg) / (1 + lcp / lcg)
     assert load_factor(off, pm) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["high_thrust", "low_thrust"])
+def test_a_thrust_conditions_load_factor_weights_the_stated_primes_not_the_mach_response(vehicle, name):
+    """Spec §4's weighting with the primes of spec §7's table (Q' ±10 %, C'_Na unchanged), as the
+    study weighted its tables; the flown normal load (normal_load_factor) has the Mach response in it."""
+    from acldt_opt.analysis.conditions import normal_load_factor
+
+    pm = case_plant(get_case(3), vehicle)
+    off = off_nominal_plant(pm, name)
+    q, v, lcg = (1 + SPEC[name]["q"] / 100), (1 + SPEC[name]["v"] / 100), 1 + SPEC[name]["l_cg"] / 100
+    stated = q * (1 + pm.l_cp / (lcg * pm.l_cg)) / (1 + pm.l_cp / pm.l_cg)
+    assert load_factor(off, pm) == pytest.approx(stated, rel=1e-12)
+    mach = v ** vehicle.airframe.cna_speed_exponent
+    assert normal_load_factor(off, pm) == pytest.approx(stated * mach, rel=1e-12)
+    assert abs(mach - 1.0) > 0.02  # the two differ on this vehicle
+
+
+def test_a_vehicle_without_a_mach_response_flies_the_stated_changes_only(vehicle):
+    """cna_speed_exponent defaults to 0 (a vehicle file written before it): C_Na' = C_Na·(1 + stated)."""
+    import dataclasses
+
+    v0 = dataclasses.replace(vehicle, airframe=dataclasses.replace(vehicle.airframe, cna_speed_exponent=0.0))
+    pm = case_plant(get_case(3), v0)
+    off = off_nominal_plant(pm, "high_thrust")
+    assert off.n_alpha == pytest.approx(pm.n_alpha * 1.1, rel=1e-12)
 
 
 def test_the_flight_software_is_told_the_conditions_thrust_and_mass_properties_only(vehicle):

@@ -17,6 +17,7 @@ from acldt_opt.analysis.offnominal_study import (
     OFF_TOLERANCE,
     TRENDS,
     OffNominalCell,
+    case_trends,
     evaluate_offnominal,
     lowfreq_alpha_eff_change,
     study_trends,
@@ -121,9 +122,12 @@ def test_the_calibrated_vehicle_meets_what_the_calibration_achieved(cells):
     assert s["margins_met"] >= ACHIEVED_MARGINS and s["alpha_met"] >= ACHIEVED_ALPHA
     fitted = [c for c in cells if c.quantity in MARGINS and not c.left]
     assert sum(c.met for c in fitted) >= ACHIEVED_MARGINS
+    # and every trend both of the study's tables show has the study's sign, on both cases (issue 23)
+    trends = case_trends(cells)
+    assert sorted(trends) == [3, 4] and all(ok for n in trends for _what, ok in trends[n]), trends
 
 
-ACHIEVED_MARGINS = 35
+ACHIEVED_MARGINS = 36
 ACHIEVED_ALPHA = 8
 
 
@@ -146,16 +150,20 @@ def test_the_robustness_report_puts_ours_beside_the_study(tmp_path):
     assert "study" not in json.loads((tmp_path / "one" / "robustness.json").read_text())
 
 
-def test_the_studys_own_low_frequency_analysis_has_case_3s_loads_flat_with_thrust(vehicle):
-    """docs/vehicle.md, "Off-nominal": on this vehicle (K_o 1.81, K_LR 3.66 for case 3's final design;
-    the study's 1.71, 3.48) spec §8's low-frequency analysis moves Max α_eff by under 1 % under either
-    thrust condition, against the study's printed +6.6 % and −6.7 %; the aerodynamic conditions move it
-    the study's way. The full model's changes are cells of the fit (held elsewhere)."""
+def test_the_studys_own_low_frequency_analysis_has_case_3s_loads_rise_with_thrust_by_the_mach_response(vehicle):
+    """docs/vehicle.md, "The thrust conditions' normal force": spec §8's low-frequency analysis of case 3's
+    final design on this vehicle moves Max α_eff the study's way under both thrust conditions, within 3
+    points of its printed +6.6 % and −6.7 %, only because C_Na follows the thrust condition's change of
+    speed; without that response (cna_speed_exponent 0) it moves it by under 1 %. The aerodynamic
+    conditions move it the study's way either way. The full model's changes are cells of the fit."""
+
     pub = published_offnominal()[3]
+    flat = dataclasses.replace(vehicle, airframe=dataclasses.replace(vehicle.airframe, cna_speed_exponent=0.0))
     for cond in ("high_thrust", "low_thrust"):
         ours = lowfreq_alpha_eff_change(vehicle, 3, "final", cond)
         study = 100.0 * (pub[cond]["max_alpha_eff"] / pub["nominal"]["max_alpha_eff"] - 1.0)
-        assert abs(ours) < 1.0 and abs(study) > 6.0, (cond, ours, study)
+        assert ours * study > 0 and abs(ours - study) < 3.0 and abs(study) > 6.0, (cond, ours, study)
+        assert abs(lowfreq_alpha_eff_change(flat, 3, "final", cond)) < 1.0, cond
     assert lowfreq_alpha_eff_change(vehicle, 3, "final", "high_aero") > 3.0
     assert lowfreq_alpha_eff_change(vehicle, 3, "final", "low_aero") < -3.0
     with pytest.raises(ValueError, match="conventional"):

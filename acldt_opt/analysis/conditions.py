@@ -172,11 +172,14 @@ def scaled(vehicle: Vehicle, cond: FlightCondition, factors: Mapping[str, float]
     (missing keys: 1). C_Nα and l_cp are scaled where they take effect: the condition's values
     when it overrides the airframe's, the airframe's otherwise (the result always states them). A
     change of l_cg moves the cg along the body, so the IMU's arm l_IMU changes by −Δl_cg (the IMU is
-    fixed to the structure); l_cp is held (the study lists it and leaves it unchanged)."""
+    fixed to the structure); l_cp is held (the study lists it and leaves it unchanged). A change of
+    air speed changes the Mach number (the same altitude), and C_Nα follows it as the vehicle says
+    (:func:`mach_response`: ``airframe.cna_speed_exponent``), on top of any stated change of C_Nα."""
     unknown = sorted(set(factors) - set(QUANTITIES))
     if unknown:
         raise ValueError(f"unknown quantities {unknown}; known: {list(QUANTITIES)}")
     f = {k: float(factors.get(k, 1.0)) for k in QUANTITIES}
+    f["c_na"] *= mach_response(vehicle, f["velocity"])
     a = vehicle.airframe
     s_cna, l_cp = cond.aero(a)
     l_cg = a.l_cg_ft * f["l_cg"]
@@ -187,6 +190,12 @@ def scaled(vehicle: Vehicle, cond: FlightCondition, factors: Mapping[str, float]
                                    velocity_fps=cond.velocity_fps * f["velocity"],
                                    s_cna_ft2=s_cna * f["c_na"], l_cp_ft=l_cp * f["l_cp"])
     return dataclasses.replace(vehicle, airframe=airframe, conditions=(new_cond,)), new_cond
+
+
+def mach_response(vehicle: Vehicle, velocity_factor: float) -> float:
+    """The factor on C_Nα of a change of air speed by ``velocity_factor`` at the same altitude:
+    (V'/V)**k, k = ``airframe.cna_speed_exponent`` (d ln C_Nα / d ln V; 1 when V is unchanged)."""
+    return float(velocity_factor) ** vehicle.airframe.cna_speed_exponent
 
 
 #: the quantities of a condition the flight software's table is derived from (the rest nominal)
@@ -233,5 +242,16 @@ def published_offnominal() -> dict[int, dict[str, dict[str, float]]]:
 
 
 def load_factor(pm: PlantModel, nominal: PlantModel) -> float:
-    """α_eff / α' (spec §4): S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg))."""
+    """α_eff / α' (spec §4): S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg)) with the primes
+    the condition *states* (spec §7's table: Q' +10 % and C'_Nα unchanged under high thrust), as the
+    study weights its tables: the vehicle's own response of C_Nα to the condition's change of speed
+    (:func:`mach_response`) is flown but not weighted (docs/vehicle.md, "The thrust conditions' normal
+    force"). :func:`normal_load_factor` is the flown normal load's."""
+    mach = mach_response(nominal.vehicle, pm.condition.velocity_fps / nominal.condition.velocity_fps)
+    return normal_load_factor(pm, nominal) / mach
+
+
+def normal_load_factor(pm: PlantModel, nominal: PlantModel) -> float:
+    """The flown normal load's ratio per unit α': S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg))
+    with the C'_Nα the plant flies (the Mach response included)."""
     return (pm.n_alpha * (1.0 + pm.l_cp / pm.l_cg)) / (nominal.n_alpha * (1.0 + nominal.l_cp / nominal.l_cg))

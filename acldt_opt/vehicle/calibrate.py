@@ -59,12 +59,15 @@ OFF_WEIGHT = 0.7
 #: how much steeper a residual grows past its target (|r| > 1) than inside it: the targets are counts
 #: of cells within tolerance, so a cell just outside costs more than one well inside gains
 BEYOND = 2.0
+#: where the steeper part starts, in tolerances: a little inside the target, so that a cell the fit
+#: holds at the start of the steep part is met with room (5 %), not by the last digit of its error
+AIM = 0.95
 
 
 def steep(r: float) -> float:
-    """A residual in tolerances, ``BEYOND`` times steeper past 1 (a target missed)."""
+    """A residual in tolerances, ``BEYOND`` times steeper past ``AIM`` (near a missed target)."""
     a = abs(r)
-    return r if a <= 1.0 else math.copysign(a + BEYOND * (a - 1.0), r)
+    return r if a <= AIM else math.copysign(a + BEYOND * (a - AIM), r)
 
 #: the fit's path of the nozzle's radius of gyration k_n (J_n = m_n·k_n², not a key of the vehicle file)
 NOZZLE_GYRATION = "airframe.nozzle_gyration_ft"
@@ -110,6 +113,8 @@ FIT_PARAMS: tuple[FitParam, ...] = (
              "(an exit cone 3-12 ft long)"),
     FitParam("airframe.nozzle_l_ft", 0.5, 4.0, "nozzle cg 0.5-4 ft aft of the hinge line"),
     FitParam("airframe.s_ca_ft2", 5.0, 90.0, "S 50-150 ft^2 times C_A 0.1-0.6 (supersonic, motor burning)", log=True),
+    FitParam("airframe.cna_speed_exponent", -2.0, 0.0, "d ln C_Na / d ln V under a thrust condition's change of "
+             "speed: 0 (slender-body theory) to -2 (linear supersonic theory, -Ma^2/(Ma^2-1), at Mach 1.41)"),
     FitParam("condition.q4670.velocity_fps", 1500.0, 4500.0, "max-Q at Mach 1.5-4"),
     FitParam("condition.q6000.velocity_fps", 1500.0, 5000.0, "max-Q at Mach 1.5-4.5"),
     FitParam("condition.q6000.s_cna_ft2", 150.0, 900.0, "S*C_Na at the worst-case point's Mach number", log=True),
