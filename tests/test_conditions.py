@@ -132,6 +132,14 @@ def test_off_nominal_evaluation_reports_alpha_eff(vehicle):
     nominal = evaluate(InProcessEvaluator(case, vehicle, cfg), case.point("final").params).to_json()
     assert nominal["max_alpha_eff_deg"] == nominal["max_alpha_deg"]
     assert nominal["margins"] != j["margins"]
+    # an aero condition states its C_Na: the weighted load is the flown one
+    assert j["load_factor"] == ev.load_factor == pytest.approx(j["normal_load_factor"], rel=1e-12)
+    # a thrust condition: the JSON names both, the flown load with the Mach response (1.05**k) in it
+    hot = evaluate(InProcessEvaluator(case, vehicle, cfg, condition="high_thrust"), case.point("final").params)
+    h = hot.to_json()
+    assert h["normal_load_factor"] == pytest.approx(h["load_factor"] * 1.05 ** vehicle.airframe.cna_speed_exponent,
+                                                    rel=1e-12)
+    assert h["normal_load_factor"] < h["load_factor"]
 
 
 def test_condition_file_is_validated():
@@ -150,6 +158,10 @@ def test_evaluate_condition_on_the_command_line(capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["condition"] == "low_thrust"
     assert out["max_alpha_eff_deg"] is not None and out["max_alpha_eff_deg"] != out["max_alpha_deg"]
+    main(["evaluate", "--case", "1", "--point", "final", "--no-noise", "--condition", "low_thrust"])
+    text = capsys.readouterr().out
+    assert "(flight software told its thrust, mass, pitch inertia)" in text
+    assert "as the condition states, spec §4; the flown normal load's" in text
 
 
 def test_unknown_condition_is_a_usage_error(capsys):

@@ -15,7 +15,9 @@ its table is the nominal one.
 
 Loads under an off-nominal condition are compared through the effective angle of attack
 α_eff = L·α' with L = S·Q'·C'_Nα·(1 + l'_cp/l'_cg) / (S·Q·C_Nα·(1 + l_cp/l_cg)) (:func:`load_factor`),
-proportional to the normal load F_N = S·Q·C_Nα·(1 + l_cp/l_cg)·α.
+proportional to the normal load F_N = S·Q·C_Nα·(1 + l_cp/l_cg)·α, with the primes the condition
+states (as the study weighted its tables); under a change of speed the vehicle's C_Nα also follows
+the Mach number (:func:`mach_response`), which the plant flies and :func:`normal_load_factor` weights.
 
 The constraint values a robust design meets at the off-nominal conditions are data too
 (``[constraints.NAME]`` of the same file, :class:`Relaxation`): each margin's requirement relaxed by a

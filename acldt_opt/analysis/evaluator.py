@@ -15,7 +15,9 @@ plant under that condition (or ``plant=`` on any plant, e.g. a Monte Carlo draw)
 software's table — its estimator coefficients c_V, c_D — is derived from what it is told of the
 condition: the condition's thrust, mass and pitch inertia with the nominal geometry and aerodynamics
 (:func:`~acldt_opt.analysis.conditions.told_plant`); a plant given as ``plant=`` is not told (the
-nominal plant's table). ``load_factor`` turns Max α into Max α_eff (spec §4; 1 on the nominal plant).
+nominal plant's table). ``load_factor`` turns Max α into Max α_eff (spec §4, with the changes the condition
+states; 1 on the nominal plant); ``normal_load_factor`` is the flown normal load's (the vehicle's Mach
+response of C_Nα in it: :func:`~acldt_opt.analysis.conditions.normal_load_factor`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from flight_sw.params import ParamTable
 from plant_sim.vehicle import PlantModel, Vehicle, default_vehicle
 
 from .cases import MARGIN_UNITS, Case, case_plant, estimator_coefficients, fsw_table
-from .conditions import NOMINAL, load_factor, off_nominal_plant, told_plant
+from .conditions import NOMINAL, load_factor, normal_load_factor, off_nominal_plant, told_plant
 from .cycle_map import spectral_radius
 from .kernel_transient import KERNEL_BACKENDS, simulate_compiled
 from .linear_transient import max_alpha_linear
@@ -97,8 +99,10 @@ class InProcessEvaluator:
         #: thrust, mass and inertia (a ``plant=`` is not told)
         self.told_pm = self.nominal_pm if plant is not None else told_plant(self.nominal_pm, condition)
         self._told = estimator_coefficients(self.told_pm)
-        #: Max α_eff / Max α (spec §4)
+        #: Max α_eff / Max α (spec §4, the condition's stated changes)
         self.load_factor = load_factor(self.pm, self.nominal_pm)
+        #: the flown normal load per unit α over the nominal's (the vehicle's Mach response included)
+        self.normal_load_factor = normal_load_factor(self.pm, self.nominal_pm)
         # the margins are those of the law cfg.backend runs (its quantised coefficients for fixed point)
         self.engine = engine or MarginEngine(self.pm, load_bands(case.number), refine=refine,
                                              backend=cfg.backend, word_bits=cfg.word_bits)
@@ -159,7 +163,8 @@ class Evaluation:
     constraints_met: Mapping[str, bool]
     closed_loop_radius: float  # largest root of the exact linear sampled closed loop
     condition: str = NOMINAL
-    load_factor: float = 1.0   # Max α_eff / Max α (spec §4)
+    load_factor: float = 1.0   # Max α_eff / Max α (spec §4, the condition's stated changes)
+    normal_load_factor: float = 1.0  # the flown normal load per unit α over the nominal's
 
     @property
     def max_alpha_eff_deg(self) -> float:
@@ -176,6 +181,8 @@ class Evaluation:
             "diverged": self.diverged,
             "condition": self.condition,
             "max_alpha_eff_deg": self.max_alpha_eff_deg if not self.diverged else None,
+            "load_factor": self.load_factor,
+            "normal_load_factor": self.normal_load_factor,
             "margins": self.margins.as_dict(),
             "margin_units": dict(MARGIN_UNITS),
             "pmb_gain_stabilised": self.margins.pmb_gain_stabilised,
@@ -209,4 +216,5 @@ def evaluate(evaluator: Evaluator, design: Mapping[str, float], point: str = "cu
                       evaluator=evaluator.name, margins=margins,
                       constraints_met=constraints_met(margins, evaluator.case.constraints),
                       closed_loop_radius=radius, condition=getattr(evaluator, "condition", NOMINAL),
-                      load_factor=getattr(evaluator, "load_factor", 1.0))
+                      load_factor=getattr(evaluator, "load_factor", 1.0),
+                      normal_load_factor=getattr(evaluator, "normal_load_factor", 1.0))

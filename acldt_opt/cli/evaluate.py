@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ..analysis.cases import CASE_NUMBERS, Case, constraints_text, get_case
+from ..analysis.conditions import TOLD, get_condition
 from ..analysis.evaluator import Evaluation, InProcessEvaluator, evaluate
 from ..analysis.true_margins import TrueMargins, true_margins
 from ..analysis.true_margins import warnings as margin_warnings
@@ -14,6 +15,13 @@ from . import common
 
 def _fmt_alpha(v: float, diverged: bool) -> str:
     return "diverged" if diverged else f"{v:.4f}"
+
+
+def _told(condition: str) -> str:
+    """What the flight software is told of ``condition`` (conditions.TOLD), for the heading line."""
+    factors = get_condition(condition).factors()
+    told = [k.replace("_", " ") for k in TOLD if factors[k] != 1.0]
+    return f"flight software told its {', '.join(told)}" if told else "flight software nominal"
 
 
 def _ordinal_order(case: Case) -> str:
@@ -60,7 +68,7 @@ def _evaluate(args: argparse.Namespace, evaluator: InProcessEvaluator, design: d
     cfg = ev.config
     print(f"case {case.number} ({_ordinal_order(case)}, {case.load_relief} load relief, "
           f"Q = {case.q_psf:g} lb/ft^2), point: {point}")
-    cond = "" if ev.condition == "nominal" else f"; off-nominal condition {ev.condition} (flight software nominal)"
+    cond = "" if ev.condition == "nominal" else f"; off-nominal condition {ev.condition} ({_told(ev.condition)})"
     print(f"vehicle: {ev.vehicle}{cond}; backend {cfg.backend}; "
           f"noise {f'on (seed {cfg.seed:d})' if cfg.noise else 'off'}")
     print("parameters: " + ", ".join(f"{k} = {v:g}" for k, v in design.items()))
@@ -71,7 +79,10 @@ def _evaluate(args: argparse.Namespace, evaluator: InProcessEvaluator, design: d
         line += f"   (published {pub:.4f} deg, {100 * (ev.max_alpha_deg / pub - 1):+.1f} %)"
     print(line)
     if ev.condition != "nominal" and not ev.diverged:
-        print(f"Max alpha_eff: {ev.max_alpha_eff_deg:.4f} deg (load factor {ev.load_factor:.4f}, spec §4)")
+        flown = "" if abs(ev.normal_load_factor - ev.load_factor) < 5e-5 else \
+            f"; the flown normal load's {ev.normal_load_factor:.4f}, C_Na following the speed"
+        print(f"Max alpha_eff: {ev.max_alpha_eff_deg:.4f} deg (load factor {ev.load_factor:.4f} as the condition "
+              f"states, spec §4{flown})")
     print(f"closed loop: {'stable' if ev.closed_loop_radius < 1 else 'UNSTABLE'} "
           f"(largest root {ev.closed_loop_radius:.6f})")
     print(true_margin_line(true))
