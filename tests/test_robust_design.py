@@ -221,3 +221,19 @@ def test_the_robustness_report_compares_robust_and_nominal_only_designs(tmp_path
     for r in rows.values():  # the table has every condition of every design
         for c in condition_names():
             assert f"| {r['design']} | {c} |" in md
+
+
+def test_each_starts_record_is_its_own_not_the_whole_designs():
+    """The chosen start's entry in ``starts`` gives that run's own counts and start cost, not the
+    design's totals (which are overwritten on the chosen run's result after the runs)."""
+    problem = make_problem("acldt", 3, cfg=CFG, robust="worst")
+    res = run_design(problem, "acldt", starts=("start", "published-final"), max_major=1, basis_rule="conditioned")
+    per, total = res.extra["starts"], res.evaluations
+    assert [s["start"] for s in per] == ["start", "published-final"] and sum(s["chosen"] for s in per) == 1
+    for s in per:
+        assert 0 < s["evaluations"]["transient"] < total["transient"], s["start"]
+        assert s["wall_s"] < res.wall_s
+    assert sum(s["evaluations"]["transient"] for s in per) <= total["transient"]
+    problem.reset()
+    for s, x in zip(per, (problem.x0(), problem.x0("final"))):
+        assert s["start_cost_deg"] == pytest.approx(problem.evaluate(x).cost, rel=1e-12), s["start"]

@@ -77,12 +77,14 @@ def run_design(problem: Problem, method: str, x0: np.ndarray | None = None, *,
         runs.append((name, res))
         spent = {k: spent[k] + res.evaluations[k] for k in spent}
     best_name, best = min(runs, key=lambda r: (not r[1].final.all_met(problem), _finite(r[1].final.cost)))
+    # each start's own record first: the whole design's totals below overwrite the chosen run's
+    per_start = [_start_json(problem, n, r, n == best_name) for n, r in runs]
     problem.reset()
     best.initial = problem.evaluate(start)
     best.evaluations = {k: spent[k] + problem.count.as_dict()[k] for k in spent}
     best.wall_s = time.perf_counter() - t0
-    best.extra = {"starts": [_start_json(problem, n, r, n == best_name) for n, r in runs],
-                  "chosen_start": best_name, "feasibility": best.extra.get("feasibility", {"ran": False})}
+    best.extra = {"starts": per_start, "chosen_start": best_name,
+                  "feasibility": best.extra.get("feasibility", {"ran": False})}
     progress(f"{label}: best from start '{best_name}': {best.final.cost:.5f} deg, "
              f"{constraints_text(best.final.met(problem))}")
     return best
