@@ -504,7 +504,7 @@ def test_the_alternative_load_relief_beats_the_conventional_on_every_pair(six_ca
 
 @pytest.mark.slow
 @pytest.mark.parametrize("search", ["single", "every"])
-def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six_cases, search):
+def test_the_modern_optimiser_ends_below_acldt_on_at_least_four_of_six_cases(six_cases, search):
     from acldt_opt.optimize.methods import make_problem
     from acldt_opt.report import MODERN_OPTIONS
     from acldt_opt.robustness.design import run_design
@@ -517,9 +517,12 @@ def test_the_modern_optimiser_ends_below_acldt_on_at_least_five_of_six_cases(six
         assert res.final.all_met(problem), n
         lower += res.final.cost < a.final.cost
         fewer += res.evaluations["transient"] < a.evaluations["transient"]
-    # against ACLDT as the study ran it (one run) on 5 of 6; against the project's every-basis search
-    # (15-21 runs, the best kept) on 4 of 6 on issue 23's vehicle (not cases 1 and 2: docs/optimizer.md)
-    assert lower >= (5 if search == "single" else 4), (search, lower)
+    # on 4 of 6 against both: the project's every-basis search (15-21 runs, the best kept) and ACLDT as
+    # the study ran it (one run), not cases 1 and 2 on issue 23's vehicle as refitted at 6f6f692. One run
+    # is a draw between two families of designs; from the study's basis it now reaches the far one on
+    # cases 1 and 2 (on one BLAS thread and on two), which the SQP, a local method from the published
+    # start, does not (before that refit it ended below the one run on 6 of 6; docs/optimizer.md, OPZ-11)
+    assert lower >= 4, (search, lower)
     if search == "every":  # the search spends 15-21 runs' transients; the study's one run is ~SQP's cost
         assert fewer == 6
 

@@ -191,10 +191,12 @@ def test_every_method_runs_on_the_batched_margin_refinement():
 @pytest.mark.slow
 def test_acldt_case3_reproduces_the_published_report():
     """docs/optimizer_report: ACLDT case 3 as the study ran it (one run from the study's basis rule, the
-    default) ends at 0.3542 deg after 575 frequency and 149 transient runs on the batched margin
-    refinement, on issue 23's vehicle as refitted on 25 December 2026 (the every-basis search: 0.3433 deg
-    after 11363/2782; on issue 23's first vehicle the one run ended at 0.3501 deg after 797/198, on issue
-    4's at 0.3620 deg after 1309/339).
+    default) ends at 0.3537 deg after 581 frequency and 128 transient runs on the batched margin
+    refinement, on issue 23's vehicle as refitted at 6f6f692 on 25 December 2026 (the every-basis search:
+    0.3455 deg after 10822/2678). On the vehicles before, the one run ended at 0.3542 deg after 575/149
+    (refitted at d0a6be1), 0.3501 deg after 797/198 (issue 23's first vehicle) and 0.3620 deg after
+    1309/339 (issue 4's). The golden below is still the d0a6be1 report's (0.3542 after 575/149): this
+    report's run is within its 1 % and its budget.
 
     The run is deterministic on one host (held here: a second run in the same process is bit-equal),
     but its path is not portable at the last bit: the LP's exchanges branch on margins that differ at
