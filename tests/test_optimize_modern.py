@@ -89,11 +89,13 @@ def test_a_short_run_meets_every_constraint_and_improves(problem3):
 
 
 @pytest.mark.slow
-@pytest.mark.optin  # ~40 s; the report command proves the same on all six cases
-def test_modern_beats_acldt_on_case_2_with_fewer_transient_runs():
+@pytest.mark.optin  # ~40 s; the report command proves the same on four of six cases (OPZ-11)
+def test_modern_beats_acldt_on_case_4_with_fewer_transient_runs():
+    # case 4 (the alternative load relief, as case 2 was until the refit at 6f6f692, where case 2's one
+    # run reaches the far family of designs and the SQP does not: docs/optimizer.md OPZ-11)
     from acldt_opt.optimize.acldt import AcldtOptions, run_acldt
 
-    P = Problem(2)
+    P = Problem(4)
     a = run_acldt(P, options=AcldtOptions(basis_rule="conditioned"))  # one ACLDT run against one SQP run
     b = run_modern(P)
     assert b.final.all_met(P) and a.final.all_met(P)

@@ -355,7 +355,7 @@ def test_the_tiers_follow_the_markers():
     assert any("test_structure.py::" in t for t in fast)
     on_the_bus = "tests/test_vcan.py::test_python_can_frame_between_two_sockets"  # marked vcan
     assert on_the_bus in everything and on_the_bus not in fast
-    optin = "tests/test_optimize_modern.py::test_modern_beats_acldt_on_case_2_with_fewer_transient_runs"
+    optin = "tests/test_optimize_modern.py::test_modern_beats_acldt_on_case_4_with_fewer_transient_runs"
     assert optin in everything and optin not in fast
     skipped = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", optin],
                              capture_output=True, text=True, cwd=ROOT, check=False).stdout

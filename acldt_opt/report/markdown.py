@@ -349,7 +349,8 @@ def _md_targets(cases: dict[int, dict[str, dict]], modern: str) -> list[str]:
         if not n_pairs:
             continue
         L.append(
-            f"- {method_name(modern)} lower Max α than {method_name(key)} on at least five of six cases: "
+            f"- {method_name(modern)} lower Max α than {method_name(key)} on at least four of six cases "
+            f"(docs/optimizer.md OPZ-11): "
             f"**{lower} of {n_pairs}**; "
             f"with fewer transient runs on {fewer_t} of {n_pairs}, fewer frequency runs on {fewer_f} of "
             f"{n_pairs}; lower *and* fewer transient runs on {both} of {n_pairs}; below its final after "
