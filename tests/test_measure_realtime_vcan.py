@@ -12,54 +12,25 @@ checks, as the timing suite does.
 
 from __future__ import annotations
 
-import json
 import math
-import shlex
-import sys
-from pathlib import Path
 
 import pytest
+from measure_driver import CASE_4_FINAL, SHORT, measure_on_bus, twin
 
-from acldt_opt.analysis.cases import get_case
 from acldt_opt.bus_host import uml, vcan
-from acldt_opt.bus_host.vcan import run_on_vcan
-from acldt_opt.measure.runner import TOLERANCE, measure_in_process
+from acldt_opt.measure.runner import TOLERANCE
 
-ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 pytestmark = [pytest.mark.vcan, pytest.mark.realtime, pytest.mark.slow,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
 DELAY_MS = 2.0
-SHORT = ("--settle", "3", "--window", "5")  # 800 cycles: enough for the crossings, not for GMB (docs/measure.md)
-RT = ("--mode", "realtime", "--backend", "float64", *SHORT)
-
-
-def _acldt(*args: str) -> str:
-    return " ".join(shlex.quote(a) for a in (sys.executable, "-m", "acldt_opt.cli", *args))
+RT = (*CASE_4_FINAL, "--mode", "realtime", "--backend", "float64", *SHORT)
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
-    d = tmp_path_factory.mktemp("measure_rt")
-    base = ("measure", "--case", "4", "--point", "final", "--json", "--quiet")
-    jobs = {"rt": (*base, *RT),
-            "rt_delay": (*base, *RT, "--debug-delay-cycle", "0", "--debug-delay-ms", str(DELAY_MS),
-                         "--debug-delay-every")}
-    cmd = "; ".join(f"{_acldt(*args)} > {d / name}.json 2> {d / name}.err" for name, args in jobs.items())
-    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=1500, realtime=True)
-    out = {}
-    for name in jobs:
-        text = (d / f"{name}.json").read_text()
-        out[name] = json.loads(text) if text.strip() else {"error": (d / f"{name}.err").read_text()[-2000:]}
-    return out
-
-
-def _lockstep_float64() -> dict[str, float]:
-    """The lockstep float64 measurement of the same plan, by its in-process twin (equal to the bus's
-    lockstep run to the last bit: tests/test_measure_vcan.py)."""
-    (twin,) = measure_in_process([(4, "final", dict(get_case(4).point("final").params))], backend="float64",
-                                 plan_options={"settle_s": 3.0, "window_s": 5.0})
-    return twin.measured.as_dict()
+    delayed = (*RT, "--debug-delay-cycle", "0", "--debug-delay-ms", str(DELAY_MS), "--debug-delay-every")
+    return measure_on_bus(tmp_path_factory.mktemp("measure_rt"), {"rt": RT, "rt_delay": delayed}, realtime=True)
 
 
 def _realtime_ok(r: dict) -> None:
@@ -83,7 +54,7 @@ def test_the_real_time_measurement_reports_latency_its_phase_and_the_remaining_d
     assert 0 < d["latency_ms"]["p50"] < 8.0  # before the plant's deadline
     assert d["effective_delay_ms"] > -0.1  # a late command is held a cycle: only ever more delay
     if r["record"]["late_commands"] == 0:  # commands on time take effect at t_k: the loop is lockstep's
-        lock = _lockstep_float64()
+        lock = twin("float64", short=True)  # the lockstep run's twin: equal to the bus's (test_measure_vcan)
         for m in ("pmr", "pmb"):
             assert abs(r["margins"][m] - lock[m]) <= TOLERANCE["phase_deg"], m
         for m in ("gml", "gmh"):

@@ -11,12 +11,12 @@ host's tests; the real-time measurements are ``tests/test_measure_realtime_vcan.
 from __future__ import annotations
 
 import json
-import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from measure_driver import CASE_4_FINAL, SHORT, measure_on_bus, twin
 
 from acldt_opt.analysis.cases import MARGINS, get_case
 from acldt_opt.bus_host import uml, vcan
@@ -27,25 +27,12 @@ ROOT = Path(__file__).resolve().parent.parent
 BUS_AVAILABLE = vcan.native_vcan_available() or uml.uml_available()
 pytestmark = [pytest.mark.vcan, pytest.mark.slow,
               pytest.mark.skipif(not BUS_AVAILABLE, reason="neither native vcan nor user-mode-linux here")]
-SHORT = ("--settle", "3", "--window", "5")  # 800 cycles: enough for the crossings, not for GMB (docs/measure.md)
-
-
-def _acldt(*args: str) -> str:
-    return " ".join(shlex.quote(a) for a in (sys.executable, "-m", "acldt_opt.cli", *args))
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
-    d = tmp_path_factory.mktemp("measure")
-    base = ("measure", "--case", "4", "--point", "final", "--json", "--quiet")
-    jobs = {"fixed": base, "float64": (*base, "--backend", "float64", *SHORT)}
-    cmd = "; ".join(f"{_acldt(*args)} > {d / name}.json 2> {d / name}.err" for name, args in jobs.items())
-    run_on_vcan(["sh", "-c", cmd], cwd=ROOT, timeout=1500)
-    out = {}
-    for name in jobs:
-        text = (d / f"{name}.json").read_text()
-        out[name] = json.loads(text) if text.strip() else {"error": (d / f"{name}.err").read_text()[-2000:]}
-    return out
+    return measure_on_bus(tmp_path_factory.mktemp("measure"),
+                          {"fixed": CASE_4_FINAL, "float64": (*CASE_4_FINAL, "--backend", "float64", *SHORT)})
 
 
 def _evaluate(backend: str) -> dict:
@@ -73,11 +60,8 @@ def test_acldt_measure_case_4_final_gives_the_margins_of_acldt_evaluate_within_t
 
 @pytest.mark.parametrize("backend", ["fixed", "float64"])
 def test_the_bus_measurement_equals_its_in_process_twin_to_the_last_bit(runs, backend) -> None:
-    options = {} if backend == "fixed" else {"settle_s": 3.0, "window_s": 5.0}
-    (twin,) = measure_in_process([(4, "final", dict(get_case(4).point("final").params))], backend=backend,
-                                 plan_options=options)
     got = runs[backend]["margins"]
-    want = twin.measured.as_dict()
+    want = twin(backend, short=backend == "float64")
     assert {m: float.hex(got[m]) for m in MARGINS} == {m: float.hex(want[m]) for m in MARGINS}
 
 

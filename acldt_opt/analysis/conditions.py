@@ -204,14 +204,18 @@ def mach_response(vehicle: Vehicle, velocity_factor: float) -> float:
 TOLD = ("thrust", "mass", "pitch_inertia")
 
 
+def told_factors(name: str) -> dict[str, float]:
+    """The multipliers of :data:`TOLD` that condition ``name`` gives the flight software."""
+    factors = get_condition(name).factors()
+    return {k: factors[k] for k in TOLD}
+
+
 def told_plant(pm: PlantModel, name: str) -> PlantModel:
     """The plant the flight software's table is derived for when the nominal plant ``pm`` flies
     condition ``name``: ``pm`` with the condition's changes of :data:`TOLD` only (docs/vehicle.md)."""
     if name == NOMINAL:
         return pm
-    factors = get_condition(name).factors()
-    vehicle, cond = scaled(pm.vehicle, pm.condition, {k: factors[k] for k in TOLD},
-                           name=f"{pm.condition.name}/{name} (as told)")
+    vehicle, cond = scaled(pm.vehicle, pm.condition, told_factors(name), name=f"{pm.condition.name}/{name} (as told)")
     return plant_model(vehicle, cond)
 
 

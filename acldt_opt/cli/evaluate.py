@@ -6,7 +6,7 @@ import argparse
 import json
 
 from ..analysis.cases import CASE_NUMBERS, Case, constraints_text, get_case
-from ..analysis.conditions import TOLD, get_condition
+from ..analysis.conditions import told_factors
 from ..analysis.evaluator import Evaluation, InProcessEvaluator, evaluate
 from ..analysis.true_margins import TrueMargins, true_margins
 from ..analysis.true_margins import warnings as margin_warnings
@@ -18,9 +18,8 @@ def _fmt_alpha(v: float, diverged: bool) -> str:
 
 
 def _told(condition: str) -> str:
-    """What the flight software is told of ``condition`` (conditions.TOLD), for the heading line."""
-    factors = get_condition(condition).factors()
-    told = [k.replace("_", " ") for k in TOLD if factors[k] != 1.0]
+    """What the flight software is told of ``condition`` (the TOLD quantities it changes), for the heading."""
+    told = [k.replace("_", " ") for k, f in told_factors(condition).items() if f != 1.0]
     return f"flight software told its {', '.join(told)}" if told else "flight software nominal"
 
 
